@@ -1,0 +1,142 @@
+"""The ``xrtk`` command line. Sub-commands come from plugins (``xrtk_cli_commands``) too.
+
+User-facing errors print one line (``xrtk: error: ...``) and exit 2; ``--debug`` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from typing import Any
+
+from xrtk import __version__
+from xrtk.errors import XrtkError
+from xrtk.registry import BLOCK_ENV, Registry, default_registry
+from xrtk.stats import format_table
+
+
+def _pre_parse(argv: list[str]) -> argparse.Namespace:
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--block", action="append", default=[])
+    pre.add_argument("--debug", action="store_true")
+    ns, _ = pre.parse_known_args(argv)
+    return ns
+
+
+def build_parser(registry: Registry) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="xrtk", description="Teleoperate robots from XR headsets and record demonstrations.",
+        epilog=f"Block plugins by name with --block NAME or {BLOCK_ENV}=a,b.",
+    )
+    parser.add_argument("--version", action="version", version=f"xrtk {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
+    parser.add_argument("--block", action="append", default=[], metavar="NAME",
+                        help="do not load this plugin (entry-point or plugin name); repeatable")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    lp = sub.add_parser("list-plugins", help="list every plugin found, with its distribution, version and status")
+    lp.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    lp.add_argument("--kind", help="only this kind (xr-source, control-mode, robot, video-source, video-sink, recorder)")
+    lp.set_defaults(func=cmd_list_plugins)
+
+    from xrtk.runcmd import add_run_arguments, add_validate_arguments, cmd_pipelines, cmd_run, cmd_validate
+
+    va = sub.add_parser("validate", help="check a pipeline file without connecting any device")
+    add_validate_arguments(va)
+    va.set_defaults(func=cmd_validate)
+
+    ru = sub.add_parser("run", help="run a pipeline (default: the shipped simulated dual-arm demo)")
+    add_run_arguments(ru)
+    ru.set_defaults(func=cmd_run)
+
+    pl = sub.add_parser("pipelines", help="list the shipped pipelines")
+    pl.set_defaults(func=cmd_pipelines)
+
+    be = sub.add_parser("bench", help="run a benchmark side by side with its baseline")
+    bsub = be.add_subparsers(dest="bench", metavar="NAME")
+    for name, b in sorted(registry.benchmarks.items()):
+        bp = bsub.add_parser(name, help=b.summary)
+        bp.add_argument("--json", metavar="FILE", help="also write the results as JSON to FILE ('-' for stdout)")
+        b.add_arguments(bp)
+        bp.set_defaults(func=_bench_runner(b))
+    be.set_defaults(func=lambda args: (be.print_help(), 2)[1])
+
+    for name, c in sorted(registry.commands.items()):
+        cp = sub.add_parser(name, help=c.help, description=c.help)
+        c.add_arguments(cp)
+        if cp.get_default("func") is None:
+            cp.set_defaults(func=c.run)
+    return parser
+
+
+def _bench_runner(b: Any):
+    def run(args: argparse.Namespace) -> int:
+        result = b.run(args)
+        rows = result.get("rows", [])
+        print(f"xrtk bench {b.name}: {b.summary}")
+        if result.get("machine"):
+            print(f"machine: {result['machine']}")
+        print(format_table(rows, result.get("columns")))
+        for note in result.get("notes", []):
+            print(note)
+        if getattr(args, "json", None):
+            text = json.dumps(result, indent=2, default=str)
+            if args.json == "-":
+                print(text)
+            else:
+                with open(args.json, "w", encoding="utf-8") as fh:
+                    fh.write(text + "\n")
+        return int(result.get("exit_code", 0))
+
+    return run
+
+
+def cmd_list_plugins(args: argparse.Namespace) -> int:
+    reg: Registry = args.registry
+    rows = [r for r in reg.rows if not args.kind or r.kind == args.kind or (r.kind == "module" and r.status != "active")]
+    rows.sort(key=lambda r: (r.kind, r.name))
+    if args.json:
+        print(json.dumps([r.as_dict() for r in rows], indent=2))
+        return 0
+    table = []
+    for r in rows:
+        note = r.error or r.summary
+        if r.missing:
+            inst = f'pip install "xrtk[{r.extra}]"' if r.extra else "pip install " + " ".join(r.missing)
+            note = f"{r.summary} [needs {', '.join(r.missing)}: {inst}]"
+        table.append({"name": r.name, "kind": r.kind, "distribution": r.distribution, "version": r.version,
+                      "status": r.status, "summary": note})
+    print(format_table(table, ["name", "kind", "distribution", "version", "status", "summary"]))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = _pre_parse(argv)
+    logging.basicConfig(level=logging.DEBUG if pre.debug else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    try:
+        registry = default_registry(pre.block)
+        for conflict in registry.conflicts:
+            print(f"xrtk: warning: {conflict}", file=sys.stderr)
+        parser = build_parser(registry)
+        args = parser.parse_args(argv)
+        args.registry = registry
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
+        return int(args.func(args) or 0)
+    except XrtkError as exc:
+        if pre.debug:
+            raise
+        for line in str(exc).splitlines() or [type(exc).__name__]:
+            print(f"xrtk: error: {line}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""The one place where headset (OpenXR) coordinates become robot-world coordinates.
+
+OpenXR: right-handed, +X right, +Y up, +Z backward (toward the user), origin at the head when
+the app started. Robot world (ROS REP 103): +X forward, +Y left, +Z up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from xrtk.types import Pose, matrix_to_quat
+
+#: The rotation XRoboToolkit's teleop samples use: OpenXR forward (-Z) -> robot +X, up (+Y) -> +Z.
+XROBOTOOLKIT_ROTATION = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+@dataclass
+class FrameMapping:
+    """A rigid map from the headset frame to the robot world: p_robot = R p_xr + t.
+
+    ``rotation`` must be a proper rotation (orthonormal, det +1); ``translation`` is in metres.
+    """
+
+    rotation: np.ndarray = field(default_factory=lambda: XROBOTOOLKIT_ROTATION.copy())
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        self.rotation = np.asarray(self.rotation, dtype=float).reshape(3, 3)
+        self.translation = np.asarray(self.translation, dtype=float).reshape(3)
+        r = self.rotation
+        if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or not np.isclose(np.linalg.det(r), 1.0, atol=1e-6):
+            raise ValueError(f"frame mapping rotation is not a proper rotation matrix: {r.tolist()}")
+
+    def point(self, p: np.ndarray) -> np.ndarray:
+        """Map a point (3,) or points (N, 3) from the headset frame to the robot world."""
+        return np.asarray(p) @ self.rotation.T + self.translation
+
+    def vector(self, v: np.ndarray) -> np.ndarray:
+        """Map a free vector (a displacement, a velocity): rotation only."""
+        return np.asarray(v) @ self.rotation.T
+
+    def orientation(self, r_xr: np.ndarray) -> np.ndarray:
+        """Map an orientation (3x3) so that the tracked body's own axes follow the robot convention.
+
+        R_robot = R r_xr R^T: a device held level and facing forward in the headset frame has the
+        identity orientation in the robot world; a yaw about headset +Y becomes a yaw about robot +Z.
+        """
+        return self.rotation @ r_xr @ self.rotation.T
+
+
+DEFAULT_MAPPING = FrameMapping()
+
+
+def headset_to_robot(pose: Pose, mapping: FrameMapping = DEFAULT_MAPPING) -> Pose:
+    """Map a headset-frame pose into the robot world (position by R p + t, orientation by R r R^T)."""
+    return Pose(mapping.point(pose.position), matrix_to_quat(mapping.orientation(pose.rotation)))

@@ -1,0 +1,306 @@
+"""Pipelines: one YAML file naming an XR source, a robot, control modes, video and a recorder.
+
+:func:`load_pipeline` parses and validates the whole file against the registry and each plugin's
+settings model before anything is constructed; :func:`build_pipeline` constructs every piece
+(no device connects) and checks that no two control modes claim the same joint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from xrtk.errors import ConfigError, PluginError
+from xrtk.frames import XROBOTOOLKIT_ROTATION, FrameMapping
+from xrtk.hookspecs import Plugin
+from xrtk.interfaces import BuildContext, ControlMode, Recorder, RobotBackend, VideoSink, VideoSource, XRSource
+from xrtk.registry import Registry, default_registry
+from xrtk.safety import SafetySettings
+from xrtk.settings import _Issues, build_settings
+from xrtk.video import VideoHub
+from xrtk.yamlpos import LocatedData, Location, PathKey, apply_override, load_yaml
+
+DEFAULT_PIPELINE = "default"
+TOP_LEVEL_KEYS = ("name", "description", "task", "rate_hz", "frame_mapping", "xr", "robot", "control", "video",
+                  "recorder", "safety")
+
+
+@dataclass
+class FrameMappingSettings:
+    """Headset-to-robot mapping: p_robot = rotation @ p_xr + translation (metres)."""
+
+    rotation: list[list[float]] = field(default_factory=lambda: XROBOTOOLKIT_ROTATION.tolist())
+    translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        self.mapping = FrameMapping(np.array(self.rotation, dtype=float), np.array(self.translation))
+
+
+@dataclass
+class Section:
+    """One validated plugin section: where it is, which plugin, its settings."""
+
+    kind: str
+    type: str
+    name: str
+    record: Plugin
+    settings: Any
+    path: PathKey
+    location: Location
+
+
+@dataclass
+class PipelineSpec:
+    """A validated pipeline file (nothing constructed yet)."""
+
+    file: str
+    name: str
+    description: str
+    task: str
+    rate_hz: float
+    mapping: FrameMapping
+    safety: SafetySettings
+    xr: Section
+    robot: Section
+    control: list[Section]
+    video_sources: list[Section]
+    video_sinks: list[Section]
+    recorder: Section | None
+    located: LocatedData = field(repr=False)
+
+
+def shipped_pipelines() -> dict[str, Path]:
+    """Name -> path of every pipeline shipped in ``xrtk.config/pipelines``."""
+    base = resources.files("xrtk.config") / "pipelines"
+    out = {}
+    for entry in base.iterdir():
+        if entry.name.endswith((".yaml", ".yml")):
+            out[entry.name.rsplit(".", 1)[0]] = Path(str(entry))
+    return dict(sorted(out.items()))
+
+
+def resolve_pipeline_path(name_or_path: str | None) -> Path:
+    """A file path, or the name of a shipped pipeline (``default``, ``dual_ur5e``, ...)."""
+    if not name_or_path:
+        name_or_path = DEFAULT_PIPELINE
+    p = Path(name_or_path).expanduser()
+    if p.is_file():
+        return p
+    shipped = shipped_pipelines()
+    key = name_or_path[:-5] if name_or_path.endswith(".yaml") else name_or_path
+    if key in shipped:
+        return shipped[key]
+    raise ConfigError(
+        f"{name_or_path}: no such file, and not a shipped pipeline; choose one of: {', '.join(shipped)}"
+    )
+
+
+def _section(kind: str, hook_kind: str, data: Any, path: PathKey, located: LocatedData, issues: _Issues,
+             registry: Registry, default_name: str) -> Section | None:
+    if not isinstance(data, dict):
+        issues.add(path, f"expected a mapping with a 'type:' naming a {hook_kind}, got {data!r}")
+        return None
+    if "type" not in data:
+        issues.add(path + ("type",), f"field required: the {hook_kind} plugin; choose one of: "
+                   f"{', '.join(registry.names(hook_kind))}")
+        return None
+    type_name = data["type"]
+    try:
+        record = registry.get(hook_kind, str(type_name))
+    except PluginError as exc:
+        issues.add(path + ("type",), str(exc))
+        return None
+    name = data.get("name", default_name)
+    if not isinstance(name, str):
+        issues.add(path + ("name",), f"expected a string, got {name!r}")
+        return None
+    settings = build_settings(record.settings, data, path, issues, ignore=("type", "name"))
+    if settings is None:
+        return None
+    return Section(kind, str(type_name), name, record, settings, path, located.locate(path))
+
+
+def load_pipeline(source: str | Path | None = None, overrides: list[str] | None = None,
+                  registry: Registry | None = None, text: str | None = None) -> PipelineSpec:
+    """Parse and validate a pipeline (a path, a shipped name, or ``text``); raise ConfigError with every issue."""
+    registry = registry or default_registry()
+    if text is None:
+        path = resolve_pipeline_path(str(source) if source else None)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{path}: cannot read: {exc}") from None
+        file = str(path)
+    else:
+        file = str(source or "<pipeline>")
+    located = load_yaml(text, file)
+    for ov in overrides or []:
+        apply_override(located, ov)
+    data = located.data
+    issues = _Issues(located)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{located.locate(())} (top level): a pipeline is a mapping with xr:, robot:, control:")
+    for key in data:
+        if key not in TOP_LEVEL_KEYS:
+            issues.add((key,), f"unknown field {key!r}; choose one of: {', '.join(TOP_LEVEL_KEYS)}", key=True)
+    rate = data.get("rate_hz", 90.0)
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not (1 <= rate <= 2000):
+        issues.add(("rate_hz",), f"expected a number between 1 and 2000 (Hz), got {rate!r}")
+        rate = 90.0
+    for key in ("name", "description", "task"):
+        if key in data and not isinstance(data[key], str):
+            issues.add((key,), f"expected a string, got {data[key]!r}")
+    fm = build_settings(FrameMappingSettings, data.get("frame_mapping"), ("frame_mapping",), issues) \
+        if "frame_mapping" in data else FrameMappingSettings()
+    safety = build_settings(SafetySettings, data.get("safety"), ("safety",), issues) \
+        if "safety" in data else SafetySettings()
+
+    xr = robot = None
+    for key in ("xr", "robot"):
+        if key not in data:
+            issues.add((key,), f"field required: the {'XR source' if key == 'xr' else 'robot backend'} section")
+    if "xr" in data:
+        xr = _section("xr", "xr-source", data["xr"], ("xr",), located, issues, registry, "xr")
+    if "robot" in data:
+        robot = _section("robot", "robot", data["robot"], ("robot",), located, issues, registry, "robot")
+    control: list[Section] = []
+    modes = data.get("control", [])
+    if not isinstance(modes, list):
+        issues.add(("control",), f"expected a list of control modes, got {modes!r}")
+        modes = []
+    for i, m in enumerate(modes):
+        default = m.get("type", f"mode{i}") if isinstance(m, dict) else f"mode{i}"
+        s = _section("control", "control-mode", m, ("control", i), located, issues, registry, str(default))
+        if s:
+            control.append(s)
+    names = [s.name for s in control]
+    for s in control:
+        if names.count(s.name) > 1:
+            issues.add(s.path + ("name",), f"two control modes are named {s.name!r}; give each a distinct name:")
+            break
+    vsources: list[Section] = []
+    vsinks: list[Section] = []
+    video = data.get("video", {}) or {}
+    if not isinstance(video, dict):
+        issues.add(("video",), "expected a mapping with sources: and sinks:")
+        video = {}
+    for key in video:
+        if key not in ("sources", "sinks"):
+            issues.add(("video", key), f"unknown field {key!r}; choose one of: sources, sinks", key=True)
+    for key, kind, out in (("sources", "video-source", vsources), ("sinks", "video-sink", vsinks)):
+        items = video.get(key, []) or []
+        if not isinstance(items, list):
+            issues.add(("video", key), f"expected a list, got {items!r}")
+            continue
+        for i, item in enumerate(items):
+            default = item.get("type", f"{key}{i}") if isinstance(item, dict) else f"{key}{i}"
+            s = _section(f"video.{key}", kind, item, ("video", key, i), located, issues, registry, str(default))
+            if s:
+                out.append(s)
+    recorder = None
+    if data.get("recorder") is not None:
+        recorder = _section("recorder", "recorder", data["recorder"], ("recorder",), located, issues, registry,
+                            "recorder")
+    if issues.items:
+        raise ConfigError(issues.items)
+    assert xr is not None and robot is not None and fm is not None and safety is not None
+    return PipelineSpec(
+        file=file, name=str(data.get("name", Path(file).stem)), description=str(data.get("description", "")),
+        task=str(data.get("task", "")), rate_hz=float(rate), mapping=fm.mapping, safety=safety, xr=xr, robot=robot,
+        control=control, video_sources=vsources, video_sinks=vsinks, recorder=recorder, located=located,
+    )
+
+
+@dataclass
+class Pipeline:
+    """Every piece of a pipeline, constructed but not connected."""
+
+    spec: PipelineSpec
+    ctx: BuildContext
+    robot: RobotBackend
+    xr: XRSource
+    modes: list[ControlMode]
+    video: VideoHub
+    video_sources: list[VideoSource]
+    video_sinks: list[VideoSink]
+    recorder: Recorder | None
+
+
+def _construct(section: Section, ctx: BuildContext) -> Any:
+    try:
+        obj = section.record.factory(section.settings, ctx)
+    except ConfigError as exc:
+        raise ConfigError([f"{section.location} {_dotted(section.path)}: {i}" for i in exc.issues]) from None
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        msg = exc.args[0] if exc.args else str(exc)
+        raise ConfigError(f"{section.location} {_dotted(section.path)}: {msg}") from None
+    if hasattr(obj, "name") and not getattr(obj, "name", ""):
+        try:
+            obj.name = section.name
+        except AttributeError:
+            pass
+    return obj
+
+
+def _dotted(path: PathKey) -> str:
+    from xrtk.yamlpos import dotted
+
+    return dotted(path)
+
+
+def build_pipeline(spec: PipelineSpec) -> Pipeline:
+    """Construct every piece (robot first, so the others can see its description). Nothing connects."""
+    ctx = BuildContext(pipeline_dir=Path(spec.file).parent if Path(spec.file).exists() else Path.cwd(),
+                       rate_hz=spec.rate_hz, mapping=spec.mapping, task=spec.task)
+    robot: RobotBackend = _construct(spec.robot, ctx)
+    ctx.robot = robot
+    ctx.description = robot.description
+    hub = VideoHub()
+    ctx.video = hub
+    xr: XRSource = _construct(spec.xr, ctx)
+    sources = []
+    for s in spec.video_sources:
+        src = _construct(s, ctx)
+        src.name = s.name
+        hub.add_source(s.name, src)
+        sources.append(src)
+    sinks = []
+    for s in spec.video_sinks:
+        sink = _construct(s, ctx)
+        hub.add_sink(sink)
+        sinks.append(sink)
+    recorder = _construct(spec.recorder, ctx) if spec.recorder else None
+    modes: list[ControlMode] = []
+    owner: dict[str, str] = {}
+    base_owner = None
+    problems = []
+    for s in spec.control:
+        mode = _construct(s, ctx)
+        mode.name = s.name
+        for j in mode.owned_joints:
+            if j not in robot.description.joint_names:
+                problems.append(f"{s.location} {_dotted(s.path)}: joint {j!r} is not a joint of robot "
+                                f"{robot.description.name!r}; it has: {', '.join(robot.description.joint_names)}")
+            elif j in owner:
+                problems.append(f"{s.location} {_dotted(s.path)}: control mode {s.name!r} claims joint {j!r}, "
+                                f"already owned by control mode {owner[j]!r}")
+            else:
+                owner[j] = s.name
+        if mode.owns_base:
+            if base_owner:
+                problems.append(f"{s.location} {_dotted(s.path)}: control mode {s.name!r} drives the base, "
+                                f"already driven by {base_owner!r}")
+            base_owner = s.name
+        modes.append(mode)
+    if problems:
+        raise ConfigError(problems)
+    return Pipeline(spec, ctx, robot, xr, modes, hub, sources, sinks, recorder)
+
+
+def settings_as_dict(settings: Any) -> dict:
+    return dataclasses.asdict(settings) if dataclasses.is_dataclass(settings) else dict(settings)

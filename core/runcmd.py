@@ -1,0 +1,67 @@
+"""``xrtk run``, ``xrtk validate`` and ``xrtk pipelines``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from xrtk.loop import ControlLoop, format_summary
+from xrtk.pipeline import build_pipeline, load_pipeline, shipped_pipelines
+
+
+def add_validate_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("pipeline", nargs="?", help="a pipeline file or the name of a shipped pipeline")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
+                   help="override a field, e.g. --set robot.viewer=true --set control[0].scale=0.5")
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    add_validate_arguments(p)
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--json-summary", metavar="FILE", help="write the run summary as JSON to FILE")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    spec = load_pipeline(args.pipeline, args.overrides, args.registry)
+    pipe = build_pipeline(spec)
+    print(f"{spec.file}: ok")
+    print(f"  xr source  {spec.xr.type}")
+    print(f"  robot      {spec.robot.type} ({pipe.robot.description.name}, {len(pipe.robot.description.joint_names)} joints)")
+    for m, s in zip(pipe.modes, spec.control):
+        print(f"  control    {s.name} ({s.type}): {', '.join(m.owned_joints) or '-'}{' + base' if m.owns_base else ''}")
+    for s in spec.video_sources:
+        print(f"  video in   {s.name} ({s.type})")
+    for s in spec.video_sinks:
+        print(f"  video out  {s.name} ({s.type})")
+    if spec.recorder:
+        print(f"  recorder   {spec.recorder.type}")
+    print(f"  rate       {spec.rate_hz:g} Hz")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    spec = load_pipeline(args.pipeline, args.overrides, args.registry)
+    pipe = build_pipeline(spec)
+    if not args.quiet:
+        print(f"xrtk: running {spec.name} ({spec.file}) at {spec.rate_hz:g} Hz"
+              + (f" for {args.duration:g} s" if args.duration else "; Ctrl-C stops"), flush=True)
+    loop = ControlLoop(pipe)
+    summary = loop.run(args.duration)
+    if not args.quiet:
+        print(format_summary(summary))
+    if args.json_summary:
+        Path(args.json_summary).write_text(json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8")
+    return 0
+
+
+def cmd_pipelines(args: argparse.Namespace) -> int:
+    for name, path in shipped_pipelines().items():
+        first = ""
+        for line in path.read_text(encoding="utf-8").splitlines():
+            if line.startswith("description:"):
+                first = line.split(":", 1)[1].strip().strip('"')
+                break
+        print(f"{name:<20} {first}")
+    return 0

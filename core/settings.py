@@ -1,0 +1,190 @@
+"""Settings models: plain dataclasses, validated from YAML with precise error locations.
+
+A plugin's settings class is a dataclass; its type hints are the schema and its defaults the
+documented defaults. Supported field types: bool, int, float, str, ``Literal[...]``, ``X | None``,
+``list[X]``, ``tuple[X, ...]``, fixed ``tuple[X, Y]``, ``dict[str, X]``, nested dataclasses and
+``Any``. ``field(metadata={"doc": "...", "min": 0, "max": 1})`` adds documentation and bounds. A
+``__post_init__`` that raises ``ValueError`` reports its message at the section's location.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from typing import Any, Literal, Union
+
+from xrtk.errors import ConfigError
+from xrtk.yamlpos import LocatedData, PathKey, dotted
+
+_MISSING = dataclasses.MISSING
+
+
+class _Issues:
+    def __init__(self, located: LocatedData):
+        self.located = located
+        self.items: list[str] = []
+
+    def add(self, path: PathKey, message: str, key: bool = False) -> None:
+        loc = self.located.key_location(path) if key else self.located.locate(path)
+        self.items.append(f"{loc} {dotted(path)}: {message}")
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp is type(None):
+        return "null"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin in (Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    if origin in (list, tuple):
+        return "a list"
+    if origin is dict:
+        return "a mapping"
+    if dataclasses.is_dataclass(tp):
+        return "a mapping"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, getattr(tp, "__name__", str(tp)))
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=False)
+
+
+def field_docs(cls: type) -> list[tuple[str, str, Any, str]]:
+    """(name, type, default, doc) for each field of a settings class (for docs and --help)."""
+    out = []
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name.startswith("_"):
+            continue
+        if f.default is not _MISSING:
+            default = f.default
+        elif f.default_factory is not _MISSING:  # type: ignore[misc]
+            default = f.default_factory()  # type: ignore[misc]
+        else:
+            default = "(required)"
+        out.append((f.name, _type_name(hints[f.name]), default, f.metadata.get("doc", "")))
+    return out
+
+
+def _convert(tp: Any, value: Any, path: PathKey, issues: _Issues) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        non_none = [a for a in args if a is not type(None)]
+        if len(non_none) == 1:
+            return _convert(non_none[0], value, path, issues)
+        for a in non_none:  # first alternative that converts without issues
+            trial = _Issues(issues.located)
+            out = _convert(a, value, path, trial)
+            if not trial.items:
+                return out
+        issues.add(path, f"expected {_type_name(tp)}, got {value!r}")
+        return None
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            issues.add(path, f"{value!r} is not allowed; choose one of: {', '.join(str(c) for c in choices)}")
+        return value
+    if dataclasses.is_dataclass(tp):
+        return build_settings(tp, value, path, issues)
+    if origin is list or tp is list:
+        if not isinstance(value, list):
+            issues.add(path, f"expected a list, got {value!r}")
+            return []
+        (item,) = typing.get_args(tp) or (Any,)
+        return [_convert(item, v, path + (i,), issues) for i, v in enumerate(value)]
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            issues.add(path, f"expected a list, got {value!r}")
+            return ()
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, path + (i,), issues) for i, v in enumerate(value))
+        if len(value) != len(args):
+            issues.add(path, f"expected a list of {len(args)} items, got {len(value)}")
+            return tuple(value)
+        return tuple(_convert(a, v, path + (i,), issues) for i, (a, v) in enumerate(zip(args, value)))
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            issues.add(path, f"expected a mapping, got {value!r}")
+            return {}
+        _, vt = typing.get_args(tp) or (str, Any)
+        return {k: _convert(vt, v, path + (k,), issues) for k, v in value.items()}
+    if tp is bool:
+        if not isinstance(value, bool):
+            issues.add(path, f"expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            issues.add(path, f"expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            issues.add(path, f"expected a number, got {value!r}")
+            return value
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            issues.add(path, f"expected a string, got {value!r}")
+        return value
+    return value
+
+
+def build_settings(cls: type, data: Any, path: PathKey, issues: _Issues, ignore: tuple[str, ...] = ()) -> Any:
+    """Validate ``data`` (a mapping) against dataclass ``cls``; collect issues; return an instance or None."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        issues.add(path, f"expected a mapping of settings, got {data!r}")
+        return None
+    hints = _hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    before = len(issues.items)
+    for key in data:
+        if key not in fields and key not in ignore:
+            choices = ", ".join(sorted(n for n in fields if not n.startswith("_")))
+            issues.add(path + (key,), f"unknown field {key!r}; choose one of: {choices}", key=True)
+    kwargs = {}
+    for name, f in fields.items():
+        if name in data:
+            v = _convert(hints[name], data[name], path + (name,), issues)
+            lo, hi = f.metadata.get("min"), f.metadata.get("max")
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                if lo is not None and v < lo:
+                    issues.add(path + (name,), f"must be >= {lo}, got {v}")
+                if hi is not None and v > hi:
+                    issues.add(path + (name,), f"must be <= {hi}, got {v}")
+            kwargs[name] = v
+        elif f.default is _MISSING and f.default_factory is _MISSING:  # type: ignore[misc]
+            issues.add(path + (name,), f"field required ({_type_name(hints[name])})")
+    if len(issues.items) > before:
+        return None
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError, KeyError) as exc:
+        issues.add(path, str(exc).strip("'\""))
+        return None
+
+
+def validate(cls: type, located: LocatedData, path: PathKey = (), data: Any = None, ignore: tuple[str, ...] = ()) -> Any:
+    """Build settings ``cls`` from the data at ``path`` of ``located``; raise ConfigError listing every issue."""
+    issues = _Issues(located)
+    if data is None:
+        data = located.data
+        for p in path:
+            data = data[p]
+    out = build_settings(cls, data, path, issues, ignore)
+    if issues.items:
+        raise ConfigError(issues.items)
+    return out
+
+
+def from_dict(cls: type, data: dict | None = None, file: str = "<settings>") -> Any:
+    """Settings from a plain dict (tests, Python use); errors carry ``file`` but no line."""
+    return validate(cls, LocatedData(data or {}, {}, file), (), data or {})

@@ -1,0 +1,88 @@
+"""Latency histograms with bounded memory, for per-stage timing in the loop and benchmarks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class LatencyHistogram:
+    """Log-spaced histogram of durations in nanoseconds (100 ns .. 100 s, ~2 % bucket width).
+
+    ``add`` is O(1) and allocation-free; percentiles are accurate to a bucket's width. Memory is
+    fixed whatever the run length.
+    """
+
+    LO_NS = 100.0
+    HI_NS = 100e9
+    PER_DECADE = 120
+
+    def __init__(self) -> None:
+        self._n_buckets = int(math.log10(self.HI_NS / self.LO_NS) * self.PER_DECADE) + 2
+        self.counts = np.zeros(self._n_buckets, dtype=np.int64)
+        self.count = 0
+        self.total_ns = 0
+        self.max_ns = 0
+        self._scale = self.PER_DECADE / math.log(10.0)
+        self._log_lo = math.log(self.LO_NS)
+
+    def add(self, ns: int | float) -> None:
+        if ns <= self.LO_NS:
+            i = 0
+        else:
+            i = min(self._n_buckets - 1, int((math.log(ns) - self._log_lo) * self._scale) + 1)
+        self.counts[i] += 1
+        self.count += 1
+        self.total_ns += int(ns)
+        if ns > self.max_ns:
+            self.max_ns = int(ns)
+
+    def _edge(self, i: int) -> float:
+        return self.LO_NS * 10 ** ((i - 0.5) / self.PER_DECADE) if i > 0 else self.LO_NS
+
+    def percentile(self, q: float) -> float:
+        """The q-th percentile (0..100) in ns (bucket midpoint); 0 when empty."""
+        if self.count == 0:
+            return 0.0
+        target = q / 100.0 * self.count
+        c = np.cumsum(self.counts)
+        i = int(np.searchsorted(c, max(target, 1), side="left"))
+        return min(self._edge(i), float(self.max_ns)) if i > 0 else self.LO_NS
+
+    def summary_us(self) -> dict[str, float]:
+        if not self.count:
+            return {"count": 0, "mean_us": 0.0, "p50_us": 0.0, "p99_us": 0.0, "max_us": 0.0}
+        return {
+            "count": self.count,
+            "mean_us": round(self.total_ns / self.count / 1e3, 2),
+            "p50_us": round(self.percentile(50) / 1e3, 2),
+            "p99_us": round(self.percentile(99) / 1e3, 2),
+            "max_us": round(self.max_ns / 1e3, 2),
+        }
+
+
+def percentiles_us(samples_ns: list[int] | np.ndarray) -> dict[str, float]:
+    """Exact median/p99/mean of a sample list in microseconds (for benchmarks)."""
+    a = np.asarray(samples_ns, dtype=float) / 1e3
+    if a.size == 0:
+        return {"n": 0, "median_us": 0.0, "p99_us": 0.0, "mean_us": 0.0}
+    return {
+        "n": int(a.size),
+        "median_us": round(float(np.median(a)), 2),
+        "p99_us": round(float(np.percentile(a, 99)), 2),
+        "mean_us": round(float(a.mean()), 2),
+    }
+
+
+def format_table(rows: list[dict], columns: list[str] | None = None) -> str:
+    """A plain-text table of dict rows (for benchmark and summary output)."""
+    if not rows:
+        return "(no rows)"
+    columns = columns or list(dict.fromkeys(k for r in rows for k in r))
+    cells = [[str(r.get(c, "")) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
+    line = "  ".join(c.ljust(w) for c, w in zip(columns, widths))
+    sep = "  ".join("-" * w for w in widths)
+    body = ["  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in cells]
+    return "\n".join([line, sep, *body])

@@ -1,0 +1,1 @@
+"""xrtk.plugins."""
