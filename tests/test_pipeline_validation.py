@@ -1,0 +1,138 @@
+"""Pipeline validation names the file, line, column, dotted path and what was expected."""
+
+from __future__ import annotations
+
+import textwrap
+
+import pytest
+
+from xrtk.errors import ConfigError
+from xrtk.pipeline import build_pipeline, load_pipeline
+
+GOOD = """\
+name: test
+rate_hz: 50
+xr:
+  type: synthetic
+robot:
+  type: fake-robot
+  joints: 3
+control:
+  - type: sine
+    joint: j1
+"""
+
+
+def errors_of(text: str, registry, overrides=None) -> list[str]:
+    with pytest.raises(ConfigError) as exc:
+        load_pipeline("p.yaml", overrides, registry, text=textwrap.dedent(text))
+    return exc.value.issues
+
+
+def test_good_pipeline_loads(fake_registry):
+    spec = load_pipeline("p.yaml", None, fake_registry, text=GOOD)
+    assert spec.rate_hz == 50
+    assert spec.robot.settings.joints == 3
+    assert spec.control[0].settings.joint == "j1"
+    pipe = build_pipeline(spec)
+    assert pipe.modes[0].owned_joints == ("j1",)
+
+
+def test_unknown_type_lists_choices(fake_registry):
+    (msg,) = errors_of(GOOD.replace("type: fake-robot", "type: ur9"), fake_registry)
+    assert msg.startswith("p.yaml:6:9 robot.type: unknown robot 'ur9'; choose one of: fake-robot")
+
+
+def test_unknown_field_points_at_the_key(fake_registry):
+    (msg,) = errors_of(GOOD.replace("  joints: 3", "  joints: 3\n  prot: /dev/ttyUSB0"), fake_registry)
+    assert msg.startswith("p.yaml:8:3 robot.prot: unknown field 'prot'; choose one of: gain, joints, port")
+
+
+def test_wrong_value_type(fake_registry):
+    (msg,) = errors_of(GOOD.replace("joints: 3", "joints: three"), fake_registry)
+    assert msg == "p.yaml:7:11 robot.joints: expected an integer, got 'three'"
+
+
+def test_missing_field(fake_registry):
+    text = GOOD.replace("xr:\n  type: synthetic\n", "xr:\n  rate_hz: 90\n")
+    (msg,) = errors_of(text, fake_registry)
+    assert msg.startswith("p.yaml:4:3 xr.type: field required")
+    assert "synthetic" in msg
+
+
+def test_missing_section(fake_registry):
+    (msg,) = errors_of(GOOD.split("robot:")[0], fake_registry)
+    assert msg.startswith("p.yaml:1:1 robot: field required")
+
+
+def test_every_error_is_reported_at_once(fake_registry):
+    text = GOOD.replace("joints: 3", "joints: 3.5").replace("joint: j1", "joint: 7").replace("rate_hz: 50", "rate_hz: 0")
+    issues = errors_of(text, fake_registry)
+    assert len(issues) == 3
+    assert any(i.startswith("p.yaml:2:10 rate_hz:") for i in issues)
+    assert any(i.startswith("p.yaml:7:11 robot.joints:") for i in issues)
+    assert any(i.startswith("p.yaml:10:12 control[0].joint: expected a string") for i in issues)
+
+
+def test_bounds_from_metadata(fake_registry):
+    (msg,) = errors_of(GOOD.replace("joints: 3", "joints: 0"), fake_registry)
+    assert msg == "p.yaml:7:11 robot.joints: must be >= 1, got 0"
+
+
+def test_unknown_top_level_key(fake_registry):
+    (msg,) = errors_of(GOOD + "recorde:\n  type: x\n", fake_registry)
+    assert msg.startswith("p.yaml:11:1 recorde: unknown field 'recorde'; choose one of:")
+
+
+def test_yaml_syntax_error_has_position(fake_registry):
+    (msg,) = errors_of(GOOD.replace("  joints: 3", "  joints: [3"), fake_registry)
+    assert msg.startswith("p.yaml:")
+    assert "YAML syntax error" in msg
+
+
+def test_duplicate_key(fake_registry):
+    (msg,) = errors_of(GOOD.replace("  joints: 3", "  joints: 3\n  joints: 4"), fake_registry)
+    assert msg == "p.yaml:8:3 robot.joints: duplicate key 'joints'"
+
+
+def test_set_override_changes_values_and_is_validated(fake_registry):
+    spec = load_pipeline("p.yaml", ["robot.joints=5", "control[0].amplitude=0.25", "rate_hz=30"], fake_registry,
+                         text=GOOD)
+    assert spec.robot.settings.joints == 5 and spec.control[0].settings.amplitude == 0.25 and spec.rate_hz == 30
+    (msg,) = errors_of(GOOD, fake_registry, overrides=["robot.joints=many"])
+    assert msg == "--set robot.joints robot.joints: expected an integer, got 'many'"
+
+
+def test_set_override_bad_path(fake_registry):
+    (msg,) = errors_of(GOOD, fake_registry, overrides=["control[3].joint=j0"])
+    assert "control[3]" in msg and "does not exist" in msg
+
+
+def test_two_modes_claiming_one_joint_are_refused(fake_registry):
+    text = GOOD + "  - type: sine\n    name: again\n    joint: j1\n"
+    spec = load_pipeline("p.yaml", None, fake_registry, text=text)
+    with pytest.raises(ConfigError) as exc:
+        build_pipeline(spec)
+    (msg,) = exc.value.issues
+    assert msg.startswith("p.yaml:11:5 control[1]: control mode 'again' claims joint 'j1', already owned by control mode 'sine'")
+
+
+def test_mode_on_a_joint_the_robot_lacks(fake_registry):
+    spec = load_pipeline("p.yaml", None, fake_registry, text=GOOD.replace("joint: j1", "joint: elbow"))
+    with pytest.raises(ConfigError, match=r"p.yaml:9:5 control\[0\]: robot 'fake' has no joint 'elbow'; it has: j0, j1"):
+        build_pipeline(spec)
+
+
+def test_frame_mapping_section(fake_registry):
+    text = GOOD + "frame_mapping:\n  rotation: [[1, 0, 0], [0, 1, 0], [0, 0, -1]]\n"
+    (msg,) = errors_of(text, fake_registry)
+    assert msg.startswith("p.yaml:12:3 frame_mapping: frame mapping rotation is not a proper rotation")
+
+
+def test_shipped_pipelines_validate():
+    from xrtk.pipeline import shipped_pipelines
+
+    shipped = shipped_pipelines()
+    assert "default" in shipped
+    for name in shipped:
+        load_pipeline(name)  # raises on any issue
