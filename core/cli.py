@@ -41,6 +41,11 @@ def build_parser(registry: Registry) -> argparse.ArgumentParser:
     lp.add_argument("--kind", help="only this kind (xr-source, control-mode, robot, video-source, video-sink, recorder)")
     lp.set_defaults(func=cmd_list_plugins)
 
+    de = sub.add_parser("describe", help="show a plugin's settings: every field with its type, default and meaning")
+    de.add_argument("name", help="plugin name, e.g. synthetic, arm-ik, mujoco")
+    de.add_argument("--kind", help="disambiguate when several kinds share the name")
+    de.set_defaults(func=cmd_describe)
+
     from xrtk.runcmd import add_run_arguments, add_validate_arguments, cmd_pipelines, cmd_run, cmd_validate
 
     va = sub.add_parser("validate", help="check a pipeline file without connecting any device")
@@ -109,6 +114,26 @@ def cmd_list_plugins(args: argparse.Namespace) -> int:
         table.append({"name": r.name, "kind": r.kind, "distribution": r.distribution, "version": r.version,
                       "status": r.status, "summary": note})
     print(format_table(table, ["name", "kind", "distribution", "version", "status", "summary"]))
+    return 0
+
+
+def cmd_describe(args: argparse.Namespace) -> int:
+    from xrtk.errors import PluginError
+    from xrtk.settings import field_docs
+
+    reg: Registry = args.registry
+    found = [r for r in reg.rows if r.name == args.name and r.record is not None and (not args.kind or r.kind == args.kind)]
+    if not found:
+        raise PluginError(f"no plugin named {args.name!r}; see xrtk list-plugins")
+    for info in found:
+        rec = info.record
+        assert rec is not None
+        print(f"{info.name} ({info.kind}, {info.distribution} {info.version}): {rec.summary}")
+        doc = (rec.settings.__doc__ or "").strip().splitlines()
+        if doc:
+            print(f"  {doc[0]}")
+        rows = [{"field": n, "type": t, "default": repr(d), "meaning": m} for n, t, d, m in field_docs(rec.settings)]
+        print(format_table(rows, ["field", "type", "default", "meaning"]) if rows else "  (no settings)")
     return 0
 
 
