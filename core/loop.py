@@ -17,7 +17,6 @@ from typing import Any, Callable
 
 import numpy as np
 
-from xrtk.errors import XrtkError
 from xrtk.interfaces import RecordSample
 from xrtk.pipeline import Pipeline
 from xrtk.safety import SafetyLayer
@@ -159,8 +158,6 @@ class ControlLoop:
             for sig, h in old_handlers.items():
                 signal.signal(sig, h)
         if error is not None:
-            if isinstance(error, (XrtkError, KeyboardInterrupt)):
-                raise error
             raise error
         return self.summary()
 

@@ -179,13 +179,10 @@ def test_sigterm_stops_cleanly_with_a_summary(site, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "xrtk.cli", "run", str(pipe)], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
         assert proc.stdout is not None
         first = proc.stdout.readline()  # "xrtk: running ..." once the pipeline is built
         assert "running" in first
-        while time.monotonic() < deadline:
-            time.sleep(0.3)
-            break
+        time.sleep(0.3)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
     finally:
