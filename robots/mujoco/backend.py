@@ -1,0 +1,291 @@
+"""Robot backend ``mujoco``: a shipped scene simulated in MuJoCo, headless by default.
+
+Each ``write()`` sets the position servos' targets and advances physics by one control period
+(``1 / rate_hz`` of the pipeline) in substeps of the scene's timestep, keeping the fractional
+remainder so simulated time never drifts from the number of writes. ``read()`` returns the joint
+positions and velocities MuJoCo computed. A mobile scene's omnidirectional base integrates
+``command.base_velocity`` (vx, vy in m/s, wz in rad/s, in the base frame) through velocity servos on
+a planar x / y / yaw joint chain. ``render(camera, width, height)`` is thread-safe and returns an
+(H, W, 3) uint8 RGB image (shadows off) for video sources.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from xrtk.errors import ConfigError, DeviceError
+from xrtk.interfaces import BuildContext, RobotBackend
+from xrtk.robots.models import get_scene, scene_names
+from xrtk.types import RobotCommand, RobotDescription, RobotState
+
+log = logging.getLogger("xrtk.robots.mujoco")
+
+
+def _import_mujoco():
+    """Import mujoco; on a machine without a display pick an offscreen GL (``MUJOCO_GL=egl``) first.
+
+    MuJoCo reads ``MUJOCO_GL`` once, on its first import; an explicit setting is always respected.
+    """
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"
+    import mujoco
+
+    return mujoco
+
+
+@dataclass
+class MujocoSettings:
+    """The ``mujoco`` robot: a shipped scene (see docs/robots.md)."""
+
+    scene: str = field(default="dual_ur5e", metadata={"doc": "shipped scene: " + ", ".join(scene_names())})
+    viewer: bool = field(default=False, metadata={"doc": "open MuJoCo's viewer window (needs a display)"})
+    timestep: float = field(default=0.0, metadata={"doc": "physics timestep (s); 0 = the scene's (2 ms)", "min": 0.0})
+    initial: dict[str, float] = field(default_factory=dict,
+                                      metadata={"doc": "joint -> start position (rad / m), overrides the home pose"})
+    realtime: bool = field(default=False, metadata={
+        "doc": "advance physics by wall-clock time between writes instead of one control period per write"})
+
+    def __post_init__(self) -> None:
+        if self.scene not in scene_names():
+            raise ValueError(f"unknown scene {self.scene!r}; choose one of: {', '.join(scene_names())}")
+
+
+class MujocoBackend(RobotBackend):
+    """A simulated robot. ``description`` is ready at construction; ``connect()`` compiles the model."""
+
+    def __init__(self, settings: MujocoSettings, ctx: BuildContext | None = None):
+        self.settings = settings
+        self.ctx = ctx
+        self.rate_hz = ctx.rate_hz if ctx is not None else 90.0
+        self.scene = get_scene(settings.scene)
+        if settings.timestep > 0:
+            self.scene.timestep = settings.timestep
+        unknown = [j for j in settings.initial if j not in self.scene.joints]
+        if unknown:
+            raise ConfigError(f"robot.initial: unknown joint(s) {', '.join(unknown)}; choose from: "
+                              f"{', '.join(self.scene.joints)}")
+        self.scene.home.update(settings.initial)
+        self._desc = self.scene.description
+        self._lock = threading.RLock()
+        self._render_lock = threading.Lock()
+        self._renderers: dict[tuple[int, int, int], Any] = {}
+        self._render_data = None
+        self.model = None
+        self.data = None
+        self.viewer = None
+        self.writes = 0
+        self.steps = 0
+        self.renders = 0
+        self.render_errors = 0
+        self._sim_deadline = 0.0
+        self._last_write_wall = 0.0
+        self._base_cmd = np.zeros(3)
+        self._mj = None
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    @property
+    def description(self) -> RobotDescription:
+        return self._desc
+
+    def connect(self) -> None:
+        mujoco = self._mj = _import_mujoco()
+        from xrtk.robots.mujoco.build import compile_scene
+
+        try:
+            model, data = compile_scene(self.scene)
+        except Exception as exc:  # noqa: BLE001 - a model that does not compile is a device error
+            raise DeviceError(f"mujoco scene {self.scene.name!r} does not compile: {exc}") from exc
+        self.model, self.data = model, data
+        jid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in self.scene.joints]
+        self._qadr = np.array([model.jnt_qposadr[j] for j in jid], dtype=np.intp)
+        self._vadr = np.array([model.jnt_dofadr[j] for j in jid], dtype=np.intp)
+        self._act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, j) for j in self.scene.joints],
+                             dtype=np.intp)
+        if self.scene.base:
+            bj = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in ("base_x", "base_y", "base_yaw")]
+            self._base_q = np.array([model.jnt_qposadr[j] for j in bj], dtype=np.intp)
+            self._base_v = np.array([model.jnt_dofadr[j] for j in bj], dtype=np.intp)
+            self._base_act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{j}_vel")
+                                       for j in ("base_x", "base_y", "base_yaw")], dtype=np.intp)
+        self._render_data = mujoco.MjData(model)
+        self._sim_deadline = float(data.time)
+        self._last_write_wall = time.monotonic()
+        if self.settings.viewer:
+            self._open_viewer()
+
+    def _open_viewer(self) -> None:
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            log.warning("mujoco: viewer requested but there is no display; running headless")
+            return
+        try:
+            import mujoco.viewer
+
+            self.viewer = mujoco.viewer.launch_passive(self.model, self.data, show_left_ui=False, show_right_ui=False)
+        except Exception as exc:  # noqa: BLE001 - a viewer is a convenience, never a reason to stop
+            log.warning("mujoco: cannot open the viewer (%s); running headless", exc)
+            self.viewer = None
+
+    def close(self) -> None:
+        with self._render_lock:
+            for r in self._renderers.values():
+                try:
+                    r.close()
+                except Exception:  # noqa: BLE001
+                    pass
+            self._renderers.clear()
+        if self.viewer is not None:
+            try:
+                self.viewer.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self.viewer = None
+
+    def _require(self) -> None:
+        if self.data is None:
+            raise DeviceError("mujoco backend: call connect() first")
+
+    # -- state and commands --------------------------------------------------------------------
+    def read(self) -> RobotState:
+        self._require()
+        with self._lock:
+            d = self.data
+            st = RobotState(self.scene.joints, d.qpos[self._qadr].copy(), d.qvel[self._vadr].copy(),
+                            stamp_ns=time.monotonic_ns(), effort=d.actuator_force[self._act].copy())
+            if self.scene.base:
+                x, y, yaw = d.qpos[self._base_q]
+                vx, vy, wz = d.qvel[self._base_v]
+                c, s = math.cos(yaw), math.sin(yaw)
+                st.base_pose = np.array([x, y, yaw])
+                st.base_velocity = np.array([c * vx + s * vy, -s * vx + c * vy, wz])  # in the base frame
+        return st
+
+    def write(self, command: RobotCommand) -> None:
+        self._require()
+        target = np.asarray(command.position, float)
+        with self._lock:
+            d = self.data
+            if command.hold:
+                target = d.qpos[self._qadr].copy()
+            else:
+                nan = np.isnan(target)
+                if nan.any():  # the safety layer fills these; keep the previous target when used without it
+                    target = np.where(nan, d.ctrl[self._act], target)
+            d.ctrl[self._act] = target
+            if self.scene.base:
+                bv = command.base_velocity
+                self._base_cmd = np.zeros(3) if (bv is None or command.hold) else np.asarray(bv, float).copy()
+            self._advance()
+            self.writes += 1
+        if self.viewer is not None:
+            try:
+                if self.viewer.is_running():
+                    with self._lock:
+                        self.viewer.sync()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def _advance(self) -> None:
+        """Step physics for one control period (or the wall time since the last write)."""
+        mj, m, d = self._mj, self.model, self.data
+        if self.settings.realtime:
+            now = time.monotonic()
+            period = min(now - self._last_write_wall, 0.1)
+            self._last_write_wall = now
+        else:
+            period = 1.0 / self.rate_hz
+        self._sim_deadline += period
+        dt = m.opt.timestep
+        n = int(math.floor((self._sim_deadline - d.time) / dt + 1e-9))
+        for _ in range(max(n, 0)):
+            if self.scene.base:
+                yaw = d.qpos[self._base_q[2]]
+                c, s = math.cos(yaw), math.sin(yaw)
+                vx, vy, wz = self._base_cmd
+                d.ctrl[self._base_act] = (c * vx - s * vy, s * vx + c * vy, wz)
+            mj.mj_step(m, d)
+            self.steps += 1
+
+    def hold(self) -> None:
+        if self.data is None:
+            return
+        with self._lock:
+            self.data.ctrl[self._act] = self.data.qpos[self._qadr]
+            self._base_cmd = np.zeros(3)
+            if self.scene.base:
+                self.data.ctrl[self._base_act] = 0.0
+
+    # -- rendering -----------------------------------------------------------------------------
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """Names of the scene's cameras (e.g. ``head_left``, ``head_right``)."""
+        return tuple(c.name for c in self.scene.cameras)
+
+    def render(self, camera: str, width: int, height: int) -> np.ndarray:
+        """Render ``camera`` offscreen: (height, width, 3) uint8 RGB. Thread-safe; shadows and MSAA off.
+
+        Physics is only locked while the state is copied; the drawing itself runs outside that lock.
+        Raises DeviceError with what to install when offscreen OpenGL is not available.
+        """
+        self._require()
+        mj = self._mj
+        if camera not in self.cameras:
+            raise DeviceError(f"mujoco scene {self.scene.name!r} has no camera {camera!r}; choose one of: "
+                              f"{', '.join(self.cameras) or '(none)'}")
+        gw, gh = self.model.vis.global_.offwidth, self.model.vis.global_.offheight
+        if width > gw or height > gh or width <= 0 or height <= 0:
+            raise DeviceError(f"render size {width}x{height} is outside 1x1..{gw}x{gh}")
+        with self._render_lock:
+            with self._lock:
+                mj.mj_copyData(self._render_data, self.model, self.data)
+            key = (threading.get_ident(), int(width), int(height))
+            r = self._renderers.get(key)
+            if r is None:
+                try:
+                    r = mj.Renderer(self.model, int(height), int(width))
+                except Exception as exc:  # noqa: BLE001
+                    self.render_errors += 1
+                    raise DeviceError(
+                        f"mujoco offscreen rendering is unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}): "
+                        f"{exc}. Headless Linux needs EGL (apt install libegl1 libgl1-mesa-dri) with MUJOCO_GL=egl, "
+                        "or OSMesa (apt install libosmesa6) with MUJOCO_GL=osmesa") from exc
+                self._renderers[key] = r
+            r.update_scene(self._render_data, camera=camera)
+            r.scene.flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
+            r.scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
+            img = r.render()
+            self.renders += 1
+            return img.copy()
+
+    # -- helpers for tests and tools -----------------------------------------------------------
+    def body_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position (3,) and rotation (3, 3) of a body (a URDF link) right now."""
+        self._require()
+        mj = self._mj
+        with self._lock:
+            bid = mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_BODY, name)
+            if bid < 0:
+                raise KeyError(f"no body {name!r} in scene {self.scene.name!r}")
+            return self.data.xpos[bid].copy(), self.data.xmat[bid].reshape(3, 3).copy()
+
+    @property
+    def sim_time(self) -> float:
+        return float(self.data.time) if self.data is not None else 0.0
+
+    def health(self) -> dict[str, Any]:
+        h: dict[str, Any] = {"scene": self.scene.name, "writes": self.writes, "physics_steps": self.steps,
+                             "sim_time_s": round(self.sim_time, 4), "renders": self.renders}
+        if self.model is not None:
+            h["timestep_s"] = float(self.model.opt.timestep)
+            h["substeps_per_write"] = round(self.steps / self.writes, 2) if self.writes else 0
+            h["instabilities"] = int(self.data.warning[self._mj.mjtWarning.mjWARN_BADQACC].number)
+        if self.render_errors:
+            h["render_errors"] = self.render_errors
+        return h
