@@ -1,0 +1,397 @@
+"""IK backends for ``arm-ik``: ``placo`` (the paper's solver) and ``qp`` (Pinocchio + qpsolvers).
+
+Both solve, once per tick, for a joint step dq over the owned arm joints
+
+    min  sum_i w_i ||J_i dq - e_i||^2 + (lambda0 + c E) ||dq||^2 + w_p ||dq - (q_posture - q)||^2 - w_m grad(m) dq
+    s.t. q_lower <= q + dq <= q_upper,  |dq| <= v_max dt
+
+with one frame task per engaged arm (position and/or orientation rows), optional elbow position
+tasks, a posture task, a manipulability term m = sqrt(det(J J^T)) and a damping that grows with the
+task error (E = 1/2 sum_i w_i ||e_i||^2, Levenberg-Marquardt style): a target that stays out of reach
+makes the step small instead of letting the arm flip at the velocity limit every tick.
+
+Both keep an internal configuration (the last solution) over the robot description's joints;
+``sync`` copies measured joints into it. Units: metres, radians, seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from xrtk.plugins.ik.model import KinematicModel, import_placo, kinematic_urdf
+
+
+@dataclass
+class ArmTaskSpec:
+    """What one arm's tasks are: its joints, end-effector frame, tracked components and weights."""
+
+    side: str
+    joints: tuple[str, ...]
+    ee_frame: str
+    tracking: str = "pose"  # pose | position | orientation
+    position_weight: float = 1.0
+    orientation_weight: float = 0.5
+    elbow_frame: str | None = None
+    elbow_weight: float = 0.0
+
+
+@dataclass
+class SolverOptions:
+    """Weights shared by both backends (see the module docstring)."""
+
+    damping: float = 1e-4
+    error_damping: float = 2.0
+    posture_weight: float = 1e-4
+    manipulability_weight: float = 0.0
+    velocity_scale: float = 0.95
+    solver: str = "osqp"
+
+
+class IKBackend:
+    """Common state: the internal configuration ``q`` over ``joint_names``, targets, posture."""
+
+    name = ""
+
+    def __init__(self, urdf: str, joint_names: tuple[str, ...], lower: np.ndarray, upper: np.ndarray,
+                 velocity_limit: np.ndarray, arms: list[ArmTaskSpec], options: SolverOptions, dt: float):
+        self.urdf = str(urdf)
+        self.joint_names = tuple(joint_names)
+        self.arms = {a.side: a for a in arms}
+        self.options = options
+        self.dt = dt
+        self.lower = np.asarray(lower, float)
+        self.upper = np.asarray(upper, float)
+        self.vmax = np.asarray(velocity_limit, float) * options.velocity_scale
+        self.index = {n: i for i, n in enumerate(self.joint_names)}
+        self.arm_idx = {a.side: np.array([self.index[j] for j in a.joints], dtype=np.intp) for a in arms}
+        self.q = np.zeros(len(self.joint_names))
+        self.posture = np.zeros(len(self.joint_names))
+        self.targets: dict[str, np.ndarray | None] = {a.side: None for a in arms}
+        self.elbow_targets: dict[str, np.ndarray | None] = {a.side: None for a in arms}
+        self.active: dict[str, bool] = {a.side: False for a in arms}
+        self.failures = 0
+        self.last_damping = 0.0
+
+    # -- state -----------------------------------------------------------------------------------
+    def sync(self, position: np.ndarray, sides: list[str] | None = None) -> None:
+        """Copy measured joints into the internal configuration (all joints, or the arms ``sides``)."""
+        if sides is None:
+            self.q[:] = position
+        else:
+            for s in sides:
+                idx = self.arm_idx[s]
+                self.q[idx] = position[idx]
+
+    def set_posture(self, position: np.ndarray) -> None:
+        self.posture[:] = position
+
+    def set_target(self, side: str, target: np.ndarray | None) -> None:
+        """4x4 world target of ``side``'s end effector, or None to freeze that arm."""
+        self.targets[side] = target
+        self.active[side] = target is not None
+
+    def set_elbow_target(self, side: str, p: np.ndarray | None) -> None:
+        self.elbow_targets[side] = p
+
+    def solve(self) -> None:
+        raise NotImplementedError
+
+    def ee_pose(self, side: str) -> np.ndarray:
+        raise NotImplementedError
+
+    def elbow_position(self, side: str) -> np.ndarray:
+        raise NotImplementedError
+
+    def task_energy(self, side: str, current: np.ndarray, target: np.ndarray) -> float:
+        a = self.arms[side]
+        e = 0.0
+        if a.tracking != "orientation":
+            e += a.position_weight * float(np.sum((target[:3, 3] - current[:3, 3]) ** 2))
+        if a.tracking != "position":
+            r = target[:3, :3] @ current[:3, :3].T
+            ang = np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
+            e += a.orientation_weight * float(ang * ang)
+        return 0.5 * e
+
+
+# ------------------------------------------------------------------------------------------------
+class PlacoBackend(IKBackend):
+    """PlaCo's KinematicsSolver: frame (or position/orientation) tasks, joints task, manipulability,
+    a regularization task whose weight is the error-dependent damping; joint and velocity limits on."""
+
+    name = "placo"
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        placo = import_placo()
+        self.placo = placo
+        self.robot = placo.RobotWrapper(self.urdf, placo.Flags.ignore_collisions, kinematic_urdf(self.urdf))
+        robot_joints = set(self.robot.joint_names())
+        self.solver = placo.KinematicsSolver(self.robot)
+        self.solver.mask_fbase(True)
+        self.solver.enable_joint_limits(True)
+        self.solver.enable_velocity_limits(True)
+        self.solver.dt = self.dt
+        self.owned = [j for a in self.arms.values() for j in a.joints]
+        for j in self.owned:
+            if j not in robot_joints:
+                raise KeyError(f"{self.urdf}: no joint {j!r}")
+        for j in robot_joints - set(self.owned):
+            self.solver.mask_dof(j)
+        self.mapped = np.array([n in robot_joints for n in self.joint_names])
+        self.offsets = np.array([self.robot.get_joint_offset(n) if m else -1 for n, m in zip(self.joint_names, self.mapped)],
+                                dtype=np.intp)
+        for j in self.owned:
+            i = self.index[j]
+            self.robot.set_joint_limits(j, float(self.lower[i]), float(self.upper[i]))
+            self.robot.set_velocity_limit(j, float(self.vmax[i]))
+        self.masked: dict[str, bool] = {}
+        self.frame_tasks = {}
+        self.elbow_tasks = {}
+        o = self.options
+        for a in self.arms.values():
+            if a.tracking == "pose":
+                t = self.solver.add_frame_task(a.ee_frame, np.eye(4))
+                t.configure(f"{a.side}_ee", "soft", a.position_weight, a.orientation_weight)
+            elif a.tracking == "position":
+                t = self.solver.add_position_task(a.ee_frame, np.zeros(3))
+                t.configure(f"{a.side}_ee", "soft", a.position_weight)
+            else:
+                t = self.solver.add_orientation_task(a.ee_frame, np.eye(3))
+                t.configure(f"{a.side}_ee", "soft", a.orientation_weight)
+            self.frame_tasks[a.side] = t
+            if a.elbow_frame and a.elbow_weight > 0:
+                et = self.solver.add_position_task(a.elbow_frame, np.zeros(3))
+                et.configure(f"{a.side}_elbow", "soft", 0.0)
+                self.elbow_tasks[a.side] = et
+            if o.manipulability_weight > 0:
+                self.solver.add_manipulability_task(a.ee_frame, "both", 1.0).configure(
+                    f"{a.side}_manipulability", "soft", o.manipulability_weight)
+            self._mask_arm(a.side, True)
+        self.posture_task = self.solver.add_joints_task()
+        self.posture_task.configure("posture", "soft", o.posture_weight)
+        self.damping_task = self.solver.add_regularization_task(o.damping)
+        self._qfull = self.robot.state.q.copy()
+
+    def _mask_arm(self, side: str, masked: bool) -> None:
+        if self.masked.get(side) == masked:
+            return
+        for j in self.arms[side].joints:
+            (self.solver.mask_dof if masked else self.solver.unmask_dof)(j)
+        self.masked[side] = masked
+
+    def set_posture(self, position: np.ndarray) -> None:
+        super().set_posture(position)
+        self.posture_task.set_joints({j: float(position[self.index[j]]) for j in self.owned})
+
+    def _push_q(self) -> None:
+        q = self._qfull
+        q[self.offsets[self.mapped]] = self.q[self.mapped]
+        self.robot.state.q = q
+        self.robot.update_kinematics()
+
+    def ee_pose(self, side: str) -> np.ndarray:
+        self._push_q()
+        return self.robot.get_T_world_frame(self.arms[side].ee_frame)
+
+    def elbow_position(self, side: str) -> np.ndarray:
+        self._push_q()
+        return self.robot.get_T_world_frame(self.arms[side].elbow_frame)[:3, 3]
+
+    def solve(self) -> None:
+        if not any(self.active.values()):
+            return
+        self._push_q()
+        energy = 0.0
+        for side, a in self.arms.items():
+            target = self.targets[side]
+            self._mask_arm(side, target is None)
+            if target is None:
+                continue
+            t = self.frame_tasks[side]
+            if a.tracking == "pose":
+                t.T_world_frame = target
+            elif a.tracking == "position":
+                t.target_world = target[:3, 3]
+            else:
+                t.R_world_frame = target[:3, :3]
+            energy += self.task_energy(side, self.robot.get_T_world_frame(a.ee_frame), target)
+            et = self.elbow_tasks.get(side)
+            if et is not None:
+                p = self.elbow_targets[side]
+                if p is None:
+                    et.configure(f"{side}_elbow", "soft", 0.0)
+                else:
+                    et.configure(f"{side}_elbow", "soft", a.elbow_weight)
+                    et.target_world = p
+        self.last_damping = self.options.damping + self.options.error_damping * energy
+        self.damping_task.set_weight(self.last_damping)
+        try:
+            self.solver.solve(True)
+        except RuntimeError:
+            self.failures += 1
+            return
+        q = self.robot.state.q
+        self.q[self.mapped] = q[self.offsets[self.mapped]]
+
+
+# ------------------------------------------------------------------------------------------------
+class QPBackend(IKBackend):
+    """Pinocchio Jacobians and a QP through qpsolvers (``solver``: daqp, proxqp, ...), or OSQP kept
+    alive across ticks and warm-started (``solver: osqp``). A failed solve keeps the previous q."""
+
+    name = "qp"
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.km = KinematicModel(self.urdf, self.joint_names)
+        pin = self.km.pin
+        self.pin = pin
+        owned = [j for a in self.arms.values() for j in a.joints]
+        self.owned_idx = np.array([self.index[j] for j in owned], dtype=np.intp)
+        if not self.km.mapped[self.owned_idx].all():
+            missing = [j for j, m in zip(owned, self.km.mapped[self.owned_idx]) if not m]
+            raise KeyError(f"{self.urdf}: no joint(s) {', '.join(missing)}")
+        self.cols = self.km.v_index[self.owned_idx]  # velocity columns of the owned joints
+        self.n = len(owned)
+        self.arm_slice = {}
+        k = 0
+        for a in self.arms.values():
+            self.arm_slice[a.side] = slice(k, k + len(a.joints))
+            k += len(a.joints)
+        self.ee_id = {a.side: self.km.frame_id(a.ee_frame) for a in self.arms.values()}
+        self.elbow_id = {a.side: self.km.frame_id(a.elbow_frame) for a in self.arms.values()
+                         if a.elbow_frame and a.elbow_weight > 0}
+        self.rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        self.solver_name = self.options.solver
+        self._osqp = None
+        self.iterations = 0
+
+    def _fk(self) -> None:
+        self.km.set_configuration(self.q)
+
+    def ee_pose(self, side: str) -> np.ndarray:
+        self._fk()
+        return self.km.frame(self.ee_id[side])
+
+    def elbow_position(self, side: str) -> np.ndarray:
+        self._fk()
+        return self.km.frame(self.km.frame_id(self.arms[side].elbow_frame))[:3, 3]
+
+    def _manipulability_gradient(self, j: np.ndarray) -> np.ndarray:
+        """d m / d q for an all-revolute serial chain (J: 6 x n, rows v then w, world-aligned)."""
+        jv, jw = j[:3], j[3:]
+        n = j.shape[1]
+        jjt = j @ j.T
+        det = np.linalg.det(jjt)
+        if det <= 1e-12:
+            return np.zeros(n)
+        m = np.sqrt(det)
+        inv = np.linalg.inv(jjt)
+        grad = np.empty(n)
+        for i in range(n):
+            # dJ/dq_i: column k: w_k' = w_i x w_k (i < k); v_k' = w_min(i,k) x v_max(i,k)
+            hv = np.empty((3, n))
+            hw = np.zeros((3, n))
+            for k in range(n):
+                a, b = (i, k) if i <= k else (k, i)
+                hv[:, k] = np.cross(jw[:, a], jv[:, b])
+                if i < k:
+                    hw[:, k] = np.cross(jw[:, i], jw[:, k])
+            h = np.vstack([hv, hw])
+            grad[i] = m * np.sum((j @ h.T) * inv)
+        return grad
+
+    def solve(self) -> None:
+        if not any(self.active.values()):
+            return
+        pin, km, o = self.pin, self.km, self.options
+        km.q[km.q_index[km.mapped]] = self.q[km.mapped]
+        pin.computeJointJacobians(km.model, km.data, km.q)
+        pin.updateFramePlacements(km.model, km.data)
+        n = self.n
+        H = np.zeros((n, n))
+        g = np.zeros(n)
+        energy = 0.0
+        free = np.zeros(n, dtype=bool)
+        q_own = self.q[self.owned_idx]
+        for side, a in self.arms.items():
+            target = self.targets[side]
+            if target is None:
+                continue
+            sl = self.arm_slice[side]
+            free[sl] = True
+            fid = self.ee_id[side]
+            cur = km.data.oMf[fid]
+            J = pin.getFrameJacobian(km.model, km.data, fid, self.rf)[:, self.cols]
+            e = np.concatenate([target[:3, 3] - cur.translation, pin.log3(target[:3, :3] @ cur.rotation.T)])
+            w = np.array([a.position_weight] * 3 + [a.orientation_weight] * 3)
+            if a.tracking == "position":
+                w[3:] = 0.0
+            elif a.tracking == "orientation":
+                w[:3] = 0.0
+            H += J.T @ (w[:, None] * J)
+            g -= J.T @ (w * e)
+            energy += 0.5 * float(w @ (e * e))
+            p = self.elbow_targets.get(side)
+            if side in self.elbow_id and p is not None:
+                eid = self.elbow_id[side]
+                Je = pin.getFrameJacobian(km.model, km.data, eid, self.rf)[:3, self.cols]
+                ee = p - km.data.oMf[eid].translation
+                H += a.elbow_weight * Je.T @ Je
+                g -= a.elbow_weight * Je.T @ ee
+            if o.manipulability_weight > 0:
+                Ja = J[:, sl]
+                g[sl] -= o.manipulability_weight * self._manipulability_gradient(Ja)
+        lam = o.damping + o.error_damping * energy
+        self.last_damping = lam
+        H[np.diag_indices(n)] += lam + o.posture_weight
+        g -= o.posture_weight * (self.posture[self.owned_idx] - q_own)
+        vstep = self.vmax[self.owned_idx] * self.dt
+        lb = np.maximum(self.lower[self.owned_idx] - q_own, -vstep)
+        ub = np.minimum(self.upper[self.owned_idx] - q_own, vstep)
+        lb[~free] = 0.0  # frozen arms do not move
+        ub[~free] = 0.0
+        lb = np.minimum(lb, 0.0)  # a joint outside its limits may always move back
+        ub = np.maximum(ub, 0.0)
+        dq = self._qp(H, g, lb, ub)
+        if dq is None:
+            self.failures += 1
+            return
+        dq = np.clip(dq, lb, ub)
+        self.q[self.owned_idx] = q_own + dq
+
+    def _qp(self, H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
+        if self.solver_name == "osqp":
+            return self._osqp_solve(H, g, lb, ub)
+        import qpsolvers
+
+        return qpsolvers.solve_qp(H, g, lb=lb, ub=ub, solver=self.solver_name)
+
+    def _osqp_solve(self, H, g, lb, ub):
+        import osqp
+        import scipy.sparse as sp
+
+        n = self.n
+        if self._osqp is None:
+            # dense upper triangle in CSC order: column c holds rows 0..c
+            self._rows = np.concatenate([np.arange(c + 1) for c in range(n)])
+            self._cols = np.concatenate([np.full(c + 1, c) for c in range(n)])
+            indptr = np.concatenate([[0], np.cumsum(np.arange(1, n + 1))])
+            P = sp.csc_matrix((H[self._rows, self._cols], self._rows, indptr), shape=(n, n))
+            A = sp.identity(n, format="csc")
+            self._osqp = osqp.OSQP()
+            self._osqp.setup(P=P, q=g, A=A, l=lb, u=ub, verbose=False, warm_starting=True, polishing=False,
+                             eps_abs=1e-6, eps_rel=1e-6, max_iter=4000)
+        else:
+            self._osqp.update(Px=H[self._rows, self._cols], q=g, l=lb, u=ub)
+        res = self._osqp.solve(raise_error=False)
+        self.iterations += int(res.info.iter)
+        if res.x is None or res.info.status_val not in (1, 2) or not np.all(np.isfinite(res.x)):
+            return None
+        return np.asarray(res.x)
+
+
+BACKENDS = {"placo": PlacoBackend, "qp": QPBackend}

@@ -1,0 +1,323 @@
+"""Control mode ``arm-ik``: clutched end-effector tracking for every arm of the robot.
+
+Per arm: a device pose (controller, tracked hand wrist, or body joint) drives a
+:class:`ClutchedPoseTracker`; the targets go to one IK problem (backend ``placo`` or ``qp``) over all
+arm joints, with optional elbow position tasks from motion trackers or body joints; the trigger
+drives the gripper. Everything defaults from the robot description (sides = ``description.arms``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from xrtk.frames import headset_to_robot
+from xrtk.interfaces import BuildContext, ControlMode
+from xrtk.plugins.ik.backends import BACKENDS, ArmTaskSpec, SolverOptions
+from xrtk.plugins.ik.clutch import ClutchedPoseTracker
+from xrtk.plugins.ik.model import KinematicModel, pose_error
+from xrtk.types import HAND_JOINT_NAMES, HAND_POSITION_VALID, Pose, RobotCommand, RobotState, XRFrame
+
+WRIST = HAND_JOINT_NAMES.index("wrist")
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass
+class ElbowSettings:
+    """An extra position task pulling a robot link (the elbow) after a motion tracker or body joint.
+
+    The link follows the tracked point's displacement since the clutch engaged (scaled like the end
+    effector), with its own weight (keep it well below the end effector's so the hand stays put).
+    """
+
+    source: Literal["tracker", "body"] = field(default="body", metadata={"doc": "motion tracker or body joint"})
+    serial: str = field(default="", metadata={"doc": "motion tracker serial (source: tracker)"})
+    body_joint: str = field(default="", metadata={"doc": "body joint name (default <side>_elbow)"})
+    frame: str = field(default="", metadata={"doc": "robot link to pull (default: the description's elbow_frame)"})
+    weight: float = field(default=0.05, metadata={"doc": "task weight (end effector position weight is 1)", "min": 0.0})
+
+
+@dataclass
+class ArmSettings:
+    """Per-arm overrides; empty values take the robot description's and the mode's defaults."""
+
+    source: Literal["controller", "hand", "body"] = field(
+        default="controller", metadata={"doc": "what drives the end effector: controller pose, hand wrist, body joint"})
+    body_joint: str = field(default="", metadata={"doc": "body joint for source: body (default <side>_wrist)"})
+    engage: Literal["auto", "grip", "tracked", "always"] = field(
+        default="auto", metadata={"doc": "clutch: grip button, while tracked, always (auto: grip for controllers)"})
+    joints: list[str] | None = field(default=None, metadata={"doc": "arm joints (default: the description's)"})
+    ee_frame: str = field(default="", metadata={"doc": "end-effector frame (default: the description's)"})
+    tracking: Literal["default", "pose", "position", "orientation"] = field(
+        default="default", metadata={"doc": "tracked components (default: the mode's tracking)"})
+    scale: float | None = field(default=None, metadata={"doc": "motion scale (default: the mode's motion_scale)"})
+    workspace_min: Vec3 | None = field(default=None, metadata={"doc": "workspace box lower corner (m, robot world)"})
+    workspace_max: Vec3 | None = field(default=None, metadata={"doc": "workspace box upper corner (m, robot world)"})
+    gripper: bool = field(default=True, metadata={"doc": "drive the arm's gripper from the trigger"})
+    elbow: ElbowSettings | None = field(default=None, metadata={"doc": "extra elbow position task"})
+    position_weight: float = field(default=1.0, metadata={"min": 0.0})
+    orientation_weight: float = field(default=0.5, metadata={"min": 0.0})
+
+
+@dataclass
+class ArmIKSettings:
+    """Arm IK. Weights are relative to the end-effector position task (weight 1, error in m)."""
+
+    backend: Literal["placo", "qp"] = field(default="placo", metadata={"doc": "IK solver backend"})
+    solver: str = field(default="osqp", metadata={
+        "doc": "QP solver of the qp backend: osqp (kept alive, warm-started) or any qpsolvers name (daqp, ...)"})
+    sides: list[str] | None = field(default=None, metadata={"doc": "arms to drive (default: every arm of the robot)"})
+    arms: dict[str, ArmSettings] = field(default_factory=dict, metadata={"doc": "per-arm overrides by side"})
+    motion_scale: float = field(default=1.0, metadata={"doc": "end-effector displacement per device displacement", "min": 0.0})
+    tracking: Literal["pose", "position", "orientation"] = field(default="pose", metadata={"doc": "tracked components"})
+    grip_threshold: float = field(default=0.5, metadata={"doc": "grip value that engages the clutch", "min": 0.0, "max": 1.0})
+    grip_hysteresis: float = field(default=0.1, metadata={"doc": "released below threshold - hysteresis", "min": 0.0})
+    workspace_min: Vec3 | None = field(default=None, metadata={"doc": "workspace box lower corner (m, robot world)"})
+    workspace_max: Vec3 | None = field(default=None, metadata={"doc": "workspace box upper corner (m, robot world)"})
+    damping: float = field(default=1e-4, metadata={"doc": "constant damping on ||dq||^2", "min": 0.0})
+    error_damping: float = field(default=2.0, metadata={
+        "doc": "damping added per unit of task error energy (stops out-of-reach oscillation)", "min": 0.0})
+    posture_weight: float = field(default=1e-4, metadata={"doc": "pull toward the start posture", "min": 0.0})
+    manipulability_weight: float = field(default=0.0, metadata={
+        "doc": "reward on m = sqrt(det(J J^T)), away from singularities (e.g. 1e-3)", "min": 0.0})
+    velocity_scale: float = field(default=0.95, metadata={
+        "doc": "fraction of the velocity limits the IK may use per tick", "min": 0.0, "max": 1.0})
+    resync_rad: float = field(default=0.3, metadata={
+        "doc": "re-seed the IK from the measured joints when they differ by more (rad)", "min": 0.0})
+
+    def __post_init__(self) -> None:
+        if self.backend == "qp" and self.solver != "osqp":
+            import qpsolvers
+
+            if self.solver not in qpsolvers.available_solvers:
+                raise ValueError(f"solver {self.solver!r} is not available; choose one of: osqp, "
+                                 + ", ".join(qpsolvers.available_solvers))
+
+
+@dataclass
+class _Arm:
+    side: str
+    cfg: ArmSettings
+    spec: ArmTaskSpec
+    clutch: ClutchedPoseTracker
+    engage: str
+    idx: np.ndarray
+    gripper_idx: int = -1
+    gripper_open: float = 0.0
+    gripper_closed: float = 0.0
+    elbow: ElbowSettings | None = None
+    elbow_clutch: ClutchedPoseTracker | None = None
+    ee_fid: int = 0
+    engaged_s: float = 0.0
+    n_err: int = 0
+    sum_p: float = 0.0
+    max_p: float = 0.0
+    sum_o: float = 0.0
+    max_o: float = 0.0
+    sum_ik_p: float = 0.0
+
+
+class ArmIKMode(ControlMode):
+    """Clutched end-effector (and elbow) tracking with an IK backend; grippers from the trigger."""
+
+    def __init__(self, settings: ArmIKSettings, ctx: BuildContext):
+        self.settings = s = settings
+        self.ctx = ctx
+        desc = ctx.description
+        if desc is None or not desc.arms:
+            raise ValueError("arm-ik needs a robot whose description lists arms")
+        if not desc.urdf:
+            raise ValueError(f"arm-ik needs a kinematic model: robot {desc.name!r} has no urdf")
+        self.desc = desc
+        self.mapping = ctx.mapping
+        sides = list(s.sides) if s.sides else list(desc.arms)
+        for side in list(sides) + list(s.arms):
+            if side not in desc.arms:
+                raise ValueError(f"robot {desc.name!r} has no arm {side!r}; choose one of: {', '.join(desc.arms)}")
+        self.arms: dict[str, _Arm] = {}
+        specs = []
+        for side in sides:
+            ad = desc.arms[side]
+            cfg = s.arms.get(side, ArmSettings())
+            joints = tuple(cfg.joints) if cfg.joints else tuple(ad.joints)
+            tracking = s.tracking if cfg.tracking == "default" else cfg.tracking
+            elbow = cfg.elbow
+            elbow_frame = None
+            if elbow is not None:
+                elbow_frame = elbow.frame or ad.elbow_frame
+                if not elbow_frame:
+                    raise ValueError(f"arms.{side}.elbow: the robot names no elbow frame; set elbow.frame")
+            spec = ArmTaskSpec(side, joints, cfg.ee_frame or ad.ee_frame, tracking, cfg.position_weight,
+                               cfg.orientation_weight, elbow_frame, elbow.weight if elbow else 0.0)
+            specs.append(spec)
+            lo = cfg.workspace_min or s.workspace_min
+            hi = cfg.workspace_max or s.workspace_max
+            box = (np.array(lo if lo else [-np.inf] * 3), np.array(hi if hi else [np.inf] * 3)) if (lo or hi) else None
+            scale = s.motion_scale if cfg.scale is None else cfg.scale
+            engage = cfg.engage if cfg.engage != "auto" else ("grip" if cfg.source == "controller" else "tracked")
+            arm = _Arm(side, cfg, spec, ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale, box), engage,
+                       desc.indices(joints), elbow=elbow)
+            if elbow is not None:
+                arm.elbow_clutch = ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale)
+            if cfg.gripper and ad.gripper is not None:
+                arm.gripper_idx = desc.index(ad.gripper.joint)
+                arm.gripper_open, arm.gripper_closed = ad.gripper.open, ad.gripper.closed
+            self.arms[side] = arm
+        backend_cls = BACKENDS[s.backend]
+        options = SolverOptions(s.damping, s.error_damping, s.posture_weight, s.manipulability_weight,
+                                s.velocity_scale, s.solver)
+        self.backend = backend_cls(desc.urdf, desc.joint_names, desc.lower, desc.upper, desc.velocity_limit,
+                                   specs, options, 1.0 / ctx.rate_hz)
+        self.fk = KinematicModel(desc.urdf, desc.joint_names)
+        for arm in self.arms.values():
+            arm.ee_fid = self.fk.frame_id(arm.spec.ee_frame)
+        owned = [j for a in self.arms.values() for j in a.spec.joints]
+        owned += [desc.joint_names[a.gripper_idx] for a in self.arms.values() if a.gripper_idx >= 0]
+        self._owned = tuple(owned)
+        self.started = False
+        self.resyncs = 0
+        self.ticks = 0
+
+    @property
+    def owned_joints(self) -> tuple[str, ...]:
+        return self._owned
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def start(self, state: RobotState) -> None:
+        if tuple(state.joint_names) != tuple(self.desc.joint_names):
+            raise ValueError("arm-ik: the robot state's joints differ from its description's")
+        self.backend.sync(state.position)
+        self.backend.set_posture(state.position)
+        self.fk.set_configuration(state.position)
+        for arm in self.arms.values():
+            arm.clutch.hold(Pose.from_matrix(self.fk.frame(arm.ee_fid)))
+        self.started = True
+
+    def reset(self) -> None:
+        for arm in self.arms.values():
+            arm.clutch.reset()
+            if arm.elbow_clutch is not None:
+                arm.elbow_clutch.reset()
+            self.backend.set_target(arm.side, None)
+
+    # -- inputs ------------------------------------------------------------------------------------
+    def _device(self, arm: _Arm, frame: XRFrame) -> tuple[Pose | None, float]:
+        """(device pose in the robot world or None, clutch value 0..1)."""
+        cfg = arm.cfg
+        ctrl = frame.controller(arm.side)
+        if cfg.source == "controller":
+            if ctrl is None:
+                return None, 0.0
+            pose = headset_to_robot(ctrl.pose, self.mapping)
+        elif cfg.source == "hand":
+            hand = frame.hand(arm.side)
+            if hand is None or not hand.active or not (hand.flags[WRIST] & HAND_POSITION_VALID):
+                return None, 0.0
+            pose = headset_to_robot(hand.joint_pose(WRIST), self.mapping)
+        else:
+            if frame.body is None:
+                return None, 0.0
+            pose = headset_to_robot(frame.body.joint_pose(cfg.body_joint or f"{arm.side}_wrist"), self.mapping)
+        if arm.engage == "grip":
+            value = ctrl.grip if ctrl is not None else 0.0
+        else:
+            value = 1.0
+        return pose, value
+
+    def _elbow_point(self, arm: _Arm, frame: XRFrame) -> Pose | None:
+        e = arm.elbow
+        assert e is not None
+        if e.source == "tracker":
+            t = frame.trackers.get(e.serial)
+            return None if t is None else headset_to_robot(t.pose, self.mapping)
+        if frame.body is None:
+            return None
+        return headset_to_robot(frame.body.joint_pose(e.body_joint or f"{arm.side}_elbow"), self.mapping)
+
+    # -- the tick ----------------------------------------------------------------------------------
+    def update(self, frame: XRFrame | None, state: RobotState, command: RobotCommand, dt: float) -> None:
+        if not self.started:
+            self.start(state)
+        if frame is None:
+            return
+        self.ticks += 1
+        be = self.backend
+        measured = state.position
+        fk_done = False
+        any_target = False
+        for arm in self.arms.values():
+            device, value = self._device(arm, frame)
+            was = arm.clutch.engaged
+
+            def anchor(arm=arm):
+                # engage: the IK restarts from the measured joints, the anchor is their FK (no jump)
+                nonlocal fk_done
+                be.sync(measured, [arm.side])
+                if not fk_done:
+                    self.fk.set_configuration(measured)
+                    fk_done = True
+                return Pose.from_matrix(self.fk.frame(arm.ee_fid))
+
+            target = arm.clutch.update(value, device, anchor)
+            if arm.clutch.engaged:
+                if not arm.clutch.just_engaged and np.max(np.abs(be.q[arm.idx] - measured[arm.idx])) > self.settings.resync_rad:
+                    be.sync(measured, [arm.side])
+                    self.resyncs += 1
+                be.set_target(arm.side, target.to_matrix())
+                any_target = True
+                arm.engaged_s += dt
+                if arm.elbow_clutch is not None:
+                    p = self._elbow_point(arm, frame)
+                    ev = value if p is not None else 0.0
+                    if arm.clutch.just_engaged:
+                        arm.elbow_clutch.reset()
+                        arm.elbow_clutch._need_release = False
+                    et = arm.elbow_clutch.update(ev, p, lambda arm=arm: Pose(be.elbow_position(arm.side)))
+                    be.set_elbow_target(arm.side, et.position if (et is not None and arm.elbow_clutch.engaged) else None)
+            elif was:
+                be.set_target(arm.side, None)
+            # gripper from the trigger
+            if arm.gripper_idx >= 0:
+                ctrl = frame.controller(arm.side)
+                if ctrl is not None:
+                    t = min(max(ctrl.trigger, 0.0), 1.0)
+                    command.position[arm.gripper_idx] = arm.gripper_open + t * (arm.gripper_closed - arm.gripper_open)
+        if not any_target:
+            return
+        be.solve()
+        # tracking error of the MEASURED state against the clutched targets
+        if not fk_done:
+            self.fk.set_configuration(measured)
+        for arm in self.arms.values():
+            if not arm.clutch.engaged:
+                continue
+            command.position[arm.idx] = be.q[arm.idx]
+            tgt = be.targets[arm.side]
+            arm.sum_ik_p += float(np.linalg.norm(tgt[:3, 3] - be.ee_pose(arm.side)[:3, 3]))
+            dp, do = pose_error(tgt, self.fk.frame(arm.ee_fid))
+            arm.n_err += 1
+            arm.sum_p += dp
+            arm.max_p = max(arm.max_p, dp)
+            arm.sum_o += do
+            arm.max_o = max(arm.max_o, do)
+
+    def report(self) -> dict:
+        out: dict = {}
+        for arm in self.arms.values():
+            n = max(arm.n_err, 1)
+            out[arm.side] = {
+                "engaged_s": round(arm.engaged_s, 3),
+                "engagements": arm.clutch.engagements,
+                "position_error_mm_mean": round(1e3 * arm.sum_p / n, 3),
+                "position_error_mm_max": round(1e3 * arm.max_p, 3),
+                "orientation_error_deg_mean": round(math.degrees(arm.sum_o / n), 3),
+                "orientation_error_deg_max": round(math.degrees(arm.max_o), 3),
+                "ik_position_error_mm_mean": round(1e3 * arm.sum_ik_p / n, 3),
+                "ik_failures": self.backend.failures,
+                "resyncs": self.resyncs,
+            }
+        return out

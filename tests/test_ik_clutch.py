@@ -1,0 +1,72 @@
+"""ClutchedPoseTracker: engage, follow, release, re-engage without a jump; scale, workspace, reset."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xrtk.plugins.ik.clutch import ClutchedPoseTracker
+from xrtk.types import Pose, axis_angle_matrix, matrix_to_quat
+
+
+def pose(p, axis=(0, 0, 1), angle=0.0):
+    return Pose(np.array(p, float), matrix_to_quat(axis_angle_matrix(axis, angle)))
+
+
+EE = pose([0.5, 0.2, 0.3], (1, 0, 0), 0.3)
+
+
+def test_engage_follow_release_reengage_without_jump():
+    c = ClutchedPoseTracker(threshold=0.5)
+    assert c.update(0.0, pose([1, 1, 1]), EE) is None  # never engaged: no target
+    t = c.update(1.0, pose([1, 1, 1]), EE)  # engage: target = ee pose
+    assert c.engaged and c.just_engaged and c.engagements == 1
+    np.testing.assert_allclose(t.to_matrix(), EE.to_matrix(), atol=1e-12)
+    # follow the device's displacement and rotation (world frame)
+    t = c.update(1.0, pose([1.1, 1.0, 0.95], (0, 0, 1), 0.2), EE)
+    np.testing.assert_allclose(t.position, EE.position + [0.1, 0.0, -0.05], atol=1e-12)
+    np.testing.assert_allclose(t.rotation, axis_angle_matrix((0, 0, 1), 0.2) @ EE.rotation, atol=1e-12)
+    # release: the target freezes although the device keeps moving
+    frozen = t
+    t = c.update(0.0, pose([2, 2, 2]), EE)
+    assert not c.engaged
+    np.testing.assert_allclose(t.position, frozen.position)
+    # re-engage far away: the target starts where the arm is (anchor), no jump
+    moved_ee = Pose(frozen.position + 0.001, frozen.quaternion)
+    t = c.update(1.0, pose([-3, 5, 0], (0, 1, 0), 1.0), moved_ee)
+    assert c.engagements == 2
+    np.testing.assert_allclose(t.position, moved_ee.position, atol=1e-12)
+    t = c.update(1.0, pose([-3, 5, 0.02], (0, 1, 0), 1.0), moved_ee)
+    np.testing.assert_allclose(t.position, moved_ee.position + [0, 0, 0.02], atol=1e-12)
+
+
+def test_hysteresis_scale_and_workspace():
+    c = ClutchedPoseTracker(threshold=0.5, hysteresis=0.1, scale=0.5,
+                            workspace=(np.array([-1, -1, 0.0]), np.array([1, 1, 0.35])))
+    c.update(0.6, pose([0, 0, 0]), EE)
+    assert c.engaged
+    c.update(0.45, pose([0, 0, 0]), EE)  # inside the hysteresis band: stays engaged
+    assert c.engaged
+    t = c.update(0.45, pose([0.2, 0, 0]), EE)
+    np.testing.assert_allclose(t.position, EE.position + [0.1, 0, 0])  # scaled by 0.5
+    t = c.update(0.45, pose([0.2, 0, 0.4]), EE)  # z would be 0.5: clamped to the box
+    assert t.position[2] == 0.35
+    c.update(0.39, pose([0, 0, 0]), EE)
+    assert not c.engaged
+
+
+def test_reset_requires_a_fresh_press():
+    c = ClutchedPoseTracker()
+    c.update(1.0, pose([0, 0, 0]), EE)
+    c.reset()  # watchdog stop with the grip still held
+    c.update(1.0, pose([0.1, 0, 0]), EE)
+    assert not c.engaged, "must not resume while the grip stays pressed"
+    c.update(0.0, pose([0.1, 0, 0]), EE)
+    c.update(1.0, pose([0.1, 0, 0]), EE)
+    assert c.engaged and c.engagements == 2
+
+
+def test_lost_device_releases():
+    c = ClutchedPoseTracker()
+    c.update(1.0, pose([0, 0, 0]), EE)
+    t = c.update(1.0, None, EE)
+    assert not c.engaged and t is not None
