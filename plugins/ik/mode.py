@@ -38,7 +38,7 @@ class ElbowSettings:
     serial: str = field(default="", metadata={"doc": "motion tracker serial (source: tracker)"})
     body_joint: str = field(default="", metadata={"doc": "body joint name (default <side>_elbow)"})
     frame: str = field(default="", metadata={"doc": "robot link to pull (default: the description's elbow_frame)"})
-    weight: float = field(default=0.05, metadata={"doc": "task weight (end effector position weight is 1)", "min": 0.0})
+    weight: float = field(default=0.02, metadata={"doc": "task weight (end effector position weight is 1)", "min": 0.0})
 
 
 @dataclass
