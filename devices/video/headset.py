@@ -1,0 +1,516 @@
+"""Video sink ``headset``: the sender side of the XRoboToolkit video protocol (spec section 5).
+
+A control server listens on TCP 13579 (``bind``/``port``). A headset connects, sends ``OPEN_CAMERA``
+with a CameraRequest naming a camera ("ZED", "VR"), a size, fps, bitrate and the ip:port where its
+decoder listens; this sink connects back there and streams H.264 Annex-B, one access unit per
+4-byte big-endian length-prefixed chunk. Every headset gets its own :class:`HeadsetStream` (its own
+thread and encoder at the size and bitrate it asked for). A new request from the same control
+connection, or for the same ip:port, restarts the stream; ``CLOSE_CAMERA`` stops it.
+
+Never blocking, bounded memory: ``put`` only replaces the one pending frame of each stream (a
+stream that is still encoding skips frames, the H.264 stream stays valid because frames are dropped
+before encoding). A receiver that reads slowly makes the socket queue grow: above
+``max_queued_bytes`` frames are skipped; one that reads nothing for ``stall_timeout_s`` is dropped
+with a log line. Bad control input (framing, magic, version, unknown commands, cameras this PC does
+not have) is logged and ignored; framing errors close only that control connection.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from xrtk.devices.video import protocol as P
+from xrtk.devices.video.codec import EncoderConfig, H264Encoder, rgb_to_i420
+from xrtk.errors import DeviceError
+from xrtk.hookspecs import Plugin, hookimpl
+from xrtk.interfaces import BuildContext, VideoFrame, VideoSink
+from xrtk.stats import LatencyHistogram
+
+log = logging.getLogger("xrtk.video.headset")
+
+try:  # Linux: bytes still queued in a socket's send buffer
+    import fcntl
+    import termios
+
+    _TIOCOUTQ: int | None = termios.TIOCOUTQ
+except (ImportError, AttributeError):  # pragma: no cover - not Linux
+    _TIOCOUTQ = None
+
+
+def socket_queued_bytes(sock: socket.socket) -> int:
+    """Bytes written to ``sock`` that the peer has not acknowledged yet (0 where unsupported)."""
+    if _TIOCOUTQ is None:
+        return 0
+    try:
+        buf = fcntl.ioctl(sock.fileno(), _TIOCOUTQ, b"\0\0\0\0")
+        return struct.unpack("i", buf)[0]
+    except OSError:
+        return 0
+
+
+@dataclass
+class HeadsetSinkSettings:
+    """The headset sender. Ports are TCP ports, times in seconds, bitrates in bit/s."""
+
+    bind: str = field(default="0.0.0.0", metadata={
+        "doc": "address of the 13579 control server (0.0.0.0: every interface, what the headset app needs; "
+               "127.0.0.1 for loopback only)"})
+    port: int = field(default=P.CONTROL_PORT, metadata={"doc": "control port (0: any free port)", "min": 0,
+                                                         "max": 65535})
+    cameras: dict[str, str] = field(default_factory=lambda: {"ZED": "", "VR": ""}, metadata={
+        "doc": "camera names a headset may request -> the xrtk video source streamed for it "
+               "('' = the first source this sink receives); other names are refused"})
+    idr_interval: int = field(default=60, metadata={"doc": "frames between IDR frames (SPS/PPS repeat there)",
+                                                    "min": 1, "max": 3600})
+    bitrate: int = field(default=0, metadata={"doc": "bit/s to encode at (0: the bitrate the headset requests)",
+                                              "min": 0})
+    limit_fps: bool = field(default=True, metadata={"doc": "skip frames to stay at the fps the headset requests"})
+    encoder_threads: int = field(default=1, metadata={"doc": "x264 sliced threads per stream", "min": 1, "max": 8})
+    qp_max: int = field(default=45, metadata={
+        "doc": "highest quantiser: stops x264 from skipping whole frames after an IDR at low bitrates",
+        "min": 10, "max": 51})
+    max_streams: int = field(default=4, metadata={"doc": "headsets served at once", "min": 1, "max": 64})
+    max_connections: int = field(default=16, metadata={"doc": "control connections at once", "min": 1})
+    connect_timeout_s: float = field(default=5.0, metadata={"doc": "connecting back to the headset", "min": 0.05})
+    stall_timeout_s: float = field(default=3.0, metadata={
+        "doc": "drop a headset that accepts no byte for this long", "min": 0.05})
+    max_queued_bytes: int = field(default=0, metadata={
+        "doc": "skip frames while more than this is queued in the socket (0: 100 ms of bitrate, at least 64 kB)",
+        "min": 0})
+    send_buffer_bytes: int = field(default=0, metadata={"doc": "SO_SNDBUF of video sockets (0: OS default)",
+                                                        "min": 0})
+    timing_records: int = field(default=0, metadata={
+        "doc": "keep per-frame stage timings of the last N frames per stream (for xrtk video test)", "min": 0})
+
+    def __post_init__(self) -> None:
+        for cam in self.cameras:
+            if not cam or len(cam.encode("utf-8")) > 255:
+                raise ValueError(f"cameras: {cam!r} is not a camera name a CameraRequest can carry (1..255 bytes)")
+
+
+@dataclass(slots=True)
+class FrameTiming:
+    """Sender-side stage timestamps of one frame (monotonic ns)."""
+
+    seq: int
+    capture_ns: int
+    offered_ns: int
+    taken_ns: int
+    converted_ns: int
+    encoded_ns: int
+    sent_ns: int
+    nbytes: int
+
+
+class HeadsetStream:
+    """One headset: connect back to ``request.ip:port`` and stream H.264 until stopped or dropped."""
+
+    def __init__(self, request: P.CameraRequest, source: str, settings: HeadsetSinkSettings, conn_id: int,
+                 on_end: Any = None):
+        self.request = request
+        self.source = source
+        self.settings = settings
+        self.conn_id = conn_id
+        self.target = (request.ip, request.port)
+        self._on_end = on_end
+        self._cv = threading.Condition()
+        self._pending: tuple[VideoFrame, int] | None = None
+        self._stop = threading.Event()
+        self._sock: socket.socket | None = None
+        self._last_accept_ns = 0
+        self._allowance = 1.0
+        self._period_ns = int(1e9 / request.fps) if settings.limit_fps else 0
+        br = settings.bitrate or request.bitrate
+        self.bitrate = br
+        self.max_queued = settings.max_queued_bytes or max(65536, br // 80)
+        self.frames_in = 0
+        self.frames_sent = 0
+        self.dropped_busy = 0  # replaced in the slot while the encoder was busy
+        self.dropped_backlog = 0  # skipped because the socket queue was full
+        self.skipped_rate = 0  # skipped to honour the requested fps
+        self.bytes_sent = 0
+        self.state = "starting"
+        self.end_reason = ""
+        self.stages = {k: LatencyHistogram() for k in ("capture", "queue", "convert", "encode", "send")}
+        self.timings: collections.deque[FrameTiming] = collections.deque(maxlen=max(1, settings.timing_records))
+        self._thread = threading.Thread(target=self._run, name=f"xrtk-headset-{request.ip}:{request.port}",
+                                        daemon=True)
+
+    def __repr__(self) -> str:
+        r = self.request
+        return f"stream to {r.ip}:{r.port} ({r.camera} {r.width}x{r.height}@{r.fps} {self.bitrate // 1000} kbit/s)"
+
+    def start(self) -> None:
+        self._thread.start()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def offer(self, frame: VideoFrame) -> None:
+        """Hand over a frame; never blocks (replaces the pending one)."""
+        if self._period_ns:
+            # frame-rate cap: a leaky bucket that lets jitter through but halves a 2x-too-fast source
+            if self._last_accept_ns:
+                gap = frame.capture_ns - self._last_accept_ns
+                self._allowance = min(1.5, self._allowance + gap / self._period_ns)
+            self._last_accept_ns = frame.capture_ns
+            if self._allowance < 0.5:
+                self.skipped_rate += 1
+                return
+            self._allowance -= 1.0
+        with self._cv:
+            if self._pending is not None:
+                self.dropped_busy += 1
+            self._pending = (frame, time.monotonic_ns())
+            self.frames_in += 1
+            self._cv.notify()
+
+    def stop(self, reason: str = "stopped", wait: bool = True) -> None:
+        if not self._stop.is_set():
+            self.end_reason = self.end_reason or reason
+            self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        sock = self._sock
+        if sock is not None:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        if wait and self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=self.settings.connect_timeout_s + 2.0)
+
+    def _take(self) -> tuple[VideoFrame, int] | None:
+        with self._cv:
+            while self._pending is None and not self._stop.is_set():
+                self._cv.wait(0.5)
+            item, self._pending = self._pending, None
+            return item
+
+    def _run(self) -> None:
+        r = self.request
+        s = self.settings
+        try:
+            try:
+                sock = socket.create_connection(self.target, timeout=s.connect_timeout_s)
+            except OSError as exc:
+                self.end_reason = f"cannot connect to the headset at {r.ip}:{r.port}: {exc}"
+                log.warning("%s: %s", self, self.end_reason)
+                return
+            self._sock = sock
+            if self._stop.is_set():
+                return
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if s.send_buffer_bytes:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, s.send_buffer_bytes)
+            sock.settimeout(s.stall_timeout_s)
+            encoder = H264Encoder(EncoderConfig(r.width, r.height, r.fps, self.bitrate, s.idr_interval,
+                                                threads=s.encoder_threads, qp_max=s.qp_max))
+            self.state = "streaming"
+            log.info("%s: streaming", self)
+            self._stream(sock, encoder)
+        except _Stopped:
+            pass
+        except Exception as exc:  # noqa: BLE001 - a stream failing must not take the sink down
+            self.end_reason = self.end_reason or f"{type(exc).__name__}: {exc}"
+            log.error("%s failed: %s", self, self.end_reason)
+        finally:
+            self.state = "ended"
+            sock = self._sock
+            self._sock = None
+            if sock is not None:
+                try:
+                    sock.close()
+                except OSError:
+                    pass
+            if self.frames_sent or self.end_reason:
+                log.info("%s ended after %d frames (%d skipped busy, %d skipped backlog): %s", self,
+                         self.frames_sent, self.dropped_busy, self.dropped_backlog, self.end_reason or "stopped")
+            if self._on_end is not None:
+                self._on_end(self)
+
+    def _stream(self, sock: socket.socket, encoder: H264Encoder) -> None:
+        r = self.request
+        keep = self.settings.timing_records > 0
+        while not self._stop.is_set():
+            item = self._take()
+            if item is None:
+                continue
+            frame, offered = item
+            taken = time.monotonic_ns()
+            if encoder.frames and socket_queued_bytes(sock) > self.max_queued:
+                self.dropped_backlog += 1
+                continue
+            i420 = rgb_to_i420(frame.image, r.width, r.height)
+            converted = time.monotonic_ns()
+            units = encoder.encode(i420, frame.capture_ns)
+            encoded = time.monotonic_ns()
+            nbytes = 0
+            for au in units:
+                self._send(sock, P.chunk_header(len(au)) + au)
+                nbytes += len(au) + 4
+            sent = time.monotonic_ns()
+            self.frames_sent += 1
+            self.bytes_sent += nbytes
+            st = self.stages
+            st["capture"].add(offered - frame.capture_ns)
+            st["queue"].add(taken - offered)
+            st["convert"].add(converted - taken)
+            st["encode"].add(encoded - converted)
+            st["send"].add(sent - encoded)
+            if keep:
+                self.timings.append(FrameTiming(frame.seq, frame.capture_ns, offered, taken, converted, encoded, sent, nbytes))
+
+    def _send(self, sock: socket.socket, data: bytes) -> None:
+        """Send all of ``data``; give up when no byte is accepted for ``stall_timeout_s``."""
+        view = memoryview(data)
+        while view:
+            if self._stop.is_set():
+                raise _Stopped()
+            try:
+                n = sock.send(view)
+            except socket.timeout:
+                self.end_reason = (f"the headset read nothing for {self.settings.stall_timeout_s:g} s "
+                                   f"(it stopped reading or vanished); closing the stream")
+                raise _Stopped() from None
+            except OSError as exc:
+                if not self._stop.is_set():
+                    self.end_reason = f"the headset closed the video connection ({exc})"
+                raise _Stopped() from None
+            view = view[n:]
+
+    def health(self) -> dict[str, Any]:
+        return {
+            "target": f"{self.request.ip}:{self.request.port}", "camera": self.request.camera, "source": self.source,
+            "size": f"{self.request.width}x{self.request.height}", "fps": self.request.fps, "bitrate": self.bitrate,
+            "state": self.state, "frames_in": self.frames_in, "frames_sent": self.frames_sent,
+            "dropped_busy": self.dropped_busy, "dropped_backlog": self.dropped_backlog,
+            "skipped_rate": self.skipped_rate, "bytes_sent": self.bytes_sent, "end_reason": self.end_reason,
+            "stages_us": {k: h.summary_us() for k, h in self.stages.items()},
+        }
+
+
+class _Stopped(Exception):
+    """Internal: leave the streaming loop (the reason is in ``end_reason``)."""
+
+
+class HeadsetSink(VideoSink):
+    """Serves XRoboToolkit headsets: the 13579 control server plus one :class:`HeadsetStream` per headset."""
+
+    def __init__(self, settings: HeadsetSinkSettings, ctx: BuildContext | None = None):
+        self.settings = settings
+        self.ctx = ctx or BuildContext()
+        self._server: socket.socket | None = None
+        self._accept_thread: threading.Thread | None = None
+        self._conns: dict[int, socket.socket] = {}
+        self._conn_threads: list[threading.Thread] = []
+        self._streams: tuple[HeadsetStream, ...] = ()
+        self._lock = threading.Lock()
+        self._closing = threading.Event()
+        self._next_conn = 0
+        self.ended: collections.deque[dict] = collections.deque(maxlen=32)
+        self.counters = collections.Counter()
+        self.port = settings.port
+
+    # --- lifetime ------------------------------------------------------------------------------
+    def connect(self) -> None:
+        s = self.settings
+        self._closing.clear()
+        try:
+            srv = socket.create_server((s.bind, s.port), reuse_port=False)
+        except OSError as exc:
+            raise DeviceError(f"headset sink: cannot listen on {s.bind}:{s.port}: {exc}") from None
+        srv.settimeout(0.5)
+        self._server = srv
+        self.port = srv.getsockname()[1]
+        self._accept_thread = threading.Thread(target=self._accept_loop, name="xrtk-headset-control", daemon=True)
+        self._accept_thread.start()
+        hub = self.ctx.video
+        if hub is not None and hub.sources:
+            for cam, src in s.cameras.items():
+                if src and src not in hub.sources:
+                    log.warning("headset sink: camera %r maps to video source %r, which this pipeline does not "
+                                "have (it has: %s); requests for it will be refused", cam, src,
+                                ", ".join(hub.sources))
+        log.info("headset sink: control server on %s:%d (cameras: %s)", s.bind, self.port, ", ".join(s.cameras))
+
+    def close(self) -> None:
+        self._closing.set()
+        srv, self._server = self._server, None
+        if srv is not None:
+            srv.close()
+        with self._lock:
+            conns = list(self._conns.values())
+            streams, self._streams = self._streams, ()
+        for c in conns:
+            try:
+                c.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        for st in streams:
+            st.stop("sink closed", wait=False)
+        for st in streams:
+            st.stop("sink closed", wait=True)
+        if self._accept_thread is not None:
+            self._accept_thread.join(timeout=2.0)
+            self._accept_thread = None
+        for t in self._conn_threads:
+            t.join(timeout=2.0)
+        self._conn_threads.clear()
+
+    # --- frames --------------------------------------------------------------------------------
+    def put(self, frame: VideoFrame) -> None:
+        for st in self._streams:
+            if not st.source:
+                st.source = frame.camera
+            if st.source == frame.camera:
+                st.offer(frame)
+
+    @property
+    def streams(self) -> tuple[HeadsetStream, ...]:
+        return self._streams
+
+    # --- control channel -----------------------------------------------------------------------
+    def _accept_loop(self) -> None:
+        srv = self._server
+        while not self._closing.is_set() and srv is not None:
+            try:
+                conn, addr = srv.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                break
+            with self._lock:
+                self._conn_threads = [t for t in self._conn_threads if t.is_alive()]
+                if len(self._conns) >= self.settings.max_connections:
+                    log.warning("headset sink: refusing control connection from %s:%d (already %d open)",
+                                addr[0], addr[1], len(self._conns))
+                    conn.close()
+                    continue
+                self._next_conn += 1
+                cid = self._next_conn
+                self._conns[cid] = conn
+                t = threading.Thread(target=self._serve, args=(cid, conn, addr), name=f"xrtk-headset-ctl{cid}",
+                                     daemon=True)
+                self._conn_threads.append(t)
+            t.start()
+
+    def _serve(self, cid: int, conn: socket.socket, addr: tuple) -> None:
+        peer = f"{addr[0]}:{addr[1]}"
+        log.info("headset sink: control connection from %s", peer)
+        conn.settimeout(None)
+        try:
+            while not self._closing.is_set():
+                try:
+                    command, data = P.read_message(conn)
+                except P.ConnectionClosed as exc:
+                    if exc.partial:
+                        log.warning("headset sink: %s closed the control connection mid-message", peer)
+                    break
+                except P.ProtocolError as exc:
+                    self.counters["bad_framing"] += 1
+                    log.warning("headset sink: bad control message from %s: %s; closing that connection",
+                                peer, exc)
+                    break
+                except OSError:
+                    break
+                self.handle_command(cid, peer, command, data)
+        finally:
+            with self._lock:
+                self._conns.pop(cid, None)
+            try:
+                conn.close()
+            except OSError:
+                pass
+            log.info("headset sink: control connection from %s closed", peer)
+
+    def handle_command(self, cid: int, peer: str, command: str, data: bytes) -> None:
+        """Act on one decoded control message (public for tests and other transports)."""
+        if command == P.OPEN_CAMERA:
+            try:
+                req = P.CameraRequest.unpack(data)
+            except P.ProtocolError as exc:
+                self.counters["bad_request"] += 1
+                log.warning("headset sink: OPEN_CAMERA from %s ignored: %s", peer, exc)
+                return
+            self._open(cid, peer, req)
+        elif command == P.CLOSE_CAMERA:
+            if data:
+                log.warning("headset sink: CLOSE_CAMERA from %s carries %d data bytes (ignored)", peer, len(data))
+            self.counters["close"] += 1
+            n = self._stop_where(lambda st: st.conn_id == cid, "CLOSE_CAMERA")
+            log.info("headset sink: CLOSE_CAMERA from %s: %d stream(s) stopped", peer, n)
+        else:
+            self.counters["unknown_command"] += 1
+            log.warning("headset sink: unknown command %r from %s ignored (known: %s)", command[:64], peer,
+                        ", ".join(P.COMMANDS))
+
+    def _open(self, cid: int, peer: str, req: P.CameraRequest) -> None:
+        s = self.settings
+        if req.camera not in s.cameras:
+            self.counters["unknown_camera"] += 1
+            log.warning("headset sink: %s asked for camera %r, which this PC does not have (it offers: %s); "
+                        "ignored", peer, req.camera, ", ".join(s.cameras))
+            return
+        source = s.cameras[req.camera]
+        hub = self.ctx.video
+        if source and hub is not None and hub.sources and source not in hub.sources:
+            self.counters["unknown_camera"] += 1
+            log.warning("headset sink: %s asked for camera %r -> video source %r, which is not running "
+                        "(running: %s); ignored", peer, req.camera, source, ", ".join(hub.sources))
+            return
+        problems = req.problems()
+        if problems:
+            self.counters["bad_request"] += 1
+            log.warning("headset sink: OPEN_CAMERA from %s ignored: unusable %s", peer, "; ".join(problems))
+            return
+        if req.enable_mv_hevc:
+            log.warning("headset sink: %s asked for MV-HEVC; the headset decodes H.264 only, sending H.264", peer)
+        self.counters["open"] += 1
+        replaced = self._stop_where(lambda st: st.conn_id == cid or st.target == (req.ip, req.port),
+                                    "replaced by a new OPEN_CAMERA")
+        with self._lock:
+            if self._closing.is_set():
+                return
+            live = [st for st in self._streams if st.alive]
+            if len(live) >= s.max_streams:
+                self.counters["refused_full"] += 1
+                log.warning("headset sink: OPEN_CAMERA from %s refused: already %d streams (max_streams)", peer,
+                            len(live))
+                return
+            st = HeadsetStream(req, source, s, cid, on_end=self._ended)
+            self._streams = (*live, st)
+        log.info("headset sink: OPEN_CAMERA from %s -> %s%s", peer, st, " (restarted)" if replaced else "")
+        st.start()
+
+    def _stop_where(self, pred: Any, reason: str) -> int:
+        with self._lock:
+            old = [st for st in self._streams if pred(st)]
+            self._streams = tuple(st for st in self._streams if not pred(st))
+        for st in old:
+            st.stop(reason)
+        return len(old)
+
+    def _ended(self, st: HeadsetStream) -> None:
+        with self._lock:
+            self._streams = tuple(x for x in self._streams if x is not st)
+        self.ended.append(st.health())
+
+    def health(self) -> dict[str, Any]:
+        return {"port": self.port, "control_connections": len(self._conns),
+                "streams": [st.health() for st in self._streams], "ended": list(self.ended)[-4:],
+                "counters": dict(self.counters)}
+
+
+@hookimpl
+def xrtk_video_sinks() -> list[Plugin]:
+    return [Plugin("headset", HeadsetSink, HeadsetSinkSettings,
+                   "XRoboToolkit headset: control server on TCP 13579, H.264 to the ip:port each headset asks for")]

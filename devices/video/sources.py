@@ -1,0 +1,452 @@
+"""Video sources: ``synthetic``, ``uvc``, ``zed-mini``, ``pico-camera``, ``mujoco``.
+
+Every source delivers RGB ``VideoFrame``s with a monotonic ``capture_ns`` taken as close to the
+capture as the device allows, and ``layout`` "sbs" for stereo side by side (left half = left eye).
+Construction never opens a device; ``connect()`` does and raises ``DeviceError`` with a clear
+message. ``read(timeout)`` blocks at most ``timeout`` seconds (cameras: at most one frame period).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from xrtk.devices.video import protocol as P
+from xrtk.devices.video.pattern import PatternGenerator
+from xrtk.errors import DeviceError
+from xrtk.hookspecs import Plugin, hookimpl
+from xrtk.interfaces import BuildContext, VideoFrame, VideoSource
+
+log = logging.getLogger("xrtk.video.sources")
+
+
+# --- synthetic ---------------------------------------------------------------------------------
+@dataclass
+class SyntheticVideoSettings:
+    """A moving test pattern with the frame number and capture time in its pixels (no hardware)."""
+
+    width: int = field(default=1280, metadata={"doc": "frame width in pixels (both eyes for sbs), even", "min": 16})
+    height: int = field(default=720, metadata={"doc": "frame height in pixels, even", "min": 16})
+    fps: float = field(default=60.0, metadata={"doc": "frames per second", "min": 0.1, "max": 1000})
+    layout: Literal["sbs", "mono"] = field(default="sbs", metadata={"doc": "stereo side by side or one image"})
+    speed_px: int = field(default=4, metadata={"doc": "pixels the scene scrolls per frame", "min": 0})
+
+    def __post_init__(self) -> None:
+        if self.width % 2 or self.height % 2:
+            raise ValueError(f"width and height must be even (H.264 4:2:0), got {self.width}x{self.height}")
+
+
+class SyntheticVideoSource(VideoSource):
+    """Frames on a fixed monotonic schedule; a late reader skips slots (counted in ``skipped``)."""
+
+    def __init__(self, settings: SyntheticVideoSettings, ctx: BuildContext | None = None):
+        self.settings = settings
+        self._gen: PatternGenerator | None = None
+        self._period_ns = int(1e9 / settings.fps)
+        self._t0 = 0
+        self._seq = 0
+        self.frames = 0
+        self.skipped = 0
+        self.capture_ns_hist: list[int] = []
+
+    def connect(self) -> None:
+        s = self.settings
+        self._gen = PatternGenerator(s.width, s.height, stereo=s.layout == "sbs", speed_px=s.speed_px)
+        self._t0 = time.monotonic_ns()
+        self._seq = 0
+
+    def read(self, timeout: float = 1.0) -> VideoFrame | None:
+        if self._gen is None:
+            self.connect()
+        assert self._gen is not None
+        due = self._t0 + self._seq * self._period_ns
+        now = time.monotonic_ns()
+        if due - now > timeout * 1e9:
+            time.sleep(timeout)
+            return None
+        if due > now:
+            time.sleep((due - now) / 1e9)
+        else:
+            late = (now - due) // self._period_ns
+            if late:
+                self.skipped += int(late)
+                self._seq += int(late)
+        seq = self._seq
+        self._seq += 1
+        capture = time.monotonic_ns()
+        image = self._gen.frame(seq, capture)
+        self.frames += 1
+        return VideoFrame(image, capture, seq, self.name, self.settings.layout)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.settings.height, self.settings.width
+
+    @property
+    def fps(self) -> float:
+        return self.settings.fps
+
+    def health(self) -> dict[str, Any]:
+        return {"frames": self.frames, "skipped": self.skipped}
+
+
+# --- UVC / V4L2 through OpenCV -------------------------------------------------------------------
+def _open_capture(device: int | str, width: int, height: int, fps: float, fourcc: str) -> Any:
+    import cv2
+
+    if isinstance(device, int) or (isinstance(device, str) and device.startswith("/dev/")):
+        cap = cv2.VideoCapture(device, cv2.CAP_V4L2)
+    else:  # a file or URL (replays, tests)
+        cap = cv2.VideoCapture(device)
+    if not cap.isOpened():
+        cap.release()
+        raise DeviceError(f"cannot open camera {device!r} (is it plugged in, and readable by this user? "
+                          f"`v4l2-ctl --list-devices` lists them)")
+    if fourcc:
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
+    if width and height:
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+    if fps:
+        cap.set(cv2.CAP_PROP_FPS, fps)
+    try:
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # newest frame, not a queue of old ones
+    except Exception:  # noqa: BLE001 - not every backend has it
+        pass
+    return cap
+
+
+@dataclass
+class UVCSettings:
+    """A UVC camera through OpenCV's V4L2 backend: one device, or two (left, right) for a stereo pair."""
+
+    device: int | str = field(default=0, metadata={"doc": "V4L2 index or path (/dev/video0); a video file also works"})
+    right_device: int | str | None = field(default=None, metadata={
+        "doc": "second camera of a stereo pair (frames become side by side: device left, this right)"})
+    width: int = field(default=1280, metadata={"doc": "requested width per camera (0: driver default)", "min": 0})
+    height: int = field(default=720, metadata={"doc": "requested height per camera (0: driver default)", "min": 0})
+    fps: float = field(default=30.0, metadata={"doc": "requested frame rate", "min": 0})
+    fourcc: str = field(default="MJPG", metadata={"doc": "pixel format asked of the driver ('' to leave it)"})
+    layout: Literal["auto", "mono", "sbs"] = field(default="auto", metadata={
+        "doc": "auto: sbs for a pair, mono for one camera; sbs for one camera that already sends side by side"})
+
+    def __post_init__(self) -> None:
+        if self.fourcc and len(self.fourcc) != 4:
+            raise ValueError(f"fourcc must be 4 characters, got {self.fourcc!r}")
+
+
+class UVCSource(VideoSource):
+    """OpenCV capture of one camera or a synchronised pair (grab both, then retrieve both)."""
+
+    def __init__(self, settings: UVCSettings, ctx: BuildContext | None = None):
+        self.settings = settings
+        self._caps: list[Any] = []
+        self._seq = 0
+        self._shape = (settings.height, settings.width * (2 if settings.right_device is not None else 1))
+        self._fps = settings.fps
+        self.failures = 0
+
+    @property
+    def layout(self) -> str:
+        s = self.settings
+        if s.layout != "auto":
+            return s.layout
+        return "sbs" if s.right_device is not None else "mono"
+
+    def connect(self) -> None:
+        import cv2
+
+        s = self.settings
+        devices = [s.device] + ([s.right_device] if s.right_device is not None else [])
+        try:
+            for d in devices:
+                self._caps.append(_open_capture(d, s.width, s.height, s.fps, s.fourcc))
+        except DeviceError:
+            self.close()
+            raise
+        w = int(self._caps[0].get(cv2.CAP_PROP_FRAME_WIDTH))
+        h = int(self._caps[0].get(cv2.CAP_PROP_FRAME_HEIGHT))
+        self._fps = float(self._caps[0].get(cv2.CAP_PROP_FPS) or s.fps)
+        if w and h:
+            self._shape = (h, w * len(self._caps))
+        if s.width and s.height and (w, h) != (s.width, s.height):
+            log.warning("camera %r delivers %dx%d, not the %dx%d asked for", s.device, w, h, s.width, s.height)
+
+    def read(self, timeout: float = 1.0) -> VideoFrame | None:
+        import cv2
+
+        if not self._caps:
+            raise DeviceError("uvc source: read() before connect()")
+        ok = all(cap.grab() for cap in self._caps)
+        capture = time.monotonic_ns()
+        if not ok:
+            self.failures += 1
+            time.sleep(min(timeout, 0.05))
+            return None
+        images = []
+        for cap in self._caps:
+            ok, bgr = cap.retrieve()
+            if not ok or bgr is None:
+                self.failures += 1
+                return None
+            images.append(bgr)
+        if len(images) == 2 and images[0].shape != images[1].shape:
+            images[1] = cv2.resize(images[1], (images[0].shape[1], images[0].shape[0]))
+        bgr = images[0] if len(images) == 1 else np.hstack(images)
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        self._seq += 1
+        return VideoFrame(rgb, capture, self._seq, self.name, self.layout)
+
+    def close(self) -> None:
+        for cap in self._caps:
+            cap.release()
+        self._caps = []
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self._shape
+
+    @property
+    def fps(self) -> float:
+        return self._fps
+
+    def health(self) -> dict[str, Any]:
+        return {"frames": self._seq, "failures": self.failures}
+
+
+#: ZED Mini UVC modes: name -> (side-by-side width, height, allowed fps)
+ZED_MODES: dict[str, tuple[int, int, tuple[int, ...]]] = {
+    "2K": (4416, 1242, (15,)),
+    "HD1080": (3840, 1080, (15, 30)),
+    "HD720": (2560, 720, (15, 30, 60)),
+    "VGA": (1344, 376, (15, 30, 60, 100)),
+}
+
+
+@dataclass
+class ZedMiniSettings:
+    """A ZED Mini as a plain UVC camera: one side-by-side frame (left | right); the ZED SDK is not needed."""
+
+    device: int | str = field(default=0, metadata={"doc": "V4L2 index or path of the ZED (a video file also works)"})
+    resolution: Literal["2K", "HD1080", "HD720", "VGA"] = field(default="HD720", metadata={
+        "doc": "2K 4416x1242@15, HD1080 3840x1080@15/30, HD720 2560x720@15/30/60, VGA 1344x376@15/30/60/100"})
+    fps: int = field(default=60, metadata={"doc": "frame rate (must be one the mode offers)", "min": 1})
+
+    def __post_init__(self) -> None:
+        w, h, rates = ZED_MODES[self.resolution]
+        if self.fps not in rates:
+            raise ValueError(f"the ZED Mini offers {self.resolution} ({w}x{h}) at {', '.join(map(str, rates))} fps, "
+                             f"not {self.fps}")
+
+
+class ZedMiniSource(UVCSource):
+    """The ZED Mini's UVC stream, already side by side (YUYV; the driver offers no MJPG)."""
+
+    def __init__(self, settings: ZedMiniSettings, ctx: BuildContext | None = None):
+        w, h, _ = ZED_MODES[settings.resolution]
+        super().__init__(UVCSettings(device=settings.device, width=w, height=h, fps=float(settings.fps),
+                                     fourcc="", layout="sbs"), ctx)
+        self.zed_settings = settings
+
+
+# --- PICO headset camera -----------------------------------------------------------------------
+@dataclass
+class PicoCameraSettings:
+    """A PICO headset on the robot streaming its cameras: we send OPEN_CAMERA (camera "VR") and decode its H.264."""
+
+    host: str = field(default="", metadata={"doc": "the robot PICO's IP address (its app listens on 13579)"})
+    control_port: int = field(default=P.CONTROL_PORT, metadata={"doc": "the PICO's control port", "min": 1,
+                                                                "max": 65535})
+    listen_host: str = field(default="0.0.0.0", metadata={"doc": "where we accept the PICO's video connection"})
+    listen_port: int = field(default=P.VIDEO_PORT, metadata={"doc": "our video port (0: any free port)", "min": 0,
+                                                             "max": 65535})
+    reply_ip: str = field(default="", metadata={
+        "doc": "IP the PICO connects back to ('': the local address of the control connection)"})
+    camera: str = field(default="VR", metadata={"doc": "camera name in the request (a PICO sender wants VR)"})
+    width: int = field(default=2160, metadata={"doc": "side-by-side width (the PICO honours width/height)", "min": 16})
+    height: int = field(default=810, metadata={"doc": "height", "min": 16})
+    fps: int = field(default=60, metadata={"doc": "requested fps (the PICO streams 60 whatever is asked)", "min": 1})
+    bitrate: int = field(default=20_971_520, metadata={"doc": "requested bit/s (the PICO uses 5 242 880)", "min": 1})
+    connect_timeout_s: float = field(default=5.0, metadata={"doc": "control connect and first-frame wait", "min": 0.1})
+
+    def __post_init__(self) -> None:
+        if len(self.camera.encode("utf-8")) > 255:
+            raise ValueError("camera: at most 255 bytes")
+
+
+class PicoCameraSource(VideoSource):
+    """Receives the robot PICO's side-by-side H.264 and hands out decoded RGB frames (newest only)."""
+
+    def __init__(self, settings: PicoCameraSettings, ctx: BuildContext | None = None):
+        if not settings.host:
+            raise ValueError("host: the PICO's IP address is required")
+        self.settings = settings
+        self._receiver: Any = None
+        self._cv = threading.Condition()
+        self._frame: VideoFrame | None = None
+        self._seq = 0
+        self.frames = 0
+        self.replaced = 0
+
+    def connect(self) -> None:
+        from xrtk.devices.video.loopback import StreamReceiver
+
+        s = self.settings
+        try:
+            self._receiver = StreamReceiver(s.listen_host, s.listen_port, read_codes=False, on_frame=self._on_frame,
+                                            max_records=1, accept_timeout_s=s.connect_timeout_s + 5.0)
+            self._receiver.request(s.host, s.control_port, width=s.width, height=s.height, fps=s.fps,
+                                   bitrate=s.bitrate, camera=s.camera, reply_ip=s.reply_ip or None,
+                                   connect_timeout_s=s.connect_timeout_s)
+        except OSError as exc:
+            self.close()
+            raise DeviceError(f"pico-camera: cannot reach the PICO at {s.host}:{s.control_port} or listen on "
+                              f"{s.listen_host}:{s.listen_port}: {exc}") from None
+
+    def _on_frame(self, frame: Any, received_ns: int) -> None:
+        from xrtk.devices.video.codec import H264Decoder
+
+        rgb = H264Decoder.to_rgb(frame)
+        self._seq += 1
+        vf = VideoFrame(rgb, received_ns, self._seq, self.name, "sbs")
+        with self._cv:
+            if self._frame is not None:
+                self.replaced += 1
+            self._frame = vf
+            self.frames += 1
+            self._cv.notify_all()
+
+    def read(self, timeout: float = 1.0) -> VideoFrame | None:
+        if self._receiver is None:
+            raise DeviceError("pico-camera: read() before connect()")
+        with self._cv:
+            if self._frame is None:
+                self._cv.wait(timeout)
+            frame, self._frame = self._frame, None
+        if frame is None and self._receiver.ended.is_set():
+            raise DeviceError(f"pico-camera: the stream from {self.settings.host} ended: "
+                              f"{self._receiver.end_reason or 'no video connection'}")
+        return frame
+
+    def close(self) -> None:
+        r, self._receiver = self._receiver, None
+        if r is not None:
+            r.close_camera()
+            r.close()
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.settings.height, self.settings.width
+
+    @property
+    def fps(self) -> float:
+        return 60.0
+
+    def health(self) -> dict[str, Any]:
+        out = {"frames": self.frames, "replaced": self.replaced}
+        if self._receiver is not None:
+            out.update(self._receiver.health())
+        return out
+
+
+# --- MuJoCo head cameras -------------------------------------------------------------------------
+@dataclass
+class MujocoVideoSettings:
+    """A stereo render of the simulated robot's head camera pair, side by side."""
+
+    cameras: tuple[str, ...] = field(default=("head_left", "head_right"), metadata={
+        "doc": "camera names in the MuJoCo model: two for stereo (left, right), one for mono"})
+    width: int = field(default=640, metadata={"doc": "width per eye in pixels", "min": 16})
+    height: int = field(default=480, metadata={"doc": "height in pixels", "min": 16})
+    fps: float = field(default=30.0, metadata={"doc": "render rate", "min": 0.1, "max": 240})
+    ipd_m: float | None = field(default=None, metadata={
+        "doc": "distance between the two cameras in metres (null: as in the model); needs a backend that can "
+               "move its cameras", "min": 0.0, "max": 0.5})
+
+    def __post_init__(self) -> None:
+        if len(self.cameras) not in (1, 2):
+            raise ValueError(f"cameras: one (mono) or two (left, right) names, got {len(self.cameras)}")
+        if self.width % 2 or self.height % 2:
+            raise ValueError(f"width and height must be even, got {self.width}x{self.height}")
+
+
+class MujocoVideoSource(VideoSource):
+    """Renders through the robot backend's thread-safe ``render(camera, width, height)`` at ``fps``."""
+
+    def __init__(self, settings: MujocoVideoSettings, ctx: BuildContext | None = None):
+        robot = ctx.robot if ctx is not None else None
+        if robot is None or not callable(getattr(robot, "render", None)):
+            kind = type(robot).__name__ if robot is not None else "no robot"
+            raise ValueError(f"the mujoco video source renders the simulated robot's cameras, but the robot is "
+                             f"{kind}, which has no render(camera, width, height); use robot type: mujoco")
+        self.settings = settings
+        self.robot = robot
+        self._seq = 0
+        self._next = 0
+        self._period_ns = int(1e9 / settings.fps)
+        self.frames = 0
+
+    def connect(self) -> None:
+        s = self.settings
+        if s.ipd_m is not None:
+            setter = getattr(self.robot, "set_camera_ipd", None)
+            if not callable(setter):
+                raise DeviceError(f"mujoco video: ipd_m is set, but robot {type(self.robot).__name__} cannot move "
+                                  f"its cameras (no set_camera_ipd(cameras, ipd_m)); remove ipd_m to use the "
+                                  f"model's baseline")
+            setter(tuple(s.cameras), float(s.ipd_m))
+        self._next = time.monotonic_ns()
+
+    def read(self, timeout: float = 1.0) -> VideoFrame | None:
+        now = time.monotonic_ns()
+        if self._next - now > timeout * 1e9:
+            time.sleep(timeout)
+            return None
+        if self._next > now:
+            time.sleep((self._next - now) / 1e9)
+        self._next = max(self._next + self._period_ns, time.monotonic_ns() - self._period_ns)
+        s = self.settings
+        capture = time.monotonic_ns()
+        try:
+            eyes = [np.asarray(self.robot.render(cam, s.width, s.height)) for cam in s.cameras]
+        except (KeyError, ValueError) as exc:
+            raise DeviceError(f"mujoco video: cannot render camera(s) {', '.join(s.cameras)}: {exc}") from None
+        for cam, eye in zip(s.cameras, eyes):
+            if eye.shape != (s.height, s.width, 3) or eye.dtype != np.uint8:
+                raise DeviceError(f"mujoco video: camera {cam!r} rendered {eye.shape} {eye.dtype}, expected "
+                                  f"({s.height}, {s.width}, 3) uint8")
+        image = eyes[0] if len(eyes) == 1 else np.hstack(eyes)
+        self._seq += 1
+        self.frames += 1
+        return VideoFrame(image, capture, self._seq, self.name, "sbs" if len(eyes) == 2 else "mono")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.settings.height, self.settings.width * len(self.settings.cameras)
+
+    @property
+    def fps(self) -> float:
+        return self.settings.fps
+
+    def health(self) -> dict[str, Any]:
+        return {"frames": self.frames}
+
+
+@hookimpl
+def xrtk_video_sources() -> list[Plugin]:
+    return [
+        Plugin("synthetic", SyntheticVideoSource, SyntheticVideoSettings,
+               "moving test pattern with frame number and capture time in the pixels (latency tests)"),
+        Plugin("uvc", UVCSource, UVCSettings, "UVC/V4L2 camera through OpenCV: one camera or a stereo pair"),
+        Plugin("zed-mini", ZedMiniSource, ZedMiniSettings,
+               "ZED Mini as a UVC camera: side by side 2560x720@60 and its other modes (no ZED SDK)"),
+        Plugin("pico-camera", PicoCameraSource, PicoCameraSettings,
+               "the cameras of a PICO on the robot: OPEN_CAMERA 'VR', receive and decode its H.264"),
+        Plugin("mujoco", MujocoVideoSource, MujocoVideoSettings,
+               "stereo render of the simulated robot's head camera pair (side by side)"),
+    ]
