@@ -103,16 +103,15 @@ class ControlLoop:
         t0 = pc()
         frame = p.xr.latest()
         age = (time.monotonic_ns() - frame.recv_ns) / 1e9 if frame is not None else float("inf")
-        stale = self.safety.xr_stale(age)
+        stale = self.safety.xr_stale(age, frame)  # watchdog or latched e-stop; the safety layer counts both
         t1 = pc()
         self._hist("xr_read").add(t1 - t0)
         state = p.robot.read()
         t2 = pc()
         self._hist("robot_read").add(t2 - t1)
         if stale:
-            self.stale_ticks += 1
+            self.stale_ticks += int(self.safety.age_stale)
             if not self._was_stale:
-                self.safety.counters["watchdog_holds"] += 1
                 for m in p.modes:
                     m.reset()
             frame_for_modes = None

@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import queue
 import threading
 import time
 from dataclasses import dataclass, field
@@ -27,6 +28,16 @@ from xrtk.robots.models import get_scene, scene_names
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 log = logging.getLogger("xrtk.robots.mujoco")
+
+
+@dataclass
+class _RenderJob:
+    camera: str
+    width: int
+    height: int
+    done: threading.Event = field(default_factory=threading.Event)
+    image: np.ndarray | None = None
+    error: BaseException | None = None
 
 
 def _import_mujoco():
@@ -76,8 +87,8 @@ class MujocoBackend(RobotBackend):
         self._desc = self.scene.description
         self._lock = threading.RLock()
         self._render_lock = threading.Lock()
-        self._renderers: dict[tuple[int, int, int], Any] = {}
-        self._render_data = None
+        self._render_thread: threading.Thread | None = None
+        self._render_queue: queue.Queue = queue.Queue()
         self.model = None
         self.data = None
         self.viewer = None
@@ -115,7 +126,6 @@ class MujocoBackend(RobotBackend):
             self._base_v = np.array([model.jnt_dofadr[j] for j in bj], dtype=np.intp)
             self._base_act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{j}_vel")
                                        for j in ("base_x", "base_y", "base_yaw")], dtype=np.intp)
-        self._render_data = mujoco.MjData(model)
         self._sim_deadline = float(data.time)
         self._last_write_wall = time.monotonic()
         if self.settings.viewer:
@@ -135,12 +145,11 @@ class MujocoBackend(RobotBackend):
 
     def close(self) -> None:
         with self._render_lock:
-            for r in self._renderers.values():
-                try:
-                    r.close()
-                except Exception:  # noqa: BLE001
-                    pass
-            self._renderers.clear()
+            t = self._render_thread
+            if t is not None and t.is_alive():
+                self._render_queue.put(None)
+                t.join(timeout=5.0)
+            self._render_thread = None
         if self.viewer is not None:
             try:
                 self.viewer.close()
@@ -228,41 +237,75 @@ class MujocoBackend(RobotBackend):
         """Names of the scene's cameras (e.g. ``head_left``, ``head_right``)."""
         return tuple(c.name for c in self.scene.cameras)
 
-    def render(self, camera: str, width: int, height: int) -> np.ndarray:
+    def render(self, camera: str, width: int, height: int, timeout: float = 5.0) -> np.ndarray:
         """Render ``camera`` offscreen: (height, width, 3) uint8 RGB. Thread-safe; shadows and MSAA off.
 
-        Physics is only locked while the state is copied; the drawing itself runs outside that lock.
-        Raises DeviceError with what to install when offscreen OpenGL is not available.
+        OpenGL contexts belong to one thread, so every render runs on the backend's own render
+        thread (started on first use); callers from any thread wait for their image. Physics is
+        locked only while its state is copied. Raises DeviceError (with what to install) when
+        offscreen OpenGL is not available.
         """
         self._require()
-        mj = self._mj
         if camera not in self.cameras:
             raise DeviceError(f"mujoco scene {self.scene.name!r} has no camera {camera!r}; choose one of: "
                               f"{', '.join(self.cameras) or '(none)'}")
         gw, gh = self.model.vis.global_.offwidth, self.model.vis.global_.offheight
-        if width > gw or height > gh or width <= 0 or height <= 0:
+        if not (0 < width <= gw and 0 < height <= gh):
             raise DeviceError(f"render size {width}x{height} is outside 1x1..{gw}x{gh}")
+        job = _RenderJob(camera, int(width), int(height))
         with self._render_lock:
-            with self._lock:
-                mj.mj_copyData(self._render_data, self.model, self.data)
-            key = (threading.get_ident(), int(width), int(height))
-            r = self._renderers.get(key)
-            if r is None:
+            if self._render_thread is None or not self._render_thread.is_alive():
+                self._render_queue = queue.Queue()
+                self._render_thread = threading.Thread(target=self._render_worker, name="mujoco-render", daemon=True)
+                self._render_thread.start()
+            self._render_queue.put(job)
+        if not job.done.wait(timeout):
+            raise DeviceError(f"mujoco render of {camera!r} took longer than {timeout} s")
+        if job.error is not None:
+            raise job.error
+        assert job.image is not None
+        return job.image
+
+    def _render_worker(self) -> None:
+        mj = self._mj
+        renderers: dict[tuple[int, int], Any] = {}
+        rdata = mj.MjData(self.model)
+        q = self._render_queue
+        try:
+            while True:
+                job = q.get()
+                if job is None:
+                    break
                 try:
-                    r = mj.Renderer(self.model, int(height), int(width))
-                except Exception as exc:  # noqa: BLE001
-                    self.render_errors += 1
-                    raise DeviceError(
-                        f"mujoco offscreen rendering is unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}): "
-                        f"{exc}. Headless Linux needs EGL (apt install libegl1 libgl1-mesa-dri) with MUJOCO_GL=egl, "
-                        "or OSMesa (apt install libosmesa6) with MUJOCO_GL=osmesa") from exc
-                self._renderers[key] = r
-            r.update_scene(self._render_data, camera=camera)
-            r.scene.flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
-            r.scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
-            img = r.render()
-            self.renders += 1
-            return img.copy()
+                    with self._lock:
+                        mj.mj_copyData(rdata, self.model, self.data)
+                    r = renderers.get((job.width, job.height))
+                    if r is None:
+                        try:
+                            r = mj.Renderer(self.model, job.height, job.width)
+                        except Exception as exc:  # noqa: BLE001
+                            self.render_errors += 1
+                            raise DeviceError(
+                                f"mujoco offscreen rendering is unavailable "
+                                f"(MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}): {exc}. Headless Linux needs EGL "
+                                "(apt install libegl1 libgl1-mesa-dri) with MUJOCO_GL=egl, or OSMesa "
+                                "(apt install libosmesa6) with MUJOCO_GL=osmesa") from exc
+                        renderers[(job.width, job.height)] = r
+                    r.update_scene(rdata, camera=job.camera)
+                    r.scene.flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
+                    r.scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
+                    job.image = r.render().copy()
+                    self.renders += 1
+                except BaseException as exc:  # noqa: BLE001 - handed to the caller
+                    job.error = exc if isinstance(exc, DeviceError) else DeviceError(f"mujoco render failed: {exc}")
+                finally:
+                    job.done.set()
+        finally:
+            for r in renderers.values():
+                try:
+                    r.close()
+                except Exception:  # noqa: BLE001
+                    pass
 
     # -- helpers for tests and tools -----------------------------------------------------------
     def body_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:

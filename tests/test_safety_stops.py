@@ -1,0 +1,183 @@
+"""Safety layer, stops: the emergency-stop button (latched, re-armed), the XR watchdog, the workspace box."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+from xrtk.loop import ControlLoop
+from xrtk.pipeline import build_pipeline, load_pipeline
+from xrtk.robots.models import get_scene
+from xrtk.safety import ForwardKinematics, SafetyLayer, SafetySettings
+from xrtk.types import RobotCommand, RobotState
+
+PIPE = """\
+rate_hz: 100
+xr: {type: synthetic}
+robot: {type: fake-robot, joints: 3}
+control:
+  - {type: sine, joint: j0}
+safety: {ramp_s: 0.0, estop_button: right.secondary, rearm_button: right.primary}
+"""
+
+
+class ScriptedXR:
+    """Replaces the synthetic source's ``latest()``: fresh frames with the buttons the test sets."""
+
+    def __init__(self):
+        self.op = SyntheticOperator(SyntheticSettings())
+        self.t = 0.0
+        self.buttons: dict[str, bool] = {}
+        self.grip = 0.0
+        self.age_s = 0.0
+
+    def latest(self):
+        self.t += 0.01
+        f = self.op.frame_at(self.t)
+        for side in ("left", "right"):
+            c = f.controller(side)
+            c.grip = self.grip
+            for name in ("primary", "secondary", "menu", "axis_click"):
+                setattr(c, name, self.buttons.get(f"{side}.{name}", False))
+        f.recv_ns = time.monotonic_ns() - int(self.age_s * 1e9)
+        return f
+
+
+@pytest.fixture
+def loop(fake_registry):
+    pipe = build_pipeline(load_pipeline("p.yaml", None, fake_registry, text=PIPE))
+    xr = ScriptedXR()
+    pipe.xr.latest = xr.latest  # type: ignore[method-assign]
+    lp = ControlLoop(pipe)
+    lp.connect()
+    lp.xr_script = xr  # type: ignore[attr-defined]
+    yield lp
+    lp.close()
+
+
+def ticks(lp, n):
+    for _ in range(n):
+        lp.tick()
+
+
+def test_estop_latches_holds_and_rearms_only_after_release_with_grips_open(loop):
+    xr, mode, robot = loop.xr_script, loop.p.modes[0], loop.p.robot
+    ticks(loop, 20)
+    assert mode.updates == 20
+    xr.buttons["right.secondary"] = True  # e-stop pressed
+    ticks(loop, 3)
+    held = robot.q.copy()
+    assert mode.resets == 1 and mode.none_frames == 3  # modes see no frame and forget their clutch
+    xr.buttons["right.secondary"] = False  # released: still latched
+    ticks(loop, 20)
+    np.testing.assert_array_equal(robot.q, held)  # the robot held all along
+    xr.grip = 1.0
+    xr.buttons["right.primary"] = True  # re-arm while a grip is held: refused
+    ticks(loop, 3)
+    xr.buttons["right.primary"] = False
+    ticks(loop, 2)
+    assert loop.safety.estopped
+    xr.grip = 0.0
+    xr.buttons["right.primary"] = True  # grips open, e-stop released: re-armed on this press
+    ticks(loop, 2)
+    assert not loop.safety.estopped
+    ticks(loop, 20)
+    assert not np.array_equal(robot.q, held)  # moving again
+    rep = loop.safety.report()
+    assert rep["estops"] == 1 and rep["estop_ticks"] == 28 and rep["watchdog_holds"] == 0
+    assert loop.stale_ticks == 0  # e-stop ticks are not "stale XR" ticks
+
+
+def test_estop_button_held_through_rearm_press_stays_latched(loop):
+    xr = loop.xr_script
+    xr.buttons["right.secondary"] = True
+    ticks(loop, 2)
+    xr.buttons["right.primary"] = True  # e-stop still pressed: no re-arm
+    ticks(loop, 3)
+    assert loop.safety.estopped
+
+
+def test_watchdog_stale_frames_hold_and_reset_modes_then_resume(loop):
+    xr, mode, robot = loop.xr_script, loop.p.modes[0], loop.p.robot
+    ticks(loop, 10)
+    xr.age_s = 0.5  # older than max_xr_age_s = 0.1
+    ticks(loop, 15)
+    held = robot.q.copy()
+    ticks(loop, 10)
+    np.testing.assert_array_equal(robot.q, held)
+    assert mode.resets == 1 and mode.none_frames == 25 and loop.stale_ticks == 25
+    xr.age_s = 0.0
+    ticks(loop, 10)
+    assert mode.updates == 20
+    assert loop.safety.report()["watchdog_holds"] == 1
+
+
+# -- the end-effector workspace box --------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def ur():
+    scene = get_scene("dual_ur5e")
+    d = scene.description
+    fk = ForwardKinematics(d, ["left_ee", "right_ee"])
+    return scene, d, fk
+
+
+def test_forward_kinematics_of_home(ur):
+    scene, d, fk = ur
+    p = fk(scene.home_vector())
+    assert p[0, 1] > 0.2 and p[1, 1] < -0.2  # left arm on +y, right on -y
+    np.testing.assert_allclose(p[0, [0, 2]], p[1, [0, 2]], atol=1e-6)
+
+
+def test_workspace_box_stops_the_arm_at_the_wall(ur):
+    scene, d, fk = ur
+    home = scene.home_vector()
+    p0 = fk(home)
+    lo = np.minimum(p0[0], p0[1]) - 0.05
+    hi = np.maximum(p0[0], p0[1]) + 0.05
+    hi[2] = p0[0, 2] + 0.02  # a ceiling 2 cm above the tools
+    s = SafetySettings(ramp_s=0.0, workspace_min=tuple(lo), workspace_max=tuple(hi))
+    layer = SafetyLayer(s, d, 100.0)
+    st = RobotState(d.joint_names, home.copy(), np.zeros(len(home)))
+    layer.start(st)
+    lift = d.index("left_shoulder_lift_joint")
+    target = home.copy()
+    target[lift] -= 0.3  # raises the left tool well above the ceiling
+    target[d.index("right_elbow_joint")] += 0.01  # a small move inside the box, untouched
+    for _ in range(60):
+        cmd = RobotCommand(d.joint_names, target.copy())
+        layer.apply(cmd, st)
+        p = fk(cmd.position)
+        assert p[:, 2].max() <= hi[2] + 1e-3
+    assert p[0, 2] == pytest.approx(hi[2], abs=2e-3)  # it got to the ceiling and stopped there
+    assert cmd.position[d.index("right_elbow_joint")] == pytest.approx(target[d.index("right_elbow_joint")])
+    assert layer.report()["workspace_clamps"] > 0
+    # moving back down is allowed at once
+    cmd = RobotCommand(d.joint_names, home.copy())
+    layer.apply(cmd, st)
+    assert fk(cmd.position)[0, 2] < p[0, 2]
+
+
+def test_workspace_outside_already_may_only_return(ur):
+    scene, d, fk = ur
+    home = scene.home_vector()
+    p0 = fk(home)
+    hi = p0.max(axis=0) + 0.05
+    hi[2] = p0[0, 2] - 0.05  # both tools start 5 cm above the ceiling
+    s = SafetySettings(ramp_s=0.0, workspace_min=tuple(p0.min(axis=0) - 0.1), workspace_max=tuple(hi))
+    layer = SafetyLayer(s, d, 100.0)
+    st = RobotState(d.joint_names, home.copy(), np.zeros(len(home)))
+    layer.start(st)
+    up = home.copy()
+    up[d.index("left_shoulder_lift_joint")] -= 0.05
+    cmd = RobotCommand(d.joint_names, up)
+    layer.apply(cmd, st)
+    assert fk(cmd.position)[0, 2] <= p0[0, 2] + 1e-9  # not further out
+    down = home.copy()
+    down[d.index("left_shoulder_lift_joint")] += 0.005
+    cmd = RobotCommand(d.joint_names, down)
+    layer.apply(cmd, st)
+    assert fk(cmd.position)[0, 2] < p0[0, 2]  # back toward the box is fine
