@@ -1,0 +1,106 @@
+"""XR source ``lerobot-replay``: plays back the raw XR stream stored in a dataset episode.
+
+Frame k of the episode is served from ``k / fps`` seconds after ``connect()`` (scaled by
+``speed``), so control modes see the operator's motion at the original timing. After the last
+frame the source stops updating (its frames go stale and the loop's watchdog holds the robot),
+unless ``loop`` is set. Used by ``xrtk retarget`` and usable in any pipeline as ``xr: {type: lerobot-replay}``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from xrtk.errors import DeviceError
+from xrtk.hookspecs import Plugin, hookimpl
+from xrtk.interfaces import BuildContext, XRSource
+from xrtk.types import XRFrame
+
+
+@dataclass
+class DatasetReplaySettings:
+    """Which recorded session to play back. ``root`` relative to the current directory."""
+
+    root: str = field(default="", metadata={"doc": "dataset folder recorded by the lerobot recorder"})
+    episode: int = field(default=0, metadata={"doc": "episode index", "min": 0})
+    speed: float = field(default=1.0, metadata={"doc": "playback speed factor", "min": 0.01, "max": 100.0})
+    loop: bool = field(default=False, metadata={"doc": "start again after the last frame"})
+
+    def __post_init__(self) -> None:
+        if not self.root:
+            raise ValueError("root: the dataset to replay is required")
+
+
+class DatasetReplaySource(XRSource):
+    """Serves the XRFrames of one recorded episode on their original time grid."""
+
+    def __init__(self, settings: DatasetReplaySettings, ctx: BuildContext | None = None):
+        self.s = settings
+        self.rows: dict[str, Any] = {}
+        self.length = 0
+        self.fps = 0
+        self.task = ""
+        self._t0 = 0
+        self._k = -1
+        self._frame: XRFrame | None = None
+        self.frames = 0
+        self.connected = False
+
+    def connect(self) -> None:
+        from xrtk.plugins.lerobot.check import Dataset
+
+        try:
+            ds = Dataset(self.s.root)
+        except (OSError, ValueError, KeyError) as exc:
+            raise DeviceError(f"lerobot-replay: cannot read {self.s.root}: {exc}") from None
+        if self.s.episode >= len(ds.episodes):
+            raise DeviceError(f"lerobot-replay: {self.s.root} has {len(ds.episodes)} episodes; no episode {self.s.episode}")
+        cols = [k for k in ds.features if k.startswith("xr.")]
+        if "xr.status" not in cols:
+            raise DeviceError(f"lerobot-replay: {self.s.root} holds no XR stream (xr.* features); record it with "
+                              "the lerobot recorder")
+        ep = ds.episodes[self.s.episode]
+        data = ds.read_episode(ep, columns=cols + ["episode_index"])
+        self.rows = {k: data[k] for k in cols}
+        self.length = ep.length
+        self.fps = ds.fps
+        self.task = ep.tasks[0] if ep.tasks else ""
+        self._t0 = time.monotonic_ns()
+        self._k = -1
+        self.connected = True
+
+    def close(self) -> None:
+        self.connected = False
+
+    @property
+    def duration_s(self) -> float:
+        return self.length / self.fps / self.s.speed if self.fps else 0.0
+
+    @property
+    def finished(self) -> bool:
+        return self.connected and not self.s.loop and time.monotonic_ns() - self._t0 >= self.duration_s * 1e9
+
+    def latest(self) -> XRFrame | None:
+        from xrtk.plugins.lerobot.features import unpack_xr
+
+        if not self.connected or not self.length:
+            return None
+        period_ns = 1e9 / self.fps / self.s.speed
+        n = int((time.monotonic_ns() - self._t0) // period_ns)
+        k = n % self.length if self.s.loop else min(n, self.length - 1)
+        if n != self._k and (self.s.loop or n < self.length or self._k < self.length - 1):
+            self._k = n if (self.s.loop or n < self.length) else self.length - 1
+            row = {key: v[k] for key, v in self.rows.items()}
+            self._frame = unpack_xr(row, recv_ns=self._t0 + int(self._k * period_ns), source="lerobot-replay")
+            self.frames += 1
+        return self._frame
+
+    def health(self) -> dict:
+        return {"frames": self.frames, "episode": self.s.episode, "length": self.length}
+
+
+@hookimpl
+def xrtk_xr_sources() -> list[Plugin]:
+    return [Plugin("lerobot-replay", DatasetReplaySource, DatasetReplaySettings,
+                   "plays back the XR stream recorded in a LeRobot dataset episode (for xrtk retarget)")]
