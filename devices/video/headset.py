@@ -136,6 +136,7 @@ class HeadsetStream:
         self.dropped_backlog = 0  # skipped because the socket queue was full
         self.skipped_rate = 0  # skipped to honour the requested fps
         self.bytes_sent = 0
+        self.queued_max = 0
         self.state = "starting"
         self.end_reason = ""
         self.stages = {k: LatencyHistogram() for k in ("capture", "queue", "convert", "encode", "send")}
@@ -240,15 +241,25 @@ class HeadsetStream:
     def _stream(self, sock: socket.socket, encoder: H264Encoder) -> None:
         r = self.request
         keep = self.settings.timing_records > 0
+        backlog_since = 0
         while not self._stop.is_set():
             item = self._take()
             if item is None:
                 continue
             frame, offered = item
             taken = time.monotonic_ns()
-            if encoder.frames and socket_queued_bytes(sock) > self.max_queued:
+            queued = socket_queued_bytes(sock)
+            self.queued_max = max(self.queued_max, queued)
+            if encoder.frames and queued > self.max_queued:
                 self.dropped_backlog += 1
+                backlog_since = backlog_since or taken
+                if taken - backlog_since > self.settings.stall_timeout_s * 1e9:
+                    self.end_reason = (f"the headset read nothing for {self.settings.stall_timeout_s:g} s "
+                                       f"({queued} bytes stuck in the socket; it stopped reading or vanished); "
+                                       f"closing the stream")
+                    return
                 continue
+            backlog_since = 0
             i420 = rgb_to_i420(frame.image, r.width, r.height)
             converted = time.monotonic_ns()
             units = encoder.encode(i420, frame.capture_ns)
@@ -267,7 +278,8 @@ class HeadsetStream:
             st["encode"].add(encoded - converted)
             st["send"].add(sent - encoded)
             if keep:
-                self.timings.append(FrameTiming(frame.seq, frame.capture_ns, offered, taken, converted, encoded, sent, nbytes))
+                self.timings.append(FrameTiming(frame.seq, frame.capture_ns, offered, taken, converted, encoded, sent,
+                                                nbytes))
 
     def _send(self, sock: socket.socket, data: bytes) -> None:
         """Send all of ``data``; give up when no byte is accepted for ``stall_timeout_s``."""
@@ -293,7 +305,8 @@ class HeadsetStream:
             "size": f"{self.request.width}x{self.request.height}", "fps": self.request.fps, "bitrate": self.bitrate,
             "state": self.state, "frames_in": self.frames_in, "frames_sent": self.frames_sent,
             "dropped_busy": self.dropped_busy, "dropped_backlog": self.dropped_backlog,
-            "skipped_rate": self.skipped_rate, "bytes_sent": self.bytes_sent, "end_reason": self.end_reason,
+            "skipped_rate": self.skipped_rate, "bytes_sent": self.bytes_sent,
+            "queued_max": self.queued_max, "end_reason": self.end_reason,
             "stages_us": {k: h.summary_us() for k, h in self.stages.items()},
         }
 
@@ -346,6 +359,10 @@ class HeadsetSink(VideoSink):
         self._closing.set()
         srv, self._server = self._server, None
         if srv is not None:
+            try:
+                srv.shutdown(socket.SHUT_RDWR)  # wakes the accept() of the control thread on Linux
+            except OSError:
+                pass
             srv.close()
         with self._lock:
             conns = list(self._conns.values())
@@ -410,7 +427,7 @@ class HeadsetSink(VideoSink):
         try:
             while not self._closing.is_set():
                 try:
-                    command, data = P.read_message(conn)
+                    body = P.read_body(conn)
                 except P.ConnectionClosed as exc:
                     if exc.partial:
                         log.warning("headset sink: %s closed the control connection mid-message", peer)
@@ -422,6 +439,12 @@ class HeadsetSink(VideoSink):
                     break
                 except OSError:
                     break
+                try:
+                    command, data = P.decode_body(body)
+                except P.ProtocolError as exc:  # the outer framing held: keep the connection
+                    self.counters["bad_message"] += 1
+                    log.warning("headset sink: malformed control message from %s ignored: %s", peer, exc)
+                    continue
                 self.handle_command(cid, peer, command, data)
         finally:
             with self._lock:

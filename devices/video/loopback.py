@@ -48,12 +48,14 @@ class StreamReceiver:
 
     def __init__(self, listen_host: str = "127.0.0.1", listen_port: int = 0, read_codes: bool = True,
                  on_frame: Callable[[av.VideoFrame, int], None] | None = None, max_records: int = 100_000,
-                 accept_timeout_s: float = 10.0):
+                 accept_timeout_s: float = 10.0, recv_buffer_bytes: int = 0):
         self.listen_host = listen_host
         self.read_codes = read_codes
         self.on_frame = on_frame
         self.accept_timeout_s = accept_timeout_s
         self._server = socket.create_server((listen_host, listen_port))
+        if recv_buffer_bytes:  # inherited by the accepted socket (tests of a slow headset)
+            self._server.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, recv_buffer_bytes)
         self._server.settimeout(0.2)
         self.port = self._server.getsockname()[1]
         self._control: socket.socket | None = None

@@ -2,8 +2,8 @@
 
 A grid of 32 x 4 black/white blocks in the top-left corner of the left (or only) image carries 128
 bits: a 16-bit sync word, the frame number (u32), the capture time (u64, ``time.monotonic_ns``) and a
-CRC-16 of the 96 payload bits. Each block is 1/80 of the frame width by 1/45 of its height (16 x 16
-pixels at 1280x720, macroblock aligned) so the code survives H.264 at 1 Mbit/s and scaling to
+CRC-16 of the 96 payload bits. Each block is 1/40 of the eye image's width by 1/45 of its height
+(16 x 16 pixels for 1280x720 side by side, macroblock aligned) so the code survives H.264 at 1 Mbit/s and scaling to
 another size: :func:`read_code` finds it again from the proportions alone, in an RGB image or in the
 luma plane of a decoded frame. A receiver subtracts the capture time from its own monotonic clock
 to get capture-to-display latency (same machine, or clocks in sync).
@@ -35,7 +35,7 @@ def _edges(n: int, size: float) -> np.ndarray:
 
 def block_size(width: int, height: int) -> tuple[float, float]:
     """(block width, block height) in pixels for a code image of this size."""
-    return width / 80.0, height / 45.0
+    return width / 40.0, height / 45.0
 
 
 def draw_code(image: np.ndarray, seq: int, capture_ns: int, width: int | None = None) -> None:

@@ -214,11 +214,16 @@ def recv_exact(sock, n: int, buf: bytearray | None = None) -> bytearray:
     return out
 
 
-def read_message(sock) -> tuple[str, bytes]:
-    """Read one control message from a socket. ProtocolError for bad framing (the stream cannot resync)."""
+def read_body(sock) -> bytearray:
+    """Read one control message's body. ProtocolError for a bad outer length (the stream cannot resync)."""
     (length,) = _BE_U32.unpack(recv_exact(sock, 4))
     check_outer_length(length)
-    return decode_body(recv_exact(sock, length))
+    return recv_exact(sock, length)
+
+
+def read_message(sock) -> tuple[str, bytes]:
+    """Read and decode one control message from a socket."""
+    return decode_body(read_body(sock))
 
 
 def chunk_header(length: int) -> bytes:

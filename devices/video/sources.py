@@ -393,6 +393,12 @@ class MujocoVideoSource(VideoSource):
 
     def connect(self) -> None:
         s = self.settings
+        have = getattr(self.robot, "cameras", None)
+        if isinstance(have, (tuple, list)):
+            missing = [c for c in s.cameras if c not in have]
+            if missing:
+                raise DeviceError(f"mujoco video: the scene has no camera {', '.join(map(repr, missing))}; it has: "
+                                  f"{', '.join(have) or '(none)'}")
         if s.ipd_m is not None:
             setter = getattr(self.robot, "set_camera_ipd", None)
             if not callable(setter):
