@@ -1,0 +1,146 @@
+"""A loopback headset: speaks the app's side of the link (for the benchmark, self-tests and tests).
+
+It connects like the app (0x19 ``"<SN>|-1"`` then 0x6C ``"<SN>|1.0|<version>"``), sends 0x23
+heartbeats and 0x6D tracking frames stamped in Unix milliseconds, and, like the app's receive
+thread, answers any 0x5F frame containing ``timeTest`` with a bare ``timeTest`` 0x6D frame.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+
+from xrtk.devices.xrobotoolkit.encode import tracking_payload
+from xrtk.devices.xrobotoolkit.framing import (
+    CMD_CONNECT,
+    CMD_HEARTBEAT,
+    CMD_STATE_JSON,
+    CMD_VERSION,
+    HEAD_FROM_HEADSET,
+    HEAD_FROM_PC,
+    Frame,
+    FrameParser,
+    encode_frame,
+)
+from xrtk.types import Pose, TrackerState, XRFrame
+
+
+def headset_frame(cmd: int, payload: bytes | str, timestamp: int | None = None) -> bytes:
+    """A frame as the headset writes it (head 0x3F, Unix-ms stamp)."""
+    return encode_frame(cmd, payload, head=HEAD_FROM_HEADSET, timestamp=timestamp)
+
+
+def full_frame(t: float = 1.234, seed: int = 1) -> XRFrame:
+    """A full tracking frame: head, both controllers, both hands (26 joints), 24 body joints with
+    velocities, and 3 motion trackers (what the benchmark decodes; ~15 kB on the wire)."""
+    from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+
+    f = SyntheticOperator(SyntheticSettings()).frame_at(t)
+    rng = np.random.default_rng(seed)
+    assert f.body is not None
+    for a in (f.body.linear_velocity, f.body.linear_acceleration, f.body.angular_velocity,
+              f.body.angular_acceleration):
+        a[:] = rng.normal(size=a.shape) * 0.1
+    f.body.timestamps[:] = 1733287634681000 + np.arange(24)
+    sn = "PC2310SYNTH00003"
+    f.trackers[sn] = TrackerState(sn, Pose(np.array([0.1, -0.9, 0.1]), np.array([0.0, 0.0, 0.0, 1.0])),
+                                  rng.normal(size=6) * 0.1, rng.normal(size=6) * 0.1)
+    for tr in f.trackers.values():
+        tr.velocity[:] = rng.normal(size=6) * 0.1
+        tr.acceleration[:] = rng.normal(size=6) * 0.1
+    f.device_stamp_ns = 1733287634681000000 + int(t * 1e9)
+    return f
+
+
+class HeadsetEmulator:
+    """A TCP client behaving like the XRoboToolkit app. Use as a context manager."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 63901, serial: str = "TestDevice",
+                 app_version: str = "1.1.1", answer_time_test: bool = True):
+        self.host, self.port = host, port
+        self.serial = serial
+        self.app_version = app_version
+        self.answer_time_test = answer_time_test
+        self.sock: socket.socket | None = None
+        self.received: list[Frame] = []
+        self._lock = threading.Lock()
+        self._reader: threading.Thread | None = None
+        self._closed = threading.Event()
+
+    def connect(self, handshake: bool = True) -> HeadsetEmulator:
+        s = socket.create_connection((self.host, self.port), timeout=5.0)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock = s
+        self._closed.clear()
+        self._reader = threading.Thread(target=self._read, daemon=True, name="headset-emulator")
+        self._reader.start()
+        if handshake:
+            self.handshake()
+        return self
+
+    def handshake(self) -> None:
+        self.send(headset_frame(CMD_CONNECT, f"{self.serial}|-1") +
+                  headset_frame(CMD_VERSION, f"{self.serial}|1.0|{self.app_version}"))
+
+    def heartbeat(self) -> None:
+        self.send(headset_frame(CMD_HEARTBEAT, self.serial))
+
+    def send_tracking(self, frame: XRFrame | bytes) -> None:
+        payload = frame if isinstance(frame, (bytes, bytearray)) else tracking_payload(frame)
+        self.send(headset_frame(CMD_STATE_JSON, bytes(payload)))
+
+    def send(self, data: bytes) -> None:
+        assert self.sock is not None, "not connected"
+        with self._lock:
+            self.sock.sendall(data)
+
+    def _read(self) -> None:
+        parser = FrameParser(head=HEAD_FROM_PC, known_commands=None, max_payload=1 << 20)
+        sock = self.sock
+        assert sock is not None
+        sock.settimeout(0.2)
+        while not self._closed.is_set():
+            try:
+                data = sock.recv(65536)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            for fr in parser.feed(data):
+                self.received.append(fr)
+                if self.answer_time_test and b"timeTest" in fr.payload:
+                    try:
+                        self.send(headset_frame(CMD_STATE_JSON, b"timeTest"))
+                    except OSError:
+                        return
+
+    def wait_received(self, predicate, timeout: float = 2.0) -> Frame | None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for fr in list(self.received):
+                if predicate(fr):
+                    return fr
+            time.sleep(0.005)
+        return None
+
+    def close(self) -> None:
+        self._closed.set()
+        if self.sock is not None:
+            try:
+                self.sock.close()
+            except OSError:
+                pass
+        if self._reader is not None:
+            self._reader.join(timeout=1.0)
+        self.sock = None
+
+    def __enter__(self) -> HeadsetEmulator:
+        return self.connect()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

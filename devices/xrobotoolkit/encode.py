@@ -1,0 +1,124 @@
+"""The headset side of the tracking format: an :class:`~xrtk.types.XRFrame` written the way the app writes it.
+
+Used by the loopback headset (:mod:`.emulator`), the benchmark, the built-in replay session and
+tests. The text follows spec section 3: LitJson compact output, keys in the app's order, doubles
+always with ``.0`` or an exponent, pose strings ``x,y,z,qx,qy,qz,qw`` in C# ``float.ToString("R")``
+style (shortest float32 digits, ``E-05`` exponents, ``-0``), and the double-encoded envelope.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from xrtk.types import XRFrame
+
+
+def format_r(v: float, single: bool = True) -> str:
+    """A number as C# ``ToString("R")`` prints it: shortest round-trip digits (of a float32 when ``single``),
+    scientific (``E-05``, ``E+15``) when the decimal exponent is <= -5 or >= 7 (float) / 15 (double)."""
+    v = float(v)
+    if not math.isfinite(v):
+        return "NaN" if math.isnan(v) else ("Infinity" if v > 0 else "-Infinity")
+    if v == 0.0:
+        return "-0" if math.copysign(1.0, v) < 0 else "0"
+    sci = np.format_float_scientific(np.float32(v) if single else v, unique=True, trim="-")
+    mant, exp_s = sci.split("e")
+    exp = int(exp_s)
+    limit = 7 if single else 15
+    if exp <= -5 or exp >= limit:
+        return f"{mant}E{'-' if exp < 0 else '+'}{abs(exp):02d}"
+    neg = mant.startswith("-")
+    digits = mant.lstrip("-").replace(".", "")
+    if exp >= 0:
+        if len(digits) <= exp + 1:
+            text = digits + "0" * (exp + 1 - len(digits))
+        else:
+            text = digits[: exp + 1] + "." + digits[exp + 1:]
+    else:
+        text = "0." + "0" * (-exp - 1) + digits
+    return ("-" if neg else "") + text
+
+
+def pose_string(a7: np.ndarray) -> str:
+    return ",".join(format_r(x) for x in a7)
+
+
+def _vec(values: np.ndarray, single: bool) -> str:
+    return ",".join(format_r(x, single) for x in values)
+
+
+def _double(v: float) -> float:
+    return float(v)
+
+
+def tracking_object(frame: XRFrame, *, hand_count: int | None = None) -> dict:
+    """The tracking object of spec 3.2 (a dict in the app's key order) for ``frame``.
+
+    Sections that are None / empty in the frame are left out, as when switched off in the app.
+    """
+    obj: dict = {"predictTime": float(frame.predict_time_us), "appState": {"focus": bool(frame.app_focus)}}
+    if frame.head is not None:
+        obj["Head"] = {"pose": pose_string(frame.head.pose.to_array()), "status": int(frame.head.status)}
+    if frame.left is not None or frame.right is not None:
+        ctrl = {}
+        for side, c in (("left", frame.left), ("right", frame.right)):
+            if c is None:
+                from xrtk.types import ControllerState
+
+                c = ControllerState()
+            ctrl[side] = {
+                "axisX": float(c.axis[0]), "axisY": float(c.axis[1]), "axisClick": bool(c.axis_click),
+                "grip": float(c.grip), "trigger": float(c.trigger), "primaryButton": bool(c.primary),
+                "secondaryButton": bool(c.secondary), "menuButton": bool(c.menu),
+                "pose": pose_string(c.pose.to_array()),
+            }
+        obj["Controller"] = ctrl
+    if frame.left_hand is not None or frame.right_hand is not None:
+        hand = {}
+        for key, h in (("leftHand", frame.left_hand), ("rightHand", frame.right_hand)):
+            if h is None:
+                continue
+            joints = [{"p": pose_string(h.poses[i]), "s": float(h.flags[i]), "r": float(h.radii[i])}
+                      for i in range(h.poses.shape[0])]
+            hand[key] = {"isActive": 1 if h.active else 0, "count": hand_count if hand_count is not None else len(joints),
+                         "scale": float(h.scale), "HandJointLocations": joints}
+        obj["Hand"] = hand
+    if frame.body is not None:
+        b = frame.body
+        obj["Body"] = {"joints": [
+            {"p": pose_string(b.poses[i]), "t": int(b.timestamps[i]),
+             "va": _vec(np.concatenate([b.linear_velocity[i], b.linear_acceleration[i]]), False),
+             "wva": _vec(np.concatenate([b.angular_velocity[i], b.angular_acceleration[i]]), False)}
+            for i in range(b.poses.shape[0])]}
+    if frame.trackers:
+        joints = [{"p": pose_string(t.pose.to_array()),
+                   "va": _vec(np.concatenate([t.velocity[:3], t.velocity[3:]]), True),
+                   "wva": _vec(np.concatenate([t.acceleration[:3], t.acceleration[3:]]), True),
+                   "sn": t.serial} for t in frame.trackers.values()]
+        obj["Motion"] = {"joints": joints, "len": len(joints)}
+    obj["timeStampNs"] = int(frame.device_stamp_ns)
+    obj["Input"] = int(frame.input_mode)
+    return obj
+
+
+def dumps_compact(obj: object) -> str:
+    """LitJson-like compact JSON (non-ASCII escaped as \\uXXXX)."""
+    return json.dumps(obj, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+
+
+def tracking_json(frame: XRFrame, **kw) -> str:
+    """The inner tracking JSON text (one line of a headset Data Collection file)."""
+    return dumps_compact(tracking_object(frame, **kw))
+
+
+def envelope(function_name: str, value: str) -> str:
+    """The double-encoded ``{"functionName":...,"value":"..."}`` envelope."""
+    return dumps_compact({"functionName": function_name, "value": value})
+
+
+def tracking_payload(frame: XRFrame, **kw) -> bytes:
+    """The 0x6D payload a headset sends for ``frame``."""
+    return envelope("Tracking", tracking_json(frame, **kw)).encode("ascii")

@@ -1,0 +1,638 @@
+"""The TCP server the headset app connects to (what the official "PC Service" does), in one thread.
+
+One background thread owns every socket (a ``selectors`` loop): it accepts headsets, reassembles
+frames, identifies each socket by its first 0x19, tracks 0x23 heartbeats, decodes tracking into
+XRFrames and publishes the newest one per headset (latest-value: readers never block and never
+see a queue). Several headsets may be connected; one is *selected* (``serial`` in the settings,
+else the first to identify that is still connected). The same serial connecting again replaces its
+old socket. The thread also sends the periodic ``timeTest`` probe (link RTT), 0x5F control JSON
+queued by other threads, and the UDP discovery announcements.
+
+Security: the stock app cannot authenticate. Limit exposure with ``bind`` (e.g. a USB/adb or a
+dedicated Wi-Fi interface), ``allow_addresses`` (IPs or CIDR networks), ``allow_serials`` and
+``max_connections``; see docs/xr-protocol.md.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import selectors
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from xrtk.devices.xrobotoolkit.badinput import BadInput
+from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
+from xrtk.devices.xrobotoolkit.discovery import DISCOVERY_PORT, TCP_PORT, Announcer
+from xrtk.devices.xrobotoolkit.encode import envelope
+from xrtk.devices.xrobotoolkit.framing import (
+    CMD_CONTROL_JSON,
+    CMD_CUSTOM_TO_PC,
+    CMD_HEARTBEAT,
+    CMD_STATE_JSON,
+    CMD_VERSION,
+    DEFAULT_MAX_PAYLOAD,
+    HEADSET_MAX_PAYLOAD,
+    IDENTIFYING_COMMANDS,
+    Frame,
+    FrameParser,
+    encode_frame,
+)
+from xrtk.errors import DeviceError
+from xrtk.types import XRFrame
+
+log = logging.getLogger("xrtk.xrobotoolkit")
+
+_TRACKING_PREFIX = b'{"functionName":"Tracking"'
+_TIME_TEST_JSON = envelope("timeTest", "")
+SECTIONS = ("frames", "head", "controllers", "hands", "hands_fresh", "body", "trackers")
+
+
+@dataclass
+class ServerSettings:
+    """Settings of the headset link (shared by the ``pico`` and ``quest`` XR sources). Times in seconds."""
+
+    bind: str = field(default="0.0.0.0", metadata={"doc": "address to listen on (0.0.0.0 = every interface; "
+                                                          "127.0.0.1 with adb reverse for a USB link)"})
+    port: int = field(default=TCP_PORT, metadata={"doc": "TCP port the headset app connects to (fixed 63901 in the app; "
+                                                         "0 = ephemeral, for tests)", "min": 0, "max": 65535})
+    serial: str = field(default="", metadata={"doc": "headset serial to use when several connect (empty: the first)"})
+    allow_serials: list[str] = field(default_factory=list, metadata={
+        "doc": "only these headset serials are accepted (empty: any)"})
+    allow_addresses: list[str] = field(default_factory=list, metadata={
+        "doc": "only connections from these IPs or CIDR networks are accepted (empty: any)"})
+    max_connections: int = field(default=4, metadata={"doc": "open sockets at most; more are refused", "min": 1})
+    max_frame_bytes: int = field(default=DEFAULT_MAX_PAYLOAD, metadata={
+        "doc": "largest accepted payload; a longer length field is treated as junk", "min": 64})
+    identify_timeout_s: float = field(default=10.0, metadata={
+        "doc": "close a socket that has not sent its 0x19 identification by then", "min": 0.01})
+    heartbeat_timeout_s: float = field(default=25.0, metadata={
+        "doc": "drop a headset without a 0x23 heartbeat for this long (the app sends one every 10 s)", "min": 0.01})
+    rtt_interval_s: float = field(default=1.0, metadata={
+        "doc": "send the timeTest probe this often to measure the link round trip (0 = never)", "min": 0.0})
+    discovery: bool = field(default=True, metadata={
+        "doc": "announce this PC's address to headsets (UDP broadcast 0x7E to port 29888 every discovery_interval_s)"})
+    discovery_interval_s: float = field(default=5.0, metadata={"doc": "seconds between announcements", "min": 0.1})
+    discovery_port: int = field(default=DISCOVERY_PORT, metadata={"doc": "UDP port headsets listen on", "min": 1,
+                                                                  "max": 65535})
+    discovery_interfaces: list[str] = field(default_factory=list, metadata={
+        "doc": "announce only on these interfaces (names or addresses; empty: every non-loopback IPv4 interface)"})
+    discovery_targets: list[str] = field(default_factory=list, metadata={
+        "doc": "send announcements to these addresses instead of the interfaces' broadcast addresses"})
+    advertise_address: str = field(default="", metadata={
+        "doc": "address to announce (empty: each interface's own address)"})
+    quat_tolerance: float = field(default=0.02, metadata={
+        "doc": "allowed deviation of a quaternion's norm from 1; beyond it the pose is dropped", "min": 0.0})
+
+    def __post_init__(self) -> None:
+        for a in self.allow_addresses:
+            try:
+                ipaddress.ip_network(a, strict=False)
+            except ValueError:
+                raise ValueError(f"allow_addresses: {a!r} is not an IP address or CIDR network") from None
+
+
+@dataclass(frozen=True)
+class DeviceProfile:
+    """What differs between headsets running the XRoboToolkit app (the network code is the same)."""
+
+    name: str
+    model: str
+    predict_time: str  # what predictTime counts
+    body_tracking: bool  # PICO Motion Trackers (Body/Motion sections) possible
+    hand_radii: bool  # hand joint radii are filled in
+    notes: str = ""
+
+
+PICO = DeviceProfile("pico", "PICO 4 Ultra (XRoboToolkit app)", "display time (us)", True, True,
+                     "Body and Motion sections need PICO Motion Trackers")
+QUEST = DeviceProfile("quest", "Meta Quest 3 (XRoboToolkit Quest app)", "Unity time since app start (us)", False, False,
+                      "hand flags are 15.0 or 0.0, radii 0.0; no Body/Motion sections; poses converted to "
+                      "PICO's right-handed frame by the app")
+
+
+class _Rates:
+    """Per-section message rates (Hz) over the last ~1 s window."""
+
+    __slots__ = ("counts", "last", "rates", "t_last")
+
+    def __init__(self) -> None:
+        self.counts = dict.fromkeys(SECTIONS, 0)
+        self.last = dict(self.counts)
+        self.rates = dict.fromkeys(SECTIONS, 0.0)
+        self.t_last = time.monotonic()
+
+    def add(self, frame: XRFrame) -> None:
+        c = self.counts
+        c["frames"] += 1
+        if frame.head is not None:
+            c["head"] += 1
+        if frame.left is not None or frame.right is not None:
+            c["controllers"] += 1
+        lh, rh = frame.left_hand, frame.right_hand
+        if lh is not None or rh is not None:
+            c["hands"] += 1
+            if (lh is not None and lh.fresh) or (rh is not None and rh.fresh):
+                c["hands_fresh"] += 1
+        if frame.body is not None:
+            c["body"] += 1
+        if frame.trackers:
+            c["trackers"] += 1
+
+    def tick(self, now: float) -> None:
+        dt = now - self.t_last
+        if dt < 0.5:
+            return
+        for k, v in self.counts.items():
+            self.rates[k] = round((v - self.last[k]) / dt, 1)
+        self.last = dict(self.counts)
+        self.t_last = now
+
+
+class Connection:
+    """One headset socket and what is known about it."""
+
+    def __init__(self, sock: socket.socket, addr: tuple[str, int], settings: ServerSettings, bad: BadInput,
+                 source: str):
+        self.sock = sock
+        self.addr = addr
+        self.parser = FrameParser(settings.max_frame_bytes)
+        self.decoder = TrackingDecoder(bad, source, settings.quat_tolerance)
+        self.serial: str | None = None
+        self.status = -1
+        self.app_version = ""
+        self.accepted = time.monotonic()
+        self.identified_at = 0.0
+        self.last_heartbeat = 0.0
+        self.last_rx = self.accepted
+        self.frames_in = 0
+        self.tracking = 0
+        self.latest: XRFrame | None = None
+        self.last_custom: bytes = b""
+        self.outbuf = bytearray()
+        self.rates = _Rates()
+        self.rtt_sent = 0.0
+        self.rtt_ms: float | None = None
+        self.rtt_min_ms: float | None = None
+        self.rtt_max_ms: float | None = None
+        self.rtt_count = 0
+        self.rtt_last = 0.0
+        self.seen: dict[str, int] = {}
+        self.seen_junk = 0
+        self.seen_bad = 0
+        self.rtt_lost = 0
+        self.closed = False
+
+    def info(self, now: float) -> dict[str, Any]:
+        f = self.latest
+        age = None if f is None else round((time.monotonic_ns() - f.recv_ns) / 1e9, 4)
+        buttons = {}
+        if f is not None:
+            for side in ("left", "right"):
+                c = f.controller(side)
+                if c is not None:
+                    buttons[side] = {"grip": round(c.grip, 2), "trigger": round(c.trigger, 2), "primary": c.primary,
+                                     "secondary": c.secondary, "menu": c.menu, "axis_click": c.axis_click,
+                                     "axis": [round(float(c.axis[0]), 2), round(float(c.axis[1]), 2)]}
+        return {
+            "serial": self.serial, "address": f"{self.addr[0]}:{self.addr[1]}", "app_version": self.app_version,
+            "connected_s": round(now - self.accepted, 1), "frames": self.frames_in, "tracking_frames": self.tracking,
+            "rates_hz": dict(self.rates.rates), "frame_age_s": age,
+            "heartbeat_age_s": round(now - self.last_heartbeat, 1) if self.last_heartbeat else None,
+            "rtt_ms": self.rtt_ms, "rtt_min_ms": self.rtt_min_ms, "rtt_max_ms": self.rtt_max_ms,
+            "input_mode": f.input_mode if f is not None else None, "buttons": buttons,
+            "functions": dict(self.decoder.functions),
+        }
+
+
+class HeadsetServer:
+    """Listens for XRoboToolkit headsets. ``start()`` binds and starts the thread; ``stop()`` ends both.
+
+    ``on_frame(serial, frame)`` and ``on_raw(serial, frame: Frame, recv_ns)`` are optional callbacks
+    run in the server thread (keep them short): the first after each published XRFrame, the second
+    for every frame received from an identified headset (``xrtk xr record`` uses it).
+    """
+
+    def __init__(self, settings: ServerSettings, profile: DeviceProfile = PICO, bad: BadInput | None = None,
+                 on_frame: Callable[[str, XRFrame], None] | None = None,
+                 on_raw: Callable[[str, Frame, int], None] | None = None):
+        self.settings = settings
+        self.profile = profile
+        self.bad = bad or BadInput(prefix=f"{profile.name} source")
+        self.on_frame = on_frame
+        self.on_raw = on_raw
+        self._nets = [ipaddress.ip_network(a, strict=False) for a in settings.allow_addresses]
+        self._conns: dict[int, Connection] = {}  # by fileno
+        self._by_serial: dict[str, Connection] = {}
+        self._order: list[str] = []  # serials in order of identification
+        self._sel: selectors.BaseSelector | None = None
+        self._lsock: socket.socket | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._outq: list[tuple[str | None, bytes]] = []
+        self._outq_lock = threading.Lock()
+        self._announcer: Announcer | None = None
+        self._next_announce = 0.0
+        self._last_frames: dict[str, XRFrame] = {}
+        self.port = 0
+        self.accepted = 0
+        self.refused = 0
+        self.replaced = 0
+        self.disconnects = 0
+        self.started = 0.0
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> None:
+        s = self.settings
+        lsock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            lsock.bind((s.bind, s.port))
+        except OSError as exc:
+            lsock.close()
+            raise DeviceError(f"{self.profile.name}: cannot listen on {s.bind}:{s.port}: {exc.strerror or exc} "
+                              f"(is another XRoboToolkit service or xrtk running? `xrtk doctor` checks the ports)") from None
+        lsock.listen(16)
+        lsock.setblocking(False)
+        self._lsock = lsock
+        self.port = lsock.getsockname()[1]
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(lsock, selectors.EVENT_READ, "listen")
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+        if s.discovery:
+            try:
+                self._announcer = Announcer(s.discovery_port, s.discovery_interfaces, s.discovery_targets,
+                                            s.advertise_address)
+            except OSError as exc:
+                log.warning("%s: discovery disabled: %s", self.profile.name, exc)
+        self._stop.clear()
+        self.started = time.monotonic()
+        self._thread = threading.Thread(target=self._run, name=f"xrtk-{self.profile.name}-server", daemon=True)
+        self._thread.start()
+        log.info("%s: listening on %s:%d%s", self.profile.name, s.bind, self.port,
+                 " (discovery on)" if self._announcer else "")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        for conn in list(self._conns.values()):
+            self._close(conn, None)
+        for sock in (self._lsock, self._wake_r, self._wake_w):
+            if sock is not None:
+                try:
+                    sock.close()
+                except OSError:
+                    pass
+        self._lsock = self._wake_r = self._wake_w = None
+        if self._sel is not None:
+            self._sel.close()
+            self._sel = None
+        if self._announcer is not None:
+            self._announcer.close()
+            self._announcer = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- what readers use (any thread) -----------------------------------------------------------
+    def selected_serial(self) -> str | None:
+        want = self.settings.serial
+        if want:
+            return want if want in self._by_serial or want in self._last_frames else None
+        for sn in list(self._order):
+            if sn in self._by_serial:
+                return sn
+        return self._order[0] if self._order else None
+
+    def latest(self, serial: str | None = None) -> XRFrame | None:
+        sn = serial or self.selected_serial()
+        if sn is None:
+            return None
+        return self._last_frames.get(sn)
+
+    def headsets(self) -> list[dict[str, Any]]:
+        now = time.monotonic()
+        return [c.info(now) for c in list(self._conns.values())]
+
+    def send_control(self, function_name: str, value: str = "", serial: str | None = None) -> None:
+        """Queue a 0x5F control JSON ``{"functionName":..,"value":..}`` for a headset (default: the selected one).
+
+        ``value`` must be a string (the app re-parses it as JSON). Raises ValueError if the frame
+        would exceed what the headset can receive (64497 bytes).
+        """
+        payload = envelope(function_name, value).encode("utf-8")
+        if len(payload) > HEADSET_MAX_PAYLOAD:
+            raise ValueError(f"control JSON of {len(payload)} bytes exceeds the headset's {HEADSET_MAX_PAYLOAD}-byte limit")
+        with self._outq_lock:
+            self._outq.append((serial, encode_frame(CMD_CONTROL_JSON, payload)))
+        self._wake()
+
+    def health(self) -> dict[str, Any]:
+        return {
+            "profile": self.profile.name, "listen": f"{self.settings.bind}:{self.port}",
+            "selected": self.selected_serial(), "headsets": self.headsets(),
+            "accepted": self.accepted, "refused": self.refused, "replaced": self.replaced,
+            "disconnects": self.disconnects, "bad_input": self.bad.snapshot(),
+            "discovery": None if self._announcer is None else {
+                "sent": self._announcer.sent, "errors": self._announcer.errors,
+                "last": [f"{a} -> {d}:{self._announcer.port}" for a, d in self._announcer.last_round]},
+        }
+
+    # -- the thread ----------------------------------------------------------------------------
+    def _wake(self) -> None:
+        w = self._wake_w
+        if w is not None:
+            try:
+                w.send(b"x")
+            except OSError:
+                pass
+
+    def _run(self) -> None:
+        sel = self._sel
+        assert sel is not None
+        next_timer = 0.0
+        while not self._stop.is_set():
+            try:
+                events = sel.select(timeout=0.05)
+            except (OSError, ValueError):
+                break
+            for key, _mask in events:
+                if key.data == "listen":
+                    self._accept()
+                elif key.data == "wake":
+                    try:
+                        while self._wake_r is not None and self._wake_r.recv(4096):
+                            pass
+                    except OSError:
+                        pass
+                else:
+                    conn = key.data
+                    if _mask & selectors.EVENT_READ:
+                        self._read(conn)
+                    if _mask & selectors.EVENT_WRITE and not conn.closed:
+                        self._flush(conn)
+            self._drain_outq()
+            now = time.monotonic()
+            if now >= next_timer:
+                self._timers(now)
+                next_timer = now + 0.05
+
+    def _accept(self) -> None:
+        assert self._lsock is not None
+        while True:
+            try:
+                sock, addr = self._lsock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            if self._nets and not any(ipaddress.ip_address(addr[0]) in n for n in self._nets):
+                self.bad.add("not_allowed", f"address {addr[0]}")
+                self.refused += 1
+                sock.close()
+                continue
+            if len(self._conns) >= self.settings.max_connections:
+                self.bad.add("connection_cap", f"{len(self._conns)} open, {addr[0]}:{addr[1]} refused")
+                self.refused += 1
+                sock.close()
+                continue
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn = Connection(sock, addr, self.settings, self.bad, self.profile.name)
+            self._conns[sock.fileno()] = conn
+            assert self._sel is not None
+            self._sel.register(sock, selectors.EVENT_READ, conn)
+            self.accepted += 1
+            log.info("%s: connection from %s:%d", self.profile.name, addr[0], addr[1])
+
+    def _read(self, conn: Connection) -> None:
+        frames: list[Frame] = []
+        closed = False
+        for _ in range(16):  # at most 1 MiB per wake-up per socket: a flood cannot starve the others
+            try:
+                data = conn.sock.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                closed = True
+                break
+            if not data:
+                closed = True
+                break
+            frames.extend(conn.parser.feed(data))
+            if len(data) < 65536:
+                break
+        recv_ns = time.monotonic_ns()
+        pc = conn.parser
+        if pc.junk_bytes != conn.seen_junk or pc.bad_tail + pc.oversize + pc.unknown_cmd != conn.seen_bad:
+            self._parser_counts(conn)
+        if frames:
+            conn.last_rx = time.monotonic()
+            self._handle(conn, frames, recv_ns)
+        if closed and not conn.closed:
+            self._close(conn, "closed by peer")
+
+    def _handle(self, conn: Connection, frames: list[Frame], recv_ns: int) -> None:
+        # latest-value: of several tracking frames in one batch only the newest is decoded
+        last_tracking = -1
+        for i, fr in enumerate(frames):
+            if fr.cmd == CMD_STATE_JSON and fr.payload.startswith(_TRACKING_PREFIX):
+                last_tracking = i
+        for i, fr in enumerate(frames):
+            if conn.closed:
+                return
+            conn.frames_in += 1
+            cmd = fr.cmd
+            if cmd in IDENTIFYING_COMMANDS:
+                self._identify(conn, fr)
+                continue
+            if conn.serial is None:
+                self.bad.add("before_identification", f"cmd 0x{cmd:02X} from {conn.addr[0]}")
+                continue
+            if self.on_raw is not None:
+                self.on_raw(conn.serial, fr, recv_ns)
+            if cmd == CMD_HEARTBEAT:
+                conn.last_heartbeat = time.monotonic()
+            elif cmd == CMD_VERSION:
+                parts = fr.payload.decode("utf-8", "replace").split("|")
+                conn.app_version = parts[2] if len(parts) > 2 else (parts[-1] if parts else "")
+            elif cmd == CMD_STATE_JSON:
+                if i < last_tracking and fr.payload.startswith(_TRACKING_PREFIX):
+                    self.bad.add("superseded", f"{conn.serial}")
+                    continue
+                self._state_json(conn, fr, recv_ns)
+            elif cmd == CMD_CUSTOM_TO_PC:
+                conn.last_custom = fr.payload
+
+    def _parser_counts(self, conn: Connection) -> None:
+        pc = conn.parser
+        who = conn.serial or conn.addr[0]
+        for kind in ("bad_tail", "oversize", "unknown_cmd"):
+            n = getattr(pc, kind) - conn.seen.get(kind, 0)
+            if n:
+                self.bad.add(kind, who, n)
+                conn.seen[kind] = getattr(pc, kind)
+        # junk counted after the frame-level kinds (each rescan also skips a byte)
+        self.bad.add("junk_bytes", who, pc.junk_bytes - conn.seen_junk)
+        conn.seen_junk = pc.junk_bytes
+        conn.seen_bad = pc.bad_tail + pc.oversize + pc.unknown_cmd
+
+    def _identify(self, conn: Connection, fr: Frame) -> None:
+        text = fr.payload.decode("utf-8", "replace")
+        sn, _, status = text.partition("|")
+        sn = sn.strip()
+        if not sn or len(sn) > 64 or not sn.isprintable():
+            self.bad.add("json", f"identification without a usable serial: {text[:40]!r}")
+            self._close(conn, "bad identification")
+            return
+        if self.settings.allow_serials and sn not in self.settings.allow_serials:
+            self.bad.add("not_allowed", f"serial {sn!r} from {conn.addr[0]}")
+            self.refused += 1
+            self._close(conn, f"serial {sn!r} not in allow_serials")
+            return
+        try:
+            conn.status = int(status) if status else -1
+        except ValueError:
+            conn.status = -1
+        if conn.serial == sn:
+            return
+        old = self._by_serial.get(sn)
+        if old is not None and old is not conn:
+            self.replaced += 1
+            log.info("%s: %s reconnected from %s:%d; closing its old socket", self.profile.name, sn, *conn.addr)
+            self._close(old, "replaced by a new connection of the same serial")
+        if conn.serial is not None:  # the app re-identifies when the enterprise serial arrives
+            log.info("%s: %s now identifies as %s", self.profile.name, conn.serial, sn)
+            self._by_serial.pop(conn.serial, None)
+        conn.serial = sn
+        conn.identified_at = time.monotonic()
+        self._by_serial[sn] = conn
+        if sn not in self._order:
+            self._order.append(sn)
+        log.info("%s: headset %s identified (%s:%d)", self.profile.name, sn, *conn.addr)
+
+    def _state_json(self, conn: Connection, fr: Frame, recv_ns: int) -> None:
+        msg = conn.decoder.decode_payload(fr.payload, recv_ns)
+        if msg.kind == "tracking":
+            frame = msg.frame
+            assert frame is not None and conn.serial is not None
+            conn.tracking += 1
+            conn.latest = frame
+            conn.rates.add(frame)
+            self._last_frames[conn.serial] = frame
+            if self.on_frame is not None:
+                self.on_frame(conn.serial, frame)
+        elif msg.kind == "timeTest":
+            if conn.rtt_sent:
+                rtt = (time.monotonic() - conn.rtt_sent) * 1e3
+                conn.rtt_sent = 0.0
+                conn.rtt_ms = round(rtt, 3)
+                conn.rtt_min_ms = conn.rtt_ms if conn.rtt_min_ms is None else min(conn.rtt_min_ms, conn.rtt_ms)
+                conn.rtt_max_ms = conn.rtt_ms if conn.rtt_max_ms is None else max(conn.rtt_max_ms, conn.rtt_ms)
+                conn.rtt_count += 1
+
+    def _timers(self, now: float) -> None:
+        s = self.settings
+        for conn in list(self._conns.values()):
+            if conn.closed:
+                continue
+            if conn.serial is None:
+                if now - conn.accepted > s.identify_timeout_s:
+                    self.bad.add("ident_timeout", f"{conn.addr[0]}:{conn.addr[1]}")
+                    self._close(conn, f"no identification within {s.identify_timeout_s} s")
+                continue
+            since = max(conn.last_heartbeat, conn.identified_at)
+            if now - since > s.heartbeat_timeout_s:
+                self.bad.add("heartbeat_timeout", f"{conn.serial}")
+                self._close(conn, f"no heartbeat for {s.heartbeat_timeout_s} s")
+                continue
+            conn.rates.tick(now)
+            if s.rtt_interval_s > 0:
+                if conn.rtt_sent == 0.0:
+                    if now - conn.rtt_last >= s.rtt_interval_s:
+                        conn.rtt_last = conn.rtt_sent = now
+                        self._send(conn, encode_frame(CMD_CONTROL_JSON, _TIME_TEST_JSON))
+                elif now - conn.rtt_sent > 10.0:
+                    conn.rtt_sent = 0.0  # lost probe: the next one goes out on the following tick
+                    conn.rtt_lost += 1
+        if self._announcer is not None and now >= self._next_announce:
+            self._next_announce = now + s.discovery_interval_s
+            self._announcer.announce()
+
+    def _drain_outq(self) -> None:
+        if not self._outq:
+            return
+        with self._outq_lock:
+            items, self._outq = self._outq, []
+        for serial, data in items:
+            sn = serial or self.selected_serial()
+            conn = self._by_serial.get(sn) if sn else None
+            if conn is None:
+                self.bad.add("send_failed", f"no connected headset {sn!r}")
+                continue
+            self._send(conn, data)
+
+    def _send(self, conn: Connection, data: bytes) -> None:
+        if conn.closed:
+            return
+        conn.outbuf += data
+        if len(conn.outbuf) > 1 << 20:
+            self.bad.add("send_failed", f"{conn.serial}: 1 MiB unsent; closing")
+            self._close(conn, "not reading")
+            return
+        self._flush(conn)
+
+    def _flush(self, conn: Connection) -> None:
+        try:
+            n = conn.sock.send(conn.outbuf)
+            del conn.outbuf[:n]
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError as exc:
+            self.bad.add("send_failed", f"{conn.serial}: {exc}")
+            self._close(conn, "send failed")
+            return
+        if self._sel is not None:
+            events = selectors.EVENT_READ | (selectors.EVENT_WRITE if conn.outbuf else 0)
+            try:
+                self._sel.modify(conn.sock, events, conn)
+            except (KeyError, ValueError, OSError):
+                pass
+
+    def _close(self, conn: Connection, reason: str | None) -> None:
+        if conn.closed:
+            return
+        conn.closed = True
+        pending = conn.parser.reset()
+        if pending and reason is not None:
+            self.bad.add("truncated", f"{pending} bytes of an unfinished frame from {conn.serial or conn.addr[0]}")
+        try:
+            if self._sel is not None:
+                self._sel.unregister(conn.sock)
+        except (KeyError, ValueError, OSError):
+            pass
+        fd = next((k for k, v in self._conns.items() if v is conn), None)
+        if fd is not None:
+            del self._conns[fd]
+        if conn.serial is not None and self._by_serial.get(conn.serial) is conn:
+            del self._by_serial[conn.serial]
+        try:
+            conn.sock.close()
+        except OSError:
+            pass
+        self.disconnects += 1
+        if reason:
+            log.info("%s: %s (%s:%d) disconnected: %s", self.profile.name, conn.serial or "unidentified socket",
+                     conn.addr[0], conn.addr[1], reason)
