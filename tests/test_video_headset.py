@@ -13,7 +13,6 @@ import threading
 import time
 
 import pytest
-
 from xrtk.devices.video import protocol as P
 from xrtk.devices.video.codec import nal_types
 from xrtk.devices.video.headset import HeadsetSink, HeadsetSinkSettings
@@ -82,7 +81,9 @@ def receive(sink, n=10, **kw) -> StreamReceiver:
     args = {"width": W, "height": H, "fps": 60, "bitrate": 300_000}
     args.update(kw)
     rx.request("127.0.0.1", sink.port, **args)
-    wait_for(lambda: len(rx.records) >= n, what=lambda: f"{n} decoded frames ({rx.health()}, {sink.health()})")
+    wait_for(
+        lambda: len(rx.records) >= n, what=lambda: f"{n} decoded frames ({rx.health()}, {sink.health()})"
+    )
     return rx
 
 
@@ -92,8 +93,15 @@ def control(sink) -> socket.socket:
 
 
 def request_for(rx: StreamReceiver, **kw) -> P.CameraRequest:
-    args = {"width": W, "height": H, "fps": 60, "bitrate": 300_000, "port": rx.port, "camera": "ZED",
-            "ip": "127.0.0.1"}
+    args = {
+        "width": W,
+        "height": H,
+        "fps": 60,
+        "bitrate": 300_000,
+        "port": rx.port,
+        "camera": "ZED",
+        "ip": "127.0.0.1",
+    }
     args.update(kw)
     return P.CameraRequest(**args)
 
@@ -138,7 +146,9 @@ def test_several_headsets_at_once(sink):
     with receive(sink, n=5) as a, receive(sink, width=256, height=144, n=5) as b:
         assert len(sink.streams) == 2
         na, nb = len(a.records), len(b.records)
-        wait_for(lambda: len(a.records) > na + 5 and len(b.records) > nb + 5, what="both streams to keep going")
+        wait_for(
+            lambda: len(a.records) > na + 5 and len(b.records) > nb + 5, what="both streams to keep going"
+        )
 
 
 def test_new_request_on_same_connection_restarts(sink):
@@ -184,38 +194,75 @@ def bad_then_good(sink, caplog, payload: bytes, log_text: str, counter: str, sam
 
 
 def _req_bytes(**kw) -> bytes:
-    return P.CameraRequest(**{"width": W, "height": H, "fps": 60, "bitrate": 300_000, "port": 1, "camera": "ZED",
-                              "ip": "127.0.0.1", **kw}).pack()
+    return P.CameraRequest(
+        **{
+            "width": W,
+            "height": H,
+            "fps": 60,
+            "bitrate": 300_000,
+            "port": 1,
+            "camera": "ZED",
+            "ip": "127.0.0.1",
+            **kw,
+        }
+    ).pack()
 
 
 def test_wrong_magic(sink, caplog):
-    bad_then_good(sink, caplog, P.encode_message("OPEN_CAMERA", b"\xbe\xef" + _req_bytes()[2:]),
-                  "magic is BE EF, expected CA FE", "bad_request")
+    bad_then_good(
+        sink,
+        caplog,
+        P.encode_message("OPEN_CAMERA", b"\xbe\xef" + _req_bytes()[2:]),
+        "magic is BE EF, expected CA FE",
+        "bad_request",
+    )
 
 
 def test_wrong_version(sink, caplog):
-    bad_then_good(sink, caplog, P.encode_message("OPEN_CAMERA", _req_bytes()[:2] + b"\x07" + _req_bytes()[3:]),
-                  "version is 7", "bad_request")
+    bad_then_good(
+        sink,
+        caplog,
+        P.encode_message("OPEN_CAMERA", _req_bytes()[:2] + b"\x07" + _req_bytes()[3:]),
+        "version is 7",
+        "bad_request",
+    )
 
 
 def test_overlong_string_length_byte(sink, caplog):
     data = _req_bytes()[:31] + b"\xff" + b"ZED" + b"\x09127.0.0.1"
-    bad_then_good(sink, caplog, P.encode_message("OPEN_CAMERA", data), "camera string says 255", "bad_request")
+    bad_then_good(
+        sink, caplog, P.encode_message("OPEN_CAMERA", data), "camera string says 255", "bad_request"
+    )
 
 
 def test_unknown_command(sink, caplog):
-    bad_then_good(sink, caplog, P.encode_message("SELF_DESTRUCT", b"\x00"), "unknown command 'SELF_DESTRUCT'",
-                  "unknown_command")
+    bad_then_good(
+        sink,
+        caplog,
+        P.encode_message("SELF_DESTRUCT", b"\x00"),
+        "unknown command 'SELF_DESTRUCT'",
+        "unknown_command",
+    )
 
 
 def test_camera_this_pc_does_not_have(sink, caplog):
-    bad_then_good(sink, caplog, P.encode_message("OPEN_CAMERA", _req_bytes(camera="KINECT")),
-                  "camera 'KINECT', which this PC does not have (it offers: ZED, VR)", "unknown_camera")
+    bad_then_good(
+        sink,
+        caplog,
+        P.encode_message("OPEN_CAMERA", _req_bytes(camera="KINECT")),
+        "camera 'KINECT', which this PC does not have (it offers: ZED, VR)",
+        "unknown_camera",
+    )
 
 
 def test_unusable_request_values(sink, caplog):
-    bad_then_good(sink, caplog, P.encode_message("OPEN_CAMERA", _req_bytes(width=321, fps=0, ip="nope")),
-                  "unusable width 321", "bad_request")
+    bad_then_good(
+        sink,
+        caplog,
+        P.encode_message("OPEN_CAMERA", _req_bytes(width=321, fps=0, ip="nope")),
+        "unusable width 321",
+        "bad_request",
+    )
 
 
 def test_bad_inner_lengths_keep_the_connection(sink, caplog):
@@ -225,7 +272,9 @@ def test_bad_inner_lengths_keep_the_connection(sink, caplog):
 
 @pytest.mark.parametrize("length", [0, P.MAX_MESSAGE_BYTES + 1])
 def test_bad_outer_length_closes_only_that_connection(sink, caplog, length):
-    bad_then_good(sink, caplog, struct.pack(">I", length), "outer length", "bad_framing", same_connection=False)
+    bad_then_good(
+        sink, caplog, struct.pack(">I", length), "outer length", "bad_framing", same_connection=False
+    )
 
 
 def test_headset_unreachable(sink, caplog):
@@ -233,8 +282,13 @@ def test_headset_unreachable(sink, caplog):
     port = free.getsockname()[1]
     free.close()  # nobody listens there now
     with caplog.at_level(logging.WARNING, logger="xrtk.video.headset"), control(sink) as c:
-        c.sendall(P.open_camera(P.CameraRequest(width=W, height=H, fps=60, bitrate=300_000, port=port,
-                                                camera="ZED", ip="127.0.0.1")))
+        c.sendall(
+            P.open_camera(
+                P.CameraRequest(
+                    width=W, height=H, fps=60, bitrate=300_000, port=port, camera="ZED", ip="127.0.0.1"
+                )
+            )
+        )
         wait_for(lambda: sink.ended, what="the stream to give up")
     assert "cannot connect to the headset" in sink.ended[-1]["end_reason"]
     with receive(sink, n=3):
@@ -295,10 +349,9 @@ def test_camera_mapping_routes_sources():
     s = make_sink(cameras={"ZED": "left_cam", "VR": "other"})
     s.connect()
     try:
-        with Feeder(s, camera="left_cam"), Feeder(s, camera="noise"):
-            with receive(s, n=10) as rx:
-                assert s.streams[0].source == "left_cam"
-                assert rx.unreadable == 0
+        with Feeder(s, camera="left_cam"), Feeder(s, camera="noise"), receive(s, n=10) as rx:
+            assert s.streams[0].source == "left_cam"
+            assert rx.unreadable == 0
     finally:
         s.close()
 
@@ -333,9 +386,20 @@ def test_pico_camera_source_against_the_sink():
     s.connect()
     try:
         with Feeder(s):
-            src = PicoCameraSource(from_dict(PicoCameraSettings, {
-                "host": "127.0.0.1", "control_port": s.port, "listen_host": "127.0.0.1", "listen_port": 0,
-                "width": W, "height": H, "bitrate": 300_000}))
+            src = PicoCameraSource(
+                from_dict(
+                    PicoCameraSettings,
+                    {
+                        "host": "127.0.0.1",
+                        "control_port": s.port,
+                        "listen_host": "127.0.0.1",
+                        "listen_port": 0,
+                        "width": W,
+                        "height": H,
+                        "bitrate": 300_000,
+                    },
+                )
+            )
             src.name = "pico"
             src.connect()
             try:

@@ -6,17 +6,21 @@ import socket
 import struct
 
 import pytest
-
 from xrtk.devices.video import protocol as P
 
 # The spec's example: OPEN_CAMERA for ZED, 2560x720@60, 4 Mbit/s, reply to 192.168.1.176:12345 (72 bytes)
-SPEC_OPEN = bytes.fromhex(
-    "00000044" "0b000000") + b"OPEN_CAMERA" + bytes.fromhex("31000000") + bytes.fromhex(
-    "cafe01" "000a0000" "d0020000" "3c000000" "00093d00" "00000000" "02000000" "39300000") + \
-    b"\x03ZED" + b"\x0d192.168.1.176"
-SPEC_CLOSE = bytes.fromhex("00000014" "0c000000") + b"CLOSE_CAMERA" + bytes.fromhex("00000000")
-SPEC_REQUEST = P.CameraRequest(width=2560, height=720, fps=60, bitrate=4_000_000, port=12345, camera="ZED",
-                               ip="192.168.1.176")
+SPEC_OPEN = (
+    bytes.fromhex("000000440b000000")
+    + b"OPEN_CAMERA"
+    + bytes.fromhex("31000000")
+    + bytes.fromhex("cafe01000a0000d00200003c00000000093d00000000000200000039300000")
+    + b"\x03ZED"
+    + b"\x0d192.168.1.176"
+)
+SPEC_CLOSE = bytes.fromhex("000000140c000000") + b"CLOSE_CAMERA" + bytes.fromhex("00000000")
+SPEC_REQUEST = P.CameraRequest(
+    width=2560, height=720, fps=60, bitrate=4_000_000, port=12345, camera="ZED", ip="192.168.1.176"
+)
 
 
 def test_spec_example_bytes_exactly():
@@ -44,8 +48,9 @@ def test_outer_length_is_big_endian_inner_little_endian():
 
 
 def test_roundtrip_utf8_strings_and_limits():
-    req = P.CameraRequest(width=2160, height=810, fps=60, bitrate=20971520, port=1, camera="VR" * 127 + "x",
-                          ip="10.0.0.1")
+    req = P.CameraRequest(
+        width=2160, height=810, fps=60, bitrate=20971520, port=1, camera="VR" * 127 + "x", ip="10.0.0.1"
+    )
     assert P.CameraRequest.unpack(req.pack()) == req  # 255-byte camera name fits
     with pytest.raises(P.ProtocolError, match="255"):
         P.CameraRequest(width=1, height=1, fps=1, bitrate=1, port=1, camera="é" * 128, ip="x").pack()
@@ -55,19 +60,22 @@ def test_roundtrip_utf8_strings_and_limits():
         P.CameraRequest(width=2**31, height=1, fps=1, bitrate=1, port=1, camera="ZED", ip="x").pack()
 
 
-@pytest.mark.parametrize("mutate, match", [
-    (lambda b: b"\xca\xfd" + b[2:], "magic is CA FD"),
-    (lambda b: b"\xfe\xca" + b[2:], "magic"),
-    (lambda b: b[:2] + b"\x02" + b[3:], "version is 2"),
-    (lambda b: b[:2], "too short"),
-    (lambda b: b[:20], "truncated"),
-    (lambda b: b[:31], "no length byte for the camera"),
-    (lambda b: b[:33], "camera string says 3"),
-    (lambda b: b[:-1], "ip string says 13"),
-    (lambda b: b + b"\x00", "trailing"),
-    (lambda b: b[:31] + b"\xff" + b[32:], "camera string says 255"),
-    (lambda b: b[:31] + b"\x03\xff\xfe\xfd" + b[35:], "not UTF-8"),
-])
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda b: b"\xca\xfd" + b[2:], "magic is CA FD"),
+        (lambda b: b"\xfe\xca" + b[2:], "magic"),
+        (lambda b: b[:2] + b"\x02" + b[3:], "version is 2"),
+        (lambda b: b[:2], "too short"),
+        (lambda b: b[:20], "truncated"),
+        (lambda b: b[:31], "no length byte for the camera"),
+        (lambda b: b[:33], "camera string says 3"),
+        (lambda b: b[:-1], "ip string says 13"),
+        (lambda b: b + b"\x00", "trailing"),
+        (lambda b: b[:31] + b"\xff" + b[32:], "camera string says 255"),
+        (lambda b: b[:31] + b"\x03\xff\xfe\xfd" + b[35:], "not UTF-8"),
+    ],
+)
 def test_bad_camera_requests(mutate, match):
     with pytest.raises(P.ProtocolError, match=match):
         P.CameraRequest.unpack(mutate(SPEC_REQUEST.pack()))
@@ -84,16 +92,19 @@ def test_outer_length_10mib_allowed():
     P.check_outer_length(1)
 
 
-@pytest.mark.parametrize("body, match", [
-    (b"\x00" * 7, "at least 8"),
-    (struct.pack("<i", 0) + struct.pack("<i", 0), "command length 0"),
-    (struct.pack("<i", -5) + b"abcd" + struct.pack("<i", 0), "command length -5"),
-    (struct.pack("<i", 100) + b"OPEN" + struct.pack("<i", 0), "command length 100"),
-    (struct.pack("<i", 4) + b"OPEN" + struct.pack("<i", 5) + b"abc", "data length 5"),
-    (struct.pack("<i", 4) + b"OPEN" + struct.pack("<i", -1), "data length -1"),
-    (struct.pack("<i", 4) + b"OPEN" + struct.pack("<i", 0) + b"x", "data length 0"),
-    (struct.pack("<i", 2) + b"\xff\xfe" + struct.pack("<i", 0), "not UTF-8"),
-])
+@pytest.mark.parametrize(
+    "body, match",
+    [
+        (b"\x00" * 7, "at least 8"),
+        (struct.pack("<i", 0) + struct.pack("<i", 0), "command length 0"),
+        (struct.pack("<i", -5) + b"abcd" + struct.pack("<i", 0), "command length -5"),
+        (struct.pack("<i", 100) + b"OPEN" + struct.pack("<i", 0), "command length 100"),
+        (struct.pack("<i", 4) + b"OPEN" + struct.pack("<i", 5) + b"abc", "data length 5"),
+        (struct.pack("<i", 4) + b"OPEN" + struct.pack("<i", -1), "data length -1"),
+        (struct.pack("<i", 4) + b"OPEN" + struct.pack("<i", 0) + b"x", "data length 0"),
+        (struct.pack("<i", 2) + b"\xff\xfe" + struct.pack("<i", 0), "not UTF-8"),
+    ],
+)
 def test_bad_bodies(body, match):
     with pytest.raises(P.ProtocolError, match=match):
         P.decode_body(body)
@@ -111,7 +122,9 @@ def test_unknown_command_parses():
 
 
 def test_request_problems():
-    bad = P.CameraRequest(width=1281, height=0, fps=0, bitrate=5, port=70000, camera="ZED", ip="headset.local")
+    bad = P.CameraRequest(
+        width=1281, height=0, fps=0, bitrate=5, port=70000, camera="ZED", ip="headset.local"
+    )
     text = "; ".join(bad.problems())
     for word in ("width 1281", "height 0", "fps 0", "bitrate 5", "port 70000", "ip 'headset.local'"):
         assert word in text

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import html
 import logging
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -21,7 +20,6 @@ from typing import Any
 from urllib.parse import unquote
 
 import cv2
-
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink
@@ -37,9 +35,12 @@ class BrowserSinkSettings:
     bind: str = field(default="127.0.0.1", metadata={"doc": "HTTP address (0.0.0.0 to allow other machines)"})
     port: int = field(default=8080, metadata={"doc": "HTTP port (0: any free port)", "min": 0, "max": 65535})
     quality: int = field(default=80, metadata={"doc": "JPEG quality", "min": 1, "max": 100})
-    max_fps: float = field(default=30.0, metadata={"doc": "JPEG frames per second per source at most", "min": 0.5})
-    max_width: int = field(default=1280, metadata={"doc": "downscale wider frames to this width (0: never)",
-                                                   "min": 0})
+    max_fps: float = field(
+        default=30.0, metadata={"doc": "JPEG frames per second per source at most", "min": 0.5}
+    )
+    max_width: int = field(
+        default=1280, metadata={"doc": "downscale wider frames to this width (0: never)", "min": 0}
+    )
     max_clients: int = field(default=8, metadata={"doc": "viewers at once", "min": 1})
 
 
@@ -82,11 +83,16 @@ class BrowserSink(VideoSink):
         self._server.daemon_threads = True
         self.port = self._server.server_address[1]
         self._stop.clear()
-        for target, name in ((self._server.serve_forever, "xrtk-browser-http"), (self._encode_loop, "xrtk-browser-jpeg")):
+        for target, name in (
+            (self._server.serve_forever, "xrtk-browser-http"),
+            (self._encode_loop, "xrtk-browser-jpeg"),
+        ):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("browser sink: watch at http://%s:%d/", s.bind if s.bind != "0.0.0.0" else "localhost", self.port)
+        log.info(
+            "browser sink: watch at http://%s:%d/", s.bind if s.bind != "0.0.0.0" else "localhost", self.port
+        )
 
     def close(self) -> None:
         self._stop.set()
@@ -144,9 +150,12 @@ class BrowserSink(VideoSink):
         img = frame.image
         mw = self.settings.max_width
         if mw and img.shape[1] > mw:
-            img = cv2.resize(img, (mw, max(2, int(img.shape[0] * mw / img.shape[1]))), interpolation=cv2.INTER_AREA)
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
-                               [cv2.IMWRITE_JPEG_QUALITY, self.settings.quality])
+            img = cv2.resize(
+                img, (mw, max(2, int(img.shape[0] * mw / img.shape[1]))), interpolation=cv2.INTER_AREA
+            )
+        ok, buf = cv2.imencode(
+            ".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.settings.quality]
+        )
         self.encoded += 1
         return buf.tobytes() if ok else b""
 
@@ -167,31 +176,46 @@ class BrowserSink(VideoSink):
             return sorted(self._latest)
 
     def health(self) -> dict[str, Any]:
-        return {"port": self.port, "clients": self.clients, "encoded": self.encoded, "sources": self.source_names()}
+        return {
+            "port": self.port,
+            "clients": self.clients,
+            "encoded": self.encoded,
+            "sources": self.source_names(),
+        }
 
 
 class _Handler(BaseHTTPRequestHandler):
     owner: BrowserSink
     server_version = "xrtk-mjpeg"
 
-    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - base class signature
+    def log_message(self, format: str, *args: Any) -> None:
         log.debug("browser sink: %s " + format, self.address_string(), *args)
 
-    def do_GET(self) -> None:  # noqa: N802 - http.server API
+    def do_GET(self) -> None:
         sink = self.owner
         path = unquote(self.path.split("?", 1)[0])
         if path in ("/", "/index.html"):
             names = sink.source_names()
-            body = "".join(f"<h2>{html.escape(n)}</h2><img src='/stream/{html.escape(n)}.mjpg' style='max-width:100%'>"
-                           for n in names) or "<p>no video yet; reload in a moment</p>"
-            self._reply(200, "text/html; charset=utf-8",
-                        f"<!doctype html><title>xrtk video</title><body style='background:#111;color:#eee'>"
-                        f"{body}</body>".encode())
+            body = (
+                "".join(
+                    f"<h2>{html.escape(n)}</h2><img src='/stream/{html.escape(n)}.mjpg' style='max-width:100%'>"
+                    for n in names
+                )
+                or "<p>no video yet; reload in a moment</p>"
+            )
+            self._reply(
+                200,
+                "text/html; charset=utf-8",
+                f"<!doctype html><title>xrtk video</title><body style='background:#111;color:#eee'>"
+                f"{body}</body>".encode(),
+            )
         elif path.startswith("/snapshot/") and path.endswith(".jpg"):
-            jpeg = sink.snapshot(path[len("/snapshot/"):-4])
-            self._reply(200 if jpeg else 404, "image/jpeg" if jpeg else "text/plain", jpeg or b"no frame yet\n")
+            jpeg = sink.snapshot(path[len("/snapshot/") : -4])
+            self._reply(
+                200 if jpeg else 404, "image/jpeg" if jpeg else "text/plain", jpeg or b"no frame yet\n"
+            )
         elif path.startswith("/stream/") and path.endswith(".mjpg"):
-            self._stream(path[len("/stream/"):-5])
+            self._stream(path[len("/stream/") : -5])
         else:
             self._reply(404, "text/plain", b"not found\n")
 
@@ -229,10 +253,13 @@ class _Handler(BaseHTTPRequestHandler):
                     if slot.seq == seen or not slot.jpeg:
                         continue
                     jpeg, seen = slot.jpeg, slot.seq
-                self.wfile.write(f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n"
-                                 .encode() + jpeg + b"\r\n")
+                self.wfile.write(
+                    f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n".encode()
+                    + jpeg
+                    + b"\r\n"
+                )
                 self.wfile.flush()
-        except (OSError, socket.timeout):
+        except (TimeoutError, OSError):
             pass
         finally:
             with sink._lock:
@@ -241,5 +268,11 @@ class _Handler(BaseHTTPRequestHandler):
 
 @hookimpl
 def xrtk_video_sinks() -> list[Plugin]:
-    return [Plugin("browser", BrowserSink, BrowserSinkSettings,
-                   "MJPEG over HTTP for a web browser (default http://127.0.0.1:8080/)")]
+    return [
+        Plugin(
+            "browser",
+            BrowserSink,
+            BrowserSinkSettings,
+            "MJPEG over HTTP for a web browser (default http://127.0.0.1:8080/)",
+        )
+    ]

@@ -20,12 +20,15 @@ import numpy as np
 _TIME_BASE = Fraction(1, 90_000)
 
 
-def rgb_to_i420(image: np.ndarray, width: int | None = None, height: int | None = None,
-                order: str = "rgb") -> np.ndarray:
+def rgb_to_i420(
+    image: np.ndarray, width: int | None = None, height: int | None = None, order: str = "rgb"
+) -> np.ndarray:
     """(H, W, 3) uint8 RGB (or BGR with ``order="bgr"``) -> (H*3/2, W) I420, resized first if asked."""
     h, w = image.shape[:2]
     if width and height and (w, h) != (width, height):
-        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if width < w else cv2.INTER_LINEAR)
+        image = cv2.resize(
+            image, (width, height), interpolation=cv2.INTER_AREA if width < w else cv2.INTER_LINEAR
+        )
     code = cv2.COLOR_RGB2YUV_I420 if order == "rgb" else cv2.COLOR_BGR2YUV_I420
     return cv2.cvtColor(np.ascontiguousarray(image), code)
 
@@ -77,11 +80,21 @@ class H264Encoder:
             "preset": "ultrafast",
             "tune": "zerolatency",
             "profile": "baseline",
-            "x264-params": ":".join([
-                f"keyint={c.idr_interval}", f"min-keyint={c.idr_interval}", "scenecut=0", "bframes=0",
-                "repeat-headers=1", "annexb=1", "aud=0", f"qpmax={c.qp_max}", f"vbv-maxrate={kbit}",
-                f"vbv-bufsize={max(1, int(kbit * c.vbv_seconds))}", "sliced-threads=1" if c.threads > 1 else "threads=1",
-            ]),
+            "x264-params": ":".join(
+                [
+                    f"keyint={c.idr_interval}",
+                    f"min-keyint={c.idr_interval}",
+                    "scenecut=0",
+                    "bframes=0",
+                    "repeat-headers=1",
+                    "annexb=1",
+                    "aud=0",
+                    f"qpmax={c.qp_max}",
+                    f"vbv-maxrate={kbit}",
+                    f"vbv-bufsize={max(1, int(kbit * c.vbv_seconds))}",
+                    "sliced-threads=1" if c.threads > 1 else "threads=1",
+                ]
+            ),
         }
         ctx.open()
         self._ctx = ctx
@@ -146,7 +159,7 @@ class H264Decoder:
         """The Y plane as (H, W) uint8 without colour conversion (a view copy of the plane, no stride)."""
         plane = frame.planes[0]
         a = np.frombuffer(plane, dtype=np.uint8).reshape(plane.height, plane.line_size)
-        return a[:, :plane.width]
+        return a[:, : plane.width]
 
     @staticmethod
     def to_rgb(frame: av.VideoFrame) -> np.ndarray:

@@ -25,7 +25,6 @@ import time
 from typing import Any
 
 import numpy as np
-
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Benchmark, Command, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink
@@ -46,12 +45,20 @@ def _ms(ns: float) -> float:
 
 
 def _machine() -> str:
-    return f"{platform.machine()} {os.cpu_count()} cores, {platform.system()} {platform.release()}, " \
-           f"Python {platform.python_version()}"
+    return (
+        f"{platform.machine()} {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
+        f"Python {platform.python_version()}"
+    )
 
 
-def _start_pipeline(width: int, height: int, fps: float, layout: str, timing_records: int = 0,
-                    extra_sink: VideoSink | None = None):
+def _start_pipeline(
+    width: int,
+    height: int,
+    fps: float,
+    layout: str,
+    timing_records: int = 0,
+    extra_sink: VideoSink | None = None,
+):
     from xrtk.devices.video.headset import HeadsetSink, HeadsetSinkSettings
     from xrtk.devices.video.sources import SyntheticVideoSettings, SyntheticVideoSource
 
@@ -62,8 +69,10 @@ def _start_pipeline(width: int, height: int, fps: float, layout: str, timing_rec
     if extra_sink is not None:
         sink: Any = extra_sink
     else:
-        sink = HeadsetSink(HeadsetSinkSettings(bind="127.0.0.1", port=0, timing_records=timing_records),
-                           BuildContext(video=hub))
+        sink = HeadsetSink(
+            HeadsetSinkSettings(bind="127.0.0.1", port=0, timing_records=timing_records),
+            BuildContext(video=hub),
+        )
         sink.name = "headset"
     hub.add_sink(sink)
     src.connect()
@@ -74,7 +83,9 @@ def _start_pipeline(width: int, height: int, fps: float, layout: str, timing_rec
 # --- xrtk video test ---------------------------------------------------------------------------
 def _add_test_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="video_command", metavar="SUBCOMMAND")
-    t = sub.add_parser("test", help="stream the synthetic source to a loopback headset and print per-stage latency")
+    t = sub.add_parser(
+        "test", help="stream the synthetic source to a loopback headset and print per-stage latency"
+    )
     t.add_argument("--width", type=int, default=1280, help="frame width (both eyes), default 1280")
     t.add_argument("--height", type=int, default=720, help="frame height, default 720")
     t.add_argument("--fps", type=int, default=60, help="frames per second, default 60")
@@ -85,21 +96,31 @@ def _add_test_arguments(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 
 
-def run_video_test(width: int = 1280, height: int = 720, fps: int = 60, bitrate: int = 1_000_000,
-                   duration: float = 5.0, layout: str = "sbs", warmup_s: float = 0.5) -> dict[str, Any]:
+def run_video_test(
+    width: int = 1280,
+    height: int = 720,
+    fps: int = 60,
+    bitrate: int = 1_000_000,
+    duration: float = 5.0,
+    layout: str = "sbs",
+    warmup_s: float = 0.5,
+) -> dict[str, Any]:
     """Run the loopback stream in this process; return per-stage latencies and counters."""
     from xrtk.devices.video.codec import NAL_NAMES, nal_types
     from xrtk.devices.video.loopback import StreamReceiver
 
     n_expected = int(duration * fps) + 64
-    hub, src, sink = _start_pipeline(width, height, fps, layout, timing_records=n_expected)
+    hub, _src, sink = _start_pipeline(width, height, fps, layout, timing_records=n_expected)
     rx = StreamReceiver(max_records=n_expected)
     try:
         hub.start()
-        rx.request("127.0.0.1", sink.port, width=width, height=height, fps=fps, bitrate=bitrate,
-                   sbs=layout == "sbs")
+        rx.request(
+            "127.0.0.1", sink.port, width=width, height=height, fps=fps, bitrate=bitrate, sbs=layout == "sbs"
+        )
         if not rx.connected.wait(5.0) or not sink.streams:
-            raise DeviceError(f"the headset sink did not connect back to the loopback headset: {sink.health()}")
+            raise DeviceError(
+                f"the headset sink did not connect back to the loopback headset: {sink.health()}"
+            )
         stream = sink.streams[0]
         time.sleep(duration)
         rx.close_camera()
@@ -112,8 +133,9 @@ def run_video_test(width: int = 1280, height: int = 720, fps: int = 60, bitrate:
     timings = {t.seq: t for t in stream.timings}
     recs = rx.snapshot()
     t_start = recs[0].capture_ns + int(warmup_s * 1e9) if recs else 0
-    stages: dict[str, list[int]] = {k: [] for k in ("capture", "queue", "convert", "encode", "send", "receive",
-                                                     "decode", "total")}
+    stages: dict[str, list[int]] = {
+        k: [] for k in ("capture", "queue", "convert", "encode", "send", "receive", "decode", "total")
+    }
     for r in recs:
         t = timings.get(r.seq)
         if t is None or r.capture_ns < t_start:
@@ -122,8 +144,8 @@ def run_video_test(width: int = 1280, height: int = 720, fps: int = 60, bitrate:
         stages["queue"].append(t.taken_ns - t.offered_ns)
         stages["convert"].append(t.converted_ns - t.taken_ns)
         stages["encode"].append(t.encoded_ns - t.converted_ns)
-        stages["send"].append(t.sent_ns - t.encoded_ns)
-        stages["receive"].append(r.received_ns - t.sent_ns)
+        stages["send"].append(r.header_ns - t.encoded_ns)
+        stages["receive"].append(r.received_ns - r.header_ns)
         stages["decode"].append(r.decoded_ns - r.received_ns)
         stages["total"].append(r.decoded_ns - r.capture_ns)
     seqs = sorted({r.seq for r in recs if r.capture_ns >= t_start})
@@ -131,26 +153,54 @@ def run_video_test(width: int = 1280, height: int = 720, fps: int = 60, bitrate:
     rows = []
     for k, v in stages.items():
         a = np.asarray(v, dtype=float)
-        rows.append({"stage": k, "median_ms": _ms(np.median(a)) if a.size else "", "p99_ms":
-                     _ms(np.percentile(a, 99)) if a.size else "", "max_ms": _ms(a.max()) if a.size else ""})
+        rows.append(
+            {
+                "stage": k,
+                "median_ms": _ms(np.median(a)) if a.size else "",
+                "p99_ms": _ms(np.percentile(a, 99)) if a.size else "",
+                "max_ms": _ms(a.max()) if a.size else "",
+            }
+        )
     nals = [NAL_NAMES.get(n, str(n)) for n in nal_types(rx.first_chunk)]
-    return {"rows": rows, "frames_decoded": rx.decoded, "frames_measured": len(stages["total"]),
-            "dropped": dropped, "unreadable": rx.unreadable, "decode_errors": rx.decode_errors,
-            "first_access_unit": nals, "bytes_per_frame": round(rx.bytes / max(1, rx.chunks)),
-            "stream": health}
+    return {
+        "rows": rows,
+        "frames_decoded": rx.decoded,
+        "frames_measured": len(stages["total"]),
+        "dropped": dropped,
+        "unreadable": rx.unreadable,
+        "decode_errors": rx.decode_errors,
+        "first_access_unit": nals,
+        "bytes_per_frame": round(rx.bytes / max(1, rx.chunks)),
+        "stream": health,
+    }
 
 
 def cmd_video_test(args: argparse.Namespace) -> int:
-    res = run_video_test(args.width, args.height, args.fps, args.bitrate, args.duration, args.layout)
-    print(f"xrtk video test: synthetic {args.width}x{args.height} {args.layout} @{args.fps} fps -> headset sink "
-          f"(127.0.0.1) -> loopback headset, {args.bitrate / 1e6:g} Mbit/s, {args.duration:g} s")
+    res = run_video_test(
+        args.width,
+        args.height,
+        args.fps,
+        args.bitrate,
+        args.duration,
+        args.layout,
+        warmup_s=min(0.5, args.duration / 4),
+    )
+    print(
+        f"xrtk video test: synthetic {args.width}x{args.height} {args.layout} @{args.fps} fps -> headset sink "
+        f"(127.0.0.1) -> loopback headset, {args.bitrate / 1e6:g} Mbit/s, {args.duration:g} s"
+    )
     print(format_table(res["rows"], ["stage", "median_ms", "p99_ms", "max_ms"]))
-    print(f"frames decoded {res['frames_decoded']}, measured {res['frames_measured']}, dropped {res['dropped']}, "
-          f"unreadable {res['unreadable']}, decode errors {res['decode_errors']}, "
-          f"{res['bytes_per_frame']} bytes/frame")
+    print(
+        f"frames decoded {res['frames_decoded']}, measured {res['frames_measured']}, dropped {res['dropped']}, "
+        f"unreadable {res['unreadable']}, decode errors {res['decode_errors']}, "
+        f"{res['bytes_per_frame']} bytes/frame"
+    )
     print(f"first access unit: {' + '.join(res['first_access_unit'])}")
-    print("stages: capture = pattern drawn and handed to the sink; queue = waiting for the encoder thread; "
-          "send = socket write; receive = socket -> receiver; decode = PyAV h264")
+    print(
+        "stages: capture = pattern drawn and handed to the sink; queue = waiting for the encoder thread; "
+        "convert = RGB -> I420 (cv2); encode = libx264; send = socket write until the headset reads the chunk's "
+        "length; receive = reading the chunk; decode = PyAV h264; total = capture -> decoded (from the pixel code)"
+    )
     ok = res["frames_measured"] > 0 and res["decode_errors"] == 0
     return 0 if ok else 1
 
@@ -163,19 +213,36 @@ def _receiver_process(mode: str, conn: Any, params: dict) -> None:
             from xrtk.devices.video.loopback import StreamReceiver
 
             rx = StreamReceiver(max_records=params["max_records"])
-            rx.request("127.0.0.1", params["control_port"], width=params["width"], height=params["height"],
-                       fps=params["fps"], bitrate=params["bitrate"])
+            rx.request(
+                "127.0.0.1",
+                params["control_port"],
+                width=params["width"],
+                height=params["height"],
+                fps=params["fps"],
+                bitrate=params["bitrate"],
+            )
             conn.send(("ready", None))
             conn.recv()  # "stop"
             rx.close_camera()
             rx.close()
             recs = rx.snapshot()
-            out = {"unreadable": rx.unreadable, "decode_errors": rx.decode_errors, "chunks": rx.chunks,
-                   "bytes": rx.bytes}
+            out = {
+                "unreadable": rx.unreadable,
+                "decode_errors": rx.decode_errors,
+                "chunks": rx.chunks,
+                "bytes": rx.bytes,
+            }
         else:
             out, recs = _jpeg_receive(conn, params)
-        arr = np.array([(r[0], r[1], r[2], r[3]) if isinstance(r, tuple) else
-                        (r.seq, r.capture_ns, r.received_ns, r.decoded_ns) for r in recs], dtype=np.int64)
+        arr = np.array(
+            [
+                (r[0], r[1], r[2], r[3])
+                if isinstance(r, tuple)
+                else (r.seq, r.capture_ns, r.received_ns, r.decoded_ns)
+                for r in recs
+            ],
+            dtype=np.int64,
+        )
         conn.send(("done", (arr, out)))
     except Exception as exc:  # noqa: BLE001 - report to the parent instead of dying silently
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
@@ -183,7 +250,6 @@ def _receiver_process(mode: str, conn: Any, params: dict) -> None:
 
 def _jpeg_receive(conn: Any, params: dict) -> tuple[dict, list]:
     import cv2
-
     from xrtk.devices.video import protocol as P
     from xrtk.devices.video.pattern import read_code
 
@@ -246,7 +312,6 @@ class JpegSocketSink(VideoSink):
 
     def _run(self) -> None:
         import cv2
-
         from xrtk.devices.video.protocol import chunk_header
 
         assert self._sock is not None
@@ -257,8 +322,11 @@ class JpegSocketSink(VideoSink):
                 frame, self._pending = self._pending, None
             if frame is None:
                 continue
-            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR),
-                                   [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+            ok, buf = cv2.imencode(
+                ".jpg", cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.quality]
+            )
+            if not ok:
+                continue
             data = buf.tobytes()
             try:
                 self._sock.sendall(chunk_header(len(data)) + data)
@@ -277,8 +345,9 @@ class JpegSocketSink(VideoSink):
             self._sock = None
 
 
-def _bench_one(transport: str, width: int, height: int, fps: int, bitrate: int, duration: float,
-               warmup_s: float) -> dict[str, Any]:
+def _bench_one(
+    transport: str, width: int, height: int, fps: int, bitrate: int, duration: float, warmup_s: float
+) -> dict[str, Any]:
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
     n = int((duration + warmup_s + 2) * fps) + 64
@@ -301,7 +370,9 @@ def _bench_one(transport: str, width: int, height: int, fps: int, bitrate: int, 
         if kind == "error":
             raise DeviceError(f"receiver: {port}")
         if transport == "jpeg":
-            hub, src, sink = _start_pipeline(width, height, fps, "sbs", extra_sink=JpegSocketSink("127.0.0.1", port))
+            hub, src, sink = _start_pipeline(
+                width, height, fps, "sbs", extra_sink=JpegSocketSink("127.0.0.1", port)
+            )
             hub.start()
         t_begin = time.monotonic_ns()
         time.sleep(duration + warmup_s)
@@ -336,19 +407,31 @@ def _bench_one(transport: str, width: int, height: int, fps: int, bitrate: int, 
         enc = stream.get("stages_us", {}).get("encode", {})
     else:
         enc = {}
-    return {"frames": int(len(seqs)), "dropped": dropped, "unreadable": int(counters["unreadable"]),
-            "median_ms": _ms(np.median(lat)) if len(lat) else "", "p99_ms": _ms(np.percentile(lat, 99)) if len(lat)
-            else "", "max_ms": _ms(lat.max()) if len(lat) else "",
-            "kB_per_frame": round(counters["bytes"] / max(1, counters["chunks"]) / 1024, 1),
-            "Mbit_s": round(counters["bytes"] * 8 / 1e6 / max(1e-9, duration + warmup_s), 2),
-            "encode_p50_ms": round(enc.get("p50_us", 0) / 1000, 2) if enc else "", "source_skipped":
-            src.skipped if src is not None else 0}
+    return {
+        "frames": len(seqs),
+        "dropped": dropped,
+        "unreadable": int(counters["unreadable"]),
+        "median_ms": _ms(np.median(lat)) if len(lat) else "",
+        "p99_ms": _ms(np.percentile(lat, 99)) if len(lat) else "",
+        "max_ms": _ms(lat.max()) if len(lat) else "",
+        "kB_per_frame": round(counters["bytes"] / max(1, counters["chunks"]) / 1024, 1),
+        "Mbit_s": round(counters["bytes"] * 8 / 1e6 / max(1e-9, duration + warmup_s), 2),
+        "encode_p50_ms": round(enc.get("p50_us", 0) / 1000, 2) if enc else "",
+        "source_skipped": src.skipped if src is not None else 0,
+    }
 
 
 def _bench_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--duration", type=float, default=60.0, help="seconds measured per case and transport "
-                        "(default 60, the issue's figure; use e.g. 5 for a quick look)")
-    parser.add_argument("--warmup", type=float, default=1.0, help="seconds discarded at the start (default 1)")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=60.0,
+        help="seconds measured per case and transport "
+        "(default 60, the issue's figure; use e.g. 5 for a quick look)",
+    )
+    parser.add_argument(
+        "--warmup", type=float, default=1.0, help="seconds discarded at the start (default 1)"
+    )
     parser.add_argument("--cases", default="all", help="comma list of 720p,810p (default all)")
     parser.add_argument("--no-jpeg", action="store_true", help="skip the JPEG-over-socket baseline")
 
@@ -364,30 +447,66 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             name = f"H.264 headset sink, {br / 1e6:g} Mbit/s" if transport == "h264" else "JPEG q80 over TCP"
             rows.append({"case": f"{label} {w}x{h}@{fps}", "transport": name, **r})
     notes = [
-        "latency = capture (synthetic pattern drawn) -> frame decoded by the loopback headset in another process, "
-        "read from the pixel code (one monotonic clock); dropped = gaps in the decoded frame numbers.",
-        f"{args.duration:g} s measured per row after {args.warmup:g} s warm-up. Target for 720p: median <= 8 ms, "
-        f"p99 <= 16 ms, 0 dropped.",
-        "Glass-to-glass for context (paper): XRoboToolkit 82-100.5 ms, Open-TeleVision 121.5 ms "
-        "(camera exposure, WiFi and headset display included; not comparable to software-only figures).",
+        (
+            "latency = capture (synthetic pattern drawn) -> frame decoded by the loopback headset in another process, "
+            "read from the pixel code (one monotonic clock); dropped = gaps in the decoded frame numbers."
+        ),
+        (
+            f"{args.duration:g} s measured per row after {args.warmup:g} s warm-up. Target for 720p: median <= 8 ms, "
+            f"p99 <= 16 ms, 0 dropped."
+        ),
+        (
+            "Glass-to-glass for context (paper): XRoboToolkit 82-100.5 ms, Open-TeleVision 121.5 ms "
+            "(camera exposure, WiFi and headset display included; not comparable to software-only figures)."
+        ),
     ]
     for r in rows:
         if r["case"].startswith("720p") and r["transport"].startswith("H.264") and r["median_ms"] != "":
             ok = r["median_ms"] <= 8 and r["p99_ms"] <= 16 and r["dropped"] == 0
-            notes.append(f"720p target {'met' if ok else 'MISSED'}: median {r['median_ms']} ms, p99 {r['p99_ms']} ms, "
-                         f"dropped {r['dropped']}")
-    return {"rows": rows, "columns": ["case", "transport", "frames", "dropped", "unreadable", "median_ms", "p99_ms",
-                                      "max_ms", "encode_p50_ms", "kB_per_frame", "Mbit_s", "source_skipped"],
-            "notes": notes, "machine": _machine()}
+            notes.append(
+                f"720p target {'met' if ok else 'MISSED'}: median {r['median_ms']} ms, p99 {r['p99_ms']} ms, "
+                f"dropped {r['dropped']}"
+            )
+    return {
+        "rows": rows,
+        "columns": [
+            "case",
+            "transport",
+            "frames",
+            "dropped",
+            "unreadable",
+            "median_ms",
+            "p99_ms",
+            "max_ms",
+            "encode_p50_ms",
+            "kB_per_frame",
+            "Mbit_s",
+            "source_skipped",
+        ],
+        "notes": notes,
+        "machine": _machine(),
+    }
 
 
 @hookimpl
 def xrtk_cli_commands() -> list[Command]:
-    return [Command("video", "video tools: `xrtk video test` streams to a loopback headset and prints latency",
-                    _add_test_arguments, lambda args: 2)]
+    return [
+        Command(
+            "video",
+            "video tools: `xrtk video test` streams to a loopback headset and prints latency",
+            _add_test_arguments,
+            lambda args: 2,
+        )
+    ]
 
 
 @hookimpl
 def xrtk_benchmarks() -> list[Benchmark]:
-    return [Benchmark("video", "H.264 to a loopback headset vs JPEG over TCP: capture-to-decoded latency",
-                      run_bench, _bench_arguments)]
+    return [
+        Benchmark(
+            "video",
+            "H.264 to a loopback headset vs JPEG over TCP: capture-to-decoded latency",
+            run_bench,
+            _bench_arguments,
+        )
+    ]

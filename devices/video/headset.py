@@ -59,40 +59,76 @@ def socket_queued_bytes(sock: socket.socket) -> int:
 class HeadsetSinkSettings:
     """The headset sender. Ports are TCP ports, times in seconds, bitrates in bit/s."""
 
-    bind: str = field(default="0.0.0.0", metadata={
-        "doc": "address of the 13579 control server (0.0.0.0: every interface, what the headset app needs; "
-               "127.0.0.1 for loopback only)"})
-    port: int = field(default=P.CONTROL_PORT, metadata={"doc": "control port (0: any free port)", "min": 0,
-                                                         "max": 65535})
-    cameras: dict[str, str] = field(default_factory=lambda: {"ZED": "", "VR": ""}, metadata={
-        "doc": "camera names a headset may request -> the xrtk video source streamed for it "
-               "('' = the first source this sink receives); other names are refused"})
-    idr_interval: int = field(default=60, metadata={"doc": "frames between IDR frames (SPS/PPS repeat there)",
-                                                    "min": 1, "max": 3600})
-    bitrate: int = field(default=0, metadata={"doc": "bit/s to encode at (0: the bitrate the headset requests)",
-                                              "min": 0})
-    limit_fps: bool = field(default=True, metadata={"doc": "skip frames to stay at the fps the headset requests"})
-    encoder_threads: int = field(default=1, metadata={"doc": "x264 sliced threads per stream", "min": 1, "max": 8})
-    qp_max: int = field(default=45, metadata={
-        "doc": "highest quantiser: stops x264 from skipping whole frames after an IDR at low bitrates",
-        "min": 10, "max": 51})
+    bind: str = field(
+        default="0.0.0.0",
+        metadata={
+            "doc": "address of the 13579 control server (0.0.0.0: every interface, what the headset app needs; "
+            "127.0.0.1 for loopback only)"
+        },
+    )
+    port: int = field(
+        default=P.CONTROL_PORT, metadata={"doc": "control port (0: any free port)", "min": 0, "max": 65535}
+    )
+    cameras: dict[str, str] = field(
+        default_factory=lambda: {"ZED": "", "VR": ""},
+        metadata={
+            "doc": "camera names a headset may request -> the xrtk video source streamed for it "
+            "('' = the first source this sink receives); other names are refused"
+        },
+    )
+    idr_interval: int = field(
+        default=60,
+        metadata={"doc": "frames between IDR frames (SPS/PPS repeat there)", "min": 1, "max": 3600},
+    )
+    bitrate: int = field(
+        default=0, metadata={"doc": "bit/s to encode at (0: the bitrate the headset requests)", "min": 0}
+    )
+    limit_fps: bool = field(
+        default=True, metadata={"doc": "skip frames to stay at the fps the headset requests"}
+    )
+    encoder_threads: int = field(
+        default=1, metadata={"doc": "x264 sliced threads per stream", "min": 1, "max": 8}
+    )
+    qp_max: int = field(
+        default=45,
+        metadata={
+            "doc": "highest quantiser: stops x264 from skipping whole frames after an IDR at low bitrates",
+            "min": 10,
+            "max": 51,
+        },
+    )
     max_streams: int = field(default=4, metadata={"doc": "headsets served at once", "min": 1, "max": 64})
     max_connections: int = field(default=16, metadata={"doc": "control connections at once", "min": 1})
-    connect_timeout_s: float = field(default=5.0, metadata={"doc": "connecting back to the headset", "min": 0.05})
-    stall_timeout_s: float = field(default=3.0, metadata={
-        "doc": "drop a headset that accepts no byte for this long", "min": 0.05})
-    max_queued_bytes: int = field(default=0, metadata={
-        "doc": "skip frames while more than this is queued in the socket (0: 100 ms of bitrate, at least 64 kB)",
-        "min": 0})
-    send_buffer_bytes: int = field(default=0, metadata={"doc": "SO_SNDBUF of video sockets (0: OS default)",
-                                                        "min": 0})
-    timing_records: int = field(default=0, metadata={
-        "doc": "keep per-frame stage timings of the last N frames per stream (for xrtk video test)", "min": 0})
+    connect_timeout_s: float = field(
+        default=5.0, metadata={"doc": "connecting back to the headset", "min": 0.05}
+    )
+    stall_timeout_s: float = field(
+        default=3.0, metadata={"doc": "drop a headset that accepts no byte for this long", "min": 0.05}
+    )
+    max_queued_bytes: int = field(
+        default=0,
+        metadata={
+            "doc": "skip frames while more than this is queued in the socket (0: 100 ms of bitrate, at least 64 kB)",
+            "min": 0,
+        },
+    )
+    send_buffer_bytes: int = field(
+        default=0, metadata={"doc": "SO_SNDBUF of video sockets (0: OS default)", "min": 0}
+    )
+    timing_records: int = field(
+        default=0,
+        metadata={
+            "doc": "keep per-frame stage timings of the last N frames per stream (for xrtk video test)",
+            "min": 0,
+        },
+    )
 
     def __post_init__(self) -> None:
         for cam in self.cameras:
             if not cam or len(cam.encode("utf-8")) > 255:
-                raise ValueError(f"cameras: {cam!r} is not a camera name a CameraRequest can carry (1..255 bytes)")
+                raise ValueError(
+                    f"cameras: {cam!r} is not a camera name a CameraRequest can carry (1..255 bytes)"
+                )
 
 
 @dataclass(slots=True)
@@ -112,8 +148,14 @@ class FrameTiming:
 class HeadsetStream:
     """One headset: connect back to ``request.ip:port`` and stream H.264 until stopped or dropped."""
 
-    def __init__(self, request: P.CameraRequest, source: str, settings: HeadsetSinkSettings, conn_id: int,
-                 on_end: Any = None):
+    def __init__(
+        self,
+        request: P.CameraRequest,
+        source: str,
+        settings: HeadsetSinkSettings,
+        conn_id: int,
+        on_end: Any = None,
+    ):
         self.request = request
         self.source = source
         self.settings = settings
@@ -140,9 +182,12 @@ class HeadsetStream:
         self.state = "starting"
         self.end_reason = ""
         self.stages = {k: LatencyHistogram() for k in ("capture", "queue", "convert", "encode", "send")}
-        self.timings: collections.deque[FrameTiming] = collections.deque(maxlen=max(1, settings.timing_records))
-        self._thread = threading.Thread(target=self._run, name=f"xrtk-headset-{request.ip}:{request.port}",
-                                        daemon=True)
+        self.timings: collections.deque[FrameTiming] = collections.deque(
+            maxlen=max(1, settings.timing_records)
+        )
+        self._thread = threading.Thread(
+            target=self._run, name=f"xrtk-headset-{request.ip}:{request.port}", daemon=True
+        )
 
     def __repr__(self) -> str:
         r = self.request
@@ -213,8 +258,17 @@ class HeadsetStream:
             if s.send_buffer_bytes:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, s.send_buffer_bytes)
             sock.settimeout(s.stall_timeout_s)
-            encoder = H264Encoder(EncoderConfig(r.width, r.height, r.fps, self.bitrate, s.idr_interval,
-                                                threads=s.encoder_threads, qp_max=s.qp_max))
+            encoder = H264Encoder(
+                EncoderConfig(
+                    r.width,
+                    r.height,
+                    r.fps,
+                    self.bitrate,
+                    s.idr_interval,
+                    threads=s.encoder_threads,
+                    qp_max=s.qp_max,
+                )
+            )
             self.state = "streaming"
             log.info("%s: streaming", self)
             self._stream(sock, encoder)
@@ -233,8 +287,14 @@ class HeadsetStream:
                 except OSError:
                     pass
             if self.frames_sent or self.end_reason:
-                log.info("%s ended after %d frames (%d skipped busy, %d skipped backlog): %s", self,
-                         self.frames_sent, self.dropped_busy, self.dropped_backlog, self.end_reason or "stopped")
+                log.info(
+                    "%s ended after %d frames (%d skipped busy, %d skipped backlog): %s",
+                    self,
+                    self.frames_sent,
+                    self.dropped_busy,
+                    self.dropped_backlog,
+                    self.end_reason or "stopped",
+                )
             if self._on_end is not None:
                 self._on_end(self)
 
@@ -254,9 +314,11 @@ class HeadsetStream:
                 self.dropped_backlog += 1
                 backlog_since = backlog_since or taken
                 if taken - backlog_since > self.settings.stall_timeout_s * 1e9:
-                    self.end_reason = (f"the headset read nothing for {self.settings.stall_timeout_s:g} s "
-                                       f"({queued} bytes stuck in the socket; it stopped reading or vanished); "
-                                       f"closing the stream")
+                    self.end_reason = (
+                        f"the headset read nothing for {self.settings.stall_timeout_s:g} s "
+                        f"({queued} bytes stuck in the socket; it stopped reading or vanished); "
+                        f"closing the stream"
+                    )
                     return
                 continue
             backlog_since = 0
@@ -278,8 +340,9 @@ class HeadsetStream:
             st["encode"].add(encoded - converted)
             st["send"].add(sent - encoded)
             if keep:
-                self.timings.append(FrameTiming(frame.seq, frame.capture_ns, offered, taken, converted, encoded, sent,
-                                                nbytes))
+                self.timings.append(
+                    FrameTiming(frame.seq, frame.capture_ns, offered, taken, converted, encoded, sent, nbytes)
+                )
 
     def _send(self, sock: socket.socket, data: bytes) -> None:
         """Send all of ``data``; give up when no byte is accepted for ``stall_timeout_s``."""
@@ -289,9 +352,11 @@ class HeadsetStream:
                 raise _Stopped()
             try:
                 n = sock.send(view)
-            except socket.timeout:
-                self.end_reason = (f"the headset read nothing for {self.settings.stall_timeout_s:g} s "
-                                   f"(it stopped reading or vanished); closing the stream")
+            except TimeoutError:
+                self.end_reason = (
+                    f"the headset read nothing for {self.settings.stall_timeout_s:g} s "
+                    f"(it stopped reading or vanished); closing the stream"
+                )
                 raise _Stopped() from None
             except OSError as exc:
                 if not self._stop.is_set():
@@ -301,12 +366,21 @@ class HeadsetStream:
 
     def health(self) -> dict[str, Any]:
         return {
-            "target": f"{self.request.ip}:{self.request.port}", "camera": self.request.camera, "source": self.source,
-            "size": f"{self.request.width}x{self.request.height}", "fps": self.request.fps, "bitrate": self.bitrate,
-            "state": self.state, "frames_in": self.frames_in, "frames_sent": self.frames_sent,
-            "dropped_busy": self.dropped_busy, "dropped_backlog": self.dropped_backlog,
-            "skipped_rate": self.skipped_rate, "bytes_sent": self.bytes_sent,
-            "queued_max": self.queued_max, "end_reason": self.end_reason,
+            "target": f"{self.request.ip}:{self.request.port}",
+            "camera": self.request.camera,
+            "source": self.source,
+            "size": f"{self.request.width}x{self.request.height}",
+            "fps": self.request.fps,
+            "bitrate": self.bitrate,
+            "state": self.state,
+            "frames_in": self.frames_in,
+            "frames_sent": self.frames_sent,
+            "dropped_busy": self.dropped_busy,
+            "dropped_backlog": self.dropped_backlog,
+            "skipped_rate": self.skipped_rate,
+            "bytes_sent": self.bytes_sent,
+            "queued_max": self.queued_max,
+            "end_reason": self.end_reason,
             "stages_us": {k: h.summary_us() for k, h in self.stages.items()},
         }
 
@@ -344,16 +418,24 @@ class HeadsetSink(VideoSink):
         srv.settimeout(0.5)
         self._server = srv
         self.port = srv.getsockname()[1]
-        self._accept_thread = threading.Thread(target=self._accept_loop, name="xrtk-headset-control", daemon=True)
+        self._accept_thread = threading.Thread(
+            target=self._accept_loop, name="xrtk-headset-control", daemon=True
+        )
         self._accept_thread.start()
         hub = self.ctx.video
         if hub is not None and hub.sources:
             for cam, src in s.cameras.items():
                 if src and src not in hub.sources:
-                    log.warning("headset sink: camera %r maps to video source %r, which this pipeline does not "
-                                "have (it has: %s); requests for it will be refused", cam, src,
-                                ", ".join(hub.sources))
-        log.info("headset sink: control server on %s:%d (cameras: %s)", s.bind, self.port, ", ".join(s.cameras))
+                    log.warning(
+                        "headset sink: camera %r maps to video source %r, which this pipeline does not "
+                        "have (it has: %s); requests for it will be refused",
+                        cam,
+                        src,
+                        ", ".join(hub.sources),
+                    )
+        log.info(
+            "headset sink: control server on %s:%d (cameras: %s)", s.bind, self.port, ", ".join(s.cameras)
+        )
 
     def close(self) -> None:
         self._closing.set()
@@ -401,22 +483,27 @@ class HeadsetSink(VideoSink):
         while not self._closing.is_set() and srv is not None:
             try:
                 conn, addr = srv.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 break
             with self._lock:
                 self._conn_threads = [t for t in self._conn_threads if t.is_alive()]
                 if len(self._conns) >= self.settings.max_connections:
-                    log.warning("headset sink: refusing control connection from %s:%d (already %d open)",
-                                addr[0], addr[1], len(self._conns))
+                    log.warning(
+                        "headset sink: refusing control connection from %s:%d (already %d open)",
+                        addr[0],
+                        addr[1],
+                        len(self._conns),
+                    )
                     conn.close()
                     continue
                 self._next_conn += 1
                 cid = self._next_conn
                 self._conns[cid] = conn
-                t = threading.Thread(target=self._serve, args=(cid, conn, addr), name=f"xrtk-headset-ctl{cid}",
-                                     daemon=True)
+                t = threading.Thread(
+                    target=self._serve, args=(cid, conn, addr), name=f"xrtk-headset-ctl{cid}", daemon=True
+                )
                 self._conn_threads.append(t)
             t.start()
 
@@ -434,8 +521,9 @@ class HeadsetSink(VideoSink):
                     break
                 except P.ProtocolError as exc:
                     self.counters["bad_framing"] += 1
-                    log.warning("headset sink: bad control message from %s: %s; closing that connection",
-                                peer, exc)
+                    log.warning(
+                        "headset sink: bad control message from %s: %s; closing that connection", peer, exc
+                    )
                     break
                 except OSError:
                     break
@@ -467,28 +555,44 @@ class HeadsetSink(VideoSink):
             self._open(cid, peer, req)
         elif command == P.CLOSE_CAMERA:
             if data:
-                log.warning("headset sink: CLOSE_CAMERA from %s carries %d data bytes (ignored)", peer, len(data))
+                log.warning(
+                    "headset sink: CLOSE_CAMERA from %s carries %d data bytes (ignored)", peer, len(data)
+                )
             self.counters["close"] += 1
             n = self._stop_where(lambda st: st.conn_id == cid, "CLOSE_CAMERA")
             log.info("headset sink: CLOSE_CAMERA from %s: %d stream(s) stopped", peer, n)
         else:
             self.counters["unknown_command"] += 1
-            log.warning("headset sink: unknown command %r from %s ignored (known: %s)", command[:64], peer,
-                        ", ".join(P.COMMANDS))
+            log.warning(
+                "headset sink: unknown command %r from %s ignored (known: %s)",
+                command[:64],
+                peer,
+                ", ".join(P.COMMANDS),
+            )
 
     def _open(self, cid: int, peer: str, req: P.CameraRequest) -> None:
         s = self.settings
         if req.camera not in s.cameras:
             self.counters["unknown_camera"] += 1
-            log.warning("headset sink: %s asked for camera %r, which this PC does not have (it offers: %s); "
-                        "ignored", peer, req.camera, ", ".join(s.cameras))
+            log.warning(
+                "headset sink: %s asked for camera %r, which this PC does not have (it offers: %s); ignored",
+                peer,
+                req.camera,
+                ", ".join(s.cameras),
+            )
             return
         source = s.cameras[req.camera]
         hub = self.ctx.video
         if source and hub is not None and hub.sources and source not in hub.sources:
             self.counters["unknown_camera"] += 1
-            log.warning("headset sink: %s asked for camera %r -> video source %r, which is not running "
-                        "(running: %s); ignored", peer, req.camera, source, ", ".join(hub.sources))
+            log.warning(
+                "headset sink: %s asked for camera %r -> video source %r, which is not running "
+                "(running: %s); ignored",
+                peer,
+                req.camera,
+                source,
+                ", ".join(hub.sources),
+            )
             return
         problems = req.problems()
         if problems:
@@ -496,18 +600,24 @@ class HeadsetSink(VideoSink):
             log.warning("headset sink: OPEN_CAMERA from %s ignored: unusable %s", peer, "; ".join(problems))
             return
         if req.enable_mv_hevc:
-            log.warning("headset sink: %s asked for MV-HEVC; the headset decodes H.264 only, sending H.264", peer)
+            log.warning(
+                "headset sink: %s asked for MV-HEVC; the headset decodes H.264 only, sending H.264", peer
+            )
         self.counters["open"] += 1
-        replaced = self._stop_where(lambda st: st.conn_id == cid or st.target == (req.ip, req.port),
-                                    "replaced by a new OPEN_CAMERA")
+        replaced = self._stop_where(
+            lambda st: st.conn_id == cid or st.target == (req.ip, req.port), "replaced by a new OPEN_CAMERA"
+        )
         with self._lock:
             if self._closing.is_set():
                 return
             live = [st for st in self._streams if st.alive]
             if len(live) >= s.max_streams:
                 self.counters["refused_full"] += 1
-                log.warning("headset sink: OPEN_CAMERA from %s refused: already %d streams (max_streams)", peer,
-                            len(live))
+                log.warning(
+                    "headset sink: OPEN_CAMERA from %s refused: already %d streams (max_streams)",
+                    peer,
+                    len(live),
+                )
                 return
             st = HeadsetStream(req, source, s, cid, on_end=self._ended)
             self._streams = (*live, st)
@@ -528,12 +638,22 @@ class HeadsetSink(VideoSink):
         self.ended.append(st.health())
 
     def health(self) -> dict[str, Any]:
-        return {"port": self.port, "control_connections": len(self._conns),
-                "streams": [st.health() for st in self._streams], "ended": list(self.ended)[-4:],
-                "counters": dict(self.counters)}
+        return {
+            "port": self.port,
+            "control_connections": len(self._conns),
+            "streams": [st.health() for st in self._streams],
+            "ended": list(self.ended)[-4:],
+            "counters": dict(self.counters),
+        }
 
 
 @hookimpl
 def xrtk_video_sinks() -> list[Plugin]:
-    return [Plugin("headset", HeadsetSink, HeadsetSinkSettings,
-                   "XRoboToolkit headset: control server on TCP 13579, H.264 to the ip:port each headset asks for")]
+    return [
+        Plugin(
+            "headset",
+            HeadsetSink,
+            HeadsetSinkSettings,
+            "XRoboToolkit headset: control server on TCP 13579, H.264 to the ip:port each headset asks for",
+        )
+    ]

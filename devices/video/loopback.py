@@ -12,13 +12,14 @@ from __future__ import annotations
 import collections
 import logging
 import socket
+import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import av
-
 from xrtk.devices.video import protocol as P
 from xrtk.devices.video.codec import H264Decoder
 from xrtk.devices.video.pattern import read_code
@@ -33,6 +34,7 @@ class ReceivedFrame:
     index: int
     seq: int
     capture_ns: int
+    header_ns: int
     received_ns: int
     decoded_ns: int
     nbytes: int
@@ -46,9 +48,16 @@ class StreamReceiver:
     ``records`` (the last ``max_records``). ``pause()`` stops reading the socket (a stalled headset).
     """
 
-    def __init__(self, listen_host: str = "127.0.0.1", listen_port: int = 0, read_codes: bool = True,
-                 on_frame: Callable[[av.VideoFrame, int], None] | None = None, max_records: int = 100_000,
-                 accept_timeout_s: float = 10.0, recv_buffer_bytes: int = 0):
+    def __init__(
+        self,
+        listen_host: str = "127.0.0.1",
+        listen_port: int = 0,
+        read_codes: bool = True,
+        on_frame: Callable[[av.VideoFrame, int], None] | None = None,
+        max_records: int = 100_000,
+        accept_timeout_s: float = 10.0,
+        recv_buffer_bytes: int = 0,
+    ):
         self.listen_host = listen_host
         self.read_codes = read_codes
         self.on_frame = on_frame
@@ -78,16 +87,36 @@ class StreamReceiver:
         self._lock = threading.Lock()
 
     # --- control -------------------------------------------------------------------------------
-    def request(self, host: str, control_port: int = P.CONTROL_PORT, *, width: int, height: int, fps: int = 60,
-                bitrate: int = 4_000_000, camera: str = "ZED", reply_ip: str | None = None, sbs: bool = True,
-                render_mode: int = P.RENDER_MODE_STEREO_SBS, connect_timeout_s: float = 5.0) -> P.CameraRequest:
+    def request(
+        self,
+        host: str,
+        control_port: int = P.CONTROL_PORT,
+        *,
+        width: int,
+        height: int,
+        fps: int = 60,
+        bitrate: int = 4_000_000,
+        camera: str = "ZED",
+        reply_ip: str | None = None,
+        sbs: bool = True,
+        render_mode: int = P.RENDER_MODE_STEREO_SBS,
+        connect_timeout_s: float = 5.0,
+    ) -> P.CameraRequest:
         """Connect to the sender's control port (once) and send OPEN_CAMERA for this receiver."""
         if self._control is None:
             self._control = socket.create_connection((host, control_port), timeout=connect_timeout_s)
             self._control.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         ip = reply_ip or self._control.getsockname()[0]
-        req = P.CameraRequest(width=width, height=height, fps=fps, bitrate=bitrate, port=self.port, camera=camera,
-                              ip=ip, render_mode=render_mode)
+        req = P.CameraRequest(
+            width=width,
+            height=height,
+            fps=fps,
+            bitrate=bitrate,
+            port=self.port,
+            camera=camera,
+            ip=ip,
+            render_mode=render_mode,
+        )
         self.code_width = width // 2 if sbs else width
         self.start()
         self._control.sendall(P.open_camera(req))
@@ -125,7 +154,7 @@ class StreamReceiver:
                 try:
                     conn, _ = self._server.accept()
                     break
-                except socket.timeout:
+                except TimeoutError:
                     if time.monotonic() > deadline:
                         self.end_reason = "no video connection arrived"
                         return
@@ -149,7 +178,11 @@ class StreamReceiver:
                 self._reading.wait(0.1)
                 continue
             try:
-                au = P.read_chunk(conn)
+                (length,) = struct.unpack(">I", P.recv_exact(conn, 4))
+                header = time.monotonic_ns()
+                if length <= 0 or length > P.MAX_CHUNK_BYTES:
+                    raise P.ProtocolError(f"video chunk length {length} is outside 1..{P.MAX_CHUNK_BYTES}")
+                au = P.recv_exact(conn, length)
             except P.ConnectionClosed:
                 self.end_reason = "the sender closed the connection"
                 return
@@ -178,7 +211,9 @@ class StreamReceiver:
                         self.unreadable += 1
                     else:
                         with self._lock:
-                            self.records.append(ReceivedFrame(index, code[0], code[1], received, decoded, len(au)))
+                            self.records.append(
+                                ReceivedFrame(index, code[0], code[1], header, received, decoded, len(au))
+                            )
                 index += 1
 
     def snapshot(self) -> list[ReceivedFrame]:
@@ -200,10 +235,17 @@ class StreamReceiver:
             self._thread.join(timeout=3.0)
 
     def health(self) -> dict[str, Any]:
-        return {"port": self.port, "chunks": self.chunks, "bytes": self.bytes, "decoded": self.decoded,
-                "unreadable": self.unreadable, "decode_errors": self.decode_errors, "end_reason": self.end_reason}
+        return {
+            "port": self.port,
+            "chunks": self.chunks,
+            "bytes": self.bytes,
+            "decoded": self.decoded,
+            "unreadable": self.unreadable,
+            "decode_errors": self.decode_errors,
+            "end_reason": self.end_reason,
+        }
 
-    def __enter__(self) -> StreamReceiver:
+    def __enter__(self) -> StreamReceiver:  # noqa: PYI034
         return self
 
     def __exit__(self, *exc: object) -> None:

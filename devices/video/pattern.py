@@ -46,7 +46,7 @@ def draw_code(image: np.ndarray, seq: int, capture_ns: int, width: int | None = 
     bits = code_bits(seq, capture_ns).reshape(ROWS, COLS)
     for r in range(ROWS):
         for c in range(COLS):
-            image[ys[r]:ys[r + 1], xs[c]:xs[c + 1]] = 255 if bits[r, c] else 0
+            image[ys[r] : ys[r + 1], xs[c] : xs[c + 1]] = 255 if bits[r, c] else 0
 
 
 def read_code(plane: np.ndarray, width: int | None = None) -> tuple[int, int] | None:
@@ -82,7 +82,9 @@ class PatternGenerator:
     ``frame(seq, capture_ns)`` costs one image copy plus the code blocks (about 1 ms at 1280x720).
     """
 
-    def __init__(self, width: int, height: int, stereo: bool = True, speed_px: int = 4, disparity_px: int = 12):
+    def __init__(
+        self, width: int, height: int, stereo: bool = True, speed_px: int = 4, disparity_px: int = 12
+    ):
         if width % 2 or height % 2:
             raise ValueError(f"the pattern size must be even, got {width}x{height}")
         self.width, self.height, self.stereo = width, height, stereo
@@ -107,10 +109,18 @@ class PatternGenerator:
         off = (seq * self.speed) % self.period
         out = np.empty((self.height, self.width, 3), dtype=np.uint8)
         ew = self.eye_w
-        out[:, :ew] = self._strip[:, off + self.disparity:off + self.disparity + ew]
+        out[:, :ew] = self._strip[:, off + self.disparity : off + self.disparity + ew]
         if self.stereo:
-            out[:, ew:] = self._strip[:, off:off + ew]
+            out[:, ew:] = self._strip[:, off : off + ew]
         draw_code(out[:, :ew], seq, capture_ns, ew)
-        cv2.putText(out, f"#{seq}", (int(ew * 0.05), int(self.height * 0.2)), cv2.FONT_HERSHEY_SIMPLEX,
-                    self.height / 360.0, (255, 255, 255), max(1, self.height // 240), cv2.LINE_8)
+        cv2.putText(
+            out,
+            f"#{seq}",
+            (int(ew * 0.05), int(self.height * 0.2)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            self.height / 360.0,
+            (255, 255, 255),
+            max(1, self.height // 240),
+            cv2.LINE_8,
+        )
         return out

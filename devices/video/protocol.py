@@ -65,10 +65,21 @@ class CameraRequest:
             v = getattr(self, name)
             if not isinstance(v, int) or not -(2**31) <= v < 2**31:
                 raise ProtocolError(f"CameraRequest.{name} must be an int32, got {v!r}")
-        return (CAMERA_REQUEST_MAGIC + bytes([CAMERA_REQUEST_VERSION])
-                + _REQUEST_INTS.pack(self.width, self.height, self.fps, self.bitrate, self.enable_mv_hevc,
-                                     self.render_mode, self.port)
-                + _short_string(self.camera, "camera") + _short_string(self.ip, "ip"))
+        return (
+            CAMERA_REQUEST_MAGIC
+            + bytes([CAMERA_REQUEST_VERSION])
+            + _REQUEST_INTS.pack(
+                self.width,
+                self.height,
+                self.fps,
+                self.bitrate,
+                self.enable_mv_hevc,
+                self.render_mode,
+                self.port,
+            )
+            + _short_string(self.camera, "camera")
+            + _short_string(self.ip, "ip")
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> CameraRequest:
@@ -79,7 +90,9 @@ class CameraRequest:
         if data[:2] != CAMERA_REQUEST_MAGIC:
             raise ProtocolError(f"CameraRequest magic is {data[:2].hex(' ').upper()}, expected CA FE")
         if data[2] != CAMERA_REQUEST_VERSION:
-            raise ProtocolError(f"CameraRequest version is {data[2]}, only version {CAMERA_REQUEST_VERSION} is known")
+            raise ProtocolError(
+                f"CameraRequest version is {data[2]}, only version {CAMERA_REQUEST_VERSION} is known"
+            )
         end = 3 + _REQUEST_INTS.size
         if len(data) < end:
             raise ProtocolError(f"CameraRequest truncated: {len(data)} bytes, the 7 int32 fields need {end}")
@@ -88,8 +101,17 @@ class CameraRequest:
         ip, end = _read_short_string(data, end, "ip")
         if end != len(data):
             raise ProtocolError(f"CameraRequest has {len(data) - end} trailing bytes after the ip string")
-        return cls(width=width, height=height, fps=fps, bitrate=bitrate, port=port, camera=camera, ip=ip,
-                   enable_mv_hevc=mv_hevc, render_mode=render_mode)
+        return cls(
+            width=width,
+            height=height,
+            fps=fps,
+            bitrate=bitrate,
+            port=port,
+            camera=camera,
+            ip=ip,
+            enable_mv_hevc=mv_hevc,
+            render_mode=render_mode,
+        )
 
     def problems(self, max_width: int = 8192, max_height: int = 8192) -> list[str]:
         """What makes this request unusable for an H.264 sender (empty when it is fine)."""
@@ -114,7 +136,9 @@ class CameraRequest:
 def _short_string(s: str, what: str) -> bytes:
     b = s.encode("utf-8")
     if len(b) > 255:
-        raise ProtocolError(f"CameraRequest {what} is {len(b)} bytes in UTF-8; at most 255 fit a 1-byte length")
+        raise ProtocolError(
+            f"CameraRequest {what} is {len(b)} bytes in UTF-8; at most 255 fit a 1-byte length"
+        )
     return bytes([len(b)]) + b
 
 
@@ -123,9 +147,11 @@ def _read_short_string(data: bytes, at: int, what: str) -> tuple[str, int]:
         raise ProtocolError(f"CameraRequest truncated: no length byte for the {what} string at offset {at}")
     n = data[at]
     if at + 1 + n > len(data):
-        raise ProtocolError(f"CameraRequest truncated: {what} string says {n} bytes, {len(data) - at - 1} left")
+        raise ProtocolError(
+            f"CameraRequest truncated: {what} string says {n} bytes, {len(data) - at - 1} left"
+        )
     try:
-        return data[at + 1:at + 1 + n].decode("utf-8"), at + 1 + n
+        return data[at + 1 : at + 1 + n].decode("utf-8"), at + 1 + n
     except UnicodeDecodeError as exc:
         raise ProtocolError(f"CameraRequest {what} string is not UTF-8: {exc}") from None
 
@@ -172,13 +198,15 @@ def decode_body(body: bytes) -> tuple[str, bytes]:
     if clen <= 0 or 4 + clen + 4 > len(body):
         raise ProtocolError(f"command length {clen} does not fit a body of {len(body)} bytes")
     try:
-        command = body[4:4 + clen].decode("utf-8")
+        command = body[4 : 4 + clen].decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ProtocolError(f"command is not UTF-8: {exc}") from None
     (dlen,) = _LE_I32.unpack_from(body, 4 + clen)
     start = 8 + clen
     if dlen < 0 or start + dlen != len(body):
-        raise ProtocolError(f"data length {dlen} does not match the {len(body) - start} bytes left in the body")
+        raise ProtocolError(
+            f"data length {dlen} does not match the {len(body) - start} bytes left in the body"
+        )
     return command, body[start:]
 
 

@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-
 from xrtk.devices.video import protocol as P
 from xrtk.devices.video.pattern import PatternGenerator
 from xrtk.errors import DeviceError
@@ -30,10 +29,14 @@ log = logging.getLogger("xrtk.video.sources")
 class SyntheticVideoSettings:
     """A moving test pattern with the frame number and capture time in its pixels (no hardware)."""
 
-    width: int = field(default=1280, metadata={"doc": "frame width in pixels (both eyes for sbs), even", "min": 16})
+    width: int = field(
+        default=1280, metadata={"doc": "frame width in pixels (both eyes for sbs), even", "min": 16}
+    )
     height: int = field(default=720, metadata={"doc": "frame height in pixels, even", "min": 16})
     fps: float = field(default=60.0, metadata={"doc": "frames per second", "min": 0.1, "max": 1000})
-    layout: Literal["sbs", "mono"] = field(default="sbs", metadata={"doc": "stereo side by side or one image"})
+    layout: Literal["sbs", "mono"] = field(
+        default="sbs", metadata={"doc": "stereo side by side or one image"}
+    )
     speed_px: int = field(default=4, metadata={"doc": "pixels the scene scrolls per frame", "min": 0})
 
     def __post_init__(self) -> None:
@@ -105,8 +108,10 @@ def _open_capture(device: int | str, width: int, height: int, fps: float, fourcc
         cap = cv2.VideoCapture(device)
     if not cap.isOpened():
         cap.release()
-        raise DeviceError(f"cannot open camera {device!r} (is it plugged in, and readable by this user? "
-                          f"`v4l2-ctl --list-devices` lists them)")
+        raise DeviceError(
+            f"cannot open camera {device!r} (is it plugged in, and readable by this user? "
+            f"`v4l2-ctl --list-devices` lists them)"
+        )
     if fourcc:
         cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
     if width and height:
@@ -116,8 +121,8 @@ def _open_capture(device: int | str, width: int, height: int, fps: float, fourcc
         cap.set(cv2.CAP_PROP_FPS, fps)
     try:
         cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # newest frame, not a queue of old ones
-    except Exception:  # noqa: BLE001 - not every backend has it
-        pass
+    except Exception as exc:  # noqa: BLE001 - not every backend has it
+        log.debug("camera %r: no CAP_PROP_BUFFERSIZE (%s)", device, exc)
     return cap
 
 
@@ -125,15 +130,29 @@ def _open_capture(device: int | str, width: int, height: int, fps: float, fourcc
 class UVCSettings:
     """A UVC camera through OpenCV's V4L2 backend: one device, or two (left, right) for a stereo pair."""
 
-    device: int | str = field(default=0, metadata={"doc": "V4L2 index or path (/dev/video0); a video file also works"})
-    right_device: int | str | None = field(default=None, metadata={
-        "doc": "second camera of a stereo pair (frames become side by side: device left, this right)"})
-    width: int = field(default=1280, metadata={"doc": "requested width per camera (0: driver default)", "min": 0})
-    height: int = field(default=720, metadata={"doc": "requested height per camera (0: driver default)", "min": 0})
+    device: int | str = field(
+        default=0, metadata={"doc": "V4L2 index or path (/dev/video0); a video file also works"}
+    )
+    right_device: int | str | None = field(
+        default=None,
+        metadata={
+            "doc": "second camera of a stereo pair (frames become side by side: device left, this right)"
+        },
+    )
+    width: int = field(
+        default=1280, metadata={"doc": "requested width per camera (0: driver default)", "min": 0}
+    )
+    height: int = field(
+        default=720, metadata={"doc": "requested height per camera (0: driver default)", "min": 0}
+    )
     fps: float = field(default=30.0, metadata={"doc": "requested frame rate", "min": 0})
     fourcc: str = field(default="MJPG", metadata={"doc": "pixel format asked of the driver ('' to leave it)"})
-    layout: Literal["auto", "mono", "sbs"] = field(default="auto", metadata={
-        "doc": "auto: sbs for a pair, mono for one camera; sbs for one camera that already sends side by side"})
+    layout: Literal["auto", "mono", "sbs"] = field(
+        default="auto",
+        metadata={
+            "doc": "auto: sbs for a pair, mono for one camera; sbs for one camera that already sends side by side"
+        },
+    )
 
     def __post_init__(self) -> None:
         if self.fourcc and len(self.fourcc) != 4:
@@ -175,7 +194,9 @@ class UVCSource(VideoSource):
         if w and h:
             self._shape = (h, w * len(self._caps))
         if s.width and s.height and (w, h) != (s.width, s.height):
-            log.warning("camera %r delivers %dx%d, not the %dx%d asked for", s.device, w, h, s.width, s.height)
+            log.warning(
+                "camera %r delivers %dx%d, not the %dx%d asked for", s.device, w, h, s.width, s.height
+            )
 
     def read(self, timeout: float = 1.0) -> VideoFrame | None:
         import cv2
@@ -232,16 +253,24 @@ ZED_MODES: dict[str, tuple[int, int, tuple[int, ...]]] = {
 class ZedMiniSettings:
     """A ZED Mini as a plain UVC camera: one side-by-side frame (left | right); the ZED SDK is not needed."""
 
-    device: int | str = field(default=0, metadata={"doc": "V4L2 index or path of the ZED (a video file also works)"})
-    resolution: Literal["2K", "HD1080", "HD720", "VGA"] = field(default="HD720", metadata={
-        "doc": "2K 4416x1242@15, HD1080 3840x1080@15/30, HD720 2560x720@15/30/60, VGA 1344x376@15/30/60/100"})
+    device: int | str = field(
+        default=0, metadata={"doc": "V4L2 index or path of the ZED (a video file also works)"}
+    )
+    resolution: Literal["2K", "HD1080", "HD720", "VGA"] = field(
+        default="HD720",
+        metadata={
+            "doc": "2K 4416x1242@15, HD1080 3840x1080@15/30, HD720 2560x720@15/30/60, VGA 1344x376@15/30/60/100"
+        },
+    )
     fps: int = field(default=60, metadata={"doc": "frame rate (must be one the mode offers)", "min": 1})
 
     def __post_init__(self) -> None:
         w, h, rates = ZED_MODES[self.resolution]
         if self.fps not in rates:
-            raise ValueError(f"the ZED Mini offers {self.resolution} ({w}x{h}) at {', '.join(map(str, rates))} fps, "
-                             f"not {self.fps}")
+            raise ValueError(
+                f"the ZED Mini offers {self.resolution} ({w}x{h}) at {', '.join(map(str, rates))} fps, "
+                f"not {self.fps}"
+            )
 
 
 class ZedMiniSource(UVCSource):
@@ -249,8 +278,12 @@ class ZedMiniSource(UVCSource):
 
     def __init__(self, settings: ZedMiniSettings, ctx: BuildContext | None = None):
         w, h, _ = ZED_MODES[settings.resolution]
-        super().__init__(UVCSettings(device=settings.device, width=w, height=h, fps=float(settings.fps),
-                                     fourcc="", layout="sbs"), ctx)
+        super().__init__(
+            UVCSettings(
+                device=settings.device, width=w, height=h, fps=float(settings.fps), fourcc="", layout="sbs"
+            ),
+            ctx,
+        )
         self.zed_settings = settings
 
 
@@ -260,19 +293,33 @@ class PicoCameraSettings:
     """A PICO headset on the robot streaming its cameras: we send OPEN_CAMERA (camera "VR") and decode its H.264."""
 
     host: str = field(default="", metadata={"doc": "the robot PICO's IP address (its app listens on 13579)"})
-    control_port: int = field(default=P.CONTROL_PORT, metadata={"doc": "the PICO's control port", "min": 1,
-                                                                "max": 65535})
-    listen_host: str = field(default="0.0.0.0", metadata={"doc": "where we accept the PICO's video connection"})
-    listen_port: int = field(default=P.VIDEO_PORT, metadata={"doc": "our video port (0: any free port)", "min": 0,
-                                                             "max": 65535})
-    reply_ip: str = field(default="", metadata={
-        "doc": "IP the PICO connects back to ('': the local address of the control connection)"})
+    control_port: int = field(
+        default=P.CONTROL_PORT, metadata={"doc": "the PICO's control port", "min": 1, "max": 65535}
+    )
+    listen_host: str = field(
+        default="0.0.0.0", metadata={"doc": "where we accept the PICO's video connection"}
+    )
+    listen_port: int = field(
+        default=P.VIDEO_PORT, metadata={"doc": "our video port (0: any free port)", "min": 0, "max": 65535}
+    )
+    reply_ip: str = field(
+        default="",
+        metadata={"doc": "IP the PICO connects back to ('': the local address of the control connection)"},
+    )
     camera: str = field(default="VR", metadata={"doc": "camera name in the request (a PICO sender wants VR)"})
-    width: int = field(default=2160, metadata={"doc": "side-by-side width (the PICO honours width/height)", "min": 16})
+    width: int = field(
+        default=2160, metadata={"doc": "side-by-side width (the PICO honours width/height)", "min": 16}
+    )
     height: int = field(default=810, metadata={"doc": "height", "min": 16})
-    fps: int = field(default=60, metadata={"doc": "requested fps (the PICO streams 60 whatever is asked)", "min": 1})
-    bitrate: int = field(default=20_971_520, metadata={"doc": "requested bit/s (the PICO uses 5 242 880)", "min": 1})
-    connect_timeout_s: float = field(default=5.0, metadata={"doc": "control connect and first-frame wait", "min": 0.1})
+    fps: int = field(
+        default=60, metadata={"doc": "requested fps (the PICO streams 60 whatever is asked)", "min": 1}
+    )
+    bitrate: int = field(
+        default=20_971_520, metadata={"doc": "requested bit/s (the PICO uses 5 242 880)", "min": 1}
+    )
+    connect_timeout_s: float = field(
+        default=5.0, metadata={"doc": "control connect and first-frame wait", "min": 0.1}
+    )
 
     def __post_init__(self) -> None:
         if len(self.camera.encode("utf-8")) > 255:
@@ -298,15 +345,31 @@ class PicoCameraSource(VideoSource):
 
         s = self.settings
         try:
-            self._receiver = StreamReceiver(s.listen_host, s.listen_port, read_codes=False, on_frame=self._on_frame,
-                                            max_records=1, accept_timeout_s=s.connect_timeout_s + 5.0)
-            self._receiver.request(s.host, s.control_port, width=s.width, height=s.height, fps=s.fps,
-                                   bitrate=s.bitrate, camera=s.camera, reply_ip=s.reply_ip or None,
-                                   connect_timeout_s=s.connect_timeout_s)
+            self._receiver = StreamReceiver(
+                s.listen_host,
+                s.listen_port,
+                read_codes=False,
+                on_frame=self._on_frame,
+                max_records=1,
+                accept_timeout_s=s.connect_timeout_s + 5.0,
+            )
+            self._receiver.request(
+                s.host,
+                s.control_port,
+                width=s.width,
+                height=s.height,
+                fps=s.fps,
+                bitrate=s.bitrate,
+                camera=s.camera,
+                reply_ip=s.reply_ip or None,
+                connect_timeout_s=s.connect_timeout_s,
+            )
         except OSError as exc:
             self.close()
-            raise DeviceError(f"pico-camera: cannot reach the PICO at {s.host}:{s.control_port} or listen on "
-                              f"{s.listen_host}:{s.listen_port}: {exc}") from None
+            raise DeviceError(
+                f"pico-camera: cannot reach the PICO at {s.host}:{s.control_port} or listen on "
+                f"{s.listen_host}:{s.listen_port}: {exc}"
+            ) from None
 
     def _on_frame(self, frame: Any, received_ns: int) -> None:
         from xrtk.devices.video.codec import H264Decoder
@@ -329,8 +392,10 @@ class PicoCameraSource(VideoSource):
                 self._cv.wait(timeout)
             frame, self._frame = self._frame, None
         if frame is None and self._receiver.ended.is_set():
-            raise DeviceError(f"pico-camera: the stream from {self.settings.host} ended: "
-                              f"{self._receiver.end_reason or 'no video connection'}")
+            raise DeviceError(
+                f"pico-camera: the stream from {self.settings.host} ended: "
+                f"{self._receiver.end_reason or 'no video connection'}"
+            )
         return frame
 
     def close(self) -> None:
@@ -359,14 +424,22 @@ class PicoCameraSource(VideoSource):
 class MujocoVideoSettings:
     """A stereo render of the simulated robot's head camera pair, side by side."""
 
-    cameras: tuple[str, ...] = field(default=("head_left", "head_right"), metadata={
-        "doc": "camera names in the MuJoCo model: two for stereo (left, right), one for mono"})
+    cameras: tuple[str, ...] = field(
+        default=("head_left", "head_right"),
+        metadata={"doc": "camera names in the MuJoCo model: two for stereo (left, right), one for mono"},
+    )
     width: int = field(default=640, metadata={"doc": "width per eye in pixels", "min": 16})
     height: int = field(default=480, metadata={"doc": "height in pixels", "min": 16})
     fps: float = field(default=30.0, metadata={"doc": "render rate", "min": 0.1, "max": 240})
-    ipd_m: float | None = field(default=None, metadata={
-        "doc": "distance between the two cameras in metres (null: as in the model); needs a backend that can "
-               "move its cameras", "min": 0.0, "max": 0.5})
+    ipd_m: float | None = field(
+        default=None,
+        metadata={
+            "doc": "distance between the two cameras in metres (null: as in the model); needs a backend that can "
+            "move its cameras",
+            "min": 0.0,
+            "max": 0.5,
+        },
+    )
 
     def __post_init__(self) -> None:
         if len(self.cameras) not in (1, 2):
@@ -382,8 +455,10 @@ class MujocoVideoSource(VideoSource):
         robot = ctx.robot if ctx is not None else None
         if robot is None or not callable(getattr(robot, "render", None)):
             kind = type(robot).__name__ if robot is not None else "no robot"
-            raise ValueError(f"the mujoco video source renders the simulated robot's cameras, but the robot is "
-                             f"{kind}, which has no render(camera, width, height); use robot type: mujoco")
+            raise ValueError(
+                f"the mujoco video source renders the simulated robot's cameras, but the robot is "
+                f"{kind}, which has no render(camera, width, height); use robot type: mujoco"
+            )
         self.settings = settings
         self.robot = robot
         self._seq = 0
@@ -397,14 +472,18 @@ class MujocoVideoSource(VideoSource):
         if isinstance(have, (tuple, list)):
             missing = [c for c in s.cameras if c not in have]
             if missing:
-                raise DeviceError(f"mujoco video: the scene has no camera {', '.join(map(repr, missing))}; it has: "
-                                  f"{', '.join(have) or '(none)'}")
+                raise DeviceError(
+                    f"mujoco video: the scene has no camera {', '.join(map(repr, missing))}; it has: "
+                    f"{', '.join(have) or '(none)'}"
+                )
         if s.ipd_m is not None:
             setter = getattr(self.robot, "set_camera_ipd", None)
             if not callable(setter):
-                raise DeviceError(f"mujoco video: ipd_m is set, but robot {type(self.robot).__name__} cannot move "
-                                  f"its cameras (no set_camera_ipd(cameras, ipd_m)); remove ipd_m to use the "
-                                  f"model's baseline")
+                raise DeviceError(
+                    f"mujoco video: ipd_m is set, but robot {type(self.robot).__name__} cannot move "
+                    f"its cameras (no set_camera_ipd(cameras, ipd_m)); remove ipd_m to use the "
+                    f"model's baseline"
+                )
             setter(tuple(s.cameras), float(s.ipd_m))
         self._next = time.monotonic_ns()
 
@@ -421,11 +500,15 @@ class MujocoVideoSource(VideoSource):
         try:
             eyes = [np.asarray(self.robot.render(cam, s.width, s.height)) for cam in s.cameras]
         except (KeyError, ValueError) as exc:
-            raise DeviceError(f"mujoco video: cannot render camera(s) {', '.join(s.cameras)}: {exc}") from None
+            raise DeviceError(
+                f"mujoco video: cannot render camera(s) {', '.join(s.cameras)}: {exc}"
+            ) from None
         for cam, eye in zip(s.cameras, eyes):
             if eye.shape != (s.height, s.width, 3) or eye.dtype != np.uint8:
-                raise DeviceError(f"mujoco video: camera {cam!r} rendered {eye.shape} {eye.dtype}, expected "
-                                  f"({s.height}, {s.width}, 3) uint8")
+                raise DeviceError(
+                    f"mujoco video: camera {cam!r} rendered {eye.shape} {eye.dtype}, expected "
+                    f"({s.height}, {s.width}, 3) uint8"
+                )
         image = eyes[0] if len(eyes) == 1 else np.hstack(eyes)
         self._seq += 1
         self.frames += 1
@@ -446,13 +529,29 @@ class MujocoVideoSource(VideoSource):
 @hookimpl
 def xrtk_video_sources() -> list[Plugin]:
     return [
-        Plugin("synthetic", SyntheticVideoSource, SyntheticVideoSettings,
-               "moving test pattern with frame number and capture time in the pixels (latency tests)"),
+        Plugin(
+            "synthetic",
+            SyntheticVideoSource,
+            SyntheticVideoSettings,
+            "moving test pattern with frame number and capture time in the pixels (latency tests)",
+        ),
         Plugin("uvc", UVCSource, UVCSettings, "UVC/V4L2 camera through OpenCV: one camera or a stereo pair"),
-        Plugin("zed-mini", ZedMiniSource, ZedMiniSettings,
-               "ZED Mini as a UVC camera: side by side 2560x720@60 and its other modes (no ZED SDK)"),
-        Plugin("pico-camera", PicoCameraSource, PicoCameraSettings,
-               "the cameras of a PICO on the robot: OPEN_CAMERA 'VR', receive and decode its H.264"),
-        Plugin("mujoco", MujocoVideoSource, MujocoVideoSettings,
-               "stereo render of the simulated robot's head camera pair (side by side)"),
+        Plugin(
+            "zed-mini",
+            ZedMiniSource,
+            ZedMiniSettings,
+            "ZED Mini as a UVC camera: side by side 2560x720@60 and its other modes (no ZED SDK)",
+        ),
+        Plugin(
+            "pico-camera",
+            PicoCameraSource,
+            PicoCameraSettings,
+            "the cameras of a PICO on the robot: OPEN_CAMERA 'VR', receive and decode its H.264",
+        ),
+        Plugin(
+            "mujoco",
+            MujocoVideoSource,
+            MujocoVideoSettings,
+            "stereo render of the simulated robot's head camera pair (side by side)",
+        ),
     ]

@@ -1,0 +1,227 @@
+"""Video sources without hardware: synthetic, uvc/zed-mini from video files, mujoco with a render stub.
+
+Also the encoder wrapper (IDR interval, SPS/PPS at every IDR, one access unit per frame) and the
+pattern code, and that every piece is registered through the entry points.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+from xrtk.devices.video.codec import EncoderConfig, H264Decoder, H264Encoder, nal_types, rgb_to_i420
+from xrtk.devices.video.pattern import PatternGenerator, draw_code, read_code
+from xrtk.devices.video.sources import (
+    MujocoVideoSettings,
+    MujocoVideoSource,
+    SyntheticVideoSettings,
+    SyntheticVideoSource,
+    UVCSettings,
+    UVCSource,
+    ZedMiniSettings,
+    ZedMiniSource,
+)
+from xrtk.errors import ConfigError, DeviceError
+from xrtk.interfaces import BuildContext
+from xrtk.settings import from_dict
+
+
+def test_pattern_code_roundtrip_and_crc():
+    img = np.zeros((180, 320, 3), np.uint8)
+    draw_code(img, 123456, 987654321012345)
+    assert read_code(img) == (123456, 987654321012345)
+    img[2, 2] = 0 if img[2, 2, 0] else 255  # one corner pixel is not a block centre: still fine
+    assert read_code(img) == (123456, 987654321012345)
+    bw = 320 / 40
+    x = int(5.5 * bw)
+    img[0:4, x - 2 : x + 3] = 255 - img[2, x]  # flip a bit: the CRC catches it
+    assert read_code(img) is None
+    assert read_code(np.full((180, 320), 128, np.uint8)) is None
+
+
+def test_synthetic_source_frames_and_schedule():
+    src = SyntheticVideoSource(from_dict(SyntheticVideoSettings, {"width": 320, "height": 180, "fps": 100}))
+    src.name = "syn"
+    src.connect()
+    frames = [src.read(timeout=1.0) for _ in range(5)]
+    assert all(f is not None for f in frames)
+    assert [f.seq for f in frames] == list(range(5))
+    f = frames[-1]
+    assert (
+        f.image.shape == (180, 320, 3)
+        and f.image.dtype == np.uint8
+        and f.layout == "sbs"
+        and f.camera == "syn"
+    )
+    assert read_code(f.image, 160) == (4, f.capture_ns)
+    assert not np.array_equal(frames[0].image[100:, 200:], frames[1].image[100:, 200:])  # it moves
+    assert src.shape == (180, 320) and src.fps == 100
+    time.sleep(0.05)  # a late reader skips slots instead of bursting old frames
+    g = src.read(timeout=1.0)
+    assert g is not None and g.seq > 5 and src.skipped >= 3
+
+
+def test_synthetic_source_timeout_and_mono():
+    src = SyntheticVideoSource(
+        from_dict(SyntheticVideoSettings, {"width": 64, "height": 48, "fps": 0.5, "layout": "mono"})
+    )
+    src.connect()
+    assert src.read(timeout=1.0).layout == "mono"
+    t = time.monotonic()
+    assert src.read(timeout=0.05) is None  # next frame is 2 s away
+    assert time.monotonic() - t < 1.0
+    with pytest.raises(ConfigError, match="even"):
+        from_dict(SyntheticVideoSettings, {"width": 321})
+
+
+def _write_video(path, w, h, n=5, color=(0, 0, 255)):
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (w, h))
+    assert wr.isOpened()
+    for i in range(n):
+        img = np.zeros((h, w, 3), np.uint8)
+        img[:] = color
+        wr.write(img)
+    wr.release()
+
+
+def test_uvc_source_mono_and_stereo_pair(tmp_path):
+    left, right = tmp_path / "l.avi", tmp_path / "r.avi"
+    _write_video(left, 64, 48, color=(0, 0, 255))  # BGR red
+    _write_video(right, 64, 48, color=(255, 0, 0))  # BGR blue
+    mono = UVCSource(from_dict(UVCSettings, {"device": str(left), "width": 0, "height": 0}))
+    with mono:
+        f = mono.read()
+        assert f.image.shape == (48, 64, 3) and f.layout == "mono"
+        assert f.image[20, 20, 0] > 200 and f.image[20, 20, 2] < 50  # RGB out
+    pair = UVCSource(
+        from_dict(UVCSettings, {"device": str(left), "right_device": str(right), "width": 0, "height": 0})
+    )
+    with pair:
+        f = pair.read()
+        assert f.image.shape == (48, 128, 3) and f.layout == "sbs" and pair.shape == (48, 128)
+        assert f.image[20, 10, 0] > 200 and f.image[20, 100, 2] > 200  # left red, right blue
+
+
+def test_uvc_missing_device(tmp_path):
+    src = UVCSource(from_dict(UVCSettings, {"device": str(tmp_path / "nope.avi")}))
+    with pytest.raises(DeviceError, match="cannot open camera"):
+        src.connect()
+    src.close()
+    with pytest.raises(DeviceError, match="before connect"):
+        src.read()
+
+
+def test_zed_mini_modes(tmp_path):
+    with pytest.raises(ConfigError, match="HD720 .*2560x720.* at 15, 30, 60 fps, not 100"):
+        from_dict(ZedMiniSettings, {"fps": 100})
+    with pytest.raises(ConfigError, match="choose one of"):
+        from_dict(ZedMiniSettings, {"resolution": "4K"})
+    assert from_dict(ZedMiniSettings, {"resolution": "VGA", "fps": 100}).fps == 100
+    path = tmp_path / "zed.avi"
+    _write_video(path, 128, 36)
+    src = ZedMiniSource(from_dict(ZedMiniSettings, {"device": str(path)}))
+    with src:
+        f = src.read()
+        assert f.layout == "sbs" and f.image.shape == (36, 128, 3)
+
+
+class FakeSimRobot:
+    cameras = ("head_left", "head_right", "wrist")
+
+    def __init__(self):
+        self.ipd = None
+
+    def render(self, camera, width, height):
+        img = np.zeros((height, width, 3), np.uint8)
+        img[..., 0 if camera == "head_left" else 2] = 200
+        return img
+
+
+class FakeSimRobotWithIpd(FakeSimRobot):
+    def set_camera_ipd(self, cameras, ipd_m):
+        self.ipd = (cameras, ipd_m)
+
+
+def test_mujoco_source_side_by_side():
+    src = MujocoVideoSource(
+        from_dict(MujocoVideoSettings, {"width": 32, "height": 24, "fps": 200}),
+        BuildContext(robot=FakeSimRobot()),
+    )
+    with src:
+        f = src.read()
+    assert f.image.shape == (24, 64, 3) and f.layout == "sbs" and src.shape == (24, 64)
+    assert f.image[0, 0, 0] == 200 and f.image[0, 40, 2] == 200
+
+
+def test_mujoco_source_needs_a_mujoco_robot():
+    with pytest.raises(ValueError, match="has no render.*use robot type: mujoco"):
+        MujocoVideoSource(MujocoVideoSettings(), BuildContext(robot=object()))
+    with pytest.raises(ValueError, match="no robot"):
+        MujocoVideoSource(MujocoVideoSettings(), BuildContext())
+
+
+def test_mujoco_source_camera_names_and_ipd():
+    bad = MujocoVideoSource(
+        from_dict(MujocoVideoSettings, {"cameras": ["head_left", "eye"]}), BuildContext(robot=FakeSimRobot())
+    )
+    with pytest.raises(DeviceError, match="no camera 'eye'; it has: head_left, head_right, wrist"):
+        bad.connect()
+    no_ipd = MujocoVideoSource(
+        from_dict(MujocoVideoSettings, {"ipd_m": 0.064}), BuildContext(robot=FakeSimRobot())
+    )
+    with pytest.raises(DeviceError, match="cannot move its cameras"):
+        no_ipd.connect()
+    robot = FakeSimRobotWithIpd()
+    MujocoVideoSource(from_dict(MujocoVideoSettings, {"ipd_m": 0.064}), BuildContext(robot=robot)).connect()
+    assert robot.ipd == (("head_left", "head_right"), 0.064)
+    with pytest.raises(ConfigError, match="one \\(mono\\) or two"):
+        from_dict(MujocoVideoSettings, {"cameras": ["a", "b", "c"]})
+
+
+def test_encoder_idr_interval_and_in_band_headers():
+    w, h = 128, 96
+    enc = H264Encoder(EncoderConfig(w, h, fps=30, bitrate=200_000, idr_interval=10))
+    dec = H264Decoder()
+    gen = PatternGenerator(w, h, stereo=False)
+    idr_at = []
+    for i in range(25):
+        units = enc.encode(rgb_to_i420(gen.frame(i, i)), capture_ns=i * 33_333_333)
+        assert len(units) == 1  # zerolatency: one access unit per frame, at once
+        types = nal_types(units[0])
+        assert units[0].startswith(b"\x00\x00\x00\x01")
+        if 5 in types:
+            idr_at.append(i)
+            assert 7 in types and 8 in types  # SPS/PPS repeated in band
+        assert len(dec.decode(units[0])) == 1
+    assert idr_at == [0, 10, 20]
+    assert units[0][4] & 0x1F in (1, 5)
+    enc.request_idr()
+    assert 5 in nal_types(enc.encode(rgb_to_i420(gen.frame(25, 25)))[0])
+    with pytest.raises(ValueError, match="even"):
+        H264Encoder(EncoderConfig(127, 96))
+
+
+def test_encoder_baseline_profile():
+    enc = H264Encoder(EncoderConfig(64, 64, bitrate=100_000))
+    au = enc.encode(rgb_to_i420(np.zeros((64, 64, 3), np.uint8)))[0]
+    sps = au.index(b"\x00\x00\x01\x67") + 4
+    assert au[sps] == 66  # profile_idc 66 = baseline
+    assert au[sps + 1] & 0x40  # constraint_set1: constrained baseline
+
+
+def test_decoder_counts_garbage_instead_of_raising():
+    dec = H264Decoder()
+    assert dec.decode(b"\x00\x00\x00\x01\x65" + b"\xff" * 50) == []  # an IDR slice with no SPS/PPS
+    assert dec.decode(b"\x00\x00\x00\x01\x67" + b"\xff" * 50) == []  # a corrupt SPS
+    assert dec.errors == 2
+
+
+def test_plugins_are_registered():
+    from xrtk.registry import default_registry
+
+    reg = default_registry()
+    assert {"synthetic", "uvc", "zed-mini", "pico-camera", "mujoco"} <= set(reg.names("video-source"))
+    assert {"headset", "browser"} <= set(reg.names("video-sink"))
+    assert "video" in reg.commands and "video" in reg.benchmarks
