@@ -1,0 +1,158 @@
+"""Control mode ``hand``: OpenXR hand tracking -> dexterous robot hand joints, per side.
+
+Each tick with fresh, confident hand data: 26 OpenXR joints -> 21 keypoints in the robot hand's
+wrist frame -> retargeting (backend ``fast`` or ``dex-retargeting``, one settings format) -> joint
+targets (coupled/mimic joints derived from their source). A stale, inactive or low-confidence hand
+writes nothing, so the hand holds its last pose. Solves only when the hand data changed (the
+hand-tracking rate), not every control tick.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from xrtk.interfaces import BuildContext, ControlMode
+from xrtk.plugins.hand.keypoints import DEFAULT_HAND_ROTATION, FINGERS, confidence, hand_keypoints
+from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec
+from xrtk.types import RobotCommand, RobotState, XRFrame
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass
+class HandModelSettings:
+    """One robot hand; empty fields default from the robot description (``hands``, ``hand_urdf`` and
+    ``extras["hands"][side]`` with these same keys)."""
+
+    urdf: str = field(default="", metadata={"doc": "hand URDF (default: description.hand_urdf[side] or .urdf)"})
+    joints: list[str] | None = field(default=None, metadata={"doc": "hand joints (default: description.hands[side])"})
+    wrist_frame: str = field(default="", metadata={"doc": "robot link that corresponds to the human wrist"})
+    wrist_offset: Vec3 | None = field(default=None, metadata={"doc": "human wrist in wrist_frame coordinates (m)"})
+    fingertips: list[str] | None = field(default=None, metadata={"doc": "robot fingertip links, in finger order"})
+    fingers: list[str] | None = field(default=None, metadata={"doc": "human finger of each fingertip (thumb, index, ...)"})
+    rotation: list[list[float]] | None = field(default=None, metadata={
+        "doc": "3x3: OpenXR hand-local axes -> robot wrist-frame axes (default: fingers +Z, palm +X, thumb +Y)"})
+    origin_links: list[str] | None = field(default=None, metadata={"doc": "vector target: robot origin links"})
+    task_links: list[str] | None = field(default=None, metadata={"doc": "vector target: robot task links"})
+    human_origin: list[int] | None = field(default=None, metadata={"doc": "vector target: MANO keypoints (0..20)"})
+    human_task: list[int] | None = field(default=None, metadata={"doc": "vector target: MANO keypoints (0..20)"})
+
+
+@dataclass
+class HandSettings:
+    """Hand retargeting (the paper's objective: alpha scales the human, beta smooths)."""
+
+    backend: Literal["fast", "dex-retargeting"] = field(default="fast", metadata={
+        "doc": "fast (Pinocchio + box QP) or dex-retargeting (needs pip install 'xrtk[dex]')"})
+    target: Literal["vector", "position", "dexpilot"] = field(default="vector", metadata={"doc": "target set"})
+    alpha: float = field(default=1.0, metadata={"doc": "human-to-robot scale (calibrate per operator)", "min": 0.0})
+    beta: float = field(default=4e-3, metadata={"doc": "weight of ||q - q_prev||^2 (smoothness)", "min": 0.0})
+    huber_delta: float = field(default=0.02, metadata={"doc": "Huber loss threshold (m)", "min": 1e-6})
+    project_dist: float = field(default=0.03, metadata={"doc": "dexpilot: pinch below this distance (m)", "min": 0.0})
+    escape_dist: float = field(default=0.05, metadata={"doc": "dexpilot: release above this distance (m)", "min": 0.0})
+    iterations: int = field(default=1, metadata={"doc": "fast: Gauss-Newton steps per solve", "min": 1})
+    min_confidence: float = field(default=0.9, metadata={
+        "doc": "hold the last pose when fewer keypoints are valid than this fraction", "min": 0.0, "max": 1.0})
+    sides: list[str] | None = field(default=None, metadata={"doc": "hands to drive (default: every hand of the robot)"})
+    hands: dict[str, HandModelSettings] = field(default_factory=dict, metadata={"doc": "per-side hand models"})
+
+
+class _Side:
+    def __init__(self, side: str, spec: RetargetSpec, retargeter, rotation: np.ndarray, idx: np.ndarray,
+                 names: tuple[str, ...]):
+        self.side, self.spec, self.r, self.rotation, self.idx, self.names = side, spec, retargeter, rotation, idx, names
+        self.last_seq = None
+        self.solves = 0
+        self.held = 0
+        self.solve_ns = 0
+        self.err_sum = 0.0
+
+
+class HandMode(ControlMode):
+    """Dexterous hand retargeting for each robot hand; holds on stale or low-confidence tracking."""
+
+    def __init__(self, settings: HandSettings, ctx: BuildContext):
+        self.s = s = settings
+        desc = ctx.description
+        if desc is None:
+            raise ValueError("hand needs a robot description")
+        sides = list(s.sides) if s.sides else list(desc.hands or s.hands)
+        if not sides:
+            raise ValueError(f"robot {desc.name!r} has no hands; name them in hands: <side>: {{...}}")
+        extras = (desc.extras or {}).get("hands", {})
+        self.sides: dict[str, _Side] = {}
+        for side in sides:
+            cfg = s.hands.get(side, HandModelSettings())
+            base = extras.get(side, {})
+
+            def pick(key, default=None, cfg=cfg, base=base):
+                v = getattr(cfg, key)
+                return v if v not in (None, "", []) else base.get(key, default)
+
+            urdf = pick("urdf") or desc.hand_urdf.get(side) or desc.urdf
+            joints = tuple(pick("joints") or desc.hands.get(side, ()))
+            wrist = pick("wrist_frame")
+            tips = tuple(pick("fingertips") or ())
+            if not (urdf and joints and wrist and tips):
+                raise ValueError(f"hands.{side}: need urdf, joints, wrist_frame and fingertips "
+                                 "(from the settings or the robot description)")
+            fingers = tuple(pick("fingers") or FINGERS[: len(tips)])
+            spec = RetargetSpec(
+                str(ctx.resolve(urdf)), joints, wrist, tips, fingers, tuple(pick("wrist_offset") or (0.0, 0.0, 0.0)),
+                s.target, tuple(pick("origin_links") or ()), tuple(pick("task_links") or ()),
+                tuple(pick("human_origin") or ()), tuple(pick("human_task") or ()), s.alpha, s.beta, s.huber_delta,
+                s.project_dist, s.escape_dist)
+            rotation = np.array(pick("rotation") or DEFAULT_HAND_ROTATION, dtype=float)
+            if rotation.shape != (3, 3) or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6):
+                raise ValueError(f"hands.{side}.rotation is not a 3x3 rotation")
+            r = FastRetargeter(spec, s.iterations) if s.backend == "fast" else DexRetargeter(spec)
+            names = tuple(j for j in joints if j in desc.joint_names)
+            missing = [j for j in joints if j not in desc.joint_names]
+            if missing:
+                raise ValueError(f"hands.{side}: robot {desc.name!r} has no joint(s) {', '.join(missing)}")
+            self.sides[side] = _Side(side, spec, r, rotation, desc.indices(names), names)
+        self._owned = tuple(j for sd in self.sides.values() for j in sd.names)
+
+    @property
+    def owned_joints(self) -> tuple[str, ...]:
+        return self._owned
+
+    def reset(self) -> None:
+        for sd in self.sides.values():
+            sd.last_seq = None
+
+    def update(self, frame: XRFrame | None, state: RobotState, command: RobotCommand, dt: float) -> None:
+        if frame is None:
+            return
+        for sd in self.sides.values():
+            hand = frame.hand(sd.side)
+            if (hand is None or not hand.active or not hand.fresh
+                    or confidence(hand.flags) < self.s.min_confidence):
+                sd.held += 1
+                continue  # hold the last pose
+            key = (frame.seq, hand.updated_ns)
+            if key == sd.last_seq:
+                continue  # no new hand sample: the last targets stand
+            sd.last_seq = key
+            t0 = time.perf_counter_ns()
+            kp = hand_keypoints(hand.poses, sd.rotation)
+            human = sd.spec.human_vectors(kp)
+            z = sd.r.retarget(human) if isinstance(sd.r, FastRetargeter) else sd.r.retarget(human, kp)
+            q = sd.r.hand.joint_values(z, sd.names)
+            sd.solve_ns += time.perf_counter_ns() - t0
+            sd.solves += 1
+            command.position[sd.idx] = q
+
+    def report(self) -> dict:
+        return {side: {"retargets": sd.solves, "held_ticks": sd.held,
+                       "solve_us_mean": round(sd.solve_ns / max(sd.solves, 1) / 1e3, 1)}
+                for side, sd in self.sides.items()}
+
+    def close(self) -> None:
+        for sd in self.sides.values():
+            if hasattr(sd.r, "close"):
+                sd.r.close()

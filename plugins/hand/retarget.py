@@ -1,0 +1,400 @@
+"""Hand retargeting: human keypoints -> robot hand joints, with the paper's objective
+
+    min_q  1/N sum_i h( ||alpha v_i - f_i(q)|| ) + beta ||q - q_prev||^2    s.t.  q_lower <= q <= q_upper
+
+(h: the smooth-L1 / Huber loss with ``huber_delta``). ``v_i`` are human vectors between keypoints
+(``vector``), keypoint positions relative to the wrist (``position``), or DexPilot-style vectors
+(wrist to each fingertip plus every fingertip pair; a pair the operator pinches closer than
+``project_dist`` is pulled to ``eta`` apart with a high weight until it opens beyond ``escape_dist``).
+``f_i(q)`` are the same vectors between robot links, in the robot hand's wrist frame.
+
+:class:`RetargetSpec` is the one description both backends read: ``fast`` (Pinocchio Jacobians,
+a few Gauss-Newton / IRLS steps each solving a box-constrained QP by a small active-set method)
+and ``dex-retargeting`` (the paper's library: nlopt SLSQP with torch gradients; optional extra).
+Mimic (coupled) joints are resolved from the URDF: only independent joints are variables and the
+coupled ones are computed as ``multiplier * q_source + offset``.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from xrtk.plugins.hand.keypoints import FINGERS, TIP
+from xrtk.plugins.ik.model import import_pinocchio, kinematic_urdf
+
+WRIST_LINK = "xrtk_wrist"
+
+
+@dataclass
+class RetargetSpec:
+    """A retargeting problem. Links are robot URDF links; human indices are MANO keypoints (0..20)."""
+
+    urdf: str
+    joints: tuple[str, ...]  # the robot hand joints to solve (mimic joints among them are derived)
+    wrist_frame: str  # robot link the human wrist corresponds to
+    fingertips: tuple[str, ...]  # robot fingertip links, in finger order
+    fingers: tuple[str, ...] = ("thumb", "index", "middle", "ring", "little")
+    wrist_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # human wrist in wrist_frame coordinates (m)
+    target: str = "vector"  # vector | position | dexpilot
+    origin_links: tuple[str, ...] = ()  # vector: explicit pairs (default: wrist -> each fingertip)
+    task_links: tuple[str, ...] = ()
+    human_origin: tuple[int, ...] = ()
+    human_task: tuple[int, ...] = ()
+    alpha: float = 1.0
+    beta: float = 4e-3
+    huber_delta: float = 0.02
+    project_dist: float = 0.03
+    escape_dist: float = 0.05
+    eta: float = 1e-4
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.target not in ("vector", "position", "dexpilot"):
+            raise ValueError(f"target {self.target!r}: choose one of: vector, position, dexpilot")
+        if len(self.fingers) < len(self.fingertips):
+            raise ValueError("fewer human fingers than robot fingertips")
+        for f in self.fingers:
+            if f not in FINGERS:
+                raise ValueError(f"unknown finger {f!r}; choose one of: {', '.join(FINGERS)}")
+
+    def pairs(self) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
+        """(robot origin links, robot task links, human origin indices, human task indices)."""
+        tips = list(self.fingertips)
+        htips = [TIP[f] for f in self.fingers[: len(tips)]]
+        if self.target == "position":
+            return [WRIST_LINK] * len(tips), tips, np.zeros(len(tips), int), np.array(htips)
+        if self.target == "vector" and self.origin_links:
+            return (list(self.origin_links), list(self.task_links), np.array(self.human_origin, int),
+                    np.array(self.human_task, int))
+        if self.target == "vector":
+            return [WRIST_LINK] * len(tips), tips, np.zeros(len(tips), int), np.array(htips)
+        # dexpilot: fingertip pairs first, then wrist -> fingertips
+        o, t, ho, ht = [], [], [], []
+        n = len(tips)
+        for i in range(n):
+            for j in range(i + 1, n):
+                o.append(tips[j]); t.append(tips[i]); ho.append(htips[j]); ht.append(htips[i])  # noqa: E702
+        for i in range(n):
+            o.append(WRIST_LINK); t.append(tips[i]); ho.append(0); ht.append(htips[i])  # noqa: E702
+        return o, t, np.array(ho), np.array(ht)
+
+    def human_vectors(self, keypoints: np.ndarray) -> np.ndarray:
+        """(N, 3) human target vectors (before alpha) from (21, 3) keypoints in the hand frame."""
+        _, _, ho, ht = self.pairs()
+        return keypoints[ht] - keypoints[ho]
+
+
+def urdf_with_wrist(spec: RetargetSpec) -> str:
+    """The hand URDF (geometry stripped) with a fixed ``xrtk_wrist`` link at the human wrist."""
+    root = ET.fromstring(kinematic_urdf(spec.urdf))
+    ET.SubElement(root, "link", name=WRIST_LINK)
+    j = ET.SubElement(root, "joint", name=WRIST_LINK + "_joint", type="fixed")
+    ET.SubElement(j, "parent", link=spec.wrist_frame)
+    ET.SubElement(j, "child", link=WRIST_LINK)
+    ET.SubElement(j, "origin", xyz=" ".join(str(v) for v in spec.wrist_offset), rpy="0 0 0")
+    return ET.tostring(root, encoding="unicode")
+
+
+def mimic_joints(urdf_text: str) -> dict[str, tuple[str, float, float]]:
+    """{mimic joint: (source joint, multiplier, offset)} from a URDF. A source name that does not
+    exist is retried with the mimic joint's own prefix (some URDFs drop it: ``index_q1`` for
+    ``Right_index_q1``)."""
+    root = ET.fromstring(urdf_text)
+    names = {j.get("name") for j in root.iter("joint")}
+    out = {}
+    for j in root.iter("joint"):
+        m = j.find("mimic")
+        if m is None:
+            continue
+        name, src = j.get("name"), m.get("joint", "").strip()
+        if src not in names:
+            cands = [n for n in names if n.endswith(src) and name.startswith(n[: len(n) - len(src)])]
+            if len(cands) == 1:
+                src = cands[0]
+        out[name] = (src, float(m.get("multiplier", "1").strip()), float(m.get("offset", "0").strip()))
+    return out
+
+
+class HandModel:
+    """Pinocchio model of the hand with the independent-joint parametrisation ``q = E z + c``."""
+
+    def __init__(self, spec: RetargetSpec):
+        pin = import_pinocchio()
+        self.pin = pin
+        self.spec = spec
+        text = urdf_with_wrist(spec)
+        self.model = pin.buildModelFromXML(text)
+        self.data = self.model.createData()
+        self.mimic = {k: v for k, v in mimic_joints(text).items() if self.model.existJointName(k)}
+        for name in spec.joints:
+            if not self.model.existJointName(name):
+                raise KeyError(f"{Path(spec.urdf).name} has no joint {name!r}")
+        self.independent = [j for j in spec.joints if j not in self.mimic]
+        for m, (src, _, _) in self.mimic.items():
+            if src not in self.independent and self.model.existJointName(src):
+                self.independent.append(src)
+        nz, nv = len(self.independent), self.model.nv
+        self.E = np.zeros((nv, nz))
+        self.c = np.zeros(self.model.nq)
+        self.zq = np.array([self.model.joints[self.model.getJointId(j)].idx_q for j in self.independent])
+        for k, j in enumerate(self.independent):
+            self.E[self.model.joints[self.model.getJointId(j)].idx_v, k] = 1.0
+        self.mq, self.msrc, self.mmul, self.moff = [], [], [], []
+        for m, (src, mul, off) in self.mimic.items():
+            k = self.independent.index(src)
+            jm = self.model.joints[self.model.getJointId(m)]
+            self.E[jm.idx_v, k] = mul
+            self.mq.append(jm.idx_q); self.msrc.append(k); self.mmul.append(mul); self.moff.append(off)  # noqa: E702
+        self.mq, self.msrc = np.array(self.mq, int), np.array(self.msrc, int)
+        self.mmul, self.moff = np.array(self.mmul), np.array(self.moff)
+        lo = self.model.lowerPositionLimit[self.zq].copy()
+        hi = self.model.upperPositionLimit[self.zq].copy()
+        self.lower = np.where(np.isfinite(lo), lo, -np.pi)
+        self.upper = np.where(np.isfinite(hi), hi, np.pi)
+        # mimic joints' own limits restrict their source: l_m <= mul z + off <= u_m
+        for i, k in enumerate(self.msrc):
+            lm, um = self.model.lowerPositionLimit[self.mq[i]], self.model.upperPositionLimit[self.mq[i]]
+            a, b = sorted(((lm - self.moff[i]) / self.mmul[i], (um - self.moff[i]) / self.mmul[i]))
+            self.lower[k], self.upper[k] = max(self.lower[k], a), min(self.upper[k], b)
+        self.q = pin.neutral(self.model)
+        self.wrist_id = self.model.getFrameId(WRIST_LINK)
+        o, t, _, _ = spec.pairs()
+        self.links = sorted(set(o) | set(t))
+        for link in self.links:
+            if not self.model.existFrame(link):
+                raise KeyError(f"{Path(spec.urdf).name} has no link {link!r}")
+        self.link_ids = [self.model.getFrameId(n) for n in self.links]
+        self._rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        self.cols = np.flatnonzero(np.abs(self.E).sum(axis=1) > 0)  # velocity columns of hand joints
+        self.Ec = self.E[self.cols]
+        self.origin = np.array([self.links.index(n) for n in o])
+        self.task = np.array([self.links.index(n) for n in t])
+
+    def full_q(self, z: np.ndarray) -> np.ndarray:
+        q = self.q
+        q[self.zq] = z
+        if len(self.mq):
+            q[self.mq] = self.mmul * z[self.msrc] + self.moff
+        return q
+
+    def joint_values(self, z: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+        """Positions of ``names`` (independent or mimic joints) for independent values ``z``."""
+        q = self.full_q(z)
+        return np.array([q[self.model.joints[self.model.getJointId(n)].idx_q] for n in names])
+
+    def vectors(self, z: np.ndarray, jacobians: bool = False):
+        """Robot vectors f_i(q) (N, 3) in the wrist frame, and their Jacobians (N, 3, nz) if asked."""
+        pin, m, d = self.pin, self.model, self.data
+        q = self.full_q(z)
+        if jacobians:
+            pin.computeJointJacobians(m, d, q)
+            pin.updateFramePlacements(m, d)
+        else:
+            pin.framesForwardKinematics(m, d, q)
+        oMf = d.oMf
+        w = oMf[self.wrist_id]
+        rw, pw = w.rotation, w.translation
+        pos = (np.array([oMf[i].translation for i in self.link_ids]) - pw) @ rw
+        vec = pos[self.task] - pos[self.origin]
+        if not jacobians:
+            return vec, None
+        rf = self._rf
+        jw = pin.getFrameJacobian(m, d, self.wrist_id, rf)[:3]
+        jl = np.array([pin.getFrameJacobian(m, d, fid, rf)[:3] for fid in self.link_ids]) - jw
+        # (links, 3, nv) -> wrist axes and independent joints; the wrist does not move with hand joints
+        jz = rw.T @ (jl[:, :, self.cols] @ self.Ec)
+        return vec, jz[self.task] - jz[self.origin]
+
+
+def box_qp(H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray, fixed: np.ndarray | None = None,
+           iters: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """min 1/2 x^T H x + g^T x s.t. lb <= x <= ub (H positive definite), by a primal active-set method.
+
+    ``fixed`` is a guess of the variables at a bound (warm start: last tick's active set). Returns
+    (x, the active set)."""
+    if fixed is None or not fixed.any():
+        x = np.linalg.solve(H, -g)
+        if np.all(x >= lb) and np.all(x <= ub):
+            return x, np.zeros(len(g), bool)
+        fixed = (x <= lb) | (x >= ub)
+        x = np.clip(x, lb, ub)
+    else:
+        fixed = fixed.copy()
+        x = np.clip(np.zeros(len(g)), lb, ub)
+        # a variable guessed at a bound sits on the nearer one
+        x[fixed] = np.where(np.abs(lb[fixed]) < np.abs(ub[fixed]), lb[fixed], ub[fixed])
+    for _ in range(iters):
+        free = ~fixed
+        xf = x.copy()
+        if free.any():
+            Hf = H[free]
+            xf[free] = np.linalg.solve(Hf[:, free], -(g[free] + Hf[:, fixed] @ x[fixed]))
+        viol = free & ((xf < lb - 1e-12) | (xf > ub + 1e-12))
+        if viol.any():
+            x = np.clip(xf, lb, ub)
+            fixed |= viol
+            continue
+        x = xf
+        grad = H @ x + g  # multipliers of the bound constraints
+        release = fixed & (((x <= lb) & (grad < 0)) | ((x >= ub) & (grad > 0)) | ((x > lb) & (x < ub)))
+        if not release.any():
+            return x, fixed
+        fixed &= ~release
+    return np.clip(x, lb, ub), fixed
+
+
+class FastRetargeter:
+    """The ``fast`` backend: IRLS Gauss-Newton on the Huber objective, box QP per step, warm-started."""
+
+    name = "fast"
+
+    def __init__(self, spec: RetargetSpec, iterations: int = 1):
+        self.spec = spec
+        self.hand = HandModel(spec)
+        self.iterations = iterations
+        self.z = np.clip(np.zeros(len(self.hand.independent)), self.hand.lower, self.hand.upper)
+        self.projected = None
+        self._active: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._active = None
+        self.z = np.clip(np.zeros(len(self.hand.independent)), self.hand.lower, self.hand.upper)
+        self.projected = None
+
+    def _targets(self, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = self.spec
+        t = s.alpha * human
+        w = np.ones(len(t))
+        if s.target == "dexpilot":
+            n = len(s.fingertips)
+            npair = n * (n - 1) // 2
+            d = np.linalg.norm(human[:npair], axis=1)
+            if self.projected is None:
+                self.projected = np.zeros(npair, bool)
+                # pinch candidates: the pairs with the thumb (fingertips[0]); finger-finger pairs stay vectors
+                self._thumb_pair = np.zeros(npair, bool)
+                self._thumb_pair[: n - 1] = s.fingers[0] == "thumb"
+            hit = np.where(d < s.project_dist, True, np.where(d > s.escape_dist, False, self.projected))
+            self.projected = hit & self._thumb_pair
+            unit = human[:npair] / np.maximum(d, 1e-9)[:, None]
+            t[:npair] = np.where(self.projected[:, None], s.eta * unit, t[:npair])
+            w[:npair] = np.where(self.projected, 200.0, 1.0)
+        return t, w
+
+    def retarget(self, human: np.ndarray) -> np.ndarray:
+        """Independent joint values for human vectors ``human`` (N, 3) (see :meth:`RetargetSpec.human_vectors`)."""
+        s, hand = self.spec, self.hand
+        target, w = self._targets(human)
+        z_prev = self.z.copy()
+        z = z_prev.copy()
+        n = len(target)
+        for _ in range(self.iterations):
+            f, J = hand.vectors(z, jacobians=True)
+            r = f - target
+            d = np.linalg.norm(r, axis=1)
+            # smooth-L1 IRLS weights (mean over the N vectors, as dex-retargeting's loss)
+            iw = w * np.where(d < s.huber_delta, 1.0 / s.huber_delta, 1.0 / np.maximum(d, 1e-12)) / n
+            Jw = J * iw[:, None, None]
+            H = np.einsum("nij,nik->jk", Jw, J) + 2 * s.beta * np.eye(len(z))
+            g = np.einsum("nij,ni->j", Jw, r) + 2 * s.beta * (z - z_prev)
+            dz, self._active = box_qp(H, g, hand.lower - z, hand.upper - z, self._active)
+            z = z + dz
+        self.z = z
+        return z
+
+    def fingertip_error(self, keypoints: np.ndarray) -> np.ndarray:
+        """Per-fingertip distance (m) between robot wrist->tip vectors and alpha * the human's."""
+        return fingertip_error(self.hand, self.z, self.spec, keypoints)
+
+
+def fingertip_error(hand: HandModel, z: np.ndarray, spec: RetargetSpec, keypoints: np.ndarray) -> np.ndarray:
+    """||f_tip(q) - alpha * (human tip - human wrist)|| per fingertip, in metres (keypoints (21, 3))."""
+    pin, m, d = hand.pin, hand.model, hand.data
+    pin.framesForwardKinematics(m, d, hand.full_q(z))
+    w = d.oMf[hand.wrist_id]
+    out = []
+    for link, finger in zip(spec.fingertips, spec.fingers):
+        p = w.rotation.T @ (d.oMf[m.getFrameId(link)].translation - w.translation)
+        out.append(np.linalg.norm(p - spec.alpha * (keypoints[TIP[finger]] - keypoints[0])))
+    return np.array(out)
+
+
+class DexRetargeter:
+    """The ``dex-retargeting`` backend on the same spec (needs ``pip install xrtk[dex]``)."""
+
+    name = "dex-retargeting"
+
+    def __init__(self, spec: RetargetSpec, low_pass_alpha: float = -1.0):
+        import tempfile
+        import warnings
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                from dex_retargeting.retargeting_config import RetargetingConfig
+        except ImportError as exc:  # pragma: no cover - depends on the optional extra
+            raise ImportError("backend dex-retargeting needs the optional extra: pip install 'xrtk[dex]'") from exc
+        self.spec = spec
+        self.hand = HandModel(spec)
+        self._tmp = tempfile.TemporaryDirectory(prefix="xrtk-dex-")
+        path = Path(self._tmp.name) / "hand.urdf"
+        path.write_text(urdf_with_wrist(spec))
+        o, t, ho, ht = spec.pairs()
+        tips = list(spec.fingertips)
+        joints = [j for j in self.hand.independent]
+        cfg = {"type": spec.target, "urdf_path": str(path), "target_joint_names": joints,
+               "scaling_factor": spec.alpha, "normal_delta": spec.beta, "huber_delta": spec.huber_delta,
+               "low_pass_alpha": low_pass_alpha}
+        if spec.target == "vector":
+            cfg.update(target_origin_link_names=o, target_task_link_names=t, target_link_human_indices=np.array([ho, ht]))
+        elif spec.target == "position":
+            cfg.update(target_link_names=tips, target_link_human_indices=np.array(ht))
+        else:
+            cfg.update(wrist_link_name=WRIST_LINK, finger_tip_link_names=tips, project_dist=spec.project_dist,
+                       escape_dist=spec.escape_dist)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.retargeting = RetargetingConfig(**cfg).build()
+        self._built_dir = None
+        names = list(self.retargeting.joint_names)
+        self.order = np.array([names.index(j) for j in joints])
+        self.z = np.zeros(len(joints))
+        # dex-retargeting's position targets live in the URDF root frame: wrist -> root, fixed
+        pin = self.hand.pin
+        pin.framesForwardKinematics(self.hand.model, self.hand.data, pin.neutral(self.hand.model))
+        self.T_root_wrist = self.hand.data.oMf[self.hand.wrist_id].homogeneous.copy()
+        self._dexpilot_pairs = None
+        if spec.target == "dexpilot":
+            self._dexpilot_pairs = self.retargeting.optimizer.target_link_human_indices
+
+    def reset(self) -> None:
+        self.retargeting.reset()
+
+    def retarget(self, human: np.ndarray, keypoints: np.ndarray | None = None) -> np.ndarray:
+        s = self.spec
+        if s.target == "position":
+            r = self.T_root_wrist
+            ref = (s.alpha * human) @ r[:3, :3].T + r[:3, 3]
+        elif s.target == "dexpilot":
+            # dex-retargeting builds its own DexPilot vectors from MANO keypoints
+            assert keypoints is not None, "dexpilot needs the 21 keypoints"
+            o, t = self._dexpilot_pairs
+            ref = keypoints[t] - keypoints[o]
+        else:
+            ref = human
+        q = self.retargeting.retarget(np.asarray(ref, dtype=float))
+        names = list(self.retargeting.optimizer.robot.dof_joint_names)
+        self.z = np.array([q[names.index(j)] for j in self.hand.independent])
+        return self.z
+
+    def fingertip_error(self, keypoints: np.ndarray) -> np.ndarray:
+        return fingertip_error(self.hand, self.z, self.spec, keypoints)
+
+    def close(self) -> None:
+        self._tmp.cleanup()
