@@ -1,0 +1,147 @@
+"""Control mode ``head-gimbal``: a 2-DoF (yaw, pitch) robot head follows the operator's head.
+
+The headset orientation (mapped into the robot world) gives a gaze direction; yaw is its heading
+about the world's up axis and pitch its elevation (positive = looking down, like a pitch joint about
++Y), both relative to a neutral pose captured on the first head sample (and again on a button).
+Roll is never used: only the gaze direction enters, so tilting the head sideways moves nothing (the
+paper drops roll against motion sickness). Then: optional short-horizon prediction (angular rate
+times ``prediction_s``, to hide actuator lag), first-order smoothing, joint limits and a velocity
+limit. Radians and seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from xrtk.hookspecs import Plugin, hookimpl
+from xrtk.interfaces import BuildContext, ControlMode
+from xrtk.types import RobotCommand, RobotState, XRFrame
+
+BUTTONS = ("none", "left_primary", "left_secondary", "right_primary", "right_secondary", "left_axis_click",
+           "right_axis_click")
+
+
+@dataclass
+class HeadGimbalSettings:
+    """Yaw/pitch head tracking. Joints default to the robot description's ``head``."""
+
+    yaw_joint: str = field(default="", metadata={"doc": "yaw joint (default: description.head[0])"})
+    pitch_joint: str = field(default="", metadata={"doc": "pitch joint (default: description.head[1])"})
+    yaw_sign: float = field(default=1.0, metadata={"doc": "+1: head turns left -> joint positive"})
+    pitch_sign: float = field(default=1.0, metadata={"doc": "+1: looking down -> joint positive"})
+    yaw_limit_deg: float | None = field(default=None, metadata={"doc": "extra symmetric limit (deg) inside the joint's"})
+    pitch_limit_deg: float | None = field(default=None, metadata={"doc": "extra symmetric limit (deg) inside the joint's"})
+    max_velocity: float | None = field(default=None, metadata={"doc": "rad/s (default: the joints' velocity limits)", "min": 0.0})
+    smoothing_s: float = field(default=0.03, metadata={"doc": "first-order smoothing time constant (s); 0 = off", "min": 0.0})
+    prediction_s: float = field(default=0.0, metadata={"doc": "extrapolate the head this far ahead (s)", "min": 0.0, "max": 0.5})
+    recenter: Literal[BUTTONS] = field(default="none", metadata={"doc": "button that captures a new neutral pose"})  # type: ignore[valid-type]
+
+
+def gaze_angles(r_robot: np.ndarray) -> tuple[float, float]:
+    """(yaw, pitch) of a head orientation in the robot world: heading of its forward (+X) axis about
+    +Z and its elevation, positive looking down. Roll about the forward axis does not change them."""
+    f = r_robot[:, 0]
+    return math.atan2(f[1], f[0]), math.atan2(-f[2], math.hypot(f[0], f[1]))
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class HeadGimbalMode(ControlMode):
+    """Head yaw/pitch joints from the headset orientation (no roll)."""
+
+    def __init__(self, settings: HeadGimbalSettings, ctx: BuildContext):
+        self.s = s = settings
+        desc = ctx.description
+        if desc is None:
+            raise ValueError("head-gimbal needs a robot description")
+        head = desc.head or ("", "")
+        yaw, pitch = s.yaw_joint or head[0], s.pitch_joint or head[1]
+        if not yaw or not pitch:
+            raise ValueError(f"robot {desc.name!r} has no head joints; set yaw_joint and pitch_joint")
+        self.joints = (yaw, pitch)
+        self.idx = desc.indices(self.joints)
+        self.mapping = ctx.mapping
+        lo, hi = np.array(desc.lower, float)[self.idx], np.array(desc.upper, float)[self.idx]
+        for k, lim in enumerate((s.yaw_limit_deg, s.pitch_limit_deg)):
+            if lim is not None:
+                lo[k], hi[k] = max(lo[k], -math.radians(lim)), min(hi[k], math.radians(lim))
+        self.lower, self.upper = lo, hi
+        vmax = np.array(desc.velocity_limit, float)[self.idx]
+        self.vmax = np.full(2, s.max_velocity) if s.max_velocity is not None else vmax
+        self.neutral: tuple[float, float] | None = None
+        self.q: np.ndarray | None = None
+        self.filtered: np.ndarray | None = None
+        self._last: tuple[float, float, float] | None = None  # (t, yaw, pitch) of the last head sample
+        self._button_was = False
+        self.recenters = 0
+        self.samples = 0
+
+    @property
+    def owned_joints(self) -> tuple[str, ...]:
+        return self.joints
+
+    def start(self, state: RobotState) -> None:
+        self.q = state.position[self.idx].copy()
+        self.filtered = None
+
+    def reset(self) -> None:
+        self._last = None
+
+    def _button(self, frame: XRFrame) -> bool:
+        if self.s.recenter == "none":
+            return False
+        side, name = self.s.recenter.split("_", 1)
+        c = frame.controller(side)
+        return bool(c is not None and getattr(c, name))
+
+    def update(self, frame: XRFrame | None, state: RobotState, command: RobotCommand, dt: float) -> None:
+        if self.q is None:
+            self.start(state)
+        if frame is None or frame.head is None:
+            return
+        assert self.q is not None
+        s = self.s
+        yaw, pitch = gaze_angles(self.mapping.orientation(frame.head.pose.rotation))
+        pressed = self._button(frame)
+        if self.neutral is None or (pressed and not self._button_was):
+            if self.neutral is not None:
+                self.recenters += 1
+            self.neutral = (yaw, pitch)
+            self._last = None
+        self._button_was = pressed
+        rel = np.array([s.yaw_sign * _wrap(yaw - self.neutral[0]), s.pitch_sign * (pitch - self.neutral[1])])
+        t = frame.recv_ns / 1e9 if frame.recv_ns else None
+        if s.prediction_s > 0 and self._last is not None and t is not None and t > self._last[0]:
+            rate = (rel - np.array(self._last[1:])) / (t - self._last[0])
+            target = rel + rate * s.prediction_s
+        else:
+            target = rel
+        if t is not None:
+            self._last = (t, float(rel[0]), float(rel[1]))
+        self.samples += 1
+        if self.filtered is None or s.smoothing_s <= 0:
+            self.filtered = target.copy()
+        else:
+            a = 1.0 - math.exp(-dt / s.smoothing_s)
+            self.filtered = self.filtered + a * (target - self.filtered)
+        goal = np.clip(self.filtered, self.lower, self.upper)
+        step = np.clip(goal - self.q, -self.vmax * dt, self.vmax * dt)
+        self.q = self.q + step
+        command.position[self.idx] = self.q
+
+    def report(self) -> dict:
+        return {"samples": self.samples, "recenters": self.recenters,
+                "yaw": round(float(self.q[0]), 4) if self.q is not None else None,
+                "pitch": round(float(self.q[1]), 4) if self.q is not None else None}
+
+
+@hookimpl
+def xrtk_control_modes() -> list[Plugin]:
+    return [Plugin("head-gimbal", HeadGimbalMode, HeadGimbalSettings,
+                   "2-DoF head (yaw, pitch) follows the headset, no roll; limits, velocity limit, smoothing, prediction")]
