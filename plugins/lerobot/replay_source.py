@@ -1,6 +1,6 @@
 """XR source ``lerobot-replay``: plays back the raw XR stream stored in a dataset episode.
 
-Frame k of the episode is served from ``k / fps`` seconds after ``connect()`` (scaled by
+Frame k of the episode is served from ``k / fps`` seconds after the first ``latest()`` call (scaled by
 ``speed``), so control modes see the operator's motion at the original timing. After the last
 frame the source stops updating (its frames go stale and the loop's watchdog holds the robot),
 unless ``loop`` is set. Used by ``xrtk retarget`` and usable in any pipeline as ``xr: {type: lerobot-replay}``.
@@ -66,7 +66,7 @@ class DatasetReplaySource(XRSource):
         self.length = ep.length
         self.fps = ds.fps
         self.task = ep.tasks[0] if ep.tasks else ""
-        self._t0 = time.monotonic_ns()
+        self._t0 = 0  # the clock starts at the first latest() (the loop's first tick), not at connect
         self._k = -1
         self.connected = True
 
@@ -79,13 +79,16 @@ class DatasetReplaySource(XRSource):
 
     @property
     def finished(self) -> bool:
-        return self.connected and not self.s.loop and time.monotonic_ns() - self._t0 >= self.duration_s * 1e9
+        return (self.connected and not self.s.loop and self._t0 > 0
+                and time.monotonic_ns() - self._t0 >= self.duration_s * 1e9)
 
     def latest(self) -> XRFrame | None:
         from xrtk.plugins.lerobot.features import unpack_xr
 
         if not self.connected or not self.length:
             return None
+        if self._t0 == 0:
+            self._t0 = time.monotonic_ns()
         period_ns = 1e9 / self.fps / self.s.speed
         n = int((time.monotonic_ns() - self._t0) // period_ns)
         k = n % self.length if self.s.loop else min(n, self.length - 1)

@@ -131,6 +131,7 @@ class VideoEncoder:
         s.options = opts
         self.stream = s
         self.frames = 0
+        self.broken = False
 
     def add(self, rgb: np.ndarray) -> None:
         import av
@@ -140,12 +141,22 @@ class VideoEncoder:
         f = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
         f.pts = self.frames
         self.frames += 1
-        for pkt in self.stream.encode(f):
-            self.container.mux(pkt)
+        try:
+            for pkt in self.stream.encode(f):
+                self.container.mux(pkt)
+        except BaseException:
+            self.broken = True
+            raise
 
     def close(self) -> None:
         c, self.container = self.container, None
         if c is None:
+            return
+        if self.broken:  # flushing a muxer whose writes failed crashes libav: just close it
+            try:
+                c.close()
+            except Exception:  # noqa: BLE001 - it is broken already
+                pass
             return
         try:
             for pkt in self.stream.encode(None):
@@ -426,14 +437,14 @@ def writer_main(conn_in: Any, conn_out: Any, cfg: dict[str, Any]) -> None:
         except BaseException as exc:  # noqa: BLE001 - report, stop recording, keep serving
             failed = True
             try:
+                conn_out.send(("error", _describe(exc), traceback.format_exc(limit=3)))
+            except OSError:
+                break
+            try:
                 if w is not None:
                     w.discard()
             except BaseException:  # noqa: BLE001
                 pass
-            try:
-                conn_out.send(("error", _describe(exc), traceback.format_exc(limit=3)))
-            except OSError:
-                break
     if w is not None and w.ring is not None:
         w.ring.close()
 

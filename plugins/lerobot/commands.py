@@ -1,0 +1,240 @@
+"""CLI: ``xrtk dataset info|validate|export|replay`` and ``xrtk retarget``."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from xrtk.errors import ConfigError, DeviceError, XrtkError
+from xrtk.hookspecs import Command, hookimpl
+
+log = logging.getLogger("xrtk.dataset")
+
+
+def _dataset(path: str):
+    from xrtk.plugins.lerobot.check import Dataset
+
+    try:
+        return Dataset(path)
+    except (OSError, ValueError, KeyError) as exc:
+        raise XrtkError(f"{path}: cannot read the dataset: {exc}") from None
+
+
+# -- xrtk dataset ---------------------------------------------------------------------------------
+def cmd_info(args: argparse.Namespace) -> int:
+    from xrtk.plugins.lerobot.check import describe
+
+    _dataset(args.path)
+    if args.json:
+        ds = _dataset(args.path)
+        print(json.dumps({"info": ds.info, "tasks": ds.tasks,
+                          "episodes": [{"episode_index": e.index, "length": e.length, "tasks": e.tasks, **e.extra}
+                                       for e in ds.episodes]}, indent=2, default=str))
+    else:
+        print(describe(args.path, episodes=args.episodes))
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from xrtk.plugins.lerobot.check import validate
+
+    rep = validate(args.path, decode_videos=not args.no_video)
+    for w in rep.warnings:
+        print(f"warning: {w}")
+    for e in rep.errors:
+        print(f"error: {e}")
+    c = rep.checked
+    if rep.ok:
+        print(f"{args.path}: ok ({c.get('episodes', 0)} episodes, {c.get('frames', 0)} frames, "
+              f"{c.get('videos', 0)} cameras)")
+        return 0
+    print(f"{args.path}: {len(rep.errors)} problem(s)")
+    return 1
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from xrtk.plugins.lerobot.check import validate
+    from xrtk.plugins.lerobot.export import export_v21
+
+    try:
+        r = export_v21(args.path, args.output, overwrite=args.overwrite)
+    except (OSError, ValueError) as exc:
+        raise XrtkError(f"export: {exc}") from None
+    rep = validate(args.output, decode_videos=False)
+    print(f"exported {r['episodes']} episodes ({r['frames']} frames, {r['videos']} videos) to {r['out']} as "
+          f"LeRobotDataset v2.1" + ("" if rep.ok else f"; validation found {len(rep.errors)} problem(s)"))
+    for e in rep.errors:
+        print(f"error: {e}")
+    return 0 if rep.ok else 1
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Drive a robot (the pipeline's, simulated by default) with the recorded actions of one episode."""
+    from xrtk.pipeline import build_pipeline, load_pipeline
+    from xrtk.types import RobotCommand
+
+    ds = _dataset(args.path)
+    if args.episode >= len(ds.episodes):
+        raise XrtkError(f"{args.path} has {len(ds.episodes)} episodes; no episode {args.episode}")
+    ep = ds.episodes[args.episode]
+    names = ds.features["action"].get("names") or []
+    data = ds.read_episode(ep, columns=["action", "observation.state", "episode_index"])
+    spec = load_pipeline(args.pipeline, args.overrides, args.registry)
+    spec.recorder = None
+    pipe = build_pipeline(spec)
+    robot = pipe.robot
+    desc = robot.description
+    missing = [n for n in desc.joint_names if n not in names]
+    if len(missing) == len(desc.joint_names):
+        raise XrtkError(f"the dataset's actions ({', '.join(names[:6])}...) name none of robot {desc.name!r}'s joints")
+    cols = [names.index(n) if n in names else -1 for n in desc.joint_names]
+    speed = args.speed
+    period = 1.0 / ds.fps / speed
+    err = []
+    robot.connect()
+    try:
+        state = robot.read()
+        t0 = time.monotonic()
+        target = state.position.copy()
+        for k in range(ep.length):
+            for i, c in enumerate(cols):
+                if c >= 0:
+                    target[i] = data["action"][k, c]
+            robot.write(RobotCommand(desc.joint_names, target.copy()))
+            delay = t0 + (k + 1) * period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            state = robot.read()
+            if k + 1 < ep.length:
+                rec = data["observation.state"][k + 1]
+                err.append([abs(state.position[i] - rec[c]) for i, c in enumerate(cols) if c >= 0])
+    finally:
+        try:
+            robot.hold()
+        finally:
+            robot.close()
+    e = np.array(err) if err else np.zeros((0, 1))
+    print(f"replayed episode {ep.index} ({ep.length} frames, {ep.length / ds.fps:.1f} s at {speed:g}x) on "
+          f"{desc.name} ({spec.robot.type})" + (f"; joints not in the dataset held: {', '.join(missing)}" if missing else ""))
+    if e.size:
+        print(f"  measured vs recorded state: mean |error| {e.mean():.4f}, max {e.max():.4f} (rad or m)")
+    return 0
+
+
+def add_dataset_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")
+    i = sub.add_parser("info", help="what a dataset holds: features, tasks, episodes (with dropped/tracking counts)")
+    i.add_argument("path")
+    i.add_argument("--episodes", type=int, default=20, help="list at most this many episodes")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    i.set_defaults(func=cmd_info)
+    v = sub.add_parser("validate", help="check schema, frame counts, the timestamp grid, videos against rows, stats")
+    v.add_argument("path")
+    v.add_argument("--no-video", action="store_true", help="only check that video files exist (do not read them)")
+    v.set_defaults(func=cmd_validate)
+    e = sub.add_parser("export", help="write the dataset in another format (lerobot-v2.1: what openpi reads)")
+    e.add_argument("path")
+    e.add_argument("--format", choices=["lerobot-v2.1"], default="lerobot-v2.1")
+    e.add_argument("--output", "-o", required=True, help="folder to write")
+    e.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
+    e.set_defaults(func=cmd_export)
+    r = sub.add_parser("replay", help="drive a robot (simulated by default) with an episode's recorded actions")
+    r.add_argument("path")
+    r.add_argument("--pipeline", default="default", help="pipeline whose robot to drive (default: default)")
+    r.add_argument("--episode", type=int, default=0)
+    r.add_argument("--speed", type=float, default=1.0, help="playback speed factor")
+    r.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
+                   help="override a pipeline field, e.g. --set robot.viewer=true")
+    r.set_defaults(func=cmd_replay)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+# -- xrtk retarget --------------------------------------------------------------------------------
+def retarget(session: str, pipeline: str | None, output: str, registry: Any, overrides: list[str] | None = None,
+             episodes: list[int] | None = None, speed: float = 1.0, quiet: bool = False) -> list[dict[str, Any]]:
+    """Run each recorded episode's XR stream through ``pipeline`` and record a new dataset at ``output``."""
+    from xrtk.loop import ControlLoop
+    from xrtk.pipeline import Section, build_pipeline, load_pipeline
+    from xrtk.plugins.lerobot.recorder import LeRobotRecorderSettings
+    from xrtk.plugins.lerobot.replay_source import DatasetReplaySettings
+
+    ds = _dataset(session)
+    if "xr.status" not in ds.features:
+        raise XrtkError(f"{session} holds no XR stream (xr.* features): record it with the lerobot recorder")
+    todo = episodes if episodes is not None else [e.index for e in ds.episodes]
+    out_root = str(Path(output).expanduser().resolve())
+    if Path(out_root).resolve() == ds.root.resolve():
+        raise XrtkError("retarget: the output must be another folder than the session")
+    results = []
+    for idx in todo:
+        if idx >= len(ds.episodes):
+            raise XrtkError(f"{session} has {len(ds.episodes)} episodes; no episode {idx}")
+        ep = ds.episodes[idx]
+        spec = load_pipeline(pipeline, overrides, registry)
+        xr_rec = registry.get("xr-source", "lerobot-replay")
+        spec.xr = Section("xr", "lerobot-replay", "xr", xr_rec,
+                          DatasetReplaySettings(root=str(ds.root), episode=idx, speed=speed), spec.xr.path,
+                          spec.xr.location)
+        task = ep.tasks[0] if ep.tasks else spec.task
+        rec_settings = dict(root=out_root, fps=ds.fps, task=task, auto_start=True, episode_s=0.0, keyboard=False,
+                            save_on_exit=True, start_stop_button="", discard_button="")
+        if spec.recorder is not None and spec.recorder.type == "lerobot":
+            spec.recorder.settings = dataclasses.replace(spec.recorder.settings, **rec_settings)
+        else:
+            rec = registry.get("recorder", "lerobot")
+            spec.recorder = Section("recorder", "lerobot", "recorder", rec, LeRobotRecorderSettings(**rec_settings),
+                                    ("recorder",), spec.xr.location)
+        pipe = build_pipeline(spec)
+        duration = ep.length / ds.fps / speed
+        if not quiet:
+            print(f"retarget: episode {idx} ({ep.length} frames, {duration:.1f} s) through {spec.name} "
+                  f"({spec.robot.type}) -> {out_root}", flush=True)
+        summary = ControlLoop(pipe).run(duration, install_signals=False)
+        rec = summary.get("recorder") or {}
+        if rec.get("error"):
+            raise DeviceError(f"retarget: recording failed: {rec['error']}")
+        results.append({"episode": idx, "ticks": summary["ticks"], "saved": rec.get("episodes_saved", 0),
+                        "frames": rec.get("frames_saved", 0)})
+    return results
+
+
+def cmd_retarget(args: argparse.Namespace) -> int:
+    from xrtk.plugins.lerobot.check import validate
+
+    eps = [int(x) for x in args.episodes.split(",")] if args.episodes else None
+    try:
+        res = retarget(args.session, args.pipeline, args.output, args.registry, args.overrides, eps, args.speed)
+    except ConfigError:
+        raise
+    rep = validate(args.output, decode_videos=False)
+    frames = sum(r["frames"] for r in res)
+    print(f"retarget: {len(res)} episodes, {frames} frames written to {args.output}"
+          + ("" if rep.ok else f"; validation: {'; '.join(rep.errors[:3])}"))
+    return 0 if rep.ok else 1
+
+
+def add_retarget_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("session", help="a dataset recorded with the lerobot recorder (it holds the XR stream)")
+    p.add_argument("--pipeline", required=True, help="the pipeline (robot, control modes, cameras) to run it through")
+    p.add_argument("--output", "-o", required=True, help="folder of the new dataset")
+    p.add_argument("--episodes", help="comma-separated episode indices (default: all)")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (1 = as recorded)")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
+                   help="override a pipeline field, e.g. --set control[0].backend=qp")
+
+
+@hookimpl
+def xrtk_cli_commands() -> list[Command]:
+    return [
+        Command("dataset", "inspect, validate, export and replay LeRobot datasets", add_dataset_arguments,
+                lambda args: 2),
+        Command("retarget", "run a recorded XR session through another pipeline (robot, IK) into a new dataset",
+                add_retarget_arguments, cmd_retarget),
+    ]

@@ -1,0 +1,122 @@
+"""v2.1 export in the layout openpi's lerobot reads; the CLI; re-targeting; LeRobotDataset read-back."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from dataset_helpers import pipeline_text, record_run, registry  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("session") / "ds"
+    record_run(root, duration=1.6, episode_s=0.8, cameras=2)
+    return root
+
+
+def test_export_v21_layout_for_openpi(session, tmp_path):
+    import pyarrow.parquet as pq
+
+    from xrtk.plugins.lerobot import check
+    from xrtk.plugins.lerobot.export import export_v21
+
+    out = tmp_path / "v21"
+    r = export_v21(session, out)
+    src = check.Dataset(session)
+    n = len(src.episodes)
+    assert r["episodes"] == n >= 2
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v2.1"
+    assert info["data_path"] == "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+    assert info["video_path"] == "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    assert info["total_episodes"] == n and info["total_frames"] == src.total_frames
+    assert info["total_videos"] == 2 * n and info["total_chunks"] == 1 and info["chunks_size"] == 1000
+    assert info["splits"] == {"train": f"0:{n}"}
+    assert info["features"]["observation.state"]["names"] == [f"joint_{i}" for i in range(14)]
+    episodes = [json.loads(x) for x in (out / "meta/episodes.jsonl").read_text().splitlines()]
+    assert episodes[0] == {"episode_index": 0, "tasks": ["fold the towel"], "length": src.episodes[0].length}
+    tasks = [json.loads(x) for x in (out / "meta/tasks.jsonl").read_text().splitlines()]
+    assert tasks == [{"task_index": 0, "task": "fold the towel"}]
+    stats = [json.loads(x) for x in (out / "meta/episodes_stats.jsonl").read_text().splitlines()]
+    assert stats[1]["episode_index"] == 1
+    assert set(stats[1]["stats"]["action"]) == {"min", "max", "mean", "std", "count"}
+    assert np.array(stats[1]["stats"]["observation.images.cam1"]["mean"]).shape == (3, 1, 1)
+    for ep in src.episodes:
+        data = out / f"data/chunk-000/episode_{ep.index:06d}.parquet"
+        t = pq.read_table(data)
+        assert t.num_rows == ep.length
+        assert t.column("episode_index").to_pylist() == [ep.index] * ep.length
+        assert t.column("index").to_pylist()[0] == ep.from_index
+        for cam in ("cam0", "cam1"):
+            v = check.video_frames(out / f"videos/chunk-000/observation.images.{cam}/episode_{ep.index:06d}.mp4")
+            assert v["frames"] == ep.length
+    rep = check.validate(out)
+    assert rep.ok, rep.errors
+
+
+def test_cli_info_validate_export(session, tmp_path, capsys):
+    from xrtk.cli import main
+
+    assert main(["dataset", "info", str(session)]) == 0
+    out = capsys.readouterr().out
+    assert "LeRobotDataset v3.0" in out and "observation.images.cam0" in out and "fold the towel" in out
+    assert main(["dataset", "validate", str(session)]) == 0
+    assert ": ok (" in capsys.readouterr().out
+    assert main(["dataset", "export", str(session), "--format", "lerobot-v2.1", "-o", str(tmp_path / "x")]) == 0
+    assert "as LeRobotDataset v2.1" in capsys.readouterr().out
+    assert main(["dataset", "validate", str(tmp_path / "nothing")]) == 1
+    assert "no meta/info.json" in capsys.readouterr().out
+
+
+def test_retarget_through_another_robot(session, tmp_path):
+    from xrtk.plugins.lerobot import check
+    from xrtk.plugins.lerobot.commands import retarget
+
+    other = tmp_path / "other.yaml"
+    other.write_text(pipeline_text(tmp_path / "unused", cameras=1, joints=6).split("recorder:")[0])
+    out = tmp_path / "retargeted"
+    res = retarget(str(session), str(other), str(out), registry(), episodes=[0], quiet=True)
+    assert res[0]["saved"] == 1
+    rep = check.validate(out)
+    assert rep.ok, rep.errors
+    src, dst = check.Dataset(session), check.Dataset(out)
+    assert dst.features["action"]["shape"] == [6]
+    assert dst.video_keys == ["observation.images.cam0"]
+    assert dst.episodes[0].tasks == ["fold the towel"]
+    n0 = src.episodes[0].length
+    assert abs(dst.episodes[0].length - n0) <= 3
+    # the replayed operator is the recorded one: same right-controller path, frame for frame (give or take one)
+    a = src.read_episode(src.episodes[0])["xr.right.pose"]
+    b = dst.read_episode(dst.episodes[0])["xr.right.pose"]
+    m = min(len(a), len(b)) - 2
+    best = min(np.abs(a[s:s + m] - b[:m]).max() for s in range(3))
+    assert best < 2e-3
+    # and the new robot followed it
+    act = dst.read_episode(dst.episodes[0])["action"]
+    assert np.abs(np.diff(act, axis=0)).max() > 0
+
+
+def test_lerobot_reads_the_dataset(session):
+    """Runs only where the lerobot library is installed (pip install lerobot); see docs/datasets.md."""
+    pytest.importorskip("lerobot")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from xrtk.plugins.lerobot import check
+
+    src = check.Dataset(session)
+    ds = LeRobotDataset("local/xrtk-test", root=session)
+    assert ds.num_episodes == len(src.episodes)
+    assert ds.num_frames == src.total_frames
+    item = ds[3]
+    assert tuple(item["observation.state"].shape) == (14,)
+    assert tuple(item["action"].shape) == (14,)
+    assert tuple(item["observation.images.cam0"].shape) == (3, 48, 64)
+    assert item["task"] == "fold the towel"
+    assert abs(float(item["timestamp"]) - 3 / 50) < 1e-4
