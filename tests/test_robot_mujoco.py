@@ -122,3 +122,47 @@ def test_render_stereo_pair_thread_safe(robot):
     assert not np.array_equal(out["head_left"], out["head_right"])  # 64 mm apart: different views
     with pytest.raises(DeviceError, match="choose one of: head_left, head_right"):
         robot.render("nope", 10, 10)
+
+
+def test_set_camera_ipd_moves_the_pair_symmetrically(robot):
+    m, d = robot.model, robot.data
+    ids = [m.camera(c).id for c in ("head_left", "head_right")]
+    before = d.cam_xpos[ids].copy()
+    assert np.linalg.norm(before[0] - before[1]) == pytest.approx(0.064, abs=1e-6)
+    robot.set_camera_ipd(("head_left", "head_right"), 0.08)
+    after = d.cam_xpos[ids].copy()
+    assert np.linalg.norm(after[0] - after[1]) == pytest.approx(0.08, abs=1e-6)
+    np.testing.assert_allclose(after.mean(axis=0), before.mean(axis=0), atol=1e-6)
+    robot.set_camera_ipd(("head_left", "head_right"), 0.064)
+
+
+def test_omnidirectional_base_integrates_velocity_in_the_base_frame():
+    r = MujocoBackend(MujocoSettings(scene="mobile_dual_arm"), BuildContext(rate_hz=100.0))
+    assert r.description.base
+    r.connect()
+    try:
+        names = r.description.joint_names
+        home = r.read().position
+
+        def drive(v, seconds):
+            for _ in range(int(seconds * 100)):
+                r.write(RobotCommand(names, home.copy(), base_velocity=np.array(v, float)))
+
+        drive((0.2, 0.0, 0.0), 1.0)
+        s = r.read()
+        assert s.base_pose[0] == pytest.approx(0.2, abs=0.01) and abs(s.base_pose[1]) < 0.005
+        assert s.base_velocity[0] == pytest.approx(0.2, abs=0.01)
+        drive((0.0, 0.0, np.pi / 2), 1.0)  # turn left 90 degrees on the spot
+        s = r.read()
+        assert s.base_pose[2] == pytest.approx(np.pi / 2, abs=0.03)
+        x, y = s.base_pose[:2]
+        drive((0.2, 0.0, 0.0), 1.0)  # "forward" is now world +y
+        s = r.read()
+        assert s.base_pose[1] - y == pytest.approx(0.2, abs=0.015) and abs(s.base_pose[0] - x) < 0.015
+        drive((0.0, 0.0, 0.0), 0.3)
+        assert np.abs(r.read().base_velocity).max() < 0.01
+        np.testing.assert_allclose(r.read().position, home, atol=5e-3)  # arms untouched by driving
+        p, _ = r.body_pose("base_link")
+        assert p[1] == pytest.approx(r.read().base_pose[1], abs=1e-6)
+    finally:
+        r.close()

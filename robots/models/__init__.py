@@ -16,6 +16,10 @@ from xrtk.robots.models.scene import CameraSpec, Scene, WorldBox
 #: scene name -> "module:function" building it
 SCENES: dict[str, str] = {
     "dual_ur5e": "xrtk.robots.models.dual_ur5e:build",
+    "mobile_dual_arm": "xrtk.robots.models.mobile:build",
+    "g1_upper_body": "xrtk.robots.models.g1:build",
+    "allegro_hand": "xrtk.robots.models.allegro:build",
+    "shadow_hand": "xrtk.robots.models.shadow:build",
 }
 
 __all__ = ["SCENES", "CameraSpec", "Scene", "WorldBox", "get_scene", "scene_names"]

@@ -38,8 +38,10 @@ def table_world(x0: float = 0.25, depth: float = 0.8, width: float = 1.4) -> tup
     return (
         WorldBox("table", (cx, 0.0, TABLE_TOP - 0.02), (depth, width, 0.04), (0.55, 0.42, 0.3, 1.0)),
         WorldBox("table_leg", (cx, 0.0, (TABLE_TOP - 0.04) / 2), (0.1, 0.1, TABLE_TOP - 0.04), (0.3, 0.25, 0.2, 1.0)),
-        WorldBox("cube_red", (0.55, ARM_Y - 0.05, TABLE_TOP + 0.02), (0.04, 0.04, 0.04), (0.85, 0.15, 0.1, 1.0), free=True),
-        WorldBox("cube_blue", (0.55, -ARM_Y + 0.05, TABLE_TOP + 0.02), (0.04, 0.04, 0.04), (0.1, 0.3, 0.85, 1.0), free=True),
+        WorldBox("cube_red", (x0 + 0.3, ARM_Y - 0.05, TABLE_TOP + 0.02), (0.04, 0.04, 0.04), (0.85, 0.15, 0.1, 1.0),
+                 free=True),
+        WorldBox("cube_blue", (x0 + 0.3, -ARM_Y + 0.05, TABLE_TOP + 0.02), (0.04, 0.04, 0.04), (0.1, 0.3, 0.85, 1.0),
+                 free=True),
     )
 
 

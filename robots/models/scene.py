@@ -27,6 +27,9 @@ class CameraSpec:
     link: str
     fovy_deg: float = 60.0
     eye: str = ""
+    #: a world camera (``link`` empty): where it is and what it looks at (m, world frame)
+    pos: tuple[float, float, float] | None = None
+    lookat: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -66,9 +69,12 @@ class Scene:
     cameras: tuple[CameraSpec, ...] = ()
     world: tuple[WorldBox, ...] = ()
     root_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    root_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
     timestep: float = 0.002
     armature: float = 0.05
     extras: dict = field(default_factory=dict)
+    #: joint -> velocity limit (rad/s) replacing the URDF's (some vendor URDFs state motor speeds)
+    velocity_limits: dict[str, float] = field(default_factory=dict)
     #: an optional hook ``f(spec)`` run after the generic MjSpec build (scene-specific tweaks)
     mj_hook: Callable | None = None
     _description: RobotDescription | None = field(default=None, repr=False)
@@ -110,12 +116,14 @@ class Scene:
             extras.setdefault("mimic", self.mimic)
             extras.setdefault("home", dict(self.home))
             extras.setdefault("cameras", [c.name for c in self.cameras])
+            extras.setdefault("root_xyz", self.root_xyz)
+            extras.setdefault("root_rpy", self.root_rpy)
             self._description = RobotDescription(
                 name=self.name,
                 joint_names=tuple(self.joints),
                 lower=np.array([lim[j][0] for j in self.joints]),
                 upper=np.array([lim[j][1] for j in self.joints]),
-                velocity_limit=np.array([lim[j][2] for j in self.joints]),
+                velocity_limit=np.array([self.velocity_limits.get(j, lim[j][2]) for j in self.joints]),
                 urdf=str(path),
                 arms=dict(self.arms),
                 head=self.head,

@@ -61,6 +61,8 @@ class MujocoSettings:
     timestep: float = field(default=0.0, metadata={"doc": "physics timestep (s); 0 = the scene's (2 ms)", "min": 0.0})
     initial: dict[str, float] = field(default_factory=dict,
                                       metadata={"doc": "joint -> start position (rad / m), overrides the home pose"})
+    feedforward: bool = field(default=True, metadata={
+        "doc": "servo with velocity feed-forward from successive targets (less lag behind a moving target)"})
     realtime: bool = field(default=False, metadata={
         "doc": "advance physics by wall-clock time between writes instead of one control period per write"})
 
@@ -100,6 +102,9 @@ class MujocoBackend(RobotBackend):
         self._last_write_wall = 0.0
         self._base_cmd = np.zeros(3)
         self._mj = None
+        self._prev_target: np.ndarray | None = None
+        gains = [self.scene.gains.get(j, (100.0, 5.0)) for j in self.scene.joints]
+        self._ff_gain = np.array([kv / kp for kp, kv in gains]) if settings.feedforward else np.zeros(len(gains))
 
     # -- lifecycle -----------------------------------------------------------------------------
     @property
@@ -183,11 +188,16 @@ class MujocoBackend(RobotBackend):
             d = self.data
             if command.hold:
                 target = d.qpos[self._qadr].copy()
+                self._prev_target = None
             else:
                 nan = np.isnan(target)
                 if nan.any():  # the safety layer fills these; keep the previous target when used without it
                     target = np.where(nan, d.ctrl[self._act], target)
-            d.ctrl[self._act] = target
+            # PD with velocity feed-forward: ctrl = q* + (kv / kp) v*, so the servo force is
+            # kp (q* - q) + kv (v* - qdot) and the damping does not make the joint lag its target
+            v_ff = (target - self._prev_target) * self.rate_hz if self._prev_target is not None else 0.0
+            self._prev_target = target.copy()
+            d.ctrl[self._act] = target + self._ff_gain * v_ff
             if self.scene.base:
                 bv = command.base_velocity
                 self._base_cmd = np.zeros(3) if (bv is None or command.hold) else np.asarray(bv, float).copy()
@@ -226,6 +236,7 @@ class MujocoBackend(RobotBackend):
         if self.data is None:
             return
         with self._lock:
+            self._prev_target = None
             self.data.ctrl[self._act] = self.data.qpos[self._qadr]
             self._base_cmd = np.zeros(3)
             if self.scene.base:
@@ -236,6 +247,31 @@ class MujocoBackend(RobotBackend):
     def cameras(self) -> tuple[str, ...]:
         """Names of the scene's cameras (e.g. ``head_left``, ``head_right``)."""
         return tuple(c.name for c in self.scene.cameras)
+
+    def set_camera_ipd(self, cameras: tuple[str, str], ipd_m: float) -> None:
+        """Move a stereo pair apart (or together) symmetrically so their centres are ``ipd_m`` apart."""
+        self._require()
+        mj = self._mj
+        if len(cameras) != 2:
+            raise DeviceError(f"set_camera_ipd needs two cameras (left, right), got {cameras}")
+        ids = [mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_CAMERA, c) for c in cameras]
+        if min(ids) < 0:
+            raise DeviceError(f"mujoco scene {self.scene.name!r} has no camera among {cameras}; choose from: "
+                              f"{', '.join(self.cameras)}")
+        with self._lock:
+            m, d = self.model, self.data
+            mj.mj_kinematics(m, d)
+            mj.mj_camlight(m, d)
+            left, right = d.cam_xpos[ids[0]].copy(), d.cam_xpos[ids[1]].copy()
+            base = float(np.linalg.norm(left - right))
+            if base < 1e-9:
+                raise DeviceError(f"cameras {cameras} coincide: no baseline direction to widen")
+            u = (left - right) / base
+            shift = (ipd_m - base) / 2
+            for cid, sign in ((ids[0], 1.0), (ids[1], -1.0)):
+                body_r = d.xmat[m.cam_bodyid[cid]].reshape(3, 3)
+                m.cam_pos[cid] += body_r.T @ (sign * shift * u)
+            mj.mj_forward(m, d)
 
     def render(self, camera: str, width: int, height: int, timeout: float = 5.0) -> np.ndarray:
         """Render ``camera`` offscreen: (height, width, 3) uint8 RGB. Thread-safe; shadows and MSAA off.

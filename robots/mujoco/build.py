@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 
 from xrtk.robots.models.scene import Scene
+from xrtk.robots.models.urdf import matrix_from_rpy
 from xrtk.types import matrix_to_quat
 
 #: camera looking along the body's +X with +Z up: camera -Z = body +X, camera +Y = body +Z
@@ -22,7 +23,7 @@ _CAMERA_R = np.column_stack([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]
 BASE_JOINTS = ("base_x", "base_y", "base_yaw")
 ROBOT_CONTYPE, ROBOT_CONAFFINITY = 2, 1
 WORLD_CONTYPE, WORLD_CONAFFINITY = 1, 3
-BASE_GAIN = 2000.0  # velocity servo gain of the planar base (N s/m, N m s/rad)
+BASE_GAIN = 20000.0  # velocity servo gain of the planar base (N s/m, N m s/rad): ~5 ms time constant
 
 
 def _wxyz(q_xyzw: np.ndarray) -> list[float]:
@@ -32,6 +33,18 @@ def _wxyz(q_xyzw: np.ndarray) -> list[float]:
 def camera_quat() -> list[float]:
     """MuJoCo (w, x, y, z) quaternion of a camera looking along its body's +X, +Z up."""
     return _wxyz(matrix_to_quat(_CAMERA_R))
+
+
+def look_at_quat(pos: np.ndarray, target: np.ndarray) -> list[float]:
+    """MuJoCo quaternion of a camera at ``pos`` looking at ``target`` with world +Z up."""
+    back = pos - target
+    back /= np.linalg.norm(back)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    if np.linalg.norm(right) < 1e-9:
+        right = np.array([1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    return _wxyz(matrix_to_quat(np.column_stack([right, up, back])))
 
 
 def build_spec(scene: Scene, offscreen_size: tuple[int, int] = (1920, 1080)) -> mujoco.MjSpec:
@@ -58,6 +71,7 @@ def build_spec(scene: Scene, offscreen_size: tuple[int, int] = (1920, 1080)) -> 
 
     root = spec.worldbody.first_body()
     root.pos = list(scene.root_xyz)
+    root.quat = _wxyz(matrix_to_quat(matrix_from_rpy(scene.root_rpy)))
     if scene.base:
         # the root body gains a planar joint chain; the base itself never touches the floor
         for name, kind, axis in (("base_x", mujoco.mjtJoint.mjJNT_SLIDE, [1, 0, 0]),
@@ -68,7 +82,7 @@ def build_spec(scene: Scene, offscreen_size: tuple[int, int] = (1920, 1080)) -> 
             a = spec.add_actuator(name=f"{name}_vel", target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
             a.set_to_velocity(kv=BASE_GAIN)
             a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-            a.forcerange = [-5000, 5000]
+            a.forcerange = [-50000, 50000]
 
     limits = scene.joint_limits()
     for name in scene.joints:
@@ -81,7 +95,7 @@ def build_spec(scene: Scene, offscreen_size: tuple[int, int] = (1920, 1080)) -> 
         a = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         a.set_to_position(kp=kp, kv=kv)
         a.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        a.ctrlrange = [lo, hi]
+        a.ctrlrange = [lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)]  # room for the velocity feed-forward
         a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         a.forcerange = [-effort, effort]
     for follower, (leader, mult, offset) in scene.mimic.items():
@@ -90,11 +104,19 @@ def build_spec(scene: Scene, offscreen_size: tuple[int, int] = (1920, 1080)) -> 
                           data=[offset, mult] + [0.0] * 10)
 
     for cam in scene.cameras:
+        if not cam.link:
+            wb_cam = spec.worldbody.add_camera(name=cam.name, fovy=cam.fovy_deg, pos=list(cam.pos),
+                                               quat=look_at_quat(np.array(cam.pos), np.array(cam.lookat)))
+            del wb_cam
+            continue
         body = spec.body(cam.link)
         if body is None:
             raise ValueError(f"scene {scene.name}: camera {cam.name!r} is on missing link {cam.link!r}")
         body.add_camera(name=cam.name, fovy=cam.fovy_deg, quat=camera_quat())
 
+    sky = spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+                           builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, width=64, height=64)
+    sky.rgb1, sky.rgb2 = [0.75, 0.8, 0.86], [0.35, 0.38, 0.42]
     wb = spec.worldbody
     wb.add_light(name="sun", pos=[0.5, 0, 3.0], dir=[0, 0, -1], castshadow=False, diffuse=[0.7, 0.7, 0.7])
     wb.add_light(name="fill", pos=[2.0, 1.5, 2.0], dir=[-1, -0.7, -1], castshadow=False, diffuse=[0.3, 0.3, 0.3])

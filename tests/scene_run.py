@@ -1,0 +1,80 @@
+"""Run a shipped scene pipeline with the synthetic operator and record what the robot and operator did."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from xrtk.devices.synthetic import SyntheticOperator
+from xrtk.loop import ControlLoop
+from xrtk.pipeline import build_pipeline, load_pipeline
+from xrtk.registry import default_registry
+
+
+def have_plugin(kind: str, name: str) -> bool:
+    try:
+        default_registry().get(kind, name)
+        return True
+    except Exception:  # noqa: BLE001
+        return False
+
+
+@dataclass
+class SceneRun:
+    summary: dict
+    pipe: object
+    t: list[float] = field(default_factory=list)  # synthetic operator time of each tick's frame (s)
+    q: list[np.ndarray] = field(default_factory=list)  # measured joints per tick
+    bodies: dict[str, list[np.ndarray]] = field(default_factory=dict)  # world positions of bodies per tick
+    base: list[np.ndarray] = field(default_factory=list)
+
+    def joint(self, name: str) -> np.ndarray:
+        return np.array([q[self.pipe.robot.description.index(name)] for q in self.q])
+
+    def body(self, name: str) -> np.ndarray:
+        return np.array(self.bodies[name])
+
+
+def run_scene(pipeline: str, duration: float, bodies: tuple[str, ...] = (), overrides: list[str] | None = None) -> SceneRun:
+    """Run ``pipeline`` for ``duration`` s (the operator engages early: ``xr.engage_at_s=0.3``)."""
+    ov = ["xr.engage_at_s=0.3"] + list(overrides or [])
+    pipe = build_pipeline(load_pipeline(pipeline, overrides=ov))
+    run = SceneRun({}, pipe, bodies={b: [] for b in bodies})
+
+    def on_tick(lp):
+        if lp.frame is None:
+            return
+        run.t.append(lp.frame.predict_time_us / 1e6)
+        run.q.append(lp.state.position.copy())
+        for b in bodies:
+            run.bodies[b].append(lp.p.robot.body_pose(b)[0])
+        if lp.state.base_pose is not None:
+            run.base.append(lp.state.base_pose.copy())
+
+    run.summary = ControlLoop(pipe, on_tick).run(duration_s=duration, install_signals=False)
+    return run
+
+
+def operator(pipe) -> SyntheticOperator:
+    return pipe.xr.operator
+
+
+def controller_displacement(pipe, side: str, t0: float, t1: float) -> np.ndarray:
+    """The operator's controller displacement between two times, mapped into the robot world."""
+    op = operator(pipe)
+    d = op.controller_pose(t1, side)[:3, 3] - op.controller_pose(t0, side)[:3, 3]
+    return pipe.ctx.mapping.vector(d)
+
+
+def engaged_window(run: SceneRun, settle_s: float = 0.4) -> tuple[int, int]:
+    """Tick indices (first, last) of the engaged stretch, ``settle_s`` after the grip was pressed."""
+    op = operator(run.pipe)
+    grip = np.array([op.grip(t) for t in run.t])
+    on = np.flatnonzero(grip >= 1.0)
+    assert len(on), "the operator never engaged"
+    t_start = run.t[on[0]] + settle_s
+    i0 = int(np.searchsorted(run.t, t_start))
+    i1 = int(on[-1])
+    assert i1 - i0 > 30, "engaged stretch too short to judge"
+    return i0, i1
