@@ -66,23 +66,31 @@ class IKBackend:
         self.vmax = np.asarray(velocity_limit, float) * options.velocity_scale
         self.index = {n: i for i, n in enumerate(self.joint_names)}
         self.arm_idx = {a.side: np.array([self.index[j] for j in a.joints], dtype=np.intp) for a in arms}
-        self.q = np.zeros(len(self.joint_names))
+        self._q = np.zeros(len(self.joint_names))
         self.posture = np.zeros(len(self.joint_names))
         self.targets: dict[str, np.ndarray | None] = {a.side: None for a in arms}
         self.elbow_targets: dict[str, np.ndarray | None] = {a.side: None for a in arms}
         self.active: dict[str, bool] = {a.side: False for a in arms}
         self.failures = 0
         self.last_damping = 0.0
+        self._dirty = True
 
     # -- state -----------------------------------------------------------------------------------
+    @property
+    def q(self) -> np.ndarray:
+        """The internal configuration (the last solution) over ``joint_names``."""
+        return self._q
+
     def sync(self, position: np.ndarray, sides: list[str] | None = None) -> None:
         """Copy measured joints into the internal configuration (all joints, or the arms ``sides``)."""
+        q = self.q
         if sides is None:
-            self.q[:] = position
+            q[:] = position
         else:
             for s in sides:
                 idx = self.arm_idx[s]
-                self.q[idx] = position[idx]
+                q[idx] = position[idx]
+        self._dirty = True
 
     def set_posture(self, position: np.ndarray) -> None:
         self.posture[:] = position
@@ -173,7 +181,31 @@ class PlacoBackend(IKBackend):
         self.posture_task = self.solver.add_joints_task()
         self.posture_task.configure("posture", "soft", o.posture_weight)
         self.damping_task = self.solver.add_regularization_task(o.damping)
+        self.last_damping = o.damping
         self._qfull = self.robot.state.q.copy()
+        self._dirty = True
+        self._stale = False
+        self._n_active = 0
+        self._dst = np.flatnonzero(self.mapped)
+        self._src = self.offsets[self.mapped]
+        self._lam0, self._lam_c = o.damping, 0.5 * o.error_damping
+        self._assign = {}
+        for a in self.arms.values():
+            t = self.frame_tasks[a.side]
+            if a.tracking == "pose":
+                self._assign[a.side] = lambda target, t=t: setattr(t, "T_world_frame", target)
+            elif a.tracking == "position":
+                self._assign[a.side] = lambda target, t=t: setattr(t, "target_world", target[:3, 3])
+            else:
+                self._assign[a.side] = lambda target, t=t: setattr(t, "R_world_frame", target[:3, :3])
+        self._error_list = []
+        self._pose_tasks = {a.side: self.frame_tasks[a.side] for a in self.arms.values() if a.tracking == "pose"}
+        for a in self.arms.values():
+            t = self.frame_tasks[a.side]
+            if a.tracking == "pose":
+                self._error_list.append((t.position(), a.position_weight))
+            else:
+                self._error_list.append((t, a.position_weight if a.tracking == "position" else a.orientation_weight))
 
     def _mask_arm(self, side: str, masked: bool) -> None:
         if self.masked.get(side) == masked:
@@ -186,10 +218,55 @@ class PlacoBackend(IKBackend):
         super().set_posture(position)
         self.posture_task.set_joints({j: float(position[self.index[j]]) for j in self.owned})
 
+    def set_target(self, side: str, target: np.ndarray | None) -> None:
+        self.targets[side] = target
+        if target is not None and self.active[side]:  # the per-tick path: one assignment
+            t = self._pose_tasks.get(side)
+            if t is not None:
+                t.T_world_frame = target
+            else:
+                self._assign[side](target)
+            return
+        if target is None:
+            if self.active[side]:
+                self.active[side] = False
+                self._n_active -= 1
+                self._mask_arm(side, True)
+                # the frozen arm's task is satisfied where the arm stopped (no error feeds the damping)
+                self._push_q()
+                cur = self.robot.get_T_world_frame(self.arms[side].ee_frame)
+                self._assign[side](cur)
+            return
+        if not self.active[side]:
+            self.active[side] = True
+            self._n_active += 1
+            self._mask_arm(side, False)
+        self._assign[side](target)
+
+    def set_elbow_target(self, side: str, p: np.ndarray | None) -> None:
+        super().set_elbow_target(side, p)
+        et = self.elbow_tasks.get(side)
+        if et is None:
+            return
+        if p is None:
+            et.configure(f"{side}_elbow", "soft", 0.0)
+        else:
+            et.configure(f"{side}_elbow", "soft", self.arms[side].elbow_weight)
+            et.target_world = p
+
+    @property
+    def q(self) -> np.ndarray:
+        if self._stale:  # read the last solution back lazily
+            self._q[self._dst] = self.robot.state.q[self._src]
+            self._stale = False
+        return self._q
+
     def _push_q(self) -> None:
-        q = self._qfull
-        q[self.offsets[self.mapped]] = self.q[self.mapped]
-        self.robot.state.q = q
+        if self._dirty:
+            q = self._qfull
+            q[self._src] = self.q[self._dst]
+            self.robot.state.q = q
+            self._dirty = False
         self.robot.update_kinematics()
 
     def ee_pose(self, side: str) -> np.ndarray:
@@ -201,40 +278,28 @@ class PlacoBackend(IKBackend):
         return self.robot.get_T_world_frame(self.arms[side].elbow_frame)[:3, 3]
 
     def solve(self) -> None:
-        if not any(self.active.values()):
+        if not self._n_active:
             return
-        self._push_q()
+        if self._dirty:
+            self._push_q()
+        else:
+            self.robot.update_kinematics()
+        # error-dependent damping from the task errors placo computed on the previous solve (one tick
+        # behind: cheap, and the error changes little from one tick to the next)
         energy = 0.0
-        for side, a in self.arms.items():
-            target = self.targets[side]
-            self._mask_arm(side, target is None)
-            if target is None:
-                continue
-            t = self.frame_tasks[side]
-            if a.tracking == "pose":
-                t.T_world_frame = target
-            elif a.tracking == "position":
-                t.target_world = target[:3, 3]
-            else:
-                t.R_world_frame = target[:3, :3]
-            energy += self.task_energy(side, self.robot.get_T_world_frame(a.ee_frame), target)
-            et = self.elbow_tasks.get(side)
-            if et is not None:
-                p = self.elbow_targets[side]
-                if p is None:
-                    et.configure(f"{side}_elbow", "soft", 0.0)
-                else:
-                    et.configure(f"{side}_elbow", "soft", a.elbow_weight)
-                    et.target_world = p
-        self.last_damping = self.options.damping + self.options.error_damping * energy
-        self.damping_task.set_weight(self.last_damping)
+        for task, w in self._error_list:
+            e = task.error_norm()  # a frozen (masked) arm's task holds its stopping pose: ~0
+            energy += w * e * e
+        lam = self._lam0 + self._lam_c * energy
+        if abs(lam - self.last_damping) > 0.05 * self.last_damping:
+            self.damping_task.set_weight(lam)
+            self.last_damping = lam
         try:
             self.solver.solve(True)
         except RuntimeError:
             self.failures += 1
             return
-        q = self.robot.state.q
-        self.q[self.mapped] = q[self.offsets[self.mapped]]
+        self._stale = True
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,0 +1,310 @@
+"""``xrtk bench control``: arm IK and hand retargeting, side by side with their baselines, one run.
+
+Arms: the dual 6-DoF arms with grippers (the ``dual_ur5e`` scene when the mujoco models are
+installed, otherwise two example-robot-data UR5s), one IK solve per 90 Hz tick on a recorded
+sequence of clutched targets from the synthetic operator. Baseline: placo's KinematicsSolver
+called directly with the same tasks, weights and limits. Rows for the ``placo`` backend, the ``qp``
+backend (OSQP kept alive and warm-started, and daqp through qpsolvers), with and without the
+manipulability term, and the whole ``arm-ik`` mode update. Timed in alternating rounds so drift of
+a shared machine hits every case alike.
+
+Hands: the Allegro hand (example-robot-data) on the same OpenXR-shaped keypoint sequence (the
+synthetic operator's hand opening and closing) for each target set: the ``fast`` backend and
+dex-retargeting (when installed); median and p99 per solve, fingertip error (robot wrist->tip vs
+alpha * human wrist->tip).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+from xrtk.hookspecs import Benchmark, hookimpl
+
+
+def machine() -> str:
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{platform.system()} {platform.machine()}, {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def _stats(ns: list[int]) -> tuple[float, float]:
+    a = np.array(ns) / 1e3
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def dual_arm_description():
+    """The dual UR5e scene's description, or two example-robot-data UR5s as a stand-in."""
+    try:
+        from xrtk.robots.models import get_scene
+
+        return get_scene("dual_ur5e").description, "dual_ur5e scene"
+    except Exception:  # noqa: BLE001 - the robot models are another plugin; fall back
+        import tempfile
+        from pathlib import Path
+
+        from xrtk.plugins.ik.model import build_pinocchio_model, merge_urdfs, robot_data_urdf
+        from xrtk.types import ArmDescription, RobotDescription
+
+        ur5 = robot_data_urdf("ur_description/urdf/ur5_robot.urdf")
+        text = merge_urdfs([(ur5, "left_", (0, 0.3, 0.8), (0, 0, np.pi)), (ur5, "right_", (0, -0.3, 0.8), (0, 0, np.pi))])
+        path = Path(tempfile.mkdtemp(prefix="xrtk-bench-")) / "dual_ur5.urdf"
+        path.write_text(text)
+        m = build_pinocchio_model(str(path))
+        names = tuple(m.names[1:])
+        joints = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
+                  "wrist_3_joint")
+        arms = {s: ArmDescription(tuple(f"{s}_{j}" for j in joints), f"{s}_tool0") for s in ("left", "right")}
+        return RobotDescription("dual_ur5", names, np.full(len(names), -2 * np.pi), np.full(len(names), 2 * np.pi),
+                                np.full(len(names), 3.14), urdf=str(path), arms=arms), "two example-robot-data UR5"
+
+
+def _home(desc) -> np.ndarray:
+    q = np.zeros(len(desc.joint_names))
+    home = (desc.extras or {}).get("home", {})
+    for i, n in enumerate(desc.joint_names):
+        q[i] = home.get(n, 0.0)
+    if not home:
+        for arm in desc.arms.values():
+            q[desc.indices(arm.joints)] = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0]
+    return q
+
+
+def record_targets(desc, ticks: int) -> tuple[list[dict], np.ndarray]:
+    """Clutched targets per tick (grip held throughout) from the synthetic operator, and the start q."""
+    from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+    from xrtk.interfaces import BuildContext
+    from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
+    from xrtk.types import RobotCommand, RobotState
+
+    mode = ArmIKMode(ArmIKSettings(), BuildContext(description=desc))
+    q = _home(desc)
+    mode.start(RobotState(desc.joint_names, q.copy(), np.zeros_like(q)))
+    op = SyntheticOperator(SyntheticSettings(engage_at_s=0.0, engaged_s=1e6, cycle_s=2e6))
+    targets = []
+    for k in range(ticks + 30):
+        cmd = RobotCommand.empty(desc.joint_names)
+        mode.update(op.frame_at(k / 90), RobotState(desc.joint_names, q.copy(), np.zeros_like(q)), cmd, 1 / 90)
+        ok = ~np.isnan(cmd.position)
+        q[ok] = cmd.position[ok]
+        if all(mode.backend.targets[s] is not None for s in desc.arms):
+            targets.append({s: mode.backend.targets[s].copy() for s in desc.arms})
+    return targets, _home(desc)
+
+
+class _DirectPlaco:
+    """placo's solver used directly, with the same tasks, weights and limits as the placo backend."""
+
+    def __init__(self, desc, q0: np.ndarray, options):
+        from xrtk.plugins.ik.model import import_placo, kinematic_urdf
+
+        placo = import_placo()
+        self.robot = placo.RobotWrapper(desc.urdf, placo.Flags.ignore_collisions, kinematic_urdf(desc.urdf))
+        self.solver = placo.KinematicsSolver(self.robot)
+        self.solver.mask_fbase(True)
+        self.solver.enable_joint_limits(True)
+        self.solver.enable_velocity_limits(True)
+        self.solver.dt = 1 / 90
+        owned = [j for a in desc.arms.values() for j in a.joints]
+        for j in self.robot.joint_names():
+            if j not in owned:
+                self.solver.mask_dof(j)
+        for i, n in enumerate(desc.joint_names):
+            if n in owned:
+                self.robot.set_joint_limits(n, float(desc.lower[i]), float(desc.upper[i]))
+                self.robot.set_velocity_limit(n, float(desc.velocity_limit[i] * options.velocity_scale))
+            if n in self.robot.joint_names():
+                self.robot.set_joint(n, float(q0[i]))
+        self.tasks = {}
+        for side, a in desc.arms.items():
+            t = self.solver.add_frame_task(a.ee_frame, np.eye(4))
+            t.configure(f"{side}_ee", "soft", 1.0, 0.5)
+            self.tasks[side] = t
+            if options.manipulability_weight > 0:
+                self.solver.add_manipulability_task(a.ee_frame, "both", 1.0).configure(
+                    f"{side}_m", "soft", options.manipulability_weight)
+        post = self.solver.add_joints_task()
+        post.set_joints({j: float(q0[desc.index(j)]) for j in owned})
+        post.configure("posture", "soft", options.posture_weight)
+        self.solver.add_regularization_task(options.damping)
+        self.robot.update_kinematics()
+
+    def tick(self, targets: dict) -> None:
+        for side, t in self.tasks.items():
+            t.T_world_frame = targets[side]
+        self.robot.update_kinematics()
+        self.solver.solve(True)
+        return self.robot.state.q  # a teleop loop reads the solution to command the robot
+
+
+def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
+    from xrtk.plugins.ik.backends import BACKENDS, ArmTaskSpec, SolverOptions
+
+    desc, label = dual_arm_description()
+    targets, q0 = record_targets(desc, ticks)
+    specs = [ArmTaskSpec(s, a.joints, a.ee_frame) for s, a in desc.arms.items()]
+
+    def backend(name: str, **opt):
+        be = BACKENDS[name](desc.urdf, desc.joint_names, desc.lower, desc.upper, desc.velocity_limit, specs,
+                            SolverOptions(**opt), 1 / 90)
+        be.sync(q0)
+        be.set_posture(q0)
+        return be
+
+    cases: dict[str, Any] = {
+        "placo called directly (baseline)": lambda: _DirectPlaco(desc, q0, SolverOptions()),
+        "arm-ik backend placo": lambda: backend("placo"),
+        "arm-ik backend qp (osqp warm)": lambda: backend("qp", solver="osqp"),
+        "arm-ik backend qp (daqp)": lambda: backend("qp", solver="daqp"),
+        "placo direct + manipulability 1e-3": lambda: _DirectPlaco(desc, q0, SolverOptions(manipulability_weight=1e-3)),
+        "arm-ik placo + manipulability 1e-3": lambda: backend("placo", manipulability_weight=1e-3),
+        "arm-ik qp (daqp) + manipulability 1e-3": lambda: backend("qp", solver="daqp", manipulability_weight=1e-3),
+    }
+    times: dict[str, list[int]] = {k: [] for k in cases}
+    errors: dict[str, list[float]] = {k: [] for k in cases}
+    from xrtk.plugins.ik.model import KinematicModel
+
+    fk = KinematicModel(desc.urdf, desc.joint_names)
+    fids = {s: fk.frame_id(a.ee_frame) for s, a in desc.arms.items()}
+    warm = 30
+    for _ in range(rounds):
+        for name, make in cases.items():
+            solver = make()
+            pc = time.perf_counter_ns
+            for k, tg in enumerate(targets):
+                if isinstance(solver, _DirectPlaco):
+                    t0 = pc()
+                    solver.tick(tg)
+                    dt = pc() - t0
+                else:
+                    t0 = pc()
+                    for s in desc.arms:
+                        solver.set_target(s, tg[s])
+                    solver.solve()
+                    solver.q  # noqa: B018 - read the solution, as the direct loop does
+                    dt = pc() - t0
+                if k >= warm:
+                    times[name].append(dt)
+            # final tracking error of this run (IK solution vs last target)
+            if isinstance(solver, _DirectPlaco):
+                solver.robot.update_kinematics()
+                err = [np.linalg.norm(solver.robot.get_T_world_frame(desc.arms[s].ee_frame)[:3, 3] - targets[-1][s][:3, 3])
+                       for s in desc.arms]
+            else:
+                fk.set_configuration(solver.q)
+                err = [np.linalg.norm(fk.frame(fids[s])[:3, 3] - targets[-1][s][:3, 3]) for s in desc.arms]
+            errors[name].append(1e3 * float(np.mean(err)))
+    base_med, _ = _stats(times["placo called directly (baseline)"])
+    base_m, _ = _stats(times["placo direct + manipulability 1e-3"])
+    rows = []
+    for name in cases:
+        med, p99 = _stats(times[name])
+        ref = base_m if "manipulability" in name else base_med
+        rows.append({"case": f"arms: {name}", "median_us": round(med, 1), "p99_us": round(p99, 1),
+                     "vs_baseline": round(med / ref, 2), "error": f"{np.mean(errors[name]):.2f} mm"})
+    notes = [f"arms: {label}, {len(desc.arms)} x 6 joints, {ticks} ticks x {rounds} rounds (first {warm} of each "
+             "dropped); error = IK end effector vs the last target (mm); vs_baseline = median / placo direct "
+             "(same manipulability setting)"]
+    return rows, notes
+
+
+def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
+    from xrtk.devices.synthetic import synthetic_hand
+    from xrtk.plugins.hand.keypoints import hand_keypoints
+    from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec
+    from xrtk.plugins.ik.model import robot_data_urdf
+    from xrtk.types import axis_angle_matrix
+
+    urdf = robot_data_urdf("allegro_hand_description/urdf/allegro_right_hand.urdf")
+    joints = tuple(f"joint_{i}.0" for i in range(16))
+    tips = ("link_15.0_tip", "link_3.0_tip", "link_7.0_tip", "link_11.0_tip")  # thumb, index, middle, ring
+    wrist = np.eye(4)
+    wrist[:3, :3] = axis_angle_matrix((0, 1, 0), 0.4)
+    wrist[:3, 3] = (0.2, -0.3, -0.4)
+    kps = [hand_keypoints(synthetic_hand(wrist, 0.5 - 0.5 * np.cos(2 * np.pi * 0.25 * k / 90), "right"))
+           for k in range(frames)]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import dex_retargeting  # noqa: F401
+        have_dex = True
+    except ImportError:
+        have_dex = False
+    rows, notes = [], []
+    warm = 20
+    for target in ("vector", "position", "dexpilot"):
+        spec = RetargetSpec(urdf, joints, "palm_link", tips, wrist_offset=(0.0, 0.0, -0.095), target=target)
+        res = {}
+        backends = [("fast", lambda: FastRetargeter(spec))]
+        if have_dex:
+            backends.append(("dex-retargeting", lambda: DexRetargeter(spec)))
+        for name, make in backends:
+            r = make()
+            ts, errs = [], []
+            for k, kp in enumerate(kps):
+                human = spec.human_vectors(kp)
+                t0 = time.perf_counter_ns()
+                if name == "fast":
+                    r.retarget(human)
+                else:
+                    r.retarget(human, kp)
+                dt = time.perf_counter_ns() - t0
+                if k >= warm:
+                    ts.append(dt)
+                    errs.append(float(np.mean(r.fingertip_error(kp))))
+            if hasattr(r, "close"):
+                r.close()
+            res[name] = (*_stats(ts), 1e3 * float(np.mean(errs)))
+        for name, (med, p99, err) in res.items():
+            row = {"case": f"hand {target}: {name}", "median_us": round(med, 1), "p99_us": round(p99, 1),
+                   "vs_baseline": "", "error": f"{err:.2f} mm"}
+            if name == "fast" and "dex-retargeting" in res:
+                d = res["dex-retargeting"]
+                row["vs_baseline"] = f"{d[0] / med:.1f}x faster, err {err / d[2]:.2f}x"
+            rows.append(row)
+    notes.append(f"hands: Allegro (example-robot-data, wrist 0.095 m behind palm_link), {frames} frames of the "
+                 f"synthetic hand opening and closing (first {warm} dropped); error = mean fingertip distance "
+                 "robot wrist->tip vs the human's (mm); vs_baseline = dex median / fast median, fast error / dex error")
+    if not have_dex:
+        notes.append("dex-retargeting is not installed (pip install 'xrtk[dex]'): no hand baseline rows")
+    return rows, notes
+
+
+def run(args: Any) -> dict:
+    rows, notes = [], []
+    if not args.hands_only:
+        r, n = bench_arms(args.ticks, args.rounds)
+        rows += r
+        notes += n
+    if not args.arms_only:
+        r, n = bench_hands(args.hand_frames)
+        rows += r
+        notes += n
+    return {"rows": rows, "columns": ["case", "median_us", "p99_us", "vs_baseline", "error"], "notes": notes,
+            "machine": machine()}
+
+
+def add_arguments(parser: Any) -> None:
+    parser.add_argument("--ticks", type=int, default=900, help="IK ticks per round (default 900 = 10 s)")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per case (default 3)")
+    parser.add_argument("--hand-frames", type=int, default=300, help="hand frames per backend (default 300)")
+    parser.add_argument("--arms-only", action="store_true")
+    parser.add_argument("--hands-only", action="store_true")
+
+
+@hookimpl
+def xrtk_benchmarks() -> list[Benchmark]:
+    return [Benchmark("control", "arm IK (placo / qp vs placo direct) and hand retargeting (fast vs dex-retargeting)",
+                      run, add_arguments)]
