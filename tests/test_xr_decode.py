@@ -253,7 +253,8 @@ def test_section_of_the_wrong_type_is_refused():
 @pytest.mark.parametrize("pose,kind", [
     ("NaN,0,0,0,0,0,1", "nonfinite"), ("0,Infinity,0,0,0,0,1", "nonfinite"), ("0,0,0,0,0,0,-inf", "nonfinite"),
     ("0,0,0,0,0,0", "bad_number"), ("0,0,0,0,0,0,1,1", "bad_number"), ("0,0,zero,0,0,0,1", "bad_number"),
-    ("", "bad_number"), ("0,0,0,0,0,0,1],[1", "bad_number"),
+    ("", "bad_number"), ("0,0,0,0,0,0,1],[1", "bad_number"), ("true,0,0,0,0,0,1", "bad_number"),
+    ("null,0,0,0,0,0,1", "bad_number"), ('"0",0,0,0,0,0,1', "bad_number"), ("0,0,0,0,0,0,{}", "bad_number"),
 ])
 def test_bad_pose_strings_drop_only_their_section(pose, kind):
     dec = TrackingDecoder()

@@ -29,6 +29,11 @@ from dataclasses import dataclass
 import msgspec
 import numpy as np
 
+try:  # orjson parses the envelope and the number batches ~20 % faster than msgspec; optional
+    import orjson as _orjson
+except ImportError:  # pragma: no cover - msgspec alone is enough
+    _orjson = None
+
 from xrtk.devices.xrobotoolkit.badinput import BadInput
 from xrtk.types import (
     BODY_JOINT_COUNT,
@@ -141,6 +146,7 @@ _ANY = msgspec.json.Decoder()
 _FLAT = msgspec.json.Decoder(list[float])
 
 TIME_TEST = b"timeTest"
+_HEAD, _LEFT, _RIGHT, _HAND, _BODY, _TRACKER = range(6)
 
 
 @dataclass(slots=True)
@@ -153,6 +159,14 @@ class Message:
     function: str = ""
     value: str = ""
 
+
+if _orjson is not None:
+    def _loads_floats(text: str) -> list:
+        if "u" in text or "a" in text:  # true / false / null would pass orjson (and true packs as 1.0)
+            raise ValueError("not a number")
+        return _orjson.loads(text)
+else:  # pragma: no cover
+    _loads_floats = _FLAT.decode
 
 _SENTINEL = 8191.0  # written after every string: a row of the wrong width misaligns the sentinels
 _SEP = ",8191,"
@@ -167,16 +181,27 @@ def _floats(strings: list[str], width: int) -> np.ndarray | None:
     n = len(strings)
     if not n:
         return np.zeros((0, width))
+    text = "[" + _SEP.join(strings) + "," + _SEP[1:-1] + "]"
     try:
-        flat = _FLAT.decode("[" + _SEP.join(strings) + "," + _SEP[1:-1] + "]")
-    except (msgspec.DecodeError, msgspec.ValidationError):
+        flat = _loads_floats(text)
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError):
         return None
     if len(flat) != n * (width + 1):
         return None
-    a = np.frombuffer(bytearray(struct.pack(f"{len(flat)}d", *flat)), dtype=np.float64).reshape(n, width + 1)
+    try:
+        a = np.frombuffer(bytearray(struct.pack(f"{len(flat)}d", *flat)), dtype=np.float64).reshape(n, width + 1)
+    except struct.error:  # not all numbers (orjson returns whatever JSON it found)
+        return None
     if not (a[:, width] == _SENTINEL).all():
         return None
     return a[:, :width]
+
+
+def _int64s(values: list[int]) -> np.ndarray:
+    try:
+        return np.frombuffer(bytearray(struct.pack(f"{len(values)}q", *values)), dtype=np.int64)
+    except struct.error:  # beyond int64: clip rather than fail
+        return np.array([max(-(2**63), min(2**63 - 1, v)) for v in values], dtype=np.int64)
 
 
 def _parse_one(text: str, width: int) -> tuple[list[float] | None, str]:
@@ -204,7 +229,9 @@ class TrackingDecoder:
         self.source = source
         self.quat_tolerance = float(quat_tolerance)
         self.seq = 0
-        self._prev_hand_text: dict[str, str] = {}
+        self._lo2 = max(0.0, 1.0 - self.quat_tolerance) ** 2
+        self._hi2 = (1.0 + self.quat_tolerance) ** 2
+        self._prev_hand_text: dict[str, list[str]] = {}
         self._prev_hand_ns: dict[str, int] = {}
         self.functions: dict[str, int] = {}
 
@@ -218,14 +245,24 @@ class TrackingDecoder:
         except UnicodeDecodeError as exc:
             self.bad.add("utf8", str(exc))
             return Message("bad")
-        try:
-            env = _ENVELOPE.decode(text)
-        except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-            return self._bad_envelope(text, exc)
-        if env.functionName != "Tracking":
-            self.functions[env.functionName] = self.functions.get(env.functionName, 0) + 1
-            return Message("function", function=env.functionName, value=env.value)
-        frame = self.decode_tracking(env.value, recv_ns)
+        if _orjson is not None:
+            try:
+                env = _orjson.loads(text)
+            except _orjson.JSONDecodeError as exc:
+                return self._bad_envelope(text, exc)
+            if type(env) is not dict or type(env.get("functionName")) is not str or type(env.get("value")) is not str:
+                return self._bad_envelope(text, ValueError("not a functionName/value envelope"))
+            name, value = env["functionName"], env["value"]
+        else:  # pragma: no cover
+            try:
+                e = _ENVELOPE.decode(text)
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                return self._bad_envelope(text, exc)
+            name, value = e.functionName, e.value
+        if name != "Tracking":
+            self.functions[name] = self.functions.get(name, 0) + 1
+            return Message("function", function=name, value=value)
+        frame = self.decode_tracking(value, recv_ns)
         return Message("tracking", frame) if frame is not None else Message("bad")
 
     def _bad_envelope(self, text: str, exc: Exception) -> Message:
@@ -251,199 +288,257 @@ class TrackingDecoder:
         return self.build(t, recv_ns)
 
     def build(self, t: TrackingObject, recv_ns: int = 0) -> XRFrame:
+        """Validate and convert a decoded tracking object (see the module docstring for the rules)."""
         bad = self.bad
         poses: list[str] = []  # pose strings, in section order
         vecs: list[str] = []  # velocity strings
-        sections: list[tuple[str, int, int, int, int]] = []  # (name, pose start, pose rows, vec start, vec rows)
-
+        # (kind, name, first pose row, pose rows, first vec row, vec rows)
+        sections: list[tuple[int, str, int, int, int, int]] = []
         head = t.Head
         if head is not None:
-            sections.append(("head", len(poses), 1, 0, 0))
+            sections.append((_HEAD, "head", 0, 1, 0, 0))
             poses.append(head.pose)
-        ctrl = t.Controller
         cl = cr = None
+        ctrl = t.Controller
         if ctrl is not None:
             cl, cr = ctrl.left, ctrl.right
             if cl is not None:
-                sections.append(("left", len(poses), 1, 0, 0))
+                sections.append((_LEFT, "left", len(poses), 1, 0, 0))
                 poses.append(cl.pose)
             if cr is not None:
-                sections.append(("right", len(poses), 1, 0, 0))
+                sections.append((_RIGHT, "right", len(poses), 1, 0, 0))
                 poses.append(cr.pose)
-        hands: dict[str, _HandSide] = {}
-        hand_text: dict[str, str] = {}
+        hands: list[tuple[str, _HandSide, list[str]]] = []  # (side, hand, pose strings for the stale check)
+        flags: list[float] = []  # 26 per hand
+        radii: list[float] = []
         if t.Hand is not None:
             for side, hs in (("left", t.Hand.leftHand), ("right", t.Hand.rightHand)):
                 if hs is None:
                     continue
-                joints = hs.HandJointLocations
-                if len(joints) != HAND_JOINT_COUNT or (hs.count >= 0 and hs.count != len(joints)):
-                    bad.add("joint_count", f"{side} hand: {len(joints)} joints, count {hs.count}")
+                jl = hs.HandJointLocations
+                if len(jl) != HAND_JOINT_COUNT or (hs.count >= 0 and hs.count != HAND_JOINT_COUNT):
+                    bad.add("joint_count", f"{side} hand: {len(jl)} joints, count {hs.count}")
                     continue
-                strs = [j.p for j in joints]
-                hands[side] = hs
-                hand_text[side] = "|".join(strs)
-                sections.append((f"{side}_hand", len(poses), HAND_JOINT_COUNT, 0, 0))
-                poses.extend(strs)
+                strs = [j.p for j in jl]
+                sections.append((_HAND, side, len(poses), HAND_JOINT_COUNT, len(hands), 0))
+                hands.append((side, hs, strs))
+                poses += strs
+                flags += [j.s for j in jl]
+                radii += [j.r for j in jl]
         body = t.Body
         if body is not None:
-            joints_b = body.joints
-            if len(joints_b) != BODY_JOINT_COUNT:
-                bad.add("joint_count", f"body: {len(joints_b)} joints")
+            jb = body.joints
+            if len(jb) != BODY_JOINT_COUNT:
+                bad.add("joint_count", f"body: {len(jb)} joints")
                 body = None
             else:
-                sections.append(("body", len(poses), BODY_JOINT_COUNT, len(vecs), 2 * BODY_JOINT_COUNT))
-                for j in joints_b:
-                    poses.append(j.p)
+                sections.append((_BODY, "body", len(poses), BODY_JOINT_COUNT, len(vecs), 2 * BODY_JOINT_COUNT))
+                poses += [j.p for j in jb]
+                for j in jb:
                     vecs.append(j.va)
                     vecs.append(j.wva)
-        motion_joints: list[_MotionJoint] = []
+        motion: list[_MotionJoint] = []
         if t.Motion is not None:
             mj = t.Motion.joints
             n = t.Motion.len if t.Motion.len >= 0 else len(mj)
             if n > len(mj):
                 bad.add("joint_count", f"motion: len {n} but {len(mj)} joints")
                 n = len(mj)
-            motion_joints = mj[:n]  # entries past len are stale (the array never shrinks)
-            for i, j in enumerate(motion_joints):
-                sections.append((f"tracker{i}", len(poses), 1, len(vecs), 2))
+            motion = mj[:n]  # entries past len are stale (the app's array never shrinks)
+            for i, j in enumerate(motion):
+                sections.append((_TRACKER, j.sn, len(poses), 1, len(vecs), 2))
                 poses.append(j.p)
                 vecs.append(j.va)
                 vecs.append(j.wva)
 
-        # ---- numbers: one batch for poses, one for velocities; per-string fallback on failure
+        # ---- numbers: one batch for the poses, one for the velocities; per string only on failure
+        dropped: set[str] = set()
         P = _floats(poses, 7)
         V = _floats(vecs, 6)
-        dropped: set[str] = set()
+        if P is None or V is None:
+            P, V = self._slow_numbers(poses, vecs, sections, dropped)
+        SR = None  # (hands, 2, 26): flags, radii
+        sr_ok = True
+        if flags:
+            sr_ok = math.isfinite(sum(flags) + sum(radii)) and min(flags) >= 0.0 and max(flags) < 65536.0
+            if sr_ok:
+                SR = np.frombuffer(bytearray(struct.pack(f"{2 * len(flags)}d", *flags, *radii)), dtype=np.float64)
+                SR = SR.reshape(2, -1, HAND_JOINT_COUNT).transpose(1, 0, 2)
+            else:
+                SR = np.array([flags, radii]).reshape(2, -1, HAND_JOINT_COUNT).transpose(1, 0, 2).copy()
+
+        # ---- validation: finite everywhere, unit quaternions, sane scalars
+        if not math.isfinite(float(P.sum()) + float(V.sum())):
+            for _k, name, ps, pn, vs, vn in sections:
+                if not (np.isfinite(P[ps:ps + pn]).all() and np.isfinite(V[vs:vs + vn]).all()):
+                    dropped.add(name if _k != _HAND else name + "_hand")
+                    bad.add("nonfinite", name)
         for name, c in (("left", cl), ("right", cr)):
             if c is not None and not math.isfinite(c.axisX + c.axisY + c.grip + c.trigger):
                 dropped.add(name)
                 bad.add("nonfinite", f"{name} controller axis/grip/trigger")
-        hand_sr: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for side, hs in hands.items():
-            jl = hs.HandJointLocations
-            sv = [j.s for j in jl]
-            rv = [j.r for j in jl]
-            if not (math.isfinite(sum(rv) + hs.scale) and 0.0 <= min(sv) and max(sv) < 65536.0):
-                dropped.add(f"{side}_hand")
-                bad.add("nonfinite", f"{side} hand flags/radius/scale out of range")
-                sv = [0.0] * HAND_JOINT_COUNT
-            hand_sr[side] = (np.array(sv).astype(np.int64), np.array(rv))
+        if not sr_ok:
+            assert SR is not None
+            for k, (side, hs, _text) in enumerate(hands):
+                if not (np.isfinite(SR[k]).all() and 0.0 <= SR[k, 0].min() and SR[k, 0].max() < 65536.0):
+                    dropped.add(side + "_hand")
+                    bad.add("nonfinite", f"{side} hand flags/radius out of range")
+                    SR[k] = 0.0
+        for side, hs, _text in hands:
+            if not math.isfinite(hs.scale):
+                dropped.add(side + "_hand")
+                bad.add("nonfinite", f"{side} hand scale")
         if not math.isfinite(t.predictTime):
             bad.add("nonfinite", "predictTime")
             t.predictTime = 0.0
-        if P is None or V is None:
-            P, V = self._slow_numbers(poses, vecs, sections, dropped)
-        # ---- validation: finite, unit quaternions
-        if P.size and not np.isfinite(P).all() or V.size and not np.isfinite(V).all():
-            for name, ps, pn, vs, vn in sections:
-                if not (np.isfinite(P[ps:ps + pn]).all() and np.isfinite(V[vs:vs + vn]).all()):
-                    dropped.add(name)
-                    bad.add("nonfinite", name)
-        if P.size:
-            norms = np.sqrt(np.einsum("ij,ij->i", P[:, 3:], P[:, 3:]))
-            off = np.abs(norms - 1.0) > self.quat_tolerance
-            if off.any():
-                self._check_quaternions(P, norms, off, sections, hand_sr, dropped)
+        if len(P):
+            q = P[:, 3:]
+            n2 = np.einsum("ij,ij->i", q, q)
+            if n2.min() < self._lo2 or n2.max() > self._hi2:
+                self._check_quaternions(P, n2, sections, SR, dropped)
 
         # ---- the frame
-        frame = XRFrame(source=self.source, recv_ns=recv_ns, device_stamp_ns=t.timeStampNs,
-                        predict_time_us=t.predictTime, input_mode=t.Input,
-                        app_focus=t.appState.focus if t.appState is not None else True)
+        frame = XRFrame(input_mode=t.Input, app_focus=t.appState.focus if t.appState is not None else True,
+                        device_stamp_ns=t.timeStampNs, predict_time_us=t.predictTime, recv_ns=recv_ns,
+                        seq=self.seq + 1, source=self.source)
         self.seq += 1
-        frame.seq = self.seq
-        for name, ps, _pn, vs, _vn in sections:
-            if name in dropped:
+        for kind, name, ps, _pn, vs, _vn in sections:
+            if kind == _HAND:
+                if name + "_hand" in dropped:
+                    continue
+            elif name in dropped:
                 continue
-            if name == "head":
-                assert head is not None
-                frame.head = HeadState(Pose(P[ps, :3], P[ps, 3:]), head.status)
-            elif name == "left" or name == "right":
-                c = cl if name == "left" else cr
-                assert c is not None
-                state = ControllerState(Pose(P[ps, :3], P[ps, 3:]), np.array([c.axisX, c.axisY]), c.axisClick,
-                                        c.grip, c.trigger, c.primaryButton, c.secondaryButton, c.menuButton)
-                if name == "left":
-                    frame.left = state
+            if kind == _HEAD:
+                frame.head = HeadState(Pose(P[ps, :3], P[ps, 3:]), head.status)  # type: ignore[union-attr]
+            elif kind == _LEFT or kind == _RIGHT:
+                c = cl if kind == _LEFT else cr
+                cs = ControllerState(Pose(P[ps, :3], P[ps, 3:]), np.array((c.axisX, c.axisY)), c.axisClick,  # type: ignore[union-attr]
+                                     c.grip, c.trigger, c.primaryButton, c.secondaryButton, c.menuButton)  # type: ignore[union-attr]
+                if kind == _LEFT:
+                    frame.left = cs
                 else:
-                    frame.right = state
-            elif name.endswith("_hand"):
-                side = name[:-5]
-                hs = hands[side]
-                text = hand_text[side]
-                fresh = text != self._prev_hand_text.get(side)
+                    frame.right = cs
+            elif kind == _HAND:
+                side, hs, strs = hands[vs]
+                fresh = strs != self._prev_hand_text.get(side)
                 if fresh:
-                    self._prev_hand_text[side] = text
+                    self._prev_hand_text[side] = strs
                     self._prev_hand_ns[side] = recv_ns
-                flags_i, radii = hand_sr[side]
-                state_h = HandState(P[ps:ps + HAND_JOINT_COUNT], flags_i, radii, bool(hs.isActive), hs.scale, fresh,
-                                    self._prev_hand_ns.get(side, recv_ns))
+                assert SR is not None
+                h = HandState(P[ps:ps + HAND_JOINT_COUNT], SR[vs, 0].astype(np.int64), SR[vs, 1], bool(hs.isActive),
+                              hs.scale, fresh, self._prev_hand_ns.get(side, recv_ns))
                 if side == "left":
-                    frame.left_hand = state_h
+                    frame.left_hand = h
                 else:
-                    frame.right_hand = state_h
-            elif name == "body":
-                assert body is not None
+                    frame.right_hand = h
+            elif kind == _BODY:
                 vb = V[vs:vs + 2 * BODY_JOINT_COUNT]
                 lin, ang = vb[0::2], vb[1::2]  # va = linear velocity + acceleration, wva = angular
                 frame.body = BodyState(P[ps:ps + BODY_JOINT_COUNT], lin[:, :3], lin[:, 3:], ang[:, :3], ang[:, 3:],
-                                       np.array([j.t for j in body.joints], dtype=np.int64))
-            else:  # trackerN: va = linear + angular velocity, wva = linear + angular acceleration
-                j = motion_joints[int(name[7:])]
-                frame.trackers[j.sn] = TrackerState(j.sn, Pose(P[ps, :3], P[ps, 3:]), V[vs], V[vs + 1])
+                                       _int64s([j.t for j in body.joints]))  # type: ignore[union-attr]
+            else:  # a motion tracker: va = linear + angular velocity, wva = linear + angular acceleration
+                frame.trackers[name] = TrackerState(name, Pose(P[ps, :3], P[ps, 3:]), V[vs], V[vs + 1])
         return frame
 
     def _slow_numbers(self, poses: list[str], vecs: list[str], sections: list, dropped: set[str]):
-        """Parse string by string; sections with a bad string are dropped (their rows zero-filled)."""
+        """Parse string by string; sections with a bad string are dropped (their rows filled with identity)."""
         p_rows: list = []
         v_rows: list = []
-        for name, ps, pn, vs, vn in sections:
+        for kind, name, ps, pn, vs, vn in sections:
+            label = name + "_hand" if kind == _HAND else name
             ok = True
             rows_p = []
             for s in poses[ps:ps + pn]:
-                vals, kind = _parse_one(s, 7)
+                vals, why = _parse_one(s, 7)
                 if vals is None:
                     ok = False
-                    self.bad.add(kind, f"{name}: {s[:80]!r}")
+                    self.bad.add(why, f"{label}: {s[:80]!r}")
                     break
                 rows_p.append(vals)
             rows_v = []
             if ok:
-                for s in vecs[vs:vs + vn]:
-                    vals, kind = _parse_one(s, 6)
+                for s in vecs[vs:vs + vn] if kind != _HAND else ():
+                    vals, why = _parse_one(s, 6)
                     if vals is None:
                         ok = False
-                        self.bad.add(kind, f"{name}: {s[:80]!r}")
+                        self.bad.add(why, f"{label}: {s[:80]!r}")
                         break
                     rows_v.append(vals)
             if not ok:
-                dropped.add(name)
+                dropped.add(label)
                 rows_p = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)] * pn
-                rows_v = [(0.0,) * 6] * vn
+                rows_v = [(0.0,) * 6] * (vn if kind != _HAND else 0)
             p_rows.extend(rows_p)
             v_rows.extend(rows_v)
         return np.array(p_rows, dtype=float).reshape(-1, 7), np.array(v_rows, dtype=float).reshape(-1, 6)
 
-    def _check_quaternions(self, P: np.ndarray, norms: np.ndarray, off: np.ndarray, sections: list,
-                           hands: dict, dropped: set[str]) -> None:
-        for name, ps, pn, _vs, _vn in sections:
-            if name in dropped or not off[ps:ps + pn].any():
+    def _check_quaternions(self, P: np.ndarray, n2: np.ndarray, sections: list, SR: np.ndarray | None,
+                           dropped: set[str]) -> None:
+        norms = np.sqrt(n2)
+        off = np.abs(norms - 1.0) > self.quat_tolerance
+        for kind, name, ps, pn, vs, _vn in sections:
+            label = name + "_hand" if kind == _HAND else name
+            if label in dropped or not off[ps:ps + pn].any():
                 continue
-            if name.endswith("_hand"):
-                flags = hands[name[:-5]][0]
-                bad_rows = []
-                for k in np.flatnonzero(off[ps:ps + pn]):
-                    if norms[ps + k] < 1e-6 and not (int(flags[k]) & HAND_ORIENTATION_VALID):
-                        P[ps + k, 3:] = (0.0, 0.0, 0.0, 1.0)  # untracked joint: identity, flags say invalid
+            rows = ps + np.flatnonzero(off[ps:ps + pn])
+            if kind == _HAND and SR is not None:
+                flags = SR[vs, 0]
+                keep = []
+                for r in rows:  # untracked joint: zero quaternion and flags without OrientationValid
+                    if norms[r] < 1e-6 and not (int(flags[r - ps]) & HAND_ORIENTATION_VALID):
+                        P[r, 3:] = (0.0, 0.0, 0.0, 1.0)
                     else:
-                        bad_rows.append(int(k))
-                if not bad_rows:
+                        keep.append(r)
+                if not keep:
                     continue
-                zero = all(norms[ps + k] < 1e-6 for k in bad_rows)
+                rows = np.array(keep)
+            dropped.add(label)
+            if (norms[rows] < 1e-6).all():
+                self.bad.add("untracked", label)
             else:
-                zero = bool((norms[ps:ps + pn][off[ps:ps + pn]] < 1e-6).all())
-            dropped.add(name)
-            if zero:
-                self.bad.add("untracked", name)
-            else:
-                self.bad.add("bad_quaternion", f"{name}: |q| = {float(norms[ps:ps + pn][off[ps:ps + pn]][0]):.4f}")
+                self.bad.add("bad_quaternion", f"{label}: |q| = {float(norms[rows[0]]):.4f}")
+
+
+def sanitize_frame(frame: XRFrame, bad: BadInput, quat_tolerance: float = 0.02) -> XRFrame:
+    """The same guarantees for a frame built elsewhere (e.g. from the official SDK's getters):
+    sections with NaN/Inf, non-unit quaternions or wrong joint counts are dropped and counted."""
+
+    def pose_ok(name: str, a: np.ndarray, rows: int) -> bool:
+        a = np.asarray(a, dtype=float)
+        if a.shape != (rows, 7):
+            bad.add("joint_count", f"{name}: shape {a.shape}")
+            return False
+        if not np.isfinite(a).all():
+            bad.add("nonfinite", name)
+            return False
+        n = np.sqrt(np.einsum("ij,ij->i", a[:, 3:], a[:, 3:]))
+        off = np.abs(n - 1.0) > quat_tolerance
+        if off.any():
+            bad.add("untracked" if (n[off] < 1e-6).all() else "bad_quaternion", name)
+            return False
+        return True
+
+    if frame.head is not None and not pose_ok("head", frame.head.pose.to_array()[None], 1):
+        frame.head = None
+    for side in ("left", "right"):
+        c = frame.controller(side)
+        if c is not None and not (pose_ok(side, c.pose.to_array()[None], 1)
+                                  and math.isfinite(float(c.grip) + float(c.trigger) + float(np.sum(c.axis)))):
+            setattr(frame, side, None)
+        h = frame.hand(side)
+        if h is not None and not pose_ok(f"{side}_hand", h.poses, HAND_JOINT_COUNT):
+            setattr(frame, f"{side}_hand", None)
+    b = frame.body
+    if b is not None:
+        vel = np.concatenate([b.linear_velocity, b.linear_acceleration, b.angular_velocity, b.angular_acceleration], 1)
+        if not pose_ok("body", b.poses, BODY_JOINT_COUNT):
+            frame.body = None
+        elif vel.shape != (BODY_JOINT_COUNT, 12) or not np.isfinite(vel).all():
+            bad.add("nonfinite", "body velocities")
+            frame.body = None
+    for sn in list(frame.trackers):
+        t = frame.trackers[sn]
+        if not pose_ok(f"tracker {sn}", t.pose.to_array()[None], 1) or not (
+                np.isfinite(t.velocity).all() and np.isfinite(t.acceleration).all()):
+            del frame.trackers[sn]
+    return frame

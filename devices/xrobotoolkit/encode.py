@@ -42,11 +42,16 @@ def format_r(v: float, single: bool = True) -> str:
     return ("-" if neg else "") + text
 
 
-def pose_string(a7: np.ndarray) -> str:
+def pose_string(a7: np.ndarray, exact: bool = True) -> str:
+    """``x,y,z,qx,qy,qz,qw``; ``exact=False`` writes 9 significant digits (round-trips a float32), ~20x faster."""
+    if not exact:
+        return ",".join(["%.9g" % x for x in a7])
     return ",".join(format_r(x) for x in a7)
 
 
-def _vec(values: np.ndarray, single: bool) -> str:
+def _vec(values: np.ndarray, single: bool, exact: bool = True) -> str:
+    if not exact:
+        return ",".join(["%.17g" % x for x in values])
     return ",".join(format_r(x, single) for x in values)
 
 
@@ -54,14 +59,16 @@ def _double(v: float) -> float:
     return float(v)
 
 
-def tracking_object(frame: XRFrame, *, hand_count: int | None = None) -> dict:
+def tracking_object(frame: XRFrame, *, hand_count: int | None = None, exact: bool = True) -> dict:
     """The tracking object of spec 3.2 (a dict in the app's key order) for ``frame``.
 
     Sections that are None / empty in the frame are left out, as when switched off in the app.
+    ``exact=False`` trades the C#-style number text for speed (same values, other digits).
     """
+    ps = (lambda a: pose_string(a, exact))
     obj: dict = {"predictTime": float(frame.predict_time_us), "appState": {"focus": bool(frame.app_focus)}}
     if frame.head is not None:
-        obj["Head"] = {"pose": pose_string(frame.head.pose.to_array()), "status": int(frame.head.status)}
+        obj["Head"] = {"pose": ps(frame.head.pose.to_array()), "status": int(frame.head.status)}
     if frame.left is not None or frame.right is not None:
         ctrl = {}
         for side, c in (("left", frame.left), ("right", frame.right)):
@@ -73,7 +80,7 @@ def tracking_object(frame: XRFrame, *, hand_count: int | None = None) -> dict:
                 "axisX": float(c.axis[0]), "axisY": float(c.axis[1]), "axisClick": bool(c.axis_click),
                 "grip": float(c.grip), "trigger": float(c.trigger), "primaryButton": bool(c.primary),
                 "secondaryButton": bool(c.secondary), "menuButton": bool(c.menu),
-                "pose": pose_string(c.pose.to_array()),
+                "pose": ps(c.pose.to_array()),
             }
         obj["Controller"] = ctrl
     if frame.left_hand is not None or frame.right_hand is not None:
@@ -81,7 +88,7 @@ def tracking_object(frame: XRFrame, *, hand_count: int | None = None) -> dict:
         for key, h in (("leftHand", frame.left_hand), ("rightHand", frame.right_hand)):
             if h is None:
                 continue
-            joints = [{"p": pose_string(h.poses[i]), "s": float(h.flags[i]), "r": float(h.radii[i])}
+            joints = [{"p": ps(h.poses[i]), "s": float(h.flags[i]), "r": float(h.radii[i])}
                       for i in range(h.poses.shape[0])]
             hand[key] = {"isActive": 1 if h.active else 0, "count": hand_count if hand_count is not None else len(joints),
                          "scale": float(h.scale), "HandJointLocations": joints}
@@ -89,14 +96,14 @@ def tracking_object(frame: XRFrame, *, hand_count: int | None = None) -> dict:
     if frame.body is not None:
         b = frame.body
         obj["Body"] = {"joints": [
-            {"p": pose_string(b.poses[i]), "t": int(b.timestamps[i]),
-             "va": _vec(np.concatenate([b.linear_velocity[i], b.linear_acceleration[i]]), False),
-             "wva": _vec(np.concatenate([b.angular_velocity[i], b.angular_acceleration[i]]), False)}
+            {"p": ps(b.poses[i]), "t": int(b.timestamps[i]),
+             "va": _vec(np.concatenate([b.linear_velocity[i], b.linear_acceleration[i]]), False, exact),
+             "wva": _vec(np.concatenate([b.angular_velocity[i], b.angular_acceleration[i]]), False, exact)}
             for i in range(b.poses.shape[0])]}
     if frame.trackers:
-        joints = [{"p": pose_string(t.pose.to_array()),
-                   "va": _vec(np.concatenate([t.velocity[:3], t.velocity[3:]]), True),
-                   "wva": _vec(np.concatenate([t.acceleration[:3], t.acceleration[3:]]), True),
+        joints = [{"p": ps(t.pose.to_array()),
+                   "va": _vec(t.velocity, True, exact),
+                   "wva": _vec(t.acceleration, True, exact),
                    "sn": t.serial} for t in frame.trackers.values()]
         obj["Motion"] = {"joints": joints, "len": len(joints)}
     obj["timeStampNs"] = int(frame.device_stamp_ns)

@@ -1,0 +1,468 @@
+"""``xrtk xr dump|monitor|record``, ``xrtk doctor`` and ``xrtk bench xr``.
+
+``xrtk xr dump`` prints decoded frames as JSON lines (schema: :mod:`xrtk.devices.xrobotoolkit.schema`,
+documented in docs/xr-protocol.md); ``xrtk xr monitor`` is a live view of the connected headsets;
+``xrtk xr record`` writes an xrtk raw XR session log (format: :mod:`xrtk.devices.replay`).
+Status lines go to stderr so that stdout stays machine-readable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import queue
+import shutil
+import socket
+import sys
+import threading
+import time
+from typing import Any
+
+from xrtk.hookspecs import Benchmark, Command, hookimpl
+
+
+def _eprint(*a: Any) -> None:
+    print(*a, file=sys.stderr, flush=True)
+
+
+# ---- building a source from the command line ----------------------------------------------------
+
+
+def _add_source_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--source", choices=("pico", "quest", "replay"), default="pico",
+                   help="headset profile to listen as, or replay a file (default: pico)")
+    p.add_argument("--file", metavar="PATH", help="with --source replay: the xrtk XR log or trackingData_*.txt")
+    p.add_argument("--bind", default="0.0.0.0", help="listen address (default 0.0.0.0)")
+    p.add_argument("--port", type=int, default=63901, help="TCP port (default 63901, the app's fixed port)")
+    p.add_argument("--serial", default="", help="use this headset when several connect")
+    p.add_argument("--allow-serial", action="append", default=[], metavar="SN", help="accept only this serial (repeat)")
+    p.add_argument("--allow-address", action="append", default=[], metavar="IP/NET",
+                   help="accept only connections from this address or network (repeat)")
+    p.add_argument("--no-discovery", action="store_true", help="do not broadcast this PC's address to headsets")
+
+
+def _server_settings(args: argparse.Namespace):
+    from xrtk.devices.xrobotoolkit.server import ServerSettings
+    from xrtk.settings import from_dict
+
+    return from_dict(ServerSettings, {
+        "bind": args.bind, "port": args.port, "serial": args.serial, "allow_serials": args.allow_serial,
+        "allow_addresses": args.allow_address, "discovery": not args.no_discovery}, file="command line")
+
+
+def _headset_server(args: argparse.Namespace, **kw):
+    from xrtk.devices.xrobotoolkit.server import PICO, QUEST, HeadsetServer
+
+    srv = HeadsetServer(_server_settings(args), QUEST if args.source == "quest" else PICO, **kw)
+    srv.start()
+    _eprint(f"xrtk xr: listening as {args.source} on {args.bind}:{srv.port}"
+            f"{'' if args.no_discovery else ' (announcing on UDP 29888)'}; `xrtk doctor` shows the address to enter")
+    return srv
+
+
+# ---- xrtk xr dump ---------------------------------------------------------------------------------
+
+
+def cmd_dump(args: argparse.Namespace) -> int:
+    from xrtk.devices.xrobotoolkit.schema import frame_to_dict
+
+    out = sys.stdout
+    n = 0
+    end = time.monotonic() + args.duration if args.duration else None
+    if args.source == "replay":
+        from xrtk.devices.replay import ReplaySettings, ReplaySource
+        from xrtk.settings import from_dict
+
+        src = ReplaySource(from_dict(ReplaySettings, {"path": args.file or "", "loop": False, "speed": 0.0}))
+        src.connect()
+        try:
+            for f in src.frames_iter():
+                out.write(json.dumps(frame_to_dict(f, None)) + "\n")
+                n += 1
+                if args.count and n >= args.count:
+                    break
+        finally:
+            src.close()
+        out.flush()
+        return 0
+    q: queue.Queue = queue.Queue(maxsize=2000)
+
+    def on_frame(serial: str, frame) -> None:
+        try:
+            q.put_nowait((serial, frame))
+        except queue.Full:
+            pass
+
+    srv = _headset_server(args, on_frame=on_frame)
+    try:
+        while not (args.count and n >= args.count) and not (end and time.monotonic() >= end):
+            try:
+                serial, frame = q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            out.write(json.dumps(frame_to_dict(frame, serial)) + "\n")
+            out.flush()
+            n += 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        srv.stop()
+    return 0
+
+
+# ---- xrtk xr monitor ------------------------------------------------------------------------------
+
+
+def render_monitor(health: dict[str, Any]) -> str:
+    """The monitor screen for one ``HeadsetServer.health()`` snapshot."""
+    from xrtk.stats import format_table
+
+    lines = [f"xrtk xr monitor  {health['profile']} on {health['listen']}  selected: {health['selected'] or '-'}  "
+             f"accepted {health['accepted']}  refused {health['refused']}  disconnects {health['disconnects']}"]
+    rows = []
+    for h in health["headsets"]:
+        r = h["rates_hz"]
+        btn = []
+        for side, b in h["buttons"].items():
+            pressed = [k for k in ("primary", "secondary", "menu", "axis_click") if b[k]]
+            btn.append(f"{side[0].upper()}: grip {b['grip']:.2f} trig {b['trigger']:.2f} axis {b['axis'][0]:+.2f},"
+                       f"{b['axis'][1]:+.2f} {' '.join(pressed)}")
+        rows.append({
+            "serial": h["serial"] or "(unidentified)", "address": h["address"], "app": h["app_version"],
+            "Hz": f"{r['frames']:.0f}", "head": f"{r['head']:.0f}", "ctrl": f"{r['controllers']:.0f}",
+            "hands": f"{r['hands']:.0f}/{r['hands_fresh']:.0f}", "body": f"{r['body']:.0f}", "trk": f"{r['trackers']:.0f}",
+            "age ms": "-" if h["frame_age_s"] is None else f"{h['frame_age_s'] * 1e3:.0f}",
+            "rtt ms": "-" if h["rtt_ms"] is None else f"{h['rtt_ms']:.1f}",
+            "buttons": " | ".join(btn),
+        })
+    lines.append(format_table(rows) if rows else "(no headset connected: enter this PC's address in the app)")
+    if health["bad_input"]:
+        lines.append("bad input: " + ", ".join(f"{k} {v}" for k, v in health["bad_input"].items()))
+    if health.get("discovery"):
+        lines.append("discovery: " + (", ".join(health["discovery"]["last"]) or "no interface"))
+    return "\n".join(lines)
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    srv = _headset_server(args)
+    end = time.monotonic() + args.duration if args.duration else None
+    tty = sys.stdout.isatty()
+    try:
+        while True:
+            screen = render_monitor(srv.health())
+            if tty:
+                sys.stdout.write("\x1b[H\x1b[2J")
+            print(screen, flush=True)
+            if args.once or (end and time.monotonic() >= end):
+                break
+            time.sleep(args.interval)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        srv.stop()
+    return 0
+
+
+# ---- xrtk xr record -------------------------------------------------------------------------------
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from xrtk.devices.replay import SessionLogWriter
+
+    path = args.out or time.strftime("xr-session-%Y%m%d_%H%M%S.jsonl")
+    writer = SessionLogWriter(path, args.source, note=" ".join(sys.argv[1:]))
+    lock = threading.Lock()
+    counts = {"tracking": 0}
+
+    def on_raw(serial: str, frame, recv_ns: int) -> None:
+        with lock:
+            writer.write(serial, frame.cmd, frame.payload, frame.timestamp, recv_ns)
+            if frame.cmd == 0x6D:
+                counts["tracking"] += 1
+
+    srv = _headset_server(args, on_raw=on_raw)
+    _eprint(f"xrtk xr record: writing {path}; Ctrl-C stops")
+    end = time.monotonic() + args.duration if args.duration else None
+    try:
+        while not (end and time.monotonic() >= end) and not (args.count and counts["tracking"] >= args.count):
+            time.sleep(0.05)
+            with lock:
+                writer.flush()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        srv.stop()
+        with lock:
+            writer.close()
+    _eprint(f"xrtk xr record: {writer.lines} frames ({counts['tracking']} 0x6D) in {path}")
+    return 0
+
+
+def _add_xr_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="xr_command", metavar="ACTION")
+    d = sub.add_parser("dump", help="print decoded frames as JSON lines (schema in docs/xr-protocol.md)")
+    _add_source_arguments(d)
+    d.add_argument("--count", type=int, default=0, metavar="N", help="stop after N frames")
+    d.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
+    d.set_defaults(func=cmd_dump)
+    m = sub.add_parser("monitor", help="live view: headsets, serials, addresses, rates, frame age, RTT, buttons")
+    _add_source_arguments(m)
+    m.add_argument("--interval", type=float, default=0.5, help="refresh period in seconds")
+    m.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
+    m.add_argument("--once", action="store_true", help="print one screen and exit")
+    m.set_defaults(func=cmd_monitor)
+    r = sub.add_parser("record", help="write an xrtk raw XR session log from a live headset (replay with type: replay)")
+    _add_source_arguments(r)
+    r.add_argument("--out", metavar="FILE", help="log file (default xr-session-<date>_<time>.jsonl)")
+    r.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
+    r.add_argument("--count", type=int, default=0, metavar="N", help="stop after N tracking frames")
+    r.set_defaults(func=cmd_record)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+# ---- xrtk doctor ----------------------------------------------------------------------------------
+
+
+def _port_free(kind: int, bind: str, port: int) -> tuple[bool, str]:
+    s = socket.socket(socket.AF_INET, kind)
+    try:
+        if kind == socket.SOCK_STREAM:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((bind, port))
+        return True, "free"
+    except OSError as exc:
+        return False, exc.strerror or str(exc)
+    finally:
+        s.close()
+
+
+def doctor_report(bind: str = "0.0.0.0", port: int = 63901) -> dict[str, Any]:
+    from xrtk.devices.xrobotoolkit.discovery import DISCOVERY_PORT, local_interfaces
+
+    itfs = local_interfaces()
+    ok, why = _port_free(socket.SOCK_STREAM, bind, port)
+    import importlib.util
+
+    return {
+        "addresses": [{"interface": i.name, "address": i.address, "broadcast": i.broadcast}
+                      for i in itfs if not i.loopback],
+        "loopback": [i.address for i in itfs if i.loopback],
+        "tcp": {"bind": bind, "port": port, "free": ok, "detail": why},
+        "discovery_port": DISCOVERY_PORT,
+        "adb": shutil.which("adb"),
+        "wired": [f"adb reverse tcp:{port} tcp:{port}", "then enter 127.0.0.1 in the headset app",
+                  "(optionally bind: 127.0.0.1 so that only the USB link can connect)"],
+        "xrobotoolkit_sdk": importlib.util.find_spec("xrobotoolkit_sdk") is not None,
+    }
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    r = doctor_report(args.bind, args.port)
+    if args.json:
+        print(json.dumps(r, indent=2))
+        return 0
+    print("XRoboToolkit headset link")
+    if r["addresses"]:
+        print("  Enter one of these addresses in the headset app (or pick it from its discovered list):")
+        for a in r["addresses"]:
+            print(f"    {a['address']:<16} ({a['interface']}; discovery broadcast to {a['broadcast']}:{r['discovery_port']})")
+    else:
+        print("  No network interface with an IPv4 address besides loopback: use the wired link below.")
+    t = r["tcp"]
+    state = "free" if t["free"] else f"NOT free ({t['detail']}): another XRoboToolkit PC service or xrtk is listening"
+    print(f"  TCP {t['bind']}:{t['port']}: {state}")
+    print(f"  Discovery: xrtk announces on UDP {r['discovery_port']} every 5 s (setting discovery: false turns it off)")
+    print("  Wired link (USB cable, no Wi-Fi needed):")
+    for line in r["wired"]:
+        print(f"    {line}")
+    print(f"  adb: {r['adb'] or 'not found (install android-tools-adb / platform-tools for the wired link)'}")
+    print(f"  xrobotoolkit_sdk: {'installed' if r['xrobotoolkit_sdk'] else 'not installed'} "
+          "(needed only for type: xrobotoolkit-sdk; type: pico/quest need no PC service)")
+    print("  Security: the headset app cannot authenticate; use allow_serials / allow_addresses / bind "
+          "(docs/xr-protocol.md)")
+    return 0 if t["free"] else 1
+
+
+def _add_doctor_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bind", default="0.0.0.0", help="address xrtk will listen on")
+    p.add_argument("--port", type=int, default=63901, help="TCP port xrtk will listen on")
+    p.add_argument("--json", action="store_true", help="print JSON")
+
+
+# ---- xrtk bench xr --------------------------------------------------------------------------------
+
+
+def _machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+
+
+def baseline_decode(payload: bytes) -> dict[str, Any]:
+    """The baseline: plain json.loads twice, then split/float of every pose and velocity string."""
+    import numpy as np
+
+    obj = json.loads(json.loads(payload)["value"])
+
+    def nums(s: str) -> list[float]:
+        return [float(x) for x in s.split(",")]
+
+    out: dict[str, Any] = {"head": np.array(nums(obj["Head"]["pose"]))}
+    for side in ("left", "right"):
+        c = obj["Controller"][side]
+        out[side] = np.array(nums(c["pose"]))
+        h = obj["Hand"][side + "Hand"]
+        out[side + "_hand"] = np.array([nums(j["p"]) for j in h["HandJointLocations"]])
+    joints = obj["Body"]["joints"]
+    out["body"] = np.array([nums(j["p"]) for j in joints])
+    out["body_v"] = np.array([nums(j["va"]) + nums(j["wva"]) for j in joints])
+    out["trackers"] = {j["sn"]: (np.array(nums(j["p"])), np.array(nums(j["va"])), np.array(nums(j["wva"])))
+                       for j in obj["Motion"]["joints"][: obj["Motion"]["len"]]}
+    return out
+
+
+def _time_calls(fn, n: int) -> list[int]:
+    out = []
+    pc = time.perf_counter_ns
+    for _ in range(n):
+        t0 = pc()
+        fn()
+        out.append(pc() - t0)
+    return out
+
+
+def bench_decode(n: int) -> list[dict[str, Any]]:
+    from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
+    from xrtk.devices.xrobotoolkit.emulator import full_frame
+    from xrtk.devices.xrobotoolkit.encode import tracking_payload
+    from xrtk.stats import percentiles_us
+
+    payloads = [tracking_payload(full_frame(1.0 + k * 0.011, seed=k)) for k in range(2)]
+    dec = TrackingDecoder()
+    m = dec.decode_payload(payloads[0])
+    assert m.frame is not None and m.frame.body is not None and len(m.frame.trackers) == 3
+    k = [0]
+
+    def ours():
+        k[0] ^= 1
+        dec.decode_payload(payloads[k[0]], 1)
+
+    def base():
+        k[0] ^= 1
+        baseline_decode(payloads[k[0]])
+
+    for _ in range(max(50, n // 10)):  # warm-up
+        ours()
+        base()
+    # interleave in blocks so that machine noise hits both alike
+    t_ours: list[int] = []
+    t_base: list[int] = []
+    for _ in range(10):
+        t_ours += _time_calls(ours, n // 10)
+        t_base += _time_calls(base, n // 10)
+    a, b = percentiles_us(t_ours), percentiles_us(t_base)
+    size = len(payloads[0])
+    return [
+        {"case": "decode full packet -> XRFrame (xrtk)", "bytes": size, "n": a["n"], "median_us": a["median_us"],
+         "p99_us": a["p99_us"], "target": "median <= 60 us"},
+        {"case": "baseline json.loads x2 + split/float", "bytes": size, "n": b["n"], "median_us": b["median_us"],
+         "p99_us": b["p99_us"], "target": ""},
+        {"case": "speed-up (baseline / xrtk, median)", "bytes": "", "n": "",
+         "median_us": round(b["median_us"] / a["median_us"], 2) if a["median_us"] else 0, "p99_us": "",
+         "target": ">= 3x"},
+    ]
+
+
+def bench_e2e(seconds: float, rate_hz: float = 90.0) -> dict[str, Any]:
+    """Last byte of a frame written on a loopback socket -> the XRFrame published to latest()."""
+    from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame
+    from xrtk.devices.xrobotoolkit.encode import tracking_payload
+    from xrtk.devices.xrobotoolkit.server import HeadsetServer, ServerSettings
+    from xrtk.stats import percentiles_us
+
+    n = max(10, int(seconds * rate_hz))
+    payloads = [tracking_payload(full_frame(2.0 + i / rate_hz, seed=i % 7), exact=False) for i in range(n)]
+    published: dict[float, int] = {}
+
+    def on_frame(serial: str, frame) -> None:
+        published[frame.predict_time_us] = time.monotonic_ns()
+
+    srv = HeadsetServer(ServerSettings(bind="127.0.0.1", port=0, discovery=False, rtt_interval_s=0.0),
+                        on_frame=on_frame)
+    srv.start()
+    sent: dict[float, int] = {}
+    try:
+        with HeadsetEmulator("127.0.0.1", srv.port, serial="BENCH") as hs:
+            hs.heartbeat()
+            time.sleep(0.1)
+            period = 1.0 / rate_hz
+            t0 = time.monotonic()
+            for i, p in enumerate(payloads):
+                delay = t0 + i * period - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                hs.send_tracking(p)
+                sent[(2.0 + i / rate_hz) * 1e6] = time.monotonic_ns()
+            time.sleep(0.1)
+    finally:
+        srv.stop()
+    lat = []
+    for key, t_sent in sent.items():
+        t_pub = next((v for k, v in published.items() if abs(k - key) < 1.0), None)
+        if t_pub is not None:
+            lat.append(t_pub - t_sent)
+    s = percentiles_us(lat)
+    return {"case": f"end to end, loopback TCP, {rate_hz:g} Hz", "bytes": len(payloads[0]), "n": s["n"],
+            "median_us": s["median_us"], "p99_us": s["p99_us"], "target": "p99 < 1000 us",
+            "max_us": round(max(lat) / 1e3, 1) if lat else 0, "lost": n - s["n"]}
+
+
+def run_bench(args: argparse.Namespace) -> dict[str, Any]:
+    rows = bench_decode(args.n)
+    e2e = bench_e2e(args.seconds)
+    rows.append({k: e2e[k] for k in ("case", "bytes", "n", "median_us", "p99_us", "target")})
+    ok_median = rows[0]["median_us"] <= 60.0
+    ok_ratio = rows[2]["median_us"] >= 3.0
+    ok_e2e = e2e["p99_us"] < 1000.0 and e2e["lost"] == 0
+    notes = [
+        f"decode: median {rows[0]['median_us']} us ({'meets' if ok_median else 'MISSES'} <= 60 us), "
+        f"{rows[2]['median_us']}x the baseline ({'meets' if ok_ratio else 'MISSES'} >= 3x)",
+        f"end to end: p99 {e2e['p99_us']} us, max {e2e['max_us']} us over {e2e['n']} frames, {e2e['lost']} lost "
+        f"({'meets' if ok_e2e else 'MISSES'} p99 < 1 ms)",
+        "full packet = head, 2 controllers, 2 hands x 26 joints, 24 body joints with velocities, 3 motion trackers",
+    ]
+    return {"rows": rows, "columns": ["case", "bytes", "n", "median_us", "p99_us", "target"], "notes": notes,
+            "machine": _machine(), "e2e": e2e}
+
+
+def _add_bench_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--n", type=int, default=3000, help="decode calls per case (default 3000)")
+    p.add_argument("--seconds", type=float, default=5.0, help="length of the end-to-end run at 90 Hz (default 5 s)")
+
+
+# ---- registration -------------------------------------------------------------------------------
+
+
+@hookimpl
+def xrtk_cli_commands() -> list[Command]:
+    return [
+        Command("xr", "XRoboToolkit headsets: dump decoded frames, monitor the link, record a session",
+                _add_xr_arguments, lambda args: 2),
+        Command("doctor", "what to type into the headset, whether the ports are free, the wired-link recipe",
+                _add_doctor_arguments, cmd_doctor),
+    ]
+
+
+@hookimpl
+def xrtk_benchmarks() -> list[Benchmark]:
+    return [Benchmark("xr", "XRoboToolkit tracking decode vs json.loads+split/float; loopback end-to-end latency",
+                      run_bench, _add_bench_arguments)]
