@@ -186,3 +186,32 @@ def test_spec_validation():
     with pytest.raises(ValueError, match="unknown finger"):
         RetargetSpec(allegro_urdf(), JOINTS, "palm_link", TIPS, fingers=("thumb", "index", "middle", "pinky"))
     assert isinstance(FastRetargeter(RetargetSpec(allegro_urdf(), JOINTS, "palm_link", TIPS)).z, np.ndarray)
+
+
+def test_scene_hands_default_everything_from_the_description():
+    """The mujoco scenes' hands (Allegro, and a Shadow-like hand whose distal joints are coupled):
+    fingers, hand axes, wrist frame and couplings all come from the description and the URDF."""
+    models = pytest.importorskip("xrtk.robots.models")
+    for name, tol_mm in (("allegro_hand", 10.0), ("shadow_hand", 8.0)):
+        try:
+            desc = models.get_scene(name).description
+        except KeyError:
+            pytest.skip(f"no scene {name}")
+        mode = HandMode(HandSettings(), BuildContext(description=desc))
+        sd = mode.sides["right"]
+        assert sd.spec.fingers[0 if name == "shadow_hand" else 3] == "thumb"
+        state = RobotState(desc.joint_names, np.zeros(len(desc.joint_names)), np.zeros(len(desc.joint_names)))
+        errs = []
+        for k, c in enumerate(CURLS * 2):
+            cmd = RobotCommand.empty(desc.joint_names)
+            f = hand_frame(c, k + 1)
+            mode.update(f, state, cmd, 1 / 90)
+            if k >= len(CURLS):
+                errs.append(sd.r.fingertip_error(hand_keypoints(f.right_hand.poses, sd.rotation)).mean())
+            for m, (src, mul, off) in sd.r.hand.mimic.items():
+                qm, qs = sd.r.hand.joint_values(sd.r.z, (m, src))
+                assert qm == pytest.approx(mul * qs + off, abs=1e-12)
+        assert 1e3 * np.mean(errs) < tol_mm, (name, 1e3 * np.mean(errs))
+        if name == "shadow_hand":
+            assert sd.r.hand.mimic and set(sd.r.hand.above_wrist) == {"rh_WRJ2", "rh_WRJ1"}
+            assert "rh_WRJ1" not in mode.owned_joints  # the wrist is not the hand mode's to move

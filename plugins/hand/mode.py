@@ -16,8 +16,8 @@ from typing import Literal
 import numpy as np
 
 from xrtk.interfaces import BuildContext, ControlMode
-from xrtk.plugins.hand.keypoints import DEFAULT_HAND_ROTATION, FINGERS, confidence, hand_keypoints
-from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec
+from xrtk.plugins.hand.keypoints import confidence, hand_keypoints
+from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec, infer_hand_layout
 from xrtk.types import RobotCommand, RobotState, XRFrame
 
 Vec3 = tuple[float, float, float]
@@ -33,9 +33,10 @@ class HandModelSettings:
     wrist_frame: str = field(default="", metadata={"doc": "robot link that corresponds to the human wrist"})
     wrist_offset: Vec3 | None = field(default=None, metadata={"doc": "human wrist in wrist_frame coordinates (m)"})
     fingertips: list[str] | None = field(default=None, metadata={"doc": "robot fingertip links, in finger order"})
-    fingers: list[str] | None = field(default=None, metadata={"doc": "human finger of each fingertip (thumb, index, ...)"})
+    fingers: list[str] | None = field(default=None, metadata={
+        "doc": "human finger of each fingertip (thumb, index, ...); default: guessed from the hand's geometry"})
     rotation: list[list[float]] | None = field(default=None, metadata={
-        "doc": "3x3: OpenXR hand-local axes -> robot wrist-frame axes (default: fingers +Z, palm +X, thumb +Y)"})
+        "doc": "3x3: OpenXR hand-local axes -> robot wrist-frame axes (default: guessed from the hand's geometry)"})
     origin_links: list[str] | None = field(default=None, metadata={"doc": "vector target: robot origin links"})
     task_links: list[str] | None = field(default=None, metadata={"doc": "vector target: robot task links"})
     human_origin: list[int] | None = field(default=None, metadata={"doc": "vector target: MANO keypoints (0..20)"})
@@ -83,11 +84,13 @@ class HandMode(ControlMode):
         sides = list(s.sides) if s.sides else list(desc.hands or s.hands)
         if not sides:
             raise ValueError(f"robot {desc.name!r} has no hands; name them in hands: <side>: {{...}}")
-        extras = (desc.extras or {}).get("hands", {})
+        extras = desc.extras or {}
+        per_side = extras.get("hands", {})
+        flat = {k: extras[k] for k in ("wrist_frame", "fingertips", "fingers", "wrist_offset", "rotation") if k in extras}
         self.sides: dict[str, _Side] = {}
         for side in sides:
             cfg = s.hands.get(side, HandModelSettings())
-            base = extras.get(side, {})
+            base = per_side.get(side) or (flat if len(desc.hands) <= 1 else {})
 
             def pick(key, default=None, cfg=cfg, base=base):
                 v = getattr(cfg, key)
@@ -100,17 +103,26 @@ class HandMode(ControlMode):
             if not (urdf and joints and wrist and tips):
                 raise ValueError(f"hands.{side}: need urdf, joints, wrist_frame and fingertips "
                                  "(from the settings or the robot description)")
-            fingers = tuple(pick("fingers") or FINGERS[: len(tips)])
+            offset = tuple(pick("wrist_offset") or (0.0, 0.0, 0.0))
+            urdf = str(ctx.resolve(urdf))
+            fingers, rotation = pick("fingers"), pick("rotation")
+            if not fingers or rotation is None:  # guess what is missing from the hand's geometry
+                g_fingers, g_rotation = infer_hand_layout(urdf, wrist, tips, side, offset)
+                fingers = fingers or g_fingers
+                rotation = g_rotation if rotation is None else rotation
+            fingers = tuple(fingers)
             spec = RetargetSpec(
-                str(ctx.resolve(urdf)), joints, wrist, tips, fingers, tuple(pick("wrist_offset") or (0.0, 0.0, 0.0)),
+                urdf, joints, wrist, tips, fingers, offset,
                 s.target, tuple(pick("origin_links") or ()), tuple(pick("task_links") or ()),
                 tuple(pick("human_origin") or ()), tuple(pick("human_task") or ()), s.alpha, s.beta, s.huber_delta,
                 s.project_dist, s.escape_dist)
-            rotation = np.array(pick("rotation") or DEFAULT_HAND_ROTATION, dtype=float)
-            if rotation.shape != (3, 3) or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6):
+            rotation = np.array(rotation, dtype=float)
+            if (rotation.shape != (3, 3) or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
+                    or np.linalg.det(rotation) < 0):
                 raise ValueError(f"hands.{side}.rotation is not a 3x3 rotation")
             r = FastRetargeter(spec, s.iterations) if s.backend == "fast" else DexRetargeter(spec)
-            names = tuple(j for j in joints if j in desc.joint_names)
+            above = set(r.hand.above_wrist)
+            names = tuple(j for j in joints if j in desc.joint_names and j not in above)
             missing = [j for j in joints if j not in desc.joint_names]
             if missing:
                 raise ValueError(f"hands.{side}: robot {desc.name!r} has no joint(s) {', '.join(missing)}")

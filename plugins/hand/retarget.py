@@ -135,14 +135,22 @@ class HandModel:
         for name in spec.joints:
             if not self.model.existJointName(name):
                 raise KeyError(f"{Path(spec.urdf).name} has no joint {name!r}")
-        self.independent = [j for j in spec.joints if j not in self.mimic]
+        # joints above the wrist frame (a robot wrist inside the hand model) cannot change wrist-relative
+        # vectors: they are not retargeted
+        wf = self.model.getFrameId(WRIST_LINK)
+        above, jid = set(), self.model.frames[wf].parentJoint
+        while jid > 0:
+            above.add(self.model.names[jid])
+            jid = self.model.parents[jid]
+        self.above_wrist = [j for j in spec.joints if j in above]
+        self.independent = [j for j in spec.joints if j not in self.mimic and j not in above]
         for m, (src, _, _) in self.mimic.items():
             if src not in self.independent and self.model.existJointName(src):
                 self.independent.append(src)
         nz, nv = len(self.independent), self.model.nv
         self.E = np.zeros((nv, nz))
         self.c = np.zeros(self.model.nq)
-        self.zq = np.array([self.model.joints[self.model.getJointId(j)].idx_q for j in self.independent])
+        self.zq = np.array([self.model.joints[self.model.getJointId(j)].idx_q for j in self.independent], dtype=int)
         for k, j in enumerate(self.independent):
             self.E[self.model.joints[self.model.getJointId(j)].idx_v, k] = 1.0
         self.mq, self.msrc, self.mmul, self.moff = [], [], [], []
@@ -277,9 +285,9 @@ class FastRetargeter:
             d = np.linalg.norm(human[:npair], axis=1)
             if self.projected is None:
                 self.projected = np.zeros(npair, bool)
-                # pinch candidates: the pairs with the thumb (fingertips[0]); finger-finger pairs stay vectors
-                self._thumb_pair = np.zeros(npair, bool)
-                self._thumb_pair[: n - 1] = s.fingers[0] == "thumb"
+                # pinch candidates: the pairs with the thumb; finger-finger pairs stay plain vectors
+                pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+                self._thumb_pair = np.array([s.fingers[i] == "thumb" or s.fingers[j] == "thumb" for i, j in pairs])
             hit = np.where(d < s.project_dist, True, np.where(d > s.escape_dist, False, self.projected))
             self.projected = hit & self._thumb_pair
             unit = human[:npair] / np.maximum(d, 1e-9)[:, None]
@@ -398,3 +406,38 @@ class DexRetargeter:
 
     def close(self) -> None:
         self._tmp.cleanup()
+
+
+def infer_hand_layout(urdf: str, wrist_frame: str, fingertips: tuple[str, ...], side: str = "right",
+                      wrist_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> tuple[tuple[str, ...], np.ndarray]:
+    """Guess (human finger of each fingertip, OpenXR-hand-local -> wrist-frame rotation) from the robot
+    hand's geometry at its zero configuration: the thumb is the tip farthest from the other tips'
+    centroid, the other fingers are ordered by distance from the thumb (index nearest); the fingers
+    point from the wrist to the non-thumb tips, the thumb side is from the last finger to the index."""
+    spec = RetargetSpec(urdf, (), wrist_frame, fingertips, ("thumb", "index", "middle", "ring", "little"),
+                        wrist_offset, "position")
+    hand = HandModel(spec)
+    pin, m, d = hand.pin, hand.model, hand.data
+    pin.framesForwardKinematics(m, d, pin.neutral(m))
+    w = d.oMf[hand.wrist_id]
+    tips = np.array([w.rotation.T @ (d.oMf[m.getFrameId(t)].translation - w.translation) for t in fingertips])
+    n = len(tips)
+    spread = [np.linalg.norm(tips[i] - np.delete(tips, i, axis=0).mean(axis=0)) for i in range(n)]
+    thumb = int(np.argmax(spread))
+    others = sorted((i for i in range(n) if i != thumb), key=lambda i: np.linalg.norm(tips[i] - tips[thumb]))
+    fingers = [""] * n
+    fingers[thumb] = "thumb"
+    for name, i in zip(("index", "middle", "ring", "little"), others):
+        fingers[i] = name
+    f = tips[others].mean(axis=0)
+    f /= np.linalg.norm(f)
+    s = tips[others[0]] - tips[others[-1]] if len(others) > 1 else tips[thumb] - tips[others[0]]
+    s = s - (s @ f) * f
+    s /= np.linalg.norm(s)
+    if side == "left":
+        back = np.cross(s, f)
+        r = np.column_stack([s, back, -f])
+    else:
+        back = np.cross(f, s)
+        r = np.column_stack([-s, back, -f])
+    return tuple(fingers), r
