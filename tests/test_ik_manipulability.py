@@ -39,7 +39,7 @@ def test_gradient_matches_finite_differences(ur5):
         pin.computeJointJacobians(km.model, km.data, km.q)
         pin.updateFramePlacements(km.model, km.data)
         j = pin.getFrameJacobian(km.model, km.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-        g = QPBackend._manipulability_gradient(None, j)
+        g = QPBackend._manipulability_gradient(j)
         fd = np.array([(manipulability(km, q + h, fid) - manipulability(km, q - h, fid)) / 2e-6
                        for h in np.eye(6) * 1e-6])
         np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7)

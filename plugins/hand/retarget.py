@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 from xrtk.plugins.hand.keypoints import FINGERS, TIP
 from xrtk.plugins.ik.model import import_pinocchio, kinematic_urdf
@@ -181,6 +182,7 @@ class HandModel:
         self._rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self.cols = np.flatnonzero(np.abs(self.E).sum(axis=1) > 0)  # velocity columns of hand joints
         self.Ec = self.E[self.cols]
+        self._identity_e = self.Ec.shape[0] == self.model.nv and np.array_equal(self.Ec, np.eye(self.model.nv))
         self.origin = np.array([self.links.index(n) for n in o])
         self.task = np.array([self.links.index(n) for n in t])
 
@@ -213,11 +215,17 @@ class HandModel:
         if not jacobians:
             return vec, None
         rf = self._rf
-        jw = pin.getFrameJacobian(m, d, self.wrist_id, rf)[:3]
-        jl = np.array([pin.getFrameJacobian(m, d, fid, rf)[:3] for fid in self.link_ids]) - jw
-        # (links, 3, nv) -> wrist axes and independent joints; the wrist does not move with hand joints
-        jz = rw.T @ (jl[:, :, self.cols] @ self.Ec)
+        # the wrist frame is above every hand joint: its Jacobian over the hand columns is zero
+        jl = np.array([pin.getFrameJacobian(m, d, fid, rf)[:3] for fid in self.link_ids])
+        jz = rw.T @ (jl if self._identity_e else jl[:, :, self.cols] @ self.Ec)
         return vec, jz[self.task] - jz[self.origin]
+
+
+def _spd_solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve H x = b for a symmetric positive definite H (LAPACK dposv: ~3x less overhead than
+    numpy.linalg.solve on the 10-30 variable systems of a hand)."""
+    _, x, info = _dposv(H, b)
+    return x if info == 0 else np.linalg.solve(H, b)
 
 
 def box_qp(H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray, fixed: np.ndarray | None = None,
@@ -226,35 +234,36 @@ def box_qp(H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray, fixed: 
 
     ``fixed`` is a guess of the variables at a bound (warm start: last tick's active set). Returns
     (x, the active set)."""
+    n = len(g)
     if fixed is None or not fixed.any():
-        x = np.linalg.solve(H, -g)
-        if np.all(x >= lb) and np.all(x <= ub):
-            return x, np.zeros(len(g), bool)
-        fixed = (x <= lb) | (x >= ub)
-        x = np.clip(x, lb, ub)
+        x = _spd_solve(H, -g)
+        low, high = x < lb, x > ub
+        if not (low.any() or high.any()):
+            return x, np.zeros(n, bool)
+        fixed = low | high
+        x = np.where(low, lb, np.where(high, ub, x))
     else:
         fixed = fixed.copy()
-        x = np.clip(np.zeros(len(g)), lb, ub)
-        # a variable guessed at a bound sits on the nearer one
-        x[fixed] = np.where(np.abs(lb[fixed]) < np.abs(ub[fixed]), lb[fixed], ub[fixed])
+        x = np.where(fixed, np.where(-lb < ub, lb, ub), 0.0)  # a guessed variable sits on its nearer bound
     for _ in range(iters):
         free = ~fixed
+        fi = np.flatnonzero(free)
         xf = x.copy()
-        if free.any():
-            Hf = H[free]
-            xf[free] = np.linalg.solve(Hf[:, free], -(g[free] + Hf[:, fixed] @ x[fixed]))
+        if len(fi):
+            Hf = H[fi]
+            xf[fi] = _spd_solve(Hf[:, fi], -(g[fi] + Hf[:, fixed] @ x[fixed]))
         viol = free & ((xf < lb - 1e-12) | (xf > ub + 1e-12))
         if viol.any():
-            x = np.clip(xf, lb, ub)
+            x = np.minimum(np.maximum(xf, lb), ub)
             fixed |= viol
             continue
         x = xf
         grad = H @ x + g  # multipliers of the bound constraints
-        release = fixed & (((x <= lb) & (grad < 0)) | ((x >= ub) & (grad > 0)) | ((x > lb) & (x < ub)))
+        release = fixed & (((x <= lb) & (grad < 0)) | ((x >= ub) & (grad > 0)))
         if not release.any():
             return x, fixed
         fixed &= ~release
-    return np.clip(x, lb, ub), fixed
+    return np.minimum(np.maximum(x, lb), ub), fixed
 
 
 class FastRetargeter:
@@ -293,6 +302,8 @@ class FastRetargeter:
             unit = human[:npair] / np.maximum(d, 1e-9)[:, None]
             t[:npair] = np.where(self.projected[:, None], s.eta * unit, t[:npair])
             w[:npair] = np.where(self.projected, 200.0, 1.0)
+            # the wrist -> fingertip vectors carry the mapping; the pair vectors shape it (pinches)
+            w[npair:] = float(len(t))
         return t, w
 
     def retarget(self, human: np.ndarray) -> np.ndarray:
@@ -305,12 +316,14 @@ class FastRetargeter:
         for _ in range(self.iterations):
             f, J = hand.vectors(z, jacobians=True)
             r = f - target
-            d = np.linalg.norm(r, axis=1)
+            d = np.sqrt(np.einsum("ij,ij->i", r, r))
             # smooth-L1 IRLS weights (mean over the N vectors, as dex-retargeting's loss)
             iw = w * np.where(d < s.huber_delta, 1.0 / s.huber_delta, 1.0 / np.maximum(d, 1e-12)) / n
-            Jw = J * iw[:, None, None]
-            H = np.einsum("nij,nik->jk", Jw, J) + 2 * s.beta * np.eye(len(z))
-            g = np.einsum("nij,ni->j", Jw, r) + 2 * s.beta * (z - z_prev)
+            Jr = J.reshape(-1, J.shape[2])
+            Jw = Jr * np.repeat(iw, 3)[:, None]
+            H = Jw.T @ Jr
+            H.flat[:: len(z) + 1] += 2 * s.beta
+            g = Jw.T @ r.reshape(-1) + 2 * s.beta * (z - z_prev)
             dz, self._active = box_qp(H, g, hand.lower - z, hand.upper - z, self._active)
             z = z + dz
         self.z = z

@@ -16,6 +16,7 @@ Both keep an internal configuration (the last solution) over the robot descripti
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -345,29 +346,32 @@ class QPBackend(IKBackend):
         self._fk()
         return self.km.frame(self.km.frame_id(self.arms[side].elbow_frame))[:3, 3]
 
-    def _manipulability_gradient(self, j: np.ndarray) -> np.ndarray:
-        """d m / d q for an all-revolute serial chain (J: 6 x n, rows v then w, world-aligned)."""
-        jv, jw = j[:3], j[3:]
+    @staticmethod
+    def _manipulability_gradient(j: np.ndarray) -> np.ndarray:
+        """d m / d q for an all-revolute serial chain (J: 6 x n, rows v then w, world-aligned).
+
+        dJ/dq_i column k: angular w_i x w_k (i < k, else 0); linear w_min(i,k) x v_max(i,k)
+        (Haviland & Corke's manipulator Hessian); dm/dq_i = m tr((J J^T)^-1 J (dJ/dq_i)^T)."""
+        from scipy.linalg.lapack import dposv
+
         n = j.shape[1]
-        jjt = j @ j.T
-        det = np.linalg.det(jjt)
-        if det <= 1e-12:
+        jv, jw = j[:3], j[3:]  # (3, n)
+        c, ij, info = dposv(j @ j.T, j)  # Cholesky of J J^T and (J J^T)^-1 J in one LAPACK call
+        if info != 0:
             return np.zeros(n)
-        m = np.sqrt(det)
-        inv = np.linalg.inv(jjt)
-        grad = np.empty(n)
-        for i in range(n):
-            # dJ/dq_i: column k: w_k' = w_i x w_k (i < k); v_k' = w_min(i,k) x v_max(i,k)
-            hv = np.empty((3, n))
-            hw = np.zeros((3, n))
-            for k in range(n):
-                a, b = (i, k) if i <= k else (k, i)
-                hv[:, k] = np.cross(jw[:, a], jv[:, b])
-                if i < k:
-                    hw[:, k] = np.cross(jw[:, i], jw[:, k])
-            h = np.vstack([hv, hw])
-            grad[i] = m * np.sum((j @ h.T) * inv)
-        return grad
+        m = float(np.prod(np.diag(c)))  # sqrt(det(J J^T)) = prod(diag(L))
+        if m <= 1e-6:
+            return np.zeros(n)
+        s = np.zeros((n, 3, 3))  # skew(w_a)
+        s[:, 0, 1], s[:, 0, 2], s[:, 1, 2] = -jw[2], jw[1], -jw[0]
+        s[:, 1, 0], s[:, 2, 0], s[:, 2, 1] = jw[2], -jw[1], jw[0]
+        cwv = (s @ jv).transpose(0, 2, 1)  # [a, b] = w_a x v_b
+        cww = (s @ jw).transpose(0, 2, 1)  # [a, b] = w_a x w_b
+        lo, hi, upper = _pair_indices(n)
+        h = np.concatenate([cwv[lo, hi], cww * upper], axis=2)  # (i, k, 6): column k of dJ/dq_i
+        # tr(inv J H_i^T) = sum_k (inv J)[:, k] . H_i[:, k]
+        return m * np.einsum("rk,ikr->i", ij, h)
+
 
     def solve(self) -> None:
         if not any(self.active.values()):
@@ -457,6 +461,19 @@ class QPBackend(IKBackend):
         if res.x is None or res.info.status_val not in (1, 2) or not np.all(np.isfinite(res.x)):
             return None
         return np.asarray(res.x)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis, broadcasting (numpy.cross is slow on small arrays)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+@functools.lru_cache(maxsize=16)
+def _pair_indices(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    return np.minimum(i, k), np.maximum(i, k), (i < k)[..., None].astype(float)
 
 
 BACKENDS = {"placo": PlacoBackend, "qp": QPBackend}

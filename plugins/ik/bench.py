@@ -179,32 +179,36 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
     fk = KinematicModel(desc.urdf, desc.joint_names)
     fids = {s: fk.frame_id(a.ee_frame) for s, a in desc.arms.items()}
     warm = 30
+    pc = time.perf_counter_ns
+    sides = list(desc.arms)
     for _ in range(rounds):
-        for name, make in cases.items():
-            solver = make()
-            pc = time.perf_counter_ns
+        solvers = {name: make() for name, make in cases.items()}
+        # each case runs a whole round on its own (a warm loop, as in the control loop); the cases
+        # alternate round after round so a shared machine's drift hits all of them alike
+        for name, solver in solvers.items():
+            direct = isinstance(solver, _DirectPlaco)
             for k, tg in enumerate(targets):
-                if isinstance(solver, _DirectPlaco):
+                if direct:
                     t0 = pc()
                     solver.tick(tg)
                     dt = pc() - t0
                 else:
                     t0 = pc()
-                    for s in desc.arms:
+                    for s in sides:
                         solver.set_target(s, tg[s])
                     solver.solve()
                     solver.q  # noqa: B018 - read the solution, as the direct loop does
                     dt = pc() - t0
                 if k >= warm:
                     times[name].append(dt)
-            # final tracking error of this run (IK solution vs last target)
+        for name, solver in solvers.items():  # final tracking error (IK solution vs last target)
             if isinstance(solver, _DirectPlaco):
                 solver.robot.update_kinematics()
                 err = [np.linalg.norm(solver.robot.get_T_world_frame(desc.arms[s].ee_frame)[:3, 3] - targets[-1][s][:3, 3])
-                       for s in desc.arms]
+                       for s in sides]
             else:
                 fk.set_configuration(solver.q)
-                err = [np.linalg.norm(fk.frame(fids[s])[:3, 3] - targets[-1][s][:3, 3]) for s in desc.arms]
+                err = [np.linalg.norm(fk.frame(fids[s])[:3, 3] - targets[-1][s][:3, 3]) for s in sides]
             errors[name].append(1e3 * float(np.mean(err)))
     base_med, _ = _stats(times["placo called directly (baseline)"])
     base_m, _ = _stats(times["placo direct + manipulability 1e-3"])
@@ -246,27 +250,32 @@ def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
     warm = 20
     for target in ("vector", "position", "dexpilot"):
         spec = RetargetSpec(urdf, joints, "palm_link", tips, wrist_offset=(0.0, 0.0, -0.095), target=target)
-        res = {}
-        backends = [("fast", lambda: FastRetargeter(spec))]
+        makers = {"fast": lambda: FastRetargeter(spec)}
         if have_dex:
-            backends.append(("dex-retargeting", lambda: DexRetargeter(spec)))
-        for name, make in backends:
-            r = make()
-            ts, errs = [], []
-            for k, kp in enumerate(kps):
-                human = spec.human_vectors(kp)
-                t0 = time.perf_counter_ns()
-                if name == "fast":
-                    r.retarget(human)
-                else:
-                    r.retarget(human, kp)
-                dt = time.perf_counter_ns() - t0
-                if k >= warm:
-                    ts.append(dt)
-                    errs.append(float(np.mean(r.fingertip_error(kp))))
+            makers["dex-retargeting"] = lambda: DexRetargeter(spec)
+        built = {name: make() for name, make in makers.items()}
+        ts: dict[str, list[int]] = {n: [] for n in built}
+        errs: dict[str, list[float]] = {n: [] for n in built}
+        chunk = 40
+        for c0 in range(0, len(kps), chunk):  # alternate the backends chunk by chunk (each keeps its state)
+            for name, r in built.items():
+                for k in range(c0, min(c0 + chunk, len(kps))):
+                    kp = kps[k]
+                    human = spec.human_vectors(kp)
+                    t0 = time.perf_counter_ns()
+                    if name == "fast":
+                        r.retarget(human)
+                    else:
+                        r.retarget(human, kp)
+                    dt = time.perf_counter_ns() - t0
+                    if k >= warm:
+                        ts[name].append(dt)
+                        errs[name].append(float(np.mean(r.fingertip_error(kp))))
+        res = {}
+        for name, r in built.items():
             if hasattr(r, "close"):
                 r.close()
-            res[name] = (*_stats(ts), 1e3 * float(np.mean(errs)))
+            res[name] = (*_stats(ts[name]), 1e3 * float(np.mean(errs[name])))
         for name, (med, p99, err) in res.items():
             row = {"case": f"hand {target}: {name}", "median_us": round(med, 1), "p99_us": round(p99, 1),
                    "vs_baseline": "", "error": f"{err:.2f} mm"}
@@ -298,7 +307,7 @@ def run(args: Any) -> dict:
 
 def add_arguments(parser: Any) -> None:
     parser.add_argument("--ticks", type=int, default=900, help="IK ticks per round (default 900 = 10 s)")
-    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per case (default 3)")
+    parser.add_argument("--rounds", type=int, default=5, help="alternating rounds per case (default 5)")
     parser.add_argument("--hand-frames", type=int, default=300, help="hand frames per backend (default 300)")
     parser.add_argument("--arms-only", action="store_true")
     parser.add_argument("--hands-only", action="store_true")
