@@ -86,7 +86,12 @@ def test_pipeline_with_video_builds_from_yaml():
 
     spec = load_pipeline(
         resolve_pipeline_path("default_video"),
-        overrides=["video.sinks.0.port=0", "video.sinks.0.bind=127.0.0.1", "video.sinks.1.port=0"],
+        overrides=[
+            "video.sinks.0.port=0",
+            "video.sinks.0.bind=127.0.0.1",
+            "video.sinks.1.port=0",
+            "video.sources.0.ipd_m=0.07",
+        ],
     )
     pipe = build_pipeline(spec)
     assert [type(s).__name__ for s in pipe.video_sinks] == ["HeadsetSink", "BrowserSink"]
@@ -100,6 +105,11 @@ def test_pipeline_with_video_builds_from_yaml():
             pytest.skip(f"offscreen rendering unavailable: {exc}")
         assert frame.layout == "sbs" and frame.image.shape == (src.shape[0], src.shape[1], 3)
         assert frame.image.std() > 1.0  # a real picture, not a blank buffer
+        import mujoco
+
+        m, d = pipe.robot.model, pipe.robot.data
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in ("head_left", "head_right")]
+        assert abs(np.linalg.norm(d.cam_xpos[ids[0]] - d.cam_xpos[ids[1]]) - 0.07) < 1e-6  # ipd_m applied
     finally:
         pipe.robot.close()
 

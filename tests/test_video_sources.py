@@ -176,6 +176,8 @@ def test_mujoco_source_camera_names_and_ipd():
     robot = FakeSimRobotWithIpd()
     MujocoVideoSource(from_dict(MujocoVideoSettings, {"ipd_m": 0.064}), BuildContext(robot=robot)).connect()
     assert robot.ipd == (("head_left", "head_right"), 0.064)
+    with pytest.raises(ConfigError, match="ipd_m needs a stereo pair"):
+        from_dict(MujocoVideoSettings, {"cameras": ["a"], "ipd_m": 0.06})
     with pytest.raises(ConfigError, match="one \\(mono\\) or two"):
         from_dict(MujocoVideoSettings, {"cameras": ["a", "b", "c"]})
 
@@ -214,8 +216,22 @@ def test_encoder_baseline_profile():
 def test_decoder_counts_garbage_instead_of_raising():
     dec = H264Decoder()
     assert dec.decode(b"\x00\x00\x00\x01\x65" + b"\xff" * 50) == []  # an IDR slice with no SPS/PPS
-    assert dec.decode(b"\x00\x00\x00\x01\x67" + b"\xff" * 50) == []  # a corrupt SPS
+    assert dec.decode(b"\x00\x00\x00\x01\x41" + b"\xff" * 50) == []  # a P slice with no SPS/PPS
     assert dec.errors == 2
+
+
+def test_decoder_takes_a_config_only_chunk_first():
+    """MediaCodec senders (a PICO) send SPS/PPS as their own first chunk, then the IDR."""
+    enc = H264Encoder(EncoderConfig(64, 64, bitrate=100_000))
+    au = enc.encode(rgb_to_i420(np.zeros((64, 64, 3), np.uint8)))[0]
+    starts = [i for i in range(len(au) - 3) if au[i : i + 3] == b"\x00\x00\x01"]
+    cut = starts[2] - (1 if au[starts[2] - 1] == 0 else 0)  # the third NAL (after SPS, PPS) starts here
+    assert nal_types(au[:cut]) == [7, 8]
+    dec = H264Decoder()
+    assert dec.decode(au[:cut]) == [] and dec.errors == 0 and dec.config_units == 1
+    assert len(dec.decode(au[cut:])) == 1
+    assert len(dec.decode(enc.encode(rgb_to_i420(np.zeros((64, 64, 3), np.uint8)))[0])) == 1
+    assert dec.errors == 0
 
 
 def test_plugins_are_registered():

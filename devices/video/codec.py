@@ -139,12 +139,19 @@ class H264Decoder:
         self._ctx.thread_count = 1
         self.frames = 0
         self.errors = 0
+        self.config_units = 0
 
     def decode(self, access_unit: bytes | bytearray | memoryview) -> list[av.VideoFrame]:
         """Decode one access unit; corrupt input counts as an error and yields nothing."""
+        data = bytes(access_unit)
         try:
-            frames = self._ctx.decode(av.Packet(bytes(access_unit)))
+            frames = self._ctx.decode(av.Packet(data))
         except av.error.FFmpegError:
+            if not {1, 5} & set(nal_types(data[:4096])):
+                # a config-only chunk (SPS/PPS, as MediaCodec senders send first): FFmpeg keeps the
+                # parameter sets but reports "invalid data" because there is no picture in it
+                self.config_units += 1
+                return []
             self.errors += 1
             return []
         self.frames += len(frames)

@@ -149,6 +149,7 @@ class StreamReceiver:
 
     def _run(self) -> None:
         deadline = time.monotonic() + self.accept_timeout_s
+        conn = None
         try:
             while not self._stop.is_set():
                 try:
@@ -168,6 +169,8 @@ class StreamReceiver:
             self.connected.set()
             self._receive(conn)
         finally:
+            if conn is not None:
+                conn.close()
             self.ended.set()
 
     def _receive(self, conn: socket.socket) -> None:

@@ -446,6 +446,8 @@ class MujocoVideoSettings:
             raise ValueError(f"cameras: one (mono) or two (left, right) names, got {len(self.cameras)}")
         if self.width % 2 or self.height % 2:
             raise ValueError(f"width and height must be even, got {self.width}x{self.height}")
+        if self.ipd_m is not None and len(self.cameras) != 2:
+            raise ValueError("ipd_m needs a stereo pair: give two cameras (left, right)")
 
 
 class MujocoVideoSource(VideoSource):
