@@ -1,0 +1,203 @@
+"""Robot backend ``dynamixel-head``: a 2-DoF pan/tilt head on two Dynamixel X-series servos (dynamixel-sdk).
+
+Protocol 2.0, position mode. ``connect()`` opens the port (``PortHandler(port).openPort()``,
+``setBaudRate``), and per servo: torque off (address 64 = 0), operating mode 3 = position (address
+11), profile velocity (address 112), torque on. Every ``write()`` clamps yaw / pitch to their limits
+(rad) and sends both goal positions (address 116, 4 bytes, ticks) in one ``GroupSyncWrite``;
+``read()`` gets both present positions (address 132) with one ``GroupSyncRead``. Angles:
+``ticks = zero_ticks + sign * angle * 4096 / (2 pi)``. ``close()`` leaves torque on by default (the
+head keeps its pose; ``torque_off_on_close`` to let it go limp) and closes the port.
+``pip install "xrtk[dynamixel]"``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from xrtk.errors import DeviceError
+from xrtk.hookspecs import Plugin, hookimpl
+from xrtk.interfaces import BuildContext, RobotBackend
+from xrtk.robots.hardware import require
+from xrtk.robots.models.parts import add_head
+from xrtk.robots.models.scene import CameraSpec, Scene
+from xrtk.robots.models.urdf import UrdfRobot
+from xrtk.types import RobotCommand, RobotDescription, RobotState
+
+ADDR_OPERATING_MODE, ADDR_TORQUE_ENABLE, ADDR_PROFILE_VELOCITY = 11, 64, 112
+ADDR_GOAL_POSITION, ADDR_PRESENT_POSITION = 116, 132
+POSITION_MODE = 3
+TICKS_PER_REV = 4096
+RAD_PER_TICK = 2 * math.pi / TICKS_PER_REV
+
+
+@dataclass
+class DynamixelHeadSettings:
+    """Two Dynamixel X-series servos (yaw, pitch). Angles in rad; positive pitch looks down."""
+
+    port: str = field(default="/dev/ttyUSB0", metadata={"doc": "serial port of the U2D2 / USB adapter"})
+    baudrate: int = field(default=57600, metadata={"doc": "bus baud rate", "min": 9600})
+    yaw_id: int = field(default=1, metadata={"doc": "servo ID of the yaw (pan) axis", "min": 0, "max": 252})
+    pitch_id: int = field(default=2, metadata={"doc": "servo ID of the pitch (tilt) axis", "min": 0, "max": 252})
+    yaw_limits: tuple[float, float] = field(default=(-1.2, 1.2), metadata={"doc": "yaw range (rad)"})
+    pitch_limits: tuple[float, float] = field(default=(-0.5, 1.0), metadata={"doc": "pitch range (rad)"})
+    yaw_sign: int = field(default=1, metadata={"doc": "+1 or -1: servo direction for positive yaw (left)"})
+    pitch_sign: int = field(default=1, metadata={"doc": "+1 or -1: servo direction for positive pitch (down)"})
+    yaw_zero_ticks: int = field(default=2048, metadata={"doc": "servo ticks at yaw 0", "min": 0, "max": 4095})
+    pitch_zero_ticks: int = field(default=2048, metadata={"doc": "servo ticks at pitch 0", "min": 0, "max": 4095})
+    profile_velocity: int = field(default=0, metadata={
+        "doc": "servo profile velocity (0.229 rpm units; 0 = as fast as possible)", "min": 0, "max": 32767})
+    velocity_limit: float = field(default=3.0, metadata={"doc": "joint velocity limit for the safety layer (rad/s)",
+                                                         "min": 0.0})
+    torque_off_on_close: bool = field(default=False, metadata={"doc": "let the head go limp when the run ends"})
+
+    def __post_init__(self) -> None:
+        for name in ("yaw_sign", "pitch_sign"):
+            if getattr(self, name) not in (1, -1):
+                raise ValueError(f"{name} must be 1 or -1")
+        if self.yaw_id == self.pitch_id:
+            raise ValueError("yaw_id and pitch_id must differ")
+        for name in ("yaw_limits", "pitch_limits"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name}: lower {lo} must be below upper {hi}")
+
+
+def head_scene(s: DynamixelHeadSettings) -> Scene:
+    robot = UrdfRobot("dynamixel_head")
+    robot.link("head_base", mass=0.3)
+    joints, cams = add_head(robot, "head_base", (0.0, 0.0, 0.0))
+    for j in robot.joints:
+        if j.name == "head_yaw":
+            j.lower, j.upper, j.velocity = s.yaw_limits[0], s.yaw_limits[1], s.velocity_limit
+        elif j.name == "head_pitch":
+            j.lower, j.upper, j.velocity = s.pitch_limits[0], s.pitch_limits[1], s.velocity_limit
+    return Scene(name="dynamixel_head", summary="pan/tilt head", urdf_text=robot.to_xml(), joints=joints, head=joints,
+                 cameras=(CameraSpec("head_left", cams[0]), CameraSpec("head_right", cams[1])))
+
+
+class DynamixelHeadBackend(RobotBackend):
+    """The pan/tilt head; see the module docstring."""
+
+    def __init__(self, settings: DynamixelHeadSettings, ctx: BuildContext | None = None):
+        self.settings = settings
+        self.scene = head_scene(settings)
+        self._desc = self.scene.description
+        self.port: Any = None
+        self.packet: Any = None
+        self.sdk: Any = None
+        self._reader: Any = None
+        self.writes = 0
+        self.comm_errors = 0
+        self.clamps = 0
+
+    @property
+    def description(self) -> RobotDescription:
+        return self._desc
+
+    @property
+    def _axes(self):
+        s = self.settings
+        return ((s.yaw_id, s.yaw_sign, s.yaw_zero_ticks, s.yaw_limits),
+                (s.pitch_id, s.pitch_sign, s.pitch_zero_ticks, s.pitch_limits))
+
+    def _check(self, result: int, error: int, what: str, dxl_id: int) -> None:
+        if result != self.sdk.COMM_SUCCESS:
+            self.comm_errors += 1
+            raise DeviceError(f"dynamixel-head: {what} on servo {dxl_id} failed: {self.packet.getTxRxResult(result)}")
+        if error:
+            self.comm_errors += 1
+            raise DeviceError(f"dynamixel-head: servo {dxl_id} reported {self.packet.getRxPacketError(error)} on {what}")
+
+    def connect(self) -> None:
+        sdk = self.sdk = require("dynamixel_sdk", "dynamixel", "the dynamixel-head robot backend")
+        s = self.settings
+        self.port = sdk.PortHandler(s.port)
+        if not self.port.openPort():
+            self.port = None
+            raise DeviceError(f"dynamixel-head: cannot open {s.port}")
+        if not self.port.setBaudRate(s.baudrate):
+            self.close()
+            raise DeviceError(f"dynamixel-head: cannot set {s.port} to {s.baudrate} baud")
+        self.packet = sdk.PacketHandler(2.0)
+        try:
+            for dxl_id, *_ in self._axes:
+                self._check(*self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_TORQUE_ENABLE, 0), "torque off", dxl_id)
+                self._check(*self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_OPERATING_MODE, POSITION_MODE),
+                            "position mode", dxl_id)
+                self._check(*self.packet.write4ByteTxRx(self.port, dxl_id, ADDR_PROFILE_VELOCITY, s.profile_velocity),
+                            "profile velocity", dxl_id)
+                self._check(*self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_TORQUE_ENABLE, 1), "torque on", dxl_id)
+        except DeviceError:
+            self.close()
+            raise
+        self._reader = sdk.GroupSyncRead(self.port, self.packet, ADDR_PRESENT_POSITION, 4)
+        for dxl_id, *_ in self._axes:
+            self._reader.addParam(dxl_id)
+
+    @staticmethod
+    def to_ticks(angle: float, sign: int, zero: int) -> int:
+        return int(round(zero + sign * angle / RAD_PER_TICK))
+
+    @staticmethod
+    def to_angle(ticks: int, sign: int, zero: int) -> float:
+        if ticks >= 2**31:  # present position is a signed 32-bit value
+            ticks -= 2**32
+        return sign * (ticks - zero) * RAD_PER_TICK
+
+    def read(self) -> RobotState:
+        if self._reader is None:
+            raise DeviceError("dynamixel-head: call connect() first")
+        result = self._reader.txRxPacket()
+        if result != self.sdk.COMM_SUCCESS:
+            self.comm_errors += 1
+            raise DeviceError(f"dynamixel-head: reading positions failed: {self.packet.getTxRxResult(result)}")
+        q = np.array([self.to_angle(self._reader.getData(i, ADDR_PRESENT_POSITION, 4), sign, zero)
+                      for i, sign, zero, _ in self._axes])
+        return RobotState(self._desc.joint_names, q, np.zeros(2), stamp_ns=time.monotonic_ns())
+
+    def write(self, command: RobotCommand) -> None:
+        if self.port is None:
+            raise DeviceError("dynamixel-head: call connect() first")
+        target = np.asarray(command.position, float)
+        if command.hold:
+            target = self.read().position
+        writer = self.sdk.GroupSyncWrite(self.port, self.packet, ADDR_GOAL_POSITION, 4)
+        for (dxl_id, sign, zero, (lo, hi)), angle in zip(self._axes, target):
+            clamped = float(np.clip(angle, lo, hi))
+            if clamped != angle:
+                self.clamps += 1
+            ticks = int(np.clip(self.to_ticks(clamped, sign, zero), 0, TICKS_PER_REV - 1))
+            writer.addParam(dxl_id, list(int(ticks).to_bytes(4, "little")))
+        result = writer.txPacket()
+        writer.clearParam()
+        if result != self.sdk.COMM_SUCCESS:
+            self.comm_errors += 1
+            raise DeviceError(f"dynamixel-head: goal positions not sent: {self.packet.getTxRxResult(result)}")
+        self.writes += 1
+
+    def close(self) -> None:
+        if self.port is None:
+            return
+        try:
+            if self.settings.torque_off_on_close and self.packet is not None:
+                for dxl_id, *_ in self._axes:
+                    self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_TORQUE_ENABLE, 0)
+        finally:
+            self.port.closePort()
+            self.port = None
+            self._reader = None
+
+    def health(self) -> dict[str, Any]:
+        return {"writes": self.writes, "limit_clamps": self.clamps, "comm_errors": self.comm_errors}
+
+
+@hookimpl
+def xrtk_robot_backends() -> list[Plugin]:
+    return [Plugin("dynamixel-head", DynamixelHeadBackend, DynamixelHeadSettings,
+                   "2-DoF pan/tilt head on two Dynamixel X servos (dynamixel-sdk, protocol 2, position mode)",
+                   requires=("dynamixel_sdk",), extra="dynamixel")]

@@ -1,0 +1,178 @@
+"""Robot backend ``kinematic``: no physics, the joints simply are where they were commanded.
+
+Any shipped scene's robot (same description, same URDF as the ``mujoco`` backend, so a pipeline
+switches with one line). ``write()`` sets the joint positions to the targets (velocity = the
+difference per control period) and integrates ``base_velocity`` (vx, vy, wz in the base frame) into
+the base pose (x, y, yaw). Headless by default; ``viewer: meshcat`` (the paper's choice for the
+G1) or ``viewer: viser`` shows the robot in a browser 3-D view through Pinocchio's visualizers,
+refreshed at ``viewer_fps`` from a background thread, never from the control loop.
+``pip install "xrtk[viz]"`` installs meshcat.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from xrtk.errors import DeviceError
+from xrtk.hookspecs import Plugin, hookimpl
+from xrtk.interfaces import BuildContext, RobotBackend
+from xrtk.robots.hardware import require
+from xrtk.robots.models import get_scene, scene_names
+from xrtk.types import RobotCommand, RobotDescription, RobotState
+
+log = logging.getLogger("xrtk.robots.kinematic")
+
+
+@dataclass
+class KinematicSettings:
+    """A kinematic robot (no dynamics) with an optional browser view."""
+
+    scene: str = field(default="dual_ur5e", metadata={"doc": "robot of a shipped scene: " + ", ".join(scene_names())})
+    viewer: Literal["none", "meshcat", "viser"] = field(default="none", metadata={"doc": "browser 3-D view"})
+    viewer_port: int = field(default=0, metadata={"doc": "viser port (0: 8080); meshcat picks its own", "min": 0})
+    viewer_fps: float = field(default=30.0, metadata={"doc": "view refresh rate (Hz)", "min": 1.0, "max": 120.0})
+    initial: dict[str, float] = field(default_factory=dict, metadata={"doc": "joint -> start position"})
+
+    def __post_init__(self) -> None:
+        if self.scene not in scene_names():
+            raise ValueError(f"unknown scene {self.scene!r}; choose one of: {', '.join(scene_names())}")
+
+
+class KinematicBackend(RobotBackend):
+    """Commanded positions become measured positions at once; see the module docstring."""
+
+    def __init__(self, settings: KinematicSettings, ctx: BuildContext | None = None):
+        self.settings = settings
+        self.rate_hz = ctx.rate_hz if ctx is not None else 90.0
+        self.scene = get_scene(settings.scene)
+        self.scene.home.update(settings.initial)
+        self._desc = self.scene.description
+        self.q = self.scene.home_vector()
+        self.v = np.zeros_like(self.q)
+        self.base_pose = np.zeros(3)
+        self.base_velocity = np.zeros(3)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.viz: Any = None
+        self.viewer_url = ""
+        self.writes = 0
+        self.frames_shown = 0
+        self.connected = False
+
+    @property
+    def description(self) -> RobotDescription:
+        return self._desc
+
+    def connect(self) -> None:
+        self.connected = True
+        if self.settings.viewer != "none":
+            self._open_viewer()
+
+    def _open_viewer(self) -> None:
+        kind = self.settings.viewer
+        require(kind, "viz" if kind == "meshcat" else None, f"the kinematic backend's {kind} viewer")
+        from xrtk.safety import import_pinocchio
+
+        pin = import_pinocchio()
+        model, collision, visual = pin.buildModelsFromUrdf(self._desc.urdf)
+        if kind == "meshcat":
+            from pinocchio.visualize import MeshcatVisualizer
+
+            viz = MeshcatVisualizer(model, collision, visual)
+            viz.initViewer(open=False)
+            self.viewer_url = viz.viewer.url()
+        else:
+            from pinocchio.visualize import ViserVisualizer
+
+            viz = ViserVisualizer(model, collision, visual)
+            viz.initViewer(open=False, port=str(self.settings.viewer_port or 8080))
+            self.viewer_url = f"http://localhost:{self.settings.viewer_port or 8080}"
+        viz.loadViewerModel()
+        self._pin_model = model
+        self._q_index = [int(model.idx_qs[model.getJointId(j)]) if model.existJointName(j) else -1
+                         for j in self._desc.joint_names]
+        self._mimic = [(int(model.idx_qs[model.getJointId(f)]), self._desc.index(lead), m, o)
+                       for f, (lead, m, o) in self.scene.mimic.items() if model.existJointName(f)]
+        self.viz = viz
+        log.info("kinematic: %s view at %s", kind, self.viewer_url)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._show_loop, name="kinematic-viewer", daemon=True)
+        self._thread.start()
+
+    def _show_loop(self) -> None:
+        import pinocchio
+
+        q = pinocchio.neutral(self._pin_model)
+        period = 1.0 / self.settings.viewer_fps
+        while not self._stop.wait(period):
+            with self._lock:
+                joints = self.q.copy()
+            for qi, v in zip(self._q_index, joints):
+                if qi >= 0:
+                    q[qi] = v
+            for qi, lead, m, o in self._mimic:
+                q[qi] = m * joints[lead] + o
+            try:
+                self.viz.display(q)
+                self.frames_shown += 1
+            except Exception as exc:  # noqa: BLE001 - a view is never a reason to stop the robot
+                log.warning("kinematic viewer: %s", exc)
+                return
+
+    def read(self) -> RobotState:
+        if not self.connected:
+            raise DeviceError("kinematic: call connect() first")
+        with self._lock:
+            st = RobotState(self._desc.joint_names, self.q.copy(), self.v.copy(), stamp_ns=time.monotonic_ns())
+            if self._desc.base:
+                st.base_pose = self.base_pose.copy()
+                st.base_velocity = self.base_velocity.copy()
+        return st
+
+    def write(self, command: RobotCommand) -> None:
+        dt = 1.0 / self.rate_hz
+        with self._lock:
+            if command.hold:
+                self.v[:] = 0.0
+                self.base_velocity[:] = 0.0
+                return
+            target = np.asarray(command.position, float)
+            target = np.where(np.isnan(target), self.q, np.clip(target, self._desc.lower, self._desc.upper))
+            self.v = (target - self.q) / dt
+            self.q = target
+            if self._desc.base:
+                bv = np.zeros(3) if command.base_velocity is None else np.asarray(command.base_velocity, float)
+                yaw = self.base_pose[2] + 0.5 * bv[2] * dt  # midpoint heading: exact for constant twist arcs
+                c, s = math.cos(yaw), math.sin(yaw)
+                self.base_pose += np.array([c * bv[0] - s * bv[1], s * bv[0] + c * bv[1], bv[2]]) * dt
+                self.base_velocity = bv.copy()
+            self.writes += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self.viz = None
+        self.connected = False
+
+    def health(self) -> dict[str, Any]:
+        h: dict[str, Any] = {"scene": self.scene.name, "writes": self.writes}
+        if self.viewer_url:
+            h["viewer"] = self.viewer_url
+            h["frames_shown"] = self.frames_shown
+        return h
+
+
+@hookimpl
+def xrtk_robot_backends() -> list[Plugin]:
+    return [Plugin("kinematic", KinematicBackend, KinematicSettings,
+                   "kinematic robot of a shipped scene (commands become state), optional meshcat/viser browser view")]

@@ -1,0 +1,252 @@
+"""Robot backend ``r1-lite``: the Galaxea R1-Lite mobile manipulator through its ROS topics via rosbridge (roslibpy).
+
+``connect()`` opens ``roslibpy.Ros(host, port)`` (``run()``), advertises the command topics and
+subscribes to the feedback topics, then waits for the first feedback of every part. Per tick it
+publishes ``sensor_msgs/JointState`` targets (rad) for each arm and the torso, gripper targets
+(``position`` in the robot's gripper units, mapped linearly from the description's gripper joint:
+0 open .. 0.0425 m closed onto ``gripper_open .. gripper_closed``) when they change, and the base
+velocity as ``geometry_msgs/Twist`` (linear x, y m/s; angular z rad/s). ``hold()`` publishes the
+measured joints and a zero twist. Topic names default to Galaxea's R1-Lite interface
+(``/motion_target/...`` commands, ``/hdas/feedback_...`` feedback); check them against your
+robot's ``rostopic list`` and set them in the pipeline. The arms' kinematic model is the robot's own
+URDF (``urdf``, with ``*_ee_frame``) when given; without it the description has no arms (no IK).
+``pip install "xrtk[r1lite]"``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from xrtk.errors import DeviceError
+from xrtk.hookspecs import Plugin, hookimpl
+from xrtk.interfaces import BuildContext, RobotBackend
+from xrtk.robots.hardware import StepLimiter, require
+from xrtk.robots.models.parts import GRIPPER_STROKE
+from xrtk.types import ArmDescription, GripperDescription, RobotCommand, RobotDescription, RobotState
+
+JOINT_STATE = "sensor_msgs/JointState"
+TWIST = "geometry_msgs/Twist"
+
+
+@dataclass
+class R1LiteTopics:
+    """ROS topic names (rosbridge)."""
+
+    arm_left_cmd: str = "/motion_target/target_joint_state_arm_left"
+    arm_right_cmd: str = "/motion_target/target_joint_state_arm_right"
+    gripper_left_cmd: str = "/motion_target/target_position_gripper_left"
+    gripper_right_cmd: str = "/motion_target/target_position_gripper_right"
+    torso_cmd: str = "/motion_target/target_joint_state_torso"
+    base_cmd: str = "/motion_target/target_speed_chassis"
+    arm_left_feedback: str = "/hdas/feedback_arm_left"
+    arm_right_feedback: str = "/hdas/feedback_arm_right"
+    gripper_left_feedback: str = "/hdas/feedback_gripper_left"
+    gripper_right_feedback: str = "/hdas/feedback_gripper_right"
+    torso_feedback: str = "/hdas/feedback_torso"
+
+
+@dataclass
+class R1LiteSettings:
+    """The R1-Lite behind a rosbridge server. Angles in rad, speeds m/s and rad/s."""
+
+    host: str = field(default="localhost", metadata={"doc": "rosbridge host"})
+    port: int = field(default=9090, metadata={"doc": "rosbridge port", "min": 1, "max": 65535})
+    arm_joints: int = field(default=6, metadata={"doc": "joints per arm", "min": 1})
+    torso_joints: int = field(default=3, metadata={"doc": "torso joints (0: do not command the torso)", "min": 0})
+    grippers: bool = field(default=True, metadata={"doc": "command the two grippers"})
+    gripper_open: float = field(default=100.0, metadata={"doc": "gripper command for open (robot units)"})
+    gripper_closed: float = field(default=0.0, metadata={"doc": "gripper command for closed (robot units)"})
+    joint_limit: float = field(default=2.8, metadata={"doc": "symmetric joint limit for arms and torso (rad)", "min": 0.0})
+    velocity_limit: float = field(default=2.0, metadata={"doc": "joint velocity limit (rad/s)", "min": 0.0})
+    max_joint_speed: float = field(default=1.0, metadata={"doc": "the adapter's own per-tick step limit (rad/s)",
+                                                          "min": 0.0})
+    max_base_speed: tuple[float, float, float] = field(default=(0.5, 0.5, 1.0), metadata={
+        "doc": "base speed limits (vx, vy m/s, wz rad/s)"})
+    urdf: str = field(default="", metadata={"doc": "the robot's URDF (joint names as below) for the arm IK"})
+    left_ee_frame: str = field(default="", metadata={"doc": "left end-effector frame in the URDF"})
+    right_ee_frame: str = field(default="", metadata={"doc": "right end-effector frame in the URDF"})
+    feedback_timeout_s: float = field(default=3.0, metadata={"doc": "wait this long for first feedback", "min": 0.0})
+    topics: R1LiteTopics = field(default_factory=R1LiteTopics)
+
+
+def _joint_state(names: list[str], position: np.ndarray) -> dict:
+    return {"name": list(names), "position": [float(x) for x in position], "velocity": [], "effort": []}
+
+
+class R1LiteBackend(RobotBackend):
+    """The R1-Lite through rosbridge; see the module docstring."""
+
+    def __init__(self, settings: R1LiteSettings, ctx: BuildContext | None = None):
+        self.settings = settings
+        self.rate_hz = ctx.rate_hz if ctx is not None else 90.0
+        s = settings
+        self.parts: dict[str, list[str]] = {
+            "arm_left": [f"left_arm_joint{i + 1}" for i in range(s.arm_joints)],
+            "arm_right": [f"right_arm_joint{i + 1}" for i in range(s.arm_joints)],
+        }
+        if s.grippers:
+            self.parts["gripper_left"] = ["left_gripper"]
+            self.parts["gripper_right"] = ["right_gripper"]
+        if s.torso_joints:
+            self.parts["torso"] = [f"torso_joint{i + 1}" for i in range(s.torso_joints)]
+        names = tuple(j for part in self.parts.values() for j in part)
+        n = len(names)
+        lower, upper = np.full(n, -s.joint_limit), np.full(n, s.joint_limit)
+        vel = np.full(n, s.velocity_limit)
+        for side in ("left", "right"):
+            if s.grippers:
+                i = names.index(f"{side}_gripper")
+                lower[i], upper[i], vel[i] = 0.0, GRIPPER_STROKE, 0.1
+        arms = {}
+        if s.urdf:
+            for side, frame in (("left", s.left_ee_frame), ("right", s.right_ee_frame)):
+                if frame:
+                    grip = GripperDescription(f"{side}_gripper", 0.0, GRIPPER_STROKE) if s.grippers else None
+                    arms[side] = ArmDescription(tuple(self.parts[f"arm_{side}"]), frame, grip)
+        self._desc = RobotDescription("r1_lite", names, lower, upper, vel, urdf=s.urdf or None, arms=arms, base=True)
+        self._index = {part: self._desc.indices(js) for part, js in self.parts.items()}
+        speeds = np.array([np.inf if "gripper" in j else s.max_joint_speed for j in names])
+        self.limiter = StepLimiter(speeds, 1.0 / self.rate_hz)
+        self.ros: Any = None
+        self.pub: dict[str, Any] = {}
+        self.sub: dict[str, Any] = {}
+        self._lock = threading.Lock()
+        self._q = np.zeros(n)
+        self._v = np.zeros(n)
+        self._seen: set[str] = set()
+        self._gripper_sent: dict[str, float] = {}
+        self.published = 0
+        self.base_clamps = 0
+
+    @property
+    def description(self) -> RobotDescription:
+        return self._desc
+
+    # -- units -----------------------------------------------------------------------------------
+    def _gripper_cmd(self, q: float) -> float:
+        s = self.settings
+        return s.gripper_open + float(np.clip(q / GRIPPER_STROKE, 0.0, 1.0)) * (s.gripper_closed - s.gripper_open)
+
+    def _gripper_joint(self, value: float) -> float:
+        s = self.settings
+        span = s.gripper_closed - s.gripper_open
+        return float(np.clip((value - s.gripper_open) / span, 0.0, 1.0)) * GRIPPER_STROKE if span else 0.0
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def connect(self) -> None:
+        roslibpy = require("roslibpy", "r1lite", "the r1-lite robot backend")
+        s, t = self.settings, self.settings.topics
+        self.ros = roslibpy.Ros(host=s.host, port=s.port)
+        try:
+            self.ros.run(timeout=s.feedback_timeout_s)
+        except Exception as exc:  # noqa: BLE001 - roslibpy raises its own exception types
+            raise DeviceError(f"r1-lite: cannot reach rosbridge at ws://{s.host}:{s.port}: {exc}") from exc
+        if not self.ros.is_connected:
+            raise DeviceError(f"r1-lite: cannot reach rosbridge at ws://{s.host}:{s.port}")
+        for part in self.parts:
+            pub = roslibpy.Topic(self.ros, getattr(t, f"{part}_cmd"), JOINT_STATE)
+            pub.advertise()
+            self.pub[part] = pub
+            sub = roslibpy.Topic(self.ros, getattr(t, f"{part}_feedback"), JOINT_STATE)
+            sub.subscribe(lambda msg, part=part: self._on_feedback(part, msg))
+            self.sub[part] = sub
+        self.pub["base"] = roslibpy.Topic(self.ros, t.base_cmd, TWIST)
+        self.pub["base"].advertise()
+        end = time.monotonic() + s.feedback_timeout_s
+        while set(self.parts) - self._seen:
+            if time.monotonic() > end:
+                missing = sorted(set(self.parts) - self._seen)
+                self.close()
+                raise DeviceError(f"r1-lite: no feedback within {s.feedback_timeout_s} s on "
+                                  f"{', '.join(getattr(t, f'{p}_feedback') for p in missing)}")
+            time.sleep(0.01)
+        self.limiter.reset(self.read().position)
+
+    def _on_feedback(self, part: str, msg: dict) -> None:
+        idx = self._index[part]
+        pos = np.asarray(msg.get("position", []), float)
+        vel = np.asarray(msg.get("velocity", []) or np.zeros(len(pos)), float)
+        if len(pos) < len(idx):
+            return  # a partial message: ignore rather than misassign joints
+        with self._lock:
+            if part.startswith("gripper"):
+                self._q[idx] = self._gripper_joint(pos[0])
+            else:
+                self._q[idx] = pos[: len(idx)]
+                if len(vel) >= len(idx):
+                    self._v[idx] = vel[: len(idx)]
+            self._seen.add(part)
+
+    def read(self) -> RobotState:
+        with self._lock:
+            return RobotState(self._desc.joint_names, self._q.copy(), self._v.copy(), stamp_ns=time.monotonic_ns(),
+                              base_velocity=None)
+
+    def write(self, command: RobotCommand) -> None:
+        if self.ros is None:
+            raise DeviceError("r1-lite: call connect() first")
+        if command.hold:
+            self.hold()
+            return
+        safe = self.limiter(np.asarray(command.position, float))
+        for part, idx in self._index.items():
+            names = self.parts[part]
+            if part.startswith("gripper"):
+                value = round(self._gripper_cmd(safe[idx][0]), 3)
+                if self._gripper_sent.get(part) != value:
+                    self.pub[part].publish(_joint_state(names, np.array([value])))
+                    self._gripper_sent[part] = value
+            else:
+                self.pub[part].publish(_joint_state(names, safe[idx]))
+        self._publish_base(command.base_velocity)
+        self.published += 1
+
+    def _publish_base(self, v: np.ndarray | None) -> None:
+        v = np.zeros(3) if v is None else np.asarray(v, float)
+        lim = np.asarray(self.settings.max_base_speed, float)
+        vc = np.clip(v, -lim, lim)
+        if not np.array_equal(vc, v):
+            self.base_clamps += 1
+        self.pub["base"].publish({"linear": {"x": float(vc[0]), "y": float(vc[1]), "z": 0.0},
+                                  "angular": {"x": 0.0, "y": 0.0, "z": float(vc[2])}})
+
+    def hold(self) -> None:
+        if self.ros is None:
+            return
+        q = self.read().position
+        for part, idx in self._index.items():
+            if not part.startswith("gripper"):
+                self.pub[part].publish(_joint_state(self.parts[part], q[idx]))
+        self._publish_base(None)
+        self.limiter.reset(q)
+
+    def close(self) -> None:
+        if self.ros is None:
+            return
+        try:
+            if self.ros.is_connected and "base" in self.pub:
+                self._publish_base(None)
+            for topic in self.sub.values():
+                topic.unsubscribe()
+            for topic in self.pub.values():
+                topic.unadvertise()
+        finally:
+            self.pub.clear()
+            self.sub.clear()
+            self.ros.close()  # not terminate(): that stops roslibpy's event loop for the whole process
+            self.ros = None
+
+    def health(self) -> dict[str, Any]:
+        return {"published": self.published, "step_clamps": self.limiter.clamps, "base_clamps": self.base_clamps}
+
+
+@hookimpl
+def xrtk_robot_backends() -> list[Plugin]:
+    return [Plugin("r1-lite", R1LiteBackend, R1LiteSettings,
+                   "Galaxea R1-Lite (arms, grippers, torso, omni base) via its ROS topics over rosbridge (roslibpy)",
+                   requires=("roslibpy",), extra="r1lite")]

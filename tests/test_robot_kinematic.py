@@ -1,0 +1,65 @@
+"""The ``kinematic`` backend: commands become state, the base integrates its twist, the viewer is optional."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from xrtk.errors import MissingDependencyError
+from xrtk.interfaces import BuildContext
+from xrtk.loop import ControlLoop
+from xrtk.pipeline import build_pipeline, load_pipeline
+from xrtk.robots.kinematic import KinematicBackend, KinematicSettings
+from xrtk.robots.mujoco import MujocoBackend, MujocoSettings
+from xrtk.types import RobotCommand
+
+
+def test_same_description_as_mujoco_and_commands_become_state():
+    k = KinematicBackend(KinematicSettings(scene="dual_ur5e"), BuildContext(rate_hz=100.0))
+    m = MujocoBackend(MujocoSettings(scene="dual_ur5e"), BuildContext())
+    assert k.description.joint_names == m.description.joint_names and k.description.urdf == m.description.urdf
+    k.connect()
+    s = k.read()
+    target = s.position + 0.01
+    k.write(RobotCommand(s.joint_names, target.copy()))
+    s2 = k.read()
+    np.testing.assert_allclose(s2.position, target)
+    np.testing.assert_allclose(s2.velocity, 1.0)  # 0.01 rad in 10 ms
+    k.write(RobotCommand(s.joint_names, target + 0.5, hold=True))
+    np.testing.assert_allclose(k.read().position, target)
+    k.close()
+
+
+def test_base_twist_integrates_to_an_arc():
+    k = KinematicBackend(KinematicSettings(scene="mobile_dual_arm"), BuildContext(rate_hz=100.0))
+    k.connect()
+    names = k.description.joint_names
+    q = k.read().position
+    v, w = 0.2, math.pi / 4
+    for _ in range(200):  # 2 s of a constant twist: a quarter circle of radius v / w
+        k.write(RobotCommand(names, q.copy(), base_velocity=np.array([v, 0.0, w])))
+    x, y, yaw = k.read().base_pose
+    r = v / w
+    assert yaw == pytest.approx(math.pi / 2)
+    assert x == pytest.approx(r * math.sin(yaw), abs=1e-4) and y == pytest.approx(r * (1 - math.cos(yaw)), abs=1e-4)
+    k.close()
+
+
+def test_viewer_without_meshcat_says_what_to_install(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "meshcat", None)
+    k = KinematicBackend(KinematicSettings(viewer="meshcat"), BuildContext())
+    with pytest.raises(MissingDependencyError, match=r'xrtk\[viz\]'):
+        k.connect()
+
+
+def test_default_pipeline_on_the_kinematic_robot_tracks_exactly():
+    pipe = build_pipeline(load_pipeline("default", overrides=["robot.type=kinematic", "xr.engage_at_s=0.2"]))
+    s = ControlLoop(pipe).run(duration_s=1.2, install_signals=False)
+    arms = s["control_modes"]["arms"]
+    assert arms["left"]["engagements"] == 1
+    # no servo lag: what is left is the one tick between command and the next reading
+    assert arms["left"]["position_error_mm_mean"] < 2.0 and arms["right"]["position_error_mm_mean"] < 2.0

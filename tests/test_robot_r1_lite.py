@@ -1,0 +1,86 @@
+"""The ``r1-lite`` adapter against a fake roslibpy (Ros, Topic, Message), all in-process."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+import fake_sdks
+from xrtk.errors import DeviceError, MissingDependencyError
+from xrtk.interfaces import BuildContext
+from xrtk.robots.r1_lite import R1LiteBackend, R1LiteSettings
+from xrtk.types import RobotCommand
+
+FEEDBACK = {
+    "/hdas/feedback_arm_left": {"name": [], "position": [0.1] * 6, "velocity": [0.0] * 6},
+    "/hdas/feedback_arm_right": {"name": [], "position": [-0.1] * 6, "velocity": [0.0] * 6},
+    "/hdas/feedback_gripper_left": {"position": [100.0]},
+    "/hdas/feedback_gripper_right": {"position": [0.0]},
+    "/hdas/feedback_torso": {"position": [0.0, 0.2, 0.0], "velocity": [0.0] * 3},
+}
+
+
+@pytest.fixture
+def robot(monkeypatch):
+    fake_sdks.install(monkeypatch, fake_sdks.roslibpy_modules())
+    monkeypatch.setattr(fake_sdks.FakeRos, "feedback", dict(FEEDBACK))
+    r = R1LiteBackend(R1LiteSettings(host="127.0.0.1", port=9091), BuildContext(rate_hz=100.0))
+    r.connect()
+    yield r
+    r.close()
+
+
+def test_missing_sdk_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "roslibpy", None)
+    r = R1LiteBackend(R1LiteSettings(), BuildContext())
+    assert r.description.base and len(r.description.joint_names) == 6 + 6 + 2 + 3
+    with pytest.raises(MissingDependencyError, match=r'xrtk\[r1lite\]'):
+        r.connect()
+
+
+def test_feedback_maps_onto_joints_and_units(robot):
+    ros = fake_sdks.FakeRos.instances[0]
+    assert (ros.host, ros.port) == ("127.0.0.1", 9091)
+    s = robot.read()
+    d = robot.description
+    assert s.position[d.index("left_arm_joint3")] == pytest.approx(0.1)
+    assert s.position[d.index("torso_joint2")] == pytest.approx(0.2)
+    assert s.position[d.index("left_gripper")] == pytest.approx(0.0)  # 100 = open
+    assert s.position[d.index("right_gripper")] == pytest.approx(0.0425)  # 0 = closed
+    ros.topics["/hdas/feedback_arm_right"].feed({"position": [0.3] * 6, "velocity": [0.1] * 6})
+    assert robot.read().position[d.index("right_arm_joint1")] == pytest.approx(0.3)
+
+
+def test_commands_joint_states_grippers_and_twist(robot):
+    ros = fake_sdks.FakeRos.instances[0]
+    d = robot.description
+    target = robot.read().position.copy()
+    target[d.index("left_arm_joint1")] += 0.005
+    target[d.index("left_gripper")] = 0.0425 / 2
+    robot.write(RobotCommand(d.joint_names, target, base_velocity=np.array([0.2, -0.1, 3.0])))
+    arm = ros.topics["/motion_target/target_joint_state_arm_left"]
+    assert arm.message_type == "sensor_msgs/JointState"
+    assert arm.published[-1]["name"] == [f"left_arm_joint{i}" for i in range(1, 7)]
+    assert arm.published[-1]["position"][0] == pytest.approx(0.105)
+    assert ros.topics["/motion_target/target_position_gripper_left"].published[-1]["position"] == [50.0]
+    twist = ros.topics["/motion_target/target_speed_chassis"].published[-1]
+    assert twist == {"linear": {"x": 0.2, "y": -0.1, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 1.0}}
+    assert robot.health()["base_clamps"] == 1  # 3 rad/s was clamped to 1
+    assert len(ros.topics["/motion_target/target_joint_state_torso"].published) == 1
+    robot.write(RobotCommand(d.joint_names, target))
+    assert len(ros.topics["/motion_target/target_position_gripper_left"].published) == 1  # unchanged: not resent
+    robot.hold()
+    assert ros.topics["/motion_target/target_speed_chassis"].published[-1]["linear"]["x"] == 0.0
+
+
+def test_no_feedback_is_a_clear_error(monkeypatch):
+    fake_sdks.install(monkeypatch, fake_sdks.roslibpy_modules())
+    fb = dict(FEEDBACK)
+    del fb["/hdas/feedback_torso"]
+    monkeypatch.setattr(fake_sdks.FakeRos, "feedback", fb)
+    r = R1LiteBackend(R1LiteSettings(feedback_timeout_s=0.05), BuildContext())
+    with pytest.raises(DeviceError, match="/hdas/feedback_torso"):
+        r.connect()
+    assert fake_sdks.FakeRos.instances[0].closed
