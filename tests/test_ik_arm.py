@@ -200,3 +200,28 @@ def test_settings_defaults_come_from_the_description(desc):
     one, _ = make(desc, sides=["right"], arms={"right": {"gripper": False}})
     assert one.owned_joints == desc.arms["right"].joints
     assert isinstance(one.arms["right"].cfg, ArmSettings)
+
+
+@pytest.mark.parametrize("source", ["hand", "body"])
+def test_hand_wrist_and_body_joint_sources(desc, source):
+    """Targets from the tracked hand's wrist or the body's wrist joints (clutch: engaged while tracked)."""
+    mode, robot = make(desc, arms={s: {"source": source} for s in ("left", "right")})
+    op = SyntheticOperator(SyntheticSettings())
+    for k in range(int(4 * 90)):
+        f = op.frame_at(k * DT)
+        f.left.grip = f.right.grip = 0.0  # no grip at all: the clutch follows tracking, not the button
+        step(mode, robot, f)
+    rep = mode.report()
+    for side in ("left", "right"):
+        assert rep[side]["engagements"] == 1 and rep[side]["engaged_s"] > 3.9
+        assert rep[side]["position_error_mm_mean"] < 2.0, rep[side]
+    # tracking lost: the arm releases and holds, then re-engages without a jump
+    f = op.frame_at(4.0)
+    if source == "hand":
+        f.left_hand.active = False
+    else:
+        f.body = None
+    cmd = step(mode, robot, f)
+    assert np.isnan(cmd.position[desc.indices(desc.arms["left"].joints)]).all()
+    cmd = step(mode, robot, op.frame_at(4.0 + DT))
+    assert mode.report()["left"]["engagements"] == 2

@@ -59,8 +59,8 @@ class ArmSettings:
     workspace_max: Vec3 | None = field(default=None, metadata={"doc": "workspace box upper corner (m, robot world)"})
     gripper: bool = field(default=True, metadata={"doc": "drive the arm's gripper from the trigger"})
     elbow: ElbowSettings | None = field(default=None, metadata={"doc": "extra elbow position task"})
-    position_weight: float = field(default=1.0, metadata={"min": 0.0})
-    orientation_weight: float = field(default=0.5, metadata={"min": 0.0})
+    position_weight: float = field(default=1.0, metadata={"doc": "end-effector position task weight (error in m)", "min": 0.0})
+    orientation_weight: float = field(default=0.5, metadata={"doc": "end-effector orientation task weight (error in rad)", "min": 0.0})
 
 
 @dataclass
