@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -246,42 +247,59 @@ class SyntheticOperator:
 
 
 class SyntheticSource(XRSource):
-    """A simulated headset streaming the scripted operator at ``rate_hz`` (frames on a fixed time grid)."""
+    """A simulated headset: a thread publishes the scripted operator's frame every 1/``rate_hz`` s.
+
+    Like a real headset source, frames are produced off the control loop and ``latest()`` only
+    returns the newest one. Frame n carries the operator's pose at t = n / rate_hz (deterministic)
+    and ``recv_ns`` = the monotonic time it was published.
+    """
 
     def __init__(self, settings: SyntheticSettings, ctx: BuildContext | None = None):
         self.settings = settings
         self.operator = SyntheticOperator(settings)
-        self._t0 = 0
         self._period_ns = int(1e9 / settings.rate_hz)
-        self._n = -1
         self._frame: XRFrame | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
         self.frames = 0
-        self.connected = False
 
     def connect(self) -> None:
-        self._t0 = time.monotonic_ns()
-        self._n = -1
-        self.connected = True
+        self._stop.clear()
+        self._frame = None
+        self._thread = threading.Thread(target=self._run, name="xrtk-synthetic", daemon=True)
+        self._thread.start()
+        # a real headset is streaming before the loop starts; wait for the first frame
+        deadline = time.monotonic() + 2.0
+        while self._frame is None and time.monotonic() < deadline:
+            time.sleep(0.001)
 
-    def close(self) -> None:
-        self.connected = False
-
-    def latest(self) -> XRFrame | None:
-        if not self.connected:
-            return None
-        now = time.monotonic_ns()
-        n = (now - self._t0) // self._period_ns
-        if self.settings.stop_after_s > 0:
-            n = min(n, int(self.settings.stop_after_s * self.settings.rate_hz))
-        if n != self._n:
-            self._n = n
-            t = n * self._period_ns / 1e9
-            f = self.operator.frame_at(t)
-            f.recv_ns = self._t0 + n * self._period_ns
-            f.device_stamp_ns = time.time_ns() - (now - f.recv_ns)
-            f.seq = int(n)
+    def _run(self) -> None:
+        t0 = time.monotonic_ns()
+        last = int(self.settings.stop_after_s * self.settings.rate_hz) if self.settings.stop_after_s > 0 else None
+        n = 0
+        while not self._stop.is_set():
+            if last is not None and n > last:
+                return
+            f = self.operator.frame_at(n * self._period_ns / 1e9)
+            f.seq = n
+            f.recv_ns = time.monotonic_ns()
+            f.device_stamp_ns = time.time_ns()
             self._frame = f
             self.frames += 1
+            n += 1
+            delay = t0 + n * self._period_ns - time.monotonic_ns()
+            if delay < 0:  # fell behind (a loaded machine): skip to the current slot
+                n += int(-delay // self._period_ns)
+                delay = t0 + n * self._period_ns - time.monotonic_ns()
+            self._stop.wait(max(delay, 0) / 1e9)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def latest(self) -> XRFrame | None:
         return self._frame
 
     def health(self) -> dict:
