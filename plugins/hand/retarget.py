@@ -179,12 +179,19 @@ class HandModel:
             if not self.model.existFrame(link):
                 raise KeyError(f"{Path(spec.urdf).name} has no link {link!r}")
         self.link_ids = [self.model.getFrameId(n) for n in self.links]
+        moving = [n for n in self.links if n != WRIST_LINK]
+        self.move_ids = [self.model.getFrameId(n) for n in moving]
+        row = {n: i for i, n in enumerate(moving)}
+        row[WRIST_LINK] = len(moving)
         self._rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self.cols = np.flatnonzero(np.abs(self.E).sum(axis=1) > 0)  # velocity columns of hand joints
         self.Ec = self.E[self.cols]
         self._identity_e = self.Ec.shape[0] == self.model.nv and np.array_equal(self.Ec, np.eye(self.model.nv))
-        self.origin = np.array([self.links.index(n) for n in o])
-        self.task = np.array([self.links.index(n) for n in t])
+        self._jz = np.zeros((len(self.move_ids) + 1, 3, self.E.shape[1]))
+        self.origin = np.array([row[n] for n in o])
+        self.task = np.array([row[n] for n in t])
+        self._wrist_origin_only = all(n == WRIST_LINK for n in o)
+        self._pos = np.zeros((len(moving) + 1, 3))
 
     def full_q(self, z: np.ndarray) -> np.ndarray:
         q = self.q
@@ -210,14 +217,19 @@ class HandModel:
         oMf = d.oMf
         w = oMf[self.wrist_id]
         rw, pw = w.rotation, w.translation
-        pos = (np.array([oMf[i].translation for i in self.link_ids]) - pw) @ rw
+        pos = self._pos
+        # moving links; the last row stays the wrist itself: 0 in its own frame, Jacobian 0 (the wrist
+        # frame is above every hand joint)
+        pos[:-1] = (np.array([oMf[i].translation for i in self.move_ids]) - pw) @ rw
         vec = pos[self.task] - pos[self.origin]
         if not jacobians:
             return vec, None
         rf = self._rf
-        # the wrist frame is above every hand joint: its Jacobian over the hand columns is zero
-        jl = np.array([pin.getFrameJacobian(m, d, fid, rf)[:3] for fid in self.link_ids])
-        jz = rw.T @ (jl if self._identity_e else jl[:, :, self.cols] @ self.Ec)
+        jl = np.array([pin.getFrameJacobian(m, d, fid, rf)[:3] for fid in self.move_ids])
+        jz = self._jz
+        jz[:-1] = rw.T @ (jl if self._identity_e else jl[:, :, self.cols] @ self.Ec)
+        if self._wrist_origin_only:
+            return vec, jz[self.task]
         return vec, jz[self.task] - jz[self.origin]
 
 
@@ -278,6 +290,7 @@ class FastRetargeter:
         self.z = np.clip(np.zeros(len(self.hand.independent)), self.hand.lower, self.hand.upper)
         self.projected = None
         self._active: np.ndarray | None = None
+        self._ones: np.ndarray | None = None
 
     def reset(self) -> None:
         self._active = None
@@ -287,6 +300,10 @@ class FastRetargeter:
     def _targets(self, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = self.spec
         t = s.alpha * human
+        if s.target != "dexpilot":
+            if self._ones is None or len(self._ones) != len(t):
+                self._ones = np.ones(len(t))
+            return t, self._ones
         w = np.ones(len(t))
         if s.target == "dexpilot":
             n = len(s.fingertips)
@@ -310,8 +327,8 @@ class FastRetargeter:
         """Independent joint values for human vectors ``human`` (N, 3) (see :meth:`RetargetSpec.human_vectors`)."""
         s, hand = self.spec, self.hand
         target, w = self._targets(human)
-        z_prev = self.z.copy()
-        z = z_prev.copy()
+        z_prev = self.z
+        z = z_prev
         n = len(target)
         for _ in range(self.iterations):
             f, J = hand.vectors(z, jacobians=True)
