@@ -140,8 +140,9 @@ def cmd_describe(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = _pre_parse(argv)
-    logging.basicConfig(level=logging.DEBUG if pre.debug else logging.INFO,
+    logging.basicConfig(level=logging.DEBUG if pre.debug else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("xrtk").setLevel(logging.DEBUG if pre.debug else logging.INFO)
     try:
         registry = default_registry(pre.block)
         for conflict in registry.conflicts:
