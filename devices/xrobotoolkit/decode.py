@@ -51,25 +51,25 @@ from xrtk.types import (
 # ---- typed schema of the tracking object (field names = the app's keys) -------------------------
 
 
-class _HandJoint(msgspec.Struct):
+class _HandJoint(msgspec.Struct, gc=False):
     p: str = ""
     s: float = 0.0
     r: float = 0.0
 
 
-class _HandSide(msgspec.Struct):
+class _HandSide(msgspec.Struct, gc=False):
     isActive: int = 0  # noqa: N815 - the app's key
     count: int = -1
     scale: float = 1.0
     HandJointLocations: list[_HandJoint] = []  # noqa: N815
 
 
-class _Hand(msgspec.Struct):
+class _Hand(msgspec.Struct, gc=False):
     leftHand: _HandSide | None = None  # noqa: N815
     rightHand: _HandSide | None = None  # noqa: N815
 
 
-class _ControllerSide(msgspec.Struct):
+class _ControllerSide(msgspec.Struct, gc=False):
     axisX: float = 0.0  # noqa: N815
     axisY: float = 0.0  # noqa: N815
     axisClick: bool = False  # noqa: N815
@@ -81,47 +81,47 @@ class _ControllerSide(msgspec.Struct):
     pose: str = ""
 
 
-class _Controller(msgspec.Struct):
+class _Controller(msgspec.Struct, gc=False):
     left: _ControllerSide | None = None
     right: _ControllerSide | None = None
 
 
-class _Head(msgspec.Struct):
+class _Head(msgspec.Struct, gc=False):
     pose: str = ""
     status: int = 0
 
 
-class _BodyJoint(msgspec.Struct):
+class _BodyJoint(msgspec.Struct, gc=False):
     p: str = ""
     t: int = 0
     va: str = ""
     wva: str = ""
 
 
-class _Body(msgspec.Struct):
+class _Body(msgspec.Struct, gc=False):
     joints: list[_BodyJoint] = []
 
 
-class _MotionJoint(msgspec.Struct):
+class _MotionJoint(msgspec.Struct, gc=False):
     p: str = ""
     va: str = ""
     wva: str = ""
     sn: str = ""
 
 
-class _Motion(msgspec.Struct):
+class _Motion(msgspec.Struct, gc=False):
     joints: list[_MotionJoint] = []
     len: int = -1
 
 
-class _AppState(msgspec.Struct):
+class _AppState(msgspec.Struct, gc=False):
     focus: bool = True
 
 
 _HeadT, _ControllerT, _HandT, _BodyT, _MotionT = _Head, _Controller, _Hand, _Body, _Motion
 
 
-class TrackingObject(msgspec.Struct):
+class TrackingObject(msgspec.Struct, gc=False):
     """The top-level tracking object (spec 3.2)."""
 
     predictTime: float = 0.0  # noqa: N815
@@ -135,7 +135,7 @@ class TrackingObject(msgspec.Struct):
     Input: int = 1  # noqa: N815
 
 
-class _Envelope(msgspec.Struct):
+class _Envelope(msgspec.Struct, gc=False):
     functionName: str  # noqa: N815
     value: str
 
@@ -172,29 +172,33 @@ _SENTINEL = 8191.0  # written after every string: a row of the wrong width misal
 _SEP = ",8191,"
 
 
-def _floats(strings: list[str], width: int) -> np.ndarray | None:
-    """Each string parsed as ``width`` numbers, as an (n, width) array view (None if any string is not).
+def _numbers(poses: list[str], vecs: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Every pose string as 7 numbers and every velocity string as 6, in one JSON decode.
 
-    One JSON decode for the whole batch: the strings are joined with a sentinel number after each;
-    a string with too many or too few numbers moves the sentinels off their column.
+    The strings are joined into one JSON array with a sentinel number after each, so every pose
+    row has 8 columns and every velocity row 7, each ending in the sentinel; a string with too many
+    or too few numbers moves the sentinels off their column and the batch is refused (None).
+    Returns (P (n, 7), V (m, 6)), views of one buffer.
     """
-    n = len(strings)
-    if not n:
-        return np.zeros((0, width))
-    text = "[" + _SEP.join(strings) + "," + _SEP[1:-1] + "]"
+    n, m = len(poses), len(vecs)
+    if not n and not m:
+        return np.zeros((0, 7)), np.zeros((0, 6))
+    if n and m:
+        text = "[" + _SEP.join(poses) + _SEP + _SEP.join(vecs) + _SEP[:-1] + "]"
+    else:
+        text = "[" + _SEP.join(poses or vecs) + _SEP[:-1] + "]"
     try:
         flat = _loads_floats(text)
-    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError):
+        if len(flat) != 8 * n + 7 * m:
+            return None
+        a = np.frombuffer(bytearray(struct.pack(f"{len(flat)}d", *flat)), dtype=np.float64)
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError, struct.error):
         return None
-    if len(flat) != n * (width + 1):
+    p = a[:8 * n].reshape(n, 8)
+    v = a[8 * n:].reshape(m, 7)
+    if not ((p[:, 7] == _SENTINEL).all() and (v[:, 6] == _SENTINEL).all()):
         return None
-    try:
-        a = np.frombuffer(bytearray(struct.pack(f"{len(flat)}d", *flat)), dtype=np.float64).reshape(n, width + 1)
-    except struct.error:  # not all numbers (orjson returns whatever JSON it found)
-        return None
-    if not (a[:, width] == _SENTINEL).all():
-        return None
-    return a[:, :width]
+    return p[:, :7], v[:, :6]
 
 
 def _int64s(values: list[int]) -> np.ndarray:
@@ -334,9 +338,8 @@ class TrackingDecoder:
             else:
                 sections.append((_BODY, "body", len(poses), BODY_JOINT_COUNT, len(vecs), 2 * BODY_JOINT_COUNT))
                 poses += [j.p for j in jb]
-                for j in jb:
-                    vecs.append(j.va)
-                    vecs.append(j.wva)
+                vecs += [j.va for j in jb]  # 24 va rows, then 24 wva rows
+                vecs += [j.wva for j in jb]
         motion: list[_MotionJoint] = []
         if t.Motion is not None:
             mj = t.Motion.joints
@@ -353,10 +356,11 @@ class TrackingDecoder:
 
         # ---- numbers: one batch for the poses, one for the velocities; per string only on failure
         dropped: set[str] = set()
-        P = _floats(poses, 7)
-        V = _floats(vecs, 6)
-        if P is None or V is None:
+        PV = _numbers(poses, vecs)
+        if PV is None:
             P, V = self._slow_numbers(poses, vecs, sections, dropped)
+        else:
+            P, V = PV
         SR = None  # (hands, 2, 26): flags, radii
         sr_ok = True
         if flags:
@@ -402,6 +406,7 @@ class TrackingDecoder:
                         device_stamp_ns=t.timeStampNs, predict_time_us=t.predictTime, recv_ns=recv_ns,
                         seq=self.seq + 1, source=self.source)
         self.seq += 1
+        pos, quat = P[:, :3], P[:, 3:]
         for kind, name, ps, _pn, vs, _vn in sections:
             if kind == _HAND:
                 if name + "_hand" in dropped:
@@ -409,10 +414,10 @@ class TrackingDecoder:
             elif name in dropped:
                 continue
             if kind == _HEAD:
-                frame.head = HeadState(Pose(P[ps, :3], P[ps, 3:]), head.status)  # type: ignore[union-attr]
+                frame.head = HeadState(Pose(pos[ps], quat[ps]), head.status)  # type: ignore[union-attr]
             elif kind == _LEFT or kind == _RIGHT:
                 c = cl if kind == _LEFT else cr
-                cs = ControllerState(Pose(P[ps, :3], P[ps, 3:]), np.array((c.axisX, c.axisY)), c.axisClick,  # type: ignore[union-attr]
+                cs = ControllerState(Pose(pos[ps], quat[ps]), np.array((c.axisX, c.axisY)), c.axisClick,  # type: ignore[union-attr]
                                      c.grip, c.trigger, c.primaryButton, c.secondaryButton, c.menuButton)  # type: ignore[union-attr]
                 if kind == _LEFT:
                     frame.left = cs
@@ -432,12 +437,12 @@ class TrackingDecoder:
                 else:
                     frame.right_hand = h
             elif kind == _BODY:
-                vb = V[vs:vs + 2 * BODY_JOINT_COUNT]
-                lin, ang = vb[0::2], vb[1::2]  # va = linear velocity + acceleration, wva = angular
+                lin = V[vs:vs + BODY_JOINT_COUNT]  # va = linear velocity + acceleration
+                ang = V[vs + BODY_JOINT_COUNT:vs + 2 * BODY_JOINT_COUNT]  # wva = angular velocity + acceleration
                 frame.body = BodyState(P[ps:ps + BODY_JOINT_COUNT], lin[:, :3], lin[:, 3:], ang[:, :3], ang[:, 3:],
                                        _int64s([j.t for j in body.joints]))  # type: ignore[union-attr]
             else:  # a motion tracker: va = linear + angular velocity, wva = linear + angular acceleration
-                frame.trackers[name] = TrackerState(name, Pose(P[ps, :3], P[ps, 3:]), V[vs], V[vs + 1])
+                frame.trackers[name] = TrackerState(name, Pose(pos[ps], quat[ps]), V[vs], V[vs + 1])
         return frame
 
     def _slow_numbers(self, poses: list[str], vecs: list[str], sections: list, dropped: set[str]):
