@@ -28,6 +28,7 @@ class SceneRun:
     q: list[np.ndarray] = field(default_factory=list)  # measured joints per tick
     bodies: dict[str, list[np.ndarray]] = field(default_factory=dict)  # world positions of bodies per tick
     base: list[np.ndarray] = field(default_factory=list)
+    base_cmd: list[np.ndarray] = field(default_factory=list)  # the twist sent to the robot each tick
 
     def joint(self, name: str) -> np.ndarray:
         return np.array([q[self.pipe.robot.description.index(name)] for q in self.q])
@@ -51,6 +52,8 @@ def run_scene(pipeline: str, duration: float, bodies: tuple[str, ...] = (), over
             run.bodies[b].append(lp.p.robot.body_pose(b)[0])
         if lp.state.base_pose is not None:
             run.base.append(lp.state.base_pose.copy())
+            bv = lp.command.base_velocity
+            run.base_cmd.append(np.zeros(3) if bv is None else np.asarray(bv, float).copy())
 
     run.summary = ControlLoop(pipe, on_tick).run(duration_s=duration, install_signals=False)
     return run

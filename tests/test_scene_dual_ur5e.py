@@ -47,3 +47,14 @@ def test_safety_and_backend_report(run):
     assert s["safety"]["workspace_clamps"] == 0 and s["safety"]["estops"] == 0
     assert s["robot"]["scene"] == "dual_ur5e" and s["robot"]["instabilities"] == 0
     assert s["robot"]["physics_steps"] == pytest.approx(s["robot"]["writes"] * (1 / 90) / 0.002, rel=0.01)
+
+
+def test_head_follows_the_headset_yaw_and_pitch(run):
+    op = operator(run.pipe)
+    late = slice(len(run.t) // 2, None)  # after the smooth start from the home pose
+    t = np.array(run.t)
+    yaw = np.radians(op.s.head_yaw_deg) * np.sin(2 * np.pi * 0.1 * t)
+    pitch = -np.radians(op.s.head_pitch_deg) * np.sin(2 * np.pi * 0.13 * t)  # headset pitch up = robot look up
+    assert np.max(np.abs(run.joint("head_yaw")[late] - yaw[late])) < 0.05
+    err = run.joint("head_pitch")[late] - pitch[late]
+    assert np.max(np.abs(err)) < 0.05, err

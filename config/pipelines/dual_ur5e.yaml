@@ -16,6 +16,8 @@ control:
   - type: arm-ik
     name: arms
     backend: placo
+  - type: head-gimbal
+    name: head
 
 safety:
   max_xr_age_s: 0.1

@@ -15,3 +15,7 @@ control:
   - type: arm-ik
     name: arms
     backend: placo
+  - type: head-gimbal
+    name: head
+  - type: base
+    name: base

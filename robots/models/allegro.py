@@ -37,5 +37,5 @@ def build() -> Scene:
         root_xyz=(0.0, 0.0, 1.0),
         root_rpy=MOUNT_RPY,
         armature=0.002,
-        extras={"fingertips": TIPS, "wrist_frame": "wrist"},
+        extras={"fingertips": TIPS, "fingers": ("index", "middle", "ring", "thumb"), "wrist_frame": "wrist"},
     )

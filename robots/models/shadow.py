@@ -121,5 +121,6 @@ def build() -> Scene:
         root_xyz=(0.0, 0.0, 1.0),
         root_rpy=MOUNT_RPY,
         armature=0.002,
-        extras={"fingertips": ("rh_thtip", "rh_fftip", "rh_mftip", "rh_rftip", "rh_lftip"), "wrist_frame": "rh_palm"},
+        extras={"fingertips": ("rh_thtip", "rh_fftip", "rh_mftip", "rh_rftip", "rh_lftip"),
+                "fingers": ("thumb", "index", "middle", "ring", "little"), "wrist_frame": "rh_palm"},
     )

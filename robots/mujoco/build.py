@@ -84,6 +84,9 @@ def build_spec(scene: Scene, offscreen_size: tuple[int, int] = (1920, 1080)) -> 
             a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
             a.forcerange = [-50000, 50000]
 
+    for j in spec.joints:  # vendor URDF <dynamics> (e.g. Allegro: friction 5-12 N m) would freeze the servos
+        j.frictionloss = 0.0
+        j.damping = [0.0, 0.0, 0.0]  # a 3-vector in MuJoCo 4.x
     limits = scene.joint_limits()
     for name in scene.joints:
         j = spec.joint(name)
