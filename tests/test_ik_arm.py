@@ -225,3 +225,34 @@ def test_hand_wrist_and_body_joint_sources(desc, source):
     assert np.isnan(cmd.position[desc.indices(desc.arms["left"].joints)]).all()
     cmd = step(mode, robot, op.frame_at(4.0 + DT))
     assert mode.report()["left"]["engagements"] == 2
+
+
+@pytest.mark.parametrize("backend", ["placo", "qp"])
+def test_measured_joints_outside_their_limits_do_not_stall_the_ik(desc, backend):
+    import dataclasses
+
+    q0 = ur5_home(desc)
+    i = desc.index("right_wrist_3_joint")
+    upper = desc.upper.copy()
+    upper[i] = q0[i]  # the wrist's upper limit where it stands ...
+    desc = dataclasses.replace(desc, upper=upper)
+    q0[i] += 1e-3  # ... and a simulator lets it overshoot a little
+    # position only: with the wrist roll pinned at its limit the orientation could not be held
+    mode = ArmIKMode(from_dict(ArmIKSettings, {"backend": backend, "tracking": "position"}), context(desc))
+    robot = KinematicRobot(desc, q0)
+    mode.start(robot.read())
+    for k in range(60):
+        step(mode, robot, frame(None, [0.002 * k, 0, 0]))
+    assert mode.report()["right"]["ik_failures"] == 0
+    assert mode.report()["right"]["position_error_mm_mean"] < 3.0
+
+
+@pytest.mark.parametrize("backend", ["placo", "qp"])
+def test_one_arm_alone_tracks_as_well(desc, backend):
+    """The arm that never engaged must not weigh on the other (its task error feeds no damping)."""
+    mode, robot = make(desc, backend=backend)
+    for k in range(90):
+        step(mode, robot, frame(None, ([0.001 * k, 0.0005 * k, 0], ((0, 1, 0), 0.003 * k))))
+    rep = mode.report()
+    assert rep["left"]["engagements"] == 0
+    assert rep["right"]["position_error_mm_mean"] < 1.5 and rep["right"]["ik_position_error_mm_mean"] < 0.5, rep["right"]

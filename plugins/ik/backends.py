@@ -85,12 +85,15 @@ class IKBackend:
     def sync(self, position: np.ndarray, sides: list[str] | None = None) -> None:
         """Copy measured joints into the internal configuration (all joints, or the arms ``sides``)."""
         q = self.q
+        # a measured joint a hair outside its limits (simulator penetration, encoder noise) would make
+        # the limit constraints infeasible: start from the nearest feasible configuration
+        inside = np.clip(position, self.lower, self.upper)
         if sides is None:
-            q[:] = position
+            q[:] = inside
         else:
             for s in sides:
                 idx = self.arm_idx[s]
-                q[idx] = position[idx]
+                q[idx] = inside[idx]
         self._dirty = True
 
     def set_posture(self, position: np.ndarray) -> None:
@@ -199,14 +202,15 @@ class PlacoBackend(IKBackend):
                 self._assign[a.side] = lambda target, t=t: setattr(t, "target_world", target[:3, 3])
             else:
                 self._assign[a.side] = lambda target, t=t: setattr(t, "R_world_frame", target[:3, :3])
-        self._error_list = []
+        self._error_list = {}
+        self._error_active: list = []
         self._pose_tasks = {a.side: self.frame_tasks[a.side] for a in self.arms.values() if a.tracking == "pose"}
         for a in self.arms.values():
             t = self.frame_tasks[a.side]
             if a.tracking == "pose":
-                self._error_list.append((t.position(), a.position_weight))
+                self._error_list[a.side] = (t.position(), a.position_weight)
             else:
-                self._error_list.append((t, a.position_weight if a.tracking == "position" else a.orientation_weight))
+                self._error_list[a.side] = (t, a.position_weight if a.tracking == "position" else a.orientation_weight)
 
     def _mask_arm(self, side: str, masked: bool) -> None:
         if self.masked.get(side) == masked:
@@ -214,6 +218,17 @@ class PlacoBackend(IKBackend):
         for j in self.arms[side].joints:
             (self.solver.mask_dof if masked else self.solver.unmask_dof)(j)
         self.masked[side] = masked
+        if hasattr(self, "_error_list"):
+            self._error_active = [self._error_list[s] for s, m in self.masked.items() if not m]
+
+    def sync(self, position: np.ndarray, sides: list[str] | None = None) -> None:
+        super().sync(position, sides)
+        # an arm that is not engaged holds a task satisfied where it stands, so its (stale) error
+        # never feeds the damping of the engaged arms
+        self._push_q()
+        for side in self.arms:
+            if not self.active[side]:
+                self._assign[side](self.robot.get_T_world_frame(self.arms[side].ee_frame))
 
     def set_posture(self, position: np.ndarray) -> None:
         super().set_posture(position)
@@ -288,8 +303,8 @@ class PlacoBackend(IKBackend):
         # error-dependent damping from the task errors placo computed on the previous solve (one tick
         # behind: cheap, and the error changes little from one tick to the next)
         energy = 0.0
-        for task, w in self._error_list:
-            e = task.error_norm()  # a frozen (masked) arm's task holds its stopping pose: ~0
+        for task, w in self._error_active:  # the engaged arms' tasks
+            e = task.error_norm()
             energy += w * e * e
         lam = self._lam0 + self._lam_c * energy
         if abs(lam - self.last_damping) > 0.05 * self.last_damping:
