@@ -45,11 +45,13 @@ def test_finger_flexion_follows_the_operators_hand(run):
     assert r.summary["robot"]["instabilities"] == 0
 
 
-def test_shadow_distal_joints_stay_coupled(run):
+def test_coupled_joints(run):
+    """The Shadow-like hand's distal J1 follow J2 (not commanded); the Allegro has no coupled joints."""
     scene, r = run
-    if scene != "shadow_hand":
-        pytest.skip("only the Shadow-like hand has coupled joints")
     robot = r.pipe.robot
+    if scene == "allegro_hand":
+        assert robot.description.extras["mimic"] == {}
+        return
     m, d = robot.model, robot.data
     for f in ("FF", "MF", "RF", "LF"):
         j1 = d.qpos[m.jnt_qposadr[m.joint(f"rh_{f}J1").id]]
