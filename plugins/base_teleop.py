@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.types import RobotCommand, RobotState, XRFrame
@@ -26,9 +25,12 @@ class BaseSettings:
     max_angular: float = field(default=1.0, metadata={"doc": "rad/s at full stick", "min": 0.0})
     max_linear_accel: float = field(default=1.0, metadata={"doc": "m/s^2 (0 = unlimited)", "min": 0.0})
     max_angular_accel: float = field(default=2.0, metadata={"doc": "rad/s^2 (0 = unlimited)", "min": 0.0})
-    deadzone: float = field(default=0.1, metadata={"doc": "stick deflection ignored (0..1)", "min": 0.0, "max": 0.95})
+    deadzone: float = field(
+        default=0.1, metadata={"doc": "stick deflection ignored (0..1)", "min": 0.0, "max": 0.95}
+    )
     deadman: Literal["none", "left_grip", "right_grip", "left_trigger", "right_trigger"] = field(
-        default="none", metadata={"doc": "hold this above 0.5 to drive; released = zero command"})
+        default="none", metadata={"doc": "hold this above 0.5 to drive; released = zero command"}
+    )
 
 
 def apply_deadzone(a: np.ndarray, dz: float) -> np.ndarray:
@@ -92,11 +94,21 @@ class BaseTeleopMode(ControlMode):
         command.base_velocity = self.v.copy()
 
     def report(self) -> dict:
-        return {"stops": self.stops, "max_vx": round(float(self.max_cmd[0]), 3),
-                "max_vy": round(float(self.max_cmd[1]), 3), "max_wz": round(float(self.max_cmd[2]), 3)}
+        return {
+            "stops": self.stops,
+            "max_vx": round(float(self.max_cmd[0]), 3),
+            "max_vy": round(float(self.max_cmd[1]), 3),
+            "max_wz": round(float(self.max_cmd[2]), 3),
+        }
 
 
 @hookimpl
 def xrtk_control_modes() -> list[Plugin]:
-    return [Plugin("base", BaseTeleopMode, BaseSettings,
-                   "omnidirectional base from joysticks (vx, vy, yaw rate); deadzone, limits, stale/deadman stop")]
+    return [
+        Plugin(
+            "base",
+            BaseTeleopMode,
+            BaseSettings,
+            "omnidirectional base from joysticks (vx, vy, yaw rate); deadzone, limits, stale/deadman stop",
+        )
+    ]

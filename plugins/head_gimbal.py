@@ -16,13 +16,19 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.types import RobotCommand, RobotState, XRFrame
 
-BUTTONS = ("none", "left_primary", "left_secondary", "right_primary", "right_secondary", "left_axis_click",
-           "right_axis_click")
+BUTTONS = (
+    "none",
+    "left_primary",
+    "left_secondary",
+    "right_primary",
+    "right_secondary",
+    "left_axis_click",
+    "right_axis_click",
+)
 
 
 @dataclass
@@ -33,12 +39,24 @@ class HeadGimbalSettings:
     pitch_joint: str = field(default="", metadata={"doc": "pitch joint (default: description.head[1])"})
     yaw_sign: float = field(default=1.0, metadata={"doc": "+1: head turns left -> joint positive"})
     pitch_sign: float = field(default=1.0, metadata={"doc": "+1: looking down -> joint positive"})
-    yaw_limit_deg: float | None = field(default=None, metadata={"doc": "extra symmetric limit (deg) inside the joint's"})
-    pitch_limit_deg: float | None = field(default=None, metadata={"doc": "extra symmetric limit (deg) inside the joint's"})
-    max_velocity: float | None = field(default=None, metadata={"doc": "rad/s (default: the joints' velocity limits)", "min": 0.0})
-    smoothing_s: float = field(default=0.03, metadata={"doc": "first-order smoothing time constant (s); 0 = off", "min": 0.0})
-    prediction_s: float = field(default=0.0, metadata={"doc": "extrapolate the head this far ahead (s)", "min": 0.0, "max": 0.5})
-    recenter: Literal[BUTTONS] = field(default="none", metadata={"doc": "button that captures a new neutral pose"})  # type: ignore[valid-type]
+    yaw_limit_deg: float | None = field(
+        default=None, metadata={"doc": "extra symmetric limit (deg) inside the joint's"}
+    )
+    pitch_limit_deg: float | None = field(
+        default=None, metadata={"doc": "extra symmetric limit (deg) inside the joint's"}
+    )
+    max_velocity: float | None = field(
+        default=None, metadata={"doc": "rad/s (default: the joints' velocity limits)", "min": 0.0}
+    )
+    smoothing_s: float = field(
+        default=0.03, metadata={"doc": "first-order smoothing time constant (s); 0 = off", "min": 0.0}
+    )
+    prediction_s: float = field(
+        default=0.0, metadata={"doc": "extrapolate the head this far ahead (s)", "min": 0.0, "max": 0.5}
+    )
+    recenter: Literal[BUTTONS] = field(
+        default="none", metadata={"doc": "button that captures a new neutral pose"}
+    )  # type: ignore[valid-type]
 
 
 def gaze_angles(r_robot: np.ndarray) -> tuple[float, float]:
@@ -136,12 +154,21 @@ class HeadGimbalMode(ControlMode):
         command.position[self.idx] = self.q
 
     def report(self) -> dict:
-        return {"samples": self.samples, "recenters": self.recenters,
-                "yaw": round(float(self.q[0]), 4) if self.q is not None else None,
-                "pitch": round(float(self.q[1]), 4) if self.q is not None else None}
+        return {
+            "samples": self.samples,
+            "recenters": self.recenters,
+            "yaw": round(float(self.q[0]), 4) if self.q is not None else None,
+            "pitch": round(float(self.q[1]), 4) if self.q is not None else None,
+        }
 
 
 @hookimpl
 def xrtk_control_modes() -> list[Plugin]:
-    return [Plugin("head-gimbal", HeadGimbalMode, HeadGimbalSettings,
-                   "2-DoF head (yaw, pitch) follows the headset, no roll; limits, velocity limit, smoothing, prediction")]
+    return [
+        Plugin(
+            "head-gimbal",
+            HeadGimbalMode,
+            HeadGimbalSettings,
+            "2-DoF head (yaw, pitch) follows the headset, no roll; limits, velocity limit, smoothing, prediction",
+        )
+    ]

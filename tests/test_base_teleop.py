@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from xrtk.interfaces import BuildContext
 from xrtk.plugins.base_teleop import BaseSettings, BaseTeleopMode, apply_deadzone
 from xrtk.settings import from_dict
@@ -15,7 +14,10 @@ STATE = RobotState(("a",), np.zeros(1), np.zeros(1))
 
 
 def sticks(left=(0.0, 0.0), right=(0.0, 0.0), grip=0.0) -> XRFrame:
-    return XRFrame(left=ControllerState(axis=np.array(left, float), grip=grip), right=ControllerState(axis=np.array(right, float)))
+    return XRFrame(
+        left=ControllerState(axis=np.array(left, float), grip=grip),
+        right=ControllerState(axis=np.array(right, float)),
+    )
 
 
 def make(**kw) -> BaseTeleopMode:
@@ -66,4 +68,7 @@ def test_stale_input_and_deadman_stop_at_once():
 
 def test_refuses_a_fixed_robot():
     with pytest.raises(ValueError, match="no mobile base"):
-        BaseTeleopMode(BaseSettings(), BuildContext(description=RobotDescription("arm", ("a",), np.zeros(1), np.ones(1), np.ones(1))))
+        BaseTeleopMode(
+            BaseSettings(),
+            BuildContext(description=RobotDescription("arm", ("a",), np.zeros(1), np.ones(1), np.ones(1))),
+        )

@@ -6,22 +6,43 @@ import math
 
 import numpy as np
 import pytest
-
 from xrtk.interfaces import BuildContext
 from xrtk.plugins.head_gimbal import HeadGimbalMode, HeadGimbalSettings, gaze_angles
 from xrtk.settings import from_dict
-from xrtk.types import ControllerState, HeadState, Pose, RobotCommand, RobotDescription, RobotState, XRFrame, axis_angle_matrix, matrix_to_quat
+from xrtk.types import (
+    ControllerState,
+    HeadState,
+    Pose,
+    RobotCommand,
+    RobotDescription,
+    RobotState,
+    XRFrame,
+    axis_angle_matrix,
+    matrix_to_quat,
+)
 
-DESC = RobotDescription("head", ("yaw", "pitch", "other"), np.array([-1.5, -0.8, -1]), np.array([1.5, 0.8, 1]),
-                        np.array([3.0, 3.0, 1.0]), head=("yaw", "pitch"))
+DESC = RobotDescription(
+    "head",
+    ("yaw", "pitch", "other"),
+    np.array([-1.5, -0.8, -1]),
+    np.array([1.5, 0.8, 1]),
+    np.array([3.0, 3.0, 1.0]),
+    head=("yaw", "pitch"),
+)
 
 
 def head(yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, t_ns=0, button=False) -> XRFrame:
     """OpenXR head: yaw about +Y (up), pitch about +X (positive = looking up), roll about +Z (backward)."""
-    r = (axis_angle_matrix((0, 1, 0), math.radians(yaw_deg)) @ axis_angle_matrix((1, 0, 0), math.radians(pitch_deg))
-         @ axis_angle_matrix((0, 0, 1), math.radians(roll_deg)))
-    return XRFrame(head=HeadState(Pose(np.zeros(3), matrix_to_quat(r)), 3), recv_ns=t_ns,
-                   right=ControllerState(secondary=button))
+    r = (
+        axis_angle_matrix((0, 1, 0), math.radians(yaw_deg))
+        @ axis_angle_matrix((1, 0, 0), math.radians(pitch_deg))
+        @ axis_angle_matrix((0, 0, 1), math.radians(roll_deg))
+    )
+    return XRFrame(
+        head=HeadState(Pose(np.zeros(3), matrix_to_quat(r)), 3),
+        recv_ns=t_ns,
+        right=ControllerState(secondary=button),
+    )
 
 
 def run(mode, frames, dt=1 / 90):
@@ -36,7 +57,9 @@ def run(mode, frames, dt=1 / 90):
 
 
 def make(**kw):
-    return HeadGimbalMode(from_dict(HeadGimbalSettings, {"smoothing_s": 0.0, **kw}), BuildContext(description=DESC))
+    return HeadGimbalMode(
+        from_dict(HeadGimbalSettings, {"smoothing_s": 0.0, **kw}), BuildContext(description=DESC)
+    )
 
 
 def test_follows_yaw_and_pitch_relative_to_neutral():
@@ -66,8 +89,10 @@ def test_limits_and_velocity_limit():
 
 
 def test_smoothing_and_recenter_button():
-    m = HeadGimbalMode(from_dict(HeadGimbalSettings, {"smoothing_s": 0.1, "recenter": "right_secondary"}),
-                       BuildContext(description=DESC))
+    m = HeadGimbalMode(
+        from_dict(HeadGimbalSettings, {"smoothing_s": 0.1, "recenter": "right_secondary"}),
+        BuildContext(description=DESC),
+    )
     q = run(m, [head(0, 0)] + [head(20, 0)] * 5)
     assert 0 < q[-1][0] < math.radians(20) * 0.5  # smoothed: not there after 5 ticks
     q = run(m, [head(20, 0)] * 200 + [head(20, 0, button=True)] + [head(20, 0)] * 200)
@@ -84,6 +109,8 @@ def test_prediction_leads_a_moving_head():
 
 def test_needs_head_joints():
     with pytest.raises(ValueError, match="no head joints"):
-        HeadGimbalMode(HeadGimbalSettings(), BuildContext(description=RobotDescription(
-            "x", ("a",), np.zeros(1), np.ones(1), np.ones(1))))
+        HeadGimbalMode(
+            HeadGimbalSettings(),
+            BuildContext(description=RobotDescription("x", ("a",), np.zeros(1), np.ones(1), np.ones(1))),
+        )
     assert make().owned_joints == ("yaw", "pitch")

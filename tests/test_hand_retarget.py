@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from xrtk.devices.synthetic import synthetic_hand
 from xrtk.interfaces import BuildContext
 from xrtk.plugins.hand.keypoints import hand_keypoints
@@ -16,7 +15,15 @@ from xrtk.plugins.hand.mode import HandMode, HandSettings
 from xrtk.plugins.hand.retarget import FastRetargeter, RetargetSpec, box_qp, mimic_joints
 from xrtk.plugins.ik.model import robot_data_urdf
 from xrtk.settings import from_dict
-from xrtk.types import HAND_JOINT_COUNT, HandState, RobotCommand, RobotDescription, RobotState, XRFrame, axis_angle_matrix
+from xrtk.types import (
+    HAND_JOINT_COUNT,
+    HandState,
+    RobotCommand,
+    RobotDescription,
+    RobotState,
+    XRFrame,
+    axis_angle_matrix,
+)
 
 JOINTS = tuple(f"joint_{i}.0" for i in range(16))
 TIPS = ("link_15.0_tip", "link_3.0_tip", "link_7.0_tip", "link_11.0_tip")  # thumb, index, middle, ring
@@ -33,8 +40,11 @@ def coupled_allegro(tmp_path: Path) -> str:
     text = Path(allegro_urdf()).read_text()
     for finger in (0, 4, 8):
         src, dst = f"joint_{finger + 2}.0", f"joint_{finger + 3}.0"
-        text = re.sub(rf'(<joint name="{re.escape(dst)}"[^>]*>)',
-                      rf'\1<mimic joint="{src}" multiplier="0.8" offset="0.05"/>', text)
+        text = re.sub(
+            rf'(<joint name="{re.escape(dst)}"[^>]*>)',
+            rf'\1<mimic joint="{src}" multiplier="0.8" offset="0.05"/>',
+            text,
+        )
     p = tmp_path / "allegro_coupled.urdf"
     p.write_text(text)
     return str(p)
@@ -42,16 +52,29 @@ def coupled_allegro(tmp_path: Path) -> str:
 
 def description(urdf: str) -> RobotDescription:
     n = len(JOINTS)
-    return RobotDescription("allegro", JOINTS, np.full(n, -1.0), np.full(n, 2.0), np.full(n, 5.0), urdf=urdf,
-                            hands={"right": JOINTS}, extras={"hands": {"right": ALLEGRO}})
+    return RobotDescription(
+        "allegro",
+        JOINTS,
+        np.full(n, -1.0),
+        np.full(n, 2.0),
+        np.full(n, 5.0),
+        urdf=urdf,
+        hands={"right": JOINTS},
+        extras={"hands": {"right": ALLEGRO}},
+    )
 
 
 def hand_frame(curl: float, seq: int, active=True, fresh=True, flags=15) -> XRFrame:
     wrist = np.eye(4)
     wrist[:3, :3] = axis_angle_matrix((0, 1, 0), 0.4) @ axis_angle_matrix((1, 0, 0), -0.3)  # any wrist pose
     wrist[:3, 3] = [0.2, -0.3, -0.4]
-    hs = HandState(poses=synthetic_hand(wrist, curl, "right"), flags=np.full(HAND_JOINT_COUNT, flags), active=active,
-                   fresh=fresh, updated_ns=seq)
+    hs = HandState(
+        poses=synthetic_hand(wrist, curl, "right"),
+        flags=np.full(HAND_JOINT_COUNT, flags),
+        active=active,
+        fresh=fresh,
+        updated_ns=seq,
+    )
     return XRFrame(right_hand=hs, seq=seq)
 
 
@@ -90,7 +113,9 @@ def test_fingertip_error_on_openxr_hands(target, tol_mm):
     # middle one (a human's ~20 mm) and cannot adduct enough, so straight fingers miss by 3-6 cm
     assert 1e3 * err.max() < 70.0
     q = np.array(cmds)
-    assert np.all(q >= mode.sides["right"].r.hand.lower - 1e-9) and np.all(q <= mode.sides["right"].r.hand.upper + 1e-9)
+    assert np.all(q >= mode.sides["right"].r.hand.lower - 1e-9) and np.all(
+        q <= mode.sides["right"].r.hand.upper + 1e-9
+    )
 
 
 def test_fingers_curl_with_the_human_hand():
@@ -135,7 +160,12 @@ def test_stale_or_low_confidence_hand_holds():
     cmd = RobotCommand.empty(desc.joint_names)
     mode.update(hand_frame(0.3, 1), state, cmd, 1 / 90)
     assert not np.isnan(cmd.position).any()
-    for f in (hand_frame(0.9, 2, active=False), hand_frame(0.9, 3, fresh=False), hand_frame(0.9, 4, flags=0), None):
+    for f in (
+        hand_frame(0.9, 2, active=False),
+        hand_frame(0.9, 3, fresh=False),
+        hand_frame(0.9, 4, flags=0),
+        None,
+    ):
         cmd = RobotCommand.empty(desc.joint_names)
         mode.update(f, state, cmd, 1 / 90)
         assert np.isnan(cmd.position).all(), "a stale hand must hold (write nothing)"
@@ -164,16 +194,27 @@ def test_settings_errors():
     with pytest.raises(ValueError, match="no hands"):
         HandMode(HandSettings(), BuildContext(description=desc))
     with pytest.raises(ValueError, match="fingertips"):
-        HandMode(HandSettings(hands={"right": from_dict(HandSettings, {"hands": {"right": {"urdf": allegro_urdf()}}}).hands["right"]}),
-                 BuildContext(description=RobotDescription("x", JOINTS, np.zeros(16), np.ones(16), np.ones(16),
-                                                          hands={"right": JOINTS})))
+        HandMode(
+            HandSettings(
+                hands={
+                    "right": from_dict(HandSettings, {"hands": {"right": {"urdf": allegro_urdf()}}}).hands[
+                        "right"
+                    ]
+                }
+            ),
+            BuildContext(
+                description=RobotDescription(
+                    "x", JOINTS, np.zeros(16), np.ones(16), np.ones(16), hands={"right": JOINTS}
+                )
+            ),
+        )
 
 
 def test_dex_retargeting_backend_same_settings():
     pytest.importorskip("dex_retargeting", reason="optional extra xrtk[dex] not installed")
     desc = description(allegro_urdf())
     fast, _ = run_mode(desc, {"backend": "fast"}, CURLS[:5])
-    dex, cmds = run_mode(desc, {"backend": "dex-retargeting"}, CURLS[:5])
+    dex, _ = run_mode(desc, {"backend": "dex-retargeting"}, CURLS[:5])
     e_fast = fingertip_errors(fast, CURLS[::4]).mean()
     e_dex = fingertip_errors(dex, CURLS[::4]).mean()
     assert e_dex < 0.015 and e_fast <= 1.2 * e_dex + 1e-3, (e_fast, e_dex)

@@ -8,7 +8,6 @@ import math
 import numpy as np
 import pytest
 from test_ik_support import KinematicRobot, context, dual_ur5, ur5_home
-
 from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
 from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings, ArmSettings
 from xrtk.plugins.ik.model import KinematicModel, pose_error
@@ -40,12 +39,14 @@ def step(mode, robot, frame):
 
 def frame(left=None, right=None, grip=1.0, trigger=0.0):
     """Controllers at headset-frame poses (position, optional (axis, angle))."""
+
     def ctrl(p):
         if p is None:
             return ControllerState(pose=Pose(np.zeros(3)), grip=0.0, trigger=trigger)
         pos, rot = (p, None) if not isinstance(p, tuple) else p
         q = matrix_to_quat(axis_angle_matrix(*rot)) if rot else np.array([0, 0, 0, 1.0])
         return ControllerState(pose=Pose(np.asarray(pos, float), q), grip=grip, trigger=trigger)
+
     return XRFrame(left=ctrl(left), right=ctrl(right))
 
 
@@ -60,7 +61,9 @@ def test_tracks_the_synthetic_operator_within_limits(desc, kw):
         q = robot.q
         assert np.all(q >= desc.lower - 1e-9) and np.all(q <= desc.upper + 1e-9), "joint limit exceeded"
         owned = ~np.isnan(cmd.position)
-        owned[[desc.index("left_finger"), desc.index("right_finger")]] = False  # grippers step (safety rate-limits)
+        owned[[desc.index("left_finger"), desc.index("right_finger")]] = (
+            False  # grippers step (safety rate-limits)
+        )
         assert np.all(np.abs(q - prev)[owned] <= vmax[owned]), "velocity limit exceeded"
         prev = q.copy()
     rep = mode.report()
@@ -182,7 +185,7 @@ def test_no_oscillation_out_of_reach(desc, backend, direction):
         d = np.diff(np.array(qs[-60:]), axis=0)
         return np.abs(d).max(), mode
 
-    settled, mode = run()
+    settled, _ = run()
     assert settled < 1e-4, settled
     # and the arm still reaches as far as it can: within 5 mm of the unconstrained best stretch
     flip, _ = run(error_damping=0.0)
@@ -207,7 +210,7 @@ def test_hand_wrist_and_body_joint_sources(desc, source):
     """Targets from the tracked hand's wrist or the body's wrist joints (clutch: engaged while tracked)."""
     mode, robot = make(desc, arms={s: {"source": source} for s in ("left", "right")})
     op = SyntheticOperator(SyntheticSettings())
-    for k in range(int(4 * 90)):
+    for k in range(4 * 90):
         f = op.frame_at(k * DT)
         f.left.grip = f.right.grip = 0.0  # no grip at all: the clutch follows tracking, not the button
         step(mode, robot, f)
@@ -255,4 +258,6 @@ def test_one_arm_alone_tracks_as_well(desc, backend):
         step(mode, robot, frame(None, ([0.001 * k, 0.0005 * k, 0], ((0, 1, 0), 0.003 * k))))
     rep = mode.report()
     assert rep["left"]["engagements"] == 0
-    assert rep["right"]["position_error_mm_mean"] < 1.5 and rep["right"]["ik_position_error_mm_mean"] < 0.5, rep["right"]
+    assert rep["right"]["position_error_mm_mean"] < 1.5 and rep["right"]["ik_position_error_mm_mean"] < 0.5, (
+        rep["right"]
+    )

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-
 from xrtk.plugins.ik.clutch import ClutchedPoseTracker
 from xrtk.types import Pose, axis_angle_matrix, matrix_to_quat
 
@@ -40,8 +39,9 @@ def test_engage_follow_release_reengage_without_jump():
 
 
 def test_hysteresis_scale_and_workspace():
-    c = ClutchedPoseTracker(threshold=0.5, hysteresis=0.1, scale=0.5,
-                            workspace=(np.array([-1, -1, 0.0]), np.array([1, 1, 0.35])))
+    c = ClutchedPoseTracker(
+        threshold=0.5, hysteresis=0.1, scale=0.5, workspace=(np.array([-1, -1, 0.0]), np.array([1, 1, 0.35]))
+    )
     c.update(0.6, pose([0, 0, 0]), EE)
     assert c.engaged
     c.update(0.45, pose([0, 0, 0]), EE)  # inside the hysteresis band: stays engaged

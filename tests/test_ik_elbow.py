@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from test_ik_support import KinematicRobot, context, description_from_urdf
-
 from xrtk.frames import DEFAULT_MAPPING
 from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
 from xrtk.plugins.ik.model import KinematicModel, robot_data_urdf
@@ -52,7 +51,9 @@ def run(panda, backend, elbow: bool, shift_xr=(-0.12, 0.0, 0.0), ticks=240):
 @pytest.mark.parametrize("backend", ["placo", "qp"])
 def test_elbow_task_moves_the_elbow_not_the_hand(panda, backend):
     hand0, hand, elbow0, elbow = run(panda, backend, elbow=True)
-    wanted = DEFAULT_MAPPING.vector(np.array([-0.12, 0.0, 0.0]))  # headset -X = robot +Y (out of the arm plane)
+    wanted = DEFAULT_MAPPING.vector(
+        np.array([-0.12, 0.0, 0.0])
+    )  # headset -X = robot +Y (out of the arm plane)
     moved = elbow - elbow0
     assert np.linalg.norm(moved) > 0.03, moved  # the elbow swung along its self-motion circle ...
     assert moved @ wanted / np.linalg.norm(wanted) > 0.03  # ... toward the tracker's displacement

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from test_ik_support import UR5_JOINTS, KinematicRobot, context, description_from_urdf
-
 from xrtk.plugins.ik.backends import QPBackend
 from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
 from xrtk.plugins.ik.model import KinematicModel, robot_data_urdf
@@ -40,8 +39,12 @@ def test_gradient_matches_finite_differences(ur5):
         pin.updateFramePlacements(km.model, km.data)
         j = pin.getFrameJacobian(km.model, km.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         g = QPBackend._manipulability_gradient(j)
-        fd = np.array([(manipulability(km, q + h, fid) - manipulability(km, q - h, fid)) / 2e-6
-                       for h in np.eye(6) * 1e-6])
+        fd = np.array(
+            [
+                (manipulability(km, q + h, fid) - manipulability(km, q - h, fid)) / 2e-6
+                for h in np.eye(6) * 1e-6
+            ]
+        )
         np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7)
 
 
@@ -53,8 +56,12 @@ def test_manipulability_term_moves_away_from_a_wrist_singularity(ur5, backend):
     fid = km.frame_id("tool0")
     out = {}
     for w in (0.0, 1e-2):
-        mode = ArmIKMode(from_dict(ArmIKSettings, {"backend": backend, "tracking": "position",
-                                                   "manipulability_weight": w}), context(ur5))
+        mode = ArmIKMode(
+            from_dict(
+                ArmIKSettings, {"backend": backend, "tracking": "position", "manipulability_weight": w}
+            ),
+            context(ur5),
+        )
         robot = KinematicRobot(ur5, q0)
         mode.start(robot.read())
         for _ in range(90):

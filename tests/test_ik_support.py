@@ -6,18 +6,24 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
 from xrtk.interfaces import BuildContext
 from xrtk.plugins.ik.model import build_pinocchio_model, merge_urdfs, robot_data_urdf
 from xrtk.types import ArmDescription, GripperDescription, RobotCommand, RobotDescription, RobotState
 
-UR5_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
-              "wrist_3_joint")
+UR5_JOINTS = (
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    "wrist_1_joint",
+    "wrist_2_joint",
+    "wrist_3_joint",
+)
 UR5_HOME = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
 
 
-def description_from_urdf(urdf: str, arms: dict[str, ArmDescription], name: str = "test",
-                          extra_joints: tuple[str, ...] = ()) -> RobotDescription:
+def description_from_urdf(
+    urdf: str, arms: dict[str, ArmDescription], name: str = "test", extra_joints: tuple[str, ...] = ()
+) -> RobotDescription:
     model = build_pinocchio_model(urdf)
     names, lo, hi, vel = [], [], [], []
     for jid in range(1, model.njoints):
@@ -33,18 +39,29 @@ def description_from_urdf(urdf: str, arms: dict[str, ArmDescription], name: str 
         lo.append(0.0)
         hi.append(0.04)
         vel.append(1.0)
-    return RobotDescription(name, tuple(names), np.array(lo), np.array(hi), np.array(vel), urdf=urdf, arms=arms)
+    return RobotDescription(
+        name, tuple(names), np.array(lo), np.array(hi), np.array(vel), urdf=urdf, arms=arms
+    )
 
 
 def dual_ur5(tmp_path: Path) -> RobotDescription:
     """Two UR5 arms 0.6 m apart facing +X (joint names prefixed left_/right_), grippers as extra joints."""
     ur5 = robot_data_urdf("ur_description/urdf/ur5_robot.urdf")
-    text = merge_urdfs([(ur5, "left_", (0, 0.3, 0.8), (0, 0, np.pi)), (ur5, "right_", (0, -0.3, 0.8), (0, 0, np.pi))],
-                       "dual_ur5")
+    text = merge_urdfs(
+        [(ur5, "left_", (0, 0.3, 0.8), (0, 0, np.pi)), (ur5, "right_", (0, -0.3, 0.8), (0, 0, np.pi))],
+        "dual_ur5",
+    )
     path = tmp_path / "dual_ur5.urdf"
     path.write_text(text)
-    arms = {s: ArmDescription(tuple(s + "_" + j for j in UR5_JOINTS), s + "_tool0",
-                              GripperDescription(s + "_finger", 0.04, 0.0), s + "_forearm_link") for s in ("left", "right")}
+    arms = {
+        s: ArmDescription(
+            tuple(s + "_" + j for j in UR5_JOINTS),
+            s + "_tool0",
+            GripperDescription(s + "_finger", 0.04, 0.0),
+            s + "_forearm_link",
+        )
+        for s in ("left", "right")
+    }
     return description_from_urdf(str(path), arms, "dual_ur5", extra_joints=("left_finger", "right_finger"))
 
 
@@ -67,7 +84,9 @@ class KinematicRobot:
         return RobotState(self.desc.joint_names, self.q.copy(), np.zeros_like(self.q))
 
     def write(self, command: RobotCommand) -> None:
-        target = np.where(np.isnan(command.position), self.queue[-1] if self.queue else self.q, command.position)
+        target = np.where(
+            np.isnan(command.position), self.queue[-1] if self.queue else self.q, command.position
+        )
         self.queue.append(target)
         self.q = self.queue.pop(0)
 

@@ -9,5 +9,11 @@ from xrtk.hookspecs import Plugin, hookimpl
 def xrtk_control_modes() -> list[Plugin]:
     from xrtk.plugins.hand.mode import HandMode, HandSettings
 
-    return [Plugin("hand", HandMode, HandSettings,
-                   "OpenXR hand -> dexterous hand joints (vector/position/DexPilot; fast or dex-retargeting)")]
+    return [
+        Plugin(
+            "hand",
+            HandMode,
+            HandSettings,
+            "OpenXR hand -> dexterous hand joints (vector/position/DexPilot; fast or dex-retargeting)",
+        )
+    ]

@@ -9,7 +9,6 @@ by ``rotation`` into the robot hand's wrist frame. Metres.
 from __future__ import annotations
 
 import numpy as np
-
 from xrtk.types import HAND_JOINT_NAMES, HAND_POSITION_VALID, quat_to_matrix
 
 _O = HAND_JOINT_NAMES.index

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.plugins.hand.keypoints import confidence, hand_keypoints
 from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec, infer_hand_layout
@@ -28,44 +27,100 @@ class HandModelSettings:
     """One robot hand; empty fields default from the robot description (``hands``, ``hand_urdf`` and
     ``extras["hands"][side]`` with these same keys)."""
 
-    urdf: str = field(default="", metadata={"doc": "hand URDF (default: description.hand_urdf[side] or .urdf)"})
-    joints: list[str] | None = field(default=None, metadata={"doc": "hand joints (default: description.hands[side])"})
+    urdf: str = field(
+        default="", metadata={"doc": "hand URDF (default: description.hand_urdf[side] or .urdf)"}
+    )
+    joints: list[str] | None = field(
+        default=None, metadata={"doc": "hand joints (default: description.hands[side])"}
+    )
     wrist_frame: str = field(default="", metadata={"doc": "robot link that corresponds to the human wrist"})
-    wrist_offset: Vec3 | None = field(default=None, metadata={"doc": "human wrist in wrist_frame coordinates (m)"})
-    fingertips: list[str] | None = field(default=None, metadata={"doc": "robot fingertip links, in finger order"})
-    fingers: list[str] | None = field(default=None, metadata={
-        "doc": "human finger of each fingertip (thumb, index, ...); default: guessed from the hand's geometry"})
-    rotation: list[list[float]] | None = field(default=None, metadata={
-        "doc": "3x3: OpenXR hand-local axes -> robot wrist-frame axes (default: guessed from the hand's geometry)"})
-    origin_links: list[str] | None = field(default=None, metadata={"doc": "vector target: robot origin links"})
+    wrist_offset: Vec3 | None = field(
+        default=None, metadata={"doc": "human wrist in wrist_frame coordinates (m)"}
+    )
+    fingertips: list[str] | None = field(
+        default=None, metadata={"doc": "robot fingertip links, in finger order"}
+    )
+    fingers: list[str] | None = field(
+        default=None,
+        metadata={
+            "doc": "human finger of each fingertip (thumb, index, ...); default: guessed from the hand's geometry"
+        },
+    )
+    rotation: list[list[float]] | None = field(
+        default=None,
+        metadata={
+            "doc": "3x3: OpenXR hand-local axes -> robot wrist-frame axes (default: guessed from the hand's geometry)"
+        },
+    )
+    origin_links: list[str] | None = field(
+        default=None, metadata={"doc": "vector target: robot origin links"}
+    )
     task_links: list[str] | None = field(default=None, metadata={"doc": "vector target: robot task links"})
-    human_origin: list[int] | None = field(default=None, metadata={"doc": "vector target: MANO keypoints (0..20)"})
-    human_task: list[int] | None = field(default=None, metadata={"doc": "vector target: MANO keypoints (0..20)"})
+    human_origin: list[int] | None = field(
+        default=None, metadata={"doc": "vector target: MANO keypoints (0..20)"}
+    )
+    human_task: list[int] | None = field(
+        default=None, metadata={"doc": "vector target: MANO keypoints (0..20)"}
+    )
 
 
 @dataclass
 class HandSettings:
     """Hand retargeting (the paper's objective: alpha scales the human, beta smooths)."""
 
-    backend: Literal["fast", "dex-retargeting"] = field(default="fast", metadata={
-        "doc": "fast (Pinocchio + box QP) or dex-retargeting (needs pip install 'xrtk[dex]')"})
-    target: Literal["vector", "position", "dexpilot"] = field(default="vector", metadata={"doc": "target set"})
-    alpha: float = field(default=1.0, metadata={"doc": "human-to-robot scale (calibrate per operator)", "min": 0.0})
+    backend: Literal["fast", "dex-retargeting"] = field(
+        default="fast",
+        metadata={"doc": "fast (Pinocchio + box QP) or dex-retargeting (needs pip install 'xrtk[dex]')"},
+    )
+    target: Literal["vector", "position", "dexpilot"] = field(
+        default="vector", metadata={"doc": "target set"}
+    )
+    alpha: float = field(
+        default=1.0, metadata={"doc": "human-to-robot scale (calibrate per operator)", "min": 0.0}
+    )
     beta: float = field(default=4e-3, metadata={"doc": "weight of ||q - q_prev||^2 (smoothness)", "min": 0.0})
     huber_delta: float = field(default=0.02, metadata={"doc": "Huber loss threshold (m)", "min": 1e-6})
-    project_dist: float = field(default=0.03, metadata={"doc": "dexpilot: pinch below this distance (m)", "min": 0.0})
-    escape_dist: float = field(default=0.05, metadata={"doc": "dexpilot: release above this distance (m)", "min": 0.0})
+    project_dist: float = field(
+        default=0.03, metadata={"doc": "dexpilot: pinch below this distance (m)", "min": 0.0}
+    )
+    escape_dist: float = field(
+        default=0.05, metadata={"doc": "dexpilot: release above this distance (m)", "min": 0.0}
+    )
     iterations: int = field(default=1, metadata={"doc": "fast: Gauss-Newton steps per solve", "min": 1})
-    min_confidence: float = field(default=0.9, metadata={
-        "doc": "hold the last pose when fewer keypoints are valid than this fraction", "min": 0.0, "max": 1.0})
-    sides: list[str] | None = field(default=None, metadata={"doc": "hands to drive (default: every hand of the robot)"})
-    hands: dict[str, HandModelSettings] = field(default_factory=dict, metadata={"doc": "per-side hand models"})
+    min_confidence: float = field(
+        default=0.9,
+        metadata={
+            "doc": "hold the last pose when fewer keypoints are valid than this fraction",
+            "min": 0.0,
+            "max": 1.0,
+        },
+    )
+    sides: list[str] | None = field(
+        default=None, metadata={"doc": "hands to drive (default: every hand of the robot)"}
+    )
+    hands: dict[str, HandModelSettings] = field(
+        default_factory=dict, metadata={"doc": "per-side hand models"}
+    )
 
 
 class _Side:
-    def __init__(self, side: str, spec: RetargetSpec, retargeter, rotation: np.ndarray, idx: np.ndarray,
-                 names: tuple[str, ...]):
-        self.side, self.spec, self.r, self.rotation, self.idx, self.names = side, spec, retargeter, rotation, idx, names
+    def __init__(
+        self,
+        side: str,
+        spec: RetargetSpec,
+        retargeter,
+        rotation: np.ndarray,
+        idx: np.ndarray,
+        names: tuple[str, ...],
+    ):
+        self.side, self.spec, self.r, self.rotation, self.idx, self.names = (
+            side,
+            spec,
+            retargeter,
+            rotation,
+            idx,
+            names,
+        )
         self.last_seq = None
         self.solves = 0
         self.held = 0
@@ -86,7 +141,11 @@ class HandMode(ControlMode):
             raise ValueError(f"robot {desc.name!r} has no hands; name them in hands: <side>: {{...}}")
         extras = desc.extras or {}
         per_side = extras.get("hands", {})
-        flat = {k: extras[k] for k in ("wrist_frame", "fingertips", "fingers", "wrist_offset", "rotation") if k in extras}
+        flat = {
+            k: extras[k]
+            for k in ("wrist_frame", "fingertips", "fingers", "wrist_offset", "rotation")
+            if k in extras
+        }
         self.sides: dict[str, _Side] = {}
         for side in sides:
             cfg = s.hands.get(side, HandModelSettings())
@@ -101,8 +160,10 @@ class HandMode(ControlMode):
             wrist = pick("wrist_frame")
             tips = tuple(pick("fingertips") or ())
             if not (urdf and joints and wrist and tips):
-                raise ValueError(f"hands.{side}: need urdf, joints, wrist_frame and fingertips "
-                                 "(from the settings or the robot description)")
+                raise ValueError(
+                    f"hands.{side}: need urdf, joints, wrist_frame and fingertips "
+                    "(from the settings or the robot description)"
+                )
             offset = tuple(pick("wrist_offset") or (0.0, 0.0, 0.0))
             urdf = str(ctx.resolve(urdf))
             fingers, rotation = pick("fingers"), pick("rotation")
@@ -112,13 +173,29 @@ class HandMode(ControlMode):
                 rotation = g_rotation if rotation is None else rotation
             fingers = tuple(fingers)
             spec = RetargetSpec(
-                urdf, joints, wrist, tips, fingers, offset,
-                s.target, tuple(pick("origin_links") or ()), tuple(pick("task_links") or ()),
-                tuple(pick("human_origin") or ()), tuple(pick("human_task") or ()), s.alpha, s.beta, s.huber_delta,
-                s.project_dist, s.escape_dist)
+                urdf,
+                joints,
+                wrist,
+                tips,
+                fingers,
+                offset,
+                s.target,
+                tuple(pick("origin_links") or ()),
+                tuple(pick("task_links") or ()),
+                tuple(pick("human_origin") or ()),
+                tuple(pick("human_task") or ()),
+                s.alpha,
+                s.beta,
+                s.huber_delta,
+                s.project_dist,
+                s.escape_dist,
+            )
             rotation = np.array(rotation, dtype=float)
-            if (rotation.shape != (3, 3) or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
-                    or np.linalg.det(rotation) < 0):
+            if (
+                rotation.shape != (3, 3)
+                or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
+                or np.linalg.det(rotation) < 0
+            ):
                 raise ValueError(f"hands.{side}.rotation is not a 3x3 rotation")
             r = FastRetargeter(spec, s.iterations) if s.backend == "fast" else DexRetargeter(spec)
             above = set(r.hand.above_wrist)
@@ -142,8 +219,12 @@ class HandMode(ControlMode):
             return
         for sd in self.sides.values():
             hand = frame.hand(sd.side)
-            if (hand is None or not hand.active or not hand.fresh
-                    or confidence(hand.flags) < self.s.min_confidence):
+            if (
+                hand is None
+                or not hand.active
+                or not hand.fresh
+                or confidence(hand.flags) < self.s.min_confidence
+            ):
                 sd.held += 1
                 continue  # hold the last pose
             key = (frame.seq, hand.updated_ns)
@@ -160,9 +241,14 @@ class HandMode(ControlMode):
             command.position[sd.idx] = q
 
     def report(self) -> dict:
-        return {side: {"retargets": sd.solves, "held_ticks": sd.held,
-                       "solve_us_mean": round(sd.solve_ns / max(sd.solves, 1) / 1e3, 1)}
-                for side, sd in self.sides.items()}
+        return {
+            side: {
+                "retargets": sd.solves,
+                "held_ticks": sd.held,
+                "solve_us_mean": round(sd.solve_ns / max(sd.solves, 1) / 1e3, 1),
+            }
+            for side, sd in self.sides.items()
+        }
 
     def close(self) -> None:
         for sd in self.sides.values():

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
-
 from xrtk.plugins.hand.keypoints import FINGERS, TIP
 from xrtk.plugins.ik.model import import_pinocchio, kinematic_urdf
 
@@ -71,8 +70,12 @@ class RetargetSpec:
         if self.target == "position":
             return [WRIST_LINK] * len(tips), tips, np.zeros(len(tips), int), np.array(htips)
         if self.target == "vector" and self.origin_links:
-            return (list(self.origin_links), list(self.task_links), np.array(self.human_origin, int),
-                    np.array(self.human_task, int))
+            return (
+                list(self.origin_links),
+                list(self.task_links),
+                np.array(self.human_origin, int),
+                np.array(self.human_task, int),
+            )
         if self.target == "vector":
             return [WRIST_LINK] * len(tips), tips, np.zeros(len(tips), int), np.array(htips)
         # dexpilot: fingertip pairs first, then wrist -> fingertips
@@ -80,9 +83,15 @@ class RetargetSpec:
         n = len(tips)
         for i in range(n):
             for j in range(i + 1, n):
-                o.append(tips[j]); t.append(tips[i]); ho.append(htips[j]); ht.append(htips[i])  # noqa: E702
+                o.append(tips[j])
+                t.append(tips[i])
+                ho.append(htips[j])
+                ht.append(htips[i])
         for i in range(n):
-            o.append(WRIST_LINK); t.append(tips[i]); ho.append(0); ht.append(htips[i])  # noqa: E702
+            o.append(WRIST_LINK)
+            t.append(tips[i])
+            ho.append(0)
+            ht.append(htips[i])
         return o, t, np.array(ho), np.array(ht)
 
     def human_vectors(self, keypoints: np.ndarray) -> np.ndarray:
@@ -151,7 +160,9 @@ class HandModel:
         nz, nv = len(self.independent), self.model.nv
         self.E = np.zeros((nv, nz))
         self.c = np.zeros(self.model.nq)
-        self.zq = np.array([self.model.joints[self.model.getJointId(j)].idx_q for j in self.independent], dtype=int)
+        self.zq = np.array(
+            [self.model.joints[self.model.getJointId(j)].idx_q for j in self.independent], dtype=int
+        )
         for k, j in enumerate(self.independent):
             self.E[self.model.joints[self.model.getJointId(j)].idx_v, k] = 1.0
         self.mq, self.msrc, self.mmul, self.moff = [], [], [], []
@@ -159,7 +170,10 @@ class HandModel:
             k = self.independent.index(src)
             jm = self.model.joints[self.model.getJointId(m)]
             self.E[jm.idx_v, k] = mul
-            self.mq.append(jm.idx_q); self.msrc.append(k); self.mmul.append(mul); self.moff.append(off)  # noqa: E702
+            self.mq.append(jm.idx_q)
+            self.msrc.append(k)
+            self.mmul.append(mul)
+            self.moff.append(off)
         self.mq, self.msrc = np.array(self.mq, int), np.array(self.msrc, int)
         self.mmul, self.moff = np.array(self.mmul), np.array(self.moff)
         lo = self.model.lowerPositionLimit[self.zq].copy()
@@ -186,7 +200,9 @@ class HandModel:
         self._rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self.cols = np.flatnonzero(np.abs(self.E).sum(axis=1) > 0)  # velocity columns of hand joints
         self.Ec = self.E[self.cols]
-        self._identity_e = self.Ec.shape[0] == self.model.nv and np.array_equal(self.Ec, np.eye(self.model.nv))
+        self._identity_e = self.Ec.shape[0] == self.model.nv and np.array_equal(
+            self.Ec, np.eye(self.model.nv)
+        )
         self._jz = np.zeros((len(self.move_ids) + 1, 3, self.E.shape[1]))
         self.origin = np.array([row[n] for n in o])
         self.task = np.array([row[n] for n in t])
@@ -240,8 +256,14 @@ def _spd_solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x if info == 0 else np.linalg.solve(H, b)
 
 
-def box_qp(H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray, fixed: np.ndarray | None = None,
-           iters: int = 30) -> tuple[np.ndarray, np.ndarray]:
+def box_qp(
+    H: np.ndarray,
+    g: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    fixed: np.ndarray | None = None,
+    iters: int = 30,
+) -> tuple[np.ndarray, np.ndarray]:
     """min 1/2 x^T H x + g^T x s.t. lb <= x <= ub (H positive definite), by a primal active-set method.
 
     ``fixed`` is a guess of the variables at a bound (warm start: last tick's active set). Returns
@@ -313,7 +335,9 @@ class FastRetargeter:
                 self.projected = np.zeros(npair, bool)
                 # pinch candidates: the pairs with the thumb; finger-finger pairs stay plain vectors
                 pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
-                self._thumb_pair = np.array([s.fingers[i] == "thumb" or s.fingers[j] == "thumb" for i, j in pairs])
+                self._thumb_pair = np.array(
+                    [s.fingers[i] == "thumb" or s.fingers[j] == "thumb" for i, j in pairs]
+                )
             hit = np.where(d < s.project_dist, True, np.where(d > s.escape_dist, False, self.projected))
             self.projected = hit & self._thumb_pair
             unit = human[:npair] / np.maximum(d, 1e-9)[:, None]
@@ -377,7 +401,9 @@ class DexRetargeter:
                 warnings.simplefilter("ignore")
                 from dex_retargeting.retargeting_config import RetargetingConfig
         except ImportError as exc:  # pragma: no cover - depends on the optional extra
-            raise ImportError("backend dex-retargeting needs the optional extra: pip install 'xrtk[dex]'") from exc
+            raise ImportError(
+                "backend dex-retargeting needs the optional extra: pip install 'xrtk[dex]'"
+            ) from exc
         self.spec = spec
         self.hand = HandModel(spec)
         self._tmp = tempfile.TemporaryDirectory(prefix="xrtk-dex-")
@@ -386,16 +412,30 @@ class DexRetargeter:
         o, t, ho, ht = spec.pairs()
         tips = list(spec.fingertips)
         joints = [j for j in self.hand.independent]
-        cfg = {"type": spec.target, "urdf_path": str(path), "target_joint_names": joints,
-               "scaling_factor": spec.alpha, "normal_delta": spec.beta, "huber_delta": spec.huber_delta,
-               "low_pass_alpha": low_pass_alpha}
+        cfg = {
+            "type": spec.target,
+            "urdf_path": str(path),
+            "target_joint_names": joints,
+            "scaling_factor": spec.alpha,
+            "normal_delta": spec.beta,
+            "huber_delta": spec.huber_delta,
+            "low_pass_alpha": low_pass_alpha,
+        }
         if spec.target == "vector":
-            cfg.update(target_origin_link_names=o, target_task_link_names=t, target_link_human_indices=np.array([ho, ht]))
+            cfg.update(
+                target_origin_link_names=o,
+                target_task_link_names=t,
+                target_link_human_indices=np.array([ho, ht]),
+            )
         elif spec.target == "position":
             cfg.update(target_link_names=tips, target_link_human_indices=np.array(ht))
         else:
-            cfg.update(wrist_link_name=WRIST_LINK, finger_tip_link_names=tips, project_dist=spec.project_dist,
-                       escape_dist=spec.escape_dist)
+            cfg.update(
+                wrist_link_name=WRIST_LINK,
+                finger_tip_link_names=tips,
+                project_dist=spec.project_dist,
+                escape_dist=spec.escape_dist,
+            )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self.retargeting = RetargetingConfig(**cfg).build()
@@ -438,14 +478,26 @@ class DexRetargeter:
         self._tmp.cleanup()
 
 
-def infer_hand_layout(urdf: str, wrist_frame: str, fingertips: tuple[str, ...], side: str = "right",
-                      wrist_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> tuple[tuple[str, ...], np.ndarray]:
+def infer_hand_layout(
+    urdf: str,
+    wrist_frame: str,
+    fingertips: tuple[str, ...],
+    side: str = "right",
+    wrist_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> tuple[tuple[str, ...], np.ndarray]:
     """Guess (human finger of each fingertip, OpenXR-hand-local -> wrist-frame rotation) from the robot
     hand's geometry at its zero configuration: the thumb is the tip farthest from the other tips'
     centroid, the other fingers are ordered by distance from the thumb (index nearest); the fingers
     point from the wrist to the non-thumb tips, the thumb side is from the last finger to the index."""
-    spec = RetargetSpec(urdf, (), wrist_frame, fingertips, ("thumb", "index", "middle", "ring", "little"),
-                        wrist_offset, "position")
+    spec = RetargetSpec(
+        urdf,
+        (),
+        wrist_frame,
+        fingertips,
+        ("thumb", "index", "middle", "ring", "little"),
+        wrist_offset,
+        "position",
+    )
     hand = HandModel(spec)
     pin, m, d = hand.pin, hand.model, hand.data
     pin.framesForwardKinematics(m, d, pin.neutral(m))

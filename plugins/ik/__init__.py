@@ -9,5 +9,11 @@ from xrtk.hookspecs import Plugin, hookimpl
 def xrtk_control_modes() -> list[Plugin]:
     from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
 
-    return [Plugin("arm-ik", ArmIKMode, ArmIKSettings,
-                   "clutched end-effector IK per arm (placo or pinocchio+QP), elbow tasks, grippers from trigger")]
+    return [
+        Plugin(
+            "arm-ik",
+            ArmIKMode,
+            ArmIKSettings,
+            "clutched end-effector IK per arm (placo or pinocchio+QP), elbow tasks, grippers from trigger",
+        )
+    ]

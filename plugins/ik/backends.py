@@ -20,7 +20,6 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-
 from xrtk.plugins.ik.model import KinematicModel, import_placo, kinematic_urdf
 
 
@@ -55,8 +54,17 @@ class IKBackend:
 
     name = ""
 
-    def __init__(self, urdf: str, joint_names: tuple[str, ...], lower: np.ndarray, upper: np.ndarray,
-                 velocity_limit: np.ndarray, arms: list[ArmTaskSpec], options: SolverOptions, dt: float):
+    def __init__(
+        self,
+        urdf: str,
+        joint_names: tuple[str, ...],
+        lower: np.ndarray,
+        upper: np.ndarray,
+        velocity_limit: np.ndarray,
+        arms: list[ArmTaskSpec],
+        options: SolverOptions,
+        dt: float,
+    ):
         self.urdf = str(urdf)
         self.joint_names = tuple(joint_names)
         self.arms = {a.side: a for a in arms}
@@ -153,8 +161,10 @@ class PlacoBackend(IKBackend):
         for j in robot_joints - set(self.owned):
             self.solver.mask_dof(j)
         self.mapped = np.array([n in robot_joints for n in self.joint_names])
-        self.offsets = np.array([self.robot.get_joint_offset(n) if m else -1 for n, m in zip(self.joint_names, self.mapped)],
-                                dtype=np.intp)
+        self.offsets = np.array(
+            [self.robot.get_joint_offset(n) if m else -1 for n, m in zip(self.joint_names, self.mapped)],
+            dtype=np.intp,
+        )
         for j in self.owned:
             i = self.index[j]
             self.robot.set_joint_limits(j, float(self.lower[i]), float(self.upper[i]))
@@ -180,7 +190,8 @@ class PlacoBackend(IKBackend):
                 self.elbow_tasks[a.side] = et
             if o.manipulability_weight > 0:
                 self.solver.add_manipulability_task(a.ee_frame, "both", 1.0).configure(
-                    f"{a.side}_manipulability", "soft", o.manipulability_weight)
+                    f"{a.side}_manipulability", "soft", o.manipulability_weight
+                )
             self._mask_arm(a.side, True)
         self.posture_task = self.solver.add_joints_task()
         self.posture_task.configure("posture", "soft", o.posture_weight)
@@ -204,13 +215,18 @@ class PlacoBackend(IKBackend):
                 self._assign[a.side] = lambda target, t=t: setattr(t, "R_world_frame", target[:3, :3])
         self._error_list = {}
         self._error_active: list = []
-        self._pose_tasks = {a.side: self.frame_tasks[a.side] for a in self.arms.values() if a.tracking == "pose"}
+        self._pose_tasks = {
+            a.side: self.frame_tasks[a.side] for a in self.arms.values() if a.tracking == "pose"
+        }
         for a in self.arms.values():
             t = self.frame_tasks[a.side]
             if a.tracking == "pose":
                 self._error_list[a.side] = (t.position(), a.position_weight)
             else:
-                self._error_list[a.side] = (t, a.position_weight if a.tracking == "position" else a.orientation_weight)
+                self._error_list[a.side] = (
+                    t,
+                    a.position_weight if a.tracking == "position" else a.orientation_weight,
+                )
 
     def _mask_arm(self, side: str, masked: bool) -> None:
         if self.masked.get(side) == masked:
@@ -343,8 +359,11 @@ class QPBackend(IKBackend):
             self.arm_slice[a.side] = slice(k, k + len(a.joints))
             k += len(a.joints)
         self.ee_id = {a.side: self.km.frame_id(a.ee_frame) for a in self.arms.values()}
-        self.elbow_id = {a.side: self.km.frame_id(a.elbow_frame) for a in self.arms.values()
-                         if a.elbow_frame and a.elbow_weight > 0}
+        self.elbow_id = {
+            a.side: self.km.frame_id(a.elbow_frame)
+            for a in self.arms.values()
+            if a.elbow_frame and a.elbow_weight > 0
+        }
         self.rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self.solver_name = self.options.solver
         self._osqp = None
@@ -386,7 +405,6 @@ class QPBackend(IKBackend):
         h = np.concatenate([cwv[lo, hi], cww * upper], axis=2)  # (i, k, 6): column k of dJ/dq_i
         # tr(inv J H_i^T) = sum_k (inv J)[:, k] . H_i[:, k]
         return m * np.einsum("rk,ikr->i", ij, h)
-
 
     def solve(self) -> None:
         if not any(self.active.values()):
@@ -467,8 +485,19 @@ class QPBackend(IKBackend):
             P = sp.csc_matrix((H[self._rows, self._cols], self._rows, indptr), shape=(n, n))
             A = sp.identity(n, format="csc")
             self._osqp = osqp.OSQP()
-            self._osqp.setup(P=P, q=g, A=A, l=lb, u=ub, verbose=False, warm_starting=True, polishing=False,
-                             eps_abs=1e-6, eps_rel=1e-6, max_iter=4000)
+            self._osqp.setup(
+                P=P,
+                q=g,
+                A=A,
+                l=lb,
+                u=ub,
+                verbose=False,
+                warm_starting=True,
+                polishing=False,
+                eps_abs=1e-6,
+                eps_rel=1e-6,
+                max_iter=4000,
+            )
         else:
             self._osqp.update(Px=H[self._rows, self._cols], q=g, l=lb, u=ub)
         res = self._osqp.solve(raise_error=False)
@@ -480,9 +509,14 @@ class QPBackend(IKBackend):
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis, broadcasting (numpy.cross is slow on small arrays)."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+    return np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        axis=-1,
+    )
 
 
 @functools.lru_cache(maxsize=16)

@@ -23,7 +23,6 @@ import warnings
 from typing import Any
 
 import numpy as np
-
 from xrtk.hookspecs import Benchmark, hookimpl
 
 
@@ -59,16 +58,31 @@ def dual_arm_description():
         from xrtk.types import ArmDescription, RobotDescription
 
         ur5 = robot_data_urdf("ur_description/urdf/ur5_robot.urdf")
-        text = merge_urdfs([(ur5, "left_", (0, 0.3, 0.8), (0, 0, np.pi)), (ur5, "right_", (0, -0.3, 0.8), (0, 0, np.pi))])
+        text = merge_urdfs(
+            [(ur5, "left_", (0, 0.3, 0.8), (0, 0, np.pi)), (ur5, "right_", (0, -0.3, 0.8), (0, 0, np.pi))]
+        )
         path = Path(tempfile.mkdtemp(prefix="xrtk-bench-")) / "dual_ur5.urdf"
         path.write_text(text)
         m = build_pinocchio_model(str(path))
         names = tuple(m.names[1:])
-        joints = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
-                  "wrist_3_joint")
+        joints = (
+            "shoulder_pan_joint",
+            "shoulder_lift_joint",
+            "elbow_joint",
+            "wrist_1_joint",
+            "wrist_2_joint",
+            "wrist_3_joint",
+        )
         arms = {s: ArmDescription(tuple(f"{s}_{j}" for j in joints), f"{s}_tool0") for s in ("left", "right")}
-        return RobotDescription("dual_ur5", names, np.full(len(names), -2 * np.pi), np.full(len(names), 2 * np.pi),
-                                np.full(len(names), 3.14), urdf=str(path), arms=arms), "two example-robot-data UR5"
+        return RobotDescription(
+            "dual_ur5",
+            names,
+            np.full(len(names), -2 * np.pi),
+            np.full(len(names), 2 * np.pi),
+            np.full(len(names), 3.14),
+            urdf=str(path),
+            arms=arms,
+        ), "two example-robot-data UR5"
 
 
 def _home(desc) -> np.ndarray:
@@ -96,7 +110,9 @@ def record_targets(desc, ticks: int) -> tuple[list[dict], np.ndarray]:
     targets = []
     for k in range(ticks + 30):
         cmd = RobotCommand.empty(desc.joint_names)
-        mode.update(op.frame_at(k / 90), RobotState(desc.joint_names, q.copy(), np.zeros_like(q)), cmd, 1 / 90)
+        mode.update(
+            op.frame_at(k / 90), RobotState(desc.joint_names, q.copy(), np.zeros_like(q)), cmd, 1 / 90
+        )
         ok = ~np.isnan(cmd.position)
         q[ok] = cmd.position[ok]
         if all(mode.backend.targets[s] is not None for s in desc.arms):
@@ -134,7 +150,8 @@ class _DirectPlaco:
             self.tasks[side] = t
             if options.manipulability_weight > 0:
                 self.solver.add_manipulability_task(a.ee_frame, "both", 1.0).configure(
-                    f"{side}_m", "soft", options.manipulability_weight)
+                    f"{side}_m", "soft", options.manipulability_weight
+                )
         post = self.solver.add_joints_task()
         post.set_joints({j: float(q0[desc.index(j)]) for j in owned})
         post.configure("posture", "soft", options.posture_weight)
@@ -157,8 +174,16 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
     specs = [ArmTaskSpec(s, a.joints, a.ee_frame) for s, a in desc.arms.items()]
 
     def backend(name: str, **opt):
-        be = BACKENDS[name](desc.urdf, desc.joint_names, desc.lower, desc.upper, desc.velocity_limit, specs,
-                            SolverOptions(**opt), 1 / 90)
+        be = BACKENDS[name](
+            desc.urdf,
+            desc.joint_names,
+            desc.lower,
+            desc.upper,
+            desc.velocity_limit,
+            specs,
+            SolverOptions(**opt),
+            1 / 90,
+        )
         be.sync(q0)
         be.set_posture(q0)
         return be
@@ -168,9 +193,13 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
         "arm-ik backend placo": lambda: backend("placo"),
         "arm-ik backend qp (osqp warm)": lambda: backend("qp", solver="osqp"),
         "arm-ik backend qp (daqp)": lambda: backend("qp", solver="daqp"),
-        "placo direct + manipulability 1e-3": lambda: _DirectPlaco(desc, q0, SolverOptions(manipulability_weight=1e-3)),
+        "placo direct + manipulability 1e-3": lambda: _DirectPlaco(
+            desc, q0, SolverOptions(manipulability_weight=1e-3)
+        ),
         "arm-ik placo + manipulability 1e-3": lambda: backend("placo", manipulability_weight=1e-3),
-        "arm-ik qp (daqp) + manipulability 1e-3": lambda: backend("qp", solver="daqp", manipulability_weight=1e-3),
+        "arm-ik qp (daqp) + manipulability 1e-3": lambda: backend(
+            "qp", solver="daqp", manipulability_weight=1e-3
+        ),
     }
     times: dict[str, list[int]] = {k: [] for k in cases}
     errors: dict[str, list[float]] = {k: [] for k in cases}
@@ -204,8 +233,12 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
         for name, solver in solvers.items():  # final tracking error (IK solution vs last target)
             if isinstance(solver, _DirectPlaco):
                 solver.robot.update_kinematics()
-                err = [np.linalg.norm(solver.robot.get_T_world_frame(desc.arms[s].ee_frame)[:3, 3] - targets[-1][s][:3, 3])
-                       for s in sides]
+                err = [
+                    np.linalg.norm(
+                        solver.robot.get_T_world_frame(desc.arms[s].ee_frame)[:3, 3] - targets[-1][s][:3, 3]
+                    )
+                    for s in sides
+                ]
             else:
                 fk.set_configuration(solver.q)
                 err = [np.linalg.norm(fk.frame(fids[s])[:3, 3] - targets[-1][s][:3, 3]) for s in sides]
@@ -216,11 +249,22 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
     for name in cases:
         med, p99 = _stats(times[name])
         ref = base_m if "manipulability" in name else base_med
-        rows.append({"case": f"arms: {name}", "median_us": round(med, 1), "p99_us": round(p99, 1),
-                     "vs_baseline": round(med / ref, 2), "error": f"{np.mean(errors[name]):.2f} mm"})
-    notes = [f"arms: {label}, {len(desc.arms)} x 6 joints, {ticks} ticks x {rounds} rounds (first {warm} of each "
-             "dropped); error = IK end effector vs the last target (mm); vs_baseline = median / placo direct "
-             "(same manipulability setting)"]
+        rows.append(
+            {
+                "case": f"arms: {name}",
+                "median_us": round(med, 1),
+                "p99_us": round(p99, 1),
+                "vs_baseline": round(med / ref, 2),
+                "error": f"{np.mean(errors[name]):.2f} mm",
+            }
+        )
+    notes = [
+        (
+            f"arms: {label}, {len(desc.arms)} x 6 joints, {ticks} ticks x {rounds} rounds (first {warm} of each "
+            "dropped); error = IK end effector vs the last target (mm); vs_baseline = median / placo direct "
+            "(same manipulability setting)"
+        )
+    ]
     return rows, notes
 
 
@@ -237,8 +281,10 @@ def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
     wrist = np.eye(4)
     wrist[:3, :3] = axis_angle_matrix((0, 1, 0), 0.4)
     wrist[:3, 3] = (0.2, -0.3, -0.4)
-    kps = [hand_keypoints(synthetic_hand(wrist, 0.5 - 0.5 * np.cos(2 * np.pi * 0.25 * k / 90), "right"))
-           for k in range(frames)]
+    kps = [
+        hand_keypoints(synthetic_hand(wrist, 0.5 - 0.5 * np.cos(2 * np.pi * 0.25 * k / 90), "right"))
+        for k in range(frames)
+    ]
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -250,10 +296,9 @@ def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
     warm = 20
     for target in ("vector", "position", "dexpilot"):
         spec = RetargetSpec(urdf, joints, "palm_link", tips, wrist_offset=(0.0, 0.0, -0.095), target=target)
-        makers = {"fast": lambda: FastRetargeter(spec)}
+        built = {"fast": FastRetargeter(spec)}
         if have_dex:
-            makers["dex-retargeting"] = lambda: DexRetargeter(spec)
-        built = {name: make() for name, make in makers.items()}
+            built["dex-retargeting"] = DexRetargeter(spec)
         ts: dict[str, list[int]] = {n: [] for n in built}
         errs: dict[str, list[float]] = {n: [] for n in built}
         chunk = 40
@@ -277,15 +322,22 @@ def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
                 r.close()
             res[name] = (*_stats(ts[name]), 1e3 * float(np.mean(errs[name])))
         for name, (med, p99, err) in res.items():
-            row = {"case": f"hand {target}: {name}", "median_us": round(med, 1), "p99_us": round(p99, 1),
-                   "vs_baseline": "", "error": f"{err:.2f} mm"}
+            row = {
+                "case": f"hand {target}: {name}",
+                "median_us": round(med, 1),
+                "p99_us": round(p99, 1),
+                "vs_baseline": "",
+                "error": f"{err:.2f} mm",
+            }
             if name == "fast" and "dex-retargeting" in res:
                 d = res["dex-retargeting"]
                 row["vs_baseline"] = f"{d[0] / med:.1f}x faster, err {err / d[2]:.2f}x"
             rows.append(row)
-    notes.append(f"hands: Allegro (example-robot-data, wrist 0.095 m behind palm_link), {frames} frames of the "
-                 f"synthetic hand opening and closing (first {warm} dropped); error = mean fingertip distance "
-                 "robot wrist->tip vs the human's (mm); vs_baseline = dex median / fast median, fast error / dex error")
+    notes.append(
+        f"hands: Allegro (example-robot-data, wrist 0.095 m behind palm_link), {frames} frames of the "
+        f"synthetic hand opening and closing (first {warm} dropped); error = mean fingertip distance "
+        "robot wrist->tip vs the human's (mm); vs_baseline = dex median / fast median, fast error / dex error"
+    )
     if not have_dex:
         notes.append("dex-retargeting is not installed (pip install 'xrtk[dex]'): no hand baseline rows")
     return rows, notes
@@ -301,8 +353,12 @@ def run(args: Any) -> dict:
         r, n = bench_hands(args.hand_frames)
         rows += r
         notes += n
-    return {"rows": rows, "columns": ["case", "median_us", "p99_us", "vs_baseline", "error"], "notes": notes,
-            "machine": machine()}
+    return {
+        "rows": rows,
+        "columns": ["case", "median_us", "p99_us", "vs_baseline", "error"],
+        "notes": notes,
+        "machine": machine(),
+    }
 
 
 def add_arguments(parser: Any) -> None:
@@ -315,5 +371,11 @@ def add_arguments(parser: Any) -> None:
 
 @hookimpl
 def xrtk_benchmarks() -> list[Benchmark]:
-    return [Benchmark("control", "arm IK (placo / qp vs placo direct) and hand retargeting (fast vs dex-retargeting)",
-                      run, add_arguments)]
+    return [
+        Benchmark(
+            "control",
+            "arm IK (placo / qp vs placo direct) and hand retargeting (fast vs dex-retargeting)",
+            run,
+            add_arguments,
+        )
+    ]

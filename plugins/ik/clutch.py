@@ -8,10 +8,9 @@ poses, so the target never jumps. Positions in metres.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
-
 from xrtk.types import Pose, matrix_to_quat
 
 
@@ -24,8 +23,13 @@ class ClutchedPoseTracker:
     ``workspace`` is an optional (min xyz, max xyz) box the target position is clamped into.
     """
 
-    def __init__(self, threshold: float = 0.5, hysteresis: float = 0.1, scale: float = 1.0,
-                 workspace: tuple[np.ndarray, np.ndarray] | None = None):
+    def __init__(
+        self,
+        threshold: float = 0.5,
+        hysteresis: float = 0.1,
+        scale: float = 1.0,
+        workspace: tuple[np.ndarray, np.ndarray] | None = None,
+    ):
         self.threshold = threshold
         self.hysteresis = hysteresis
         self.scale = scale
@@ -84,4 +88,3 @@ class ClutchedPoseTracker:
         r = device.rotation @ self._dev0_r.T @ self._ee0_r
         self.target = Pose(p, matrix_to_quat(r))
         return self.target
-

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-
 from xrtk.frames import headset_to_robot
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.plugins.ik.backends import BACKENDS, ArmTaskSpec, SolverOptions
@@ -34,11 +33,17 @@ class ElbowSettings:
     effector), with its own weight (keep it well below the end effector's so the hand stays put).
     """
 
-    source: Literal["tracker", "body"] = field(default="body", metadata={"doc": "motion tracker or body joint"})
+    source: Literal["tracker", "body"] = field(
+        default="body", metadata={"doc": "motion tracker or body joint"}
+    )
     serial: str = field(default="", metadata={"doc": "motion tracker serial (source: tracker)"})
     body_joint: str = field(default="", metadata={"doc": "body joint name (default <side>_elbow)"})
-    frame: str = field(default="", metadata={"doc": "robot link to pull (default: the description's elbow_frame)"})
-    weight: float = field(default=0.02, metadata={"doc": "task weight (end effector position weight is 1)", "min": 0.0})
+    frame: str = field(
+        default="", metadata={"doc": "robot link to pull (default: the description's elbow_frame)"}
+    )
+    weight: float = field(
+        default=0.02, metadata={"doc": "task weight (end effector position weight is 1)", "min": 0.0}
+    )
 
 
 @dataclass
@@ -46,21 +51,40 @@ class ArmSettings:
     """Per-arm overrides; empty values take the robot description's and the mode's defaults."""
 
     source: Literal["controller", "hand", "body"] = field(
-        default="controller", metadata={"doc": "what drives the end effector: controller pose, hand wrist, body joint"})
-    body_joint: str = field(default="", metadata={"doc": "body joint for source: body (default <side>_wrist)"})
+        default="controller",
+        metadata={"doc": "what drives the end effector: controller pose, hand wrist, body joint"},
+    )
+    body_joint: str = field(
+        default="", metadata={"doc": "body joint for source: body (default <side>_wrist)"}
+    )
     engage: Literal["auto", "grip", "tracked", "always"] = field(
-        default="auto", metadata={"doc": "clutch: grip button, while tracked, always (auto: grip for controllers)"})
-    joints: list[str] | None = field(default=None, metadata={"doc": "arm joints (default: the description's)"})
+        default="auto",
+        metadata={"doc": "clutch: grip button, while tracked, always (auto: grip for controllers)"},
+    )
+    joints: list[str] | None = field(
+        default=None, metadata={"doc": "arm joints (default: the description's)"}
+    )
     ee_frame: str = field(default="", metadata={"doc": "end-effector frame (default: the description's)"})
     tracking: Literal["default", "pose", "position", "orientation"] = field(
-        default="default", metadata={"doc": "tracked components (default: the mode's tracking)"})
-    scale: float | None = field(default=None, metadata={"doc": "motion scale (default: the mode's motion_scale)"})
-    workspace_min: Vec3 | None = field(default=None, metadata={"doc": "workspace box lower corner (m, robot world)"})
-    workspace_max: Vec3 | None = field(default=None, metadata={"doc": "workspace box upper corner (m, robot world)"})
+        default="default", metadata={"doc": "tracked components (default: the mode's tracking)"}
+    )
+    scale: float | None = field(
+        default=None, metadata={"doc": "motion scale (default: the mode's motion_scale)"}
+    )
+    workspace_min: Vec3 | None = field(
+        default=None, metadata={"doc": "workspace box lower corner (m, robot world)"}
+    )
+    workspace_max: Vec3 | None = field(
+        default=None, metadata={"doc": "workspace box upper corner (m, robot world)"}
+    )
     gripper: bool = field(default=True, metadata={"doc": "drive the arm's gripper from the trigger"})
     elbow: ElbowSettings | None = field(default=None, metadata={"doc": "extra elbow position task"})
-    position_weight: float = field(default=1.0, metadata={"doc": "end-effector position task weight (error in m)", "min": 0.0})
-    orientation_weight: float = field(default=0.5, metadata={"doc": "end-effector orientation task weight (error in rad)", "min": 0.0})
+    position_weight: float = field(
+        default=1.0, metadata={"doc": "end-effector position task weight (error in m)", "min": 0.0}
+    )
+    orientation_weight: float = field(
+        default=0.5, metadata={"doc": "end-effector orientation task weight (error in rad)", "min": 0.0}
+    )
 
 
 @dataclass
@@ -68,34 +92,68 @@ class ArmIKSettings:
     """Arm IK. Weights are relative to the end-effector position task (weight 1, error in m)."""
 
     backend: Literal["placo", "qp"] = field(default="placo", metadata={"doc": "IK solver backend"})
-    solver: str = field(default="osqp", metadata={
-        "doc": "QP solver of the qp backend: osqp (kept alive, warm-started) or any qpsolvers name (daqp, ...)"})
-    sides: list[str] | None = field(default=None, metadata={"doc": "arms to drive (default: every arm of the robot)"})
+    solver: str = field(
+        default="osqp",
+        metadata={
+            "doc": "QP solver of the qp backend: osqp (kept alive, warm-started) or any qpsolvers name (daqp, ...)"
+        },
+    )
+    sides: list[str] | None = field(
+        default=None, metadata={"doc": "arms to drive (default: every arm of the robot)"}
+    )
     arms: dict[str, ArmSettings] = field(default_factory=dict, metadata={"doc": "per-arm overrides by side"})
-    motion_scale: float = field(default=1.0, metadata={"doc": "end-effector displacement per device displacement", "min": 0.0})
-    tracking: Literal["pose", "position", "orientation"] = field(default="pose", metadata={"doc": "tracked components"})
-    grip_threshold: float = field(default=0.5, metadata={"doc": "grip value that engages the clutch", "min": 0.0, "max": 1.0})
-    grip_hysteresis: float = field(default=0.1, metadata={"doc": "released below threshold - hysteresis", "min": 0.0})
-    workspace_min: Vec3 | None = field(default=None, metadata={"doc": "workspace box lower corner (m, robot world)"})
-    workspace_max: Vec3 | None = field(default=None, metadata={"doc": "workspace box upper corner (m, robot world)"})
+    motion_scale: float = field(
+        default=1.0, metadata={"doc": "end-effector displacement per device displacement", "min": 0.0}
+    )
+    tracking: Literal["pose", "position", "orientation"] = field(
+        default="pose", metadata={"doc": "tracked components"}
+    )
+    grip_threshold: float = field(
+        default=0.5, metadata={"doc": "grip value that engages the clutch", "min": 0.0, "max": 1.0}
+    )
+    grip_hysteresis: float = field(
+        default=0.1, metadata={"doc": "released below threshold - hysteresis", "min": 0.0}
+    )
+    workspace_min: Vec3 | None = field(
+        default=None, metadata={"doc": "workspace box lower corner (m, robot world)"}
+    )
+    workspace_max: Vec3 | None = field(
+        default=None, metadata={"doc": "workspace box upper corner (m, robot world)"}
+    )
     damping: float = field(default=1e-4, metadata={"doc": "constant damping on ||dq||^2", "min": 0.0})
-    error_damping: float = field(default=2.0, metadata={
-        "doc": "damping added per unit of task error energy (stops out-of-reach oscillation)", "min": 0.0})
+    error_damping: float = field(
+        default=2.0,
+        metadata={
+            "doc": "damping added per unit of task error energy (stops out-of-reach oscillation)",
+            "min": 0.0,
+        },
+    )
     posture_weight: float = field(default=1e-4, metadata={"doc": "pull toward the start posture", "min": 0.0})
-    manipulability_weight: float = field(default=0.0, metadata={
-        "doc": "reward on m = sqrt(det(J J^T)), away from singularities (e.g. 1e-3)", "min": 0.0})
-    velocity_scale: float = field(default=0.95, metadata={
-        "doc": "fraction of the velocity limits the IK may use per tick", "min": 0.0, "max": 1.0})
-    resync_rad: float = field(default=0.3, metadata={
-        "doc": "re-seed the IK from the measured joints when they differ by more (rad)", "min": 0.0})
+    manipulability_weight: float = field(
+        default=0.0,
+        metadata={"doc": "reward on m = sqrt(det(J J^T)), away from singularities (e.g. 1e-3)", "min": 0.0},
+    )
+    velocity_scale: float = field(
+        default=0.95,
+        metadata={"doc": "fraction of the velocity limits the IK may use per tick", "min": 0.0, "max": 1.0},
+    )
+    resync_rad: float = field(
+        default=0.3,
+        metadata={
+            "doc": "re-seed the IK from the measured joints when they differ by more (rad)",
+            "min": 0.0,
+        },
+    )
 
     def __post_init__(self) -> None:
         if self.backend == "qp" and self.solver != "osqp":
             import qpsolvers
 
             if self.solver not in qpsolvers.available_solvers:
-                raise ValueError(f"solver {self.solver!r} is not available; choose one of: osqp, "
-                                 + ", ".join(qpsolvers.available_solvers))
+                raise ValueError(
+                    f"solver {self.solver!r} is not available; choose one of: osqp, "
+                    + ", ".join(qpsolvers.available_solvers)
+                )
 
 
 @dataclass
@@ -137,7 +195,9 @@ class ArmIKMode(ControlMode):
         sides = list(s.sides) if s.sides else list(desc.arms)
         for side in list(sides) + list(s.arms):
             if side not in desc.arms:
-                raise ValueError(f"robot {desc.name!r} has no arm {side!r}; choose one of: {', '.join(desc.arms)}")
+                raise ValueError(
+                    f"robot {desc.name!r} has no arm {side!r}; choose one of: {', '.join(desc.arms)}"
+                )
         self.arms: dict[str, _Arm] = {}
         specs = []
         for side in sides:
@@ -151,16 +211,37 @@ class ArmIKMode(ControlMode):
                 elbow_frame = elbow.frame or ad.elbow_frame
                 if not elbow_frame:
                     raise ValueError(f"arms.{side}.elbow: the robot names no elbow frame; set elbow.frame")
-            spec = ArmTaskSpec(side, joints, cfg.ee_frame or ad.ee_frame, tracking, cfg.position_weight,
-                               cfg.orientation_weight, elbow_frame, elbow.weight if elbow else 0.0)
+            spec = ArmTaskSpec(
+                side,
+                joints,
+                cfg.ee_frame or ad.ee_frame,
+                tracking,
+                cfg.position_weight,
+                cfg.orientation_weight,
+                elbow_frame,
+                elbow.weight if elbow else 0.0,
+            )
             specs.append(spec)
             lo = cfg.workspace_min or s.workspace_min
             hi = cfg.workspace_max or s.workspace_max
-            box = (np.array(lo if lo else [-np.inf] * 3), np.array(hi if hi else [np.inf] * 3)) if (lo or hi) else None
+            box = (
+                (np.array(lo if lo else [-np.inf] * 3), np.array(hi if hi else [np.inf] * 3))
+                if (lo or hi)
+                else None
+            )
             scale = s.motion_scale if cfg.scale is None else cfg.scale
-            engage = cfg.engage if cfg.engage != "auto" else ("grip" if cfg.source == "controller" else "tracked")
-            arm = _Arm(side, cfg, spec, ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale, box), engage,
-                       desc.indices(joints), elbow=elbow)
+            engage = (
+                cfg.engage if cfg.engage != "auto" else ("grip" if cfg.source == "controller" else "tracked")
+            )
+            arm = _Arm(
+                side,
+                cfg,
+                spec,
+                ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale, box),
+                engage,
+                desc.indices(joints),
+                elbow=elbow,
+            )
             if elbow is not None:
                 arm.elbow_clutch = ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale)
             if cfg.gripper and ad.gripper is not None:
@@ -168,10 +249,19 @@ class ArmIKMode(ControlMode):
                 arm.gripper_open, arm.gripper_closed = ad.gripper.open, ad.gripper.closed
             self.arms[side] = arm
         backend_cls = BACKENDS[s.backend]
-        options = SolverOptions(s.damping, s.error_damping, s.posture_weight, s.manipulability_weight,
-                                s.velocity_scale, s.solver)
-        self.backend = backend_cls(desc.urdf, desc.joint_names, desc.lower, desc.upper, desc.velocity_limit,
-                                   specs, options, 1.0 / ctx.rate_hz)
+        options = SolverOptions(
+            s.damping, s.error_damping, s.posture_weight, s.manipulability_weight, s.velocity_scale, s.solver
+        )
+        self.backend = backend_cls(
+            desc.urdf,
+            desc.joint_names,
+            desc.lower,
+            desc.upper,
+            desc.velocity_limit,
+            specs,
+            options,
+            1.0 / ctx.rate_hz,
+        )
         self.fk = KinematicModel(desc.urdf, desc.joint_names)
         for arm in self.arms.values():
             arm.ee_fid = self.fk.frame_id(arm.spec.ee_frame)
@@ -221,7 +311,9 @@ class ArmIKMode(ControlMode):
         else:
             if frame.body is None:
                 return None, 0.0
-            pose = headset_to_robot(frame.body.joint_pose(cfg.body_joint or f"{arm.side}_wrist"), self.mapping)
+            pose = headset_to_robot(
+                frame.body.joint_pose(cfg.body_joint or f"{arm.side}_wrist"), self.mapping
+            )
         if arm.engage == "grip":
             value = ctrl.grip if ctrl is not None else 0.0
         else:
@@ -264,7 +356,10 @@ class ArmIKMode(ControlMode):
 
             target = arm.clutch.update(value, device, anchor)
             if arm.clutch.engaged:
-                if not arm.clutch.just_engaged and np.max(np.abs(be.q[arm.idx] - measured[arm.idx])) > self.settings.resync_rad:
+                if (
+                    not arm.clutch.just_engaged
+                    and np.max(np.abs(be.q[arm.idx] - measured[arm.idx])) > self.settings.resync_rad
+                ):
                     be.sync(measured, [arm.side])
                     self.resyncs += 1
                 be.set_target(arm.side, target.to_matrix())
@@ -277,7 +372,9 @@ class ArmIKMode(ControlMode):
                         arm.elbow_clutch.reset()
                         arm.elbow_clutch._need_release = False
                     et = arm.elbow_clutch.update(ev, p, lambda arm=arm: Pose(be.elbow_position(arm.side)))
-                    be.set_elbow_target(arm.side, et.position if (et is not None and arm.elbow_clutch.engaged) else None)
+                    be.set_elbow_target(
+                        arm.side, et.position if (et is not None and arm.elbow_clutch.engaged) else None
+                    )
             elif was:
                 be.set_target(arm.side, None)
             # gripper from the trigger
@@ -285,7 +382,9 @@ class ArmIKMode(ControlMode):
                 ctrl = frame.controller(arm.side)
                 if ctrl is not None:
                     t = min(max(ctrl.trigger, 0.0), 1.0)
-                    command.position[arm.gripper_idx] = arm.gripper_open + t * (arm.gripper_closed - arm.gripper_open)
+                    command.position[arm.gripper_idx] = arm.gripper_open + t * (
+                        arm.gripper_closed - arm.gripper_open
+                    )
         if not any_target:
             return
         be.solve()

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 def import_pinocchio():
     """``import pinocchio`` without its hppfcl-to-coal DeprecationWarning (warnings are errors in tests)."""
     import warnings
@@ -32,7 +33,7 @@ def import_placo():
     return placo
 
 
-_GEOMETRY = re.compile(r"<(visual|collision)\b.*?</\1>|<(visual|collision)\b[^>]*/>", re.S)
+_GEOMETRY = re.compile(r"<(visual|collision)\b.*?</\1>|<(visual|collision)\b[^>]*/>", re.DOTALL)
 
 
 @functools.lru_cache(maxsize=32)
@@ -105,8 +106,9 @@ def pose_error(target: np.ndarray, current: np.ndarray) -> tuple[float, float]:
     return dp, float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def merge_urdfs(parts: list[tuple[str, str, tuple[float, float, float], tuple[float, float, float]]],
-                name: str = "merged") -> str:
+def merge_urdfs(
+    parts: list[tuple[str, str, tuple[float, float, float], tuple[float, float, float]]], name: str = "merged"
+) -> str:
     """One URDF text from several: ``parts`` = (urdf path, name prefix, xyz, rpy) each, mounted by a
     fixed joint on a common ``world`` link. Geometry is dropped (kinematics only). Used by the
     benchmark and tests to build, for example, a dual-arm robot from two example-robot-data arms."""
@@ -130,7 +132,7 @@ def merge_urdfs(parts: list[tuple[str, str, tuple[float, float, float], tuple[fl
             if m is not None:
                 m.set("joint", prefix + m.get("joint"))
             root.append(j)
-        base = [e.get("name") for e in links if e.get("name")[len(prefix):] not in children]
+        base = [e.get("name") for e in links if e.get("name")[len(prefix) :] not in children]
         mount = ET.SubElement(root, "joint", name=f"{prefix}mount", type="fixed")
         ET.SubElement(mount, "parent", link="world")
         ET.SubElement(mount, "child", link=base[0])
