@@ -29,12 +29,12 @@ from __future__ import annotations
 import base64
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Iterator, Literal
+from typing import IO, Any, Literal
 
 import msgspec
-
 from xrtk.devices.xrobotoolkit.badinput import BadInput
 from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
 from xrtk.devices.xrobotoolkit.framing import CMD_STATE_JSON
@@ -72,17 +72,30 @@ class SessionLogWriter:
         self._clock = time.monotonic_ns
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: IO[str] = open(self.path, "w", encoding="utf-8")
+        self._fh: IO[str] = open(self.path, "w", encoding="utf-8")  # noqa: SIM115 - kept open while recording
         self.t0_ns = self._clock()
         self.lines = 0
-        header = {"format": LOG_FORMAT, "version": LOG_VERSION, "profile": profile,
-                  "created_unix_ns": time.time_ns(), "xrtk": __version__, "note": note}
+        header = {
+            "format": LOG_FORMAT,
+            "version": LOG_VERSION,
+            "profile": profile,
+            "created_unix_ns": time.time_ns(),
+            "xrtk": __version__,
+            "note": note,
+        }
         self._fh.write(json.dumps(header) + "\n")
 
-    def write(self, serial: str, cmd: int, payload: bytes, stamp: int = 0, recv_ns: int | None = None) -> None:
+    def write(
+        self, serial: str, cmd: int, payload: bytes, stamp: int = 0, recv_ns: int | None = None
+    ) -> None:
         recv_ns = self._clock() if recv_ns is None else recv_ns
-        rec: dict[str, Any] = {"t": max(0, recv_ns - self.t0_ns), "unix_ns": time.time_ns(), "serial": serial,
-                               "cmd": cmd, "stamp": stamp}
+        rec: dict[str, Any] = {
+            "t": max(0, recv_ns - self.t0_ns),
+            "unix_ns": time.time_ns(),
+            "serial": serial,
+            "cmd": cmd,
+            "stamp": stamp,
+        }
         try:
             rec["payload"] = payload.decode("utf-8")
         except UnicodeDecodeError:
@@ -102,19 +115,28 @@ class SessionLogWriter:
 class ReplaySettings:
     """Playback of a recorded session. Times in seconds."""
 
-    path: str = field(default="", metadata={
-        "doc": "xrtk raw XR log (xrtk xr record) or headset trackingData_*.txt; empty: the built-in 12 s session"})
-    speed: float = field(default=1.0, metadata={"doc": "1 = real time, 2 = twice as fast, 0 = one frame per latest() call",
-                                                "min": 0.0})
+    path: str = field(
+        default="",
+        metadata={
+            "doc": "xrtk raw XR log (xrtk xr record) or headset trackingData_*.txt; empty: the built-in 12 s session"
+        },
+    )
+    speed: float = field(
+        default=1.0,
+        metadata={"doc": "1 = real time, 2 = twice as fast, 0 = one frame per latest() call", "min": 0.0},
+    )
     loop: bool = field(default=True, metadata={"doc": "start again at the end (else the last frame stays)"})
-    serial: str = field(default="", metadata={"doc": "headset to play from a multi-headset log (empty: the first)"})
-    format: Literal["auto", "xrtk", "datacollection"] = field(default="auto", metadata={
-        "doc": "file kind (auto: from the first line)"})
+    serial: str = field(
+        default="", metadata={"doc": "headset to play from a multi-headset log (empty: the first)"}
+    )
+    format: Literal["auto", "xrtk", "datacollection"] = field(
+        default="auto", metadata={"doc": "file kind (auto: from the first line)"}
+    )
     quat_tolerance: float = field(default=0.02, metadata={"doc": "as for the pico source", "min": 0.0})
 
 
 class _Entry:
-    __slots__ = ("t_ns", "kind", "text")
+    __slots__ = ("kind", "t_ns", "text")
 
     def __init__(self, t_ns: int, kind: str, text: str):
         self.t_ns = t_ns
@@ -128,8 +150,11 @@ class ReplaySource(XRSource):
     def __init__(self, settings: ReplaySettings, ctx: BuildContext | None = None):
         self.settings = settings
         self._clock = time.monotonic_ns  # replaceable in tests
-        self.path = ctx.resolve(settings.path) if (ctx is not None and settings.path) else (
-            Path(settings.path).expanduser() if settings.path else None)
+        self.path = (
+            ctx.resolve(settings.path)
+            if (ctx is not None and settings.path)
+            else (Path(settings.path).expanduser() if settings.path else None)
+        )
         self.bad = BadInput(prefix="replay")
         self.decoder = TrackingDecoder(self.bad, "replay", settings.quat_tolerance)
         self.kind = ""
@@ -158,7 +183,7 @@ class ReplaySource(XRSource):
         else:
             if not self.path.is_file():
                 raise DeviceError(f"replay: no such file {str(self.path)!r}")
-            self._fh = open(self.path, encoding="utf-8", errors="replace")
+            self._fh = open(self.path, encoding="utf-8", errors="replace")  # noqa: SIM115 - streamed
             first = self._fh.readline()
             try:
                 head = json.loads(first)
@@ -172,8 +197,10 @@ class ReplaySource(XRSource):
                     fmt = "datacollection"
                 else:
                     self._fh.close()
-                    raise DeviceError(f"replay: {self.path} is neither an xrtk XR log nor a headset trackingData file "
-                                      f"(first line is not a JSON object)")
+                    raise DeviceError(
+                        f"replay: {self.path} is neither an xrtk XR log nor a headset trackingData file "
+                        f"(first line is not a JSON object)"
+                    )
             self.kind = fmt
             self.header = head if isinstance(head, dict) else {}
             if fmt == "datacollection" and isinstance(head, dict) and "notice" not in head:
@@ -342,12 +369,24 @@ class ReplaySource(XRSource):
         return self._eof
 
     def health(self) -> dict[str, Any]:
-        return {"kind": self.kind, "path": str(self.path) if self.path else "(built-in session)",
-                "frames": self.frames, "loops": self.loops, "skipped": self.skipped, "finished": self._eof,
-                "bad_input": self.bad.snapshot()}
+        return {
+            "kind": self.kind,
+            "path": str(self.path) if self.path else "(built-in session)",
+            "frames": self.frames,
+            "loops": self.loops,
+            "skipped": self.skipped,
+            "finished": self._eof,
+            "bad_input": self.bad.snapshot(),
+        }
 
 
 @hookimpl
 def xrtk_xr_sources() -> list[Plugin]:
-    return [Plugin("replay", ReplaySource, ReplaySettings,
-                   "plays xrtk XR logs (xrtk xr record) or headset trackingData_*.txt files, real time or faster")]
+    return [
+        Plugin(
+            "replay",
+            ReplaySource,
+            ReplaySettings,
+            "plays xrtk XR logs (xrtk xr record) or headset trackingData_*.txt files, real time or faster",
+        )
+    ]

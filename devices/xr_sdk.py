@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
 from xrtk.devices.xrobotoolkit.badinput import BadInput
 from xrtk.devices.xrobotoolkit.decode import sanitize_frame
 from xrtk.errors import DeviceError, MissingDependencyError
@@ -36,8 +35,10 @@ from xrtk.types import (
 )
 
 MODULE = "xrobotoolkit_sdk"
-INSTALL_HINT = ("the official SDK is not on PyPI: build it from XR-Robotics/XRoboToolkit-PC-Service-Pybind and run "
-                "the XRoboToolkit PC service; or use `type: pico` / `type: quest`, which need neither")
+INSTALL_HINT = (
+    "the official SDK is not on PyPI: build it from XR-Robotics/XRoboToolkit-PC-Service-Pybind and run "
+    "the XRoboToolkit PC service; or use `type: pico` / `type: quest`, which need neither"
+)
 
 
 @dataclass
@@ -47,7 +48,9 @@ class XRSdkSettings:
     hands: bool = field(default=True, metadata={"doc": "read both hands (26 joints each)"})
     body: bool = field(default=True, metadata={"doc": "read the 24-joint body when the SDK has body data"})
     trackers: bool = field(default=True, metadata={"doc": "read PICO motion trackers"})
-    quat_tolerance: float = field(default=0.02, metadata={"doc": "allowed deviation of |q| from 1", "min": 0.0})
+    quat_tolerance: float = field(
+        default=0.02, metadata={"doc": "allowed deviation of |q| from 1", "min": 0.0}
+    )
 
 
 def _pose(a: Any) -> Pose:
@@ -71,19 +74,25 @@ class XRSdkSource(XRSource):
             self.sdk = importlib.import_module(MODULE)
         except ImportError:
             err = MissingDependencyError(MODULE, None, "the xrobotoolkit-sdk XR source")
-            err.args = (f"the xrobotoolkit-sdk XR source needs the Python module '{MODULE}', which is not installed: "
-                        f"{INSTALL_HINT}",)
+            err.args = (
+                (
+                    f"the xrobotoolkit-sdk XR source needs the Python module '{MODULE}', which is not installed: "
+                    f"{INSTALL_HINT}"
+                ),
+            )
             raise err from None
         try:
             self.sdk.init()
         except Exception as exc:  # noqa: BLE001 - a pybind error of any type
-            raise DeviceError(f"xrobotoolkit-sdk: init() failed ({exc}); is the XRoboToolkit PC service running?") from None
+            raise DeviceError(
+                f"xrobotoolkit-sdk: init() failed ({exc}); is the XRoboToolkit PC service running?"
+            ) from None
 
     def close(self) -> None:
         if self.sdk is not None:
             try:
                 self.sdk.close()
-            except Exception:  # noqa: BLE001
+            except Exception:  # noqa: BLE001, S110 - closing a broken SDK must not raise
                 pass
             self.sdk = None
 
@@ -114,19 +123,40 @@ class XRSdkSource(XRSource):
         sdk, s = self.sdk, self.settings
         f = XRFrame(source="xrobotoolkit-sdk", recv_ns=time.monotonic_ns(), device_stamp_ns=stamp)
         f.head = HeadState(_pose(sdk.get_headset_pose()), 0)
-        buttons = {"left": (sdk.get_X_button(), sdk.get_Y_button()), "right": (sdk.get_A_button(), sdk.get_B_button())}
+        buttons = {
+            "left": (sdk.get_X_button(), sdk.get_Y_button()),
+            "right": (sdk.get_A_button(), sdk.get_B_button()),
+        }
         for side in ("left", "right"):
-            g = lambda name: getattr(sdk, name.format(side))()  # noqa: E731
-            c = ControllerState(_pose(g("get_{}_controller_pose")), np.asarray(g("get_{}_axis"), dtype=float),
-                                bool(g("get_{}_axis_click")), float(g("get_{}_grip")), float(g("get_{}_trigger")),
-                                bool(buttons[side][0]), bool(buttons[side][1]), bool(g("get_{}_menu_button")))
+            g = lambda name, side=side: getattr(sdk, name.format(side))()
+            c = ControllerState(
+                _pose(g("get_{}_controller_pose")),
+                np.asarray(g("get_{}_axis"), dtype=float),
+                bool(g("get_{}_axis_click")),
+                float(g("get_{}_grip")),
+                float(g("get_{}_trigger")),
+                bool(buttons[side][0]),
+                bool(buttons[side][1]),
+                bool(g("get_{}_menu_button")),
+            )
             setattr(f, side, c)
             if s.hands:
                 poses = np.asarray(g("get_{}_hand_tracking_state"), dtype=float).reshape(-1, 7)
                 active = bool(g("get_{}_hand_is_active"))
                 if poses.shape[0] == HAND_JOINT_COUNT:
-                    setattr(f, f"{side}_hand", HandState(poses, np.full(HAND_JOINT_COUNT, 15 if active else 0),
-                                                         np.zeros(HAND_JOINT_COUNT), active, 1.0, True, f.recv_ns))
+                    setattr(
+                        f,
+                        f"{side}_hand",
+                        HandState(
+                            poses,
+                            np.full(HAND_JOINT_COUNT, 15 if active else 0),
+                            np.zeros(HAND_JOINT_COUNT),
+                            active,
+                            1.0,
+                            True,
+                            f.recv_ns,
+                        ),
+                    )
                 else:
                     self.bad.add("joint_count", f"{side} hand: {poses.shape[0]} joints")
         if s.body and sdk.is_body_data_available():
@@ -134,7 +164,10 @@ class XRSdkSource(XRSource):
             va = np.asarray(sdk.get_body_joints_velocity(), dtype=float).reshape(-1, 6)
             wva = np.asarray(sdk.get_body_joints_acceleration(), dtype=float).reshape(-1, 6)
             ts = np.asarray(sdk.get_body_joints_timestamp(), dtype=np.int64)
-            if poses.shape[0] == BODY_JOINT_COUNT and va.shape[0] == wva.shape[0] == ts.shape[0] == BODY_JOINT_COUNT:
+            if (
+                poses.shape[0] == BODY_JOINT_COUNT
+                and va.shape[0] == wva.shape[0] == ts.shape[0] == BODY_JOINT_COUNT
+            ):
                 # the SDK passes the headset's va/wva strings through: va = linear vel + acc, wva = angular
                 f.body = BodyState(poses, va[:, :3], va[:, 3:], wva[:, :3], wva[:, 3:], ts)
             else:
@@ -147,16 +180,28 @@ class XRSdkSource(XRSource):
                 acc = np.asarray(sdk.get_motion_tracker_acceleration(), dtype=float).reshape(-1, 6)
                 sns = list(sdk.get_motion_tracker_serial_numbers())
                 for i in range(min(n, len(poses), len(vel), len(acc), len(sns))):
-                    f.trackers[str(sns[i])] = TrackerState(str(sns[i]), Pose.from_array(poses[i]), vel[i], acc[i])
+                    f.trackers[str(sns[i])] = TrackerState(
+                        str(sns[i]), Pose.from_array(poses[i]), vel[i], acc[i]
+                    )
         return f
 
     def health(self) -> dict[str, Any]:
-        return {"frames": self.frames, "errors": self.errors, "bad_input": self.bad.snapshot(),
-                "sdk": None if self.sdk is None else getattr(self.sdk, "__file__", MODULE)}
+        return {
+            "frames": self.frames,
+            "errors": self.errors,
+            "bad_input": self.bad.snapshot(),
+            "sdk": None if self.sdk is None else getattr(self.sdk, "__file__", MODULE),
+        }
 
 
 @hookimpl
 def xrtk_xr_sources() -> list[Plugin]:
-    return [Plugin("xrobotoolkit-sdk", XRSdkSource, XRSdkSettings,
-                   "headset through the official XRoboToolkit PC service and its xrobotoolkit_sdk Python module",
-                   requires=(MODULE,))]
+    return [
+        Plugin(
+            "xrobotoolkit-sdk",
+            XRSdkSource,
+            XRSdkSettings,
+            "headset through the official XRoboToolkit PC service and its xrobotoolkit_sdk Python module",
+            requires=(MODULE,),
+        )
+    ]

@@ -31,25 +31,49 @@ def _eprint(*a: Any) -> None:
 
 
 def _add_source_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--source", choices=("pico", "quest", "replay"), default="pico",
-                   help="headset profile to listen as, or replay a file (default: pico)")
-    p.add_argument("--file", metavar="PATH", help="with --source replay: the xrtk XR log or trackingData_*.txt")
+    p.add_argument(
+        "--source",
+        choices=("pico", "quest", "replay"),
+        default="pico",
+        help="headset profile to listen as, or replay a file (default: pico)",
+    )
+    p.add_argument(
+        "--file", metavar="PATH", help="with --source replay: the xrtk XR log or trackingData_*.txt"
+    )
     p.add_argument("--bind", default="0.0.0.0", help="listen address (default 0.0.0.0)")
     p.add_argument("--port", type=int, default=63901, help="TCP port (default 63901, the app's fixed port)")
     p.add_argument("--serial", default="", help="use this headset when several connect")
-    p.add_argument("--allow-serial", action="append", default=[], metavar="SN", help="accept only this serial (repeat)")
-    p.add_argument("--allow-address", action="append", default=[], metavar="IP/NET",
-                   help="accept only connections from this address or network (repeat)")
-    p.add_argument("--no-discovery", action="store_true", help="do not broadcast this PC's address to headsets")
+    p.add_argument(
+        "--allow-serial", action="append", default=[], metavar="SN", help="accept only this serial (repeat)"
+    )
+    p.add_argument(
+        "--allow-address",
+        action="append",
+        default=[],
+        metavar="IP/NET",
+        help="accept only connections from this address or network (repeat)",
+    )
+    p.add_argument(
+        "--no-discovery", action="store_true", help="do not broadcast this PC's address to headsets"
+    )
 
 
 def _server_settings(args: argparse.Namespace):
     from xrtk.devices.xrobotoolkit.server import ServerSettings
     from xrtk.settings import from_dict
 
-    return from_dict(ServerSettings, {
-        "bind": args.bind, "port": args.port, "serial": args.serial, "allow_serials": args.allow_serial,
-        "allow_addresses": args.allow_address, "discovery": not args.no_discovery}, file="command line")
+    return from_dict(
+        ServerSettings,
+        {
+            "bind": args.bind,
+            "port": args.port,
+            "serial": args.serial,
+            "allow_serials": args.allow_serial,
+            "allow_addresses": args.allow_address,
+            "discovery": not args.no_discovery,
+        },
+        file="command line",
+    )
 
 
 def _headset_server(args: argparse.Namespace, **kw):
@@ -57,8 +81,10 @@ def _headset_server(args: argparse.Namespace, **kw):
 
     srv = HeadsetServer(_server_settings(args), QUEST if args.source == "quest" else PICO, **kw)
     srv.start()
-    _eprint(f"xrtk xr: listening as {args.source} on {args.bind}:{srv.port}"
-            f"{'' if args.no_discovery else ' (announcing on UDP 29888)'}; `xrtk doctor` shows the address to enter")
+    _eprint(
+        f"xrtk xr: listening as {args.source} on {args.bind}:{srv.port}"
+        f"{'' if args.no_discovery else ' (announcing on UDP 29888)'}; `xrtk doctor` shows the address to enter"
+    )
     return srv
 
 
@@ -119,24 +145,38 @@ def render_monitor(health: dict[str, Any]) -> str:
     """The monitor screen for one ``HeadsetServer.health()`` snapshot."""
     from xrtk.stats import format_table
 
-    lines = [f"xrtk xr monitor  {health['profile']} on {health['listen']}  selected: {health['selected'] or '-'}  "
-             f"accepted {health['accepted']}  refused {health['refused']}  disconnects {health['disconnects']}"]
+    lines = [
+        (
+            f"xrtk xr monitor  {health['profile']} on {health['listen']}  selected: {health['selected'] or '-'}  "
+            f"accepted {health['accepted']}  refused {health['refused']}  disconnects {health['disconnects']}"
+        )
+    ]
     rows = []
     for h in health["headsets"]:
         r = h["rates_hz"]
         btn = []
         for side, b in h["buttons"].items():
             pressed = [k for k in ("primary", "secondary", "menu", "axis_click") if b[k]]
-            btn.append(f"{side[0].upper()}: grip {b['grip']:.2f} trig {b['trigger']:.2f} axis {b['axis'][0]:+.2f},"
-                       f"{b['axis'][1]:+.2f} {' '.join(pressed)}")
-        rows.append({
-            "serial": h["serial"] or "(unidentified)", "address": h["address"], "app": h["app_version"],
-            "Hz": f"{r['frames']:.0f}", "head": f"{r['head']:.0f}", "ctrl": f"{r['controllers']:.0f}",
-            "hands": f"{r['hands']:.0f}/{r['hands_fresh']:.0f}", "body": f"{r['body']:.0f}", "trk": f"{r['trackers']:.0f}",
-            "age ms": "-" if h["frame_age_s"] is None else f"{h['frame_age_s'] * 1e3:.0f}",
-            "rtt ms": "-" if h["rtt_ms"] is None else f"{h['rtt_ms']:.1f}",
-            "buttons": " | ".join(btn),
-        })
+            btn.append(
+                f"{side[0].upper()}: grip {b['grip']:.2f} trig {b['trigger']:.2f} axis {b['axis'][0]:+.2f},"
+                f"{b['axis'][1]:+.2f} {' '.join(pressed)}"
+            )
+        rows.append(
+            {
+                "serial": h["serial"] or "(unidentified)",
+                "address": h["address"],
+                "app": h["app_version"],
+                "Hz": f"{r['frames']:.0f}",
+                "head": f"{r['head']:.0f}",
+                "ctrl": f"{r['controllers']:.0f}",
+                "hands": f"{r['hands']:.0f}/{r['hands_fresh']:.0f}",
+                "body": f"{r['body']:.0f}",
+                "trk": f"{r['trackers']:.0f}",
+                "age ms": "-" if h["frame_age_s"] is None else f"{h['frame_age_s'] * 1e3:.0f}",
+                "rtt ms": "-" if h["rtt_ms"] is None else f"{h['rtt_ms']:.1f}",
+                "buttons": " | ".join(btn),
+            }
+        )
     lines.append(format_table(rows) if rows else "(no headset connected: enter this PC's address in the app)")
     if health["bad_input"]:
         lines.append("bad input: " + ", ".join(f"{k} {v}" for k, v in health["bad_input"].items()))
@@ -207,13 +247,17 @@ def _add_xr_arguments(p: argparse.ArgumentParser) -> None:
     d.add_argument("--count", type=int, default=0, metavar="N", help="stop after N frames")
     d.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
     d.set_defaults(func=cmd_dump)
-    m = sub.add_parser("monitor", help="live view: headsets, serials, addresses, rates, frame age, RTT, buttons")
+    m = sub.add_parser(
+        "monitor", help="live view: headsets, serials, addresses, rates, frame age, RTT, buttons"
+    )
     _add_source_arguments(m)
     m.add_argument("--interval", type=float, default=0.5, help="refresh period in seconds")
     m.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
     m.add_argument("--once", action="store_true", help="print one screen and exit")
     m.set_defaults(func=cmd_monitor)
-    r = sub.add_parser("record", help="write an xrtk raw XR session log from a live headset (replay with type: replay)")
+    r = sub.add_parser(
+        "record", help="write an xrtk raw XR session log from a live headset (replay with type: replay)"
+    )
     _add_source_arguments(r)
     r.add_argument("--out", metavar="FILE", help="log file (default xr-session-<date>_<time>.jsonl)")
     r.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
@@ -246,14 +290,20 @@ def doctor_report(bind: str = "0.0.0.0", port: int = 63901) -> dict[str, Any]:
     import importlib.util
 
     return {
-        "addresses": [{"interface": i.name, "address": i.address, "broadcast": i.broadcast}
-                      for i in itfs if not i.loopback],
+        "addresses": [
+            {"interface": i.name, "address": i.address, "broadcast": i.broadcast}
+            for i in itfs
+            if not i.loopback
+        ],
         "loopback": [i.address for i in itfs if i.loopback],
         "tcp": {"bind": bind, "port": port, "free": ok, "detail": why},
         "discovery_port": DISCOVERY_PORT,
         "adb": shutil.which("adb"),
-        "wired": [f"adb reverse tcp:{port} tcp:{port}", "then enter 127.0.0.1 in the headset app",
-                  "(optionally bind: 127.0.0.1 so that only the USB link can connect)"],
+        "wired": [
+            f"adb reverse tcp:{port} tcp:{port}",
+            "then enter 127.0.0.1 in the headset app",
+            "(optionally bind: 127.0.0.1 so that only the USB link can connect)",
+        ],
         "xrobotoolkit_sdk": importlib.util.find_spec("xrobotoolkit_sdk") is not None,
     }
 
@@ -267,21 +317,33 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     if r["addresses"]:
         print("  Enter one of these addresses in the headset app (or pick it from its discovered list):")
         for a in r["addresses"]:
-            print(f"    {a['address']:<16} ({a['interface']}; discovery broadcast to {a['broadcast']}:{r['discovery_port']})")
+            print(
+                f"    {a['address']:<16} ({a['interface']}; discovery broadcast to {a['broadcast']}:{r['discovery_port']})"
+            )
     else:
         print("  No network interface with an IPv4 address besides loopback: use the wired link below.")
     t = r["tcp"]
-    state = "free" if t["free"] else f"NOT free ({t['detail']}): another XRoboToolkit PC service or xrtk is listening"
+    state = (
+        "free"
+        if t["free"]
+        else f"NOT free ({t['detail']}): another XRoboToolkit PC service or xrtk is listening"
+    )
     print(f"  TCP {t['bind']}:{t['port']}: {state}")
-    print(f"  Discovery: xrtk announces on UDP {r['discovery_port']} every 5 s (setting discovery: false turns it off)")
+    print(
+        f"  Discovery: xrtk announces on UDP {r['discovery_port']} every 5 s (setting discovery: false turns it off)"
+    )
     print("  Wired link (USB cable, no Wi-Fi needed):")
     for line in r["wired"]:
         print(f"    {line}")
     print(f"  adb: {r['adb'] or 'not found (install android-tools-adb / platform-tools for the wired link)'}")
-    print(f"  xrobotoolkit_sdk: {'installed' if r['xrobotoolkit_sdk'] else 'not installed'} "
-          "(needed only for type: xrobotoolkit-sdk; type: pico/quest need no PC service)")
-    print("  Security: the headset app cannot authenticate; use allow_serials / allow_addresses / bind "
-          "(docs/xr-protocol.md)")
+    print(
+        f"  xrobotoolkit_sdk: {'installed' if r['xrobotoolkit_sdk'] else 'not installed'} "
+        "(needed only for type: xrobotoolkit-sdk; type: pico/quest need no PC service)"
+    )
+    print(
+        "  Security: the headset app cannot authenticate; use allow_serials / allow_addresses / bind "
+        "(docs/xr-protocol.md)"
+    )
     return 0 if t["free"] else 1
 
 
@@ -311,7 +373,6 @@ def baseline_decode(payload: bytes):
     """The baseline: the straightforward decoder. Plain ``json.loads`` twice, ``split``/``float`` per pose
     and velocity string, numpy arrays, the same XRFrame out; no validation at all."""
     import numpy as np
-
     from xrtk.types import BodyState, ControllerState, HandState, HeadState, Pose, TrackerState, XRFrame
 
     obj = json.loads(json.loads(payload)["value"])
@@ -322,26 +383,60 @@ def baseline_decode(payload: bytes):
     def pose(s: str) -> Pose:
         return Pose.from_array(np.array(nums(s)))
 
-    f = XRFrame(input_mode=obj["Input"], app_focus=obj["appState"]["focus"], device_stamp_ns=obj["timeStampNs"],
-                predict_time_us=obj["predictTime"], source="baseline")
+    f = XRFrame(
+        input_mode=obj["Input"],
+        app_focus=obj["appState"]["focus"],
+        device_stamp_ns=obj["timeStampNs"],
+        predict_time_us=obj["predictTime"],
+        source="baseline",
+    )
     f.head = HeadState(pose(obj["Head"]["pose"]), obj["Head"]["status"])
     for side in ("left", "right"):
         c = obj["Controller"][side]
-        setattr(f, side, ControllerState(pose(c["pose"]), np.array([c["axisX"], c["axisY"]]), c["axisClick"],
-                                         c["grip"], c["trigger"], c["primaryButton"], c["secondaryButton"],
-                                         c["menuButton"]))
+        setattr(
+            f,
+            side,
+            ControllerState(
+                pose(c["pose"]),
+                np.array([c["axisX"], c["axisY"]]),
+                c["axisClick"],
+                c["grip"],
+                c["trigger"],
+                c["primaryButton"],
+                c["secondaryButton"],
+                c["menuButton"],
+            ),
+        )
         h = obj["Hand"][side + "Hand"]
         jl = h["HandJointLocations"]
-        setattr(f, side + "_hand", HandState(np.array([nums(j["p"]) for j in jl]),
-                                             np.array([int(j["s"]) for j in jl]), np.array([j["r"] for j in jl]),
-                                             bool(h["isActive"]), h["scale"], True, 0))
+        setattr(
+            f,
+            side + "_hand",
+            HandState(
+                np.array([nums(j["p"]) for j in jl]),
+                np.array([int(j["s"]) for j in jl]),
+                np.array([j["r"] for j in jl]),
+                bool(h["isActive"]),
+                h["scale"],
+                True,
+                0,
+            ),
+        )
     joints = obj["Body"]["joints"]
     va = np.array([nums(j["va"]) for j in joints])
     wva = np.array([nums(j["wva"]) for j in joints])
-    f.body = BodyState(np.array([nums(j["p"]) for j in joints]), va[:, :3], va[:, 3:], wva[:, :3], wva[:, 3:],
-                       np.array([j["t"] for j in joints]))
+    f.body = BodyState(
+        np.array([nums(j["p"]) for j in joints]),
+        va[:, :3],
+        va[:, 3:],
+        wva[:, :3],
+        wva[:, 3:],
+        np.array([j["t"] for j in joints]),
+    )
     for j in obj["Motion"]["joints"][: obj["Motion"]["len"]]:
-        f.trackers[j["sn"]] = TrackerState(j["sn"], pose(j["p"]), np.array(nums(j["va"])), np.array(nums(j["wva"])))
+        f.trackers[j["sn"]] = TrackerState(
+            j["sn"], pose(j["p"]), np.array(nums(j["va"])), np.array(nums(j["wva"]))
+        )
     return f
 
 
@@ -373,7 +468,8 @@ def _cpu_overhead_ns() -> float:
 
 def _load() -> str:
     try:
-        return "load average %.2f %.2f %.2f" % os.getloadavg()
+        a, b, c = os.getloadavg()
+        return f"load average {a:.2f} {b:.2f} {c:.2f}"
     except OSError:
         return ""
 
@@ -415,14 +511,33 @@ def bench_decode(n: int) -> list[dict[str, Any]]:
     cb = percentiles_us([x - over for x in c_base])
     size = len(payloads[0])
     return [
-        {"case": "decode full packet -> XRFrame (xrtk)", "bytes": size, "n": a["n"], "median_us": a["median_us"],
-         "p99_us": a["p99_us"], "cpu_median_us": ca["median_us"], "target": "median <= 60 us"},
-        {"case": "baseline json.loads x2 + split/float", "bytes": size, "n": b["n"], "median_us": b["median_us"],
-         "p99_us": b["p99_us"], "cpu_median_us": cb["median_us"], "target": ""},
-        {"case": "speed-up (baseline / xrtk, median)", "bytes": "", "n": "",
-         "median_us": round(b["median_us"] / a["median_us"], 2) if a["median_us"] else 0, "p99_us": "",
-         "cpu_median_us": round(cb["median_us"] / ca["median_us"], 2) if ca["median_us"] > 0 else 0,
-         "target": ">= 3x"},
+        {
+            "case": "decode full packet -> XRFrame (xrtk)",
+            "bytes": size,
+            "n": a["n"],
+            "median_us": a["median_us"],
+            "p99_us": a["p99_us"],
+            "cpu_median_us": ca["median_us"],
+            "target": "median <= 60 us",
+        },
+        {
+            "case": "baseline json.loads x2 + split/float",
+            "bytes": size,
+            "n": b["n"],
+            "median_us": b["median_us"],
+            "p99_us": b["p99_us"],
+            "cpu_median_us": cb["median_us"],
+            "target": "",
+        },
+        {
+            "case": "speed-up (baseline / xrtk, median)",
+            "bytes": "",
+            "n": "",
+            "median_us": round(b["median_us"] / a["median_us"], 2) if a["median_us"] else 0,
+            "p99_us": "",
+            "cpu_median_us": round(cb["median_us"] / ca["median_us"], 2) if ca["median_us"] > 0 else 0,
+            "target": ">= 3x",
+        },
     ]
 
 
@@ -440,8 +555,9 @@ def bench_e2e(seconds: float, rate_hz: float = 90.0) -> dict[str, Any]:
     def on_frame(serial: str, frame) -> None:
         published[frame.predict_time_us] = time.monotonic_ns()
 
-    srv = HeadsetServer(ServerSettings(bind="127.0.0.1", port=0, discovery=False, rtt_interval_s=0.0),
-                        on_frame=on_frame)
+    srv = HeadsetServer(
+        ServerSettings(bind="127.0.0.1", port=0, discovery=False, rtt_interval_s=0.0), on_frame=on_frame
+    )
     srv.start()
     sent: dict[float, int] = {}
     try:
@@ -465,9 +581,16 @@ def bench_e2e(seconds: float, rate_hz: float = 90.0) -> dict[str, Any]:
         if t_pub is not None:
             lat.append(t_pub - t_sent)
     s = percentiles_us(lat)
-    return {"case": f"end to end, loopback TCP, {rate_hz:g} Hz", "bytes": len(payloads[0]), "n": s["n"],
-            "median_us": s["median_us"], "p99_us": s["p99_us"], "target": "p99 < 1000 us",
-            "max_us": round(max(lat) / 1e3, 1) if lat else 0, "superseded": n - s["n"]}
+    return {
+        "case": f"end to end, loopback TCP, {rate_hz:g} Hz",
+        "bytes": len(payloads[0]),
+        "n": s["n"],
+        "median_us": s["median_us"],
+        "p99_us": s["p99_us"],
+        "target": "p99 < 1000 us",
+        "max_us": round(max(lat) / 1e3, 1) if lat else 0,
+        "superseded": n - s["n"],
+    }
 
 
 def run_bench(args: argparse.Namespace) -> dict[str, Any]:
@@ -478,22 +601,35 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     ok_ratio = rows[2]["median_us"] >= 3.0
     ok_e2e = e2e["p99_us"] < 1000.0
     notes = [
-        f"decode: CPU-time median {rows[0]['cpu_median_us']} us, "
-        f"{rows[2]['cpu_median_us']}x the baseline (CPU time leaves out time preempted by other jobs)",
-        f"decode: median {rows[0]['median_us']} us ({'meets' if ok_median else 'MISSES'} <= 60 us), "
-        f"{rows[2]['median_us']}x the baseline ({'meets' if ok_ratio else 'MISSES'} >= 3x)",
-        f"end to end: p99 {e2e['p99_us']} us, max {e2e['max_us']} us over {e2e['n']} frames "
-        f"({'meets' if ok_e2e else 'MISSES'} p99 < 1 ms); {e2e['superseded']} frames superseded by a newer one "
-        f"in the same read (latest-value: not decoded, so not timed)",
+        (
+            f"decode: CPU-time median {rows[0]['cpu_median_us']} us, "
+            f"{rows[2]['cpu_median_us']}x the baseline (CPU time leaves out time preempted by other jobs)"
+        ),
+        (
+            f"decode: median {rows[0]['median_us']} us ({'meets' if ok_median else 'MISSES'} <= 60 us), "
+            f"{rows[2]['median_us']}x the baseline ({'meets' if ok_ratio else 'MISSES'} >= 3x)"
+        ),
+        (
+            f"end to end: p99 {e2e['p99_us']} us, max {e2e['max_us']} us over {e2e['n']} frames "
+            f"({'meets' if ok_e2e else 'MISSES'} p99 < 1 ms); {e2e['superseded']} frames superseded by a newer one "
+            f"in the same read (latest-value: not decoded, so not timed)"
+        ),
         "full packet = head, 2 controllers, 2 hands x 26 joints, 24 body joints with velocities, 3 motion trackers",
     ]
-    return {"rows": rows, "columns": ["case", "bytes", "n", "median_us", "p99_us", "cpu_median_us", "target"],
-            "notes": notes, "machine": f"{_machine()}, {_load()}", "e2e": e2e}
+    return {
+        "rows": rows,
+        "columns": ["case", "bytes", "n", "median_us", "p99_us", "cpu_median_us", "target"],
+        "notes": notes,
+        "machine": f"{_machine()}, {_load()}",
+        "e2e": e2e,
+    }
 
 
 def _add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n", type=int, default=3000, help="decode calls per case (default 3000)")
-    p.add_argument("--seconds", type=float, default=5.0, help="length of the end-to-end run at 90 Hz (default 5 s)")
+    p.add_argument(
+        "--seconds", type=float, default=5.0, help="length of the end-to-end run at 90 Hz (default 5 s)"
+    )
 
 
 # ---- registration -------------------------------------------------------------------------------
@@ -502,14 +638,28 @@ def _add_bench_arguments(p: argparse.ArgumentParser) -> None:
 @hookimpl
 def xrtk_cli_commands() -> list[Command]:
     return [
-        Command("xr", "XRoboToolkit headsets: dump decoded frames, monitor the link, record a session",
-                _add_xr_arguments, lambda args: 2),
-        Command("doctor", "what to type into the headset, whether the ports are free, the wired-link recipe",
-                _add_doctor_arguments, cmd_doctor),
+        Command(
+            "xr",
+            "XRoboToolkit headsets: dump decoded frames, monitor the link, record a session",
+            _add_xr_arguments,
+            lambda args: 2,
+        ),
+        Command(
+            "doctor",
+            "what to type into the headset, whether the ports are free, the wired-link recipe",
+            _add_doctor_arguments,
+            cmd_doctor,
+        ),
     ]
 
 
 @hookimpl
 def xrtk_benchmarks() -> list[Benchmark]:
-    return [Benchmark("xr", "XRoboToolkit tracking decode vs json.loads+split/float; loopback end-to-end latency",
-                      run_bench, _add_bench_arguments)]
+    return [
+        Benchmark(
+            "xr",
+            "XRoboToolkit tracking decode vs json.loads+split/float; loopback end-to-end latency",
+            run_bench,
+            _add_bench_arguments,
+        )
+    ]

@@ -8,12 +8,23 @@ import threading
 import time
 
 import pytest
-
 from xrtk.cli import main
 from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame
 
-DUMP_KEYS = {"schema", "source", "serial", "seq", "timestamps", "input_mode", "app_focus", "head", "controllers",
-             "hands", "body", "trackers"}
+DUMP_KEYS = {
+    "schema",
+    "source",
+    "serial",
+    "seq",
+    "timestamps",
+    "input_mode",
+    "app_focus",
+    "head",
+    "controllers",
+    "hands",
+    "body",
+    "trackers",
+}
 
 
 def free_port() -> int:
@@ -26,6 +37,7 @@ def free_port() -> int:
 
 def headset_in_background(port: int, frames: int, serial: str = "CLI01", delay: float = 0.3):
     """Connects once the command listens, then sends ``frames`` tracking frames at ~100 Hz."""
+
     def run():
         end = time.monotonic() + 5
         while time.monotonic() < end:
@@ -54,17 +66,41 @@ def headset_in_background(port: int, frames: int, serial: str = "CLI01", delay: 
 def test_dump_live_headset(capsys):
     port = free_port()
     t = headset_in_background(port, 5)
-    rc = main(["xr", "dump", "--bind", "127.0.0.1", "--port", str(port), "--no-discovery", "--count", "3",
-               "--duration", "10"])
+    rc = main(
+        [
+            "xr",
+            "dump",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--no-discovery",
+            "--count",
+            "3",
+            "--duration",
+            "10",
+        ]
+    )
     t.join(5)
     assert rc == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert len(lines) == 3
     d = lines[0]
     assert set(d) == DUMP_KEYS and d["schema"] == 1 and d["serial"] == "CLI01" and d["source"] == "pico"
-    assert len(d["hands"]["left"]["joints"]) == 26 and len(d["body"]["joints"]) == 24 and len(d["trackers"]) == 3
-    assert set(d["controllers"]["left"]) == {"p", "q", "axis", "axis_click", "grip", "trigger", "primary",
-                                             "secondary", "menu"}
+    assert (
+        len(d["hands"]["left"]["joints"]) == 26 and len(d["body"]["joints"]) == 24 and len(d["trackers"]) == 3
+    )
+    assert set(d["controllers"]["left"]) == {
+        "p",
+        "q",
+        "axis",
+        "axis_click",
+        "grip",
+        "trigger",
+        "primary",
+        "secondary",
+        "menu",
+    }
     assert len(d["head"]["q"]) == 4 and d["timestamps"]["device_ns"] == full_frame(1.0).device_stamp_ns
     assert [x["seq"] for x in lines] == [1, 2, 3]
 
@@ -80,16 +116,32 @@ def test_record_then_replay(tmp_path, capsys):
     port = free_port()
     out = tmp_path / "rec.jsonl"
     t = headset_in_background(port, 4, serial="REC01")
-    rc = main(["xr", "record", "--bind", "127.0.0.1", "--port", str(port), "--no-discovery", "--out", str(out),
-               "--count", "4", "--duration", "10"])
+    rc = main(
+        [
+            "xr",
+            "record",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--no-discovery",
+            "--out",
+            str(out),
+            "--count",
+            "4",
+            "--duration",
+            "10",
+        ]
+    )
     t.join(5)
     assert rc == 0 and out.exists()
     assert "REC01" in out.read_text()
     capsys.readouterr()
     assert main(["xr", "dump", "--source", "replay", "--file", str(out)]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
-    assert [x["timestamps"]["predict_time_us"] for x in lines] == [full_frame(1.0 + k * 0.01).predict_time_us
-                                                                   for k in range(4)]
+    assert [x["timestamps"]["predict_time_us"] for x in lines] == [
+        full_frame(1.0 + k * 0.01).predict_time_us for k in range(4)
+    ]
 
 
 def test_monitor_once_and_render(capsys):
@@ -97,7 +149,9 @@ def test_monitor_once_and_render(capsys):
     from xrtk.devices.xrobotoolkit.server import HeadsetServer, ServerSettings
 
     port = free_port()
-    assert main(["xr", "monitor", "--bind", "127.0.0.1", "--port", str(port), "--no-discovery", "--once"]) == 0
+    assert (
+        main(["xr", "monitor", "--bind", "127.0.0.1", "--port", str(port), "--no-discovery", "--once"]) == 0
+    )
     assert "no headset connected" in capsys.readouterr().out
     srv = HeadsetServer(ServerSettings(bind="127.0.0.1", port=0, discovery=False, rtt_interval_s=0.05))
     srv.start()

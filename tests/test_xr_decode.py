@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
 from xrtk.devices.xrobotoolkit.emulator import full_frame
 from xrtk.devices.xrobotoolkit.encode import envelope, format_r, tracking_object, tracking_payload
@@ -38,7 +37,7 @@ def test_full_packet_every_field_round_trips():
     src = full_frame(2.5)
     payload = tracking_payload(src)
     assert 12_000 < len(payload) < 20_000
-    msg, dec = TrackingDecoder().decode_payload(payload, 777), None
+    msg = TrackingDecoder().decode_payload(payload, 777)
     assert msg.kind == "tracking"
     f = msg.frame
     tol = 1e-6  # poses travel as float32 text
@@ -50,11 +49,26 @@ def test_full_packet_every_field_round_trips():
     for side in ("left", "right"):
         a, b = f.controller(side), src.controller(side)
         assert np.allclose(a.pose.to_array(), b.pose.to_array(), atol=tol)
-        assert np.allclose(a.axis, b.axis) and a.grip == pytest.approx(b.grip) and a.trigger == pytest.approx(b.trigger)
-        assert (a.primary, a.secondary, a.menu, a.axis_click) == (b.primary, b.secondary, b.menu, b.axis_click)
+        assert (
+            np.allclose(a.axis, b.axis)
+            and a.grip == pytest.approx(b.grip)
+            and a.trigger == pytest.approx(b.trigger)
+        )
+        assert (a.primary, a.secondary, a.menu, a.axis_click) == (
+            b.primary,
+            b.secondary,
+            b.menu,
+            b.axis_click,
+        )
         ha, hb = f.hand(side), src.hand(side)
         assert ha.poses.shape == (HAND_JOINT_COUNT, 7) and np.allclose(ha.poses, hb.poses, atol=tol)
-        assert (ha.flags == 15).all() and np.allclose(ha.radii, 0.008) and ha.active and ha.scale == 1.0 and ha.fresh
+        assert (
+            (ha.flags == 15).all()
+            and np.allclose(ha.radii, 0.008)
+            and ha.active
+            and ha.scale == 1.0
+            and ha.fresh
+        )
     assert f.body.poses.shape == (BODY_JOINT_COUNT, 7) and np.allclose(f.body.poses, src.body.poses, atol=tol)
     for name in ("linear_velocity", "linear_acceleration", "angular_velocity", "angular_acceleration"):
         assert np.allclose(getattr(f.body, name), getattr(src.body, name), atol=1e-12), name
@@ -63,7 +77,9 @@ def test_full_packet_every_field_round_trips():
     for sn, t in src.trackers.items():
         g = f.trackers[sn]
         assert g.serial == sn and np.allclose(g.pose.to_array(), t.pose.to_array(), atol=tol)
-        assert np.allclose(g.velocity, t.velocity, atol=1e-6) and np.allclose(g.acceleration, t.acceleration, atol=1e-6)
+        assert np.allclose(g.velocity, t.velocity, atol=1e-6) and np.allclose(
+            g.acceleration, t.acceleration, atol=1e-6
+        )
 
 
 def test_decoded_arrays_are_writable():
@@ -73,15 +89,37 @@ def test_decoded_arrays_are_writable():
 
 
 def test_number_forms_the_app_writes():
-    obj = {"predictTime": 15.0, "appState": {"focus": False},
-           "Head": {"pose": "-0,0.5,-7.012766E-05,-0,0,0,1", "status": 1},
-           "Controller": {"left": {"axisX": -0.0, "axisY": 1.0, "axisClick": True, "grip": 1.0, "trigger": 0.0,
-                                   "primaryButton": True, "secondaryButton": False, "menuButton": True,
-                                   "pose": "1E-05,2.5E+00,-3,0.0,0.0,0.0,1.0"},
-                          "right": {"axisX": 0.200000002980232, "axisY": 0.0, "axisClick": False, "grip": 0.0,
-                                    "trigger": 1.0, "primaryButton": False, "secondaryButton": True,
-                                    "menuButton": False, "pose": POSE}},
-           "timeStampNs": 1733287634681000000, "Input": 2}
+    obj = {
+        "predictTime": 15.0,
+        "appState": {"focus": False},
+        "Head": {"pose": "-0,0.5,-7.012766E-05,-0,0,0,1", "status": 1},
+        "Controller": {
+            "left": {
+                "axisX": -0.0,
+                "axisY": 1.0,
+                "axisClick": True,
+                "grip": 1.0,
+                "trigger": 0.0,
+                "primaryButton": True,
+                "secondaryButton": False,
+                "menuButton": True,
+                "pose": "1E-05,2.5E+00,-3,0.0,0.0,0.0,1.0",
+            },
+            "right": {
+                "axisX": 0.200000002980232,
+                "axisY": 0.0,
+                "axisClick": False,
+                "grip": 0.0,
+                "trigger": 1.0,
+                "primaryButton": False,
+                "secondaryButton": True,
+                "menuButton": False,
+                "pose": POSE,
+            },
+        },
+        "timeStampNs": 1733287634681000000,
+        "Input": 2,
+    }
     msg, _ = decode(obj)
     f = msg.frame
     assert np.array_equal(f.head.pose.position, [0.0, 0.5, -7.012766e-05])
@@ -110,15 +148,24 @@ def test_sections_switched_off():
 
 
 def test_section_switched_back_on_moves_to_the_end_of_the_object():
-    obj = {"predictTime": 1.0, "timeStampNs": 9, "Input": 1, "appState": {"focus": True},
-           "Head": {"pose": POSE, "status": 3}}
+    obj = {
+        "predictTime": 1.0,
+        "timeStampNs": 9,
+        "Input": 1,
+        "appState": {"focus": True},
+        "Head": {"pose": POSE, "status": 3},
+    }
     msg, _ = decode(obj)
     assert msg.frame.head is not None and msg.frame.device_stamp_ns == 9
 
 
 def hand_side(pose: str = POSE, n: int = HAND_JOINT_COUNT, count: int | None = None, s: float = 15.0) -> dict:
-    return {"isActive": 1, "count": n if count is None else count, "scale": 1.0,
-            "HandJointLocations": [{"p": pose, "s": s, "r": 0.01} for _ in range(n)]}
+    return {
+        "isActive": 1,
+        "count": n if count is None else count,
+        "scale": 1.0,
+        "HandJointLocations": [{"p": pose, "s": s, "r": 0.01} for _ in range(n)],
+    }
 
 
 def test_stale_hand_data_is_marked_not_fresh():
@@ -143,8 +190,12 @@ def test_motion_entries_past_len_are_ignored():
 def test_body_va_wva_meaning():
     joints = [{"p": POSE, "t": i, "va": "1,2,3,4,5,6", "wva": "7,8,9,10,11,12"} for i in range(24)]
     f = decode({"Body": {"joints": joints}})[0].frame
-    assert np.array_equal(f.body.linear_velocity[0], [1, 2, 3]) and np.array_equal(f.body.linear_acceleration[0], [4, 5, 6])
-    assert np.array_equal(f.body.angular_velocity[5], [7, 8, 9]) and np.array_equal(f.body.angular_acceleration[5], [10, 11, 12])
+    assert np.array_equal(f.body.linear_velocity[0], [1, 2, 3]) and np.array_equal(
+        f.body.linear_acceleration[0], [4, 5, 6]
+    )
+    assert np.array_equal(f.body.angular_velocity[5], [7, 8, 9]) and np.array_equal(
+        f.body.angular_acceleration[5], [10, 11, 12]
+    )
     assert list(f.body.timestamps) == list(range(24))
 
 
@@ -153,7 +204,11 @@ def test_untracked_hand_joints_keep_their_flags_and_get_identity():
     side["HandJointLocations"][3] = {"p": "0,0,0,0,0,0,0", "s": 0.0, "r": 0.0}
     dec = TrackingDecoder()
     f = dec.decode_payload(wrap({"Hand": {"leftHand": side}}), 1).frame
-    assert f.left_hand is not None and f.left_hand.flags[3] == 0 and np.array_equal(f.left_hand.poses[3, 3:], [0, 0, 0, 1])
+    assert (
+        f.left_hand is not None
+        and f.left_hand.flags[3] == 0
+        and np.array_equal(f.left_hand.poses[3, 3:], [0, 0, 0, 1])
+    )
     assert dec.bad.snapshot() == {}
 
 
@@ -161,7 +216,11 @@ def test_other_functions_and_time_test():
     dec = TrackingDecoder()
     assert dec.decode_payload(b"timeTest").kind == "timeTest"
     m = dec.decode_payload(envelope("GetCameraParam", '{"resolution":"2048x1536"}').encode())
-    assert m.kind == "function" and m.function == "GetCameraParam" and json.loads(m.value)["resolution"] == "2048x1536"
+    assert (
+        m.kind == "function"
+        and m.function == "GetCameraParam"
+        and json.loads(m.value)["resolution"] == "2048x1536"
+    )
     assert dec.functions == {"GetCameraParam": 1}
 
 
@@ -238,7 +297,9 @@ def test_json_that_does_not_parse(caplog):
 
 def test_value_that_is_an_object_instead_of_a_string():
     dec = TrackingDecoder()
-    payload = json.dumps({"functionName": "Tracking", "value": {"Head": {"pose": POSE, "status": 3}}}).encode()
+    payload = json.dumps(
+        {"functionName": "Tracking", "value": {"Head": {"pose": POSE, "status": 3}}}
+    ).encode()
     assert dec.decode_payload(payload).kind == "bad"
     assert dec.bad.get("envelope") == 1
 
@@ -250,19 +311,34 @@ def test_section_of_the_wrong_type_is_refused():
     assert dec.bad.get("json") == 2
 
 
-@pytest.mark.parametrize("pose,kind", [
-    ("NaN,0,0,0,0,0,1", "nonfinite"), ("0,Infinity,0,0,0,0,1", "nonfinite"), ("0,0,0,0,0,0,-inf", "nonfinite"),
-    ("0,0,0,0,0,0", "bad_number"), ("0,0,0,0,0,0,1,1", "bad_number"), ("0,0,zero,0,0,0,1", "bad_number"),
-    ("", "bad_number"), ("0,0,0,0,0,0,1],[1", "bad_number"), ("true,0,0,0,0,0,1", "bad_number"),
-    ("null,0,0,0,0,0,1", "bad_number"), ('"0",0,0,0,0,0,1', "bad_number"), ("0,0,0,0,0,0,{}", "bad_number"),
-])
+@pytest.mark.parametrize(
+    "pose,kind",
+    [
+        ("NaN,0,0,0,0,0,1", "nonfinite"),
+        ("0,Infinity,0,0,0,0,1", "nonfinite"),
+        ("0,0,0,0,0,0,-inf", "nonfinite"),
+        ("0,0,0,0,0,0", "bad_number"),
+        ("0,0,0,0,0,0,1,1", "bad_number"),
+        ("0,0,zero,0,0,0,1", "bad_number"),
+        ("", "bad_number"),
+        ("0,0,0,0,0,0,1],[1", "bad_number"),
+        ("true,0,0,0,0,0,1", "bad_number"),
+        ("null,0,0,0,0,0,1", "bad_number"),
+        ('"0",0,0,0,0,0,1', "bad_number"),
+        ("0,0,0,0,0,0,{}", "bad_number"),
+    ],
+)
 def test_bad_pose_strings_drop_only_their_section(pose, kind):
     dec = TrackingDecoder()
-    obj = {"Head": {"pose": pose, "status": 3},
-           "Controller": {"left": {"pose": POSE}, "right": {"pose": "0.5,0,0,0,0,0,1"}}}
+    obj = {
+        "Head": {"pose": pose, "status": 3},
+        "Controller": {"left": {"pose": POSE}, "right": {"pose": "0.5,0,0,0,0,0,1"}},
+    }
     f = dec.decode_payload(wrap(obj)).frame
     assert f.head is None  # never a bad pose
-    assert np.allclose(f.left.pose.position, [0.1, -0.2, 0.3]) and np.allclose(f.right.pose.position, [0.5, 0, 0])
+    assert np.allclose(f.left.pose.position, [0.1, -0.2, 0.3]) and np.allclose(
+        f.right.pose.position, [0.5, 0, 0]
+    )
     assert dec.bad.snapshot() == {kind: 1}
 
 
@@ -284,8 +360,10 @@ def test_nan_in_body_velocity_drops_the_body_only():
 
 def test_non_unit_quaternions():
     dec = TrackingDecoder()
-    obj = {"Head": {"pose": "0,0,0,0,0,0,1.5"}, "Controller": {"left": {"pose": "0,0,0,0.5,0.5,0.5,0.5"},
-                                                              "right": {"pose": "0,0,0,0.1,0,0,0.9"}}}
+    obj = {
+        "Head": {"pose": "0,0,0,0,0,0,1.5"},
+        "Controller": {"left": {"pose": "0,0,0,0.5,0.5,0.5,0.5"}, "right": {"pose": "0,0,0,0.1,0,0,0.9"}},
+    }
     f = dec.decode_payload(wrap(obj)).frame
     assert f.head is None and f.right is None and f.left is not None  # 0.5^2 * 4 = 1: unit
     assert dec.bad.get("bad_quaternion") == 2
@@ -298,7 +376,9 @@ def test_non_unit_quaternions():
 @pytest.mark.parametrize("n,count", [(25, None), (27, None), (0, None), (26, 25)])
 def test_wrong_hand_joint_counts(n, count):
     dec = TrackingDecoder()
-    f = dec.decode_payload(wrap({"Hand": {"leftHand": hand_side(n=n, count=count), "rightHand": hand_side()}})).frame
+    f = dec.decode_payload(
+        wrap({"Hand": {"leftHand": hand_side(n=n, count=count), "rightHand": hand_side()}})
+    ).frame
     assert f.left_hand is None and f.right_hand is not None and dec.bad.get("joint_count") == 1
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from xrtk.devices.xrobotoolkit.discovery import discovery_frame
 from xrtk.devices.xrobotoolkit.framing import (
     CMD_CONNECT,
@@ -19,17 +18,25 @@ from xrtk.devices.xrobotoolkit.framing import (
 TS = 1733287634681  # the spec's example stamp (ms)
 
 # spec 2.4, byte for byte
-SPEC_CONNECT = bytes.fromhex("3F 19 0D 00 00 00 54 65 73 74 44 65 76 69 63 65 7C 2D 31 F9 66 FE 8F 93 01 00 00 A5")
+SPEC_CONNECT = bytes.fromhex(
+    "3F 19 0D 00 00 00 54 65 73 74 44 65 76 69 63 65 7C 2D 31 F9 66 FE 8F 93 01 00 00 A5"
+)
 SPEC_VERSION = bytes.fromhex(
-    "3F 6C 14 00 00 00 54 65 73 74 44 65 76 69 63 65 7C 31 2E 30 7C 31 2E 31 2E 31 F9 66 FE 8F 93 01 00 00 A5")
+    "3F 6C 14 00 00 00 54 65 73 74 44 65 76 69 63 65 7C 31 2E 30 7C 31 2E 31 2E 31 F9 66 FE 8F 93 01 00 00 A5"
+)
 SPEC_HEARTBEAT = bytes.fromhex("3F 23 0A 00 00 00 54 65 73 74 44 65 76 69 63 65 F9 66 FE 8F 93 01 00 00 A5")
 # spec 2.2
-SPEC_DISCOVERY = bytes.fromhex("CF 7E 0D 00 00 00 31 39 32 2E 31 36 38 2E 31 2E 31 30 30 D2 DE 4F 67 00 00 00 00 A5")
+SPEC_DISCOVERY = bytes.fromhex(
+    "CF 7E 0D 00 00 00 31 39 32 2E 31 36 38 2E 31 2E 31 30 30 D2 DE 4F 67 00 00 00 00 A5"
+)
 
 
 def test_encoder_reproduces_the_spec_bytes():
     assert encode_frame(CMD_CONNECT, "TestDevice|-1", head=HEAD_FROM_HEADSET, timestamp=TS) == SPEC_CONNECT
-    assert encode_frame(CMD_VERSION, "TestDevice|1.0|1.1.1", head=HEAD_FROM_HEADSET, timestamp=TS) == SPEC_VERSION
+    assert (
+        encode_frame(CMD_VERSION, "TestDevice|1.0|1.1.1", head=HEAD_FROM_HEADSET, timestamp=TS)
+        == SPEC_VERSION
+    )
     assert encode_frame(CMD_HEARTBEAT, "TestDevice", head=HEAD_FROM_HEADSET, timestamp=TS) == SPEC_HEARTBEAT
     assert encode_frame(0x7E, "192.168.1.100", timestamp=0x674FDED2) == SPEC_DISCOVERY
     d = discovery_frame("192.168.1.100")
@@ -47,7 +54,10 @@ def test_handshake_in_one_read():
     p = FrameParser()
     frames = p.feed(SPEC_CONNECT + SPEC_VERSION + SPEC_HEARTBEAT)
     assert [(f.cmd, f.payload) for f in frames] == [
-        (CMD_CONNECT, b"TestDevice|-1"), (CMD_VERSION, b"TestDevice|1.0|1.1.1"), (CMD_HEARTBEAT, b"TestDevice")]
+        (CMD_CONNECT, b"TestDevice|-1"),
+        (CMD_VERSION, b"TestDevice|1.0|1.1.1"),
+        (CMD_HEARTBEAT, b"TestDevice"),
+    ]
     assert all(f.timestamp == TS for f in frames)
     assert p.pending == 0 and p.junk_bytes == 0
 

@@ -9,14 +9,12 @@ import time
 
 import numpy as np
 import pytest
-
 from xrtk.devices.replay import LOG_FORMAT, ReplaySettings, ReplaySource, SessionLogWriter
 from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame
 from xrtk.devices.xrobotoolkit.encode import tracking_object, tracking_payload
 from xrtk.devices.xrobotoolkit.server import HeadsetServer, ServerSettings
 from xrtk.errors import DeviceError
 from xrtk.settings import from_dict
-
 
 _OPEN: list[ReplaySource] = []
 
@@ -59,8 +57,10 @@ def write_log(path, frames, spacing_ns=100_000_000, serial="PA01"):
 def test_log_written_from_a_live_headset_replays_every_frame(tmp_path):
     path = tmp_path / "session.jsonl"
     writer = SessionLogWriter(path, "pico")
-    srv = HeadsetServer(ServerSettings(bind="127.0.0.1", port=0, discovery=False, rtt_interval_s=0.0),
-                        on_raw=lambda sn, fr, ns: writer.write(sn, fr.cmd, fr.payload, fr.timestamp, ns))
+    srv = HeadsetServer(
+        ServerSettings(bind="127.0.0.1", port=0, discovery=False, rtt_interval_s=0.0),
+        on_raw=lambda sn, fr, ns: writer.write(sn, fr.cmd, fr.payload, fr.timestamp, ns),
+    )
     srv.start()
     sent = [full_frame(1.0 + 0.011 * k) for k in range(5)]
     try:
@@ -145,15 +145,20 @@ def test_serial_filter_in_a_multi_headset_log(tmp_path):
     w.write("A", 0x6D, tracking_payload(full_frame(1.0)), 0, w.t0_ns)
     w.write("B", 0x6D, tracking_payload(full_frame(2.0)), 0, w.t0_ns + 1)
     w.close()
-    assert [f.predict_time_us for f in replay(path, serial="B").frames_iter()] == [full_frame(2.0).predict_time_us]
+    assert [f.predict_time_us for f in replay(path, serial="B").frames_iter()] == [
+        full_frame(2.0).predict_time_us
+    ]
     assert [f.predict_time_us for f in replay(path).frames_iter()] == [full_frame(1.0).predict_time_us]
 
 
 def test_headset_data_collection_file(tmp_path):
     path = tmp_path / "trackingData_20250818_101500.txt"
-    camera = {"notice": "This is the timestamp and head pose information when obtaining the image for the first frame.",
-              "timeStampNs": 1755511200000000000, "cameraExtrinsics": "[1.0, 0.0]|[0.0, 1.0]",
-              "cameraIntrinsics": "[1.0, 2.0, 3.0, 4.0]"}
+    camera = {
+        "notice": "This is the timestamp and head pose information when obtaining the image for the first frame.",
+        "timeStampNs": 1755511200000000000,
+        "cameraExtrinsics": "[1.0, 0.0]|[0.0, 1.0]",
+        "cameraIntrinsics": "[1.0, 2.0, 3.0, 4.0]",
+    }
     frames = [full_frame(k * 0.011) for k in range(3)]
     for k, f in enumerate(frames):
         f.device_stamp_ns = 1755511200000000000 + k * 11_000_000
@@ -175,8 +180,17 @@ def test_bad_lines_are_counted_not_fatal(tmp_path):
     write_log(path, [full_frame(1.0)])
     with open(path, "a") as fh:
         fh.write("{broken\n")
-        fh.write(json.dumps({"t": 5, "serial": "PA01", "cmd": 109, "payload": "{\"functionName\":\"Tracking\","
-                                                                               "\"value\":\"{\\\"Head\\\":7}\"}"}) + "\n")
+        fh.write(
+            json.dumps(
+                {
+                    "t": 5,
+                    "serial": "PA01",
+                    "cmd": 109,
+                    "payload": '{"functionName":"Tracking","value":"{\\"Head\\":7}"}',
+                }
+            )
+            + "\n"
+        )
     src = replay(path)
     assert len(list(src.frames_iter())) == 1
     assert src.health()["bad_input"] == {"json": 2}
@@ -231,9 +245,12 @@ def test_shipped_pipelines_switch_source_by_one_line(name, path, xr_type):
     fields = {f.name for f in dataclasses.fields(reg.get("xr-source", xr_type).settings)}
     m = re.search(r"(?m)^xr:[ \t]*\n((?:[ \t]+[^\n]*\n?)+)", new)
     if m:
-        kept = [ln for ln in m.group(1).splitlines(keepends=True)
-                if not (mm := re.match(r"\s+(\w+):", ln)) or mm.group(1) == "type" or mm.group(1) in fields]
-        new = new[:m.start(1)] + "".join(kept) + new[m.end(1):]
+        kept = [
+            ln
+            for ln in m.group(1).splitlines(keepends=True)
+            if not (mm := re.match(r"\s+(\w+):", ln)) or mm.group(1) == "type" or mm.group(1) in fields
+        ]
+        new = new[: m.start(1)] + "".join(kept) + new[m.end(1) :]
     spec = load_pipeline(text=new, registry=reg, source=str(path))
     assert spec.xr.type == xr_type
     xr = spec.xr.record.factory(spec.xr.settings, None)  # constructs without touching the network

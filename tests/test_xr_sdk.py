@@ -8,7 +8,6 @@ import types
 
 import numpy as np
 import pytest
-
 from xrtk.devices.xr_sdk import XRSdkSettings, XRSdkSource
 from xrtk.errors import DeviceError, MissingDependencyError
 
@@ -85,10 +84,14 @@ def test_frames_from_the_sdk(sdk):
     assert f.source == "xrobotoolkit-sdk" and f.device_stamp_ns == sdk.state["ts"] and f.seq == 1
     assert np.allclose(f.head.pose.to_array(), POSE)
     assert f.left.primary and not f.left.secondary and f.left.axis_click and f.left.grip == 1.0
-    assert f.right.secondary and f.right.menu and f.right.trigger == 0.75 and f.right.axis.tolist() == [0.0, 0.5]
+    assert (
+        f.right.secondary and f.right.menu and f.right.trigger == 0.75 and f.right.axis.tolist() == [0.0, 0.5]
+    )
     assert f.left_hand.active and (f.left_hand.flags == 15).all() and not f.right_hand.active
     assert (f.right_hand.flags == 0).all()
-    assert np.array_equal(f.body.linear_velocity[0], [1, 2, 3]) and np.array_equal(f.body.angular_acceleration[0], [10, 11, 12])
+    assert np.array_equal(f.body.linear_velocity[0], [1, 2, 3]) and np.array_equal(
+        f.body.angular_acceleration[0], [10, 11, 12]
+    )
     assert list(f.trackers) == ["PC2310MLJ5050001"]
     assert src.latest() is f  # same SDK timestamp: same frame, nothing re-read
     sdk.state["ts"] += 11_000_000
@@ -106,9 +109,11 @@ def test_no_data_yet_means_no_frame(monkeypatch):
 
 
 def test_bad_values_from_the_sdk_are_dropped(monkeypatch):
-    m = fake_sdk(get_headset_pose=lambda: [float("nan")] + POSE[1:],
-                 get_left_controller_pose=lambda: [0, 0, 0, 0, 0, 0, 0],  # before the first message: zeros
-                 get_body_joints_pose=lambda: [list(POSE)] * 23)
+    m = fake_sdk(
+        get_headset_pose=lambda: [float("nan")] + POSE[1:],
+        get_left_controller_pose=lambda: [0, 0, 0, 0, 0, 0, 0],  # before the first message: zeros
+        get_body_joints_pose=lambda: [list(POSE)] * 23,
+    )
     monkeypatch.setitem(sys.modules, "xrobotoolkit_sdk", m)
     src = XRSdkSource(XRSdkSettings(), None)
     src.connect()

@@ -13,7 +13,6 @@ import time
 
 import numpy as np
 import pytest
-
 from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame, headset_frame
 from xrtk.devices.xrobotoolkit.encode import envelope, tracking_payload
 from xrtk.devices.xrobotoolkit.framing import CMD_CONTROL_JSON, CMD_STATE_JSON, HEAD_FROM_PC, FrameParser
@@ -21,9 +20,12 @@ from xrtk.devices.xrobotoolkit.server import ServerSettings
 from xrtk.devices.xrobotoolkit.source import PicoSource, QuestSource
 from xrtk.settings import from_dict
 
-SPEC_CONNECT = bytes.fromhex("3F 19 0D 00 00 00 54 65 73 74 44 65 76 69 63 65 7C 2D 31 F9 66 FE 8F 93 01 00 00 A5")
+SPEC_CONNECT = bytes.fromhex(
+    "3F 19 0D 00 00 00 54 65 73 74 44 65 76 69 63 65 7C 2D 31 F9 66 FE 8F 93 01 00 00 A5"
+)
 SPEC_VERSION = bytes.fromhex(
-    "3F 6C 14 00 00 00 54 65 73 74 44 65 76 69 63 65 7C 31 2E 30 7C 31 2E 31 2E 31 F9 66 FE 8F 93 01 00 00 A5")
+    "3F 6C 14 00 00 00 54 65 73 74 44 65 76 69 63 65 7C 31 2E 30 7C 31 2E 31 2E 31 F9 66 FE 8F 93 01 00 00 A5"
+)
 SPEC_HEARTBEAT = bytes.fromhex("3F 23 0A 00 00 00 54 65 73 74 44 65 76 69 63 65 F9 66 FE 8F 93 01 00 00 A5")
 
 
@@ -77,7 +79,7 @@ def closed_by_server(sock: socket.socket, timeout: float = 3.0) -> bool:
                 return True
     except (ConnectionResetError, BrokenPipeError):
         return True
-    except socket.timeout:
+    except TimeoutError:
         return False
 
 
@@ -101,7 +103,7 @@ def test_spec_handshake_heartbeat_and_tracking_split_and_coalesced(source):
     s.sendall(SPEC_CONNECT + SPEC_VERSION + SPEC_HEARTBEAT + track[:7000])
     time.sleep(0.02)
     for i in range(7000, len(track), 997):
-        s.sendall(track[i:i + 997])
+        s.sendall(track[i : i + 997])
     f = wait_for(src.latest)
     assert f is not None
     (hs,) = src.health()["headsets"]
@@ -116,7 +118,9 @@ def test_spec_handshake_heartbeat_and_tracking_split_and_coalesced(source):
     # three tracking frames coalesced into one write: the newest wins
     frames = [full_frame(3.0 + k * 0.011) for k in range(1, 4)]
     s.sendall(b"".join(tracking_frame_bytes(x) for x in frames))
-    f2 = wait_for(lambda: (g := src.latest()) is not None and g.predict_time_us == frames[-1].predict_time_us and g)
+    f2 = wait_for(
+        lambda: (g := src.latest()) is not None and g.predict_time_us == frames[-1].predict_time_us and g
+    )
     assert f2 and np.allclose(f2.right.pose.to_array(), frames[-1].right.pose.to_array(), atol=1e-6)
     assert src.health()["bad_input"] == {} or set(src.health()["bad_input"]) <= {"superseded"}
     s.close()
@@ -160,9 +164,13 @@ def test_same_serial_reconnecting_replaces_its_old_socket(source):
 
 def test_several_headsets_first_is_selected_by_default(source):
     src = source()
-    with HeadsetEmulator("127.0.0.1", src.port, serial="FIRST") as a, \
-            HeadsetEmulator("127.0.0.1", src.port, serial="SECOND") as b:
-        wait_for(lambda: len(src.health()["headsets"]) == 2 and all(h["serial"] for h in src.health()["headsets"]))
+    with (
+        HeadsetEmulator("127.0.0.1", src.port, serial="FIRST") as a,
+        HeadsetEmulator("127.0.0.1", src.port, serial="SECOND") as b,
+    ):
+        wait_for(
+            lambda: len(src.health()["headsets"]) == 2 and all(h["serial"] for h in src.health()["headsets"])
+        )
         fa, fb = full_frame(1.0), full_frame(2.0)
         b.send_tracking(fb)
         wait_for(lambda: src.server.latest("SECOND"))
@@ -174,8 +182,10 @@ def test_several_headsets_first_is_selected_by_default(source):
 
 def test_headset_selected_by_serial(source):
     src = source(serial="SECOND")
-    with HeadsetEmulator("127.0.0.1", src.port, serial="FIRST") as a, \
-            HeadsetEmulator("127.0.0.1", src.port, serial="SECOND") as b:
+    with (
+        HeadsetEmulator("127.0.0.1", src.port, serial="FIRST") as a,
+        HeadsetEmulator("127.0.0.1", src.port, serial="SECOND") as b,
+    ):
         a.send_tracking(full_frame(1.0))
         wait_for(lambda: src.server.latest("FIRST"))
         assert src.latest() is None
@@ -316,8 +326,16 @@ def test_bad_payloads_on_the_wire_never_reach_latest(source):
     with HeadsetEmulator("127.0.0.1", src.port) as hs:
         hs.send(headset_frame(CMD_STATE_JSON, b"\xff\xfe\xfd"))
         hs.send(headset_frame(CMD_STATE_JSON, b"{not json"))
-        hs.send(headset_frame(CMD_STATE_JSON, json.dumps({"functionName": "Tracking", "value": {"a": 1}}).encode()))
-        hs.send(headset_frame(CMD_STATE_JSON, envelope("Tracking", '{"Head":{"pose":"NaN,0,0,0,0,0,1"}}').encode()))
+        hs.send(
+            headset_frame(
+                CMD_STATE_JSON, json.dumps({"functionName": "Tracking", "value": {"a": 1}}).encode()
+            )
+        )
+        hs.send(
+            headset_frame(
+                CMD_STATE_JSON, envelope("Tracking", '{"Head":{"pose":"NaN,0,0,0,0,0,1"}}').encode()
+            )
+        )
         wait_for(lambda: len(src.health()["bad_input"]) >= 4)
         f = src.latest()
         assert f is None or f.head is None
@@ -341,11 +359,18 @@ def test_flood_of_2000_frames_per_second(source):
         assert time.monotonic() - t0 < 5.0
         last = full_frame(9.0)
         hs.send_tracking(last)
-        f = wait_for(lambda: (g := src.server.latest("FLOOD")) is not None and g.predict_time_us == last.predict_time_us)
+        f = wait_for(
+            lambda: (
+                (g := src.server.latest("FLOOD")) is not None and g.predict_time_us == last.predict_time_us
+            )
+        )
         assert f
         other.heartbeat()  # the other headset is still served
-        assert wait_for(lambda: any(h["serial"] == "QUIET" and h["heartbeat_age_s"] is not None
-                                    for h in src.health()["headsets"]))
+        assert wait_for(
+            lambda: any(
+                h["serial"] == "QUIET" and h["heartbeat_age_s"] is not None for h in src.health()["headsets"]
+            )
+        )
         h = next(x for x in src.health()["headsets"] if x["serial"] == "FLOOD")
         assert h["frames"] == 2000 + 1 + 2  # every frame parsed (decoded or superseded), plus the handshake
         bad = src.health()["bad_input"]
@@ -375,7 +400,10 @@ def test_send_control_json(source):
         fr = hs.wait_received(lambda fr: b"RequestVRCamera" in fr.payload)
         assert fr is not None and fr.cmd == 0x5F
         env = json.loads(fr.payload)
-        assert env["functionName"] == "RequestVRCamera" and json.loads(env["value"]) == {"on": 1, "port": 12345}
+        assert env["functionName"] == "RequestVRCamera" and json.loads(env["value"]) == {
+            "on": 1,
+            "port": 12345,
+        }
     with pytest.raises(ValueError, match="64497"):
         src.send_control("Big", "x" * 70000)
 
@@ -407,8 +435,12 @@ def test_discovery_announcement_aimed_at_loopback():
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(3.0)
     port = rx.getsockname()[1]
-    src = PicoSource(settings(discovery=True, discovery_port=port, discovery_targets=["127.0.0.1"],
-                              discovery_interval_s=0.1), None)
+    src = PicoSource(
+        settings(
+            discovery=True, discovery_port=port, discovery_targets=["127.0.0.1"], discovery_interval_s=0.1
+        ),
+        None,
+    )
     src.connect()
     try:
         data, _ = rx.recvfrom(2048)
@@ -418,4 +450,23 @@ def test_discovery_announcement_aimed_at_loopback():
         rx.close()
     assert data[0] == 0xCF and data[1] == 0x7E and data[-1] == 0xA5
     n = int.from_bytes(data[2:6], "little")
-    assert data[6:6 + n] == b"127.0.0.1" and len(data) == n + 15 and data2[1] == 0x7E
+    assert data[6 : 6 + n] == b"127.0.0.1" and len(data) == n + 15 and data2[1] == 0x7E
+
+
+def test_an_exception_while_handling_one_headset_does_not_stop_the_server(source):
+    src = source()
+    calls = []
+
+    def explode(serial, frame):
+        calls.append(serial)
+        if serial == "BOOM":
+            raise RuntimeError("consumer bug")
+
+    src.server.on_frame = explode
+    with HeadsetEmulator("127.0.0.1", src.port, serial="BOOM") as a:
+        a.send_tracking(full_frame())
+        assert closed_by_server(a.sock)
+    assert src.health()["bad_input"]["internal_error"] == 1 and src.server.running
+    with HeadsetEmulator("127.0.0.1", src.port, serial="FINE") as b:
+        b.send_tracking(full_frame())
+        assert wait_for(lambda: src.server.latest("FINE")) is not None

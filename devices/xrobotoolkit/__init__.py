@@ -19,8 +19,16 @@ def xrtk_xr_sources() -> list[Plugin]:
     from xrtk.devices.xrobotoolkit.source import PicoSource, QuestSource
 
     return [
-        Plugin("pico", PicoSource, ServerSettings,
-               "PICO headset running the XRoboToolkit app, connected directly over TCP 63901 (no PC service)"),
-        Plugin("quest", QuestSource, ServerSettings,
-               "Meta Quest running the XRoboToolkit Quest app, connected directly over TCP 63901 (no PC service)"),
+        Plugin(
+            "pico",
+            PicoSource,
+            ServerSettings,
+            "PICO headset running the XRoboToolkit app, connected directly over TCP 63901 (no PC service)",
+        ),
+        Plugin(
+            "quest",
+            QuestSource,
+            ServerSettings,
+            "Meta Quest running the XRoboToolkit Quest app, connected directly over TCP 63901 (no PC service)",
+        ),
     ]

@@ -26,8 +26,9 @@ KINDS: dict[str, str] = {
     "not_allowed": "connections refused by the address or serial allowlist",
     "connection_cap": "connections refused because max_connections were open",
     "ident_timeout": "connections closed because they did not identify in time",
-    "heartbeat_timeout": "headsets dropped after heartbeat_timeout_s without a heartbeat or any frame",
+    "heartbeat_timeout": "headsets dropped after heartbeat_timeout_s without a 0x23 heartbeat (tracking alone does not count)",
     "superseded": "tracking frames not decoded because a newer one arrived in the same read (latest-value)",
+    "internal_error": "exceptions inside xrtk while handling a headset (that socket is closed; a bug: please report)",
     "send_failed": "frames to a headset that could not be written (socket full or closed)",
 }
 
@@ -53,8 +54,13 @@ class BadInput:
         if first:
             level = logging.INFO if kind in QUIET else logging.WARNING
             what = KINDS.get(kind, kind)
-            self.log.log(level, "%s: %s%s (logged once; further ones are only counted)", self.prefix, what,
-                         f": {detail}" if detail else "")
+            self.log.log(
+                level,
+                "%s: %s%s (logged once; further ones are only counted)",
+                self.prefix,
+                what,
+                f": {detail}" if detail else "",
+            )
 
     def get(self, kind: str) -> int:
         return self.counts.get(kind, 0)

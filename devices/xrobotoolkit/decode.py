@@ -58,26 +58,26 @@ class _HandJoint(msgspec.Struct, gc=False):
 
 
 class _HandSide(msgspec.Struct, gc=False):
-    isActive: int = 0  # noqa: N815 - the app's key
+    isActive: int = 0
     count: int = -1
     scale: float = 1.0
-    HandJointLocations: list[_HandJoint] = []  # noqa: N815
+    HandJointLocations: list[_HandJoint] = []
 
 
 class _Hand(msgspec.Struct, gc=False):
-    leftHand: _HandSide | None = None  # noqa: N815
-    rightHand: _HandSide | None = None  # noqa: N815
+    leftHand: _HandSide | None = None
+    rightHand: _HandSide | None = None
 
 
 class _ControllerSide(msgspec.Struct, gc=False):
-    axisX: float = 0.0  # noqa: N815
-    axisY: float = 0.0  # noqa: N815
-    axisClick: bool = False  # noqa: N815
+    axisX: float = 0.0
+    axisY: float = 0.0
+    axisClick: bool = False
     grip: float = 0.0
     trigger: float = 0.0
-    primaryButton: bool = False  # noqa: N815
-    secondaryButton: bool = False  # noqa: N815
-    menuButton: bool = False  # noqa: N815
+    primaryButton: bool = False
+    secondaryButton: bool = False
+    menuButton: bool = False
     pose: str = ""
 
 
@@ -124,19 +124,19 @@ _HeadT, _ControllerT, _HandT, _BodyT, _MotionT = _Head, _Controller, _Hand, _Bod
 class TrackingObject(msgspec.Struct, gc=False):
     """The top-level tracking object (spec 3.2)."""
 
-    predictTime: float = 0.0  # noqa: N815
-    appState: _AppState | None = None  # noqa: N815
-    Head: _HeadT | None = None  # noqa: N815
-    Controller: _ControllerT | None = None  # noqa: N815
-    Hand: _HandT | None = None  # noqa: N815
-    Body: _BodyT | None = None  # noqa: N815
-    Motion: _MotionT | None = None  # noqa: N815
-    timeStampNs: int = 0  # noqa: N815
-    Input: int = 1  # noqa: N815
+    predictTime: float = 0.0
+    appState: _AppState | None = None
+    Head: _HeadT | None = None
+    Controller: _ControllerT | None = None
+    Hand: _HandT | None = None
+    Body: _BodyT | None = None
+    Motion: _MotionT | None = None
+    timeStampNs: int = 0
+    Input: int = 1
 
 
 class _Envelope(msgspec.Struct, gc=False):
-    functionName: str  # noqa: N815
+    functionName: str
     value: str
 
 
@@ -161,6 +161,7 @@ class Message:
 
 
 if _orjson is not None:
+
     def _loads_floats(text: str) -> list:
         if "u" in text or "a" in text:  # true / false / null would pass orjson (and true packs as 1.0)
             raise ValueError("not a number")
@@ -194,8 +195,8 @@ def _numbers(poses: list[str], vecs: list[str]) -> tuple[np.ndarray, np.ndarray]
         a = np.frombuffer(bytearray(struct.pack(f"{len(flat)}d", *flat)), dtype=np.float64)
     except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError, struct.error):
         return None
-    p = a[:8 * n].reshape(n, 8)
-    v = a[8 * n:].reshape(m, 7)
+    p = a[: 8 * n].reshape(n, 8)
+    v = a[8 * n :].reshape(m, 7)
     if not ((p[:, 7] == _SENTINEL).all() and (v[:, 6] == _SENTINEL).all()):
         return None
     return p[:, :7], v[:, :6]
@@ -254,7 +255,11 @@ class TrackingDecoder:
                 env = _orjson.loads(text)
             except _orjson.JSONDecodeError as exc:
                 return self._bad_envelope(text, exc)
-            if type(env) is not dict or type(env.get("functionName")) is not str or type(env.get("value")) is not str:
+            if (
+                type(env) is not dict
+                or type(env.get("functionName")) is not str
+                or type(env.get("value")) is not str
+            ):
                 return self._bad_envelope(text, ValueError("not a functionName/value envelope"))
             name, value = env["functionName"], env["value"]
         else:  # pragma: no cover
@@ -276,7 +281,9 @@ class TrackingDecoder:
             self.bad.add("json", f"payload is not JSON ({exc}): {text[:60]!r}")
             return Message("bad")
         if isinstance(obj, dict) and isinstance(obj.get("functionName"), str) and "value" in obj:
-            self.bad.add("envelope", f"{obj['functionName']}: value is a {type(obj['value']).__name__}, not a string")
+            self.bad.add(
+                "envelope", f"{obj['functionName']}: value is a {type(obj['value']).__name__}, not a string"
+            )
         else:
             self.bad.add("envelope", f"not a functionName/value envelope: {text[:60]!r}")
         return Message("bad")
@@ -336,7 +343,9 @@ class TrackingDecoder:
                 bad.add("joint_count", f"body: {len(jb)} joints")
                 body = None
             else:
-                sections.append((_BODY, "body", len(poses), BODY_JOINT_COUNT, len(vecs), 2 * BODY_JOINT_COUNT))
+                sections.append(
+                    (_BODY, "body", len(poses), BODY_JOINT_COUNT, len(vecs), 2 * BODY_JOINT_COUNT)
+                )
                 poses += [j.p for j in jb]
                 vecs += [j.va for j in jb]  # 24 va rows, then 24 wva rows
                 vecs += [j.wva for j in jb]
@@ -366,7 +375,9 @@ class TrackingDecoder:
         if flags:
             sr_ok = math.isfinite(sum(flags) + sum(radii)) and min(flags) >= 0.0 and max(flags) < 65536.0
             if sr_ok:
-                SR = np.frombuffer(bytearray(struct.pack(f"{2 * len(flags)}d", *flags, *radii)), dtype=np.float64)
+                SR = np.frombuffer(
+                    bytearray(struct.pack(f"{2 * len(flags)}d", *flags, *radii)), dtype=np.float64
+                )
                 SR = SR.reshape(2, -1, HAND_JOINT_COUNT).transpose(1, 0, 2)
             else:
                 SR = np.array([flags, radii]).reshape(2, -1, HAND_JOINT_COUNT).transpose(1, 0, 2).copy()
@@ -374,7 +385,7 @@ class TrackingDecoder:
         # ---- validation: finite everywhere, unit quaternions, sane scalars
         if not math.isfinite(float(P.sum()) + float(V.sum())):
             for _k, name, ps, pn, vs, vn in sections:
-                if not (np.isfinite(P[ps:ps + pn]).all() and np.isfinite(V[vs:vs + vn]).all()):
+                if not (np.isfinite(P[ps : ps + pn]).all() and np.isfinite(V[vs : vs + vn]).all()):
                     dropped.add(name if _k != _HAND else name + "_hand")
                     bad.add("nonfinite", name)
         for name, c in (("left", cl), ("right", cr)):
@@ -402,9 +413,15 @@ class TrackingDecoder:
                 self._check_quaternions(P, n2, sections, SR, dropped)
 
         # ---- the frame
-        frame = XRFrame(input_mode=t.Input, app_focus=t.appState.focus if t.appState is not None else True,
-                        device_stamp_ns=t.timeStampNs, predict_time_us=t.predictTime, recv_ns=recv_ns,
-                        seq=self.seq + 1, source=self.source)
+        frame = XRFrame(
+            input_mode=t.Input,
+            app_focus=t.appState.focus if t.appState is not None else True,
+            device_stamp_ns=t.timeStampNs,
+            predict_time_us=t.predictTime,
+            recv_ns=recv_ns,
+            seq=self.seq + 1,
+            source=self.source,
+        )
         self.seq += 1
         pos, quat = P[:, :3], P[:, 3:]
         for kind, name, ps, _pn, vs, _vn in sections:
@@ -417,8 +434,16 @@ class TrackingDecoder:
                 frame.head = HeadState(Pose(pos[ps], quat[ps]), head.status)  # type: ignore[union-attr]
             elif kind == _LEFT or kind == _RIGHT:
                 c = cl if kind == _LEFT else cr
-                cs = ControllerState(Pose(pos[ps], quat[ps]), np.array((c.axisX, c.axisY)), c.axisClick,  # type: ignore[union-attr]
-                                     c.grip, c.trigger, c.primaryButton, c.secondaryButton, c.menuButton)  # type: ignore[union-attr]
+                cs = ControllerState(
+                    Pose(pos[ps], quat[ps]),
+                    np.array((c.axisX, c.axisY)),
+                    c.axisClick,  # type: ignore[union-attr]
+                    c.grip,
+                    c.trigger,
+                    c.primaryButton,
+                    c.secondaryButton,
+                    c.menuButton,
+                )  # type: ignore[union-attr]
                 if kind == _LEFT:
                     frame.left = cs
                 else:
@@ -430,17 +455,32 @@ class TrackingDecoder:
                     self._prev_hand_text[side] = strs
                     self._prev_hand_ns[side] = recv_ns
                 assert SR is not None
-                h = HandState(P[ps:ps + HAND_JOINT_COUNT], SR[vs, 0].astype(np.int64), SR[vs, 1], bool(hs.isActive),
-                              hs.scale, fresh, self._prev_hand_ns.get(side, recv_ns))
+                h = HandState(
+                    P[ps : ps + HAND_JOINT_COUNT],
+                    SR[vs, 0].astype(np.int64),
+                    SR[vs, 1],
+                    bool(hs.isActive),
+                    hs.scale,
+                    fresh,
+                    self._prev_hand_ns.get(side, recv_ns),
+                )
                 if side == "left":
                     frame.left_hand = h
                 else:
                     frame.right_hand = h
             elif kind == _BODY:
-                lin = V[vs:vs + BODY_JOINT_COUNT]  # va = linear velocity + acceleration
-                ang = V[vs + BODY_JOINT_COUNT:vs + 2 * BODY_JOINT_COUNT]  # wva = angular velocity + acceleration
-                frame.body = BodyState(P[ps:ps + BODY_JOINT_COUNT], lin[:, :3], lin[:, 3:], ang[:, :3], ang[:, 3:],
-                                       _int64s([j.t for j in body.joints]))  # type: ignore[union-attr]
+                lin = V[vs : vs + BODY_JOINT_COUNT]  # va = linear velocity + acceleration
+                ang = V[
+                    vs + BODY_JOINT_COUNT : vs + 2 * BODY_JOINT_COUNT
+                ]  # wva = angular velocity + acceleration
+                frame.body = BodyState(
+                    P[ps : ps + BODY_JOINT_COUNT],
+                    lin[:, :3],
+                    lin[:, 3:],
+                    ang[:, :3],
+                    ang[:, 3:],
+                    _int64s([j.t for j in body.joints]),
+                )  # type: ignore[union-attr]
             else:  # a motion tracker: va = linear + angular velocity, wva = linear + angular acceleration
                 frame.trackers[name] = TrackerState(name, Pose(pos[ps], quat[ps]), V[vs], V[vs + 1])
         return frame
@@ -453,7 +493,7 @@ class TrackingDecoder:
             label = name + "_hand" if kind == _HAND else name
             ok = True
             rows_p = []
-            for s in poses[ps:ps + pn]:
+            for s in poses[ps : ps + pn]:
                 vals, why = _parse_one(s, 7)
                 if vals is None:
                     ok = False
@@ -462,7 +502,7 @@ class TrackingDecoder:
                 rows_p.append(vals)
             rows_v = []
             if ok:
-                for s in vecs[vs:vs + vn] if kind != _HAND else ():
+                for s in vecs[vs : vs + vn] if kind != _HAND else ():
                     vals, why = _parse_one(s, 6)
                     if vals is None:
                         ok = False
@@ -477,15 +517,16 @@ class TrackingDecoder:
             v_rows.extend(rows_v)
         return np.array(p_rows, dtype=float).reshape(-1, 7), np.array(v_rows, dtype=float).reshape(-1, 6)
 
-    def _check_quaternions(self, P: np.ndarray, n2: np.ndarray, sections: list, SR: np.ndarray | None,
-                           dropped: set[str]) -> None:
+    def _check_quaternions(
+        self, P: np.ndarray, n2: np.ndarray, sections: list, SR: np.ndarray | None, dropped: set[str]
+    ) -> None:
         norms = np.sqrt(n2)
         off = np.abs(norms - 1.0) > self.quat_tolerance
         for kind, name, ps, pn, vs, _vn in sections:
             label = name + "_hand" if kind == _HAND else name
-            if label in dropped or not off[ps:ps + pn].any():
+            if label in dropped or not off[ps : ps + pn].any():
                 continue
-            rows = ps + np.flatnonzero(off[ps:ps + pn])
+            rows = ps + np.flatnonzero(off[ps : ps + pn])
             if kind == _HAND and SR is not None:
                 flags = SR[vs, 0]
                 keep = []
@@ -527,15 +568,19 @@ def sanitize_frame(frame: XRFrame, bad: BadInput, quat_tolerance: float = 0.02) 
         frame.head = None
     for side in ("left", "right"):
         c = frame.controller(side)
-        if c is not None and not (pose_ok(side, c.pose.to_array()[None], 1)
-                                  and math.isfinite(float(c.grip) + float(c.trigger) + float(np.sum(c.axis)))):
+        if c is not None and not (
+            pose_ok(side, c.pose.to_array()[None], 1)
+            and math.isfinite(float(c.grip) + float(c.trigger) + float(np.sum(c.axis)))
+        ):
             setattr(frame, side, None)
         h = frame.hand(side)
         if h is not None and not pose_ok(f"{side}_hand", h.poses, HAND_JOINT_COUNT):
             setattr(frame, f"{side}_hand", None)
     b = frame.body
     if b is not None:
-        vel = np.concatenate([b.linear_velocity, b.linear_acceleration, b.angular_velocity, b.angular_acceleration], 1)
+        vel = np.concatenate(
+            [b.linear_velocity, b.linear_acceleration, b.angular_velocity, b.angular_acceleration], 1
+        )
         if not pose_ok("body", b.poses, BODY_JOINT_COUNT):
             frame.body = None
         elif vel.shape != (BODY_JOINT_COUNT, 12) or not np.isfinite(vel).all():
@@ -544,6 +589,7 @@ def sanitize_frame(frame: XRFrame, bad: BadInput, quat_tolerance: float = 0.02) 
     for sn in list(frame.trackers):
         t = frame.trackers[sn]
         if not pose_ok(f"tracker {sn}", t.pose.to_array()[None], 1) or not (
-                np.isfinite(t.velocity).all() and np.isfinite(t.acceleration).all()):
+            np.isfinite(t.velocity).all() and np.isfinite(t.acceleration).all()
+        ):
             del frame.trackers[sn]
     return frame

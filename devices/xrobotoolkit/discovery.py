@@ -79,8 +79,11 @@ def local_interfaces() -> list[Interface]:
     return [Interface(a, a, _slash24(a)) for a in sorted(addrs)]
 
 
-def announce_targets(interfaces: list[str] | tuple[str, ...] = (), targets: list[str] | tuple[str, ...] = (),
-                     advertise: str = "") -> list[tuple[str, str]]:
+def announce_targets(
+    interfaces: list[str] | tuple[str, ...] = (),
+    targets: list[str] | tuple[str, ...] = (),
+    advertise: str = "",
+) -> list[tuple[str, str]]:
     """(payload address, destination) pairs for one announcement round."""
     if targets:
         pairs = []
@@ -118,8 +121,13 @@ def discovery_frame(address: str) -> bytes:
 class Announcer:
     """Sends one 0x7E datagram per (address, destination) each time :meth:`announce` is called."""
 
-    def __init__(self, port: int = DISCOVERY_PORT, interfaces: list[str] | tuple[str, ...] = (),
-                 targets: list[str] | tuple[str, ...] = (), advertise: str = ""):
+    def __init__(
+        self,
+        port: int = DISCOVERY_PORT,
+        interfaces: list[str] | tuple[str, ...] = (),
+        targets: list[str] | tuple[str, ...] = (),
+        advertise: str = "",
+    ):
         self.port = port
         self.interfaces = tuple(interfaces)
         self.targets = tuple(targets)

@@ -12,7 +12,6 @@ import threading
 import time
 
 import numpy as np
-
 from xrtk.devices.xrobotoolkit.encode import tracking_payload
 from xrtk.devices.xrobotoolkit.framing import (
     CMD_CONNECT,
@@ -41,13 +40,21 @@ def full_frame(t: float = 1.234, seed: int = 1) -> XRFrame:
     f = SyntheticOperator(SyntheticSettings()).frame_at(t)
     rng = np.random.default_rng(seed)
     assert f.body is not None
-    for a in (f.body.linear_velocity, f.body.linear_acceleration, f.body.angular_velocity,
-              f.body.angular_acceleration):
+    for a in (
+        f.body.linear_velocity,
+        f.body.linear_acceleration,
+        f.body.angular_velocity,
+        f.body.angular_acceleration,
+    ):
         a[:] = rng.normal(size=a.shape) * 0.1
     f.body.timestamps[:] = 1733287634681000 + np.arange(24)
     sn = "PC2310SYNTH00003"
-    f.trackers[sn] = TrackerState(sn, Pose(np.array([0.1, -0.9, 0.1]), np.array([0.0, 0.0, 0.0, 1.0])),
-                                  rng.normal(size=6) * 0.1, rng.normal(size=6) * 0.1)
+    f.trackers[sn] = TrackerState(
+        sn,
+        Pose(np.array([0.1, -0.9, 0.1]), np.array([0.0, 0.0, 0.0, 1.0])),
+        rng.normal(size=6) * 0.1,
+        rng.normal(size=6) * 0.1,
+    )
     for tr in f.trackers.values():
         tr.velocity[:] = rng.normal(size=6) * 0.1
         tr.acceleration[:] = rng.normal(size=6) * 0.1
@@ -58,8 +65,14 @@ def full_frame(t: float = 1.234, seed: int = 1) -> XRFrame:
 class HeadsetEmulator:
     """A TCP client behaving like the XRoboToolkit app. Use as a context manager."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 63901, serial: str = "TestDevice",
-                 app_version: str = "1.1.1", answer_time_test: bool = True):
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 63901,
+        serial: str = "TestDevice",
+        app_version: str = "1.1.1",
+        answer_time_test: bool = True,
+    ):
         self.host, self.port = host, port
         self.serial = serial
         self.app_version = app_version
@@ -82,8 +95,10 @@ class HeadsetEmulator:
         return self
 
     def handshake(self) -> None:
-        self.send(headset_frame(CMD_CONNECT, f"{self.serial}|-1") +
-                  headset_frame(CMD_VERSION, f"{self.serial}|1.0|{self.app_version}"))
+        self.send(
+            headset_frame(CMD_CONNECT, f"{self.serial}|-1")
+            + headset_frame(CMD_VERSION, f"{self.serial}|1.0|{self.app_version}")
+        )
 
     def heartbeat(self) -> None:
         self.send(headset_frame(CMD_HEARTBEAT, self.serial))
@@ -105,7 +120,7 @@ class HeadsetEmulator:
         while not self._closed.is_set():
             try:
                 data = sock.recv(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -139,7 +154,7 @@ class HeadsetEmulator:
             self._reader.join(timeout=1.0)
         self.sock = None
 
-    def __enter__(self) -> HeadsetEmulator:
+    def __enter__(self) -> HeadsetEmulator:  # noqa: PYI034
         return self.connect()
 
     def __exit__(self, *exc: object) -> None:

@@ -12,7 +12,6 @@ import json
 import math
 
 import numpy as np
-
 from xrtk.types import XRFrame
 
 
@@ -36,7 +35,7 @@ def format_r(v: float, single: bool = True) -> str:
         if len(digits) <= exp + 1:
             text = digits + "0" * (exp + 1 - len(digits))
         else:
-            text = digits[: exp + 1] + "." + digits[exp + 1:]
+            text = digits[: exp + 1] + "." + digits[exp + 1 :]
     else:
         text = "0." + "0" * (-exp - 1) + digits
     return ("-" if neg else "") + text
@@ -45,13 +44,13 @@ def format_r(v: float, single: bool = True) -> str:
 def pose_string(a7: np.ndarray, exact: bool = True) -> str:
     """``x,y,z,qx,qy,qz,qw``; ``exact=False`` writes 9 significant digits (round-trips a float32), ~20x faster."""
     if not exact:
-        return ",".join(["%.9g" % x for x in a7])
+        return ",".join(["%.9g" % x for x in a7])  # noqa: UP031 - the fastest float formatting
     return ",".join(format_r(x) for x in a7)
 
 
 def _vec(values: np.ndarray, single: bool, exact: bool = True) -> str:
     if not exact:
-        return ",".join(["%.17g" % x for x in values])
+        return ",".join(["%.17g" % x for x in values])  # noqa: UP031
     return ",".join(format_r(x, single) for x in values)
 
 
@@ -65,7 +64,7 @@ def tracking_object(frame: XRFrame, *, hand_count: int | None = None, exact: boo
     Sections that are None / empty in the frame are left out, as when switched off in the app.
     ``exact=False`` trades the C#-style number text for speed (same values, other digits).
     """
-    ps = (lambda a: pose_string(a, exact))
+    ps = lambda a: pose_string(a, exact)
     obj: dict = {"predictTime": float(frame.predict_time_us), "appState": {"focus": bool(frame.app_focus)}}
     if frame.head is not None:
         obj["Head"] = {"pose": ps(frame.head.pose.to_array()), "status": int(frame.head.status)}
@@ -77,9 +76,14 @@ def tracking_object(frame: XRFrame, *, hand_count: int | None = None, exact: boo
 
                 c = ControllerState()
             ctrl[side] = {
-                "axisX": float(c.axis[0]), "axisY": float(c.axis[1]), "axisClick": bool(c.axis_click),
-                "grip": float(c.grip), "trigger": float(c.trigger), "primaryButton": bool(c.primary),
-                "secondaryButton": bool(c.secondary), "menuButton": bool(c.menu),
+                "axisX": float(c.axis[0]),
+                "axisY": float(c.axis[1]),
+                "axisClick": bool(c.axis_click),
+                "grip": float(c.grip),
+                "trigger": float(c.trigger),
+                "primaryButton": bool(c.primary),
+                "secondaryButton": bool(c.secondary),
+                "menuButton": bool(c.menu),
                 "pose": ps(c.pose.to_array()),
             }
         obj["Controller"] = ctrl
@@ -88,23 +92,44 @@ def tracking_object(frame: XRFrame, *, hand_count: int | None = None, exact: boo
         for key, h in (("leftHand", frame.left_hand), ("rightHand", frame.right_hand)):
             if h is None:
                 continue
-            joints = [{"p": ps(h.poses[i]), "s": float(h.flags[i]), "r": float(h.radii[i])}
-                      for i in range(h.poses.shape[0])]
-            hand[key] = {"isActive": 1 if h.active else 0, "count": hand_count if hand_count is not None else len(joints),
-                         "scale": float(h.scale), "HandJointLocations": joints}
+            joints = [
+                {"p": ps(h.poses[i]), "s": float(h.flags[i]), "r": float(h.radii[i])}
+                for i in range(h.poses.shape[0])
+            ]
+            hand[key] = {
+                "isActive": 1 if h.active else 0,
+                "count": hand_count if hand_count is not None else len(joints),
+                "scale": float(h.scale),
+                "HandJointLocations": joints,
+            }
         obj["Hand"] = hand
     if frame.body is not None:
         b = frame.body
-        obj["Body"] = {"joints": [
-            {"p": ps(b.poses[i]), "t": int(b.timestamps[i]),
-             "va": _vec(np.concatenate([b.linear_velocity[i], b.linear_acceleration[i]]), False, exact),
-             "wva": _vec(np.concatenate([b.angular_velocity[i], b.angular_acceleration[i]]), False, exact)}
-            for i in range(b.poses.shape[0])]}
+        obj["Body"] = {
+            "joints": [
+                {
+                    "p": ps(b.poses[i]),
+                    "t": int(b.timestamps[i]),
+                    "va": _vec(
+                        np.concatenate([b.linear_velocity[i], b.linear_acceleration[i]]), False, exact
+                    ),
+                    "wva": _vec(
+                        np.concatenate([b.angular_velocity[i], b.angular_acceleration[i]]), False, exact
+                    ),
+                }
+                for i in range(b.poses.shape[0])
+            ]
+        }
     if frame.trackers:
-        joints = [{"p": ps(t.pose.to_array()),
-                   "va": _vec(t.velocity, True, exact),
-                   "wva": _vec(t.acceleration, True, exact),
-                   "sn": t.serial} for t in frame.trackers.values()]
+        joints = [
+            {
+                "p": ps(t.pose.to_array()),
+                "va": _vec(t.velocity, True, exact),
+                "wva": _vec(t.acceleration, True, exact),
+                "sn": t.serial,
+            }
+            for t in frame.trackers.values()
+        ]
         obj["Motion"] = {"joints": joints, "len": len(joints)}
     obj["timeStampNs"] = int(frame.device_stamp_ns)
     obj["Input"] = int(frame.input_mode)

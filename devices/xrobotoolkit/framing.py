@@ -44,8 +44,16 @@ CMD_MEDIA_IP = 0x7F  # defined, unused
 
 #: commands a headset may send; anything else after a 0x3F is treated as junk while scanning
 HEADSET_COMMANDS = frozenset(
-    {CMD_CONNECT, CMD_BATTERY, CMD_SENSOR, CMD_HEARTBEAT, CMD_MONITOR_START, CMD_VERSION, CMD_STATE_JSON,
-     CMD_CUSTOM_TO_PC}
+    {
+        CMD_CONNECT,
+        CMD_BATTERY,
+        CMD_SENSOR,
+        CMD_HEARTBEAT,
+        CMD_MONITOR_START,
+        CMD_VERSION,
+        CMD_STATE_JSON,
+        CMD_CUSTOM_TO_PC,
+    }
 )
 IDENTIFYING_COMMANDS = frozenset({CMD_CONNECT, CMD_BATTERY, CMD_SENSOR})
 
@@ -56,7 +64,9 @@ HEADSET_MAX_PAYLOAD = 1024 * 63 - OVERHEAD
 DEFAULT_MAX_PAYLOAD = 256 * 1024
 
 
-def encode_frame(cmd: int, payload: bytes | str, *, head: int = HEAD_FROM_PC, timestamp: int | None = None) -> bytes:
+def encode_frame(
+    cmd: int, payload: bytes | str, *, head: int = HEAD_FROM_PC, timestamp: int | None = None
+) -> bytes:
     """One frame. ``timestamp`` defaults to Unix seconds for PC frames and Unix ms for headset frames."""
     if isinstance(payload, str):
         payload = payload.encode("utf-8")
@@ -83,11 +93,24 @@ class FrameParser:
     ``pending`` is the number of buffered bytes of an unfinished frame (truncated if the socket closes).
     """
 
-    __slots__ = ("max_payload", "head", "_buf", "frames", "junk_bytes", "bad_tail", "oversize", "unknown_cmd",
-                 "known")
+    __slots__ = (
+        "_buf",
+        "bad_tail",
+        "frames",
+        "head",
+        "junk_bytes",
+        "known",
+        "max_payload",
+        "oversize",
+        "unknown_cmd",
+    )
 
-    def __init__(self, max_payload: int = DEFAULT_MAX_PAYLOAD, head: int = HEAD_FROM_HEADSET,
-                 known_commands: frozenset[int] | None = HEADSET_COMMANDS):
+    def __init__(
+        self,
+        max_payload: int = DEFAULT_MAX_PAYLOAD,
+        head: int = HEAD_FROM_HEADSET,
+        known_commands: frozenset[int] | None = HEADSET_COMMANDS,
+    ):
         self.max_payload = int(max_payload)
         self.head = head
         self.known = known_commands
@@ -103,8 +126,13 @@ class FrameParser:
         return len(self._buf)
 
     def counters(self) -> dict[str, int]:
-        return {"frames": self.frames, "junk_bytes": self.junk_bytes, "bad_tail": self.bad_tail,
-                "oversize": self.oversize, "unknown_cmd": self.unknown_cmd}
+        return {
+            "frames": self.frames,
+            "junk_bytes": self.junk_bytes,
+            "bad_tail": self.bad_tail,
+            "oversize": self.oversize,
+            "unknown_cmd": self.unknown_cmd,
+        }
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
         """Add received bytes; return every frame completed by them (possibly none)."""
@@ -148,7 +176,7 @@ class FrameParser:
                 self.junk_bytes += 1
                 pos += 1
                 continue
-            payload = bytes(buf[pos + 6:pos + 6 + length])
+            payload = bytes(buf[pos + 6 : pos + 6 + length])
             (stamp,) = struct.unpack_from("<Q", buf, end - 9)
             out.append(Frame(cmd, payload, stamp))
             self.frames += 1

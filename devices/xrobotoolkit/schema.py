@@ -33,8 +33,11 @@ def frame_to_dict(frame: XRFrame, serial: str | None = None) -> dict[str, Any]:
         "source": frame.source,
         "serial": serial,
         "seq": frame.seq,
-        "timestamps": {"recv_ns": frame.recv_ns, "device_ns": frame.device_stamp_ns,
-                       "predict_time_us": frame.predict_time_us},
+        "timestamps": {
+            "recv_ns": frame.recv_ns,
+            "device_ns": frame.device_stamp_ns,
+            "predict_time_us": frame.predict_time_us,
+        },
         "input_mode": frame.input_mode,
         "app_focus": frame.app_focus,
         "head": None if frame.head is None else {**pose_dict(frame.head.pose), "status": frame.head.status},
@@ -45,26 +48,50 @@ def frame_to_dict(frame: XRFrame, serial: str | None = None) -> dict[str, Any]:
     }
     for side in ("left", "right"):
         c = frame.controller(side)
-        out["controllers"][side] = None if c is None else {
-            **pose_dict(c.pose), "axis": [_r(c.axis[0], 4), _r(c.axis[1], 4)], "axis_click": c.axis_click,
-            "grip": _r(c.grip, 4), "trigger": _r(c.trigger, 4), "primary": c.primary, "secondary": c.secondary,
-            "menu": c.menu,
-        }
+        out["controllers"][side] = (
+            None
+            if c is None
+            else {
+                **pose_dict(c.pose),
+                "axis": [_r(c.axis[0], 4), _r(c.axis[1], 4)],
+                "axis_click": c.axis_click,
+                "grip": _r(c.grip, 4),
+                "trigger": _r(c.trigger, 4),
+                "primary": c.primary,
+                "secondary": c.secondary,
+                "menu": c.menu,
+            }
+        )
         h = frame.hand(side)
-        out["hands"][side] = None if h is None else {
-            "active": h.active, "fresh": h.fresh, "updated_ns": h.updated_ns, "scale": _r(h.scale, 4),
-            "joints": _rows(h.poses), "flags": [int(x) for x in h.flags], "radii": [_r(x) for x in h.radii],
-        }
+        out["hands"][side] = (
+            None
+            if h is None
+            else {
+                "active": h.active,
+                "fresh": h.fresh,
+                "updated_ns": h.updated_ns,
+                "scale": _r(h.scale, 4),
+                "joints": _rows(h.poses),
+                "flags": [int(x) for x in h.flags],
+                "radii": [_r(x) for x in h.radii],
+            }
+        )
     if frame.body is not None:
         b = frame.body
-        out["body"] = {"joints": _rows(b.poses), "linear_velocity": _rows(b.linear_velocity),
-                       "linear_acceleration": _rows(b.linear_acceleration),
-                       "angular_velocity": _rows(b.angular_velocity),
-                       "angular_acceleration": _rows(b.angular_acceleration),
-                       "timestamps": [int(x) for x in b.timestamps]}
+        out["body"] = {
+            "joints": _rows(b.poses),
+            "linear_velocity": _rows(b.linear_velocity),
+            "linear_acceleration": _rows(b.linear_acceleration),
+            "angular_velocity": _rows(b.angular_velocity),
+            "angular_acceleration": _rows(b.angular_acceleration),
+            "timestamps": [int(x) for x in b.timestamps],
+        }
     for sn, t in frame.trackers.items():
-        out["trackers"][sn] = {**pose_dict(t.pose), "velocity": [_r(x) for x in t.velocity],
-                               "acceleration": [_r(x) for x in t.acceleration]}
+        out["trackers"][sn] = {
+            **pose_dict(t.pose),
+            "velocity": [_r(x) for x in t.velocity],
+            "acceleration": [_r(x) for x in t.acceleration],
+        }
     return out
 
 

@@ -21,8 +21,9 @@ import selectors
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from xrtk.devices.xrobotoolkit.badinput import BadInput
 from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
@@ -55,37 +56,90 @@ SECTIONS = ("frames", "head", "controllers", "hands", "hands_fresh", "body", "tr
 class ServerSettings:
     """Settings of the headset link (shared by the ``pico`` and ``quest`` XR sources). Times in seconds."""
 
-    bind: str = field(default="0.0.0.0", metadata={"doc": "address to listen on (0.0.0.0 = every interface; "
-                                                          "127.0.0.1 with adb reverse for a USB link)"})
-    port: int = field(default=TCP_PORT, metadata={"doc": "TCP port the headset app connects to (fixed 63901 in the app; "
-                                                         "0 = ephemeral, for tests)", "min": 0, "max": 65535})
-    serial: str = field(default="", metadata={"doc": "headset serial to use when several connect (empty: the first)"})
-    allow_serials: list[str] = field(default_factory=list, metadata={
-        "doc": "only these headset serials are accepted (empty: any)"})
-    allow_addresses: list[str] = field(default_factory=list, metadata={
-        "doc": "only connections from these IPs or CIDR networks are accepted (empty: any)"})
-    max_connections: int = field(default=4, metadata={"doc": "open sockets at most; more are refused", "min": 1})
-    max_frame_bytes: int = field(default=DEFAULT_MAX_PAYLOAD, metadata={
-        "doc": "largest accepted payload; a longer length field is treated as junk", "min": 64})
-    identify_timeout_s: float = field(default=10.0, metadata={
-        "doc": "close a socket that has not sent its 0x19 identification by then", "min": 0.01})
-    heartbeat_timeout_s: float = field(default=25.0, metadata={
-        "doc": "drop a headset without a 0x23 heartbeat for this long (the app sends one every 10 s)", "min": 0.01})
-    rtt_interval_s: float = field(default=1.0, metadata={
-        "doc": "send the timeTest probe this often to measure the link round trip (0 = never)", "min": 0.0})
-    discovery: bool = field(default=True, metadata={
-        "doc": "announce this PC's address to headsets (UDP broadcast 0x7E to port 29888 every discovery_interval_s)"})
-    discovery_interval_s: float = field(default=5.0, metadata={"doc": "seconds between announcements", "min": 0.1})
-    discovery_port: int = field(default=DISCOVERY_PORT, metadata={"doc": "UDP port headsets listen on", "min": 1,
-                                                                  "max": 65535})
-    discovery_interfaces: list[str] = field(default_factory=list, metadata={
-        "doc": "announce only on these interfaces (names or addresses; empty: every non-loopback IPv4 interface)"})
-    discovery_targets: list[str] = field(default_factory=list, metadata={
-        "doc": "send announcements to these addresses instead of the interfaces' broadcast addresses"})
-    advertise_address: str = field(default="", metadata={
-        "doc": "address to announce (empty: each interface's own address)"})
-    quat_tolerance: float = field(default=0.02, metadata={
-        "doc": "allowed deviation of a quaternion's norm from 1; beyond it the pose is dropped", "min": 0.0})
+    bind: str = field(
+        default="0.0.0.0",
+        metadata={
+            "doc": "address to listen on (0.0.0.0 = every interface; "
+            "127.0.0.1 with adb reverse for a USB link)"
+        },
+    )
+    port: int = field(
+        default=TCP_PORT,
+        metadata={
+            "doc": "TCP port the headset app connects to (fixed 63901 in the app; 0 = ephemeral, for tests)",
+            "min": 0,
+            "max": 65535,
+        },
+    )
+    serial: str = field(
+        default="", metadata={"doc": "headset serial to use when several connect (empty: the first)"}
+    )
+    allow_serials: list[str] = field(
+        default_factory=list, metadata={"doc": "only these headset serials are accepted (empty: any)"}
+    )
+    allow_addresses: list[str] = field(
+        default_factory=list,
+        metadata={"doc": "only connections from these IPs or CIDR networks are accepted (empty: any)"},
+    )
+    max_connections: int = field(
+        default=4, metadata={"doc": "open sockets at most; more are refused", "min": 1}
+    )
+    max_frame_bytes: int = field(
+        default=DEFAULT_MAX_PAYLOAD,
+        metadata={"doc": "largest accepted payload; a longer length field is treated as junk", "min": 64},
+    )
+    identify_timeout_s: float = field(
+        default=10.0,
+        metadata={"doc": "close a socket that has not sent its 0x19 identification by then", "min": 0.01},
+    )
+    heartbeat_timeout_s: float = field(
+        default=25.0,
+        metadata={
+            "doc": "drop a headset without a 0x23 heartbeat for this long (the app sends one every 10 s)",
+            "min": 0.01,
+        },
+    )
+    rtt_interval_s: float = field(
+        default=1.0,
+        metadata={
+            "doc": "send the timeTest probe this often to measure the link round trip (0 = never)",
+            "min": 0.0,
+        },
+    )
+    discovery: bool = field(
+        default=True,
+        metadata={
+            "doc": "announce this PC's address to headsets (UDP broadcast 0x7E to port 29888 every discovery_interval_s)"
+        },
+    )
+    discovery_interval_s: float = field(
+        default=5.0, metadata={"doc": "seconds between announcements", "min": 0.1}
+    )
+    discovery_port: int = field(
+        default=DISCOVERY_PORT, metadata={"doc": "UDP port headsets listen on", "min": 1, "max": 65535}
+    )
+    discovery_interfaces: list[str] = field(
+        default_factory=list,
+        metadata={
+            "doc": "announce only on these interfaces (names or addresses; empty: every non-loopback IPv4 interface)"
+        },
+    )
+    discovery_targets: list[str] = field(
+        default_factory=list,
+        metadata={
+            "doc": "send announcements to these addresses instead of the interfaces' broadcast addresses"
+        },
+    )
+    advertise_address: str = field(
+        default="", metadata={"doc": "address to announce (empty: each interface's own address)"}
+    )
+    quat_tolerance: float = field(
+        default=0.02,
+        metadata={
+            "doc": "allowed deviation of a quaternion's norm from 1; beyond it the pose is dropped",
+            "min": 0.0,
+        },
+    )
 
     def __post_init__(self) -> None:
         for a in self.allow_addresses:
@@ -107,11 +161,23 @@ class DeviceProfile:
     notes: str = ""
 
 
-PICO = DeviceProfile("pico", "PICO 4 Ultra (XRoboToolkit app)", "display time (us)", True, True,
-                     "Body and Motion sections need PICO Motion Trackers")
-QUEST = DeviceProfile("quest", "Meta Quest 3 (XRoboToolkit Quest app)", "Unity time since app start (us)", False, False,
-                      "hand flags are 15.0 or 0.0, radii 0.0; no Body/Motion sections; poses converted to "
-                      "PICO's right-handed frame by the app")
+PICO = DeviceProfile(
+    "pico",
+    "PICO 4 Ultra (XRoboToolkit app)",
+    "display time (us)",
+    True,
+    True,
+    "Body and Motion sections need PICO Motion Trackers",
+)
+QUEST = DeviceProfile(
+    "quest",
+    "Meta Quest 3 (XRoboToolkit Quest app)",
+    "Unity time since app start (us)",
+    False,
+    False,
+    "hand flags are 15.0 or 0.0, radii 0.0; no Body/Motion sections; poses converted to "
+    "PICO's right-handed frame by the app",
+)
 
 
 class _Rates:
@@ -155,8 +221,9 @@ class _Rates:
 class Connection:
     """One headset socket and what is known about it."""
 
-    def __init__(self, sock: socket.socket, addr: tuple[str, int], settings: ServerSettings, bad: BadInput,
-                 source: str):
+    def __init__(
+        self, sock: socket.socket, addr: tuple[str, int], settings: ServerSettings, bad: BadInput, source: str
+    ):
         self.sock = sock
         self.addr = addr
         self.parser = FrameParser(settings.max_frame_bytes)
@@ -194,16 +261,30 @@ class Connection:
             for side in ("left", "right"):
                 c = f.controller(side)
                 if c is not None:
-                    buttons[side] = {"grip": round(c.grip, 2), "trigger": round(c.trigger, 2), "primary": c.primary,
-                                     "secondary": c.secondary, "menu": c.menu, "axis_click": c.axis_click,
-                                     "axis": [round(float(c.axis[0]), 2), round(float(c.axis[1]), 2)]}
+                    buttons[side] = {
+                        "grip": round(c.grip, 2),
+                        "trigger": round(c.trigger, 2),
+                        "primary": c.primary,
+                        "secondary": c.secondary,
+                        "menu": c.menu,
+                        "axis_click": c.axis_click,
+                        "axis": [round(float(c.axis[0]), 2), round(float(c.axis[1]), 2)],
+                    }
         return {
-            "serial": self.serial, "address": f"{self.addr[0]}:{self.addr[1]}", "app_version": self.app_version,
-            "connected_s": round(now - self.accepted, 1), "frames": self.frames_in, "tracking_frames": self.tracking,
-            "rates_hz": dict(self.rates.rates), "frame_age_s": age,
+            "serial": self.serial,
+            "address": f"{self.addr[0]}:{self.addr[1]}",
+            "app_version": self.app_version,
+            "connected_s": round(now - self.accepted, 1),
+            "frames": self.frames_in,
+            "tracking_frames": self.tracking,
+            "rates_hz": dict(self.rates.rates),
+            "frame_age_s": age,
             "heartbeat_age_s": round(now - self.last_heartbeat, 1) if self.last_heartbeat else None,
-            "rtt_ms": self.rtt_ms, "rtt_min_ms": self.rtt_min_ms, "rtt_max_ms": self.rtt_max_ms,
-            "input_mode": f.input_mode if f is not None else None, "buttons": buttons,
+            "rtt_ms": self.rtt_ms,
+            "rtt_min_ms": self.rtt_min_ms,
+            "rtt_max_ms": self.rtt_max_ms,
+            "input_mode": f.input_mode if f is not None else None,
+            "buttons": buttons,
             "functions": dict(self.decoder.functions),
         }
 
@@ -216,9 +297,14 @@ class HeadsetServer:
     for every frame received from an identified headset (``xrtk xr record`` uses it).
     """
 
-    def __init__(self, settings: ServerSettings, profile: DeviceProfile = PICO, bad: BadInput | None = None,
-                 on_frame: Callable[[str, XRFrame], None] | None = None,
-                 on_raw: Callable[[str, Frame, int], None] | None = None):
+    def __init__(
+        self,
+        settings: ServerSettings,
+        profile: DeviceProfile = PICO,
+        bad: BadInput | None = None,
+        on_frame: Callable[[str, XRFrame], None] | None = None,
+        on_raw: Callable[[str, Frame, int], None] | None = None,
+    ):
         self.settings = settings
         self.profile = profile
         self.bad = bad or BadInput(prefix=f"{profile.name} source")
@@ -255,8 +341,10 @@ class HeadsetServer:
             lsock.bind((s.bind, s.port))
         except OSError as exc:
             lsock.close()
-            raise DeviceError(f"{self.profile.name}: cannot listen on {s.bind}:{s.port}: {exc.strerror or exc} "
-                              f"(is another XRoboToolkit service or xrtk running? `xrtk doctor` checks the ports)") from None
+            raise DeviceError(
+                f"{self.profile.name}: cannot listen on {s.bind}:{s.port}: {exc.strerror or exc} "
+                f"(is another XRoboToolkit service or xrtk running? `xrtk doctor` checks the ports)"
+            ) from None
         lsock.listen(16)
         lsock.setblocking(False)
         self._lsock = lsock
@@ -269,16 +357,24 @@ class HeadsetServer:
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
         if s.discovery:
             try:
-                self._announcer = Announcer(s.discovery_port, s.discovery_interfaces, s.discovery_targets,
-                                            s.advertise_address)
+                self._announcer = Announcer(
+                    s.discovery_port, s.discovery_interfaces, s.discovery_targets, s.advertise_address
+                )
             except OSError as exc:
                 log.warning("%s: discovery disabled: %s", self.profile.name, exc)
         self._stop.clear()
         self.started = time.monotonic()
-        self._thread = threading.Thread(target=self._run, name=f"xrtk-{self.profile.name}-server", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run, name=f"xrtk-{self.profile.name}-server", daemon=True
+        )
         self._thread.start()
-        log.info("%s: listening on %s:%d%s", self.profile.name, s.bind, self.port,
-                 " (discovery on)" if self._announcer else "")
+        log.info(
+            "%s: listening on %s:%d%s",
+            self.profile.name,
+            s.bind,
+            self.port,
+            " (discovery on)" if self._announcer else "",
+        )
 
     def stop(self) -> None:
         self._stop.set()
@@ -334,20 +430,31 @@ class HeadsetServer:
         """
         payload = envelope(function_name, value).encode("utf-8")
         if len(payload) > HEADSET_MAX_PAYLOAD:
-            raise ValueError(f"control JSON of {len(payload)} bytes exceeds the headset's {HEADSET_MAX_PAYLOAD}-byte limit")
+            raise ValueError(
+                f"control JSON of {len(payload)} bytes exceeds the headset's {HEADSET_MAX_PAYLOAD}-byte limit"
+            )
         with self._outq_lock:
             self._outq.append((serial, encode_frame(CMD_CONTROL_JSON, payload)))
         self._wake()
 
     def health(self) -> dict[str, Any]:
         return {
-            "profile": self.profile.name, "listen": f"{self.settings.bind}:{self.port}",
-            "selected": self.selected_serial(), "headsets": self.headsets(),
-            "accepted": self.accepted, "refused": self.refused, "replaced": self.replaced,
-            "disconnects": self.disconnects, "bad_input": self.bad.snapshot(),
-            "discovery": None if self._announcer is None else {
-                "sent": self._announcer.sent, "errors": self._announcer.errors,
-                "last": [f"{a} -> {d}:{self._announcer.port}" for a, d in self._announcer.last_round]},
+            "profile": self.profile.name,
+            "listen": f"{self.settings.bind}:{self.port}",
+            "selected": self.selected_serial(),
+            "headsets": self.headsets(),
+            "accepted": self.accepted,
+            "refused": self.refused,
+            "replaced": self.replaced,
+            "disconnects": self.disconnects,
+            "bad_input": self.bad.snapshot(),
+            "discovery": None
+            if self._announcer is None
+            else {
+                "sent": self._announcer.sent,
+                "errors": self._announcer.errors,
+                "last": [f"{a} -> {d}:{self._announcer.port}" for a, d in self._announcer.last_round],
+            },
         }
 
     # -- the thread ----------------------------------------------------------------------------
@@ -379,15 +486,24 @@ class HeadsetServer:
                         pass
                 else:
                     conn = key.data
-                    if _mask & selectors.EVENT_READ:
-                        self._read(conn)
-                    if _mask & selectors.EVENT_WRITE and not conn.closed:
-                        self._flush(conn)
-            self._drain_outq()
-            now = time.monotonic()
-            if now >= next_timer:
-                self._timers(now)
-                next_timer = now + 0.05
+                    try:
+                        if _mask & selectors.EVENT_READ:
+                            self._read(conn)
+                        if _mask & selectors.EVENT_WRITE and not conn.closed:
+                            self._flush(conn)
+                    except Exception as exc:
+                        self.bad.add("internal_error", f"{type(exc).__name__}: {exc}")
+                        log.debug("%s: error handling %s", self.profile.name, conn.addr, exc_info=True)
+                        self._close(conn, f"internal error: {type(exc).__name__}: {exc}")
+            try:
+                self._drain_outq()
+                now = time.monotonic()
+                if now >= next_timer:
+                    self._timers(now)
+                    next_timer = now + 0.05
+            except Exception as exc:
+                self.bad.add("internal_error", f"{type(exc).__name__}: {exc}")
+                log.debug("%s: timer error", self.profile.name, exc_info=True)
 
     def _accept(self) -> None:
         assert self._lsock is not None
@@ -511,7 +627,9 @@ class HeadsetServer:
         old = self._by_serial.get(sn)
         if old is not None and old is not conn:
             self.replaced += 1
-            log.info("%s: %s reconnected from %s:%d; closing its old socket", self.profile.name, sn, *conn.addr)
+            log.info(
+                "%s: %s reconnected from %s:%d; closing its old socket", self.profile.name, sn, *conn.addr
+            )
             self._close(old, "replaced by a new connection of the same serial")
         if conn.serial is not None:  # the app re-identifies when the enterprise serial arrives
             log.info("%s: %s now identifies as %s", self.profile.name, conn.serial, sn)
@@ -534,14 +652,13 @@ class HeadsetServer:
             self._last_frames[conn.serial] = frame
             if self.on_frame is not None:
                 self.on_frame(conn.serial, frame)
-        elif msg.kind == "timeTest":
-            if conn.rtt_sent:
-                rtt = (time.monotonic() - conn.rtt_sent) * 1e3
-                conn.rtt_sent = 0.0
-                conn.rtt_ms = round(rtt, 3)
-                conn.rtt_min_ms = conn.rtt_ms if conn.rtt_min_ms is None else min(conn.rtt_min_ms, conn.rtt_ms)
-                conn.rtt_max_ms = conn.rtt_ms if conn.rtt_max_ms is None else max(conn.rtt_max_ms, conn.rtt_ms)
-                conn.rtt_count += 1
+        elif msg.kind == "timeTest" and conn.rtt_sent:
+            rtt = (time.monotonic() - conn.rtt_sent) * 1e3
+            conn.rtt_sent = 0.0
+            conn.rtt_ms = round(rtt, 3)
+            conn.rtt_min_ms = conn.rtt_ms if conn.rtt_min_ms is None else min(conn.rtt_min_ms, conn.rtt_ms)
+            conn.rtt_max_ms = conn.rtt_ms if conn.rtt_max_ms is None else max(conn.rtt_max_ms, conn.rtt_ms)
+            conn.rtt_count += 1
 
     def _timers(self, now: float) -> None:
         s = self.settings
@@ -617,7 +734,9 @@ class HeadsetServer:
         conn.closed = True
         pending = conn.parser.reset()
         if pending and reason is not None:
-            self.bad.add("truncated", f"{pending} bytes of an unfinished frame from {conn.serial or conn.addr[0]}")
+            self.bad.add(
+                "truncated", f"{pending} bytes of an unfinished frame from {conn.serial or conn.addr[0]}"
+            )
         try:
             if self._sel is not None:
                 self._sel.unregister(conn.sock)
@@ -634,5 +753,11 @@ class HeadsetServer:
             pass
         self.disconnects += 1
         if reason:
-            log.info("%s: %s (%s:%d) disconnected: %s", self.profile.name, conn.serial or "unidentified socket",
-                     conn.addr[0], conn.addr[1], reason)
+            log.info(
+                "%s: %s (%s:%d) disconnected: %s",
+                self.profile.name,
+                conn.serial or "unidentified socket",
+                conn.addr[0],
+                conn.addr[1],
+                reason,
+            )

@@ -19,7 +19,9 @@ class XRoboToolkitSource(XRSource):
 
     profile: DeviceProfile = PICO
 
-    def __init__(self, settings: ServerSettings, ctx: BuildContext | None = None, profile: DeviceProfile | None = None):
+    def __init__(
+        self, settings: ServerSettings, ctx: BuildContext | None = None, profile: DeviceProfile | None = None
+    ):
         self.settings = settings
         if profile is not None:
             self.profile = profile
