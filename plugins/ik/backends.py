@@ -470,7 +470,9 @@ class QPBackend(IKBackend):
             return self._osqp_solve(H, g, lb, ub)
         import qpsolvers
 
-        return qpsolvers.solve_qp(H, g, lb=lb, ub=ub, solver=self.solver_name)
+        # "qpsolvers:osqp" goes through qpsolvers (a new OSQP solver each call: the slow way, for comparison)
+        name = self.solver_name.split(":", 1)[-1]
+        return qpsolvers.solve_qp(H, g, lb=lb, ub=ub, solver=name)
 
     def _osqp_solve(self, H, g, lb, ub):
         import osqp

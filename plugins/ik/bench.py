@@ -193,6 +193,9 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
         "arm-ik backend placo": lambda: backend("placo"),
         "arm-ik backend qp (osqp warm)": lambda: backend("qp", solver="osqp"),
         "arm-ik backend qp (daqp)": lambda: backend("qp", solver="daqp"),
+        "arm-ik backend qp (osqp via qpsolvers, new solver each tick)": lambda: backend(
+            "qp", solver="qpsolvers:osqp"
+        ),
         "placo direct + manipulability 1e-3": lambda: _DirectPlaco(
             desc, q0, SolverOptions(manipulability_weight=1e-3)
         ),
@@ -344,6 +347,7 @@ def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
 
 
 def run(args: Any) -> dict:
+    warnings.filterwarnings("ignore", module="qpsolvers")  # osqp deprecation, sparse conversion notices
     rows, notes = [], []
     if not args.hands_only:
         r, n = bench_arms(args.ticks, args.rounds)

@@ -95,7 +95,7 @@ class ArmIKSettings:
     solver: str = field(
         default="osqp",
         metadata={
-            "doc": "QP solver of the qp backend: osqp (kept alive, warm-started) or any qpsolvers name (daqp, ...)"
+            "doc": "QP solver of the qp backend: osqp (kept alive, warm-started) or any qpsolvers name (daqp, ...; qpsolvers:osqp = a new OSQP each tick)"
         },
     )
     sides: list[str] | None = field(
@@ -149,7 +149,7 @@ class ArmIKSettings:
         if self.backend == "qp" and self.solver != "osqp":
             import qpsolvers
 
-            if self.solver not in qpsolvers.available_solvers:
+            if self.solver.split(":", 1)[-1] not in qpsolvers.available_solvers:
                 raise ValueError(
                     f"solver {self.solver!r} is not available; choose one of: osqp, "
                     + ", ".join(qpsolvers.available_solvers)
