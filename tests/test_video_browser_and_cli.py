@@ -134,25 +134,10 @@ def test_cli_video_test_and_bench(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "encode" in out and "decode" in out and "first access unit: SPS + PPS" in out
     out_json = tmp_path / "bench.json"
-    assert (
-        main(
-            [
-                "bench",
-                "video",
-                "--duration",
-                "0.5",
-                "--warmup",
-                "0.2",
-                "--cases",
-                "720p",
-                "--json",
-                str(out_json),
-            ]
-        )
-        == 0
-    )
+    argv = "bench video --duration 0.5 --warmup 0.2 --cases 720p --rounds 1 --json".split() + [str(out_json)]
+    assert main(argv) == 0
     res = json.loads(out_json.read_text())
     transports = [r["transport"] for r in res["rows"]]
     assert transports == ["H.264 headset sink, 1 Mbit/s", "JPEG q80 over TCP"]
-    assert all(r["frames"] > 0 for r in res["rows"])
+    assert all(r["frames"] > 0 and r["cpu_ms_per_frame"] > 0 for r in res["rows"])
     assert any("Open-TeleVision 121.5 ms" in n for n in res["notes"])

@@ -222,7 +222,9 @@ def _receiver_process(mode: str, conn: Any, params: dict) -> None:
                 bitrate=params["bitrate"],
             )
             conn.send(("ready", None))
+            cpu0 = time.process_time()
             conn.recv()  # "stop"
+            cpu_s = time.process_time() - cpu0
             rx.close_camera()
             rx.close()
             recs = rx.snapshot()
@@ -231,6 +233,7 @@ def _receiver_process(mode: str, conn: Any, params: dict) -> None:
                 "decode_errors": rx.decode_errors,
                 "chunks": rx.chunks,
                 "bytes": rx.bytes,
+                "cpu_s": cpu_s,
             }
         else:
             out, recs = _jpeg_receive(conn, params)
@@ -255,6 +258,7 @@ def _jpeg_receive(conn: Any, params: dict) -> tuple[dict, list]:
 
     srv = socket.create_server(("127.0.0.1", 0))
     conn.send(("ready", srv.getsockname()[1]))
+    cpu0 = time.process_time()
     srv.settimeout(10.0)
     sock, _ = srv.accept()
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -279,6 +283,7 @@ def _jpeg_receive(conn: Any, params: dict) -> tuple[dict, list]:
             out["unreadable"] += 1
         else:
             recs.append((code[0], code[1], received, decoded))
+    out["cpu_s"] = time.process_time() - cpu0
     sock.close()
     srv.close()
     return out, recs
@@ -375,8 +380,10 @@ def _bench_one(
             )
             hub.start()
         t_begin = time.monotonic_ns()
+        cpu0 = time.process_time()
         time.sleep(duration + warmup_s)
         t_end = time.monotonic_ns()
+        cpu_sender = time.process_time() - cpu0
         health = sink.health() if hasattr(sink, "health") else {}
         parent.send("stop")
         if transport == "jpeg":
@@ -397,27 +404,50 @@ def _bench_one(
             proc.join(timeout=10.0)
             if proc.is_alive():
                 proc.terminate()
+    cpu_s = cpu_sender + float(counters.get("cpu_s", 0.0))
     t_lo = t_begin + int(warmup_s * 1e9)
     sel = arr[(arr[:, 1] >= t_lo) & (arr[:, 1] <= t_end)] if len(arr) else arr
-    lat = (sel[:, 3] - sel[:, 1]) if len(sel) else np.zeros(0)
     seqs = np.unique(sel[:, 0]) if len(sel) else np.zeros(0)
-    dropped = int(seqs[-1] - seqs[0] + 1 - len(seqs)) if len(seqs) else 0
+    enc_p50 = None
     if transport == "h264":
         stream = (health.get("ended") or [{}])[-1] if not health.get("streams") else health["streams"][0]
-        enc = stream.get("stages_us", {}).get("encode", {})
-    else:
-        enc = {}
+        enc_p50 = stream.get("stages_us", {}).get("encode", {}).get("p50_us")
     return {
+        "latency_ns": (sel[:, 3] - sel[:, 1]) if len(sel) else np.zeros(0, dtype=np.int64),
         "frames": len(seqs),
-        "dropped": dropped,
+        "dropped": int(seqs[-1] - seqs[0] + 1 - len(seqs)) if len(seqs) else 0,
         "unreadable": int(counters["unreadable"]),
+        "bytes": int(counters["bytes"]),
+        "chunks": int(counters["chunks"]),
+        "seconds": (t_end - t_begin) / 1e9,
+        "encode_p50_us": enc_p50,
+        "source_skipped": src.skipped if src is not None else 0,
+        "cpu_s": cpu_s,
+        "load": os.getloadavg()[0],
+    }
+
+
+def _aggregate(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """One table row from the rounds of one case and transport."""
+    lat = np.concatenate([p["latency_ns"] for p in parts]) if parts else np.zeros(0)
+    frames = sum(p["frames"] for p in parts)
+    chunks = sum(p["chunks"] for p in parts)
+    enc = [p["encode_p50_us"] for p in parts if p["encode_p50_us"]]
+    return {
+        "frames": frames,
+        "dropped": sum(p["dropped"] for p in parts),
+        "unreadable": sum(p["unreadable"] for p in parts),
         "median_ms": _ms(np.median(lat)) if len(lat) else "",
         "p99_ms": _ms(np.percentile(lat, 99)) if len(lat) else "",
         "max_ms": _ms(lat.max()) if len(lat) else "",
-        "kB_per_frame": round(counters["bytes"] / max(1, counters["chunks"]) / 1024, 1),
-        "Mbit_s": round(counters["bytes"] * 8 / 1e6 / max(1e-9, duration + warmup_s), 2),
-        "encode_p50_ms": round(enc.get("p50_us", 0) / 1000, 2) if enc else "",
-        "source_skipped": src.skipped if src is not None else 0,
+        "encode_p50_ms": round(float(np.median(enc)) / 1000, 2) if enc else "",
+        "cpu_ms_per_frame": round(sum(p["cpu_s"] for p in parts) * 1e3 / max(1, frames), 2),
+        "kB_per_frame": round(sum(p["bytes"] for p in parts) / max(1, chunks) / 1024, 1),
+        "Mbit_s": round(
+            sum(p["bytes"] for p in parts) * 8 / 1e6 / max(1e-9, sum(p["seconds"] for p in parts)), 2
+        ),
+        "source_skipped": sum(p["source_skipped"] for p in parts),
+        "load_1min": round(max(p["load"] for p in parts), 1) if parts else "",
     }
 
 
@@ -434,26 +464,43 @@ def _bench_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--cases", default="all", help="comma list of 720p,810p (default all)")
     parser.add_argument("--no-jpeg", action="store_true", help="skip the JPEG-over-socket baseline")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=4,
+        help="split --duration into this many rounds, alternating H.264 and JPEG (default 4)",
+    )
 
 
 def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     wanted = {"all": ("720p", "810p")}.get(args.cases, tuple(args.cases.split(",")))
+    transports = ("h264",) + (() if args.no_jpeg else ("jpeg",))
+    rounds = max(1, args.rounds)
     rows = []
     for (label, w, h, fps, br), key in zip(BENCH_CASES, ("720p", "810p")):
         if key not in wanted:
             continue
-        for transport in ("h264",) + (() if args.no_jpeg else ("jpeg",)):
-            r = _bench_one(transport, w, h, fps, br, args.duration, args.warmup)
+        parts: dict[str, list] = {t: [] for t in transports}
+        for i in range(rounds):  # alternate the transports so both see the same machine load
+            for transport in transports if i % 2 == 0 else transports[::-1]:
+                parts[transport].append(
+                    _bench_one(transport, w, h, fps, br, args.duration / rounds, args.warmup)
+                )
+        for transport in transports:
             name = f"H.264 headset sink, {br / 1e6:g} Mbit/s" if transport == "h264" else "JPEG q80 over TCP"
-            rows.append({"case": f"{label} {w}x{h}@{fps}", "transport": name, **r})
+            rows.append({"case": f"{label} {w}x{h}@{fps}", "transport": name, **_aggregate(parts[transport])})
     notes = [
         (
             "latency = capture (synthetic pattern drawn) -> frame decoded by the loopback headset in another process, "
             "read from the pixel code (one monotonic clock); dropped = gaps in the decoded frame numbers."
         ),
         (
-            f"{args.duration:g} s measured per row after {args.warmup:g} s warm-up. Target for 720p: median <= 8 ms, "
-            f"p99 <= 16 ms, 0 dropped."
+            f"{args.duration:g} s measured per row, in {rounds} rounds alternating the transports, each after "
+            f"{args.warmup:g} s warm-up. Target for 720p: median <= 8 ms, p99 <= 16 ms, 0 dropped."
+        ),
+        (
+            "cpu_ms_per_frame = CPU time of sender + receiver process per decoded frame (less sensitive to other "
+            "load than latency); load_1min = highest 1-minute load average seen during the row (2 cores)."
         ),
         (
             "Glass-to-glass for context (paper): XRoboToolkit 82-100.5 ms, Open-TeleVision 121.5 ms "
@@ -479,9 +526,11 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             "p99_ms",
             "max_ms",
             "encode_p50_ms",
+            "cpu_ms_per_frame",
             "kB_per_frame",
             "Mbit_s",
             "source_skipped",
+            "load_1min",
         ],
         "notes": notes,
         "machine": _machine(),
