@@ -22,9 +22,11 @@ def panda():
     return description_from_urdf(urdf, {"right": arm}, "panda")
 
 
-def run(panda, backend, elbow: bool, shift_xr=(-0.12, 0.0, 0.0), ticks=240):
+def run(panda, backend, elbow: bool, shift_xr=(-0.12, 0.0, 0.0), ticks=240, arms=None):
     kw = {"backend": backend}
-    if elbow:
+    if arms is not None:
+        kw["arms"] = arms
+    elif elbow:
         kw["arms"] = {"right": {"elbow": {"source": "tracker", "serial": "T1", "weight": 0.02}}}
     mode = ArmIKMode(from_dict(ArmIKSettings, kw), context(panda))
     q0 = np.zeros(len(panda.joint_names))
@@ -65,3 +67,26 @@ def test_elbow_task_moves_the_elbow_not_the_hand(panda, backend):
 def test_without_the_elbow_task_the_elbow_stays(panda):
     _, _, elbow0, elbow = run(panda, "placo", elbow=False)
     assert np.linalg.norm(elbow - elbow0) < 0.005
+
+
+def test_links_list_equals_the_elbow_shorthand_and_is_validated(panda):
+    """``links:`` names any link; one entry on the elbow link behaves exactly like ``elbow:``."""
+    links = {
+        "right": {"links": [{"source": "tracker", "serial": "T1", "frame": "panda_link4", "weight": 0.02}]}
+    }
+    a = run(panda, "placo", elbow=True)
+    b = run(panda, "placo", elbow=False, arms=links)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, atol=1e-12)
+    with pytest.raises(ValueError, match="name the robot link"):
+        ArmIKMode(
+            from_dict(ArmIKSettings, {"arms": {"right": {"links": [{"body_joint": "right_elbow"}]}}}),
+            context(panda),
+        )
+    with pytest.raises(ValueError, match="name the motion tracker"):
+        ArmIKMode(
+            from_dict(
+                ArmIKSettings, {"arms": {"right": {"links": [{"source": "tracker", "frame": "panda_link4"}]}}}
+            ),
+            context(panda),
+        )

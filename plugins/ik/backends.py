@@ -5,8 +5,8 @@ Both solve, once per tick, for a joint step dq over the owned arm joints
     min  sum_i w_i ||J_i dq - e_i||^2 + (lambda0 + c E) ||dq||^2 + w_p ||dq - (q_posture - q)||^2 - w_m grad(m) dq
     s.t. q_lower <= q + dq <= q_upper,  |dq| <= v_max dt
 
-with one frame task per engaged arm (position and/or orientation rows), optional elbow position
-tasks, a posture task, a manipulability term m = sqrt(det(J J^T)) and a damping that grows with the
+with one frame task per engaged arm (position and/or orientation rows), optional position tasks
+on chosen links (the elbow), a posture task, a manipulability term m = sqrt(det(J J^T)) and a damping that grows with the
 task error (E = 1/2 sum_i w_i ||e_i||^2, Levenberg-Marquardt style): a target that stays out of reach
 makes the step small instead of letting the arm flip at the velocity limit every tick.
 
@@ -33,8 +33,7 @@ class ArmTaskSpec:
     tracking: str = "pose"  # pose | position | orientation
     position_weight: float = 1.0
     orientation_weight: float = 0.5
-    elbow_frame: str | None = None
-    elbow_weight: float = 0.0
+    links: tuple[tuple[str, float], ...] = ()  # extra position tasks: (link, weight), e.g. the elbow
 
 
 @dataclass
@@ -78,7 +77,9 @@ class IKBackend:
         self._q = np.zeros(len(self.joint_names))
         self.posture = np.zeros(len(self.joint_names))
         self.targets: dict[str, np.ndarray | None] = {a.side: None for a in arms}
-        self.elbow_targets: dict[str, np.ndarray | None] = {a.side: None for a in arms}
+        self.link_targets: dict[tuple[str, int], np.ndarray | None] = {
+            (a.side, k): None for a in arms for k in range(len(a.links))
+        }
         self.active: dict[str, bool] = {a.side: False for a in arms}
         self.failures = 0
         self.last_damping = 0.0
@@ -112,8 +113,9 @@ class IKBackend:
         self.targets[side] = target
         self.active[side] = target is not None
 
-    def set_elbow_target(self, side: str, p: np.ndarray | None) -> None:
-        self.elbow_targets[side] = p
+    def set_link_target(self, side: str, k: int, p: np.ndarray | None) -> None:
+        """World position target of ``side``'s k-th extra link task, or None to switch it off."""
+        self.link_targets[side, k] = p
 
     def solve(self) -> None:
         raise NotImplementedError
@@ -121,7 +123,7 @@ class IKBackend:
     def ee_pose(self, side: str) -> np.ndarray:
         raise NotImplementedError
 
-    def elbow_position(self, side: str) -> np.ndarray:
+    def link_position(self, side: str, k: int) -> np.ndarray:
         raise NotImplementedError
 
     def task_energy(self, side: str, current: np.ndarray, target: np.ndarray) -> float:
@@ -171,7 +173,7 @@ class PlacoBackend(IKBackend):
             self.robot.set_velocity_limit(j, float(self.vmax[i]))
         self.masked: dict[str, bool] = {}
         self.frame_tasks = {}
-        self.elbow_tasks = {}
+        self.link_tasks = {}
         o = self.options
         for a in self.arms.values():
             if a.tracking == "pose":
@@ -184,10 +186,10 @@ class PlacoBackend(IKBackend):
                 t = self.solver.add_orientation_task(a.ee_frame, np.eye(3))
                 t.configure(f"{a.side}_ee", "soft", a.orientation_weight)
             self.frame_tasks[a.side] = t
-            if a.elbow_frame and a.elbow_weight > 0:
-                et = self.solver.add_position_task(a.elbow_frame, np.zeros(3))
-                et.configure(f"{a.side}_elbow", "soft", 0.0)
-                self.elbow_tasks[a.side] = et
+            for k, (link, _w) in enumerate(a.links):
+                lt = self.solver.add_position_task(link, np.zeros(3))
+                lt.configure(f"{a.side}_link{k}", "soft", 0.0)
+                self.link_tasks[a.side, k] = lt
             if o.manipulability_weight > 0:
                 self.solver.add_manipulability_task(a.ee_frame, "both", 1.0).configure(
                     f"{a.side}_manipulability", "soft", o.manipulability_weight
@@ -275,16 +277,14 @@ class PlacoBackend(IKBackend):
             self._mask_arm(side, False)
         self._assign[side](target)
 
-    def set_elbow_target(self, side: str, p: np.ndarray | None) -> None:
-        super().set_elbow_target(side, p)
-        et = self.elbow_tasks.get(side)
-        if et is None:
-            return
+    def set_link_target(self, side: str, k: int, p: np.ndarray | None) -> None:
+        super().set_link_target(side, k, p)
+        lt = self.link_tasks[side, k]
         if p is None:
-            et.configure(f"{side}_elbow", "soft", 0.0)
+            lt.configure(f"{side}_link{k}", "soft", 0.0)
         else:
-            et.configure(f"{side}_elbow", "soft", self.arms[side].elbow_weight)
-            et.target_world = p
+            lt.configure(f"{side}_link{k}", "soft", self.arms[side].links[k][1])
+            lt.target_world = p
 
     @property
     def q(self) -> np.ndarray:
@@ -305,9 +305,9 @@ class PlacoBackend(IKBackend):
         self._push_q()
         return self.robot.get_T_world_frame(self.arms[side].ee_frame)
 
-    def elbow_position(self, side: str) -> np.ndarray:
+    def link_position(self, side: str, k: int) -> np.ndarray:
         self._push_q()
-        return self.robot.get_T_world_frame(self.arms[side].elbow_frame)[:3, 3]
+        return self.robot.get_T_world_frame(self.arms[side].links[k][0])[:3, 3]
 
     def solve(self) -> None:
         if not self._n_active:
@@ -359,10 +359,10 @@ class QPBackend(IKBackend):
             self.arm_slice[a.side] = slice(k, k + len(a.joints))
             k += len(a.joints)
         self.ee_id = {a.side: self.km.frame_id(a.ee_frame) for a in self.arms.values()}
-        self.elbow_id = {
-            a.side: self.km.frame_id(a.elbow_frame)
+        self.link_id = {
+            (a.side, k): self.km.frame_id(link)
             for a in self.arms.values()
-            if a.elbow_frame and a.elbow_weight > 0
+            for k, (link, _) in enumerate(a.links)
         }
         self.rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self.solver_name = self.options.solver
@@ -376,9 +376,9 @@ class QPBackend(IKBackend):
         self._fk()
         return self.km.frame(self.ee_id[side])
 
-    def elbow_position(self, side: str) -> np.ndarray:
+    def link_position(self, side: str, k: int) -> np.ndarray:
         self._fk()
-        return self.km.frame(self.km.frame_id(self.arms[side].elbow_frame))[:3, 3]
+        return self.km.frame(self.link_id[side, k])[:3, 3]
 
     @staticmethod
     def _manipulability_gradient(j: np.ndarray) -> np.ndarray:
@@ -437,13 +437,15 @@ class QPBackend(IKBackend):
             H += J.T @ (w[:, None] * J)
             g -= J.T @ (w * e)
             energy += 0.5 * float(w @ (e * e))
-            p = self.elbow_targets.get(side)
-            if side in self.elbow_id and p is not None:
-                eid = self.elbow_id[side]
-                Je = pin.getFrameJacobian(km.model, km.data, eid, self.rf)[:3, self.cols]
-                ee = p - km.data.oMf[eid].translation
-                H += a.elbow_weight * Je.T @ Je
-                g -= a.elbow_weight * Je.T @ ee
+            for k, (_link, lw) in enumerate(a.links):
+                p = self.link_targets[side, k]
+                if p is None:
+                    continue
+                lid = self.link_id[side, k]
+                Jl = pin.getFrameJacobian(km.model, km.data, lid, self.rf)[:3, self.cols]
+                el = p - km.data.oMf[lid].translation
+                H += lw * Jl.T @ Jl
+                g -= lw * Jl.T @ el
             if o.manipulability_weight > 0:
                 Ja = J[:, sl]
                 g[sl] -= o.manipulability_weight * self._manipulability_gradient(Ja)

@@ -49,6 +49,11 @@ class ClutchedPoseTracker:
         self.engaged = False
         self._need_release = True
 
+    def disengage(self) -> None:
+        """Disengage without requiring a release: the next press (or tracked sample) engages afresh."""
+        self.engaged = False
+        self._need_release = False
+
     def hold(self, target: Pose) -> None:
         """Set the frozen target (for example the current end-effector pose before the first engage)."""
         self.target = Pose(target.position.copy(), target.quaternion.copy())

@@ -26,24 +26,29 @@ Vec3 = tuple[float, float, float]
 
 
 @dataclass
-class ElbowSettings:
+class LinkTaskSettings:
     """An extra position task pulling a robot link (the elbow) after a motion tracker or body joint.
 
     The link follows the tracked point's displacement since the clutch engaged (scaled like the end
     effector), with its own weight (keep it well below the end effector's so the hand stays put).
+    As ``elbow:`` the link and body joint default to the description's elbow frame and ``<side>_elbow``;
+    in ``links:`` name them.
     """
 
     source: Literal["tracker", "body"] = field(
         default="body", metadata={"doc": "motion tracker or body joint"}
     )
     serial: str = field(default="", metadata={"doc": "motion tracker serial (source: tracker)"})
-    body_joint: str = field(default="", metadata={"doc": "body joint name (default <side>_elbow)"})
+    body_joint: str = field(default="", metadata={"doc": "body joint name (elbow: default <side>_elbow)"})
     frame: str = field(
-        default="", metadata={"doc": "robot link to pull (default: the description's elbow_frame)"}
+        default="", metadata={"doc": "robot link to pull (elbow: default the description's elbow_frame)"}
     )
     weight: float = field(
         default=0.02, metadata={"doc": "task weight (end effector position weight is 1)", "min": 0.0}
     )
+
+
+ElbowSettings = LinkTaskSettings  # the common case's name
 
 
 @dataclass
@@ -78,7 +83,10 @@ class ArmSettings:
         default=None, metadata={"doc": "workspace box upper corner (m, robot world)"}
     )
     gripper: bool = field(default=True, metadata={"doc": "drive the arm's gripper from the trigger"})
-    elbow: ElbowSettings | None = field(default=None, metadata={"doc": "extra elbow position task"})
+    elbow: LinkTaskSettings | None = field(default=None, metadata={"doc": "extra elbow position task"})
+    links: list[LinkTaskSettings] = field(
+        default_factory=list, metadata={"doc": "more position tasks on chosen links (trackers, body joints)"}
+    )
     position_weight: float = field(
         default=1.0, metadata={"doc": "end-effector position task weight (error in m)", "min": 0.0}
     )
@@ -167,8 +175,7 @@ class _Arm:
     gripper_idx: int = -1
     gripper_open: float = 0.0
     gripper_closed: float = 0.0
-    elbow: ElbowSettings | None = None
-    elbow_clutch: ClutchedPoseTracker | None = None
+    links: list = field(default_factory=list)  # (LinkTaskSettings, clutch, default body joint) per link task
     ee_fid: int = 0
     engaged_s: float = 0.0
     n_err: int = 0
@@ -205,12 +212,20 @@ class ArmIKMode(ControlMode):
             cfg = s.arms.get(side, ArmSettings())
             joints = tuple(cfg.joints) if cfg.joints else tuple(ad.joints)
             tracking = s.tracking if cfg.tracking == "default" else cfg.tracking
-            elbow = cfg.elbow
-            elbow_frame = None
-            if elbow is not None:
-                elbow_frame = elbow.frame or ad.elbow_frame
-                if not elbow_frame:
+            link_tasks = []  # (settings, link, default body joint)
+            if cfg.elbow is not None:
+                link = cfg.elbow.frame or ad.elbow_frame
+                if not link:
                     raise ValueError(f"arms.{side}.elbow: the robot names no elbow frame; set elbow.frame")
+                link_tasks.append((cfg.elbow, link, f"{side}_elbow"))
+            for k, lt in enumerate(cfg.links):
+                if not lt.frame:
+                    raise ValueError(f"arms.{side}.links.{k}: name the robot link (frame)")
+                if lt.source == "body" and not lt.body_joint:
+                    raise ValueError(f"arms.{side}.links.{k}: name the body joint (body_joint)")
+                if lt.source == "tracker" and not lt.serial:
+                    raise ValueError(f"arms.{side}.links.{k}: name the motion tracker (serial)")
+                link_tasks.append((lt, lt.frame, lt.body_joint))
             spec = ArmTaskSpec(
                 side,
                 joints,
@@ -218,8 +233,7 @@ class ArmIKMode(ControlMode):
                 tracking,
                 cfg.position_weight,
                 cfg.orientation_weight,
-                elbow_frame,
-                elbow.weight if elbow else 0.0,
+                tuple((link, lt.weight) for lt, link, _ in link_tasks),
             )
             specs.append(spec)
             lo = cfg.workspace_min or s.workspace_min
@@ -240,10 +254,11 @@ class ArmIKMode(ControlMode):
                 ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale, box),
                 engage,
                 desc.indices(joints),
-                elbow=elbow,
+                links=[
+                    (lt, ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale), bj)
+                    for lt, _link, bj in link_tasks
+                ],
             )
-            if elbow is not None:
-                arm.elbow_clutch = ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale)
             if cfg.gripper and ad.gripper is not None:
                 arm.gripper_idx = desc.index(ad.gripper.joint)
                 arm.gripper_open, arm.gripper_closed = ad.gripper.open, ad.gripper.closed
@@ -290,8 +305,9 @@ class ArmIKMode(ControlMode):
     def reset(self) -> None:
         for arm in self.arms.values():
             arm.clutch.reset()
-            if arm.elbow_clutch is not None:
-                arm.elbow_clutch.reset()
+            for k, (_lt, lclutch, _bj) in enumerate(arm.links):
+                lclutch.reset()
+                self.backend.set_link_target(arm.side, k, None)
             self.backend.set_target(arm.side, None)
 
     # -- inputs ------------------------------------------------------------------------------------
@@ -320,15 +336,14 @@ class ArmIKMode(ControlMode):
             value = 1.0
         return pose, value
 
-    def _elbow_point(self, arm: _Arm, frame: XRFrame) -> Pose | None:
-        e = arm.elbow
-        assert e is not None
-        if e.source == "tracker":
-            t = frame.trackers.get(e.serial)
+    def _link_point(self, lt: LinkTaskSettings, body_joint: str, frame: XRFrame) -> Pose | None:
+        """The tracked point driving a link task (robot world), or None when it is not tracked."""
+        if lt.source == "tracker":
+            t = frame.trackers.get(lt.serial)
             return None if t is None else headset_to_robot(t.pose, self.mapping)
         if frame.body is None:
             return None
-        return headset_to_robot(frame.body.joint_pose(e.body_joint or f"{arm.side}_elbow"), self.mapping)
+        return headset_to_robot(frame.body.joint_pose(body_joint), self.mapping)
 
     # -- the tick ----------------------------------------------------------------------------------
     def update(self, frame: XRFrame | None, state: RobotState, command: RobotCommand, dt: float) -> None:
@@ -365,15 +380,18 @@ class ArmIKMode(ControlMode):
                 be.set_target(arm.side, target.to_matrix())
                 any_target = True
                 arm.engaged_s += dt
-                if arm.elbow_clutch is not None:
-                    p = self._elbow_point(arm, frame)
-                    ev = value if p is not None else 0.0
+                for k, (lt, lclutch, body_joint) in enumerate(arm.links):
+                    # each link follows its tracked point relative to where both were when the arm engaged
                     if arm.clutch.just_engaged:
-                        arm.elbow_clutch.reset()
-                        arm.elbow_clutch._need_release = False
-                    et = arm.elbow_clutch.update(ev, p, lambda arm=arm: Pose(be.elbow_position(arm.side)))
-                    be.set_elbow_target(
-                        arm.side, et.position if (et is not None and arm.elbow_clutch.engaged) else None
+                        lclutch.disengage()
+                    p = self._link_point(lt, body_joint, frame)
+                    lp = lclutch.update(
+                        1.0 if p is not None else 0.0,
+                        p,
+                        lambda arm=arm, k=k: Pose(be.link_position(arm.side, k)),
+                    )
+                    be.set_link_target(
+                        arm.side, k, lp.position if (lp is not None and lclutch.engaged) else None
                     )
             elif was:
                 be.set_target(arm.side, None)
