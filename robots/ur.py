@@ -8,7 +8,8 @@ with ``q`` in rad after a per-tick step limit (``max_joint_speed``, under the sa
 on the arm is driven through the Robotiq URCap's text protocol on TCP 63352 of the same host
 (``SET POS 0..255``, ``GET POS``), where the description's gripper joint (0 open .. 0.0425 m
 closed) maps linearly onto 0..255. The kinematic model is the authored UR5e of the ``dual_ur5e``
-scene, so sim and real share one IK model. Install the SDK with ``pip install "xrtk[ur]"``.
+scene, so sim and real share one IK model. ``head:`` adds the paper's Dynamixel pan/tilt head
+(:mod:`xrtk.robots.dynamixel_head`) to the same robot. Install the SDK with ``pip install "xrtk[ur]"``.
 """
 
 from __future__ import annotations
@@ -24,8 +25,9 @@ import numpy as np
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, RobotBackend
+from xrtk.robots.dynamixel_head import DynamixelHeadBackend, DynamixelHeadSettings
 from xrtk.robots.hardware import StepLimiter, require
-from xrtk.robots.models.parts import GRIPPER_STROKE, UR5E_JOINTS, add_ur5e, add_ur5e_with_gripper
+from xrtk.robots.models.parts import GRIPPER_STROKE, UR5E_JOINTS, add_head, add_ur5e, add_ur5e_with_gripper
 from xrtk.robots.models.scene import Scene
 from xrtk.robots.models.urdf import UrdfRobot
 from xrtk.types import ArmDescription, RobotCommand, RobotDescription, RobotState
@@ -64,14 +66,20 @@ class URSettings:
     gripper_speed: int = field(default=255, metadata={"doc": "Robotiq speed 0..255", "min": 0, "max": 255})
     gripper_force: int = field(default=100, metadata={"doc": "Robotiq force 0..255", "min": 0, "max": 255})
     gripper_poll_ticks: int = field(default=10, metadata={"doc": "ask the gripper its position every N ticks", "min": 1})
+    head: DynamixelHeadSettings | None = field(default=None, metadata={
+        "doc": "a Dynamixel pan/tilt head on the same robot (the paper's setup): joints head_yaw, head_pitch"})
+    head_xyz: Vec3 = field(default=(-0.08, 0.0, 1.22), metadata={"doc": "head yaw axis in the robot frame (m)"})
 
     def __post_init__(self) -> None:
         if not self.arms:
             raise ValueError("arms: give at least one arm, e.g. {right: {host: 192.168.1.10}}")
 
 
-def ur_scene(arms: dict[str, URArmSettings]) -> Scene:
-    """The kinematic model of the configured arms (UR5e from DH parameters, optional gripper each)."""
+def ur_scene(arms: dict[str, URArmSettings], head: DynamixelHeadSettings | None = None,
+             head_xyz: Vec3 = (-0.08, 0.0, 1.22)) -> Scene:
+    """The kinematic model of the configured arms (UR5e from DH parameters, optional gripper each),
+    plus a pan/tilt head when one is configured. With both arms at the ``dual_ur5e`` mounts this is
+    that scene's kinematics (same joint and frame names), so its pipeline runs on the real robot."""
     robot = UrdfRobot("ur_arms")
     robot.link("base_link", mass=1.0)
     descs: dict[str, ArmDescription] = {}
@@ -86,7 +94,17 @@ def ur_scene(arms: dict[str, URArmSettings]) -> Scene:
         joints.extend(descs[side].joints)
         if descs[side].gripper:
             joints.append(descs[side].gripper.joint)
-    return Scene(name="ur_arms", summary="UR5e arms", urdf_text=robot.to_xml(), joints=tuple(joints), arms=descs)
+    head_joints = None
+    if head is not None:
+        head_joints, _ = add_head(robot, "base_link", head_xyz)
+        for j in robot.joints:
+            if j.name == "head_yaw":
+                j.lower, j.upper, j.velocity = head.yaw_limits[0], head.yaw_limits[1], head.velocity_limit
+            elif j.name == "head_pitch":
+                j.lower, j.upper, j.velocity = head.pitch_limits[0], head.pitch_limits[1], head.velocity_limit
+        joints.extend(head_joints)
+    return Scene(name="ur_arms", summary="UR5e arms", urdf_text=robot.to_xml(), joints=tuple(joints), arms=descs,
+                 head=head_joints)
 
 
 class RobotiqURCap:
@@ -173,15 +191,18 @@ class URBackend(RobotBackend):
     def __init__(self, settings: URSettings, ctx: BuildContext | None = None):
         self.settings = settings
         self.rate_hz = ctx.rate_hz if ctx is not None else 90.0
-        self.scene = ur_scene(settings.arms)
+        self.scene = ur_scene(settings.arms, settings.head, settings.head_xyz)
         self._desc = self.scene.description
         d = self._desc
+        self.head = DynamixelHeadBackend(settings.head, ctx) if settings.head is not None else None
+        self._head_idx = d.indices(d.head) if d.head else np.zeros(0, dtype=np.intp)
         self.arms = [
             _Arm(side, a, d.indices(d.arms[side].joints),
                  d.index(d.arms[side].gripper.joint) if d.arms[side].gripper else None)
             for side, a in settings.arms.items()
         ]
         speeds = np.full(len(d.joint_names), settings.max_joint_speed)
+        speeds[self._head_idx] = np.inf  # the head's servos limit themselves (profile velocity)
         for arm in self.arms:
             if arm.gripper_idx is not None:
                 speeds[arm.gripper_idx] = np.inf  # the Robotiq runs at its own speed setting
@@ -215,6 +236,12 @@ class URBackend(RobotBackend):
         except Exception as exc:  # noqa: BLE001 - the SDK raises RuntimeError on a refused connection
             self.close()
             raise DeviceError(f"ur: cannot connect to {arm.s.host}: {exc}") from exc
+        if self.head is not None:
+            try:
+                self.head.connect()
+            except Exception:
+                self.close()
+                raise
         self.limiter.reset(self.read().position)
 
     def read(self) -> RobotState:
@@ -225,6 +252,8 @@ class URBackend(RobotBackend):
             qd[arm.idx] = arm.receive.getActualQd()
             if arm.gripper_idx is not None:
                 q[arm.gripper_idx] = arm.gripper_pos
+        if self.head is not None:
+            q[self._head_idx] = self.head.read().position
         return RobotState(self._desc.joint_names, q, qd, stamp_ns=time.monotonic_ns())
 
     def write(self, command: RobotCommand) -> None:
@@ -248,6 +277,8 @@ class URBackend(RobotBackend):
                     arm.gripper_sent = counts
                 if self.ticks % s.gripper_poll_ticks == 0:
                     arm.gripper_pos = counts_to_gripper(arm.gripper.get("POS"))
+        if self.head is not None:
+            self.head.write(RobotCommand(self.head.description.joint_names, safe[self._head_idx]))
         self.servoing = True
         self.ticks += 1
 
@@ -259,6 +290,8 @@ class URBackend(RobotBackend):
                 except Exception as exc:  # noqa: BLE001
                     self.faults += 1
                     log.error("ur %s: servoStop failed: %s", arm.side, exc)
+        if self.head is not None and self.head.port is not None:
+            self.head.hold()
         self.servoing = False
 
     def close(self) -> None:
@@ -279,10 +312,14 @@ class URBackend(RobotBackend):
             if arm.gripper is not None:
                 arm.gripper.close()
                 arm.gripper = None
+        if self.head is not None:
+            self.head.close()
         self.servoing = False
 
     def health(self) -> dict[str, Any]:
         h: dict[str, Any] = {"servoj_calls": self.servo_calls, "step_clamps": self.limiter.clamps, "faults": self.faults}
+        if self.head is not None:
+            h["head"] = self.head.health()
         for arm in self.arms:
             if arm.control is not None:
                 try:

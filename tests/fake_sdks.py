@@ -87,7 +87,7 @@ def ur_modules() -> dict[str, types.ModuleType]:
 class FakeRobotiq:
     """A Robotiq URCap on loopback: answers SET with ack and GET with the current value; records lines."""
 
-    def __init__(self):
+    def __init__(self, host: str = "127.0.0.1"):
         self.lines: list[str] = []
         self.vars = {"ACT": 0, "GTO": 0, "STA": 0, "POS": 0, "SPE": 0, "FOR": 0}
         fake = self
@@ -107,7 +107,7 @@ class FakeRobotiq:
                     elif parts[0] == "GET":
                         self.wfile.write(f"{parts[1]} {fake.vars[parts[1]]}\n".encode())
 
-        self.server = socketserver.ThreadingTCPServer(("127.0.0.1", 0), Handler)
+        self.server = socketserver.ThreadingTCPServer((host, 0), Handler)
         self.server.daemon_threads = True
         self.port = self.server.server_address[1]
         self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
