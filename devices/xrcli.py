@@ -550,16 +550,16 @@ def bench_e2e(seconds: float, rate_hz: float = 90.0) -> dict[str, Any]:
 
     n = max(10, int(seconds * rate_hz))
     payloads = [tracking_payload(full_frame(2.0 + i / rate_hz, seed=i % 7), exact=False) for i in range(n)]
-    published: dict[float, int] = {}
+    published: dict[int, tuple[int, int]] = {}
 
     def on_frame(serial: str, frame) -> None:
-        published[frame.predict_time_us] = time.monotonic_ns()
+        published[round(frame.predict_time_us)] = (time.monotonic_ns(), frame.recv_ns)
 
     srv = HeadsetServer(
         ServerSettings(bind="127.0.0.1", port=0, discovery=False, rtt_interval_s=0.0), on_frame=on_frame
     )
     srv.start()
-    sent: dict[float, int] = {}
+    sent: dict[int, int] = {}
     try:
         with HeadsetEmulator("127.0.0.1", srv.port, serial="BENCH") as hs:
             hs.heartbeat()
@@ -571,16 +571,18 @@ def bench_e2e(seconds: float, rate_hz: float = 90.0) -> dict[str, Any]:
                 if delay > 0:
                     time.sleep(delay)
                 hs.send_tracking(p)
-                sent[(2.0 + i / rate_hz) * 1e6] = time.monotonic_ns()
+                sent[round((2.0 + i / rate_hz) * 1e6)] = time.monotonic_ns()
             time.sleep(0.1)
     finally:
         srv.stop()
-    lat = []
+    lat, wake = [], []
     for key, t_sent in sent.items():
-        t_pub = next((v for k, v in published.items() if abs(k - key) < 1.0), None)
-        if t_pub is not None:
+        if key in published:
+            t_pub, t_recv = published[key]
             lat.append(t_pub - t_sent)
+            wake.append(t_recv - t_sent)
     s = percentiles_us(lat)
+    w = percentiles_us(wake)
     return {
         "case": f"end to end, loopback TCP, {rate_hz:g} Hz",
         "bytes": len(payloads[0]),
@@ -590,6 +592,8 @@ def bench_e2e(seconds: float, rate_hz: float = 90.0) -> dict[str, Any]:
         "target": "p99 < 1000 us",
         "max_us": round(max(lat) / 1e3, 1) if lat else 0,
         "superseded": n - s["n"],
+        "to_recv_median_us": w["median_us"],
+        "to_recv_p99_us": w["p99_us"],
     }
 
 
@@ -613,6 +617,10 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             f"end to end: p99 {e2e['p99_us']} us, max {e2e['max_us']} us over {e2e['n']} frames "
             f"({'meets' if ok_e2e else 'MISSES'} p99 < 1 ms); {e2e['superseded']} frames superseded by a newer one "
             f"in the same read (latest-value: not decoded, so not timed)"
+        ),
+        (
+            f"end to end split: last byte -> recv() returned in the server thread median {e2e['to_recv_median_us']} us "
+            f"(p99 {e2e['to_recv_p99_us']}); the rest is parse + decode + publish, once per 11 ms (cold caches)"
         ),
         "full packet = head, 2 controllers, 2 hands x 26 joints, 24 body joints with velocities, 3 motion trackers",
     ]
