@@ -126,7 +126,7 @@ def ur():
 
 
 def test_forward_kinematics_of_home(ur):
-    scene, d, fk = ur
+    scene, _, fk = ur
     p = fk(scene.home_vector())
     assert p[0, 1] > 0.2 and p[1, 1] < -0.2  # left arm on +y, right on -y
     np.testing.assert_allclose(p[0, [0, 2]], p[1, [0, 2]], atol=1e-6)

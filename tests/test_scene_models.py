@@ -76,7 +76,7 @@ def test_description_frames_exist(scene):
         assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, cam.name) >= 0
     if desc.head:
         assert {c.name for c in s.cameras} >= {"head_left", "head_right"}
-    for side, joints in desc.hands.items():
+    for joints in desc.hands.values():
         assert set(joints) <= set(desc.joint_names)
         assert all(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, t) >= 0 for t in desc.extras["fingertips"])
 
@@ -98,7 +98,7 @@ def test_rendering_without_a_gl_backend_is_a_clear_error():
         "except DeviceError as e:\n    print('DEVICE_ERROR', e)\n"
         "r.close()\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 0, out.stderr
     if "RENDERED" in out.stdout:
         pytest.skip("OSMesa is installed here, so this machine can render with it")

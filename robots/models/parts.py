@@ -53,7 +53,6 @@ def add_ur5e(robot: UrdfRobot, parent: str, prefix: str, xyz: Vec3 = (0, 0, 0), 
     origin: tuple[Vec3, Vec3] = ((0.0, 0.0, 0.06), (0.0, 0.0, 0.0))
     for i, (jname, lname) in enumerate(zip(UR5E_JOINTS, UR5E_LINKS)):
         d, a, alpha = UR5E_DH_D[i], UR5E_DH_A[i], UR5E_DH_ALPHA[i]
-        nxt, _ = _dh_origin(d, a, alpha)
         m = UR5E_MASSES[i]
         radius = 0.06 if i < 3 else 0.045
         geoms = [Geom("cylinder", (radius, 2 * radius + 0.01), rgba=JOINT_COLOR)]  # the joint's motor housing

@@ -40,7 +40,7 @@ def rpy_from_matrix(r: np.ndarray) -> Vec3:
     else:  # gimbal lock: put everything into roll
         pitch = math.copysign(math.pi / 2, sy)
         yaw = 0.0
-        roll = math.atan2(-r[1, 2], r[1, 1]) if sy > 0 else math.atan2(-r[1, 2], r[1, 1])
+        roll = math.atan2(-r[1, 2], r[1, 1])
     return (roll, pitch, yaw)
 
 
