@@ -166,3 +166,15 @@ def test_omnidirectional_base_integrates_velocity_in_the_base_frame():
         assert p[1] == pytest.approx(r.read().base_pose[1], abs=1e-6)
     finally:
         r.close()
+
+
+def test_sim_benchmark_produces_rows():
+    from types import SimpleNamespace
+
+    from xrtk.robots.mujoco import bench
+
+    out = bench.run(SimpleNamespace(scene="allegro_hand", ticks=5, frames=2, no_render=False))
+    cases = [r["case"] for r in out["rows"]]
+    assert any(c.startswith("physics allegro_hand") for c in cases)
+    assert any(c.startswith("render 424x240") for c in cases) or out["notes"]
+    assert all(r["median_us"] > 0 for r in out["rows"])

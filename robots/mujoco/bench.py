@@ -1,0 +1,139 @@
+"""``xrtk bench sim``: the MuJoCo backend's costs per call, side by side with their baselines.
+
+- physics: one ``write()`` (one 90 Hz control period of 2 ms substeps, servo targets moving) per
+  scene; baseline: the same number of bare ``mj_step`` calls on the same model.
+- rendering: ``render(camera, w, h)`` (shadows, reflections and MSAA off, on the render thread,
+  including the state copy and the hand-over between threads) at 424x240 and 640x480; baseline: a
+  plain ``mujoco.Renderer`` on the same model with MuJoCo's defaults (shadows on, 4x MSAA).
+
+Medians and p99 in microseconds after a warm-up; compare rows of one run (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from xrtk.hookspecs import Benchmark, hookimpl
+
+
+def _stats(samples_ns: list[int]) -> tuple[float, float]:
+    a = np.asarray(samples_ns, float) / 1e3
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def bench_physics(scene: str, ticks: int) -> list[dict]:
+    from xrtk.interfaces import BuildContext
+    from xrtk.robots.mujoco import MujocoBackend, MujocoSettings
+    from xrtk.types import RobotCommand
+
+    robot = MujocoBackend(MujocoSettings(scene=scene), BuildContext(rate_hz=90.0))
+    robot.connect()
+    mj = robot._mj
+    try:
+        names = robot.description.joint_names
+        home = robot.read().position
+        times = []
+        for k in range(ticks + 50):
+            target = home + 0.05 * np.sin(2 * np.pi * 0.3 * k / 90.0)
+            t0 = time.perf_counter_ns()
+            robot.write(RobotCommand(names, target))
+            if k >= 50:
+                times.append(time.perf_counter_ns() - t0)
+        substeps = robot.steps / robot.writes
+        base = []
+        n = int(round(substeps))
+        for k in range(ticks + 50):
+            t0 = time.perf_counter_ns()
+            for _ in range(n):
+                mj.mj_step(robot.model, robot.data)
+            if k >= 50:
+                base.append(time.perf_counter_ns() - t0)
+    finally:
+        robot.close()
+    med, p99 = _stats(times)
+    bmed, bp99 = _stats(base)
+    return [
+        {"case": f"physics {scene}: write() = {substeps:.2f} substeps", "median_us": round(med, 1),
+         "p99_us": round(p99, 1), "vs_baseline": f"{med / bmed:.2f}x"},
+        {"case": f"  baseline: {n} x mj_step", "median_us": round(bmed, 1), "p99_us": round(bp99, 1),
+         "vs_baseline": "1.00x"},
+    ]
+
+
+def bench_render(frames: int) -> tuple[list[dict], list[str]]:
+    from xrtk.errors import DeviceError
+    from xrtk.interfaces import BuildContext
+    from xrtk.robots.mujoco import MujocoBackend, MujocoSettings
+
+    robot = MujocoBackend(MujocoSettings(scene="dual_ur5e"), BuildContext())
+    robot.connect()
+    mj = robot._mj
+    rows: list[dict] = []
+    notes: list[str] = []
+    try:
+        for w, h in ((424, 240), (640, 480)):
+            try:
+                times = []
+                for k in range(frames + 5):
+                    t0 = time.perf_counter_ns()
+                    robot.render("head_left", w, h)
+                    if k >= 5:
+                        times.append(time.perf_counter_ns() - t0)
+            except DeviceError as exc:
+                notes.append(f"no rendering here: {exc}")
+                return rows, notes
+            spec_model = robot.model
+            base_samples = spec_model.vis.quality.offsamples
+            spec_model.vis.quality.offsamples = 4  # MuJoCo's default MSAA for the baseline renderer
+            r = mj.Renderer(spec_model, h, w)
+            spec_model.vis.quality.offsamples = base_samples
+            base = []
+            try:
+                for k in range(max(3, frames // 4) + 2):
+                    t0 = time.perf_counter_ns()
+                    r.update_scene(robot.data, camera="head_left")  # default flags: shadows on
+                    r.render()
+                    if k >= 2:
+                        base.append(time.perf_counter_ns() - t0)
+            finally:
+                r.close()
+            med, p99 = _stats(times)
+            bmed, bp99 = _stats(base)
+            rows.append({"case": f"render {w}x{h} (no shadows, no MSAA, render thread)", "median_us": round(med, 1),
+                         "p99_us": round(p99, 1), "vs_baseline": f"{med / bmed:.3f}x"})
+            rows.append({"case": "  baseline: mujoco.Renderer, MuJoCo defaults", "median_us": round(bmed, 1),
+                         "p99_us": round(bp99, 1), "vs_baseline": "1.00x"})
+    finally:
+        robot.close()
+    return rows, notes
+
+
+def run(args: Any) -> dict:
+    from xrtk.robots.models import scene_names
+
+    rows: list[dict] = []
+    notes: list[str] = []
+    scenes = [args.scene] if args.scene else scene_names()
+    for s in scenes:
+        rows += bench_physics(s, args.ticks)
+    if not args.no_render:
+        r, n = bench_render(args.frames)
+        rows += r
+        notes += n
+    return {"rows": rows, "columns": ["case", "median_us", "p99_us", "vs_baseline"], "notes": notes}
+
+
+def add_arguments(parser: Any) -> None:
+    parser.add_argument("--scene", default="", help="one scene (default: every shipped scene)")
+    parser.add_argument("--ticks", type=int, default=450, help="control periods per scene (default 450 = 5 s)")
+    parser.add_argument("--frames", type=int, default=60, help="renders per size (default 60)")
+    parser.add_argument("--no-render", action="store_true", help="physics only")
+
+
+@hookimpl
+def xrtk_benchmarks() -> list[Benchmark]:
+    return [Benchmark("sim", "MuJoCo backend: physics per control period and offscreen render vs baselines",
+                      run, add_arguments)]
