@@ -480,18 +480,20 @@ def bench_decode(n: int) -> list[dict[str, Any]]:
     from xrtk.devices.xrobotoolkit.encode import tracking_payload
     from xrtk.stats import percentiles_us
 
-    payloads = [tracking_payload(full_frame(1.0 + k * 0.011, seed=k)) for k in range(2)]
+    # 8 different packets in turn: a real stream never repeats, and a parser fed one packet again and
+    # again is helped by branch prediction
+    payloads = [tracking_payload(full_frame(1.0 + k * 0.011, seed=k)) for k in range(8)]
     dec = TrackingDecoder()
     m = dec.decode_payload(payloads[0])
     assert m.frame is not None and m.frame.body is not None and len(m.frame.trackers) == 3
     k = [0]
 
     def ours():
-        k[0] ^= 1
+        k[0] = (k[0] + 1) & 7
         dec.decode_payload(payloads[k[0]], 1)
 
     def base():
-        k[0] ^= 1
+        k[0] = (k[0] + 1) & 7
         baseline_decode(payloads[k[0]])
 
     for _ in range(max(50, n // 10)):  # warm-up

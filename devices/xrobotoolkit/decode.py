@@ -173,33 +173,33 @@ _SENTINEL = 8191.0  # written after every string: a row of the wrong width misal
 _SEP = ",8191,"
 
 
-def _numbers(poses: list[str], vecs: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
+def _numbers(poses: list[str], vecs: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Every pose string as 7 numbers and every velocity string as 6, in one JSON decode.
 
     The strings are joined into one JSON array with a sentinel number after each, so every pose
     row has 8 columns and every velocity row 7, each ending in the sentinel; a string with too many
     or too few numbers moves the sentinels off their column and the batch is refused (None).
-    Returns (P (n, 7), V (m, 6)), views of one buffer.
+    Returns (P (n, 7), V (m, 6), the whole buffer): P and V are views of the buffer.
     """
     n, m = len(poses), len(vecs)
     if not n and not m:
-        return np.zeros((0, 7)), np.zeros((0, 6))
+        return np.zeros((0, 7)), np.zeros((0, 6)), np.zeros(0)
     if n and m:
         text = "[" + _SEP.join(poses) + _SEP + _SEP.join(vecs) + _SEP[:-1] + "]"
     else:
         text = "[" + _SEP.join(poses or vecs) + _SEP[:-1] + "]"
     try:
         flat = _loads_floats(text)
-        if len(flat) != 8 * n + 7 * m:
+        if (
+            len(flat) != 8 * n + 7 * m
+            or flat[7 : 8 * n : 8].count(_SENTINEL) != n
+            or flat[8 * n + 6 :: 7].count(_SENTINEL) != m
+        ):
             return None
         a = np.frombuffer(bytearray(struct.pack(f"{len(flat)}d", *flat)), dtype=np.float64)
-    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError, struct.error):
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError, OverflowError, struct.error):
         return None
-    p = a[: 8 * n].reshape(n, 8)
-    v = a[8 * n :].reshape(m, 7)
-    if not ((p[:, 7] == _SENTINEL).all() and (v[:, 6] == _SENTINEL).all()):
-        return None
-    return p[:, :7], v[:, :6]
+    return a[: 8 * n].reshape(n, 8)[:, :7], a[8 * n :].reshape(m, 7)[:, :6], a
 
 
 def _int64s(values: list[int]) -> np.ndarray:
@@ -368,8 +368,10 @@ class TrackingDecoder:
         PV = _numbers(poses, vecs)
         if PV is None:
             P, V = self._slow_numbers(poses, vecs, sections, dropped)
+            everything = float(P.sum()) + float(V.sum())
         else:
-            P, V = PV
+            P, V, buf = PV
+            everything = float(buf.sum())
         SR = None  # (hands, 2, 26): flags, radii
         sr_ok = True
         if flags:
@@ -383,7 +385,7 @@ class TrackingDecoder:
                 SR = np.array([flags, radii]).reshape(2, -1, HAND_JOINT_COUNT).transpose(1, 0, 2).copy()
 
         # ---- validation: finite everywhere, unit quaternions, sane scalars
-        if not math.isfinite(float(P.sum()) + float(V.sum())):
+        if not math.isfinite(everything):
             for _k, name, ps, pn, vs, vn in sections:
                 if not (np.isfinite(P[ps : ps + pn]).all() and np.isfinite(V[vs : vs + vn]).all()):
                     dropped.add(name if _k != _HAND else name + "_hand")
