@@ -161,6 +161,18 @@ class KinematicBackend(RobotBackend):
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+        if self.viz is not None and self.settings.viewer == "meshcat":
+            window = getattr(self.viz.viewer, "window", None)
+            proc = getattr(window, "server_proc", None)  # the meshcat-server this backend started
+            sock = getattr(window, "zmq_socket", None)
+            if sock is not None:
+                sock.close(linger=0)
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=2.0)
+                except Exception:  # noqa: BLE001
+                    proc.kill()
         self.viz = None
         self.connected = False
 

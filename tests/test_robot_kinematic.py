@@ -63,3 +63,26 @@ def test_default_pipeline_on_the_kinematic_robot_tracks_exactly():
     assert arms["left"]["engagements"] == 1
     # no servo lag: what is left is the one tick between command and the next reading
     assert arms["left"]["position_error_mm_mean"] < 2.0 and arms["right"]["position_error_mm_mean"] < 2.0
+
+
+def test_meshcat_view_serves_and_stops():
+    pytest.importorskip("meshcat", reason="the meshcat view needs pip install 'xrtk[viz]'")
+    import time
+    import urllib.request
+
+    k = KinematicBackend(KinematicSettings(scene="allegro_hand", viewer="meshcat", viewer_fps=60), BuildContext())
+    k.connect()
+    try:
+        assert k.viewer_url.startswith("http://127.0.0.1:")
+        assert urllib.request.urlopen(k.viewer_url, timeout=10).status == 200
+        names = k.description.joint_names
+        for _ in range(500):  # wait (bounded) until the viewer thread has drawn the robot
+            k.write(RobotCommand(names, k.read().position + 0.001))
+            if k.frames_shown >= 2:
+                break
+            time.sleep(0.01)
+        assert k.frames_shown >= 2
+        proc = k.viz.viewer.window.server_proc
+    finally:
+        k.close()
+    assert proc.poll() is not None  # the meshcat server it started is gone
