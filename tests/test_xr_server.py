@@ -70,6 +70,47 @@ def tracking_frame_bytes(frame=None) -> bytes:
     return headset_frame(CMD_STATE_JSON, tracking_payload(frame or full_frame()))
 
 
+def assert_same_frame(f, ref, tol: float = 1e-6) -> None:
+    """Every field of a frame decoded from the wire against the frame the headset encoded."""
+    assert f.device_stamp_ns == ref.device_stamp_ns and f.predict_time_us == pytest.approx(
+        ref.predict_time_us
+    )
+    assert f.input_mode == ref.input_mode and f.app_focus == ref.app_focus
+    assert (
+        np.allclose(f.head.pose.to_array(), ref.head.pose.to_array(), atol=tol)
+        and f.head.status == ref.head.status
+    )
+    for side in ("left", "right"):
+        a, b = f.controller(side), ref.controller(side)
+        assert np.allclose(a.pose.to_array(), b.pose.to_array(), atol=tol) and np.allclose(a.axis, b.axis)
+        assert (a.grip, a.trigger) == pytest.approx((b.grip, b.trigger))
+        assert (a.axis_click, a.primary, a.secondary, a.menu) == (
+            b.axis_click,
+            b.primary,
+            b.secondary,
+            b.menu,
+        )
+        ha, hb = f.hand(side), ref.hand(side)
+        assert np.allclose(ha.poses, hb.poses, atol=tol) and (ha.flags == hb.flags).all()
+        assert np.allclose(ha.radii, hb.radii) and ha.active == hb.active and ha.scale == hb.scale
+    for name in (
+        "poses",
+        "linear_velocity",
+        "linear_acceleration",
+        "angular_velocity",
+        "angular_acceleration",
+    ):
+        assert np.allclose(getattr(f.body, name), getattr(ref.body, name), atol=tol), name
+    assert (f.body.timestamps == ref.body.timestamps).all()
+    assert list(f.trackers) == list(ref.trackers)
+    for sn, t in ref.trackers.items():
+        g = f.trackers[sn]
+        assert np.allclose(g.pose.to_array(), t.pose.to_array(), atol=tol)
+        assert np.allclose(g.velocity, t.velocity, atol=tol) and np.allclose(
+            g.acceleration, t.acceleration, atol=tol
+        )
+
+
 def closed_by_server(sock: socket.socket, timeout: float = 3.0) -> bool:
     sock.settimeout(timeout)
     try:
@@ -110,6 +151,7 @@ def test_spec_handshake_heartbeat_and_tracking_split_and_coalesced(source):
     assert hs["serial"] == "TestDevice" and hs["app_version"] == "1.1.1" and hs["heartbeat_age_s"] is not None
     assert src.health()["selected"] == "TestDevice"
     assert f.source == "pico" and f.seq == 1 and f.recv_ns > 0
+    assert_same_frame(f, ref)
     assert np.allclose(f.head.pose.to_array(), ref.head.pose.to_array(), atol=1e-6)
     assert np.allclose(f.left_hand.poses, ref.left_hand.poses, atol=1e-6)
     assert np.allclose(f.right_hand.poses, ref.right_hand.poses, atol=1e-6)
@@ -121,7 +163,8 @@ def test_spec_handshake_heartbeat_and_tracking_split_and_coalesced(source):
     f2 = wait_for(
         lambda: (g := src.latest()) is not None and g.predict_time_us == frames[-1].predict_time_us and g
     )
-    assert f2 and np.allclose(f2.right.pose.to_array(), frames[-1].right.pose.to_array(), atol=1e-6)
+    assert f2
+    assert_same_frame(f2, frames[-1])
     assert src.health()["bad_input"] == {} or set(src.health()["bad_input"]) <= {"superseded"}
     s.close()
 
@@ -470,3 +513,14 @@ def test_an_exception_while_handling_one_headset_does_not_stop_the_server(source
     with HeadsetEmulator("127.0.0.1", src.port, serial="FINE") as b:
         b.send_tracking(full_frame())
         assert wait_for(lambda: src.server.latest("FINE")) is not None
+
+
+def test_close_is_idempotent_and_safe_before_connect():
+    src = PicoSource(settings(), None)
+    src.close()  # never connected
+    src.connect()
+    port = src.port
+    src.close()
+    src.close()
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
