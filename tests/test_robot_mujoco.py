@@ -178,3 +178,15 @@ def test_sim_benchmark_produces_rows():
     assert any(c.startswith("physics allegro_hand") for c in cases)
     assert any(c.startswith("render 424x240") for c in cases) or out["notes"]
     assert all(r["median_us"] > 0 for r in out["rows"])
+
+
+def test_initial_pose_setting_is_validated_with_its_location():
+    from xrtk.errors import ConfigError
+    from xrtk.pipeline import load_pipeline
+
+    with pytest.raises(ConfigError, match=r"p.yaml:2:\d+ robot: initial: unknown joint\(s\) elbow"):
+        load_pipeline("p.yaml", text="xr: {type: synthetic}\nrobot: {type: mujoco, initial: {elbow: 1.0}}\n")
+    r = MujocoBackend(MujocoSettings(initial={"head_yaw": 0.3}), BuildContext())
+    r.connect()
+    assert r.read().position[r.description.index("head_yaw")] == pytest.approx(0.3)
+    r.close()

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from xrtk.errors import ConfigError, DeviceError
+from xrtk.errors import DeviceError
 from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.robots.models import get_scene, scene_names
 from xrtk.types import RobotCommand, RobotDescription, RobotState
@@ -69,6 +69,11 @@ class MujocoSettings:
     def __post_init__(self) -> None:
         if self.scene not in scene_names():
             raise ValueError(f"unknown scene {self.scene!r}; choose one of: {', '.join(scene_names())}")
+        if self.initial:
+            joints = get_scene(self.scene).joints
+            unknown = [j for j in self.initial if j not in joints]
+            if unknown:
+                raise ValueError(f"initial: unknown joint(s) {', '.join(unknown)}; choose from: {', '.join(joints)}")
 
 
 class MujocoBackend(RobotBackend):
@@ -81,10 +86,6 @@ class MujocoBackend(RobotBackend):
         self.scene = get_scene(settings.scene)
         if settings.timestep > 0:
             self.scene.timestep = settings.timestep
-        unknown = [j for j in settings.initial if j not in self.scene.joints]
-        if unknown:
-            raise ConfigError(f"robot.initial: unknown joint(s) {', '.join(unknown)}; choose from: "
-                              f"{', '.join(self.scene.joints)}")
         self.scene.home.update(settings.initial)
         self._desc = self.scene.description
         self._lock = threading.RLock()
