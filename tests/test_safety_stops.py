@@ -181,3 +181,23 @@ def test_workspace_outside_already_may_only_return(ur):
     cmd = RobotCommand(d.joint_names, down)
     layer.apply(cmd, st)
     assert fk(cmd.position)[0, 2] < p0[0, 2]  # back toward the box is fine
+
+
+def test_vanishing_headset_holds_the_simulated_arms():
+    """End to end: the synthetic headset stops sending at 1.2 s; the arms (real IK, MuJoCo) hold."""
+    from scene_run import have_plugin, run_scene
+
+    if not have_plugin("control-mode", "arm-ik"):
+        pytest.skip("control mode arm-ik not installed")
+    r = run_scene("default", 2.0, bodies=("left_ee",), overrides=["xr.stop_after_s=1.2"])
+    s = r.summary
+    assert s["safety"]["watchdog_holds"] == 1 and s["stale_xr_ticks"] > 40
+    q = np.array(r.q)
+    moving = np.ptp(q[int(0.6 * 90):int(1.1 * 90)], axis=0).max()
+    assert moving > 0.005  # the arms were following the operator
+    # the frames stop at 1.2 s; from 0.15 s after that (watchdog 0.1 s) the joints stay put
+    t_stop = r.t[-1]  # the last fresh frame's time (the operator's clock)
+    assert t_stop == pytest.approx(1.2, abs=0.02)
+    ee = r.body("left_ee")
+    held = ee[-30:]
+    assert np.ptp(held, axis=0).max() < 5e-4  # < 0.5 mm drift while holding
