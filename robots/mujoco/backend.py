@@ -193,7 +193,8 @@ class MujocoBackend(RobotBackend):
             else:
                 nan = np.isnan(target)
                 if nan.any():  # the safety layer fills these; keep the previous target when used without it
-                    target = np.where(nan, d.ctrl[self._act], target)
+                    previous = self._prev_target if self._prev_target is not None else d.qpos[self._qadr]
+                    target = np.where(nan, previous, target)
             # PD with velocity feed-forward: ctrl = q* + (kv / kp) v*, so the servo force is
             # kp (q* - q) + kv (v* - qdot) and the damping does not make the joint lag its target
             v_ff = (target - self._prev_target) * self.rate_hz if self._prev_target is not None else 0.0
