@@ -5,7 +5,8 @@ subscribes to the feedback topics, then waits for the first feedback of every pa
 publishes ``sensor_msgs/JointState`` targets (rad) for each arm and the torso, gripper targets
 (``position`` in the robot's gripper units, mapped linearly from the description's gripper joint:
 0 open .. 0.0425 m closed onto ``gripper_open .. gripper_closed``) when they change, and the base
-velocity as ``geometry_msgs/Twist`` (linear x, y m/s; angular z rad/s). ``hold()`` publishes the
+velocity as ``geometry_msgs/TwistStamped`` (or ``Twist``: ``base_msg_type``; linear x, y m/s, angular z
+rad/s). ``hold()`` publishes the
 measured joints and a zero twist. Topic names default to Galaxea's R1-Lite interface
 (``/motion_target/...`` commands, ``/hdas/feedback_...`` feedback); check them against your
 robot's ``rostopic list`` and set them in the pipeline. The arms' kinematic model is the robot's own
@@ -18,7 +19,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -30,7 +31,6 @@ from xrtk.robots.models.parts import GRIPPER_STROKE
 from xrtk.types import ArmDescription, GripperDescription, RobotCommand, RobotDescription, RobotState
 
 JOINT_STATE = "sensor_msgs/JointState"
-TWIST = "geometry_msgs/Twist"
 
 
 @dataclass
@@ -71,6 +71,8 @@ class R1LiteSettings:
     left_ee_frame: str = field(default="", metadata={"doc": "left end-effector frame in the URDF"})
     right_ee_frame: str = field(default="", metadata={"doc": "right end-effector frame in the URDF"})
     feedback_timeout_s: float = field(default=3.0, metadata={"doc": "wait this long for first feedback", "min": 0.0})
+    base_msg_type: Literal["geometry_msgs/TwistStamped", "geometry_msgs/Twist"] = field(
+        default="geometry_msgs/TwistStamped", metadata={"doc": "message type of the base command topic"})
     topics: R1LiteTopics = field(default_factory=R1LiteTopics)
 
 
@@ -155,7 +157,7 @@ class R1LiteBackend(RobotBackend):
             sub = roslibpy.Topic(self.ros, getattr(t, f"{part}_feedback"), JOINT_STATE)
             sub.subscribe(lambda msg, part=part: self._on_feedback(part, msg))
             self.sub[part] = sub
-        self.pub["base"] = roslibpy.Topic(self.ros, t.base_cmd, TWIST)
+        self.pub["base"] = roslibpy.Topic(self.ros, t.base_cmd, s.base_msg_type)
         self.pub["base"].advertise()
         end = time.monotonic() + s.feedback_timeout_s
         while set(self.parts) - self._seen:
@@ -212,8 +214,11 @@ class R1LiteBackend(RobotBackend):
         vc = np.clip(v, -lim, lim)
         if not np.array_equal(vc, v):
             self.base_clamps += 1
-        self.pub["base"].publish({"linear": {"x": float(vc[0]), "y": float(vc[1]), "z": 0.0},
-                                  "angular": {"x": 0.0, "y": 0.0, "z": float(vc[2])}})
+        twist = {"linear": {"x": float(vc[0]), "y": float(vc[1]), "z": 0.0},
+                 "angular": {"x": 0.0, "y": 0.0, "z": float(vc[2])}}
+        if self.settings.base_msg_type.endswith("Stamped"):
+            twist = {"header": {"frame_id": "base_link"}, "twist": twist}
+        self.pub["base"].publish(twist)
 
     def hold(self) -> None:
         if self.ros is None:

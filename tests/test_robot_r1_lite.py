@@ -65,14 +65,16 @@ def test_commands_joint_states_grippers_and_twist(robot):
     assert arm.published[-1]["name"] == [f"left_arm_joint{i}" for i in range(1, 7)]
     assert arm.published[-1]["position"][0] == pytest.approx(0.105)
     assert ros.topics["/motion_target/target_position_gripper_left"].published[-1]["position"] == [50.0]
-    twist = ros.topics["/motion_target/target_speed_chassis"].published[-1]
-    assert twist == {"linear": {"x": 0.2, "y": -0.1, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 1.0}}
+    base = ros.topics["/motion_target/target_speed_chassis"]
+    assert base.message_type == "geometry_msgs/TwistStamped"
+    assert base.published[-1]["twist"] == {"linear": {"x": 0.2, "y": -0.1, "z": 0.0},
+                                           "angular": {"x": 0.0, "y": 0.0, "z": 1.0}}
     assert robot.health()["base_clamps"] == 1  # 3 rad/s was clamped to 1
     assert len(ros.topics["/motion_target/target_joint_state_torso"].published) == 1
     robot.write(RobotCommand(d.joint_names, target))
     assert len(ros.topics["/motion_target/target_position_gripper_left"].published) == 1  # unchanged: not resent
     robot.hold()
-    assert ros.topics["/motion_target/target_speed_chassis"].published[-1]["linear"]["x"] == 0.0
+    assert ros.topics["/motion_target/target_speed_chassis"].published[-1]["twist"]["linear"]["x"] == 0.0
 
 
 def test_no_feedback_is_a_clear_error(monkeypatch):
