@@ -178,6 +178,17 @@ def test_stale_hand_data_is_marked_not_fresh():
     assert b.right_hand.fresh and b.right_hand.updated_ns == 200
 
 
+def test_stale_hand_reuses_a_copy_of_the_previous_numbers():
+    dec = TrackingDecoder()
+    side = hand_side("0.1,0.2,0.3,0,0,0.6,0.8")
+    a = dec.decode_payload(wrap({"Hand": {"leftHand": side}}), 1).frame.left_hand
+    b = dec.decode_payload(wrap({"Hand": {"leftHand": side}}), 2).frame.left_hand
+    assert not b.fresh and np.array_equal(a.poses, b.poses) and (b.flags == 15).all()
+    b.poses[:] = 9.0  # a consumer transforming its frame in place
+    c = dec.decode_payload(wrap({"Hand": {"leftHand": side}}), 3).frame.left_hand
+    assert np.allclose(c.poses[0], [0.1, 0.2, 0.3, 0, 0, 0.6, 0.8]) and not c.fresh and c.updated_ns == 1
+
+
 def test_motion_entries_past_len_are_ignored():
     joints = [{"p": POSE, "va": "1,2,3,4,5,6", "wva": "6,5,4,3,2,1", "sn": f"SN{i}"} for i in range(3)]
     msg, _ = decode({"Motion": {"joints": joints, "len": 2}})

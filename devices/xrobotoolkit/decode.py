@@ -17,7 +17,8 @@ quaternions within ``quat_tolerance`` (all-zero = ``untracked``, otherwise ``bad
 section dropped), 26 hand joints (and ``count`` agreeing), 24 body joints, motion ``len`` within
 its joints (``joint_count``). A hand joint whose flags say its orientation is not valid may carry
 a zero quaternion: it gets the identity and keeps its flags (marked invalid, not dropped). A hand
-whose text is identical to the previous message is stale (``fresh=False``, ``updated_ns`` kept).
+whose text is identical to the previous message is stale (``fresh=False``, ``updated_ns`` kept); its
+numbers are not parsed again (a copy of the previous arrays is used).
 """
 
 from __future__ import annotations
@@ -238,6 +239,7 @@ class TrackingDecoder:
         self._hi2 = (1.0 + self.quat_tolerance) ** 2
         self._prev_hand_text: dict[str, list[str]] = {}
         self._prev_hand_ns: dict[str, int] = {}
+        self._prev_hand_poses: dict[str, np.ndarray] = {}
         self.functions: dict[str, int] = {}
 
     # -- payload level -------------------------------------------------------------------------
@@ -331,9 +333,12 @@ class TrackingDecoder:
                     bad.add("joint_count", f"{side} hand: {len(jl)} joints, count {hs.count}")
                     continue
                 strs = [j.p for j in jl]
-                sections.append((_HAND, side, len(poses), HAND_JOINT_COUNT, len(hands), 0))
+                if strs == self._prev_hand_text.get(side):  # stale: the app repeated the last sample
+                    sections.append((_HAND, side, -1, 0, len(hands), 0))  # numbers reused, not parsed
+                else:
+                    sections.append((_HAND, side, len(poses), HAND_JOINT_COUNT, len(hands), 0))
+                    poses += strs
                 hands.append((side, hs, strs))
-                poses += strs
                 flags += [j.s for j in jl]
                 radii += [j.r for j in jl]
         body = t.Body
@@ -452,13 +457,17 @@ class TrackingDecoder:
                     frame.right = cs
             elif kind == _HAND:
                 side, hs, strs = hands[vs]
-                fresh = strs != self._prev_hand_text.get(side)
+                fresh = ps >= 0
                 if fresh:
+                    hp = P[ps : ps + HAND_JOINT_COUNT]
                     self._prev_hand_text[side] = strs
                     self._prev_hand_ns[side] = recv_ns
+                    self._prev_hand_poses[side] = hp.copy()  # consumers may modify theirs in place
+                else:
+                    hp = self._prev_hand_poses[side].copy()
                 assert SR is not None
                 h = HandState(
-                    P[ps : ps + HAND_JOINT_COUNT],
+                    hp,
                     SR[vs, 0].astype(np.int64),
                     SR[vs, 1],
                     bool(hs.isActive),
