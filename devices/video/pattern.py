@@ -12,6 +12,7 @@ to get capture-to-display latency (same machine, or clocks in sync).
 from __future__ import annotations
 
 import binascii
+import functools
 
 import cv2
 import numpy as np
@@ -38,15 +39,23 @@ def block_size(width: int, height: int) -> tuple[float, float]:
     return width / 40.0, height / 45.0
 
 
+@functools.lru_cache(maxsize=16)
+def _code_layout(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Block row of every code pixel row and block column of every code pixel column."""
+    bw, bh = block_size(width, height)
+    xs, ys = _edges(COLS, bw), _edges(ROWS, bh)
+    cols = np.repeat(np.arange(COLS), np.diff(xs))
+    rows = np.repeat(np.arange(ROWS), np.diff(ys))
+    return rows, cols
+
+
 def draw_code(image: np.ndarray, seq: int, capture_ns: int, width: int | None = None) -> None:
     """Write the code into ``image`` (H, W, 3) in place; ``width`` is the width of the eye image it sits in."""
-    h, w = image.shape[:2]
-    bw, bh = block_size(width or w, h)
-    xs, ys = _edges(COLS, bw), _edges(ROWS, bh)
+    h = image.shape[0]
+    rows, cols = _code_layout(width or image.shape[1], h)
     bits = code_bits(seq, capture_ns).reshape(ROWS, COLS)
-    for r in range(ROWS):
-        for c in range(COLS):
-            image[ys[r] : ys[r + 1], xs[c] : xs[c + 1]] = 255 if bits[r, c] else 0
+    block = bits[rows][:, cols] * np.uint8(255)
+    image[: len(rows), : len(cols)] = block[:, :, None]
 
 
 def read_code(plane: np.ndarray, width: int | None = None) -> tuple[int, int] | None:
