@@ -134,7 +134,8 @@ def test_cli_video_test_and_bench(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "encode" in out and "decode" in out and "first access unit: SPS + PPS" in out
     out_json = tmp_path / "bench.json"
-    argv = "bench video --duration 0.5 --warmup 0.2 --cases 720p --rounds 1 --json".split() + [str(out_json)]
+    argv = ["bench", "video", "--duration", "0.5", "--warmup", "0.2", "--cases", "720p", "--rounds", "1"]
+    argv += ["--json", str(out_json)]
     assert main(argv) == 0
     res = json.loads(out_json.read_text())
     transports = [r["transport"] for r in res["rows"]]
