@@ -436,9 +436,15 @@ class DexRetargeter:
                 project_dist=spec.project_dist,
                 escape_dist=spec.escape_dist,
             )
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            self.retargeting = RetargetingConfig(**cfg).build()
+        saved = tempfile.tempdir
+        try:
+            # build() leaves a dex_retargeting-* folder in the temp dir: let it land in ours (removed on close)
+            tempfile.tempdir = self._tmp.name
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self.retargeting = RetargetingConfig(**cfg).build()
+        finally:
+            tempfile.tempdir = saved
         self._built_dir = None
         names = list(self.retargeting.joint_names)
         self.order = np.array([names.index(j) for j in joints])

@@ -205,6 +205,9 @@ class PlacoBackend(IKBackend):
         self._n_active = 0
         self._dst = np.flatnonzero(self.mapped)
         self._src = self.offsets[self.mapped]
+        # only the owned arm joints change in a solve: read those back
+        self._own_dst = np.array([self.index[j] for j in self.owned], dtype=np.intp)
+        self._own_src = np.array([self.robot.get_joint_offset(j) for j in self.owned], dtype=np.intp)
         self._lam0, self._lam_c = o.damping, 0.5 * o.error_damping
         self._assign = {}
         for a in self.arms.values():
@@ -289,7 +292,7 @@ class PlacoBackend(IKBackend):
     @property
     def q(self) -> np.ndarray:
         if self._stale:  # read the last solution back lazily
-            self._q[self._dst] = self.robot.state.q[self._src]
+            self._q[self._own_dst] = self.robot.state.q[self._own_src]
             self._stale = False
         return self._q
 

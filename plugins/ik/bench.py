@@ -213,6 +213,7 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
     warm = 30
     pc = time.perf_counter_ns
     sides = list(desc.arms)
+    round_medians: dict[str, list[float]] = {k: [] for k in cases}
     for _ in range(rounds):
         solvers = {name: make() for name, make in cases.items()}
         # each case runs a whole round on its own (a warm loop, as in the control loop); the cases
@@ -233,6 +234,7 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
                     dt = pc() - t0
                 if k >= warm:
                     times[name].append(dt)
+            round_medians[name].append(float(np.median(times[name][-(len(targets) - warm) :])))
         for name, solver in solvers.items():  # final tracking error (IK solution vs last target)
             if isinstance(solver, _DirectPlaco):
                 solver.robot.update_kinematics()
@@ -246,29 +248,53 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
                 fk.set_configuration(solver.q)
                 err = [np.linalg.norm(fk.frame(fids[s])[:3, 3] - targets[-1][s][:3, 3]) for s in sides]
             errors[name].append(1e3 * float(np.mean(err)))
-    base_med, _ = _stats(times["placo called directly (baseline)"])
-    base_m, _ = _stats(times["placo direct + manipulability 1e-3"])
     rows = []
     for name in cases:
         med, p99 = _stats(times[name])
-        ref = base_m if "manipulability" in name else base_med
+        base = (
+            "placo direct + manipulability 1e-3"
+            if "manipulability" in name
+            else "placo called directly (baseline)"
+        )
+        # the ratio of each round's medians (a case and its baseline ran back to back), median over rounds
+        ratio = float(np.median(np.array(round_medians[name]) / np.array(round_medians[base])))
         rows.append(
             {
                 "case": f"arms: {name}",
                 "median_us": round(med, 1),
                 "p99_us": round(p99, 1),
-                "vs_baseline": round(med / ref, 2),
+                "vs_baseline": round(ratio, 2),
                 "error": f"{np.mean(errors[name]):.2f} mm",
             }
         )
     notes = [
         (
             f"arms: {label}, {len(desc.arms)} x 6 joints, {ticks} ticks x {rounds} rounds (first {warm} of each "
-            "dropped); error = IK end effector vs the last target (mm); vs_baseline = median / placo direct "
-            "(same manipulability setting)"
+            "dropped); error = IK end effector vs the last target (mm); vs_baseline = median over rounds of "
+            "(this case's median / placo direct's median in that round, same manipulability setting)"
         )
     ]
     return rows, notes
+
+
+def _coupled_allegro(urdf: str) -> str:
+    """The Allegro URDF with each finger's distal joint coupled to the one before it
+    (q3 = 0.8 q2 + 0.05, <mimic>), like the INSPIRE hand's linkages; written to a temp file."""
+    import re
+    import tempfile
+    from pathlib import Path
+
+    text = Path(urdf).read_text()
+    for finger in (0, 4, 8):
+        src, dst = f"joint_{finger + 2}.0", f"joint_{finger + 3}.0"
+        text = re.sub(
+            rf'(<joint name="{re.escape(dst)}"[^>]*>)',
+            rf'\1<mimic joint="{src}" multiplier="0.8" offset="0.05"/>',
+            text,
+        )
+    path = Path(tempfile.mkdtemp(prefix="xrtk-bench-")) / "allegro_coupled.urdf"
+    path.write_text(text)
+    return str(path)
 
 
 def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
@@ -297,8 +323,14 @@ def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
         have_dex = False
     rows, notes = [], []
     warm = 20
-    for target in ("vector", "position", "dexpilot"):
-        spec = RetargetSpec(urdf, joints, "palm_link", tips, wrist_offset=(0.0, 0.0, -0.095), target=target)
+    coupled = _coupled_allegro(urdf)
+    for label, target, model in (
+        ("vector", "vector", urdf),
+        ("position", "position", urdf),
+        ("dexpilot", "dexpilot", urdf),
+        ("vector, coupled", "vector", coupled),
+    ):
+        spec = RetargetSpec(model, joints, "palm_link", tips, wrist_offset=(0.0, 0.0, -0.095), target=target)
         built = {"fast": FastRetargeter(spec)}
         if have_dex:
             built["dex-retargeting"] = DexRetargeter(spec)
@@ -326,7 +358,7 @@ def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
             res[name] = (*_stats(ts[name]), 1e3 * float(np.mean(errs[name])))
         for name, (med, p99, err) in res.items():
             row = {
-                "case": f"hand {target}: {name}",
+                "case": f"hand {label}: {name}",
                 "median_us": round(med, 1),
                 "p99_us": round(p99, 1),
                 "vs_baseline": "",
@@ -336,6 +368,13 @@ def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
                 d = res["dex-retargeting"]
                 row["vs_baseline"] = f"{d[0] / med:.1f}x faster, err {err / d[2]:.2f}x"
             rows.append(row)
+    import shutil
+    from pathlib import Path
+
+    shutil.rmtree(Path(coupled).parent, ignore_errors=True)
+    notes.append(
+        "hand 'vector, coupled': the same hand with 3 distal joints coupled by <mimic> (13 free joints)"
+    )
     notes.append(
         f"hands: Allegro (example-robot-data, wrist 0.095 m behind palm_link), {frames} frames of the "
         f"synthetic hand opening and closing (first {warm} dropped); error = mean fingertip distance "
