@@ -185,10 +185,7 @@ def _numbers(poses: list[str], vecs: list[str]) -> tuple[np.ndarray, np.ndarray,
     n, m = len(poses), len(vecs)
     if not n and not m:
         return np.zeros((0, 7)), np.zeros((0, 6)), np.zeros(0)
-    if n and m:
-        text = "[" + _SEP.join(poses) + _SEP + _SEP.join(vecs) + _SEP[:-1] + "]"
-    else:
-        text = "[" + _SEP.join(poses or vecs) + _SEP[:-1] + "]"
+    text = "".join(("[", _SEP.join(poses + vecs), ",8191]"))
     try:
         flat = _loads_floats(text)
         if (
@@ -205,8 +202,8 @@ def _numbers(poses: list[str], vecs: list[str]) -> tuple[np.ndarray, np.ndarray,
 
 def _int64s(values: list[int]) -> np.ndarray:
     try:
-        return np.frombuffer(bytearray(struct.pack(f"{len(values)}q", *values)), dtype=np.int64)
-    except struct.error:  # beyond int64: clip rather than fail
+        return np.array(values, dtype=np.int64)
+    except OverflowError:  # beyond int64: clip rather than fail
         return np.array([max(-(2**63), min(2**63 - 1, v)) for v in values], dtype=np.int64)
 
 
