@@ -126,17 +126,6 @@ class IKBackend:
     def link_position(self, side: str, k: int) -> np.ndarray:
         raise NotImplementedError
 
-    def task_energy(self, side: str, current: np.ndarray, target: np.ndarray) -> float:
-        a = self.arms[side]
-        e = 0.0
-        if a.tracking != "orientation":
-            e += a.position_weight * float(np.sum((target[:3, 3] - current[:3, 3]) ** 2))
-        if a.tracking != "position":
-            r = target[:3, :3] @ current[:3, :3].T
-            ang = np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
-            e += a.orientation_weight * float(ang * ang)
-        return 0.5 * e
-
 
 # ------------------------------------------------------------------------------------------------
 class PlacoBackend(IKBackend):
@@ -512,18 +501,6 @@ class QPBackend(IKBackend):
         if res.x is None or res.info.status_val not in (1, 2) or not np.all(np.isfinite(res.x)):
             return None
         return np.asarray(res.x)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product over the last axis, broadcasting (numpy.cross is slow on small arrays)."""
-    return np.stack(
-        [
-            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
-        ],
-        axis=-1,
-    )
 
 
 @functools.lru_cache(maxsize=16)
