@@ -175,21 +175,30 @@ def test_motion_scale_and_workspace_box(desc):
 def test_no_oscillation_out_of_reach(desc, backend, direction):
     """The target runs 1.5 m away and stays there: the joints settle (no two-tick elbow flip)."""
 
+    fk = KinematicModel(desc.urdf, desc.joint_names)
+
     def run(**extra):
         mode, robot = make(desc, backend=backend, **extra)
-        qs = []
+        qs, errs = [], []
         for k in range(300):
             p = np.array(direction) * min(k / 90, 1.0)
             step(mode, robot, frame(p, p))
             qs.append(robot.q.copy())
+            fk.set_configuration(robot.q)
+            errs.append(
+                np.linalg.norm(
+                    fk.frame(fk.frame_id("left_tool0"))[:3, 3] - mode.backend.targets["left"][:3, 3]
+                )
+            )
         d = np.diff(np.array(qs[-60:]), axis=0)
-        return np.abs(d).max(), mode
+        return np.abs(d).max(), min(errs[-60:]), errs[-1]
 
-    settled, _ = run()
+    settled, _, final_err = run()
     assert settled < 1e-4, settled
-    # and the arm still reaches as far as it can: within 5 mm of the unconstrained best stretch
-    flip, _ = run(error_damping=0.0)
+    flip, best_err, _ = run(error_damping=0.0)
     assert flip > 0.02, "without error damping the baseline oscillation should appear (test sanity)"
+    # and the damped arm still reaches as far as it can: within 5 mm of the undamped best stretch
+    assert final_err < best_err + 0.005, (final_err, best_err)
 
 
 def test_settings_defaults_come_from_the_description(desc):
