@@ -1,16 +1,17 @@
 """Tracking JSON (spec section 3) -> :class:`~xrtk.types.XRFrame`, with every bad-input case caught.
 
 The headset sends ``{"functionName":"Tracking","value":"<tracking object as a string>"}``: the
-envelope is decoded, then its string ``value`` (double encoding). Both decodes are typed
-(msgspec Structs), so a section of the wrong shape is refused by the decoder itself; unknown keys
-(e.g. the legacy ``Head.timeStampNs``/``handMode``) are ignored and missing ones take defaults
-(the older controller schema has no ``axisClick``).
+envelope is decoded (orjson, checked to be two strings), then its string ``value`` (double
+encoding) with a typed msgspec decoder, so a section of the wrong shape is refused by the decoder
+itself; unknown keys (e.g. the legacy ``Head.timeStampNs``/``handMode``) are ignored and missing
+ones take defaults (the older controller schema has no ``axisClick``).
 
-Numbers: every pose string of the packet (``x,y,z,qx,qy,qz,qw``) is parsed in one call, as a list
-of 7-tuples, so a string with 6 or 8 numbers is refused rather than shifting its neighbours; the
-velocity strings likewise as 6-tuples. The number forms the app writes (``15.0``, ``-7.012766E-05``,
-``-0``) are plain JSON numbers. If the batch fails, each string is parsed on its own to find the
-bad section, which alone is dropped.
+Numbers: every pose string (``x,y,z,qx,qy,qz,qw``) and velocity string (6 numbers) of the packet
+is parsed in one JSON decode of a single array, with a sentinel number after each string, so a
+string with too many or too few numbers moves the sentinels and the batch is refused rather than
+shifting its neighbours. The number forms the app writes (``15.0``, ``-7.012766E-05``, ``-0``) are
+plain JSON numbers; ``true``/``null``/strings are refused. If the batch fails, each string is parsed
+on its own to find the bad section, which alone is dropped.
 
 Validation before anything leaves this module: no NaN/Inf (section dropped, ``nonfinite``), unit
 quaternions within ``quat_tolerance`` (all-zero = ``untracked``, otherwise ``bad_quaternion``;
