@@ -466,6 +466,12 @@ class QPBackend(IKBackend):
 
         # "qpsolvers:osqp" goes through qpsolvers (a new OSQP solver each call: the slow way, for comparison)
         name = self.solver_name.split(":", 1)[-1]
+        if name == "osqp":  # osqp through qpsolvers warns (raise_error default, sparse conversion)
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return qpsolvers.solve_qp(H, g, lb=lb, ub=ub, solver=name)
         return qpsolvers.solve_qp(H, g, lb=lb, ub=ub, solver=name)
 
     def _osqp_solve(self, H, g, lb, ub):

@@ -297,7 +297,7 @@ def _coupled_allegro(urdf: str) -> str:
     return str(path)
 
 
-def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
+def bench_hands(frames: int, dex: bool = True) -> tuple[list[dict], list[str]]:
     from xrtk.devices.synthetic import synthetic_hand
     from xrtk.plugins.hand.keypoints import hand_keypoints
     from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec
@@ -318,7 +318,7 @@ def bench_hands(frames: int) -> tuple[list[dict], list[str]]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             import dex_retargeting  # noqa: F401
-        have_dex = True
+        have_dex = dex
     except ImportError:
         have_dex = False
     rows, notes = [], []
@@ -393,7 +393,7 @@ def run(args: Any) -> dict:
         rows += r
         notes += n
     if not args.arms_only:
-        r, n = bench_hands(args.hand_frames)
+        r, n = bench_hands(args.hand_frames, dex=not args.no_dex)
         rows += r
         notes += n
     return {
@@ -410,6 +410,7 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--hand-frames", type=int, default=300, help="hand frames per backend (default 300)")
     parser.add_argument("--arms-only", action="store_true")
     parser.add_argument("--hands-only", action="store_true")
+    parser.add_argument("--no-dex", action="store_true", help="skip the dex-retargeting rows")
 
 
 @hookimpl
