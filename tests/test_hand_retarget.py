@@ -256,3 +256,15 @@ def test_scene_hands_default_everything_from_the_description():
         if name == "shadow_hand":
             assert sd.r.hand.mimic and set(sd.r.hand.above_wrist) == {"rh_WRJ2", "rh_WRJ1"}
             assert "rh_WRJ1" not in mode.owned_joints  # the wrist is not the hand mode's to move
+
+
+def test_dex_backend_without_the_extra_is_a_clear_error(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "dex_retargeting", None)
+    monkeypatch.setitem(sys.modules, "dex_retargeting.retargeting_config", None)
+    with pytest.raises(ValueError, match=r"pip install 'xrtk\[dex\]'"):
+        HandMode(
+            from_dict(HandSettings, {"backend": "dex-retargeting"}),
+            BuildContext(description=description(allegro_urdf())),
+        )

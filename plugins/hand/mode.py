@@ -197,7 +197,13 @@ class HandMode(ControlMode):
                 or np.linalg.det(rotation) < 0
             ):
                 raise ValueError(f"hands.{side}.rotation is not a 3x3 rotation")
-            r = FastRetargeter(spec, s.iterations) if s.backend == "fast" else DexRetargeter(spec)
+            if s.backend == "fast":
+                r = FastRetargeter(spec, s.iterations)
+            else:
+                try:
+                    r = DexRetargeter(spec)
+                except ImportError as exc:  # the optional extra is missing: a settings-level error
+                    raise ValueError(str(exc)) from None
             above = set(r.hand.above_wrist)
             names = tuple(j for j in joints if j in desc.joint_names and j not in above)
             missing = [j for j in joints if j not in desc.joint_names]
