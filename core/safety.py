@@ -47,7 +47,7 @@ class SafetySettings:
     velocity_scale: float = field(
         default=1.0, metadata={"doc": "fraction of each joint's velocity limit a command may use", "min": 0.0, "max": 1.0}
     )
-    max_acceleration: float = field(default=0.0, metadata={"doc": "joint acceleration limit (rad/s^2); 0 = off", "min": 0.0})
+    max_acceleration: float = field(default=20.0, metadata={"doc": "joint acceleration limit (rad/s^2 or m/s^2); 0 = off", "min": 0.0})
     ramp_s: float = field(default=1.0, metadata={"doc": "smooth-start ramp from the measured state (s)", "min": 0.0})
     position_margin: float = field(default=0.0, metadata={"doc": "keep this far inside joint limits (rad)", "min": 0.0})
     workspace_min: tuple[float, float, float] | None = field(

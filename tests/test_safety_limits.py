@@ -35,7 +35,7 @@ def run(layer, targets, start=(0.0, 0.0)):
 
 
 def test_nan_means_keep_previous_target_and_hold_freezes():
-    layer = SafetyLayer(SafetySettings(ramp_s=0.0), desc(), RATE)
+    layer = SafetyLayer(SafetySettings(ramp_s=0.0, max_acceleration=0.0), desc(), RATE)
     out = run(layer, [[0.005, 0.005], [np.nan, 0.008], [np.nan, np.nan]])
     np.testing.assert_allclose(out[1], [0.005, 0.008])
     np.testing.assert_allclose(out[2], [0.005, 0.008])
@@ -47,7 +47,7 @@ def test_nan_means_keep_previous_target_and_hold_freezes():
 
 
 def test_position_limits_with_margin():
-    layer = SafetyLayer(SafetySettings(ramp_s=0.0, position_margin=0.1), desc(vmax=1000.0), RATE)
+    layer = SafetyLayer(SafetySettings(ramp_s=0.0, max_acceleration=0.0, position_margin=0.1), desc(vmax=1000.0), RATE)
     out = run(layer, [[5.0, -5.0], [0.2, -0.95]])
     np.testing.assert_allclose(out[0], [0.9, -0.9])
     np.testing.assert_allclose(out[1], [0.2, -0.9])
@@ -55,7 +55,7 @@ def test_position_limits_with_margin():
 
 
 def test_velocity_limit_per_tick_and_scale():
-    layer = SafetyLayer(SafetySettings(ramp_s=0.0, velocity_scale=0.5), desc(vmax=2.0), RATE)
+    layer = SafetyLayer(SafetySettings(ramp_s=0.0, max_acceleration=0.0, velocity_scale=0.5), desc(vmax=2.0), RATE)
     out = run(layer, [[0.9, -0.9]] * 200)
     steps = np.abs(np.diff(np.vstack([[0, 0], out]), axis=0))
     assert steps.max() == pytest.approx(0.5 * 2.0 * DT)  # 1 rad/s at 100 Hz: 10 mrad per tick
@@ -64,7 +64,7 @@ def test_velocity_limit_per_tick_and_scale():
 
 
 def test_smooth_start_ramps_from_measured_state():
-    layer = SafetyLayer(SafetySettings(ramp_s=0.5), desc(vmax=1.0), RATE)
+    layer = SafetyLayer(SafetySettings(ramp_s=0.5, max_acceleration=0.0), desc(vmax=1.0), RATE)
     out = run(layer, [[0.8, 0.3]] * 120, start=(0.2, 0.3))
     assert out[0, 0] == pytest.approx(0.2 + 1.0 * DT * (1 / 50))  # first step: 1/50 of full speed
     speed = np.abs(np.diff(out[:, 0])) / DT
