@@ -226,17 +226,16 @@ class HandModel:
         pin, m, d = self.pin, self.model, self.data
         q = self.full_q(z)
         if jacobians:
-            pin.computeJointJacobians(m, d, q)
-            pin.updateFramePlacements(m, d)
+            pin.computeJointJacobians(m, d, q)  # also the joint placements
         else:
-            pin.framesForwardKinematics(m, d, q)
-        oMf = d.oMf
-        w = oMf[self.wrist_id]
+            pin.forwardKinematics(m, d, q)
+        upd = pin.updateFramePlacement  # only the frames used (a hand model has dozens)
+        w = upd(m, d, self.wrist_id)
         rw, pw = w.rotation, w.translation
         pos = self._pos
         # moving links; the last row stays the wrist itself: 0 in its own frame, Jacobian 0 (the wrist
         # frame is above every hand joint)
-        pos[:-1] = (np.array([oMf[i].translation for i in self.move_ids]) - pw) @ rw
+        pos[:-1] = (np.array([upd(m, d, i).translation for i in self.move_ids]) - pw) @ rw
         vec = pos[self.task] - pos[self.origin]
         if not jacobians:
             return vec, None
