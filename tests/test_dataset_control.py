@@ -101,3 +101,27 @@ def test_slow_loop_fills_the_grid_by_repetition(tmp_path):
     # 30 ticks span 29/30 s: grid frames 0..48, 19 of them repeats of the previous tick's sample
     assert row["length"] == 49
     assert row["xrtk/repeated_frames"] == 49 - 30
+
+
+def test_writer_fills_dropped_frames_and_counts_them(tmp_path):
+    """Frames that never reached the writer are repeats of the previous one: no holes, counted as dropped."""
+    from xrtk.plugins.lerobot import check, features, layout
+    from xrtk.plugins.lerobot.writer import DatasetWriter
+
+    f = {**features.robot_features(("a", "b")), **features.xr_features(False),
+         "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
+         **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()}}
+    w = DatasetWriter({"root": str(tmp_path), "fps": 50, "features": f, "cameras": ["observation.images.cam"],
+                       "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"}})
+    w.start("t")
+    img = np.full((16, 32, 3), 100, np.uint8)
+    for k in (0, 1, 4, 5):  # frames 2 and 3 lost on the way
+        rowf = np.zeros(w.layout.nf)
+        rowf[0] = k
+        w.frame(k, 1, rowf, np.zeros(w.layout.ni, np.int64), [img])
+    r = w.end({"frames": 8})  # and the last two (6, 7) too
+    assert r["saved"] and r["length"] == 8 and r["dropped_frames"] == 4
+    assert check.validate(tmp_path).ok
+    d = check.Dataset(tmp_path).read_episode(check.Dataset(tmp_path).episodes[0])
+    assert d["observation.state"][:, 0].tolist() == [0, 1, 1, 1, 4, 5, 5, 5]
+    assert layout.read_episodes(tmp_path)[0]["xrtk/dropped_frames"] == 4

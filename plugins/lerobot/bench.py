@@ -156,7 +156,7 @@ def _builtin_text(args: Any) -> str:
             f"video:\n  sources:\n{cams}")
 
 
-def _run(args: Any, root: Path | None) -> dict[str, Any]:
+def _run(args: Any, root: Path | None, duration: float) -> tuple[dict[str, Any], Any]:
     from xrtk.loop import ControlLoop
     from xrtk.pipeline import Section, build_pipeline, load_pipeline
     from xrtk.plugins.lerobot.recorder import LeRobotRecorderSettings
@@ -172,14 +172,66 @@ def _run(args: Any, root: Path | None) -> dict[str, Any]:
     if root is None:
         spec.recorder = None
     else:
-        rs = LeRobotRecorderSettings(root=str(root), fps=args.fps, auto_start=True, episode_s=args.episode_s,
-                                     keyboard=False, progress=False, codec=args.codec, start_stop_button="",
-                                     discard_button="")
-        spec.recorder = Section("recorder", "lerobot", "recorder", reg.get("recorder", "lerobot"), rs, ("recorder",),
-                                spec.xr.location)
+        rs = LeRobotRecorderSettings(
+            root=str(root),
+            fps=args.fps,
+            auto_start=True,
+            episode_s=args.episode_s,
+            keyboard=False,
+            progress=False,
+            codec=args.codec,
+            start_stop_button="",
+            discard_button="",
+            writer_priority=args.writer_priority,
+        )
+        spec.recorder = Section(
+            "recorder",
+            "lerobot",
+            "recorder",
+            reg.get("recorder", "lerobot"),
+            rs,
+            ("recorder",),
+            spec.xr.location,
+        )
     pipe = build_pipeline(spec)
     loop = ControlLoop(pipe)
-    return loop.run(args.duration, install_signals=False)
+    return loop.run(duration, install_signals=False), loop
+
+
+def _merge(hists: list[Any]) -> Any:
+    from xrtk.stats import LatencyHistogram
+
+    out = LatencyHistogram()
+    for h in hists:
+        out.counts += h.counts
+        out.count += h.count
+        out.total_ns += h.total_ns
+        out.max_ns = max(out.max_ns, h.max_ns)
+    return out
+
+
+def _combine(runs: list[tuple[dict[str, Any], Any]]) -> dict[str, Any]:
+    """One summary from several segments: ticks and overruns add up, histograms merge."""
+    ticks = sum(s["ticks"] for s, _ in runs)
+    elapsed = sum(s["duration_s"] for s, _ in runs)
+    stages = {}
+    for name in runs[0][1].stages:
+        stages[name] = _merge([lp.stages[name] for _, lp in runs if name in lp.stages]).summary_us()
+    rec: dict[str, Any] = {}
+    for s, _ in runs:
+        for k, v in (s.get("recorder") or {}).items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                rec[k] = rec.get(k, 0) + v
+            elif k == "error":
+                rec[k] = v
+    return {
+        "ticks": ticks,
+        "achieved_hz": round(ticks / max(elapsed, 1e-9), 2),
+        "overruns": sum(s["overruns"] for s, _ in runs),
+        "tick": _merge([lp.tick_hist for _, lp in runs]).summary_us(),
+        "stages": stages,
+        "recorder": rec,
+    }
 
 
 def run(args: Any) -> dict[str, Any]:
@@ -190,8 +242,14 @@ def run(args: Any) -> dict[str, Any]:
     root = tmp / "dataset"
     if root.exists():
         shutil.rmtree(root)
-    base = _run(args, None)
-    rec = _run(args, root)
+    # alternate segments without and with the recorder, so drift in the machine's load hits both alike
+    segments = args.segments or max(1, round(args.duration / 10))
+    seg = args.duration / segments
+    base_runs, rec_runs = [], []
+    for _ in range(segments):
+        base_runs.append(_run(args, None, seg))
+        rec_runs.append(_run(args, root, seg))
+    base, rec = _combine(base_runs), _combine(rec_runs)
     eps = layout.read_episodes(root)
     dropped = int(sum(e.get("xrtk/dropped_frames", 0) for e in eps))
     frames = int(sum(e["length"] for e in eps))
@@ -214,7 +272,8 @@ def run(args: Any) -> dict[str, Any]:
     notes = [
         f"load: {args.cameras} cameras {args.width}x{args.height} at {args.fps} fps, "
         f"{'pipeline ' + args.pipeline if args.pipeline else f'{args.joints}-D state and action (kinematic arm)'}, "
-        f"control {args.rate:g} Hz, codec {args.codec}, {args.duration:g} s per run, {args.episode_s:g} s episodes",
+        f"control {args.rate:g} Hz, codec {args.codec}, writer {args.writer_priority}, {args.duration:g} s recording and {args.duration:g} s not, "
+        f"alternating in {segments} segment(s) of {seg:g} s; {args.episode_s:g} s episodes",
         f"p99 tick ratio recording / not recording: {ratio:.2f} (target <= 1.2) -> {'PASS' if ratio <= 1.2 else 'MISS'}",
         f"dropped frames: {dropped} (target 0) -> {'PASS' if dropped == 0 else 'MISS'}; "
         f"{frames} frames recorded of ~{expected} ({rec.get('recorder', {}).get('repeated_frames', 0)} repeated)",
@@ -239,7 +298,12 @@ def run(args: Any) -> dict[str, Any]:
 
 
 def add_arguments(p: Any) -> None:
-    p.add_argument("--duration", type=float, default=300.0, help="seconds per run (default 300: 5 minutes)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=300.0,
+        help="seconds recorded, and as many not recording (default 300: 5 minutes)",
+    )
     p.add_argument("--fps", type=int, default=50, help="dataset frame rate and camera rate")
     p.add_argument("--cameras", type=int, default=3)
     p.add_argument("--width", type=int, default=424)
@@ -248,7 +312,22 @@ def add_arguments(p: Any) -> None:
     p.add_argument("--rate", type=float, default=90.0, help="control rate (Hz) of the built-in pipeline")
     p.add_argument("--episode-s", type=float, default=20.0, dest="episode_s", help="episode length")
     p.add_argument("--codec", default="h264", choices=["h264", "hevc", "av1"])
-    p.add_argument("--pipeline", help="benchmark this pipeline (its robot, modes, cameras) instead of the built-in one")
+    p.add_argument(
+        "--writer-priority",
+        default="idle",
+        choices=["idle", "nice"],
+        dest="writer_priority",
+        help="scheduling of the writer process (recorder setting writer_priority)",
+    )
+    p.add_argument(
+        "--pipeline", help="benchmark this pipeline (its robot, modes, cameras) instead of the built-in one"
+    )
+    p.add_argument(
+        "--segments",
+        type=int,
+        default=0,
+        help="alternate no-recorder / recorder runs this many times (default: one pair per 10 s)",
+    )
     p.add_argument("--root", help="keep the recorded dataset under this folder")
 
 

@@ -18,6 +18,7 @@ terminal (Enter or ``s`` start/stop, ``d`` discard, ``t TEXT`` sets the task) an
 
 from __future__ import annotations
 
+import collections
 import logging
 import os
 import queue
@@ -41,7 +42,7 @@ from xrtk.plugins.lerobot import layout
 log = logging.getLogger("xrtk.recorder")
 
 BUTTONS = ("primary", "secondary", "axis_click", "menu", "trigger", "grip")
-DEFAULT_PRESET = {"h264": "veryfast", "hevc": "veryfast", "av1": "12"}
+DEFAULT_PRESET = {"h264": "ultrafast", "hevc": "ultrafast", "av1": "12"}
 DEFAULT_CRF = {"h264": 23, "hevc": 28, "av1": 30}
 
 
@@ -64,10 +65,20 @@ class LeRobotRecorderSettings:
     task: str = field(default="", metadata={"doc": "task text (default: the pipeline's task:)"})
     robot_type: str = field(default="", metadata={"doc": "info.json robot_type (default: the robot's name)"})
     cameras: list[str] = field(default_factory=list, metadata={"doc": "video sources to record (empty: all)"})
-    codec: Literal["h264", "hevc", "av1"] = field(default="h264", metadata={"doc": "video codec (av1 = libsvtav1)"})
-    crf: int = field(default=0, metadata={"doc": "constant rate factor (0: 23 for h264, 28 hevc, 30 av1)", "min": 0, "max": 63})
-    gop: int = field(default=2, metadata={"doc": "keyframe interval in frames (2 = fast random access, as LeRobot)", "min": 1})
-    preset: str = field(default="", metadata={"doc": "encoder preset (default: veryfast for h264/hevc, 12 for av1)"})
+    codec: Literal["h264", "hevc", "av1"] = field(
+        default="h264", metadata={"doc": "video codec (av1 = libsvtav1)"}
+    )
+    crf: int = field(
+        default=0,
+        metadata={"doc": "constant rate factor (0: 23 for h264, 28 hevc, 30 av1)", "min": 0, "max": 63},
+    )
+    gop: int = field(
+        default=2,
+        metadata={"doc": "keyframe interval in frames (2 = fast random access, as LeRobot)", "min": 1},
+    )
+    preset: str = field(
+        default="", metadata={"doc": "encoder preset (default: ultrafast for h264/hevc, 12 for av1)"}
+    )
     record_body: bool = field(default=True, metadata={"doc": "store the 24-joint body stream"})
     auto_start: bool = field(default=False, metadata={"doc": "start an episode on the first tick (unattended runs)"})
     episode_s: float = field(default=0.0, metadata={"doc": "end each episode after this long, and with auto_start begin the next (0: no limit)", "min": 0.0})
@@ -77,13 +88,65 @@ class LeRobotRecorderSettings:
     discard_button: str = field(default="right.axis_click", metadata={"doc": "discards the episode in progress; empty: none"})
     keyboard: bool = field(default=True, metadata={"doc": "episode control from the terminal when stdin is a TTY"})
     progress: bool = field(default=True, metadata={"doc": "live progress line on stderr (TTY) / log lines"})
-    queue_frames: int = field(default=100, metadata={"doc": "frames buffered between the loop and the writer", "min": 4})
-    tracking_timeout_s: float = field(default=0.1, metadata={"doc": "XR data older than this counts as tracking lost", "min": 0.0})
-    nice: int = field(default=10, metadata={"doc": "niceness of the writer process", "min": 0, "max": 19})
+    queue_frames: int = field(
+        default=100, metadata={"doc": "frames buffered between the loop and the writer", "min": 4}
+    )
+    tracking_timeout_s: float = field(
+        default=0.1, metadata={"doc": "XR data older than this counts as tracking lost", "min": 0.0}
+    )
+    writer_priority: Literal["idle", "nice"] = field(
+        default="idle",
+        metadata={
+            "doc": "idle: the writer process runs SCHED_IDLE (only on CPU time nothing else wants); nice: niced by 'nice'"
+        },
+    )
+    nice: int = field(
+        default=10,
+        metadata={"doc": "niceness of the writer process (writer_priority: nice)", "min": 0, "max": 19},
+    )
 
     def __post_init__(self) -> None:
         _button_spec(self.start_stop_button)
         _button_spec(self.discard_button)
+
+
+class PolledQueue:
+    """A FIFO whose ``put`` never wakes a thread; the consumer polls, right after the control ticks.
+
+    Waking the packer from the control thread (``queue.SimpleQueue``) let it preempt the tick and
+    made ``add()`` p99 several times longer on a 2-core machine. Instead the consumer sleeps until
+    just after the next expected ``add()`` (the last stage of a tick: the tick is over by then),
+    so packing, and the encoding it triggers, run in the gap between ticks.
+    """
+
+    def __init__(self, period_ns: int, after_ns: int = 300_000):
+        self._d: collections.deque = collections.deque()
+        self.period_ns = max(1, int(period_ns))
+        self.after_ns = after_ns
+        self.last_put_ns = 0  # monotonic ns of the last add() (written by the control thread)
+
+    def put(self, item: Any) -> None:
+        self._d.append(item)
+
+    def qsize(self) -> int:
+        return len(self._d)
+
+    def get(self, timeout: float) -> Any:
+        deadline = time.monotonic_ns() + int(timeout * 1e9)
+        while True:
+            try:
+                return self._d.popleft()
+            except IndexError:
+                pass
+            now = time.monotonic_ns()
+            if now >= deadline:
+                raise queue.Empty
+            last = self.last_put_ns
+            if last and now - last < 10 * self.period_ns:
+                wake = last + ((now - last) // self.period_ns + 1) * self.period_ns + self.after_ns
+            else:
+                wake = now + 5_000_000
+            time.sleep(max(0.0, min(wake, deadline) - now) / 1e9)
 
 
 class LeRobotRecorder(Recorder):
@@ -118,7 +181,7 @@ class LeRobotRecorder(Recorder):
         self._prev_btn = [False, False]
         self._last_toggle = 0
         self._lock = threading.Lock()
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._q = PolledQueue(int(1e9 / max(ctx.rate_hz, 1.0)))
         self._recording = False
         self._episode_frames = 0
         self._t0: int | None = None
@@ -239,9 +302,16 @@ class LeRobotRecorder(Recorder):
             os.close(w2)
         self._conn_out = Connection(w1, readable=False)
         self._conn_in = Connection(r2, writable=False)
-        cfg = {"root": str(self.root), "fps": self.fps, "robot_type": self.s.robot_type or self.desc.name,
-               "video": self.video_opts, "nice": self.s.nice, "min_frames": self.s.min_frames,
-               "lock": str(self.root / ".xrtk.lock")}
+        cfg = {
+            "root": str(self.root),
+            "fps": self.fps,
+            "robot_type": self.s.robot_type or self.desc.name,
+            "video": self.video_opts,
+            "nice": self.s.nice,
+            "sched": self.s.writer_priority,
+            "min_frames": self.s.min_frames,
+            "lock": str(self.root / ".xrtk.lock"),
+        }
         self._conn_out.send(cfg)
         # hand the dataset lock to the writer (it keeps it even if this process dies)
         import fcntl
@@ -306,7 +376,8 @@ class LeRobotRecorder(Recorder):
         with self._lock:
             if self._recording:
                 self._recording = False
-                self._q.put(("end" if self.s.save_on_exit else "discard", dict(self._counters)))
+                if self._t0 is not None:
+                    self._q.put(("end", self._end_counters()) if self.s.save_on_exit else ("discard", None))
         self._q.put(("close",))
         if self._packer is not None:
             self._packer.join(timeout=300)
@@ -338,7 +409,8 @@ class LeRobotRecorder(Recorder):
                 return
             if self._recording:
                 self._recording = False
-                self._q.put(("end", dict(self._counters)))
+                if self._t0 is not None:
+                    self._q.put(("end", self._end_counters()))
             self._task = task or self._task or self.default_task
             self._recording = True
             self._t0 = None
@@ -350,7 +422,11 @@ class LeRobotRecorder(Recorder):
             if self._recording:
                 self._recording = False
                 if self._t0 is not None:
-                    self._q.put(("end", dict(self._counters)))
+                    self._q.put(("end", self._end_counters()))
+
+    def _end_counters(self) -> dict[str, int]:
+        """What the loop side knows at the end of an episode (``frames``: grid points emitted)."""
+        return {**self._counters, "frames": self._k}
 
     def discard_episode(self) -> None:
         with self._lock:
@@ -369,6 +445,7 @@ class LeRobotRecorder(Recorder):
 
     # -- the control thread --------------------------------------------------------------------
     def add(self, sample: RecordSample) -> None:
+        self._q.last_put_ns = sample.stamp_ns
         f = sample.frame
         if f is not None:
             self._buttons(f, sample.stamp_ns)
@@ -399,7 +476,7 @@ class LeRobotRecorder(Recorder):
                              None if cmd.base_velocity is None else np.array(cmd.base_velocity, dtype=float)))
             if self._max_frames and self._k >= self._max_frames:
                 self._recording = False
-                self._q.put(("end", dict(self._counters)))
+                self._q.put(("end", self._end_counters()))
                 if self.s.auto_start:
                     self._recording = True
                     self._t0 = None

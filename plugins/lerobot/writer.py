@@ -274,6 +274,11 @@ class DatasetWriter:
         ep = self.ep
         if ep is None:
             return {"saved": False, "reason": "no episode in progress"}
+        want = int(counters.get("frames", 0))
+        if ep.length and want > ep.length:  # the last frames never arrived: keep the grid complete
+            ep.gap_frames += want - ep.length
+            for _ in range(want - ep.length):
+                self._append(ep.rows_f[-1], ep.rows_i[-1], [None] * len(self.cameras))
         n = ep.length
         if n < max(1, min_frames):
             self.discard()
@@ -334,7 +339,7 @@ class DatasetWriter:
         row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
         row.update(layout.flatten_stats(stats))
         row.update({
-            "xrtk/dropped_frames": int(counters.get("dropped_frames", 0)) + ep.gap_frames + ep.image_drops,
+            "xrtk/dropped_frames": ep.gap_frames + ep.image_drops,
             "xrtk/repeated_frames": int(counters.get("repeated_frames", 0)),
             "xrtk/tracking_lost_frames": int(counters.get("tracking_lost_frames", 0)),
             "xrtk/hand_tracking_lost_frames": int(counters.get("hand_tracking_lost_frames", 0)),
@@ -363,13 +368,25 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def writer_main(conn_in: Any, conn_out: Any, cfg: dict[str, Any]) -> None:
-    """The writer process's entry point."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the recording process, which ends episodes
+def _lower_priority(cfg: dict[str, Any]) -> None:
+    """Make encoding yield the CPU to the control loop at once: SCHED_IDLE where available, else nice."""
+    policy = cfg.get("sched", "nice")
+    if policy == "idle" and hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return
+        except OSError:
+            pass
     try:
         os.nice(int(cfg.get("nice", 10)))
     except OSError:
         pass
+
+
+def writer_main(conn_in: Any, conn_out: Any, cfg: dict[str, Any]) -> None:
+    """The writer process's entry point."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the recording process, which ends episodes
+    _lower_priority(cfg)
     w: Any = DatasetWriter(cfg) if "features" in cfg else None
     failed = False
     counters: dict[str, Any] = {}
@@ -455,6 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     from multiprocessing.connection import Connection
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1: errors only
     args = sys.argv[1:] if argv is None else argv
     conn_in, conn_out = Connection(int(args[0]), writable=False), Connection(int(args[1]), readable=False)
     import av  # noqa: F401 - import before reporting ready, so the first episode does not wait for it

@@ -1,0 +1,57 @@
+"""A dataset recorded by `xrtk run` of the shipped record pipeline validates; replay drives a robot with it."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from dataset_helpers import record_run, registry  # noqa: E402
+
+
+def test_xrtk_run_record_pipeline_validates(tmp_path, capsys):
+    from xrtk.cli import main
+    from xrtk.plugins.lerobot import check
+
+    root = tmp_path / "rec"
+    rc = main(["run", "record", "--duration", "2.5", "--quiet", "--set", f"recorder.root={root}",
+               "--set", "recorder.episode_s=1.0"])
+    assert rc == 0
+    rep = check.validate(root)
+    assert rep.ok, rep.errors
+    ds = check.Dataset(root)
+    assert len(ds.episodes) >= 2 and ds.episodes[0].length == 50
+    assert ds.video_keys == ["observation.images.head"]
+    assert ds.features["observation.images.head"]["shape"] == [240, 424, 3]
+    assert ds.info["robot_type"] == "dual_ur5e"
+    names = ds.features["action"]["names"]
+    assert "left_shoulder_pan_joint" in names and "right_gripper" in names
+    d = ds.read_episode(ds.episodes[1])
+    # the IK moved the arms during the episode
+    assert (d["action"].max(0) - d["action"].min(0)).max() > 0.01
+    assert ds.episodes[0].tasks == ["move both grippers through the workspace"]
+
+
+def test_dataset_replay_drives_the_robot(tmp_path, capsys):
+    from xrtk.plugins.lerobot.commands import cmd_replay
+
+    root = tmp_path / "ds"
+    record_run(root, duration=0.7, episode_s=0, cameras=0)
+    pipe = tmp_path / "arm.yaml"
+    pipe.write_text("xr: {type: synthetic}\nrobot: {type: fake-arm, joints: 14}\n")
+
+    class Args:
+        path = str(root)
+        pipeline = str(pipe)
+        episode = 0
+        speed = 4.0
+        overrides: list = []
+
+    Args.registry = registry()
+    assert cmd_replay(Args) == 0
+    out = capsys.readouterr().out
+    assert "replayed episode 0" in out and "on fake_arm (fake-arm)" in out
+    # the fake arm reaches each target at once: it reproduces the recorded state almost exactly
+    err = float(out.split("mean |error| ")[1].split(",")[0])
+    assert err < 0.05
