@@ -241,3 +241,24 @@ def test_plugins_are_registered():
     assert {"synthetic", "uvc", "zed-mini", "pico-camera", "mujoco"} <= set(reg.names("video-source"))
     assert {"headset", "browser"} <= set(reg.names("video-sink"))
     assert "video" in reg.commands and "video" in reg.benchmarks
+
+
+def test_frames_reach_the_recorder_through_the_hub():
+    """The recorder reads VideoHub.latest(): a running source is there, newest frame, source name as camera."""
+    from xrtk.video import VideoHub
+
+    hub = VideoHub()
+    src = SyntheticVideoSource(from_dict(SyntheticVideoSettings, {"width": 64, "height": 48, "fps": 100}))
+    src.name = "head"
+    hub.add_source("head", src)
+    src.connect()
+    hub.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while "head" not in hub.latest() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        frame = hub.latest()["head"]
+    finally:
+        hub.stop()
+    assert frame.camera == "head" and frame.image.shape == (48, 64, 3) and frame.layout == "sbs"
+    assert read_code(frame.image, 32) == (frame.seq, frame.capture_ns)
