@@ -248,7 +248,7 @@ def test_frames_reach_the_recorder_through_the_hub():
     from xrtk.video import VideoHub
 
     hub = VideoHub()
-    src = SyntheticVideoSource(from_dict(SyntheticVideoSettings, {"width": 64, "height": 48, "fps": 100}))
+    src = SyntheticVideoSource(from_dict(SyntheticVideoSettings, {"width": 320, "height": 180, "fps": 100}))
     src.name = "head"
     hub.add_source("head", src)
     src.connect()
@@ -260,5 +260,5 @@ def test_frames_reach_the_recorder_through_the_hub():
         frame = hub.latest()["head"]
     finally:
         hub.stop()
-    assert frame.camera == "head" and frame.image.shape == (48, 64, 3) and frame.layout == "sbs"
-    assert read_code(frame.image, 32) == (frame.seq, frame.capture_ns)
+    assert frame.camera == "head" and frame.image.shape == (180, 320, 3) and frame.layout == "sbs"
+    assert read_code(frame.image, 160) == (frame.seq, frame.capture_ns)

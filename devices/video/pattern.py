@@ -6,7 +6,8 @@ CRC-16 of the 96 payload bits. Each block is 1/40 of the eye image's width by 1/
 (16 x 16 pixels for 1280x720 side by side, macroblock aligned) so the code survives H.264 at 1 Mbit/s and scaling to
 another size: :func:`read_code` finds it again from the proportions alone, in an RGB image or in the
 luma plane of a decoded frame. A receiver subtracts the capture time from its own monotonic clock
-to get capture-to-display latency (same machine, or clocks in sync).
+to get capture-to-display latency (same machine, or clocks in sync). The code needs blocks of at
+least ~4 pixels: eye images of 160 x 180 pixels or more.
 """
 
 from __future__ import annotations
