@@ -6,7 +6,6 @@ rate_hz: 90
 
 xr:
   type: synthetic
-  input_mode: 2
 
 robot:
   type: mujoco

@@ -5,7 +5,6 @@ rate_hz: 90
 
 xr:
   type: synthetic
-  input_mode: 2
 
 robot:
   type: mujoco
