@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import pytest
 from xrtk.devices.xrobotoolkit.discovery import discovery_frame
 from xrtk.devices.xrobotoolkit.framing import (
@@ -25,10 +28,16 @@ SPEC_VERSION = bytes.fromhex(
     "3F 6C 14 00 00 00 54 65 73 74 44 65 76 69 63 65 7C 31 2E 30 7C 31 2E 31 2E 31 F9 66 FE 8F 93 01 00 00 A5"
 )
 SPEC_HEARTBEAT = bytes.fromhex("3F 23 0A 00 00 00 54 65 73 74 44 65 76 69 63 65 F9 66 FE 8F 93 01 00 00 A5")
-# spec 2.2
-SPEC_DISCOVERY = bytes.fromhex(
-    "CF 7E 0D 00 00 00 31 39 32 2E 31 36 38 2E 31 2E 31 30 30 D2 DE 4F 67 00 00 00 00 A5"
-)
+SPEC_FILE = Path(__file__).resolve().parents[1].parent / "shared" / "spec" / "xrobotoolkit-protocol.md"
+
+
+def spec_discovery_example() -> tuple[str, bytes]:
+    """Spec 2.2's example announcement (address text and frame bytes), read from ../shared."""
+    if not SPEC_FILE.exists():
+        pytest.skip("../shared/spec/xrobotoolkit-protocol.md not present")
+    m = re.search(r"Example \(IP ([0-9.]+), 28 bytes\).*?```\n([0-9A-F ]+)\n```", SPEC_FILE.read_text(), re.S)
+    assert m, "the spec's discovery example was not found"
+    return m.group(1), bytes.fromhex(m.group(2))
 
 
 def test_encoder_reproduces_the_spec_bytes():
@@ -38,9 +47,14 @@ def test_encoder_reproduces_the_spec_bytes():
         == SPEC_VERSION
     )
     assert encode_frame(CMD_HEARTBEAT, "TestDevice", head=HEAD_FROM_HEADSET, timestamp=TS) == SPEC_HEARTBEAT
-    assert encode_frame(0x7E, "192.168.1.100", timestamp=0x674FDED2) == SPEC_DISCOVERY
-    d = discovery_frame("192.168.1.100")
-    assert d[:19] == SPEC_DISCOVERY[:19] and d[-1] == 0xA5 and len(d) == 28
+
+
+
+def test_discovery_frame_reproduces_the_spec_example():
+    address, spec_bytes = spec_discovery_example()
+    assert encode_frame(0x7E, address, timestamp=0x674FDED2) == spec_bytes
+    d = discovery_frame(address)
+    assert d[:19] == spec_bytes[:19] and d[-1] == 0xA5 and len(d) == 28
 
 
 def test_pc_frames_use_head_cf_and_seconds():

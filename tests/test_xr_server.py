@@ -259,7 +259,7 @@ def test_serial_allowlist(source):
 
 
 def test_address_allowlist(source):
-    src = source(allow_addresses=["10.0.0.0/8"])
+    src = source(allow_addresses=["127.0.0.2/32"])  # a network the client (127.0.0.1) is not in
     s = raw_client(src.port)
     assert closed_by_server(s)
     s.close()
