@@ -416,3 +416,31 @@ def test_pico_camera_source_against_the_sink():
 def test_pico_camera_source_needs_a_host():
     with pytest.raises(ValueError, match="host"):
         PicoCameraSource(PicoCameraSettings())
+
+
+def test_frame_rate_cap_thins_a_faster_source_and_passes_jitter():
+    """limit_fps: a 60 fps source for a 30 fps request is halved; a jittery 60 fps source passes whole."""
+    import numpy as np
+    from xrtk.devices.video.headset import HeadsetStream
+
+    img = np.zeros((H, W, 3), np.uint8)
+
+    def accepted(fps: int, gaps_ms: list[float]) -> int:
+        st = HeadsetStream(request_for(_FakeRx(), fps=fps), "cam", HeadsetSinkSettings(), 0)
+        t = 1_000_000_000
+        for gap in gaps_ms:
+            t += int(gap * 1e6)
+            st.offer(VideoFrame(img, t, 0, "cam"))
+            st._pending = None  # as if the encoder took it at once
+        return st.frames_in
+
+    steady = [1000 / 60] * 120
+    assert 58 <= accepted(30, steady) <= 62
+    assert accepted(60, steady) == 120
+    jitter = [1000 / 60 + (6 if i % 2 else -6) for i in range(120)]
+    assert accepted(60, jitter) == 120
+    assert accepted(120, steady) == 120  # never adds frames
+
+
+class _FakeRx:
+    port = 9
