@@ -2,25 +2,51 @@
 
 from __future__ import annotations
 
+import dataclasses
+import re
 import socket
 import struct
+from pathlib import Path
 
 import pytest
 from xrtk.devices.video import protocol as P
 
-# The spec's example: OPEN_CAMERA for ZED, 2560x720@60, 4 Mbit/s, reply to 192.168.1.176:12345 (72 bytes)
+# The spec's example (OPEN_CAMERA for ZED, 2560x720@60, 4 Mbit/s, 72 bytes) with its 13-character reply
+# address swapped for a loopback one of the same length; test_matches_the_spec_document checks the
+# original bytes as printed in ../shared/spec.
+SPEC_IP = "127.100.1.176"
 SPEC_OPEN = (
     bytes.fromhex("000000440b000000")
     + b"OPEN_CAMERA"
     + bytes.fromhex("31000000")
     + bytes.fromhex("cafe01000a0000d00200003c00000000093d00000000000200000039300000")
     + b"\x03ZED"
-    + b"\x0d192.168.1.176"
+    + b"\x0d" + SPEC_IP.encode()
 )
 SPEC_CLOSE = bytes.fromhex("000000140c000000") + b"CLOSE_CAMERA" + bytes.fromhex("00000000")
 SPEC_REQUEST = P.CameraRequest(
-    width=2560, height=720, fps=60, bitrate=4_000_000, port=12345, camera="ZED", ip="192.168.1.176"
+    width=2560, height=720, fps=60, bitrate=4_000_000, port=12345, camera="ZED", ip=SPEC_IP
 )
+SPEC_FILE = Path(__file__).resolve().parents[1].parent / "shared" / "spec" / "xrobotoolkit-protocol.md"
+
+
+def _spec_tokens(line: str) -> bytes:
+    out = b""
+    for hexes, text in re.findall(r'([0-9A-F]{2})|"([^"]*)"', line):
+        out += bytes.fromhex(hexes) if hexes else text.encode()
+    return out
+
+
+def test_matches_the_spec_document():
+    if not SPEC_FILE.exists():
+        pytest.skip("../shared/spec/xrobotoolkit-protocol.md not present")
+    block = re.search(r"Example OPEN_CAMERA for ZED.*?```\n(.*?)```", SPEC_FILE.read_text(), re.S).group(1)
+    open_lines, close_line = block.split("CLOSE_CAMERA:")
+    spec_open = _spec_tokens(open_lines)
+    ip = re.findall(r'"([0-9.]+)"', open_lines)[-1]
+    assert len(spec_open) == 72
+    assert P.open_camera(dataclasses.replace(SPEC_REQUEST, ip=ip)) == spec_open
+    assert P.close_camera() == _spec_tokens(close_line)
 
 
 def test_spec_example_bytes_exactly():
@@ -49,7 +75,7 @@ def test_outer_length_is_big_endian_inner_little_endian():
 
 def test_roundtrip_utf8_strings_and_limits():
     req = P.CameraRequest(
-        width=2160, height=810, fps=60, bitrate=20971520, port=1, camera="VR" * 127 + "x", ip="10.0.0.1"
+        width=2160, height=810, fps=60, bitrate=20971520, port=1, camera="VR" * 127 + "x", ip="127.0.0.1"
     )
     assert P.CameraRequest.unpack(req.pack()) == req  # 255-byte camera name fits
     with pytest.raises(P.ProtocolError, match="255"):
