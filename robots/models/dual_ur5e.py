@@ -62,31 +62,34 @@ def build_upper_body(robot: UrdfRobot, root: str, stand_height: float, root_geom
     return arms, head, cams
 
 
-def build() -> Scene:
-    robot = UrdfRobot("dual_ur5e")
-    arms, head, cams = build_upper_body(robot, "base_link", MOUNT_Z, [], 40.0)
+def upper_body_scene(name: str, summary: str, robot: UrdfRobot, arms: dict, head: tuple[str, str],
+                     cams: tuple[str, str], **scene: object) -> Scene:
+    """The Scene of a dual-UR5e upper body (joints, home pose, servo gains, head cameras)."""
     joints: list[str] = []
     home: dict[str, float] = {}
     gains: dict[str, tuple[float, float]] = {}
     for side, arm in arms.items():
         joints.extend(arm.joints)
         joints.append(arm.gripper.joint)
-        prefix = f"{side}_"
-        home.update({prefix + j: q for j, q in zip(UR5E_JOINTS, UR5E_HOME)})
-        gains.update(ur5e_gains(prefix))
+        home.update({f"{side}_{j}": q for j, q in zip(UR5E_JOINTS, UR5E_HOME)})
+        gains.update(ur5e_gains(f"{side}_"))
         gains[arm.gripper.joint] = (800.0, 20.0)
     joints.extend(head)
     home["head_pitch"] = 0.75
     gains.update({h: (40.0, 2.0) for h in head})
     return Scene(
-        name="dual_ur5e",
-        summary="dual UR5e with parallel grippers and a 2-DoF head with a stereo camera pair, table and two cubes",
-        urdf_text=robot.to_xml(),
-        joints=tuple(joints),
-        home=home,
-        gains=gains,
-        arms=arms,
-        head=head,
+        name=name, summary=summary, urdf_text=robot.to_xml(), joints=tuple(joints), home=home, gains=gains,
+        arms=arms, head=head,
         cameras=(CameraSpec("head_left", cams[0], 60.0, "left"), CameraSpec("head_right", cams[1], 60.0, "right")),
-        world=table_world(),
+        **scene,  # type: ignore[arg-type]
+    )
+
+
+def build() -> Scene:
+    robot = UrdfRobot("dual_ur5e")
+    arms, head, cams = build_upper_body(robot, "base_link", MOUNT_Z, [], 40.0)
+    return upper_body_scene(
+        "dual_ur5e",
+        "dual UR5e with parallel grippers and a 2-DoF head with a stereo camera pair, table and two cubes",
+        robot, arms, head, cams, world=table_world(),
     )

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import math
 
-from xrtk.robots.models.dual_ur5e import MOUNT_Z, build_upper_body, table_world, ur5e_gains
-from xrtk.robots.models.parts import DARK, UR5E_HOME, UR5E_JOINTS
-from xrtk.robots.models.scene import CameraSpec, Scene
+from xrtk.robots.models.dual_ur5e import MOUNT_Z, build_upper_body, table_world, upper_body_scene
+from xrtk.robots.models.parts import DARK
+from xrtk.robots.models.scene import Scene
 from xrtk.robots.models.urdf import Geom, UrdfRobot
 
 WHEEL = (0.12, 0.12, 0.14)
@@ -26,29 +26,8 @@ def build() -> Scene:
             base_geoms.append(Geom("cylinder", (0.06, 0.05), (sx * 0.22, sy * 0.27, 0.06), (math.pi / 2, 0, 0),
                                    rgba=DARK, collision=False))
     arms, head, cams = build_upper_body(robot, "base_link", MOUNT_Z, base_geoms, 60.0)
-    joints: list[str] = []
-    home: dict[str, float] = {}
-    gains: dict[str, tuple[float, float]] = {}
-    for side, arm in arms.items():
-        joints.extend(arm.joints)
-        joints.append(arm.gripper.joint)
-        home.update({f"{side}_{j}": q for j, q in zip(UR5E_JOINTS, UR5E_HOME)})
-        gains.update(ur5e_gains(f"{side}_"))
-        gains[arm.gripper.joint] = (800.0, 20.0)
-    joints.extend(head)
-    home["head_pitch"] = 0.75
-    gains.update({h: (40.0, 2.0) for h in head})
-    return Scene(
-        name="mobile_dual_arm",
-        summary="dual UR5e with grippers and a stereo pan/tilt head on an omnidirectional base (R1-Lite role)",
-        urdf_text=robot.to_xml(),
-        joints=tuple(joints),
-        home=home,
-        gains=gains,
-        arms=arms,
-        head=head,
-        base=True,
-        cameras=(CameraSpec("head_left", cams[0], 60.0, "left"), CameraSpec("head_right", cams[1], 60.0, "right")),
-        world=table_world(x0=1.0),
-        root_xyz=(0.0, 0.0, 0.01),
+    return upper_body_scene(
+        "mobile_dual_arm",
+        "dual UR5e with grippers and a stereo pan/tilt head on an omnidirectional base (R1-Lite role)",
+        robot, arms, head, cams, base=True, world=table_world(x0=1.0), root_xyz=(0.0, 0.0, 0.01),
     )
