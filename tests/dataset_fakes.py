@@ -6,7 +6,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import ControlMode, RobotBackend, VideoFrame, VideoSource
 from xrtk.types import RobotCommand, RobotDescription, RobotState

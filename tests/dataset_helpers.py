@@ -10,7 +10,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 def registry():
     import dataset_fakes
-
     from xrtk.devices import synthetic
     from xrtk.plugins.lerobot import recorder, replay_source
     from xrtk.registry import Registry

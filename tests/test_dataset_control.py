@@ -9,7 +9,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import pipeline_text, registry  # noqa: E402
+from dataset_helpers import pipeline_text, registry
 
 
 def _samples(rec, frames_for, start_ns=10**12, rate_hz=90.0, seconds=1.0, images=None):

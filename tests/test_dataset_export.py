@@ -11,7 +11,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import pipeline_text, record_run, registry  # noqa: E402
+from dataset_helpers import pipeline_text, record_run, registry
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,6 @@ def session(tmp_path_factory):
 
 def test_export_v21_layout_for_openpi(session, tmp_path):
     import pyarrow.parquet as pq
-
     from xrtk.plugins.lerobot import check
     from xrtk.plugins.lerobot.export import export_v21
 
@@ -107,7 +106,6 @@ def test_lerobot_reads_the_dataset(session):
     """Runs only where the lerobot library is installed (pip install lerobot); see docs/datasets.md."""
     pytest.importorskip("lerobot")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     from xrtk.plugins.lerobot import check
 
     src = check.Dataset(session)

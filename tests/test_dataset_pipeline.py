@@ -7,7 +7,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import record_run, registry  # noqa: E402
+from dataset_helpers import record_run, registry
 
 
 def test_xrtk_run_record_pipeline_validates(tmp_path, capsys):
@@ -46,7 +46,7 @@ def test_dataset_replay_drives_the_robot(tmp_path, capsys):
         pipeline = str(pipe)
         episode = 0
         speed = 4.0
-        overrides: list = []
+        overrides = ()
 
     Args.registry = registry()
     assert cmd_replay(Args) == 0

@@ -11,7 +11,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import record_run  # noqa: E402
+from dataset_helpers import record_run
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,6 @@ def test_validate_catches_a_broken_timestamp(recorded, tmp_path):
 
     import pyarrow as pa
     import pyarrow.parquet as pq
-
     from xrtk.plugins.lerobot import check
 
     root, _ = recorded

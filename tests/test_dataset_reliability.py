@@ -13,7 +13,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import record_run  # noqa: E402
+from dataset_helpers import record_run
 
 HERE = Path(__file__).resolve().parent
 
@@ -146,7 +146,6 @@ def test_unwritable_folder_is_a_clear_error_before_anything_moves(tmp_path):
 def test_full_disk_stops_recording_and_the_loop_runs_on(tmp_path):
     """The episode's video file is a link to /dev/full: every write fails with ENOSPC."""
     from dataset_helpers import pipeline_text, registry
-
     from xrtk.loop import ControlLoop
     from xrtk.pipeline import build_pipeline, load_pipeline
     from xrtk.plugins.lerobot import layout
@@ -174,3 +173,15 @@ def test_full_disk_stops_recording_and_the_loop_runs_on(tmp_path):
     assert summary["ticks"] >= 0.9 * 1.5 * 90
     assert pipe.robot.writes >= summary["ticks"]  # every tick wrote its command (plus the hold at the end)
     assert layout.read_episodes(root) == []
+
+
+def test_recording_into_an_incompatible_dataset_is_refused(tmp_path):
+    from xrtk.errors import DeviceError
+
+    root = tmp_path / "ds"
+    record_run(root, duration=0.4, episode_s=0, cameras=1)
+    with pytest.raises(DeviceError, match=r"is a dataset with feature observation.state differs .*record into another root"):
+        record_run(root, duration=0.4, episode_s=0, cameras=1, joints=6)
+    with pytest.raises(DeviceError, match=r"cameras observation.images.cam0 \(this pipeline: observation.images.cam0, "
+                                          r"observation.images.cam1\)"):
+        record_run(root, duration=0.4, episode_s=0, cameras=2)

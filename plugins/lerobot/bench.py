@@ -14,12 +14,11 @@ import platform
 import shutil
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from xrtk.hookspecs import Benchmark, Plugin, hookimpl
 from xrtk.interfaces import ControlMode, RobotBackend, VideoFrame, VideoSource
 from xrtk.types import RobotCommand, RobotDescription, RobotState
@@ -270,13 +269,14 @@ def run(args: Any) -> dict[str, Any]:
     ratio = rec["tick"]["p99_us"] / max(base["tick"]["p99_us"], 1e-9)
     expected = int(args.duration * args.fps)
     notes = [
-        f"load: {args.cameras} cameras {args.width}x{args.height} at {args.fps} fps, "
-        f"{'pipeline ' + args.pipeline if args.pipeline else f'{args.joints}-D state and action (kinematic arm)'}, "
-        f"control {args.rate:g} Hz, codec {args.codec}, writer {args.writer_priority}, {args.duration:g} s recording and {args.duration:g} s not, "
-        f"alternating in {segments} segment(s) of {seg:g} s; {args.episode_s:g} s episodes",
+        (f"load: {args.cameras} cameras {args.width}x{args.height} at {args.fps} fps, "
+         f"{'pipeline ' + args.pipeline if args.pipeline else f'{args.joints}-D state and action (kinematic arm)'}, "
+         f"control {args.rate:g} Hz, codec {args.codec}, writer {args.writer_priority}, "
+         f"{args.duration:g} s recording and {args.duration:g} s not, "
+         f"alternating in {segments} segment(s) of {seg:g} s; {args.episode_s:g} s episodes"),
         f"p99 tick ratio recording / not recording: {ratio:.2f} (target <= 1.2) -> {'PASS' if ratio <= 1.2 else 'MISS'}",
-        f"dropped frames: {dropped} (target 0) -> {'PASS' if dropped == 0 else 'MISS'}; "
-        f"{frames} frames recorded of ~{expected} ({rec.get('recorder', {}).get('repeated_frames', 0)} repeated)",
+        (f"dropped frames: {dropped} (target 0) -> {'PASS' if dropped == 0 else 'MISS'}; "
+         f"{frames} frames recorded of ~{expected} ({rec.get('recorder', {}).get('repeated_frames', 0)} repeated)"),
         f"dataset: {size_mb:.1f} MB, validate {'ok' if rep.ok else 'FAILED: ' + '; '.join(rep.errors[:3])}"
         + (f" (kept at {root})" if args.root else ""),
     ]
@@ -314,8 +314,8 @@ def add_arguments(p: Any) -> None:
     p.add_argument("--codec", default="h264", choices=["h264", "hevc", "av1"])
     p.add_argument(
         "--writer-priority",
-        default="idle",
-        choices=["idle", "nice"],
+        default="nice",
+        choices=["nice", "idle"],
         dest="writer_priority",
         help="scheduling of the writer process (recorder setting writer_priority)",
     )

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from xrtk.plugins.lerobot import layout
 from xrtk.plugins.lerobot.features import DEFAULT_FEATURES
 
@@ -325,8 +324,8 @@ def describe(root: str | Path, episodes: int = 20) -> str:
     ds = Dataset(root)
     lines = [
         f"{ds.root}: LeRobotDataset {ds.version}, robot {ds.info.get('robot_type') or '-'}, {ds.fps} fps",
-        f"  episodes {len(ds.episodes)}, frames {ds.total_frames} ({ds.total_frames / ds.fps:.1f} s), "
-        f"tasks {len(ds.tasks)}, cameras {', '.join(ds.video_keys) or '-'}",
+        (f"  episodes {len(ds.episodes)}, frames {ds.total_frames} ({ds.total_frames / ds.fps:.1f} s), "
+         f"tasks {len(ds.tasks)}, cameras {', '.join(ds.video_keys) or '-'}"),
         "  features:",
     ]
     for key, f in ds.features.items():
@@ -337,7 +336,7 @@ def describe(root: str | Path, episodes: int = 20) -> str:
         names = f.get("names")
         if f["dtype"] != "video" and isinstance(names, list) and names and len(names) <= 8:
             extra = "  " + ", ".join(map(str, names))
-        lines.append(f"    {key:<32} {f['dtype']:<8} {str(list(f['shape'])):<14}{extra}")
+        lines.append(f"    {key:<32} {f['dtype']:<8} {list(f['shape'])!s:<14}{extra}")
     if ds.tasks:
         lines.append("  tasks:")
         for t, i in sorted(ds.tasks.items(), key=lambda kv: kv[1]):

@@ -11,8 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from xrtk.errors import ConfigError, DeviceError, XrtkError
+from xrtk.errors import DeviceError, XrtkError
 from xrtk.hookspecs import Command, hookimpl
 
 log = logging.getLogger("xrtk.dataset")
@@ -183,8 +182,8 @@ def retarget(session: str, pipeline: str | None, output: str, registry: Any, ove
                           DatasetReplaySettings(root=str(ds.root), episode=idx, speed=speed), spec.xr.path,
                           spec.xr.location)
         task = ep.tasks[0] if ep.tasks else spec.task
-        rec_settings = dict(root=out_root, fps=ds.fps, task=task, auto_start=True, episode_s=0.0, keyboard=False,
-                            save_on_exit=True, start_stop_button="", discard_button="")
+        rec_settings = {"root": out_root, "fps": ds.fps, "task": task, "auto_start": True, "episode_s": 0.0,
+                        "keyboard": False, "save_on_exit": True, "start_stop_button": "", "discard_button": ""}
         if spec.recorder is not None and spec.recorder.type == "lerobot":
             spec.recorder.settings = dataclasses.replace(spec.recorder.settings, **rec_settings)
         else:
@@ -209,10 +208,7 @@ def cmd_retarget(args: argparse.Namespace) -> int:
     from xrtk.plugins.lerobot.check import validate
 
     eps = [int(x) for x in args.episodes.split(",")] if args.episodes else None
-    try:
-        res = retarget(args.session, args.pipeline, args.output, args.registry, args.overrides, eps, args.speed)
-    except ConfigError:
-        raise
+    res = retarget(args.session, args.pipeline, args.output, args.registry, args.overrides, eps, args.speed)
     rep = validate(args.output, decode_videos=False)
     frames = sum(r["frames"] for r in res)
     print(f"retarget: {len(res)} episodes, {frames} frames written to {args.output}"

@@ -40,7 +40,6 @@ def _jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
 def _cut_video(src: Path, dst: Path, t_from: float, n: int, fps: int, codec: str) -> None:
     """Re-encode frames [t_from, t_from + n/fps) of ``src`` into ``dst`` (when episodes share a file)."""
     import av
-
     from xrtk.plugins.lerobot.writer import VideoEncoder
 
     dst.parent.mkdir(parents=True, exist_ok=True)

@@ -14,7 +14,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
 from xrtk.types import (
     BODY_JOINT_COUNT,
     BODY_JOINT_NAMES,

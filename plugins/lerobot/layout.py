@@ -119,8 +119,8 @@ def histogram_stats(hist: np.ndarray, count_frames: int) -> dict[str, list]:
     for h in hist:
         n = h.sum()
         if n == 0:
-            for k in out:
-                out[k].append([[0.0]])
+            for values in out.values():
+                values.append([[0.0]])
             continue
         nz = np.nonzero(h)[0]
         mean = float((h * levels).sum() / n)

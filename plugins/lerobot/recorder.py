@@ -31,13 +31,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
-from xrtk.interfaces import BuildContext, RecordSample, Recorder
-from xrtk.types import INPUT_HANDS
+from xrtk.interfaces import BuildContext, Recorder, RecordSample
 from xrtk.plugins.lerobot import features as feat
 from xrtk.plugins.lerobot import layout
+from xrtk.types import INPUT_HANDS
 
 log = logging.getLogger("xrtk.recorder")
 
@@ -94,10 +93,11 @@ class LeRobotRecorderSettings:
     tracking_timeout_s: float = field(
         default=0.1, metadata={"doc": "XR data older than this counts as tracking lost", "min": 0.0}
     )
-    writer_priority: Literal["idle", "nice"] = field(
-        default="idle",
+    writer_priority: Literal["nice", "idle"] = field(
+        default="nice",
         metadata={
-            "doc": "idle: the writer process runs SCHED_IDLE (only on CPU time nothing else wants); nice: niced by 'nice'"
+            "doc": "nice: the writer process is niced by 'nice'; idle: SCHED_IDLE (only CPU time nothing else "
+            "wants: may starve, and drop frames, on a loaded machine)"
         },
     )
     nice: int = field(
@@ -187,7 +187,7 @@ class LeRobotRecorder(Recorder):
         self._t0: int | None = None
         self._k = 0
         self._task = self.default_task
-        self._max_frames = int(round(settings.episode_s * self.fps)) if settings.episode_s > 0 else 0
+        self._max_frames = round(settings.episode_s * self.fps) if settings.episode_s > 0 else 0
         self._shapes: list[tuple[int, int]] | None = None
         self._counters = self._new_counters()
         self.failed = ""
@@ -233,6 +233,18 @@ class LeRobotRecorder(Recorder):
         except OSError:
             self._lock_fh.close()
             raise DeviceError(f"recorder: another recorder is writing to {root}") from None
+        try:
+            self._connect_locked()
+        except BaseException:
+            self._kill_writer()
+            if self._lock_fh is not None:
+                self._lock_fh.close()
+                self._lock_fh = None
+            raise
+
+    def _connect_locked(self) -> None:
+        root = self.root
+        _remove_stale_rings()
         try:
             report = layout.recover(root)
         except Exception as exc:  # noqa: BLE001
@@ -690,6 +702,27 @@ class LeRobotRecorder(Recorder):
         if self.failed:
             h["error"] = self.failed
         return h
+
+
+def _remove_stale_rings() -> None:
+    """Shared-memory rings of recorders that died before their writer attached (file name holds the pid)."""
+    base = Path("/dev/shm")
+    if not base.is_dir():
+        return
+    for p in base.glob("xrtk-rec-*"):
+        try:
+            pid = int(p.name.split("-")[2])
+        except (IndexError, ValueError):
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            try:
+                p.unlink()
+            except OSError:
+                pass
+        except PermissionError:
+            pass
 
 
 def _version() -> str:

@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from xrtk.plugins.lerobot import layout
 from xrtk.plugins.lerobot.features import DEFAULT_FEATURES
 
@@ -155,7 +154,7 @@ class VideoEncoder:
         if self.broken:  # flushing a muxer whose writes failed crashes libav: just close it
             try:
                 c.close()
-            except Exception:  # noqa: BLE001 - it is broken already
+            except Exception:  # noqa: BLE001, S110 - it is broken already
                 pass
             return
         try:
@@ -262,7 +261,7 @@ class DatasetWriter:
         for enc in ep.encoders.values():
             try:
                 enc.close()
-            except Exception:  # noqa: BLE001 - discarding anyway
+            except Exception:  # noqa: BLE001, S110 - discarding anyway
                 pass
             try:
                 enc.path.unlink()
@@ -460,7 +459,7 @@ def writer_main(conn_in: Any, conn_out: Any, cfg: dict[str, Any]) -> None:
             try:
                 if w is not None:
                     w.discard()
-            except BaseException:  # noqa: BLE001
+            except BaseException:  # noqa: BLE001, S110 - the error is reported already
                 pass
     if w is not None and w.ring is not None:
         w.ring.close()
