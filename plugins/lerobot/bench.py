@@ -267,9 +267,12 @@ def run(args: Any) -> dict[str, Any]:
     rows[0].update({"episodes": "-", "frames": "-", "dropped": "-"})
     rows[1].update({"episodes": len(eps), "frames": frames, "dropped": dropped})
     ratio = rec["tick"]["p99_us"] / max(base["tick"]["p99_us"], 1e-9)
+    info = layout.read_info(root) or {"features": {}}
+    shapes = [info["features"][k]["shape"] for k in layout.video_keys(info["features"])]
+    cams = (f"{len(shapes)} camera(s) " + ", ".join(f"{w}x{h}" for h, w, _ in shapes)) if shapes else "no cameras"
     expected = int(args.duration * args.fps)
     notes = [
-        (f"load: {args.cameras} cameras {args.width}x{args.height} at {args.fps} fps, "
+        (f"load: {cams}, recorded at {args.fps} fps, "
          f"{'pipeline ' + args.pipeline if args.pipeline else f'{args.joints}-D state and action (kinematic arm)'}, "
          f"control {args.rate:g} Hz, codec {args.codec}, writer {args.writer_priority}, "
          f"{args.duration:g} s recording and {args.duration:g} s not, "
