@@ -103,18 +103,32 @@ def test_retarget_through_another_robot(session, tmp_path):
 
 
 def test_lerobot_reads_the_dataset(session):
-    """Runs only where the lerobot library is installed (pip install lerobot); see docs/datasets.md."""
-    pytest.importorskip("lerobot")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    """LeRobotDataset (the lerobot library) opens the recorded dataset: every frame, shapes, task, timestamps.
+
+    Runs where lerobot is importable, or with XRTK_LEROBOT_PYTHON=/path/to/python of an environment
+    that has it (lerobot pins av and torch versions xrtk cannot share); skipped otherwise. See docs/datasets.md.
+    """
+    import os
+    import subprocess
+
     from xrtk.plugins.lerobot import check
 
+    other = os.environ.get("XRTK_LEROBOT_PYTHON")
+    script = Path(__file__).resolve().parent / "lerobot_readback.py"
+    if other:
+        out = subprocess.run([other, str(script), str(session)], capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-3000:]
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+    else:
+        pytest.importorskip("lerobot")
+        import lerobot_readback
+
+        r = lerobot_readback.main(str(session))
     src = check.Dataset(session)
-    ds = LeRobotDataset("local/xrtk-test", root=session)
-    assert ds.num_episodes == len(src.episodes)
-    assert ds.num_frames == src.total_frames
-    item = ds[3]
-    assert tuple(item["observation.state"].shape) == (14,)
-    assert tuple(item["action"].shape) == (14,)
-    assert tuple(item["observation.images.cam0"].shape) == (3, 48, 64)
-    assert item["task"] == "fold the towel"
-    assert abs(float(item["timestamp"]) - 3 / 50) < 1e-4
+    assert r["episodes"] == len(src.episodes) and r["frames"] == src.total_frames and r["fps"] == 50
+    assert r["state_shape"] == [14] and r["action_shape"] == [14]
+    assert r["image_shapes"] == {"observation.images.cam0": [3, 48, 64], "observation.images.cam1": [3, 48, 64]}
+    assert r["task"] == "fold the towel" and r["tasks"] == ["fold the towel"]
+    assert abs(r["timestamp_3"] - 3 / 50) < 1e-4
+    assert r["last"] == [len(src.episodes) - 1, src.episodes[-1].length - 1]
+    assert r["action_chunk"] == [10, 14]
