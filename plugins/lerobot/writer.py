@@ -125,6 +125,8 @@ class VideoEncoder:
             opts.update({"preset": preset, "threads": "1"})
             if codec == "h264":
                 opts["bf"] = "0"
+            else:
+                opts["x265-params"] = "log-level=error"
         elif codec == "av1":
             opts.update({"preset": preset, "svtav1-params": "lp=1"})
         s.options = opts
