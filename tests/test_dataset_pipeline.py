@@ -45,7 +45,7 @@ def test_dataset_replay_drives_the_robot(tmp_path, capsys):
         path = str(root)
         pipeline = str(pipe)
         episode = 0
-        speed = 4.0
+        speed = 1.0
         overrides = ()
 
     Args.registry = registry()

@@ -97,16 +97,22 @@ def cmd_replay(args: argparse.Namespace) -> int:
     speed = args.speed
     period = 1.0 / ds.fps / speed
     err = []
+    from xrtk.safety import SafetyLayer
+
+    safety = SafetyLayer(spec.safety, desc, ds.fps * speed)  # the pipeline's limits apply to replayed actions too
     robot.connect()
     try:
         state = robot.read()
+        safety.start(state)
         t0 = time.monotonic()
         target = state.position.copy()
         for k in range(ep.length):
             for i, c in enumerate(cols):
                 if c >= 0:
                     target[i] = data["action"][k, c]
-            robot.write(RobotCommand(desc.joint_names, target.copy()))
+            cmd = RobotCommand(desc.joint_names, target.copy())
+            safety.apply(cmd, state)
+            robot.write(cmd)
             delay = t0 + (k + 1) * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
@@ -120,10 +126,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
         finally:
             robot.close()
     e = np.array(err) if err else np.zeros((0, 1))
+    clamps = {k: v for k, v in safety.report().items() if isinstance(v, int) and not isinstance(v, bool) and v}
     print(f"replayed episode {ep.index} ({ep.length} frames, {ep.length / ds.fps:.1f} s at {speed:g}x) on "
           f"{desc.name} ({spec.robot.type})" + (f"; joints not in the dataset held: {', '.join(missing)}" if missing else ""))
     if e.size:
         print(f"  measured vs recorded state: mean |error| {e.mean():.4f}, max {e.max():.4f} (rad or m)")
+    if clamps:
+        print("  safety layer: " + ", ".join(f"{k} {v}" for k, v in clamps.items()))
     return 0
 
 
