@@ -3,8 +3,24 @@
 from __future__ import annotations
 
 import math
+import os
+import platform
 
 import numpy as np
+
+
+def machine_description() -> str:
+    """CPU model, core count, OS and Python version, for benchmark reports."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
 
 
 class LatencyHistogram:
@@ -27,7 +43,7 @@ class LatencyHistogram:
         self._scale = self.PER_DECADE / math.log(10.0)
         self._log_lo = math.log(self.LO_NS)
 
-    def add(self, ns: int | float) -> None:
+    def add(self, ns: float) -> None:
         if ns <= self.LO_NS:
             i = 0
         else:

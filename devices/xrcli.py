@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import queue
 import shutil
 import socket
@@ -21,6 +20,7 @@ import time
 from typing import Any
 
 from xrtk.hookspecs import Benchmark, Command, hookimpl
+from xrtk.stats import machine_description
 
 
 def _eprint(*a: Any) -> None:
@@ -356,19 +356,6 @@ def _add_doctor_arguments(p: argparse.ArgumentParser) -> None:
 # ---- xrtk bench xr --------------------------------------------------------------------------------
 
 
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
-
-
 def baseline_decode(payload: bytes):
     """The baseline: the straightforward decoder. Plain ``json.loads`` twice, ``split``/``float`` per pose
     and velocity string, numpy arrays, the same XRFrame out; no validation at all."""
@@ -630,7 +617,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
         "rows": rows,
         "columns": ["case", "bytes", "n", "median_us", "p99_us", "cpu_median_us", "target"],
         "notes": notes,
-        "machine": f"{_machine()}, {_load()}",
+        "machine": f"{machine_description()}, {_load()}",
         "e2e": e2e,
     }
 

@@ -16,27 +16,13 @@ alpha * human wrist->tip).
 
 from __future__ import annotations
 
-import os
-import platform
 import time
 import warnings
 from typing import Any
 
 import numpy as np
 from xrtk.hookspecs import Benchmark, hookimpl
-
-
-def machine() -> str:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{platform.system()} {platform.machine()}, {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+from xrtk.stats import machine_description
 
 
 def _stats(ns: list[int]) -> tuple[float, float]:
@@ -400,7 +386,7 @@ def run(args: Any) -> dict:
         "rows": rows,
         "columns": ["case", "median_us", "p99_us", "vs_baseline", "error"],
         "notes": notes,
-        "machine": machine(),
+        "machine": machine_description(),
     }
 
 
