@@ -65,7 +65,8 @@ class ControlLoop:
     # -- lifecycle -----------------------------------------------------------------------------
     def connect(self) -> None:
         p = self.p
-        for dev in [p.robot, p.xr, *p.video_sources, *p.video_sinks] + ([p.recorder] if p.recorder else []):
+        # the XR source connects last, so its first frames are fresh when the first tick runs; it closes first
+        for dev in [p.robot, *p.video_sources, *p.video_sinks, *([p.recorder] if p.recorder else []), p.xr]:
             dev.connect()
             self._connected.append(dev)
         self.state = p.robot.read()
