@@ -83,6 +83,15 @@ class XRSource(Device):
         f = self.latest()
         return float("inf") if f is None else (time.monotonic_ns() - f.recv_ns) / 1e9
 
+    def release_headset(self) -> str | None:
+        """Let go of the headset that drives this session (so the next one to identify may drive).
+
+        Headset selection is sticky: a session keeps its headset until the operator releases it
+        (``xrtk run`` wires SIGUSR1 to this), or restarts. Returns the released serial, or None
+        when nothing was driving or the source has no notion of several headsets.
+        """
+        return None
+
 
 class RobotBackend(Device):
     """A robot: reads joint state, accepts joint position targets (and base velocities)."""
