@@ -1,0 +1,128 @@
+"""The operator gate: once per tick, the XR frame and its age become one frozen :class:`TickInput`.
+
+It is the only place that decides whether the control modes may use this tick's frame:
+
+* ``waiting``: no frame has ever arrived (not a fault: nothing is counted);
+* ``stale``: the newest frame is older than ``max_xr_age_s``, or the source lost its headset after
+  frames had arrived (the XR watchdog; counted once per loss as ``watchdog_holds``);
+* ``estop``: the emergency stop is latched (its button latches it; it re-arms only after the e-stop
+  button was released and the re-arm button is pressed with both grips open);
+* ``ok``: the modes get the frame.
+
+It also turns buttons into edge events (pressed / released this tick), computed from the newest
+usable frame even while the e-stop is latched (so a recording can still be stopped), and never
+from a stale one (a link drop is not a button release). ``reset`` is True on the tick the frame
+stops being usable, so every mode drops its engagement and motion resumes only on a fresh clutch.
+
+Lifetime: a TickInput and the frame in it are valid for the tick that produced them; the frame's
+arrays are read-only (sources freeze them), so a consumer that keeps data past the tick keeps the
+frame object itself or copies what it needs.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from xrtk.buttons import SPELLINGS, Button, pressed_buttons
+from xrtk.types import XRFrame
+
+ALL_BUTTONS = frozenset(Button.parse(s) for s in SPELLINGS)
+REASONS = ("ok", "waiting", "stale", "estop")
+
+
+@dataclass(frozen=True, slots=True)
+class TickInput:
+    """What one tick may use of the operator's input."""
+
+    frame: XRFrame | None  # what the control modes get (None: they write nothing, the robot holds)
+    newest: XRFrame | None  # the newest frame received (the recorder keeps it even while holding)
+    age_s: float  # age of ``newest`` (inf before the first frame)
+    reason: str  # one of REASONS: why ``frame`` is None, or "ok"
+    pressed: frozenset[Button] = frozenset()  # buttons that went down this tick
+    released: frozenset[Button] = frozenset()  # buttons that went up this tick
+    reset: bool = False  # the frame just stopped being usable: modes drop their engagement
+
+    @property
+    def estopped(self) -> bool:
+        return self.reason == "estop"
+
+
+@dataclass(frozen=True, slots=True)
+class GateSettings:
+    """The gate's part of the pipeline's ``safety:`` section."""
+
+    enabled: bool = True
+    max_xr_age_s: float = 0.1
+    estop_button: Button | None = None
+    rearm_button: Button | None = None
+
+
+class OperatorGate:
+    """Produces one :class:`TickInput` per :meth:`step`; counts watchdog holds and e-stops."""
+
+    def __init__(self, settings: GateSettings, clock: Callable[[], int] = time.monotonic_ns):
+        self.s = settings
+        self.clock = clock
+        self.estopped = False
+        self._held: frozenset[Button] = frozenset()
+        self._usable = False
+        self._seen_frame = False
+        self._lost = False
+        self.counters = {
+            "watchdog_holds": 0,
+            "estops": 0,
+            "estop_ticks": 0,
+            "stale_ticks": 0,
+            "waiting_ticks": 0,
+        }
+
+    def step(self, frame: XRFrame | None) -> TickInput:
+        """The tick input for ``frame`` (the source's newest frame, or None)."""
+        age = float("inf") if frame is None else (self.clock() - frame.recv_ns) / 1e9
+        if frame is None and not self._seen_frame:
+            self.counters["waiting_ticks"] += 1
+            return self._finish(None, frame, age, "waiting", frozenset(), frozenset())
+        self._seen_frame = True
+        fresh = frame is not None and (not self.s.enabled or age <= self.s.max_xr_age_s)
+        if not fresh:
+            self.counters["stale_ticks"] += 1
+            if not self._lost:
+                self._lost = True
+                self.counters["watchdog_holds"] += 1
+            return self._finish(None, frame, age, "stale", frozenset(), frozenset())
+        self._lost = False
+        held = pressed_buttons(frame, ALL_BUTTONS)
+        pressed, released = held - self._held, self._held - held
+        self._held = held
+        if self.s.enabled and self._update_estop(frame, held, pressed):
+            self.counters["estop_ticks"] += 1
+            return self._finish(None, frame, age, "estop", pressed, released)
+        return self._finish(frame, frame, age, "ok", pressed, released)
+
+    def _finish(
+        self, usable: Any, newest: Any, age: float, reason: str, pressed: Any, released: Any
+    ) -> TickInput:
+        reset = self._usable and usable is None
+        self._usable = usable is not None
+        return TickInput(usable, newest, age, reason, pressed, released, reset)
+
+    def _update_estop(self, frame: XRFrame, held: frozenset[Button], pressed: frozenset[Button]) -> bool:
+        """Latch while the e-stop button is held; once it is released, a re-arm press with both grips open re-arms."""
+        estop, rearm = self.s.estop_button, self.s.rearm_button
+        if estop is not None and estop in held:
+            if not self.estopped:
+                self.estopped = True
+                self.counters["estops"] += 1
+            return True
+        if not self.estopped:
+            return False
+        grips_open = all(c is None or c.grip < 0.5 for c in (frame.left, frame.right))
+        if rearm is not None and rearm in pressed and grips_open:
+            self.estopped = False
+        return self.estopped
+
+    def report(self) -> dict[str, Any]:
+        return {**self.counters, "estopped": self.estopped}
