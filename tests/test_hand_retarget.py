@@ -268,3 +268,14 @@ def test_dex_backend_without_the_extra_is_a_clear_error(monkeypatch):
             from_dict(HandSettings, {"backend": "dex-retargeting"}),
             BuildContext(description=description(allegro_urdf())),
         )
+
+
+def test_no_solves_report_none():
+    """A hand that was never tracked has no solve time to report (None, not 0.0)."""
+    desc = description(allegro_urdf())
+    mode = HandMode(from_dict(HandSettings, {}), BuildContext(description=desc))
+    state = RobotState(desc.joint_names, np.zeros(16), np.zeros(16))
+    mode.update(hand_frame(0.3, 1, active=False), state, RobotCommand.empty(desc.joint_names), 1 / 90)
+    assert mode.report()["right"]["solve_us_mean"] is None
+    mode.update(hand_frame(0.3, 2), state, RobotCommand.empty(desc.joint_names), 1 / 90)
+    assert mode.report()["right"]["solve_us_mean"] > 0

@@ -270,3 +270,26 @@ def test_one_arm_alone_tracks_as_well(desc, backend):
     assert rep["right"]["position_error_mm_mean"] < 1.5 and rep["right"]["ik_position_error_mm_mean"] < 0.5, (
         rep["right"]
     )
+
+
+def test_no_samples_are_reported_as_none(desc):
+    """Grip never held (e.g. no headset): the error fields have no samples, so they are None, not 0.0."""
+    mode, robot = make(desc)
+    for _ in range(5):
+        step(mode, robot, frame([0, 0, 0], [0, 0, 0], grip=0.0))
+    rep = mode.report()
+    for side in ("left", "right"):
+        r = rep[side]
+        assert r["engagements"] == 0 and r["engaged_s"] == 0.0
+        for key in (
+            "position_error_mm_mean",
+            "position_error_mm_max",
+            "orientation_error_deg_mean",
+            "orientation_error_deg_max",
+            "ik_position_error_mm_mean",
+        ):
+            assert r[key] is None, (key, r)
+    for _ in range(3):
+        step(mode, robot, frame([0, 0, 0], None))  # the left arm engages: its fields are numbers
+    assert isinstance(mode.report()["left"]["position_error_mm_max"], float)
+    assert mode.report()["right"]["position_error_mm_max"] is None

@@ -125,7 +125,6 @@ class _Side:
         self.solves = 0
         self.held = 0
         self.solve_ns = 0
-        self.err_sum = 0.0
 
 
 class HandMode(ControlMode):
@@ -251,7 +250,7 @@ class HandMode(ControlMode):
             side: {
                 "retargets": sd.solves,
                 "held_ticks": sd.held,
-                "solve_us_mean": round(sd.solve_ns / max(sd.solves, 1) / 1e3, 1),
+                "solve_us_mean": round(sd.solve_ns / sd.solves / 1e3, 1) if sd.solves else None,
             }
             for side, sd in self.sides.items()
         }

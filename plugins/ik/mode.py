@@ -48,9 +48,6 @@ class LinkTaskSettings:
     )
 
 
-ElbowSettings = LinkTaskSettings  # the common case's name
-
-
 @dataclass
 class ArmSettings:
     """Per-arm overrides; empty values take the robot description's and the mode's defaults."""
@@ -423,18 +420,26 @@ class ArmIKMode(ControlMode):
             arm.max_o = max(arm.max_o, do)
 
     def report(self) -> dict:
+        """Per side; the error fields are None when the arm never had an engaged tick (no samples)."""
         out: dict = {}
+        deg = math.degrees(1.0)
         for arm in self.arms.values():
-            n = max(arm.n_err, 1)
+            n = arm.n_err
+            per = 1.0 / max(n, 1)
             out[arm.side] = {
                 "engaged_s": round(arm.engaged_s, 3),
                 "engagements": arm.clutch.engagements,
-                "position_error_mm_mean": round(1e3 * arm.sum_p / n, 3),
-                "position_error_mm_max": round(1e3 * arm.max_p, 3),
-                "orientation_error_deg_mean": round(math.degrees(arm.sum_o / n), 3),
-                "orientation_error_deg_max": round(math.degrees(arm.max_o), 3),
-                "ik_position_error_mm_mean": round(1e3 * arm.sum_ik_p / n, 3),
+                "position_error_mm_mean": _sampled(1e3 * arm.sum_p * per, n),
+                "position_error_mm_max": _sampled(1e3 * arm.max_p, n),
+                "orientation_error_deg_mean": _sampled(deg * arm.sum_o * per, n),
+                "orientation_error_deg_max": _sampled(deg * arm.max_o, n),
+                "ik_position_error_mm_mean": _sampled(1e3 * arm.sum_ik_p * per, n),
                 "ik_failures": self.backend.failures,
                 "resyncs": self.resyncs,
             }
         return out
+
+
+def _sampled(value: float, samples: int) -> float | None:
+    """``value`` rounded for a report, or None when it had no samples (JSON null, not a false 0.0)."""
+    return round(value, 3) if samples else None
