@@ -6,6 +6,7 @@ still produce a decodable stream. Frames are small (320x180) so the whole file r
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import socket
 import struct
@@ -80,10 +81,14 @@ def receive(sink, n=10, **kw) -> StreamReceiver:
     rx = StreamReceiver()
     args = {"width": W, "height": H, "fps": 60, "bitrate": 300_000}
     args.update(kw)
-    rx.request("127.0.0.1", sink.port, **args)
-    wait_for(
-        lambda: len(rx.records) >= n, what=lambda: f"{n} decoded frames ({rx.health()}, {sink.health()})"
-    )
+    try:
+        rx.request("127.0.0.1", sink.port, **args)
+        wait_for(
+            lambda: len(rx.records) >= n, what=lambda: f"{n} decoded frames ({rx.health()}, {sink.health()})"
+        )
+    except BaseException:
+        rx.close()  # a failing test must not leave sockets for the interpreter's exit to report
+        raise
     return rx
 
 
@@ -176,21 +181,18 @@ def test_new_request_for_same_target_from_another_connection_restarts(sink):
 
 def bad_then_good(sink, caplog, payload: bytes, log_text: str, counter: str, same_connection: bool = True):
     """Send ``payload``; check the log line and counter; then a good OPEN_CAMERA must stream."""
-    with caplog.at_level(logging.WARNING, logger="xrtk.video.headset"):
-        c = control(sink)
+    with caplog.at_level(logging.WARNING, logger="xrtk.video.headset"), contextlib.ExitStack() as stack:
+        rx = stack.enter_context(listening_receiver())
+        c = stack.enter_context(control(sink))
         c.sendall(payload)
         wait_for(lambda: sink.counters[counter] >= 1, what=f"counter {counter}")
-        assert log_text in caplog.text
+        assert log_text in caplog.text  # the sink logs before it counts: no wait needed
         assert not sink.streams
-        rx = listening_receiver()
         if not same_connection:
             assert c.recv(1) == b""  # the sink closed the broken connection
-            c.close()
-            c = control(sink)
+            c = stack.enter_context(control(sink))
         c.sendall(P.open_camera(request_for(rx)))
         wait_for(lambda: len(rx.records) >= 3, what="the next OPEN_CAMERA to stream")
-        rx.close()
-        c.close()
 
 
 def _req_bytes(**kw) -> bytes:
@@ -278,10 +280,11 @@ def test_bad_outer_length_closes_only_that_connection(sink, caplog, length):
 
 
 def test_headset_unreachable(sink, caplog):
-    free = socket.create_server(("127.0.0.1", 0))
-    port = free.getsockname()[1]
-    free.close()  # nobody listens there now
-    with caplog.at_level(logging.WARNING, logger="xrtk.video.headset"), control(sink) as c:
+    # bound but not listening: connecting there is refused, and no other process can take the port meanwhile
+    closed = socket.socket()
+    closed.bind(("127.0.0.1", 0))
+    port = closed.getsockname()[1]
+    with closed, caplog.at_level(logging.WARNING, logger="xrtk.video.headset"), control(sink) as c:
         c.sendall(
             P.open_camera(
                 P.CameraRequest(
@@ -295,23 +298,90 @@ def test_headset_unreachable(sink, caplog):
         pass
 
 
-def test_headset_vanishing_mid_stream(sink, caplog):
-    rx = receive(sink, n=5)
-    rx._video.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # RST, like a crash
+def crash(rx: StreamReceiver) -> None:
+    """The headset vanishes: its video socket is reset (RST), like a crashed app."""
+    rx._video.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
     rx.close()
-    with caplog.at_level(logging.INFO, logger="xrtk.video.headset"):
+
+
+def test_headset_vanishing_mid_stream(sink):
+    with receive(sink, n=5) as rx:
+        crash(rx)
         wait_for(lambda: not sink.streams, what="the sink to notice")
     assert "closed the video connection" in sink.ended[-1]["end_reason"]
     with receive(sink, n=5):
         pass
 
 
+@pytest.mark.parametrize("how", ["CLOSE_CAMERA", "vanished"])
+def test_a_stream_leaves_streams_together_with_its_ended_record(sink, monkeypatch, how):
+    """Whoever sees a stream gone from ``streams`` finds its record in ``ended`` (the test above raced on it).
+
+    Making the end record is held up on purpose: meanwhile the stream must still be listed.
+    """
+    from xrtk.devices.video.headset import HeadsetStream
+
+    recording, release = threading.Event(), threading.Event()
+    real_health = HeadsetStream.health
+
+    def slow_health(self):
+        if self.state == "ended" and not release.is_set():
+            recording.set()
+            release.wait(5.0)
+        return real_health(self)
+
+    monkeypatch.setattr(HeadsetStream, "health", slow_health)
+    try:
+        with receive(sink, n=3) as rx:
+            rx.close_camera() if how == "CLOSE_CAMERA" else crash(rx)
+            assert recording.wait(5.0)
+            seen = (len(sink.streams), len(sink.ended))
+    finally:
+        release.set()
+    assert seen == (1, 0)
+    wait_for(lambda: not sink.streams, what="the stream to leave")
+    assert len(sink.ended) == 1
+
+
+def test_bad_input_is_logged_before_it_is_counted(sink):
+    """A counter that moved means its warning line is already out (the outer-length test raced on it)."""
+    probe_log: list[tuple[str, int]] = []
+
+    class Probe(logging.Handler):
+        def emit(self, record):
+            probe_log.append((record.getMessage(), sum(sink.counters.values())))
+
+    inputs = [
+        (P.encode_message("SELF_DESTRUCT", b"\x00"), "unknown_command"),
+        (P.encode_message("OPEN_CAMERA", b"\xbe\xef" + _req_bytes()[2:]), "bad_request"),
+        (P.encode_message("OPEN_CAMERA", _req_bytes(camera="KINECT")), "unknown_camera"),
+        (P.encode_message("OPEN_CAMERA", _req_bytes(width=321)), "bad_request"),
+        (struct.pack(">I", 8) + struct.pack("<i", 99) + b"ABCD", "bad_message"),
+        (struct.pack(">I", 0), "bad_framing"),
+    ]
+    logger = logging.getLogger("xrtk.video.headset")
+    probe = Probe(logging.WARNING)
+    logger.addHandler(probe)
+    try:
+        for i, (payload, counter) in enumerate(inputs):
+            with control(sink) as c:
+                c.sendall(payload)
+                wait_for(lambda n=i: sum(sink.counters.values()) > n, what=f"counter {counter}")
+            assert sink.counters[counter] >= 1
+    finally:
+        logger.removeHandler(probe)
+    # each warning was emitted while the counters still showed only the inputs before it
+    assert [n for _, n in probe_log] == list(range(len(inputs))), probe_log
+
+
 def test_receiver_that_stops_reading_is_bounded_and_dropped():
     s = make_sink(send_buffer_bytes=16384, max_queued_bytes=4096, stall_timeout_s=0.4)
     s.connect()
     try:
-        with Feeder(s, fps=120, width=640, height=360) as feeder:
-            rx = StreamReceiver(recv_buffer_bytes=8192)
+        with (
+            Feeder(s, fps=120, width=640, height=360) as feeder,
+            StreamReceiver(recv_buffer_bytes=8192) as rx,
+        ):
             rx.request("127.0.0.1", s.port, width=640, height=360, fps=120, bitrate=4_000_000)
             wait_for(lambda: len(rx.records) >= 3, what="stream start")
             stream = s.streams[0]
@@ -359,11 +429,10 @@ def test_camera_mapping_routes_sources():
 def test_close_while_streaming_is_clean():
     s = make_sink()
     s.connect()
-    with Feeder(s):
-        rx = receive(s, n=3)
+    with Feeder(s), receive(s, n=3) as rx:
         s.close()
         wait_for(rx.ended.is_set, what="the receiver to see the sink go")
-        rx.close()
+        assert not s.streams and s.ended[-1]["end_reason"] == "sink closed"
     s.close()  # twice is fine
     with pytest.raises(OSError):
         socket.create_connection(("127.0.0.1", s.port), timeout=0.5).close()

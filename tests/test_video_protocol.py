@@ -21,7 +21,8 @@ SPEC_OPEN = (
     + bytes.fromhex("31000000")
     + bytes.fromhex("cafe01000a0000d00200003c00000000093d00000000000200000039300000")
     + b"\x03ZED"
-    + b"\x0d" + SPEC_IP.encode()
+    + b"\x0d"
+    + SPEC_IP.encode()
 )
 SPEC_CLOSE = bytes.fromhex("000000140c000000") + b"CLOSE_CAMERA" + bytes.fromhex("00000000")
 SPEC_REQUEST = P.CameraRequest(
@@ -40,7 +41,9 @@ def _spec_tokens(line: str) -> bytes:
 def test_matches_the_spec_document():
     if not SPEC_FILE.exists():
         pytest.skip("../shared/spec/xrobotoolkit-protocol.md not present")
-    block = re.search(r"Example OPEN_CAMERA for ZED.*?```\n(.*?)```", SPEC_FILE.read_text(), re.S).group(1)
+    block = re.search(r"Example OPEN_CAMERA for ZED.*?```\n(.*?)```", SPEC_FILE.read_text(), re.DOTALL).group(
+        1
+    )
     open_lines, close_line = block.split("CLOSE_CAMERA:")
     spec_open = _spec_tokens(open_lines)
     ip = re.findall(r'"([0-9.]+)"', open_lines)[-1]

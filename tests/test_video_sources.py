@@ -41,13 +41,35 @@ def test_pattern_code_roundtrip_and_crc():
     assert read_code(np.full((180, 320), 128, np.uint8)) is None
 
 
+class FakeClock:
+    """Monotonic ns that only ``sleep`` moves: the synthetic schedule without the wall clock."""
+
+    def __init__(self) -> None:
+        self.ns = 1_000_000_000
+
+    def __call__(self) -> int:
+        return self.ns
+
+    def sleep(self, seconds: float) -> None:
+        self.ns += round(seconds * 1e9)
+
+
 def test_synthetic_source_frames_and_schedule():
-    src = SyntheticVideoSource(from_dict(SyntheticVideoSettings, {"width": 320, "height": 180, "fps": 100}))
+    clock = FakeClock()
+    settings = from_dict(SyntheticVideoSettings, {"width": 320, "height": 180, "fps": 100})
+    src = SyntheticVideoSource(settings, clock=clock, sleep=clock.sleep)
     src.name = "syn"
     src.connect()
     frames = [src.read(timeout=1.0) for _ in range(5)]
     assert all(f is not None for f in frames)
     assert [f.seq for f in frames] == list(range(5))
+    assert [f.capture_ns - frames[0].capture_ns for f in frames] == [
+        0,
+        10**7,
+        2 * 10**7,
+        3 * 10**7,
+        4 * 10**7,
+    ]
     f = frames[-1]
     assert (
         f.image.shape == (180, 320, 3)
@@ -58,20 +80,20 @@ def test_synthetic_source_frames_and_schedule():
     assert read_code(f.image, 160) == (4, f.capture_ns)
     assert not np.array_equal(frames[0].image[100:, 200:], frames[1].image[100:, 200:])  # it moves
     assert src.shape == (180, 320) and src.fps == 100
-    time.sleep(0.05)  # a late reader skips slots instead of bursting old frames
+    clock.sleep(0.06)  # a reader 60 ms late (slot 5 was due 10 ms after frame 4) skips 5 slots, no burst
     g = src.read(timeout=1.0)
-    assert g is not None and g.seq > 5 and src.skipped >= 3
+    assert g is not None and g.seq == 10 and src.skipped == 5 and g.capture_ns == clock.ns
 
 
 def test_synthetic_source_timeout_and_mono():
-    src = SyntheticVideoSource(
-        from_dict(SyntheticVideoSettings, {"width": 64, "height": 48, "fps": 0.5, "layout": "mono"})
-    )
+    clock = FakeClock()
+    settings = from_dict(SyntheticVideoSettings, {"width": 64, "height": 48, "fps": 0.5, "layout": "mono"})
+    src = SyntheticVideoSource(settings, clock=clock, sleep=clock.sleep)
     src.connect()
     assert src.read(timeout=1.0).layout == "mono"
-    t = time.monotonic()
-    assert src.read(timeout=0.05) is None  # next frame is 2 s away
-    assert time.monotonic() - t < 1.0
+    t = clock.ns
+    assert src.read(timeout=0.05) is None  # the next frame is 2 s away: wait the timeout, not the frame
+    assert clock.ns - t == 50_000_000
     with pytest.raises(ConfigError, match="even"):
         from_dict(SyntheticVideoSettings, {"width": 321})
 

@@ -16,39 +16,90 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import multiprocessing as mp
 import os
-import platform
 import socket
 import threading
 import time
 from typing import Any
 
 import numpy as np
-from xrtk.errors import DeviceError
+from xrtk.errors import ConfigError, DeviceError
 from xrtk.hookspecs import Benchmark, Command, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink
-from xrtk.stats import format_table
+from xrtk.progress import Progress
+from xrtk.stats import format_table, machine_description
 from xrtk.video import VideoHub
 
 log = logging.getLogger("xrtk.video.test")
 
-#: (label, width, height, fps, bitrate): the paper's comparison setting and the PICO 4 Ultra stereo size
-BENCH_CASES = (
-    ("720p SBS", 1280, 720, 60, 1_000_000),
-    ("2160x810 SBS", 2160, 810, 60, 4_000_000),
-)
+#: --cases name -> (label, width, height, fps, bitrate): the paper's comparison setting and the PICO 4 Ultra stereo size
+BENCH_CASES = {
+    "720p": ("720p SBS", 1280, 720, 60, 1_000_000),
+    "810p": ("2160x810 SBS", 2160, 810, 60, 4_000_000),
+}
+MAX_SIDE = 8192  # the largest frame side a headset may request (CameraRequest.problems)
+MAX_DURATION_S = 3600.0
 
 
 def _ms(ns: float) -> float:
     return round(float(ns) / 1e6, 2)
 
 
-def _machine() -> str:
-    return (
-        f"{platform.machine()} {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
-        f"Python {platform.python_version()}"
-    )
+def _seconds_issue(flag: str, value: float, lo: float, hi: float, lo_allowed: bool) -> list[str]:
+    ok = math.isfinite(value) and (value >= lo if lo_allowed else value > lo) and value <= hi
+    rel = "<=" if lo_allowed else "<"
+    return [] if ok else [f"{flag} {value:g}: must be {lo:g} {rel} seconds <= {hi:g}"]
+
+
+def _range_issue(flag: str, value: int, lo: int, hi: int, even: bool = False) -> list[str]:
+    valid = f"{lo}..{hi}" + (", even (H.264 4:2:0 halves the chroma)" if even else "")
+    if not lo <= value <= hi:
+        return [f"{flag} {value}: out of range; valid: {valid}"]
+    if even and value % 2:
+        return [f"{flag} {value}: odd; valid: {valid}"]
+    return []
+
+
+def check_video_test_args(args: argparse.Namespace) -> None:
+    """One line per bad option of ``xrtk video test`` (ConfigError), before anything starts."""
+    min_w = 320 if args.layout == "sbs" else 160  # the pixel code needs eye images of 160x180 or more
+    issues = _range_issue("--width", args.width, min_w, MAX_SIDE, even=True)
+    issues += _range_issue("--height", args.height, 180, MAX_SIDE, even=True)
+    issues += _range_issue("--fps", args.fps, 1, 240)
+    issues += _range_issue("--bitrate", args.bitrate, 10_000, 500_000_000)
+    issues += _seconds_issue("--duration", args.duration, 0, MAX_DURATION_S, lo_allowed=False)
+    if issues:
+        raise ConfigError(issues)
+
+
+def bench_case_keys(cases: str) -> list[str]:
+    """The ``--cases`` list as BENCH_CASES keys; ConfigError naming the valid ones otherwise."""
+    if cases == "all":
+        return list(BENCH_CASES)
+    keys = cases.split(",")
+    unknown = [k for k in keys if k not in BENCH_CASES]
+    if unknown:
+        raise ConfigError(
+            f"--cases {cases!r}: unknown case {', '.join(k or repr(k) for k in unknown)}; "
+            f"choose from: all, {', '.join(BENCH_CASES)} (comma-separated)"
+        )
+    return [k for k in BENCH_CASES if k in keys]
+
+
+def check_bench_args(args: argparse.Namespace) -> list[str]:
+    """The cases to run; ConfigError with one line per bad option of ``xrtk bench video``."""
+    issues = _seconds_issue("--duration", args.duration, 0, MAX_DURATION_S, lo_allowed=False)
+    issues += _seconds_issue("--warmup", args.warmup, 0, 60, lo_allowed=True)
+    issues += _range_issue("--rounds", args.rounds, 1, 100)
+    try:
+        keys = bench_case_keys(args.cases)
+    except ConfigError as exc:
+        issues += exc.issues
+    if issues:
+        raise ConfigError(issues)
+    return keys
 
 
 def _start_pipeline(
@@ -86,11 +137,18 @@ def _add_test_arguments(parser: argparse.ArgumentParser) -> None:
     t = sub.add_parser(
         "test", help="stream the synthetic source to a loopback headset and print per-stage latency"
     )
-    t.add_argument("--width", type=int, default=1280, help="frame width (both eyes), default 1280")
-    t.add_argument("--height", type=int, default=720, help="frame height, default 720")
-    t.add_argument("--fps", type=int, default=60, help="frames per second, default 60")
-    t.add_argument("--bitrate", type=int, default=1_000_000, help="bit/s the loopback headset asks for")
-    t.add_argument("--duration", type=float, default=5.0, help="seconds to stream (default 5)")
+    t.add_argument(
+        "--width",
+        type=int,
+        default=1280,
+        help="frame width (both eyes), even, 320..8192 (mono 160..); default 1280",
+    )
+    t.add_argument("--height", type=int, default=720, help="frame height, even, 180..8192; default 720")
+    t.add_argument("--fps", type=int, default=60, help="frames per second, 1..240; default 60")
+    t.add_argument(
+        "--bitrate", type=int, default=1_000_000, help="bit/s the loopback headset asks for, 10000..500000000"
+    )
+    t.add_argument("--duration", type=float, default=5.0, help="seconds to stream, up to 3600 (default 5)")
     t.add_argument("--layout", choices=("sbs", "mono"), default="sbs")
     t.set_defaults(func=cmd_video_test)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
@@ -104,6 +162,7 @@ def run_video_test(
     duration: float = 5.0,
     layout: str = "sbs",
     warmup_s: float = 0.5,
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Run the loopback stream in this process; return per-stage latencies and counters."""
     from xrtk.devices.video.codec import NAL_NAMES, nal_types
@@ -122,9 +181,9 @@ def run_video_test(
                 f"the headset sink did not connect back to the loopback headset: {sink.health()}"
             )
         stream = sink.streams[0]
-        time.sleep(duration)
+        _stream_for(duration, progress)
         rx.close_camera()
-        time.sleep(0.2)
+        rx.ended.wait(2.0)  # the sink closes the video connection once the last frame is out
     finally:
         hub.stop()
         sink.close()
@@ -175,20 +234,33 @@ def run_video_test(
     }
 
 
+def _stream_for(duration: float, progress: Progress | None) -> None:
+    """Let the stream run ``duration`` seconds (the measurement window), a progress step per second."""
+    t0 = time.monotonic()
+    for k in range(1, math.ceil(duration) + 1):
+        time.sleep(max(0.0, t0 + min(k, duration) - time.monotonic()))
+        if progress is not None:
+            progress.advance()
+
+
 def cmd_video_test(args: argparse.Namespace) -> int:
-    res = run_video_test(
-        args.width,
-        args.height,
-        args.fps,
-        args.bitrate,
-        args.duration,
-        args.layout,
-        warmup_s=min(0.5, args.duration / 4),
-    )
-    print(
+    check_video_test_args(args)
+    title = (
         f"xrtk video test: synthetic {args.width}x{args.height} {args.layout} @{args.fps} fps -> headset sink "
         f"(127.0.0.1) -> loopback headset, {args.bitrate / 1e6:g} Mbit/s, {args.duration:g} s"
     )
+    with Progress(title, total=math.ceil(args.duration), unit="second") as bar:
+        res = run_video_test(
+            args.width,
+            args.height,
+            args.fps,
+            args.bitrate,
+            args.duration,
+            args.layout,
+            warmup_s=min(0.5, args.duration / 4),
+            progress=bar,
+        )
+    print(title)
     print(format_table(res["rows"], ["stage", "median_ms", "p99_ms", "max_ms"]))
     print(
         f"frames decoded {res['frames_decoded']}, measured {res['frames_measured']}, dropped {res['dropped']}, "
@@ -456,39 +528,62 @@ def _bench_arguments(parser: argparse.ArgumentParser) -> None:
         "--duration",
         type=float,
         default=60.0,
-        help="seconds measured per case and transport "
+        help="seconds measured per case and transport, up to 3600 "
         "(default 60, the issue's figure; use e.g. 5 for a quick look)",
     )
     parser.add_argument(
-        "--warmup", type=float, default=1.0, help="seconds discarded at the start (default 1)"
+        "--warmup",
+        type=float,
+        default=1.0,
+        help="seconds discarded at the start of each round, 0..60 (default 1)",
     )
-    parser.add_argument("--cases", default="all", help="comma list of 720p,810p (default all)")
+    parser.add_argument("--cases", default="all", help=f"comma list of {','.join(BENCH_CASES)} (default all)")
     parser.add_argument("--no-jpeg", action="store_true", help="skip the JPEG-over-socket baseline")
     parser.add_argument(
         "--rounds",
         type=int,
         default=4,
-        help="split --duration into this many rounds, alternating H.264 and JPEG (default 4)",
+        help="split --duration into this many rounds (1..100), alternating H.264 and JPEG (default 4)",
     )
 
 
-def run_bench(args: argparse.Namespace) -> dict[str, Any]:
-    wanted = {"all": ("720p", "810p")}.get(args.cases, tuple(args.cases.split(",")))
-    transports = ("h264",) + (() if args.no_jpeg else ("jpeg",))
-    rounds = max(1, args.rounds)
+def _bench_rows(
+    keys: list[str], transports: tuple[str, ...], args: argparse.Namespace, bar: Progress
+) -> list:
     rows = []
-    for (label, w, h, fps, br), key in zip(BENCH_CASES, ("720p", "810p")):
-        if key not in wanted:
-            continue
+    rounds, per_round = args.rounds, args.duration / args.rounds
+    for key in keys:
+        label, w, h, fps, br = BENCH_CASES[key]
         parts: dict[str, list] = {t: [] for t in transports}
         for i in range(rounds):  # alternate the transports so both see the same machine load
             for transport in transports if i % 2 == 0 else transports[::-1]:
-                parts[transport].append(
-                    _bench_one(transport, w, h, fps, br, args.duration / rounds, args.warmup)
-                )
+                part = _bench_one(transport, w, h, fps, br, per_round, args.warmup)
+                parts[transport].append(part)
+                median = f"{np.median(part['latency_ns']) / 1e6:.1f} ms" if len(part["latency_ns"]) else "-"
+                bar.advance(note=f"{label} {_TRANSPORT_NOTE[transport]} round {i + 1}: median {median}")
         for transport in transports:
             name = f"H.264 headset sink, {br / 1e6:g} Mbit/s" if transport == "h264" else "JPEG q80 over TCP"
             rows.append({"case": f"{label} {w}x{h}@{fps}", "transport": name, **_aggregate(parts[transport])})
+    return rows
+
+
+_TRANSPORT_NOTE = {"h264": "H.264", "jpeg": "JPEG"}
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'s' * (n != 1)}"
+
+
+def run_bench(args: argparse.Namespace) -> dict[str, Any]:
+    keys = check_bench_args(args)
+    transports = ("h264",) + (() if args.no_jpeg else ("jpeg",))
+    rounds = args.rounds
+    title = (
+        f"xrtk bench video: {_plural(len(keys), 'case')} x {_plural(len(transports), 'transport')} x "
+        f"{_plural(rounds, 'round')} of {args.duration / rounds:g} s (+{args.warmup:g} s warm-up each)"
+    )
+    with Progress(title, total=len(keys) * len(transports) * rounds, unit="round") as bar:
+        rows = _bench_rows(keys, transports, args, bar)
     notes = [
         (
             "latency = capture (synthetic pattern drawn) -> frame decoded by the loopback headset in another process, "
@@ -533,7 +628,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             "load_1min",
         ],
         "notes": notes,
-        "machine": _machine(),
+        "machine": machine_description(),
     }
 
 

@@ -448,7 +448,7 @@ class HeadsetSink(VideoSink):
             srv.close()
         with self._lock:
             conns = list(self._conns.values())
-            streams, self._streams = self._streams, ()
+            streams = self._streams  # each leaves ``streams`` when it has ended (``_ended``)
         for c in conns:
             try:
                 c.shutdown(socket.SHUT_RDWR)
@@ -520,9 +520,8 @@ class HeadsetSink(VideoSink):
                         log.warning("headset sink: %s closed the control connection mid-message", peer)
                     break
                 except P.ProtocolError as exc:
-                    self.counters["bad_framing"] += 1
-                    log.warning(
-                        "headset sink: bad control message from %s: %s; closing that connection", peer, exc
+                    self._reject(
+                        "bad_framing", "bad control message from %s: %s; closing that connection", peer, exc
                     )
                     break
                 except OSError:
@@ -530,8 +529,7 @@ class HeadsetSink(VideoSink):
                 try:
                     command, data = P.decode_body(body)
                 except P.ProtocolError as exc:  # the outer framing held: keep the connection
-                    self.counters["bad_message"] += 1
-                    log.warning("headset sink: malformed control message from %s ignored: %s", peer, exc)
+                    self._reject("bad_message", "malformed control message from %s ignored: %s", peer, exc)
                     continue
                 self.handle_command(cid, peer, command, data)
         finally:
@@ -549,8 +547,7 @@ class HeadsetSink(VideoSink):
             try:
                 req = P.CameraRequest.unpack(data)
             except P.ProtocolError as exc:
-                self.counters["bad_request"] += 1
-                log.warning("headset sink: OPEN_CAMERA from %s ignored: %s", peer, exc)
+                self._reject("bad_request", "OPEN_CAMERA from %s ignored: %s", peer, exc)
                 return
             self._open(cid, peer, req)
         elif command == P.CLOSE_CAMERA:
@@ -562,9 +559,9 @@ class HeadsetSink(VideoSink):
             n = self._stop_where(lambda st: st.conn_id == cid, "CLOSE_CAMERA")
             log.info("headset sink: CLOSE_CAMERA from %s: %d stream(s) stopped", peer, n)
         else:
-            self.counters["unknown_command"] += 1
-            log.warning(
-                "headset sink: unknown command %r from %s ignored (known: %s)",
+            self._reject(
+                "unknown_command",
+                "unknown command %r from %s ignored (known: %s)",
                 command[:64],
                 peer,
                 ", ".join(P.COMMANDS),
@@ -573,9 +570,9 @@ class HeadsetSink(VideoSink):
     def _open(self, cid: int, peer: str, req: P.CameraRequest) -> None:
         s = self.settings
         if req.camera not in s.cameras:
-            self.counters["unknown_camera"] += 1
-            log.warning(
-                "headset sink: %s asked for camera %r, which this PC does not have (it offers: %s); ignored",
+            self._reject(
+                "unknown_camera",
+                "%s asked for camera %r, which this PC does not have (it offers: %s); ignored",
                 peer,
                 req.camera,
                 ", ".join(s.cameras),
@@ -584,10 +581,9 @@ class HeadsetSink(VideoSink):
         source = s.cameras[req.camera]
         hub = self.ctx.video
         if source and hub is not None and hub.sources and source not in hub.sources:
-            self.counters["unknown_camera"] += 1
-            log.warning(
-                "headset sink: %s asked for camera %r -> video source %r, which is not running "
-                "(running: %s); ignored",
+            self._reject(
+                "unknown_camera",
+                "%s asked for camera %r -> video source %r, which is not running (running: %s); ignored",
                 peer,
                 req.camera,
                 source,
@@ -596,8 +592,7 @@ class HeadsetSink(VideoSink):
             return
         problems = req.problems()
         if problems:
-            self.counters["bad_request"] += 1
-            log.warning("headset sink: OPEN_CAMERA from %s ignored: unusable %s", peer, "; ".join(problems))
+            self._reject("bad_request", "OPEN_CAMERA from %s ignored: unusable %s", peer, "; ".join(problems))
             return
         if req.enable_mv_hevc:
             log.warning(
@@ -612,30 +607,37 @@ class HeadsetSink(VideoSink):
                 return
             live = [st for st in self._streams if st.alive]
             if len(live) >= s.max_streams:
-                self.counters["refused_full"] += 1
-                log.warning(
-                    "headset sink: OPEN_CAMERA from %s refused: already %d streams (max_streams)",
+                self._reject(
+                    "refused_full",
+                    "OPEN_CAMERA from %s refused: already %d streams (max_streams)",
                     peer,
                     len(live),
                 )
                 return
             st = HeadsetStream(req, source, s, cid, on_end=self._ended)
             self._streams = (*live, st)
+            st.start()  # under the lock: close() never sees a stream that is listed but not started
         log.info("headset sink: OPEN_CAMERA from %s -> %s%s", peer, st, " (restarted)" if replaced else "")
-        st.start()
+
+    def _reject(self, counter: str, message: str, *args: Any) -> None:
+        """Log a bad input, then count it: whoever sees the counter move finds the line already logged."""
+        log.warning("headset sink: " + message, *args)
+        self.counters[counter] += 1
 
     def _stop_where(self, pred: Any, reason: str) -> int:
+        """Stop (and wait for) the matching streams; each leaves ``streams`` itself, in :meth:`_ended`."""
         with self._lock:
             old = [st for st in self._streams if pred(st)]
-            self._streams = tuple(st for st in self._streams if not pred(st))
         for st in old:
             st.stop(reason)
         return len(old)
 
     def _ended(self, st: HeadsetStream) -> None:
+        """A stream's last act: its record enters ``ended`` as it leaves ``streams`` (one step under the lock)."""
+        record = st.health()
         with self._lock:
+            self.ended.append(record)
             self._streams = tuple(x for x in self._streams if x is not st)
-        self.ended.append(st.health())
 
     def health(self) -> dict[str, Any]:
         return {

@@ -45,22 +45,31 @@ class SyntheticVideoSettings:
 
 
 class SyntheticVideoSource(VideoSource):
-    """Frames on a fixed monotonic schedule; a late reader skips slots (counted in ``skipped``)."""
+    """Frames on a fixed monotonic schedule; a late reader skips slots (counted in ``skipped``).
 
-    def __init__(self, settings: SyntheticVideoSettings, ctx: BuildContext | None = None):
+    ``clock`` (ns) and ``sleep`` (s) are ``time.monotonic_ns`` and ``time.sleep``; tests pass a fake pair.
+    """
+
+    def __init__(
+        self,
+        settings: SyntheticVideoSettings,
+        ctx: BuildContext | None = None,
+        clock: Any = time.monotonic_ns,
+        sleep: Any = time.sleep,
+    ):
         self.settings = settings
+        self._clock, self._sleep = clock, sleep
         self._gen: PatternGenerator | None = None
         self._period_ns = int(1e9 / settings.fps)
         self._t0 = 0
         self._seq = 0
         self.frames = 0
         self.skipped = 0
-        self.capture_ns_hist: list[int] = []
 
     def connect(self) -> None:
         s = self.settings
         self._gen = PatternGenerator(s.width, s.height, stereo=s.layout == "sbs", speed_px=s.speed_px)
-        self._t0 = time.monotonic_ns()
+        self._t0 = self._clock()
         self._seq = 0
 
     def read(self, timeout: float = 1.0) -> VideoFrame | None:
@@ -68,12 +77,12 @@ class SyntheticVideoSource(VideoSource):
             self.connect()
         assert self._gen is not None
         due = self._t0 + self._seq * self._period_ns
-        now = time.monotonic_ns()
+        now = self._clock()
         if due - now > timeout * 1e9:
-            time.sleep(timeout)
+            self._sleep(timeout)
             return None
         if due > now:
-            time.sleep((due - now) / 1e9)
+            self._sleep((due - now) / 1e9)
         else:
             late = (now - due) // self._period_ns
             if late:
@@ -81,7 +90,7 @@ class SyntheticVideoSource(VideoSource):
                 self._seq += int(late)
         seq = self._seq
         self._seq += 1
-        capture = time.monotonic_ns()
+        capture = self._clock()
         image = self._gen.frame(seq, capture)
         self.frames += 1
         return VideoFrame(image, capture, seq, self.name, self.settings.layout)
