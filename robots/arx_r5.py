@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, RobotBackend
@@ -47,32 +46,61 @@ class ArxR5Settings:
 
     side: str = field(default="right", metadata={"doc": "arm name (joint prefix and description side)"})
     can_port: str = field(default="can0", metadata={"doc": "SocketCAN interface of the arm"})
-    sdk_type: int = field(default=0, metadata={"doc": "the SDK's config 'type' (0 or 1, see the SDK's README)",
-                                               "min": 0, "max": 1})
-    max_joint_speed: float = field(default=1.0, metadata={"doc": "the adapter's own per-tick step limit (rad/s)",
-                                                          "min": 0.0})
+    sdk_type: int = field(
+        default=0,
+        metadata={"doc": "the SDK's config 'type' (0 or 1, see the SDK's README)", "min": 0, "max": 1},
+    )
+    max_joint_speed: float = field(
+        default=1.0, metadata={"doc": "the adapter's own per-tick step limit (rad/s)", "min": 0.0}
+    )
     gripper: bool = field(default=True, metadata={"doc": "drive the arm's gripper"})
-    gripper_open: float = field(default=0.0, metadata={"doc": "set_catch_pos value for an open gripper (SDK units)"})
-    gripper_closed: float = field(default=5.0, metadata={"doc": "set_catch_pos value for a closed gripper (SDK units)"})
-    lower: tuple[float, float, float, float, float, float] = field(default=R5_LOWER, metadata={"doc": "joint lower limits (rad)"})
-    upper: tuple[float, float, float, float, float, float] = field(default=R5_UPPER, metadata={"doc": "joint upper limits (rad)"})
-    velocity_limit: float = field(default=3.0, metadata={"doc": "joint velocity limit for the safety layer (rad/s)",
-                                                         "min": 0.0})
+    gripper_open: float = field(
+        default=0.0, metadata={"doc": "set_catch_pos value for an open gripper (SDK units)"}
+    )
+    gripper_closed: float = field(
+        default=5.0, metadata={"doc": "set_catch_pos value for a closed gripper (SDK units)"}
+    )
+    lower: tuple[float, float, float, float, float, float] = field(
+        default=R5_LOWER, metadata={"doc": "joint lower limits (rad)"}
+    )
+    upper: tuple[float, float, float, float, float, float] = field(
+        default=R5_UPPER, metadata={"doc": "joint upper limits (rad)"}
+    )
+    velocity_limit: float = field(
+        default=3.0, metadata={"doc": "joint velocity limit for the safety layer (rad/s)", "min": 0.0}
+    )
 
 
 def r5_scene(s: ArxR5Settings) -> Scene:
     robot = UrdfRobot("arx_r5")
     p = f"{s.side}_"
-    robot.link(f"{p}base_link", mass=0.5, geoms=[Geom("cylinder", (0.045, 0.05), (0, 0, 0.025), rgba=JOINT_COLOR)])
+    robot.link(
+        f"{p}base_link", mass=0.5, geoms=[Geom("cylinder", (0.045, 0.05), (0, 0, 0.025), rgba=JOINT_COLOR)]
+    )
     prev = f"{p}base_link"
     joints = []
     for i, (xyz, rpy, axis) in enumerate(R5_JOINTS):
         name, link = f"{p}joint{i + 1}", f"{p}link{i + 1}"
         nxt = R5_JOINTS[i + 1][0] if i + 1 < len(R5_JOINTS) else (0.06, 0.0, 0.0)
-        robot.link(link, mass=0.4, com=tuple(np.asarray(nxt) / 2),
-                   geoms=[Geom("sphere", (0.03,), rgba=JOINT_COLOR), segment((0, 0, 0), nxt, 0.022, rgba=ARM_COLOR)])
-        robot.joint(name, "revolute", prev, link, xyz=xyz, rpy=rpy, axis=axis, lower=s.lower[i], upper=s.upper[i],
-                    velocity=s.velocity_limit, effort=20.0)
+        robot.link(
+            link,
+            mass=0.4,
+            com=tuple(np.asarray(nxt) / 2),
+            geoms=[Geom("sphere", (0.03,), rgba=JOINT_COLOR), segment((0, 0, 0), nxt, 0.022, rgba=ARM_COLOR)],
+        )
+        robot.joint(
+            name,
+            "revolute",
+            prev,
+            link,
+            xyz=xyz,
+            rpy=rpy,
+            axis=axis,
+            lower=s.lower[i],
+            upper=s.upper[i],
+            velocity=s.velocity_limit,
+            effort=20.0,
+        )
         joints.append(name)
         prev = link
     # flange: the last joint turns about its +X; the gripper builder works along +Z: turn it
@@ -83,7 +111,9 @@ def r5_scene(s: ArxR5Settings) -> Scene:
         grip, ee = add_parallel_gripper(robot, f"{p}tool0", p)
         joints.append(grip.joint)
     arm = ArmDescription(joints=tuple(joints[:6]), ee_frame=ee, gripper=grip, elbow_frame=f"{p}link3")
-    return Scene(name="arx_r5", summary="ARX R5", urdf_text=robot.to_xml(), joints=tuple(joints), arms={s.side: arm})
+    return Scene(
+        name="arx_r5", summary="ARX R5", urdf_text=robot.to_xml(), joints=tuple(joints), arms={s.side: arm}
+    )
 
 
 class ArxR5Backend(RobotBackend):
@@ -111,9 +141,10 @@ class ArxR5Backend(RobotBackend):
         sdk = require("arx_r5_sdk", "arx", "the arx-r5 robot backend")
         s = self.settings
         try:
-            self.arm = sdk.SingleArm({"can_port": s.can_port, "type": s.sdk_type, "num_joints": 7,
-                                      "dt": 1.0 / self.rate_hz})
-        except Exception as exc:  # noqa: BLE001 - the SDK raises whatever its C++ layer raises
+            self.arm = sdk.SingleArm(
+                {"can_port": s.can_port, "type": s.sdk_type, "num_joints": 7, "dt": 1.0 / self.rate_hz}
+            )
+        except Exception as exc:
             raise DeviceError(f"arx-r5: cannot open the arm on {s.can_port}: {exc}") from exc
         self.limiter.reset(self.read().position)
 
@@ -124,7 +155,9 @@ class ArxR5Backend(RobotBackend):
 
     def _gripper_sdk(self, q: float) -> float:
         s = self.settings
-        return s.gripper_open + float(np.clip(q / GRIPPER_STROKE, 0.0, 1.0)) * (s.gripper_closed - s.gripper_open)
+        return s.gripper_open + float(np.clip(q / GRIPPER_STROKE, 0.0, 1.0)) * (
+            s.gripper_closed - s.gripper_open
+        )
 
     def read(self) -> RobotState:
         if self.arm is None:
@@ -168,10 +201,22 @@ class ArxR5Backend(RobotBackend):
                 self.arm = None
 
     def health(self) -> dict[str, Any]:
-        return {"writes": self.writes, "step_clamps": self.limiter.clamps}
+        return {
+            "writes": self.writes,
+            "step_clamps": self.limiter.clamps,
+            "non_finite_commands": self.limiter.non_finite,
+        }
 
 
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
-    return [Plugin("arx-r5", ArxR5Backend, ArxR5Settings, "ARX R5 arm (6 joints + gripper) via arx-r5-sdk over CAN",
-                   requires=("arx_r5_sdk",), extra="arx")]
+    return [
+        Plugin(
+            "arx-r5",
+            ArxR5Backend,
+            ArxR5Settings,
+            "ARX R5 arm (6 joints + gripper) via arx-r5-sdk over CAN",
+            requires=("arx_r5_sdk",),
+            extra="arx",
+        )
+    ]

@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, RobotBackend
@@ -26,6 +25,7 @@ from xrtk.robots.hardware import require
 from xrtk.robots.models.parts import add_head
 from xrtk.robots.models.scene import CameraSpec, Scene
 from xrtk.robots.models.urdf import UrdfRobot
+from xrtk.robots.targets import keep_previous_where_not_finite
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 ADDR_OPERATING_MODE, ADDR_TORQUE_ENABLE, ADDR_PROFILE_VELOCITY = 11, 64, 112
@@ -42,18 +42,33 @@ class DynamixelHeadSettings:
     port: str = field(default="/dev/ttyUSB0", metadata={"doc": "serial port of the U2D2 / USB adapter"})
     baudrate: int = field(default=57600, metadata={"doc": "bus baud rate", "min": 9600})
     yaw_id: int = field(default=1, metadata={"doc": "servo ID of the yaw (pan) axis", "min": 0, "max": 252})
-    pitch_id: int = field(default=2, metadata={"doc": "servo ID of the pitch (tilt) axis", "min": 0, "max": 252})
+    pitch_id: int = field(
+        default=2, metadata={"doc": "servo ID of the pitch (tilt) axis", "min": 0, "max": 252}
+    )
     yaw_limits: tuple[float, float] = field(default=(-1.2, 1.2), metadata={"doc": "yaw range (rad)"})
     pitch_limits: tuple[float, float] = field(default=(-0.5, 1.0), metadata={"doc": "pitch range (rad)"})
     yaw_sign: int = field(default=1, metadata={"doc": "+1 or -1: servo direction for positive yaw (left)"})
-    pitch_sign: int = field(default=1, metadata={"doc": "+1 or -1: servo direction for positive pitch (down)"})
+    pitch_sign: int = field(
+        default=1, metadata={"doc": "+1 or -1: servo direction for positive pitch (down)"}
+    )
     yaw_zero_ticks: int = field(default=2048, metadata={"doc": "servo ticks at yaw 0", "min": 0, "max": 4095})
-    pitch_zero_ticks: int = field(default=2048, metadata={"doc": "servo ticks at pitch 0", "min": 0, "max": 4095})
-    profile_velocity: int = field(default=0, metadata={
-        "doc": "servo profile velocity (0.229 rpm units; 0 = as fast as possible)", "min": 0, "max": 32767})
-    velocity_limit: float = field(default=3.0, metadata={"doc": "joint velocity limit for the safety layer (rad/s)",
-                                                         "min": 0.0})
-    torque_off_on_close: bool = field(default=False, metadata={"doc": "let the head go limp when the run ends"})
+    pitch_zero_ticks: int = field(
+        default=2048, metadata={"doc": "servo ticks at pitch 0", "min": 0, "max": 4095}
+    )
+    profile_velocity: int = field(
+        default=0,
+        metadata={
+            "doc": "servo profile velocity (0.229 rpm units; 0 = as fast as possible)",
+            "min": 0,
+            "max": 32767,
+        },
+    )
+    velocity_limit: float = field(
+        default=3.0, metadata={"doc": "joint velocity limit for the safety layer (rad/s)", "min": 0.0}
+    )
+    torque_off_on_close: bool = field(
+        default=False, metadata={"doc": "let the head go limp when the run ends"}
+    )
 
     def __post_init__(self) -> None:
         for name in ("yaw_sign", "pitch_sign"):
@@ -76,8 +91,14 @@ def head_scene(s: DynamixelHeadSettings) -> Scene:
             j.lower, j.upper, j.velocity = s.yaw_limits[0], s.yaw_limits[1], s.velocity_limit
         elif j.name == "head_pitch":
             j.lower, j.upper, j.velocity = s.pitch_limits[0], s.pitch_limits[1], s.velocity_limit
-    return Scene(name="dynamixel_head", summary="pan/tilt head", urdf_text=robot.to_xml(), joints=joints, head=joints,
-                 cameras=(CameraSpec("head_left", cams[0]), CameraSpec("head_right", cams[1])))
+    return Scene(
+        name="dynamixel_head",
+        summary="pan/tilt head",
+        urdf_text=robot.to_xml(),
+        joints=joints,
+        head=joints,
+        cameras=(CameraSpec("head_left", cams[0]), CameraSpec("head_right", cams[1])),
+    )
 
 
 class DynamixelHeadBackend(RobotBackend):
@@ -94,6 +115,8 @@ class DynamixelHeadBackend(RobotBackend):
         self.writes = 0
         self.comm_errors = 0
         self.clamps = 0
+        self.non_finite_commands = 0  # commands with a +-inf target (the previous goal was kept)
+        self._goal: np.ndarray | None = None  # the last goal angles sent
 
     @property
     def description(self) -> RobotDescription:
@@ -102,16 +125,22 @@ class DynamixelHeadBackend(RobotBackend):
     @property
     def _axes(self):
         s = self.settings
-        return ((s.yaw_id, s.yaw_sign, s.yaw_zero_ticks, s.yaw_limits),
-                (s.pitch_id, s.pitch_sign, s.pitch_zero_ticks, s.pitch_limits))
+        return (
+            (s.yaw_id, s.yaw_sign, s.yaw_zero_ticks, s.yaw_limits),
+            (s.pitch_id, s.pitch_sign, s.pitch_zero_ticks, s.pitch_limits),
+        )
 
     def _check(self, result: int, error: int, what: str, dxl_id: int) -> None:
         if result != self.sdk.COMM_SUCCESS:
             self.comm_errors += 1
-            raise DeviceError(f"dynamixel-head: {what} on servo {dxl_id} failed: {self.packet.getTxRxResult(result)}")
+            raise DeviceError(
+                f"dynamixel-head: {what} on servo {dxl_id} failed: {self.packet.getTxRxResult(result)}"
+            )
         if error:
             self.comm_errors += 1
-            raise DeviceError(f"dynamixel-head: servo {dxl_id} reported {self.packet.getRxPacketError(error)} on {what}")
+            raise DeviceError(
+                f"dynamixel-head: servo {dxl_id} reported {self.packet.getRxPacketError(error)} on {what}"
+            )
 
     def connect(self) -> None:
         sdk = self.sdk = require("dynamixel_sdk", "dynamixel", "the dynamixel-head robot backend")
@@ -126,22 +155,35 @@ class DynamixelHeadBackend(RobotBackend):
         self.packet = sdk.PacketHandler(2.0)
         try:
             for dxl_id, *_ in self._axes:
-                self._check(*self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_TORQUE_ENABLE, 0), "torque off", dxl_id)
-                self._check(*self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_OPERATING_MODE, POSITION_MODE),
-                            "position mode", dxl_id)
-                self._check(*self.packet.write4ByteTxRx(self.port, dxl_id, ADDR_PROFILE_VELOCITY, s.profile_velocity),
-                            "profile velocity", dxl_id)
-                self._check(*self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_TORQUE_ENABLE, 1), "torque on", dxl_id)
+                self._check(
+                    *self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_TORQUE_ENABLE, 0),
+                    "torque off",
+                    dxl_id,
+                )
+                self._check(
+                    *self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_OPERATING_MODE, POSITION_MODE),
+                    "position mode",
+                    dxl_id,
+                )
+                self._check(
+                    *self.packet.write4ByteTxRx(self.port, dxl_id, ADDR_PROFILE_VELOCITY, s.profile_velocity),
+                    "profile velocity",
+                    dxl_id,
+                )
+                self._check(
+                    *self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_TORQUE_ENABLE, 1), "torque on", dxl_id
+                )
         except DeviceError:
             self.close()
             raise
         self._reader = sdk.GroupSyncRead(self.port, self.packet, ADDR_PRESENT_POSITION, 4)
+        self._goal = None
         for dxl_id, *_ in self._axes:
             self._reader.addParam(dxl_id)
 
     @staticmethod
     def to_ticks(angle: float, sign: int, zero: int) -> int:
-        return int(round(zero + sign * angle / RAD_PER_TICK))
+        return round(zero + sign * angle / RAD_PER_TICK)
 
     @staticmethod
     def to_angle(ticks: int, sign: int, zero: int) -> float:
@@ -155,22 +197,28 @@ class DynamixelHeadBackend(RobotBackend):
         result = self._reader.txRxPacket()
         if result != self.sdk.COMM_SUCCESS:
             self.comm_errors += 1
-            raise DeviceError(f"dynamixel-head: reading positions failed: {self.packet.getTxRxResult(result)}")
-        q = np.array([self.to_angle(self._reader.getData(i, ADDR_PRESENT_POSITION, 4), sign, zero)
-                      for i, sign, zero, _ in self._axes])
+            raise DeviceError(
+                f"dynamixel-head: reading positions failed: {self.packet.getTxRxResult(result)}"
+            )
+        q = np.array(
+            [
+                self.to_angle(self._reader.getData(i, ADDR_PRESENT_POSITION, 4), sign, zero)
+                for i, sign, zero, _ in self._axes
+            ]
+        )
         return RobotState(self._desc.joint_names, q, np.zeros(2), stamp_ns=time.monotonic_ns())
 
     def write(self, command: RobotCommand) -> None:
         if self.port is None:
             raise DeviceError("dynamixel-head: call connect() first")
-        target = np.asarray(command.position, float)
-        if command.hold:
-            target = self.read().position
+        target = self.read().position if command.hold else self._finite_target(command.position)
         writer = self.sdk.GroupSyncWrite(self.port, self.packet, ADDR_GOAL_POSITION, 4)
+        goal = []
         for (dxl_id, sign, zero, (lo, hi)), angle in zip(self._axes, target):
             clamped = float(np.clip(angle, lo, hi))
             if clamped != angle:
                 self.clamps += 1
+            goal.append(clamped)
             ticks = int(np.clip(self.to_ticks(clamped, sign, zero), 0, TICKS_PER_REV - 1))
             writer.addParam(dxl_id, list(int(ticks).to_bytes(4, "little")))
         result = writer.txPacket()
@@ -178,7 +226,18 @@ class DynamixelHeadBackend(RobotBackend):
         if result != self.sdk.COMM_SUCCESS:
             self.comm_errors += 1
             raise DeviceError(f"dynamixel-head: goal positions not sent: {self.packet.getTxRxResult(result)}")
+        self._goal = np.array(goal)
         self.writes += 1
+
+    def _finite_target(self, position: np.ndarray) -> np.ndarray:
+        """NaN and +-inf entries keep the previous goal (the present position before the first one)."""
+        target = np.asarray(position, float)
+        if np.isfinite(target).all():
+            return target
+        previous = self._goal if self._goal is not None else self.read().position
+        target, rejected = keep_previous_where_not_finite(target, previous)
+        self.non_finite_commands += rejected
+        return target
 
     def close(self) -> None:
         if self.port is None:
@@ -193,11 +252,23 @@ class DynamixelHeadBackend(RobotBackend):
             self._reader = None
 
     def health(self) -> dict[str, Any]:
-        return {"writes": self.writes, "limit_clamps": self.clamps, "comm_errors": self.comm_errors}
+        return {
+            "writes": self.writes,
+            "limit_clamps": self.clamps,
+            "comm_errors": self.comm_errors,
+            "non_finite_commands": self.non_finite_commands,
+        }
 
 
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
-    return [Plugin("dynamixel-head", DynamixelHeadBackend, DynamixelHeadSettings,
-                   "2-DoF pan/tilt head on two Dynamixel X servos (dynamixel-sdk, protocol 2, position mode)",
-                   requires=("dynamixel_sdk",), extra="dynamixel")]
+    return [
+        Plugin(
+            "dynamixel-head",
+            DynamixelHeadBackend,
+            DynamixelHeadSettings,
+            "2-DoF pan/tilt head on two Dynamixel X servos (dynamixel-sdk, protocol 2, position mode)",
+            requires=("dynamixel_sdk",),
+            extra="dynamixel",
+        )
+    ]

@@ -10,8 +10,8 @@ import importlib
 from types import ModuleType
 
 import numpy as np
-
-from xrtk.errors import MissingDependencyError
+from xrtk.errors import DeviceError, MissingDependencyError
+from xrtk.robots.targets import keep_previous_where_not_finite
 
 
 def require(module: str, extra: str | None, what: str) -> ModuleType:
@@ -27,13 +27,16 @@ def require(module: str, extra: str | None, what: str) -> ModuleType:
 class StepLimiter:
     """Clamps each new target to ``max_speed * dt`` from the previous one (a last line under the safety layer).
 
-    ``clamps`` counts the ticks on which it had to act.
+    A NaN or +-inf entry keeps that joint's previous target (:mod:`xrtk.robots.targets`), so nothing
+    non-finite reaches the SDK. ``clamps`` counts the ticks on which it had to clamp, ``non_finite``
+    the targets with a +-inf entry.
     """
 
     def __init__(self, max_speed: np.ndarray | float, dt: float):
         self.max_step = np.asarray(max_speed, float) * dt
         self.previous: np.ndarray | None = None
         self.clamps = 0
+        self.non_finite = 0
 
     def reset(self, position: np.ndarray) -> None:
         self.previous = np.asarray(position, float).copy()
@@ -41,8 +44,12 @@ class StepLimiter:
     def __call__(self, target: np.ndarray) -> np.ndarray:
         target = np.asarray(target, float)
         if self.previous is None:
+            if not np.isfinite(target).all():
+                raise DeviceError("a non-finite target before any position is known: nothing to hold")
             self.previous = target.copy()
             return target.copy()
+        target, rejected = keep_previous_where_not_finite(target, self.previous)
+        self.non_finite += rejected
         out = self.previous + np.clip(target - self.previous, -self.max_step, self.max_step)
         if not np.allclose(out, target, rtol=0, atol=1e-12):
             self.clamps += 1

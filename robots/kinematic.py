@@ -19,12 +19,12 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.robots.hardware import require
 from xrtk.robots.models import get_scene, scene_names
+from xrtk.robots.targets import finite_twist, keep_previous_where_not_finite
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 log = logging.getLogger("xrtk.robots.kinematic")
@@ -34,10 +34,16 @@ log = logging.getLogger("xrtk.robots.kinematic")
 class KinematicSettings:
     """A kinematic robot (no dynamics) with an optional browser view."""
 
-    scene: str = field(default="dual_ur5e", metadata={"doc": "robot of a shipped scene: " + ", ".join(scene_names())})
+    scene: str = field(
+        default="dual_ur5e", metadata={"doc": "robot of a shipped scene: " + ", ".join(scene_names())}
+    )
     viewer: Literal["none", "meshcat", "viser"] = field(default="none", metadata={"doc": "browser 3-D view"})
-    viewer_port: int = field(default=0, metadata={"doc": "viser port (0: 8080); meshcat picks its own", "min": 0})
-    viewer_fps: float = field(default=30.0, metadata={"doc": "view refresh rate (Hz)", "min": 1.0, "max": 120.0})
+    viewer_port: int = field(
+        default=0, metadata={"doc": "viser port (0: 8080); meshcat picks its own", "min": 0}
+    )
+    viewer_fps: float = field(
+        default=30.0, metadata={"doc": "view refresh rate (Hz)", "min": 1.0, "max": 120.0}
+    )
     initial: dict[str, float] = field(default_factory=dict, metadata={"doc": "joint -> start position"})
 
     def __post_init__(self) -> None:
@@ -64,6 +70,7 @@ class KinematicBackend(RobotBackend):
         self.viz: Any = None
         self.viewer_url = ""
         self.writes = 0
+        self.non_finite_commands = 0  # commands with a +-inf target or a non-finite twist
         self.frames_shown = 0
         self.connected = False
 
@@ -97,10 +104,15 @@ class KinematicBackend(RobotBackend):
             self.viewer_url = f"http://localhost:{self.settings.viewer_port or 8080}"
         viz.loadViewerModel()
         self._pin_model = model
-        self._q_index = [int(model.idx_qs[model.getJointId(j)]) if model.existJointName(j) else -1
-                         for j in self._desc.joint_names]
-        self._mimic = [(int(model.idx_qs[model.getJointId(f)]), self._desc.index(lead), m, o)
-                       for f, (lead, m, o) in self.scene.mimic.items() if model.existJointName(f)]
+        self._q_index = [
+            int(model.idx_qs[model.getJointId(j)]) if model.existJointName(j) else -1
+            for j in self._desc.joint_names
+        ]
+        self._mimic = [
+            (int(model.idx_qs[model.getJointId(f)]), self._desc.index(lead), m, o)
+            for f, (lead, m, o) in self.scene.mimic.items()
+            if model.existJointName(f)
+        ]
         self.viz = viz
         log.info("kinematic: %s view at %s", kind, self.viewer_url)
         self._stop.clear()
@@ -131,7 +143,9 @@ class KinematicBackend(RobotBackend):
         if not self.connected:
             raise DeviceError("kinematic: call connect() first")
         with self._lock:
-            st = RobotState(self._desc.joint_names, self.q.copy(), self.v.copy(), stamp_ns=time.monotonic_ns())
+            st = RobotState(
+                self._desc.joint_names, self.q.copy(), self.v.copy(), stamp_ns=time.monotonic_ns()
+            )
             if self._desc.base:
                 st.base_pose = self.base_pose.copy()
                 st.base_velocity = self.base_velocity.copy()
@@ -144,16 +158,18 @@ class KinematicBackend(RobotBackend):
                 self.v[:] = 0.0
                 self.base_velocity[:] = 0.0
                 return
-            target = np.asarray(command.position, float)
-            target = np.where(np.isnan(target), self.q, np.clip(target, self._desc.lower, self._desc.upper))
+            target, rejected = keep_previous_where_not_finite(command.position, self.q)
+            target = np.clip(target, self._desc.lower, self._desc.upper)
             self.v = (target - self.q) / dt
             self.q = target
             if self._desc.base:
-                bv = np.zeros(3) if command.base_velocity is None else np.asarray(command.base_velocity, float)
+                bv, bad_twist = finite_twist(command.base_velocity)
+                rejected = rejected or bad_twist
                 yaw = self.base_pose[2] + 0.5 * bv[2] * dt  # midpoint heading: exact for constant twist arcs
                 c, s = math.cos(yaw), math.sin(yaw)
                 self.base_pose += np.array([c * bv[0] - s * bv[1], s * bv[0] + c * bv[1], bv[2]]) * dt
                 self.base_velocity = bv.copy()
+            self.non_finite_commands += rejected
             self.writes += 1
 
     def close(self) -> None:
@@ -177,7 +193,11 @@ class KinematicBackend(RobotBackend):
         self.connected = False
 
     def health(self) -> dict[str, Any]:
-        h: dict[str, Any] = {"scene": self.scene.name, "writes": self.writes}
+        h: dict[str, Any] = {
+            "scene": self.scene.name,
+            "writes": self.writes,
+            "non_finite_commands": self.non_finite_commands,
+        }
         if self.viewer_url:
             h["viewer"] = self.viewer_url
             h["frames_shown"] = self.frames_shown
@@ -186,5 +206,11 @@ class KinematicBackend(RobotBackend):
 
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
-    return [Plugin("kinematic", KinematicBackend, KinematicSettings,
-                   "kinematic robot of a shipped scene (commands become state), optional meshcat/viser browser view")]
+    return [
+        Plugin(
+            "kinematic",
+            KinematicBackend,
+            KinematicSettings,
+            "kinematic robot of a shipped scene (commands become state), optional meshcat/viser browser view",
+        )
+    ]

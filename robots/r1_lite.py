@@ -22,12 +22,12 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.robots.hardware import StepLimiter, require
 from xrtk.robots.models.parts import GRIPPER_STROKE
+from xrtk.robots.targets import finite_twist
 from xrtk.types import ArmDescription, GripperDescription, RobotCommand, RobotDescription, RobotState
 
 JOINT_STATE = "sensor_msgs/JointState"
@@ -57,22 +57,31 @@ class R1LiteSettings:
     host: str = field(default="localhost", metadata={"doc": "rosbridge host"})
     port: int = field(default=9090, metadata={"doc": "rosbridge port", "min": 1, "max": 65535})
     arm_joints: int = field(default=6, metadata={"doc": "joints per arm", "min": 1})
-    torso_joints: int = field(default=3, metadata={"doc": "torso joints (0: do not command the torso)", "min": 0})
+    torso_joints: int = field(
+        default=3, metadata={"doc": "torso joints (0: do not command the torso)", "min": 0}
+    )
     grippers: bool = field(default=True, metadata={"doc": "command the two grippers"})
     gripper_open: float = field(default=100.0, metadata={"doc": "gripper command for open (robot units)"})
     gripper_closed: float = field(default=0.0, metadata={"doc": "gripper command for closed (robot units)"})
-    joint_limit: float = field(default=2.8, metadata={"doc": "symmetric joint limit for arms and torso (rad)", "min": 0.0})
+    joint_limit: float = field(
+        default=2.8, metadata={"doc": "symmetric joint limit for arms and torso (rad)", "min": 0.0}
+    )
     velocity_limit: float = field(default=2.0, metadata={"doc": "joint velocity limit (rad/s)", "min": 0.0})
-    max_joint_speed: float = field(default=1.0, metadata={"doc": "the adapter's own per-tick step limit (rad/s)",
-                                                          "min": 0.0})
-    max_base_speed: tuple[float, float, float] = field(default=(0.5, 0.5, 1.0), metadata={
-        "doc": "base speed limits (vx, vy m/s, wz rad/s)"})
+    max_joint_speed: float = field(
+        default=1.0, metadata={"doc": "the adapter's own per-tick step limit (rad/s)", "min": 0.0}
+    )
+    max_base_speed: tuple[float, float, float] = field(
+        default=(0.5, 0.5, 1.0), metadata={"doc": "base speed limits (vx, vy m/s, wz rad/s)"}
+    )
     urdf: str = field(default="", metadata={"doc": "the robot's URDF (joint names as below) for the arm IK"})
     left_ee_frame: str = field(default="", metadata={"doc": "left end-effector frame in the URDF"})
     right_ee_frame: str = field(default="", metadata={"doc": "right end-effector frame in the URDF"})
-    feedback_timeout_s: float = field(default=3.0, metadata={"doc": "wait this long for first feedback", "min": 0.0})
+    feedback_timeout_s: float = field(
+        default=3.0, metadata={"doc": "wait this long for first feedback", "min": 0.0}
+    )
     base_msg_type: Literal["geometry_msgs/TwistStamped", "geometry_msgs/Twist"] = field(
-        default="geometry_msgs/TwistStamped", metadata={"doc": "message type of the base command topic"})
+        default="geometry_msgs/TwistStamped", metadata={"doc": "message type of the base command topic"}
+    )
     topics: R1LiteTopics = field(default_factory=R1LiteTopics)
 
 
@@ -110,7 +119,9 @@ class R1LiteBackend(RobotBackend):
                 if frame:
                     grip = GripperDescription(f"{side}_gripper", 0.0, GRIPPER_STROKE) if s.grippers else None
                     arms[side] = ArmDescription(tuple(self.parts[f"arm_{side}"]), frame, grip)
-        self._desc = RobotDescription("r1_lite", names, lower, upper, vel, urdf=s.urdf or None, arms=arms, base=True)
+        self._desc = RobotDescription(
+            "r1_lite", names, lower, upper, vel, urdf=s.urdf or None, arms=arms, base=True
+        )
         self._index = {part: self._desc.indices(js) for part, js in self.parts.items()}
         speeds = np.array([np.inf if "gripper" in j else s.max_joint_speed for j in names])
         self.limiter = StepLimiter(speeds, 1.0 / self.rate_hz)
@@ -124,6 +135,7 @@ class R1LiteBackend(RobotBackend):
         self._gripper_sent: dict[str, float] = {}
         self.published = 0
         self.base_clamps = 0
+        self.non_finite_commands = 0  # commands with a +-inf target or a non-finite twist (never published)
 
     @property
     def description(self) -> RobotDescription:
@@ -132,7 +144,9 @@ class R1LiteBackend(RobotBackend):
     # -- units -----------------------------------------------------------------------------------
     def _gripper_cmd(self, q: float) -> float:
         s = self.settings
-        return s.gripper_open + float(np.clip(q / GRIPPER_STROKE, 0.0, 1.0)) * (s.gripper_closed - s.gripper_open)
+        return s.gripper_open + float(np.clip(q / GRIPPER_STROKE, 0.0, 1.0)) * (
+            s.gripper_closed - s.gripper_open
+        )
 
     def _gripper_joint(self, value: float) -> float:
         s = self.settings
@@ -146,7 +160,7 @@ class R1LiteBackend(RobotBackend):
         self.ros = roslibpy.Ros(host=s.host, port=s.port)
         try:
             self.ros.run(timeout=s.feedback_timeout_s)
-        except Exception as exc:  # noqa: BLE001 - roslibpy raises its own exception types
+        except Exception as exc:
             raise DeviceError(f"r1-lite: cannot reach rosbridge at ws://{s.host}:{s.port}: {exc}") from exc
         if not self.ros.is_connected:
             raise DeviceError(f"r1-lite: cannot reach rosbridge at ws://{s.host}:{s.port}")
@@ -164,8 +178,10 @@ class R1LiteBackend(RobotBackend):
             if time.monotonic() > end:
                 missing = sorted(set(self.parts) - self._seen)
                 self.close()
-                raise DeviceError(f"r1-lite: no feedback within {s.feedback_timeout_s} s on "
-                                  f"{', '.join(getattr(t, f'{p}_feedback') for p in missing)}")
+                raise DeviceError(
+                    f"r1-lite: no feedback within {s.feedback_timeout_s} s on "
+                    f"{', '.join(getattr(t, f'{p}_feedback') for p in missing)}"
+                )
             time.sleep(0.01)
         self.limiter.reset(self.read().position)
 
@@ -186,8 +202,13 @@ class R1LiteBackend(RobotBackend):
 
     def read(self) -> RobotState:
         with self._lock:
-            return RobotState(self._desc.joint_names, self._q.copy(), self._v.copy(), stamp_ns=time.monotonic_ns(),
-                              base_velocity=None)
+            return RobotState(
+                self._desc.joint_names,
+                self._q.copy(),
+                self._v.copy(),
+                stamp_ns=time.monotonic_ns(),
+                base_velocity=None,
+            )
 
     def write(self, command: RobotCommand) -> None:
         if self.ros is None:
@@ -195,6 +216,7 @@ class R1LiteBackend(RobotBackend):
         if command.hold:
             self.hold()
             return
+        rejected_before = self.limiter.non_finite
         safe = self.limiter(np.asarray(command.position, float))
         for part, idx in self._index.items():
             names = self.parts[part]
@@ -205,20 +227,25 @@ class R1LiteBackend(RobotBackend):
                     self._gripper_sent[part] = value
             else:
                 self.pub[part].publish(_joint_state(names, safe[idx]))
-        self._publish_base(command.base_velocity)
+        bad_twist = self._publish_base(command.base_velocity)
+        self.non_finite_commands += bad_twist or self.limiter.non_finite > rejected_before
         self.published += 1
 
-    def _publish_base(self, v: np.ndarray | None) -> None:
-        v = np.zeros(3) if v is None else np.asarray(v, float)
+    def _publish_base(self, v: np.ndarray | None) -> bool:
+        """Publish the clamped twist (a stop for none or a non-finite one); True when it was non-finite."""
+        v, rejected = finite_twist(v)
         lim = np.asarray(self.settings.max_base_speed, float)
         vc = np.clip(v, -lim, lim)
         if not np.array_equal(vc, v):
             self.base_clamps += 1
-        twist = {"linear": {"x": float(vc[0]), "y": float(vc[1]), "z": 0.0},
-                 "angular": {"x": 0.0, "y": 0.0, "z": float(vc[2])}}
+        twist = {
+            "linear": {"x": float(vc[0]), "y": float(vc[1]), "z": 0.0},
+            "angular": {"x": 0.0, "y": 0.0, "z": float(vc[2])},
+        }
         if self.settings.base_msg_type.endswith("Stamped"):
             twist = {"header": {"frame_id": "base_link"}, "twist": twist}
         self.pub["base"].publish(twist)
+        return rejected
 
     def hold(self) -> None:
         if self.ros is None:
@@ -247,11 +274,23 @@ class R1LiteBackend(RobotBackend):
             self.ros = None
 
     def health(self) -> dict[str, Any]:
-        return {"published": self.published, "step_clamps": self.limiter.clamps, "base_clamps": self.base_clamps}
+        return {
+            "published": self.published,
+            "step_clamps": self.limiter.clamps,
+            "base_clamps": self.base_clamps,
+            "non_finite_commands": self.non_finite_commands,
+        }
 
 
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
-    return [Plugin("r1-lite", R1LiteBackend, R1LiteSettings,
-                   "Galaxea R1-Lite (arms, grippers, torso, omni base) via its ROS topics over rosbridge (roslibpy)",
-                   requires=("roslibpy",), extra="r1lite")]
+    return [
+        Plugin(
+            "r1-lite",
+            R1LiteBackend,
+            R1LiteSettings,
+            "Galaxea R1-Lite (arms, grippers, torso, omni base) via its ROS topics over rosbridge (roslibpy)",
+            requires=("roslibpy",),
+            extra="r1lite",
+        )
+    ]

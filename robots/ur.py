@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, RobotBackend
@@ -41,42 +40,71 @@ class URArmSettings:
     """One arm: its controller's address, where it is mounted in the robot frame, its gripper."""
 
     host: str = field(default="192.168.1.10", metadata={"doc": "IP address of the arm's controller"})
-    mount_xyz: Vec3 = field(default=(0.0, 0.0, 0.0), metadata={"doc": "arm base position in the robot frame (m)"})
+    mount_xyz: Vec3 = field(
+        default=(0.0, 0.0, 0.0), metadata={"doc": "arm base position in the robot frame (m)"}
+    )
     mount_rpy: Vec3 = field(default=(0.0, 0.0, 0.0), metadata={"doc": "arm base orientation (rad)"})
-    gripper: bool = field(default=True, metadata={"doc": "a Robotiq 2F-85 driven through the Robotiq URCap socket"})
-    gripper_port: int = field(default=63352, metadata={"doc": "Robotiq URCap TCP port", "min": 1, "max": 65535})
+    gripper: bool = field(
+        default=True, metadata={"doc": "a Robotiq 2F-85 driven through the Robotiq URCap socket"}
+    )
+    gripper_port: int = field(
+        default=63352, metadata={"doc": "Robotiq URCap TCP port", "min": 1, "max": 65535}
+    )
 
 
 @dataclass
 class URSettings:
     """UR arms via ur_rtde servoJ streaming. Angles in rad, speeds rad/s, accelerations rad/s^2."""
 
-    arms: dict[str, URArmSettings] = field(default_factory=lambda: {"right": URArmSettings()},
-                                           metadata={"doc": "side -> arm (one or two: left, right)"})
-    speed: float = field(default=0.5, metadata={"doc": "servoJ speed argument (rad/s)", "min": 0.0, "max": 3.14})
-    acceleration: float = field(default=0.5, metadata={"doc": "servoJ acceleration argument (rad/s^2)", "min": 0.0,
-                                                       "max": 40.0})
-    lookahead_time: float = field(default=0.1, metadata={"doc": "servoJ look-ahead (s): smoother but later",
-                                                         "min": 0.03, "max": 0.2})
-    gain: float = field(default=300.0, metadata={"doc": "servoJ proportional gain", "min": 100.0, "max": 2000.0})
-    max_joint_speed: float = field(default=1.0, metadata={"doc": "the adapter's own per-tick step limit (rad/s)",
-                                                          "min": 0.0, "max": 3.14})
-    rtde_frequency: float = field(default=500.0, metadata={"doc": "RTDE frequency (Hz): 500 for e-Series, 125 for CB3",
-                                                           "min": 1.0, "max": 500.0})
+    arms: dict[str, URArmSettings] = field(
+        default_factory=lambda: {"right": URArmSettings()},
+        metadata={"doc": "side -> arm (one or two: left, right)"},
+    )
+    speed: float = field(
+        default=0.5, metadata={"doc": "servoJ speed argument (rad/s)", "min": 0.0, "max": 3.14}
+    )
+    acceleration: float = field(
+        default=0.5, metadata={"doc": "servoJ acceleration argument (rad/s^2)", "min": 0.0, "max": 40.0}
+    )
+    lookahead_time: float = field(
+        default=0.1, metadata={"doc": "servoJ look-ahead (s): smoother but later", "min": 0.03, "max": 0.2}
+    )
+    gain: float = field(
+        default=300.0, metadata={"doc": "servoJ proportional gain", "min": 100.0, "max": 2000.0}
+    )
+    max_joint_speed: float = field(
+        default=1.0,
+        metadata={"doc": "the adapter's own per-tick step limit (rad/s)", "min": 0.0, "max": 3.14},
+    )
+    rtde_frequency: float = field(
+        default=500.0,
+        metadata={"doc": "RTDE frequency (Hz): 500 for e-Series, 125 for CB3", "min": 1.0, "max": 500.0},
+    )
     gripper_speed: int = field(default=255, metadata={"doc": "Robotiq speed 0..255", "min": 0, "max": 255})
     gripper_force: int = field(default=100, metadata={"doc": "Robotiq force 0..255", "min": 0, "max": 255})
-    gripper_poll_ticks: int = field(default=10, metadata={"doc": "ask the gripper its position every N ticks", "min": 1})
-    head: DynamixelHeadSettings | None = field(default=None, metadata={
-        "doc": "a Dynamixel pan/tilt head on the same robot (the paper's setup): joints head_yaw, head_pitch"})
-    head_xyz: Vec3 = field(default=(-0.08, 0.0, 1.22), metadata={"doc": "head yaw axis in the robot frame (m)"})
+    gripper_poll_ticks: int = field(
+        default=10, metadata={"doc": "ask the gripper its position every N ticks", "min": 1}
+    )
+    head: DynamixelHeadSettings | None = field(
+        default=None,
+        metadata={
+            "doc": "a Dynamixel pan/tilt head on the same robot (the paper's setup): joints head_yaw, head_pitch"
+        },
+    )
+    head_xyz: Vec3 = field(
+        default=(-0.08, 0.0, 1.22), metadata={"doc": "head yaw axis in the robot frame (m)"}
+    )
 
     def __post_init__(self) -> None:
         if not self.arms:
             raise ValueError("arms: give at least one arm, e.g. {right: {host: 192.168.1.10}}")
 
 
-def ur_scene(arms: dict[str, URArmSettings], head: DynamixelHeadSettings | None = None,
-             head_xyz: Vec3 = (-0.08, 0.0, 1.22)) -> Scene:
+def ur_scene(
+    arms: dict[str, URArmSettings],
+    head: DynamixelHeadSettings | None = None,
+    head_xyz: Vec3 = (-0.08, 0.0, 1.22),
+) -> Scene:
     """The kinematic model of the configured arms (UR5e from DH parameters, optional gripper each),
     plus a pan/tilt head when one is configured. With both arms at the ``dual_ur5e`` mounts this is
     that scene's kinematics (same joint and frame names), so its pipeline runs on the real robot."""
@@ -89,8 +117,11 @@ def ur_scene(arms: dict[str, URArmSettings], head: DynamixelHeadSettings | None 
             descs[side] = add_ur5e_with_gripper(robot, "base_link", side, a.mount_xyz, a.mount_rpy)
         else:
             tool = add_ur5e(robot, "base_link", f"{side}_", a.mount_xyz, a.mount_rpy)
-            descs[side] = ArmDescription(joints=tuple(f"{side}_{j}" for j in UR5E_JOINTS), ee_frame=tool,
-                                         elbow_frame=f"{side}_forearm_link")
+            descs[side] = ArmDescription(
+                joints=tuple(f"{side}_{j}" for j in UR5E_JOINTS),
+                ee_frame=tool,
+                elbow_frame=f"{side}_forearm_link",
+            )
         joints.extend(descs[side].joints)
         if descs[side].gripper:
             joints.append(descs[side].gripper.joint)
@@ -103,8 +134,14 @@ def ur_scene(arms: dict[str, URArmSettings], head: DynamixelHeadSettings | None 
             elif j.name == "head_pitch":
                 j.lower, j.upper, j.velocity = head.pitch_limits[0], head.pitch_limits[1], head.velocity_limit
         joints.extend(head_joints)
-    return Scene(name="ur_arms", summary="UR5e arms", urdf_text=robot.to_xml(), joints=tuple(joints), arms=descs,
-                 head=head_joints)
+    return Scene(
+        name="ur_arms",
+        summary="UR5e arms",
+        urdf_text=robot.to_xml(),
+        joints=tuple(joints),
+        arms=descs,
+        head=head_joints,
+    )
 
 
 class RobotiqURCap:
@@ -168,7 +205,7 @@ class RobotiqURCap:
 
 def gripper_to_counts(q: float) -> int:
     """Gripper joint (m, 0 open .. GRIPPER_STROKE closed) -> Robotiq position 0 (open) .. 255 (closed)."""
-    return int(round(float(np.clip(q / GRIPPER_STROKE, 0.0, 1.0)) * 255))
+    return round(float(np.clip(q / GRIPPER_STROKE, 0.0, 1.0)) * 255)
 
 
 def counts_to_gripper(n: int) -> float:
@@ -197,8 +234,12 @@ class URBackend(RobotBackend):
         self.head = DynamixelHeadBackend(settings.head, ctx) if settings.head is not None else None
         self._head_idx = d.indices(d.head) if d.head else np.zeros(0, dtype=np.intp)
         self.arms = [
-            _Arm(side, a, d.indices(d.arms[side].joints),
-                 d.index(d.arms[side].gripper.joint) if d.arms[side].gripper else None)
+            _Arm(
+                side,
+                a,
+                d.indices(d.arms[side].joints),
+                d.index(d.arms[side].gripper.joint) if d.arms[side].gripper else None,
+            )
             for side, a in settings.arms.items()
         ]
         speeds = np.full(len(d.joint_names), settings.max_joint_speed)
@@ -233,7 +274,7 @@ class URBackend(RobotBackend):
         except DeviceError:
             self.close()
             raise
-        except Exception as exc:  # noqa: BLE001 - the SDK raises RuntimeError on a refused connection
+        except Exception as exc:
             self.close()
             raise DeviceError(f"ur: cannot connect to {arm.s.host}: {exc}") from exc
         if self.head is not None:
@@ -261,14 +302,16 @@ class URBackend(RobotBackend):
             self.hold()
             return
         target = np.asarray(command.position, float)
-        if np.isnan(target).any():
-            raise DeviceError("ur: a command with NaN targets reached the robot (the safety layer fills them)")
         if not self.servoing:
-            self.limiter.reset(self.read().position)  # resume from where the arms are, not where they were told
+            self.limiter.reset(
+                self.read().position
+            )  # resume from where the arms are, not where they were told
         safe = self.limiter(target)
         s, dt = self.settings, 1.0 / self.rate_hz
         for arm in self.arms:
-            arm.control.servoJ([float(v) for v in safe[arm.idx]], s.speed, s.acceleration, dt, s.lookahead_time, s.gain)
+            arm.control.servoJ(
+                [float(v) for v in safe[arm.idx]], s.speed, s.acceleration, dt, s.lookahead_time, s.gain
+            )
             self.servo_calls += 1
             if arm.gripper is not None and arm.gripper_idx is not None:
                 counts = gripper_to_counts(safe[arm.gripper_idx])
@@ -317,20 +360,32 @@ class URBackend(RobotBackend):
         self.servoing = False
 
     def health(self) -> dict[str, Any]:
-        h: dict[str, Any] = {"servoj_calls": self.servo_calls, "step_clamps": self.limiter.clamps, "faults": self.faults}
+        h: dict[str, Any] = {
+            "servoj_calls": self.servo_calls,
+            "step_clamps": self.limiter.clamps,
+            "non_finite_commands": self.limiter.non_finite,
+            "faults": self.faults,
+        }
         if self.head is not None:
             h["head"] = self.head.health()
         for arm in self.arms:
             if arm.control is not None:
                 try:
                     h[f"{arm.side}_program_running"] = bool(arm.control.isProgramRunning())
-                except Exception:  # noqa: BLE001
-                    pass
+                except Exception as exc:  # noqa: BLE001 - health never raises
+                    log.debug("ur %s: isProgramRunning: %s", arm.side, exc)
         return h
 
 
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
-    return [Plugin("ur", URBackend, URSettings,
-                   "Universal Robots UR5/UR5e via ur_rtde servoJ (one or two arms), Robotiq grippers via the URCap",
-                   requires=("rtde_control", "rtde_receive"), extra="ur")]
+    return [
+        Plugin(
+            "ur",
+            URBackend,
+            URSettings,
+            "Universal Robots UR5/UR5e via ur_rtde servoJ (one or two arms), Robotiq grippers via the URCap",
+            requires=("rtde_control", "rtde_receive"),
+            extra="ur",
+        )
+    ]

@@ -7,18 +7,32 @@ Shipped code never contains these.
 
 from __future__ import annotations
 
+import math
 import socketserver
 import sys
 import threading
 import types
+from typing import ClassVar
 
 import numpy as np
 
 # ---------------------------------------------------------------------------------------------- ur_rtde
 
 
+def assert_finite(values) -> None:
+    """What a vendor SDK must never receive: NaN or +-inf anywhere in a command (nested messages too)."""
+    if isinstance(values, dict):
+        for v in values.values():
+            assert_finite(v)
+    elif isinstance(values, (list, tuple, np.ndarray)):
+        for v in values:
+            assert_finite(v)
+    elif isinstance(values, (int, float, np.floating)):
+        assert math.isfinite(values), f"non-finite value {values!r} reached the SDK"
+
+
 class FakeRTDEControl:
-    instances: list[FakeRTDEControl] = []
+    instances: ClassVar[list[FakeRTDEControl]] = []
 
     def __init__(self, host, frequency=500.0, *args):
         self.host, self.frequency = host, frequency
@@ -30,25 +44,26 @@ class FakeRTDEControl:
             if r.host == host:
                 self.receive = r
 
-    def servoJ(self, q, speed, acceleration, time, lookahead_time, gain):  # noqa: N802 - the SDK's name
+    def servoJ(self, q, speed, acceleration, time, lookahead_time, gain):
         assert isinstance(q, list) and len(q) == 6 and all(isinstance(v, float) for v in q)
+        assert_finite(q)
         self.calls.append(("servoJ", list(q), speed, acceleration, time, lookahead_time, gain))
         if self.receive is not None:
             self.receive.q = np.array(q)  # a perfect arm
         return True
 
-    def servoStop(self, a=10.0):  # noqa: N802
+    def servoStop(self, a=10.0):
         self.calls.append(("servoStop", a))
         return True
 
-    def stopScript(self):  # noqa: N802
+    def stopScript(self):
         self.calls.append(("stopScript",))
 
     def disconnect(self):
         self.calls.append(("disconnect",))
         self.connected = False
 
-    def isProgramRunning(self):  # noqa: N802
+    def isProgramRunning(self):
         return self.connected
 
     def names(self):
@@ -56,7 +71,7 @@ class FakeRTDEControl:
 
 
 class FakeRTDEReceive:
-    instances: list[FakeRTDEReceive] = []
+    instances: ClassVar[list[FakeRTDEReceive]] = []
 
     def __init__(self, host, frequency=500.0, *args):
         self.host, self.frequency = host, frequency
@@ -64,10 +79,10 @@ class FakeRTDEReceive:
         self.disconnected = False
         FakeRTDEReceive.instances.append(self)
 
-    def getActualQ(self):  # noqa: N802
+    def getActualQ(self):
         return list(self.q)
 
-    def getActualQd(self):  # noqa: N802
+    def getActualQd(self):
         return [0.0] * 6
 
     def disconnect(self):
@@ -124,7 +139,7 @@ class FakeRobotiq:
 class FakeSingleArm:
     """arx_r5_sdk.SingleArm: 6 joints + gripper in get_joint_positions()."""
 
-    instances: list[FakeSingleArm] = []
+    instances: ClassVar[list[FakeSingleArm]] = []
 
     def __init__(self, config):
         self.config = dict(config)
@@ -135,11 +150,13 @@ class FakeSingleArm:
     def set_joint_positions(self, positions, **kw):
         positions = list(positions)
         assert len(positions) == 6
+        assert_finite(positions)
         self.calls.append(("set_joint_positions", positions))
         self.q[:6] = positions
         return True
 
     def set_catch_pos(self, pos):
+        assert_finite(pos)
         self.calls.append(("set_catch_pos", pos))
         self.q[6] = pos
 
@@ -176,9 +193,9 @@ def arx_modules() -> dict[str, types.ModuleType]:
 
 
 class FakeRos:
-    instances: list[FakeRos] = []
+    instances: ClassVar[list[FakeRos]] = []
     #: topic -> message the "robot" sends as soon as someone subscribes
-    feedback: dict[str, dict] = {}
+    feedback: ClassVar[dict[str, dict]] = {}
 
     def __init__(self, host, port=None, is_secure=False):
         self.host, self.port = host, port
@@ -215,6 +232,7 @@ class FakeTopic:
 
     def publish(self, message):
         assert self.advertised, f"publish on {self.name} before advertise()"
+        assert_finite(message)
         self.published.append(dict(message))
 
     def subscribe(self, callback):
@@ -231,7 +249,7 @@ class FakeTopic:
             cb(msg)
 
 
-def Message(values=None):  # noqa: N802 - roslibpy.Message is a dict subclass
+def Message(values=None):
     return dict(values or {})
 
 
@@ -257,7 +275,7 @@ class FakeDxlBus:
 
 class FakePortHandler:
     bus: FakeDxlBus | None = None
-    instances: list[FakePortHandler] = []
+    instances: ClassVar[list[FakePortHandler]] = []
 
     def __init__(self, port_name):
         self.port_name = port_name
@@ -265,15 +283,15 @@ class FakePortHandler:
         self.baud = None
         FakePortHandler.instances.append(self)
 
-    def openPort(self):  # noqa: N802
+    def openPort(self):
         self.opened = True
         return True
 
-    def setBaudRate(self, baud):  # noqa: N802
+    def setBaudRate(self, baud):
         self.baud = baud
         return True
 
-    def closePort(self):  # noqa: N802
+    def closePort(self):
         self.opened = False
 
 
@@ -281,23 +299,23 @@ class FakePacketHandler:
     def __init__(self, version):
         self.version = version
 
-    def write1ByteTxRx(self, port, dxl_id, address, data):  # noqa: N802
+    def write1ByteTxRx(self, port, dxl_id, address, data):
         FakePortHandler.bus.log.append(("write1", dxl_id, address, data))
         FakePortHandler.bus.table[dxl_id][address] = data
         return COMM_SUCCESS, 0
 
-    def write4ByteTxRx(self, port, dxl_id, address, data):  # noqa: N802
+    def write4ByteTxRx(self, port, dxl_id, address, data):
         FakePortHandler.bus.log.append(("write4", dxl_id, address, data))
         FakePortHandler.bus.table[dxl_id][address] = data
         return COMM_SUCCESS, 0
 
-    def read4ByteTxRx(self, port, dxl_id, address):  # noqa: N802
+    def read4ByteTxRx(self, port, dxl_id, address):
         return FakePortHandler.bus.table[dxl_id][address], COMM_SUCCESS, 0
 
-    def getTxRxResult(self, result):  # noqa: N802
+    def getTxRxResult(self, result):
         return "[TxRxResult] Communication success!" if result == COMM_SUCCESS else "[TxRxResult] failed"
 
-    def getRxPacketError(self, error):  # noqa: N802
+    def getRxPacketError(self, error):
         return "" if error == 0 else "[RxPacketError] error"
 
 
@@ -306,12 +324,12 @@ class FakeGroupSyncWrite:
         self.address, self.length = start_address, data_length
         self.params: dict[int, list[int]] = {}
 
-    def addParam(self, dxl_id, data):  # noqa: N802
+    def addParam(self, dxl_id, data):
         assert len(data) == self.length and all(0 <= b <= 255 for b in data)
         self.params[dxl_id] = list(data)
         return True
 
-    def txPacket(self):  # noqa: N802
+    def txPacket(self):
         for i, data in self.params.items():
             value = int.from_bytes(bytes(data), "little")
             FakePortHandler.bus.log.append(("sync_write", i, self.address, value))
@@ -320,7 +338,7 @@ class FakeGroupSyncWrite:
                 FakePortHandler.bus.table[i][132] = value  # a perfect servo
         return COMM_SUCCESS
 
-    def clearParam(self):  # noqa: N802
+    def clearParam(self):
         self.params.clear()
 
 
@@ -329,17 +347,17 @@ class FakeGroupSyncRead:
         self.address, self.length = start_address, data_length
         self.ids: list[int] = []
 
-    def addParam(self, dxl_id):  # noqa: N802
+    def addParam(self, dxl_id):
         self.ids.append(dxl_id)
         return True
 
-    def txRxPacket(self):  # noqa: N802
+    def txRxPacket(self):
         return COMM_SUCCESS
 
-    def isAvailable(self, dxl_id, address, data_length):  # noqa: N802
+    def isAvailable(self, dxl_id, address, data_length):
         return dxl_id in self.ids and address == self.address
 
-    def getData(self, dxl_id, address, data_length):  # noqa: N802
+    def getData(self, dxl_id, address, data_length):
         return FakePortHandler.bus.table[dxl_id][address]
 
 

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 from xrtk.errors import MissingDependencyError
 from xrtk.interfaces import BuildContext
 from xrtk.loop import ControlLoop
@@ -43,7 +42,9 @@ def test_base_twist_integrates_to_an_arc():
     x, y, yaw = k.read().base_pose
     r = v / w
     assert yaw == pytest.approx(math.pi / 2)
-    assert x == pytest.approx(r * math.sin(yaw), abs=1e-4) and y == pytest.approx(r * (1 - math.cos(yaw)), abs=1e-4)
+    assert x == pytest.approx(r * math.sin(yaw), abs=1e-4) and y == pytest.approx(
+        r * (1 - math.cos(yaw)), abs=1e-4
+    )
     k.close()
 
 
@@ -52,7 +53,7 @@ def test_viewer_without_meshcat_says_what_to_install(monkeypatch):
 
     monkeypatch.setitem(sys.modules, "meshcat", None)
     k = KinematicBackend(KinematicSettings(viewer="meshcat"), BuildContext())
-    with pytest.raises(MissingDependencyError, match=r'xrtk\[viz\]'):
+    with pytest.raises(MissingDependencyError, match=r"xrtk\[viz\]"):
         k.connect()
 
 
@@ -70,7 +71,9 @@ def test_meshcat_view_serves_and_stops():
     import time
     import urllib.request
 
-    k = KinematicBackend(KinematicSettings(scene="allegro_hand", viewer="meshcat", viewer_fps=60), BuildContext())
+    k = KinematicBackend(
+        KinematicSettings(scene="allegro_hand", viewer="meshcat", viewer_fps=60), BuildContext()
+    )
     k.connect()
     try:
         assert k.viewer_url.startswith("http://127.0.0.1:")
@@ -86,3 +89,22 @@ def test_meshcat_view_serves_and_stops():
     finally:
         k.close()
     assert proc.poll() is not None  # the meshcat server it started is gone
+
+
+def test_hostile_commands_keep_the_state_finite():
+    """+-inf targets hold the joint (as NaN does, not the limit), a non-finite twist stops the base."""
+    k = KinematicBackend(KinematicSettings(scene="mobile_dual_arm"), BuildContext(rate_hz=100.0))
+    k.connect()
+    names = k.description.joint_names
+    q = k.read().position
+    k.write(RobotCommand(names, q.copy(), base_velocity=np.array([0.2, 0.0, 0.0])))
+    pose = k.read().base_pose
+    bad = q.copy()
+    bad[:3] = (np.inf, -np.inf, np.nan)
+    k.write(RobotCommand(names, bad, base_velocity=np.array([np.nan, 0.0, np.inf])))
+    s = k.read()
+    np.testing.assert_allclose(s.position, q)
+    np.testing.assert_allclose(s.base_pose, pose)
+    assert not s.base_velocity.any() and np.isfinite(s.velocity).all()
+    assert k.health()["non_finite_commands"] == 1
+    k.close()

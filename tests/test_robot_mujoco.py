@@ -6,7 +6,6 @@ import threading
 
 import numpy as np
 import pytest
-
 from xrtk.errors import DeviceError
 from xrtk.interfaces import BuildContext
 from xrtk.robots.models import get_scene
@@ -176,6 +175,8 @@ def test_sim_benchmark_produces_rows():
     out = bench.run(SimpleNamespace(scene="allegro_hand", ticks=5, frames=2, no_render=False))
     cases = [r["case"] for r in out["rows"]]
     assert any(c.startswith("physics allegro_hand") for c in cases)
+    substeps = cases[0].split("= ")[1].split(" substeps")[0]
+    assert cases[1] == f"  baseline: the same {substeps} x mj_step"  # not a rounded count: a fair baseline
     assert any(c.startswith("render 424x240") for c in cases) or out["notes"]
     assert all(r["median_us"] > 0 for r in out["rows"])
 
@@ -184,9 +185,74 @@ def test_initial_pose_setting_is_validated_with_its_location():
     from xrtk.errors import ConfigError
     from xrtk.pipeline import load_pipeline
 
-    with pytest.raises(ConfigError, match=r"p.yaml:2:\d+ robot: initial: unknown joint\(s\) elbow"):
+    with pytest.raises(ConfigError, match=r"p.yaml:2:\d+ robot(: |\.)initial: unknown joint\(s\) elbow"):
         load_pipeline("p.yaml", text="xr: {type: synthetic}\nrobot: {type: mujoco, initial: {elbow: 1.0}}\n")
     r = MujocoBackend(MujocoSettings(initial={"head_yaw": 0.3}), BuildContext())
     r.connect()
     assert r.read().position[r.description.index("head_yaw")] == pytest.approx(0.3)
     r.close()
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["--scene", "nope"], ["--scene 'nope'", "choose one of: dual_ur5e, mobile_dual_arm"]),
+        (["--ticks", "0"], ["--ticks 0", "1..100000"]),
+        (["--ticks", "-3"], ["--ticks -3", "1..100000"]),
+        (["--ticks", "10000000000"], ["--ticks 10000000000", "1..100000"]),
+        (["--frames", "0"], ["--frames 0", "1..10000"]),
+    ],
+)
+def test_sim_benchmark_bad_options_are_one_line_errors(capsys, argv, words):
+    from xrtk.cli import main
+
+    assert main(["bench", "sim", *argv]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("xrtk: error: "), captured.err
+    for w in words:
+        assert w in lines[0]
+    assert captured.out == ""
+
+
+def test_sim_benchmark_shows_progress(capsys):
+    from types import SimpleNamespace
+
+    from xrtk.robots.mujoco import bench
+
+    bench.run(SimpleNamespace(scene="allegro_hand", ticks=5, frames=2, no_render=True))
+    err = capsys.readouterr().err
+    assert err.startswith("xrtk bench sim: 1 scene")
+    assert "1/1 steps" in err and "physics allegro_hand" in err
+
+
+def test_hostile_commands_never_reach_the_simulator():
+    """±inf targets keep the joint's previous target, a non-finite twist stops the base, a huge target
+    is clamped to the joint's limit: MuJoCo never sees a non-finite control and never resets itself."""
+    r = MujocoBackend(MujocoSettings(scene="mobile_dual_arm"), BuildContext(rate_hz=100.0))
+    r.connect()
+    try:
+        d = r.description
+        home = r.read().position
+        r.write(RobotCommand(d.joint_names, home.copy(), base_velocity=np.array([0.1, 0.0, 0.0])))
+        sim_time = r.sim_time
+        for bad in (np.inf, -np.inf, np.nan):
+            target = home.copy()
+            target[::3] = bad
+            for twist in (np.array([bad, 0.0, 0.0]), np.array([0.0, 0.0, bad])):
+                for _ in range(10):
+                    r.write(RobotCommand(d.joint_names, target.copy(), base_velocity=twist))
+                    assert np.isfinite(r.data.ctrl).all()
+        s = r.read()
+        assert r.sim_time > sim_time and r.health()["instabilities"] == 0  # no reset by MuJoCo
+        np.testing.assert_allclose(s.position, home, atol=5e-3)  # every joint held its target
+        assert np.abs(s.base_velocity).max() < 1e-3  # the base stopped
+        assert r.health()["non_finite_commands"] == 60  # inf rounds (40) + the NaN twists (20)
+        huge = home.copy()
+        huge[d.index("head_yaw")] = 1e300
+        for _ in range(100):
+            r.write(RobotCommand(d.joint_names, huge.copy()))
+            assert np.isfinite(r.data.ctrl).all()
+        assert r.read().position[d.index("head_yaw")] == pytest.approx(d.upper[d.index("head_yaw")], abs=0.02)
+    finally:
+        r.close()

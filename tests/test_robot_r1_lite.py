@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import sys
 
+import fake_sdks
 import numpy as np
 import pytest
-
-import fake_sdks
 from xrtk.errors import DeviceError, MissingDependencyError
 from xrtk.interfaces import BuildContext
 from xrtk.robots.r1_lite import R1LiteBackend, R1LiteSettings
@@ -36,7 +35,7 @@ def test_missing_sdk_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "roslibpy", None)
     r = R1LiteBackend(R1LiteSettings(), BuildContext())
     assert r.description.base and len(r.description.joint_names) == 6 + 6 + 2 + 3
-    with pytest.raises(MissingDependencyError, match=r'xrtk\[r1lite\]'):
+    with pytest.raises(MissingDependencyError, match=r"xrtk\[r1lite\]"):
         r.connect()
 
 
@@ -67,12 +66,16 @@ def test_commands_joint_states_grippers_and_twist(robot):
     assert ros.topics["/motion_target/target_position_gripper_left"].published[-1]["position"] == [50.0]
     base = ros.topics["/motion_target/target_speed_chassis"]
     assert base.message_type == "geometry_msgs/TwistStamped"
-    assert base.published[-1]["twist"] == {"linear": {"x": 0.2, "y": -0.1, "z": 0.0},
-                                           "angular": {"x": 0.0, "y": 0.0, "z": 1.0}}
+    assert base.published[-1]["twist"] == {
+        "linear": {"x": 0.2, "y": -0.1, "z": 0.0},
+        "angular": {"x": 0.0, "y": 0.0, "z": 1.0},
+    }
     assert robot.health()["base_clamps"] == 1  # 3 rad/s was clamped to 1
     assert len(ros.topics["/motion_target/target_joint_state_torso"].published) == 1
     robot.write(RobotCommand(d.joint_names, target))
-    assert len(ros.topics["/motion_target/target_position_gripper_left"].published) == 1  # unchanged: not resent
+    assert (
+        len(ros.topics["/motion_target/target_position_gripper_left"].published) == 1
+    )  # unchanged: not resent
     robot.hold()
     assert ros.topics["/motion_target/target_speed_chassis"].published[-1]["twist"]["linear"]["x"] == 0.0
 
@@ -86,3 +89,19 @@ def test_no_feedback_is_a_clear_error(monkeypatch):
     with pytest.raises(DeviceError, match="/hdas/feedback_torso"):
         r.connect()
     assert fake_sdks.FakeRos.instances[0].closed
+
+
+def test_hostile_targets_never_reach_ros(robot):
+    """+-inf and NaN targets keep the previous ones; a non-finite twist publishes a stop."""
+    ros = fake_sdks.FakeRos.instances[0]
+    d = robot.description
+    q = robot.read().position
+    bad = q.copy()
+    bad[d.index("left_arm_joint1")] = np.inf
+    bad[d.index("torso_joint2")] = np.nan
+    robot.write(RobotCommand(d.joint_names, bad, base_velocity=np.array([np.nan, 0.1, 0.0])))
+    arm = ros.topics["/motion_target/target_joint_state_arm_left"].published[-1]
+    assert arm["position"][0] == pytest.approx(q[d.index("left_arm_joint1")])
+    twist = ros.topics["/motion_target/target_speed_chassis"].published[-1]["twist"]
+    assert twist["linear"] == {"x": 0.0, "y": 0.0, "z": 0.0} and twist["angular"]["z"] == 0.0
+    assert robot.health()["non_finite_commands"] == 1

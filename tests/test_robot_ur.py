@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import sys
 
+import fake_sdks
 import numpy as np
 import pytest
-
-import fake_sdks
 from xrtk.errors import MissingDependencyError
 from xrtk.interfaces import BuildContext
 from xrtk.robots.ur import URArmSettings, URBackend, URSettings, gripper_to_counts
@@ -23,8 +22,10 @@ def gripper():
 
 def make(monkeypatch, gripper, **kw):
     fake_sdks.install(monkeypatch, fake_sdks.ur_modules())
-    arms = {"left": URArmSettings(host="127.0.0.1", gripper_port=gripper.port, mount_xyz=(0, 0.3, 0.8)),
-            "right": URArmSettings(host="127.0.0.2", gripper=False, mount_xyz=(0, -0.3, 0.8))}
+    arms = {
+        "left": URArmSettings(host="127.0.0.1", gripper_port=gripper.port, mount_xyz=(0, 0.3, 0.8)),
+        "right": URArmSettings(host="127.0.0.2", gripper=False, mount_xyz=(0, -0.3, 0.8)),
+    }
     return URBackend(URSettings(arms=arms, **kw), BuildContext(rate_hz=100.0))
 
 
@@ -39,9 +40,17 @@ def test_missing_sdk_names_the_extra(monkeypatch):
 def test_dual_arm_two_rtde_instances_servoj_units_and_gripper(monkeypatch, gripper):
     r = make(monkeypatch, gripper, speed=0.4, acceleration=0.6, lookahead_time=0.05, gain=500.0)
     d = r.description
-    assert d.joint_names[:7] == tuple(f"left_{j}" for j in
-                                      ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint",
-                                       "wrist_2_joint", "wrist_3_joint")) + ("left_gripper",)
+    assert d.joint_names[:7] == tuple(
+        f"left_{j}"
+        for j in (
+            "shoulder_pan_joint",
+            "shoulder_lift_joint",
+            "elbow_joint",
+            "wrist_1_joint",
+            "wrist_2_joint",
+            "wrist_3_joint",
+        )
+    ) + ("left_gripper",)
     r.connect()
     ctl = {c.host: c for c in fake_sdks.FakeRTDEControl.instances}
     assert set(ctl) == {"127.0.0.1", "127.0.0.2"} and ctl["127.0.0.1"].frequency == 500.0
@@ -104,7 +113,9 @@ def test_settings_bounds_follow_ur_rtde_ranges():
     meta = {f.name: f.metadata for f in dataclasses.fields(URSettings)}
     assert (meta["lookahead_time"]["min"], meta["lookahead_time"]["max"]) == (0.03, 0.2)
     assert (meta["gain"]["min"], meta["gain"]["max"]) == (100.0, 2000.0)
-    assert gripper_to_counts(-1.0) == 0 and gripper_to_counts(1.0) == 255 and gripper_to_counts(0.02125) == 128
+    assert (
+        gripper_to_counts(-1.0) == 0 and gripper_to_counts(1.0) == 255 and gripper_to_counts(0.02125) == 128
+    )
 
 
 def test_dual_arms_with_dynamixel_head_match_the_dual_ur5e_scene(monkeypatch, gripper):
@@ -117,9 +128,12 @@ def test_dual_arms_with_dynamixel_head_match_the_dual_ur5e_scene(monkeypatch, gr
     fake_sdks.install(monkeypatch, fake_sdks.dynamixel_modules([1, 2]))
     second = fake_sdks.FakeRobotiq("127.0.0.2")  # the right arm's controller has its own gripper socket
     ports = {"left": gripper.port, "right": second.port}
-    arms = {side: URArmSettings(host=f"127.0.0.{i + 1}", gripper_port=ports[side], mount_xyz=(0, y, 0.8),
-                                mount_rpy=(0, 0, np.pi))
-            for i, (side, y) in enumerate((("left", 0.3), ("right", -0.3)))}
+    arms = {
+        side: URArmSettings(
+            host=f"127.0.0.{i + 1}", gripper_port=ports[side], mount_xyz=(0, y, 0.8), mount_rpy=(0, 0, np.pi)
+        )
+        for i, (side, y) in enumerate((("left", 0.3), ("right", -0.3)))
+    }
     head = DynamixelHeadSettings(yaw_limits=(-1.4, 1.4), pitch_limits=(-0.6, 1.2))
     r = URBackend(URSettings(arms=arms, head=head), BuildContext(rate_hz=100.0))
     sim = get_scene("dual_ur5e")
@@ -127,8 +141,11 @@ def test_dual_arms_with_dynamixel_head_match_the_dual_ur5e_scene(monkeypatch, gr
     assert r.description.head == ("head_yaw", "head_pitch")
     home = sim.home_vector()
     frames = ["left_ee", "right_ee", "head_left_camera"]
-    np.testing.assert_allclose(ForwardKinematics(r.description, frames)(home),
-                               ForwardKinematics(sim.description, frames)(home), atol=1e-9)
+    np.testing.assert_allclose(
+        ForwardKinematics(r.description, frames)(home),
+        ForwardKinematics(sim.description, frames)(home),
+        atol=1e-9,
+    )
     r.connect()
     target = r.read().position.copy()
     target[r.description.index("head_yaw")] = 0.5
@@ -138,3 +155,22 @@ def test_dual_arms_with_dynamixel_head_match_the_dual_ur5e_scene(monkeypatch, gr
     r.close()
     second.close()
     assert not fake_sdks.FakePortHandler.instances[0].opened
+
+
+def test_hostile_targets_never_reach_servoj(monkeypatch, gripper):
+    """NaN ("no new target") and +-inf (garbage) keep each joint's previous target; servoJ gets finite values."""
+    r = make(monkeypatch, gripper)
+    d = r.description
+    r.connect()
+    s = r.read()
+    r.write(RobotCommand(d.joint_names, s.position.copy()))
+    bad = s.position.copy()
+    bad[d.index("left_elbow_joint")] = np.inf
+    bad[d.index("right_elbow_joint")] = np.nan
+    bad[d.index("left_gripper")] = -np.inf
+    r.write(RobotCommand(d.joint_names, bad))
+    ctl = {c.host: c for c in fake_sdks.FakeRTDEControl.instances}
+    np.testing.assert_allclose(ctl["127.0.0.1"].calls[-1][1], s.position[d.indices(d.arms["left"].joints)])
+    np.testing.assert_allclose(ctl["127.0.0.2"].calls[-1][1], s.position[d.indices(d.arms["right"].joints)])
+    assert r.health()["non_finite_commands"] == 1
+    r.close()

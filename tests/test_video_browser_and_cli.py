@@ -140,6 +140,9 @@ def test_cli_video_test_and_bench(tmp_path, capsys):
     assert transports == ["H.264 headset sink, 1 Mbit/s", "JPEG q80 over TCP"]
     assert all(r["frames"] > 0 and r["cpu_ms_per_frame"] > 0 for r in res["rows"])
     assert any("Open-TeleVision 121.5 ms" in n for n in res["notes"])
+    from xrtk.stats import machine_description
+
+    assert res["machine"] == machine_description()  # the one description every benchmark prints
 
 
 @pytest.mark.parametrize(

@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
 from xrtk.errors import DeviceError
 from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.robots.models import get_scene, scene_names
+from xrtk.robots.targets import finite_twist, keep_previous_where_not_finite
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 log = logging.getLogger("xrtk.robots.mujoco")
@@ -45,7 +45,11 @@ def _import_mujoco():
 
     MuJoCo reads ``MUJOCO_GL`` once, on its first import; an explicit setting is always respected.
     """
-    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+    if (
+        "MUJOCO_GL" not in os.environ
+        and not os.environ.get("DISPLAY")
+        and not os.environ.get("WAYLAND_DISPLAY")
+    ):
         os.environ["MUJOCO_GL"] = "egl"
     import mujoco
 
@@ -58,13 +62,24 @@ class MujocoSettings:
 
     scene: str = field(default="dual_ur5e", metadata={"doc": "shipped scene: " + ", ".join(scene_names())})
     viewer: bool = field(default=False, metadata={"doc": "open MuJoCo's viewer window (needs a display)"})
-    timestep: float = field(default=0.0, metadata={"doc": "physics timestep (s); 0 = the scene's (2 ms)", "min": 0.0})
-    initial: dict[str, float] = field(default_factory=dict,
-                                      metadata={"doc": "joint -> start position (rad / m), overrides the home pose"})
-    feedforward: bool = field(default=True, metadata={
-        "doc": "servo with velocity feed-forward from successive targets (less lag behind a moving target)"})
-    realtime: bool = field(default=False, metadata={
-        "doc": "advance physics by wall-clock time between writes instead of one control period per write"})
+    timestep: float = field(
+        default=0.0, metadata={"doc": "physics timestep (s); 0 = the scene's (2 ms)", "min": 0.0}
+    )
+    initial: dict[str, float] = field(
+        default_factory=dict, metadata={"doc": "joint -> start position (rad / m), overrides the home pose"}
+    )
+    feedforward: bool = field(
+        default=True,
+        metadata={
+            "doc": "servo with velocity feed-forward from successive targets (less lag behind a moving target)"
+        },
+    )
+    realtime: bool = field(
+        default=False,
+        metadata={
+            "doc": "advance physics by wall-clock time between writes instead of one control period per write"
+        },
+    )
 
     def __post_init__(self) -> None:
         if self.scene not in scene_names():
@@ -73,7 +88,9 @@ class MujocoSettings:
             joints = get_scene(self.scene).joints
             unknown = [j for j in self.initial if j not in joints]
             if unknown:
-                raise ValueError(f"initial: unknown joint(s) {', '.join(unknown)}; choose from: {', '.join(joints)}")
+                raise ValueError(
+                    f"initial: unknown joint(s) {', '.join(unknown)}; choose from: {', '.join(joints)}"
+                )
 
 
 class MujocoBackend(RobotBackend):
@@ -99,13 +116,16 @@ class MujocoBackend(RobotBackend):
         self.steps = 0
         self.renders = 0
         self.render_errors = 0
+        self.non_finite_commands = 0  # commands with a +-inf target or a non-finite twist (never simulated)
         self._sim_deadline = 0.0
         self._last_write_wall = 0.0
         self._base_cmd = np.zeros(3)
         self._mj = None
         self._prev_target: np.ndarray | None = None
         gains = [self.scene.gains.get(j, (100.0, 5.0)) for j in self.scene.joints]
-        self._ff_gain = np.array([kv / kp for kp, kv in gains]) if settings.feedforward else np.zeros(len(gains))
+        self._ff_gain = (
+            np.array([kv / kp for kp, kv in gains]) if settings.feedforward else np.zeros(len(gains))
+        )
 
     # -- lifecycle -----------------------------------------------------------------------------
     @property
@@ -118,20 +138,30 @@ class MujocoBackend(RobotBackend):
 
         try:
             model, data = compile_scene(self.scene)
-        except Exception as exc:  # noqa: BLE001 - a model that does not compile is a device error
+        except Exception as exc:
             raise DeviceError(f"mujoco scene {self.scene.name!r} does not compile: {exc}") from exc
         self.model, self.data = model, data
         jid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in self.scene.joints]
         self._qadr = np.array([model.jnt_qposadr[j] for j in jid], dtype=np.intp)
         self._vadr = np.array([model.jnt_dofadr[j] for j in jid], dtype=np.intp)
-        self._act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, j) for j in self.scene.joints],
-                             dtype=np.intp)
+        self._act = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, j) for j in self.scene.joints],
+            dtype=np.intp,
+        )
         if self.scene.base:
-            bj = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in ("base_x", "base_y", "base_yaw")]
+            bj = [
+                mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+                for j in ("base_x", "base_y", "base_yaw")
+            ]
             self._base_q = np.array([model.jnt_qposadr[j] for j in bj], dtype=np.intp)
             self._base_v = np.array([model.jnt_dofadr[j] for j in bj], dtype=np.intp)
-            self._base_act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{j}_vel")
-                                       for j in ("base_x", "base_y", "base_yaw")], dtype=np.intp)
+            self._base_act = np.array(
+                [
+                    mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{j}_vel")
+                    for j in ("base_x", "base_y", "base_yaw")
+                ],
+                dtype=np.intp,
+            )
         self._sim_deadline = float(data.time)
         self._last_write_wall = time.monotonic()
         if self.settings.viewer:
@@ -144,7 +174,9 @@ class MujocoBackend(RobotBackend):
         try:
             import mujoco.viewer
 
-            self.viewer = mujoco.viewer.launch_passive(self.model, self.data, show_left_ui=False, show_right_ui=False)
+            self.viewer = mujoco.viewer.launch_passive(
+                self.model, self.data, show_left_ui=False, show_right_ui=False
+            )
         except Exception as exc:  # noqa: BLE001 - a viewer is a convenience, never a reason to stop
             log.warning("mujoco: cannot open the viewer (%s); running headless", exc)
             self.viewer = None
@@ -159,8 +191,8 @@ class MujocoBackend(RobotBackend):
         if self.viewer is not None:
             try:
                 self.viewer.close()
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception as exc:  # noqa: BLE001 - a viewer is a convenience
+                log.debug("mujoco: closing the viewer: %s", exc)
             self.viewer = None
 
     def _require(self) -> None:
@@ -172,8 +204,13 @@ class MujocoBackend(RobotBackend):
         self._require()
         with self._lock:
             d = self.data
-            st = RobotState(self.scene.joints, d.qpos[self._qadr].copy(), d.qvel[self._vadr].copy(),
-                            stamp_ns=time.monotonic_ns(), effort=d.actuator_force[self._act].copy())
+            st = RobotState(
+                self.scene.joints,
+                d.qpos[self._qadr].copy(),
+                d.qvel[self._vadr].copy(),
+                stamp_ns=time.monotonic_ns(),
+                effort=d.actuator_force[self._act].copy(),
+            )
             if self.scene.base:
                 x, y, yaw = d.qpos[self._base_q]
                 vx, vy, wz = d.qvel[self._base_v]
@@ -184,25 +221,17 @@ class MujocoBackend(RobotBackend):
 
     def write(self, command: RobotCommand) -> None:
         self._require()
-        target = np.asarray(command.position, float)
         with self._lock:
-            d = self.data
-            if command.hold:
-                target = d.qpos[self._qadr].copy()
-                self._prev_target = None
-            else:
-                nan = np.isnan(target)
-                if nan.any():  # the safety layer fills these; keep the previous target when used without it
-                    previous = self._prev_target if self._prev_target is not None else d.qpos[self._qadr]
-                    target = np.where(nan, previous, target)
+            target, rejected = self._target(command)
             # PD with velocity feed-forward: ctrl = q* + (kv / kp) v*, so the servo force is
             # kp (q* - q) + kv (v* - qdot) and the damping does not make the joint lag its target
             v_ff = (target - self._prev_target) * self.rate_hz if self._prev_target is not None else 0.0
             self._prev_target = target.copy()
-            d.ctrl[self._act] = target + self._ff_gain * v_ff
+            self.data.ctrl[self._act] = target + self._ff_gain * v_ff
             if self.scene.base:
-                bv = command.base_velocity
-                self._base_cmd = np.zeros(3) if (bv is None or command.hold) else np.asarray(bv, float).copy()
+                self._base_cmd, bad_twist = finite_twist(None if command.hold else command.base_velocity)
+                rejected = rejected or bad_twist
+            self.non_finite_commands += rejected
             self._advance()
             self.writes += 1
         if self.viewer is not None:
@@ -210,8 +239,18 @@ class MujocoBackend(RobotBackend):
                 if self.viewer.is_running():
                     with self._lock:
                         self.viewer.sync()
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception as exc:  # noqa: BLE001 - a viewer is a convenience, never a reason to stop
+                log.debug("mujoco: viewer sync: %s", exc)
+
+    def _target(self, command: RobotCommand) -> tuple[np.ndarray, bool]:
+        """The servo targets to apply, finite and within the joint limits; and whether any was +-inf."""
+        measured = self.data.qpos[self._qadr]
+        if command.hold:
+            self._prev_target = None
+            return measured.copy(), False
+        previous = self._prev_target if self._prev_target is not None else measured
+        target, rejected = keep_previous_where_not_finite(command.position, previous)
+        return np.clip(target, self._desc.lower, self._desc.upper), rejected
 
     def _advance(self) -> None:
         """Step physics for one control period (or the wall time since the last write)."""
@@ -224,7 +263,7 @@ class MujocoBackend(RobotBackend):
             period = 1.0 / self.rate_hz
         self._sim_deadline += period
         dt = m.opt.timestep
-        n = int(math.floor((self._sim_deadline - d.time) / dt + 1e-9))
+        n = math.floor((self._sim_deadline - d.time) / dt + 1e-9)
         for _ in range(max(n, 0)):
             if self.scene.base:
                 yaw = d.qpos[self._base_q[2]]
@@ -258,8 +297,10 @@ class MujocoBackend(RobotBackend):
             raise DeviceError(f"set_camera_ipd needs two cameras (left, right), got {cameras}")
         ids = [mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_CAMERA, c) for c in cameras]
         if min(ids) < 0:
-            raise DeviceError(f"mujoco scene {self.scene.name!r} has no camera among {cameras}; choose from: "
-                              f"{', '.join(self.cameras)}")
+            raise DeviceError(
+                f"mujoco scene {self.scene.name!r} has no camera among {cameras}; choose from: "
+                f"{', '.join(self.cameras)}"
+            )
         with self._lock:
             m, d = self.model, self.data
             mj.mj_kinematics(m, d)
@@ -285,8 +326,10 @@ class MujocoBackend(RobotBackend):
         """
         self._require()
         if camera not in self.cameras:
-            raise DeviceError(f"mujoco scene {self.scene.name!r} has no camera {camera!r}; choose one of: "
-                              f"{', '.join(self.cameras) or '(none)'}")
+            raise DeviceError(
+                f"mujoco scene {self.scene.name!r} has no camera {camera!r}; choose one of: "
+                f"{', '.join(self.cameras) or '(none)'}"
+            )
         gw, gh = self.model.vis.global_.offwidth, self.model.vis.global_.offheight
         if not (0 < width <= gw and 0 < height <= gh):
             raise DeviceError(f"render size {width}x{height} is outside 1x1..{gw}x{gh}")
@@ -294,7 +337,9 @@ class MujocoBackend(RobotBackend):
         with self._render_lock:
             if self._render_thread is None or not self._render_thread.is_alive():
                 self._render_queue = queue.Queue()
-                self._render_thread = threading.Thread(target=self._render_worker, name="mujoco-render", daemon=True)
+                self._render_thread = threading.Thread(
+                    target=self._render_worker, name="mujoco-render", daemon=True
+                )
                 self._render_thread.start()
             self._render_queue.put(job)
         if not job.done.wait(timeout):
@@ -321,13 +366,14 @@ class MujocoBackend(RobotBackend):
                     if r is None:
                         try:
                             r = mj.Renderer(self.model, job.height, job.width)
-                        except Exception as exc:  # noqa: BLE001
+                        except Exception as exc:
                             self.render_errors += 1
                             raise DeviceError(
                                 f"mujoco offscreen rendering is unavailable "
                                 f"(MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}): {exc}. Headless Linux needs EGL "
                                 "(apt install libegl1 libgl1-mesa-dri) with MUJOCO_GL=egl, or OSMesa "
-                                "(apt install libosmesa6) with MUJOCO_GL=osmesa") from exc
+                                "(apt install libosmesa6) with MUJOCO_GL=osmesa"
+                            ) from exc
                         renderers[(job.width, job.height)] = r
                     r.update_scene(rdata, camera=job.camera)
                     r.scene.flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
@@ -335,15 +381,17 @@ class MujocoBackend(RobotBackend):
                     job.image = r.render().copy()
                     self.renders += 1
                 except BaseException as exc:  # noqa: BLE001 - handed to the caller
-                    job.error = exc if isinstance(exc, DeviceError) else DeviceError(f"mujoco render failed: {exc}")
+                    job.error = (
+                        exc if isinstance(exc, DeviceError) else DeviceError(f"mujoco render failed: {exc}")
+                    )
                 finally:
                     job.done.set()
         finally:
             for r in renderers.values():
                 try:
                     r.close()
-                except Exception:  # noqa: BLE001
-                    pass
+                except Exception as exc:  # noqa: BLE001 - the thread ends either way
+                    log.debug("mujoco: closing a renderer: %s", exc)
 
     # -- helpers for tests and tools -----------------------------------------------------------
     def body_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -361,12 +409,18 @@ class MujocoBackend(RobotBackend):
         return float(self.data.time) if self.data is not None else 0.0
 
     def health(self) -> dict[str, Any]:
-        h: dict[str, Any] = {"scene": self.scene.name, "writes": self.writes, "physics_steps": self.steps,
-                             "sim_time_s": round(self.sim_time, 4), "renders": self.renders}
+        h: dict[str, Any] = {
+            "scene": self.scene.name,
+            "writes": self.writes,
+            "physics_steps": self.steps,
+            "sim_time_s": round(self.sim_time, 4),
+            "renders": self.renders,
+        }
         if self.model is not None:
             h["timestep_s"] = float(self.model.opt.timestep)
             h["substeps_per_write"] = round(self.steps / self.writes, 2) if self.writes else 0
             h["instabilities"] = int(self.data.warning[self._mj.mjtWarning.mjWARN_BADQACC].number)
         if self.render_errors:
             h["render_errors"] = self.render_errors
+        h["non_finite_commands"] = self.non_finite_commands
         return h

@@ -15,8 +15,9 @@ import time
 from typing import Any
 
 import numpy as np
-
+from xrtk.errors import ConfigError
 from xrtk.hookspecs import Benchmark, hookimpl
+from xrtk.progress import Progress
 
 
 def _stats(samples_ns: list[int]) -> tuple[float, float]:
@@ -35,31 +36,39 @@ def bench_physics(scene: str, ticks: int) -> list[dict]:
     try:
         names = robot.description.joint_names
         home = robot.read().position
-        times = []
+        times, substeps = [], []
         for k in range(ticks + 50):
             target = home + 0.05 * np.sin(2 * np.pi * 0.3 * k / 90.0)
+            before = robot.steps
             t0 = time.perf_counter_ns()
             robot.write(RobotCommand(names, target))
             if k >= 50:
                 times.append(time.perf_counter_ns() - t0)
-        substeps = robot.steps / robot.writes
+                substeps.append(robot.steps - before)
         base = []
-        n = int(round(substeps))
-        for k in range(ticks + 50):
+        for n in substeps:  # the very same number of mj_step calls, period by period
             t0 = time.perf_counter_ns()
             for _ in range(n):
                 mj.mj_step(robot.model, robot.data)
-            if k >= 50:
-                base.append(time.perf_counter_ns() - t0)
+            base.append(time.perf_counter_ns() - t0)
     finally:
         robot.close()
     med, p99 = _stats(times)
     bmed, bp99 = _stats(base)
+    mean = f"{np.mean(substeps):.2f}"
     return [
-        {"case": f"physics {scene}: write() = {substeps:.2f} substeps", "median_us": round(med, 1),
-         "p99_us": round(p99, 1), "vs_baseline": f"{med / bmed:.2f}x"},
-        {"case": f"  baseline: {n} x mj_step", "median_us": round(bmed, 1), "p99_us": round(bp99, 1),
-         "vs_baseline": "1.00x"},
+        {
+            "case": f"physics {scene}: write() = {mean} substeps",
+            "median_us": round(med, 1),
+            "p99_us": round(p99, 1),
+            "vs_baseline": f"{med / bmed:.2f}x",
+        },
+        {
+            "case": f"  baseline: the same {mean} x mj_step",
+            "median_us": round(bmed, 1),
+            "p99_us": round(bp99, 1),
+            "vs_baseline": "1.00x",
+        },
     ]
 
 
@@ -74,7 +83,7 @@ def bench_render(frames: int) -> tuple[list[dict], list[str]]:
     rows: list[dict] = []
     notes: list[str] = []
     try:
-        for w, h in ((424, 240), (640, 480)):
+        for w, h in RENDER_SIZES:
             try:
                 times = []
                 for k in range(frames + 5):
@@ -102,38 +111,88 @@ def bench_render(frames: int) -> tuple[list[dict], list[str]]:
                 r.close()
             med, p99 = _stats(times)
             bmed, bp99 = _stats(base)
-            rows.append({"case": f"render {w}x{h} (no shadows, no MSAA, render thread)", "median_us": round(med, 1),
-                         "p99_us": round(p99, 1), "vs_baseline": f"{med / bmed:.3f}x"})
-            rows.append({"case": "  baseline: mujoco.Renderer, MuJoCo defaults", "median_us": round(bmed, 1),
-                         "p99_us": round(bp99, 1), "vs_baseline": "1.00x"})
+            rows.append(
+                {
+                    "case": f"render {w}x{h} (no shadows, no MSAA, render thread)",
+                    "median_us": round(med, 1),
+                    "p99_us": round(p99, 1),
+                    "vs_baseline": f"{med / bmed:.3f}x",
+                }
+            )
+            rows.append(
+                {
+                    "case": "  baseline: mujoco.Renderer, MuJoCo defaults",
+                    "median_us": round(bmed, 1),
+                    "p99_us": round(bp99, 1),
+                    "vs_baseline": "1.00x",
+                }
+            )
     finally:
         robot.close()
     return rows, notes
 
 
-def run(args: Any) -> dict:
+MAX_TICKS = 100_000  # ~18 min of control periods at 90 Hz per scene
+MAX_FRAMES = 10_000
+RENDER_SIZES = ((424, 240), (640, 480))
+
+
+def check_args(args: Any) -> list[str]:
+    """The scenes to run; ConfigError with one line per bad option (before anything starts)."""
     from xrtk.robots.models import scene_names
 
+    issues = []
+    if args.scene and args.scene not in scene_names():
+        issues.append(f"--scene {args.scene!r}: unknown scene; choose one of: {', '.join(scene_names())}")
+    for flag, value, hi in (("--ticks", args.ticks, MAX_TICKS), ("--frames", args.frames, MAX_FRAMES)):
+        if not 1 <= value <= hi:
+            issues.append(f"{flag} {value}: out of range; valid: 1..{hi}")
+    if issues:
+        raise ConfigError(issues)
+    return [args.scene] if args.scene else scene_names()
+
+
+def run(args: Any) -> dict:
+    scenes = check_args(args)
     rows: list[dict] = []
     notes: list[str] = []
-    scenes = [args.scene] if args.scene else scene_names()
-    for s in scenes:
-        rows += bench_physics(s, args.ticks)
-    if not args.no_render:
-        r, n = bench_render(args.frames)
-        rows += r
-        notes += n
+    steps = len(scenes) + (0 if args.no_render else 1)
+    title = f"xrtk bench sim: {len(scenes)} scene{'s' * (len(scenes) != 1)} x {args.ticks} ticks" + (
+        "" if args.no_render else f", renders {args.frames} x {len(RENDER_SIZES)} sizes"
+    )
+    with Progress(title, total=steps, unit="step") as bar:
+        for s in scenes:
+            rows += bench_physics(s, args.ticks)
+            bar.advance(note=f"physics {s}")
+        if not args.no_render:
+            r, n = bench_render(args.frames)
+            rows += r
+            notes += n
+            bar.advance(note="renders")
     return {"rows": rows, "columns": ["case", "median_us", "p99_us", "vs_baseline"], "notes": notes}
 
 
 def add_arguments(parser: Any) -> None:
     parser.add_argument("--scene", default="", help="one scene (default: every shipped scene)")
-    parser.add_argument("--ticks", type=int, default=450, help="control periods per scene (default 450 = 5 s)")
-    parser.add_argument("--frames", type=int, default=60, help="renders per size (default 60)")
+    parser.add_argument(
+        "--ticks",
+        type=int,
+        default=450,
+        help=f"control periods per scene, 1..{MAX_TICKS} (default 450 = 5 s)",
+    )
+    parser.add_argument(
+        "--frames", type=int, default=60, help=f"renders per size, 1..{MAX_FRAMES} (default 60)"
+    )
     parser.add_argument("--no-render", action="store_true", help="physics only")
 
 
 @hookimpl
 def xrtk_benchmarks() -> list[Benchmark]:
-    return [Benchmark("sim", "MuJoCo backend: physics per control period and offscreen render vs baselines",
-                      run, add_arguments)]
+    return [
+        Benchmark(
+            "sim",
+            "MuJoCo backend: physics per control period and offscreen render vs baselines",
+            run,
+            add_arguments,
+        )
+    ]
