@@ -279,3 +279,78 @@ def test_no_solves_report_none():
     assert mode.report()["right"]["solve_us_mean"] is None
     mode.update(hand_frame(0.3, 2), state, RobotCommand.empty(desc.joint_names), 1 / 90)
     assert mode.report()["right"]["solve_us_mean"] > 0
+
+
+HAND_BACKENDS = ["fast", "dex-retargeting"]
+
+
+def backend_mode(backend: str) -> HandMode:
+    if backend == "dex-retargeting":
+        pytest.importorskip("dex_retargeting", reason="optional extra xrtk[dex] not installed")
+    return HandMode(
+        from_dict(HandSettings, {"backend": backend}), BuildContext(description=description(allegro_urdf()))
+    )
+
+
+def corrupt(f: XRFrame, where: str, value: float) -> XRFrame:
+    p = f.right_hand.poses
+    if where == "tip":
+        p[10, 0] = value  # a fingertip position
+    elif where == "wrist":
+        p[1, :3] = value  # the wrist position: every keypoint is relative to it
+    else:
+        p[1, 3:7] = value  # the wrist orientation
+    return f
+
+
+def update(mode: HandMode, f: XRFrame | None, q: np.ndarray | None = None) -> np.ndarray:
+    state = RobotState(JOINTS, np.zeros(16) if q is None else q, np.zeros(16))
+    cmd = RobotCommand.empty(JOINTS)
+    mode.update(f, state, cmd, 1 / 90)
+    return cmd.position
+
+
+@pytest.mark.parametrize("backend", HAND_BACKENDS)
+@pytest.mark.parametrize("where", ["tip", "wrist", "wrist quaternion"])
+@pytest.mark.parametrize("value", [np.nan, np.inf, -1e300, 1e20, 5.0])
+def test_corrupt_hand_sample_holds_and_the_next_one_retargets(backend, where, value):
+    """A sample with a non-finite or impossible joint (a fingertip 5 m from the wrist, a quaternion
+    of norm 5) is refused: the hand holds, and the next good sample retargets as if nothing happened."""
+    mode = backend_mode(backend)
+    hand = mode.sides["right"].r.hand
+    open_q = update(mode, hand_frame(0.0, 1))
+    assert np.isfinite(open_q).all()
+    assert np.isnan(update(mode, corrupt(hand_frame(0.9, 2), where, value))).all()
+    for k in range(10):
+        fist_q = update(mode, hand_frame(1.0, 3 + k))
+    assert np.isfinite(fist_q).all() and np.all(fist_q >= hand.lower.min() - 1e-9)
+    flex = [JOINTS.index(f"joint_{i}.0") for i in (1, 2, 5, 6, 9, 10)]
+    assert np.all(fist_q[flex] - open_q[flex] > 0.3)
+    rep = mode.report()["right"]
+    assert rep["rejected"] == 1 and rep["resets"] == 0 and rep["failures"] == 0, rep
+
+
+@pytest.mark.parametrize("backend", HAND_BACKENDS)
+def test_poisoned_retargeter_state_is_reset_from_the_measured_joints(backend):
+    mode = backend_mode(backend)
+    sd = mode.sides["right"]
+    update(mode, hand_frame(0.5, 1))
+    if backend == "fast":
+        sd.r.z[:] = np.nan
+    else:
+        sd.r.retargeting.last_qpos[:] = np.nan
+    measured = np.full(16, 0.2)
+    q = update(mode, hand_frame(0.5, 2), measured)
+    assert np.isfinite(q).all()
+    rep = mode.report()["right"]
+    assert rep["resets"] == 1, rep
+    assert np.isfinite(update(mode, hand_frame(0.6, 3))).all()
+
+
+def test_singular_solve_holds_instead_of_raising():
+    """beta 0 and a finger that no target moves: a singular step must not stop the control loop."""
+    desc = description(allegro_urdf())
+    mode = HandMode(from_dict(HandSettings, {"beta": 0.0}), BuildContext(description=desc))
+    for k in range(5):
+        q = update(mode, hand_frame(0.3 + 0.1 * k, k + 1))
+        assert np.isnan(q).all() or np.isfinite(q).all()

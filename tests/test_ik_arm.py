@@ -7,47 +7,16 @@ import math
 
 import numpy as np
 import pytest
-from test_ik_support import KinematicRobot, context, dual_ur5, ur5_home
+from test_ik_support import BACKENDS, DT, KinematicRobot, context, dual_ur5, frame, make, step, ur5_home
 from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
 from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings, ArmSettings
 from xrtk.plugins.ik.model import KinematicModel, pose_error
 from xrtk.settings import from_dict
-from xrtk.types import ControllerState, Pose, RobotCommand, XRFrame, axis_angle_matrix, matrix_to_quat
-
-BACKENDS = [{"backend": "placo"}, {"backend": "qp", "solver": "osqp"}, {"backend": "qp", "solver": "daqp"}]
-DT = 1 / 90
 
 
 @pytest.fixture(scope="module")
 def desc(tmp_path_factory):
     return dual_ur5(tmp_path_factory.mktemp("dual_ur5"))
-
-
-def make(desc, **kw):
-    mode = ArmIKMode(from_dict(ArmIKSettings, kw), context(desc))
-    robot = KinematicRobot(desc, ur5_home(desc))
-    mode.start(robot.read())
-    return mode, robot
-
-
-def step(mode, robot, frame):
-    cmd = RobotCommand.empty(robot.desc.joint_names)
-    mode.update(frame, robot.read(), cmd, DT)
-    robot.write(cmd)
-    return cmd
-
-
-def frame(left=None, right=None, grip=1.0, trigger=0.0):
-    """Controllers at headset-frame poses (position, optional (axis, angle))."""
-
-    def ctrl(p):
-        if p is None:
-            return ControllerState(pose=Pose(np.zeros(3)), grip=0.0, trigger=trigger)
-        pos, rot = (p, None) if not isinstance(p, tuple) else p
-        q = matrix_to_quat(axis_angle_matrix(*rot)) if rot else np.array([0, 0, 0, 1.0])
-        return ControllerState(pose=Pose(np.asarray(pos, float), q), grip=grip, trigger=trigger)
-
-    return XRFrame(left=ctrl(left), right=ctrl(right))
 
 
 @pytest.mark.parametrize("kw", BACKENDS, ids=lambda k: "-".join(k.values()))

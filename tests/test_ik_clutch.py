@@ -70,3 +70,24 @@ def test_lost_device_releases():
     c.update(1.0, pose([0, 0, 0]), EE)
     t = c.update(1.0, None, EE)
     assert not c.engaged and t is not None
+
+
+def test_absurd_target_is_refused_and_the_next_engage_starts_fresh():
+    c = ClutchedPoseTracker(scale=1e300)  # any device motion lands the target absurdly far away
+    c.update(1.0, pose([0, 0, 0]), EE)
+    t = c.update(1.0, pose([0.1, 0, 0]), EE)
+    assert c.rejected == 1 and not c.engaged
+    np.testing.assert_array_equal(t.position, EE.position)  # the previous target stands
+    moved_ee = pose([0.4, 0.1, 0.2])
+    t = c.update(1.0, pose([0.1, 0, 0]), moved_ee)  # grip still held: engages afresh where the arm is
+    assert c.engaged and c.engagements == 2
+    np.testing.assert_array_equal(t.position, moved_ee.position)
+
+
+def test_missing_or_non_finite_anchor_postpones_the_engage():
+    c = ClutchedPoseTracker()
+    assert c.update(1.0, pose([0, 0, 0]), lambda: None) is None and not c.engaged
+    assert c.update(1.0, pose([0, 0, 0]), Pose(np.array([np.nan, 0, 0]))) is None and not c.engaged
+    assert c.update(1.0, pose([0, 0, 0]), EE) is not None and c.engaged and c.engagements == 1
+    c.update(float("nan"), pose([0, 0, 0]), EE)  # a value that is not a number: no sample, released
+    assert not c.engaged

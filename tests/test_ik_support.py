@@ -1,5 +1,6 @@
-"""Shared helpers for the control-mode tests: robot descriptions on example-robot-data models and a
-kinematic robot (the measured state is the last command, optionally lagging). No tests here."""
+"""Shared helpers for the control-mode tests: robot descriptions on example-robot-data models, a
+kinematic robot (the measured state is the last command, optionally lagging), and an arm-ik mode
+stepped on controller frames. No tests here."""
 
 from __future__ import annotations
 
@@ -7,8 +8,21 @@ from pathlib import Path
 
 import numpy as np
 from xrtk.interfaces import BuildContext
+from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
 from xrtk.plugins.ik.model import build_pinocchio_model, merge_urdfs, robot_data_urdf
-from xrtk.types import ArmDescription, GripperDescription, RobotCommand, RobotDescription, RobotState
+from xrtk.settings import from_dict
+from xrtk.types import (
+    ArmDescription,
+    ControllerState,
+    GripperDescription,
+    Pose,
+    RobotCommand,
+    RobotDescription,
+    RobotState,
+    XRFrame,
+    axis_angle_matrix,
+    matrix_to_quat,
+)
 
 UR5_JOINTS = (
     "shoulder_pan_joint",
@@ -93,3 +107,35 @@ class KinematicRobot:
 
 def context(desc: RobotDescription, rate_hz: float = 90.0) -> BuildContext:
     return BuildContext(rate_hz=rate_hz, description=desc)
+
+
+BACKENDS = [{"backend": "placo"}, {"backend": "qp", "solver": "osqp"}, {"backend": "qp", "solver": "daqp"}]
+DT = 1 / 90
+
+
+def make(desc: RobotDescription, **kw) -> tuple[ArmIKMode, KinematicRobot]:
+    """An arm-ik mode with settings ``kw`` on a kinematic robot at the UR5 home pose."""
+    mode = ArmIKMode(from_dict(ArmIKSettings, kw), context(desc))
+    robot = KinematicRobot(desc, ur5_home(desc))
+    mode.start(robot.read())
+    return mode, robot
+
+
+def step(mode: ArmIKMode, robot: KinematicRobot, frame: XRFrame | None) -> RobotCommand:
+    cmd = RobotCommand.empty(robot.desc.joint_names)
+    mode.update(frame, robot.read(), cmd, DT)
+    robot.write(cmd)
+    return cmd
+
+
+def frame(left=None, right=None, grip=1.0, trigger=0.0) -> XRFrame:
+    """Controllers at headset-frame poses (position, optional (axis, angle))."""
+
+    def ctrl(p):
+        if p is None:
+            return ControllerState(pose=Pose(np.zeros(3)), grip=0.0, trigger=trigger)
+        pos, rot = (p, None) if not isinstance(p, tuple) else p
+        q = matrix_to_quat(axis_angle_matrix(*rot)) if rot else np.array([0, 0, 0, 1.0])
+        return ControllerState(pose=Pose(np.asarray(pos, float), q), grip=grip, trigger=trigger)
+
+    return XRFrame(left=ctrl(left), right=ctrl(right))

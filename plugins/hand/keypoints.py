@@ -9,6 +9,7 @@ by ``rotation`` into the robot hand's wrist frame. Metres.
 from __future__ import annotations
 
 import numpy as np
+from xrtk.plugins.inputs import PLAUSIBLE_RANGE_M, unit_quaternion
 from xrtk.types import HAND_JOINT_NAMES, HAND_POSITION_VALID, quat_to_matrix
 
 _O = HAND_JOINT_NAMES.index
@@ -28,6 +29,27 @@ TIP = {f: 4 * (i + 1) for i, f in enumerate(FINGERS)}
 #: OpenXR hand-local axes -> a hand frame with fingers along +Z, palm normal +X, thumb side +Y
 #: (the Allegro hand's palm_link convention).
 DEFAULT_HAND_ROTATION = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+#: No keypoint of a human hand lies farther than this from its wrist (a hand is about 0.2 m long). Metres.
+MAX_KEYPOINT_DISTANCE_M = 0.5
+
+
+def plausible_hand(poses: np.ndarray) -> np.ndarray | None:
+    """``poses`` (26, 7) with the wrist quaternion normalised, or None when a keypoint position is not
+    finite or lies beyond PLAUSIBLE_RANGE_M, or the wrist orientation is not a unit quaternion."""
+    if not np.abs(poses[MANO_FROM_OPENXR, :3]).max() <= PLAUSIBLE_RANGE_M:  # NaN compares False
+        return None
+    w = MANO_FROM_OPENXR[0]
+    row = poses[w, 3:7]
+    q = unit_quaternion(row)
+    if q is None:
+        return None
+    if q is row:  # (nearly) unit already
+        return poses
+    out = poses.copy()
+    out[w, 3:7] = q
+    return out
 
 
 def hand_keypoints(poses: np.ndarray, rotation: np.ndarray = DEFAULT_HAND_ROTATION) -> np.ndarray:

@@ -3,8 +3,10 @@
 Each tick with fresh, confident hand data: 26 OpenXR joints -> 21 keypoints in the robot hand's
 wrist frame -> retargeting (backend ``fast`` or ``dex-retargeting``, one settings format) -> joint
 targets (coupled/mimic joints derived from their source). A stale, inactive or low-confidence hand
-writes nothing, so the hand holds its last pose. Solves only when the hand data changed (the
-hand-tracking rate), not every control tick.
+writes nothing, so the hand holds its last pose; so does a corrupt one (a position or the wrist
+orientation not finite, or a keypoint farther from the wrist than a hand reaches), and a solve that
+fails or comes out non-finite resets the retargeter from the measured joints. Solves only when the
+hand data changed (the hand-tracking rate), not every control tick.
 """
 
 from __future__ import annotations
@@ -15,8 +17,9 @@ from typing import Literal
 
 import numpy as np
 from xrtk.interfaces import BuildContext, ControlMode
-from xrtk.plugins.hand.keypoints import confidence, hand_keypoints
+from xrtk.plugins.hand.keypoints import MAX_KEYPOINT_DISTANCE_M, confidence, hand_keypoints, plausible_hand
 from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec, infer_hand_layout
+from xrtk.plugins.inputs import finite
 from xrtk.types import RobotCommand, RobotState, XRFrame
 
 Vec3 = tuple[float, float, float]
@@ -112,6 +115,7 @@ class _Side:
         rotation: np.ndarray,
         idx: np.ndarray,
         names: tuple[str, ...],
+        z_idx: np.ndarray,
     ):
         self.side, self.spec, self.r, self.rotation, self.idx, self.names = (
             side,
@@ -121,10 +125,14 @@ class _Side:
             idx,
             names,
         )
+        self.z_idx = z_idx  # robot joint index of each independent hand joint (-1: not a robot joint)
         self.last_seq = None
         self.solves = 0
         self.held = 0
         self.solve_ns = 0
+        self.rejected = 0  # corrupt hand samples
+        self.failures = 0  # solves that failed or came out non-finite
+        self.resets = 0  # retargeter restarted from the measured joints
 
 
 class HandMode(ControlMode):
@@ -208,7 +216,10 @@ class HandMode(ControlMode):
             missing = [j for j in joints if j not in desc.joint_names]
             if missing:
                 raise ValueError(f"hands.{side}: robot {desc.name!r} has no joint(s) {', '.join(missing)}")
-            self.sides[side] = _Side(side, spec, r, rotation, desc.indices(names), names)
+            z_idx = np.array(
+                [desc.joint_names.index(j) if j in desc.joint_names else -1 for j in r.hand.independent]
+            )
+            self.sides[side] = _Side(side, spec, r, rotation, desc.indices(names), names, z_idx)
         self._owned = tuple(j for sd in self.sides.values() for j in sd.names)
 
     @property
@@ -237,19 +248,53 @@ class HandMode(ControlMode):
                 continue  # no new hand sample: the last targets stand
             sd.last_seq = key
             t0 = time.perf_counter_ns()
-            kp = hand_keypoints(hand.poses, sd.rotation)
-            human = sd.spec.human_vectors(kp)
+            q = self._retarget(sd, hand.poses, state)
+            if q is not None:
+                sd.solve_ns += time.perf_counter_ns() - t0
+                sd.solves += 1
+                command.position[sd.idx] = q
+
+    def _retarget(self, sd: _Side, poses: np.ndarray, state: RobotState | None) -> np.ndarray | None:
+        """Joint targets for one hand sample, or None (hold) when the sample or the solve is unusable."""
+        poses = plausible_hand(poses)
+        kp = None if poses is None else hand_keypoints(poses, sd.rotation)
+        if kp is None or not np.abs(kp).max() <= MAX_KEYPOINT_DISTANCE_M:
+            sd.rejected += 1
+            return None
+        if not sd.r.state_finite():
+            self._reset(sd, state)
+        human = sd.spec.human_vectors(kp)
+        try:
             z = sd.r.retarget(human) if isinstance(sd.r, FastRetargeter) else sd.r.retarget(human, kp)
             q = sd.r.hand.joint_values(z, sd.names)
-            sd.solve_ns += time.perf_counter_ns() - t0
-            sd.solves += 1
-            command.position[sd.idx] = q
+        except np.linalg.LinAlgError:  # a singular step (beta 0): hold, start afresh
+            q = None
+        if q is None or not finite(q):
+            sd.failures += 1
+            self._reset(sd, state)
+            return None
+        return q
+
+    @staticmethod
+    def _reset(sd: _Side, state: RobotState | None) -> None:
+        """Restart the retargeter from the measured hand joints (those that are finite; else zero)."""
+        z0 = None
+        if state is not None:
+            z0 = np.zeros(len(sd.z_idx))
+            known = sd.z_idx >= 0
+            z0[known] = state.position[sd.z_idx[known]]
+            z0 = np.where(np.isfinite(z0), z0, 0.0)
+        sd.r.reset(z0)
+        sd.resets += 1
 
     def report(self) -> dict:
         return {
             side: {
                 "retargets": sd.solves,
                 "held_ticks": sd.held,
+                "rejected": sd.rejected,
+                "failures": sd.failures,
+                "resets": sd.resets,
                 "solve_us_mean": round(sd.solve_ns / sd.solves / 1e3, 1) if sd.solves else None,
             }
             for side, sd in self.sides.items()

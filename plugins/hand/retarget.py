@@ -25,6 +25,7 @@ import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
 from xrtk.plugins.hand.keypoints import FINGERS, TIP
 from xrtk.plugins.ik.model import import_pinocchio, kinematic_urdf
+from xrtk.plugins.inputs import finite
 
 WRIST_LINK = "xrtk_wrist"
 
@@ -313,10 +314,15 @@ class FastRetargeter:
         self._active: np.ndarray | None = None
         self._ones: np.ndarray | None = None
 
-    def reset(self) -> None:
+    def reset(self, z0: np.ndarray | None = None) -> None:
+        """Forget the warm start; restart from independent joint values ``z0`` (default: zero)."""
         self._active = None
-        self.z = np.clip(np.zeros(len(self.hand.independent)), self.hand.lower, self.hand.upper)
+        z = np.zeros(len(self.hand.independent)) if z0 is None else z0
+        self.z = np.clip(z, self.hand.lower, self.hand.upper)
         self.projected = None
+
+    def state_finite(self) -> bool:
+        return finite(self.z)
 
     def _targets(self, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = self.spec
@@ -456,8 +462,17 @@ class DexRetargeter:
         if spec.target == "dexpilot":
             self._dexpilot_pairs = self.retargeting.optimizer.target_link_human_indices
 
-    def reset(self) -> None:
+    def reset(self, z0: np.ndarray | None = None) -> None:
+        """Restart dex-retargeting's warm start from independent joint values ``z0`` (default: its own)."""
         self.retargeting.reset()
+        if z0 is not None:
+            full = np.zeros(len(self.retargeting.joint_names))
+            full[self.order] = np.clip(z0, self.hand.lower, self.hand.upper)
+            self.retargeting.set_qpos(full)
+        self.z = np.asarray(self.retargeting.last_qpos, dtype=float).copy()
+
+    def state_finite(self) -> bool:
+        return finite(self.z) and finite(np.asarray(self.retargeting.last_qpos))
 
     def retarget(self, human: np.ndarray, keypoints: np.ndarray | None = None) -> np.ndarray:
         s = self.spec

@@ -11,16 +11,22 @@ task error (E = 1/2 sum_i w_i ||e_i||^2, Levenberg-Marquardt style): a target th
 makes the step small instead of letting the arm flip at the velocity limit every tick.
 
 Both keep an internal configuration (the last solution) over the robot description's joints;
-``sync`` copies measured joints into it. Units: metres, radians, seconds.
+``sync`` copies measured joints into it. Whatever they are given, they stay usable: a target that
+is not finite or lies beyond :data:`~xrtk.plugins.inputs.PLAUSIBLE_RANGE_M` is refused (the previous
+one stands; counted in ``rejected``), a solution that is not finite is a failure (the previous
+configuration stands), and :meth:`IKBackend.ensure_finite` resets a state that became non-finite from
+the measured joints (``resets``). Units: metres, radians, seconds.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from xrtk.plugins.ik.model import KinematicModel, import_placo, kinematic_urdf
+from xrtk.plugins.inputs import PLAUSIBLE_RANGE_M, finite, within
 
 
 @dataclass
@@ -74,6 +80,7 @@ class IKBackend:
         self.vmax = np.asarray(velocity_limit, float) * options.velocity_scale
         self.index = {n: i for i, n in enumerate(self.joint_names)}
         self.arm_idx = {a.side: np.array([self.index[j] for j in a.joints], dtype=np.intp) for a in arms}
+        self.owned_idx = np.array([self.index[j] for a in arms for j in a.joints], dtype=np.intp)
         self._q = np.zeros(len(self.joint_names))
         self.posture = np.zeros(len(self.joint_names))
         self.targets: dict[str, np.ndarray | None] = {a.side: None for a in arms}
@@ -82,6 +89,8 @@ class IKBackend:
         }
         self.active: dict[str, bool] = {a.side: False for a in arms}
         self.failures = 0
+        self.rejected: dict[str, int] = {a.side: 0 for a in arms}  # targets refused, per arm
+        self.resets = 0  # non-finite states reset from the measured joints
         self.last_damping = 0.0
         self._dirty = True
 
@@ -92,11 +101,12 @@ class IKBackend:
         return self._q
 
     def sync(self, position: np.ndarray, sides: list[str] | None = None) -> None:
-        """Copy measured joints into the internal configuration (all joints, or the arms ``sides``)."""
+        """Copy measured joints into the internal configuration (all joints, or the arms ``sides``);
+        a measured value that is not finite leaves that joint where it was."""
         q = self.q
         # a measured joint a hair outside its limits (simulator penetration, encoder noise) would make
         # the limit constraints infeasible: start from the nearest feasible configuration
-        inside = np.clip(position, self.lower, self.upper)
+        inside = np.where(np.isfinite(position), np.clip(position, self.lower, self.upper), q)
         if sides is None:
             q[:] = inside
         else:
@@ -106,15 +116,48 @@ class IKBackend:
         self._dirty = True
 
     def set_posture(self, position: np.ndarray) -> None:
-        self.posture[:] = position
+        self.posture[:] = np.where(np.isfinite(position), position, self.posture)
+
+    def ensure_finite(self, position: np.ndarray) -> bool:
+        """Reset the solver from ``position`` (the measured joints) when its own state is not finite.
+
+        False when that is impossible because the measured arm joints are not finite either: the
+        solver must not be used this tick. Costs a finiteness check of the owned joints."""
+        if self._state_finite():
+            return True
+        if not np.isfinite(position[self.owned_idx]).all():
+            return False
+        self.resets += 1
+        self._reset(position)
+        return True
+
+    def _state_finite(self) -> bool:
+        return finite(self.q) and math.isfinite(self.last_damping)
+
+    def _reset(self, position: np.ndarray) -> None:
+        self.sync(position)
+        self.last_damping = self.options.damping
+
+    def _refused(self, side: str, target: np.ndarray | None) -> bool:
+        """True (and counted) for a target that is not finite or implausibly far: it must not be used."""
+        if target is None or within(target, PLAUSIBLE_RANGE_M):
+            return False
+        self.rejected[side] += 1
+        return True
 
     def set_target(self, side: str, target: np.ndarray | None) -> None:
-        """4x4 world target of ``side``'s end effector, or None to freeze that arm."""
+        """4x4 world target of ``side``'s end effector, or None to freeze that arm. A target that is not
+        finite or lies beyond PLAUSIBLE_RANGE_M is refused: the previous one stands."""
+        if self._refused(side, target):
+            return
         self.targets[side] = target
         self.active[side] = target is not None
 
     def set_link_target(self, side: str, k: int, p: np.ndarray | None) -> None:
-        """World position target of ``side``'s k-th extra link task, or None to switch it off."""
+        """World position target of ``side``'s k-th extra link task, or None to switch it off (refused
+        like :meth:`set_target`)."""
+        if self._refused(side, p):
+            return
         self.link_targets[side, k] = p
 
     def solve(self) -> None:
@@ -190,7 +233,6 @@ class PlacoBackend(IKBackend):
         self.last_damping = o.damping
         self._qfull = self.robot.state.q.copy()
         self._dirty = True
-        self._stale = False
         self._n_active = 0
         self._dst = np.flatnonzero(self.mapped)
         self._src = self.offsets[self.mapped]
@@ -242,9 +284,11 @@ class PlacoBackend(IKBackend):
 
     def set_posture(self, position: np.ndarray) -> None:
         super().set_posture(position)
-        self.posture_task.set_joints({j: float(position[self.index[j]]) for j in self.owned})
+        self.posture_task.set_joints({j: float(self.posture[self.index[j]]) for j in self.owned})
 
     def set_target(self, side: str, target: np.ndarray | None) -> None:
+        if self._refused(side, target):
+            return
         self.targets[side] = target
         if target is not None and self.active[side]:  # the per-tick path: one assignment
             t = self._pose_tasks.get(side)
@@ -270,6 +314,8 @@ class PlacoBackend(IKBackend):
         self._assign[side](target)
 
     def set_link_target(self, side: str, k: int, p: np.ndarray | None) -> None:
+        if self._refused(side, p):
+            return
         super().set_link_target(side, k, p)
         lt = self.link_tasks[side, k]
         if p is None:
@@ -278,12 +324,10 @@ class PlacoBackend(IKBackend):
             lt.configure(f"{side}_link{k}", "soft", self.arms[side].links[k][1])
             lt.target_world = p
 
-    @property
-    def q(self) -> np.ndarray:
-        if self._stale:  # read the last solution back lazily
-            self._q[self._own_dst] = self.robot.state.q[self._own_src]
-            self._stale = False
-        return self._q
+    def _reset(self, position: np.ndarray) -> None:
+        super()._reset(position)
+        self.damping_task.set_weight(self._lam0)
+        self.last_damping = self._lam0
 
     def _push_q(self) -> None:
         if self._dirty:
@@ -315,6 +359,8 @@ class PlacoBackend(IKBackend):
             e = task.error_norm()
             energy += w * e * e
         lam = self._lam0 + self._lam_c * energy
+        if not math.isfinite(lam):  # task errors placo could not compute: plain damping
+            lam = self._lam0
         if abs(lam - self.last_damping) > 0.05 * self.last_damping:
             self.damping_task.set_weight(lam)
             self.last_damping = lam
@@ -322,8 +368,14 @@ class PlacoBackend(IKBackend):
             self.solver.solve(True)
         except RuntimeError:
             self.failures += 1
+            self._dirty = True  # put the previous solution back into placo on the next solve
             return
-        self._stale = True
+        solution = self.robot.state.q[self._own_src]  # only the owned arm joints change in a solve
+        if not finite(solution):
+            self.failures += 1
+            self._dirty = True
+            return
+        self._q[self._own_dst] = solution
 
 
 # ------------------------------------------------------------------------------------------------
@@ -339,7 +391,6 @@ class QPBackend(IKBackend):
         pin = self.km.pin
         self.pin = pin
         owned = [j for a in self.arms.values() for j in a.joints]
-        self.owned_idx = np.array([self.index[j] for j in owned], dtype=np.intp)
         if not self.km.mapped[self.owned_idx].all():
             missing = [j for j, m in zip(owned, self.km.mapped[self.owned_idx]) if not m]
             raise KeyError(f"{self.urdf}: no joint(s) {', '.join(missing)}")
@@ -360,6 +411,10 @@ class QPBackend(IKBackend):
         self.solver_name = self.options.solver
         self._osqp = None
         self.iterations = 0
+
+    def _reset(self, position: np.ndarray) -> None:
+        super()._reset(position)
+        self._osqp = None
 
     def _fk(self) -> None:
         self.km.set_configuration(self.q)
@@ -452,9 +507,11 @@ class QPBackend(IKBackend):
         ub[~free] = 0.0
         lb = np.minimum(lb, 0.0)  # a joint outside its limits may always move back
         ub = np.maximum(ub, 0.0)
-        dq = self._qp(H, g, lb, ub)
-        if dq is None:
+        # a non-finite Jacobian or error reaches every entry of g (0 * NaN is NaN): never hand it to a solver
+        dq = self._qp(H, g, lb, ub) if finite(g) and math.isfinite(lam) else None
+        if dq is None or not finite(dq):
             self.failures += 1
+            self._osqp = None  # a solver that failed may keep a poisoned factorisation: set up afresh
             return
         dq = np.clip(dq, lb, ub)
         self.q[self.owned_idx] = q_own + dq

@@ -5,8 +5,9 @@ installed, otherwise two example-robot-data UR5s), one IK solve per 90 Hz tick o
 sequence of clutched targets from the synthetic operator. Baseline: placo's KinematicsSolver
 called directly with the same tasks, weights and limits. Rows for the ``placo`` backend, the ``qp``
 backend (OSQP kept alive and warm-started, and daqp through qpsolvers), with and without the
-manipulability term, and the whole ``arm-ik`` mode update. Timed in alternating rounds so drift of
-a shared machine hits every case alike.
+manipulability term, and the whole ``arm-ik`` mode update on the operator's frames (clutch, frame
+mapping, input checks, IK, error sampling; vs_baseline against the bare placo backend). Timed in
+alternating rounds so drift of a shared machine hits every case alike.
 
 Hands: the Allegro hand (example-robot-data) on the same OpenXR-shaped keypoint sequence (the
 synthetic operator's hand opening and closing) for each target set: the ``fast`` backend and
@@ -82,27 +83,50 @@ def _home(desc) -> np.ndarray:
     return q
 
 
-def record_targets(desc, ticks: int) -> tuple[list[dict], np.ndarray]:
-    """Clutched targets per tick (grip held throughout) from the synthetic operator, and the start q."""
+def operator_frames(ticks: int) -> list:
+    """The synthetic operator's frames at 90 Hz, grip held throughout."""
     from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
-    from xrtk.interfaces import BuildContext
-    from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
-    from xrtk.types import RobotCommand, RobotState
 
-    mode = ArmIKMode(ArmIKSettings(), BuildContext(description=desc))
-    q = _home(desc)
-    mode.start(RobotState(desc.joint_names, q.copy(), np.zeros_like(q)))
     op = SyntheticOperator(SyntheticSettings(engage_at_s=0.0, engaged_s=1e6, cycle_s=2e6))
-    targets = []
-    for k in range(ticks + 30):
-        cmd = RobotCommand.empty(desc.joint_names)
-        mode.update(
-            op.frame_at(k / 90), RobotState(desc.joint_names, q.copy(), np.zeros_like(q)), cmd, 1 / 90
-        )
+    return [op.frame_at(k / 90) for k in range(ticks)]
+
+
+class _ModeTicks:
+    """The whole ``arm-ik`` update per tick on recorded frames; the robot follows each command exactly."""
+
+    def __init__(self, desc, q0: np.ndarray, frames: list):
+        from xrtk.interfaces import BuildContext
+        from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
+        from xrtk.types import RobotCommand, RobotState
+
+        self.mode = ArmIKMode(ArmIKSettings(), BuildContext(description=desc))
+        self.q = q0.copy()
+        self.state = RobotState(desc.joint_names, self.q, np.zeros_like(self.q))
+        self.mode.start(self.state)
+        self.command = RobotCommand.empty(desc.joint_names)
+        self.frames = frames
+
+    def tick(self, k: int) -> int:
+        """Run tick ``k``; the mode update's time (ns)."""
+        cmd = self.command
+        cmd.clear()
+        t0 = time.perf_counter_ns()
+        self.mode.update(self.frames[k], self.state, cmd, 1 / 90)
+        dt = time.perf_counter_ns() - t0
         ok = ~np.isnan(cmd.position)
-        q[ok] = cmd.position[ok]
-        if all(mode.backend.targets[s] is not None for s in desc.arms):
-            targets.append({s: mode.backend.targets[s].copy() for s in desc.arms})
+        self.q[ok] = cmd.position[ok]
+        return dt
+
+
+def record_targets(desc, frames: list) -> tuple[list[dict], np.ndarray]:
+    """Clutched targets per tick of ``frames`` (once both arms are engaged), and the start q."""
+    mode = _ModeTicks(desc, _home(desc), frames)
+    be = mode.mode.backend
+    targets = []
+    for k in range(len(frames)):
+        mode.tick(k)
+        if all(be.targets[s] is not None for s in desc.arms):
+            targets.append({s: be.targets[s].copy() for s in desc.arms})
     return targets, _home(desc)
 
 
@@ -156,7 +180,8 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
     from xrtk.plugins.ik.backends import BACKENDS, ArmTaskSpec, SolverOptions
 
     desc, label = dual_arm_description()
-    targets, q0 = record_targets(desc, ticks)
+    frames = operator_frames(ticks + 30)
+    targets, q0 = record_targets(desc, frames)
     specs = [ArmTaskSpec(s, a.joints, a.ee_frame) for s, a in desc.arms.items()]
 
     def backend(name: str, **opt):
@@ -189,6 +214,7 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
         "arm-ik qp (daqp) + manipulability 1e-3": lambda: backend(
             "qp", solver="daqp", manipulability_weight=1e-3
         ),
+        "arm-ik mode update (placo), whole tick": lambda: _ModeTicks(desc, q0, frames[-len(targets) :]),
     }
     times: dict[str, list[int]] = {k: [] for k in cases}
     errors: dict[str, list[float]] = {k: [] for k in cases}
@@ -207,7 +233,9 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
         for name, solver in solvers.items():
             direct = isinstance(solver, _DirectPlaco)
             for k, tg in enumerate(targets):
-                if direct:
+                if isinstance(solver, _ModeTicks):
+                    dt = solver.tick(k)
+                elif direct:
                     t0 = pc()
                     solver.tick(tg)
                     dt = pc() - t0
@@ -231,17 +259,19 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
                     for s in sides
                 ]
             else:
-                fk.set_configuration(solver.q)
-                err = [np.linalg.norm(fk.frame(fids[s])[:3, 3] - targets[-1][s][:3, 3]) for s in sides]
+                be = solver.mode.backend if isinstance(solver, _ModeTicks) else solver
+                fk.set_configuration(be.q)
+                err = [np.linalg.norm(fk.frame(fids[s])[:3, 3] - be.targets[s][:3, 3]) for s in sides]
             errors[name].append(1e3 * float(np.mean(err)))
     rows = []
     for name in cases:
         med, p99 = _stats(times[name])
-        base = (
-            "placo direct + manipulability 1e-3"
-            if "manipulability" in name
-            else "placo called directly (baseline)"
-        )
+        if "manipulability" in name:
+            base = "placo direct + manipulability 1e-3"
+        elif name.startswith("arm-ik mode update"):
+            base = "arm-ik backend placo"
+        else:
+            base = "placo called directly (baseline)"
         # the ratio of each round's medians (a case and its baseline ran back to back), median over rounds
         ratio = float(np.median(np.array(round_medians[name]) / np.array(round_medians[base])))
         rows.append(
@@ -257,7 +287,8 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
         (
             f"arms: {label}, {len(desc.arms)} x 6 joints, {ticks} ticks x {rounds} rounds (first {warm} of each "
             "dropped); error = IK end effector vs the last target (mm); vs_baseline = median over rounds of "
-            "(this case's median / placo direct's median in that round, same manipulability setting)"
+            "(this case's median / placo direct's median in that round, same manipulability setting; "
+            "the mode update against the placo backend alone)"
         )
     ]
     return rows, notes

@@ -18,6 +18,7 @@ from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.plugins.ik.backends import BACKENDS, ArmTaskSpec, SolverOptions
 from xrtk.plugins.ik.clutch import ClutchedPoseTracker
 from xrtk.plugins.ik.model import KinematicModel, pose_error
+from xrtk.plugins.inputs import analog, plausible_pose
 from xrtk.types import HAND_JOINT_NAMES, HAND_POSITION_VALID, Pose, RobotCommand, RobotState, XRFrame
 
 WRIST = HAND_JOINT_NAMES.index("wrist")
@@ -174,6 +175,7 @@ class _Arm:
     gripper_closed: float = 0.0
     links: list = field(default_factory=list)  # (LinkTaskSettings, clutch, default body joint) per link task
     ee_fid: int = 0
+    rejected: int = 0  # refused device poses, grips, triggers (not finite or implausible)
     engaged_s: float = 0.0
     n_err: int = 0
     sum_p: float = 0.0
@@ -283,6 +285,7 @@ class ArmIKMode(ControlMode):
         self.started = False
         self.resyncs = 0
         self.ticks = 0
+        self._fk_of: np.ndarray | None = None
 
     @property
     def owned_joints(self) -> tuple[str, ...]:
@@ -309,38 +312,55 @@ class ArmIKMode(ControlMode):
 
     # -- inputs ------------------------------------------------------------------------------------
     def _device(self, arm: _Arm, frame: XRFrame) -> tuple[Pose | None, float]:
-        """(device pose in the robot world or None, clutch value 0..1)."""
+        """(device pose in the robot world or None, clutch value 0..1); a corrupt pose or grip is
+        refused (counted) and reads as a lost device."""
         cfg = arm.cfg
         ctrl = frame.controller(arm.side)
+        raw: Pose | None = None
         if cfg.source == "controller":
-            if ctrl is None:
-                return None, 0.0
-            pose = headset_to_robot(ctrl.pose, self.mapping)
+            raw = None if ctrl is None else ctrl.pose
         elif cfg.source == "hand":
             hand = frame.hand(arm.side)
-            if hand is None or not hand.active or not (hand.flags[WRIST] & HAND_POSITION_VALID):
-                return None, 0.0
-            pose = headset_to_robot(hand.joint_pose(WRIST), self.mapping)
-        else:
-            if frame.body is None:
-                return None, 0.0
-            pose = headset_to_robot(
-                frame.body.joint_pose(cfg.body_joint or f"{arm.side}_wrist"), self.mapping
-            )
+            if hand is not None and hand.active and hand.flags[WRIST] & HAND_POSITION_VALID:
+                raw = hand.joint_pose(WRIST)
+        elif frame.body is not None:
+            raw = frame.body.joint_pose(cfg.body_joint or f"{arm.side}_wrist")
+        if raw is None:
+            return None, 0.0
+        value: float | None = 1.0
         if arm.engage == "grip":
-            value = ctrl.grip if ctrl is not None else 0.0
-        else:
-            value = 1.0
-        return pose, value
+            value = analog(ctrl.grip) if ctrl is not None else 0.0
+        pose = plausible_pose(raw)
+        if pose is None or value is None:
+            arm.rejected += 1
+            return None, 0.0
+        return headset_to_robot(pose, self.mapping), value
 
-    def _link_point(self, lt: LinkTaskSettings, body_joint: str, frame: XRFrame) -> Pose | None:
+    def _link_point(self, arm: _Arm, lt: LinkTaskSettings, body_joint: str, frame: XRFrame) -> Pose | None:
         """The tracked point driving a link task (robot world), or None when it is not tracked."""
         if lt.source == "tracker":
             t = frame.trackers.get(lt.serial)
-            return None if t is None else headset_to_robot(t.pose, self.mapping)
-        if frame.body is None:
+            raw = None if t is None else t.pose
+        else:
+            raw = None if frame.body is None else frame.body.joint_pose(body_joint)
+        if raw is None:
             return None
-        return headset_to_robot(frame.body.joint_pose(body_joint), self.mapping)
+        pose = plausible_pose(raw)
+        if pose is None:
+            arm.rejected += 1
+            return None
+        return headset_to_robot(pose, self.mapping)
+
+    def _gripper(self, arm: _Arm, frame: XRFrame, command: RobotCommand) -> None:
+        """Gripper target from the trigger (nothing written without a controller or for a corrupt trigger)."""
+        ctrl = frame.controller(arm.side)
+        if ctrl is None:
+            return
+        t = analog(ctrl.trigger)
+        if t is None:
+            arm.rejected += 1
+            return
+        command.position[arm.gripper_idx] = arm.gripper_open + t * (arm.gripper_closed - arm.gripper_open)
 
     # -- the tick ----------------------------------------------------------------------------------
     def update(self, frame: XRFrame | None, state: RobotState, command: RobotCommand, dt: float) -> None:
@@ -349,71 +369,75 @@ class ArmIKMode(ControlMode):
         if frame is None:
             return
         self.ticks += 1
-        be = self.backend
         measured = state.position
-        fk_done = False
-        any_target = False
+        if not self.backend.ensure_finite(measured):
+            return  # the IK's state and the measured joints are both unusable: hold
+        self._fk_of = None  # self.fk is computed at the measured joints at most once per tick
+        engaged = False
         for arm in self.arms.values():
-            device, value = self._device(arm, frame)
-            was = arm.clutch.engaged
-
-            def anchor(arm=arm):
-                # engage: the IK restarts from the measured joints, the anchor is their FK (no jump)
-                nonlocal fk_done
-                be.sync(measured, [arm.side])
-                if not fk_done:
-                    self.fk.set_configuration(measured)
-                    fk_done = True
-                return Pose.from_matrix(self.fk.frame(arm.ee_fid))
-
-            target = arm.clutch.update(value, device, anchor)
-            if arm.clutch.engaged:
-                if (
-                    not arm.clutch.just_engaged
-                    and np.max(np.abs(be.q[arm.idx] - measured[arm.idx])) > self.settings.resync_rad
-                ):
-                    be.sync(measured, [arm.side])
-                    self.resyncs += 1
-                be.set_target(arm.side, target.to_matrix())
-                any_target = True
-                arm.engaged_s += dt
-                for k, (lt, lclutch, body_joint) in enumerate(arm.links):
-                    # each link follows its tracked point relative to where both were when the arm engaged
-                    if arm.clutch.just_engaged:
-                        lclutch.disengage()
-                    p = self._link_point(lt, body_joint, frame)
-                    lp = lclutch.update(
-                        1.0 if p is not None else 0.0,
-                        p,
-                        lambda arm=arm, k=k: Pose(be.link_position(arm.side, k)),
-                    )
-                    be.set_link_target(
-                        arm.side, k, lp.position if (lp is not None and lclutch.engaged) else None
-                    )
-            elif was:
-                be.set_target(arm.side, None)
-            # gripper from the trigger
+            engaged |= self._clutch_arm(arm, frame, measured, dt)
             if arm.gripper_idx >= 0:
-                ctrl = frame.controller(arm.side)
-                if ctrl is not None:
-                    t = min(max(ctrl.trigger, 0.0), 1.0)
-                    command.position[arm.gripper_idx] = arm.gripper_open + t * (
-                        arm.gripper_closed - arm.gripper_open
-                    )
-        if not any_target:
-            return
-        be.solve()
-        # tracking error of the MEASURED state against the clutched targets
-        if not fk_done:
+                self._gripper(arm, frame, command)
+        if engaged:
+            self.backend.solve()
+            self._command_and_sample(measured, command)
+
+    def _measured_fk(self, measured: np.ndarray) -> KinematicModel:
+        if self._fk_of is not measured:
             self.fk.set_configuration(measured)
+            self._fk_of = measured
+        return self.fk
+
+    def _anchor(self, arm: _Arm, measured: np.ndarray) -> Pose | None:
+        """Engage: the IK restarts from the measured joints and anchors on their FK (no jump)."""
+        if not np.isfinite(measured[arm.idx]).all():
+            return None  # no anchor: engage on a later tick
+        self.backend.sync(measured, [arm.side])
+        return Pose.from_matrix(self._measured_fk(measured).frame(arm.ee_fid))
+
+    def _clutch_arm(self, arm: _Arm, frame: XRFrame, measured: np.ndarray, dt: float) -> bool:
+        """Clutch one arm and hand its targets to the IK; True while it is engaged."""
+        be = self.backend
+        device, value = self._device(arm, frame)
+        was = arm.clutch.engaged
+        target = arm.clutch.update(value, device, lambda: self._anchor(arm, measured))
+        if not arm.clutch.engaged:
+            if was:
+                be.set_target(arm.side, None)
+            return False
+        if (
+            not arm.clutch.just_engaged
+            and np.max(np.abs(be.q[arm.idx] - measured[arm.idx])) > self.settings.resync_rad
+        ):
+            be.sync(measured, [arm.side])
+            self.resyncs += 1
+        be.set_target(arm.side, target.to_matrix())
+        arm.engaged_s += dt
+        for k, (lt, lclutch, body_joint) in enumerate(arm.links):
+            # each link follows its tracked point relative to where both were when the arm engaged
+            if arm.clutch.just_engaged:
+                lclutch.disengage()
+            p = self._link_point(arm, lt, body_joint, frame)
+            lp = lclutch.update(
+                1.0 if p is not None else 0.0, p, lambda k=k: Pose(be.link_position(arm.side, k))
+            )
+            be.set_link_target(arm.side, k, lp.position if (lp is not None and lclutch.engaged) else None)
+        return True
+
+    def _command_and_sample(self, measured: np.ndarray, command: RobotCommand) -> None:
+        """Write the engaged arms' IK solution; sample the tracking error of the MEASURED joints."""
+        be = self.backend
+        fk = self._measured_fk(measured)
         for arm in self.arms.values():
             if not arm.clutch.engaged:
                 continue
             command.position[arm.idx] = be.q[arm.idx]
             tgt = be.targets[arm.side]
-            arm.sum_ik_p += float(np.linalg.norm(tgt[:3, 3] - be.ee_pose(arm.side)[:3, 3]))
-            dp, do = pose_error(tgt, self.fk.frame(arm.ee_fid))
+            dp, do = pose_error(tgt, fk.frame(arm.ee_fid))
+            if not (math.isfinite(dp) and math.isfinite(do)):
+                continue  # the measured joints are not finite: no sample
             arm.n_err += 1
+            arm.sum_ik_p += float(np.linalg.norm(tgt[:3, 3] - be.ee_pose(arm.side)[:3, 3]))
             arm.sum_p += dp
             arm.max_p = max(arm.max_p, dp)
             arm.sum_o += do
@@ -434,7 +458,12 @@ class ArmIKMode(ControlMode):
                 "orientation_error_deg_mean": _sampled(deg * arm.sum_o * per, n),
                 "orientation_error_deg_max": _sampled(deg * arm.max_o, n),
                 "ik_position_error_mm_mean": _sampled(1e3 * arm.sum_ik_p * per, n),
+                "rejected_targets": arm.rejected
+                + arm.clutch.rejected
+                + sum(lc.rejected for _lt, lc, _bj in arm.links)
+                + self.backend.rejected[arm.side],
                 "ik_failures": self.backend.failures,
+                "ik_resets": self.backend.resets,
                 "resyncs": self.resyncs,
             }
         return out
