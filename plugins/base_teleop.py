@@ -3,7 +3,8 @@
 Left stick Y (push forward) -> vx (sagittal, m/s), left stick X (push right) -> -vy (robot +Y is
 left, coronal), right stick X (push right) -> -wz (turn right). A deadzone (with the remaining range
 rescaled to 0..1), maximum speeds and accelerations shape the command; it is zero at once on stale
-XR input (no frame) and while the optional deadman is released.
+XR input (no frame), while the optional deadman is released, and on a corrupt stick or deadman value
+(not a number, or far outside its range: ``rejected``; a corrupt deadman counts as released).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Literal
 import numpy as np
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, ControlMode
+from xrtk.plugins.inputs import analog, stick
 from xrtk.types import RobotCommand, RobotState, XRFrame
 
 
@@ -49,6 +51,7 @@ class BaseTeleopMode(ControlMode):
             raise ValueError(f"robot {desc.name!r} has no mobile base")
         self.v = np.zeros(3)
         self.stops = 0
+        self.rejected = 0
         self.max_cmd = np.zeros(3)
 
     @property
@@ -75,11 +78,18 @@ class BaseTeleopMode(ControlMode):
             return
         if s.deadman != "none":
             side, what = s.deadman.split("_")
-            if getattr(frame.controller(side), what) < 0.5:
+            held = analog(getattr(frame.controller(side), what))
+            self.rejected += held is None
+            if held is None or held < 0.5:
                 self._stop(command)
                 return
-        lx, ly = apply_deadzone(np.asarray(frame.left.axis, float), s.deadzone)
-        rx = apply_deadzone(np.asarray(frame.right.axis, float), s.deadzone)[0]
+        left, right = stick(frame.left.axis), stick(frame.right.axis)
+        if left is None or right is None:
+            self.rejected += 1
+            self._stop(command)
+            return
+        lx, ly = apply_deadzone(left, s.deadzone)
+        rx = apply_deadzone(right, s.deadzone)[0]
         want = np.array([ly * s.max_linear, -lx * s.max_linear, -rx * s.max_angular])
         lin = np.hypot(want[0], want[1])
         if lin > s.max_linear > 0:  # diagonal pushes do not exceed the maximum speed
@@ -96,6 +106,7 @@ class BaseTeleopMode(ControlMode):
     def report(self) -> dict:
         return {
             "stops": self.stops,
+            "rejected": self.rejected,
             "max_vx": round(float(self.max_cmd[0]), 3),
             "max_vy": round(float(self.max_cmd[1]), 3),
             "max_wz": round(float(self.max_cmd[2]), 3),

@@ -5,8 +5,10 @@ about the world's up axis and pitch its elevation (positive = looking down, like
 +Y), both relative to a neutral pose captured on the first head sample (and again on a button).
 Roll is never used: only the gaze direction enters, so tilting the head sideways moves nothing (the
 paper drops roll against motion sickness). Then: optional short-horizon prediction (angular rate
-times ``prediction_s``, to hide actuator lag), first-order smoothing, joint limits and a velocity
-limit. Radians and seconds.
+times ``prediction_s``, to hide actuator lag), joint limits, first-order smoothing and a velocity
+limit. A head orientation that is not a unit quaternion is refused (no target: the head holds;
+``rejected``), and the target is clamped into the limits before smoothing, so the filter's state
+stays inside them whatever the timestamps make of the prediction. Radians and seconds.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ from typing import Literal
 import numpy as np
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, ControlMode
-from xrtk.types import RobotCommand, RobotState, XRFrame
+from xrtk.plugins.inputs import finite, unit_quaternion
+from xrtk.types import RobotCommand, RobotState, XRFrame, quat_to_matrix
 
 BUTTONS = (
     "none",
@@ -99,13 +102,15 @@ class HeadGimbalMode(ControlMode):
         self._button_was = False
         self.recenters = 0
         self.samples = 0
+        self.rejected = 0
 
     @property
     def owned_joints(self) -> tuple[str, ...]:
         return self.joints
 
     def start(self, state: RobotState) -> None:
-        self.q = state.position[self.idx].copy()
+        q = state.position[self.idx]
+        self.q = q.copy() if finite(q) else None  # nothing to step from yet: the next tick tries again
         self.filtered = None
 
     def reset(self) -> None:
@@ -121,11 +126,14 @@ class HeadGimbalMode(ControlMode):
     def update(self, frame: XRFrame | None, state: RobotState, command: RobotCommand, dt: float) -> None:
         if self.q is None:
             self.start(state)
-        if frame is None or frame.head is None:
+        if frame is None or frame.head is None or self.q is None:
             return
-        assert self.q is not None
         s = self.s
-        yaw, pitch = gaze_angles(self.mapping.orientation(frame.head.pose.rotation))
+        quaternion = unit_quaternion(frame.head.pose.quaternion)
+        if quaternion is None:
+            self.rejected += 1
+            return
+        yaw, pitch = gaze_angles(self.mapping.orientation(quat_to_matrix(quaternion)))
         pressed = self._button(frame)
         if self.neutral is None or (pressed and not self._button_was):
             if self.neutral is not None:
@@ -143,13 +151,13 @@ class HeadGimbalMode(ControlMode):
         if t is not None:
             self._last = (t, float(rel[0]), float(rel[1]))
         self.samples += 1
+        target = np.clip(target, self.lower, self.upper)
         if self.filtered is None or s.smoothing_s <= 0:
-            self.filtered = target.copy()
+            self.filtered = target
         else:
             a = 1.0 - math.exp(-dt / s.smoothing_s)
             self.filtered = self.filtered + a * (target - self.filtered)
-        goal = np.clip(self.filtered, self.lower, self.upper)
-        step = np.clip(goal - self.q, -self.vmax * dt, self.vmax * dt)
+        step = np.clip(self.filtered - self.q, -self.vmax * dt, self.vmax * dt)
         self.q = self.q + step
         command.position[self.idx] = self.q
 
@@ -157,6 +165,7 @@ class HeadGimbalMode(ControlMode):
         return {
             "samples": self.samples,
             "recenters": self.recenters,
+            "rejected": self.rejected,
             "yaw": round(float(self.q[0]), 4) if self.q is not None else None,
             "pitch": round(float(self.q[1]), 4) if self.q is not None else None,
         }

@@ -72,3 +72,22 @@ def test_refuses_a_fixed_robot():
             BaseSettings(),
             BuildContext(description=RobotDescription("arm", ("a",), np.zeros(1), np.ones(1), np.ones(1))),
         )
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+@pytest.mark.parametrize("axis", [(np.nan, 0.0), (0.0, np.inf), (1e300, 0.0), (-5.0, 0.0)])
+def test_corrupt_stick_stops_and_the_next_frame_drives(side, axis):
+    m = make(max_linear_accel=0.0, max_angular_accel=0.0)
+    np.testing.assert_allclose(tick(m, sticks(left=(0, 1), right=(0.5, 0))), [0.5, 0, -(0.5 - 0.1) / 0.9])
+    bad = sticks(left=axis) if side == "left" else sticks(left=(0, 1), right=axis)
+    np.testing.assert_array_equal(tick(m, bad), [0, 0, 0])
+    assert m.rejected == 1
+    np.testing.assert_allclose(tick(m, sticks(left=(0, 1))), [0.5, 0, 0])
+    assert np.isfinite(m.v).all()
+
+
+@pytest.mark.parametrize("grip", [np.nan, np.inf, 1e300, -np.inf])
+def test_corrupt_deadman_counts_as_released(grip):
+    m = make(deadman="left_grip")
+    np.testing.assert_array_equal(tick(m, sticks(left=(0, 1), grip=grip), 30), [0, 0, 0])
+    assert tick(m, sticks(left=(0, 1), grip=1.0), 90)[0] > 0.4

@@ -114,3 +114,56 @@ def test_needs_head_joints():
             BuildContext(description=RobotDescription("x", ("a",), np.zeros(1), np.ones(1), np.ones(1))),
         )
     assert make().owned_joints == ("yaw", "pitch")
+
+
+CORRUPT_QUATERNIONS = [
+    (np.nan, 0.0, 0.0, 1.0),
+    (0.0, 0.0, 0.0, 0.0),
+    (1e300, 0.0, 0.0, 1e300),
+    (0.0, 0.0, 0.0, 5.0),
+    (np.inf, 0.0, 0.0, 0.0),
+]
+
+
+def corrupt_head(quaternion, t_ns=0) -> XRFrame:
+    f = head(20, -10, t_ns=t_ns)
+    f.head.pose.quaternion = np.array(quaternion, float)
+    return f
+
+
+@pytest.mark.parametrize("quaternion", CORRUPT_QUATERNIONS)
+def test_corrupt_head_orientation_holds_and_recovers(quaternion):
+    m = make()
+    run(m, [head(0, 0)] + [head(20, -10)] * 10)
+    assert np.isnan(run(m, [corrupt_head(quaternion)])).all()  # no target: the head holds
+    q = run(m, [head(30, -10)] * 60)
+    assert q[-1][0] == pytest.approx(math.radians(30), abs=1e-9)
+    assert m.rejected == 1
+
+
+@pytest.mark.parametrize("quaternion", CORRUPT_QUATERNIONS[:2])
+def test_corrupt_first_sample_is_not_the_neutral_pose(quaternion):
+    m = make()
+    q = run(m, [corrupt_head(quaternion), head(10, 0)] + [head(40, -20)] * 60)
+    assert q[-1][0] == pytest.approx(math.radians(30), abs=1e-9)  # neutral at yaw 10, the first good one
+
+
+def test_absurd_timestamps_do_not_wind_up_the_filter():
+    """Two head samples 1 ns apart make a prediction rate of 1e7 rad/s: the target is clamped into the
+    limits before smoothing, so the head comes back at once instead of sitting at its limit."""
+    m = make(smoothing_s=0.1, prediction_s=0.05)
+    t = [int(k * 1e9 / 90) for k in range(60)]
+    run(m, [head(0, 0)] + [head(20, 0, t_ns=tk) for tk in t])  # neutral at yaw 0
+    run(m, [head(25, 0, t_ns=t[-1] + 1)])  # 5 deg in 1 ns
+    q = run(m, [head(20, 0, t_ns=t[-1] + int(k * 1e9 / 90)) for k in range(1, 61)])
+    assert q[-1][0] == pytest.approx(math.radians(20), abs=math.radians(0.5))
+
+
+def test_non_finite_measured_head_joints_at_start_recover():
+    m = make()
+    bad = RobotState(DESC.joint_names, np.array([np.nan, 0.0, 0.0]), np.zeros(3))
+    cmd = RobotCommand.empty(DESC.joint_names)
+    m.update(head(0, 0), bad, cmd, 1 / 90)
+    assert np.isnan(cmd.position).all()  # nothing to step from: hold
+    q = run(m, [head(0, 0)] + [head(20, -10)] * 60)
+    assert np.isfinite(q).all() and q[-1][0] == pytest.approx(math.radians(20), abs=1e-9)
