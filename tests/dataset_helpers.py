@@ -1,40 +1,122 @@
-"""Helpers for the dataset tests: a registry with the fakes, the recorder, and a short recorded run."""
+"""Helpers for the dataset tests: a registry with the stand-in devices, recorded runs, a deterministic feed.
+
+The stand-ins (robot ``fake-arm``, control mode ``follow``, camera ``pattern``) are the shipped
+:mod:`xrtk.plugins.lerobot.fakes`, the ones ``xrtk bench record`` uses.
+"""
 
 from __future__ import annotations
 
-import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import numpy as np
+
+WAIT_S = 120.0  # generous: only ever reached when something is broken
 
 
 def registry():
-    import dataset_fakes
     from xrtk.devices import synthetic
-    from xrtk.plugins.lerobot import recorder, replay_source
+    from xrtk.plugins.lerobot import fakes, recorder, replay_source
     from xrtk.registry import Registry
 
     reg = Registry()
     reg.register(synthetic, name="xrtk:synthetic", distribution="xrtk", version="test")
-    reg.register(dataset_fakes, name="tests:dataset_fakes", distribution="tests", version="0")
+    reg.register(fakes, name="xrtk:lerobot-fakes", distribution="xrtk", version="test")
     reg.register(recorder, name="xrtk:lerobot", distribution="xrtk", version="test")
     reg.register(replay_source, name="xrtk:lerobot-replay", distribution="xrtk", version="test")
     return reg
 
 
 def pipeline_text(root: Path, episode_s: float = 1.0, cameras: int = 2, extra: str = "", joints: int = 14,
-                  task: str = "fold the towel") -> str:
+                  task: str = "fold the towel", auto_start: bool = True) -> str:
     cams = "".join(f"    - {{type: pattern, name: cam{i}, width: 64, height: 48, fps: 50}}\n" for i in range(cameras))
     video = f"video:\n  sources:\n{cams}" if cameras else ""
     return (f"name: dataset-test\ntask: {task}\nrate_hz: 90\nxr: {{type: synthetic}}\n"
             f"robot: {{type: fake-arm, joints: {joints}}}\ncontrol: [{{type: follow}}]\n{video}"
-            f"recorder: {{type: lerobot, root: '{root}', auto_start: true, episode_s: {episode_s}, keyboard: false"
-            f"{extra}}}\n")
+            f"recorder: {{type: lerobot, root: '{root}', auto_start: {str(auto_start).lower()}, episode_s: {episode_s}, "
+            f"keyboard: false{extra}}}\n")
 
 
-def record_run(root: Path, duration: float, **kw) -> dict:
-    from xrtk.loop import ControlLoop
+def build(root: Path, **kw) -> Any:
     from xrtk.pipeline import build_pipeline, load_pipeline
 
-    spec = load_pipeline("dataset-test.yaml", registry=registry(), text=pipeline_text(root, **kw))
-    return ControlLoop(build_pipeline(spec)).run(duration, install_signals=False)
+    return build_pipeline(load_pipeline("dataset-test.yaml", registry=registry(), text=pipeline_text(root, **kw)))
+
+
+def record_until(root: Path, episodes: int, frames: int = 10, **kw) -> dict:
+    """Run the test pipeline until its recorder has begun ``episodes`` episodes and emitted ``frames`` frames
+    of the last one (then it stops; the last episode is saved at exit). Independent of the machine's speed."""
+    from xrtk.loop import ControlLoop
+
+    def on_tick(loop: Any) -> None:
+        rec = loop.p.recorder
+        if rec.episodes_begun >= episodes and rec.episode_frames >= frames:
+            loop.stop("enough recorded")
+
+    summary = ControlLoop(build(root, **kw), on_tick=on_tick).run(WAIT_S, install_signals=False)
+    assert summary["stop_reason"] == "enough recorded", summary["stop_reason"]
+    return summary
+
+
+def wait_for(cond: Callable[[], Any], what: str, timeout: float = WAIT_S) -> Any:
+    """Poll ``cond`` until it is true (a condition, never a fixed delay)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.01)
+    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+
+
+class Feed:
+    """Calls ``rec.add`` like a control loop would, on a simulated clock (no wall-clock time involved).
+
+    Each tick's XR frame is the synthetic operator's, passed through ``frame_for(i, frame)``; its
+    images are ``images_for(i)`` (a dict camera -> VideoFrame). ``stamp`` is the next tick's time.
+    """
+
+    def __init__(self, rec: Any, rate_hz: float = 90.0, start_ns: int = 10**12, joints: int = 14):
+        from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+
+        self.rec, self.period = rec, int(1e9 / rate_hz)
+        self.stamp = start_ns
+        self.op = SyntheticOperator(SyntheticSettings())
+        self.names = tuple(f"joint_{i}" for i in range(joints))
+        self.tick = 0
+
+    def run(self, seconds: float, frame_for: Callable | None = None, images_for: Callable | None = None,
+            rate_hz: float | None = None) -> None:
+        from xrtk.interfaces import RecordSample
+        from xrtk.types import RobotCommand, RobotState
+
+        period = int(1e9 / rate_hz) if rate_hz else self.period
+        n = len(self.names)
+        for i in range(round(seconds * 1e9 / period)):
+            frame = self.op.frame_at(self.tick / 90.0)
+            frame.recv_ns = self.stamp
+            frame.device_stamp_ns = 1_700_000_000 * 10**9 + self.stamp  # the headset's Unix ns
+            if frame_for is not None:
+                frame = frame_for(i, frame)
+            q = np.full(n, self.tick * 0.001)
+            images = images_for(i) if images_for is not None else {}
+            self.rec.add(RecordSample(self.stamp, RobotState(self.names, q, np.zeros(n), self.stamp),
+                                      RobotCommand(self.names, q + 0.5), frame, images))
+            self.stamp += period
+            self.tick += 1
+
+
+def pattern_images(cameras: list[str], height: int = 48, width: int = 64) -> Callable[[int], dict]:
+    """``images_for`` giving every camera a gradient shifted by one column per tick (never uniform; ticks differ)."""
+    from xrtk.interfaces import VideoFrame
+
+    y, x = np.mgrid[0:height, 0:width]
+    base = np.stack([x * 255 // (width - 1), y * 255 // (height - 1), np.full_like(x, 128)], -1).astype(np.uint8)
+
+    def images_for(i: int) -> dict:
+        img = np.roll(base, i, axis=1)
+        return {c: VideoFrame(img, 0, i) for c in cameras}
+
+    return images_for

@@ -9,38 +9,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import pipeline_text, registry
-
-
-def _samples(rec, frames_for, start_ns=10**12, rate_hz=90.0, seconds=1.0, images=None):
-    """Feed ``rec.add`` with a 90 Hz stream whose XR frame at tick i is ``frames_for(i, stamp)``."""
-    from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
-    from xrtk.interfaces import RecordSample
-    from xrtk.types import RobotCommand, RobotState
-
-    op = SyntheticOperator(SyntheticSettings())
-    names = tuple(f"joint_{i}" for i in range(14))
-    period = int(1e9 / rate_hz)
-    for i in range(int(seconds * rate_hz)):
-        stamp = start_ns + i * period
-        base = op.frame_at(i / rate_hz)
-        frame = frames_for(i, base)
-        if frame is not None:
-            frame.recv_ns = stamp
-        q = np.full(14, i * 0.001)
-        rec.add(RecordSample(stamp, RobotState(names, q, np.zeros(14), stamp), RobotCommand(names, q + 0.5),
-                             frame, images or {}))
-    return start_ns + int(seconds * rate_hz) * period
+from dataset_helpers import Feed, build
 
 
 def test_buttons_start_stop_and_discard(tmp_path):
-    from xrtk.pipeline import build_pipeline, load_pipeline
     from xrtk.plugins.lerobot import check, layout
 
     root = tmp_path / "ds"
-    text = pipeline_text(root, episode_s=0, cameras=0).replace("auto_start: true", "auto_start: false")
-    pipe = build_pipeline(load_pipeline("t.yaml", registry=registry(), text=text))
-    rec = pipe.recorder
+    rec = build(root, episode_s=0, cameras=0, auto_start=False).recorder
     rec.connect()
     try:
         def press_at(ticks, attr):
@@ -49,16 +25,17 @@ def test_buttons_start_stop_and_discard(tmp_path):
                 return frame
             return f
 
-        t = _samples(rec, press_at({5}, "secondary"), seconds=1.0)  # B at tick 5: start
+        feed = Feed(rec)
+        feed.run(1.0, press_at({5}, "secondary"))  # B at tick 5: start
         assert rec.recording
-        t = _samples(rec, press_at({40}, "secondary"), start_ns=t, seconds=1.0)  # B again: stop -> saved
+        feed.run(1.0, press_at({40}, "secondary"))  # B again: stop -> saved
         assert not rec.recording
-        t = _samples(rec, press_at({3}, "secondary"), start_ns=t, seconds=0.5)  # start another
-        t = _samples(rec, press_at({10}, "axis_click"), start_ns=t, seconds=0.5)  # stick click: discard
+        feed.run(0.5, press_at({3}, "secondary"))  # start another
+        feed.run(0.5, press_at({10}, "axis_click"))  # stick click: discard
         assert not rec.recording
         # an episode with tracking loss: XR missing for 30 ticks
         rec.start_episode("stack the cups")
-        t = _samples(rec, lambda i, f: None if 20 <= i < 50 else f, start_ns=t, seconds=1.0)
+        feed.run(1.0, lambda i, f: None if 20 <= i < 50 else f)
         rec.end_episode()
     finally:
         rec.close()
@@ -84,16 +61,13 @@ def test_buttons_start_stop_and_discard(tmp_path):
 
 
 def test_slow_loop_fills_the_grid_by_repetition(tmp_path):
-    from xrtk.pipeline import build_pipeline, load_pipeline
     from xrtk.plugins.lerobot import check, layout
 
     root = tmp_path / "ds"
-    text = pipeline_text(root, episode_s=0, cameras=0)
-    pipe = build_pipeline(load_pipeline("t.yaml", registry=registry(), text=text))
-    rec = pipe.recorder
+    rec = build(root, episode_s=0, cameras=0).recorder
     rec.connect()
     try:
-        _samples(rec, lambda i, f: f, rate_hz=30.0, seconds=1.0)  # a 30 Hz loop under a 50 fps dataset
+        Feed(rec, rate_hz=30.0).run(1.0)  # a 30 Hz loop under a 50 fps dataset
     finally:
         rec.close()
     assert check.validate(root).ok
@@ -120,8 +94,34 @@ def test_writer_fills_dropped_frames_and_counts_them(tmp_path):
         rowf[0] = k
         w.frame(k, 1, rowf, np.zeros(w.layout.ni, np.int64), [img])
     r = w.end({"frames": 8})  # and the last two (6, 7) too
-    assert r["saved"] and r["length"] == 8 and r["dropped_frames"] == 4
+    assert r["saved"] and r["length"] == 8 and r["counters"]["dropped_frames"] == 4
     assert check.validate(tmp_path).ok
     d = check.Dataset(tmp_path).read_episode(check.Dataset(tmp_path).episodes[0])
     assert d["observation.state"][:, 0].tolist() == [0, 1, 1, 1, 4, 5, 5, 5]
     assert layout.read_episodes(tmp_path)[0]["xrtk/dropped_frames"] == 4
+
+
+def test_run_summary_counters_equal_the_episode_rows(tmp_path):
+    """Fault 7: the run summary (health()) had repeated_frames and tracking_lost_frames always 0."""
+    from dataset_helpers import pattern_images
+    from xrtk.plugins.lerobot import layout
+
+    root = tmp_path / "ds"
+    rec = build(root, episode_s=0, cameras=1, auto_start=False).recorder
+    pictures = pattern_images(["cam0"])
+    rec.connect()
+    try:
+        feed = Feed(rec, rate_hz=30.0)  # slower than the dataset: repeated frames
+        for _ in range(2):
+            rec.start_episode()
+            feed.run(1.0, lambda i, f: None if 5 <= i < 12 else f,  # tracking lost
+                     lambda i: {} if 20 <= i < 23 else pictures(i))  # the camera missing
+            rec.end_episode()
+    finally:
+        rec.close()
+    rows = layout.read_episodes(root)
+    h = rec.health()
+    assert h["episodes_saved"] == len(rows) == 2
+    for name in layout.COUNTERS:
+        assert h[name] == sum(r[f"xrtk/{name}"] for r in rows), name
+    assert h["repeated_frames"] == 2 * 19 and h["tracking_lost_frames"] > 0 and h["missing_camera_frames"] > 0

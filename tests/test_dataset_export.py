@@ -11,13 +11,13 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import pipeline_text, record_run, registry
+from dataset_helpers import pipeline_text, record_until, registry
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     root = tmp_path_factory.mktemp("session") / "ds"
-    record_run(root, duration=1.6, episode_s=0.8, cameras=2)
+    record_until(root, episodes=2, frames=20, episode_s=0.8, cameras=2)
     return root
 
 
@@ -70,8 +70,15 @@ def test_cli_info_validate_export(session, tmp_path, capsys):
     assert ": ok (" in capsys.readouterr().out
     assert main(["dataset", "export", str(session), "--format", "lerobot-v2.1", "-o", str(tmp_path / "x")]) == 0
     assert "as LeRobotDataset v2.1" in capsys.readouterr().out
-    assert main(["dataset", "validate", str(tmp_path / "nothing")]) == 1
-    assert "no meta/info.json" in capsys.readouterr().out
+    missing = tmp_path / "nothing"
+    assert main(["dataset", "validate", str(missing)]) == 1
+    assert f"no dataset at {missing} (folder does not exist)" in capsys.readouterr().out
+    assert main(["dataset", "info", str(missing)]) == 2
+    assert capsys.readouterr().err == f"xrtk: error: no dataset at {missing} (folder does not exist)\n"
+    (tmp_path / "empty").mkdir()
+    assert main(["dataset", "validate", str(tmp_path / "empty")]) == 1
+    out = capsys.readouterr().out
+    assert f"no dataset at {tmp_path / 'empty'} (no meta/info.json)" in out
 
 
 def test_retarget_through_another_robot(session, tmp_path):
@@ -90,13 +97,15 @@ def test_retarget_through_another_robot(session, tmp_path):
     assert dst.video_keys == ["observation.images.cam0"]
     assert dst.episodes[0].tasks == ["fold the towel"]
     n0 = src.episodes[0].length
-    assert abs(dst.episodes[0].length - n0) <= 3
-    # the replayed operator is the recorded one: same right-controller path, frame for frame (give or take one)
-    a = src.read_episode(src.episodes[0])["xr.right.pose"]
-    b = dst.read_episode(dst.episodes[0])["xr.right.pose"]
-    m = min(len(a), len(b)) - 2
-    best = min(np.abs(a[s:s + m] - b[:m]).max() for s in range(3))
-    assert best < 2e-3
+    # the replayed operator is the recorded one: every new frame is a recorded frame (found by the headset's
+    # timestamp), in order, from the first to the last, with the same right-controller pose
+    a = src.read_episode(src.episodes[0])
+    b = dst.read_episode(dst.episodes[0])
+    index = {int(s): i for i, s in enumerate(a["xr.time"][:, 0])}
+    assert len(index) == n0
+    matched = [index[int(s)] for s in b["xr.time"][:, 0]]
+    assert matched == sorted(matched) and matched[0] <= 1 and matched[-1] >= n0 - 2
+    assert np.array_equal(b["xr.right.pose"], a["xr.right.pose"][matched])
     # and the new robot followed it
     act = dst.read_episode(dst.episodes[0])["action"]
     assert np.abs(np.diff(act, axis=0)).max() > 0
@@ -116,7 +125,8 @@ def test_lerobot_reads_the_dataset(session):
     other = os.environ.get("XRTK_LEROBOT_PYTHON")
     script = Path(__file__).resolve().parent / "lerobot_readback.py"
     if other:
-        out = subprocess.run([other, str(script), str(session)], capture_output=True, text=True, timeout=300)
+        out = subprocess.run([other, str(script), str(session)], capture_output=True, text=True, timeout=300,
+                             check=False)
         assert out.returncode == 0, out.stderr[-3000:]
         r = json.loads(out.stdout.strip().splitlines()[-1])
     else:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import record_run, registry
+from dataset_helpers import record_until, registry
 
 
 def test_xrtk_run_record_pipeline_validates(tmp_path, capsys):
@@ -21,13 +21,14 @@ def test_xrtk_run_record_pipeline_validates(tmp_path, capsys):
     rep = check.validate(root)
     assert rep.ok, rep.errors
     ds = check.Dataset(root)
-    assert len(ds.episodes) >= 2 and ds.episodes[0].length == 50
+    # 2.5 s of 1 s episodes: a full first one whenever the camera's first picture came within 1.5 s
+    assert ds.episodes[0].length == 50
     assert ds.video_keys == ["observation.images.head"]
     assert ds.features["observation.images.head"]["shape"] == [240, 424, 3]
     assert ds.info["robot_type"] == "dual_ur5e"
     names = ds.features["action"]["names"]
     assert "left_shoulder_pan_joint" in names and "right_gripper" in names
-    d = ds.read_episode(ds.episodes[1])
+    d = ds.read_episode(ds.episodes[0])
     # the IK moved the arms during the episode
     assert (d["action"].max(0) - d["action"].min(0)).max() > 0.01
     assert ds.episodes[0].tasks == ["move both grippers through the workspace"]
@@ -37,7 +38,7 @@ def test_dataset_replay_drives_the_robot(tmp_path, capsys):
     from xrtk.plugins.lerobot.commands import cmd_replay
 
     root = tmp_path / "ds"
-    record_run(root, duration=0.7, episode_s=0, cameras=0)
+    record_until(root, episodes=1, frames=30, episode_s=0, cameras=0)
     pipe = tmp_path / "arm.yaml"
     pipe.write_text("xr: {type: synthetic}\nrobot: {type: fake-arm, joints: 14}\n")
 

@@ -11,13 +11,13 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import record_run
+from dataset_helpers import record_until
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("ds") / "demo"
-    summary = record_run(root, duration=2.3, episode_s=1.0, cameras=2)
+    summary = record_until(root, episodes=3, frames=12, episode_s=1.0, cameras=2)
     return root, summary
 
 
@@ -31,12 +31,12 @@ def test_recorded_run_validates(recorded):
     info = json.loads((root / "meta/info.json").read_text())
     assert info["codebase_version"] == "v3.0"
     assert info["fps"] == 50
-    # 2.3 s at 50 fps in 1 s episodes: two full episodes and the partial one saved at exit
+    # 1 s episodes at 50 fps, stopped 12 frames into the third: two full episodes and the partial one saved at exit
     assert info["total_episodes"] == 3
     assert summary["recorder"]["episodes_saved"] == 3
     ds = check.Dataset(root)
     assert [e.length for e in ds.episodes[:2]] == [50, 50]
-    assert 5 <= ds.episodes[2].length <= 16
+    assert ds.episodes[2].length >= 12
     for name in ("meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
                  "data/chunk-000/file-000.parquet", "videos/observation.images.cam0/chunk-000/file-000.mp4",
                  "videos/observation.images.cam1/chunk-000/file-002.mp4"):

@@ -1,7 +1,7 @@
 """``xrtk bench record``: the control loop with and without the lerobot recorder, side by side.
 
-Default load (the paper's VLA data collection): a 14-joint arm pair at the control rate, the
-synthetic operator, three 424x240 cameras at 50 fps, recorded at 50 fps for ``--duration`` seconds
+Default load (the paper's VLA data collection): a 14-joint kinematic arm at the control rate, the
+synthetic operator, three 424x240 pattern cameras at 50 fps (the stand-ins of :mod:`.fakes`), recorded at 50 fps for ``--duration`` seconds
 (5 minutes) in 20 s episodes. The same pipeline runs first without and then with the recorder;
 the table gives tick times, overruns, frames recorded and dropped. ``--pipeline P`` benchmarks a
 real pipeline (its robot, control modes and cameras) instead of the built-in kinematic arm.
@@ -9,149 +9,31 @@ real pipeline (its robot, control modes and cameras) instead of the built-in kin
 
 from __future__ import annotations
 
-import os
-import platform
 import shutil
 import tempfile
-import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from xrtk.hookspecs import Benchmark, Plugin, hookimpl
-from xrtk.interfaces import ControlMode, RobotBackend, VideoFrame, VideoSource
-from xrtk.types import RobotCommand, RobotDescription, RobotState
-
-
-@dataclass
-class _ArmSettings:
-    joints: int = 14
-
-
-class _BenchArm(RobotBackend):
-    """A kinematic dual arm (7 joints a side): first-order tracking of its targets."""
-
-    def __init__(self, settings: _ArmSettings, ctx: Any = None):
-        n = settings.joints
-        names = tuple(f"{'left' if i < n // 2 else 'right'}_joint_{i % (n // 2 or 1)}" for i in range(n))
-        self._desc = RobotDescription("bench_dual_arm", names, np.full(n, -3.0), np.full(n, 3.0), np.full(n, 3.0))
-        self.q = np.zeros(n)
-        self.v = np.zeros(n)
-
-    @property
-    def description(self) -> RobotDescription:
-        return self._desc
-
-    def read(self) -> RobotState:
-        return RobotState(self._desc.joint_names, self.q.copy(), self.v.copy(), time.monotonic_ns())
-
-    def write(self, command: RobotCommand) -> None:
-        step = 0.5 * (command.position - self.q)
-        self.v = step * 90.0
-        self.q = self.q + step
-
-
-@dataclass
-class _ModeSettings:
-    pass
-
-
-class _BenchMode(ControlMode):
-    """Each arm's joints follow its controller's position, grip and trigger (a cheap stand-in for IK)."""
-
-    def __init__(self, settings: _ModeSettings, ctx: Any):
-        self.names = ctx.description.joint_names
-        self.n = len(self.names)
-
-    @property
-    def owned_joints(self) -> tuple[str, ...]:
-        return self.names
-
-    def update(self, frame: Any, state: RobotState, command: RobotCommand, dt: float) -> None:
-        if frame is None or frame.left is None or frame.right is None:
-            return
-        half = self.n // 2
-        for side, c in ((0, frame.left), (1, frame.right)):
-            v = np.concatenate([c.pose.position, c.pose.quaternion[:3], [c.trigger]])
-            command.position[side * half:(side + 1) * half] = v[:half]
-
-
-@dataclass
-class _CameraSettings:
-    width: int = 424
-    height: int = 240
-    fps: float = 50.0
-
-
-class _BenchCamera(VideoSource):
-    """A moving colour pattern at ``fps`` (precomputed, so the camera costs almost nothing)."""
-
-    def __init__(self, settings: _CameraSettings, ctx: Any = None):
-        self.s = settings
-        h, w = settings.height, settings.width
-        y, x = np.mgrid[0:h, 0:w]
-        self._frames = []
-        for i in range(25):
-            img = np.stack([(x + 7 * i) % 256, (y + 3 * i) % 256, ((x + y) // 2 + 11 * i) % 256], -1).astype(np.uint8)
-            self._frames.append(img)
-        self._t0 = 0
-        self._seq = 0
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return (self.s.height, self.s.width)
-
-    @property
-    def fps(self) -> float:
-        return self.s.fps
-
-    def connect(self) -> None:
-        self._t0 = time.monotonic_ns()
-
-    def read(self, timeout: float = 1.0) -> VideoFrame | None:
-        due = self._t0 + int(self._seq * 1e9 / self.s.fps)
-        now = time.monotonic_ns()
-        if due > now:
-            if (due - now) / 1e9 > timeout:
-                time.sleep(timeout)
-                return None
-            time.sleep((due - now) / 1e9)
-        self._seq += 1
-        return VideoFrame(self._frames[self._seq % len(self._frames)], time.monotonic_ns(), self._seq)
-
-
-class _BenchPlugins:
-    @hookimpl
-    def xrtk_robot_backends(self) -> list[Plugin]:
-        return [Plugin("bench-arm", _BenchArm, _ArmSettings, "kinematic 14-joint arm pair (bench only)")]
-
-    @hookimpl
-    def xrtk_control_modes(self) -> list[Plugin]:
-        return [Plugin("bench-follow", _BenchMode, _ModeSettings, "joints follow the controllers (bench only)")]
-
-    @hookimpl
-    def xrtk_video_sources(self) -> list[Plugin]:
-        return [Plugin("bench-camera", _BenchCamera, _CameraSettings, "precomputed pattern (bench only)")]
+from xrtk.hookspecs import Benchmark, hookimpl
 
 
 def _builtin_registry() -> Any:
     from xrtk.devices import synthetic
-    from xrtk.plugins.lerobot import recorder
+    from xrtk.plugins.lerobot import fakes, recorder
     from xrtk.registry import Registry
 
     reg = Registry()
     reg.register(synthetic, name="xrtk:synthetic", distribution="xrtk", version="bench")
     reg.register(recorder, name="xrtk:lerobot", distribution="xrtk", version="bench")
-    reg.register(_BenchPlugins(), name="xrtk:bench-record", distribution="xrtk", version="bench")
+    reg.register(fakes, name="xrtk:lerobot-fakes", distribution="xrtk", version="bench")
     return reg
 
 
 def _builtin_text(args: Any) -> str:
-    cams = "".join(f"    - {{type: bench-camera, name: cam{i}, width: {args.width}, height: {args.height}, "
+    cams = "".join(f"    - {{type: pattern, name: cam{i}, width: {args.width}, height: {args.height}, "
                    f"fps: {args.fps}}}\n" for i in range(args.cameras))
     return (f"name: bench-record\nrate_hz: {args.rate}\ntask: bench\nxr: {{type: synthetic}}\n"
-            f"robot: {{type: bench-arm, joints: {args.joints}}}\ncontrol: [{{type: bench-follow}}]\n"
+            f"robot: {{type: fake-arm, joints: {args.joints}}}\ncontrol: [{{type: follow}}]\n"
             f"video:\n  sources:\n{cams}")
 
 
@@ -236,6 +118,8 @@ def _combine(runs: list[tuple[dict[str, Any], Any]]) -> dict[str, Any]:
 def run(args: Any) -> dict[str, Any]:
     from xrtk.plugins.lerobot import layout
     from xrtk.plugins.lerobot.check import validate
+    from xrtk.progress import Progress
+    from xrtk.stats import machine_description
 
     tmp = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="xrtk-bench-record-"))
     root = tmp / "dataset"
@@ -245,9 +129,15 @@ def run(args: Any) -> dict[str, Any]:
     segments = args.segments or max(1, round(args.duration / 10))
     seg = args.duration / segments
     base_runs, rec_runs = [], []
-    for _ in range(segments):
-        base_runs.append(_run(args, None, seg))
-        rec_runs.append(_run(args, root, seg))
+    title = f"xrtk bench record: {segments} x ({seg:g} s without + {seg:g} s with the recorder)"
+    with Progress(title, total=2 * segments, unit="run") as bar:
+        for i in range(segments):
+            base_runs.append(_run(args, None, seg))
+            bar.advance(note=f"segment {i + 1}/{segments} without the recorder")
+            rec_runs.append(_run(args, root, seg))
+            r = rec_runs[-1][0].get("recorder") or {}
+            bar.advance(note=f"segment {i + 1}/{segments} recording: {r.get('episodes_saved', 0)} episodes saved, "
+                        f"{r.get('dropped_frames', 0)} frames dropped")
     base, rec = _combine(base_runs), _combine(rec_runs)
     eps = layout.read_episodes(root)
     dropped = int(sum(e.get("xrtk/dropped_frames", 0) for e in eps))
@@ -292,8 +182,7 @@ def run(args: Any) -> dict[str, Any]:
         "columns": ["run", "ticks", "hz", "tick_p50_us", "tick_p99_us", "tick_max_us", "overruns", "add_p99_us",
                     "episodes", "frames", "dropped"],
         "notes": notes,
-        "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
-                   f"Python {platform.python_version()}",
+        "machine": machine_description(),
         "p99_ratio": round(ratio, 3),
         "dropped_frames": dropped,
         "exit_code": 0 if (ratio <= 1.2 and dropped == 0 and rep.ok) else 1,

@@ -20,6 +20,10 @@ from xrtk.plugins.lerobot.features import DEFAULT_FEATURES
 TOLERANCE_S = 1e-4
 
 
+class NoDataset(FileNotFoundError):
+    """``no dataset at PATH (why)``: the folder is missing or holds no meta/info.json."""
+
+
 @dataclass
 class EpisodeRef:
     index: int
@@ -37,8 +41,11 @@ class Dataset:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         info_p = self.root / layout.INFO_FILE
+        if not self.root.is_dir():
+            why = "folder does not exist" if not self.root.exists() else "not a folder"
+            raise NoDataset(f"no dataset at {self.root} ({why})")
         if not info_p.exists():
-            raise FileNotFoundError(f"{self.root}: no meta/info.json: not a LeRobot dataset")
+            raise NoDataset(f"no dataset at {self.root} (no meta/info.json)")
         self.info: dict[str, Any] = json.loads(info_p.read_text(encoding="utf-8"))
         self.version = str(self.info.get("codebase_version", ""))
         self.fps = int(self.info["fps"])
@@ -163,6 +170,9 @@ def validate(root: str | Path, decode_videos: bool = True, max_errors: int = 50)
     err = rep.errors.append
     try:
         ds = Dataset(root)
+    except NoDataset as exc:
+        err(str(exc))
+        return rep
     except (OSError, ValueError, KeyError) as exc:
         err(f"cannot read the dataset: {exc}")
         return rep
@@ -270,11 +280,62 @@ def validate(root: str | Path, decode_videos: bool = True, max_errors: int = 50)
                                            or abs(v["last"] - (t_to - 1 / fps)) > TOLERANCE_S):
                 err(f"{where}: video {key} frames span {v['first']:.4f}..{v['last']:.4f} s, expected "
                     f"{t_from:.4f}..{t_to - 1 / fps:.4f} s")
+            _check_video_start(rep, f"{where}: video {key}", path, t_from, fps)
         expect_from += ep.length
     rep.checked = {"episodes": len(ds.episodes), "frames": ds.total_frames, "videos": len(ds.video_keys)}
     _check_stats(ds, sums, rep)
     _check_strays(ds, rep)
     return rep
+
+
+#: an episode whose video starts with this many constant frames is flagged (the black-frame fault wrote 8-11)
+START_FRAMES = 5
+BLANK_RANGE = 8  # a decoded frame whose pixel values span at most this many levels is blank (one flat colour)
+SAME_DIFF = 0.5  # mean |difference| (levels) under which two decoded frames count as the same picture
+
+
+def video_start(path: Path, t_from: float = 0.0, fps: int = 50, limit: int = 0) -> dict[str, int]:
+    """How a video (from ``t_from`` s) starts: ``blank`` leading blank frames, ``same`` leading frames equal to
+    the first, ``decoded`` frames looked at (at most ``limit``, default one second), ``later_content``: 1 if a
+    non-blank frame follows the blank ones."""
+    import av
+
+    limit = limit or fps
+    out = {"blank": 0, "same": 0, "decoded": 0, "later_content": 0}
+    first = None
+    blank_run = same_run = True
+    with av.open(str(path)) as c:
+        for frame in c.decode(video=0):
+            if frame.pts is not None and float(frame.pts * frame.time_base) < t_from - 0.5 / fps:
+                continue
+            img = frame.to_ndarray(format="rgb24")
+            first = img if first is None else first
+            out["decoded"] += 1
+            blank = int(img.max()) - int(img.min()) <= BLANK_RANGE
+            blank_run = blank_run and blank
+            same_run = same_run and float(np.abs(img.astype(np.int16) - first).mean()) < SAME_DIFF
+            out["blank"] += int(blank_run)
+            out["same"] += int(same_run)
+            if not blank and out["blank"]:
+                out["later_content"] = 1
+            if not (blank_run or same_run) or out["decoded"] >= limit:
+                break
+    return out
+
+
+def _check_video_start(rep: Report, where: str, path: Path, t_from: float, fps: int) -> None:
+    """Constant frames at an episode's start: frames written before the camera delivered a picture."""
+    try:
+        st = video_start(path, t_from, fps)
+    except Exception:  # noqa: BLE001 - a broken file is reported by the frame count check
+        return
+    more = "+" if st["decoded"] >= fps else ""
+    if st["blank"] >= START_FRAMES and st["later_content"]:
+        rep.errors.append(f"{where} starts with {st['blank']} blank frames (one flat colour, then pictures): "
+                          "frames written before the camera delivered a picture")
+    elif st["same"] >= START_FRAMES:
+        rep.warnings.append(f"{where}: the first {st['same']}{more} frames are the same picture (a camera that "
+                            "had not started, or froze?)")
 
 
 def _check_stats(ds: Dataset, sums: dict[str, list], rep: Report) -> None:

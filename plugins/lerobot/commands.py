@@ -18,10 +18,12 @@ log = logging.getLogger("xrtk.dataset")
 
 
 def _dataset(path: str):
-    from xrtk.plugins.lerobot.check import Dataset
+    from xrtk.plugins.lerobot.check import Dataset, NoDataset
 
     try:
         return Dataset(path)
+    except NoDataset as exc:  # "no dataset at PATH (...)"
+        raise XrtkError(str(exc)) from None
     except (OSError, ValueError, KeyError) as exc:
         raise XrtkError(f"{path}: cannot read the dataset: {exc}") from None
 
@@ -204,13 +206,21 @@ def retarget(session: str, pipeline: str | None, output: str, registry: Any, ove
         if not quiet:
             print(f"retarget: episode {idx} ({ep.length} frames, {duration:.1f} s) through {spec.name} "
                   f"({spec.robot.type}) -> {out_root}", flush=True)
-        summary = ControlLoop(pipe).run(duration, install_signals=False)
+        # the replay starts with the new episode (which waits for the cameras) and the run ends with the replay
+        pipe.xr.start_when = lambda rec=pipe.recorder: rec.episodes_begun > 0
+        cap = duration + pipe.recorder.s.camera_timeout_s + 10.0
+        summary = ControlLoop(pipe, on_tick=_stop_when_replayed).run(cap, install_signals=False)
         rec = summary.get("recorder") or {}
         if rec.get("error"):
             raise DeviceError(f"retarget: recording failed: {rec['error']}")
         results.append({"episode": idx, "ticks": summary["ticks"], "saved": rec.get("episodes_saved", 0),
                         "frames": rec.get("frames_saved", 0)})
     return results
+
+
+def _stop_when_replayed(loop: Any) -> None:
+    if loop.p.xr.finished:
+        loop.stop("episode replayed")
 
 
 def cmd_retarget(args: argparse.Namespace) -> int:

@@ -11,6 +11,8 @@ frame (metres), exactly as the headset sent them.
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Any
 
 import numpy as np
@@ -91,56 +93,155 @@ def video_feature(height: int, width: int, fps: int, codec: str, settings: dict[
 
 # ----------------------------------------------------------------------------------------------
 # packing (runs in the recorder's packer thread, never in the control loop)
+#
+# pack_xr never raises, whatever an XRFrame holds: a section (head, a controller, a hand, the body)
+# whose values cannot be stored (non-finite, beyond float32, wrong shape, not a number) is stored
+# as absent (present flag 0, identity pose / zeros), a scalar that does not fit int64 (timestamps,
+# seq) as its "unknown" value; each is named in ``problems``. Plausibility (how far is too far) is
+# the XR source's business; the recorder only refuses what cannot be written.
 
 _IDENT = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+_F32_MAX = float(np.finfo(np.float32).max)
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 
 
-def _pose(p: Pose | None) -> np.ndarray:
-    if p is None:
-        return _IDENT
-    return np.concatenate([p.position, p.quaternion])
+def _floats(value: Any, size: int) -> np.ndarray:
+    """``value`` as ``size`` float64 values (finiteness is checked per section, see :func:`_storable`)."""
+    a = np.asarray(value, dtype=np.float64).reshape(-1)
+    if a.size != size:
+        raise ValueError(f"{a.size} values, {size} expected")
+    return a
 
 
-def _inputs(c: ControllerState | None) -> np.ndarray:
-    if c is None:
-        return np.zeros(8)
-    return np.array([c.axis[0], c.axis[1], c.axis_click, c.grip, c.trigger, c.primary, c.secondary, c.menu],
-                    dtype=float)
+def _storable(arrays: list[np.ndarray]) -> bool:
+    """Every value finite and within float32 (NaN fails the comparison)."""
+    a = np.concatenate(arrays) if len(arrays) > 1 else arrays[0]
+    return bool((np.abs(a) <= _F32_MAX).all())
 
 
-def pack_xr(frame: XRFrame | None, now_ns: int, body: bool = True) -> dict[str, np.ndarray]:
-    """The XR features of one frame (None: nothing received yet; all sections absent)."""
-    out: dict[str, np.ndarray] = {}
+def _int(value: Any) -> int:
+    """``value`` as an int within int64 (integral numbers; finite floats are rounded); ValueError otherwise."""
+    if isinstance(value, numbers.Integral):
+        i = int(value)
+    elif isinstance(value, numbers.Real) and math.isfinite(value):
+        i = round(float(value))
+    else:
+        raise ValueError(f"not a number: {type(value).__name__}")
+    if not INT64_MIN <= i <= INT64_MAX:
+        raise ValueError("beyond int64")
+    return i
+
+
+def _ints(value: Any, size: int) -> np.ndarray:
+    a = np.asarray(value)
+    if a.dtype == np.int64 and a.size == size:
+        return a.reshape(-1)
+    items = a.reshape(-1).tolist()
+    if len(items) != size:
+        raise ValueError(f"{len(items)} values, {size} expected")
+    return np.array([_int(v) for v in items], dtype=np.int64)
+
+
+def _pose(p: Pose) -> np.ndarray:
+    return np.concatenate([_floats(p.position, 3), _floats(p.quaternion, 4)])
+
+
+def _inputs(c: ControllerState) -> np.ndarray:
+    return _floats([*_floats(c.axis, 2), float(c.axis_click), float(c.grip), float(c.trigger), float(c.primary),
+                    float(c.secondary), float(c.menu)], 8)
+
+
+def _head(h: HeadState) -> dict[str, np.ndarray]:
+    return {"pose": _pose(h.pose)}
+
+
+def _controller(c: ControllerState) -> dict[str, np.ndarray]:
+    return {"pose": _pose(c.pose), "inputs": _inputs(c)}
+
+
+def _hand(h: HandState) -> dict[str, np.ndarray]:
+    return {"joints": _floats(h.poses, HAND_JOINT_COUNT * 7), "flags": _ints(h.flags, HAND_JOINT_COUNT),
+            "state": _floats([float(h.active), float(h.fresh), float(h.scale)], 3)}
+
+
+def _body(b: BodyState) -> dict[str, np.ndarray]:
+    return {"joints": _floats(b.poses, BODY_JOINT_COUNT * 7)}
+
+
+_ABSENT: dict[str, dict[str, np.ndarray]] = {
+    "head": {"pose": _IDENT},
+    "controller": {"pose": _IDENT, "inputs": np.zeros(8)},
+    "hand": {"joints": np.tile(_IDENT, HAND_JOINT_COUNT), "flags": np.zeros(HAND_JOINT_COUNT, dtype=np.int64),
+             "state": np.zeros(3)},
+    "body": {"joints": np.tile(_IDENT, BODY_JOINT_COUNT)},
+}
+
+
+def _absent_body(b: BodyState) -> dict[str, np.ndarray]:
+    return {}
+
+
+_SECTIONS = (("head", "head", _head), ("left", "controller", _controller), ("right", "controller", _controller),
+             ("left_hand", "hand", _hand), ("right_hand", "hand", _hand), ("body", "body", _body))
+
+
+def _section(frame: Any, name: str, kind: str, pack: Any, problems: list[str]) -> dict[str, np.ndarray] | None:
+    """The arrays of one section (None: absent, or not storable: see ``problems``)."""
+    try:
+        value = getattr(frame, name, None) if frame is not None else None
+        return None if value is None else pack(value)
+    except Exception as exc:  # noqa: BLE001 - any content that cannot be stored is stored as absent
+        problems.append(f"{name}: {exc}")
+        return None
+
+
+def _floats_of(arrays: dict[str, np.ndarray]) -> list[np.ndarray]:
+    return [a for a in arrays.values() if a.dtype == np.float64]
+
+
+def _scalar(frame: Any, name: str, unknown: Any, problems: list[str]) -> Any:
+    try:
+        return _int(getattr(frame, name))
+    except Exception as exc:  # noqa: BLE001
+        problems.append(f"{name}: {exc}")
+        return unknown
+
+
+def pack_xr(frame: XRFrame | None, now_ns: int, body: bool = True,
+            problems: list[str] | None = None) -> dict[str, np.ndarray]:
+    """The XR features of one frame (None: nothing received yet; all sections absent). Never raises.
+
+    Values that cannot be stored are stored as absent/unknown (see above) and described in ``problems``.
+    """
+    problems = [] if problems is None else problems
     f = frame
-    head = f.head if f else None
-    left = f.left if f else None
-    right = f.right if f else None
-    out["xr.head.pose"] = _pose(head.pose if head else None)
-    out["xr.left.pose"] = _pose(left.pose if left else None)
-    out["xr.right.pose"] = _pose(right.pose if right else None)
-    out["xr.left.inputs"] = _inputs(left)
-    out["xr.right.inputs"] = _inputs(right)
-    hands = []
-    for side in ("left", "right"):
-        h: HandState | None = getattr(f, f"{side}_hand") if f else None
-        hands.append(h)
-        if h is None:
-            out[f"xr.{side}_hand.joints"] = np.tile(_IDENT, HAND_JOINT_COUNT)
-            out[f"xr.{side}_hand.flags"] = np.zeros(HAND_JOINT_COUNT, dtype=np.int64)
-            out[f"xr.{side}_hand.state"] = np.zeros(3)
-        else:
-            out[f"xr.{side}_hand.joints"] = np.asarray(h.poses).reshape(-1)
-            out[f"xr.{side}_hand.flags"] = np.asarray(h.flags, dtype=np.int64)
-            out[f"xr.{side}_hand.state"] = np.array([h.active, h.fresh, h.scale], dtype=float)
-    b = f.body if f else None
-    if body:
-        out["xr.body.joints"] = (np.asarray(b.poses).reshape(-1) if b is not None
-                                 else np.tile(_IDENT, BODY_JOINT_COUNT))
-    out["xr.status"] = np.array([
-        head is not None, left is not None, right is not None, hands[0] is not None, hands[1] is not None,
-        b is not None, f.input_mode if f else -1, f.app_focus if f else 0, f.seq if f else -1], dtype=np.int64)
-    out["xr.time"] = np.array([f.device_stamp_ns if f else 0,
-                               (now_ns - f.recv_ns) // 1000 if f else -1], dtype=np.int64)
+    packed = {}
+    for name, kind, pack in _SECTIONS:
+        skip = name == "body" and not body  # not stored: only its present flag
+        packed[name] = _section(f, name, kind, _absent_body if skip else pack, problems)
+    floats = [a for arrays in packed.values() if arrays is not None for a in _floats_of(arrays)]
+    if floats and not _storable(floats):  # one check for the whole frame; per section only if it fails
+        for name, arrays in packed.items():
+            if arrays is not None and not _storable(_floats_of(arrays)):
+                problems.append(f"{name}: values not finite or beyond float32")
+                packed[name] = None
+    out: dict[str, np.ndarray] = {}
+    for name, kind, _ in _SECTIONS:
+        if name != "body" or body:
+            for key, a in (packed[name] or _ABSENT[kind]).items():
+                out[f"xr.{name}.{key}"] = a
+    if f is None:
+        status_tail = [-1, 0, -1]
+        times = [0, -1]
+    else:
+        status_tail = [_scalar(f, "input_mode", -1, problems), _scalar(f, "app_focus", 0, problems),
+                       _scalar(f, "seq", -1, problems)]
+        recv = _scalar(f, "recv_ns", None, problems)
+        age = (int(now_ns) - recv) // 1000 if recv is not None else -1
+        times = [_scalar(f, "device_stamp_ns", 0, problems), age if INT64_MIN <= age <= INT64_MAX else -1]
+    present = [packed[name] is not None for name, _, _ in _SECTIONS]
+    out["xr.status"] = np.array([*present, *status_tail], dtype=np.int64)
+    out["xr.time"] = np.array(times, dtype=np.int64)
     return out
 
 

@@ -29,6 +29,9 @@ TASKS_FILE = "meta/tasks.parquet"
 XRTK_FILE = "meta/xrtk.json"
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 TMP_MARK = ".xrtk-tmp"
+#: xrtk's per-episode counters: episode row columns ``xrtk/<name>`` and recorder health() totals
+COUNTERS = ("dropped_frames", "repeated_frames", "tracking_lost_frames", "hand_tracking_lost_frames",
+            "missing_camera_frames", "invalid_xr_frames")
 
 
 def location(episode_index: int) -> tuple[int, int]:
@@ -216,9 +219,12 @@ def unflatten_stats(row: dict[str, Any]) -> dict[str, dict[str, list]]:
 
 
 def episodes_table(episodes: list[dict[str, Any]]) -> Any:
+    """One row per episode; columns are the union over all rows (rows written by an older xrtk lack newer
+    counters: null there), in first-seen order."""
     import pyarrow as pa
 
-    return pa.Table.from_pylist(episodes)
+    keys = dict.fromkeys(k for e in episodes for k in e)
+    return pa.table({k: pa.array([e.get(k) for e in episodes]) for k in keys})
 
 
 def read_episodes(root: Path) -> list[dict[str, Any]]:

@@ -5,12 +5,19 @@ Three stages, so the control loop never waits for the disk:
 1. ``add()`` (control thread, once per tick): reads two buttons, decides whether a dataset frame
    is due on the episode's 1/fps grid, and if so puts a reference to the sample (plus a copy of
    the 14-odd command values) on an in-memory queue. A few microseconds; never blocks; if the queue
-   is full (the packer is starved) the frame is counted as dropped.
+   is full (the packer is starved) the frame is counted as dropped. An episode begins at the first
+   tick at which every recorded camera has delivered a picture.
 2. the packer thread packs state, action and the XR stream into a row and copies the camera images
    into a shared-memory ring slot (numpy copies release the GIL), then sends the slot number.
 3. the writer process (``python -m xrtk.plugins.lerobot.writer``, niced) encodes one MP4 per camera,
    writes the parquet and commits the episode's metadata. A full ring means the images of that
    frame are dropped (the previous image is repeated, so video and parquet keep the same length).
+
+Failures end at most the episode in progress, never an earlier one, and never stop the loop: an
+exception in ``add()``, the packer or the writer process ends the episode, saved with the frames the
+writer has (``xrtk/interrupted``); a writer process that dies loses its episode and a new one is
+started. A failed write (full disk) stops recording. ``close()`` waits only while the writer makes
+progress.
 
 Episode control: controller buttons (default B = start/stop, right stick click = discard), the
 terminal (Enter or ``s`` start/stop, ``d`` discard, ``t TEXT`` sets the task) and the API.
@@ -22,7 +29,6 @@ import collections
 import logging
 import os
 import queue
-import subprocess
 import sys
 import threading
 import time
@@ -36,6 +42,7 @@ from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, Recorder, RecordSample
 from xrtk.plugins.lerobot import features as feat
 from xrtk.plugins.lerobot import layout
+from xrtk.plugins.lerobot.client import WriterClient, WriterGone, lock_folder, release_lock
 from xrtk.types import INPUT_HANDS
 
 log = logging.getLogger("xrtk.recorder")
@@ -43,6 +50,8 @@ log = logging.getLogger("xrtk.recorder")
 BUTTONS = ("primary", "secondary", "axis_click", "menu", "trigger", "grip")
 DEFAULT_PRESET = {"h264": "ultrafast", "hevc": "ultrafast", "av1": "12"}
 DEFAULT_CRF = {"h264": 23, "hevc": 28, "av1": 30}
+STALL_S = 30.0  # close(): the writer is stopped after this long without progress
+MAX_FAILURES = 3  # episodes in a row ended by failures before the recorder stops recording
 
 
 def _button_spec(spec: str) -> tuple[str, str] | None:
@@ -92,6 +101,11 @@ class LeRobotRecorderSettings:
     )
     tracking_timeout_s: float = field(
         default=0.1, metadata={"doc": "XR data older than this counts as tracking lost", "min": 0.0}
+    )
+    camera_timeout_s: float = field(
+        default=10.0,
+        metadata={"doc": "an episode begins once every camera has delivered a picture; a start request "
+                  "waiting longer is cancelled with an error naming the camera", "min": 0.0},
     )
     writer_priority: Literal["nice", "idle"] = field(
         default="nice",
@@ -149,6 +163,21 @@ class PolledQueue:
             time.sleep(max(0.0, min(wake, deadline) - now) / 1e9)
 
 
+def _new_counters() -> dict[str, int]:
+    return dict.fromkeys(layout.COUNTERS, 0)
+
+
+@dataclass
+class _PackerEpisode:
+    """The packer's view of the episode it is handing to the writer."""
+
+    gen: int = 0  # the loop's number for the episode (queue items and writer replies carry it)
+    skip: bool = True  # no episode to feed (none yet, or it ended early): its remaining items are dropped
+    counters: dict[str, int] = field(default_factory=_new_counters)
+    started: float = 0.0
+    frames: int = 0
+
+
 class LeRobotRecorder(Recorder):
     """Records episodes into a LeRobotDataset v3.0 at ``root`` (see the module docstring)."""
 
@@ -180,27 +209,35 @@ class LeRobotRecorder(Recorder):
         self._discard_btn = _button_spec(settings.discard_button)
         self._prev_btn = [False, False]
         self._last_toggle = 0
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._q = PolledQueue(int(1e9 / max(ctx.rate_hz, 1.0)))
+        # the loop's side of the episode (under _lock)
         self._recording = False
-        self._episode_frames = 0
-        self._t0: int | None = None
+        self._t0: int | None = None  # stamp of the episode's first tick (None: not begun yet)
+        self._wait_ns: int | None = None  # since when the start waits for the cameras
         self._k = 0
+        self._gen = 0
+        self._queue_drops = 0
         self._task = self.default_task
         self._max_frames = round(settings.episode_s * self.fps) if settings.episode_s > 0 else 0
+        self._frames_queued = 0
+        self._frames_sent = 0
+        self.episodes_begun = 0
+        # the packer's side
+        self._pk = _PackerEpisode()
+        self._client: WriterClient | None = None
         self._shapes: list[tuple[int, int]] | None = None
-        self._counters = self._new_counters()
-        self.failed = ""
-        self.totals = {"episodes_saved": 0, "frames_saved": 0, "episodes_discarded": 0, "dropped_frames": 0,
-                       "repeated_frames": 0, "tracking_lost_frames": 0}
-        self.saved: list[dict[str, Any]] = []
-        self._proc: subprocess.Popen | None = None
-        self._conn_out: Any = None
-        self._conn_in: Any = None
-        self._packer: threading.Thread | None = None
-        self._ring: Any = None
-        self._produced = 0
+        self._layout: Any = None
         self._configured = False
+        self._packer: threading.Thread | None = None
+        self._failures = 0
+        self._logged: set[str] = set()
+        self.failed = ""
+        self.start_error = ""
+        self.writer_episode: int | None = None
+        self.totals = {"episodes_saved": 0, "frames_saved": 0, "episodes_discarded": 0, "episodes_interrupted": 0,
+                       **_new_counters()}
+        self.saved: list[dict[str, Any]] = []
         self._closed = False
         self._connected = False
         self._lock_fh: Any = None
@@ -210,15 +247,8 @@ class LeRobotRecorder(Recorder):
         self._tty = False
         self.loop: Any = None
 
-    @staticmethod
-    def _new_counters() -> dict[str, int]:
-        return {"dropped_frames": 0, "repeated_frames": 0, "tracking_lost_frames": 0,
-                "hand_tracking_lost_frames": 0, "missing_camera_frames": 0}
-
     # -- lifecycle -------------------------------------------------------------------------------
     def connect(self) -> None:
-        import fcntl
-
         root = self.root
         try:
             root.mkdir(parents=True, exist_ok=True)
@@ -227,47 +257,24 @@ class LeRobotRecorder(Recorder):
             probe.unlink()
         except OSError as exc:
             raise DeviceError(f"recorder: cannot write the dataset folder {root}: {exc.strerror or exc}") from None
-        self._lock_fh = open(root / ".xrtk.lock", "a+")  # noqa: SIM115
-        try:
-            fcntl.flock(self._lock_fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self._lock_fh.close()
-            raise DeviceError(f"recorder: another recorder is writing to {root}") from None
+        self._lock_fh = lock_folder(root)
         try:
             self._connect_locked()
         except BaseException:
-            self._kill_writer()
-            if self._lock_fh is not None:
-                self._lock_fh.close()
-                self._lock_fh = None
+            if self._client is not None:
+                self._client.kill()
+                self._client.close()
+                self._client = None
+            release_lock(self._lock_fh)
             raise
 
     def _connect_locked(self) -> None:
-        root = self.root
         _remove_stale_rings()
-        try:
-            report = layout.recover(root)
-        except Exception as exc:  # noqa: BLE001
-            raise DeviceError(f"recorder: {root} holds a dataset that cannot be read: {exc}") from None
-        if report["removed"]:
-            log.warning("recorder: dropped an unfinished episode from a previous run (%d files removed)",
-                        len(report["removed"]))
-        info = layout.read_info(root)
-        self._episode_index = len(layout.read_episodes(root))
+        info = self._open_dataset()
         if info is not None:
             self._check_compatible(info)
             self._shapes = [tuple(info["features"][k]["shape"][:2]) for k in self.video_keys]  # type: ignore[misc]
-        elif self.ctx.video is not None:
-            shapes = []
-            for c in self.cameras:
-                try:
-                    h, w = self.ctx.video.sources[c].shape
-                    shapes.append((int(h), int(w)))
-                except (NotImplementedError, AttributeError, TypeError, ValueError):
-                    break
-            if len(shapes) == len(self.cameras):
-                self._shapes = shapes
-        self._start_writer()
+        self._client = WriterClient.spawn(self._writer_cfg(), self._lock_fh)
         self._connected = True
         if self._shapes is not None:
             self._configure()
@@ -280,6 +287,18 @@ class LeRobotRecorder(Recorder):
                      "%s = discard", self.s.start_stop_button or "-", self.s.discard_button or "-")
         if self.s.auto_start:
             self.start_episode()
+
+    def _open_dataset(self) -> dict[str, Any] | None:
+        """Drop what an earlier crash left (the lock is held); the dataset's info.json, if any."""
+        try:
+            report = layout.recover(self.root)
+        except Exception as exc:  # noqa: BLE001
+            raise DeviceError(f"recorder: {self.root} holds a dataset that cannot be read: {exc}") from None
+        if report["removed"]:
+            log.warning("recorder: dropped an unfinished episode from a previous run (%d files removed)",
+                        len(report["removed"]))
+        self._episode_index = len(layout.read_episodes(self.root))
+        return layout.read_info(self.root)
 
     def bind(self, loop: Any) -> None:
         self.loop = loop
@@ -300,49 +319,10 @@ class LeRobotRecorder(Recorder):
             raise DeviceError(f"recorder: {self.root} is a dataset with " + "; ".join(problems)
                               + ": record into another root")
 
-    def _start_writer(self) -> None:
-        from multiprocessing.connection import Connection
-
-        r1, w1 = os.pipe()  # recorder -> writer
-        r2, w2 = os.pipe()  # writer -> recorder
-        env = dict(os.environ)
-        try:
-            self._proc = subprocess.Popen([sys.executable, "-m", "xrtk.plugins.lerobot.writer", str(r1), str(w2)],
-                                          pass_fds=(r1, w2), env=env, stdin=subprocess.DEVNULL)
-        finally:
-            os.close(r1)
-            os.close(w2)
-        self._conn_out = Connection(w1, readable=False)
-        self._conn_in = Connection(r2, writable=False)
-        cfg = {
-            "root": str(self.root),
-            "fps": self.fps,
-            "robot_type": self.s.robot_type or self.desc.name,
-            "video": self.video_opts,
-            "nice": self.s.nice,
-            "sched": self.s.writer_priority,
-            "min_frames": self.s.min_frames,
-            "lock": str(self.root / ".xrtk.lock"),
-        }
-        self._conn_out.send(cfg)
-        # hand the dataset lock to the writer (it keeps it even if this process dies)
-        import fcntl
-
-        fcntl.flock(self._lock_fh.fileno(), fcntl.LOCK_UN)
-        self._lock_fh.close()
-        self._lock_fh = None
-        if not self._conn_in.poll(60):
-            self._kill_writer()
-            raise DeviceError("recorder: the writer process did not start within 60 s")
-        msg = self._conn_in.recv()
-        if msg[0] != "ready":
-            self._kill_writer()
-            raise DeviceError(f"recorder: the writer process failed to start: {msg[1]}")
-
-    def _kill_writer(self) -> None:
-        if self._proc is not None and self._proc.poll() is None:
-            self._proc.kill()
-            self._proc.wait(5)
+    def _writer_cfg(self) -> dict[str, Any]:
+        return {"root": str(self.root), "fps": self.fps, "robot_type": self.s.robot_type or self.desc.name,
+                "video": self.video_opts, "nice": self.s.nice, "sched": self.s.writer_priority,
+                "min_frames": self.s.min_frames, "lock": str(self.root / ".xrtk.lock")}
 
     def _features(self) -> dict[str, dict[str, Any]]:
         assert self._shapes is not None
@@ -356,26 +336,19 @@ class LeRobotRecorder(Recorder):
 
     def _configure(self) -> None:
         """Create the ring and tell the writer the full feature set (needs the camera shapes)."""
-        from xrtk.plugins.lerobot.writer import Ring, RowLayout
+        from xrtk.plugins.lerobot.writer import RowLayout
 
+        assert self._client is not None and self._shapes is not None
         features = self._features()
         self._layout = RowLayout(features)
-        shm = "/dev/shm" if os.path.isdir("/dev/shm") else None
-        import tempfile
-
-        fd, path = tempfile.mkstemp(prefix=f"xrtk-rec-{os.getpid()}-", dir=shm)
-        os.close(fd)
-        os.unlink(path)
-        assert self._shapes is not None
-        self._ring = Ring(path, self.s.queue_frames, self._layout.nf, self._layout.ni, self._shapes, create=True)
+        spec = self._client.create_ring(self.s.queue_frames, self._layout.nf, self._layout.ni, self._shapes)
         meta = {"xrtk_version": _version(), "robot": self.desc.name, "joint_names": list(self.desc.joint_names),
                 "pipeline_file": getattr(self.ctx, "pipeline_file", ""), "control_rate_hz": self.ctx.rate_hz,
                 "frame_mapping": {"rotation": self.ctx.mapping.rotation.tolist(),
                                   "translation": self.ctx.mapping.translation.tolist()},
                 "cameras": list(self.cameras), "xr_pose_convention": "x, y, z, qx, qy, qz, qw; OpenXR headset frame",
                 "action": "joint position targets sent to the robot (after the safety layer)"}
-        self._send(("configure", {"features": features, "cameras": self.video_keys, "xrtk_meta": meta},
-                    self._ring.spec()))
+        self._client.send(("configure", {"features": features, "cameras": self.video_keys, "xrtk_meta": meta}, spec))
         self._configured = True
 
     def close(self) -> None:
@@ -383,29 +356,12 @@ class LeRobotRecorder(Recorder):
             return
         self._closed = True
         if not self._connected:
-            self._kill_writer()
             return
         with self._lock:
-            if self._recording:
-                self._recording = False
-                if self._t0 is not None:
-                    self._q.put(("end", self._end_counters()) if self.s.save_on_exit else ("discard", None))
+            self._stop_locked("end" if self.s.save_on_exit else "discard")
         self._q.put(("close",))
-        if self._packer is not None:
-            self._packer.join(timeout=300)
-        if self._proc is not None:
-            try:
-                self._proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                log.error("recorder: the writer process did not finish; killing it")
-                self._kill_writer()
-        for c in (self._conn_out, self._conn_in):
-            try:
-                c.close()
-            except (OSError, AttributeError):
-                pass
-        if self._ring is not None:
-            self._ring.close()
+        self._wait_packer()
+        self._finish_writer()
         if self._tty:
             sys.stderr.write("\n")
         if self.s.progress:
@@ -413,39 +369,61 @@ class LeRobotRecorder(Recorder):
                      self.totals["episodes_saved"], self.totals["frames_saved"], self.root,
                      self.totals["episodes_discarded"], self.totals["dropped_frames"])
 
+    def _wait_packer(self) -> None:
+        """Join the packer while it (or the writer it waits for) makes progress; at most STALL_S without."""
+        t = self._packer
+        last: Any = None
+        since = time.monotonic()
+        while t is not None and t.is_alive():
+            t.join(0.1)
+            client = self._client
+            mark = (self._q.qsize(), self._frames_sent, client.progress() if client is not None else None)
+            if mark != last:
+                last, since = mark, time.monotonic()
+            elif time.monotonic() - since > STALL_S:
+                log.error("recorder: the writer made no progress for %.0f s at shutdown; stopping it", STALL_S)
+                return
+
+    def _finish_writer(self) -> None:
+        """After the packer: make sure the writer process ends, committing what it has if the packer failed."""
+        client = self._client
+        if client is None:
+            return
+        packer_done = self._packer is None or not self._packer.is_alive()
+        if packer_done:
+            client.end_input()  # EOF: a writer still holding an episode (the packer died) commits it
+        if not packer_done or not client.wait(STALL_S):
+            log.error("recorder: the writer process did not finish; killing it")
+            client.kill()
+            if self._packer is not None:
+                self._packer.join(5.0)
+        if packer_done:
+            self._drain_replies(client)
+        client.close()
+
+    def _drain_replies(self, client: WriterClient) -> None:
+        try:
+            for msg in client.poll():
+                self._on_reply(msg)
+        except WriterGone:
+            pass
+
     # -- episode control (any thread) -------------------------------------------------------------
     def start_episode(self, task: str | None = None) -> None:
         with self._lock:
             if self.failed:
                 log.error("recorder: not starting an episode: %s", self.failed)
                 return
-            if self._recording:
-                self._recording = False
-                if self._t0 is not None:
-                    self._q.put(("end", self._end_counters()))
-            self._task = task or self._task or self.default_task
-            self._recording = True
-            self._t0 = None
-            self._k = 0
-            self._counters = self._new_counters()
+            self._stop_locked("end")
+            self._begin_locked(task or self._task or self.default_task)
 
     def end_episode(self) -> None:
         with self._lock:
-            if self._recording:
-                self._recording = False
-                if self._t0 is not None:
-                    self._q.put(("end", self._end_counters()))
-
-    def _end_counters(self) -> dict[str, int]:
-        """What the loop side knows at the end of an episode (``frames``: grid points emitted)."""
-        return {**self._counters, "frames": self._k}
+            self._stop_locked("end")
 
     def discard_episode(self) -> None:
         with self._lock:
-            if self._recording:
-                self._recording = False
-                if self._t0 is not None:
-                    self._q.put(("discard", None))
+            self._stop_locked("discard")
 
     def set_task(self, task: str) -> None:
         """The task text of the next episodes."""
@@ -455,53 +433,124 @@ class LeRobotRecorder(Recorder):
     def recording(self) -> bool:
         return self._recording
 
+    @property
+    def episode_frames(self) -> int:
+        """Grid frames of the episode in progress emitted by ``add()`` so far (0 before it begins)."""
+        return self._k if self._t0 is not None else 0
+
+    @property
+    def pending_frames(self) -> int:
+        """Frames ``add()`` queued that the packer has not yet handed to the writer process."""
+        return self._frames_queued - self._frames_sent
+
+    def _begin_locked(self, task: str) -> None:
+        """Request an episode: it begins at the first tick every camera has delivered by (caller holds the lock)."""
+        self._task = task
+        self._recording = True
+        self._t0 = None
+        self._wait_ns = None
+        self._k = 0
+        self._queue_drops = 0
+
+    def _stop_locked(self, kind: str, interrupted: bool = False) -> None:
+        """End the loop's side of the episode in progress: queue its end (or discard) for the packer."""
+        if self._recording and self._t0 is not None:
+            self._q.put(("end", self._gen, self._k, interrupted) if kind == "end" else ("discard", self._gen))
+        self._recording = False
+        self._t0 = None
+
+    def _episode_failed(self, why: str, gen: int | None, queue_end: bool = False,
+                        exc: BaseException | None = None) -> None:
+        """A failure ended episode ``gen`` (None: whichever is in progress): log it, end the loop's side, and
+        with ``auto_start`` request the next one; MAX_FAILURES in a row stop recording."""
+        with self._lock:
+            self._failures += 1
+            current = self._recording and self._t0 is not None and gen in (None, self._gen)
+            if current and queue_end:
+                self._stop_locked("end", interrupted=True)
+            elif current:
+                self._recording = False
+                self._t0 = None
+            first = why.split(":")[0] not in self._logged
+            self._logged.add(why.split(":")[0])
+            log.error("recorder: %s", why, exc_info=exc if first else None)
+            if self._failures >= MAX_FAILURES:
+                self._fail(f"{MAX_FAILURES} episodes in a row ended by failures (last: {why})")
+            elif current and self.s.auto_start:
+                self._begin_locked(self._task)
+
+    def _fail(self, why: str) -> None:
+        """Stop recording for good (a failed write, a writer that cannot be started)."""
+        with self._lock:
+            if not self.failed:
+                self.failed = why
+                log.error("recorder: %s; recording stopped (the robot keeps running)", why)
+            self._recording = False
+            self._t0 = None
+
     # -- the control thread --------------------------------------------------------------------
     def add(self, sample: RecordSample) -> None:
         self._q.last_put_ns = sample.stamp_ns
-        f = sample.frame
-        if f is not None:
-            self._buttons(f, sample.stamp_ns)
-        if not self._recording:
-            return
-        with self._lock:
+        try:
+            if sample.frame is not None and (self._start_btn or self._discard_btn):
+                self._buttons(sample.frame, sample.stamp_ns)
             if not self._recording:
                 return
-            if self._t0 is None:
-                if self._shapes is None and not all(c in sample.images for c in self.cameras):
-                    return  # wait for every camera's first frame (their sizes fix the dataset's)
-                self._t0 = sample.stamp_ns
-                self._q.put(("start", self._task, sample))
-            n = (sample.stamp_ns - self._t0) * self.fps // 1_000_000_000 + 1 - self._k
-            if n <= 0:
-                return
-            if self._max_frames:
-                n = min(n, self._max_frames - self._k)
-            k = self._k
-            self._k += n
-            if n > 1:
-                self._counters["repeated_frames"] += n - 1
-            if self._q.qsize() > self.s.queue_frames:
-                self._counters["dropped_frames"] += n
-            else:
-                cmd = sample.command
-                self._q.put(("frame", k, n, sample, cmd.position.copy(),
-                             None if cmd.base_velocity is None else np.array(cmd.base_velocity, dtype=float)))
-            if self._max_frames and self._k >= self._max_frames:
+            with self._lock:
+                if self._recording:
+                    self._add_locked(sample)
+        except Exception as exc:  # noqa: BLE001 - the control loop must never stop for the recorder
+            self._episode_failed(f"add() failed: {type(exc).__name__}: {exc}: the episode ends here (saved as "
+                                 "interrupted)", None, queue_end=True, exc=exc)
+
+    def _add_locked(self, sample: RecordSample) -> None:
+        if self._t0 is None and not self._begin(sample):
+            return
+        assert self._t0 is not None
+        n = (sample.stamp_ns - self._t0) * self.fps // 1_000_000_000 + 1 - self._k
+        if n <= 0:
+            return
+        if self._max_frames:
+            n = min(n, self._max_frames - self._k)
+        k = self._k
+        self._k += n
+        if self._q.qsize() > self.s.queue_frames:
+            self._queue_drops += n
+        else:
+            cmd = sample.command
+            self._q.put(("frame", self._gen, k, n, sample, cmd.position.copy(),
+                         None if cmd.base_velocity is None else np.array(cmd.base_velocity, dtype=float)))
+            self._frames_queued += 1
+        if self._max_frames and self._k >= self._max_frames:
+            self._stop_locked("end")
+            if self.s.auto_start:
+                self._begin_locked(self._task)
+
+    def _begin(self, sample: RecordSample) -> bool:
+        """Begin the requested episode at this tick if every camera has delivered a picture."""
+        waiting = [c for c in self.cameras if c not in sample.images]
+        if waiting:
+            if self._wait_ns is None:
+                self._wait_ns = sample.stamp_ns
+            elif sample.stamp_ns - self._wait_ns > self.s.camera_timeout_s * 1e9:
                 self._recording = False
-                self._q.put(("end", self._end_counters()))
-                if self.s.auto_start:
-                    self._recording = True
-                    self._t0 = None
-                    self._k = 0
-                    self._counters = self._new_counters()
+                self.start_error = (f"no episode started: camera {', '.join(waiting)} delivered no picture within "
+                                    f"{self.s.camera_timeout_s:g} s")
+                log.error("recorder: %s", self.start_error)
+            return False
+        self._gen += 1
+        self._t0 = sample.stamp_ns
+        self._wait_ns = None
+        self.start_error = ""
+        self.episodes_begun += 1
+        self._q.put(("start", self._gen, self._task, sample))
+        return True
 
     def _buttons(self, f: Any, stamp_ns: int) -> None:
         for i, spec in enumerate((self._start_btn, self._discard_btn)):
             if spec is None:
                 continue
-            c = f.left if spec[0] == "left" else f.right
-            v = getattr(c, spec[1], False) if c is not None else False
-            pressed = bool(v > 0.5) if isinstance(v, float) else bool(v)
+            pressed = _pressed(f, *spec)
             if pressed and not self._prev_btn[i] and stamp_ns - self._last_toggle > 300_000_000:
                 self._last_toggle = stamp_ns
                 if i == 0:
@@ -514,68 +563,87 @@ class LeRobotRecorder(Recorder):
             self._prev_btn[i] = pressed
 
     # -- the packer thread -----------------------------------------------------------------------
-    def _send(self, msg: tuple) -> None:
-        try:
-            self._conn_out.send(msg)
-        except OSError as exc:
-            self._fail(f"the writer process is gone ({exc.strerror or exc})")
-
-    def _fail(self, why: str) -> None:
-        if not self.failed:
-            self.failed = why
-            log.error("recorder: %s; recording stopped (the robot keeps running)", why)
-        with self._lock:
-            self._recording = False
-
     def _pack_loop(self) -> None:
-        ep_counters: dict[str, int] = {}
-        ep_start = 0.0
-        frames = 0
-        while True:
-            try:
-                item = self._q.get(timeout=0.25)
-            except queue.Empty:
-                item = None
-            self._poll_writer()
-            if item is None:
-                continue
-            kind = item[0]
-            if self.failed and kind not in ("close",):
-                continue
-            if kind == "frame":
-                _, k, n, sample, cmd_pos, cmd_base = item
-                self._pack_frame(k, n, sample, cmd_pos, cmd_base, ep_counters)
-                frames = k + n
-                self._progress(frames, ep_start, ep_counters)
-            elif kind == "start":
-                _, task, sample = item
-                if not self._configured:
-                    self._shapes = [tuple(sample.images[c].image.shape[:2]) for c in self.cameras]  # type: ignore[misc]
-                    self._configure()
-                ep_counters = self._new_counters()
-                ep_start = time.monotonic()
-                frames = 0
-                self._send(("start", task))
-                self._current_task = task
-            elif kind in ("end", "discard"):
-                if kind == "end":
-                    c = dict(item[1])
-                    for key, v in ep_counters.items():
-                        c[key] = c.get(key, 0) + v
-                    self._send(("end", c, self.s.min_frames))
-                else:
-                    self._send(("discard",))
-            elif kind == "close":
-                self._send(("close",))
-                deadline = time.monotonic() + 300
-                while self._proc is not None and self._proc.poll() is None and time.monotonic() < deadline:
-                    if self._poll_writer(timeout=0.2) == "closed":
-                        break
-                self._poll_writer()
-                return
+        try:
+            while self._serve_one():
+                pass
+        except BaseException as exc:
+            log.debug("recorder: packer thread stopped", exc_info=True)
+            self._fail(f"the packer thread stopped ({type(exc).__name__}: {exc})")
 
-    def _pack_frame(self, k: int, n: int, sample: RecordSample, cmd_pos: np.ndarray, cmd_base: np.ndarray | None,
-                    counters: dict[str, int]) -> None:
+    def _serve_one(self) -> bool:
+        """Handle one queue item (or poll the writer); False once closed."""
+        try:
+            item = self._q.get(timeout=0.25)
+        except queue.Empty:
+            item = None
+        if item is not None and item[0] == "close":
+            self._close_writer()
+            return False
+        try:
+            self._poll_writer()
+            if item is not None:
+                self._handle(item)
+        except WriterGone as exc:
+            self._writer_gone(str(exc))
+        except Exception as exc:  # noqa: BLE001 - ends the episode in progress only
+            self._packer_failed(exc)
+        return True
+
+    def _handle(self, item: tuple) -> None:
+        kind = item[0]
+        if kind == "frame":
+            self._on_frame(*item[1:])
+        elif kind == "start":
+            self._on_start(*item[1:])
+        elif kind in ("end", "discard"):
+            self._on_stop(item)
+
+    def _on_start(self, gen: int, task: str, sample: RecordSample) -> None:
+        self._pk = pk = _PackerEpisode(gen=gen, skip=bool(self.failed), started=time.monotonic())
+        if pk.skip:
+            return
+        if self._client is None:
+            self._restart_writer()
+        if self._client is None:  # it could not be started: recording has stopped
+            pk.skip = True
+            return
+        if not self._configured:
+            self._shapes = [tuple(sample.images[c].image.shape[:2]) for c in self.cameras]  # type: ignore[misc]
+            self._configure()
+        assert self._client is not None
+        self._client.send(("start", task, gen))
+        self._current_task = task
+
+    def _on_stop(self, item: tuple) -> None:
+        pk = self._pk
+        if pk.skip or item[1] != pk.gen or self.failed:
+            return
+        pk.skip = True
+        assert self._client is not None
+        if item[0] == "end":
+            _, _, frames, interrupted = item
+            self._client.send(("end", {**pk.counters, "frames": frames, "interrupted": interrupted},
+                               self.s.min_frames))
+        else:
+            self._client.send(("discard",))
+
+    def _on_frame(self, gen: int, k: int, n: int, sample: RecordSample, cmd_pos: np.ndarray,
+                  cmd_base: np.ndarray | None) -> None:
+        try:
+            pk = self._pk
+            if pk.skip or gen != pk.gen or self.failed:
+                return
+            values = self._values(sample, cmd_pos, cmd_base, n)
+            self._ship(k, n, values, sample.images)
+            pk.frames = k + n
+            self._progress(pk)
+        finally:
+            self._frames_sent += 1
+
+    def _values(self, sample: RecordSample, cmd_pos: np.ndarray, cmd_base: np.ndarray | None,
+                n: int) -> dict[str, np.ndarray]:
+        """The row of one sample (robot and XR features); counts tracking loss and XR data that cannot be stored."""
         st = sample.state
         if self.base:
             bv = st.base_velocity if st.base_velocity is not None else np.zeros(3)
@@ -585,123 +653,228 @@ class LeRobotRecorder(Recorder):
         else:
             state, vel, action = st.position, st.velocity, cmd_pos
         values = {"observation.state": state, "observation.velocity": vel, "action": action}
-        f = sample.frame
-        values.update(feat.pack_xr(f, sample.stamp_ns, self.s.record_body))
-        if f is None or (sample.stamp_ns - f.recv_ns) > self.s.tracking_timeout_s * 1e9:
-            counters["tracking_lost_frames"] += n
-        elif f.input_mode == INPUT_HANDS:
-            for h in (f.left_hand, f.right_hand):
-                if h is None or not h.active:
-                    counters["hand_tracking_lost_frames"] += n
-                    break
-        ring = self._ring
-        missing = 0
-        if ring is not None and self._produced - int(ring.consumed[0]) < ring.nslots:
-            slot = self._produced
-            self._produced += 1
-            ring.rowf(slot)[:] = 0
-            ring.rowi(slot)[:] = 0
-            self._layout.fill(ring.rowf(slot), ring.rowi(slot), values)
-            for c, cam in enumerate(self.cameras):
-                vf = sample.images.get(cam)
-                if vf is None:
-                    missing |= 1 << c
-                    counters["missing_camera_frames"] += 1
-                    continue
-                img = vf.image
-                dst = ring.image(slot, c)
-                if img.shape != dst.shape:
-                    import cv2
+        problems: list[str] = []
+        values.update(feat.pack_xr(sample.frame, sample.stamp_ns, self.s.record_body, problems))
+        c = self._pk.counters
+        c["repeated_frames"] += n - 1
+        status, age_us = values["xr.status"], values["xr.time"][1]
+        if age_us < 0 or age_us > self.s.tracking_timeout_s * 1e6:
+            c["tracking_lost_frames"] += n
+        elif status[6] == INPUT_HANDS and not (status[3] and status[4] and values["xr.left_hand.state"][0] > 0.5
+                                               and values["xr.right_hand.state"][0] > 0.5):
+            c["hand_tracking_lost_frames"] += n
+        if problems:
+            c["invalid_xr_frames"] += n
+            if "invalid_xr" not in self._logged:
+                self._logged.add("invalid_xr")
+                log.warning("recorder: XR data that cannot be stored (%s): stored as absent, counted in "
+                            "xrtk/invalid_xr_frames (logged once)", "; ".join(problems[:3]))
+        return values
 
-                    img = cv2.resize(np.ascontiguousarray(img[..., :3]), (dst.shape[1], dst.shape[0]))
-                np.copyto(dst, img)
-            self._send(("frame", k, n, slot, missing))
-        else:
+    def _ship(self, k: int, n: int, values: dict[str, np.ndarray], images: dict[str, Any]) -> None:
+        """Row and images into a ring slot and the slot to the writer (a full ring: the row alone, images dropped)."""
+        client, c = self._client, self._pk.counters
+        assert client is not None
+        slot = client.take_slot()
+        if slot is None:
             rowf = np.zeros(self._layout.nf)
             rowi = np.zeros(self._layout.ni, dtype=np.int64)
             self._layout.fill(rowf, rowi, values)
-            self._send(("frame", k, n, None, rowf, rowi))
-            counters["dropped_frames"] += 1
+            c["dropped_frames"] += 1
+            client.send(("frame", k, n, None, rowf, rowi))
+            return
+        ring = client.ring
+        assert ring is not None
+        ring.rowf(slot)[:] = 0
+        ring.rowi(slot)[:] = 0
+        self._layout.fill(ring.rowf(slot), ring.rowi(slot), values)
+        missing = 0
+        for i, cam in enumerate(self.cameras):
+            vf = images.get(cam)
+            if vf is None:
+                missing |= 1 << i
+                continue
+            img, dst = vf.image, ring.image(slot, i)
+            if img.shape != dst.shape:
+                import cv2
 
-    def _poll_writer(self, timeout: float = 0.0) -> str | None:
-        last = None
+                img = cv2.resize(np.ascontiguousarray(img[..., :3]), (dst.shape[1], dst.shape[0]))
+            np.copyto(dst, img)
+        if missing:
+            c["missing_camera_frames"] += n
+        client.send(("frame", k, n, slot, missing))
+
+    def _packer_failed(self, exc: Exception) -> None:
+        """An exception in the packer: the writer commits what it has of the episode, the loop ends it."""
+        pk = self._pk
+        if not pk.skip and self._client is not None:
+            pk.skip = True
+            try:
+                self._client.send(("end", {**pk.counters, "frames": 0, "interrupted": True}, self.s.min_frames))
+            except WriterGone as gone:
+                self._writer_gone(str(gone))
+                return
+        self._episode_failed(f"packing failed: {type(exc).__name__}: {exc}: the episode ends here (saved as "
+                             "interrupted; earlier episodes are not touched)", pk.gen, exc=exc)
+
+    def _writer_gone(self, how: str) -> None:
+        """The writer process died: its episode is lost (earlier ones are committed); start a new writer."""
+        client, self._client = self._client, None
+        self._configured = False
+        if client is not None:
+            client.kill()
+            client.close()
+        self.writer_episode = None
+        if self._closed:
+            log.error("recorder: the writer process died at shutdown (%s)", how)
+            return
+        self._pk.skip = True
+        self._episode_failed(f"the writer process died: {how}: the episode it was writing is lost (earlier "
+                             "episodes are not touched); starting a new writer process", self._pk.gen)
+        if not self.failed:
+            self._restart_writer()
+
+    def _restart_writer(self) -> None:
+        if self._closed:
+            return
         try:
-            while self._conn_in.poll(timeout):
-                timeout = 0.0
-                msg = self._conn_in.recv()
-                last = msg[0]
-                if msg[0] == "started":
-                    self._episode_index = msg[1]
-                    if self.s.progress and not self._tty:
-                        log.info("recorder: episode %d started (task %r)", msg[1], self._current_task)
-                elif msg[0] == "saved":
-                    r = msg[1]
-                    self.saved.append(r)
-                    self.totals["episodes_saved"] += 1
-                    self.totals["frames_saved"] += r["length"]
-                    self.totals["dropped_frames"] += r.get("dropped_frames", 0)
-                    self._episode_index = r["episode_index"] + 1
-                    if self.s.progress:
-                        self._line_end()
-                        log.info("recorder: saved episode %d (%d frames, %.1f s, %d dropped)", r["episode_index"],
-                                 r["length"], r["length"] / self.fps, r.get("dropped_frames", 0))
-                elif msg[0] == "discarded":
-                    self.totals["episodes_discarded"] += 1
-                    if self.s.progress:
-                        self._line_end()
-                        log.info("recorder: episode %s discarded (%s)", msg[1].get("episode_index"),
-                                 msg[1].get("reason"))
-                elif msg[0] == "error":
-                    self._line_end()
-                    self._fail(f"cannot write the dataset at {self.root}: {msg[1]}")
-                elif msg[0] == "closed":
-                    return "closed"
-        except (EOFError, OSError):
-            if not self._closed or (self._proc is not None and self._proc.poll() not in (0, None)):
-                self._fail("the writer process died")
-            return "closed"
-        return last
+            self._lock_fh = lock_folder(self.root)
+            try:
+                self._open_dataset()  # drops the lost episode's files
+                self._client = WriterClient.spawn(self._writer_cfg(), self._lock_fh)
+            finally:
+                release_lock(self._lock_fh)
+            if self._shapes is not None:
+                self._configure()
+        except (DeviceError, WriterGone, OSError) as exc:
+            self._fail(f"cannot start a new writer process: {exc}")
+
+    def _close_writer(self) -> None:
+        """Tell the writer to finish, and wait for it (close() bounds the wait)."""
+        try:
+            client = self._client
+            if client is None:
+                return
+            client.send(("close",))
+            while True:
+                for msg in client.poll(0.2):
+                    self._on_reply(msg)
+                    if msg[0] == "closed":
+                        return
+        except WriterGone as exc:
+            self._writer_gone(str(exc))
+        except Exception:
+            log.exception("recorder: error while closing the writer")
+
+    def _poll_writer(self) -> None:
+        if self._client is not None:
+            for msg in self._client.poll():
+                self._on_reply(msg)
+
+    def _on_reply(self, msg: tuple) -> None:
+        kind = msg[0]
+        if kind == "started":
+            self.writer_episode = self._episode_index = msg[1]
+            if self.s.progress and not self._tty:
+                log.info("recorder: episode %d started (task %r)", msg[1], self._current_task)
+        elif kind == "saved":
+            self._saved(msg[1])
+        elif kind == "discarded":
+            self.writer_episode = None
+            self.totals["episodes_discarded"] += 1
+            if self.s.progress:
+                self._line_end()
+                log.info("recorder: episode %s discarded (%s)", msg[1].get("episode_index"), msg[1].get("reason"))
+        elif kind == "interrupted":
+            self._writer_interrupted(msg[1], msg[2])
+        elif kind == "error":
+            self._line_end()
+            self._fail(f"cannot write the dataset at {self.root}: {msg[1]}")
+
+    def _saved(self, r: dict[str, Any]) -> None:
+        self.writer_episode = None
+        self.saved.append(r)
+        self.totals["episodes_saved"] += 1
+        self.totals["frames_saved"] += r["length"]
+        self.totals["episodes_interrupted"] += int(bool(r.get("interrupted")))
+        for name, v in r.get("counters", {}).items():
+            self.totals[name] = self.totals.get(name, 0) + int(v)
+        self._episode_index = r["episode_index"] + 1
+        if not r.get("interrupted"):
+            self._failures = 0
+        if self.s.progress:
+            self._line_end()
+            log.info("recorder: saved episode %d (%d frames, %.1f s, %d dropped)%s", r["episode_index"], r["length"],
+                     r["length"] / self.fps, r.get("counters", {}).get("dropped_frames", 0),
+                     " (interrupted)" if r.get("interrupted") else "")
+
+    def _writer_interrupted(self, r: dict[str, Any], why: str) -> None:
+        """The writer process hit an exception in an episode: it saved what it had (or could not)."""
+        if r.get("saved"):
+            self._saved(r)
+            what = f"saved as interrupted with {r['length']} frames"
+        else:
+            self.writer_episode = None
+            what = f"lost ({r.get('reason', '?')})"
+        gen = r.get("gen", self._pk.gen)
+        if gen == self._pk.gen:
+            self._pk.skip = True
+        self._episode_failed(f"the writer process failed: {why}: episode {r.get('episode_index', '?')} {what}; "
+                             "earlier episodes are not touched", gen)
 
     def _line_end(self) -> None:
         if self._tty and self._last_progress:
             sys.stderr.write("\n")
             self._last_progress = 0.0
 
-    def _progress(self, frames: int, ep_start: float, counters: dict[str, int]) -> None:
+    def _progress(self, pk: _PackerEpisode) -> None:
         if not self._tty:
             return
         now = time.monotonic()
         if now - self._last_progress < 0.5:
             return
         self._last_progress = now
-        dropped = counters["dropped_frames"] + self._counters["dropped_frames"]
+        frames, c = pk.frames, pk.counters
         sys.stderr.write(f"\r[rec] episode {self._episode_index}  {frames} frames  {frames / self.fps:6.1f} s  "
-                         f"dropped {dropped}  tracking lost {counters['tracking_lost_frames']}  "
-                         f"saved {self.totals['episodes_saved']}  task: {self._task[:40]}   ")
+                         f"dropped {c['dropped_frames'] + self._queue_drops}  tracking lost "
+                         f"{c['tracking_lost_frames']}  saved {self.totals['episodes_saved']}  task: {self._task[:40]}   ")
         sys.stderr.flush()
 
     def _keyboard_loop(self) -> None:
-        for line in sys.stdin:
-            cmd = line.strip()
-            if cmd in ("", "s"):
-                if self._recording:
-                    self.end_episode()
-                else:
-                    self.start_episode()
-            elif cmd == "d":
-                self.discard_episode()
-            elif cmd.startswith("t "):
-                self.set_task(cmd[2:].strip())
-                log.info("recorder: task for the next episodes: %r", self._task)
-            if self._closed:
-                return
+        try:
+            for line in sys.stdin:
+                self._keyboard_command(line.strip())
+                if self._closed:
+                    return
+        except Exception:
+            log.exception("recorder: terminal control stopped")
+
+    def _keyboard_command(self, cmd: str) -> None:
+        if cmd in ("", "s"):
+            if self._recording:
+                self.end_episode()
+            else:
+                self.start_episode()
+        elif cmd == "d":
+            self.discard_episode()
+        elif cmd.startswith("t "):
+            self.set_task(cmd[2:].strip())
+            log.info("recorder: task for the next episodes: %r", self._task)
 
     def health(self) -> dict[str, Any]:
         h: dict[str, Any] = {"root": str(self.root), "recording": self._recording, **self.totals}
-        h["dropped_frames"] = self.totals["dropped_frames"]
-        if self.failed:
-            h["error"] = self.failed
+        if self.failed or self.start_error:
+            h["error"] = self.failed or self.start_error
         return h
+
+
+def _pressed(f: Any, side: str, name: str) -> bool:
+    """Whether button ``name`` of controller ``side`` is down (analog ones above 0.5); False for odd values."""
+    try:
+        c = f.left if side == "left" else f.right
+        return c is not None and float(getattr(c, name, False)) > 0.5
+    except (TypeError, ValueError, AttributeError, OverflowError):
+        return False
 
 
 def _remove_stale_rings() -> None:

@@ -1,7 +1,9 @@
 """XR source ``lerobot-replay``: plays back the raw XR stream stored in a dataset episode.
 
 Frame k of the episode is served from ``k / fps`` seconds after the first ``latest()`` call (scaled by
-``speed``), so control modes see the operator's motion at the original timing. After the last
+``speed``), so control modes see the operator's motion at the original timing. If ``start_when`` is
+set (a callable; ``xrtk retarget`` sets it to "the recorder has begun its episode"), the clock starts
+at the first ``latest()`` at which it returns true, and frame 0 is served (fresh) until then. After the last
 frame the source stops updating (its frames go stale and the loop's watchdog holds the robot),
 unless ``loop`` is set. Used by ``xrtk retarget`` and usable in any pipeline as ``xr: {type: lerobot-replay}``.
 """
@@ -46,12 +48,15 @@ class DatasetReplaySource(XRSource):
         self._frame: XRFrame | None = None
         self.frames = 0
         self.connected = False
+        self.start_when: Any = None
 
     def connect(self) -> None:
-        from xrtk.plugins.lerobot.check import Dataset
+        from xrtk.plugins.lerobot.check import Dataset, NoDataset
 
         try:
             ds = Dataset(self.s.root)
+        except NoDataset as exc:  # "no dataset at ROOT (...)"
+            raise DeviceError(f"lerobot-replay: {exc}") from None
         except (OSError, ValueError, KeyError) as exc:
             raise DeviceError(f"lerobot-replay: cannot read {self.s.root}: {exc}") from None
         if self.s.episode >= len(ds.episodes):
@@ -88,6 +93,8 @@ class DatasetReplaySource(XRSource):
         if not self.connected or not self.length:
             return None
         if self._t0 == 0:
+            if self.start_when is not None and not self.start_when():
+                return self._held_first_frame()
             self._t0 = time.monotonic_ns()
         period_ns = 1e9 / self.fps / self.s.speed
         n = int((time.monotonic_ns() - self._t0) // period_ns)
@@ -98,6 +105,14 @@ class DatasetReplaySource(XRSource):
             self._frame = unpack_xr(row, recv_ns=self._t0 + int(self._k * period_ns), source="lerobot-replay")
             self.frames += 1
         return self._frame
+
+    def _held_first_frame(self) -> XRFrame | None:
+        from xrtk.plugins.lerobot.features import unpack_xr
+
+        frame = unpack_xr({key: v[0] for key, v in self.rows.items()}, recv_ns=time.monotonic_ns(),
+                          source="lerobot-replay")
+        self._frame = frame
+        return frame
 
     def health(self) -> dict:
         return {"frames": self.frames, "episode": self.s.episode, "length": self.length}

@@ -167,12 +167,14 @@ class VideoEncoder:
 
 
 class EpisodeInProgress:
-    def __init__(self, index: int, task: str, from_index: int, started_unix: float):
+    def __init__(self, index: int, task: str, from_index: int, started_unix: float, cameras: int, gen: int = 0):
         self.index, self.task, self.from_index, self.started_unix = index, task, from_index, started_unix
+        self.gen = gen  # the recorder's number for this episode (echoed in replies)
         self.rows_f: list[np.ndarray] = []
         self.rows_i: list[np.ndarray] = []
         self.encoders: dict[str, VideoEncoder] = {}
-        self.last_images: list[np.ndarray | None] = []
+        self.last_images: list[np.ndarray | None] = [None] * cameras
+        self.pending: list[int] = [0] * cameras  # frames waiting for the camera's first picture of the episode
         self.hist: dict[str, np.ndarray] = {}
         self.hist_frames: dict[str, int] = {}
         self.gap_frames = 0
@@ -184,7 +186,12 @@ class EpisodeInProgress:
 
 
 class DatasetWriter:
-    """Appends episodes to one dataset (in the writer process; also usable in-process for tests/tools)."""
+    """Appends episodes to one dataset (in the writer process; also usable in-process for tests/tools).
+
+    No frame is ever encoded that no camera produced: a grid point without a new picture repeats the
+    previous one, and grid points before a camera's first picture of the episode (its images could not
+    be handed over in time) are encoded as that first picture once it arrives.
+    """
 
     def __init__(self, cfg: dict[str, Any]):
         self.cfg = cfg
@@ -200,14 +207,12 @@ class DatasetWriter:
         self.stats_stride = max(1, self.fps // 10)
 
     # -- episode lifecycle -----------------------------------------------------------------------
-    def start(self, task: str) -> int:
+    def start(self, task: str, gen: int = 0) -> int:
         if self.ep is not None:
             self.discard()
         index = len(self.episodes)
         from_index = int(sum(e["length"] for e in self.episodes))
-        self.ep = EpisodeInProgress(index, task, from_index, time.time())
-        ep = self.ep
-        ep.last_images = [None] * len(self.cameras)
+        self.ep = ep = EpisodeInProgress(index, task, from_index, time.time(), len(self.cameras), gen)
         for key in self.cameras:
             h, w, _ = self.features[key]["shape"]
             path = layout.video_path(self.root, key, index)
@@ -220,17 +225,19 @@ class DatasetWriter:
         return index
 
     def frame(self, k: int, n: int, rowf: np.ndarray, rowi: np.ndarray, images: list[np.ndarray | None]) -> None:
-        """Frames ``k .. k+n-1`` of the episode all hold this sample; a gap before ``k`` repeats the last frame."""
+        """Frames ``k .. k+n-1`` of the episode all hold this sample; a gap before ``k`` repeats the last frame
+        (or, before the episode's first frame, this one)."""
         ep = self.ep
         if ep is None:
             return
-        gap = k - ep.length
-        if gap > 0 and ep.length:
-            ep.gap_frames += gap
-            for _ in range(gap):
-                self._append(ep.rows_f[-1], ep.rows_i[-1], [None] * len(self.cameras))
         rowf = np.array(rowf, dtype=np.float64)
         rowi = np.array(rowi, dtype=np.int64)
+        gap = k - ep.length
+        if gap > 0:
+            ep.gap_frames += gap
+            fill_f, fill_i = (ep.rows_f[-1], ep.rows_i[-1]) if ep.length else (rowf, rowi)
+            for _ in range(gap):
+                self._append(fill_f, fill_i, [None] * len(self.cameras))
         for j in range(n):
             self._append(rowf, rowi, images if j == 0 else [None] * len(self.cameras))
 
@@ -242,19 +249,23 @@ class DatasetWriter:
         ep.rows_i.append(rowi)
         for c, key in enumerate(self.cameras):
             img = images[c] if c < len(images) else None
-            if img is None:
-                img = ep.last_images[c]
-                if img is None:
-                    h, w, _ = self.features[key]["shape"]
-                    img = np.zeros((h, w, 3), dtype=np.uint8)
-            else:
+            if img is not None:
                 ep.last_images[c] = img = np.array(img, copy=True)
-            ep.encoders[key].add(img)
-            if i % self.stats_stride == 0:
-                small = img[::4, ::4].reshape(-1, 3)
-                for ch in range(3):
-                    ep.hist[key][ch] += np.bincount(small[:, ch], minlength=256)
-                ep.hist_frames[key] += 1
+                for j in range(i - ep.pending[c], i):  # grid points that waited for this first picture
+                    self._encode(ep, key, img, j)
+                ep.pending[c] = 0
+            elif ep.last_images[c] is None:
+                ep.pending[c] += 1
+                continue
+            self._encode(ep, key, ep.last_images[c], i)
+
+    def _encode(self, ep: EpisodeInProgress, key: str, img: np.ndarray, i: int) -> None:
+        ep.encoders[key].add(img)
+        if i % self.stats_stride == 0:
+            small = img[::4, ::4].reshape(-1, 3)
+            for ch in range(3):
+                ep.hist[key][ch] += np.bincount(small[:, ch], minlength=256)
+            ep.hist_frames[key] += 1
 
     def discard(self) -> None:
         ep, self.ep = self.ep, None
@@ -281,9 +292,12 @@ class DatasetWriter:
             for _ in range(want - ep.length):
                 self._append(ep.rows_f[-1], ep.rows_i[-1], [None] * len(self.cameras))
         n = ep.length
-        if n < max(1, min_frames):
+        blind = [key for c, key in enumerate(self.cameras) if ep.last_images[c] is None]
+        reason = (f"only {n} frames (min_frames {min_frames})" if n < max(1, min_frames)
+                  else f"no picture of {', '.join(blind)} reached the writer" if blind else "")
+        if reason:
             self.discard()
-            return {"saved": False, "reason": f"only {n} frames (min_frames {min_frames})", "episode_index": ep.index}
+            return {"saved": False, "reason": reason, "episode_index": ep.index, "gen": ep.gen}
         try:
             return self._commit(ep, counters)
         except BaseException:
@@ -339,15 +353,11 @@ class DatasetWriter:
                         f"videos/{key}/from_timestamp": 0.0, f"videos/{key}/to_timestamp": n / fps})
         row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
         row.update(layout.flatten_stats(stats))
-        row.update({
-            "xrtk/dropped_frames": ep.gap_frames + ep.image_drops,
-            "xrtk/repeated_frames": int(counters.get("repeated_frames", 0)),
-            "xrtk/tracking_lost_frames": int(counters.get("tracking_lost_frames", 0)),
-            "xrtk/hand_tracking_lost_frames": int(counters.get("hand_tracking_lost_frames", 0)),
-            "xrtk/missing_camera_frames": int(counters.get("missing_camera_frames", 0)),
-            "xrtk/interrupted": bool(counters.get("interrupted", False)),
-            "xrtk/start_time_unix": float(ep.started_unix),
-        })
+        counts = {**{c: int(counters.get(c, 0)) for c in layout.COUNTERS},
+                  "dropped_frames": ep.gap_frames + ep.image_drops}
+        row.update({f"xrtk/{c}": v for c, v in counts.items()})
+        row.update({"xrtk/interrupted": bool(counters.get("interrupted", False)),
+                    "xrtk/start_time_unix": float(ep.started_unix)})
         episodes = self.episodes + [row]
         info = layout.make_info(self.features, fps, self.cfg.get("robot_type", ""), episodes, self.tasks)
         if not (root / layout.XRTK_FILE).exists() and self.cfg.get("xrtk_meta"):
@@ -358,8 +368,8 @@ class DatasetWriter:
         self.ep = None
         layout.write_json_atomic(root / layout.STATS_FILE,
                                  layout.aggregate_stats([layout.unflatten_stats(e) for e in episodes]))
-        return {"saved": True, "episode_index": ep.index, "length": n, "task": ep.task,
-                "dropped_frames": row["xrtk/dropped_frames"]}
+        return {"saved": True, "episode_index": ep.index, "length": n, "task": ep.task, "gen": ep.gen,
+                "interrupted": row["xrtk/interrupted"], "counters": counts}
 
 
 def _describe(exc: BaseException) -> str:
@@ -384,87 +394,150 @@ def _lower_priority(cfg: dict[str, Any]) -> None:
         pass
 
 
+class RecorderGone(Exception):
+    """The reply pipe is closed: the recording process died."""
+
+
+class WriterServer:
+    """Serves the recorder's messages in the writer process.
+
+    A write that fails (``OSError``: full disk, I/O error) is reported as ``error`` (the recorder stops
+    recording; the episode is dropped). Any other exception ends only the episode in progress: it is
+    committed with the frames that arrived (``xrtk/interrupted``) and reported as ``interrupted``; the
+    next episode is served as usual.
+    """
+
+    def __init__(self, conn_out: Any, cfg: dict[str, Any]):
+        self.out = conn_out
+        self.cfg = cfg
+        self.w: DatasetWriter | None = DatasetWriter(cfg) if "features" in cfg else None
+        self.failed = False  # a write failed: frames are dropped until the next start
+        self.counters: dict[str, Any] = {}
+
+    def handle(self, msg: tuple) -> bool:
+        """Serve one message; False once the recorder said ``close``. Raises RecorderGone."""
+        try:
+            return self._dispatch(msg)
+        except RecorderGone:
+            raise
+        except OSError as exc:
+            self.failed = True
+            self._discard_quietly()
+            self._reply(("error", _describe(exc), traceback.format_exc(limit=3)))
+        except Exception as exc:  # noqa: BLE001 - ends this episode only
+            self._reply(("interrupted", self._commit_interrupted(), _describe(exc), traceback.format_exc(limit=3)))
+        return True
+
+    def _reply(self, msg: tuple) -> None:
+        try:
+            self.out.send(msg)
+        except OSError as exc:
+            raise RecorderGone(str(exc)) from None
+
+    def recording_process_gone(self) -> None:
+        """The pipe to us reached EOF (the recording process died, or its packer did): keep what arrived."""
+        if self.w is None or self.w.ep is None or self.failed:
+            return
+        try:
+            result = self._commit_interrupted()
+            self._reply(("saved" if result.get("saved") else "discarded", result))  # if anyone still listens
+        except BaseException:  # noqa: BLE001, S110 - nothing more can be done
+            pass
+
+    def close(self) -> None:
+        if self.w is not None and self.w.ring is not None:
+            self.w.ring.close()
+
+    def _commit_interrupted(self) -> dict[str, Any]:
+        w = self.w
+        if w is None or w.ep is None:
+            return {"saved": False, "reason": "no episode in progress"}
+        gen, index = w.ep.gen, w.ep.index
+        try:
+            return w.end({**self.counters, "frames": 0, "interrupted": True}, self.cfg.get("min_frames", 1))
+        except Exception as exc:  # noqa: BLE001 - end() discarded it
+            return {"saved": False, "reason": f"cannot be saved: {_describe(exc)}", "episode_index": index, "gen": gen}
+
+    def _discard_quietly(self) -> None:
+        try:
+            if self.w is not None:
+                self.w.discard()
+        except Exception:  # noqa: BLE001, S110 - the error is reported already
+            pass
+
+    def _dispatch(self, msg: tuple) -> bool:
+        kind, w = msg[0], self.w
+        if kind == "configure":
+            self.cfg.update(msg[1])
+            self.w = DatasetWriter(self.cfg)
+            self.w.ring = Ring(*msg[2], create=False)
+            try:
+                os.unlink(msg[2][0])
+            except OSError:
+                pass
+        elif kind == "close":
+            if w is not None:
+                w.discard()
+            self._reply(("closed", None))
+            return False
+        elif w is None:
+            raise RuntimeError(f"writer got {kind!r} before it was configured")
+        elif kind == "frame":
+            self._frame(w, msg)
+        elif kind == "start":
+            self.failed = False
+            self.counters = {}
+            index = w.start(msg[1], msg[2] if len(msg) > 2 else 0)
+            self._reply(("started", index, w.ep.gen if w.ep else 0))
+        elif kind == "end" and w.ep is not None:  # None: the episode already ended (interrupted, or a failed write)
+            self.counters = msg[1]
+            result = w.end(self.counters, msg[2])
+            self._reply(("saved" if result.get("saved") else "discarded", result))
+        elif kind == "discard" and w.ep is not None:
+            index, gen = w.ep.index, w.ep.gen
+            w.discard()
+            self._reply(("discarded", {"episode_index": index, "reason": "discarded", "gen": gen}))
+        return True
+
+    def _frame(self, w: DatasetWriter, msg: tuple) -> None:
+        _, k, n, slot = msg[:4]
+        ring = w.ring
+        try:
+            if self.failed or w.ep is None:
+                return
+            if slot is None:
+                w.ep.image_drops += 1
+                w.frame(k, n, msg[4], msg[5], [None] * len(w.cameras))
+                return
+            assert ring is not None
+            missing = msg[4]
+            imgs = [None if (missing >> c) & 1 else ring.image(slot, c) for c in range(len(w.cameras))]
+            w.frame(k, n, ring.rowf(slot), ring.rowi(slot), imgs)
+        finally:
+            if slot is not None and ring is not None:
+                ring.consumed[0] = slot + 1
+
+
 def writer_main(conn_in: Any, conn_out: Any, cfg: dict[str, Any]) -> None:
     """The writer process's entry point."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the recording process, which ends episodes
     _lower_priority(cfg)
-    w: Any = DatasetWriter(cfg) if "features" in cfg else None
-    failed = False
-    counters: dict[str, Any] = {}
-    while True:
-        try:
-            msg = conn_in.recv()
-        except (EOFError, OSError):
-            # the recording process died: keep what arrived
-            if w is not None and w.ep is not None and not failed:
-                try:
-                    w.end({**counters, "interrupted": True}, cfg.get("min_frames", 1))
-                except BaseException:  # noqa: BLE001 - nobody left to tell
-                    w.discard()
-            break
-        kind = msg[0]
-        try:
-            if kind == "configure":
-                cfg.update(msg[1])
-                w = DatasetWriter(cfg)
-                w.ring = Ring(*msg[2], create=False)
-                try:
-                    os.unlink(msg[2][0])
-                except OSError:
-                    pass
-            elif w is None:
-                if kind == "close":
-                    conn_out.send(("closed", None))
+    server = WriterServer(conn_out, cfg)
+    try:
+        while True:
+            try:
+                msg = conn_in.recv()
+            except (EOFError, OSError):  # the recording process died
+                server.recording_process_gone()
+                break
+            try:
+                if not server.handle(msg):
                     break
-                raise RuntimeError(f"writer got {kind!r} before it was configured")
-            elif kind == "frame":
-                if failed or w.ep is None:
-                    if msg[3] is not None and w.ring is not None:
-                        w.ring.consumed[0] = msg[3] + 1
-                    continue
-                _, k, n, slot = msg[:4]
-                if slot is None:
-                    w.ep.image_drops += 1
-                    w.frame(k, n, msg[4], msg[5], [None] * len(w.cameras))
-                else:
-                    ring = w.ring
-                    assert ring is not None
-                    missing = msg[4]
-                    imgs = [None if (missing >> c) & 1 else ring.image(slot, c) for c in range(len(w.cameras))]
-                    w.frame(k, n, ring.rowf(slot), ring.rowi(slot), imgs)
-                    ring.consumed[0] = slot + 1
-            elif kind == "counters":
-                counters = msg[1]
-            elif kind == "start":
-                failed = False
-                counters = {}
-                index = w.start(msg[1])
-                conn_out.send(("started", index))
-            elif kind == "end":
-                counters = msg[1]
-                result = w.end(counters, msg[2])
-                conn_out.send(("saved" if result.get("saved") else "discarded", result))
-            elif kind == "discard":
-                index = w.ep.index if w.ep else None
-                w.discard()
-                conn_out.send(("discarded", {"episode_index": index, "reason": "discarded"}))
-            elif kind == "close":
-                w.discard()
-                conn_out.send(("closed", None))
+            except RecorderGone:
+                server.recording_process_gone()
                 break
-        except BaseException as exc:  # noqa: BLE001 - report, stop recording, keep serving
-            failed = True
-            try:
-                conn_out.send(("error", _describe(exc), traceback.format_exc(limit=3)))
-            except OSError:
-                break
-            try:
-                if w is not None:
-                    w.discard()
-            except BaseException:  # noqa: BLE001, S110 - the error is reported already
-                pass
-    if w is not None and w.ring is not None:
-        w.ring.close()
+    finally:
+        server.close()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,17 @@
-"""Fake devices for the dataset tests: a kinematic arm that follows its targets and a pattern camera."""
+"""Stand-in devices for ``xrtk bench record`` and the dataset tests: an arm, a control mode, a camera.
+
+Not an entry point (never offered in pipelines); register the module in a registry of your own::
+
+    reg.register(fakes, name="xrtk:lerobot-fakes", distribution="xrtk", version="0")
+
+gives robot ``fake-arm``, control mode ``follow`` and video source ``pattern``.
+"""
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from xrtk.hookspecs import Plugin, hookimpl
@@ -13,13 +21,13 @@ from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 @dataclass
 class ArmSettings:
-    joints: int = field(default=14, metadata={"min": 1})
+    joints: int = field(default=14, metadata={"doc": "number of joints (joint_0 ...)", "min": 1})
 
 
 class KinematicArm(RobotBackend):
-    """Joints jump to each command (velocity = the step over one tick)."""
+    """Joints jump to each command (velocity = the step over one tick); ``writes`` counts commands."""
 
-    def __init__(self, settings: ArmSettings, ctx=None):
+    def __init__(self, settings: ArmSettings, ctx: Any = None):
         n = settings.joints
         names = tuple(f"joint_{i}" for i in range(n))
         self._desc = RobotDescription("fake_arm", names, np.full(n, -3.0), np.full(n, 3.0), np.full(n, 100.0))
@@ -49,16 +57,16 @@ class FollowSettings:
 
 
 class FollowController(ControlMode):
-    """Every joint follows the right controller's x/y/z and the trigger (a stand-in for IK)."""
+    """Every joint follows the right controller's x/y/z and the trigger (a cheap stand-in for IK)."""
 
-    def __init__(self, settings: FollowSettings, ctx=None):
+    def __init__(self, settings: FollowSettings, ctx: Any = None):
         self.names = ctx.description.joint_names
 
     @property
-    def owned_joints(self):
+    def owned_joints(self) -> tuple[str, ...]:
         return self.names
 
-    def update(self, frame, state, command, dt):
+    def update(self, frame: Any, state: RobotState, command: RobotCommand, dt: float) -> None:
         if frame is None or frame.right is None:
             return
         p = frame.right.pose.position
@@ -74,51 +82,55 @@ class PatternSettings:
 
 
 class PatternCamera(VideoSource):
-    """A moving colour gradient at ``fps``; frame ``seq`` is encoded in the red level of its first row."""
+    """A moving colour pattern at ``fps``: 25 precomputed frames in turn, so the camera costs almost nothing.
 
-    def __init__(self, settings: PatternSettings, ctx=None):
+    Consecutive frames always differ, and no frame is a uniform colour.
+    """
+
+    FRAMES = 25
+
+    def __init__(self, settings: PatternSettings, ctx: Any = None):
         self.s = settings
-        self._seq = 0
-        self._t0 = 0
         h, w = settings.height, settings.width
         y, x = np.mgrid[0:h, 0:w]
-        self._base = np.stack([(x * 255 // max(1, w - 1)), (y * 255 // max(1, h - 1)), np.full_like(x, 128)],
-                              axis=-1).astype(np.uint8)
+        self._frames = [np.stack([(x + 7 * i) % 256, (y + 3 * i) % 256, ((x + y) // 2 + 11 * i) % 256],
+                                 -1).astype(np.uint8) for i in range(self.FRAMES)]
+        self._t0 = 0
+        self._seq = 0
 
     @property
-    def shape(self):
+    def shape(self) -> tuple[int, int]:
         return (self.s.height, self.s.width)
 
     @property
-    def fps(self):
+    def fps(self) -> float:
         return self.s.fps
 
-    def connect(self):
+    def connect(self) -> None:
         self._t0 = time.monotonic_ns()
 
-    def read(self, timeout=1.0):
+    def read(self, timeout: float = 1.0) -> VideoFrame | None:
         due = self._t0 + int(self._seq * 1e9 / self.s.fps)
         now = time.monotonic_ns()
-        if due > now:
+        if due > now:  # pace the frames like a camera
             if (due - now) / 1e9 > timeout:
                 time.sleep(timeout)
                 return None
             time.sleep((due - now) / 1e9)
-        img = np.roll(self._base, self._seq, axis=1)
         self._seq += 1
-        return VideoFrame(img, time.monotonic_ns(), self._seq)
+        return VideoFrame(self._frames[self._seq % self.FRAMES], time.monotonic_ns(), self._seq)
 
 
 @hookimpl
-def xrtk_robot_backends():
-    return [Plugin("fake-arm", KinematicArm, ArmSettings, "kinematic arm for dataset tests")]
+def xrtk_robot_backends() -> list[Plugin]:
+    return [Plugin("fake-arm", KinematicArm, ArmSettings, "kinematic arm (benchmarks and tests)")]
 
 
 @hookimpl
-def xrtk_control_modes():
+def xrtk_control_modes() -> list[Plugin]:
     return [Plugin("follow", FollowController, FollowSettings, "every joint follows the right controller")]
 
 
 @hookimpl
-def xrtk_video_sources():
-    return [Plugin("pattern", PatternCamera, PatternSettings, "moving gradient for dataset tests")]
+def xrtk_video_sources() -> list[Plugin]:
+    return [Plugin("pattern", PatternCamera, PatternSettings, "moving precomputed pattern (benchmarks and tests)")]
