@@ -15,7 +15,7 @@ from xrtk.types import BODY_JOINT_COUNT, HAND_JOINT_COUNT
 
 FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "xrobotoolkit"
 
-needs_fixtures = pytest.mark.skipif(not FIXTURES.is_dir(), reason="shared/fixtures/xrobotoolkit not present")
+needs_fixtures = pytest.mark.shared("fixtures/xrobotoolkit")
 
 POSE = "0.1,-0.2,0.3,0,0,0,1"
 
@@ -424,3 +424,197 @@ def test_every_bad_case_is_logged_once_per_kind(caplog):
             dec.decode_payload(wrap({"Head": {"pose": "NaN,0,0,0,0,0,1"}}))
     assert dec.bad.snapshot() == {"bad_quaternion": 5, "nonfinite": 5}
     assert len(caplog.records) == 2
+
+
+# ---- hostile values: plausibility limits, number grammar, nesting, bounds (issue 10) -----------
+
+
+def controllers(left: dict | None = None, right: dict | None = None) -> dict:
+    base = {"axisX": 0.0, "axisY": 0.0, "grip": 0.0, "trigger": 0.0, "pose": POSE}
+    return {"Controller": {"left": {**base, **(left or {})}, "right": {**base, **(right or {})}}}
+
+
+@pytest.mark.parametrize(
+    "number", ["\u0663", "\uff13", "3\u0660", " 3", "3 ", "3_0", "+3", "3.", ".5", "0x3"]
+)
+def test_numbers_outside_the_ascii_grammar_drop_their_section(number):
+    """Python's float() takes Arabic-Indic and full-width digits, spaces and underscores: a pose
+    string must match the JSON number grammar in ASCII (these once moved a target 4 m)."""
+    dec = TrackingDecoder()
+    obj = {"Head": {"pose": f"{number},0,0,0,0,0,1", "status": 3}, **controllers()}
+    f = dec.decode_payload(wrap(obj), 1).frame
+    assert f.head is None and f.left is not None and f.right is not None
+    assert dec.bad.get("bad_number") + dec.implausible.get("number") == 1
+
+
+def test_non_ascii_digits_are_counted_as_implausible_numbers(caplog):
+    dec = TrackingDecoder()
+    with caplog.at_level(logging.WARNING, "xrtk"):
+        for _ in range(3):
+            dec.decode_payload(wrap({"Head": {"pose": "\u0663,0,0,0,0,0,1"}}), 1)
+    assert dec.implausible.get("number") == 3 and dec.bad.get("bad_number") == 0
+    assert sum("ASCII" in r.getMessage() for r in caplog.records) == 1  # logged once
+
+
+@pytest.mark.parametrize(
+    "side,kind",
+    [
+        ({"grip": 1e300}, "grip"),
+        ({"grip": -0.5}, "grip"),
+        ({"trigger": 1.5}, "grip"),
+        ({"axisX": 1e300}, "axis"),
+        ({"axisY": -2.0}, "axis"),
+        ({"pose": "1e300,0,0,0,0,0,1"}, "position"),
+        ({"pose": "0,-40,0,0,0,0,1"}, "position"),
+    ],
+)
+def test_absurd_controller_values_drop_the_controller(side, kind):
+    dec = TrackingDecoder()
+    f = dec.decode_payload(wrap(controllers(left=side)), 1).frame
+    assert f.left is None and f.right is not None  # the IK clutch sees "not tracked", never grip 1e300
+    assert dec.implausible.snapshot() == {kind: 1}
+
+
+def test_analog_values_just_past_their_range_are_clipped_not_dropped():
+    dec = TrackingDecoder()
+    f = dec.decode_payload(wrap(controllers(left={"grip": 1.00001, "axisX": -1.00001})), 1).frame
+    assert f.left.grip == 1.0 and f.left.axis[0] == -1.0 and dec.implausible.snapshot() == {}
+
+
+def test_absurd_positions_in_every_section_are_dropped():
+    far = "0,0,1e300,0,0,0,1"
+    side = hand_side()
+    side["HandJointLocations"][7]["p"] = far
+    body = [{"p": POSE, "t": i, "va": "0,0,0,0,0,0", "wva": "0,0,0,0,0,0"} for i in range(24)]
+    body[3]["p"] = far
+    motion = [{"p": far, "va": "0,0,0,0,0,0", "wva": "0,0,0,0,0,0", "sn": "T1"}]
+    obj = {
+        "Head": {"pose": far},
+        "Hand": {"leftHand": side, "rightHand": hand_side()},
+        "Body": {"joints": body},
+        "Motion": {"joints": motion, "len": 1},
+        **controllers(),
+    }
+    dec = TrackingDecoder()
+    f = dec.decode_payload(wrap(obj), 1).frame
+    assert f.head is None and f.left_hand is None and f.body is None and f.trackers == {}
+    assert f.right_hand is not None and f.left is not None
+    assert dec.implausible.snapshot() == {"position": 4}
+
+
+def test_absurd_body_and_tracker_rates_and_hand_scalars():
+    body = [{"p": POSE, "t": i, "va": "0,0,0,0,0,0", "wva": "0,0,0,0,0,0"} for i in range(24)]
+    body[5]["wva"] = "0,0,1e300,0,0,0"
+    motion = [{"p": POSE, "va": "0,0,0,0,0,0", "wva": "0,0,0,-1e30,0,0", "sn": "T1"}]
+    big = hand_side()
+    big["scale"] = 1e300
+    wide = hand_side()
+    wide["HandJointLocations"][2]["r"] = 1e300
+    dec = TrackingDecoder()
+    obj = {
+        "Body": {"joints": body},
+        "Motion": {"joints": motion},
+        "Hand": {"leftHand": big, "rightHand": wide},
+    }
+    f = dec.decode_payload(wrap(obj), 1).frame
+    assert f.body is None and f.trackers == {} and f.left_hand is None and f.right_hand is None
+    assert dec.implausible.snapshot() == {"velocity": 2, "hand": 2}
+
+
+def test_timestamps_beyond_int64():
+    dec = TrackingDecoder()
+    assert dec.decode_payload(wrap({"timeStampNs": 2**63, **controllers()}), 1).kind == "bad"
+    assert dec.decode_payload(wrap({"predictTime": 1e300, **controllers()}), 1).kind == "bad"
+    body = [{"p": POSE, "t": 2**64 + i, "va": "0,0,0,0,0,0", "wva": "0,0,0,0,0,0"} for i in range(24)]
+    f = dec.decode_payload(wrap({"Body": {"joints": body}, **controllers()}), 1).frame
+    assert f.body is None and f.left is not None  # never clipped into a plausible-looking stamp
+    assert dec.implausible.snapshot() == {"timestamp": 3}
+    ok = dec.decode_payload(wrap({"timeStampNs": 2**63 - 1, **controllers()}), 1).frame
+    assert ok.device_stamp_ns == 2**63 - 1
+
+
+@pytest.mark.parametrize(
+    "obj",
+    [
+        {"Input": 2**63},
+        {"Head": {"pose": POSE, "status": -(2**63) - 1}},
+        {"Hand": {"leftHand": {**hand_side(), "isActive": 2**64}}},
+        {"Hand": {"leftHand": {**hand_side(), "count": 10**30}}},
+        {"Motion": {"joints": [], "len": 2**70}},
+    ],
+)
+def test_ints_beyond_int64_are_refused(obj):
+    dec = TrackingDecoder()
+    assert dec.decode_payload(wrap(obj), 1).kind == "bad"  # a dataset stores these as int64
+    assert dec.bad.get("json") == 1
+
+
+def test_a_teleport_beyond_max_speed_is_dropped_then_the_section_recovers():
+    dec = TrackingDecoder()
+    ms = 1_000_000
+    at = lambda x, t: wrap({"timeStampNs": 10**18 + t * ms, **controllers(left={"pose": f"{x},0,0,0,0,0,1"})})
+    assert dec.decode_payload(at(0.0, 0), 100 * ms).frame.left is not None
+    assert dec.decode_payload(at(0.02, 11), 111 * ms).frame.left is not None  # 1.8 m/s
+    f = dec.decode_payload(at(4.02, 22), 122 * ms).frame  # 4 m in 11 ms: 364 m/s
+    assert f is not None and f.left is None and f.right is not None
+    assert dec.decode_payload(at(0.03, 33), 133 * ms).frame.left is not None  # back: accepted
+    assert dec.implausible.snapshot() == {"speed": 1}
+
+
+def escaped_brackets(inner_value: str) -> bytes:
+    """An envelope whose value text holds ``inner_value`` with every bracket written as \\u005b/\\u005d."""
+    esc = inner_value.replace("[", "\\u005b").replace("]", "\\u005d")
+    return ('{"functionName":"Tracking","value":"{\\"extra\\":' + esc + '}"}').encode()
+
+
+def test_nesting_deeper_than_the_limit_is_refused_before_decoding():
+    dec = TrackingDecoder()
+    deep = "[" * 1000 + "]" * 1000
+    payloads = [
+        ('{"functionName":"Tracking","value":"x","extra":' + deep + "}").encode(),  # the envelope
+        wrap('{"Head":{"pose":"' + POSE + '"},"extra":' + deep + "}"),  # the inner string
+        escaped_brackets(deep),  # brackets the byte scan does not see
+        ("{" * 100000).encode(),  # never closed
+        ('{"functionName":"Other","value":' + deep + "}").encode(),
+    ]
+    for p in payloads:
+        assert dec.decode_payload(p, 1).kind == "bad"  # never RecursionError
+    assert dec.bad.snapshot() == {"nesting": 5}
+    assert dec.decode_payload(tracking_payload(full_frame()), 1).kind == "tracking"
+
+
+def test_nesting_limit_is_configurable_and_counts_only_real_depth():
+    dec = TrackingDecoder(max_depth=8)
+    assert dec.decode_payload(wrap({"Head": {"pose": POSE}, "x": [[[[1]]]]}), 1).kind == "tracking"
+    assert dec.decode_payload(wrap({"Head": {"pose": POSE}, "x": [[[[[[[[1]]]]]]]]}), 1).kind == "bad"
+    assert dec.bad.snapshot() == {"nesting": 1}
+    wide = {"Head": {"pose": POSE}, "x": [[1]] * 5000}  # many brackets, shallow
+    assert dec.decode_payload(wrap(wide), 1).kind == "tracking"
+
+
+def test_function_names_and_tracker_serials_are_bounded():
+    dec = TrackingDecoder()
+    for i in range(500):
+        dec.decode_payload(envelope(f"F{i}", "").encode())
+    assert len(dec.functions) <= 33 and sum(dec.functions.values()) == 500
+    dec.decode_payload(envelope("x" * 10000, "").encode())
+    assert all(len(k) <= 64 for k in dec.functions)
+    joints = [
+        {"p": POSE, "va": "0,0,0,0,0,0", "wva": "0,0,0,0,0,0", "sn": sn} for sn in ("ok", "y" * 65, "a\x00b")
+    ]
+    f = dec.decode_payload(wrap({"Motion": {"joints": joints}}), 1).frame
+    assert list(f.trackers) == ["ok"] and dec.bad.get("bad_string") == 3  # and the long function name
+
+
+def test_duplicate_keys_take_the_last_value():
+    text = '{"Head":{"pose":"9,9,9,0,0,0,1","pose":"' + POSE + '"},"Input":0,"Input":2}'
+    f = TrackingDecoder().decode_payload(wrap(text), 1).frame
+    assert np.allclose(f.head.pose.position, [0.1, -0.2, 0.3]) and f.input_mode == 2
+
+
+def test_nan_and_infinity_literals_in_json_are_refused():
+    dec = TrackingDecoder()
+    for text in ('{"Controller":{"left":{"grip":NaN}}}', '{"predictTime":Infinity}', '{"predictTime":1e999}'):
+        assert dec.decode_payload(wrap(text), 1).kind == "bad"
+    assert dec.decode_payload(b'{"functionName":"Tracking","value":NaN}').kind == "bad"
+    assert set(dec.bad.snapshot()) <= {"json", "envelope"}

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
@@ -14,25 +13,21 @@ def test_pico_pipeline_follows_a_loopback_headset():
     from xrtk.loop import ControlLoop
     from xrtk.pipeline import build_pipeline, load_pipeline
 
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    spec = load_pipeline("pico", [f"xr.port={port}", "xr.bind=127.0.0.1", "xr.discovery=false"])
+    spec = load_pipeline("pico", ["xr.port=0", "xr.bind=127.0.0.1", "xr.discovery=false"])
     pipe = build_pipeline(spec)
     op = SyntheticOperator(SyntheticSettings(engage_at_s=0.5, cycle_s=60.0, engaged_s=50.0))
     stop = threading.Event()
 
     def headset():
-        end = time.monotonic() + 10
-        while time.monotonic() < end and not stop.is_set():
-            try:
-                hs = HeadsetEmulator("127.0.0.1", port, serial="PIPE").connect()
-                break
-            except OSError:
-                time.sleep(0.05)
-        else:
+        # the loop connects the XR source when it starts: its port (ephemeral, bound) is known then
+        end = time.monotonic() + 30
+        while pipe.xr.port == 0 and not stop.is_set():
+            if time.monotonic() > end:
+                return
+            stop.wait(0.01)
+        if stop.is_set():
             return
+        hs = HeadsetEmulator("127.0.0.1", pipe.xr.port, serial="PIPE").connect()
         t0 = time.monotonic()
         try:
             while not stop.is_set():
@@ -40,21 +35,27 @@ def test_pico_pipeline_follows_a_loopback_headset():
                 f = op.frame_at(t)
                 f.predict_time_us, f.device_stamp_ns = t * 1e6, time.time_ns()
                 hs.send_tracking(tracking_payload(f, exact=False))
-                time.sleep(1 / 90)
+                stop.wait(1 / 90)  # pacing at the app's rate
         except OSError:
             pass
         hs.close()
 
     th = threading.Thread(target=headset, daemon=True)
     th.start()
+    arms = next(m for m in pipe.modes if hasattr(m, "arms")).arms
+    loop = ControlLoop(pipe)
+    # stop once both arms followed for 1.5 s of loop time, however long the machine takes to get there
+    loop.on_tick = lambda lp: all(a.engaged_s > 1.5 for a in arms.values()) and lp.stop("followed")
     try:
-        summary = ControlLoop(pipe).run(4.0)
+        summary = loop.run(120.0)
     finally:
         stop.set()
         th.join(5)
-    assert summary["stop_reason"] == "duration reached"
+    assert summary["stop_reason"] == "followed"
     for side in ("left", "right"):
         arm = summary["control_modes"]["arms"][side]
         assert arm["engaged_s"] > 1.0, arm
         assert arm["position_error_mm_mean"] < 10.0, arm
-    assert summary["xr"]["profile"] == "pico" and set(summary["xr"]["bad_input"]) <= {"superseded"}
+    xr = summary["xr"]
+    assert xr["profile"] == "pico" and set(xr["bad_input"]) <= {"superseded"} and xr["implausible"] == {}
+    assert xr["selected"] == "PIPE" and xr["ever_connected"]

@@ -1,18 +1,22 @@
 """A headset played on loopback against the pico/quest source: the spec's bytes, sessions, bad clients.
 
 Every server binds 127.0.0.1 port 0 with discovery off (settings given explicitly, never the
-user defaults of 0.0.0.0:63901 with broadcast on).
+user defaults of 0.0.0.0:63901 with broadcast on). Nothing here depends on how fast the machine
+is: timeouts run on an injected clock (:class:`FakeClock`) and waits are for conditions, with
+generous limits.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import socket
 import threading
 import time
 
 import numpy as np
 import pytest
+from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
 from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame, headset_frame
 from xrtk.devices.xrobotoolkit.encode import envelope, tracking_payload
 from xrtk.devices.xrobotoolkit.framing import CMD_CONTROL_JSON, CMD_STATE_JSON, HEAD_FROM_PC, FrameParser
@@ -35,12 +39,27 @@ def settings(**kw) -> ServerSettings:
     return from_dict(ServerSettings, base)
 
 
+class FakeClock:
+    """The server's monotonic clock, moved only by the test."""
+
+    def __init__(self, t: float = 1000.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> None:
+        self.t += dt
+
+
 @pytest.fixture
 def source():
     made = []
 
-    def make(cls=PicoSource, **kw):
+    def make(cls=PicoSource, clock=None, **kw):
         src = cls(settings(**kw), None)
+        if clock is not None:
+            src.server.clock = clock
         src.connect()
         made.append(src)
         return src
@@ -50,7 +69,17 @@ def source():
         s.close()
 
 
-def wait_for(pred, timeout: float = 3.0, step: float = 0.005):
+def timers_ran(src, rounds: int = 2) -> bool:
+    """Wait until the server thread has run its timers ``rounds`` more times (so a clock change was seen)."""
+    start = src.server.timer_rounds
+    return bool(wait_for(lambda: src.server.timer_rounds >= start + rounds))
+
+
+def identified(src, *serials: str) -> bool:
+    return bool(wait_for(lambda: {h["serial"] for h in src.health()["headsets"]} >= set(serials)))
+
+
+def wait_for(pred, timeout: float = 5.0, step: float = 0.005):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         v = pred()
@@ -111,7 +140,8 @@ def assert_same_frame(f, ref, tol: float = 1e-6) -> None:
         )
 
 
-def closed_by_server(sock: socket.socket, timeout: float = 3.0) -> bool:
+def closed_by_server(sock: socket.socket, timeout: float = 5.0) -> bool:
+    """For a raw socket (no reader thread of its own): whether the server closed it."""
     sock.settimeout(timeout)
     try:
         while True:
@@ -127,12 +157,16 @@ def closed_by_server(sock: socket.socket, timeout: float = 3.0) -> bool:
 # ---- the spec's byte sequences ----------------------------------------------------------------
 
 
-def test_latest_is_none_before_any_headset(source):
+def test_latest_is_none_before_any_headset_and_never_waits_for_the_server(source):
     src = source()
-    t0 = time.perf_counter()
-    assert src.latest() is None
-    assert time.perf_counter() - t0 < 0.1  # never blocks
-    assert src.age_s() == float("inf")
+    assert src.latest() is None and src.age_s() == float("inf")
+    assert src.health()["ever_connected"] is False
+    out = []
+    with src.server._driver_lock:  # the server thread's only lock: latest() must not need it
+        reader = threading.Thread(target=lambda: out.append(src.latest()))
+        reader.start()
+        reader.join(timeout=10)
+        assert not reader.is_alive() and out == [None]
 
 
 def test_spec_handshake_heartbeat_and_tracking_split_and_coalesced(source):
@@ -142,7 +176,7 @@ def test_spec_handshake_heartbeat_and_tracking_split_and_coalesced(source):
     s = raw_client(src.port)
     # handshake + heartbeat + the first half of a tracking frame in one write, the rest byte-split
     s.sendall(SPEC_CONNECT + SPEC_VERSION + SPEC_HEARTBEAT + track[:7000])
-    time.sleep(0.02)
+    assert identified(src, "TestDevice")  # the first write was read: the rest arrives in other reads
     for i in range(7000, len(track), 997):
         s.sendall(track[i : i + 997])
     f = wait_for(src.latest)
@@ -188,16 +222,25 @@ def test_quest_profile(source):
     assert f.source == "quest" and src.health()["profile"] == "quest"
 
 
-# ---- sessions: reconnects, several headsets, selection -----------------------------------------
+# ---- sessions: reconnects, several headsets, the sticky driving headset --------------------------
+
+
+def estop_frame(t: float = 1.0):
+    """A tracking frame with the left menu button (the default e-stop) and both grips pressed."""
+    f = full_frame(t)
+    f.left.menu = True
+    f.left.grip = f.right.grip = 1.0
+    return f
 
 
 def test_same_serial_reconnecting_replaces_its_old_socket(source):
     src = source()
     a = HeadsetEmulator("127.0.0.1", src.port, serial="PA01").connect()
+    a.send_tracking(full_frame())
     wait_for(lambda: src.health()["selected"] == "PA01")
     b = HeadsetEmulator("127.0.0.1", src.port, serial="PA01").connect()
     assert wait_for(lambda: src.health()["replaced"] == 1)
-    assert closed_by_server(a.sock)
+    assert a.wait_closed()
     b.send_tracking(full_frame())
     assert wait_for(src.latest) is not None
     assert [h["serial"] for h in src.health()["headsets"]] == ["PA01"]
@@ -205,26 +248,74 @@ def test_same_serial_reconnecting_replaces_its_old_socket(source):
     b.close()
 
 
-def test_several_headsets_first_is_selected_by_default(source):
+def test_the_first_headset_to_send_tracking_drives_and_others_never_do(source, caplog):
     src = source()
     with (
+        caplog.at_level(logging.INFO, "xrtk.xrobotoolkit"),
         HeadsetEmulator("127.0.0.1", src.port, serial="FIRST") as a,
         HeadsetEmulator("127.0.0.1", src.port, serial="SECOND") as b,
     ):
-        wait_for(
-            lambda: len(src.health()["headsets"]) == 2 and all(h["serial"] for h in src.health()["headsets"])
-        )
-        fa, fb = full_frame(1.0), full_frame(2.0)
+        assert (
+            identified(src, "FIRST", "SECOND") and src.health()["selected"] is None
+        )  # identifying is not enough
+        fb = full_frame(2.0)
         b.send_tracking(fb)
-        wait_for(lambda: src.server.latest("SECOND"))
-        a.send_tracking(fa)
-        f = wait_for(lambda: src.latest())
-        assert f.predict_time_us == fa.predict_time_us  # FIRST identified first
-        assert src.server.latest("SECOND").predict_time_us == fb.predict_time_us
+        assert wait_for(lambda: src.health()["selected"] == "SECOND")
+        a.send_tracking(estop_frame(1.0))
+        assert wait_for(lambda: src.server.latest("FIRST"))  # received, listed, never returned
+        assert src.latest().predict_time_us == fb.predict_time_us
+        hs = {h["serial"]: h for h in src.headsets()}
+        assert hs["SECOND"]["driving"] and not hs["FIRST"]["driving"]
+    assert sum("SECOND" in r.getMessage() and "drives" in r.getMessage() for r in caplog.records) == 1
 
 
-def test_headset_selected_by_serial(source):
+def test_driving_headset_gone_means_no_frames_until_it_comes_back(source):
+    """Fault 5: another headset that identified earlier never takes over (it latched the e-stop)."""
+    src = source()
+    other = HeadsetEmulator("127.0.0.1", src.port, serial="OTHER").connect()
+    assert identified(src, "OTHER")
+    a = HeadsetEmulator("127.0.0.1", src.port, serial="DRIVER").connect()
+    a.send_tracking(full_frame(1.0))
+    assert wait_for(lambda: src.health()["selected"] == "DRIVER" and src.latest() is not None)
+    other.send_tracking(estop_frame(2.0))
+    a.close()
+    assert wait_for(lambda: [h["serial"] for h in src.headsets()] == ["OTHER"])
+    other.send_tracking(estop_frame(3.0))
+    assert wait_for(lambda: src.server.latest("OTHER").predict_time_us == estop_frame(3.0).predict_time_us)
+    assert src.latest() is None and src.health()["selected"] == "DRIVER"  # the robot holds
+    back = HeadsetEmulator("127.0.0.1", src.port, serial="DRIVER").connect()
+    assert identified(src, "DRIVER") and src.latest() is None  # nothing old comes back
+    back.send_tracking(full_frame(4.0))
+    assert wait_for(
+        lambda: (f := src.latest()) is not None and f.predict_time_us == full_frame(4.0).predict_time_us
+    )
+    back.close()
+    other.close()
+
+
+def test_release_lets_the_next_headset_to_send_tracking_drive(source, caplog):
+    src = source()
+    assert src.release_headset() is None  # nothing drives yet
+    with (
+        caplog.at_level(logging.INFO, "xrtk.xrobotoolkit"),
+        HeadsetEmulator("127.0.0.1", src.port, serial="A") as a,
+        HeadsetEmulator("127.0.0.1", src.port, serial="B") as b,
+    ):
+        a.send_tracking(full_frame(1.0))
+        assert wait_for(lambda: src.health()["selected"] == "A")
+        assert src.release_headset() == "A"
+        assert src.latest() is None and src.health()["selected"] is None
+        b.send_tracking(full_frame(2.0))
+        assert wait_for(lambda: src.health()["selected"] == "B")
+        a.send_tracking(full_frame(3.0))
+        assert wait_for(lambda: src.server.latest("A").predict_time_us == full_frame(3.0).predict_time_us)
+        assert src.latest().predict_time_us == full_frame(2.0).predict_time_us
+    assert any("released headset A" in r.getMessage() for r in caplog.records)
+
+
+def test_headset_pinned_by_serial(source):
     src = source(serial="SECOND")
+    assert src.health()["selected"] == "SECOND" and src.health()["pinned"]
     with (
         HeadsetEmulator("127.0.0.1", src.port, serial="FIRST") as a,
         HeadsetEmulator("127.0.0.1", src.port, serial="SECOND") as b,
@@ -232,17 +323,42 @@ def test_headset_selected_by_serial(source):
         a.send_tracking(full_frame(1.0))
         wait_for(lambda: src.server.latest("FIRST"))
         assert src.latest() is None
+        assert src.release_headset() is None and src.health()["selected"] == "SECOND"  # pinned: no release
         b.send_tracking(full_frame(2.0))
         assert wait_for(src.latest).predict_time_us == full_frame(2.0).predict_time_us
 
 
-def test_re_identification_with_the_enterprise_serial(source):
+def test_re_identification_with_the_enterprise_serial_keeps_driving(source):
     src = source()
     with HeadsetEmulator("127.0.0.1", src.port, serial="TestDevice") as hs:
-        wait_for(lambda: src.health()["selected"] == "TestDevice")
+        hs.send_tracking(full_frame())
+        assert wait_for(lambda: src.health()["selected"] == "TestDevice")
         hs.serial = "PA9410MGJ6070001"
         hs.handshake()
         assert wait_for(lambda: src.health()["selected"] == "PA9410MGJ6070001")
+        hs.send_tracking(full_frame(2.0))
+        assert wait_for(
+            lambda: (f := src.latest()) is not None and f.predict_time_us == full_frame(2.0).predict_time_us
+        )
+
+
+def test_waiting_for_a_headset_is_logged_until_one_identifies(source, caplog):
+    clock = FakeClock()
+    with caplog.at_level(logging.INFO, "xrtk.xrobotoolkit"):
+        src = source(clock=clock, waiting_log_interval_s=5.0)
+        waiting = lambda: [r for r in caplog.records if "waiting for a headset" in r.getMessage()]
+        assert len(waiting()) == 1 and f"127.0.0.1:{src.port}" in waiting()[0].getMessage()
+        assert "xrtk doctor" in waiting()[0].getMessage()
+        clock.advance(4.9)
+        assert timers_ran(src) and len(waiting()) == 1
+        clock.advance(0.2)
+        assert wait_for(lambda: len(waiting()) == 2)
+        clock.advance(5.1)
+        assert wait_for(lambda: len(waiting()) == 3)
+        with HeadsetEmulator("127.0.0.1", src.port, serial="HERE"):
+            assert wait_for(lambda: src.health()["ever_connected"])
+            clock.advance(60.0)
+            assert timers_ran(src) and len(waiting()) == 3  # never again once a headset identified
 
 
 # ---- security: allowlists and the connection cap ----------------------------------------------
@@ -251,7 +367,7 @@ def test_re_identification_with_the_enterprise_serial(source):
 def test_serial_allowlist(source):
     src = source(allow_serials=["GOOD"])
     with HeadsetEmulator("127.0.0.1", src.port, serial="EVIL") as evil:
-        assert closed_by_server(evil.sock)
+        assert evil.wait_closed()
     assert src.health()["bad_input"]["not_allowed"] == 1
     with HeadsetEmulator("127.0.0.1", src.port, serial="GOOD") as good:
         good.send_tracking(full_frame())
@@ -319,24 +435,41 @@ def test_ten_headsets_at_once_all_served(source):
 
 
 def test_client_that_connects_and_sends_nothing_is_closed(source):
-    src = source(identify_timeout_s=0.2)
+    clock = FakeClock()
+    src = source(clock=clock, identify_timeout_s=10.0)
     s = raw_client(src.port)
-    assert closed_by_server(s, timeout=3.0)
+    assert wait_for(lambda: src.server.accepted == 1)
+    clock.advance(9.9)
+    assert timers_ran(src) and len(src.server._conns) == 1
+    clock.advance(0.2)
+    assert closed_by_server(s)
     s.close()
     assert src.health()["bad_input"]["ident_timeout"] == 1 and src.health()["headsets"] == []
 
 
+def frames_in(src, serial: str) -> int:
+    return next((h["frames"] for h in src.headsets() if h["serial"] == serial), -1)
+
+
 def test_headset_that_stops_sending_heartbeats_is_dropped(source):
-    src = source(heartbeat_timeout_s=0.3)
+    clock = FakeClock()
+    src = source(clock=clock, heartbeat_timeout_s=25.0)
     with HeadsetEmulator("127.0.0.1", src.port, serial="HB") as hs:
-        for _ in range(4):  # heartbeats keep it alive past the timeout
+        assert wait_for(lambda: frames_in(src, "HB") == 2)  # identification and version
+        for k in range(4):  # a heartbeat every 10 s keeps it alive well past the timeout
+            clock.advance(10.0)
             hs.heartbeat()
-            time.sleep(0.1)
+            assert wait_for(lambda k=k: frames_in(src, "HB") == 3 + k)
+            assert timers_ran(src)
         assert [h["serial"] for h in src.health()["headsets"]] == ["HB"]
         hs.send_tracking(full_frame())  # tracking alone does not count as a heartbeat
-        assert closed_by_server(hs.sock, timeout=3.0)
+        assert wait_for(src.latest) is not None
+        clock.advance(24.9)
+        assert timers_ran(src) and not hs.peer_closed.is_set()
+        clock.advance(0.2)
+        assert hs.wait_closed()
     assert src.health()["bad_input"]["heartbeat_timeout"] == 1
-    assert src.latest() is not None  # the last frame stays readable; its age grows
+    assert src.latest() is None and src.health()["selected"] == "HB"  # gone: the robot holds
 
 
 def test_junk_wrong_tail_and_oversize_on_the_wire(source):
@@ -358,7 +491,7 @@ def test_truncated_frame_at_disconnect(source):
     src = source()
     s = raw_client(src.port)
     s.sendall(SPEC_CONNECT + tracking_frame_bytes()[:5000])
-    wait_for(lambda: src.health()["selected"])
+    assert identified(src, "TestDevice")
     s.close()
     assert wait_for(lambda: src.health()["bad_input"].get("truncated") == 1)
     assert src.latest() is None
@@ -395,11 +528,10 @@ def test_flood_of_2000_frames_per_second(source):
         t0 = time.monotonic()
         for k in range(2000):
             hs.send(frames[k % 2])
-            if k % 100 == 99:  # pace to 2,000/s
+            if k % 100 == 99:  # pace to at most 2,000/s (a slower machine just takes longer)
                 delay = t0 + (k + 1) / 2000 - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-        assert time.monotonic() - t0 < 5.0
         last = full_frame(9.0)
         hs.send_tracking(last)
         f = wait_for(
@@ -426,19 +558,25 @@ def test_flood_of_2000_frames_per_second(source):
 
 
 def test_time_test_rtt_is_measured(source):
-    src = source(rtt_interval_s=0.05)
-    with HeadsetEmulator("127.0.0.1", src.port, serial="RTT") as hs:
+    clock = FakeClock()
+    src = source(clock=clock, rtt_interval_s=1.0)
+    with HeadsetEmulator("127.0.0.1", src.port, serial="RTT", answer_time_test=False) as hs:
         probe = hs.wait_received(lambda fr: b"timeTest" in fr.payload)
         assert probe is not None and probe.cmd == CMD_CONTROL_JSON
         assert json.loads(probe.payload) == {"functionName": "timeTest", "value": ""}
+        clock.advance(0.025)
+        hs.send(headset_frame(CMD_STATE_JSON, b"timeTest"))  # the app's bare answer
         h = wait_for(lambda: (x := src.health()["headsets"]) and x[0]["rtt_ms"] is not None and x[0])
-        assert h and 0 < h["rtt_ms"] < 1000
+        assert h["rtt_ms"] == pytest.approx(25.0)
+        clock.advance(1.0)  # the next probe is due
+        assert hs.wait_received(lambda fr: b"timeTest" in fr.payload and fr is not probe) is not None
 
 
 def test_send_control_json(source):
     src = source()
     with HeadsetEmulator("127.0.0.1", src.port, serial="CTL") as hs:
-        wait_for(lambda: src.health()["selected"] == "CTL")
+        hs.send_tracking(full_frame())
+        assert wait_for(lambda: src.health()["selected"] == "CTL")
         src.send_control("RequestVRCamera", json.dumps({"on": 1, "port": 12345}))
         fr = hs.wait_received(lambda fr: b"RequestVRCamera" in fr.payload)
         assert fr is not None and fr.cmd == 0x5F
@@ -452,7 +590,7 @@ def test_send_control_json(source):
 
 
 def test_pc_frames_are_what_the_headset_parser_expects(source):
-    src = source(rtt_interval_s=0.05)
+    src = source(clock=FakeClock(), rtt_interval_s=1.0)  # the first probe goes out at once
     s = raw_client(src.port)
     s.sendall(SPEC_CONNECT)
     s.settimeout(2.0)
@@ -476,7 +614,7 @@ def test_port_in_use_is_a_clear_error(source):
 def test_discovery_announcement_aimed_at_loopback():
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
-    rx.settimeout(3.0)
+    rx.settimeout(10.0)
     port = rx.getsockname()[1]
     src = PicoSource(
         settings(
@@ -496,23 +634,86 @@ def test_discovery_announcement_aimed_at_loopback():
     assert data[6 : 6 + n] == b"127.0.0.1" and len(data) == n + 15 and data2[1] == 0x7E
 
 
-def test_an_exception_while_handling_one_headset_does_not_stop_the_server(source):
+def test_an_exception_decoding_one_frame_drops_that_frame_only(source, monkeypatch, caplog):
+    """Any exception while handling a frame: that frame is dropped, counted, logged once with its
+    traceback; the headset stays connected and keeps driving."""
+    src = source()
+    real = TrackingDecoder.decode_payload
+
+    def explode(self, payload, recv_ns=0):
+        if b"BOOM" in payload:
+            raise RuntimeError("decoder bug")
+        return real(self, payload, recv_ns)
+
+    monkeypatch.setattr(TrackingDecoder, "decode_payload", explode)
+    boom = headset_frame(CMD_STATE_JSON, envelope("BOOM", ""))
+    with caplog.at_level(logging.WARNING, "xrtk.xrobotoolkit"), HeadsetEmulator("127.0.0.1", src.port) as hs:
+        hs.send_tracking(full_frame(1.0))
+        assert wait_for(src.latest) is not None
+        for _ in range(3):
+            hs.send(boom)
+        hs.send_tracking(full_frame(2.0))
+        assert wait_for(lambda: src.latest().predict_time_us == full_frame(2.0).predict_time_us)
+        assert src.health()["bad_input"]["internal_error"] == 3 and not hs.peer_closed.is_set()
+        assert src.server.running and src.health()["disconnects"] == 0
+    logged = [r for r in caplog.records if "decoder bug" in r.getMessage()]
+    assert len(logged) == 1 and logged[0].exc_info is not None
+
+
+def test_a_consumer_callback_raising_does_not_cost_the_headset(source):
     src = source()
     calls = []
 
     def explode(serial, frame):
         calls.append(serial)
-        if serial == "BOOM":
-            raise RuntimeError("consumer bug")
+        raise RuntimeError("consumer bug")
 
     src.server.on_frame = explode
     with HeadsetEmulator("127.0.0.1", src.port, serial="BOOM") as a:
-        a.send_tracking(full_frame())
-        assert closed_by_server(a.sock)
-    assert src.health()["bad_input"]["internal_error"] == 1 and src.server.running
-    with HeadsetEmulator("127.0.0.1", src.port, serial="FINE") as b:
-        b.send_tracking(full_frame())
-        assert wait_for(lambda: src.server.latest("FINE")) is not None
+        a.send_tracking(full_frame(1.0))
+        assert wait_for(lambda: len(calls) == 1)
+        a.send_tracking(full_frame(2.0))
+        assert wait_for(lambda: len(calls) == 2)
+        assert not a.peer_closed.is_set() and src.health()["bad_input"]["internal_error"] == 2
+
+
+def test_deeply_nested_json_does_not_cut_the_headset_off(source):
+    """Fault 4: nesting 1000 deep raised RecursionError in the decoder; the server called it a bug
+    and disconnected the headset."""
+    src = source()
+    deep = "[" * 1000 + "]" * 1000
+    bad = [
+        ('{"functionName":"Tracking","value":"x","extra":' + deep + "}").encode(),
+        envelope("Tracking", '{"extra":' + deep + "}").encode(),
+        (
+            '{"functionName":"Tracking","value":"{\\"x\\":'
+            + deep.replace("[", "\\u005b").replace("]", "\\u005d")
+            + '}"}'
+        ).encode(),
+        ("{" * 200000).encode(),
+    ]
+    with HeadsetEmulator("127.0.0.1", src.port, serial="DEEP") as hs:
+        hs.send_tracking(full_frame(1.0))
+        assert wait_for(src.latest) is not None
+        for k, p in enumerate(bad, 1):  # one at a time: tracking frames in one read supersede each other
+            hs.send(headset_frame(CMD_STATE_JSON, p))
+            assert wait_for(lambda k=k: src.health()["bad_input"].get("nesting") == k)
+        hs.send_tracking(full_frame(2.0))
+        assert wait_for(lambda: src.latest().predict_time_us == full_frame(2.0).predict_time_us)
+        assert not hs.peer_closed.is_set() and src.health()["selected"] == "DEEP"
+    bad_input = src.health()["bad_input"]
+    assert bad_input["nesting"] == 4 and "internal_error" not in bad_input
+
+
+def test_implausible_values_are_counted_in_health(source):
+    src = source()
+    f = full_frame(1.0)
+    f.left.grip = 1e300
+    with HeadsetEmulator("127.0.0.1", src.port) as hs:
+        hs.send_tracking(f)
+        g = wait_for(src.latest)
+        assert g.left is None and g.right is not None
+    assert src.health()["implausible"] == {"grip": 1}
 
 
 def test_close_is_idempotent_and_safe_before_connect():

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import logging
-import threading
+
+from xrtk.plausibility import KindCounter
 
 log = logging.getLogger("xrtk.xrobotoolkit")
 
@@ -19,6 +20,9 @@ KINDS: dict[str, str] = {
     "envelope": "function envelopes without a string functionName and a string value (e.g. value an object)",
     "bad_number": "pose or velocity strings that are not 7 (6) comma-separated numbers",
     "nonfinite": "NaN or Inf in a pose or velocity",
+    "nesting": "payloads whose JSON nests deeper than max_json_depth (dropped before decoding)",
+    "bad_string": "strings out of bounds: tracker serials, function names, app versions (over 64 "
+    "characters or not printable)",
     "bad_quaternion": "non-unit quaternions (section dropped)",
     "untracked": "sections whose quaternion is all zeros: the headset does not track them (section dropped)",
     "joint_count": "hands without 26 joints, bodies without 24, motion len beyond its joints (section dropped)",
@@ -28,7 +32,8 @@ KINDS: dict[str, str] = {
     "ident_timeout": "connections closed because they did not identify in time",
     "heartbeat_timeout": "headsets dropped after heartbeat_timeout_s without a 0x23 heartbeat (tracking alone does not count)",
     "superseded": "tracking frames not decoded because a newer one arrived in the same read (latest-value)",
-    "internal_error": "exceptions inside xrtk while handling a headset (that socket is closed; a bug: please report)",
+    "internal_error": "exceptions inside xrtk while handling one frame (that frame is dropped, the "
+    "headset stays connected; a bug: please report)",
     "send_failed": "frames to a headset that could not be written (socket full or closed)",
 }
 
@@ -36,35 +41,8 @@ KINDS: dict[str, str] = {
 QUIET = frozenset({"superseded", "untracked"})
 
 
-class BadInput:
-    """Thread-safe counters by kind; the first occurrence of each kind is logged with its detail."""
+class BadInput(KindCounter):
+    """Bad-input counters of the headset link (kinds: :data:`KINDS`), each kind logged once."""
 
     def __init__(self, logger: logging.Logger | None = None, prefix: str = "xrobotoolkit"):
-        self.counts: dict[str, int] = {}
-        self._lock = threading.Lock()
-        self.log = logger or log
-        self.prefix = prefix
-
-    def add(self, kind: str, detail: str = "", n: int = 1) -> None:
-        if n <= 0:
-            return
-        with self._lock:
-            first = kind not in self.counts
-            self.counts[kind] = self.counts.get(kind, 0) + n
-        if first:
-            level = logging.INFO if kind in QUIET else logging.WARNING
-            what = KINDS.get(kind, kind)
-            self.log.log(
-                level,
-                "%s: %s%s (logged once; further ones are only counted)",
-                self.prefix,
-                what,
-                f": {detail}" if detail else "",
-            )
-
-    def get(self, kind: str) -> int:
-        return self.counts.get(kind, 0)
-
-    def snapshot(self) -> dict[str, int]:
-        with self._lock:
-            return dict(sorted(self.counts.items()))
+        super().__init__(KINDS, logger or log, prefix, QUIET)

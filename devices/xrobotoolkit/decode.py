@@ -25,8 +25,10 @@ numbers are not parsed again (a copy of the previous arrays is used).
 from __future__ import annotations
 
 import math
+import re
 import struct
 from dataclasses import dataclass
+from typing import Annotated
 
 import msgspec
 import numpy as np
@@ -37,6 +39,17 @@ except ImportError:  # pragma: no cover - msgspec alone is enough
     _orjson = None
 
 from xrtk.devices.xrobotoolkit.badinput import BadInput
+from xrtk.plausibility import (
+    AXIS_RANGE,
+    GRIP_RANGE,
+    INT64_MAX,
+    INT64_MIN,
+    PREDICT_US_MAX,
+    KindCounter,
+    PlausibilityChecker,
+    PlausibilityLimits,
+)
+from xrtk.plausibility import KINDS as IMPLAUSIBLE_KINDS
 from xrtk.types import (
     BODY_JOINT_COUNT,
     HAND_JOINT_COUNT,
@@ -52,6 +65,9 @@ from xrtk.types import (
 
 # ---- typed schema of the tracking object (field names = the app's keys) -------------------------
 
+#: an integer that fits int64 (datasets store these as int64; msgspec alone takes any size)
+Int64 = Annotated[int, msgspec.Meta(ge=INT64_MIN, le=INT64_MAX)]
+
 
 class _HandJoint(msgspec.Struct, gc=False):
     p: str = ""
@@ -60,8 +76,8 @@ class _HandJoint(msgspec.Struct, gc=False):
 
 
 class _HandSide(msgspec.Struct, gc=False):
-    isActive: int = 0
-    count: int = -1
+    isActive: Int64 = 0
+    count: Int64 = -1
     scale: float = 1.0
     HandJointLocations: list[_HandJoint] = []
 
@@ -90,7 +106,7 @@ class _Controller(msgspec.Struct, gc=False):
 
 class _Head(msgspec.Struct, gc=False):
     pose: str = ""
-    status: int = 0
+    status: Int64 = 0
 
 
 class _BodyJoint(msgspec.Struct, gc=False):
@@ -113,7 +129,7 @@ class _MotionJoint(msgspec.Struct, gc=False):
 
 class _Motion(msgspec.Struct, gc=False):
     joints: list[_MotionJoint] = []
-    len: int = -1
+    len: Int64 = -1
 
 
 class _AppState(msgspec.Struct, gc=False):
@@ -133,8 +149,8 @@ class TrackingObject(msgspec.Struct, gc=False):
     Hand: _HandT | None = None
     Body: _BodyT | None = None
     Motion: _MotionT | None = None
-    timeStampNs: int = 0
-    Input: int = 1
+    timeStampNs: int = 0  # range checked by the plausibility checker ("timestamp")
+    Input: Int64 = 1
 
 
 class _Envelope(msgspec.Struct, gc=False):
@@ -167,6 +183,8 @@ if _orjson is not None:
     def _loads_floats(text: str) -> list:
         if "u" in text or "a" in text:  # true / false / null would pass orjson (and true packs as 1.0)
             raise ValueError("not a number")
+        if " " in text or "\t" in text or "\n" in text or "\r" in text:  # JSON takes, the grammar does not
+            raise ValueError("whitespace")
         return _orjson.loads(text)
 else:  # pragma: no cover
     _loads_floats = _FLAT.decode
@@ -201,37 +219,104 @@ def _numbers(poses: list[str], vecs: list[str]) -> tuple[np.ndarray, np.ndarray,
     return a[: 8 * n].reshape(n, 8)[:, :7], a[8 * n :].reshape(m, 7)[:, :6], a
 
 
-def _int64s(values: list[int]) -> np.ndarray:
+#: the JSON number grammar, ASCII digits only: what the batch decode accepts, and all the app writes
+_NUMBER = re.compile(r"-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?")
+_NONFINITE_WORDS = frozenset({"nan", "inf", "infinity"})  # C# writes NaN, Infinity, -Infinity
+
+
+def _token_kind(token: str) -> str:
+    """Why a token that is not a JSON number is refused: "nonfinite", "number" (Python's float()
+    would take it: non-ASCII digits, spaces, underscores, "+1", ".5") or "bad_number"."""
+    if token.lstrip("+-").lower() in _NONFINITE_WORDS:
+        return "nonfinite"
     try:
-        return np.array(values, dtype=np.int64)
-    except OverflowError:  # beyond int64: clip rather than fail
-        return np.array([max(-(2**63), min(2**63 - 1, v)) for v in values], dtype=np.int64)
+        float(token)
+    except ValueError:
+        return "bad_number"
+    return "number"
 
 
 def _parse_one(text: str, width: int) -> tuple[list[float] | None, str]:
-    """Slow path: one string; returns (values, "") or (None, kind)."""
-    try:
-        vals = [float(x) for x in text.split(",")]
-    except ValueError:
+    """Slow path: one string; returns (values, "") or (None, kind). Only the ASCII JSON number
+    grammar is taken: never float()'s Unicode digits."""
+    tokens = text.split(",")
+    if len(tokens) != width:
         return None, "bad_number"
-    if len(vals) != width:
-        return None, "bad_number"
+    for tok in tokens:
+        if _NUMBER.fullmatch(tok) is None:
+            return None, _token_kind(tok)
+    vals = [float(x) for x in tokens]
     if not all(math.isfinite(v) for v in vals):
-        return None, "nonfinite"
+        return None, "nonfinite"  # 1e400
     return vals, ""
+
+
+_DROP_NON_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+_BRACKETS_TO_PARENS = bytes.maketrans(b"[]{}", b"()()")
+
+
+def nesting_within(data: bytes | str, limit: int) -> bool:
+    """Whether the brackets of JSON text ``data`` nest at most ``limit`` deep (about; see below).
+
+    A byte scan, not a parse (~7 us for a 16 kB packet): brackets inside strings count as well.
+    Matched pairs are removed innermost first, ``limit`` rounds at most; a pair left after that
+    nests deeper than ``limit``; unmatched opening brackets (a text never closed) count once each,
+    so an accepted text nests at most 2 * ``limit`` deep. Brackets hidden in strings (``"]"``) can
+    make a deeper text look shallower: the decoders' own recursion guard is the backstop for that.
+    """
+    b = data.encode("utf-8", "surrogatepass") if isinstance(data, str) else bytes(data)
+    s = b.translate(_BRACKETS_TO_PARENS, _DROP_NON_BRACKETS)
+    if len(s) <= limit:
+        return True
+    for _ in range(limit):
+        t = s.replace(b"()", b"")
+        if len(t) == len(s):
+            break
+        s = t
+    else:
+        if b"()" in s:
+            return False
+    return s.count(b"(") <= limit
+
+
+#: at most this many distinct function names are counted by name (the rest under OTHER_FUNCTIONS)
+MAX_FUNCTIONS = 32
+OTHER_FUNCTIONS = "(other)"
+MAX_NAME = 64  # characters of a function name or tracker serial
+DEFAULT_MAX_DEPTH = 32
+
+
+def bounded_name(text: str) -> bool:
+    """A function name, serial or version string we keep: 1-64 printable ASCII characters."""
+    return 0 < len(text) <= MAX_NAME and text.isascii() and text.isprintable()
 
 
 class TrackingDecoder:
     """Decodes one headset's tracking messages (it keeps the previous hands to spot stale data).
 
     ``quat_tolerance`` is the allowed | |q| - 1 |; ``source`` is written into each frame.
-    Bad input is counted in ``bad`` (a :class:`BadInput`, shared with the connection's parser).
+    Bad input is counted in ``bad`` (a :class:`BadInput`, shared with the connection's parser);
+    values outside ``limits`` in ``implausible`` (a :class:`~xrtk.plausibility.KindCounter`, shared
+    by the server's connections); JSON nested deeper than ``max_depth`` is refused before decoding.
     """
 
-    def __init__(self, bad: BadInput | None = None, source: str = "pico", quat_tolerance: float = 0.02):
+    def __init__(
+        self,
+        bad: BadInput | None = None,
+        source: str = "pico",
+        quat_tolerance: float = 0.02,
+        limits: PlausibilityLimits | None = None,
+        implausible: KindCounter | None = None,
+        max_depth: int = DEFAULT_MAX_DEPTH,
+    ):
         self.bad = bad if bad is not None else BadInput()
+        if implausible is None:
+            implausible = KindCounter(IMPLAUSIBLE_KINDS, self.bad.log, f"{self.bad.prefix}: implausible")
+        self.implausible = implausible
+        self.checker = PlausibilityChecker(limits, implausible)
         self.source = source
         self.quat_tolerance = float(quat_tolerance)
+        self.max_depth = int(max_depth)
         self.seq = 0
         self._lo2 = max(0.0, 1.0 - self.quat_tolerance) ** 2
         self._hi2 = (1.0 + self.quat_tolerance) ** 2
@@ -240,17 +325,32 @@ class TrackingDecoder:
         self._prev_hand_poses: dict[str, np.ndarray] = {}
         self.functions: dict[str, int] = {}
 
+    def _count_function(self, name: str) -> None:
+        if name not in self.functions and (len(self.functions) >= MAX_FUNCTIONS or not bounded_name(name)):
+            if not bounded_name(name):
+                self.bad.add("bad_string", f"function name {name[:40]!r}")
+            name = OTHER_FUNCTIONS
+        self.functions[name] = self.functions.get(name, 0) + 1
+
+    def _too_deep(self, text: bytes | str, what: str) -> bool:
+        if nesting_within(text, self.max_depth):
+            return False
+        self.bad.add("nesting", f"{what} nests deeper than {self.max_depth}")
+        return True
+
     # -- payload level -------------------------------------------------------------------------
     def decode_payload(self, payload: bytes, recv_ns: int = 0) -> Message:
         """A 0x6D payload: the Tracking envelope, another function message or the bare ``timeTest``."""
         if payload == TIME_TEST:
             return Message("timeTest")
+        if self._too_deep(payload, "payload"):  # the envelope and the inner text's literal brackets
+            return Message("bad")
         try:
             text = payload.decode("utf-8")
         except UnicodeDecodeError as exc:
             self.bad.add("utf8", str(exc))
             return Message("bad")
-        if _orjson is not None:
+        if _orjson is not None:  # orjson refuses nesting beyond 1024 by itself (no recursion error)
             try:
                 env = _orjson.loads(text)
             except _orjson.JSONDecodeError as exc:
@@ -269,15 +369,15 @@ class TrackingDecoder:
                 return self._bad_envelope(text, exc)
             name, value = e.functionName, e.value
         if name != "Tracking":
-            self.functions[name] = self.functions.get(name, 0) + 1
+            self._count_function(name)
             return Message("function", function=name, value=value)
-        frame = self.decode_tracking(value, recv_ns)
+        frame = self._decode_tracking(value, recv_ns)
         return Message("tracking", frame) if frame is not None else Message("bad")
 
     def _bad_envelope(self, text: str, exc: Exception) -> Message:
         try:
             obj = _ANY.decode(text)
-        except msgspec.DecodeError:
+        except (msgspec.DecodeError, RecursionError):
             self.bad.add("json", f"payload is not JSON ({exc}): {text[:60]!r}")
             return Message("bad")
         if isinstance(obj, dict) and isinstance(obj.get("functionName"), str) and "value" in obj:
@@ -291,15 +391,24 @@ class TrackingDecoder:
     # -- tracking object -----------------------------------------------------------------------
     def decode_tracking(self, text: str | bytes, recv_ns: int = 0) -> XRFrame | None:
         """The inner tracking object (also one line of a headset Data Collection file)."""
+        if self._too_deep(text, "tracking object"):
+            return None
+        return self._decode_tracking(text, recv_ns)
+
+    def _decode_tracking(self, text: str | bytes, recv_ns: int) -> XRFrame | None:
         try:
             t = _TRACKING.decode(text)
         except (msgspec.DecodeError, msgspec.ValidationError) as exc:
             self.bad.add("json", f"tracking object: {exc}")
             return None
+        except RecursionError:  # deep nesting hidden from the scan by brackets inside strings
+            self.bad.add("nesting", "tracking object nests too deep for the decoder")
+            return None
         return self.build(t, recv_ns)
 
-    def build(self, t: TrackingObject, recv_ns: int = 0) -> XRFrame:
-        """Validate and convert a decoded tracking object (see the module docstring for the rules)."""
+    def build(self, t: TrackingObject, recv_ns: int = 0) -> XRFrame | None:
+        """Validate and convert a decoded tracking object (see the module docstring for the rules);
+        None when the frame as a whole is implausible (timestamps beyond int64)."""
         bad = self.bad
         poses: list[str] = []  # pose strings, in section order
         vecs: list[str] = []  # velocity strings
@@ -340,10 +449,13 @@ class TrackingDecoder:
                 flags += [j.s for j in jl]
                 radii += [j.r for j in jl]
         body = t.Body
+        body_t = None
         if body is not None:
             jb = body.joints
             if len(jb) != BODY_JOINT_COUNT:
                 bad.add("joint_count", f"body: {len(jb)} joints")
+                body = None
+            elif (body_t := self._body_stamps(jb)) is None:
                 body = None
             else:
                 sections.append(
@@ -360,7 +472,10 @@ class TrackingDecoder:
                 bad.add("joint_count", f"motion: len {n} but {len(mj)} joints")
                 n = len(mj)
             motion = mj[:n]  # entries past len are stale (the app's array never shrinks)
-            for i, j in enumerate(motion):
+            for j in motion:
+                if j.sn and not bounded_name(j.sn):
+                    bad.add("bad_string", f"tracker serial {j.sn[:40]!r}")
+                    continue
                 sections.append((_TRACKER, j.sn, len(poses), 1, len(vecs), 2))
                 poses.append(j.p)
                 vecs.append(j.va)
@@ -488,11 +603,44 @@ class TrackingDecoder:
                     lin[:, 3:],
                     ang[:, :3],
                     ang[:, 3:],
-                    _int64s([j.t for j in body.joints]),
+                    body_t,
                 )  # type: ignore[union-attr]
             else:  # a motion tracker: va = linear + angular velocity, wva = linear + angular acceleration
                 frame.trackers[name] = TrackerState(name, Pose(pos[ps], quat[ps]), V[vs], V[vs + 1])
-        return frame
+        out = self.checker.check(frame, self._in_range(t, P, V, (cl, cr), hands, radii))
+        for side, _hs, _strs in hands:  # the stale-hand cache holds accepted hands only
+            if out is None or out.hand(side) is None:
+                self._prev_hand_text.pop(side, None)
+        return out
+
+    def _body_stamps(self, joints: list[_BodyJoint]) -> np.ndarray | None:
+        try:
+            return np.array([j.t for j in joints], dtype=np.int64)
+        except OverflowError:
+            self.implausible.add("timestamp", "body joint stamp beyond int64 (body dropped)")
+            return None
+
+    def _in_range(self, t: TrackingObject, P, V, controllers, hands, radii: list[float]) -> bool:
+        """Every number of the packet strictly within the plausibility limits, tested on the batch
+        arrays at once (a sufficient test: when False, the checker's per-section test decides)."""
+        lim = self.checker.limits
+        if not (INT64_MIN <= t.timeStampNs <= INT64_MAX and abs(t.predictTime) <= PREDICT_US_MAX):
+            return False
+        if len(P):
+            pos = P[:, :3]
+            if not np.einsum("ij,ij->i", pos, pos).max() <= lim.max_radius_m**2:
+                return False
+        if len(V) and not max(V.max(), -V.min()) <= lim.max_rate:
+            return False
+        (g0, g1), (a0, a1) = GRIP_RANGE, AXIS_RANGE
+        for c in controllers:
+            if c is not None and not (
+                g0 <= c.grip <= g1 and g0 <= c.trigger <= g1 and a0 <= c.axisX <= a1 and a0 <= c.axisY <= a1
+            ):
+                return False
+        if radii and not (min(radii) >= 0.0 and max(radii) <= lim.max_joint_radius_m):
+            return False
+        return all(lim.min_hand_scale <= hs.scale <= lim.max_hand_scale for _side, hs, _strs in hands)
 
     def _slow_numbers(self, poses: list[str], vecs: list[str], sections: list, dropped: set[str]):
         """Parse string by string; sections with a bad string are dropped (their rows filled with identity)."""
@@ -506,7 +654,7 @@ class TrackingDecoder:
                 vals, why = _parse_one(s, 7)
                 if vals is None:
                     ok = False
-                    self.bad.add(why, f"{label}: {s[:80]!r}")
+                    self._bad_number(why, label, s)
                     break
                 rows_p.append(vals)
             rows_v = []
@@ -515,7 +663,7 @@ class TrackingDecoder:
                     vals, why = _parse_one(s, 6)
                     if vals is None:
                         ok = False
-                        self.bad.add(why, f"{label}: {s[:80]!r}")
+                        self._bad_number(why, label, s)
                         break
                     rows_v.append(vals)
             if not ok:
@@ -525,6 +673,9 @@ class TrackingDecoder:
             p_rows.extend(rows_p)
             v_rows.extend(rows_v)
         return np.array(p_rows, dtype=float).reshape(-1, 7), np.array(v_rows, dtype=float).reshape(-1, 6)
+
+    def _bad_number(self, why: str, label: str, text: str) -> None:
+        (self.implausible if why == "number" else self.bad).add(why, f"{label}: {text[:80]!r}")
 
     def _check_quaternions(
         self, P: np.ndarray, n2: np.ndarray, sections: list, SR: np.ndarray | None, dropped: set[str]

@@ -3,6 +3,10 @@
 It connects like the app (0x19 ``"<SN>|-1"`` then 0x6C ``"<SN>|1.0|<version>"``), sends 0x23
 heartbeats and 0x6D tracking frames stamped in Unix milliseconds, and, like the app's receive
 thread, answers any 0x5F frame containing ``timeTest`` with a bare ``timeTest`` 0x6D frame.
+
+Its reader thread owns the socket it was started with (never ``self.sock``, which ``close()``
+clears); ``close()`` shuts the socket down, joins the reader, and only then closes it, so the
+reader never touches a closed descriptor. ``wait_closed()`` waits for the server to close the link.
 """
 
 from __future__ import annotations
@@ -80,15 +84,19 @@ class HeadsetEmulator:
         self.sock: socket.socket | None = None
         self.received: list[Frame] = []
         self._lock = threading.Lock()
+        self._got = threading.Condition()
         self._reader: threading.Thread | None = None
         self._closed = threading.Event()
+        self.peer_closed = threading.Event()  # set when the server closed the connection
 
     def connect(self, handshake: bool = True) -> HeadsetEmulator:
         s = socket.create_connection((self.host, self.port), timeout=5.0)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        s.settimeout(5.0)  # sendall; the reader blocks in recv until data, EOF or shutdown
         self.sock = s
         self._closed.clear()
-        self._reader = threading.Thread(target=self._read, daemon=True, name="headset-emulator")
+        self.peer_closed.clear()
+        self._reader = threading.Thread(target=self._read, args=(s,), daemon=True, name="headset-emulator")
         self._reader.start()
         if handshake:
             self.handshake()
@@ -108,51 +116,66 @@ class HeadsetEmulator:
         self.send(headset_frame(CMD_STATE_JSON, bytes(payload)))
 
     def send(self, data: bytes) -> None:
-        assert self.sock is not None, "not connected"
-        with self._lock:
-            self.sock.sendall(data)
-
-    def _read(self) -> None:
-        parser = FrameParser(head=HEAD_FROM_PC, known_commands=None, max_payload=1 << 20)
         sock = self.sock
-        assert sock is not None
-        sock.settimeout(0.2)
+        if sock is None:
+            raise OSError("headset emulator: not connected")
+        with self._lock:
+            sock.sendall(data)
+
+    def _read(self, sock: socket.socket) -> None:
+        parser = FrameParser(head=HEAD_FROM_PC, known_commands=None, max_payload=1 << 20)
         while not self._closed.is_set():
             try:
                 data = sock.recv(65536)
             except TimeoutError:
                 continue
             except OSError:
-                return
+                break
             if not data:
-                return
+                break
             for fr in parser.feed(data):
-                self.received.append(fr)
+                with self._got:
+                    self.received.append(fr)
+                    self._got.notify_all()
                 if self.answer_time_test and b"timeTest" in fr.payload:
                     try:
-                        self.send(headset_frame(CMD_STATE_JSON, b"timeTest"))
+                        with self._lock:
+                            sock.sendall(headset_frame(CMD_STATE_JSON, b"timeTest"))
                     except OSError:
-                        return
+                        break
+        if not self._closed.is_set():
+            self.peer_closed.set()
 
     def wait_received(self, predicate, timeout: float = 2.0) -> Frame | None:
+        """The first received frame matching ``predicate``, waiting up to ``timeout`` s (None then)."""
         end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for fr in list(self.received):
-                if predicate(fr):
-                    return fr
-            time.sleep(0.005)
-        return None
+        with self._got:
+            while True:
+                for fr in self.received:
+                    if predicate(fr):
+                        return fr
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                self._got.wait(left)
+
+    def wait_closed(self, timeout: float = 5.0) -> bool:
+        """Whether the server closed the connection within ``timeout`` s."""
+        return self.peer_closed.wait(timeout)
 
     def close(self) -> None:
         self._closed.set()
-        if self.sock is not None:
+        sock, self.sock = self.sock, None
+        if sock is not None:
             try:
-                self.sock.close()
+                sock.shutdown(socket.SHUT_RDWR)  # wakes the reader; the descriptor stays valid
             except OSError:
                 pass
         if self._reader is not None:
-            self._reader.join(timeout=1.0)
-        self.sock = None
+            self._reader.join(timeout=5.0)
+            self._reader = None
+        if sock is not None:
+            sock.close()
 
     def __enter__(self) -> HeadsetEmulator:  # noqa: PYI034
         return self.connect()

@@ -3,10 +3,16 @@
 One background thread owns every socket (a ``selectors`` loop): it accepts headsets, reassembles
 frames, identifies each socket by its first 0x19, tracks 0x23 heartbeats, decodes tracking into
 XRFrames and publishes the newest one per headset (latest-value: readers never block and never
-see a queue). Several headsets may be connected; one is *selected* (``serial`` in the settings,
-else the first to identify that is still connected). The same serial connecting again replaces its
-old socket. The thread also sends the periodic ``timeTest`` probe (link RTT), 0x5F control JSON
-queued by other threads, and the UDP discovery announcements.
+see a queue). Several headsets may be connected; one *drives* the session, and the choice is
+sticky: ``serial`` in the settings pins it, else the first headset to send a tracking frame drives
+(trust on first use) until :meth:`HeadsetServer.release` (or a restart). While the driving headset
+is away, ``latest()`` is None; the other headsets are listed but never drive. The same serial
+connecting again replaces its old socket. The thread also sends the periodic ``timeTest`` probe
+(link RTT), 0x5F control JSON queued by other threads, the UDP discovery announcements, and logs
+"waiting for a headset" every ``waiting_log_interval_s`` until one has identified.
+
+One bad frame never costs a headset its connection: an exception while handling a frame drops
+that frame (counted as ``internal_error``, logged once with its traceback).
 
 Security: the stock app cannot authenticate. Limit exposure with ``bind`` (e.g. a USB/adb or a
 dedicated Wi-Fi interface), ``allow_addresses`` (IPs or CIDR networks), ``allow_serials`` and
@@ -17,6 +23,7 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import re
 import selectors
 import socket
 import threading
@@ -26,7 +33,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from xrtk.devices.xrobotoolkit.badinput import BadInput
-from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
+from xrtk.devices.xrobotoolkit.decode import DEFAULT_MAX_DEPTH, TrackingDecoder, bounded_name
 from xrtk.devices.xrobotoolkit.discovery import DISCOVERY_PORT, TCP_PORT, Announcer
 from xrtk.devices.xrobotoolkit.encode import envelope
 from xrtk.devices.xrobotoolkit.framing import (
@@ -43,6 +50,8 @@ from xrtk.devices.xrobotoolkit.framing import (
     encode_frame,
 )
 from xrtk.errors import DeviceError
+from xrtk.plausibility import KINDS as IMPLAUSIBLE_KINDS
+from xrtk.plausibility import KindCounter, PlausibilityLimits
 from xrtk.types import XRFrame
 
 log = logging.getLogger("xrtk.xrobotoolkit")
@@ -72,7 +81,11 @@ class ServerSettings:
         },
     )
     serial: str = field(
-        default="", metadata={"doc": "headset serial to use when several connect (empty: the first)"}
+        default="",
+        metadata={
+            "doc": "the only headset serial that drives this session (empty: the first to send tracking, "
+            "until released)"
+        },
     )
     allow_serials: list[str] = field(
         default_factory=list, metadata={"doc": "only these headset serials are accepted (empty: any)"}
@@ -140,6 +153,22 @@ class ServerSettings:
             "min": 0.0,
         },
     )
+    max_json_depth: int = field(
+        default=DEFAULT_MAX_DEPTH,
+        metadata={
+            "doc": "payloads whose JSON brackets nest deeper are dropped before decoding (the app nests 6)",
+            "min": 8,
+            "max": 256,
+        },
+    )
+    waiting_log_interval_s: float = field(
+        default=5.0,
+        metadata={"doc": "repeat 'waiting for a headset' this often until one identifies", "min": 0.1},
+    )
+    limits: PlausibilityLimits = field(
+        default_factory=PlausibilityLimits,
+        metadata={"doc": "plausibility limits on decoded values (docs/xr-protocol.md)"},
+    )
 
     def __post_init__(self) -> None:
         for a in self.allow_addresses:
@@ -185,11 +214,11 @@ class _Rates:
 
     __slots__ = ("counts", "last", "rates", "t_last")
 
-    def __init__(self) -> None:
+    def __init__(self, now: float) -> None:
         self.counts = dict.fromkeys(SECTIONS, 0)
         self.last = dict(self.counts)
         self.rates = dict.fromkeys(SECTIONS, 0.0)
-        self.t_last = time.monotonic()
+        self.t_last = now
 
     def add(self, frame: XRFrame) -> None:
         c = self.counts
@@ -219,28 +248,37 @@ class _Rates:
 
 
 class Connection:
-    """One headset socket and what is known about it."""
+    """One headset socket and what is known about it. ``now`` is the server clock at accept."""
 
     def __init__(
-        self, sock: socket.socket, addr: tuple[str, int], settings: ServerSettings, bad: BadInput, source: str
+        self,
+        sock: socket.socket,
+        addr: tuple[str, int],
+        settings: ServerSettings,
+        bad: BadInput,
+        implausible: KindCounter,
+        source: str,
+        now: float,
     ):
         self.sock = sock
         self.addr = addr
         self.parser = FrameParser(settings.max_frame_bytes)
-        self.decoder = TrackingDecoder(bad, source, settings.quat_tolerance)
+        self.decoder = TrackingDecoder(
+            bad, source, settings.quat_tolerance, settings.limits, implausible, settings.max_json_depth
+        )
         self.serial: str | None = None
         self.status = -1
         self.app_version = ""
-        self.accepted = time.monotonic()
+        self.accepted = now
         self.identified_at = 0.0
         self.last_heartbeat = 0.0
-        self.last_rx = self.accepted
+        self.last_rx = now
         self.frames_in = 0
         self.tracking = 0
         self.latest: XRFrame | None = None
         self.last_custom: bytes = b""
         self.outbuf = bytearray()
-        self.rates = _Rates()
+        self.rates = _Rates(now)
         self.rtt_sent = 0.0
         self.rtt_ms: float | None = None
         self.rtt_min_ms: float | None = None
@@ -253,25 +291,15 @@ class Connection:
         self.rtt_lost = 0
         self.closed = False
 
-    def info(self, now: float) -> dict[str, Any]:
+    def who(self) -> str:
+        return f"{self.serial or 'unidentified socket'} ({self.addr[0]}:{self.addr[1]})"
+
+    def info(self, now: float, driving: bool) -> dict[str, Any]:
         f = self.latest
         age = None if f is None else round((time.monotonic_ns() - f.recv_ns) / 1e9, 4)
-        buttons = {}
-        if f is not None:
-            for side in ("left", "right"):
-                c = f.controller(side)
-                if c is not None:
-                    buttons[side] = {
-                        "grip": round(c.grip, 2),
-                        "trigger": round(c.trigger, 2),
-                        "primary": c.primary,
-                        "secondary": c.secondary,
-                        "menu": c.menu,
-                        "axis_click": c.axis_click,
-                        "axis": [round(float(c.axis[0]), 2), round(float(c.axis[1]), 2)],
-                    }
         return {
             "serial": self.serial,
+            "driving": driving,
             "address": f"{self.addr[0]}:{self.addr[1]}",
             "app_version": self.app_version,
             "connected_s": round(now - self.accepted, 1),
@@ -284,17 +312,39 @@ class Connection:
             "rtt_min_ms": self.rtt_min_ms,
             "rtt_max_ms": self.rtt_max_ms,
             "input_mode": f.input_mode if f is not None else None,
-            "buttons": buttons,
+            "buttons": {} if f is None else _buttons(f),
             "functions": dict(self.decoder.functions),
         }
+
+
+def _buttons(f: XRFrame) -> dict[str, Any]:
+    out = {}
+    for side in ("left", "right"):
+        c = f.controller(side)
+        if c is not None:
+            out[side] = {
+                "grip": round(c.grip, 2),
+                "trigger": round(c.trigger, 2),
+                "primary": c.primary,
+                "secondary": c.secondary,
+                "menu": c.menu,
+                "axis_click": c.axis_click,
+                "axis": [round(float(c.axis[0]), 2), round(float(c.axis[1]), 2)],
+            }
+    return out
+
+
+_STATUS = re.compile(r"-?[0-9]{1,18}")  # the identification's status field, ASCII digits only
 
 
 class HeadsetServer:
     """Listens for XRoboToolkit headsets. ``start()`` binds and starts the thread; ``stop()`` ends both.
 
     ``on_frame(serial, frame)`` and ``on_raw(serial, frame: Frame, recv_ns)`` are optional callbacks
-    run in the server thread (keep them short): the first after each published XRFrame, the second
-    for every frame received from an identified headset (``xrtk xr record`` uses it).
+    run in the server thread (keep them short): the first after each published XRFrame of any
+    headset (driving or not), the second for every frame received from an identified headset
+    (``xrtk xr record`` uses it). ``clock`` (seconds, monotonic) times identification, heartbeats,
+    RTT, rates and the waiting message; tests replace it. ``timer_rounds`` counts the timer passes.
     """
 
     def __init__(
@@ -304,16 +354,20 @@ class HeadsetServer:
         bad: BadInput | None = None,
         on_frame: Callable[[str, XRFrame], None] | None = None,
         on_raw: Callable[[str, Frame, int], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ):
         self.settings = settings
         self.profile = profile
         self.bad = bad or BadInput(prefix=f"{profile.name} source")
+        self.implausible = KindCounter(IMPLAUSIBLE_KINDS, log, f"{profile.name} source: implausible values")
         self.on_frame = on_frame
         self.on_raw = on_raw
+        self.clock = clock
         self._nets = [ipaddress.ip_network(a, strict=False) for a in settings.allow_addresses]
         self._conns: dict[int, Connection] = {}  # by fileno
         self._by_serial: dict[str, Connection] = {}
-        self._order: list[str] = []  # serials in order of identification
+        self._driver: str | None = settings.serial or None  # sticky: changed only by release()
+        self._driver_lock = threading.RLock()  # RLock: release() may run in a signal handler
         self._sel: selectors.BaseSelector | None = None
         self._lsock: socket.socket | None = None
         self._wake_r: socket.socket | None = None
@@ -324,13 +378,15 @@ class HeadsetServer:
         self._outq_lock = threading.Lock()
         self._announcer: Announcer | None = None
         self._next_announce = 0.0
-        self._last_frames: dict[str, XRFrame] = {}
+        self._next_waiting = 0.0
         self.port = 0
         self.accepted = 0
         self.refused = 0
         self.replaced = 0
         self.disconnects = 0
         self.started = 0.0
+        self.ever_connected = False
+        self.timer_rounds = 0
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -363,11 +419,7 @@ class HeadsetServer:
             except OSError as exc:
                 log.warning("%s: discovery disabled: %s", self.profile.name, exc)
         self._stop.clear()
-        self.started = time.monotonic()
-        self._thread = threading.Thread(
-            target=self._run, name=f"xrtk-{self.profile.name}-server", daemon=True
-        )
-        self._thread.start()
+        self.started = self.clock()
         log.info(
             "%s: listening on %s:%d%s",
             self.profile.name,
@@ -375,6 +427,11 @@ class HeadsetServer:
             self.port,
             " (discovery on)" if self._announcer else "",
         )
+        self._log_waiting(self.started)
+        self._thread = threading.Thread(
+            target=self._run, name=f"xrtk-{self.profile.name}-server", daemon=True
+        )
+        self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
@@ -402,28 +459,43 @@ class HeadsetServer:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
-    # -- what readers use (any thread) -----------------------------------------------------------
+    # -- what readers use (any thread; none of these wait for the server thread) ----------------
     def selected_serial(self) -> str | None:
-        want = self.settings.serial
-        if want:
-            return want if want in self._by_serial or want in self._last_frames else None
-        for sn in list(self._order):
-            if sn in self._by_serial:
-                return sn
-        return self._order[0] if self._order else None
+        """The serial of the headset that drives this session (connected or not), or None."""
+        return self._driver
 
     def latest(self, serial: str | None = None) -> XRFrame | None:
-        sn = serial or self.selected_serial()
-        if sn is None:
+        """The newest frame of the driving headset (or of ``serial``) while it is connected, else None."""
+        sn = serial or self._driver
+        conn = self._by_serial.get(sn) if sn else None
+        return None if conn is None else conn.latest
+
+    def release(self) -> str | None:
+        """Let go of the driving headset: the next headset to send a tracking frame drives.
+
+        Returns the released serial; None when nothing drove, or when ``serial`` pins the headset
+        in the settings (a pinned headset cannot be released).
+        """
+        if self.settings.serial:
+            log.info(
+                "%s: release ignored: serial %s is pinned in the settings", self.profile.name, self._driver
+            )
             return None
-        return self._last_frames.get(sn)
+        with self._driver_lock:
+            sn, self._driver = self._driver, None
+        if sn is not None:
+            log.info(
+                "%s: released headset %s; the next headset to send tracking drives", self.profile.name, sn
+            )
+        return sn
 
     def headsets(self) -> list[dict[str, Any]]:
-        now = time.monotonic()
-        return [c.info(now) for c in list(self._conns.values())]
+        now = self.clock()
+        driver = self._driver
+        return [c.info(now, c.serial is not None and c.serial == driver) for c in list(self._conns.values())]
 
     def send_control(self, function_name: str, value: str = "", serial: str | None = None) -> None:
-        """Queue a 0x5F control JSON ``{"functionName":..,"value":..}`` for a headset (default: the selected one).
+        """Queue a 0x5F control JSON ``{"functionName":..,"value":..}`` for a headset (default: the driving one).
 
         ``value`` must be a string (the app re-parses it as JSON). Raises ValueError if the frame
         would exceed what the headset can receive (64497 bytes).
@@ -441,13 +513,16 @@ class HeadsetServer:
         return {
             "profile": self.profile.name,
             "listen": f"{self.settings.bind}:{self.port}",
-            "selected": self.selected_serial(),
+            "selected": self._driver,
+            "pinned": bool(self.settings.serial),
+            "ever_connected": self.ever_connected,
             "headsets": self.headsets(),
             "accepted": self.accepted,
             "refused": self.refused,
             "replaced": self.replaced,
             "disconnects": self.disconnects,
             "bad_input": self.bad.snapshot(),
+            "implausible": self.implausible.snapshot(),
             "discovery": None
             if self._announcer is None
             else {
@@ -475,35 +550,40 @@ class HeadsetServer:
                 events = sel.select(timeout=0.05)
             except (OSError, ValueError):
                 break
-            for key, _mask in events:
+            for key, mask in events:
                 if key.data == "listen":
                     self._accept()
                 elif key.data == "wake":
-                    try:
-                        while self._wake_r is not None and self._wake_r.recv(4096):
-                            pass
-                    except OSError:
-                        pass
+                    self._drain_wake()
                 else:
-                    conn = key.data
-                    try:
-                        if _mask & selectors.EVENT_READ:
-                            self._read(conn)
-                        if _mask & selectors.EVENT_WRITE and not conn.closed:
-                            self._flush(conn)
-                    except Exception as exc:
-                        self.bad.add("internal_error", f"{type(exc).__name__}: {exc}")
-                        log.debug("%s: error handling %s", self.profile.name, conn.addr, exc_info=True)
-                        self._close(conn, f"internal error: {type(exc).__name__}: {exc}")
+                    self._serve(key.data, mask)
             try:
                 self._drain_outq()
-                now = time.monotonic()
-                if now >= next_timer:
-                    self._timers(now)
-                    next_timer = now + 0.05
-            except Exception as exc:
-                self.bad.add("internal_error", f"{type(exc).__name__}: {exc}")
-                log.debug("%s: timer error", self.profile.name, exc_info=True)
+                tick = time.monotonic()  # the cadence is real time; what the timers measure is self.clock
+                if tick >= next_timer:
+                    self._timers(self.clock())
+                    next_timer = tick + 0.05
+            except Exception as exc:  # noqa: BLE001 - the timers must keep running
+                self.bad.add("internal_error", f"timers: {type(exc).__name__}: {exc}", exc_info=exc)
+
+    def _drain_wake(self) -> None:
+        try:
+            while self._wake_r is not None and self._wake_r.recv(4096):
+                pass
+        except OSError:
+            pass
+
+    def _serve(self, conn: Connection, mask: int) -> None:
+        try:
+            if mask & selectors.EVENT_READ:
+                self._read(conn)
+            if mask & selectors.EVENT_WRITE and not conn.closed:
+                self._flush(conn)
+        except Exception as exc:  # noqa: BLE001 - not a frame's fault (those are guarded one by one)
+            self.bad.add(
+                "internal_error", f"socket of {conn.who()}: {type(exc).__name__}: {exc}", exc_info=exc
+            )
+            self._close(conn, f"internal error in the link code: {type(exc).__name__}: {exc}")
 
     def _accept(self) -> None:
         assert self._lsock is not None
@@ -526,7 +606,9 @@ class HeadsetServer:
                 continue
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn = Connection(sock, addr, self.settings, self.bad, self.profile.name)
+            conn = Connection(
+                sock, addr, self.settings, self.bad, self.implausible, self.profile.name, self.clock()
+            )
             self._conns[sock.fileno()] = conn
             assert self._sel is not None
             self._sel.register(sock, selectors.EVENT_READ, conn)
@@ -555,7 +637,7 @@ class HeadsetServer:
         if pc.junk_bytes != conn.seen_junk or pc.bad_tail + pc.oversize + pc.unknown_cmd != conn.seen_bad:
             self._parser_counts(conn)
         if frames:
-            conn.last_rx = time.monotonic()
+            conn.last_rx = self.clock()
             self._handle(conn, frames, recv_ns)
         if closed and not conn.closed:
             self._close(conn, "closed by peer")
@@ -570,27 +652,44 @@ class HeadsetServer:
             if conn.closed:
                 return
             conn.frames_in += 1
-            cmd = fr.cmd
-            if cmd in IDENTIFYING_COMMANDS:
-                self._identify(conn, fr)
-                continue
-            if conn.serial is None:
-                self.bad.add("before_identification", f"cmd 0x{cmd:02X} from {conn.addr[0]}")
-                continue
-            if self.on_raw is not None:
-                self.on_raw(conn.serial, fr, recv_ns)
-            if cmd == CMD_HEARTBEAT:
-                conn.last_heartbeat = time.monotonic()
-            elif cmd == CMD_VERSION:
-                parts = fr.payload.decode("utf-8", "replace").split("|")
-                conn.app_version = parts[2] if len(parts) > 2 else (parts[-1] if parts else "")
-            elif cmd == CMD_STATE_JSON:
-                if i < last_tracking and fr.payload.startswith(_TRACKING_PREFIX):
-                    self.bad.add("superseded", f"{conn.serial}")
-                    continue
-                self._state_json(conn, fr, recv_ns)
-            elif cmd == CMD_CUSTOM_TO_PC:
-                conn.last_custom = fr.payload
+            try:
+                self._frame(conn, fr, i < last_tracking, recv_ns)
+            except Exception as exc:  # noqa: BLE001 - one bad frame is dropped; the headset stays
+                self.bad.add(
+                    "internal_error",
+                    f"cmd 0x{fr.cmd:02X} from {conn.who()}: {type(exc).__name__}: {exc}",
+                    exc_info=exc,
+                )
+
+    def _frame(self, conn: Connection, fr: Frame, superseded: bool, recv_ns: int) -> None:
+        cmd = fr.cmd
+        if cmd in IDENTIFYING_COMMANDS:
+            self._identify(conn, fr)
+            return
+        if conn.serial is None:
+            self.bad.add("before_identification", f"cmd 0x{cmd:02X} from {conn.addr[0]}")
+            return
+        if self.on_raw is not None:
+            self.on_raw(conn.serial, fr, recv_ns)
+        if cmd == CMD_HEARTBEAT:
+            conn.last_heartbeat = self.clock()
+        elif cmd == CMD_VERSION:
+            self._version(conn, fr)
+        elif cmd == CMD_STATE_JSON:
+            if superseded and fr.payload.startswith(_TRACKING_PREFIX):
+                self.bad.add("superseded", f"{conn.serial}")
+                return
+            self._state_json(conn, fr, recv_ns)
+        elif cmd == CMD_CUSTOM_TO_PC:
+            conn.last_custom = fr.payload
+
+    def _version(self, conn: Connection, fr: Frame) -> None:
+        parts = fr.payload.decode("utf-8", "replace").split("|")
+        version = parts[2] if len(parts) > 2 else (parts[-1] if parts else "")
+        if bounded_name(version):
+            conn.app_version = version
+        else:
+            self.bad.add("bad_string", f"app version {version[:40]!r} from {conn.who()}")
 
     def _parser_counts(self, conn: Connection) -> None:
         pc = conn.parser
@@ -609,7 +708,7 @@ class HeadsetServer:
         text = fr.payload.decode("utf-8", "replace")
         sn, _, status = text.partition("|")
         sn = sn.strip()
-        if not sn or len(sn) > 64 or not sn.isprintable():
+        if not bounded_name(sn):
             self.bad.add("json", f"identification without a usable serial: {text[:40]!r}")
             self._close(conn, "bad identification")
             return
@@ -618,10 +717,7 @@ class HeadsetServer:
             self.refused += 1
             self._close(conn, f"serial {sn!r} not in allow_serials")
             return
-        try:
-            conn.status = int(status) if status else -1
-        except ValueError:
-            conn.status = -1
+        conn.status = int(status) if _STATUS.fullmatch(status) else -1
         if conn.serial == sn:
             return
         old = self._by_serial.get(sn)
@@ -632,61 +728,98 @@ class HeadsetServer:
             )
             self._close(old, "replaced by a new connection of the same serial")
         if conn.serial is not None:  # the app re-identifies when the enterprise serial arrives
-            log.info("%s: %s now identifies as %s", self.profile.name, conn.serial, sn)
-            self._by_serial.pop(conn.serial, None)
+            self._rekey(conn.serial, sn)
         conn.serial = sn
-        conn.identified_at = time.monotonic()
+        conn.identified_at = self.clock()
         self._by_serial[sn] = conn
-        if sn not in self._order:
-            self._order.append(sn)
+        self.ever_connected = True
         log.info("%s: headset %s identified (%s:%d)", self.profile.name, sn, *conn.addr)
+
+    def _rekey(self, old: str, new: str) -> None:
+        log.info("%s: %s now identifies as %s", self.profile.name, old, new)
+        self._by_serial.pop(old, None)
+        with self._driver_lock:
+            if self._driver == old and not self.settings.serial:
+                self._driver = new  # the same headset (same socket) keeps driving
+
+    def _take_the_drive(self, conn: Connection) -> None:
+        """Trust on first use: with nobody driving, the headset whose tracking frame this is drives."""
+        with self._driver_lock:
+            if self._driver is not None:
+                return
+            self._driver = conn.serial
+        log.info(
+            "%s: headset %s (%s:%d) drives this session (until released or restarted; other headsets "
+            "are listed but never drive)",
+            self.profile.name,
+            conn.serial,
+            *conn.addr,
+        )
 
     def _state_json(self, conn: Connection, fr: Frame, recv_ns: int) -> None:
         msg = conn.decoder.decode_payload(fr.payload, recv_ns)
         if msg.kind == "tracking":
             frame = msg.frame
             assert frame is not None and conn.serial is not None
+            if self._driver is None:
+                self._take_the_drive(conn)
             conn.tracking += 1
             conn.latest = frame
             conn.rates.add(frame)
-            self._last_frames[conn.serial] = frame
             if self.on_frame is not None:
                 self.on_frame(conn.serial, frame)
         elif msg.kind == "timeTest" and conn.rtt_sent:
-            rtt = (time.monotonic() - conn.rtt_sent) * 1e3
-            conn.rtt_sent = 0.0
-            conn.rtt_ms = round(rtt, 3)
-            conn.rtt_min_ms = conn.rtt_ms if conn.rtt_min_ms is None else min(conn.rtt_min_ms, conn.rtt_ms)
-            conn.rtt_max_ms = conn.rtt_ms if conn.rtt_max_ms is None else max(conn.rtt_max_ms, conn.rtt_ms)
-            conn.rtt_count += 1
+            self._rtt(conn)
+
+    def _rtt(self, conn: Connection) -> None:
+        conn.rtt_ms = round((self.clock() - conn.rtt_sent) * 1e3, 3)
+        conn.rtt_sent = 0.0
+        conn.rtt_min_ms = conn.rtt_ms if conn.rtt_min_ms is None else min(conn.rtt_min_ms, conn.rtt_ms)
+        conn.rtt_max_ms = conn.rtt_ms if conn.rtt_max_ms is None else max(conn.rtt_max_ms, conn.rtt_ms)
+        conn.rtt_count += 1
+
+    def _log_waiting(self, now: float) -> None:
+        self._next_waiting = now + self.settings.waiting_log_interval_s
+        log.info(
+            "%s: waiting for a headset on %s:%d (see xrtk doctor)",
+            self.profile.name,
+            self.settings.bind,
+            self.port,
+        )
 
     def _timers(self, now: float) -> None:
         s = self.settings
+        self.timer_rounds += 1
+        if not self.ever_connected and now >= self._next_waiting:
+            self._log_waiting(now)
         for conn in list(self._conns.values()):
-            if conn.closed:
-                continue
-            if conn.serial is None:
-                if now - conn.accepted > s.identify_timeout_s:
-                    self.bad.add("ident_timeout", f"{conn.addr[0]}:{conn.addr[1]}")
-                    self._close(conn, f"no identification within {s.identify_timeout_s} s")
-                continue
-            since = max(conn.last_heartbeat, conn.identified_at)
-            if now - since > s.heartbeat_timeout_s:
-                self.bad.add("heartbeat_timeout", f"{conn.serial}")
-                self._close(conn, f"no heartbeat for {s.heartbeat_timeout_s} s")
-                continue
-            conn.rates.tick(now)
-            if s.rtt_interval_s > 0:
-                if conn.rtt_sent == 0.0:
-                    if now - conn.rtt_last >= s.rtt_interval_s:
-                        conn.rtt_last = conn.rtt_sent = now
-                        self._send(conn, encode_frame(CMD_CONTROL_JSON, _TIME_TEST_JSON))
-                elif now - conn.rtt_sent > 10.0:
-                    conn.rtt_sent = 0.0  # lost probe: the next one goes out on the following tick
-                    conn.rtt_lost += 1
+            if not conn.closed:
+                self._conn_timers(conn, now)
         if self._announcer is not None and now >= self._next_announce:
             self._next_announce = now + s.discovery_interval_s
             self._announcer.announce()
+
+    def _conn_timers(self, conn: Connection, now: float) -> None:
+        s = self.settings
+        if conn.serial is None:
+            if now - conn.accepted > s.identify_timeout_s:
+                self.bad.add("ident_timeout", f"{conn.addr[0]}:{conn.addr[1]}")
+                self._close(conn, f"no identification within {s.identify_timeout_s} s")
+            return
+        since = max(conn.last_heartbeat, conn.identified_at)
+        if now - since > s.heartbeat_timeout_s:
+            self.bad.add("heartbeat_timeout", f"{conn.serial}")
+            self._close(conn, f"no heartbeat for {s.heartbeat_timeout_s} s")
+            return
+        conn.rates.tick(now)
+        if s.rtt_interval_s > 0:
+            if conn.rtt_sent == 0.0:
+                if now - conn.rtt_last >= s.rtt_interval_s:
+                    conn.rtt_last = conn.rtt_sent = now
+                    self._send(conn, encode_frame(CMD_CONTROL_JSON, _TIME_TEST_JSON))
+            elif now - conn.rtt_sent > 10.0:
+                conn.rtt_sent = 0.0  # lost probe: the next one goes out on the following tick
+                conn.rtt_lost += 1
 
     def _drain_outq(self) -> None:
         if not self._outq:
@@ -694,7 +827,7 @@ class HeadsetServer:
         with self._outq_lock:
             items, self._outq = self._outq, []
         for serial, data in items:
-            sn = serial or self.selected_serial()
+            sn = serial or self._driver
             conn = self._by_serial.get(sn) if sn else None
             if conn is None:
                 self.bad.add("send_failed", f"no connected headset {sn!r}")
@@ -753,11 +886,11 @@ class HeadsetServer:
             pass
         self.disconnects += 1
         if reason:
-            log.info(
-                "%s: %s (%s:%d) disconnected: %s",
-                self.profile.name,
-                conn.serial or "unidentified socket",
-                conn.addr[0],
-                conn.addr[1],
-                reason,
-            )
+            log.info("%s: %s disconnected: %s", self.profile.name, conn.who(), reason)
+            if conn.serial is not None and conn.serial == self._driver and conn.serial not in self._by_serial:
+                log.info(
+                    "%s: the driving headset %s is gone: no frames (the robot holds) until it reconnects "
+                    "or the session releases it",
+                    self.profile.name,
+                    conn.serial,
+                )

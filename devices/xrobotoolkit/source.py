@@ -13,7 +13,8 @@ class XRoboToolkitSource(XRSource):
     """A headset running the XRoboToolkit app, connected straight to xrtk (no PC service, no SDK).
 
     ``connect()`` starts listening (and announcing, if ``discovery``); headsets may connect at any
-    time after. ``latest()`` is the newest frame of the selected headset (None until one arrives);
+    time after. ``latest()`` is the newest frame of the headset that drives the session (None until
+    one arrives, and while it is disconnected); the choice is sticky until :meth:`release_headset`.
     ``send_control()`` queues 0x5F control JSON for the headset.
     """
 
@@ -40,6 +41,13 @@ class XRoboToolkitSource(XRSource):
 
     def health(self) -> dict[str, Any]:
         return self.server.health()
+
+    def headsets(self) -> list[dict[str, Any]]:
+        """Every connected headset (serial, address, ``driving``, rates, ...), driving or not."""
+        return self.server.headsets()
+
+    def release_headset(self) -> str | None:
+        return self.server.release()
 
     def send_control(self, function_name: str, value: str = "", serial: str | None = None) -> None:
         self.server.send_control(function_name, value, serial)
