@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from xrtk.devices.synthetic import SyntheticOperator
+from xrtk.interfaces import XRSource
 from xrtk.loop import ControlLoop
 from xrtk.pipeline import build_pipeline, load_pipeline
 from xrtk.registry import default_registry
@@ -37,11 +38,8 @@ class SceneRun:
         return np.array(self.bodies[name])
 
 
-def run_scene(pipeline: str, duration: float, bodies: tuple[str, ...] = (), overrides: list[str] | None = None) -> SceneRun:
-    """Run ``pipeline`` for ``duration`` s (the operator engages early: ``xr.engage_at_s=0.3``)."""
-    ov = ["xr.engage_at_s=0.3"] + list(overrides or [])
-    pipe = build_pipeline(load_pipeline(pipeline, overrides=ov))
-    run = SceneRun({}, pipe, bodies={b: [] for b in bodies})
+def _recorder(run: SceneRun, bodies: tuple[str, ...]):
+    """The per-tick callback that appends what the operator and the robot did to ``run``."""
 
     def on_tick(lp):
         if lp.frame is None:
@@ -55,7 +53,66 @@ def run_scene(pipeline: str, duration: float, bodies: tuple[str, ...] = (), over
             bv = lp.command.base_velocity
             run.base_cmd.append(np.zeros(3) if bv is None else np.asarray(bv, float).copy())
 
-    run.summary = ControlLoop(pipe, on_tick).run(duration_s=duration, install_signals=False)
+    return on_tick
+
+
+def _build(pipeline: str, bodies: tuple[str, ...], overrides: list[str] | None) -> SceneRun:
+    ov = ["xr.engage_at_s=0.3", *(overrides or [])]  # the operator engages early
+    pipe = build_pipeline(load_pipeline(pipeline, overrides=ov))
+    return SceneRun({}, pipe, bodies={b: [] for b in bodies})
+
+
+def run_scene(
+    pipeline: str, duration: float, bodies: tuple[str, ...] = (), overrides: list[str] | None = None
+) -> SceneRun:
+    """Run ``pipeline`` in real time for ``duration`` s (the operator engages early: ``xr.engage_at_s=0.3``)."""
+    run = _build(pipeline, bodies, overrides)
+    run.summary = ControlLoop(run.pipe, _recorder(run, bodies)).run(
+        duration_s=duration, install_signals=False
+    )
+    return run
+
+
+class LockstepOperator(XRSource):
+    """The synthetic operator's frame for tick ``k`` (set by the runner), received just now: never stale."""
+
+    def __init__(self, operator: SyntheticOperator, rate_hz: float):
+        self.operator, self.rate_hz, self.k = operator, rate_hz, 0
+
+    def connect(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def latest(self):
+        f = self.operator.frame_at(self.k / self.rate_hz)
+        f.seq, f.recv_ns = self.k, time.monotonic_ns()
+        return f
+
+
+def run_scene_lockstep(
+    pipeline: str, duration: float, bodies: tuple[str, ...] = (), overrides: list[str] | None = None
+) -> SceneRun:
+    """Like :func:`run_scene`, but tick k sees the operator at k / rate_hz and the simulation advances
+    one period per tick: the result does not depend on how loaded the machine is (the real-time loop
+    skips ticks on a busy core while the operator's clock runs on, and the robot falls behind)."""
+    run = _build(pipeline, bodies, overrides)
+    pipe = run.pipe
+    xr = LockstepOperator(pipe.xr.operator, pipe.spec.rate_hz)
+    pipe.xr = xr  # the synthetic source's thread never starts
+    loop = ControlLoop(pipe)
+    record = _recorder(run, bodies)
+    loop.connect()
+    try:
+        for k in range(round(duration * pipe.spec.rate_hz)):
+            xr.k = k
+            loop.tick()
+            record(loop)
+    finally:
+        loop.close()
+    loop.stop_reason = "duration reached"
+    run.summary = loop.summary()
     return run
 
 

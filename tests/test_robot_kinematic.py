@@ -8,8 +8,6 @@ import numpy as np
 import pytest
 from xrtk.errors import MissingDependencyError
 from xrtk.interfaces import BuildContext
-from xrtk.loop import ControlLoop
-from xrtk.pipeline import build_pipeline, load_pipeline
 from xrtk.robots.kinematic import KinematicBackend, KinematicSettings
 from xrtk.robots.mujoco import MujocoBackend, MujocoSettings
 from xrtk.types import RobotCommand
@@ -58,8 +56,9 @@ def test_viewer_without_meshcat_says_what_to_install(monkeypatch):
 
 
 def test_default_pipeline_on_the_kinematic_robot_tracks_exactly():
-    pipe = build_pipeline(load_pipeline("default", overrides=["robot.type=kinematic", "xr.engage_at_s=0.2"]))
-    s = ControlLoop(pipe).run(duration_s=1.2, install_signals=False)
+    from scene_run import run_scene_lockstep  # one tick per operator period: no skipped ticks on a busy core
+
+    s = run_scene_lockstep("default", 1.2, overrides=["robot.type=kinematic", "xr.engage_at_s=0.2"]).summary
     arms = s["control_modes"]["arms"]
     assert arms["left"]["engagements"] == 1
     # no servo lag: what is left is the one tick between command and the next reading

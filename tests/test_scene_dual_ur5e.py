@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scene_run import controller_displacement, engaged_window, have_plugin, operator, run_scene_lockstep
 
-from scene_run import controller_displacement, engaged_window, have_plugin, operator, run_scene
-
-pytestmark = pytest.mark.skipif(not have_plugin("control-mode", "arm-ik"), reason="control mode arm-ik not installed")
+pytestmark = pytest.mark.skipif(
+    not have_plugin("control-mode", "arm-ik"), reason="control mode arm-ik not installed"
+)
 
 
 @pytest.fixture(scope="module")
 def run():
-    return run_scene("dual_ur5e", 2.5, bodies=("left_ee", "right_ee"))
+    return run_scene_lockstep("dual_ur5e", 2.5, bodies=("left_ee", "right_ee"))
 
 
 def test_end_effectors_follow_the_controllers(run):
@@ -54,7 +55,9 @@ def test_head_follows_the_headset_yaw_and_pitch(run):
     late = slice(len(run.t) // 2, None)  # after the smooth start from the home pose
     t = np.array(run.t)
     yaw = np.radians(op.s.head_yaw_deg) * np.sin(2 * np.pi * 0.1 * t)
-    pitch = -np.radians(op.s.head_pitch_deg) * np.sin(2 * np.pi * 0.13 * t)  # headset pitch up = robot look up
+    pitch = -np.radians(op.s.head_pitch_deg) * np.sin(
+        2 * np.pi * 0.13 * t
+    )  # headset pitch up = robot look up
     assert np.max(np.abs(run.joint("head_yaw")[late] - yaw[late])) < 0.05
     err = run.joint("head_pitch")[late] - pitch[late]
     assert np.max(np.abs(err)) < 0.05, err

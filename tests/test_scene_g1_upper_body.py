@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scene_run import controller_displacement, engaged_window, have_plugin, run_scene_lockstep
 
-from scene_run import controller_displacement, engaged_window, have_plugin, run_scene
-
-pytestmark = pytest.mark.skipif(not have_plugin("control-mode", "arm-ik"), reason="control mode arm-ik not installed")
+pytestmark = pytest.mark.skipif(
+    not have_plugin("control-mode", "arm-ik"), reason="control mode arm-ik not installed"
+)
 
 
 @pytest.fixture(scope="module")
 def run():
-    return run_scene("g1_upper_body", 2.5, bodies=("left_rubber_hand", "right_rubber_hand"))
+    return run_scene_lockstep("g1_upper_body", 2.5, bodies=("left_rubber_hand", "right_rubber_hand"))
 
 
 def test_hands_follow_the_controllers(run):

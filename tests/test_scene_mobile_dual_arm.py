@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scene_run import controller_displacement, engaged_window, have_plugin, operator, run_scene_lockstep
 
-from scene_run import controller_displacement, engaged_window, have_plugin, operator, run_scene
-
-pytestmark = pytest.mark.skipif(not have_plugin("control-mode", "arm-ik"), reason="control mode arm-ik not installed")
+pytestmark = pytest.mark.skipif(
+    not have_plugin("control-mode", "arm-ik"), reason="control mode arm-ik not installed"
+)
 
 
 @pytest.fixture(scope="module")
 def run():
-    return run_scene("mobile_dual_arm", 2.5, bodies=("left_ee", "right_ee", "base_link"))
+    return run_scene_lockstep("mobile_dual_arm", 2.5, bodies=("left_ee", "right_ee", "base_link"))
 
 
 def test_arms_follow_relative_to_the_base(run):
