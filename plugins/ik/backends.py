@@ -287,31 +287,33 @@ class PlacoBackend(IKBackend):
         self.posture_task.set_joints({j: float(self.posture[self.index[j]]) for j in self.owned})
 
     def set_target(self, side: str, target: np.ndarray | None) -> None:
-        if self._refused(side, target):
+        if target is None:
+            self._freeze(side)
+            return
+        if not within(target, PLAUSIBLE_RANGE_M):  # refused: the previous target stands
+            self.rejected[side] += 1
             return
         self.targets[side] = target
-        if target is not None and self.active[side]:  # the per-tick path: one assignment
-            t = self._pose_tasks.get(side)
-            if t is not None:
-                t.T_world_frame = target
-            else:
-                self._assign[side](target)
-            return
-        if target is None:
-            if self.active[side]:
-                self.active[side] = False
-                self._n_active -= 1
-                self._mask_arm(side, True)
-                # the frozen arm's task is satisfied where the arm stopped (no error feeds the damping)
-                self._push_q()
-                cur = self.robot.get_T_world_frame(self.arms[side].ee_frame)
-                self._assign[side](cur)
-            return
         if not self.active[side]:
             self.active[side] = True
             self._n_active += 1
             self._mask_arm(side, False)
-        self._assign[side](target)
+        t = self._pose_tasks.get(side)  # the per-tick path: one assignment
+        if t is not None:
+            t.T_world_frame = target
+        else:
+            self._assign[side](target)
+
+    def _freeze(self, side: str) -> None:
+        self.targets[side] = None
+        if not self.active[side]:
+            return
+        self.active[side] = False
+        self._n_active -= 1
+        self._mask_arm(side, True)
+        # the frozen arm's task is satisfied where the arm stopped (no error feeds the damping)
+        self._push_q()
+        self._assign[side](self.robot.get_T_world_frame(self.arms[side].ee_frame))
 
     def set_link_target(self, side: str, k: int, p: np.ndarray | None) -> None:
         if self._refused(side, p):
