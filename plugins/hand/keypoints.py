@@ -36,9 +36,9 @@ MAX_KEYPOINT_DISTANCE_M = 0.5
 
 
 def plausible_hand(poses: np.ndarray) -> np.ndarray | None:
-    """``poses`` (26, 7) with the wrist quaternion normalised, or None when a keypoint position is not
-    finite or lies beyond PLAUSIBLE_RANGE_M, or the wrist orientation is not a unit quaternion."""
-    if not np.abs(poses[MANO_FROM_OPENXR, :3]).max() <= PLAUSIBLE_RANGE_M:  # NaN compares False
+    """``poses`` (26, 7) with the wrist quaternion normalised, or None when a value is not finite, a
+    position lies beyond PLAUSIBLE_RANGE_M, or the wrist orientation is not a unit quaternion."""
+    if not np.abs(poses).max() <= PLAUSIBLE_RANGE_M:  # one reduction over all (~1 us); NaN compares False
         return None
     w = MANO_FROM_OPENXR[0]
     row = poses[w, 3:7]
