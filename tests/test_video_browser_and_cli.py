@@ -74,6 +74,7 @@ def test_mjpeg_stream_and_client_limit(browser):
     assert r2.status == 503
     r2.read()
     c2.close()
+    r.close()  # the stream's response owns its socket (no Content-Length)
     c.close()
     assert browser.encoded >= 1
 
@@ -200,3 +201,21 @@ def test_bench_video_shows_progress_at_once(capsys, monkeypatch):
     assert seen[0].startswith("xrtk bench video: 1 case x 1 transport x 2 rounds of 0.2 s")
     rest = seen[1] + capsys.readouterr().err
     assert "1/2 rounds" in rest and "2/2 rounds" in rest and "720p SBS H.264" in rest
+
+
+def test_a_new_frame_is_encoded_even_at_a_reused_address(browser, monkeypatch):
+    """CPython reuses a freed frame's address for the next one: "already encoded" must not go by id()."""
+    import xrtk.devices.video.browser as browser_module
+
+    monkeypatch.setattr(browser_module, "id", lambda obj: 0, raising=False)  # every object at one address
+    c, r = _get(browser, "/stream/cam.mjpg")
+    try:
+        for seq in (1, 2):
+            browser.put(_frame(seq))
+            deadline = time.monotonic() + 5.0
+            while browser.encoded < seq and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert browser.encoded == seq
+    finally:
+        r.close()
+        c.close()

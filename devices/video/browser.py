@@ -128,7 +128,9 @@ class BrowserSink(VideoSink):
 
     def _encode_loop(self) -> None:
         period = 1.0 / self.settings.max_fps
-        last: dict[str, int] = {}
+        last: dict[
+            str, VideoFrame
+        ] = {}  # the frame last encoded per source (not its id(): addresses are reused)
         next_at: dict[str, float] = {}
         while not self._stop.is_set():
             with self._pending:
@@ -140,9 +142,9 @@ class BrowserSink(VideoSink):
             for name, slot in items:
                 frame = slot.raw
                 now = time.monotonic()
-                if frame is None or last.get(name) == id(frame) or now < next_at.get(name, 0.0):
+                if frame is None or last.get(name) is frame or now < next_at.get(name, 0.0):
                     continue
-                last[name] = id(frame)
+                last[name] = frame
                 next_at[name] = now + period * 0.9
                 self._publish(slot, self._jpeg(frame))
 
