@@ -183,12 +183,8 @@ class KinematicBackend(RobotBackend):
             sock = getattr(window, "zmq_socket", None)
             if sock is not None:
                 sock.close(linger=0)
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=2.0)
-                except Exception:  # noqa: BLE001
-                    proc.kill()
+            if proc is not None:
+                _stop_process(proc)
         self.viz = None
         self.connected = False
 
@@ -202,6 +198,20 @@ class KinematicBackend(RobotBackend):
             h["viewer"] = self.viewer_url
             h["frames_shown"] = self.frames_shown
         return h
+
+
+def _stop_process(proc: Any) -> None:
+    """End a server process this backend started and close its pipes (no file left to the interpreter's exit)."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=2.0)
+        except Exception:  # noqa: BLE001 - it would not stop in time
+            proc.kill()
+            proc.wait(timeout=2.0)
+    for pipe in (proc.stdin, proc.stdout, proc.stderr):
+        if pipe is not None:
+            pipe.close()
 
 
 @hookimpl

@@ -88,6 +88,7 @@ def test_meshcat_view_serves_and_stops():
     finally:
         k.close()
     assert proc.poll() is not None  # the meshcat server it started is gone
+    assert all(f is None or f.closed for f in (proc.stdin, proc.stdout, proc.stderr))  # and its pipes
 
 
 def test_hostile_commands_keep_the_state_finite():
