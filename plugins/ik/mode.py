@@ -437,7 +437,7 @@ class ArmIKMode(ControlMode):
             if not (math.isfinite(dp) and math.isfinite(do)):
                 continue  # the measured joints are not finite: no sample
             arm.n_err += 1
-            arm.sum_ik_p += float(np.linalg.norm(tgt[:3, 3] - be.ee_pose(arm.side)[:3, 3]))
+            arm.sum_ik_p += math.hypot(*(tgt[:3, 3] - be.ee_pose(arm.side)[:3, 3]).tolist())
             arm.sum_p += dp
             arm.max_p = max(arm.max_p, dp)
             arm.sum_o += do

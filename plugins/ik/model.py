@@ -8,6 +8,7 @@ kinematics never needs geometry, so :func:`kinematic_urdf` strips every ``<visua
 from __future__ import annotations
 
 import functools
+import math
 import re
 from pathlib import Path
 
@@ -99,11 +100,12 @@ class KinematicModel:
 
 
 def pose_error(target: np.ndarray, current: np.ndarray) -> tuple[float, float]:
-    """(position error m, orientation error rad) between two 4x4 transforms."""
-    dp = float(np.linalg.norm(target[:3, 3] - current[:3, 3]))
+    """(position error m, orientation error rad) between two 4x4 transforms (NaN when one is not
+    finite). Plain float arithmetic where it can: it runs every tick for every arm."""
+    dp = math.hypot(*(target[:3, 3] - current[:3, 3]).tolist())
     r = target[:3, :3] @ current[:3, :3].T
-    c = (np.trace(r) - 1.0) / 2.0
-    return dp, float(np.arccos(np.clip(c, -1.0, 1.0)))
+    c = (float(r[0, 0] + r[1, 1] + r[2, 2]) - 1.0) / 2.0
+    return dp, math.acos(min(max(c, -1.0), 1.0))  # NaN stays NaN
 
 
 def merge_urdfs(
