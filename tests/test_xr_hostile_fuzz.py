@@ -119,6 +119,8 @@ def test_hostile_clients_never_drive_and_never_cut_the_good_headset_off():
         ),
         None,
     )
+    published: dict[str, list[XRFrame]] = {}  # every frame each headset published, in order
+    src.server.on_frame = lambda sn, f: published.setdefault(sn, []).append(f)
     src.connect()
     stop = threading.Event()
     sent: list[int] = []
@@ -162,9 +164,13 @@ def test_hostile_clients_never_drive_and_never_cut_the_good_headset_off():
     assert health["selected"] == "GOOD" and health["accepted"] > 4
     assert any(h["serial"] == "GOOD" and h["driving"] for h in health["headsets"])
     assert "internal_error" not in health["bad_input"] and "heartbeat_timeout" not in health["bad_input"]
-    assert all(x.source == "pico" for x in seen) and len(seen) > 20
-    bad = [(x.seq, frame_violations(x)) for x in seen if frame_violations(x)]
+    good = published["GOOD"]
+    good_ids = {id(x) for x in good}
+    assert len(seen) >= 2 and all(id(x) in good_ids for x in seen)  # latest() only ever gave GOOD's frames
+    bad = [(x.seq, frame_violations(x)) for x in good if frame_violations(x)]
     assert bad == []
+    hostile = [x for sn, fs in published.items() if sn != "GOOD" for x in fs]
+    assert all(frame_violations(x) == [] for x in hostile)  # listed, never driving, and still checked
 
 
 def wait_until(pred, timeout: float = 10.0) -> bool:

@@ -374,6 +374,33 @@ def test_serial_allowlist(source):
         assert wait_for(src.latest) is not None
 
 
+def test_emulator_reader_that_runs_after_close_is_harmless(source, monkeypatch):
+    """The race behind a flaky test_serial_allowlist: on a busy core the emulator's reader thread
+    first ran after close() and set a timeout on the closed socket (OSError: Bad file descriptor)."""
+    import types
+
+    import xrtk.devices.xrobotoolkit.emulator as emu
+
+    held: list[threading.Thread] = []
+
+    class LateThread(threading.Thread):
+        def start(self) -> None:  # run it later, by hand
+            held.append(self)
+
+    fake = types.SimpleNamespace(**{n: getattr(threading, n) for n in ("Lock", "Condition", "Event")})
+    fake.Thread = LateThread
+    monkeypatch.setattr(emu, "threading", fake)
+    src = source()
+    hs = HeadsetEmulator("127.0.0.1", src.port, serial="LATE").connect()
+    hs.close()
+    errors: list[BaseException] = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: errors.append(args.exc_value))
+    for t in held:
+        threading.Thread.start(t)
+        t.join(10)
+    assert held and errors == [] and not hs.peer_closed.is_set()
+
+
 def test_address_allowlist(source):
     src = source(allow_addresses=["127.0.0.2/32"])  # a network the client (127.0.0.1) is not in
     s = raw_client(src.port)

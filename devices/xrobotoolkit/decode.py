@@ -1,6 +1,7 @@
 """Tracking JSON (spec section 3) -> :class:`~xrtk.types.XRFrame`, with every bad-input case caught.
 
-The headset sends ``{"functionName":"Tracking","value":"<tracking object as a string>"}``: the
+Before any decoding, the payload's bracket nesting is bounded (``max_depth``, a byte scan:
+``nesting``); the decoders' own recursion guards catch what the scan cannot see. The headset sends ``{"functionName":"Tracking","value":"<tracking object as a string>"}``: the
 envelope is decoded (orjson, checked to be two strings), then its string ``value`` (double
 encoding) with a typed msgspec decoder, so a section of the wrong shape is refused by the decoder
 itself; unknown keys (e.g. the legacy ``Head.timeStampNs``/``handMode``) are ignored and missing
@@ -10,8 +11,9 @@ Numbers: every pose string (``x,y,z,qx,qy,qz,qw``) and velocity string (6 number
 is parsed in one JSON decode of a single array, with a sentinel number after each string, so a
 string with too many or too few numbers moves the sentinels and the batch is refused rather than
 shifting its neighbours. The number forms the app writes (``15.0``, ``-7.012766E-05``, ``-0``) are
-plain JSON numbers; ``true``/``null``/strings are refused. If the batch fails, each string is parsed
-on its own to find the bad section, which alone is dropped.
+plain JSON numbers; ``true``/``null``/strings/whitespace are refused. If the batch fails, each string
+is parsed on its own to find the bad section, which alone is dropped; only the ASCII JSON number
+grammar is taken there too (Python's ``float()`` would take non-ASCII digits: ``number``).
 
 Validation before anything leaves this module: no NaN/Inf (section dropped, ``nonfinite``), unit
 quaternions within ``quat_tolerance`` (all-zero = ``untracked``, otherwise ``bad_quaternion``;
@@ -19,7 +21,9 @@ section dropped), 26 hand joints (and ``count`` agreeing), 24 body joints, motio
 its joints (``joint_count``). A hand joint whose flags say its orientation is not valid may carry
 a zero quaternion: it gets the identity and keeps its flags (marked invalid, not dropped). A hand
 whose text is identical to the previous message is stale (``fresh=False``, ``updated_ns`` kept); its
-numbers are not parsed again (a copy of the previous arrays is used).
+numbers are not parsed again (a copy of the previous arrays is used; only accepted hands are kept).
+Integers must fit int64. Finally every frame passes the plausibility limits
+(:mod:`xrtk.plausibility`: ranges, speed, timestamps), counted in ``implausible``.
 """
 
 from __future__ import annotations

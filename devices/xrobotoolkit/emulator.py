@@ -172,7 +172,8 @@ class HeadsetEmulator:
             except OSError:
                 pass
         if self._reader is not None:
-            self._reader.join(timeout=5.0)
+            if self._reader.is_alive():
+                self._reader.join(timeout=5.0)
             self._reader = None
         if sock is not None:
             sock.close()
