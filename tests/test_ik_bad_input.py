@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 from test_ik_support import BACKENDS, dual_ur5, make, step
-from xrtk.types import ControllerState, Pose, XRFrame
+from xrtk.types import ControllerState, Pose, TrackerState, XRFrame
 
 ABSURD = [1e300, -1e300, math.nan, math.inf, -math.inf, 1e20, 1e6]
 BASE = np.array([-0.2, -0.35, -0.35])  # the left controller, headset frame
@@ -164,3 +164,25 @@ def test_non_finite_measured_joints_neither_anchor_nor_poison(desc, kw):
     assert track(desc, mode, robot, 30, z0=0.07) > 0.01
     r = mode.report()["left"]
     assert math.isfinite(r["position_error_mm_max"]) and r["ik_failures"] == 0, r
+
+
+@pytest.mark.parametrize("kw", BACKENDS[:2], ids=backend_id)
+@pytest.mark.parametrize("bad", [math.nan, 1e300])
+def test_corrupt_elbow_tracker_is_refused(desc, kw, bad):
+    """A link task's tracked point gets the same checks: the arm keeps tracking, the elbow task pauses."""
+    mode, robot = make(desc, arms={"left": {"elbow": {"source": "tracker", "serial": "T1"}}}, **kw)
+    elbow = np.array([-0.25, -0.2, -0.2])
+
+    def with_tracker(f: XRFrame, p) -> XRFrame:
+        f.trackers["T1"] = TrackerState("T1", Pose(np.asarray(p, float)))
+        return f
+
+    for k in range(10):
+        check_command(desc, step(mode, robot, with_tracker(left(BASE + [0, 0.001 * k, 0]), elbow)))
+    check_command(desc, step(mode, robot, with_tracker(left(BASE + [0, 0.01, 0]), [bad, 0.0, 0.0])))
+    assert mode.backend.link_targets["left", 0] is None  # paused, not poisoned
+    for k in range(30):
+        check_command(desc, step(mode, robot, with_tracker(left(BASE + [0, 0.01 + 0.001 * k, 0]), elbow)))
+    assert mode.backend.link_targets["left", 0] is not None
+    r = mode.report()["left"]
+    assert r["rejected_targets"] == 1 and r["ik_failures"] == 0, r
