@@ -293,7 +293,7 @@ def test_driving_headset_gone_means_no_frames_until_it_comes_back(source):
     other.close()
 
 
-def test_release_lets_the_next_headset_to_send_tracking_drive(source, caplog):
+def test_release_lets_the_next_other_headset_to_send_tracking_drive(source, caplog):
     src = source()
     assert src.release_headset() is None  # nothing drives yet
     with (
@@ -305,12 +305,26 @@ def test_release_lets_the_next_headset_to_send_tracking_drive(source, caplog):
         assert wait_for(lambda: src.health()["selected"] == "A")
         assert src.release_headset() == "A"
         assert src.latest() is None and src.health()["selected"] is None
-        b.send_tracking(full_frame(2.0))
+        a.send_tracking(full_frame(2.0))  # still streaming: it does not take the drive back
+        assert wait_for(lambda: src.server.latest("A").predict_time_us == full_frame(2.0).predict_time_us)
+        assert src.health()["selected"] is None and src.latest() is None
+        b.send_tracking(full_frame(3.0))
         assert wait_for(lambda: src.health()["selected"] == "B")
-        a.send_tracking(full_frame(3.0))
-        assert wait_for(lambda: src.server.latest("A").predict_time_us == full_frame(3.0).predict_time_us)
-        assert src.latest().predict_time_us == full_frame(2.0).predict_time_us
+        a.send_tracking(full_frame(4.0))
+        assert wait_for(lambda: src.server.latest("A").predict_time_us == full_frame(4.0).predict_time_us)
+        assert src.latest().predict_time_us == full_frame(3.0).predict_time_us
     assert any("released headset A" in r.getMessage() for r in caplog.records)
+
+
+def test_a_released_headset_drives_again_after_reconnecting(source):
+    src = source()
+    with HeadsetEmulator("127.0.0.1", src.port, serial="A") as a:
+        a.send_tracking(full_frame(1.0))
+        assert wait_for(lambda: src.health()["selected"] == "A")
+        assert src.release_headset() == "A"
+    with HeadsetEmulator("127.0.0.1", src.port, serial="A") as again:
+        again.send_tracking(full_frame(2.0))
+        assert wait_for(lambda: src.health()["selected"] == "A" and src.latest() is not None)
 
 
 def test_headset_pinned_by_serial(source):

@@ -368,6 +368,7 @@ class HeadsetServer:
         self._by_serial: dict[str, Connection] = {}
         self._driver: str | None = settings.serial or None  # sticky: changed only by release()
         self._driver_lock = threading.RLock()  # RLock: release() may run in a signal handler
+        self._released: Connection | None = None  # the released socket: never takes the drive back
         self._sel: selectors.BaseSelector | None = None
         self._lsock: socket.socket | None = None
         self._wake_r: socket.socket | None = None
@@ -471,7 +472,9 @@ class HeadsetServer:
         return None if conn is None else conn.latest
 
     def release(self) -> str | None:
-        """Let go of the driving headset: the next headset to send a tracking frame drives.
+        """Let go of the driving headset: the next headset to send a tracking frame drives, except
+        the released one (still connected, it would take the drive back at once): it may drive
+        again only after it reconnects.
 
         Returns the released serial; None when nothing drove, or when ``serial`` pins the headset
         in the settings (a pinned headset cannot be released).
@@ -483,9 +486,15 @@ class HeadsetServer:
             return None
         with self._driver_lock:
             sn, self._driver = self._driver, None
+            if sn is not None:
+                self._released = self._by_serial.get(sn)
         if sn is not None:
             log.info(
-                "%s: released headset %s; the next headset to send tracking drives", self.profile.name, sn
+                "%s: released headset %s; the next other headset to send tracking drives (%s itself "
+                "only after reconnecting)",
+                self.profile.name,
+                sn,
+                sn,
             )
         return sn
 
@@ -745,9 +754,9 @@ class HeadsetServer:
     def _take_the_drive(self, conn: Connection) -> None:
         """Trust on first use: with nobody driving, the headset whose tracking frame this is drives."""
         with self._driver_lock:
-            if self._driver is not None:
+            if self._driver is not None or conn is self._released:
                 return
-            self._driver = conn.serial
+            self._driver, self._released = conn.serial, None
         log.info(
             "%s: headset %s (%s:%d) drives this session (until released or restarted; other headsets "
             "are listed but never drive)",
