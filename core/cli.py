@@ -8,13 +8,36 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import shutil
 import sys
+import textwrap
 from typing import Any
 
 from xrtk import __version__
 from xrtk.errors import XrtkError
+from xrtk.hookspecs import KINDS
 from xrtk.registry import BLOCK_ENV, Registry, default_registry
 from xrtk.stats import format_table
+
+#: tables fit this many columns (or a narrower terminal) unless --wide
+TABLE_WIDTH = 100
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``xrtk run: error: ... (see xrtk run --help)``, exit 2)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def table_width(args: argparse.Namespace) -> int | None:
+    """The width tables must fit: none with ``--wide``, else 100 columns or a narrower terminal."""
+    if getattr(args, "wide", False):
+        return None
+    if sys.stdout.isatty():
+        return min(TABLE_WIDTH, shutil.get_terminal_size((TABLE_WIDTH, 24)).columns)
+    return TABLE_WIDTH
 
 
 def _pre_parse(argv: list[str]) -> argparse.Namespace:
@@ -26,24 +49,37 @@ def _pre_parse(argv: list[str]) -> argparse.Namespace:
 
 
 def build_parser(registry: Registry) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="xrtk", description="Teleoperate robots from XR headsets and record demonstrations.",
+    kinds = sorted(set(KINDS.values()))
+    parser = Parser(
+        prog="xrtk",
+        description="Teleoperate robots from XR headsets and record demonstrations.",
         epilog=f"Block plugins by name with --block NAME or {BLOCK_ENV}=a,b.",
     )
     parser.add_argument("--version", action="version", version=f"xrtk {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
-    parser.add_argument("--block", action="append", default=[], metavar="NAME",
-                        help="do not load this plugin (entry-point or plugin name); repeatable")
+    parser.add_argument(
+        "--block",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="do not load this plugin (entry-point or plugin name); repeatable",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    lp = sub.add_parser("list-plugins", help="list every plugin found, with its distribution, version and status")
+    lp = sub.add_parser(
+        "list-plugins", help="list every plugin found, with its distribution, version and status"
+    )
     lp.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    lp.add_argument("--kind", help="only this kind (xr-source, control-mode, robot, video-source, video-sink, recorder)")
+    lp.add_argument("--kind", choices=kinds, help="only this kind")
+    lp.add_argument("--wide", action="store_true", help=f"do not wrap the table to {TABLE_WIDTH} columns")
     lp.set_defaults(func=cmd_list_plugins)
 
-    de = sub.add_parser("describe", help="show a plugin's settings: every field with its type, default and meaning")
+    de = sub.add_parser(
+        "describe", help="show a plugin's settings: every field with its type, default and meaning"
+    )
     de.add_argument("name", help="plugin name, e.g. synthetic, arm-ik, mujoco")
-    de.add_argument("--kind", help="disambiguate when several kinds share the name")
+    de.add_argument("--kind", choices=kinds, help="disambiguate when several kinds share the name")
+    de.add_argument("--wide", action="store_true", help=f"do not wrap the table to {TABLE_WIDTH} columns")
     de.set_defaults(func=cmd_describe)
 
     from xrtk.runcmd import add_run_arguments, add_validate_arguments, cmd_pipelines, cmd_run, cmd_validate
@@ -63,7 +99,9 @@ def build_parser(registry: Registry) -> argparse.ArgumentParser:
     bsub = be.add_subparsers(dest="bench", metavar="NAME")
     for name, b in sorted(registry.benchmarks.items()):
         bp = bsub.add_parser(name, help=b.summary)
-        bp.add_argument("--json", metavar="FILE", help="also write the results as JSON to FILE ('-' for stdout)")
+        bp.add_argument(
+            "--json", metavar="FILE", help="also write the results as JSON to FILE ('-' for stdout)"
+        )
         b.add_arguments(bp)
         bp.set_defaults(func=_bench_runner(b))
     be.set_defaults(func=lambda args: (be.print_help(), 2)[1])
@@ -100,48 +138,80 @@ def _bench_runner(b: Any):
 
 def cmd_list_plugins(args: argparse.Namespace) -> int:
     reg: Registry = args.registry
-    rows = [r for r in reg.rows if not args.kind or r.kind == args.kind or (r.kind == "module" and r.status != "active")]
+    rows = [
+        r
+        for r in reg.rows
+        if not args.kind or r.kind == args.kind or (r.kind == "module" and r.status != "active")
+    ]
     rows.sort(key=lambda r: (r.kind, r.name))
     if args.json:
         print(json.dumps([r.as_dict() for r in rows], indent=2))
         return 0
     table = []
     for r in rows:
-        note = r.error or r.summary
-        if r.missing:
-            inst = f'pip install "xrtk[{r.extra}]"' if r.extra else "pip install " + " ".join(r.missing)
-            note = f"{r.summary} [needs {', '.join(r.missing)}: {inst}]"
-        table.append({"name": r.name, "kind": r.kind, "distribution": r.distribution, "version": r.version,
-                      "status": r.status, "summary": note})
-    print(format_table(table, ["name", "kind", "distribution", "version", "status", "summary"]))
+        note = f"{r.summary} [{r.needs}]" if r.missing else (r.error or r.summary)
+        table.append(
+            {
+                "name": r.name,
+                "kind": r.kind,
+                "distribution": r.distribution,
+                "version": r.version,
+                "status": r.status,
+                "summary": note,
+            }
+        )
+    columns = ["name", "kind", "distribution", "version", "status", "summary"]
+    print(format_table(table, columns, max_width=table_width(args)))
     return 0
 
 
 def cmd_describe(args: argparse.Namespace) -> int:
     from xrtk.errors import PluginError
-    from xrtk.settings import field_docs
+    from xrtk.settings import field_docs, yaml_value
 
     reg: Registry = args.registry
-    found = [r for r in reg.rows if r.name == args.name and r.record is not None and (not args.kind or r.kind == args.kind)]
+    found = [
+        r
+        for r in reg.rows
+        if r.name == args.name and r.record is not None and (not args.kind or r.kind == args.kind)
+    ]
     if not found:
         raise PluginError(f"no plugin named {args.name!r}; see xrtk list-plugins")
+    width = table_width(args)
+
+    def say(text: str) -> None:
+        print(textwrap.fill(text, width, subsequent_indent="    ") if width else text)
+
     for info in found:
         rec = info.record
         assert rec is not None
-        print(f"{info.name} ({info.kind}, {info.distribution} {info.version}): {rec.summary}")
+        say(f"{info.name} ({info.kind}, {info.distribution} {info.version}): {rec.summary}")
         doc = (rec.settings.__doc__ or "").strip().splitlines()
-        if doc:
-            print(f"  {doc[0]}")
-        rows = [{"field": n, "type": t, "default": repr(d), "meaning": m} for n, t, d, m in field_docs(rec.settings)]
-        print(format_table(rows, ["field", "type", "default", "meaning"]) if rows else "  (no settings)")
+        if doc and not doc[0].startswith(rec.settings.__name__ + "("):  # not the dataclass's generated one
+            say(f"  {doc[0]}")
+        if info.missing:
+            say(f"  {info.needs}")
+        rows = [
+            {"field": n, "type": t, "default": yaml_value(d), "meaning": m}
+            for n, t, d, m in field_docs(rec.settings)
+        ]
+        columns = ["field", "type", "default", "meaning"]
+        print(
+            format_table(rows, columns, max_width=width, wrap=("type", "default", "meaning"))
+            if rows
+            else "  (no settings)"
+        )
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = _pre_parse(argv)
-    logging.basicConfig(level=logging.DEBUG if pre.debug else logging.WARNING,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(
+        level=logging.DEBUG if pre.debug else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+    )
     logging.getLogger("xrtk").setLevel(logging.DEBUG if pre.debug else logging.INFO)
     try:
         registry = default_registry(pre.block)
@@ -153,7 +223,11 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help()
             return 2
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+        return rc
+    except BrokenPipeError:
+        return _reader_gone()
     except XrtkError as exc:
         if pre.debug:
             raise
@@ -162,6 +236,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        if pre.debug:
+            raise
+        print(
+            f"xrtk: error: unexpected {type(exc).__name__}: {exc} (run with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+def _reader_gone() -> int:
+    """stdout's reader went away (``xrtk describe x | head``): stop quietly, as unix tools do (128 + SIGPIPE)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not fail again
+    except (OSError, ValueError):
+        pass
+    return 141
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from xrtk.types import Pose, matrix_to_quat
 
 #: The rotation XRoboToolkit's teleop samples use: OpenXR forward (-Z) -> robot +X, up (+Y) -> +Z.
@@ -27,11 +26,11 @@ class FrameMapping:
     translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self) -> None:
-        self.rotation = np.asarray(self.rotation, dtype=float).reshape(3, 3)
-        self.translation = np.asarray(self.translation, dtype=float).reshape(3)
+        self.rotation = _numbers(self.rotation, (3, 3), "rotation", "a 3x3 matrix (3 rows of 3 numbers)")
+        self.translation = _numbers(self.translation, (3,), "translation", "3 numbers (x, y, z in m)")
         r = self.rotation
         if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or not np.isclose(np.linalg.det(r), 1.0, atol=1e-6):
-            raise ValueError(f"frame mapping rotation is not a proper rotation matrix: {r.tolist()}")
+            raise ValueError(f"rotation: not a proper rotation matrix (orthonormal, det +1): {r.tolist()}")
 
     def point(self, p: np.ndarray) -> np.ndarray:
         """Map a point (3,) or points (N, 3) from the headset frame to the robot world."""
@@ -48,6 +47,18 @@ class FrameMapping:
         identity orientation in the robot world; a yaw about headset +Y becomes a yaw about robot +Z.
         """
         return self.rotation @ r_xr @ self.rotation.T
+
+
+def _numbers(value: object, shape: tuple[int, ...], name: str, expected: str) -> np.ndarray:
+    """``value`` as a float array of ``shape`` (a flat list of as many numbers is fine), else a ValueError
+    naming ``name`` (so a settings validator can point at that field)."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.size != int(np.prod(shape)) or a.ndim not in (1, len(shape)):
+        raise ValueError(f"{name}: expected {expected}, got {np.asarray(value, dtype=object).tolist()!r}")
+    return a.reshape(shape)
 
 
 DEFAULT_MAPPING = FrameMapping()

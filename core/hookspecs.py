@@ -7,8 +7,9 @@ once when the registry loads; the control loop never calls a hook.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import pluggy
 
@@ -23,8 +24,10 @@ class Plugin:
 
     ``factory`` is called as ``factory(settings, ctx)``; ``settings`` is a dataclass type whose
     fields are the YAML keys (its defaults are the documented defaults); ``summary`` is one line.
-    ``requires`` lists Python modules needed only at ``connect()`` (hardware SDKs), ``extra`` the
-    pip extra that installs them; the registry reports them as missing without importing them.
+    ``requires`` lists Python modules needed only at ``connect()`` (hardware SDKs); ``extra`` names
+    the pip extra of the plugin's own distribution that installs them (``pip install "dist[extra]"``),
+    or ``distributions`` the pip requirements that do (``("pyserial>=3.5",)``: a module's name is not
+    always its distribution's). The registry reports missing modules without importing them.
     """
 
     name: str
@@ -33,6 +36,7 @@ class Plugin:
     summary: str
     requires: tuple[str, ...] = ()
     extra: str | None = None
+    distributions: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

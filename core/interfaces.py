@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-
 from xrtk.frames import FrameMapping
 from xrtk.types import RobotCommand, RobotDescription, RobotState, XRFrame
 
@@ -51,10 +50,10 @@ class Device(abc.ABC):
     ``close()`` must be safe to call twice and after a failed ``connect()``.
     """
 
-    def connect(self) -> None:  # noqa: B027 - optional hook
+    def connect(self) -> None:
         """Open the hardware or service. Raise DeviceError with a clear message on failure."""
 
-    def close(self) -> None:  # noqa: B027 - optional hook
+    def close(self) -> None:
         """Release everything. Idempotent."""
 
     def health(self) -> dict[str, Any]:
@@ -70,7 +69,15 @@ class Device(abc.ABC):
 
 
 class XRSource(Device):
-    """Delivers the newest XRFrame without ever blocking the loop."""
+    """Delivers the newest XRFrame without ever blocking the loop.
+
+    ``live`` is True for a source fed by a person with a headset, who may not be there yet: when no
+    frame arrives before the loop starts (``loop.start_timeout_s``), the loop starts anyway and the
+    robot holds. A source that must stream at once (synthetic, replay) sets it False: no frame in
+    time is an error.
+    """
+
+    live: bool = True
 
     @abc.abstractmethod
     def latest(self) -> XRFrame | None:
@@ -112,7 +119,9 @@ class RobotBackend(Device):
     def hold(self) -> None:
         """Stop moving and hold the current position (called on stop, on faults, on e-stop)."""
         state = self.read()
-        cmd = RobotCommand(state.joint_names, state.position.copy(), np.zeros(3) if self.description.base else None)
+        cmd = RobotCommand(
+            state.joint_names, state.position.copy(), np.zeros(3) if self.description.base else None
+        )
         self.write(cmd)
 
 
@@ -136,21 +145,21 @@ class ControlMode(abc.ABC):
         """True when this mode writes ``command.base_velocity``."""
         return False
 
-    def start(self, state: RobotState) -> None:  # noqa: B027 - optional hook
+    def start(self, state: RobotState) -> None:
         """Called once after the robot connected, with its first measured state."""
 
     @abc.abstractmethod
     def update(self, frame: XRFrame | None, state: RobotState, command: RobotCommand, dt: float) -> None:
         """One tick. ``frame`` is None when there is no fresh XR data (hold: write nothing)."""
 
-    def reset(self) -> None:  # noqa: B027 - optional hook
+    def reset(self) -> None:
         """Forget engagement (after a watchdog stop or e-stop): the next engage starts afresh."""
 
     def report(self) -> dict[str, Any]:
         """What this mode has to say in the run summary (JSON-serialisable)."""
         return {}
 
-    def close(self) -> None:  # noqa: B027 - optional hook
+    def close(self) -> None:
         pass
 
 

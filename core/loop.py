@@ -5,6 +5,11 @@ A tick that finishes after the next deadline is an overrun; missed deadlines are
 bunched. Per tick: read XR -> read robot -> each control mode -> safety -> write robot -> recorder.
 On Ctrl-C, SIGTERM, the duration running out or any error the robot holds its position and every
 device closes in reverse order of connection.
+
+The first tick runs only once every source streams (:meth:`ControlLoop.await_sources`): each video
+source has delivered an image and the XR source a fresh frame, so a slow start of one device is
+never mistaken for lost tracking. Ticks before the XR source's first frame count as *waiting*
+(the robot holds), not as stale. SIGUSR1 releases the headset that drives the session.
 """
 
 from __future__ import annotations
@@ -13,10 +18,11 @@ import logging
 import signal
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
-
+from xrtk.errors import DeviceError
 from xrtk.interfaces import RecordSample
 from xrtk.pipeline import Pipeline
 from xrtk.safety import SafetyLayer
@@ -27,12 +33,24 @@ log = logging.getLogger("xrtk.loop")
 
 
 class ControlLoop:
-    """Runs a built :class:`Pipeline` at ``spec.rate_hz`` and produces a JSON-able summary."""
+    """Runs a built :class:`Pipeline` at ``spec.rate_hz`` and produces a JSON-able summary.
 
-    def __init__(self, pipeline: Pipeline, on_tick: Callable[[ControlLoop], None] | None = None):
+    ``clock`` (monotonic ns) and ``sleep`` (seconds) are replaceable, for tests; XR frames'
+    ``recv_ns`` must come from the same clock.
+    """
+
+    def __init__(
+        self,
+        pipeline: Pipeline,
+        on_tick: Callable[[ControlLoop], None] | None = None,
+        clock: Callable[[], int] = time.monotonic_ns,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
         self.p = pipeline
+        self._clock = clock
+        self._sleep = sleep
         self.rate_hz = pipeline.spec.rate_hz
-        self.period_ns = int(round(1e9 / self.rate_hz))
+        self.period_ns = round(1e9 / self.rate_hz)
         self.safety = SafetyLayer(pipeline.spec.safety, pipeline.robot.description, self.rate_hz)
         self.stages: dict[str, LatencyHistogram] = {}
         self.tick_hist = LatencyHistogram()
@@ -40,8 +58,11 @@ class ControlLoop:
         self.overruns = 0
         self.skipped = 0
         self.stale_ticks = 0
+        self.waiting_ticks = 0  # ticks before the XR source's first frame (not stale: nobody was there yet)
+        self.xr_seen = False
         self.stop_reason = ""
         self._stop = threading.Event()
+        self._release_requested = False
         self._connected: list[Any] = []
         self.on_tick = on_tick
         self.command = RobotCommand.empty(pipeline.robot.description.joint_names)
@@ -103,15 +124,19 @@ class ControlLoop:
         pc = time.perf_counter_ns
         t0 = pc()
         frame = p.xr.latest()
-        age = (time.monotonic_ns() - frame.recv_ns) / 1e9 if frame is not None else float("inf")
+        age = (self._clock() - frame.recv_ns) / 1e9 if frame is not None else float("inf")
         stale = self.safety.xr_stale(age, frame)  # watchdog or latched e-stop; the safety layer counts both
+        self.xr_seen = self.xr_seen or frame is not None
         t1 = pc()
         self._hist("xr_read").add(t1 - t0)
         state = p.robot.read()
         t2 = pc()
         self._hist("robot_read").add(t2 - t1)
         if stale:
-            self.stale_ticks += int(self.safety.age_stale)
+            if not self.xr_seen:
+                self.waiting_ticks += 1
+            else:
+                self.stale_ticks += int(self.safety.age_stale)
             if not self._was_stale:
                 for m in p.modes:
                     m.reset()
@@ -132,23 +157,93 @@ class ControlLoop:
         p.robot.write(cmd)
         t5 = pc()
         self._hist("robot_write").add(t5 - t4)
-        if p.recorder is not None:
-            p.recorder.add(RecordSample(time.monotonic_ns(), state, cmd, frame, p.video.latest()))
+        if p.recorder is not None and self.xr_seen:  # nothing to record before the operator is there
+            p.recorder.add(RecordSample(self._clock(), state, cmd, frame, p.video.latest()))
             self._hist("recorder").add(pc() - t5)
         self.state, self.frame = state, frame
         self.tick_hist.add(pc() - t0)
         self.ticks += 1
 
+    # -- starting ------------------------------------------------------------------------------
+    def await_sources(self) -> None:
+        """Wait (up to ``loop.start_timeout_s``) until every video source delivered an image and then
+        the XR source a fresh frame (no older than ``safety.max_xr_age_s``).
+
+        On timeout: video is reported and the loop starts; an XR source of a person (``live``, a
+        headset) is reported and the loop starts with the robot holding until frames arrive; any
+        other XR source (synthetic, replay) raises DeviceError. A timeout of 0 does not wait.
+        """
+        p = self.p
+        if p.spec.loop.start_timeout_s <= 0:
+            return
+        deadline = self._clock() + int(p.spec.loop.start_timeout_s * 1e9)
+        max_age_ns = p.spec.safety.max_xr_age_s * 1e9
+
+        def xr_fresh() -> bool:
+            f = p.xr.latest()
+            return f is not None and self._clock() - f.recv_ns <= max_age_ns
+
+        for what, ready in (("video", lambda: not self._video_waiting()), ("xr", xr_fresh)):
+            while not ready():
+                if self._stop.is_set():
+                    return
+                if self._clock() >= deadline:
+                    self._start_timed_out(what)
+                    break
+                self._sleep(0.002)
+
+    def _video_waiting(self) -> list[str]:
+        return [name for name, n in self.p.video.frames.items() if n == 0]
+
+    def _start_timed_out(self, what: str) -> None:
+        p = self.p
+        timeout = f"{p.spec.loop.start_timeout_s:g} s (loop.start_timeout_s)"
+        if what == "video":
+            log.warning(
+                "video source(s) %s delivered no image within %s; starting anyway",
+                ", ".join(self._video_waiting()),
+                timeout,
+            )
+        elif getattr(p.xr, "live", True):
+            log.warning(
+                "no fresh frame from the %s XR source within %s; starting anyway: the robot holds "
+                "until a headset streams (xrtk doctor shows the address to enter)",
+                p.spec.xr.type,
+                timeout,
+            )
+        else:
+            raise DeviceError(f"the {p.spec.xr.type} XR source delivered no fresh frame within {timeout}")
+
+    def request_release(self) -> None:
+        """Ask the loop to release the driving headset at the next tick (safe from a signal handler)."""
+        self._release_requested = True
+
+    def _release_headset(self) -> None:
+        self._release_requested = False
+        try:
+            serial = self.p.xr.release_headset()
+        except Exception as exc:  # noqa: BLE001 - a failed release must not stop the robot
+            log.error("releasing the headset failed: %s", exc)
+            return
+        if serial is None:
+            log.info("SIGUSR1: no headset to release")
+            return
+        for m in self.p.modes:  # the next operator engages afresh (no clutch carried over)
+            m.reset()
+        log.info("SIGUSR1: released headset %s; the next headset to identify drives", serial)
+
     # -- the loop ------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, install_signals: bool = True) -> dict[str, Any]:
-        """Connect, run until stopped (or ``duration_s``), close; return the summary."""
+        """Connect, wait for the sources, run until stopped (or ``duration_s``), close; return the summary."""
         old_handlers = {}
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old_handlers[sig] = signal.signal(sig, lambda s, f: self.stop(signal.Signals(s).name))
+            old_handlers[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda s, f: self.request_release())
         error: BaseException | None = None
         try:
             self.connect()
+            self.await_sources()
             self._run_ticks(duration_s)
         except BaseException as exc:  # noqa: BLE001 - leave the robot safe whatever happened
             error = exc
@@ -163,7 +258,7 @@ class ControlLoop:
 
     def _run_ticks(self, duration_s: float | None) -> None:
         period = self.period_ns
-        t0 = time.monotonic_ns()
+        t0 = self._clock()
         self.started_ns = t0
         end = t0 + int(duration_s * 1e9) if duration_s else None
         k = 0
@@ -171,8 +266,10 @@ class ControlLoop:
             self.tick()
             if self.on_tick:
                 self.on_tick(self)
+            if self._release_requested:
+                self._release_headset()
             k += 1
-            now = time.monotonic_ns()
+            now = self._clock()
             deadline = t0 + k * period
             if now > deadline:
                 self.overruns += 1
@@ -186,16 +283,16 @@ class ControlLoop:
                 self._sleep_until(min(deadline, end))
                 break
             self._sleep_until(deadline)
-        self.elapsed_s = (time.monotonic_ns() - t0) / 1e9
+        self.elapsed_s = (self._clock() - t0) / 1e9
         if not self.stop_reason:
             self.stop_reason = "stopped"
 
     def _sleep_until(self, deadline_ns: int) -> None:
         while not self._stop.is_set():
-            remaining = deadline_ns - time.monotonic_ns()
+            remaining = deadline_ns - self._clock()
             if remaining <= 0:
                 return
-            time.sleep(min(remaining / 1e9, 0.05))
+            self._sleep(min(remaining / 1e9, 0.05))
 
     # -- results -------------------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
@@ -219,6 +316,8 @@ class ControlLoop:
             "overruns": self.overruns,
             "skipped_ticks": self.skipped,
             "stale_xr_ticks": self.stale_ticks,
+            "waiting_xr_ticks": self.waiting_ticks,
+            "xr_frames_seen": self.xr_seen,
             "tick": self.tick_hist.summary_us(),
             "stages": {k: v.summary_us() for k, v in self.stages.items()},
             "control_modes": {m.name: m.report() for m in p.modes},
@@ -230,12 +329,24 @@ class ControlLoop:
         }
 
 
+def no_operator_note(s: dict[str, Any]) -> str | None:
+    """One line when the run never had an operator's input (no headset connected, or no frame at all)."""
+    if (s.get("xr") or {}).get("ever_connected") is False:
+        return "no headset ever connected: the robot held still (xrtk doctor shows the address to enter)"
+    if not s.get("xr_frames_seen", True):
+        return "the XR source delivered no frame: the robot held still"
+    return None
+
+
 def format_summary(s: dict[str, Any]) -> str:
     """The human-readable run summary."""
     lines = [
         f"xrtk run: {s['pipeline']} ({s['stop_reason']})",
-        f"  ticks {s['ticks']} in {s['duration_s']:.2f} s: {s['achieved_hz']:.1f} Hz of {s['rate_hz']:.0f} Hz target, "
-        f"{s['overruns']} overruns, {s['skipped_ticks']} skipped, {s['stale_xr_ticks']} ticks without fresh XR data",
+        (
+            f"  ticks {s['ticks']} in {s['duration_s']:.2f} s: {s['achieved_hz']:.1f} Hz of {s['rate_hz']:.0f} Hz "
+            f"target, {s['overruns']} overruns, {s['skipped_ticks']} skipped, {s['stale_xr_ticks']} ticks without "
+            f"fresh XR data, {s['waiting_xr_ticks']} waiting for the headset"
+        ),
         f"  tick time p50 {s['tick']['p50_us']:.0f} us, p99 {s['tick']['p99_us']:.0f} us, max {s['tick']['max_us']:.0f} us",
         "  stage                      p50 us     p99 us",
     ]
@@ -244,10 +355,25 @@ def format_summary(s: dict[str, Any]) -> str:
     for name, rep in s["control_modes"].items():
         lines.append(f"  control mode {name}:")
         lines.extend(_format_report(rep, "    "))
-    lines.append("  safety: " + ", ".join(f"{k} {v}" for k, v in s["safety"].items()))
+    lines.append("  safety: " + ", ".join(f"{k} {_value(v)}" for k, v in s["safety"].items()))
     if s.get("recorder"):
-        lines.append("  recorder: " + ", ".join(f"{k} {v}" for k, v in s["recorder"].items() if not isinstance(v, dict)))
+        lines.append(
+            "  recorder: "
+            + ", ".join(f"{k} {_value(v)}" for k, v in s["recorder"].items() if not isinstance(v, dict))
+        )
+    note = no_operator_note(s)
+    if note:
+        lines.append(f"  xr: {note}")
     return "\n".join(lines)
+
+
+def _value(v: Any) -> Any:
+    """A report value as shown: None (no samples) as n/a, floats to 3 decimals."""
+    if v is None:
+        return "n/a"
+    if isinstance(v, np.generic):
+        v = v.item()
+    return round(v, 3) if isinstance(v, float) else v
 
 
 def _format_report(rep: dict, indent: str) -> list[str]:
@@ -257,9 +383,5 @@ def _format_report(rep: dict, indent: str) -> list[str]:
             out.append(f"{indent}{k}:")
             out.extend(_format_report(v, indent + "  "))
         else:
-            if isinstance(v, float):
-                v = round(v, 3)
-            if isinstance(v, np.generic):
-                v = v.item()
-            out.append(f"{indent}{k}: {v}")
+            out.append(f"{indent}{k}: {_value(v)}")
     return out

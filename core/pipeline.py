@@ -13,12 +13,18 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from xrtk.errors import ConfigError, PluginError
 from xrtk.frames import XROBOTOOLKIT_ROTATION, FrameMapping
 from xrtk.hookspecs import Plugin
-from xrtk.interfaces import BuildContext, ControlMode, Recorder, RobotBackend, VideoSink, VideoSource, XRSource
+from xrtk.interfaces import (
+    BuildContext,
+    ControlMode,
+    Recorder,
+    RobotBackend,
+    VideoSink,
+    VideoSource,
+    XRSource,
+)
 from xrtk.registry import Registry, default_registry
 from xrtk.safety import SafetySettings
 from xrtk.settings import _Issues, build_settings
@@ -26,19 +32,49 @@ from xrtk.video import VideoHub
 from xrtk.yamlpos import LocatedData, Location, PathKey, apply_override, load_yaml
 
 DEFAULT_PIPELINE = "default"
-TOP_LEVEL_KEYS = ("name", "description", "task", "rate_hz", "frame_mapping", "xr", "robot", "control", "video",
-                  "recorder", "safety")
+TOP_LEVEL_KEYS = (
+    "name",
+    "description",
+    "task",
+    "rate_hz",
+    "frame_mapping",
+    "loop",
+    "xr",
+    "robot",
+    "control",
+    "video",
+    "recorder",
+    "safety",
+)
+
+
+@dataclass
+class LoopSettings:
+    """How the control loop starts (pipeline section ``loop:``)."""
+
+    start_timeout_s: float = field(
+        default=5.0,
+        metadata={
+            "doc": "wait this long for every video source's first image and a fresh XR frame before the first "
+            "tick; then a headset source starts anyway (the robot holds), a synthetic or replay source "
+            "is an error; 0 = do not wait",
+            "min": 0.0,
+        },
+    )
 
 
 @dataclass
 class FrameMappingSettings:
     """Headset-to-robot mapping: p_robot = rotation @ p_xr + translation (metres)."""
 
-    rotation: list[list[float]] = field(default_factory=lambda: XROBOTOOLKIT_ROTATION.tolist())
-    translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotation: list[Any] = field(
+        default_factory=lambda: XROBOTOOLKIT_ROTATION.tolist(),
+        metadata={"doc": "3x3 rotation matrix, rows (XRoboToolkit's default)"},
+    )
+    translation: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata={"doc": "metres"})
 
     def __post_init__(self) -> None:
-        self.mapping = FrameMapping(np.array(self.rotation, dtype=float), np.array(self.translation))
+        self.mapping = FrameMapping(self.rotation, self.translation)  # type: ignore[arg-type]
 
 
 @dataclass
@@ -72,6 +108,7 @@ class PipelineSpec:
     video_sinks: list[Section]
     recorder: Section | None
     located: LocatedData = field(repr=False)
+    loop: LoopSettings = field(default_factory=LoopSettings)
 
 
 def shipped_pipelines() -> dict[str, Path]:
@@ -92,7 +129,7 @@ def resolve_pipeline_path(name_or_path: str | None) -> Path:
     if p.is_file():
         return p
     shipped = shipped_pipelines()
-    key = name_or_path[:-5] if name_or_path.endswith(".yaml") else name_or_path
+    key = name_or_path.removesuffix(".yaml")
     if key in shipped:
         return shipped[key]
     raise ConfigError(
@@ -100,14 +137,24 @@ def resolve_pipeline_path(name_or_path: str | None) -> Path:
     )
 
 
-def _section(kind: str, hook_kind: str, data: Any, path: PathKey, located: LocatedData, issues: _Issues,
-             registry: Registry, default_name: str) -> Section | None:
+def _section(
+    kind: str,
+    hook_kind: str,
+    data: Any,
+    path: PathKey,
+    located: LocatedData,
+    issues: _Issues,
+    registry: Registry,
+    default_name: str,
+) -> Section | None:
     if not isinstance(data, dict):
         issues.add(path, f"expected a mapping with a 'type:' naming a {hook_kind}, got {data!r}")
         return None
     if "type" not in data:
-        issues.add(path + ("type",), f"field required: the {hook_kind} plugin; choose one of: "
-                   f"{', '.join(registry.names(hook_kind))}")
+        issues.add(
+            path + ("type",),
+            f"field required: the {hook_kind} plugin; choose one of: {', '.join(registry.names(hook_kind))}",
+        )
         return None
     type_name = data["type"]
     try:
@@ -125,8 +172,12 @@ def _section(kind: str, hook_kind: str, data: Any, path: PathKey, located: Locat
     return Section(kind, str(type_name), name, record, settings, path, located.locate(path))
 
 
-def load_pipeline(source: str | Path | None = None, overrides: list[str] | None = None,
-                  registry: Registry | None = None, text: str | None = None) -> PipelineSpec:
+def load_pipeline(
+    source: str | Path | None = None,
+    overrides: list[str] | None = None,
+    registry: Registry | None = None,
+    text: str | None = None,
+) -> PipelineSpec:
     """Parse and validate a pipeline (a path, a shipped name, or ``text``); raise ConfigError with every issue."""
     registry = registry or default_registry()
     if text is None:
@@ -144,7 +195,9 @@ def load_pipeline(source: str | Path | None = None, overrides: list[str] | None 
     data = located.data
     issues = _Issues(located)
     if not isinstance(data, dict):
-        raise ConfigError(f"{located.locate(())} (top level): a pipeline is a mapping with xr:, robot:, control:")
+        raise ConfigError(
+            f"{located.locate(())} (top level): a pipeline is a mapping with xr:, robot:, control:"
+        )
     for key in data:
         if key not in TOP_LEVEL_KEYS:
             issues.add((key,), f"unknown field {key!r}; choose one of: {', '.join(TOP_LEVEL_KEYS)}", key=True)
@@ -155,15 +208,28 @@ def load_pipeline(source: str | Path | None = None, overrides: list[str] | None 
     for key in ("name", "description", "task"):
         if key in data and not isinstance(data[key], str):
             issues.add((key,), f"expected a string, got {data[key]!r}")
-    fm = build_settings(FrameMappingSettings, data.get("frame_mapping"), ("frame_mapping",), issues) \
-        if "frame_mapping" in data else FrameMappingSettings()
-    safety = build_settings(SafetySettings, data.get("safety"), ("safety",), issues) \
-        if "safety" in data else SafetySettings()
+    fm = (
+        build_settings(FrameMappingSettings, data.get("frame_mapping"), ("frame_mapping",), issues)
+        if "frame_mapping" in data
+        else FrameMappingSettings()
+    )
+    safety = (
+        build_settings(SafetySettings, data.get("safety"), ("safety",), issues)
+        if "safety" in data
+        else SafetySettings()
+    )
+    loop = (
+        build_settings(LoopSettings, data.get("loop"), ("loop",), issues)
+        if "loop" in data
+        else LoopSettings()
+    )
 
     xr = robot = None
     for key in ("xr", "robot"):
         if key not in data:
-            issues.add((key,), f"field required: the {'XR source' if key == 'xr' else 'robot backend'} section")
+            issues.add(
+                (key,), f"field required: the {'XR source' if key == 'xr' else 'robot backend'} section"
+            )
     if "xr" in data:
         xr = _section("xr", "xr-source", data["xr"], ("xr",), located, issues, registry, "xr")
     if "robot" in data:
@@ -181,7 +247,9 @@ def load_pipeline(source: str | Path | None = None, overrides: list[str] | None 
     names = [s.name for s in control]
     for s in control:
         if names.count(s.name) > 1:
-            issues.add(s.path + ("name",), f"two control modes are named {s.name!r}; give each a distinct name:")
+            issues.add(
+                s.path + ("name",), f"two control modes are named {s.name!r}; give each a distinct name:"
+            )
             break
     vsources: list[Section] = []
     vsinks: list[Section] = []
@@ -199,20 +267,35 @@ def load_pipeline(source: str | Path | None = None, overrides: list[str] | None 
             continue
         for i, item in enumerate(items):
             default = item.get("type", f"{key}{i}") if isinstance(item, dict) else f"{key}{i}"
-            s = _section(f"video.{key}", kind, item, ("video", key, i), located, issues, registry, str(default))
+            s = _section(
+                f"video.{key}", kind, item, ("video", key, i), located, issues, registry, str(default)
+            )
             if s:
                 out.append(s)
     recorder = None
     if data.get("recorder") is not None:
-        recorder = _section("recorder", "recorder", data["recorder"], ("recorder",), located, issues, registry,
-                            "recorder")
+        recorder = _section(
+            "recorder", "recorder", data["recorder"], ("recorder",), located, issues, registry, "recorder"
+        )
     if issues.items:
         raise ConfigError(issues.items)
-    assert xr is not None and robot is not None and fm is not None and safety is not None
+    assert xr is not None and robot is not None and fm is not None and safety is not None and loop is not None
     return PipelineSpec(
-        file=file, name=str(data.get("name", Path(file).stem)), description=str(data.get("description", "")),
-        task=str(data.get("task", "")), rate_hz=float(rate), mapping=fm.mapping, safety=safety, xr=xr, robot=robot,
-        control=control, video_sources=vsources, video_sinks=vsinks, recorder=recorder, located=located,
+        file=file,
+        name=str(data.get("name", Path(file).stem)),
+        description=str(data.get("description", "")),
+        task=str(data.get("task", "")),
+        rate_hz=float(rate),
+        mapping=fm.mapping,
+        safety=safety,
+        xr=xr,
+        robot=robot,
+        control=control,
+        video_sources=vsources,
+        video_sinks=vsinks,
+        recorder=recorder,
+        located=located,
+        loop=loop,
     )
 
 
@@ -253,10 +336,37 @@ def _dotted(path: PathKey) -> str:
     return dotted(path)
 
 
+def _claim_joints(mode: ControlMode, desc: Any, owner: dict[str, str]) -> list[str]:
+    """Record ``mode``'s joints in ``owner`` (joint -> mode name); one problem line per kind of clash."""
+    unknown = [j for j in mode.owned_joints if j not in desc.joint_names]
+    taken: dict[str, list[str]] = {}
+    for j in mode.owned_joints:
+        if j in owner:
+            taken.setdefault(owner[j], []).append(j)
+        elif j not in unknown:
+            owner[j] = mode.name
+    out = []
+    if unknown:
+        out.append(f"{_joints(unknown)} not of robot {desc.name!r}; it has: {', '.join(desc.joint_names)}")
+    for other, joints in taken.items():
+        out.append(
+            f"control mode {mode.name!r} claims {_joints(joints)} already owned by control mode {other!r}"
+        )
+    return out
+
+
+def _joints(names: list[str]) -> str:
+    return f"joint {names[0]!r}" if len(names) == 1 else f"{len(names)} joints ({', '.join(names)})"
+
+
 def build_pipeline(spec: PipelineSpec) -> Pipeline:
     """Construct every piece (robot first, so the others can see its description). Nothing connects."""
-    ctx = BuildContext(pipeline_dir=Path(spec.file).parent if Path(spec.file).exists() else Path.cwd(),
-                       rate_hz=spec.rate_hz, mapping=spec.mapping, task=spec.task)
+    ctx = BuildContext(
+        pipeline_dir=Path(spec.file).parent if Path(spec.file).exists() else Path.cwd(),
+        rate_hz=spec.rate_hz,
+        mapping=spec.mapping,
+        task=spec.task,
+    )
     robot: RobotBackend = _construct(spec.robot, ctx)
     ctx.robot = robot
     ctx.description = robot.description
@@ -282,19 +392,15 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
     for s in spec.control:
         mode = _construct(s, ctx)
         mode.name = s.name
-        for j in mode.owned_joints:
-            if j not in robot.description.joint_names:
-                problems.append(f"{s.location} {_dotted(s.path)}: joint {j!r} is not a joint of robot "
-                                f"{robot.description.name!r}; it has: {', '.join(robot.description.joint_names)}")
-            elif j in owner:
-                problems.append(f"{s.location} {_dotted(s.path)}: control mode {s.name!r} claims joint {j!r}, "
-                                f"already owned by control mode {owner[j]!r}")
-            else:
-                owner[j] = s.name
+        problems.extend(
+            f"{s.location} {_dotted(s.path)}: {p}" for p in _claim_joints(mode, robot.description, owner)
+        )
         if mode.owns_base:
             if base_owner:
-                problems.append(f"{s.location} {_dotted(s.path)}: control mode {s.name!r} drives the base, "
-                                f"already driven by {base_owner!r}")
+                problems.append(
+                    f"{s.location} {_dotted(s.path)}: control mode {s.name!r} drives the base, "
+                    f"already driven by {base_owner!r}"
+                )
             base_owner = s.name
         modes.append(mode)
     if problems:

@@ -11,13 +11,13 @@ from __future__ import annotations
 import importlib.metadata as md
 import importlib.util
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any
 
 import pluggy
-
 from xrtk import hookspecs
-from xrtk.errors import PluginError
+from xrtk.errors import PluginError, install_hint
 from xrtk.hookspecs import KINDS, Benchmark, Command, Plugin
 
 ENTRY_POINT_GROUP = "xrtk"
@@ -40,6 +40,16 @@ class PluginInfo:
     extra: str | None = None
     record: Plugin | None = field(default=None, repr=False)
 
+    @property
+    def install(self) -> str:
+        """What installs the missing modules (see :func:`xrtk.errors.install_hint`)."""
+        return install_hint(self.extra, self.distribution, self.record.distributions if self.record else ())
+
+    @property
+    def needs(self) -> str:
+        """``needs serial: pip install pyserial`` for a plugin with missing modules, else ``""``."""
+        return f"needs {', '.join(self.missing)}: {self.install}" if self.missing else ""
+
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("name", "kind", "distribution", "version", "status", "summary")}
         d["entry_point"] = self.entry_point
@@ -47,7 +57,7 @@ class PluginInfo:
             d["error"] = self.error
         if self.missing:
             d["missing"] = list(self.missing)
-            d["install"] = f'pip install "xrtk[{self.extra}]"' if self.extra else "pip install " + " ".join(self.missing)
+            d["install"] = self.install
         return d
 
 
@@ -88,7 +98,9 @@ class Registry:
         return reg
 
     def load_entry_points(self) -> None:
-        eps = sorted(md.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: (e.dist.name if e.dist else "", e.name))
+        eps = sorted(
+            md.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: (e.dist.name if e.dist else "", e.name)
+        )
         seen: set[tuple[str, str]] = set()
         for ep in eps:
             dist = ep.dist.name if ep.dist else "?"
@@ -97,25 +109,41 @@ class Registry:
                 continue
             seen.add((dist, ep.name))
             if ep.name in self.blocked:
-                self.rows.append(PluginInfo(ep.name, "module", dist, version, "blocked", entry_point=ep.value))
+                self.rows.append(
+                    PluginInfo(ep.name, "module", dist, version, "blocked", entry_point=ep.value)
+                )
                 continue
             try:
                 obj = ep.load()
             except Exception as exc:  # noqa: BLE001 - a broken plugin must not break the rest
                 self.rows.append(
-                    PluginInfo(ep.name, "module", dist, version, "failed", error=f"{type(exc).__name__}: {exc}",
-                               entry_point=ep.value)
+                    PluginInfo(
+                        ep.name,
+                        "module",
+                        dist,
+                        version,
+                        "failed",
+                        error=f"{type(exc).__name__}: {exc}",
+                        entry_point=ep.value,
+                    )
                 )
                 continue
-            self.register(obj, name=f"{dist}:{ep.name}", distribution=dist, version=version, entry_point=ep.value)
+            self.register(
+                obj, name=f"{dist}:{ep.name}", distribution=dist, version=version, entry_point=ep.value
+            )
 
-    def register(self, obj: object, name: str, distribution: str = "?", version: str = "?", entry_point: str = "") -> None:
+    def register(
+        self, obj: object, name: str, distribution: str = "?", version: str = "?", entry_point: str = ""
+    ) -> None:
         """Register a plugin object (module or instance with ``@hookimpl`` functions) and collect its records."""
         try:
             self.pm.register(obj, name=name)
         except (ValueError, pluggy.PluginValidationError) as exc:
-            self.rows.append(PluginInfo(name, "module", distribution, version, "failed", error=str(exc),
-                                        entry_point=entry_point))
+            self.rows.append(
+                PluginInfo(
+                    name, "module", distribution, version, "failed", error=str(exc), entry_point=entry_point
+                )
+            )
             return
         self._dists[name] = (distribution, version)
         for hook_name, kind in KINDS.items():
@@ -137,8 +165,17 @@ class Registry:
         try:
             return list(impl.function() or [])
         except Exception as exc:  # noqa: BLE001
-            self.rows.append(PluginInfo(name, "module", dist, version, "failed",
-                                        error=f"{impl.function.__name__}: {type(exc).__name__}: {exc}", entry_point=ep))
+            self.rows.append(
+                PluginInfo(
+                    name,
+                    "module",
+                    dist,
+                    version,
+                    "failed",
+                    error=f"{impl.function.__name__}: {type(exc).__name__}: {exc}",
+                    entry_point=ep,
+                )
+            )
             return []
 
     def _add(self, rec: Plugin, kind: str, dist: str, version: str, ep: str) -> None:
@@ -146,8 +183,18 @@ class Registry:
             info = PluginInfo(rec.name, kind, dist, version, "blocked", rec.summary, entry_point=ep)
             self.rows.append(info)
             return
-        info = PluginInfo(rec.name, kind, dist, version, "active", rec.summary, entry_point=ep,
-                          missing=_missing_modules(rec), extra=rec.extra, record=rec)
+        info = PluginInfo(
+            rec.name,
+            kind,
+            dist,
+            version,
+            "active",
+            rec.summary,
+            entry_point=ep,
+            missing=_missing_modules(rec),
+            extra=rec.extra,
+            record=rec,
+        )
         existing = self._by_kind[kind].get(rec.name)
         if existing is not None:
             self.conflicts.append(
@@ -176,7 +223,9 @@ class Registry:
         for row in self.rows:
             if row.name == name and row.status == "blocked":
                 raise PluginError(f"the {kind} {name!r} is blocked ({BLOCK_ENV} or --block)")
-        raise PluginError(f"unknown {kind} {name!r}; choose one of: {', '.join(self.names(kind)) or '(none installed)'}")
+        raise PluginError(
+            f"unknown {kind} {name!r}; choose one of: {', '.join(self.names(kind)) or '(none installed)'}"
+        )
 
     def info(self, kind: str, name: str) -> PluginInfo | None:
         return self._by_kind[kind].get(name)

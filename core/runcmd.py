@@ -4,33 +4,69 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
-from xrtk.loop import ControlLoop, format_summary
-from xrtk.pipeline import build_pipeline, load_pipeline, shipped_pipelines
+from xrtk.argtypes import seconds
+from xrtk.loop import ControlLoop, format_summary, no_operator_note
+from xrtk.pipeline import PipelineSpec, build_pipeline, load_pipeline, shipped_pipelines
+from xrtk.yamlpos import dotted
 
 
 def add_validate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("pipeline", nargs="?", help="a pipeline file or the name of a shipped pipeline")
-    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
-                   help="override a field, e.g. --set robot.viewer=true --set control[0].scale=0.5")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        dest="overrides",
+        help="override a field, e.g. --set robot.viewer=true --set control[0].scale=0.5",
+    )
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_validate_arguments(p)
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument(
+        "--duration",
+        type=seconds,
+        default=0.0,
+        metavar="S",
+        help="stop after S seconds (default 0: run until Ctrl-C or SIGTERM)",
+    )
     p.add_argument("--json-summary", metavar="FILE", help="write the run summary as JSON to FILE")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+
+
+def missing_sdk_warnings(spec: PipelineSpec, registry) -> list[str]:
+    """One line per plugin of the pipeline whose SDK modules are not installed (it validates, but cannot connect)."""
+    sections = [spec.xr, spec.robot, *spec.control, *spec.video_sources, *spec.video_sinks]
+    out = []
+    for sec in sections + ([spec.recorder] if spec.recorder else []):
+        info = next((r for r in registry.rows if r.record is sec.record), None)
+        if info is not None and info.missing:
+            where = sec.path + ("type",)
+            out.append(
+                f"{spec.located.locate(where)} {dotted(where)}: {sec.type} cannot connect on this machine: "
+                f"{info.needs}"
+            )
+    return out
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
     spec = load_pipeline(args.pipeline, args.overrides, args.registry)
     pipe = build_pipeline(spec)
+    for line in missing_sdk_warnings(spec, args.registry):
+        print(f"xrtk: warning: {line}", file=sys.stderr)
     print(f"{spec.file}: ok")
     print(f"  xr source  {spec.xr.type}")
-    print(f"  robot      {spec.robot.type} ({pipe.robot.description.name}, {len(pipe.robot.description.joint_names)} joints)")
+    print(
+        f"  robot      {spec.robot.type} ({pipe.robot.description.name}, {len(pipe.robot.description.joint_names)} joints)"
+    )
     for m, s in zip(pipe.modes, spec.control):
-        print(f"  control    {s.name} ({s.type}): {', '.join(m.owned_joints) or '-'}{' + base' if m.owns_base else ''}")
+        print(
+            f"  control    {s.name} ({s.type}): {', '.join(m.owned_joints) or '-'}{' + base' if m.owns_base else ''}"
+        )
     for s in spec.video_sources:
         print(f"  video in   {s.name} ({s.type})")
     for s in spec.video_sinks:
@@ -45,14 +81,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     spec = load_pipeline(args.pipeline, args.overrides, args.registry)
     pipe = build_pipeline(spec)
     if not args.quiet:
-        print(f"xrtk: running {spec.name} ({spec.file}) at {spec.rate_hz:g} Hz"
-              + (f" for {args.duration:g} s" if args.duration else "; Ctrl-C stops"), flush=True)
+        print(
+            f"xrtk: running {spec.name} ({spec.file}) at {spec.rate_hz:g} Hz"
+            + (f" for {args.duration:g} s" if args.duration else "; Ctrl-C stops"),
+            flush=True,
+        )
     loop = ControlLoop(pipe)
     summary = loop.run(args.duration)
     if not args.quiet:
-        print(format_summary(summary))
+        print(format_summary(summary), flush=True)
+    note = no_operator_note(summary)
+    if note:
+        print(f"xrtk: warning: {note}", file=sys.stderr)
     if args.json_summary:
-        Path(args.json_summary).write_text(json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8")
+        Path(args.json_summary).write_text(
+            json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8"
+        )
     return 0
 
 

@@ -44,15 +44,37 @@ def _type_name(tp: Any) -> str:
         return "a mapping"
     if dataclasses.is_dataclass(tp):
         return "a mapping"
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, getattr(tp, "__name__", str(tp)))
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
+        tp, getattr(tp, "__name__", str(tp))
+    )
 
 
 def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls, include_extras=False)
 
 
-def field_docs(cls: type) -> list[tuple[str, str, Any, str]]:
-    """(name, type, default, doc) for each field of a settings class (for docs and --help)."""
+REQUIRED = "(required)"
+
+
+def _nested(tp: Any) -> tuple[str, type] | None:
+    """(suffix, dataclass) when a field holds settings of its own: ``X``, ``X | None`` -> "",
+    ``list[X]`` -> "[]", ``dict[str, X]`` -> ".<name>"."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        return "", tp
+    if origin in (Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return _nested(inner[0]) if len(inner) == 1 else None
+    if origin is list and args and dataclasses.is_dataclass(args[0]):
+        return "[]", args[0]
+    if origin is dict and len(args) == 2 and dataclasses.is_dataclass(args[1]):
+        return ".<name>", args[1]
+    return None
+
+
+def field_docs(cls: type, prefix: str = "") -> list[tuple[str, str, Any, str]]:
+    """(dotted name, type, default, doc) of every field of a settings class and, after a field that
+    holds nested settings (a dataclass, a list or a mapping of them), of theirs (``arms.<name>.scale``)."""
     out = []
     hints = _hints(cls)
     for f in dataclasses.fields(cls):
@@ -63,9 +85,32 @@ def field_docs(cls: type) -> list[tuple[str, str, Any, str]]:
         elif f.default_factory is not _MISSING:  # type: ignore[misc]
             default = f.default_factory()  # type: ignore[misc]
         else:
-            default = "(required)"
-        out.append((f.name, _type_name(hints[f.name]), default, f.metadata.get("doc", "")))
+            default = REQUIRED
+        out.append((prefix + f.name, _type_name(hints[f.name]), default, f.metadata.get("doc", "")))
+        nested = _nested(hints[f.name])
+        if nested is not None:
+            out.extend(field_docs(nested[1], f"{prefix}{f.name}{nested[0]}."))
     return out
+
+
+def yaml_value(value: Any) -> str:
+    """A settings value the way it is written in a pipeline: ``true``, ``null``, ``[0.1, 0.2]``, ``{}``."""
+    import yaml
+
+    if value is REQUIRED:
+        return REQUIRED
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return plain(dataclasses.asdict(v))
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {str(k): plain(x) for k, x in v.items()}
+        return v
+
+    text = yaml.safe_dump(plain(value), default_flow_style=True, width=10**6, sort_keys=False)
+    return text.removesuffix("\n").removesuffix("\n...").strip()
 
 
 def _convert(tp: Any, value: Any, path: PathKey, issues: _Issues) -> Any:
@@ -168,11 +213,18 @@ def build_settings(cls: type, data: Any, path: PathKey, issues: _Issues, ignore:
     try:
         return cls(**kwargs)
     except (ValueError, TypeError, KeyError) as exc:
-        issues.add(path, str(exc).strip("'\""))
+        msg = str(exc).strip("'\"")
+        name, sep, rest = msg.partition(": ")
+        if sep and name in data:  # "field: message" points at that field
+            issues.add(path + (name,), rest)
+        else:
+            issues.add(path, msg)
         return None
 
 
-def validate(cls: type, located: LocatedData, path: PathKey = (), data: Any = None, ignore: tuple[str, ...] = ()) -> Any:
+def validate(
+    cls: type, located: LocatedData, path: PathKey = (), data: Any = None, ignore: tuple[str, ...] = ()
+) -> Any:
     """Build settings ``cls`` from the data at ``path`` of ``located``; raise ConfigError listing every issue."""
     issues = _Issues(located)
     if data is None:

@@ -91,14 +91,38 @@ def percentiles_us(samples_ns: list[int] | np.ndarray) -> dict[str, float]:
     }
 
 
-def format_table(rows: list[dict], columns: list[str] | None = None) -> str:
-    """A plain-text table of dict rows (for benchmark and summary output)."""
+def format_table(
+    rows: list[dict],
+    columns: list[str] | None = None,
+    max_width: int | None = None,
+    wrap: tuple[str, ...] = (),
+) -> str:
+    """A plain-text table of dict rows (for benchmark and summary output).
+
+    With ``max_width``, the ``wrap`` columns (default: the last) wrap onto continuation lines so that
+    every line fits, the widest narrowed first, none below 12 characters.
+    """
+    import itertools
+    import textwrap
+
     if not rows:
         return "(no rows)"
     columns = columns or list(dict.fromkeys(k for r in rows for k in r))
     cells = [[str(r.get(c, "")) for c in columns] for r in rows]
     widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
-    line = "  ".join(c.ljust(w) for c, w in zip(columns, widths))
+    flexible = [i for i, c in enumerate(columns) if c in wrap] or [len(columns) - 1]
+    while max_width is not None and sum(widths) + 2 * (len(widths) - 1) > max_width:
+        i = max(flexible, key=lambda j: widths[j])
+        if widths[i] <= max(12, len(columns[i])):
+            break
+        widths[i] -= 1
+
+    def lines(row: list[str]) -> list[str]:
+        parts = [textwrap.wrap(v, w) if len(v) > w else [v] for v, w in zip(row, widths)]
+        return [
+            "  ".join(v.ljust(w) for v, w in zip(vals, widths)).rstrip()
+            for vals in itertools.zip_longest(*parts, fillvalue="")
+        ]
+
     sep = "  ".join("-" * w for w in widths)
-    body = ["  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in cells]
-    return "\n".join([line, sep, *body])
+    return "\n".join([*lines(list(columns)), sep, *(ln for row in cells for ln in lines(row))])

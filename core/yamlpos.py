@@ -6,7 +6,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import yaml
-
 from xrtk.errors import ConfigError
 
 PathKey = tuple  # tuple of str (mapping keys) and int (list indices)
@@ -56,6 +55,15 @@ class LocatedData:
 
 def _mark(file: str, node: yaml.Node) -> Location:
     return Location(file, node.start_mark.line + 1, node.start_mark.column + 1)
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """PyYAML's error as one phrase: ``expected ',' or ']', but got '<stream end>' at column 10``."""
+    problem = getattr(exc, "problem", None)
+    mark = getattr(exc, "problem_mark", None)
+    if not problem:
+        return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return f"{problem} at column {mark.column + 1}" if mark is not None else problem
 
 
 def load_yaml(text: str, file: str) -> LocatedData:
@@ -112,27 +120,41 @@ def apply_override(located: LocatedData, assignment: str) -> None:
     try:
         value = yaml.safe_load(rhs) if rhs.strip() else ""
     except yaml.YAMLError as exc:
-        raise ConfigError(f"--set {assignment}: value is not valid YAML ({exc})") from None
+        raise ConfigError(f"--set {assignment}: value is not valid YAML: {_yaml_problem(exc)}") from None
+    loc = Location(f"--set {lhs}")
     node = located.data
     for i, p in enumerate(parts[:-1]):
         nxt = parts[i + 1]
         if isinstance(node, dict) and isinstance(p, str):
             if p not in node or node[p] is None:
                 node[p] = [] if isinstance(nxt, int) else {}
+                created = tuple(
+                    parts[: i + 1]
+                )  # a section the file does not have: errors in it point at --set
+                located.locations[created] = located.locations[("__key__",) + created] = loc
             node = node[p]
         elif isinstance(node, list) and isinstance(p, int) and -len(node) <= p < len(node):
             node = node[p]
         else:
             raise ConfigError(f"--set {assignment}: {dotted(tuple(parts[: i + 1]))} does not exist")
     last = parts[-1]
-    if isinstance(node, dict) and isinstance(last, str):
-        node[last] = value
-    elif isinstance(node, list) and isinstance(last, int) and -len(node) <= last < len(node):
+    if (
+        isinstance(node, dict)
+        and isinstance(last, str)
+        or isinstance(node, list)
+        and isinstance(last, int)
+        and -len(node) <= last < len(node)
+    ):
         node[last] = value
     else:
         raise ConfigError(f"--set {assignment}: {dotted(tuple(parts))} does not exist")
-    loc = Location(f"--set {lhs}")
     prefix = tuple(parts)
-    for k in [k for k in located.locations if k[: len(prefix)] == prefix]:
-        del located.locations[k]
+    key_prefix = ("__key__",) + prefix
+    for k in [
+        k
+        for k in located.locations
+        if k[: len(prefix)] == prefix or (k[: len(key_prefix)] == key_prefix and k != key_prefix)
+    ]:
+        del located.locations[k]  # the file's locations inside the replaced value
     located.locations[prefix] = loc
+    located.locations.setdefault(("__key__",) + prefix, loc)

@@ -147,6 +147,8 @@ class _Entry:
 class ReplaySource(XRSource):
     """Plays a session file (or the built-in session) as if a headset were sending it now."""
 
+    live = False  # a file streams at once: no frame before the loop starts is an error
+
     def __init__(self, settings: ReplaySettings, ctx: BuildContext | None = None):
         self.settings = settings
         self._clock = time.monotonic_ns  # replaceable in tests
@@ -350,19 +352,45 @@ class ReplaySource(XRSource):
                 return f
         return self._frame
 
-    def frames_iter(self) -> Iterator[XRFrame]:
-        """Every frame of the file once, as fast as possible (ignores ``speed`` and ``loop``)."""
+    def _entries(self) -> Iterator[tuple[int, _Entry]]:
+        """(ns since the first entry, entry) of every entry once (ignores ``speed`` and ``loop``)."""
         if not self.connected:
             self.connect()
         self._rewind()
         self.loops -= 1
-        while True:
-            e = self._next_entry()
-            if e is None:
-                return
+        t0 = None
+        while (e := self._next_entry()) is not None:
+            t0 = e.t_ns if t0 is None else t0
+            yield e.t_ns - t0, e
+
+    def frames_iter(self) -> Iterator[XRFrame]:
+        """Every frame of the file once, as fast as possible (ignores ``speed`` and ``loop``)."""
+        for _, f in self.timed_frames():
+            yield f
+
+    def timed_frames(self) -> Iterator[tuple[float, XRFrame]]:
+        """(seconds since the first entry, frame) of every frame once, as fast as possible."""
+        for t_ns, e in self._entries():
             f = self._decode(e, self._clock())
             if f is not None:
-                yield f
+                yield t_ns / 1e9, f
+
+    def payloads(self) -> Iterator[tuple[int, bytes]]:
+        """(ns since the first entry, 0x6D tracking payload as a headset sends it) of every entry once."""
+        from xrtk.devices.xrobotoolkit.encode import envelope, tracking_payload
+
+        for t_ns, e in self._entries():
+            if e.kind == "builtin":
+                yield t_ns, tracking_payload(self._builtin_op.frame_at(e.t_ns / 1e9), exact=False)
+            elif e.kind == "payload":
+                yield t_ns, e.text.encode("utf-8")
+            else:
+                yield t_ns, envelope("Tracking", e.text).encode("utf-8")
+
+    @property
+    def serial(self) -> str:
+        """The headset played (the chosen or first serial of an xrtk log; "" for other files)."""
+        return self.settings.serial or str(self.header.get("_first_serial", ""))
 
     @property
     def finished(self) -> bool:

@@ -17,7 +17,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, XRSource
 from xrtk.types import (
@@ -53,8 +52,15 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of quaternions (x, y, z, w); broadcasts over leading axes."""
     ax, ay, az, aw = np.moveaxis(a, -1, 0)
     bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
 
 
 def synthetic_hand(wrist: np.ndarray, curl: float, side: str = "right") -> np.ndarray:
@@ -74,7 +80,9 @@ def synthetic_hand(wrist: np.ndarray, curl: float, side: str = "right") -> np.nd
 def _local_hand(curl: float, side: str) -> np.ndarray:
     mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)
     out = np.zeros((HAND_JOINT_COUNT, 7))
-    rows: list[tuple[np.ndarray, np.ndarray]] = []  # local (position, rotation) in hand frame (right-handed model)
+    rows: list[
+        tuple[np.ndarray, np.ndarray]
+    ] = []  # local (position, rotation) in hand frame (right-handed model)
     rows.append((np.zeros(3), np.eye(3)))  # placeholder palm, filled below
     rows.append((np.zeros(3), np.eye(3)))  # wrist
     # thumb: opposes as it curls
@@ -116,22 +124,32 @@ class SyntheticSettings:
 
     rate_hz: float = field(default=90.0, metadata={"doc": "frame rate of the simulated headset", "min": 1.0})
     cycle_s: float = field(default=12.0, metadata={"doc": "length of one grip cycle", "min": 1.0})
-    engage_at_s: float = field(default=1.0, metadata={"doc": "grip pressed this long into each cycle", "min": 0.0})
-    engaged_s: float = field(default=9.0, metadata={"doc": "how long grip stays held in each cycle", "min": 0.0})
+    engage_at_s: float = field(
+        default=1.0, metadata={"doc": "grip pressed this long into each cycle", "min": 0.0}
+    )
+    engaged_s: float = field(
+        default=9.0, metadata={"doc": "how long grip stays held in each cycle", "min": 0.0}
+    )
     amplitude: tuple[float, float, float] = field(
-        default=(0.08, 0.06, 0.08), metadata={"doc": "controller path amplitude (x, y, z in the headset frame)"}
+        default=(0.08, 0.06, 0.08),
+        metadata={"doc": "controller path amplitude (x, y, z in the headset frame)"},
     )
     frequency_hz: tuple[float, float, float] = field(
         default=(0.20, 0.27, 0.16), metadata={"doc": "controller path frequencies (x, y, z)"}
     )
-    rotation_deg: float = field(default=12.0, metadata={"doc": "amplitude of the wrist rotations", "min": 0.0})
+    rotation_deg: float = field(
+        default=12.0, metadata={"doc": "amplitude of the wrist rotations", "min": 0.0}
+    )
     head_yaw_deg: float = field(default=30.0, metadata={"doc": "head yaw sweep amplitude"})
     head_pitch_deg: float = field(default=15.0, metadata={"doc": "head pitch sweep amplitude"})
     hands: bool = field(default=True, metadata={"doc": "send both hands (26 joints each)"})
     body: bool = field(default=True, metadata={"doc": "send the 24-joint body"})
     trackers: bool = field(default=True, metadata={"doc": "send two motion trackers on the elbows"})
     input_mode: int = field(default=1, metadata={"doc": "the Input field: 0 head, 1 controllers, 2 hands"})
-    stop_after_s: float = field(default=0.0, metadata={"doc": "stop sending after this long (0 = never): a vanishing headset", "min": 0.0})
+    stop_after_s: float = field(
+        default=0.0,
+        metadata={"doc": "stop sending after this long (0 = never): a vanishing headset", "min": 0.0},
+    )
 
 
 LEFT_BASE = np.array([-0.20, -0.35, -0.35])
@@ -167,8 +185,9 @@ class SyntheticOperator:
         offset = amp * np.sin(2 * np.pi * f * t + phase)
         offset[0] *= sign
         rot = math.radians(s.rotation_deg)
-        r = (axis_angle_matrix((0, 1, 0), sign * rot * math.sin(2 * np.pi * 0.11 * t))
-             @ axis_angle_matrix((1, 0, 0), rot * math.sin(2 * np.pi * 0.13 * t + 0.4)))
+        r = axis_angle_matrix((0, 1, 0), sign * rot * math.sin(2 * np.pi * 0.11 * t)) @ axis_angle_matrix(
+            (1, 0, 0), rot * math.sin(2 * np.pi * 0.13 * t + 0.4)
+        )
         t4 = np.eye(4)
         t4[:3, :3] = r
         t4[:3, 3] = base + offset
@@ -187,20 +206,40 @@ class SyntheticOperator:
         for side in ("left", "right"):
             m = self.controller_pose(t, side)
             poses[side] = m
-            axis = (np.array([0.8 * math.sin(2 * np.pi * 0.07 * t), 0.8 * math.cos(2 * np.pi * 0.05 * t)])
-                    if side == "left" else np.array([0.6 * math.sin(2 * np.pi * 0.09 * t), 0.0]))
-            ctrls[side] = ControllerState(
-                pose=Pose.from_matrix(m), axis=axis, axis_click=False, grip=grip, trigger=trig,
-                primary=False, secondary=False, menu=False,
+            axis = (
+                np.array([0.8 * math.sin(2 * np.pi * 0.07 * t), 0.8 * math.cos(2 * np.pi * 0.05 * t)])
+                if side == "left"
+                else np.array([0.6 * math.sin(2 * np.pi * 0.09 * t), 0.0])
             )
-        frame = XRFrame(head=head, left=ctrls["left"], right=ctrls["right"], input_mode=s.input_mode,
-                        predict_time_us=t * 1e6, source="synthetic")
+            ctrls[side] = ControllerState(
+                pose=Pose.from_matrix(m),
+                axis=axis,
+                axis_click=False,
+                grip=grip,
+                trigger=trig,
+                primary=False,
+                secondary=False,
+                menu=False,
+            )
+        frame = XRFrame(
+            head=head,
+            left=ctrls["left"],
+            right=ctrls["right"],
+            input_mode=s.input_mode,
+            predict_time_us=t * 1e6,
+            source="synthetic",
+        )
         if s.hands:
             curl = 0.5 - 0.5 * math.cos(2 * np.pi * 0.25 * t)
             for side in ("left", "right"):
-                hs = HandState(poses=synthetic_hand(poses[side], curl, side),
-                               flags=np.full(HAND_JOINT_COUNT, 15, dtype=np.int64),
-                               radii=np.full(HAND_JOINT_COUNT, 0.008), active=True, scale=1.0, fresh=True)
+                hs = HandState(
+                    poses=synthetic_hand(poses[side], curl, side),
+                    flags=np.full(HAND_JOINT_COUNT, 15, dtype=np.int64),
+                    radii=np.full(HAND_JOINT_COUNT, 0.008),
+                    active=True,
+                    scale=1.0,
+                    fresh=True,
+                )
                 setattr(frame, f"{side}_hand", hs)
         if s.body or s.trackers:
             elbows = {side: self._elbow(poses[side][:3, 3], side) for side in ("left", "right")}
@@ -208,7 +247,9 @@ class SyntheticOperator:
                 frame.body = self._body(head_r, poses, elbows)
             if s.trackers:
                 for serial, side in zip(TRACKER_SERIALS, ("left", "right")):
-                    frame.trackers[serial] = TrackerState(serial, Pose(elbows[side], np.array([0.0, 0.0, 0.0, 1.0])))
+                    frame.trackers[serial] = TrackerState(
+                        serial, Pose(elbows[side], np.array([0.0, 0.0, 0.0, 1.0]))
+                    )
         return frame
 
     @staticmethod
@@ -224,11 +265,21 @@ class SyntheticOperator:
     def _body(self, head_r: np.ndarray, poses: dict, elbows: dict) -> BodyState:
         b = BodyState()
         pos = {
-            "pelvis": (0.0, -0.75, 0.08), "left_hip": (-0.09, -0.8, 0.08), "right_hip": (0.09, -0.8, 0.08),
-            "spine1": (0.0, -0.65, 0.08), "left_knee": (-0.1, -1.2, 0.05), "right_knee": (0.1, -1.2, 0.05),
-            "spine2": (0.0, -0.52, 0.07), "left_ankle": (-0.1, -1.6, 0.08), "right_ankle": (0.1, -1.6, 0.08),
-            "spine3": (0.0, -0.4, 0.06), "left_foot": (-0.1, -1.65, -0.05), "right_foot": (0.1, -1.65, -0.05),
-            "neck": (0.0, -0.15, 0.05), "left_collar": (-0.08, -0.22, 0.05), "right_collar": (0.08, -0.22, 0.05),
+            "pelvis": (0.0, -0.75, 0.08),
+            "left_hip": (-0.09, -0.8, 0.08),
+            "right_hip": (0.09, -0.8, 0.08),
+            "spine1": (0.0, -0.65, 0.08),
+            "left_knee": (-0.1, -1.2, 0.05),
+            "right_knee": (0.1, -1.2, 0.05),
+            "spine2": (0.0, -0.52, 0.07),
+            "left_ankle": (-0.1, -1.6, 0.08),
+            "right_ankle": (0.1, -1.6, 0.08),
+            "spine3": (0.0, -0.4, 0.06),
+            "left_foot": (-0.1, -1.65, -0.05),
+            "right_foot": (0.1, -1.65, -0.05),
+            "neck": (0.0, -0.15, 0.05),
+            "left_collar": (-0.08, -0.22, 0.05),
+            "right_collar": (0.08, -0.22, 0.05),
             "head": (0.0, 0.0, 0.0),
         }
         for i, name in enumerate(BODY_JOINT_NAMES):
@@ -239,9 +290,13 @@ class SyntheticOperator:
             b.poses[BODY_JOINT_NAMES.index(f"{side}_shoulder"), :3] = self._shoulder(side)
             b.poses[BODY_JOINT_NAMES.index(f"{side}_elbow"), :3] = elbows[side]
             wrist = poses[side]
-            b.poses[BODY_JOINT_NAMES.index(f"{side}_wrist"), :] = np.concatenate([wrist[:3, 3], matrix_to_quat(wrist[:3, :3])])
+            b.poses[BODY_JOINT_NAMES.index(f"{side}_wrist"), :] = np.concatenate(
+                [wrist[:3, 3], matrix_to_quat(wrist[:3, :3])]
+            )
             hand = wrist[:3, 3] + wrist[:3, :3] @ np.array([0, 0, -0.08])
-            b.poses[BODY_JOINT_NAMES.index(f"{side}_hand"), :] = np.concatenate([hand, matrix_to_quat(wrist[:3, :3])])
+            b.poses[BODY_JOINT_NAMES.index(f"{side}_hand"), :] = np.concatenate(
+                [hand, matrix_to_quat(wrist[:3, :3])]
+            )
         assert b.poses.shape[0] == BODY_JOINT_COUNT
         return b
 
@@ -251,8 +306,11 @@ class SyntheticSource(XRSource):
 
     Like a real headset source, frames are produced off the control loop and ``latest()`` only
     returns the newest one. Frame n carries the operator's pose at t = n / rate_hz (deterministic)
-    and ``recv_ns`` = the monotonic time it was published.
+    and ``recv_ns`` = the monotonic time it was published. Not ``live``: the control loop waits for
+    the first frame and treats none in ``loop.start_timeout_s`` as an error.
     """
+
+    live = False
 
     def __init__(self, settings: SyntheticSettings, ctx: BuildContext | None = None):
         self.settings = settings
@@ -268,14 +326,14 @@ class SyntheticSource(XRSource):
         self._frame = None
         self._thread = threading.Thread(target=self._run, name="xrtk-synthetic", daemon=True)
         self._thread.start()
-        # a real headset is streaming before the loop starts; wait for the first frame
-        deadline = time.monotonic() + 2.0
-        while self._frame is None and time.monotonic() < deadline:
-            time.sleep(0.001)
 
     def _run(self) -> None:
         t0 = time.monotonic_ns()
-        last = int(self.settings.stop_after_s * self.settings.rate_hz) if self.settings.stop_after_s > 0 else None
+        last = (
+            int(self.settings.stop_after_s * self.settings.rate_hz)
+            if self.settings.stop_after_s > 0
+            else None
+        )
         n = 0
         while not self._stop.is_set():
             if last is not None and n > last:
@@ -288,8 +346,9 @@ class SyntheticSource(XRSource):
             self.frames += 1
             n += 1
             delay = t0 + n * self._period_ns - time.monotonic_ns()
-            if delay < 0:  # fell behind (a loaded machine): skip to the current slot
-                n += int(-delay // self._period_ns)
+            if delay < 0:  # fell behind (a loaded machine): skip to the current slot, but never past the last
+                skip_to = n + int(-delay // self._period_ns)
+                n = skip_to if last is None or n > last else min(skip_to, last)
                 delay = t0 + n * self._period_ns - time.monotonic_ns()
             self._stop.wait(max(delay, 0) / 1e9)
 
@@ -308,5 +367,11 @@ class SyntheticSource(XRSource):
 
 @hookimpl
 def xrtk_xr_sources() -> list[Plugin]:
-    return [Plugin("synthetic", SyntheticSource, SyntheticSettings,
-                   "scripted operator (controllers, grip, trigger, head, joysticks, hands, body, trackers) at 90 Hz")]
+    return [
+        Plugin(
+            "synthetic",
+            SyntheticSource,
+            SyntheticSettings,
+            "scripted operator (controllers, grip, trigger, head, joysticks, hands, body, trackers) at 90 Hz",
+        )
+    ]

@@ -201,7 +201,8 @@ def xrtk_xr_sources() -> list[Plugin]:
             "xrobotoolkit-sdk",
             XRSdkSource,
             XRSdkSettings,
-            "headset through the official XRoboToolkit PC service and its xrobotoolkit_sdk Python module",
+            "headset through the official XRoboToolkit PC service and its xrobotoolkit_sdk Python module "
+            "(not on PyPI: built from XRoboToolkit-PC-Service-Pybind)",
             requires=(MODULE,),
         )
     ]

@@ -19,6 +19,8 @@ import threading
 import time
 from typing import Any
 
+from xrtk.argtypes import at_least, positive_seconds, seconds
+from xrtk.errors import ConfigError
 from xrtk.hookspecs import Benchmark, Command, hookimpl
 from xrtk.stats import machine_description
 
@@ -34,11 +36,13 @@ def _add_source_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--source",
         choices=("pico", "quest", "replay"),
-        default="pico",
-        help="headset profile to listen as, or replay a file (default: pico)",
+        help="headset profile to listen as, or replay a file without opening any socket "
+        "(default: replay with --file, else pico)",
     )
     p.add_argument(
-        "--file", metavar="PATH", help="with --source replay: the xrtk XR log or trackingData_*.txt"
+        "--file",
+        metavar="PATH",
+        help="replay this xrtk XR log or trackingData_*.txt (default with --source replay: the built-in session)",
     )
     p.add_argument("--bind", default="0.0.0.0", help="listen address (default 0.0.0.0)")
     p.add_argument("--port", type=int, default=63901, help="TCP port (default 63901, the app's fixed port)")
@@ -58,6 +62,14 @@ def _add_source_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _resolve_source(args: argparse.Namespace) -> None:
+    """``--file`` means replay; a headset profile with ``--file`` is a mistake."""
+    if args.source is None:
+        args.source = "replay" if args.file else "pico"
+    elif args.file and args.source != "replay":
+        raise ConfigError(f"--file replays a file: use it with --source replay, not --source {args.source}")
+
+
 def _server_settings(args: argparse.Namespace):
     from xrtk.devices.xrobotoolkit.server import ServerSettings
     from xrtk.settings import from_dict
@@ -74,6 +86,40 @@ def _server_settings(args: argparse.Namespace):
         },
         file="command line",
     )
+
+
+#: seconds without a frame between two "waiting for a headset" lines
+WAIT_NOTICE_S = 5.0
+
+
+class _WaitNotice:
+    """Says on stderr, every WAIT_NOTICE_S without a frame, that the command is still waiting for a headset."""
+
+    def __init__(self, command: str, srv) -> None:
+        self.text = (
+            f"xrtk xr {command}: waiting for a headset on {srv.settings.bind}:{srv.port} (see xrtk doctor)"
+        )
+        self.last = time.monotonic()
+
+    def frame(self) -> None:
+        self.last = time.monotonic()
+
+    def idle(self) -> None:
+        if time.monotonic() - self.last >= WAIT_NOTICE_S:
+            _eprint(self.text)
+            self.last = time.monotonic()
+
+
+def _replay_source(args: argparse.Namespace):
+    """The ``--source replay`` file (or the built-in session), connected; no socket is opened."""
+    from xrtk.devices.replay import ReplaySettings, ReplaySource
+    from xrtk.settings import from_dict
+
+    src = ReplaySource(
+        from_dict(ReplaySettings, {"path": args.file or "", "loop": False, "speed": 0.0}, file="command line")
+    )
+    src.connect()
+    return src
 
 
 def _headset_server(args: argparse.Namespace, **kw):
@@ -98,11 +144,7 @@ def cmd_dump(args: argparse.Namespace) -> int:
     n = 0
     end = time.monotonic() + args.duration if args.duration else None
     if args.source == "replay":
-        from xrtk.devices.replay import ReplaySettings, ReplaySource
-        from xrtk.settings import from_dict
-
-        src = ReplaySource(from_dict(ReplaySettings, {"path": args.file or "", "loop": False, "speed": 0.0}))
-        src.connect()
+        src = _replay_source(args)
         try:
             for f in src.frames_iter():
                 out.write(json.dumps(frame_to_dict(f, None)) + "\n")
@@ -122,12 +164,15 @@ def cmd_dump(args: argparse.Namespace) -> int:
             pass
 
     srv = _headset_server(args, on_frame=on_frame)
+    notice = _WaitNotice("dump", srv)
     try:
         while not (args.count and n >= args.count) and not (end and time.monotonic() >= end):
             try:
                 serial, frame = q.get(timeout=0.2)
             except queue.Empty:
+                notice.idle()
                 continue
+            notice.frame()
             out.write(json.dumps(frame_to_dict(frame, serial)) + "\n")
             out.flush()
             n += 1
@@ -185,16 +230,20 @@ def render_monitor(health: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _show(screen: str) -> None:
+    if sys.stdout.isatty():
+        sys.stdout.write("\x1b[H\x1b[2J")
+    print(screen, flush=True)
+
+
 def cmd_monitor(args: argparse.Namespace) -> int:
+    if args.source == "replay":
+        return _monitor_replay(args)
     srv = _headset_server(args)
     end = time.monotonic() + args.duration if args.duration else None
-    tty = sys.stdout.isatty()
     try:
         while True:
-            screen = render_monitor(srv.health())
-            if tty:
-                sys.stdout.write("\x1b[H\x1b[2J")
-            print(screen, flush=True)
+            _show(render_monitor(srv.health()))
             if args.once or (end and time.monotonic() >= end):
                 break
             time.sleep(args.interval)
@@ -205,6 +254,76 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def _buttons(frame) -> dict[str, dict[str, Any]]:
+    out = {}
+    for side in ("left", "right"):
+        c = frame.controller(side)
+        if c is not None:
+            out[side] = {
+                "grip": c.grip,
+                "trigger": c.trigger,
+                "axis": [float(c.axis[0]), float(c.axis[1])],
+                **{k: getattr(c, k) for k in ("primary", "secondary", "menu", "axis_click")},
+            }
+    return out
+
+
+def replay_health(src, rates: dict[str, float], frame, age_s: float | None) -> dict[str, Any]:
+    """A monitor snapshot (the shape of ``HeadsetServer.health()``) of a file being replayed."""
+    head = {
+        "serial": src.serial or "(file)",
+        "address": "(file)",
+        "app_version": "",
+        "rates_hz": rates,
+        "frame_age_s": age_s,
+        "rtt_ms": None,
+        "buttons": _buttons(frame) if frame is not None else {},
+    }
+    return {
+        "profile": "replay",
+        "listen": str(src.health()["path"]),
+        "selected": src.serial or None,
+        "headsets": [head] if frame is not None else [],
+        "accepted": 0,
+        "refused": 0,
+        "disconnects": 0,
+        "bad_input": src.bad.snapshot(),
+        "discovery": None,
+    }
+
+
+def _monitor_replay(args: argparse.Namespace) -> int:
+    """The monitor over a file, on the file's own clock: a screen per ``--interval`` of it, paced in
+    real time (``--once``: the first screen at once)."""
+    from xrtk.devices.xrobotoolkit.server import _Rates
+
+    src = _replay_source(args)
+    rates = _Rates(0.0)
+    start, due, last = time.monotonic(), args.interval, (0.0, None)
+
+    def screen(t: float) -> bool:  # True: that was the last screen
+        rates.tick(t)
+        if not args.once:
+            time.sleep(max(0.0, start + t - time.monotonic()))
+        _show(render_monitor(replay_health(src, dict(rates.rates), last[1], round(t - last[0], 4))))
+        return args.once or bool(args.duration and t >= args.duration)
+
+    try:
+        for t, frame in src.timed_frames():
+            while t >= due:
+                if screen(due):
+                    return 0
+                due += args.interval
+            rates.add(frame)
+            last = (t, frame)
+        screen(max(due, last[0]))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        src.close()
+    return 0
+
+
 # ---- xrtk xr record -------------------------------------------------------------------------------
 
 
@@ -212,6 +331,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     from xrtk.devices.replay import SessionLogWriter
 
     path = args.out or time.strftime("xr-session-%Y%m%d_%H%M%S.jsonl")
+    if args.source == "replay":
+        return _record_replay(args, path)
     writer = SessionLogWriter(path, args.source, note=" ".join(sys.argv[1:]))
     lock = threading.Lock()
     counts = {"tracking": 0}
@@ -224,12 +345,14 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     srv = _headset_server(args, on_raw=on_raw)
     _eprint(f"xrtk xr record: writing {path}; Ctrl-C stops")
+    notice = _WaitNotice("record", srv)
     end = time.monotonic() + args.duration if args.duration else None
     try:
         while not (end and time.monotonic() >= end) and not (args.count and counts["tracking"] >= args.count):
             time.sleep(0.05)
             with lock:
                 writer.flush()
+            notice.frame() if counts["tracking"] else notice.idle()
     except KeyboardInterrupt:
         pass
     finally:
@@ -240,30 +363,67 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _record_replay(args: argparse.Namespace, path: str) -> int:
+    """Write a file's tracking frames (an xrtk log, a trackingData_*.txt, the built-in session) as an
+    xrtk raw XR log with the file's timing; ``--duration`` counts file time."""
+    from xrtk.devices.replay import SessionLogWriter
+    from xrtk.devices.xrobotoolkit.framing import CMD_STATE_JSON
+
+    src = _replay_source(args)
+    writer = SessionLogWriter(path, "replay", note=" ".join(sys.argv[1:]))
+    try:
+        for t_ns, payload in src.payloads():
+            if (args.count and writer.lines >= args.count) or (args.duration and t_ns > args.duration * 1e9):
+                break
+            writer.write(src.serial or "replay", CMD_STATE_JSON, payload, 0, writer.t0_ns + t_ns)
+    finally:
+        writer.close()
+        src.close()
+    _eprint(f"xrtk xr record: {writer.lines} tracking frames from {src.health()['path']} in {path}")
+    return 0
+
+
 def _add_xr_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="xr_command", metavar="ACTION")
     d = sub.add_parser("dump", help="print decoded frames as JSON lines (schema in docs/xr-protocol.md)")
     _add_source_arguments(d)
-    d.add_argument("--count", type=int, default=0, metavar="N", help="stop after N frames")
-    d.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
-    d.set_defaults(func=cmd_dump)
+    d.add_argument(
+        "--count", type=at_least(0), default=0, metavar="N", help="stop after N frames (0: no limit)"
+    )
+    d.add_argument(
+        "--duration", type=seconds, default=0.0, metavar="S", help="stop after S seconds (0: Ctrl-C)"
+    )
+    d.set_defaults(func=_resolving(cmd_dump))
     m = sub.add_parser(
         "monitor", help="live view: headsets, serials, addresses, rates, frame age, RTT, buttons"
     )
     _add_source_arguments(m)
-    m.add_argument("--interval", type=float, default=0.5, help="refresh period in seconds")
-    m.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
+    m.add_argument("--interval", type=positive_seconds, default=0.5, help="refresh period in seconds")
+    m.add_argument(
+        "--duration", type=seconds, default=0.0, metavar="S", help="stop after S seconds (0: Ctrl-C)"
+    )
     m.add_argument("--once", action="store_true", help="print one screen and exit")
-    m.set_defaults(func=cmd_monitor)
+    m.set_defaults(func=_resolving(cmd_monitor))
     r = sub.add_parser(
-        "record", help="write an xrtk raw XR session log from a live headset (replay with type: replay)"
+        "record",
+        help="write an xrtk raw XR session log from a live headset, or convert a file (--source replay)",
     )
     _add_source_arguments(r)
     r.add_argument("--out", metavar="FILE", help="log file (default xr-session-<date>_<time>.jsonl)")
-    r.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
-    r.add_argument("--count", type=int, default=0, metavar="N", help="stop after N tracking frames")
-    r.set_defaults(func=cmd_record)
+    r.add_argument(
+        "--duration", type=seconds, default=0.0, metavar="S", help="stop after S seconds (0: Ctrl-C)"
+    )
+    r.add_argument("--count", type=at_least(0), default=0, metavar="N", help="stop after N tracking frames")
+    r.set_defaults(func=_resolving(cmd_record))
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _resolving(cmd):
+    def run(args: argparse.Namespace) -> int:
+        _resolve_source(args)
+        return cmd(args)
+
+    return run
 
 
 # ---- xrtk doctor ----------------------------------------------------------------------------------
@@ -623,9 +783,12 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _add_bench_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--n", type=int, default=3000, help="decode calls per case (default 3000)")
+    p.add_argument("--n", type=at_least(1), default=3000, help="decode calls per case (default 3000)")
     p.add_argument(
-        "--seconds", type=float, default=5.0, help="length of the end-to-end run at 90 Hz (default 5 s)"
+        "--seconds",
+        type=positive_seconds,
+        default=5.0,
+        help="length of the end-to-end run at 90 Hz (default 5 s)",
     )
 
 

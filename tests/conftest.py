@@ -16,6 +16,27 @@ os.environ.pop("XRTK_BLOCK_PLUGINS", None)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+#: set to 1 (CI does) and a test marked ``@pytest.mark.shared(PATH)`` fails when ../shared/PATH is
+#: missing, instead of being skipped
+REQUIRE_SHARED_ENV = "XRTK_REQUIRE_SHARED"
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers",
+        f"shared(*paths): needs ../shared/PATH; skipped when absent, failed when {REQUIRE_SHARED_ENV}=1",
+    )
+
+
+def pytest_runtest_setup(item):
+    for mark in item.iter_markers("shared"):
+        missing = [p for p in mark.args if not (SHARED / p).exists()]
+        if not missing:
+            continue
+        what = f"{SHARED / missing[0]} not present"
+        if os.environ.get(REQUIRE_SHARED_ENV) == "1":
+            pytest.fail(f"{what} ({REQUIRE_SHARED_ENV}=1: the reference files must be there)", pytrace=False)
+        pytest.skip(what)
 
 
 @pytest.fixture

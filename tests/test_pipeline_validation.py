@@ -5,7 +5,6 @@ from __future__ import annotations
 import textwrap
 
 import pytest
-
 from xrtk.errors import ConfigError
 from xrtk.pipeline import build_pipeline, load_pipeline
 
@@ -66,7 +65,11 @@ def test_missing_section(fake_registry):
 
 
 def test_every_error_is_reported_at_once(fake_registry):
-    text = GOOD.replace("joints: 3", "joints: 3.5").replace("joint: j1", "joint: 7").replace("rate_hz: 50", "rate_hz: 0")
+    text = (
+        GOOD.replace("joints: 3", "joints: 3.5")
+        .replace("joint: j1", "joint: 7")
+        .replace("rate_hz: 50", "rate_hz: 0")
+    )
     issues = errors_of(text, fake_registry)
     assert len(issues) == 3
     assert any(i.startswith("p.yaml:2:10 rate_hz:") for i in issues)
@@ -96,9 +99,12 @@ def test_duplicate_key(fake_registry):
 
 
 def test_set_override_changes_values_and_is_validated(fake_registry):
-    spec = load_pipeline("p.yaml", ["robot.joints=5", "control[0].amplitude=0.25", "rate_hz=30"], fake_registry,
-                         text=GOOD)
-    assert spec.robot.settings.joints == 5 and spec.control[0].settings.amplitude == 0.25 and spec.rate_hz == 30
+    spec = load_pipeline(
+        "p.yaml", ["robot.joints=5", "control[0].amplitude=0.25", "rate_hz=30"], fake_registry, text=GOOD
+    )
+    assert (
+        spec.robot.settings.joints == 5 and spec.control[0].settings.amplitude == 0.25 and spec.rate_hz == 30
+    )
     (msg,) = errors_of(GOOD, fake_registry, overrides=["robot.joints=many"])
     assert msg == "--set robot.joints robot.joints: expected an integer, got 'many'"
 
@@ -114,19 +120,80 @@ def test_two_modes_claiming_one_joint_are_refused(fake_registry):
     with pytest.raises(ConfigError) as exc:
         build_pipeline(spec)
     (msg,) = exc.value.issues
-    assert msg.startswith("p.yaml:11:5 control[1]: control mode 'again' claims joint 'j1', already owned by control mode 'sine'")
+    assert (
+        msg
+        == "p.yaml:11:5 control[1]: control mode 'again' claims joint 'j1' already owned by control mode 'sine'"
+    )
+
+
+def test_a_mode_claiming_many_owned_joints_is_one_line_naming_them(fake_registry):
+    from xrtk.pipeline import _claim_joints
+
+    class Wide:
+        name, owned_joints = "wide", ("j0", "j1", "j2", "j9")
+
+    owner = {"j0": "first", "j1": "first", "j2": "second"}
+    desc = build_pipeline(load_pipeline("p.yaml", None, fake_registry, text=GOOD)).robot.description
+    assert _claim_joints(Wide(), desc, owner) == [
+        "joint 'j9' not of robot 'fake'; it has: j0, j1, j2",
+        "control mode 'wide' claims 2 joints (j0, j1) already owned by control mode 'first'",
+        "control mode 'wide' claims joint 'j2' already owned by control mode 'second'",
+    ]
 
 
 def test_mode_on_a_joint_the_robot_lacks(fake_registry):
     spec = load_pipeline("p.yaml", None, fake_registry, text=GOOD.replace("joint: j1", "joint: elbow"))
-    with pytest.raises(ConfigError, match=r"p.yaml:9:5 control\[0\]: robot 'fake' has no joint 'elbow'; it has: j0, j1"):
+    with pytest.raises(
+        ConfigError, match=r"p.yaml:9:5 control\[0\]: robot 'fake' has no joint 'elbow'; it has: j0, j1"
+    ):
         build_pipeline(spec)
 
 
 def test_frame_mapping_section(fake_registry):
     text = GOOD + "frame_mapping:\n  rotation: [[1, 0, 0], [0, 1, 0], [0, 0, -1]]\n"
     (msg,) = errors_of(text, fake_registry)
-    assert msg.startswith("p.yaml:12:3 frame_mapping: frame mapping rotation is not a proper rotation")
+    assert msg.startswith("p.yaml:12:13 frame_mapping.rotation: not a proper rotation matrix")
+
+
+@pytest.mark.parametrize(
+    "value", ["[[1, 0], [0, 1]]", "[1, 0, 0]", "[[1, 0, 0], [0, 1], [0, 0, 1]]", "[[a, b, c]]"]
+)
+def test_a_wrong_shaped_rotation_is_one_line_without_numpy_words(fake_registry, value):
+    (msg,) = errors_of(GOOD, fake_registry, overrides=[f"frame_mapping.rotation={value}"])
+    assert msg.startswith(
+        "--set frame_mapping.rotation frame_mapping.rotation: expected a 3x3 matrix (3 rows of 3"
+    )
+    assert "reshape" not in msg and "array" not in msg
+
+
+def test_set_of_a_new_section_points_at_the_set_not_at_the_file(fake_registry):
+    (msg,) = errors_of(GOOD, fake_registry, overrides=["nosuch.section=1"])
+    assert msg.startswith("--set nosuch.section nosuch: unknown field 'nosuch'; choose one of: name,")
+    (msg,) = errors_of(GOOD, fake_registry, overrides=["robot.extra.deep=1"])
+    assert msg.startswith("--set robot.extra.deep robot.extra: unknown field 'extra'")
+
+
+def test_set_with_broken_yaml_is_one_line(fake_registry):
+    (msg,) = errors_of(GOOD, fake_registry, overrides=["robot.port=[unclosed"])
+    assert msg == (
+        "--set robot.port=[unclosed: value is not valid YAML: expected ',' or ']', "
+        "but got '<stream end>' at column 10"
+    )
+
+
+def test_a_settings_error_naming_its_field_points_at_that_field(fake_registry):
+    (msg,) = errors_of(GOOD + "safety:\n  estop_button: left.nose\n", fake_registry)
+    assert msg.startswith("p.yaml:12:17 safety.estop_button: 'left.nose' is not a button; choose one of:")
+
+
+def test_loop_section(fake_registry):
+    spec = load_pipeline("p.yaml", ["loop.start_timeout_s=2.5"], fake_registry, text=GOOD)
+    assert (
+        spec.loop.start_timeout_s == 2.5
+        and load_pipeline("p.yaml", None, fake_registry, text=GOOD).loop.start_timeout_s == 5
+    )
+    (msg,) = errors_of(GOOD, fake_registry, overrides=["loop.start_timeout_s=-1"])
+    assert msg == "--set loop.start_timeout_s loop.start_timeout_s: must be >= 0.0, got -1.0"
 
 
 def test_shipped_pipelines_validate():

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import time
 
+import fakes
 import numpy as np
 import pytest
-
 from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
 from xrtk.loop import ControlLoop
 from xrtk.pipeline import build_pipeline, load_pipeline
@@ -117,6 +117,7 @@ def test_watchdog_stale_frames_hold_and_reset_modes_then_resume(loop):
 
 # -- the end-effector workspace box --------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def ur():
     scene = get_scene("dual_ur5e")
@@ -184,20 +185,30 @@ def test_workspace_outside_already_may_only_return(ur):
 
 
 def test_vanishing_headset_holds_the_simulated_arms():
-    """End to end: the synthetic headset stops sending at 1.2 s; the arms (real IK, MuJoCo) hold."""
-    from scene_run import have_plugin, run_scene
+    """End to end: the operator's headset stops sending at 1.2 s; the arms (real IK, MuJoCo) hold.
+
+    On an injected clock (MuJoCo steps one control period per write), so every count is exact."""
+    from scene_run import have_plugin
 
     if not have_plugin("control-mode", "arm-ik"):
         pytest.skip("control mode arm-ik not installed")
-    r = run_scene("default", 2.0, bodies=("left_ee",), overrides=["xr.stop_after_s=1.2"])
-    s = r.summary
-    assert s["safety"]["watchdog_holds"] == 1 and s["stale_xr_ticks"] > 40
-    q = np.array(r.q)
-    moving = np.ptp(q[int(0.6 * 90):int(1.1 * 90)], axis=0).max()
+    pipe = build_pipeline(load_pipeline("default", overrides=["xr.engage_at_s=0.3"]))
+    clock = fakes.FakeClock()
+    loop = ControlLoop(pipe, clock=clock, sleep=clock.sleep)
+    pipe.xr = fakes.ClockedOperator(pipe.xr.operator, clock, loop.period_ns, stop_s=1.2)
+    q, ee, t = [], [], []
+
+    def on_tick(lp):
+        q.append(lp.state.position.copy())
+        ee.append(lp.p.robot.body_pose("left_ee")[0])
+        t.append(lp.frame.predict_time_us / 1e6)
+
+    loop.on_tick = on_tick
+    s = loop.run(duration_s=2.0, install_signals=False)
+    # tick i sees frame min(i, 108) (1.2 s at 90 Hz), older than 0.1 s from tick 118 on
+    assert s["ticks"] == 181 and t[108] == t[-1] == pytest.approx(1.2, abs=1e-6)
+    assert s["safety"]["watchdog_holds"] == 1 and s["stale_xr_ticks"] == 181 - 118
+    moving = np.ptp(np.array(q[54:99]), axis=0).max()
     assert moving > 0.005  # the arms were following the operator
-    # the frames stop at 1.2 s; from 0.15 s after that (watchdog 0.1 s) the joints stay put
-    t_stop = r.t[-1]  # the last fresh frame's time (the operator's clock)
-    assert t_stop == pytest.approx(1.2, abs=0.02)
-    ee = r.body("left_ee")
-    held = ee[-30:]
+    held = np.array(ee[-30:])
     assert np.ptp(held, axis=0).max() < 5e-4  # < 0.5 mm drift while holding

@@ -38,9 +38,8 @@ def _spec_tokens(line: str) -> bytes:
     return out
 
 
+@pytest.mark.shared("spec/xrobotoolkit-protocol.md")
 def test_matches_the_spec_document():
-    if not SPEC_FILE.exists():
-        pytest.skip("../shared/spec/xrobotoolkit-protocol.md not present")
     block = re.search(r"Example OPEN_CAMERA for ZED.*?```\n(.*?)```", SPEC_FILE.read_text(), re.DOTALL).group(
         1
     )

@@ -208,3 +208,71 @@ def test_xr_without_action_prints_help(capsys):
 def test_bad_settings_from_the_command_line(bad, capsys):
     assert main(["xr", "dump", "--bind", "127.0.0.1", "--port", "0", "--no-discovery", *bad]) == 2
     assert "not an IP address" in capsys.readouterr().err
+
+
+# ---- no socket unless listening is the command's purpose ------------------------------------------
+
+
+@pytest.fixture
+def no_sockets(monkeypatch):
+    """Any socket a command creates fails the test (replaying, listing, validating need none)."""
+
+    def refuse(*a, **k):
+        raise AssertionError("this command must not open a socket")
+
+    for name in ("socket", "socketpair", "create_connection", "create_server"):
+        monkeypatch.setattr(socket, name, refuse)
+
+
+def test_monitor_replays_a_file_without_a_socket(no_sockets, capsys):
+    assert main(["xr", "monitor", "--source", "replay", "--once"]) == 0
+    screen = capsys.readouterr().out
+    assert screen.startswith("xrtk xr monitor  replay on (built-in session)")
+    assert "L: grip" in screen and " 90 " in screen  # the built-in session's rate, on the file's clock
+
+
+def test_record_converts_a_file_without_a_socket(no_sockets, tmp_path, capsys):
+    out = tmp_path / "copy.jsonl"
+    assert main(["xr", "record", "--source", "replay", "--out", str(out), "--count", "5"]) == 0
+    assert "5 tracking frames from (built-in session)" in capsys.readouterr().err
+    assert main(["xr", "dump", "--file", str(out)]) == 0  # --file alone means replay
+    copied = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert main(["xr", "dump", "--source", "replay", "--count", "5"]) == 0
+    original = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [d["timestamps"]["predict_time_us"] for d in copied] == [
+        d["timestamps"]["predict_time_us"] for d in original
+    ]
+    t = [json.loads(x)["t"] for x in out.read_text().splitlines()[1:]]
+    assert t == [round(k * 1e9 / 90) for k in range(5)]  # the file's timing, not the copy's
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["list-plugins"],
+        ["pipelines"],
+        ["describe", "pico"],
+        ["validate", "pico"],
+        ["validate", "default_video"],
+        ["xr", "dump", "--source", "replay", "--count", "3"],
+    ],
+)
+def test_commands_that_only_look_open_no_socket(no_sockets, argv, capsys):
+    assert main(argv) == 0
+
+
+def test_file_with_a_headset_source_is_an_error(capsys):
+    argv = ["--bind", "127.0.0.1", "--port", "0", "--no-discovery", "--duration", "0.1"]
+    assert main(["xr", "dump", "--source", "pico", "--file", "x.jsonl", *argv]) == 2
+    assert "--file replays a file: use it with --source replay" in capsys.readouterr().err
+
+
+def test_dump_says_it_is_waiting_for_a_headset(monkeypatch, capsys):
+    from xrtk.devices import xrcli
+
+    monkeypatch.setattr(xrcli, "WAIT_NOTICE_S", 0.0)
+    rc = main(["xr", "dump", "--bind", "127.0.0.1", "--port", "0", "--no-discovery", "--duration", "0.1"])
+    err = capsys.readouterr().err
+    assert (
+        rc == 0 and "xrtk xr dump: waiting for a headset on 127.0.0.1:" in err and "(see xrtk doctor)" in err
+    )

@@ -33,8 +33,6 @@ SPEC_FILE = Path(__file__).resolve().parents[1].parent / "shared" / "spec" / "xr
 
 def spec_discovery_example() -> tuple[str, bytes]:
     """Spec 2.2's example announcement (address text and frame bytes), read from ../shared."""
-    if not SPEC_FILE.exists():
-        pytest.skip("../shared/spec/xrobotoolkit-protocol.md not present")
     m = re.search(r"Example \(IP ([0-9.]+), 28 bytes\).*?```\n([0-9A-F ]+)\n```", SPEC_FILE.read_text(), re.S)
     assert m, "the spec's discovery example was not found"
     return m.group(1), bytes.fromhex(m.group(2))
@@ -50,6 +48,7 @@ def test_encoder_reproduces_the_spec_bytes():
 
 
 
+@pytest.mark.shared("spec/xrobotoolkit-protocol.md")
 def test_discovery_frame_reproduces_the_spec_example():
     address, spec_bytes = spec_discovery_example()
     assert encode_frame(0x7E, address, timestamp=0x674FDED2) == spec_bytes

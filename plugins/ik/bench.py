@@ -22,6 +22,7 @@ import warnings
 from typing import Any
 
 import numpy as np
+from xrtk.argtypes import at_least
 from xrtk.hookspecs import Benchmark, hookimpl
 from xrtk.stats import machine_description
 
@@ -422,9 +423,9 @@ def run(args: Any) -> dict:
 
 
 def add_arguments(parser: Any) -> None:
-    parser.add_argument("--ticks", type=int, default=900, help="IK ticks per round (default 900 = 10 s)")
-    parser.add_argument("--rounds", type=int, default=5, help="alternating rounds per case (default 5)")
-    parser.add_argument("--hand-frames", type=int, default=300, help="hand frames per backend (default 300)")
+    parser.add_argument("--ticks", type=at_least(1), default=900, help="IK ticks per round (default 900 = 10 s)")
+    parser.add_argument("--rounds", type=at_least(1), default=5, help="alternating rounds per case (default 5)")
+    parser.add_argument("--hand-frames", type=at_least(1), default=300, help="hand frames per backend (default 300)")
     parser.add_argument("--arms-only", action="store_true")
     parser.add_argument("--hands-only", action="store_true")
     parser.add_argument("--no-dex", action="store_true", help="skip the dex-retargeting rows")

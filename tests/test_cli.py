@@ -1,0 +1,197 @@
+"""The command line's manners: one-line errors, tables that fit 100 columns, YAML defaults, quiet pipes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import dataclass, field
+
+import pytest
+import xrtk.cli
+from xrtk.cli import main
+from xrtk.hookspecs import Command, Plugin, hookimpl
+from xrtk.interfaces import RobotBackend
+from xrtk.registry import Registry, default_registry
+
+
+def lines_of(text: str) -> list[str]:
+    return text.rstrip("\n").splitlines()
+
+
+def test_list_plugins_fits_100_columns_unless_wide(capsys):
+    assert main(["list-plugins"]) == 0
+    narrow = lines_of(capsys.readouterr().out)
+    assert max(map(len, narrow)) <= 100
+    assert main(["list-plugins", "--wide"]) == 0
+    wide = lines_of(capsys.readouterr().out)
+    assert max(map(len, wide)) > 100 and len(wide) < len(narrow)  # the same rows, summaries unwrapped
+    names = [ln.split()[0] for ln in wide[2:]]
+    assert all(any(ln.startswith(n + " ") for ln in narrow) for n in names)
+
+
+def test_an_unknown_kind_is_an_error_listing_the_kinds(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["list-plugins", "--kind", "robots"])
+    err = lines_of(capsys.readouterr().err)
+    assert exc.value.code == 2 and len(err) == 1
+    assert "invalid choice: 'robots'" in err[0] and "'robot'" in err[0] and "'xr-source'" in err[0]
+
+
+def describe_defaults(name: str, capsys) -> dict[str, str]:
+    """field -> default column of ``xrtk describe NAME`` (first line of each row)."""
+    assert main(["describe", name]) == 0
+    out = lines_of(capsys.readouterr().out)
+    assert max(map(len, out)) <= 100
+    header = next(i for i, ln in enumerate(out) if ln.startswith("field "))
+    start, end = out[header].index("default"), out[header].index("meaning")
+    return {ln.split()[0]: ln[start:end].strip() for ln in out[header + 2 :] if ln and not ln.startswith(" ")}
+
+
+def test_describe_shows_yaml_defaults_and_nested_settings(capsys):
+    ik = describe_defaults("arm-ik", capsys)
+    assert ik["sides"] == "null" and ik["backend"] == "placo" and ik["arms"] == "{}"
+    assert ik["arms.<name>.gripper"] == "true" and ik["arms.<name>.links"] == "[]"
+    assert {"arms.<name>.scale", "arms.<name>.elbow.weight", "arms.<name>.links[].frame"} <= set(ik)
+    synthetic = describe_defaults("synthetic", capsys)
+    assert synthetic["hands"] == "true" and synthetic["amplitude"] == "[0.08, 0.06, 0.08]"
+
+
+def test_argument_errors_are_one_line(capsys):
+    for argv, want in [
+        (
+            ["run", "--duration", "-5"],
+            "xrtk run: error: argument --duration: must be a number of seconds >= 0",
+        ),
+        (
+            ["bench", "control", "--ticks", "0"],
+            "xrtk bench control: error: argument --ticks: must be at least 1",
+        ),
+        (
+            ["xr", "monitor", "--interval", "0"],
+            "xrtk xr monitor: error: argument --interval: must be a number of",
+        ),
+    ]:
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        err = lines_of(capsys.readouterr().err)
+        assert exc.value.code == 2 and len(err) == 1 and err[0].startswith(want), err
+
+
+def test_run_duration_zero_is_documented_as_until_ctrl_c(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    assert "default 0: run until Ctrl-C" in " ".join(capsys.readouterr().out.split())
+
+
+class _Boom:
+    @hookimpl
+    def xrtk_cli_commands(self):
+        def run(args):
+            raise RuntimeError("a bug")
+
+        return [Command("boom", "raises", lambda p: None, run)]
+
+
+def test_an_unexpected_error_is_one_line_and_debug_shows_it(monkeypatch, capsys):
+    reg = Registry()
+    reg.register(_Boom(), name="tests:boom")
+    monkeypatch.setattr(xrtk.cli, "default_registry", lambda blocked=(): reg)
+    assert main(["boom"]) == 1
+    assert lines_of(capsys.readouterr().err) == [
+        "xrtk: error: unexpected RuntimeError: a bug (run with --debug for the traceback)"
+    ]
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(["--debug", "boom"])
+
+
+@pytest.mark.parametrize("argv", [["describe", "arm-ik"], ["list-plugins"]])
+def test_a_closed_pipe_ends_quietly(argv):
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader is gone before xrtk writes a byte (`xrtk describe arm-ik | head -0`)
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "xrtk.cli", *argv],
+            stdout=write_end,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 141 and proc.stderr == ""
+
+
+@dataclass
+class _SerialSettings:
+    port: str = field(default="/dev/ttyUSB0", metadata={"doc": "serial device"})
+
+
+class _SerialArm(RobotBackend):
+    description = read = write = None  # never built: only listed
+
+
+class _SerialPlugins:
+    @hookimpl
+    def xrtk_robot_backends(self):
+        return [
+            Plugin(
+                "serial-arm",
+                _SerialArm,
+                _SerialSettings,
+                "an arm on a serial port",
+                requires=("serial_not_installed_here",),
+                distributions=("pyserial>=3.5",),
+            ),
+            Plugin(
+                "extra-arm",
+                _SerialArm,
+                _SerialSettings,
+                "an arm whose SDK is an extra",
+                requires=("serial_not_installed_here",),
+                extra="serial",
+            ),
+            Plugin(
+                "bare-arm",
+                _SerialArm,
+                _SerialSettings,
+                "an arm naming only a module",
+                requires=("serial_not_installed_here",),
+            ),
+        ]
+
+
+def test_a_missing_module_hint_names_a_distribution_not_the_module(monkeypatch, capsys):
+    reg = Registry()
+    reg.register(_SerialPlugins(), name="toy:serial", distribution="xrtk-toy-serial", version="1.0")
+    monkeypatch.setattr(xrtk.cli, "default_registry", lambda blocked=(): reg)
+    assert main(["list-plugins", "--json"]) == 0
+    install = {r["name"]: r["install"] for r in json.loads(capsys.readouterr().out)}
+    assert install == {
+        "serial-arm": 'pip install "pyserial>=3.5"',
+        "extra-arm": 'pip install "xrtk-toy-serial[serial]"',
+        "bare-arm": "no pip distribution is named for it (see the documentation of xrtk-toy-serial)",
+    }
+    assert main(["describe", "serial-arm"]) == 0
+    assert 'needs serial_not_installed_here: pip install "pyserial>=3.5"' in capsys.readouterr().out
+
+
+def test_validate_warns_when_a_plugins_sdk_is_missing(tmp_path, capsys):
+    from xrtk.errors import MissingDependencyError
+
+    info = default_registry().info("robot", "ur")
+    if info is None or not info.missing:
+        pytest.skip("the UR SDK is installed here")
+    pipe = tmp_path / "cell.yaml"
+    pipe.write_text("xr: {type: synthetic}\nrobot:\n  type: ur\ncontrol: []\n")
+    assert main(["validate", str(pipe)]) == 0
+    out = capsys.readouterr()
+    assert out.out.startswith(f"{pipe}: ok")
+    (warning,) = lines_of(out.err)
+    assert warning == (
+        f"xrtk: warning: {pipe}:3:9 robot.type: ur cannot connect on this machine: "
+        f'needs rtde_control, rtde_receive: pip install "xrtk[ur]"'
+    )
+    assert 'pip install "xrtk[ur]"' in str(MissingDependencyError("rtde_control", "ur"))
