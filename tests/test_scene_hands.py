@@ -3,23 +3,18 @@
 The synthetic operator's hands open and close (curl 0 -> 1 -> 0 every 4 s); the robot fingers'
 flexion must follow that curl. On the Shadow-like hand, each distal joint J1 must stay coupled to J2.
 
-The loop is stepped in lockstep with the operator (tick k sees the operator at k / rate_hz, and
-the simulation advances one period per tick), so the result does not depend on how fast the machine
-is: with the real-time loop and the threaded synthetic source a loaded machine skips ticks while
-the operator's clock runs on, and the simulated fingers fall behind the hand they follow.
+The loop is stepped in lockstep with the operator (``run_scene_lockstep``: tick k sees the operator
+at k / rate_hz, and the simulation advances one period per tick), so the result does not depend on
+how fast the machine is: with the real-time loop and the threaded synthetic source a loaded machine
+skips ticks while the operator's clock runs on, and the simulated fingers fall behind the hand they
+follow (it failed pinned to one busy core).
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, field
-
 import numpy as np
 import pytest
-from scene_run import have_plugin
-from xrtk.interfaces import XRSource
-from xrtk.loop import ControlLoop
-from xrtk.pipeline import build_pipeline, load_pipeline
+from scene_run import have_plugin, run_scene_lockstep
 
 pytestmark = pytest.mark.skipif(
     not have_plugin("control-mode", "hand"), reason="control mode hand not installed"
@@ -35,58 +30,9 @@ def curl(t):
     return 0.5 - 0.5 * np.cos(2 * np.pi * 0.25 * np.asarray(t))
 
 
-class LockstepOperator(XRSource):
-    """The synthetic operator's frame for tick ``k`` (set by the test), received now: never stale."""
-
-    def __init__(self, operator, rate_hz: float):
-        self.operator, self.rate_hz, self.k = operator, rate_hz, 0
-
-    def connect(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-    def latest(self):
-        f = self.operator.frame_at(self.k / self.rate_hz)
-        f.seq, f.recv_ns = self.k, time.monotonic_ns()
-        return f
-
-
-@dataclass
-class LockstepRun:
-    pipe: object
-    summary: dict = field(default_factory=dict)
-    t: list[float] = field(default_factory=list)  # operator time of each tick's frame (s)
-    q: list[np.ndarray] = field(default_factory=list)  # measured joints after each tick
-
-    def joint(self, name: str) -> np.ndarray:
-        return np.array([q[self.pipe.robot.description.index(name)] for q in self.q])
-
-
-def run_lockstep(pipeline: str, duration_s: float) -> LockstepRun:
-    """Run ``pipeline`` for ``duration_s`` of operator time, one operator frame per tick."""
-    pipe = build_pipeline(load_pipeline(pipeline))
-    xr = LockstepOperator(pipe.xr.operator, pipe.spec.rate_hz)
-    pipe.xr = xr  # the synthetic source's thread never starts
-    loop = ControlLoop(pipe)
-    out = LockstepRun(pipe)
-    loop.connect()
-    try:
-        for k in range(round(duration_s * pipe.spec.rate_hz)):
-            xr.k = k
-            loop.tick()
-            out.t.append(k / pipe.spec.rate_hz)
-            out.q.append(loop.state.position.copy())
-    finally:
-        loop.close()
-    out.summary = loop.summary()
-    return out
-
-
 @pytest.fixture(scope="module", params=sorted(CASES))
 def run(request):
-    return request.param, run_lockstep(request.param, 2.6)
+    return request.param, run_scene_lockstep(request.param, 2.6)
 
 
 def test_finger_flexion_follows_the_operators_hand(run):
