@@ -1,7 +1,8 @@
 """Plausibility checks on XR inputs, shared by the control modes (defence in depth).
 
-The XR sources are expected to deliver plausible values, but a control mode stays safe whatever it
-is given: a value that is not finite, or lies far beyond what a person and a headset can produce,
+The XR sources are expected to deliver plausible values (the pico/quest sources apply
+:mod:`xrtk.plausibility`, with tighter, configurable limits), but a control mode stays safe whatever
+it is given: a value that is not finite, or lies far beyond what a person and a headset can produce,
 is refused before it reaches a solver, a filter or a clutch (the mode writes nothing for it, so the
 robot holds its previous target) and is counted. The checks run every tick, so they use plain float
 arithmetic on the few elements of a pose (a fraction of a microsecond; no numpy reductions, no
@@ -13,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from xrtk.plausibility import AXIS_RANGE, GRIP_RANGE
 from xrtk.types import Pose
 
 #: Positions farther than this from their frame's origin (a tracking space, the robot world) are not
@@ -54,9 +56,10 @@ def plausible_pose(pose: Pose, bound: float = PLAUSIBLE_RANGE_M) -> Pose | None:
     return pose if q is pose.quaternion else Pose(pose.position, q)
 
 
-def analog(value: float, low: float = 0.0, high: float = 1.0) -> float | None:
-    """An analog input clipped into ``low..high``, or None when it is not a number or lies beyond the
-    range by more than :data:`ANALOG_SLACK`."""
+def analog(value: float, bounds: tuple[float, float] = GRIP_RANGE) -> float | None:
+    """An analog input (grip, trigger) clipped into ``bounds``, or None when it is not a number or lies
+    beyond them by more than :data:`ANALOG_SLACK`."""
+    low, high = bounds
     v = float(value)
     if not (low - ANALOG_SLACK <= v <= high + ANALOG_SLACK):
         return None
@@ -68,5 +71,5 @@ def stick(axis: np.ndarray) -> np.ndarray | None:
     a = np.asarray(axis, dtype=float)
     if a.shape != (2,):
         return None
-    x, y = analog(a[0], -1.0, 1.0), analog(a[1], -1.0, 1.0)
+    x, y = analog(a[0], AXIS_RANGE), analog(a[1], AXIS_RANGE)
     return None if x is None or y is None else np.array([x, y])
