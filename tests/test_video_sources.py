@@ -11,6 +11,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from xrtk.capabilities import Renderable
 from xrtk.devices.video.codec import EncoderConfig, H264Decoder, H264Encoder, nal_types, rgb_to_i420
 from xrtk.devices.video.pattern import PatternGenerator, draw_code, read_code
 from xrtk.devices.video.sources import (
@@ -149,7 +150,9 @@ def test_zed_mini_modes(tmp_path):
         assert f.layout == "sbs" and f.image.shape == (36, 128, 3)
 
 
-class FakeSimRobot:
+class FakeSimRobot(Renderable):
+    """A renderer declaring the capability, as the mujoco backend does."""
+
     cameras = ("head_left", "head_right", "wrist")
 
     def __init__(self):
@@ -160,10 +163,17 @@ class FakeSimRobot:
         img[..., 0 if camera == "head_left" else 2] = 200
         return img
 
-
-class FakeSimRobotWithIpd(FakeSimRobot):
     def set_camera_ipd(self, cameras, ipd_m):
         self.ipd = (cameras, ipd_m)
+
+
+class RendersButCannotMoveCameras:
+    """Has render() but not the whole capability: not accepted (no guessing from a lone method)."""
+
+    cameras = ("head_left", "head_right")
+
+    def render(self, camera, width, height):
+        return np.zeros((height, width, 3), np.uint8)
 
 
 def test_mujoco_source_side_by_side():
@@ -177,11 +187,37 @@ def test_mujoco_source_side_by_side():
     assert f.image[0, 0, 0] == 200 and f.image[0, 40, 2] == 200
 
 
-def test_mujoco_source_needs_a_mujoco_robot():
-    with pytest.raises(ValueError, match="has no render.*use robot type: mujoco"):
-        MujocoVideoSource(MujocoVideoSettings(), BuildContext(robot=object()))
-    with pytest.raises(ValueError, match="no robot"):
+def test_mujoco_source_needs_a_renderable_robot_and_names_its_type():
+    from xrtk.robots.kinematic import KinematicBackend, KinematicSettings
+
+    kinematic = KinematicBackend(KinematicSettings(), BuildContext())
+    with pytest.raises(ConfigError, match="robot type 'kinematic' cannot render") as err:
+        MujocoVideoSource(MujocoVideoSettings(), BuildContext(robot=kinematic))
+    assert "\n" not in str(err.value) and "use robot type: mujoco" in str(err.value)
+    with pytest.raises(ConfigError, match="robot type 'RendersButCannotMoveCameras' cannot render"):
+        MujocoVideoSource(MujocoVideoSettings(), BuildContext(robot=RendersButCannotMoveCameras()))
+    with pytest.raises(ConfigError, match="there is no robot"):
         MujocoVideoSource(MujocoVideoSettings(), BuildContext())
+
+
+def test_mujoco_backend_declares_renderable():
+    from xrtk.robots.mujoco.backend import MujocoBackend, MujocoSettings
+
+    assert Renderable in MujocoBackend.__mro__  # declared in its class line, not guessed
+    assert isinstance(MujocoBackend(MujocoSettings(), BuildContext()), Renderable)
+
+
+def test_a_pipeline_with_a_mujoco_source_on_a_kinematic_robot_is_one_located_line():
+    from xrtk.pipeline import build_pipeline, load_pipeline
+
+    text = (
+        "xr: {type: synthetic}\nrobot: {type: kinematic}\ncontrol: []\n"
+        "video:\n  sources:\n    - {type: mujoco, name: head}\n"
+    )
+    with pytest.raises(ConfigError) as err:
+        build_pipeline(load_pipeline("p.yaml", text=text))
+    (line,) = err.value.issues
+    assert line.startswith("p.yaml:6:7 video.sources[0]: ") and "robot type 'kinematic' cannot render" in line
 
 
 def test_mujoco_source_camera_names_and_ipd():
@@ -190,14 +226,12 @@ def test_mujoco_source_camera_names_and_ipd():
     )
     with pytest.raises(DeviceError, match="no camera 'eye'; it has: head_left, head_right, wrist"):
         bad.connect()
-    no_ipd = MujocoVideoSource(
-        from_dict(MujocoVideoSettings, {"ipd_m": 0.064}), BuildContext(robot=FakeSimRobot())
-    )
-    with pytest.raises(DeviceError, match="cannot move its cameras"):
-        no_ipd.connect()
-    robot = FakeSimRobotWithIpd()
+    robot = FakeSimRobot()
     MujocoVideoSource(from_dict(MujocoVideoSettings, {"ipd_m": 0.064}), BuildContext(robot=robot)).connect()
     assert robot.ipd == (("head_left", "head_right"), 0.064)
+    untouched = FakeSimRobot()
+    MujocoVideoSource(MujocoVideoSettings(), BuildContext(robot=untouched)).connect()
+    assert untouched.ipd is None  # no ipd_m: the model's baseline
     with pytest.raises(ConfigError, match="ipd_m needs a stereo pair"):
         from_dict(MujocoVideoSettings, {"cameras": ["a"], "ipd_m": 0.06})
     with pytest.raises(ConfigError, match="one \\(mono\\) or two"):

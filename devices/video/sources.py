@@ -9,15 +9,17 @@ message. ``read(timeout)`` blocks at most ``timeout`` seconds (cameras: at most 
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from xrtk.capabilities import Renderable
 from xrtk.devices.video import protocol as P
 from xrtk.devices.video.pattern import PatternGenerator
-from xrtk.errors import DeviceError
+from xrtk.errors import ConfigError, DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSource
 
@@ -443,8 +445,7 @@ class MujocoVideoSettings:
     ipd_m: float | None = field(
         default=None,
         metadata={
-            "doc": "distance between the two cameras in metres (null: as in the model); needs a backend that can "
-            "move its cameras",
+            "doc": "distance between the two cameras in metres (null: as in the model)",
             "min": 0.0,
             "max": 0.5,
         },
@@ -459,19 +460,28 @@ class MujocoVideoSettings:
             raise ValueError("ipd_m needs a stereo pair: give two cameras (left, right)")
 
 
+def _robot_type(robot: object) -> str:
+    """The ``type:`` a pipeline names ``robot``'s backend by (its class name when no plugin registers the class)."""
+    hook = getattr(sys.modules.get(type(robot).__module__), "xrtk_robot_backends", None)
+    for record in hook() if callable(hook) else ():
+        if record.factory is type(robot):
+            return record.name
+    return type(robot).__name__
+
+
 class MujocoVideoSource(VideoSource):
-    """Renders through the robot backend's thread-safe ``render(camera, width, height)`` at ``fps``."""
+    """Renders the pipeline's :class:`~xrtk.capabilities.Renderable` robot's cameras at ``fps``."""
 
     def __init__(self, settings: MujocoVideoSettings, ctx: BuildContext | None = None):
         robot = ctx.robot if ctx is not None else None
-        if robot is None or not callable(getattr(robot, "render", None)):
-            kind = type(robot).__name__ if robot is not None else "no robot"
-            raise ValueError(
-                f"the mujoco video source renders the simulated robot's cameras, but the robot is "
-                f"{kind}, which has no render(camera, width, height); use robot type: mujoco"
+        if not isinstance(robot, Renderable):
+            kind = f"robot type {_robot_type(robot)!r}" if robot is not None else "there is no robot"
+            raise ConfigError(
+                f"the mujoco video source renders the robot's cameras, but {kind} cannot render "
+                f"(it is not xrtk.capabilities.Renderable); use robot type: mujoco"
             )
         self.settings = settings
-        self.robot = robot
+        self.robot: Renderable = robot
         self._seq = 0
         self._next = 0
         self._period_ns = int(1e9 / settings.fps)
@@ -479,23 +489,16 @@ class MujocoVideoSource(VideoSource):
 
     def connect(self) -> None:
         s = self.settings
-        have = getattr(self.robot, "cameras", None)
-        if isinstance(have, (tuple, list)):
-            missing = [c for c in s.cameras if c not in have]
-            if missing:
-                raise DeviceError(
-                    f"mujoco video: the scene has no camera {', '.join(map(repr, missing))}; it has: "
-                    f"{', '.join(have) or '(none)'}"
-                )
+        have = self.robot.cameras
+        missing = [c for c in s.cameras if c not in have]
+        if missing:
+            raise DeviceError(
+                f"mujoco video: the scene has no camera {', '.join(map(repr, missing))}; it has: "
+                f"{', '.join(have) or '(none)'}"
+            )
         if s.ipd_m is not None:
-            setter = getattr(self.robot, "set_camera_ipd", None)
-            if not callable(setter):
-                raise DeviceError(
-                    f"mujoco video: ipd_m is set, but robot {type(self.robot).__name__} cannot move "
-                    f"its cameras (no set_camera_ipd(cameras, ipd_m)); remove ipd_m to use the "
-                    f"model's baseline"
-                )
-            setter(tuple(s.cameras), float(s.ipd_m))
+            left, right = s.cameras  # a pair: the settings refuse ipd_m for one camera
+            self.robot.set_camera_ipd((left, right), float(s.ipd_m))
         self._next = time.monotonic_ns()
 
     def read(self, timeout: float = 1.0) -> VideoFrame | None:

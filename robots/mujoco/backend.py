@@ -5,8 +5,9 @@ Each ``write()`` sets the position servos' targets and advances physics by one c
 remainder so simulated time never drifts from the number of writes. ``read()`` returns the joint
 positions and velocities MuJoCo computed. A mobile scene's omnidirectional base integrates
 ``command.base_velocity`` (vx, vy in m/s, wz in rad/s, in the base frame) through velocity servos on
-a planar x / y / yaw joint chain. ``render(camera, width, height)`` is thread-safe and returns an
-(H, W, 3) uint8 RGB image (shadows off) for video sources.
+a planar x / y / yaw joint chain. The backend is :class:`xrtk.capabilities.Renderable`:
+``render(camera, width, height)`` is thread-safe and returns an (H, W, 3) uint8 RGB image (shadows
+off) for the ``mujoco`` video source.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from xrtk.capabilities import Renderable
 from xrtk.errors import DeviceError
 from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.robots.models import get_scene, scene_names
@@ -93,7 +95,7 @@ class MujocoSettings:
                 )
 
 
-class MujocoBackend(RobotBackend):
+class MujocoBackend(RobotBackend, Renderable):
     """A simulated robot. ``description`` is ready at construction; ``connect()`` compiles the model."""
 
     def __init__(self, settings: MujocoSettings, ctx: BuildContext | None = None):

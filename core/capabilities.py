@@ -1,0 +1,42 @@
+"""Named capabilities: what some plugins can do beyond their interface, declared instead of guessed.
+
+A capability is a :class:`typing.Protocol`. A plugin that has one says so by subclassing it (so a
+reader sees it in the class line and a type checker checks the signatures); a plugin that needs
+one checks ``isinstance(obj, Capability)`` once, when it is built, and refuses with a one-line
+``ConfigError`` otherwise, instead of probing attributes at run time.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class Renderable(Protocol):
+    """A robot backend that draws what its cameras see (a simulator): the ``mujoco`` video source needs it.
+
+    Implemented by the ``mujoco`` robot backend (:class:`xrtk.robots.mujoco.backend.MujocoBackend`).
+    """
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """Names of the cameras ``render`` accepts (e.g. ``head_left``, ``head_right``)."""
+        ...
+
+    def render(self, camera: str, width: int, height: int) -> np.ndarray:
+        """The current view of ``camera``: a (height, width, 3) uint8 RGB image.
+
+        Callable from any thread (it may block until the image is ready); valid after ``connect()``.
+        Raises :class:`xrtk.errors.DeviceError` for an unknown camera, a size the renderer cannot
+        draw, or a renderer that is not available on this machine.
+        """
+        ...
+
+    def set_camera_ipd(self, cameras: tuple[str, str], ipd_m: float) -> None:
+        """Move the stereo pair ``cameras`` (left, right) symmetrically so their centres are ``ipd_m`` metres apart.
+
+        Valid after ``connect()``; raises :class:`xrtk.errors.DeviceError` for cameras that are not a pair.
+        """
+        ...
