@@ -618,3 +618,19 @@ def test_nan_and_infinity_literals_in_json_are_refused():
         assert dec.decode_payload(wrap(text), 1).kind == "bad"
     assert dec.decode_payload(b'{"functionName":"Tracking","value":NaN}').kind == "bad"
     assert set(dec.bad.snapshot()) <= {"json", "envelope"}
+
+
+def test_a_rejected_hand_repeated_is_rejected_again_never_reused_as_stale():
+    """The stale-hand shortcut reuses the previous numbers of an identical hand: it must only ever
+    reuse a hand that was accepted, or a repeated absurd hand would pass unchecked."""
+    side = hand_side()
+    side["HandJointLocations"][9]["p"] = "0,40,0,0,0,0,1"  # 40 m away
+    dec = TrackingDecoder()
+    for k in range(3):
+        f = dec.decode_payload(wrap({"Hand": {"leftHand": side}, **controllers()}), 1 + k).frame
+        assert f.left_hand is None and f.left is not None
+    assert dec.implausible.snapshot() == {"position": 3}
+    good = hand_side()
+    for k in range(2):  # an accepted hand repeated is stale, as before
+        h = dec.decode_payload(wrap({"Hand": {"leftHand": good}}), 10 + k).frame.left_hand
+        assert h is not None and h.fresh == (k == 0)
