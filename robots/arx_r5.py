@@ -15,17 +15,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any
 
 import numpy as np
-from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
-from xrtk.interfaces import BuildContext, RobotBackend
-from xrtk.robots.hardware import StepLimiter, require
-from xrtk.robots.models.parts import ARM_COLOR, GRIPPER_STROKE, JOINT_COLOR, add_parallel_gripper
+from xrtk.interfaces import BuildContext
+from xrtk.robots.hardware import GripperScale, HardwareBackend
+from xrtk.robots.models.parts import ARM_COLOR, JOINT_COLOR, add_parallel_gripper
 from xrtk.robots.models.scene import Scene
 from xrtk.robots.models.urdf import Geom, UrdfRobot, segment
-from xrtk.types import ArmDescription, RobotCommand, RobotDescription, RobotState
+from xrtk.types import ArmDescription, RobotCommand, RobotState
 
 #: joint origins (xyz, rpy) and axes of the R5, as published in the SDK's R5 URDF
 R5_JOINTS = (
@@ -116,107 +116,64 @@ def r5_scene(s: ArxR5Settings) -> Scene:
     )
 
 
-class ArxR5Backend(RobotBackend):
+class ArxR5Backend(HardwareBackend):
     """One ARX R5 arm; see the module docstring."""
 
+    plugin, sdk, extra = "arx-r5", ("arx_r5_sdk",), "arx"
+
     def __init__(self, settings: ArxR5Settings, ctx: BuildContext | None = None):
-        self.settings = settings
-        self.rate_hz = ctx.rate_hz if ctx is not None else 90.0
         self.scene = r5_scene(settings)
-        self._desc = self.scene.description
-        n = len(self._desc.joint_names)
-        speeds = np.full(n, settings.max_joint_speed)
+        speeds = np.full(len(self.scene.joints), settings.max_joint_speed)
         if settings.gripper:
-            speeds[6] = np.inf
-        self.limiter = StepLimiter(speeds, 1.0 / self.rate_hz)
+            speeds[6] = np.inf  # the gripper runs at its own speed
+        super().__init__(settings, ctx, self.scene.description, speeds)
+        self.gripper = GripperScale(settings.gripper_open, settings.gripper_closed)
         self.arm: Any = None
         self._gripper_sent: float | None = None
         self.writes = 0
 
-    @property
-    def description(self) -> RobotDescription:
-        return self._desc
-
-    def connect(self) -> None:
-        sdk = require("arx_r5_sdk", "arx", "the arx-r5 robot backend")
+    def _open(self, sdk: ModuleType) -> None:
         s = self.settings
-        try:
+        with self._attempt(f"cannot open the arm on {s.can_port}"):
             self.arm = sdk.SingleArm(
                 {"can_port": s.can_port, "type": s.sdk_type, "num_joints": 7, "dt": 1.0 / self.rate_hz}
             )
-        except Exception as exc:
-            raise DeviceError(f"arx-r5: cannot open the arm on {s.can_port}: {exc}") from exc
-        self.limiter.reset(self.read().position)
-
-    def _gripper_joint(self, sdk_value: float) -> float:
-        s = self.settings
-        span = s.gripper_closed - s.gripper_open
-        return float(np.clip((sdk_value - s.gripper_open) / span, 0.0, 1.0)) * GRIPPER_STROKE if span else 0.0
-
-    def _gripper_sdk(self, q: float) -> float:
-        s = self.settings
-        return s.gripper_open + float(np.clip(q / GRIPPER_STROKE, 0.0, 1.0)) * (
-            s.gripper_closed - s.gripper_open
-        )
 
     def read(self) -> RobotState:
-        if self.arm is None:
-            raise DeviceError("arx-r5: call connect() first")
+        self._require()
         raw_q = np.asarray(self.arm.get_joint_positions(), float)
         raw_v = np.asarray(self.arm.get_joint_velocities(), float)
         n = len(self._desc.joint_names)
         q, v = np.zeros(n), np.zeros(n)
         q[:6], v[:6] = raw_q[:6], raw_v[:6]
         if self.settings.gripper and len(raw_q) > 6:
-            q[6] = self._gripper_joint(raw_q[6])
+            q[6] = self.gripper.to_joint(raw_q[6])
         return RobotState(self._desc.joint_names, q, v, stamp_ns=time.monotonic_ns())
 
-    def write(self, command: RobotCommand) -> None:
-        if self.arm is None:
-            raise DeviceError("arx-r5: call connect() first")
-        if command.hold:
-            self.hold()
-            return
-        safe = self.limiter(np.asarray(command.position, float))
-        self.arm.set_joint_positions([float(x) for x in safe[:6]])
+    def _send(self, target: np.ndarray, command: RobotCommand) -> bool:
+        self.arm.set_joint_positions([float(x) for x in target[:6]])
         if self.settings.gripper:
-            value = round(self._gripper_sdk(safe[6]), 4)
+            value = round(self.gripper.to_vendor(target[6]), 4)
             if value != self._gripper_sent:
                 self.arm.set_catch_pos(value)
                 self._gripper_sent = value
         self.writes += 1
+        return False
 
-    def hold(self) -> None:
-        if self.arm is None:
-            return
-        q = self.read().position
-        self.arm.set_joint_positions([float(x) for x in q[:6]])
-        self.limiter.reset(q)
+    def _hold(self) -> None:
+        self.arm.set_joint_positions([float(x) for x in self.read().position[:6]])
 
-    def close(self) -> None:
+    def _release(self) -> None:
         if self.arm is not None:
             try:
                 self.hold()
             finally:
                 self.arm = None
 
-    def health(self) -> dict[str, Any]:
-        return {
-            "writes": self.writes,
-            "step_clamps": self.limiter.clamps,
-            "non_finite_commands": self.limiter.non_finite,
-        }
+    def _counters(self) -> dict[str, Any]:
+        return {"writes": self.writes}
 
 
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
-    return [
-        Plugin(
-            "arx-r5",
-            ArxR5Backend,
-            ArxR5Settings,
-            "ARX R5 arm (6 joints + gripper) via arx-r5-sdk over CAN",
-            requires=("arx_r5_sdk",),
-            extra="arx",
-        )
-    ]
+    return [ArxR5Backend.record(ArxR5Settings, "ARX R5 arm (6 joints + gripper) via arx-r5-sdk over CAN")]

@@ -15,18 +15,18 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
-from xrtk.interfaces import BuildContext, RobotBackend
-from xrtk.robots.hardware import require
+from xrtk.interfaces import BuildContext
+from xrtk.robots.hardware import HardwareBackend
 from xrtk.robots.models.parts import add_head
 from xrtk.robots.models.scene import CameraSpec, Scene
 from xrtk.robots.models.urdf import UrdfRobot
-from xrtk.robots.targets import keep_previous_where_not_finite
-from xrtk.types import RobotCommand, RobotDescription, RobotState
+from xrtk.types import RobotCommand, RobotState
 
 ADDR_OPERATING_MODE, ADDR_TORQUE_ENABLE, ADDR_PROFILE_VELOCITY = 11, 64, 112
 ADDR_GOAL_POSITION, ADDR_PRESENT_POSITION = 116, 132
@@ -101,26 +101,22 @@ def head_scene(s: DynamixelHeadSettings) -> Scene:
     )
 
 
-class DynamixelHeadBackend(RobotBackend):
+class DynamixelHeadBackend(HardwareBackend):
     """The pan/tilt head; see the module docstring."""
 
+    plugin, sdk, extra = "dynamixel-head", ("dynamixel_sdk",), "dynamixel"
+
     def __init__(self, settings: DynamixelHeadSettings, ctx: BuildContext | None = None):
-        self.settings = settings
         self.scene = head_scene(settings)
-        self._desc = self.scene.description
+        # no step limit here: the servos' profile velocity limits them; NaN / +-inf keep the last goal
+        super().__init__(settings, ctx, self.scene.description, np.full(2, np.inf))
         self.port: Any = None
         self.packet: Any = None
-        self.sdk: Any = None
+        self.dxl: Any = None
         self._reader: Any = None
         self.writes = 0
         self.comm_errors = 0
         self.clamps = 0
-        self.non_finite_commands = 0  # commands with a +-inf target (the previous goal was kept)
-        self._goal: np.ndarray | None = None  # the last goal angles sent
-
-    @property
-    def description(self) -> RobotDescription:
-        return self._desc
 
     @property
     def _axes(self):
@@ -131,7 +127,7 @@ class DynamixelHeadBackend(RobotBackend):
         )
 
     def _check(self, result: int, error: int, what: str, dxl_id: int) -> None:
-        if result != self.sdk.COMM_SUCCESS:
+        if result != self.dxl.COMM_SUCCESS:
             self.comm_errors += 1
             raise DeviceError(
                 f"dynamixel-head: {what} on servo {dxl_id} failed: {self.packet.getTxRxResult(result)}"
@@ -142,44 +138,35 @@ class DynamixelHeadBackend(RobotBackend):
                 f"dynamixel-head: servo {dxl_id} reported {self.packet.getRxPacketError(error)} on {what}"
             )
 
-    def connect(self) -> None:
-        sdk = self.sdk = require("dynamixel_sdk", "dynamixel", "the dynamixel-head robot backend")
+    def _open(self, dxl: ModuleType) -> None:
+        self.dxl = dxl
         s = self.settings
-        self.port = sdk.PortHandler(s.port)
-        if not self.port.openPort():
-            self.port = None
+        port = dxl.PortHandler(s.port)
+        if not port.openPort():
             raise DeviceError(f"dynamixel-head: cannot open {s.port}")
-        if not self.port.setBaudRate(s.baudrate):
-            self.close()
+        self.port = port
+        if not port.setBaudRate(s.baudrate):
             raise DeviceError(f"dynamixel-head: cannot set {s.port} to {s.baudrate} baud")
-        self.packet = sdk.PacketHandler(2.0)
-        try:
-            for dxl_id, *_ in self._axes:
-                self._check(
-                    *self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_TORQUE_ENABLE, 0),
-                    "torque off",
-                    dxl_id,
-                )
-                self._check(
-                    *self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_OPERATING_MODE, POSITION_MODE),
-                    "position mode",
-                    dxl_id,
-                )
-                self._check(
-                    *self.packet.write4ByteTxRx(self.port, dxl_id, ADDR_PROFILE_VELOCITY, s.profile_velocity),
-                    "profile velocity",
-                    dxl_id,
-                )
-                self._check(
-                    *self.packet.write1ByteTxRx(self.port, dxl_id, ADDR_TORQUE_ENABLE, 1), "torque on", dxl_id
-                )
-        except DeviceError:
-            self.close()
-            raise
-        self._reader = sdk.GroupSyncRead(self.port, self.packet, ADDR_PRESENT_POSITION, 4)
-        self._goal = None
+        self.packet = dxl.PacketHandler(2.0)
+        for dxl_id, *_ in self._axes:
+            self._configure(dxl_id)
+        self._reader = dxl.GroupSyncRead(port, self.packet, ADDR_PRESENT_POSITION, 4)
         for dxl_id, *_ in self._axes:
             self._reader.addParam(dxl_id)
+
+    def _configure(self, dxl_id: int) -> None:
+        """Torque off, position mode, profile velocity, torque on (the X series' order)."""
+        p, port = self.packet, self.port
+        self._check(*p.write1ByteTxRx(port, dxl_id, ADDR_TORQUE_ENABLE, 0), "torque off", dxl_id)
+        self._check(
+            *p.write1ByteTxRx(port, dxl_id, ADDR_OPERATING_MODE, POSITION_MODE), "position mode", dxl_id
+        )
+        self._check(
+            *p.write4ByteTxRx(port, dxl_id, ADDR_PROFILE_VELOCITY, self.settings.profile_velocity),
+            "profile velocity",
+            dxl_id,
+        )
+        self._check(*p.write1ByteTxRx(port, dxl_id, ADDR_TORQUE_ENABLE, 1), "torque on", dxl_id)
 
     @staticmethod
     def to_ticks(angle: float, sign: int, zero: int) -> int:
@@ -192,10 +179,9 @@ class DynamixelHeadBackend(RobotBackend):
         return sign * (ticks - zero) * RAD_PER_TICK
 
     def read(self) -> RobotState:
-        if self._reader is None:
-            raise DeviceError("dynamixel-head: call connect() first")
+        self._require()
         result = self._reader.txRxPacket()
-        if result != self.sdk.COMM_SUCCESS:
+        if result != self.dxl.COMM_SUCCESS:
             self.comm_errors += 1
             raise DeviceError(
                 f"dynamixel-head: reading positions failed: {self.packet.getTxRxResult(result)}"
@@ -208,11 +194,9 @@ class DynamixelHeadBackend(RobotBackend):
         )
         return RobotState(self._desc.joint_names, q, np.zeros(2), stamp_ns=time.monotonic_ns())
 
-    def write(self, command: RobotCommand) -> None:
-        if self.port is None:
-            raise DeviceError("dynamixel-head: call connect() first")
-        target = self.read().position if command.hold else self._finite_target(command.position)
-        writer = self.sdk.GroupSyncWrite(self.port, self.packet, ADDR_GOAL_POSITION, 4)
+    def _send(self, target: np.ndarray, command: RobotCommand | None = None) -> bool:
+        """Both goals in one GroupSyncWrite, each clamped to its limits first (counted)."""
+        writer = self.dxl.GroupSyncWrite(self.port, self.packet, ADDR_GOAL_POSITION, 4)
         goal = []
         for (dxl_id, sign, zero, (lo, hi)), angle in zip(self._axes, target):
             clamped = float(np.clip(angle, lo, hi))
@@ -223,23 +207,17 @@ class DynamixelHeadBackend(RobotBackend):
             writer.addParam(dxl_id, list(int(ticks).to_bytes(4, "little")))
         result = writer.txPacket()
         writer.clearParam()
-        if result != self.sdk.COMM_SUCCESS:
+        if result != self.dxl.COMM_SUCCESS:
             self.comm_errors += 1
             raise DeviceError(f"dynamixel-head: goal positions not sent: {self.packet.getTxRxResult(result)}")
-        self._goal = np.array(goal)
+        self.limiter.reset(np.array(goal))  # a NaN / +-inf target keeps the goal sent, not the one asked
         self.writes += 1
+        return False
 
-    def _finite_target(self, position: np.ndarray) -> np.ndarray:
-        """NaN and +-inf entries keep the previous goal (the present position before the first one)."""
-        target = np.asarray(position, float)
-        if np.isfinite(target).all():
-            return target
-        previous = self._goal if self._goal is not None else self.read().position
-        target, rejected = keep_previous_where_not_finite(target, previous)
-        self.non_finite_commands += rejected
-        return target
+    def _hold(self) -> None:
+        self._send(self.read().position)
 
-    def close(self) -> None:
+    def _release(self) -> None:
         if self.port is None:
             return
         try:
@@ -251,24 +229,15 @@ class DynamixelHeadBackend(RobotBackend):
             self.port = None
             self._reader = None
 
-    def health(self) -> dict[str, Any]:
-        return {
-            "writes": self.writes,
-            "limit_clamps": self.clamps,
-            "comm_errors": self.comm_errors,
-            "non_finite_commands": self.non_finite_commands,
-        }
+    def _counters(self) -> dict[str, Any]:
+        return {"writes": self.writes, "limit_clamps": self.clamps, "comm_errors": self.comm_errors}
 
 
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
     return [
-        Plugin(
-            "dynamixel-head",
-            DynamixelHeadBackend,
+        DynamixelHeadBackend.record(
             DynamixelHeadSettings,
             "2-DoF pan/tilt head on two Dynamixel X servos (dynamixel-sdk, protocol 2, position mode)",
-            requires=("dynamixel_sdk",),
-            extra="dynamixel",
         )
     ]

@@ -19,13 +19,14 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any, Literal
 
 import numpy as np
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
-from xrtk.interfaces import BuildContext, RobotBackend
-from xrtk.robots.hardware import StepLimiter, require
+from xrtk.interfaces import BuildContext
+from xrtk.robots.hardware import GripperScale, HardwareBackend
 from xrtk.robots.models.parts import GRIPPER_STROKE
 from xrtk.robots.targets import finite_twist
 from xrtk.types import ArmDescription, GripperDescription, RobotCommand, RobotDescription, RobotState
@@ -89,81 +90,38 @@ def _joint_state(names: list[str], position: np.ndarray) -> dict:
     return {"name": list(names), "position": [float(x) for x in position], "velocity": [], "effort": []}
 
 
-class R1LiteBackend(RobotBackend):
+class R1LiteBackend(HardwareBackend):
     """The R1-Lite through rosbridge; see the module docstring."""
 
+    plugin, sdk, extra = "r1-lite", ("roslibpy",), "r1lite"
+
     def __init__(self, settings: R1LiteSettings, ctx: BuildContext | None = None):
-        self.settings = settings
-        self.rate_hz = ctx.rate_hz if ctx is not None else 90.0
-        s = settings
-        self.parts: dict[str, list[str]] = {
-            "arm_left": [f"left_arm_joint{i + 1}" for i in range(s.arm_joints)],
-            "arm_right": [f"right_arm_joint{i + 1}" for i in range(s.arm_joints)],
-        }
-        if s.grippers:
-            self.parts["gripper_left"] = ["left_gripper"]
-            self.parts["gripper_right"] = ["right_gripper"]
-        if s.torso_joints:
-            self.parts["torso"] = [f"torso_joint{i + 1}" for i in range(s.torso_joints)]
-        names = tuple(j for part in self.parts.values() for j in part)
-        n = len(names)
-        lower, upper = np.full(n, -s.joint_limit), np.full(n, s.joint_limit)
-        vel = np.full(n, s.velocity_limit)
-        for side in ("left", "right"):
-            if s.grippers:
-                i = names.index(f"{side}_gripper")
-                lower[i], upper[i], vel[i] = 0.0, GRIPPER_STROKE, 0.1
-        arms = {}
-        if s.urdf:
-            for side, frame in (("left", s.left_ee_frame), ("right", s.right_ee_frame)):
-                if frame:
-                    grip = GripperDescription(f"{side}_gripper", 0.0, GRIPPER_STROKE) if s.grippers else None
-                    arms[side] = ArmDescription(tuple(self.parts[f"arm_{side}"]), frame, grip)
-        self._desc = RobotDescription(
-            "r1_lite", names, lower, upper, vel, urdf=s.urdf or None, arms=arms, base=True
-        )
-        self._index = {part: self._desc.indices(js) for part, js in self.parts.items()}
-        speeds = np.array([np.inf if "gripper" in j else s.max_joint_speed for j in names])
-        self.limiter = StepLimiter(speeds, 1.0 / self.rate_hz)
+        self.parts = _parts(settings)
+        desc = _description(settings, self.parts)
+        speeds = np.array([np.inf if "gripper" in j else settings.max_joint_speed for j in desc.joint_names])
+        super().__init__(settings, ctx, desc, speeds)
+        self.gripper = GripperScale(settings.gripper_open, settings.gripper_closed)
+        self._index = {part: desc.indices(js) for part, js in self.parts.items()}
         self.ros: Any = None
         self.pub: dict[str, Any] = {}
         self.sub: dict[str, Any] = {}
         self._lock = threading.Lock()
-        self._q = np.zeros(n)
-        self._v = np.zeros(n)
+        self._q = np.zeros(len(desc.joint_names))
+        self._v = np.zeros(len(desc.joint_names))
         self._seen: set[str] = set()
         self._gripper_sent: dict[str, float] = {}
         self.published = 0
         self.base_clamps = 0
-        self.non_finite_commands = 0  # commands with a +-inf target or a non-finite twist (never published)
-
-    @property
-    def description(self) -> RobotDescription:
-        return self._desc
-
-    # -- units -----------------------------------------------------------------------------------
-    def _gripper_cmd(self, q: float) -> float:
-        s = self.settings
-        return s.gripper_open + float(np.clip(q / GRIPPER_STROKE, 0.0, 1.0)) * (
-            s.gripper_closed - s.gripper_open
-        )
-
-    def _gripper_joint(self, value: float) -> float:
-        s = self.settings
-        span = s.gripper_closed - s.gripper_open
-        return float(np.clip((value - s.gripper_open) / span, 0.0, 1.0)) * GRIPPER_STROKE if span else 0.0
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def connect(self) -> None:
-        roslibpy = require("roslibpy", "r1lite", "the r1-lite robot backend")
+    def _open(self, roslibpy: ModuleType) -> None:
         s, t = self.settings, self.settings.topics
+        where = f"cannot reach rosbridge at ws://{s.host}:{s.port}"
         self.ros = roslibpy.Ros(host=s.host, port=s.port)
-        try:
+        with self._attempt(where):
             self.ros.run(timeout=s.feedback_timeout_s)
-        except Exception as exc:
-            raise DeviceError(f"r1-lite: cannot reach rosbridge at ws://{s.host}:{s.port}: {exc}") from exc
         if not self.ros.is_connected:
-            raise DeviceError(f"r1-lite: cannot reach rosbridge at ws://{s.host}:{s.port}")
+            raise DeviceError(f"r1-lite: {where}")
         for part in self.parts:
             pub = roslibpy.Topic(self.ros, getattr(t, f"{part}_cmd"), JOINT_STATE)
             pub.advertise()
@@ -173,17 +131,19 @@ class R1LiteBackend(RobotBackend):
             self.sub[part] = sub
         self.pub["base"] = roslibpy.Topic(self.ros, t.base_cmd, s.base_msg_type)
         self.pub["base"].advertise()
+        self._wait_for_feedback()
+
+    def _wait_for_feedback(self) -> None:
+        s, t = self.settings, self.settings.topics
         end = time.monotonic() + s.feedback_timeout_s
         while set(self.parts) - self._seen:
             if time.monotonic() > end:
                 missing = sorted(set(self.parts) - self._seen)
-                self.close()
                 raise DeviceError(
                     f"r1-lite: no feedback within {s.feedback_timeout_s} s on "
                     f"{', '.join(getattr(t, f'{p}_feedback') for p in missing)}"
                 )
             time.sleep(0.01)
-        self.limiter.reset(self.read().position)
 
     def _on_feedback(self, part: str, msg: dict) -> None:
         idx = self._index[part]
@@ -193,7 +153,7 @@ class R1LiteBackend(RobotBackend):
             return  # a partial message: ignore rather than misassign joints
         with self._lock:
             if part.startswith("gripper"):
-                self._q[idx] = self._gripper_joint(pos[0])
+                self._q[idx] = self.gripper.to_joint(pos[0])
             else:
                 self._q[idx] = pos[: len(idx)]
                 if len(vel) >= len(idx):
@@ -210,26 +170,18 @@ class R1LiteBackend(RobotBackend):
                 base_velocity=None,
             )
 
-    def write(self, command: RobotCommand) -> None:
-        if self.ros is None:
-            raise DeviceError("r1-lite: call connect() first")
-        if command.hold:
-            self.hold()
-            return
-        rejected_before = self.limiter.non_finite
-        safe = self.limiter(np.asarray(command.position, float))
+    def _send(self, target: np.ndarray, command: RobotCommand) -> bool:
         for part, idx in self._index.items():
             names = self.parts[part]
             if part.startswith("gripper"):
-                value = round(self._gripper_cmd(safe[idx][0]), 3)
+                value = round(self.gripper.to_vendor(target[idx][0]), 3)
                 if self._gripper_sent.get(part) != value:
                     self.pub[part].publish(_joint_state(names, np.array([value])))
                     self._gripper_sent[part] = value
             else:
-                self.pub[part].publish(_joint_state(names, safe[idx]))
-        bad_twist = self._publish_base(command.base_velocity)
-        self.non_finite_commands += bad_twist or self.limiter.non_finite > rejected_before
+                self.pub[part].publish(_joint_state(names, target[idx]))
         self.published += 1
+        return self._publish_base(command.base_velocity)
 
     def _publish_base(self, v: np.ndarray | None) -> bool:
         """Publish the clamped twist (a stop for none or a non-finite one); True when it was non-finite."""
@@ -247,17 +199,14 @@ class R1LiteBackend(RobotBackend):
         self.pub["base"].publish(twist)
         return rejected
 
-    def hold(self) -> None:
-        if self.ros is None:
-            return
+    def _hold(self) -> None:
         q = self.read().position
         for part, idx in self._index.items():
             if not part.startswith("gripper"):
                 self.pub[part].publish(_joint_state(self.parts[part], q[idx]))
         self._publish_base(None)
-        self.limiter.reset(q)
 
-    def close(self) -> None:
+    def _release(self) -> None:
         if self.ros is None:
             return
         try:
@@ -273,24 +222,47 @@ class R1LiteBackend(RobotBackend):
             self.ros.close()  # not terminate(): that stops roslibpy's event loop for the whole process
             self.ros = None
 
-    def health(self) -> dict[str, Any]:
-        return {
-            "published": self.published,
-            "step_clamps": self.limiter.clamps,
-            "base_clamps": self.base_clamps,
-            "non_finite_commands": self.non_finite_commands,
-        }
+    def _counters(self) -> dict[str, Any]:
+        return {"published": self.published, "base_clamps": self.base_clamps}
+
+
+def _parts(s: R1LiteSettings) -> dict[str, list[str]]:
+    """Part (a command / feedback topic pair) -> its joints, in command order."""
+    parts = {
+        "arm_left": [f"left_arm_joint{i + 1}" for i in range(s.arm_joints)],
+        "arm_right": [f"right_arm_joint{i + 1}" for i in range(s.arm_joints)],
+    }
+    if s.grippers:
+        parts["gripper_left"] = ["left_gripper"]
+        parts["gripper_right"] = ["right_gripper"]
+    if s.torso_joints:
+        parts["torso"] = [f"torso_joint{i + 1}" for i in range(s.torso_joints)]
+    return parts
+
+
+def _description(s: R1LiteSettings, parts: dict[str, list[str]]) -> RobotDescription:
+    names = tuple(j for part in parts.values() for j in part)
+    n = len(names)
+    lower, upper = np.full(n, -s.joint_limit), np.full(n, s.joint_limit)
+    vel = np.full(n, s.velocity_limit)
+    for side in ("left", "right"):
+        if s.grippers:
+            i = names.index(f"{side}_gripper")
+            lower[i], upper[i], vel[i] = 0.0, GRIPPER_STROKE, 0.1
+    arms = {}
+    if s.urdf:
+        for side, frame in (("left", s.left_ee_frame), ("right", s.right_ee_frame)):
+            if frame:
+                grip = GripperDescription(f"{side}_gripper", 0.0, GRIPPER_STROKE) if s.grippers else None
+                arms[side] = ArmDescription(tuple(parts[f"arm_{side}"]), frame, grip)
+    return RobotDescription("r1_lite", names, lower, upper, vel, urdf=s.urdf or None, arms=arms, base=True)
 
 
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
     return [
-        Plugin(
-            "r1-lite",
-            R1LiteBackend,
+        R1LiteBackend.record(
             R1LiteSettings,
             "Galaxea R1-Lite (arms, grippers, torso, omni base) via its ROS topics over rosbridge (roslibpy)",
-            requires=("roslibpy",),
-            extra="r1lite",
         )
     ]
