@@ -195,3 +195,20 @@ def test_validate_warns_when_a_plugins_sdk_is_missing(tmp_path, capsys):
         f'needs rtde_control, rtde_receive: pip install "xrtk[ur]"'
     )
     assert 'pip install "xrtk[ur]"' in str(MissingDependencyError("rtde_control", "ur"))
+
+
+def test_a_run_without_a_headset_says_so(capsys, tmp_path):
+    summary = tmp_path / "s.json"
+    over = ["xr.bind=127.0.0.1", "xr.port=0", "xr.discovery=false", "loop.start_timeout_s=0.05"]
+    argv = ["run", "pico", "--duration", "0.3", "--json-summary", str(summary)]
+    assert main([*argv, *(a for o in over for a in ("--set", o))]) == 0
+    out, err = capsys.readouterr()
+    note = "no headset ever connected: the robot held still (xrtk doctor shows the address to enter)"
+    assert f"  xr: {note}" in out and f"xrtk: warning: {note}" in err
+    assert "position_error_mm_mean: n/a" in out and "0.0 mm" not in out
+    s = json.loads(summary.read_text())
+    assert (
+        s["waiting_xr_ticks"] == s["ticks"] > 0
+        and s["stale_xr_ticks"] == 0
+        and s["xr"]["ever_connected"] is False
+    )
