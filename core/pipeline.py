@@ -79,7 +79,13 @@ class FrameMappingSettings:
 
 @dataclass
 class Section:
-    """One validated plugin section: where it is, which plugin, its settings."""
+    """One validated plugin section: where it is, which plugin, its settings.
+
+    ``nested`` holds the sections inside it: a settings field declared with
+    ``metadata={"sections": KIND}`` is a list of plugin sections of that kind (the ``composite``
+    robot's ``parts``), each validated like a top-level section at its own path; building the outer
+    section builds them first and hands its factory the built objects in that field.
+    """
 
     kind: str
     type: str
@@ -88,6 +94,11 @@ class Section:
     settings: Any
     path: PathKey
     location: Location
+    nested: dict[str, list[Section]] = field(default_factory=dict)
+
+    def walk(self) -> list[Section]:
+        """This section and every section nested in it, outer first."""
+        return [self, *(s for parts in self.nested.values() for part in parts for s in part.walk())]
 
 
 @dataclass
@@ -169,7 +180,26 @@ def _section(
     settings = build_settings(record.settings, data, path, issues, ignore=("type", "name"))
     if settings is None:
         return None
-    return Section(kind, str(type_name), name, record, settings, path, located.locate(path))
+    section = Section(kind, str(type_name), name, record, settings, path, located.locate(path))
+    for f in dataclasses.fields(record.settings):
+        if "sections" in f.metadata:
+            hook = f.metadata["sections"]
+            section.nested[f.name] = _nested_sections(section, f.name, hook, located, issues, registry)
+    return section
+
+
+def _nested_sections(
+    outer: Section, name: str, hook_kind: str, located: LocatedData, issues: _Issues, registry: Registry
+) -> list[Section]:
+    """The plugin sections listed in ``outer``'s settings field ``name``, each validated at its own path."""
+    out = []
+    for i, item in enumerate(getattr(outer.settings, name)):
+        default = str(item.get("type", i)) if isinstance(item, dict) else str(i)
+        path = outer.path + (name, i)
+        part = _section(f"{outer.kind}.{name}", hook_kind, item, path, located, issues, registry, default)
+        if part is not None:
+            out.append(part)
+    return out
 
 
 def load_pipeline(
@@ -315,8 +345,12 @@ class Pipeline:
 
 
 def _construct(section: Section, ctx: BuildContext) -> Any:
+    settings = section.settings
+    if section.nested:  # built first, so their errors point at their own sections
+        built = {name: [_construct(p, ctx) for p in parts] for name, parts in section.nested.items()}
+        settings = dataclasses.replace(settings, **built)
     try:
-        obj = section.record.factory(section.settings, ctx)
+        obj = section.record.factory(settings, ctx)
     except ConfigError as exc:
         raise ConfigError([f"{section.location} {_dotted(section.path)}: {i}" for i in exc.issues]) from None
     except (ValueError, KeyError, FileNotFoundError) as exc:

@@ -69,6 +69,13 @@ class DynamixelHeadSettings:
     torque_off_on_close: bool = field(
         default=False, metadata={"doc": "let the head go limp when the run ends"}
     )
+    mount_xyz: tuple[float, float, float] = field(
+        default=(0.0, 0.0, 0.0),
+        metadata={
+            "doc": "the yaw axis in the robot frame (m), for the kinematic model; in a composite with the ur "
+            "arms at the dual_ur5e mounts: [-0.08, 0, 1.22]"
+        },
+    )
 
     def __post_init__(self) -> None:
         for name in ("yaw_sign", "pitch_sign"):
@@ -85,12 +92,9 @@ class DynamixelHeadSettings:
 def head_scene(s: DynamixelHeadSettings) -> Scene:
     robot = UrdfRobot("dynamixel_head")
     robot.link("head_base", mass=0.3)
-    joints, cams = add_head(robot, "head_base", (0.0, 0.0, 0.0))
-    for j in robot.joints:
-        if j.name == "head_yaw":
-            j.lower, j.upper, j.velocity = s.yaw_limits[0], s.yaw_limits[1], s.velocity_limit
-        elif j.name == "head_pitch":
-            j.lower, j.upper, j.velocity = s.pitch_limits[0], s.pitch_limits[1], s.velocity_limit
+    joints, cams = add_head(robot, "head_base", s.mount_xyz)
+    robot.set_limits("head_yaw", *s.yaw_limits, s.velocity_limit)
+    robot.set_limits("head_pitch", *s.pitch_limits, s.velocity_limit)
     return Scene(
         name="dynamixel_head",
         summary="pan/tilt head",

@@ -8,8 +8,9 @@ with ``q`` in rad after a per-tick step limit (``max_joint_speed``, under the sa
 on the arm is driven through the Robotiq URCap's text protocol on TCP 63352 of the same host
 (``SET POS 0..255``, ``GET POS``), where the description's gripper joint (0 open .. 0.0425 m
 closed) maps linearly onto 0..255. The kinematic model is the authored UR5e of the ``dual_ur5e``
-scene, so sim and real share one IK model. ``head:`` adds the paper's Dynamixel pan/tilt head
-(:mod:`xrtk.robots.dynamixel_head`) to the same robot. Install the SDK with ``pip install "xrtk[ur]"``.
+scene, so sim and real share one IK model; the paper's pan/tilt head is a second backend
+(``dynamixel-head``) composed with the arms by the ``composite`` robot (:mod:`xrtk.robots.composite`).
+Install the SDK with ``pip install "xrtk[ur]"``.
 """
 
 from __future__ import annotations
@@ -18,18 +19,18 @@ import logging
 import socket
 import time
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
-from xrtk.interfaces import BuildContext, RobotBackend
-from xrtk.robots.dynamixel_head import DynamixelHeadBackend, DynamixelHeadSettings
-from xrtk.robots.hardware import StepLimiter, require
-from xrtk.robots.models.parts import GRIPPER_STROKE, UR5E_JOINTS, add_head, add_ur5e, add_ur5e_with_gripper
+from xrtk.interfaces import BuildContext
+from xrtk.robots.hardware import HardwareBackend
+from xrtk.robots.models.parts import GRIPPER_STROKE, UR5E_JOINTS, add_ur5e, add_ur5e_with_gripper
 from xrtk.robots.models.scene import Scene
 from xrtk.robots.models.urdf import UrdfRobot
-from xrtk.types import ArmDescription, RobotCommand, RobotDescription, RobotState
+from xrtk.types import ArmDescription, RobotCommand, RobotState
 
 log = logging.getLogger("xrtk.robots.ur")
 Vec3 = tuple[float, float, float]
@@ -85,29 +86,17 @@ class URSettings:
     gripper_poll_ticks: int = field(
         default=10, metadata={"doc": "ask the gripper its position every N ticks", "min": 1}
     )
-    head: DynamixelHeadSettings | None = field(
-        default=None,
-        metadata={
-            "doc": "a Dynamixel pan/tilt head on the same robot (the paper's setup): joints head_yaw, head_pitch"
-        },
-    )
-    head_xyz: Vec3 = field(
-        default=(-0.08, 0.0, 1.22), metadata={"doc": "head yaw axis in the robot frame (m)"}
-    )
 
     def __post_init__(self) -> None:
         if not self.arms:
             raise ValueError("arms: give at least one arm, e.g. {right: {host: 192.168.1.10}}")
 
 
-def ur_scene(
-    arms: dict[str, URArmSettings],
-    head: DynamixelHeadSettings | None = None,
-    head_xyz: Vec3 = (-0.08, 0.0, 1.22),
-) -> Scene:
-    """The kinematic model of the configured arms (UR5e from DH parameters, optional gripper each),
-    plus a pan/tilt head when one is configured. With both arms at the ``dual_ur5e`` mounts this is
-    that scene's kinematics (same joint and frame names), so its pipeline runs on the real robot."""
+def ur_scene(arms: dict[str, URArmSettings]) -> Scene:
+    """The kinematic model of the configured arms (UR5e from DH parameters, optional gripper each).
+    With both arms at the ``dual_ur5e`` mounts, composed with a ``dynamixel-head`` at that scene's
+    head, this is that scene's kinematics (same joint and frame names), so its pipeline runs on the
+    real robot."""
     robot = UrdfRobot("ur_arms")
     robot.link("base_link", mass=1.0)
     descs: dict[str, ArmDescription] = {}
@@ -125,22 +114,8 @@ def ur_scene(
         joints.extend(descs[side].joints)
         if descs[side].gripper:
             joints.append(descs[side].gripper.joint)
-    head_joints = None
-    if head is not None:
-        head_joints, _ = add_head(robot, "base_link", head_xyz)
-        for j in robot.joints:
-            if j.name == "head_yaw":
-                j.lower, j.upper, j.velocity = head.yaw_limits[0], head.yaw_limits[1], head.velocity_limit
-            elif j.name == "head_pitch":
-                j.lower, j.upper, j.velocity = head.pitch_limits[0], head.pitch_limits[1], head.velocity_limit
-        joints.extend(head_joints)
     return Scene(
-        name="ur_arms",
-        summary="UR5e arms",
-        urdf_text=robot.to_xml(),
-        joints=tuple(joints),
-        arms=descs,
-        head=head_joints,
+        name="ur_arms", summary="UR5e arms", urdf_text=robot.to_xml(), joints=tuple(joints), arms=descs
     )
 
 
@@ -221,18 +196,54 @@ class _Arm:
         self.gripper_sent: int | None = None
         self.gripper_pos = 0.0
 
+    def connect(self, rtde_control: ModuleType, rtde_receive: ModuleType, s: URSettings) -> None:
+        self.receive = rtde_receive.RTDEReceiveInterface(self.s.host, s.rtde_frequency)
+        self.control = rtde_control.RTDEControlInterface(self.s.host, s.rtde_frequency)
+        if self.s.gripper:
+            self.gripper = RobotiqURCap(self.s.host, self.s.gripper_port)
+            self.gripper.connect()
+            self.gripper.activate()
+            self.gripper.set(spe=s.gripper_speed, **{"for": s.gripper_force})
+            self.gripper_pos = counts_to_gripper(self.gripper.get("POS"))
 
-class URBackend(RobotBackend):
+    def send_gripper(self, q: float, poll: bool) -> None:
+        """SET POS only when the target changed; GET POS when ``poll``."""
+        assert self.gripper is not None
+        counts = gripper_to_counts(q)
+        if counts != self.gripper_sent:
+            self.gripper.set(pos=counts)
+            self.gripper_sent = counts
+        if poll:
+            self.gripper_pos = counts_to_gripper(self.gripper.get("POS"))
+
+    def release(self) -> None:
+        """servoStop, stopScript, disconnect; the receive interface's disconnect; the gripper socket."""
+        if self.control is not None:
+            for call in ("servoStop", "stopScript", "disconnect"):
+                self._quietly(getattr(self.control, call), call)
+            self.control = None
+        if self.receive is not None:
+            self._quietly(self.receive.disconnect, "receive disconnect")
+            self.receive = None
+        if self.gripper is not None:
+            self.gripper.close()
+            self.gripper = None
+
+    def _quietly(self, call: Any, what: str) -> None:
+        try:
+            call()
+        except Exception as exc:  # noqa: BLE001 - closing goes on
+            log.warning("ur %s: %s failed: %s", self.side, what, exc)
+
+
+class URBackend(HardwareBackend):
     """One or two UR arms streamed with servoJ; see the module docstring."""
 
+    plugin, sdk, extra = "ur", ("rtde_control", "rtde_receive"), "ur"
+
     def __init__(self, settings: URSettings, ctx: BuildContext | None = None):
-        self.settings = settings
-        self.rate_hz = ctx.rate_hz if ctx is not None else 90.0
-        self.scene = ur_scene(settings.arms, settings.head, settings.head_xyz)
-        self._desc = self.scene.description
-        d = self._desc
-        self.head = DynamixelHeadBackend(settings.head, ctx) if settings.head is not None else None
-        self._head_idx = d.indices(d.head) if d.head else np.zeros(0, dtype=np.intp)
+        self.scene = ur_scene(settings.arms)
+        d = self.scene.description
         self.arms = [
             _Arm(
                 side,
@@ -243,49 +254,21 @@ class URBackend(RobotBackend):
             for side, a in settings.arms.items()
         ]
         speeds = np.full(len(d.joint_names), settings.max_joint_speed)
-        speeds[self._head_idx] = np.inf  # the head's servos limit themselves (profile velocity)
         for arm in self.arms:
             if arm.gripper_idx is not None:
                 speeds[arm.gripper_idx] = np.inf  # the Robotiq runs at its own speed setting
-        self.limiter = StepLimiter(speeds, 1.0 / self.rate_hz)
-        self.servoing = False
+        super().__init__(settings, ctx, d, speeds)
         self.ticks = 0
         self.servo_calls = 0
         self.faults = 0
 
-    @property
-    def description(self) -> RobotDescription:
-        return self._desc
-
-    def connect(self) -> None:
-        rtde_control = require("rtde_control", "ur", "the ur robot backend")
-        rtde_receive = require("rtde_receive", "ur", "the ur robot backend")
-        s = self.settings
-        try:
-            for arm in self.arms:
-                arm.receive = rtde_receive.RTDEReceiveInterface(arm.s.host, s.rtde_frequency)
-                arm.control = rtde_control.RTDEControlInterface(arm.s.host, s.rtde_frequency)
-                if arm.s.gripper:
-                    arm.gripper = RobotiqURCap(arm.s.host, arm.s.gripper_port)
-                    arm.gripper.connect()
-                    arm.gripper.activate()
-                    arm.gripper.set(spe=s.gripper_speed, **{"for": s.gripper_force})
-                    arm.gripper_pos = counts_to_gripper(arm.gripper.get("POS"))
-        except DeviceError:
-            self.close()
-            raise
-        except Exception as exc:
-            self.close()
-            raise DeviceError(f"ur: cannot connect to {arm.s.host}: {exc}") from exc
-        if self.head is not None:
-            try:
-                self.head.connect()
-            except Exception:
-                self.close()
-                raise
-        self.limiter.reset(self.read().position)
+    def _open(self, rtde_control: ModuleType, rtde_receive: ModuleType) -> None:
+        for arm in self.arms:
+            with self._attempt(f"cannot connect to {arm.s.host}"):
+                arm.connect(rtde_control, rtde_receive, self.settings)
 
     def read(self) -> RobotState:
+        self._require()
         n = len(self._desc.joint_names)
         q, qd = np.zeros(n), np.zeros(n)
         for arm in self.arms:
@@ -293,81 +276,35 @@ class URBackend(RobotBackend):
             qd[arm.idx] = arm.receive.getActualQd()
             if arm.gripper_idx is not None:
                 q[arm.gripper_idx] = arm.gripper_pos
-        if self.head is not None:
-            q[self._head_idx] = self.head.read().position
         return RobotState(self._desc.joint_names, q, qd, stamp_ns=time.monotonic_ns())
 
-    def write(self, command: RobotCommand) -> None:
-        if command.hold:
-            self.hold()
-            return
-        target = np.asarray(command.position, float)
-        if not self.servoing:
-            self.limiter.reset(
-                self.read().position
-            )  # resume from where the arms are, not where they were told
-        safe = self.limiter(target)
+    def _send(self, target: np.ndarray, command: RobotCommand) -> bool:
         s, dt = self.settings, 1.0 / self.rate_hz
+        poll = self.ticks % s.gripper_poll_ticks == 0
         for arm in self.arms:
             arm.control.servoJ(
-                [float(v) for v in safe[arm.idx]], s.speed, s.acceleration, dt, s.lookahead_time, s.gain
+                [float(v) for v in target[arm.idx]], s.speed, s.acceleration, dt, s.lookahead_time, s.gain
             )
             self.servo_calls += 1
             if arm.gripper is not None and arm.gripper_idx is not None:
-                counts = gripper_to_counts(safe[arm.gripper_idx])
-                if counts != arm.gripper_sent:
-                    arm.gripper.set(pos=counts)
-                    arm.gripper_sent = counts
-                if self.ticks % s.gripper_poll_ticks == 0:
-                    arm.gripper_pos = counts_to_gripper(arm.gripper.get("POS"))
-        if self.head is not None:
-            self.head.write(RobotCommand(self.head.description.joint_names, safe[self._head_idx]))
-        self.servoing = True
+                arm.send_gripper(target[arm.gripper_idx], poll)
         self.ticks += 1
+        return False
 
-    def hold(self) -> None:
+    def _hold(self) -> None:
         for arm in self.arms:
-            if arm.control is not None:
-                try:
-                    arm.control.servoStop(10.0)  # decelerate at 10 rad/s^2 and stay there
-                except Exception as exc:  # noqa: BLE001
-                    self.faults += 1
-                    log.error("ur %s: servoStop failed: %s", arm.side, exc)
-        if self.head is not None and self.head.port is not None:
-            self.head.hold()
-        self.servoing = False
+            try:
+                arm.control.servoStop(10.0)  # decelerate at 10 rad/s^2 and stay there
+            except Exception as exc:  # noqa: BLE001 - the other arm still has to stop
+                self.faults += 1
+                log.error("ur %s: servoStop failed: %s", arm.side, exc)
 
-    def close(self) -> None:
+    def _release(self) -> None:
         for arm in self.arms:
-            if arm.control is not None:
-                for call in ("servoStop", "stopScript", "disconnect"):
-                    try:
-                        getattr(arm.control, call)()
-                    except Exception as exc:  # noqa: BLE001
-                        log.warning("ur %s: %s failed: %s", arm.side, call, exc)
-                arm.control = None
-            if arm.receive is not None:
-                try:
-                    arm.receive.disconnect()
-                except Exception as exc:  # noqa: BLE001
-                    log.warning("ur %s: receive disconnect failed: %s", arm.side, exc)
-                arm.receive = None
-            if arm.gripper is not None:
-                arm.gripper.close()
-                arm.gripper = None
-        if self.head is not None:
-            self.head.close()
-        self.servoing = False
+            arm.release()
 
-    def health(self) -> dict[str, Any]:
-        h: dict[str, Any] = {
-            "servoj_calls": self.servo_calls,
-            "step_clamps": self.limiter.clamps,
-            "non_finite_commands": self.limiter.non_finite,
-            "faults": self.faults,
-        }
-        if self.head is not None:
-            h["head"] = self.head.health()
+    def _counters(self) -> dict[str, Any]:
+        h: dict[str, Any] = {"servoj_calls": self.servo_calls, "faults": self.faults}
         for arm in self.arms:
             if arm.control is not None:
                 try:
@@ -380,12 +317,8 @@ class URBackend(RobotBackend):
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
     return [
-        Plugin(
-            "ur",
-            URBackend,
+        URBackend.record(
             URSettings,
             "Universal Robots UR5/UR5e via ur_rtde servoJ (one or two arms), Robotiq grippers via the URCap",
-            requires=("rtde_control", "rtde_receive"),
-            extra="ur",
         )
     ]

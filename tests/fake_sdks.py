@@ -103,6 +103,7 @@ class FakeRobotiq:
     """A Robotiq URCap on loopback: answers SET with ack and GET with the current value; records lines."""
 
     def __init__(self, host: str = "127.0.0.1"):
+        self.host = host
         self.lines: list[str] = []
         self.vars = {"ACT": 0, "GTO": 0, "STA": 0, "POS": 0, "SPE": 0, "FOR": 0}
         fake = self

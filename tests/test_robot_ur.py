@@ -118,45 +118,6 @@ def test_settings_bounds_follow_ur_rtde_ranges():
     )
 
 
-def test_dual_arms_with_dynamixel_head_match_the_dual_ur5e_scene(monkeypatch, gripper):
-    """The paper's real setup in one backend: same joints and kinematics as the simulated dual_ur5e."""
-    from xrtk.robots.dynamixel_head import DynamixelHeadSettings
-    from xrtk.robots.models import get_scene
-    from xrtk.safety import ForwardKinematics
-
-    fake_sdks.install(monkeypatch, fake_sdks.ur_modules())
-    fake_sdks.install(monkeypatch, fake_sdks.dynamixel_modules([1, 2]))
-    second = fake_sdks.FakeRobotiq("127.0.0.2")  # the right arm's controller has its own gripper socket
-    ports = {"left": gripper.port, "right": second.port}
-    arms = {
-        side: URArmSettings(
-            host=f"127.0.0.{i + 1}", gripper_port=ports[side], mount_xyz=(0, y, 0.8), mount_rpy=(0, 0, np.pi)
-        )
-        for i, (side, y) in enumerate((("left", 0.3), ("right", -0.3)))
-    }
-    head = DynamixelHeadSettings(yaw_limits=(-1.4, 1.4), pitch_limits=(-0.6, 1.2))
-    r = URBackend(URSettings(arms=arms, head=head), BuildContext(rate_hz=100.0))
-    sim = get_scene("dual_ur5e")
-    assert r.description.joint_names == sim.description.joint_names
-    assert r.description.head == ("head_yaw", "head_pitch")
-    home = sim.home_vector()
-    frames = ["left_ee", "right_ee", "head_left_camera"]
-    np.testing.assert_allclose(
-        ForwardKinematics(r.description, frames)(home),
-        ForwardKinematics(sim.description, frames)(home),
-        atol=1e-9,
-    )
-    r.connect()
-    target = r.read().position.copy()
-    target[r.description.index("head_yaw")] = 0.5
-    r.write(RobotCommand(r.description.joint_names, target))
-    assert fake_sdks.FakePortHandler.bus.table[1][116] == 2048 + round(0.5 * 4096 / (2 * np.pi))
-    assert r.read().position[r.description.index("head_yaw")] == pytest.approx(0.5, abs=2e-3)
-    r.close()
-    second.close()
-    assert not fake_sdks.FakePortHandler.instances[0].opened
-
-
 def test_hostile_targets_never_reach_servoj(monkeypatch, gripper):
     """NaN ("no new target") and +-inf (garbage) keep each joint's previous target; servoJ gets finite values."""
     r = make(monkeypatch, gripper)

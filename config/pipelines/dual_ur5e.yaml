@@ -1,6 +1,6 @@
 # Dual UR5e with grippers and a pan/tilt stereo head (the paper's precision-manipulation setup), in MuJoCo.
 # Grip engages each arm's clutch, the trigger closes its gripper. Cameras: head_left, head_right.
-# Real headset: xr.type: pico (or quest). Real arms: see docs/robots.md (robot type ur, one per arm).
+# Real headset: xr.type: pico (or quest). Real robot: docs/robots.md (robot type composite: ur + dynamixel-head).
 name: dual_ur5e
 description: "Operator -> arm IK (placo) -> MuJoCo dual UR5e with grippers and a stereo head"
 rate_hz: 90

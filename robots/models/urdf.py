@@ -12,6 +12,7 @@ import hashlib
 import math
 import os
 import tempfile
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -48,11 +49,13 @@ def matrix_from_rpy(rpy: Vec3) -> np.ndarray:
     """Rotation matrix of URDF roll, pitch, yaw."""
     r, p, y = rpy
     cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 def rpy_z_along(direction: np.ndarray) -> Vec3:
@@ -91,14 +94,18 @@ class Geom:
         elif self.kind == "mesh":
             g = f"<mesh filename={quoteattr(self.mesh)}/>"
         else:
-            raise ValueError(f"unknown geometry kind {self.kind!r}; choose one of: box, cylinder, sphere, mesh")
+            raise ValueError(
+                f"unknown geometry kind {self.kind!r}; choose one of: box, cylinder, sphere, mesh"
+            )
         return f'<origin xyz="{_vec(self.xyz)}" rpy="{_vec(self.rpy)}"/><geometry>{g}</geometry>'
 
 
 def segment(p0: Vec3 | np.ndarray, p1: Vec3 | np.ndarray, radius: float, **kw) -> Geom:
     """A cylinder from point ``p0`` to ``p1`` (link frame)."""
     a, b = np.asarray(p0, float), np.asarray(p1, float)
-    return Geom("cylinder", (radius, float(np.linalg.norm(b - a))), tuple((a + b) / 2), rpy_z_along(b - a), **kw)
+    return Geom(
+        "cylinder", (radius, float(np.linalg.norm(b - a))), tuple((a + b) / 2), rpy_z_along(b - a), **kw
+    )
 
 
 @dataclass
@@ -115,8 +122,10 @@ class Link:
         out = [f"  <link name={quoteattr(self.name)}>"]
         if self.mass > 0:
             ixx, iyy, izz = self.inertia
-            out.append(f'    <inertial><origin xyz="{_vec(self.com)}" rpy="0 0 0"/><mass value="{_fmt(self.mass)}"/>'
-                       f'<inertia ixx="{_fmt(ixx)}" ixy="0" ixz="0" iyy="{_fmt(iyy)}" iyz="0" izz="{_fmt(izz)}"/></inertial>')
+            out.append(
+                f'    <inertial><origin xyz="{_vec(self.com)}" rpy="0 0 0"/><mass value="{_fmt(self.mass)}"/>'
+                f'<inertia ixx="{_fmt(ixx)}" ixy="0" ixz="0" iyy="{_fmt(iyy)}" iyz="0" izz="{_fmt(izz)}"/></inertial>'
+            )
         for g in self.geoms:
             color = f'<material name="c{_vec(g.rgba).replace(" ", "_")}"><color rgba="{_vec(g.rgba)}"/></material>'
             out.append(f"    <visual>{g.xml()}{color}</visual>")
@@ -147,16 +156,22 @@ class Joint:
     mimic: tuple[str, float, float] | None = None
 
     def xml(self) -> str:
-        out = [f"  <joint name={quoteattr(self.name)} type={quoteattr(self.kind)}>",
-               f'    <parent link={quoteattr(self.parent)}/><child link={quoteattr(self.child)}/>',
-               f'    <origin xyz="{_vec(self.xyz)}" rpy="{_vec(self.rpy)}"/>']
+        out = [
+            f"  <joint name={quoteattr(self.name)} type={quoteattr(self.kind)}>",
+            f"    <parent link={quoteattr(self.parent)}/><child link={quoteattr(self.child)}/>",
+            f'    <origin xyz="{_vec(self.xyz)}" rpy="{_vec(self.rpy)}"/>',
+        ]
         if self.kind != "fixed":
             out.append(f'    <axis xyz="{_vec(self.axis)}"/>')
-            out.append(f'    <limit lower="{_fmt(self.lower)}" upper="{_fmt(self.upper)}" '
-                       f'velocity="{_fmt(self.velocity)}" effort="{_fmt(self.effort)}"/>')
+            out.append(
+                f'    <limit lower="{_fmt(self.lower)}" upper="{_fmt(self.upper)}" '
+                f'velocity="{_fmt(self.velocity)}" effort="{_fmt(self.effort)}"/>'
+            )
         if self.mimic:
             leader, mult, off = self.mimic
-            out.append(f'    <mimic joint={quoteattr(leader)} multiplier="{_fmt(mult)}" offset="{_fmt(off)}"/>')
+            out.append(
+                f'    <mimic joint={quoteattr(leader)} multiplier="{_fmt(mult)}" offset="{_fmt(off)}"/>'
+            )
         out.append("  </joint>")
         return "\n".join(out)
 
@@ -180,8 +195,14 @@ class UrdfRobot:
     links: list[Link] = field(default_factory=list)
     joints: list[Joint] = field(default_factory=list)
 
-    def link(self, name: str, mass: float = 0.0, com: Vec3 = (0, 0, 0), inertia: Vec3 | None = None,
-             geoms: list[Geom] | None = None) -> Link:
+    def link(
+        self,
+        name: str,
+        mass: float = 0.0,
+        com: Vec3 = (0, 0, 0),
+        inertia: Vec3 | None = None,
+        geoms: list[Geom] | None = None,
+    ) -> Link:
         if any(lk.name == name for lk in self.links):
             raise ValueError(f"duplicate link {name!r}")
         if inertia is None:  # a small solid sphere of 5 cm radius: enough for a stable simulation
@@ -197,8 +218,15 @@ class UrdfRobot:
         self.joints.append(j)
         return j
 
-    def fixed(self, parent: str, child: str, xyz: Vec3 = (0, 0, 0), rpy: Vec3 = (0, 0, 0),
-              mass: float = 0.0, geoms: list[Geom] | None = None) -> Link:
+    def fixed(
+        self,
+        parent: str,
+        child: str,
+        xyz: Vec3 = (0, 0, 0),
+        rpy: Vec3 = (0, 0, 0),
+        mass: float = 0.0,
+        geoms: list[Geom] | None = None,
+    ) -> Link:
         """A child link rigidly attached to ``parent`` (a frame such as a tool or camera)."""
         lk = self.link(child, mass=mass, geoms=geoms)
         self.joint(f"{parent}__{child}", "fixed", parent, child, xyz=xyz, rpy=rpy)
@@ -207,12 +235,19 @@ class UrdfRobot:
     def moving_joints(self) -> list[Joint]:
         return [j for j in self.joints if j.kind != "fixed"]
 
+    def set_limits(self, name: str, lower: float, upper: float, velocity: float) -> None:
+        """Replace joint ``name``'s position (rad / m) and velocity (rad/s, m/s) limits."""
+        (j,) = [j for j in self.joints if j.name == name]
+        j.lower, j.upper, j.velocity = lower, upper, velocity
+
     def to_xml(self, mujoco_extension: bool = True) -> str:
         """URDF text. ``mujoco_extension`` adds MuJoCo's ``<mujoco><compiler .../></mujoco>`` block
         (keep fixed links as bodies, keep visuals); other URDF readers ignore it."""
         out = ['<?xml version="1.0"?>', f"<robot name={quoteattr(self.name)}>"]
         if mujoco_extension:
-            out.append('  <mujoco><compiler fusestatic="false" discardvisual="false" balanceinertia="true"/></mujoco>')
+            out.append(
+                '  <mujoco><compiler fusestatic="false" discardvisual="false" balanceinertia="true"/></mujoco>'
+            )
         out.extend(lk.xml() for lk in self.links)
         out.extend(j.xml() for j in self.joints)
         out.append("</robot>")
@@ -248,3 +283,48 @@ def materialize(name: str, text: str, suffix: str = ".urdf") -> Path:
         except OSError:
             continue
     raise OSError(f"cannot write the generated model {name}{suffix} to {model_cache_dir()} or the temp dir")
+
+
+def merge_urdf(name: str, parts: list[tuple[str, str]]) -> str:
+    """One URDF of several robots built in one robot frame: ``parts`` is (label, URDF text) each.
+
+    The first part's root link is the root; another part's root is fixed to it at the identity (a
+    root of the same name is that very frame and is not repeated). Raises ValueError naming the
+    parts (by label) that share a link or joint name.
+    """
+    merged = ET.Element("robot", name=name)
+    owner: dict[tuple[str, str], str] = {}  # (tag, name) -> label of the part that has it
+    problems: list[str] = []
+    root = ""
+    for label, text in parts:
+        robot = ET.fromstring(text)
+        part_root = _root_link(robot)
+        root = root or part_root
+        for el in robot:
+            key = (el.tag, el.get("name", ""))
+            if el.tag == "link" and key[1] == root and part_root == root and key in owner:
+                continue  # the shared robot frame
+            if key in owner:
+                if el.tag in ("link", "joint"):
+                    problems.append(f"{el.tag} {key[1]!r} is in {owner[key]} and in {label}")
+                continue  # a second <mujoco> compiler block, a repeated material
+            owner[key] = label
+            merged.append(el)
+        if part_root != root:
+            joint = ET.SubElement(merged, "joint", name=f"{root}__{part_root}", type="fixed")
+            ET.SubElement(joint, "parent", link=root)
+            ET.SubElement(joint, "child", link=part_root)
+            ET.SubElement(joint, "origin", xyz="0 0 0", rpy="0 0 0")
+    if problems:
+        raise ValueError("; ".join(problems))
+    return '<?xml version="1.0"?>\n' + ET.tostring(merged, encoding="unicode") + "\n"
+
+
+def _root_link(robot: ET.Element) -> str:
+    children = {c.get("link") for j in robot.iter("joint") for c in j.iter("child")}
+    roots = [lk.get("name", "") for lk in robot.findall("link") if lk.get("name") not in children]
+    if len(roots) != 1:
+        raise ValueError(
+            f"URDF {robot.get('name')!r} has {len(roots)} root links ({', '.join(roots)}), not one"
+        )
+    return roots[0]
