@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-
 from xrtk.robots.models.scene import Scene
 from xrtk.robots.models.urdf import matrix_from_rpy
 from xrtk.types import matrix_to_quat
@@ -53,15 +52,34 @@ def build_spec(scene: Scene, offscreen_size: tuple[int, int] = (1920, 1080)) -> 
     spec.modelname = scene.name
     spec.option.timestep = scene.timestep
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    _visual(spec, offscreen_size)
+    _robot_bodies(spec)
+    root = spec.worldbody.first_body()
+    root.pos = list(scene.root_xyz)
+    root.quat = _wxyz(matrix_to_quat(matrix_from_rpy(scene.root_rpy)))
+    if scene.base:
+        _planar_base(spec, root)
+    _servos(spec, scene)
+    _cameras(spec, scene)
+    _world(spec, scene)
+    if scene.mj_hook is not None:
+        scene.mj_hook(spec)
+    return spec
+
+
+def _visual(spec: mujoco.MjSpec, offscreen_size: tuple[int, int]) -> None:
     spec.visual.quality.offsamples = 0  # no MSAA: software GL renders ~15x faster
     spec.visual.quality.shadowsize = 0
     spec.visual.global_.offwidth, spec.visual.global_.offheight = offscreen_size
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
     spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
 
-    robot_bodies = [b for b in spec.bodies if b.name != "world"]
-    for b in robot_bodies:
-        b.gravcomp = 1.0
+
+def _robot_bodies(spec: mujoco.MjSpec) -> None:
+    """Gravity compensation on every robot body; URDF collisions touch the world, never the robot."""
+    for b in spec.bodies:
+        if b.name != "world":
+            b.gravcomp = 1.0
     for g in spec.geoms:
         if g.contype or g.conaffinity:  # a URDF <collision>
             g.contype, g.conaffinity, g.group = ROBOT_CONTYPE, ROBOT_CONAFFINITY, 3
@@ -69,21 +87,24 @@ def build_spec(scene: Scene, offscreen_size: tuple[int, int] = (1920, 1080)) -> 
         else:
             g.group = 1
 
-    root = spec.worldbody.first_body()
-    root.pos = list(scene.root_xyz)
-    root.quat = _wxyz(matrix_to_quat(matrix_from_rpy(scene.root_rpy)))
-    if scene.base:
-        # the root body gains a planar joint chain; the base itself never touches the floor
-        for name, kind, axis in (("base_x", mujoco.mjtJoint.mjJNT_SLIDE, [1, 0, 0]),
-                                 ("base_y", mujoco.mjtJoint.mjJNT_SLIDE, [0, 1, 0]),
-                                 ("base_yaw", mujoco.mjtJoint.mjJNT_HINGE, [0, 0, 1])):
-            j = root.add_joint(name=name, type=kind, axis=axis)
-            j.damping = [1.0, 0.0, 0.0]
-            a = spec.add_actuator(name=f"{name}_vel", target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-            a.set_to_velocity(kv=BASE_GAIN)
-            a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-            a.forcerange = [-50000, 50000]
 
+def _planar_base(spec: mujoco.MjSpec, root) -> None:
+    """The root body gains a planar joint chain with velocity servos; the base never touches the floor."""
+    for name, kind, axis in (
+        ("base_x", mujoco.mjtJoint.mjJNT_SLIDE, [1, 0, 0]),
+        ("base_y", mujoco.mjtJoint.mjJNT_SLIDE, [0, 1, 0]),
+        ("base_yaw", mujoco.mjtJoint.mjJNT_HINGE, [0, 0, 1]),
+    ):
+        j = root.add_joint(name=name, type=kind, axis=axis)
+        j.damping = [1.0, 0.0, 0.0]
+        a = spec.add_actuator(name=f"{name}_vel", target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        a.set_to_velocity(kv=BASE_GAIN)
+        a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        a.forcerange = [-50000, 50000]
+
+
+def _servos(spec: mujoco.MjSpec, scene: Scene) -> None:
+    """A position servo per commanded joint (the scene's gains), mimic joints as equality constraints."""
     for j in spec.joints:  # vendor URDF <dynamics> (e.g. Allegro: friction 5-12 N m) would freeze the servos
         j.frictionloss = 0.0
         j.damping = [0.0, 0.0, 0.0]  # a 3-vector in MuJoCo 4.x
@@ -103,42 +124,67 @@ def build_spec(scene: Scene, offscreen_size: tuple[int, int] = (1920, 1080)) -> 
         a.forcerange = [-effort, effort]
     for follower, (leader, mult, offset) in scene.mimic.items():
         spec.joint(follower).armature = scene.armature
-        spec.add_equality(type=mujoco.mjtEq.mjEQ_JOINT, name1=follower, name2=leader,
-                          data=[offset, mult] + [0.0] * 10)
+        spec.add_equality(
+            type=mujoco.mjtEq.mjEQ_JOINT, name1=follower, name2=leader, data=[offset, mult] + [0.0] * 10
+        )
 
+
+def _cameras(spec: mujoco.MjSpec, scene: Scene) -> None:
     for cam in scene.cameras:
         if not cam.link:
-            wb_cam = spec.worldbody.add_camera(name=cam.name, fovy=cam.fovy_deg, pos=list(cam.pos),
-                                               quat=look_at_quat(np.array(cam.pos), np.array(cam.lookat)))
-            del wb_cam
+            spec.worldbody.add_camera(
+                name=cam.name,
+                fovy=cam.fovy_deg,
+                pos=list(cam.pos),
+                quat=look_at_quat(np.array(cam.pos), np.array(cam.lookat)),
+            )
             continue
         body = spec.body(cam.link)
         if body is None:
             raise ValueError(f"scene {scene.name}: camera {cam.name!r} is on missing link {cam.link!r}")
         body.add_camera(name=cam.name, fovy=cam.fovy_deg, quat=camera_quat())
 
-    sky = spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
-                           builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, width=64, height=64)
+
+def _world(spec: mujoco.MjSpec, scene: Scene) -> None:
+    """Sky, lights, floor and the scene's boxes (fixed or free objects)."""
+    sky = spec.add_texture(
+        name="sky",
+        type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+        width=64,
+        height=64,
+    )
     sky.rgb1, sky.rgb2 = [0.75, 0.8, 0.86], [0.35, 0.38, 0.42]
     wb = spec.worldbody
     wb.add_light(name="sun", pos=[0.5, 0, 3.0], dir=[0, 0, -1], castshadow=False, diffuse=[0.7, 0.7, 0.7])
-    wb.add_light(name="fill", pos=[2.0, 1.5, 2.0], dir=[-1, -0.7, -1], castshadow=False, diffuse=[0.3, 0.3, 0.3])
-    floor = wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05], rgba=[0.82, 0.84, 0.86, 1])
+    wb.add_light(
+        name="fill", pos=[2.0, 1.5, 2.0], dir=[-1, -0.7, -1], castshadow=False, diffuse=[0.3, 0.3, 0.3]
+    )
+    floor = wb.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05], rgba=[0.82, 0.84, 0.86, 1]
+    )
     floor.contype, floor.conaffinity = WORLD_CONTYPE, WORLD_CONAFFINITY
     for box in scene.world:
         if box.free:
             body = wb.add_body(name=box.name, pos=list(box.pos))
             body.add_freejoint(name=f"{box.name}_free")
-            g = body.add_geom(name=box.name, type=mujoco.mjtGeom.mjGEOM_BOX, size=[s / 2 for s in box.size],
-                              rgba=list(box.rgba), mass=box.mass)
+            g = body.add_geom(
+                name=box.name,
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[s / 2 for s in box.size],
+                rgba=list(box.rgba),
+                mass=box.mass,
+            )
         else:
-            g = wb.add_geom(name=box.name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=list(box.pos),
-                            size=[s / 2 for s in box.size], rgba=list(box.rgba))
+            g = wb.add_geom(
+                name=box.name,
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                pos=list(box.pos),
+                size=[s / 2 for s in box.size],
+                rgba=list(box.rgba),
+            )
         g.contype, g.conaffinity = WORLD_CONTYPE, WORLD_CONAFFINITY
         g.friction = [1.2, 0.01, 0.001]
-    if scene.mj_hook is not None:
-        scene.mj_hook(spec)
-    return spec
 
 
 def compile_scene(scene: Scene) -> tuple[mujoco.MjModel, mujoco.MjData]:
