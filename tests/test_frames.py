@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 from xrtk.frames import XROBOTOOLKIT_ROTATION, FrameMapping, headset_to_robot
 from xrtk.types import Pose, axis_angle_matrix, matrix_to_quat, quat_to_matrix
 
@@ -37,7 +36,9 @@ def test_identity_orientation_stays_identity():
 def test_yaw_left_about_headset_up_is_yaw_left_about_robot_z():
     q = matrix_to_quat(axis_angle_matrix((0, 1, 0), math.radians(30)))
     out = headset_to_robot(Pose(np.zeros(3), q))
-    assert np.allclose(quat_to_matrix(out.quaternion), axis_angle_matrix((0, 0, 1), math.radians(30)), atol=1e-12)
+    assert np.allclose(
+        quat_to_matrix(out.quaternion), axis_angle_matrix((0, 0, 1), math.radians(30)), atol=1e-12
+    )
 
 
 def test_pitch_up_is_negative_rotation_about_robot_y():
@@ -56,6 +57,15 @@ def test_translation_and_custom_rotation():
 def test_rejects_improper_rotation():
     with pytest.raises(ValueError, match="proper rotation"):
         FrameMapping(np.diag([1.0, 1.0, -1.0]))
+
+
+@pytest.mark.parametrize("rotation", [np.eye(2), [[1, 0, 0], [0, 1]], [1, 0, 0], "eye"])
+def test_a_wrong_shape_is_named_not_reshaped(rotation):
+    with pytest.raises(ValueError, match=r"^rotation: expected a 3x3 matrix \(3 rows of 3 numbers\), got "):
+        FrameMapping(rotation)
+    with pytest.raises(ValueError, match=r"^translation: expected 3 numbers"):
+        FrameMapping(np.eye(3), [0.0, 1.0])
+    assert np.array_equal(FrameMapping(np.eye(3).ravel()).rotation, np.eye(3))  # 9 numbers in a row are fine
 
 
 def test_pose_roundtrip_and_inverse():
