@@ -140,10 +140,22 @@ def test_cli_video_test_and_bench(tmp_path, capsys):
     transports = [r["transport"] for r in res["rows"]]
     assert transports == ["H.264 headset sink, 1 Mbit/s", "JPEG q80 over TCP"]
     assert all(r["frames"] > 0 and r["cpu_ms_per_frame"] > 0 for r in res["rows"])
+    assert res["rows"][0]["encode_p50_ms"] != "" and res["rows"][1]["encode_p50_ms"] == ""  # JPEG: none
     assert any("Open-TeleVision 121.5 ms" in n for n in res["notes"])
     from xrtk.stats import machine_description
 
     assert res["machine"] == machine_description()  # the one description every benchmark prints
+
+
+def test_bench_encode_median_comes_from_the_live_stream_else_the_last_ended():
+    from xrtk.devices.video.commands import _encode_p50_us
+
+    def stream(us):
+        return {"stages_us": {"encode": {"p50_us": us}}}
+
+    assert _encode_p50_us({"streams": [stream(7.0)], "ended": [stream(1.0)]}) == 7.0
+    assert _encode_p50_us({"streams": [], "ended": [stream(1.0), stream(2.0)]}) == 2.0
+    assert _encode_p50_us({"streams": [], "ended": []}) is None
 
 
 @pytest.mark.parametrize(

@@ -188,14 +188,31 @@ def run_video_test(
         hub.stop()
         sink.close()
         rx.close()
-    health = stream.health()
-    timings = {t.seq: t for t in stream.timings}
-    recs = rx.snapshot()
-    t_start = recs[0].capture_ns + int(warmup_s * 1e9) if recs else 0
-    stages: dict[str, list[int]] = {
-        k: [] for k in ("capture", "queue", "convert", "encode", "send", "receive", "decode", "total")
+    stages, dropped = _stage_latencies(stream.timings, rx.snapshot(), warmup_s)
+    nals = [NAL_NAMES.get(n, str(n)) for n in nal_types(rx.first_chunk)]
+    return {
+        "rows": _stage_rows(stages),
+        "frames_decoded": rx.decoded,
+        "frames_measured": len(stages["total"]),
+        "dropped": dropped,
+        "unreadable": rx.unreadable,
+        "decode_errors": rx.decode_errors,
+        "first_access_unit": nals,
+        "bytes_per_frame": round(rx.bytes / max(1, rx.chunks)),
+        "stream": stream.health(),
     }
-    for r in recs:
+
+
+STAGES = ("capture", "queue", "convert", "encode", "send", "receive", "decode", "total")
+
+
+def _stage_latencies(sent: list, received: list, warmup_s: float) -> tuple[dict[str, list[int]], int]:
+    """Per stage, the ns each frame decoded after the warm-up spent in it (the sender's timing records
+    joined with the headset's by frame number); and the frames missing among those decoded."""
+    timings = {t.seq: t for t in sent}
+    t_start = received[0].capture_ns + int(warmup_s * 1e9) if received else 0
+    stages: dict[str, list[int]] = {k: [] for k in STAGES}
+    for r in received:
         t = timings.get(r.seq)
         if t is None or r.capture_ns < t_start:
             continue
@@ -207,8 +224,13 @@ def run_video_test(
         stages["receive"].append(r.received_ns - r.header_ns)
         stages["decode"].append(r.decoded_ns - r.received_ns)
         stages["total"].append(r.decoded_ns - r.capture_ns)
-    seqs = sorted({r.seq for r in recs if r.capture_ns >= t_start})
+    seqs = sorted({r.seq for r in received if r.capture_ns >= t_start})
     dropped = (seqs[-1] - seqs[0] + 1 - len(seqs)) if seqs else 0
+    return stages, dropped
+
+
+def _stage_rows(stages: dict[str, list[int]]) -> list[dict[str, Any]]:
+    """One table row per stage: median, p99 and max in ms (empty for a stage without samples)."""
     rows = []
     for k, v in stages.items():
         a = np.asarray(v, dtype=float)
@@ -220,18 +242,7 @@ def run_video_test(
                 "max_ms": _ms(a.max()) if a.size else "",
             }
         )
-    nals = [NAL_NAMES.get(n, str(n)) for n in nal_types(rx.first_chunk)]
-    return {
-        "rows": rows,
-        "frames_decoded": rx.decoded,
-        "frames_measured": len(stages["total"]),
-        "dropped": dropped,
-        "unreadable": rx.unreadable,
-        "decode_errors": rx.decode_errors,
-        "first_access_unit": nals,
-        "bytes_per_frame": round(rx.bytes / max(1, rx.chunks)),
-        "stream": health,
-    }
+    return rows
 
 
 def _stream_for(duration: float, progress: Progress | None) -> None:
@@ -422,9 +433,21 @@ class JpegSocketSink(VideoSink):
             self._sock = None
 
 
+def _receiver_reply(conn: Any, what: str) -> Any:
+    """The receiver process's next ``(kind, payload)``: the payload, or DeviceError for none or an error."""
+    if not conn.poll(30.0):
+        raise DeviceError(f"the receiver process did not {what}")
+    kind, payload = conn.recv()
+    if kind == "error":
+        raise DeviceError(f"receiver: {payload}")
+    return payload
+
+
 def _bench_one(
     transport: str, width: int, height: int, fps: int, bitrate: int, duration: float, warmup_s: float
 ) -> dict[str, Any]:
+    """One round: the synthetic source over ``transport`` (h264 to the headset sink, or the JPEG
+    baseline) to a receiver in its own process, measured for ``duration`` s after ``warmup_s``."""
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
     n = int((duration + warmup_s + 2) * fps) + 64
@@ -435,17 +458,11 @@ def _bench_one(
         if transport == "h264":
             hub, src, sink = _start_pipeline(width, height, fps, "sbs")
             params["control_port"] = sink.port
-            proc = ctx.Process(target=_receiver_process, args=("h264", child, params), daemon=True)
-            proc.start()
+        proc = ctx.Process(target=_receiver_process, args=(transport, child, params), daemon=True)
+        proc.start()
+        if transport == "h264":
             hub.start()
-        else:
-            proc = ctx.Process(target=_receiver_process, args=("jpeg", child, params), daemon=True)
-            proc.start()
-        if not parent.poll(30.0):
-            raise DeviceError("the receiver process did not start")
-        kind, port = parent.recv()
-        if kind == "error":
-            raise DeviceError(f"receiver: {port}")
+        port = _receiver_reply(parent, "start")
         if transport == "jpeg":
             hub, src, sink = _start_pipeline(
                 width, height, fps, "sbs", extra_sink=JpegSocketSink("127.0.0.1", port)
@@ -453,20 +470,15 @@ def _bench_one(
             hub.start()
         t_begin = time.monotonic_ns()
         cpu0 = time.process_time()
-        time.sleep(duration + warmup_s)
+        time.sleep(duration + warmup_s)  # the measurement window: the stream runs meanwhile
         t_end = time.monotonic_ns()
         cpu_sender = time.process_time() - cpu0
-        health = sink.health() if hasattr(sink, "health") else {}
+        health = sink.health()
         parent.send("stop")
         if transport == "jpeg":
             hub.stop()
             sink.close()
-        if not parent.poll(30.0):
-            raise DeviceError("the receiver process did not report")
-        kind, payload = parent.recv()
-        if kind == "error":
-            raise DeviceError(f"receiver: {payload}")
-        arr, counters = payload
+        arr, counters = _receiver_reply(parent, "report")
     finally:
         if hub is not None:
             hub.stop()
@@ -476,14 +488,18 @@ def _bench_one(
             proc.join(timeout=10.0)
             if proc.is_alive():
                 proc.terminate()
-    cpu_s = cpu_sender + float(counters.get("cpu_s", 0.0))
-    t_lo = t_begin + int(warmup_s * 1e9)
-    sel = arr[(arr[:, 1] >= t_lo) & (arr[:, 1] <= t_end)] if len(arr) else arr
+    window = (t_begin + int(warmup_s * 1e9), t_end)
+    out = _round_result(arr, counters, window, (t_end - t_begin) / 1e9)
+    out["encode_p50_us"] = _encode_p50_us(health) if transport == "h264" else None
+    out["source_skipped"] = src.skipped if src is not None else 0
+    out["cpu_s"] = cpu_sender + float(counters.get("cpu_s", 0.0))
+    return out
+
+
+def _round_result(arr: np.ndarray, counters: dict, window: tuple[int, int], seconds: float) -> dict[str, Any]:
+    """The receiver's records (seq, capture, received, decoded ns) of frames captured in ``window``."""
+    sel = arr[(arr[:, 1] >= window[0]) & (arr[:, 1] <= window[1])] if len(arr) else arr
     seqs = np.unique(sel[:, 0]) if len(sel) else np.zeros(0)
-    enc_p50 = None
-    if transport == "h264":
-        stream = (health.get("ended") or [{}])[-1] if not health.get("streams") else health["streams"][0]
-        enc_p50 = stream.get("stages_us", {}).get("encode", {}).get("p50_us")
     return {
         "latency_ns": (sel[:, 3] - sel[:, 1]) if len(sel) else np.zeros(0, dtype=np.int64),
         "frames": len(seqs),
@@ -491,12 +507,15 @@ def _bench_one(
         "unreadable": int(counters["unreadable"]),
         "bytes": int(counters["bytes"]),
         "chunks": int(counters["chunks"]),
-        "seconds": (t_end - t_begin) / 1e9,
-        "encode_p50_us": enc_p50,
-        "source_skipped": src.skipped if src is not None else 0,
-        "cpu_s": cpu_s,
+        "seconds": seconds,
         "load": os.getloadavg()[0],
     }
+
+
+def _encode_p50_us(sink_health: dict[str, Any]) -> float | None:
+    """The headset sink's median encode time of its (first live, else last ended) stream."""
+    streams = sink_health.get("streams") or (sink_health.get("ended") or [{}])[-1:]
+    return streams[0].get("stages_us", {}).get("encode", {}).get("p50_us")
 
 
 def _aggregate(parts: list[dict[str, Any]]) -> dict[str, Any]:
