@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from xrtk.robots.models.scene import CameraSpec, Scene, WorldBox
 from xrtk.robots.models.urdf import Geom, UrdfRobot, rpy_from_matrix, segment
 
@@ -43,20 +42,50 @@ def _finger(robot: UrdfRobot, f: str, parent: str, knuckle: tuple, j4_axis: tupl
     p = "rh_"
     names = []
     robot.link(f"{p}{f.lower()}knuckle", mass=0.008, geoms=[Geom("sphere", (0.0095,), rgba=DARK)])
-    robot.joint(f"{p}{f}J4", "revolute", parent, f"{p}{f.lower()}knuckle", xyz=knuckle, axis=j4_axis,
-                lower=J4_LIM[0], upper=J4_LIM[1], velocity=2.0, effort=2.0)
+    robot.joint(
+        f"{p}{f}J4",
+        "revolute",
+        parent,
+        f"{p}{f.lower()}knuckle",
+        xyz=knuckle,
+        axis=j4_axis,
+        lower=J4_LIM[0],
+        upper=J4_LIM[1],
+        velocity=2.0,
+        effort=2.0,
+    )
     names.append(f"{p}{f}J4")
     prev = f"{p}{f.lower()}knuckle"
     for k, (jn, ln, length, lim) in enumerate(
-        (("J3", "proximal", PHALANX[0], J3_LIM), ("J2", "middle", PHALANX[1], J2_LIM), ("J1", "distal", PHALANX[2], J2_LIM))
+        (
+            ("J3", "proximal", PHALANX[0], J3_LIM),
+            ("J2", "middle", PHALANX[1], J2_LIM),
+            ("J1", "distal", PHALANX[2], J2_LIM),
+        )
     ):
         link = f"{p}{f.lower()}{ln}"
-        robot.link(link, mass=0.03 - 0.008 * k, com=(0, 0, length / 2), inertia=(2e-6, 2e-6, 1e-6),
-                   geoms=[segment((0, 0, 0), (0, 0, length), 0.0095 - 0.001 * k, rgba=SKIN)])
+        robot.link(
+            link,
+            mass=0.03 - 0.008 * k,
+            com=(0, 0, length / 2),
+            inertia=(2e-6, 2e-6, 1e-6),
+            geoms=[segment((0, 0, 0), (0, 0, length), 0.0095 - 0.001 * k, rgba=SKIN)],
+        )
         mimic = (f"{p}{f}J2", 1.0, 0.0) if jn == "J1" else None
         origin = (0.0, 0.0, 0.0) if jn == "J3" else (0.0, 0.0, PHALANX[k - 1])
-        robot.joint(f"{p}{f}{jn}", "revolute", prev, link, xyz=origin, axis=FLEX, lower=lim[0], upper=lim[1],
-                    velocity=2.0, effort=2.0, mimic=mimic)
+        robot.joint(
+            f"{p}{f}{jn}",
+            "revolute",
+            prev,
+            link,
+            xyz=origin,
+            axis=FLEX,
+            lower=lim[0],
+            upper=lim[1],
+            velocity=2.0,
+            effort=2.0,
+            mimic=mimic,
+        )
         if jn != "J1":
             names.append(f"{p}{f}{jn}")
         prev = link
@@ -64,46 +93,118 @@ def _finger(robot: UrdfRobot, f: str, parent: str, knuckle: tuple, j4_axis: tupl
     return names
 
 
+def _thumb(robot: UrdfRobot, p: str) -> list[str]:
+    """The thumb on the palm: base rotation J5 about its long axis, J4 abduction, J3, J2, J1 flexion."""
+    robot.link(f"{p}thbase", mass=0.01, geoms=[Geom("sphere", (0.011,), rgba=DARK)])
+    robot.joint(
+        f"{p}THJ5",
+        "revolute",
+        f"{p}palm",
+        f"{p}thbase",
+        xyz=THUMB_BASE[0],
+        rpy=THUMB_BASE[1],
+        axis=(0, 0, -1),
+        lower=-1.047,
+        upper=1.047,
+        velocity=2.0,
+        effort=2.0,
+    )
+    joints = [f"{p}THJ5"]
+    lengths = (0.038, 0.032, 0.0275)
+    specs = (
+        ("THJ4", "thproximal", (1, 0, 0), (0.0, 1.222), (0, 0, 0), lengths[0]),
+        ("THJ3", "thhub", (1, 0, 0), (-0.209, 0.209), (0, 0, lengths[0]), 0.0),
+        ("THJ2", "thmiddle", (0, -1, 0), (-0.698, 0.698), (0, 0, 0), lengths[1]),
+        ("THJ1", "thdistal", (1, 0, 0), (-0.262, 1.571), (0, 0, lengths[1]), lengths[2]),
+    )
+    prev = f"{p}thbase"
+    for jn, ln, axis, lim, origin, length in specs:
+        geoms = [segment((0, 0, 0), (0, 0, length), 0.01, rgba=SKIN)] if length else []
+        robot.link(f"{p}{ln}", mass=0.02, com=(0, 0, length / 2), inertia=(2e-6, 2e-6, 1e-6), geoms=geoms)
+        robot.joint(
+            f"{p}{jn}",
+            "revolute",
+            prev,
+            f"{p}{ln}",
+            xyz=origin,
+            axis=axis,
+            lower=lim[0],
+            upper=lim[1],
+            velocity=2.0,
+            effort=2.0,
+        )
+        joints.append(f"{p}{jn}")
+        prev = f"{p}{ln}"
+    robot.fixed(prev, f"{p}thtip", xyz=(0, 0, lengths[2]))
+    return joints
+
+
 def build() -> Scene:
     robot = UrdfRobot("shadow_hand")
     p = "rh_"
-    robot.link(f"{p}forearm", mass=1.5, com=(0, 0, -0.1), inertia=(5e-3, 5e-3, 1e-3),
-               geoms=[segment((0, 0, -0.25), (0, 0, -0.01), 0.04, rgba=DARK)])
-    robot.link(f"{p}wrist", mass=0.1, geoms=[Geom("cylinder", (0.013, 0.06), (0, 0, 0.0), (0, math.pi / 2, 0), rgba=DARK)])
-    robot.joint(f"{p}WRJ2", "revolute", f"{p}forearm", f"{p}wrist", xyz=(0, -0.01, 0.0), axis=(0, 1, 0),
-                lower=-0.524, upper=0.175, velocity=2.0, effort=10.0)
-    robot.link(f"{p}palm", mass=0.3, com=(0, 0, 0.05), inertia=(3e-4, 3e-4, 1e-4),
-               geoms=[Geom("box", (0.084, 0.022, 0.1), (0, 0, 0.055), rgba=SKIN)])
-    robot.joint(f"{p}WRJ1", "revolute", f"{p}wrist", f"{p}palm", xyz=(0, 0, 0.034), axis=(1, 0, 0),
-                lower=-0.698, upper=0.489, velocity=2.0, effort=10.0)
+    robot.link(
+        f"{p}forearm",
+        mass=1.5,
+        com=(0, 0, -0.1),
+        inertia=(5e-3, 5e-3, 1e-3),
+        geoms=[segment((0, 0, -0.25), (0, 0, -0.01), 0.04, rgba=DARK)],
+    )
+    robot.link(
+        f"{p}wrist",
+        mass=0.1,
+        geoms=[Geom("cylinder", (0.013, 0.06), (0, 0, 0.0), (0, math.pi / 2, 0), rgba=DARK)],
+    )
+    robot.joint(
+        f"{p}WRJ2",
+        "revolute",
+        f"{p}forearm",
+        f"{p}wrist",
+        xyz=(0, -0.01, 0.0),
+        axis=(0, 1, 0),
+        lower=-0.524,
+        upper=0.175,
+        velocity=2.0,
+        effort=10.0,
+    )
+    robot.link(
+        f"{p}palm",
+        mass=0.3,
+        com=(0, 0, 0.05),
+        inertia=(3e-4, 3e-4, 1e-4),
+        geoms=[Geom("box", (0.084, 0.022, 0.1), (0, 0, 0.055), rgba=SKIN)],
+    )
+    robot.joint(
+        f"{p}WRJ1",
+        "revolute",
+        f"{p}wrist",
+        f"{p}palm",
+        xyz=(0, 0, 0.034),
+        axis=(1, 0, 0),
+        lower=-0.698,
+        upper=0.489,
+        velocity=2.0,
+        effort=10.0,
+    )
     joints = [f"{p}WRJ2", f"{p}WRJ1"]
     for f in ("FF", "MF", "RF"):
         knuckle, axis = FINGERS[f]
         joints += _finger(robot, f, f"{p}palm", knuckle, axis)
     robot.link(f"{p}lfmetacarpal", mass=0.03, geoms=[segment((0, 0, 0), (0, 0, 0.06), 0.01, rgba=SKIN)])
-    robot.joint(f"{p}LFJ5", "revolute", f"{p}palm", f"{p}lfmetacarpal", xyz=LF_METACARPAL, axis=LF_J5_AXIS,
-                lower=0.0, upper=0.785, velocity=2.0, effort=2.0)
+    robot.joint(
+        f"{p}LFJ5",
+        "revolute",
+        f"{p}palm",
+        f"{p}lfmetacarpal",
+        xyz=LF_METACARPAL,
+        axis=LF_J5_AXIS,
+        lower=0.0,
+        upper=0.785,
+        velocity=2.0,
+        effort=2.0,
+    )
     joints.append(f"{p}LFJ5")
     joints += _finger(robot, "LF", f"{p}lfmetacarpal", *FINGERS["LF"])
-    # thumb: base rotation J5 about the thumb's long axis, J4 abduction, J3, J2, J1 flexion
-    robot.link(f"{p}thbase", mass=0.01, geoms=[Geom("sphere", (0.011,), rgba=DARK)])
-    robot.joint(f"{p}THJ5", "revolute", f"{p}palm", f"{p}thbase", xyz=THUMB_BASE[0], rpy=THUMB_BASE[1],
-                axis=(0, 0, -1), lower=-1.047, upper=1.047, velocity=2.0, effort=2.0)
-    joints.append(f"{p}THJ5")
-    lengths = (0.038, 0.032, 0.0275)
-    specs = (("THJ4", "thproximal", (1, 0, 0), (0.0, 1.222), (0, 0, 0), lengths[0]),
-             ("THJ3", "thhub", (1, 0, 0), (-0.209, 0.209), (0, 0, lengths[0]), 0.0),
-             ("THJ2", "thmiddle", (0, -1, 0), (-0.698, 0.698), (0, 0, 0), lengths[1]),
-             ("THJ1", "thdistal", (1, 0, 0), (-0.262, 1.571), (0, 0, lengths[1]), lengths[2]))
-    prev = f"{p}thbase"
-    for jn, ln, axis, lim, origin, length in specs:
-        geoms = [segment((0, 0, 0), (0, 0, length), 0.01, rgba=SKIN)] if length else []
-        robot.link(f"{p}{ln}", mass=0.02, com=(0, 0, length / 2), inertia=(2e-6, 2e-6, 1e-6), geoms=geoms)
-        robot.joint(f"{p}{jn}", "revolute", prev, f"{p}{ln}", xyz=origin, axis=axis, lower=lim[0], upper=lim[1],
-                    velocity=2.0, effort=2.0)
-        joints.append(f"{p}{jn}")
-        prev = f"{p}{ln}"
-    robot.fixed(prev, f"{p}thtip", xyz=(0, 0, lengths[2]))
+    joints += _thumb(robot, p)
     assert len(joints) == 20
     gains = {j: ((20.0, 1.0) if "WR" in j else (2.0, 0.05)) for j in joints}
     home = {j: 0.0 for j in joints}
@@ -121,6 +222,9 @@ def build() -> Scene:
         root_xyz=(0.0, 0.0, 1.0),
         root_rpy=MOUNT_RPY,
         armature=0.002,
-        extras={"fingertips": ("rh_thtip", "rh_fftip", "rh_mftip", "rh_rftip", "rh_lftip"),
-                "fingers": ("thumb", "index", "middle", "ring", "little"), "wrist_frame": "rh_palm"},
+        extras={
+            "fingertips": ("rh_thtip", "rh_fftip", "rh_mftip", "rh_rftip", "rh_lftip"),
+            "fingers": ("thumb", "index", "middle", "ring", "little"),
+            "wrist_frame": "rh_palm",
+        },
     )

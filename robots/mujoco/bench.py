@@ -72,6 +72,37 @@ def bench_physics(scene: str, ticks: int) -> list[dict]:
     ]
 
 
+def _render_times(robot: Any, w: int, h: int, frames: int) -> list[int]:
+    """ns per ``render()`` of ``frames`` frames (after 5 unmeasured), through the backend's render thread."""
+    times = []
+    for k in range(frames + 5):
+        t0 = time.perf_counter_ns()
+        robot.render("head_left", w, h)
+        if k >= 5:
+            times.append(time.perf_counter_ns() - t0)
+    return times
+
+
+def _baseline_render_times(robot: Any, w: int, h: int, frames: int) -> list[int]:
+    """ns per frame of a plain ``mujoco.Renderer`` with MuJoCo's defaults (MSAA, shadows), in this thread."""
+    model = robot.model
+    samples = model.vis.quality.offsamples
+    model.vis.quality.offsamples = 4  # MuJoCo's default MSAA for the baseline renderer
+    r = robot._mj.Renderer(model, h, w)
+    model.vis.quality.offsamples = samples
+    times = []
+    try:
+        for k in range(max(3, frames // 4) + 2):
+            t0 = time.perf_counter_ns()
+            r.update_scene(robot.data, camera="head_left")  # default flags: shadows on
+            r.render()
+            if k >= 2:
+                times.append(time.perf_counter_ns() - t0)
+    finally:
+        r.close()
+    return times
+
+
 def bench_render(frames: int) -> tuple[list[dict], list[str]]:
     from xrtk.errors import DeviceError
     from xrtk.interfaces import BuildContext
@@ -79,38 +110,15 @@ def bench_render(frames: int) -> tuple[list[dict], list[str]]:
 
     robot = MujocoBackend(MujocoSettings(scene="dual_ur5e"), BuildContext())
     robot.connect()
-    mj = robot._mj
     rows: list[dict] = []
-    notes: list[str] = []
     try:
         for w, h in RENDER_SIZES:
             try:
-                times = []
-                for k in range(frames + 5):
-                    t0 = time.perf_counter_ns()
-                    robot.render("head_left", w, h)
-                    if k >= 5:
-                        times.append(time.perf_counter_ns() - t0)
+                times = _render_times(robot, w, h, frames)
             except DeviceError as exc:
-                notes.append(f"no rendering here: {exc}")
-                return rows, notes
-            spec_model = robot.model
-            base_samples = spec_model.vis.quality.offsamples
-            spec_model.vis.quality.offsamples = 4  # MuJoCo's default MSAA for the baseline renderer
-            r = mj.Renderer(spec_model, h, w)
-            spec_model.vis.quality.offsamples = base_samples
-            base = []
-            try:
-                for k in range(max(3, frames // 4) + 2):
-                    t0 = time.perf_counter_ns()
-                    r.update_scene(robot.data, camera="head_left")  # default flags: shadows on
-                    r.render()
-                    if k >= 2:
-                        base.append(time.perf_counter_ns() - t0)
-            finally:
-                r.close()
+                return rows, [f"no rendering here: {exc}"]
             med, p99 = _stats(times)
-            bmed, bp99 = _stats(base)
+            bmed, bp99 = _stats(_baseline_render_times(robot, w, h, frames))
             rows.append(
                 {
                     "case": f"render {w}x{h} (no shadows, no MSAA, render thread)",
@@ -129,7 +137,7 @@ def bench_render(frames: int) -> tuple[list[dict], list[str]]:
             )
     finally:
         robot.close()
-    return rows, notes
+    return rows, []
 
 
 MAX_TICKS = 100_000  # ~18 min of control periods at 90 Hz per scene
