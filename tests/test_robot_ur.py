@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from xrtk.errors import MissingDependencyError
 from xrtk.interfaces import BuildContext
+from xrtk.robots.models.parts import UR5E_JOINTS
 from xrtk.robots.ur import URArmSettings, URBackend, URSettings, gripper_to_counts
 from xrtk.types import RobotCommand
 
@@ -40,17 +41,11 @@ def test_missing_sdk_names_the_extra(monkeypatch):
 def test_dual_arm_two_rtde_instances_servoj_units_and_gripper(monkeypatch, gripper):
     r = make(monkeypatch, gripper, speed=0.4, acceleration=0.6, lookahead_time=0.05, gain=500.0)
     d = r.description
-    assert d.joint_names[:7] == tuple(
-        f"left_{j}"
-        for j in (
-            "shoulder_pan_joint",
-            "shoulder_lift_joint",
-            "elbow_joint",
-            "wrist_1_joint",
-            "wrist_2_joint",
-            "wrist_3_joint",
-        )
-    ) + ("left_gripper",)
+    assert d.joint_names[:7] == (*(f"left_{j}" for j in UR5E_JOINTS), "left_gripper")
+    assert (
+        " ".join(UR5E_JOINTS)
+        == "shoulder_pan_joint shoulder_lift_joint elbow_joint wrist_1_joint wrist_2_joint wrist_3_joint"
+    )
     r.connect()
     ctl = {c.host: c for c in fake_sdks.FakeRTDEControl.instances}
     assert set(ctl) == {"127.0.0.1", "127.0.0.2"} and ctl["127.0.0.1"].frequency == 500.0

@@ -38,22 +38,20 @@ THUMB_BASE = ((0.034, -0.0085, 0.029), (0.0, math.pi / 4, 0.0))
 MOUNT_RPY = rpy_from_matrix(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
 
 
+def _revolute(
+    robot: UrdfRobot, name: str, parent: str, child: str, lim: tuple[float, float], effort: float = 2.0, **kw
+) -> None:
+    """A hand joint: revolute, limits ``lim`` (rad), 2 rad/s."""
+    robot.joint(
+        name, "revolute", parent, child, lower=lim[0], upper=lim[1], velocity=2.0, effort=effort, **kw
+    )
+
+
 def _finger(robot: UrdfRobot, f: str, parent: str, knuckle: tuple, j4_axis: tuple) -> list[str]:
     p = "rh_"
     names = []
     robot.link(f"{p}{f.lower()}knuckle", mass=0.008, geoms=[Geom("sphere", (0.0095,), rgba=DARK)])
-    robot.joint(
-        f"{p}{f}J4",
-        "revolute",
-        parent,
-        f"{p}{f.lower()}knuckle",
-        xyz=knuckle,
-        axis=j4_axis,
-        lower=J4_LIM[0],
-        upper=J4_LIM[1],
-        velocity=2.0,
-        effort=2.0,
-    )
+    _revolute(robot, f"{p}{f}J4", parent, f"{p}{f.lower()}knuckle", J4_LIM, xyz=knuckle, axis=j4_axis)
     names.append(f"{p}{f}J4")
     prev = f"{p}{f.lower()}knuckle"
     for k, (jn, ln, length, lim) in enumerate(
@@ -73,19 +71,7 @@ def _finger(robot: UrdfRobot, f: str, parent: str, knuckle: tuple, j4_axis: tupl
         )
         mimic = (f"{p}{f}J2", 1.0, 0.0) if jn == "J1" else None
         origin = (0.0, 0.0, 0.0) if jn == "J3" else (0.0, 0.0, PHALANX[k - 1])
-        robot.joint(
-            f"{p}{f}{jn}",
-            "revolute",
-            prev,
-            link,
-            xyz=origin,
-            axis=FLEX,
-            lower=lim[0],
-            upper=lim[1],
-            velocity=2.0,
-            effort=2.0,
-            mimic=mimic,
-        )
+        _revolute(robot, f"{p}{f}{jn}", prev, link, lim, xyz=origin, axis=FLEX, mimic=mimic)
         if jn != "J1":
             names.append(f"{p}{f}{jn}")
         prev = link
@@ -96,18 +82,15 @@ def _finger(robot: UrdfRobot, f: str, parent: str, knuckle: tuple, j4_axis: tupl
 def _thumb(robot: UrdfRobot, p: str) -> list[str]:
     """The thumb on the palm: base rotation J5 about its long axis, J4 abduction, J3, J2, J1 flexion."""
     robot.link(f"{p}thbase", mass=0.01, geoms=[Geom("sphere", (0.011,), rgba=DARK)])
-    robot.joint(
+    _revolute(
+        robot,
         f"{p}THJ5",
-        "revolute",
         f"{p}palm",
         f"{p}thbase",
+        (-1.047, 1.047),
         xyz=THUMB_BASE[0],
         rpy=THUMB_BASE[1],
         axis=(0, 0, -1),
-        lower=-1.047,
-        upper=1.047,
-        velocity=2.0,
-        effort=2.0,
     )
     joints = [f"{p}THJ5"]
     lengths = (0.038, 0.032, 0.0275)
@@ -121,18 +104,7 @@ def _thumb(robot: UrdfRobot, p: str) -> list[str]:
     for jn, ln, axis, lim, origin, length in specs:
         geoms = [segment((0, 0, 0), (0, 0, length), 0.01, rgba=SKIN)] if length else []
         robot.link(f"{p}{ln}", mass=0.02, com=(0, 0, length / 2), inertia=(2e-6, 2e-6, 1e-6), geoms=geoms)
-        robot.joint(
-            f"{p}{jn}",
-            "revolute",
-            prev,
-            f"{p}{ln}",
-            xyz=origin,
-            axis=axis,
-            lower=lim[0],
-            upper=lim[1],
-            velocity=2.0,
-            effort=2.0,
-        )
+        _revolute(robot, f"{p}{jn}", prev, f"{p}{ln}", lim, xyz=origin, axis=axis)
         joints.append(f"{p}{jn}")
         prev = f"{p}{ln}"
     robot.fixed(prev, f"{p}thtip", xyz=(0, 0, lengths[2]))
@@ -154,16 +126,14 @@ def build() -> Scene:
         mass=0.1,
         geoms=[Geom("cylinder", (0.013, 0.06), (0, 0, 0.0), (0, math.pi / 2, 0), rgba=DARK)],
     )
-    robot.joint(
+    _revolute(
+        robot,
         f"{p}WRJ2",
-        "revolute",
         f"{p}forearm",
         f"{p}wrist",
+        (-0.524, 0.175),
         xyz=(0, -0.01, 0.0),
         axis=(0, 1, 0),
-        lower=-0.524,
-        upper=0.175,
-        velocity=2.0,
         effort=10.0,
     )
     robot.link(
@@ -173,16 +143,14 @@ def build() -> Scene:
         inertia=(3e-4, 3e-4, 1e-4),
         geoms=[Geom("box", (0.084, 0.022, 0.1), (0, 0, 0.055), rgba=SKIN)],
     )
-    robot.joint(
+    _revolute(
+        robot,
         f"{p}WRJ1",
-        "revolute",
         f"{p}wrist",
         f"{p}palm",
+        (-0.698, 0.489),
         xyz=(0, 0, 0.034),
         axis=(1, 0, 0),
-        lower=-0.698,
-        upper=0.489,
-        velocity=2.0,
         effort=10.0,
     )
     joints = [f"{p}WRJ2", f"{p}WRJ1"]
@@ -190,17 +158,8 @@ def build() -> Scene:
         knuckle, axis = FINGERS[f]
         joints += _finger(robot, f, f"{p}palm", knuckle, axis)
     robot.link(f"{p}lfmetacarpal", mass=0.03, geoms=[segment((0, 0, 0), (0, 0, 0.06), 0.01, rgba=SKIN)])
-    robot.joint(
-        f"{p}LFJ5",
-        "revolute",
-        f"{p}palm",
-        f"{p}lfmetacarpal",
-        xyz=LF_METACARPAL,
-        axis=LF_J5_AXIS,
-        lower=0.0,
-        upper=0.785,
-        velocity=2.0,
-        effort=2.0,
+    _revolute(
+        robot, f"{p}LFJ5", f"{p}palm", f"{p}lfmetacarpal", (0.0, 0.785), xyz=LF_METACARPAL, axis=LF_J5_AXIS
     )
     joints.append(f"{p}LFJ5")
     joints += _finger(robot, "LF", f"{p}lfmetacarpal", *FINGERS["LF"])
