@@ -14,7 +14,7 @@ refuses a pipeline in which two consumers claim one button, as joints are checke
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 SIDES = ("left", "right")
 NAMES = ("primary", "secondary", "menu", "axis_click")
@@ -28,6 +28,7 @@ class Button:
 
     side: str
     name: str
+    type_name: ClassVar[str] = "a button (SIDE.BUTTON)"
 
     @classmethod
     def parse(cls, value: Any) -> Button:

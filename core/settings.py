@@ -2,9 +2,11 @@
 
 A plugin's settings class is a dataclass; its type hints are the schema and its defaults the
 documented defaults. Supported field types: bool, int, float, str, ``Literal[...]``, ``X | None``,
-``list[X]``, ``tuple[X, ...]``, fixed ``tuple[X, Y]``, ``dict[str, X]``, nested dataclasses and
-``Any``. ``field(metadata={"doc": "...", "min": 0, "max": 1})`` adds documentation and bounds. A
-``__post_init__`` that raises ``ValueError`` reports its message at the section's location.
+``list[X]``, ``tuple[X, ...]``, fixed ``tuple[X, Y]``, ``dict[str, X]``, nested dataclasses, ``Any``
+and *parsed types*: a class with a ``parse(value)`` classmethod that raises ``ValueError`` with a
+message (``xrtk.buttons.Button``), written back as ``str(value)``. Declare a field with
+``setting(default, "doc", min=..., max=...)``. A ``__post_init__`` that raises ``ValueError``
+reports its message at the section's location.
 """
 
 from __future__ import annotations
@@ -42,11 +44,36 @@ def _type_name(tp: Any) -> str:
         return "a list"
     if origin is dict:
         return "a mapping"
+    if getattr(tp, "type_name", None):
+        return str(tp.type_name)
     if dataclasses.is_dataclass(tp):
         return "a mapping"
     return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
         tp, getattr(tp, "__name__", str(tp))
     )
+
+
+def setting(
+    default: Any = _MISSING,
+    doc: str = "",
+    *,
+    min: float | None = None,
+    max: float | None = None,
+    factory: Any = _MISSING,
+) -> Any:
+    """A settings field: ``setting(0.1, "hold when older (s)", min=0)`` for
+    ``field(default=0.1, metadata={"doc": ..., "min": 0})``. Mutable defaults (lists, dicts) are
+    copied per instance; ``factory`` gives a default factory explicitly."""
+    meta: dict[str, Any] = {"doc": doc}
+    if min is not None:
+        meta["min"] = min
+    if max is not None:
+        meta["max"] = max
+    if factory is not _MISSING:
+        return dataclasses.field(default_factory=factory, metadata=meta)
+    if isinstance(default, (list, dict, set)):
+        return dataclasses.field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
 
 
 def _hints(cls: type) -> dict[str, Any]:
@@ -101,6 +128,8 @@ def yaml_value(value: Any) -> str:
         return REQUIRED
 
     def plain(v: Any) -> Any:
+        if callable(getattr(type(v), "parse", None)):  # a parsed type (Button) is written as it is spelled
+            return str(v)
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
             return plain(dataclasses.asdict(v))
         if isinstance(v, (list, tuple)):
@@ -136,6 +165,12 @@ def _convert(tp: Any, value: Any, path: PathKey, issues: _Issues) -> Any:
         if value not in choices:
             issues.add(path, f"{value!r} is not allowed; choose one of: {', '.join(str(c) for c in choices)}")
         return value
+    if isinstance(tp, type) and callable(getattr(tp, "parse", None)):  # e.g. Button: one spelling, parsed
+        try:
+            return tp.parse(value)
+        except ValueError as exc:
+            issues.add(path, str(exc))
+            return None
     if dataclasses.is_dataclass(tp):
         return build_settings(tp, value, path, issues)
     if origin is list or tp is list:

@@ -1,6 +1,7 @@
 """The operator gate (xrtk.operator) and the button grammar (xrtk.buttons), with an injected clock."""
 
 import pytest
+
 from xrtk.buttons import Button, ButtonClaim, check_claims
 from xrtk.operator import GateSettings, OperatorGate
 from xrtk.types import ControllerState, XRFrame
@@ -116,3 +117,27 @@ def test_disabled_safety_has_no_watchdog_and_no_estop():
     f = frame(clock, left_menu=True)
     clock.ns += 10_000_000_000
     assert g.step(f).reason == "ok"
+
+
+def test_a_button_field_is_validated_with_its_location_and_written_as_spelled():
+    from dataclasses import dataclass
+
+    from xrtk.errors import ConfigError
+    from xrtk.settings import from_dict, setting, yaml_value
+
+    @dataclass
+    class S:
+        stop: Button | None = setting(Button.parse("left.menu"), "stops")
+        rate: float = setting(1.0, "a rate", min=0.0)
+        names: list[str] = setting([], "names")
+
+    assert from_dict(S, {"stop": "right.primary"}).stop == Button("right", "primary")
+    assert from_dict(S, {"stop": None}).stop is None
+    assert yaml_value(S().stop) == "left.menu"
+    a, b = S(), S()
+    a.names.append("x")
+    assert b.names == []  # a mutable default is copied per instance
+    with pytest.raises(ConfigError, match=r"stop: 'none' is not a button; choose one of: left.primary"):
+        from_dict(S, {"stop": "none"})
+    with pytest.raises(ConfigError, match="rate: must be >= 0.0"):
+        from_dict(S, {"rate": -1})
