@@ -97,7 +97,9 @@ def test_rendering_without_a_gl_backend_is_a_clear_error():
         "except DeviceError as e:\n    print('DEVICE_ERROR', e)\n"
         "r.close()\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False
+    )
     assert out.returncode == 0, out.stderr
     if "RENDERED" in out.stdout:
         pytest.skip("OSMesa is installed here, so this machine can render with it")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import importlib
-from typing import Callable
+from collections.abc import Callable
 
 from xrtk.robots.models.scene import CameraSpec, Scene, WorldBox
 
@@ -29,7 +29,7 @@ def scene_names() -> list[str]:
     return list(SCENES)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _builder(name: str) -> Callable[[], Scene]:
     mod, fn = SCENES[name].split(":")
     return getattr(importlib.import_module(mod), fn)

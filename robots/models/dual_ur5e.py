@@ -37,23 +37,45 @@ def table_world(x0: float = 0.25, depth: float = 0.8, width: float = 1.4) -> tup
     cx = x0 + depth / 2
     return (
         WorldBox("table", (cx, 0.0, TABLE_TOP - 0.02), (depth, width, 0.04), (0.55, 0.42, 0.3, 1.0)),
-        WorldBox("table_leg", (cx, 0.0, (TABLE_TOP - 0.04) / 2), (0.1, 0.1, TABLE_TOP - 0.04), (0.3, 0.25, 0.2, 1.0)),
-        WorldBox("cube_red", (x0 + 0.3, ARM_Y - 0.05, TABLE_TOP + 0.02), (0.04, 0.04, 0.04), (0.85, 0.15, 0.1, 1.0),
-                 free=True),
-        WorldBox("cube_blue", (x0 + 0.3, -ARM_Y + 0.05, TABLE_TOP + 0.02), (0.04, 0.04, 0.04), (0.1, 0.3, 0.85, 1.0),
-                 free=True),
+        WorldBox(
+            "table_leg",
+            (cx, 0.0, (TABLE_TOP - 0.04) / 2),
+            (0.1, 0.1, TABLE_TOP - 0.04),
+            (0.3, 0.25, 0.2, 1.0),
+        ),
+        WorldBox(
+            "cube_red",
+            (x0 + 0.3, ARM_Y - 0.05, TABLE_TOP + 0.02),
+            (0.04, 0.04, 0.04),
+            (0.85, 0.15, 0.1, 1.0),
+            free=True,
+        ),
+        WorldBox(
+            "cube_blue",
+            (x0 + 0.3, -ARM_Y + 0.05, TABLE_TOP + 0.02),
+            (0.04, 0.04, 0.04),
+            (0.1, 0.3, 0.85, 1.0),
+            free=True,
+        ),
     )
 
 
-def build_upper_body(robot: UrdfRobot, root: str, stand_height: float, root_geoms: list[Geom],
-                     root_mass: float) -> tuple[dict, tuple[str, str], tuple[str, str]]:
+def build_upper_body(
+    robot: UrdfRobot, root: str, stand_height: float, root_geoms: list[Geom], root_mass: float
+) -> tuple[dict, tuple[str, str], tuple[str, str]]:
     """Root link + stand + two arms + head; returns (arms, head joints, camera links)."""
-    robot.link(root, mass=root_mass, com=(0, 0, stand_height / 2), inertia=box_inertia(root_mass, (0.3, 0.8, stand_height)),
-               geoms=root_geoms + [
-                   Geom("box", (0.12, 0.12, stand_height), (-0.05, 0, stand_height / 2), rgba=DARK),
-                   Geom("box", (0.16, 2 * ARM_Y + 0.2, 0.04), (-0.0, 0, stand_height - 0.02), rgba=DARK),
-                   Geom("cylinder", (0.02, 0.42), (-0.08, 0, stand_height + 0.21), rgba=DARK),
-               ])
+    robot.link(
+        root,
+        mass=root_mass,
+        com=(0, 0, stand_height / 2),
+        inertia=box_inertia(root_mass, (0.3, 0.8, stand_height)),
+        geoms=root_geoms
+        + [
+            Geom("box", (0.12, 0.12, stand_height), (-0.05, 0, stand_height / 2), rgba=DARK),
+            Geom("box", (0.16, 2 * ARM_Y + 0.2, 0.04), (-0.0, 0, stand_height - 0.02), rgba=DARK),
+            Geom("cylinder", (0.02, 0.42), (-0.08, 0, stand_height + 0.21), rgba=DARK),
+        ],
+    )
     arms = {}
     for side, y in (("left", ARM_Y), ("right", -ARM_Y)):
         # at zero the UR5e stretches along its mount's -X: turn the mount by pi to face the table (+X)
@@ -62,8 +84,15 @@ def build_upper_body(robot: UrdfRobot, root: str, stand_height: float, root_geom
     return arms, head, cams
 
 
-def upper_body_scene(name: str, summary: str, robot: UrdfRobot, arms: dict, head: tuple[str, str],
-                     cams: tuple[str, str], **scene: object) -> Scene:
+def upper_body_scene(
+    name: str,
+    summary: str,
+    robot: UrdfRobot,
+    arms: dict,
+    head: tuple[str, str],
+    cams: tuple[str, str],
+    **scene: object,
+) -> Scene:
     """The Scene of a dual-UR5e upper body (joints, home pose, servo gains, head cameras)."""
     joints: list[str] = []
     home: dict[str, float] = {}
@@ -78,9 +107,18 @@ def upper_body_scene(name: str, summary: str, robot: UrdfRobot, arms: dict, head
     home["head_pitch"] = 0.75
     gains.update({h: (40.0, 2.0) for h in head})
     return Scene(
-        name=name, summary=summary, urdf_text=robot.to_xml(), joints=tuple(joints), home=home, gains=gains,
-        arms=arms, head=head,
-        cameras=(CameraSpec("head_left", cams[0], 60.0, "left"), CameraSpec("head_right", cams[1], 60.0, "right")),
+        name=name,
+        summary=summary,
+        urdf_text=robot.to_xml(),
+        joints=tuple(joints),
+        home=home,
+        gains=gains,
+        arms=arms,
+        head=head,
+        cameras=(
+            CameraSpec("head_left", cams[0], 60.0, "left"),
+            CameraSpec("head_right", cams[1], 60.0, "right"),
+        ),
         **scene,  # type: ignore[arg-type]
     )
 
@@ -91,5 +129,9 @@ def build() -> Scene:
     return upper_body_scene(
         "dual_ur5e",
         "dual UR5e with parallel grippers and a 2-DoF head with a stereo camera pair, table and two cubes",
-        robot, arms, head, cams, world=table_world(),
+        robot,
+        arms,
+        head,
+        cams,
+        world=table_world(),
     )

@@ -25,15 +25,21 @@ def robots_dir() -> Path:
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError as exc:
-        raise FileNotFoundError("the example-robot-data package is not installed: pip install example-robot-data") from exc
+        raise FileNotFoundError(
+            "the example-robot-data package is not installed: pip install example-robot-data"
+        ) from exc
     path = Path(str(dist.locate_file("cmeel.prefix/share/example-robot-data/robots")))
     if not path.is_dir():
         raise FileNotFoundError(f"example-robot-data is installed but {path} does not exist")
     return path
 
 
-def load_urdf(relpath: str, freeze: dict[str, float] | None = None, frames: list[tuple[str, str, tuple, tuple]] | None = None,
-              drop: tuple[str, ...] = ()) -> str:
+def load_urdf(
+    relpath: str,
+    freeze: dict[str, float] | None = None,
+    frames: list[tuple[str, str, tuple, tuple]] | None = None,
+    drop: tuple[str, ...] = (),
+) -> str:
     """The URDF ``robots/<relpath>`` as text, made self-contained.
 
     ``freeze`` joint -> angle: the joint becomes ``fixed`` with its origin turned by that angle about
@@ -45,7 +51,7 @@ def load_urdf(relpath: str, freeze: dict[str, float] | None = None, frames: list
     for m in root.iter("mesh"):
         fn = m.get("filename", "")
         if fn.startswith(PACKAGE_PREFIX):
-            m.set("filename", str(robots_dir() / fn[len(PACKAGE_PREFIX):]))
+            m.set("filename", str(robots_dir() / fn[len(PACKAGE_PREFIX) :]))
     for j in list(root.findall("joint")):
         name = j.get("name")
         if name in drop:

@@ -20,15 +20,24 @@ LEG = ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
 PELVIS_HEIGHT = 0.793
 #: upper arms down, forearms forward and slightly up: hands 0.28 m from the shoulders (reach ~0.41 m),
 #: so the operator's +-8 cm motions stay reachable
-HOME = {"shoulder_pitch": 0.1, "shoulder_roll": 0.2, "shoulder_yaw": 0.0, "elbow": -0.3,
-        "wrist_roll": 0.0, "wrist_pitch": 0.0, "wrist_yaw": 0.0}
+HOME = {
+    "shoulder_pitch": 0.1,
+    "shoulder_roll": 0.2,
+    "shoulder_yaw": 0.0,
+    "elbow": -0.3,
+    "wrist_roll": 0.0,
+    "wrist_pitch": 0.0,
+    "wrist_yaw": 0.0,
+}
 
 
 def build() -> Scene:
     freeze = {f"{s}_{j}_joint": 0.0 for s in ("left", "right") for j in LEG}
     freeze.update({f"waist_{a}_joint": 0.0 for a in ("yaw", "roll", "pitch")})
-    cams = [("head_left_camera", "torso_link", (0.07, 0.032, 0.42), (0.0, 0.5, 0.0)),
-            ("head_right_camera", "torso_link", (0.07, -0.032, 0.42), (0.0, 0.5, 0.0))]
+    cams = [
+        ("head_left_camera", "torso_link", (0.07, 0.032, 0.42), (0.0, 0.5, 0.0)),
+        ("head_right_camera", "torso_link", (0.07, -0.032, 0.42), (0.0, 0.5, 0.0)),
+    ]
     urdf = load_urdf("g1_description/urdf/g1_29dof_rev_1_0.urdf", freeze=freeze, frames=cams)
     arms: dict[str, ArmDescription] = {}
     joints: list[str] = []
@@ -36,7 +45,9 @@ def build() -> Scene:
     gains: dict[str, tuple[float, float]] = {}
     for side, sign in (("left", 1.0), ("right", -1.0)):
         names = tuple(f"{side}_{j}_joint" for j in ARM)
-        arms[side] = ArmDescription(joints=names, ee_frame=f"{side}_rubber_hand", elbow_frame=f"{side}_elbow_link")
+        arms[side] = ArmDescription(
+            joints=names, ee_frame=f"{side}_rubber_hand", elbow_frame=f"{side}_elbow_link"
+        )
         joints.extend(names)
         for j, name in zip(ARM, names):
             v = HOME[j]
@@ -50,11 +61,15 @@ def build() -> Scene:
         home=home,
         gains=gains,
         arms=arms,
-        cameras=(CameraSpec("head_left", "head_left_camera", 70.0, "left"),
-                 CameraSpec("head_right", "head_right_camera", 70.0, "right")),
-        world=(WorldBox("table", (0.6, 0.0, 0.68), (0.5, 0.9, 0.04), (0.55, 0.42, 0.3, 1.0)),
-               WorldBox("table_leg", (0.6, 0.0, 0.33), (0.08, 0.08, 0.66), (0.3, 0.25, 0.2, 1.0)),
-               WorldBox("cube_red", (0.45, 0.15, 0.72), (0.04, 0.04, 0.04), (0.85, 0.15, 0.1, 1.0), free=True)),
+        cameras=(
+            CameraSpec("head_left", "head_left_camera", 70.0, "left"),
+            CameraSpec("head_right", "head_right_camera", 70.0, "right"),
+        ),
+        world=(
+            WorldBox("table", (0.6, 0.0, 0.68), (0.5, 0.9, 0.04), (0.55, 0.42, 0.3, 1.0)),
+            WorldBox("table_leg", (0.6, 0.0, 0.33), (0.08, 0.08, 0.66), (0.3, 0.25, 0.2, 1.0)),
+            WorldBox("cube_red", (0.45, 0.15, 0.72), (0.04, 0.04, 0.04), (0.85, 0.15, 0.1, 1.0), free=True),
+        ),
         root_xyz=(0.0, 0.0, PELVIS_HEIGHT),
         armature=0.02,
         velocity_limits={j: 5.0 for j in joints},  # the URDF states 22-37 rad/s (motor speed)

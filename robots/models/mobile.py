@@ -23,11 +23,25 @@ def build() -> Scene:
     base_geoms = [Geom("box", (0.6, 0.5, 0.22), (0, 0, 0.15), rgba=(0.85, 0.85, 0.88, 1.0))]
     for sx in (1, -1):
         for sy in (1, -1):  # four omni wheels (drawn only: the simulated base slides)
-            base_geoms.append(Geom("cylinder", (0.06, 0.05), (sx * 0.22, sy * 0.27, 0.06), (math.pi / 2, 0, 0),
-                                   rgba=DARK, collision=False))
+            base_geoms.append(
+                Geom(
+                    "cylinder",
+                    (0.06, 0.05),
+                    (sx * 0.22, sy * 0.27, 0.06),
+                    (math.pi / 2, 0, 0),
+                    rgba=DARK,
+                    collision=False,
+                )
+            )
     arms, head, cams = build_upper_body(robot, "base_link", MOUNT_Z, base_geoms, 60.0)
     return upper_body_scene(
         "mobile_dual_arm",
         "dual UR5e with grippers and a stereo pan/tilt head on an omnidirectional base (R1-Lite role)",
-        robot, arms, head, cams, base=True, world=table_world(x0=1.0), root_xyz=(0.0, 0.0, 0.01),
+        robot,
+        arms,
+        head,
+        cams,
+        base=True,
+        world=table_world(x0=1.0),
+        root_xyz=(0.0, 0.0, 0.01),
     )

@@ -7,11 +7,10 @@ A :class:`Scene` is pure data and cheap to build (no MuJoCo import): the backend
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
-
 from xrtk.robots.models.urdf import materialize
 from xrtk.types import ArmDescription, RobotDescription
 
@@ -86,7 +85,11 @@ class Scene:
         for j in ET.fromstring(self.urdf_text).iter("joint"):
             m = j.find("mimic")
             if m is not None:
-                out[j.get("name")] = (m.get("joint"), float(m.get("multiplier", 1.0)), float(m.get("offset", 0.0)))
+                out[j.get("name")] = (
+                    m.get("joint"),
+                    float(m.get("multiplier", 1.0)),
+                    float(m.get("offset", 0.0)),
+                )
         return out
 
     def joint_limits(self) -> dict[str, tuple[float, float, float, float]]:

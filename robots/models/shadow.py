@@ -111,9 +111,8 @@ def _thumb(robot: UrdfRobot, p: str) -> list[str]:
     return joints
 
 
-def build() -> Scene:
-    robot = UrdfRobot("shadow_hand")
-    p = "rh_"
+def _forearm_wrist_palm(robot: UrdfRobot, p: str) -> list[str]:
+    """The forearm (the root), the wrist (WRJ2 flexion, WRJ1 deviation) and the palm."""
     robot.link(
         f"{p}forearm",
         mass=1.5,
@@ -153,7 +152,13 @@ def build() -> Scene:
         axis=(1, 0, 0),
         effort=10.0,
     )
-    joints = [f"{p}WRJ2", f"{p}WRJ1"]
+    return [f"{p}WRJ2", f"{p}WRJ1"]
+
+
+def build() -> Scene:
+    robot = UrdfRobot("shadow_hand")
+    p = "rh_"
+    joints = _forearm_wrist_palm(robot, p)
     for f in ("FF", "MF", "RF"):
         knuckle, axis = FINGERS[f]
         joints += _finger(robot, f, f"{p}palm", knuckle, axis)

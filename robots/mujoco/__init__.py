@@ -10,5 +10,11 @@ __all__ = ["MujocoBackend", "MujocoSettings"]
 
 @hookimpl
 def xrtk_robot_backends() -> list[Plugin]:
-    return [Plugin("mujoco", MujocoBackend, MujocoSettings,
-                   "simulated robot in MuJoCo: shipped scenes, position servos, offscreen camera renders")]
+    return [
+        Plugin(
+            "mujoco",
+            MujocoBackend,
+            MujocoSettings,
+            "simulated robot in MuJoCo: shipped scenes, position servos, offscreen camera renders",
+        )
+    ]
