@@ -19,6 +19,7 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
+
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext
 from xrtk.robots.hardware import GripperScale, HardwareBackend

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from xrtk.errors import ConfigError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, RobotBackend

@@ -17,6 +17,7 @@ from types import ModuleType
 from typing import Any, ClassVar
 
 import numpy as np
+
 from xrtk.errors import DeviceError, MissingDependencyError
 from xrtk.hookspecs import Plugin
 from xrtk.interfaces import BuildContext, RobotBackend

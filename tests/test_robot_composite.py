@@ -5,6 +5,7 @@ from __future__ import annotations
 import fake_sdks
 import numpy as np
 import pytest
+
 from xrtk.errors import ConfigError, DeviceError
 from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.pipeline import build_pipeline, load_pipeline

@@ -8,6 +8,7 @@ import sys
 import fake_sdks
 import numpy as np
 import pytest
+
 from xrtk.errors import DeviceError, MissingDependencyError
 from xrtk.interfaces import BuildContext
 from xrtk.robots.dynamixel_head import DynamixelHeadBackend, DynamixelHeadSettings

@@ -8,6 +8,7 @@ import types
 import fake_sdks
 import numpy as np
 import pytest
+
 from xrtk.errors import DeviceError, MissingDependencyError
 from xrtk.interfaces import BuildContext
 from xrtk.robots.hardware import GripperScale, HardwareBackend

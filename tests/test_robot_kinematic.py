@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from xrtk.errors import MissingDependencyError
 from xrtk.interfaces import BuildContext
 from xrtk.robots.kinematic import KinematicBackend, KinematicSettings

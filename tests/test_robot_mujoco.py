@@ -6,6 +6,7 @@ import threading
 
 import numpy as np
 import pytest
+
 from xrtk.errors import DeviceError
 from xrtk.interfaces import BuildContext
 from xrtk.robots.models import get_scene

@@ -7,6 +7,7 @@ import sys
 import fake_sdks
 import numpy as np
 import pytest
+
 from xrtk.errors import DeviceError, MissingDependencyError
 from xrtk.interfaces import BuildContext
 from xrtk.robots.r1_lite import R1LiteBackend, R1LiteSettings

@@ -7,6 +7,7 @@ import sys
 import fake_sdks
 import numpy as np
 import pytest
+
 from xrtk.errors import MissingDependencyError
 from xrtk.interfaces import BuildContext
 from xrtk.robots.models.parts import UR5E_JOINTS

@@ -9,6 +9,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+
 from xrtk.robots.models import get_scene, scene_names
 from xrtk.robots.models.urdf import matrix_from_rpy
 from xrtk.robots.mujoco.build import compile_scene

@@ -10,6 +10,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+
 from xrtk.devices.video.browser import BOUNDARY, BrowserSink, BrowserSinkSettings
 from xrtk.devices.video.pattern import PatternGenerator
 from xrtk.interfaces import VideoFrame

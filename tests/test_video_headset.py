@@ -14,6 +14,7 @@ import threading
 import time
 
 import pytest
+
 from xrtk.devices.video import protocol as P
 from xrtk.devices.video.codec import nal_types
 from xrtk.devices.video.headset import HeadsetSink, HeadsetSinkSettings
@@ -490,6 +491,7 @@ def test_pico_camera_source_needs_a_host():
 def test_frame_rate_cap_thins_a_faster_source_and_passes_jitter():
     """limit_fps: a 60 fps source for a 30 fps request is halved; a jittery 60 fps source passes whole."""
     import numpy as np
+
     from xrtk.devices.video.headset import HeadsetStream
 
     img = np.zeros((H, W, 3), np.uint8)

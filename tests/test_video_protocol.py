@@ -9,6 +9,7 @@ import struct
 from pathlib import Path
 
 import pytest
+
 from xrtk.devices.video import protocol as P
 
 # The spec's example (OPEN_CAMERA for ZED, 2560x720@60, 4 Mbit/s, 72 bytes) with its 13-character reply

@@ -11,6 +11,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+
 from xrtk.capabilities import Renderable
 from xrtk.devices.video.codec import EncoderConfig, H264Decoder, H264Encoder, nal_types, rgb_to_i420
 from xrtk.devices.video.pattern import PatternGenerator, draw_code, read_code

@@ -20,6 +20,7 @@ from typing import Any
 from urllib.parse import unquote
 
 import cv2
+
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink

@@ -25,6 +25,7 @@ import time
 from typing import Any
 
 import numpy as np
+
 from xrtk.errors import ConfigError, DeviceError
 from xrtk.hookspecs import Benchmark, Command, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink
@@ -336,6 +337,7 @@ def _receiver_process(mode: str, conn: Any, params: dict) -> None:
 
 def _jpeg_receive(conn: Any, params: dict) -> tuple[dict, list]:
     import cv2
+
     from xrtk.devices.video import protocol as P
     from xrtk.devices.video.pattern import read_code
 
@@ -400,6 +402,7 @@ class JpegSocketSink(VideoSink):
 
     def _run(self) -> None:
         import cv2
+
         from xrtk.devices.video.protocol import chunk_header
 
         assert self._sock is not None

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import av
+
 from xrtk.devices.video import protocol as P
 from xrtk.devices.video.codec import H264Decoder
 from xrtk.devices.video.pattern import read_code

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+
 from xrtk.capabilities import Renderable
 from xrtk.devices.video import protocol as P
 from xrtk.devices.video.pattern import PatternGenerator

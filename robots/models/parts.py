@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from xrtk.robots.models.urdf import Geom, UrdfRobot, Vec3, cylinder_inertia, rpy_from_matrix, segment
 from xrtk.types import ArmDescription, GripperDescription
 
@@ -190,19 +191,15 @@ def add_head(
         com=(0.03, 0, 0),
         geoms=[
             Geom("box", (0.07, 0.16, 0.06), (0.03, 0, 0), rgba=(0.2, 0.2, 0.22, 1.0)),
-            Geom(
-                "cylinder",
-                (0.012, 0.01),
-                (0.068, HEAD_IPD / 2, 0),
-                (0, math.pi / 2, 0),
-                rgba=(0.05, 0.05, 0.05, 1.0),
-            ),
-            Geom(
-                "cylinder",
-                (0.012, 0.01),
-                (0.068, -HEAD_IPD / 2, 0),
-                (0, math.pi / 2, 0),
-                rgba=(0.05, 0.05, 0.05, 1.0),
+            *(  # the two lenses, left then right
+                Geom(
+                    "cylinder",
+                    (0.012, 0.01),
+                    (0.068, y, 0),
+                    (0, math.pi / 2, 0),
+                    rgba=(0.05, 0.05, 0.05, 1.0),
+                )
+                for y in (HEAD_IPD / 2, -HEAD_IPD / 2)
             ),
         ],
     )

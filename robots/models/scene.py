@@ -11,6 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from xrtk.robots.models.urdf import materialize
 from xrtk.types import ArmDescription, RobotDescription
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from xrtk.robots.models.scene import CameraSpec, Scene, WorldBox
 from xrtk.robots.models.urdf import Geom, UrdfRobot, rpy_from_matrix, segment
 

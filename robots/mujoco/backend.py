@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from xrtk.capabilities import Renderable
 from xrtk.errors import DeviceError
 from xrtk.interfaces import BuildContext, RobotBackend

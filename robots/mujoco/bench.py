@@ -15,6 +15,7 @@ import time
 from typing import Any
 
 import numpy as np
+
 from xrtk.errors import ConfigError
 from xrtk.hookspecs import Benchmark, hookimpl
 from xrtk.progress import Progress

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+
 from xrtk.robots.models.scene import Scene
 from xrtk.robots.models.urdf import matrix_from_rpy
 from xrtk.types import matrix_to_quat
