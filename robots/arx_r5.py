@@ -14,7 +14,7 @@ defaults: set ``lower``/``upper`` from your arm's manual. ``pip install "xrtk[ar
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
@@ -26,6 +26,7 @@ from xrtk.robots.hardware import GripperScale, HardwareBackend
 from xrtk.robots.models.parts import ARM_COLOR, JOINT_COLOR, add_parallel_gripper
 from xrtk.robots.models.scene import Scene
 from xrtk.robots.models.urdf import Geom, UrdfRobot, segment
+from xrtk.settings import setting
 from xrtk.types import ArmDescription, RobotCommand, RobotState
 
 #: joint origins (xyz, rpy) and axes of the R5, as published in the SDK's R5 URDF
@@ -45,31 +46,16 @@ R5_UPPER = (2.6, 3.6, 3.0, 1.6, 1.6, 2.0)
 class ArxR5Settings:
     """One ARX R5 on a CAN interface. Angles in rad."""
 
-    side: str = field(default="right", metadata={"doc": "arm name (joint prefix and description side)"})
-    can_port: str = field(default="can0", metadata={"doc": "SocketCAN interface of the arm"})
-    sdk_type: int = field(
-        default=0,
-        metadata={"doc": "the SDK's config 'type' (0 or 1, see the SDK's README)", "min": 0, "max": 1},
-    )
-    max_joint_speed: float = field(
-        default=1.0, metadata={"doc": "the adapter's own per-tick step limit (rad/s)", "min": 0.0}
-    )
-    gripper: bool = field(default=True, metadata={"doc": "drive the arm's gripper"})
-    gripper_open: float = field(
-        default=0.0, metadata={"doc": "set_catch_pos value for an open gripper (SDK units)"}
-    )
-    gripper_closed: float = field(
-        default=5.0, metadata={"doc": "set_catch_pos value for a closed gripper (SDK units)"}
-    )
-    lower: tuple[float, float, float, float, float, float] = field(
-        default=R5_LOWER, metadata={"doc": "joint lower limits (rad)"}
-    )
-    upper: tuple[float, float, float, float, float, float] = field(
-        default=R5_UPPER, metadata={"doc": "joint upper limits (rad)"}
-    )
-    velocity_limit: float = field(
-        default=3.0, metadata={"doc": "joint velocity limit for the safety layer (rad/s)", "min": 0.0}
-    )
+    side: str = setting("right", "arm name (joint prefix and description side)")
+    can_port: str = setting("can0", "SocketCAN interface of the arm")
+    sdk_type: int = setting(0, "the SDK's config 'type' (0 or 1, see the SDK's README)", min=0, max=1)
+    max_joint_speed: float = setting(1.0, "the adapter's own per-tick step limit (rad/s)", min=0.0)
+    gripper: bool = setting(True, "drive the arm's gripper")
+    gripper_open: float = setting(0.0, "set_catch_pos value for an open gripper (SDK units)")
+    gripper_closed: float = setting(5.0, "set_catch_pos value for a closed gripper (SDK units)")
+    lower: tuple[float, float, float, float, float, float] = setting(R5_LOWER, "joint lower limits (rad)")
+    upper: tuple[float, float, float, float, float, float] = setting(R5_UPPER, "joint upper limits (rad)")
+    velocity_limit: float = setting(3.0, "joint velocity limit for the safety layer (rad/s)", min=0.0)
 
 
 def r5_scene(s: ArxR5Settings) -> Scene:

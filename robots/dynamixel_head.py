@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
@@ -27,6 +27,7 @@ from xrtk.robots.hardware import HardwareBackend
 from xrtk.robots.models.parts import add_head
 from xrtk.robots.models.scene import CameraSpec, Scene
 from xrtk.robots.models.urdf import UrdfRobot
+from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotState
 
 ADDR_OPERATING_MODE, ADDR_TORQUE_ENABLE, ADDR_PROFILE_VELOCITY = 11, 64, 112
@@ -40,42 +41,25 @@ RAD_PER_TICK = 2 * math.pi / TICKS_PER_REV
 class DynamixelHeadSettings:
     """Two Dynamixel X-series servos (yaw, pitch). Angles in rad; positive pitch looks down."""
 
-    port: str = field(default="/dev/ttyUSB0", metadata={"doc": "serial port of the U2D2 / USB adapter"})
-    baudrate: int = field(default=57600, metadata={"doc": "bus baud rate", "min": 9600})
-    yaw_id: int = field(default=1, metadata={"doc": "servo ID of the yaw (pan) axis", "min": 0, "max": 252})
-    pitch_id: int = field(
-        default=2, metadata={"doc": "servo ID of the pitch (tilt) axis", "min": 0, "max": 252}
+    port: str = setting("/dev/ttyUSB0", "serial port of the U2D2 / USB adapter")
+    baudrate: int = setting(57600, "bus baud rate", min=9600)
+    yaw_id: int = setting(1, "servo ID of the yaw (pan) axis", min=0, max=252)
+    pitch_id: int = setting(2, "servo ID of the pitch (tilt) axis", min=0, max=252)
+    yaw_limits: tuple[float, float] = setting((-1.2, 1.2), "yaw range (rad)")
+    pitch_limits: tuple[float, float] = setting((-0.5, 1.0), "pitch range (rad)")
+    yaw_sign: int = setting(1, "+1 or -1: servo direction for positive yaw (left)")
+    pitch_sign: int = setting(1, "+1 or -1: servo direction for positive pitch (down)")
+    yaw_zero_ticks: int = setting(2048, "servo ticks at yaw 0", min=0, max=4095)
+    pitch_zero_ticks: int = setting(2048, "servo ticks at pitch 0", min=0, max=4095)
+    profile_velocity: int = setting(
+        0, "servo profile velocity (0.229 rpm units; 0 = as fast as possible)", min=0, max=32767
     )
-    yaw_limits: tuple[float, float] = field(default=(-1.2, 1.2), metadata={"doc": "yaw range (rad)"})
-    pitch_limits: tuple[float, float] = field(default=(-0.5, 1.0), metadata={"doc": "pitch range (rad)"})
-    yaw_sign: int = field(default=1, metadata={"doc": "+1 or -1: servo direction for positive yaw (left)"})
-    pitch_sign: int = field(
-        default=1, metadata={"doc": "+1 or -1: servo direction for positive pitch (down)"}
-    )
-    yaw_zero_ticks: int = field(default=2048, metadata={"doc": "servo ticks at yaw 0", "min": 0, "max": 4095})
-    pitch_zero_ticks: int = field(
-        default=2048, metadata={"doc": "servo ticks at pitch 0", "min": 0, "max": 4095}
-    )
-    profile_velocity: int = field(
-        default=0,
-        metadata={
-            "doc": "servo profile velocity (0.229 rpm units; 0 = as fast as possible)",
-            "min": 0,
-            "max": 32767,
-        },
-    )
-    velocity_limit: float = field(
-        default=3.0, metadata={"doc": "joint velocity limit for the safety layer (rad/s)", "min": 0.0}
-    )
-    torque_off_on_close: bool = field(
-        default=False, metadata={"doc": "let the head go limp when the run ends"}
-    )
-    mount_xyz: tuple[float, float, float] = field(
-        default=(0.0, 0.0, 0.0),
-        metadata={
-            "doc": "the yaw axis in the robot frame (m), for the kinematic model; in a composite with the ur "
-            "arms at the dual_ur5e mounts: [-0.08, 0, 1.22]"
-        },
+    velocity_limit: float = setting(3.0, "joint velocity limit for the safety layer (rad/s)", min=0.0)
+    torque_off_on_close: bool = setting(False, "let the head go limp when the run ends")
+    mount_xyz: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0),
+        "the yaw axis in the robot frame (m), for the kinematic model; in a composite with the ur "
+        "arms at the dual_ur5e mounts: [-0.08, 0, 1.22]",
     )
 
     def __post_init__(self) -> None:

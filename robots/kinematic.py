@@ -15,7 +15,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -26,6 +26,7 @@ from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.robots.hardware import require
 from xrtk.robots.models import get_scene, scene_names
 from xrtk.robots.targets import finite_twist, keep_previous_where_not_finite
+from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 log = logging.getLogger("xrtk.robots.kinematic")
@@ -35,17 +36,11 @@ log = logging.getLogger("xrtk.robots.kinematic")
 class KinematicSettings:
     """A kinematic robot (no dynamics) with an optional browser view."""
 
-    scene: str = field(
-        default="dual_ur5e", metadata={"doc": "robot of a shipped scene: " + ", ".join(scene_names())}
-    )
-    viewer: Literal["none", "meshcat", "viser"] = field(default="none", metadata={"doc": "browser 3-D view"})
-    viewer_port: int = field(
-        default=0, metadata={"doc": "viser port (0: 8080); meshcat picks its own", "min": 0}
-    )
-    viewer_fps: float = field(
-        default=30.0, metadata={"doc": "view refresh rate (Hz)", "min": 1.0, "max": 120.0}
-    )
-    initial: dict[str, float] = field(default_factory=dict, metadata={"doc": "joint -> start position"})
+    scene: str = setting("dual_ur5e", "robot of a shipped scene: " + ", ".join(scene_names()))
+    viewer: Literal["none", "meshcat", "viser"] = setting("none", "browser 3-D view")
+    viewer_port: int = setting(0, "viser port (0: 8080); meshcat picks its own", min=0)
+    viewer_fps: float = setting(30.0, "view refresh rate (Hz)", min=1.0, max=120.0)
+    initial: dict[str, float] = setting(doc="joint -> start position", factory=dict)
 
     def __post_init__(self) -> None:
         if self.scene not in scene_names():

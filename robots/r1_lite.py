@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any, Literal
 
@@ -30,6 +30,7 @@ from xrtk.interfaces import BuildContext
 from xrtk.robots.hardware import GripperScale, HardwareBackend
 from xrtk.robots.models.parts import GRIPPER_STROKE
 from xrtk.robots.targets import finite_twist
+from xrtk.settings import setting
 from xrtk.types import ArmDescription, GripperDescription, RobotCommand, RobotDescription, RobotState
 
 JOINT_STATE = "sensor_msgs/JointState"
@@ -56,35 +57,29 @@ class R1LiteTopics:
 class R1LiteSettings:
     """The R1-Lite behind a rosbridge server. Angles in rad, speeds m/s and rad/s."""
 
-    host: str = field(default="localhost", metadata={"doc": "rosbridge host"})
-    port: int = field(default=9090, metadata={"doc": "rosbridge port", "min": 1, "max": 65535})
-    arm_joints: int = field(default=6, metadata={"doc": "joints per arm", "min": 1})
-    torso_joints: int = field(
-        default=3, metadata={"doc": "torso joints (0: do not command the torso)", "min": 0}
+    host: str = setting("localhost", "rosbridge host")
+    port: int = setting(9090, "rosbridge port", min=1, max=65535)
+    arm_joints: int = setting(6, "joints per arm", min=1)
+    torso_joints: int = setting(3, "torso joints (0: do not command the torso)", min=0)
+    grippers: bool = setting(True, "command the two grippers")
+    gripper_open: float = setting(100.0, "gripper command for open (robot units)")
+    gripper_closed: float = setting(0.0, "gripper command for closed (robot units)")
+    joint_limit: float = setting(2.8, "symmetric joint limit for arms and torso (rad)", min=0.0)
+    velocity_limit: float = setting(2.0, "joint velocity limit (rad/s)", min=0.0)
+    max_joint_speed: float = setting(1.0, "the adapter's own per-tick step limit (rad/s)", min=0.0)
+    max_base_speed: tuple[float, float, float] = setting(
+        (0.5, 0.5, 1.0), "base speed limits (vx, vy m/s, wz rad/s)"
     )
-    grippers: bool = field(default=True, metadata={"doc": "command the two grippers"})
-    gripper_open: float = field(default=100.0, metadata={"doc": "gripper command for open (robot units)"})
-    gripper_closed: float = field(default=0.0, metadata={"doc": "gripper command for closed (robot units)"})
-    joint_limit: float = field(
-        default=2.8, metadata={"doc": "symmetric joint limit for arms and torso (rad)", "min": 0.0}
+    urdf: str = setting("", "the robot's URDF (joint names as below) for the arm IK")
+    left_ee_frame: str = setting("", "left end-effector frame in the URDF")
+    right_ee_frame: str = setting("", "right end-effector frame in the URDF")
+    feedback_timeout_s: float = setting(3.0, "wait this long for first feedback", min=0.0)
+    base_msg_type: Literal["geometry_msgs/TwistStamped", "geometry_msgs/Twist"] = setting(
+        "geometry_msgs/TwistStamped", "message type of the base command topic"
     )
-    velocity_limit: float = field(default=2.0, metadata={"doc": "joint velocity limit (rad/s)", "min": 0.0})
-    max_joint_speed: float = field(
-        default=1.0, metadata={"doc": "the adapter's own per-tick step limit (rad/s)", "min": 0.0}
+    topics: R1LiteTopics = setting(
+        doc="ROS topic names: check them against the robot's rostopic list", factory=R1LiteTopics
     )
-    max_base_speed: tuple[float, float, float] = field(
-        default=(0.5, 0.5, 1.0), metadata={"doc": "base speed limits (vx, vy m/s, wz rad/s)"}
-    )
-    urdf: str = field(default="", metadata={"doc": "the robot's URDF (joint names as below) for the arm IK"})
-    left_ee_frame: str = field(default="", metadata={"doc": "left end-effector frame in the URDF"})
-    right_ee_frame: str = field(default="", metadata={"doc": "right end-effector frame in the URDF"})
-    feedback_timeout_s: float = field(
-        default=3.0, metadata={"doc": "wait this long for first feedback", "min": 0.0}
-    )
-    base_msg_type: Literal["geometry_msgs/TwistStamped", "geometry_msgs/Twist"] = field(
-        default="geometry_msgs/TwistStamped", metadata={"doc": "message type of the base command topic"}
-    )
-    topics: R1LiteTopics = field(default_factory=R1LiteTopics)
 
 
 def _joint_state(names: list[str], position: np.ndarray) -> dict:

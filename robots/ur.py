@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
@@ -31,6 +31,7 @@ from xrtk.robots.hardware import HardwareBackend
 from xrtk.robots.models.parts import GRIPPER_STROKE, UR5E_JOINTS, add_ur5e, add_ur5e_with_gripper
 from xrtk.robots.models.scene import Scene
 from xrtk.robots.models.urdf import UrdfRobot
+from xrtk.settings import setting
 from xrtk.types import ArmDescription, RobotCommand, RobotState
 
 log = logging.getLogger("xrtk.robots.ur")
@@ -41,52 +42,31 @@ Vec3 = tuple[float, float, float]
 class URArmSettings:
     """One arm: its controller's address, where it is mounted in the robot frame, its gripper."""
 
-    host: str = field(default="192.168.1.10", metadata={"doc": "IP address of the arm's controller"})
-    mount_xyz: Vec3 = field(
-        default=(0.0, 0.0, 0.0), metadata={"doc": "arm base position in the robot frame (m)"}
-    )
-    mount_rpy: Vec3 = field(default=(0.0, 0.0, 0.0), metadata={"doc": "arm base orientation (rad)"})
-    gripper: bool = field(
-        default=True, metadata={"doc": "a Robotiq 2F-85 driven through the Robotiq URCap socket"}
-    )
-    gripper_port: int = field(
-        default=63352, metadata={"doc": "Robotiq URCap TCP port", "min": 1, "max": 65535}
-    )
+    host: str = setting("192.168.1.10", "IP address of the arm's controller")
+    mount_xyz: Vec3 = setting((0.0, 0.0, 0.0), "arm base position in the robot frame (m)")
+    mount_rpy: Vec3 = setting((0.0, 0.0, 0.0), "arm base orientation (rad)")
+    gripper: bool = setting(True, "a Robotiq 2F-85 driven through the Robotiq URCap socket")
+    gripper_port: int = setting(63352, "Robotiq URCap TCP port", min=1, max=65535)
 
 
 @dataclass
 class URSettings:
     """UR arms via ur_rtde servoJ streaming. Angles in rad, speeds rad/s, accelerations rad/s^2."""
 
-    arms: dict[str, URArmSettings] = field(
-        default_factory=lambda: {"right": URArmSettings()},
-        metadata={"doc": "side -> arm (one or two: left, right)"},
+    arms: dict[str, URArmSettings] = setting(
+        doc="side -> arm (one or two: left, right)", factory=lambda: {"right": URArmSettings()}
     )
-    speed: float = field(
-        default=0.5, metadata={"doc": "servoJ speed argument (rad/s)", "min": 0.0, "max": 3.14}
+    speed: float = setting(0.5, "servoJ speed argument (rad/s)", min=0.0, max=3.14)
+    acceleration: float = setting(0.5, "servoJ acceleration argument (rad/s^2)", min=0.0, max=40.0)
+    lookahead_time: float = setting(0.1, "servoJ look-ahead (s): smoother but later", min=0.03, max=0.2)
+    gain: float = setting(300.0, "servoJ proportional gain", min=100.0, max=2000.0)
+    max_joint_speed: float = setting(1.0, "the adapter's own per-tick step limit (rad/s)", min=0.0, max=3.14)
+    rtde_frequency: float = setting(
+        500.0, "RTDE frequency (Hz): 500 for e-Series, 125 for CB3", min=1.0, max=500.0
     )
-    acceleration: float = field(
-        default=0.5, metadata={"doc": "servoJ acceleration argument (rad/s^2)", "min": 0.0, "max": 40.0}
-    )
-    lookahead_time: float = field(
-        default=0.1, metadata={"doc": "servoJ look-ahead (s): smoother but later", "min": 0.03, "max": 0.2}
-    )
-    gain: float = field(
-        default=300.0, metadata={"doc": "servoJ proportional gain", "min": 100.0, "max": 2000.0}
-    )
-    max_joint_speed: float = field(
-        default=1.0,
-        metadata={"doc": "the adapter's own per-tick step limit (rad/s)", "min": 0.0, "max": 3.14},
-    )
-    rtde_frequency: float = field(
-        default=500.0,
-        metadata={"doc": "RTDE frequency (Hz): 500 for e-Series, 125 for CB3", "min": 1.0, "max": 500.0},
-    )
-    gripper_speed: int = field(default=255, metadata={"doc": "Robotiq speed 0..255", "min": 0, "max": 255})
-    gripper_force: int = field(default=100, metadata={"doc": "Robotiq force 0..255", "min": 0, "max": 255})
-    gripper_poll_ticks: int = field(
-        default=10, metadata={"doc": "ask the gripper its position every N ticks", "min": 1}
-    )
+    gripper_speed: int = setting(255, "Robotiq speed 0..255", min=0, max=255)
+    gripper_force: int = setting(100, "Robotiq force 0..255", min=0, max=255)
+    gripper_poll_ticks: int = setting(10, "ask the gripper its position every N ticks", min=1)
 
     def __post_init__(self) -> None:
         if not self.arms:

@@ -14,7 +14,7 @@ import html
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 from urllib.parse import unquote
@@ -24,6 +24,7 @@ import cv2
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink
+from xrtk.settings import setting
 
 log = logging.getLogger("xrtk.video.browser")
 BOUNDARY = "xrtkframe"
@@ -33,16 +34,12 @@ BOUNDARY = "xrtkframe"
 class BrowserSinkSettings:
     """MJPEG over HTTP. Sizes in pixels, rates in Hz."""
 
-    bind: str = field(default="127.0.0.1", metadata={"doc": "HTTP address (0.0.0.0 to allow other machines)"})
-    port: int = field(default=8080, metadata={"doc": "HTTP port (0: any free port)", "min": 0, "max": 65535})
-    quality: int = field(default=80, metadata={"doc": "JPEG quality", "min": 1, "max": 100})
-    max_fps: float = field(
-        default=30.0, metadata={"doc": "JPEG frames per second per source at most", "min": 0.5}
-    )
-    max_width: int = field(
-        default=1280, metadata={"doc": "downscale wider frames to this width (0: never)", "min": 0}
-    )
-    max_clients: int = field(default=8, metadata={"doc": "viewers at once", "min": 1})
+    bind: str = setting("127.0.0.1", "HTTP address (0.0.0.0 to allow other machines)")
+    port: int = setting(8080, "HTTP port (0: any free port)", min=0, max=65535)
+    quality: int = setting(80, "JPEG quality", min=1, max=100)
+    max_fps: float = setting(30.0, "JPEG frames per second per source at most", min=0.5)
+    max_width: int = setting(1280, "downscale wider frames to this width (0: never)", min=0)
+    max_clients: int = setting(8, "viewers at once", min=1)
 
 
 class _Latest:

@@ -23,7 +23,7 @@ import socket
 import struct
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from xrtk.devices.video import protocol as P
@@ -31,6 +31,7 @@ from xrtk.devices.video.codec import EncoderConfig, H264Encoder, rgb_to_i420
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink
+from xrtk.settings import setting
 from xrtk.stats import LatencyHistogram
 
 log = logging.getLogger("xrtk.video.headset")
@@ -59,68 +60,39 @@ def socket_queued_bytes(sock: socket.socket) -> int:
 class HeadsetSinkSettings:
     """The headset sender. Ports are TCP ports, times in seconds, bitrates in bit/s."""
 
-    bind: str = field(
-        default="0.0.0.0",
-        metadata={
-            "doc": "address of the 13579 control server (0.0.0.0: every interface, what the headset app needs; "
-            "127.0.0.1 for loopback only)"
-        },
+    bind: str = setting(
+        "0.0.0.0",
+        "address of the 13579 control server (0.0.0.0: every interface, what the headset app needs; "
+        "127.0.0.1 for loopback only)",
     )
-    port: int = field(
-        default=P.CONTROL_PORT, metadata={"doc": "control port (0: any free port)", "min": 0, "max": 65535}
+    port: int = setting(P.CONTROL_PORT, "control port (0: any free port)", min=0, max=65535)
+    cameras: dict[str, str] = setting(
+        doc="camera names a headset may request -> the xrtk video source streamed for it "
+        "('' = the first source this sink receives); other names are refused",
+        factory=lambda: {"ZED": "", "VR": ""},
     )
-    cameras: dict[str, str] = field(
-        default_factory=lambda: {"ZED": "", "VR": ""},
-        metadata={
-            "doc": "camera names a headset may request -> the xrtk video source streamed for it "
-            "('' = the first source this sink receives); other names are refused"
-        },
+    idr_interval: int = setting(60, "frames between IDR frames (SPS/PPS repeat there)", min=1, max=3600)
+    bitrate: int = setting(0, "bit/s to encode at (0: the bitrate the headset requests)", min=0)
+    limit_fps: bool = setting(True, "skip frames to stay at the fps the headset requests")
+    encoder_threads: int = setting(1, "x264 sliced threads per stream", min=1, max=8)
+    qp_max: int = setting(
+        45,
+        "highest quantiser: stops x264 from skipping whole frames after an IDR at low bitrates",
+        min=10,
+        max=51,
     )
-    idr_interval: int = field(
-        default=60,
-        metadata={"doc": "frames between IDR frames (SPS/PPS repeat there)", "min": 1, "max": 3600},
+    max_streams: int = setting(4, "headsets served at once", min=1, max=64)
+    max_connections: int = setting(16, "control connections at once", min=1)
+    connect_timeout_s: float = setting(5.0, "connecting back to the headset", min=0.05)
+    stall_timeout_s: float = setting(3.0, "drop a headset that accepts no byte for this long", min=0.05)
+    max_queued_bytes: int = setting(
+        0,
+        "skip frames while more than this is queued in the socket (0: 100 ms of bitrate, at least 64 kB)",
+        min=0,
     )
-    bitrate: int = field(
-        default=0, metadata={"doc": "bit/s to encode at (0: the bitrate the headset requests)", "min": 0}
-    )
-    limit_fps: bool = field(
-        default=True, metadata={"doc": "skip frames to stay at the fps the headset requests"}
-    )
-    encoder_threads: int = field(
-        default=1, metadata={"doc": "x264 sliced threads per stream", "min": 1, "max": 8}
-    )
-    qp_max: int = field(
-        default=45,
-        metadata={
-            "doc": "highest quantiser: stops x264 from skipping whole frames after an IDR at low bitrates",
-            "min": 10,
-            "max": 51,
-        },
-    )
-    max_streams: int = field(default=4, metadata={"doc": "headsets served at once", "min": 1, "max": 64})
-    max_connections: int = field(default=16, metadata={"doc": "control connections at once", "min": 1})
-    connect_timeout_s: float = field(
-        default=5.0, metadata={"doc": "connecting back to the headset", "min": 0.05}
-    )
-    stall_timeout_s: float = field(
-        default=3.0, metadata={"doc": "drop a headset that accepts no byte for this long", "min": 0.05}
-    )
-    max_queued_bytes: int = field(
-        default=0,
-        metadata={
-            "doc": "skip frames while more than this is queued in the socket (0: 100 ms of bitrate, at least 64 kB)",
-            "min": 0,
-        },
-    )
-    send_buffer_bytes: int = field(
-        default=0, metadata={"doc": "SO_SNDBUF of video sockets (0: OS default)", "min": 0}
-    )
-    timing_records: int = field(
-        default=0,
-        metadata={
-            "doc": "keep per-frame stage timings of the last N frames per stream (for xrtk video test)",
-            "min": 0,
-        },
+    send_buffer_bytes: int = setting(0, "SO_SNDBUF of video sockets (0: OS default)", min=0)
+    timing_records: int = setting(
+        0, "keep per-frame stage timings of the last N frames per stream (for xrtk video test)", min=0
     )
 
     def __post_init__(self) -> None:

@@ -12,7 +12,7 @@ import logging
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -23,6 +23,7 @@ from xrtk.devices.video.pattern import PatternGenerator
 from xrtk.errors import ConfigError, DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSource
+from xrtk.settings import setting
 
 log = logging.getLogger("xrtk.video.sources")
 
@@ -32,15 +33,11 @@ log = logging.getLogger("xrtk.video.sources")
 class SyntheticVideoSettings:
     """A moving test pattern with the frame number and capture time in its pixels (no hardware)."""
 
-    width: int = field(
-        default=1280, metadata={"doc": "frame width in pixels (both eyes for sbs), even", "min": 16}
-    )
-    height: int = field(default=720, metadata={"doc": "frame height in pixels, even", "min": 16})
-    fps: float = field(default=60.0, metadata={"doc": "frames per second", "min": 0.1, "max": 1000})
-    layout: Literal["sbs", "mono"] = field(
-        default="sbs", metadata={"doc": "stereo side by side or one image"}
-    )
-    speed_px: int = field(default=4, metadata={"doc": "pixels the scene scrolls per frame", "min": 0})
+    width: int = setting(1280, "frame width in pixels (both eyes for sbs), even", min=16)
+    height: int = setting(720, "frame height in pixels, even", min=16)
+    fps: float = setting(60.0, "frames per second", min=0.1, max=1000)
+    layout: Literal["sbs", "mono"] = setting("sbs", "stereo side by side or one image")
+    speed_px: int = setting(4, "pixels the scene scrolls per frame", min=0)
 
     def __post_init__(self) -> None:
         if self.width % 2 or self.height % 2:
@@ -142,28 +139,17 @@ def _open_capture(device: int | str, width: int, height: int, fps: float, fourcc
 class UVCSettings:
     """A UVC camera through OpenCV's V4L2 backend: one device, or two (left, right) for a stereo pair."""
 
-    device: int | str = field(
-        default=0, metadata={"doc": "V4L2 index or path (/dev/video0); a video file also works"}
+    device: int | str = setting(0, "V4L2 index or path (/dev/video0); a video file also works")
+    right_device: int | str | None = setting(
+        None, "second camera of a stereo pair (frames become side by side: device left, this right)"
     )
-    right_device: int | str | None = field(
-        default=None,
-        metadata={
-            "doc": "second camera of a stereo pair (frames become side by side: device left, this right)"
-        },
-    )
-    width: int = field(
-        default=1280, metadata={"doc": "requested width per camera (0: driver default)", "min": 0}
-    )
-    height: int = field(
-        default=720, metadata={"doc": "requested height per camera (0: driver default)", "min": 0}
-    )
-    fps: float = field(default=30.0, metadata={"doc": "requested frame rate", "min": 0})
-    fourcc: str = field(default="MJPG", metadata={"doc": "pixel format asked of the driver ('' to leave it)"})
-    layout: Literal["auto", "mono", "sbs"] = field(
-        default="auto",
-        metadata={
-            "doc": "auto: sbs for a pair, mono for one camera; sbs for one camera that already sends side by side"
-        },
+    width: int = setting(1280, "requested width per camera (0: driver default)", min=0)
+    height: int = setting(720, "requested height per camera (0: driver default)", min=0)
+    fps: float = setting(30.0, "requested frame rate", min=0)
+    fourcc: str = setting("MJPG", "pixel format asked of the driver ('' to leave it)")
+    layout: Literal["auto", "mono", "sbs"] = setting(
+        "auto",
+        "auto: sbs for a pair, mono for one camera; sbs for one camera that already sends side by side",
     )
 
     def __post_init__(self) -> None:
@@ -265,16 +251,11 @@ ZED_MODES: dict[str, tuple[int, int, tuple[int, ...]]] = {
 class ZedMiniSettings:
     """A ZED Mini as a plain UVC camera: one side-by-side frame (left | right); the ZED SDK is not needed."""
 
-    device: int | str = field(
-        default=0, metadata={"doc": "V4L2 index or path of the ZED (a video file also works)"}
+    device: int | str = setting(0, "V4L2 index or path of the ZED (a video file also works)")
+    resolution: Literal["2K", "HD1080", "HD720", "VGA"] = setting(
+        "HD720", "2K 4416x1242@15, HD1080 3840x1080@15/30, HD720 2560x720@15/30/60, VGA 1344x376@15/30/60/100"
     )
-    resolution: Literal["2K", "HD1080", "HD720", "VGA"] = field(
-        default="HD720",
-        metadata={
-            "doc": "2K 4416x1242@15, HD1080 3840x1080@15/30, HD720 2560x720@15/30/60, VGA 1344x376@15/30/60/100"
-        },
-    )
-    fps: int = field(default=60, metadata={"doc": "frame rate (must be one the mode offers)", "min": 1})
+    fps: int = setting(60, "frame rate (must be one the mode offers)", min=1)
 
     def __post_init__(self) -> None:
         w, h, rates = ZED_MODES[self.resolution]
@@ -304,34 +285,19 @@ class ZedMiniSource(UVCSource):
 class PicoCameraSettings:
     """A PICO headset on the robot streaming its cameras: we send OPEN_CAMERA (camera "VR") and decode its H.264."""
 
-    host: str = field(default="", metadata={"doc": "the robot PICO's IP address (its app listens on 13579)"})
-    control_port: int = field(
-        default=P.CONTROL_PORT, metadata={"doc": "the PICO's control port", "min": 1, "max": 65535}
+    host: str = setting("", "the robot PICO's IP address (its app listens on 13579)")
+    control_port: int = setting(P.CONTROL_PORT, "the PICO's control port", min=1, max=65535)
+    listen_host: str = setting("0.0.0.0", "where we accept the PICO's video connection")
+    listen_port: int = setting(P.VIDEO_PORT, "our video port (0: any free port)", min=0, max=65535)
+    reply_ip: str = setting(
+        "", "IP the PICO connects back to ('': the local address of the control connection)"
     )
-    listen_host: str = field(
-        default="0.0.0.0", metadata={"doc": "where we accept the PICO's video connection"}
-    )
-    listen_port: int = field(
-        default=P.VIDEO_PORT, metadata={"doc": "our video port (0: any free port)", "min": 0, "max": 65535}
-    )
-    reply_ip: str = field(
-        default="",
-        metadata={"doc": "IP the PICO connects back to ('': the local address of the control connection)"},
-    )
-    camera: str = field(default="VR", metadata={"doc": "camera name in the request (a PICO sender wants VR)"})
-    width: int = field(
-        default=2160, metadata={"doc": "side-by-side width (the PICO honours width/height)", "min": 16}
-    )
-    height: int = field(default=810, metadata={"doc": "height", "min": 16})
-    fps: int = field(
-        default=60, metadata={"doc": "requested fps (the PICO streams 60 whatever is asked)", "min": 1}
-    )
-    bitrate: int = field(
-        default=20_971_520, metadata={"doc": "requested bit/s (the PICO uses 5 242 880)", "min": 1}
-    )
-    connect_timeout_s: float = field(
-        default=5.0, metadata={"doc": "control connect and first-frame wait", "min": 0.1}
-    )
+    camera: str = setting("VR", "camera name in the request (a PICO sender wants VR)")
+    width: int = setting(2160, "side-by-side width (the PICO honours width/height)", min=16)
+    height: int = setting(810, "height", min=16)
+    fps: int = setting(60, "requested fps (the PICO streams 60 whatever is asked)", min=1)
+    bitrate: int = setting(20_971_520, "requested bit/s (the PICO uses 5 242 880)", min=1)
+    connect_timeout_s: float = setting(5.0, "control connect and first-frame wait", min=0.1)
 
     def __post_init__(self) -> None:
         if len(self.camera.encode("utf-8")) > 255:
@@ -436,20 +402,15 @@ class PicoCameraSource(VideoSource):
 class MujocoVideoSettings:
     """A stereo render of the simulated robot's head camera pair, side by side."""
 
-    cameras: tuple[str, ...] = field(
-        default=("head_left", "head_right"),
-        metadata={"doc": "camera names in the MuJoCo model: two for stereo (left, right), one for mono"},
+    cameras: tuple[str, ...] = setting(
+        ("head_left", "head_right"),
+        "camera names in the MuJoCo model: two for stereo (left, right), one for mono",
     )
-    width: int = field(default=640, metadata={"doc": "width per eye in pixels", "min": 16})
-    height: int = field(default=480, metadata={"doc": "height in pixels", "min": 16})
-    fps: float = field(default=30.0, metadata={"doc": "render rate", "min": 0.1, "max": 240})
-    ipd_m: float | None = field(
-        default=None,
-        metadata={
-            "doc": "distance between the two cameras in metres (null: as in the model)",
-            "min": 0.0,
-            "max": 0.5,
-        },
+    width: int = setting(640, "width per eye in pixels", min=16)
+    height: int = setting(480, "height in pixels", min=16)
+    fps: float = setting(30.0, "render rate", min=0.1, max=240)
+    ipd_m: float | None = setting(
+        None, "distance between the two cameras in metres (null: as in the model)", min=0.0, max=0.5
     )
 
     def __post_init__(self) -> None:

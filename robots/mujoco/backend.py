@@ -28,6 +28,7 @@ from xrtk.errors import DeviceError
 from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.robots.models import get_scene, scene_names
 from xrtk.robots.targets import finite_twist, keep_previous_where_not_finite
+from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 log = logging.getLogger("xrtk.robots.mujoco")
@@ -63,25 +64,17 @@ def _import_mujoco():
 class MujocoSettings:
     """The ``mujoco`` robot: a shipped scene (see docs/robots.md)."""
 
-    scene: str = field(default="dual_ur5e", metadata={"doc": "shipped scene: " + ", ".join(scene_names())})
-    viewer: bool = field(default=False, metadata={"doc": "open MuJoCo's viewer window (needs a display)"})
-    timestep: float = field(
-        default=0.0, metadata={"doc": "physics timestep (s); 0 = the scene's (2 ms)", "min": 0.0}
+    scene: str = setting("dual_ur5e", "shipped scene: " + ", ".join(scene_names()))
+    viewer: bool = setting(False, "open MuJoCo's viewer window (needs a display)")
+    timestep: float = setting(0.0, "physics timestep (s); 0 = the scene's (2 ms)", min=0.0)
+    initial: dict[str, float] = setting(
+        doc="joint -> start position (rad / m), overrides the home pose", factory=dict
     )
-    initial: dict[str, float] = field(
-        default_factory=dict, metadata={"doc": "joint -> start position (rad / m), overrides the home pose"}
+    feedforward: bool = setting(
+        True, "servo with velocity feed-forward from successive targets (less lag behind a moving target)"
     )
-    feedforward: bool = field(
-        default=True,
-        metadata={
-            "doc": "servo with velocity feed-forward from successive targets (less lag behind a moving target)"
-        },
-    )
-    realtime: bool = field(
-        default=False,
-        metadata={
-            "doc": "advance physics by wall-clock time between writes instead of one control period per write"
-        },
+    realtime: bool = setting(
+        False, "advance physics by wall-clock time between writes instead of one control period per write"
     )
 
     def __post_init__(self) -> None:
