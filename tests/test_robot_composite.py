@@ -269,3 +269,15 @@ def test_the_dual_ur5e_pipeline_builds_unchanged_on_the_real_robot_section():
     owned = {j for m in pipe.modes for j in m.owned_joints}
     assert owned == set(pipe.robot.description.joint_names)  # arms, grippers and the head: all driven
     assert [type(p) for p in pipe.robot.parts] == [URBackend, DynamixelHeadBackend]
+
+
+def test_every_description_field_is_merged():
+    """A field added to RobotDescription must be merged by the composite too: this fails until it is."""
+    import dataclasses
+    import inspect
+
+    from xrtk.robots import composite as module
+
+    fields = {f.name for f in dataclasses.fields(RobotDescription)}
+    source = inspect.getsource(module.merge_descriptions)
+    assert {f for f in fields if f"{f}=" not in source} == set()
