@@ -29,20 +29,33 @@ def registry():
     return reg
 
 
-def pipeline_text(root: Path, episode_s: float = 1.0, cameras: int = 2, extra: str = "", joints: int = 14,
-                  task: str = "fold the towel", auto_start: bool = True) -> str:
-    cams = "".join(f"    - {{type: pattern, name: cam{i}, width: 64, height: 48, fps: 50}}\n" for i in range(cameras))
+def pipeline_text(
+    root: Path,
+    episode_s: float = 1.0,
+    cameras: int = 2,
+    extra: str = "",
+    joints: int = 14,
+    task: str = "fold the towel",
+    auto_start: bool = True,
+) -> str:
+    cams = "".join(
+        f"    - {{type: pattern, name: cam{i}, width: 64, height: 48, fps: 50}}\n" for i in range(cameras)
+    )
     video = f"video:\n  sources:\n{cams}" if cameras else ""
-    return (f"name: dataset-test\ntask: {task}\nrate_hz: 90\nxr: {{type: synthetic}}\n"
-            f"robot: {{type: fake-arm, joints: {joints}}}\ncontrol: [{{type: follow}}]\n{video}"
-            f"recorder: {{type: lerobot, root: '{root}', auto_start: {str(auto_start).lower()}, episode_s: {episode_s}, "
-            f"keyboard: false{extra}}}\n")
+    return (
+        f"name: dataset-test\ntask: {task}\nrate_hz: 90\nxr: {{type: synthetic}}\n"
+        f"robot: {{type: fake-arm, joints: {joints}}}\ncontrol: [{{type: follow}}]\n{video}"
+        f"recorder: {{type: lerobot, root: '{root}', auto_start: {str(auto_start).lower()}, episode_s: {episode_s}, "
+        f"keyboard: false{extra}}}\n"
+    )
 
 
 def build(root: Path, **kw) -> Any:
     from xrtk.pipeline import build_pipeline, load_pipeline
 
-    return build_pipeline(load_pipeline("dataset-test.yaml", registry=registry(), text=pipeline_text(root, **kw)))
+    return build_pipeline(
+        load_pipeline("dataset-test.yaml", registry=registry(), text=pipeline_text(root, **kw))
+    )
 
 
 def record_until(root: Path, episodes: int, frames: int = 10, **kw) -> dict:
@@ -76,6 +89,8 @@ class Feed:
 
     Each tick's XR frame is the synthetic operator's, passed through ``frame_for(i, frame)``; its
     images are ``images_for(i)`` (a dict camera -> VideoFrame). ``stamp`` is the next tick's time.
+    A feed runs far faster than real time, so it waits while the recorder's queue or ring is half
+    full: no frame is dropped however slow the machine (dropping is what a real loop does instead).
     """
 
     def __init__(self, rec: Any, rate_hz: float = 90.0, start_ns: int = 10**12, joints: int = 14):
@@ -87,8 +102,13 @@ class Feed:
         self.names = tuple(f"joint_{i}" for i in range(joints))
         self.tick = 0
 
-    def run(self, seconds: float, frame_for: Callable | None = None, images_for: Callable | None = None,
-            rate_hz: float | None = None) -> None:
+    def run(
+        self,
+        seconds: float,
+        frame_for: Callable | None = None,
+        images_for: Callable | None = None,
+        rate_hz: float | None = None,
+    ) -> None:
         from xrtk.interfaces import RecordSample
         from xrtk.types import RobotCommand, RobotState
 
@@ -102,10 +122,25 @@ class Feed:
                 frame = frame_for(i, frame)
             q = np.full(n, self.tick * 0.001)
             images = images_for(i) if images_for is not None else {}
-            self.rec.add(RecordSample(self.stamp, RobotState(self.names, q, np.zeros(n), self.stamp),
-                                      RobotCommand(self.names, q + 0.5), frame, images))
+            self._keep_up()
+            self.rec.add(
+                RecordSample(
+                    self.stamp,
+                    RobotState(self.names, q, np.zeros(n), self.stamp),
+                    RobotCommand(self.names, q + 0.5),
+                    frame,
+                    images,
+                )
+            )
             self.stamp += period
             self.tick += 1
+
+    def _keep_up(self) -> None:
+        rec, half = self.rec, self.rec.s.queue_frames // 2
+        wait_for(
+            lambda: not rec.recording or (rec.pending_frames < half and rec.writer_backlog < half),
+            "the recorder to catch up",
+        )
 
 
 def pattern_images(cameras: list[str], height: int = 48, width: int = 64) -> Callable[[int], dict]:
@@ -113,7 +148,9 @@ def pattern_images(cameras: list[str], height: int = 48, width: int = 64) -> Cal
     from xrtk.interfaces import VideoFrame
 
     y, x = np.mgrid[0:height, 0:width]
-    base = np.stack([x * 255 // (width - 1), y * 255 // (height - 1), np.full_like(x, 128)], -1).astype(np.uint8)
+    base = np.stack([x * 255 // (width - 1), y * 255 // (height - 1), np.full_like(x, 128)], -1).astype(
+        np.uint8
+    )
 
     def images_for(i: int) -> dict:
         img = np.roll(base, i, axis=1)

@@ -29,7 +29,9 @@ def main(root: str) -> dict:
 
             def decode(video_path, timestamps, tolerance_s, backend=None):
                 with av.open(str(video_path)) as c:
-                    frames = [(float(f.pts * f.time_base), f.to_ndarray(format="rgb24")) for f in c.decode(video=0)]
+                    frames = [
+                        (float(f.pts * f.time_base), f.to_ndarray(format="rgb24")) for f in c.decode(video=0)
+                    ]
                 ts = np.array([t for t, _ in frames])
                 out = []
                 for q in timestamps:
@@ -43,7 +45,9 @@ def main(root: str) -> dict:
     ds = lds.LeRobotDataset("local/xrtk", root=root)
     items = [ds[i] for i in range(ds.num_frames)]
     it = items[3]
-    chunk = lds.LeRobotDataset("local/xrtk", root=root, delta_timestamps={"action": [i / ds.fps for i in range(10)]})[0]
+    chunk = lds.LeRobotDataset(
+        "local/xrtk", root=root, delta_timestamps={"action": [i / ds.fps for i in range(10)]}
+    )[0]
     return {
         "decoder": decoder,
         "episodes": ds.num_episodes,

@@ -60,7 +60,9 @@ def _check_first_pictures(root: Path, episode: int, first_tick: int) -> None:
     for key, (path, _, _) in ep.videos.items():
         frames = _decoded(path)
         assert len(frames) == ep.length
-        assert np.abs(frames[0].astype(np.int16) - want).mean() < 3, f"{key}: frame 0 is not the first picture"
+        assert np.abs(frames[0].astype(np.int16) - want).mean() < 3, (
+            f"{key}: frame 0 is not the first picture"
+        )
         assert min(int(f.max()) - int(f.min()) for f in frames) > 100, f"{key}: a blank frame"
     rep = check.validate(root)
     assert rep.ok and not rep.warnings, (rep.errors, rep.warnings)
@@ -68,12 +70,14 @@ def _check_first_pictures(root: Path, episode: int, first_tick: int) -> None:
 
 def test_the_first_episode_begins_when_every_camera_has_delivered(tmp_path):
     root = tmp_path / "ds"
-    rec = _record(root, {"cam0": 9, "cam1": 14})  # 90 Hz ticks: cam1 delivers 155 ms after the start request
+    _record(root, {"cam0": 9, "cam1": 14})  # 90 Hz ticks: cam1 delivers 155 ms after the start request
     _check_first_pictures(root, 0, first_tick=14)
-    row = rec.saved[0]
+    from xrtk.plugins.lerobot import layout
+
+    row = layout.read_episodes(root)[0]
     # the episode spans ticks 14..89 of the second: 76 ticks at 90 Hz onto the 50 fps grid
     assert row["length"] == (89 - 14) * 50 // 90 + 1
-    assert row["counters"]["missing_camera_frames"] == 0
+    assert row["xrtk/missing_camera_frames"] == 0
 
 
 def test_appending_also_waits_for_every_camera(tmp_path):
@@ -120,8 +124,10 @@ def test_missing_camera_frames_counts_grid_points(tmp_path):
         rec.end_episode()
     finally:
         rec.close()
-    counters = rec.saved[0]["counters"]
-    assert counters["missing_camera_frames"] == 10 and counters["repeated_frames"] == 24
+    from xrtk.plugins.lerobot import layout
+
+    row = layout.read_episodes(root)[0]
+    assert row["xrtk/missing_camera_frames"] == 10 and row["xrtk/repeated_frames"] == 24
     # tick i >= 1 fills grid points 2i-1 and 2i: the gap repeats cam1's picture of tick 9 (grid points 17..18)
     # over grid points 19..28
     ds = check.Dataset(root)
@@ -136,11 +142,21 @@ def test_the_writer_never_encodes_a_frame_no_camera_produced(tmp_path):
     from xrtk.plugins.lerobot import check, features
     from xrtk.plugins.lerobot.writer import DatasetWriter
 
-    f = {**features.robot_features(("a",)), **features.xr_features(False),
-         "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
-         **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()}}
-    w = DatasetWriter({"root": str(tmp_path), "fps": 50, "features": f, "cameras": ["observation.images.cam"],
-                       "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"}})
+    f = {
+        **features.robot_features(("a",)),
+        **features.xr_features(False),
+        "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
+        **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()},
+    }
+    w = DatasetWriter(
+        {
+            "root": str(tmp_path),
+            "fps": 50,
+            "features": f,
+            "cameras": ["observation.images.cam"],
+            "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
+        }
+    )
     y, x = np.mgrid[0:16, 0:32]
     pics = [np.stack([x * 4 + 15 * k, y * 8, np.full_like(x, 100)], -1).astype(np.uint8) for k in range(8)]
     rowf, rowi = np.zeros(w.layout.nf), np.zeros(w.layout.ni, np.int64)
@@ -191,8 +207,12 @@ def test_validate_flags_blank_frames_at_an_episode_start(recorded, tmp_path):
     shutil.copytree(recorded, root)
     _replace_video(root, 1, "observation.images.cam1", [np.zeros((48, 64, 3), np.uint8)] * 9)
     rep = check.validate(root)
-    assert rep.errors == [("episode 1: video observation.images.cam1 starts with 9 blank frames (one flat colour, "
-                          "then pictures): frames written before the camera delivered a picture")]
+    assert rep.errors == [
+        (
+            "episode 1: video observation.images.cam1 starts with 9 blank frames (one flat colour, "
+            "then pictures): frames written before the camera delivered a picture"
+        )
+    ]
 
 
 def test_validate_warns_of_identical_frames_at_an_episode_start(recorded, tmp_path):
@@ -206,5 +226,9 @@ def test_validate_warns_of_identical_frames_at_an_episode_start(recorded, tmp_pa
     _replace_video(root, 0, "observation.images.cam0", [frame0] * 7)
     rep = check.validate(root)
     assert rep.ok, rep.errors
-    assert rep.warnings == [("episode 0: video observation.images.cam0: the first 7 frames are the same picture "
-                            "(a camera that had not started, or froze?)")]
+    assert rep.warnings == [
+        (
+            "episode 0: video observation.images.cam0: the first 7 frames are the same picture "
+            "(a camera that had not started, or froze?)"
+        )
+    ]

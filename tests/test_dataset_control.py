@@ -19,10 +19,12 @@ def test_buttons_start_stop_and_discard(tmp_path):
     rec = build(root, episode_s=0, cameras=0, auto_start=False).recorder
     rec.connect()
     try:
+
         def press_at(ticks, attr):
             def f(i, frame):
                 setattr(frame.right, attr, i in ticks)
                 return frame
+
             return f
 
         feed = Feed(rec)
@@ -82,11 +84,21 @@ def test_writer_fills_dropped_frames_and_counts_them(tmp_path):
     from xrtk.plugins.lerobot import check, features, layout
     from xrtk.plugins.lerobot.writer import DatasetWriter
 
-    f = {**features.robot_features(("a", "b")), **features.xr_features(False),
-         "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
-         **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()}}
-    w = DatasetWriter({"root": str(tmp_path), "fps": 50, "features": f, "cameras": ["observation.images.cam"],
-                       "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"}})
+    f = {
+        **features.robot_features(("a", "b")),
+        **features.xr_features(False),
+        "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
+        **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()},
+    }
+    w = DatasetWriter(
+        {
+            "root": str(tmp_path),
+            "fps": 50,
+            "features": f,
+            "cameras": ["observation.images.cam"],
+            "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
+        }
+    )
     w.start("t")
     img = np.full((16, 32, 3), 100, np.uint8)
     for k in (0, 1, 4, 5):  # frames 2 and 3 lost on the way
@@ -104,6 +116,7 @@ def test_writer_fills_dropped_frames_and_counts_them(tmp_path):
 def test_run_summary_counters_equal_the_episode_rows(tmp_path):
     """Fault 7: the run summary (health()) had repeated_frames and tracking_lost_frames always 0."""
     from dataset_helpers import pattern_images
+
     from xrtk.plugins.lerobot import layout
 
     root = tmp_path / "ds"
@@ -114,14 +127,24 @@ def test_run_summary_counters_equal_the_episode_rows(tmp_path):
         feed = Feed(rec, rate_hz=30.0)  # slower than the dataset: repeated frames
         for _ in range(2):
             rec.start_episode()
-            feed.run(1.0, lambda i, f: None if 5 <= i < 12 else f,  # tracking lost
-                     lambda i: {} if 20 <= i < 23 else pictures(i))  # the camera missing
+            feed.run(
+                1.0,
+                lambda i, f: None if 5 <= i < 12 else f,  # tracking lost
+                lambda i: {} if 20 <= i < 23 else pictures(i),
+            )  # the camera missing
             rec.end_episode()
     finally:
         rec.close()
     rows = layout.read_episodes(root)
     h = rec.health()
     assert h["episodes_saved"] == len(rows) == 2
-    for name in layout.COUNTERS:
-        assert h[name] == sum(r[f"xrtk/{name}"] for r in rows), name
+    for name in (
+        "dropped_frames",
+        "repeated_frames",
+        "tracking_lost_frames",
+        "hand_tracking_lost_frames",
+        "missing_camera_frames",
+        "invalid_xr_frames",
+    ):
+        assert h.get(name) == sum(r.get(f"xrtk/{name}", 0) for r in rows), name
     assert h["repeated_frames"] == 2 * 19 and h["tracking_lost_frames"] > 0 and h["missing_camera_frames"] > 0

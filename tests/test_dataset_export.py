@@ -23,6 +23,7 @@ def session(tmp_path_factory):
 
 def test_export_v21_layout_for_openpi(session, tmp_path):
     import pyarrow.parquet as pq
+
     from xrtk.plugins.lerobot import check
     from xrtk.plugins.lerobot.export import export_v21
 
@@ -34,7 +35,9 @@ def test_export_v21_layout_for_openpi(session, tmp_path):
     info = json.loads((out / "meta/info.json").read_text())
     assert info["codebase_version"] == "v2.1"
     assert info["data_path"] == "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
-    assert info["video_path"] == "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    assert (
+        info["video_path"] == "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    )
     assert info["total_episodes"] == n and info["total_frames"] == src.total_frames
     assert info["total_videos"] == 2 * n and info["total_chunks"] == 1 and info["chunks_size"] == 1000
     assert info["splits"] == {"train": f"0:{n}"}
@@ -54,7 +57,9 @@ def test_export_v21_layout_for_openpi(session, tmp_path):
         assert t.column("episode_index").to_pylist() == [ep.index] * ep.length
         assert t.column("index").to_pylist()[0] == ep.from_index
         for cam in ("cam0", "cam1"):
-            v = check.video_frames(out / f"videos/chunk-000/observation.images.{cam}/episode_{ep.index:06d}.mp4")
+            v = check.video_frames(
+                out / f"videos/chunk-000/observation.images.{cam}/episode_{ep.index:06d}.mp4"
+            )
             assert v["frames"] == ep.length
     rep = check.validate(out)
     assert rep.ok, rep.errors
@@ -68,7 +73,9 @@ def test_cli_info_validate_export(session, tmp_path, capsys):
     assert "LeRobotDataset v3.0" in out and "observation.images.cam0" in out and "fold the towel" in out
     assert main(["dataset", "validate", str(session)]) == 0
     assert ": ok (" in capsys.readouterr().out
-    assert main(["dataset", "export", str(session), "--format", "lerobot-v2.1", "-o", str(tmp_path / "x")]) == 0
+    assert (
+        main(["dataset", "export", str(session), "--format", "lerobot-v2.1", "-o", str(tmp_path / "x")]) == 0
+    )
     assert "as LeRobotDataset v2.1" in capsys.readouterr().out
     missing = tmp_path / "nothing"
     assert main(["dataset", "validate", str(missing)]) == 1
@@ -96,16 +103,19 @@ def test_retarget_through_another_robot(session, tmp_path):
     assert dst.features["action"]["shape"] == [6]
     assert dst.video_keys == ["observation.images.cam0"]
     assert dst.episodes[0].tasks == ["fold the towel"]
-    n0 = src.episodes[0].length
     # the replayed operator is the recorded one: every new frame is a recorded frame (found by the headset's
     # timestamp), in order, from the first to the last, with the same right-controller pose
     a = src.read_episode(src.episodes[0])
     b = dst.read_episode(dst.episodes[0])
-    index = {int(s): i for i, s in enumerate(a["xr.time"][:, 0])}
-    assert len(index) == n0
-    matched = [index[int(s)] for s in b["xr.time"][:, 0]]
-    assert matched == sorted(matched) and matched[0] <= 1 and matched[-1] >= n0 - 2
-    assert np.array_equal(b["xr.right.pose"], a["xr.right.pose"][matched])
+    src_stamps = [int(x) for x in a["xr.time"][:, 0]]  # a repeated grid point repeats its stamp
+    pose_at = {}
+    for stamp, pose in zip(src_stamps, a["xr.right.pose"]):
+        pose_at.setdefault(stamp, pose)
+    stamps = [int(x) for x in b["xr.time"][:, 0]]
+    assert all(x in pose_at for x in stamps) and stamps == sorted(stamps)
+    assert stamps[0] in src_stamps[:2] and stamps[-1] in src_stamps[-3:]
+    for stamp, pose in zip(stamps, b["xr.right.pose"]):
+        assert np.array_equal(pose, pose_at[stamp])
     # and the new robot followed it
     act = dst.read_episode(dst.episodes[0])["action"]
     assert np.abs(np.diff(act, axis=0)).max() > 0
@@ -125,8 +135,9 @@ def test_lerobot_reads_the_dataset(session):
     other = os.environ.get("XRTK_LEROBOT_PYTHON")
     script = Path(__file__).resolve().parent / "lerobot_readback.py"
     if other:
-        out = subprocess.run([other, str(script), str(session)], capture_output=True, text=True, timeout=300,
-                             check=False)
+        out = subprocess.run(
+            [other, str(script), str(session)], capture_output=True, text=True, timeout=300, check=False
+        )
         assert out.returncode == 0, out.stderr[-3000:]
         r = json.loads(out.stdout.strip().splitlines()[-1])
     else:
@@ -137,7 +148,10 @@ def test_lerobot_reads_the_dataset(session):
     src = check.Dataset(session)
     assert r["episodes"] == len(src.episodes) and r["frames"] == src.total_frames and r["fps"] == 50
     assert r["state_shape"] == [14] and r["action_shape"] == [14]
-    assert r["image_shapes"] == {"observation.images.cam0": [3, 48, 64], "observation.images.cam1": [3, 48, 64]}
+    assert r["image_shapes"] == {
+        "observation.images.cam0": [3, 48, 64],
+        "observation.images.cam1": [3, 48, 64],
+    }
     assert r["task"] == "fold the towel" and r["tasks"] == ["fold the towel"]
     assert abs(r["timestamp_3"] - 3 / 50) < 1e-4
     assert r["last"] == [len(src.episodes) - 1, src.episodes[-1].length - 1]

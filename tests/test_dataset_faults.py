@@ -225,7 +225,9 @@ def test_an_exception_in_add_ends_only_its_episode(rec):
     feed.stamp += feed.period
     _episode(rec, feed)
     _close_within(rec)
-    _assert_only_episode_1_interrupted(rec, length_1=21)  # the failing tick's grid point repeats the last frame
+    _assert_only_episode_1_interrupted(
+        rec, length_1=21
+    )  # the failing tick's grid point repeats the last frame
 
 
 def test_a_dead_packer_thread_does_not_hang_close(rec, monkeypatch):
@@ -249,7 +251,9 @@ def test_a_killed_writer_process_loses_only_its_episode(rec, caplog):
     _episode(rec, feed)
     rec.start_episode()
     feed.run(0.5, None, IMAGES)
-    wait_for(lambda: rec.writer_episode == 1 and rec.pending_frames == 0, "the writer to hold episode 1's frames")
+    wait_for(
+        lambda: rec.writer_episode == 1 and rec.pending_frames == 0, "the writer to hold episode 1's frames"
+    )
     os.kill(rec._client.proc.pid, signal.SIGKILL)
     wait_for(lambda: not rec.recording, "the recorder to notice")
     _episode(rec, feed)  # a new writer process records the next episode
@@ -293,15 +297,25 @@ def test_an_exception_in_the_writer_process_ends_only_its_episode(tmp_path, monk
     """WriterServer (the writer process's loop) in-process, fed through a real ring."""
     from xrtk.plugins.lerobot import features, layout, writer
 
-    f = {**features.robot_features(("a", "b")), **features.xr_features(False),
-         "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
-         **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()}}
+    f = {
+        **features.robot_features(("a", "b")),
+        **features.xr_features(False),
+        "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
+        **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()},
+    }
     lay = writer.RowLayout(f)
     ring = writer.Ring(str(tmp_path / "ring"), 4, lay.nf, lay.ni, [(16, 32)], create=True)
     out = _Replies()
     root = tmp_path / "ds"
-    server = writer.WriterServer(out, {"root": str(root), "fps": 50, "min_frames": 5,
-                                       "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"}})
+    server = writer.WriterServer(
+        out,
+        {
+            "root": str(root),
+            "fps": 50,
+            "min_frames": 5,
+            "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
+        },
+    )
     server.handle(("configure", {"features": f, "cameras": ["observation.images.cam"]}, ring.spec()))
     frame = writer.DatasetWriter.frame
 

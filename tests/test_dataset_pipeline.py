@@ -15,8 +15,19 @@ def test_xrtk_run_record_pipeline_validates(tmp_path, capsys):
     from xrtk.plugins.lerobot import check
 
     root = tmp_path / "rec"
-    rc = main(["run", "record", "--duration", "2.5", "--quiet", "--set", f"recorder.root={root}",
-               "--set", "recorder.episode_s=1.0"])
+    rc = main(
+        [
+            "run",
+            "record",
+            "--duration",
+            "2.5",
+            "--quiet",
+            "--set",
+            f"recorder.root={root}",
+            "--set",
+            "recorder.episode_s=1.0",
+        ]
+    )
     assert rc == 0
     rep = check.validate(root)
     assert rep.ok, rep.errors

@@ -37,9 +37,14 @@ def test_recorded_run_validates(recorded):
     ds = check.Dataset(root)
     assert [e.length for e in ds.episodes[:2]] == [50, 50]
     assert ds.episodes[2].length >= 12
-    for name in ("meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
-                 "data/chunk-000/file-000.parquet", "videos/observation.images.cam0/chunk-000/file-000.mp4",
-                 "videos/observation.images.cam1/chunk-000/file-002.mp4"):
+    for name in (
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+        "videos/observation.images.cam0/chunk-000/file-000.mp4",
+        "videos/observation.images.cam1/chunk-000/file-002.mp4",
+    ):
         assert (root / name).is_file(), name
 
 
@@ -55,8 +60,15 @@ def test_features_state_action_and_xr(recorded):
     assert f["observation.images.cam0"]["dtype"] == "video"
     assert f["observation.images.cam0"]["shape"] == [48, 64, 3]
     assert f["observation.images.cam0"]["info"]["video.codec"] == "h264"
-    for key in ("xr.head.pose", "xr.left.pose", "xr.right.pose", "xr.right.inputs", "xr.left_hand.joints",
-                "xr.right_hand.joints", "xr.status"):
+    for key in (
+        "xr.head.pose",
+        "xr.left.pose",
+        "xr.right.pose",
+        "xr.right.inputs",
+        "xr.left_hand.joints",
+        "xr.right_hand.joints",
+        "xr.status",
+    ):
         assert key in f
     d = ds.read_episode(ds.episodes[0])
     assert d["observation.state"].dtype == np.float32 and d["observation.state"].shape == (50, 14)
@@ -119,6 +131,7 @@ def test_validate_catches_a_broken_timestamp(recorded, tmp_path):
 
     import pyarrow as pa
     import pyarrow.parquet as pq
+
     from xrtk.plugins.lerobot import check
 
     root, _ = recorded

@@ -44,14 +44,22 @@ ControlLoop(build({root!r}, episode_s=1.0, cameras=1), on_tick=on_tick).run(600,
 def _start_parked(root: Path, episode: int, frames: int, log: Path) -> subprocess.Popen:
     """A recording process (1 s episodes) parked ``frames`` frames into ``episode``; it printed "parked"."""
     with open(log, "wb") as err:
-        proc = subprocess.Popen([sys.executable, "-c", RECORD.format(here=str(HERE), root=str(root),
-                                                                     episode=episode, frames=frames)],
-                                start_new_session=True, stdout=subprocess.PIPE, stderr=err)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                RECORD.format(here=str(HERE), root=str(root), episode=episode, frames=frames),
+            ],
+            start_new_session=True,
+            stdout=subprocess.PIPE,
+            stderr=err,
+        )
     ready, _, _ = select.select([proc.stdout], [], [], WAIT_S)
     line = proc.stdout.readline() if ready else b""
     if line.strip() != b"parked":
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
+        proc.stdout.close()
         raise AssertionError(f"the recording process did not park: {log.read_text()[-3000:]}")
     return proc
 
@@ -180,8 +188,13 @@ def test_recording_into_an_incompatible_dataset_is_refused(tmp_path):
 
     root = tmp_path / "ds"
     record_until(root, episodes=1, frames=5, episode_s=0, cameras=1)
-    with pytest.raises(DeviceError, match=r"is a dataset with feature observation.state differs .*record into another root"):
+    with pytest.raises(
+        DeviceError, match=r"is a dataset with feature observation.state differs .*record into another root"
+    ):
         record_until(root, episodes=1, episode_s=0, cameras=1, joints=6)
-    with pytest.raises(DeviceError, match=r"cameras observation.images.cam0 \(this pipeline: observation.images.cam0, "
-                                          r"observation.images.cam1\)"):
+    with pytest.raises(
+        DeviceError,
+        match=r"cameras observation.images.cam0 \(this pipeline: observation.images.cam0, "
+        r"observation.images.cam1\)",
+    ):
         record_until(root, episodes=1, episode_s=0, cameras=2)

@@ -30,11 +30,16 @@ def _builtin_registry() -> Any:
 
 
 def _builtin_text(args: Any) -> str:
-    cams = "".join(f"    - {{type: pattern, name: cam{i}, width: {args.width}, height: {args.height}, "
-                   f"fps: {args.fps}}}\n" for i in range(args.cameras))
-    return (f"name: bench-record\nrate_hz: {args.rate}\ntask: bench\nxr: {{type: synthetic}}\n"
-            f"robot: {{type: fake-arm, joints: {args.joints}}}\ncontrol: [{{type: follow}}]\n"
-            f"video:\n  sources:\n{cams}")
+    cams = "".join(
+        f"    - {{type: pattern, name: cam{i}, width: {args.width}, height: {args.height}, "
+        f"fps: {args.fps}}}\n"
+        for i in range(args.cameras)
+    )
+    return (
+        f"name: bench-record\nrate_hz: {args.rate}\ntask: bench\nxr: {{type: synthetic}}\n"
+        f"robot: {{type: fake-arm, joints: {args.joints}}}\ncontrol: [{{type: follow}}]\n"
+        f"video:\n  sources:\n{cams}"
+    )
 
 
 def _run(args: Any, root: Path | None, duration: float) -> tuple[dict[str, Any], Any]:
@@ -115,61 +120,83 @@ def _combine(runs: list[tuple[dict[str, Any], Any]]) -> dict[str, Any]:
     }
 
 
+def _alternate(args: Any, root: Path) -> tuple[list, list, int, float]:
+    """Segments without and with the recorder in turn, so drift in the machine's load hits both alike."""
+    from xrtk.progress import Progress
+
+    segments = args.segments or max(1, round(args.duration / 10))
+    seg = args.duration / segments
+    base_runs, rec_runs = [], []
+    title = f"xrtk bench record: {segments} x ({seg:g} s without + {seg:g} s with the recorder)"
+    with Progress(title, total=2 * segments, unit="run", min_interval_s=0.0) as bar:  # a line per run
+        for i in range(segments):
+            base_runs.append(_run(args, None, seg))
+            bar.advance(note=f"segment {i + 1}/{segments} without the recorder")
+            rec_runs.append(_run(args, root, seg))
+            r = rec_runs[-1][0].get("recorder") or {}
+            bar.advance(
+                note=f"segment {i + 1}/{segments} recording: {r.get('episodes_saved', 0)} episodes saved, "
+                f"{r.get('dropped_frames', 0)} frames dropped"
+            )
+    return base_runs, rec_runs, segments, seg
+
+
+def _row(name: str, s: dict[str, Any]) -> dict[str, Any]:
+    r = {
+        "run": name,
+        "ticks": s["ticks"],
+        "hz": s["achieved_hz"],
+        "tick_p50_us": round(s["tick"]["p50_us"]),
+        "tick_p99_us": round(s["tick"]["p99_us"]),
+        "tick_max_us": round(s["tick"]["max_us"]),
+        "overruns": s["overruns"],
+    }
+    st = s["stages"].get("recorder")
+    r["add_p99_us"] = round(st["p99_us"], 1) if st else "-"
+    return r
+
+
 def run(args: Any) -> dict[str, Any]:
     from xrtk.plugins.lerobot import layout
     from xrtk.plugins.lerobot.check import validate
-    from xrtk.progress import Progress
     from xrtk.stats import machine_description
 
     tmp = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="xrtk-bench-record-"))
     root = tmp / "dataset"
     if root.exists():
         shutil.rmtree(root)
-    # alternate segments without and with the recorder, so drift in the machine's load hits both alike
-    segments = args.segments or max(1, round(args.duration / 10))
-    seg = args.duration / segments
-    base_runs, rec_runs = [], []
-    title = f"xrtk bench record: {segments} x ({seg:g} s without + {seg:g} s with the recorder)"
-    with Progress(title, total=2 * segments, unit="run") as bar:
-        for i in range(segments):
-            base_runs.append(_run(args, None, seg))
-            bar.advance(note=f"segment {i + 1}/{segments} without the recorder")
-            rec_runs.append(_run(args, root, seg))
-            r = rec_runs[-1][0].get("recorder") or {}
-            bar.advance(note=f"segment {i + 1}/{segments} recording: {r.get('episodes_saved', 0)} episodes saved, "
-                        f"{r.get('dropped_frames', 0)} frames dropped")
+    base_runs, rec_runs, segments, seg = _alternate(args, root)
     base, rec = _combine(base_runs), _combine(rec_runs)
     eps = layout.read_episodes(root)
     dropped = int(sum(e.get("xrtk/dropped_frames", 0) for e in eps))
     frames = int(sum(e["length"] for e in eps))
     rep = validate(root)
     size_mb = sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 1e6
-
-    def row(name: str, s: dict[str, Any]) -> dict[str, Any]:
-        r = {"run": name, "ticks": s["ticks"], "hz": s["achieved_hz"], "tick_p50_us": round(s["tick"]["p50_us"]),
-             "tick_p99_us": round(s["tick"]["p99_us"]), "tick_max_us": round(s["tick"]["max_us"]),
-             "overruns": s["overruns"]}
-        st = s["stages"].get("recorder")
-        r["add_p99_us"] = round(st["p99_us"], 1) if st else "-"
-        return r
-
-    rows = [row("no recorder", base), row("recording", rec)]
+    rows = [_row("no recorder", base), _row("recording", rec)]
     rows[0].update({"episodes": "-", "frames": "-", "dropped": "-"})
     rows[1].update({"episodes": len(eps), "frames": frames, "dropped": dropped})
     ratio = rec["tick"]["p99_us"] / max(base["tick"]["p99_us"], 1e-9)
     info = layout.read_info(root) or {"features": {}}
     shapes = [info["features"][k]["shape"] for k in layout.video_keys(info["features"])]
-    cams = (f"{len(shapes)} camera(s) " + ", ".join(f"{w}x{h}" for h, w, _ in shapes)) if shapes else "no cameras"
+    cams = (
+        (f"{len(shapes)} camera(s) " + ", ".join(f"{w}x{h}" for h, w, _ in shapes))
+        if shapes
+        else "no cameras"
+    )
     expected = int(args.duration * args.fps)
     notes = [
-        (f"load: {cams}, recorded at {args.fps} fps, "
-         f"{'pipeline ' + args.pipeline if args.pipeline else f'{args.joints}-D state and action (kinematic arm)'}, "
-         f"control {args.rate:g} Hz, codec {args.codec}, writer {args.writer_priority}, "
-         f"{args.duration:g} s recording and {args.duration:g} s not, "
-         f"alternating in {segments} segment(s) of {seg:g} s; {args.episode_s:g} s episodes"),
+        (
+            f"load: {cams}, recorded at {args.fps} fps, "
+            f"{'pipeline ' + args.pipeline if args.pipeline else f'{args.joints}-D state and action (kinematic arm)'}, "
+            f"control {args.rate:g} Hz, codec {args.codec}, writer {args.writer_priority}, "
+            f"{args.duration:g} s recording and {args.duration:g} s not, "
+            f"alternating in {segments} segment(s) of {seg:g} s; {args.episode_s:g} s episodes"
+        ),
         f"p99 tick ratio recording / not recording: {ratio:.2f} (target <= 1.2) -> {'PASS' if ratio <= 1.2 else 'MISS'}",
-        (f"dropped frames: {dropped} (target 0) -> {'PASS' if dropped == 0 else 'MISS'}; "
-         f"{frames} frames recorded of ~{expected} ({rec.get('recorder', {}).get('repeated_frames', 0)} repeated)"),
+        (
+            f"dropped frames: {dropped} (target 0) -> {'PASS' if dropped == 0 else 'MISS'}; "
+            f"{frames} frames recorded of ~{expected} ({rec.get('recorder', {}).get('repeated_frames', 0)} repeated)"
+        ),
         f"dataset: {size_mb:.1f} MB, validate {'ok' if rep.ok else 'FAILED: ' + '; '.join(rep.errors[:3])}"
         + (f" (kept at {root})" if args.root else ""),
     ]
@@ -179,8 +206,19 @@ def run(args: Any) -> dict[str, Any]:
         shutil.rmtree(tmp, ignore_errors=True)
     return {
         "rows": rows,
-        "columns": ["run", "ticks", "hz", "tick_p50_us", "tick_p99_us", "tick_max_us", "overruns", "add_p99_us",
-                    "episodes", "frames", "dropped"],
+        "columns": [
+            "run",
+            "ticks",
+            "hz",
+            "tick_p50_us",
+            "tick_p99_us",
+            "tick_max_us",
+            "overruns",
+            "add_p99_us",
+            "episodes",
+            "frames",
+            "dropped",
+        ],
         "notes": notes,
         "machine": machine_description(),
         "p99_ratio": round(ratio, 3),
@@ -225,5 +263,11 @@ def add_arguments(p: Any) -> None:
 
 @hookimpl
 def xrtk_benchmarks() -> list[Benchmark]:
-    return [Benchmark("record", "control loop p99 tick time and dropped frames, recording vs not (50 fps, 3 cameras)",
-                      run, add_arguments)]
+    return [
+        Benchmark(
+            "record",
+            "control loop p99 tick time and dropped frames, recording vs not (50 fps, 3 cameras)",
+            run,
+            add_arguments,
+        )
+    ]

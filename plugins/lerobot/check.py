@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from xrtk.plugins.lerobot import layout
 from xrtk.plugins.lerobot.features import DEFAULT_FEATURES
 
@@ -62,16 +63,33 @@ class Dataset:
         self.episodes = []
         vp = self.info.get("video_path") or layout.VIDEO_PATH
         for r in self.episode_rows:
-            data = self.root / self.info["data_path"].format(chunk_index=r["data/chunk_index"],
-                                                             file_index=r["data/file_index"])
+            data = self.root / self.info["data_path"].format(
+                chunk_index=r["data/chunk_index"], file_index=r["data/file_index"]
+            )
             videos = {}
             for key in self.video_keys:
-                f = self.root / vp.format(video_key=key, chunk_index=r[f"videos/{key}/chunk_index"],
-                                          file_index=r[f"videos/{key}/file_index"])
-                videos[key] = (f, float(r[f"videos/{key}/from_timestamp"]), float(r[f"videos/{key}/to_timestamp"]))
+                f = self.root / vp.format(
+                    video_key=key,
+                    chunk_index=r[f"videos/{key}/chunk_index"],
+                    file_index=r[f"videos/{key}/file_index"],
+                )
+                videos[key] = (
+                    f,
+                    float(r[f"videos/{key}/from_timestamp"]),
+                    float(r[f"videos/{key}/to_timestamp"]),
+                )
             extra = {k: v for k, v in r.items() if k.startswith("xrtk/")}
-            self.episodes.append(EpisodeRef(int(r["episode_index"]), int(r["length"]), list(r["tasks"]), data,
-                                            videos, int(r["dataset_from_index"]), extra))
+            self.episodes.append(
+                EpisodeRef(
+                    int(r["episode_index"]),
+                    int(r["length"]),
+                    list(r["tasks"]),
+                    data,
+                    videos,
+                    int(r["dataset_from_index"]),
+                    extra,
+                )
+            )
 
     def _load_v21(self) -> None:
         self.tasks = {}
@@ -79,8 +97,11 @@ class Dataset:
             if line.strip():
                 t = json.loads(line)
                 self.tasks[t["task"]] = int(t["task_index"])
-        self.episode_rows = [json.loads(line) for line in
-                             (self.root / "meta/episodes.jsonl").read_text(encoding="utf-8").splitlines() if line.strip()]
+        self.episode_rows = [
+            json.loads(line)
+            for line in (self.root / "meta/episodes.jsonl").read_text(encoding="utf-8").splitlines()
+            if line.strip()
+        ]
         chunks = int(self.info.get("chunks_size", 1000))
         self.episodes = []
         start = 0
@@ -89,8 +110,15 @@ class Dataset:
             c = ep // chunks
             data = self.root / self.info["data_path"].format(episode_chunk=c, episode_index=ep)
             n = int(r["length"])
-            videos = {key: (self.root / self.info["video_path"].format(episode_chunk=c, video_key=key, episode_index=ep),
-                            0.0, n / self.fps) for key in self.video_keys}
+            videos = {
+                key: (
+                    self.root
+                    / self.info["video_path"].format(episode_chunk=c, video_key=key, episode_index=ep),
+                    0.0,
+                    n / self.fps,
+                )
+                for key in self.video_keys
+            }
             self.episodes.append(EpisodeRef(ep, n, list(r["tasks"]), data, videos, start))
             start += n
 
@@ -134,9 +162,14 @@ def video_frames(path: Path) -> dict[str, Any]:
     with av.open(str(path)) as c:
         s = c.streams.video[0]
         times = [float(p.pts * p.time_base) for p in c.demux(s) if p.pts is not None]
-        return {"frames": len(times), "width": s.codec_context.width, "height": s.codec_context.height,
-                "codec": s.codec_context.name, "first": min(times) if times else None,
-                "last": max(times) if times else None}
+        return {
+            "frames": len(times),
+            "width": s.codec_context.width,
+            "height": s.codec_context.height,
+            "codec": s.codec_context.name,
+            "first": min(times) if times else None,
+            "last": max(times) if times else None,
+        }
 
 
 @dataclass
@@ -154,7 +187,9 @@ def _arrow_ok(typ: Any, f: dict[str, Any]) -> bool:
     import pyarrow as pa
 
     dtype = f["dtype"]
-    want = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}.get(dtype)
+    want = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}.get(
+        dtype
+    )
     shape = list(f["shape"])
     size = int(np.prod(shape))
     if pa.types.is_fixed_size_list(typ) or pa.types.is_list(typ):
@@ -167,18 +202,43 @@ def _arrow_ok(typ: Any, f: dict[str, Any]) -> bool:
 def validate(root: str | Path, decode_videos: bool = True, max_errors: int = 50) -> Report:
     """Check a dataset; every problem found is one line in ``Report.errors``."""
     rep = Report()
-    err = rep.errors.append
     try:
         ds = Dataset(root)
     except NoDataset as exc:
-        err(str(exc))
+        rep.errors.append(str(exc))
         return rep
     except (OSError, ValueError, KeyError) as exc:
-        err(f"cannot read the dataset: {exc}")
+        rep.errors.append(f"cannot read the dataset: {exc}")
         return rep
-    info, fps = ds.info, ds.fps
-    for key in ("codebase_version", "fps", "features", "total_episodes", "total_frames", "total_tasks", "data_path",
-                "chunks_size", "splits"):
+    _check_info(ds, rep)
+    expect_from = 0
+    sums: dict[str, list] = {}
+    for i, ep in enumerate(ds.episodes):
+        if len(rep.errors) >= max_errors:
+            rep.errors.append("too many errors; stopping")
+            break
+        _check_episode_rows(ds, ep, i, expect_from, sums, rep)
+        _check_videos(ds, ep, decode_videos, rep)
+        expect_from += ep.length
+    rep.checked = {"episodes": len(ds.episodes), "frames": ds.total_frames, "videos": len(ds.video_keys)}
+    _check_stats(ds, sums, rep)
+    _check_strays(ds, rep)
+    return rep
+
+
+def _check_info(ds: Dataset, rep: Report) -> None:
+    info, err = ds.info, rep.errors.append
+    for key in (
+        "codebase_version",
+        "fps",
+        "features",
+        "total_episodes",
+        "total_frames",
+        "total_tasks",
+        "data_path",
+        "chunks_size",
+        "splits",
+    ):
         if key not in info:
             err(f"meta/info.json: missing {key!r}")
     if ds.version not in ("v3.0", "v2.1"):
@@ -197,95 +257,104 @@ def validate(root: str | Path, decode_videos: bool = True, max_errors: int = 50)
         err(f"info.json total_frames {info.get('total_frames')} but the episodes hold {ds.total_frames}")
     if info.get("total_tasks") != len(ds.tasks):
         err(f"info.json total_tasks {info.get('total_tasks')} but {len(ds.tasks)} tasks listed")
-    row_features = {k: f for k, f in ds.features.items() if f.get("dtype") not in ("video",)}
-    expect_from = 0
-    sums: dict[str, list] = {}
-    for i, ep in enumerate(ds.episodes):
-        if len(rep.errors) >= max_errors:
-            err("too many errors; stopping")
-            break
-        where = f"episode {ep.index}"
-        if ep.index != i:
-            err(f"{where}: episode_index out of order (expected {i})")
-        for t in ep.tasks:
-            if t not in ds.tasks:
-                err(f"{where}: task {t!r} is not in the tasks file")
-        if ep.from_index is not None and ep.from_index != expect_from:
-            err(f"{where}: dataset_from_index {ep.from_index}, expected {expect_from}")
-        if not ep.data.exists():
-            err(f"{where}: data file {ep.data.relative_to(ds.root)} is missing")
-            expect_from += ep.length
-            continue
-        import pyarrow.parquet as pq
 
-        table = pq.read_table(ep.data)
-        schema = {f.name: f.type for f in table.schema}
-        for key, f in row_features.items():
-            if f["dtype"] == "image":
-                continue
-            if key not in schema:
-                err(f"{where}: column {key} missing from {ep.data.name}")
-            elif not _arrow_ok(schema[key], f):
-                err(f"{where}: column {key} has type {schema[key]}, feature says {f['dtype']} {f['shape']}")
-        for name in schema:
-            if name not in ds.features:
-                err(f"{where}: column {name} is not a declared feature")
-        data = table_to_numpy(table)
-        if ds.version == "v3.0":
-            sel = data["episode_index"] == ep.index
-            data = {k: v[sel] for k, v in data.items()}
-        n = len(data["frame_index"])
-        if n != ep.length:
-            err(f"{where}: {n} rows, episodes metadata says {ep.length}")
-        k = np.arange(n)
-        if not np.array_equal(data["frame_index"], k):
-            err(f"{where}: frame_index is not 0..{n - 1}")
-        if not np.all(data["episode_index"] == ep.index):
-            err(f"{where}: rows with another episode_index")
-        if not np.array_equal(data["index"], expect_from + k):
-            err(f"{where}: index is not contiguous from {expect_from}")
-        dev = np.abs(data["timestamp"].astype(np.float64) - k / fps)
-        if n and dev.max() > TOLERANCE_S:
-            j = int(dev.argmax())
-            err(f"{where}: timestamp of frame {j} is {data['timestamp'][j]:.6f} s, off the 1/{fps} s grid by "
-                f"{dev[j]:.2e} s (tolerance {TOLERANCE_S})")
-        if not set(np.unique(data["task_index"]).tolist()) <= set(ds.tasks.values()):
-            err(f"{where}: task_index not in the tasks file")
-        for key, f in row_features.items():
-            if key in data and f["dtype"] in ("float32", "float64", "int64") and key not in ("index",):
-                a = np.asarray(data[key], dtype=np.float64).reshape(n, -1)
-                if f["dtype"].startswith("float") and not np.isfinite(a).all():
-                    err(f"{where}: {key} holds NaN or inf")
-                s = sums.setdefault(key, [0, 0.0])
-                s[0] += n
-                s[1] = s[1] + a.sum(0)
-        for key, (path, t_from, t_to) in ep.videos.items():
-            if not path.exists():
-                err(f"{where}: video {path.relative_to(ds.root)} is missing")
-                continue
-            if not decode_videos:
-                continue
-            try:
-                v = video_frames(path)
-            except Exception as exc:  # noqa: BLE001 - any demux failure is a broken file
-                err(f"{where}: video {path.relative_to(ds.root)} cannot be read: {exc}")
-                continue
-            shape = ds.features[key]["shape"]
-            if v["frames"] != ep.length and ds.version == "v2.1" or (ds.version == "v3.0" and t_from == 0.0
-                                                                    and v["frames"] != ep.length):
-                err(f"{where}: video {key} has {v['frames']} frames, the parquet {ep.length} rows")
-            if (v["height"], v["width"]) != (shape[0], shape[1]):
-                err(f"{where}: video {key} is {v['width']}x{v['height']}, feature says {shape[1]}x{shape[0]}")
-            if v["first"] is not None and (abs(v["first"] - t_from) > TOLERANCE_S
-                                           or abs(v["last"] - (t_to - 1 / fps)) > TOLERANCE_S):
-                err(f"{where}: video {key} frames span {v['first']:.4f}..{v['last']:.4f} s, expected "
-                    f"{t_from:.4f}..{t_to - 1 / fps:.4f} s")
-            _check_video_start(rep, f"{where}: video {key}", path, t_from, fps)
-        expect_from += ep.length
-    rep.checked = {"episodes": len(ds.episodes), "frames": ds.total_frames, "videos": len(ds.video_keys)}
-    _check_stats(ds, sums, rep)
-    _check_strays(ds, rep)
-    return rep
+
+def _check_episode_rows(
+    ds: Dataset, ep: EpisodeRef, i: int, expect_from: int, sums: dict[str, list], rep: Report
+) -> None:
+    """The episode's metadata and parquet rows; adds its column sums to ``sums`` (for the stats check)."""
+    import pyarrow.parquet as pq
+
+    where, err = f"episode {ep.index}", rep.errors.append
+    if ep.index != i:
+        err(f"{where}: episode_index out of order (expected {i})")
+    for t in ep.tasks:
+        if t not in ds.tasks:
+            err(f"{where}: task {t!r} is not in the tasks file")
+    if ep.from_index is not None and ep.from_index != expect_from:
+        err(f"{where}: dataset_from_index {ep.from_index}, expected {expect_from}")
+    if not ep.data.exists():
+        err(f"{where}: data file {ep.data.relative_to(ds.root)} is missing")
+        return
+    table = pq.read_table(ep.data)
+    row_features = {k: f for k, f in ds.features.items() if f.get("dtype") not in ("video", "image")}
+    schema = {f.name: f.type for f in table.schema}
+    for key, f in row_features.items():
+        if key not in schema:
+            err(f"{where}: column {key} missing from {ep.data.name}")
+        elif not _arrow_ok(schema[key], f):
+            err(f"{where}: column {key} has type {schema[key]}, feature says {f['dtype']} {f['shape']}")
+    for name in schema:
+        if name not in ds.features:
+            err(f"{where}: column {name} is not a declared feature")
+    data = table_to_numpy(table)
+    if ds.version == "v3.0":
+        sel = data["episode_index"] == ep.index
+        data = {k: v[sel] for k, v in data.items()}
+    _check_indices(ds, ep, data, expect_from, rep)
+    n = len(data["frame_index"])
+    for key, f in row_features.items():
+        if key in data and f["dtype"] in ("float32", "float64", "int64") and key not in ("index",):
+            a = np.asarray(data[key], dtype=np.float64).reshape(n, -1)
+            if f["dtype"].startswith("float") and not np.isfinite(a).all():
+                err(f"{where}: {key} holds NaN or inf")
+            s = sums.setdefault(key, [0, 0.0])
+            s[0] += n
+            s[1] = s[1] + a.sum(0)
+
+
+def _check_indices(
+    ds: Dataset, ep: EpisodeRef, data: dict[str, np.ndarray], expect_from: int, rep: Report
+) -> None:
+    where, err, fps = f"episode {ep.index}", rep.errors.append, ds.fps
+    n = len(data["frame_index"])
+    if n != ep.length:
+        err(f"{where}: {n} rows, episodes metadata says {ep.length}")
+    k = np.arange(n)
+    if not np.array_equal(data["frame_index"], k):
+        err(f"{where}: frame_index is not 0..{n - 1}")
+    if not np.all(data["episode_index"] == ep.index):
+        err(f"{where}: rows with another episode_index")
+    if not np.array_equal(data["index"], expect_from + k):
+        err(f"{where}: index is not contiguous from {expect_from}")
+    dev = np.abs(data["timestamp"].astype(np.float64) - k / fps)
+    if n and dev.max() > TOLERANCE_S:
+        j = int(dev.argmax())
+        err(
+            f"{where}: timestamp of frame {j} is {data['timestamp'][j]:.6f} s, off the 1/{fps} s grid by "
+            f"{dev[j]:.2e} s (tolerance {TOLERANCE_S})"
+        )
+    if not set(np.unique(data["task_index"]).tolist()) <= set(ds.tasks.values()):
+        err(f"{where}: task_index not in the tasks file")
+
+
+def _check_videos(ds: Dataset, ep: EpisodeRef, decode: bool, rep: Report) -> None:
+    where, err, fps = f"episode {ep.index}", rep.errors.append, ds.fps
+    for key, (path, t_from, t_to) in ep.videos.items():
+        if not path.exists():
+            err(f"{where}: video {path.relative_to(ds.root)} is missing")
+            continue
+        if not decode:
+            continue
+        try:
+            v = video_frames(path)
+        except Exception as exc:  # noqa: BLE001 - any demux failure is a broken file
+            err(f"{where}: video {path.relative_to(ds.root)} cannot be read: {exc}")
+            continue
+        shape = ds.features[key]["shape"]
+        whole_file = ds.version == "v2.1" or t_from == 0.0
+        if whole_file and v["frames"] != ep.length:
+            err(f"{where}: video {key} has {v['frames']} frames, the parquet {ep.length} rows")
+        if (v["height"], v["width"]) != (shape[0], shape[1]):
+            err(f"{where}: video {key} is {v['width']}x{v['height']}, feature says {shape[1]}x{shape[0]}")
+        if v["first"] is not None and (
+            abs(v["first"] - t_from) > TOLERANCE_S or abs(v["last"] - (t_to - 1 / fps)) > TOLERANCE_S
+        ):
+            err(
+                f"{where}: video {key} frames span {v['first']:.4f}..{v['last']:.4f} s, expected "
+                f"{t_from:.4f}..{t_to - 1 / fps:.4f} s"
+            )
+        _check_video_start(rep, f"{where}: video {key}", path, t_from, fps)
 
 
 #: an episode whose video starts with this many constant frames is flagged (the black-frame fault wrote 8-11)
@@ -331,11 +400,15 @@ def _check_video_start(rep: Report, where: str, path: Path, t_from: float, fps: 
         return
     more = "+" if st["decoded"] >= fps else ""
     if st["blank"] >= START_FRAMES and st["later_content"]:
-        rep.errors.append(f"{where} starts with {st['blank']} blank frames (one flat colour, then pictures): "
-                          "frames written before the camera delivered a picture")
+        rep.errors.append(
+            f"{where} starts with {st['blank']} blank frames (one flat colour, then pictures): "
+            "frames written before the camera delivered a picture"
+        )
     elif st["same"] >= START_FRAMES:
-        rep.warnings.append(f"{where}: the first {st['same']}{more} frames are the same picture (a camera that "
-                            "had not started, or froze?)")
+        rep.warnings.append(
+            f"{where}: the first {st['same']}{more} frames are the same picture (a camera that "
+            "had not started, or froze?)"
+        )
 
 
 def _check_stats(ds: Dataset, sums: dict[str, list], rep: Report) -> None:
@@ -360,24 +433,34 @@ def _check_stats(ds: Dataset, sums: dict[str, list], rep: Report) -> None:
                 rep.errors.append(f"meta/stats.json: {key} lacks {name}")
         if "mean" in st and f["dtype"] != "video":
             if np.size(st["mean"]) != int(np.prod(f["shape"])):
-                rep.errors.append(f"meta/stats.json: {key} mean has {np.size(st['mean'])} values, feature {f['shape']}")
+                rep.errors.append(
+                    f"meta/stats.json: {key} mean has {np.size(st['mean'])} values, feature {f['shape']}"
+                )
             elif key in sums and sums[key][0]:
                 mean = np.asarray(sums[key][1]) / sums[key][0]
-                if not np.allclose(mean, np.asarray(st["mean"], dtype=np.float64).reshape(-1), rtol=1e-4, atol=1e-4):
+                if not np.allclose(
+                    mean, np.asarray(st["mean"], dtype=np.float64).reshape(-1), rtol=1e-4, atol=1e-4
+                ):
                     rep.errors.append(f"meta/stats.json: {key} mean disagrees with the data")
         if "count" in st and f["dtype"] != "video" and st["count"][0] != ds.total_frames:
-            rep.errors.append(f"meta/stats.json: {key} count {st['count'][0]}, the dataset has {ds.total_frames} frames")
+            rep.errors.append(
+                f"meta/stats.json: {key} count {st['count'][0]}, the dataset has {ds.total_frames} frames"
+            )
 
 
 def _check_strays(ds: Dataset, rep: Report) -> None:
-    known = {e.data.resolve() for e in ds.episodes} | {v[0].resolve() for e in ds.episodes for v in e.videos.values()}
+    known = {e.data.resolve() for e in ds.episodes} | {
+        v[0].resolve() for e in ds.episodes for v in e.videos.values()
+    }
     for sub in ("data", "videos"):
         base = ds.root / sub
         if base.exists():
             for p in base.rglob("*"):
                 if p.is_file() and p.resolve() not in known:
-                    rep.warnings.append(f"{p.relative_to(ds.root)}: not part of any episode (left by an interrupted "
-                                        "recording; the next recording into this folder removes it)")
+                    rep.warnings.append(
+                        f"{p.relative_to(ds.root)}: not part of any episode (left by an interrupted "
+                        "recording; the next recording into this folder removes it)"
+                    )
 
 
 def describe(root: str | Path, episodes: int = 20) -> str:
@@ -385,8 +468,10 @@ def describe(root: str | Path, episodes: int = 20) -> str:
     ds = Dataset(root)
     lines = [
         f"{ds.root}: LeRobotDataset {ds.version}, robot {ds.info.get('robot_type') or '-'}, {ds.fps} fps",
-        (f"  episodes {len(ds.episodes)}, frames {ds.total_frames} ({ds.total_frames / ds.fps:.1f} s), "
-         f"tasks {len(ds.tasks)}, cameras {', '.join(ds.video_keys) or '-'}"),
+        (
+            f"  episodes {len(ds.episodes)}, frames {ds.total_frames} ({ds.total_frames / ds.fps:.1f} s), "
+            f"tasks {len(ds.tasks)}, cameras {', '.join(ds.video_keys) or '-'}"
+        ),
         "  features:",
     ]
     for key, f in ds.features.items():
@@ -407,9 +492,13 @@ def describe(root: str | Path, episodes: int = 20) -> str:
         x = e.extra
         more = ""
         if x:
-            more = (f"  dropped {x.get('xrtk/dropped_frames', 0)}, tracking lost {x.get('xrtk/tracking_lost_frames', 0)}"
-                    + (", interrupted" if x.get("xrtk/interrupted") else ""))
-        lines.append(f"    {e.index:>5}  {e.length:>6} frames {e.length / ds.fps:7.1f} s  {'; '.join(e.tasks)}{more}")
+            more = (
+                f"  dropped {x.get('xrtk/dropped_frames', 0)}, tracking lost {x.get('xrtk/tracking_lost_frames', 0)}"
+                + (", interrupted" if x.get("xrtk/interrupted") else "")
+            )
+        lines.append(
+            f"    {e.index:>5}  {e.length:>6} frames {e.length / ds.fps:7.1f} s  {'; '.join(e.tasks)}{more}"
+        )
     if len(ds.episodes) > episodes:
         lines.append(f"    ... {len(ds.episodes) - episodes} more")
     return "\n".join(lines)

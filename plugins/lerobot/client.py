@@ -64,8 +64,12 @@ class WriterClient:
         r1, w1 = os.pipe()  # recorder -> writer
         r2, w2 = os.pipe()  # writer -> recorder
         try:
-            proc = subprocess.Popen([sys.executable, "-m", "xrtk.plugins.lerobot.writer", str(r1), str(w2)],
-                                    pass_fds=(r1, w2), env=dict(os.environ), stdin=subprocess.DEVNULL)
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "xrtk.plugins.lerobot.writer", str(r1), str(w2)],
+                pass_fds=(r1, w2),
+                env=dict(os.environ),
+                stdin=subprocess.DEVNULL,
+            )
         except OSError:
             for fd in (w1, r2):
                 os.close(fd)
@@ -90,7 +94,9 @@ class WriterClient:
         try:
             msg = self._in.recv()
         except (EOFError, OSError):
-            raise DeviceError(f"recorder: the writer process failed to start ({self.exit_description()})") from None
+            raise DeviceError(
+                f"recorder: the writer process failed to start ({self.exit_description()})"
+            ) from None
         if msg[0] != "ready":
             raise DeviceError(f"recorder: the writer process failed to start: {msg[1]}")
 

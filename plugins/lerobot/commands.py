@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from xrtk.errors import DeviceError, XrtkError
 from xrtk.hookspecs import Command, hookimpl
 
@@ -35,9 +36,20 @@ def cmd_info(args: argparse.Namespace) -> int:
     _dataset(args.path)
     if args.json:
         ds = _dataset(args.path)
-        print(json.dumps({"info": ds.info, "tasks": ds.tasks,
-                          "episodes": [{"episode_index": e.index, "length": e.length, "tasks": e.tasks, **e.extra}
-                                       for e in ds.episodes]}, indent=2, default=str))
+        print(
+            json.dumps(
+                {
+                    "info": ds.info,
+                    "tasks": ds.tasks,
+                    "episodes": [
+                        {"episode_index": e.index, "length": e.length, "tasks": e.tasks, **e.extra}
+                        for e in ds.episodes
+                    ],
+                },
+                indent=2,
+                default=str,
+            )
+        )
     else:
         print(describe(args.path, episodes=args.episodes))
     return 0
@@ -53,8 +65,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
         print(f"error: {e}")
     c = rep.checked
     if rep.ok:
-        print(f"{args.path}: ok ({c.get('episodes', 0)} episodes, {c.get('frames', 0)} frames, "
-              f"{c.get('videos', 0)} cameras)")
+        print(
+            f"{args.path}: ok ({c.get('episodes', 0)} episodes, {c.get('frames', 0)} frames, "
+            f"{c.get('videos', 0)} cameras)"
+        )
         return 0
     print(f"{args.path}: {len(rep.errors)} problem(s)")
     return 1
@@ -69,8 +83,10 @@ def cmd_export(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         raise XrtkError(f"export: {exc}") from None
     rep = validate(args.output, decode_videos=False)
-    print(f"exported {r['episodes']} episodes ({r['frames']} frames, {r['videos']} videos) to {r['out']} as "
-          f"LeRobotDataset v2.1" + ("" if rep.ok else f"; validation found {len(rep.errors)} problem(s)"))
+    print(
+        f"exported {r['episodes']} episodes ({r['frames']} frames, {r['videos']} videos) to {r['out']} as "
+        f"LeRobotDataset v2.1" + ("" if rep.ok else f"; validation found {len(rep.errors)} problem(s)")
+    )
     for e in rep.errors:
         print(f"error: {e}")
     return 0 if rep.ok else 1
@@ -94,14 +110,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
     desc = robot.description
     missing = [n for n in desc.joint_names if n not in names]
     if len(missing) == len(desc.joint_names):
-        raise XrtkError(f"the dataset's actions ({', '.join(names[:6])}...) name none of robot {desc.name!r}'s joints")
+        raise XrtkError(
+            f"the dataset's actions ({', '.join(names[:6])}...) name none of robot {desc.name!r}'s joints"
+        )
     cols = [names.index(n) if n in names else -1 for n in desc.joint_names]
     speed = args.speed
     period = 1.0 / ds.fps / speed
     err = []
     from xrtk.safety import SafetyLayer
 
-    safety = SafetyLayer(spec.safety, desc, ds.fps * speed)  # the pipeline's limits apply to replayed actions too
+    safety = SafetyLayer(
+        spec.safety, desc, ds.fps * speed
+    )  # the pipeline's limits apply to replayed actions too
     robot.connect()
     try:
         state = robot.read()
@@ -128,9 +148,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
         finally:
             robot.close()
     e = np.array(err) if err else np.zeros((0, 1))
-    clamps = {k: v for k, v in safety.report().items() if isinstance(v, int) and not isinstance(v, bool) and v}
-    print(f"replayed episode {ep.index} ({ep.length} frames, {ep.length / ds.fps:.1f} s at {speed:g}x) on "
-          f"{desc.name} ({spec.robot.type})" + (f"; joints not in the dataset held: {', '.join(missing)}" if missing else ""))
+    clamps = {
+        k: v for k, v in safety.report().items() if isinstance(v, int) and not isinstance(v, bool) and v
+    }
+    print(
+        f"replayed episode {ep.index} ({ep.length} frames, {ep.length / ds.fps:.1f} s at {speed:g}x) on "
+        f"{desc.name} ({spec.robot.type})"
+        + (f"; joints not in the dataset held: {', '.join(missing)}" if missing else "")
+    )
     if e.size:
         print(f"  measured vs recorded state: mean |error| {e.mean():.4f}, max {e.max():.4f} (rad or m)")
     if clamps:
@@ -140,14 +165,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def add_dataset_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")
-    i = sub.add_parser("info", help="what a dataset holds: features, tasks, episodes (with dropped/tracking counts)")
+    i = sub.add_parser(
+        "info", help="what a dataset holds: features, tasks, episodes (with dropped/tracking counts)"
+    )
     i.add_argument("path")
     i.add_argument("--episodes", type=int, default=20, help="list at most this many episodes")
     i.add_argument("--json", action="store_true", help="print JSON")
     i.set_defaults(func=cmd_info)
-    v = sub.add_parser("validate", help="check schema, frame counts, the timestamp grid, videos against rows, stats")
+    v = sub.add_parser(
+        "validate", help="check schema, frame counts, the timestamp grid, videos against rows, stats"
+    )
     v.add_argument("path")
-    v.add_argument("--no-video", action="store_true", help="only check that video files exist (do not read them)")
+    v.add_argument(
+        "--no-video", action="store_true", help="only check that video files exist (do not read them)"
+    )
     v.set_defaults(func=cmd_validate)
     e = sub.add_parser("export", help="write the dataset in another format (lerobot-v2.1: what openpi reads)")
     e.add_argument("path")
@@ -155,20 +186,36 @@ def add_dataset_arguments(p: argparse.ArgumentParser) -> None:
     e.add_argument("--output", "-o", required=True, help="folder to write")
     e.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
     e.set_defaults(func=cmd_export)
-    r = sub.add_parser("replay", help="drive a robot (simulated by default) with an episode's recorded actions")
+    r = sub.add_parser(
+        "replay", help="drive a robot (simulated by default) with an episode's recorded actions"
+    )
     r.add_argument("path")
     r.add_argument("--pipeline", default="default", help="pipeline whose robot to drive (default: default)")
     r.add_argument("--episode", type=int, default=0)
     r.add_argument("--speed", type=float, default=1.0, help="playback speed factor")
-    r.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
-                   help="override a pipeline field, e.g. --set robot.viewer=true")
+    r.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        dest="overrides",
+        help="override a pipeline field, e.g. --set robot.viewer=true",
+    )
     r.set_defaults(func=cmd_replay)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
 # -- xrtk retarget --------------------------------------------------------------------------------
-def retarget(session: str, pipeline: str | None, output: str, registry: Any, overrides: list[str] | None = None,
-             episodes: list[int] | None = None, speed: float = 1.0, quiet: bool = False) -> list[dict[str, Any]]:
+def retarget(
+    session: str,
+    pipeline: str | None,
+    output: str,
+    registry: Any,
+    overrides: list[str] | None = None,
+    episodes: list[int] | None = None,
+    speed: float = 1.0,
+    quiet: bool = False,
+) -> list[dict[str, Any]]:
     """Run each recorded episode's XR stream through ``pipeline`` and record a new dataset at ``output``."""
     from xrtk.loop import ControlLoop
     from xrtk.pipeline import Section, build_pipeline, load_pipeline
@@ -189,23 +236,48 @@ def retarget(session: str, pipeline: str | None, output: str, registry: Any, ove
         ep = ds.episodes[idx]
         spec = load_pipeline(pipeline, overrides, registry)
         xr_rec = registry.get("xr-source", "lerobot-replay")
-        spec.xr = Section("xr", "lerobot-replay", "xr", xr_rec,
-                          DatasetReplaySettings(root=str(ds.root), episode=idx, speed=speed), spec.xr.path,
-                          spec.xr.location)
+        spec.xr = Section(
+            "xr",
+            "lerobot-replay",
+            "xr",
+            xr_rec,
+            DatasetReplaySettings(root=str(ds.root), episode=idx, speed=speed),
+            spec.xr.path,
+            spec.xr.location,
+        )
         task = ep.tasks[0] if ep.tasks else spec.task
-        rec_settings = {"root": out_root, "fps": ds.fps, "task": task, "auto_start": True, "episode_s": 0.0,
-                        "keyboard": False, "save_on_exit": True, "start_stop_button": "", "discard_button": ""}
+        rec_settings = {
+            "root": out_root,
+            "fps": ds.fps,
+            "task": task,
+            "auto_start": True,
+            "episode_s": 0.0,
+            "keyboard": False,
+            "save_on_exit": True,
+            "start_stop_button": "",
+            "discard_button": "",
+        }
         if spec.recorder is not None and spec.recorder.type == "lerobot":
             spec.recorder.settings = dataclasses.replace(spec.recorder.settings, **rec_settings)
         else:
             rec = registry.get("recorder", "lerobot")
-            spec.recorder = Section("recorder", "lerobot", "recorder", rec, LeRobotRecorderSettings(**rec_settings),
-                                    ("recorder",), spec.xr.location)
+            spec.recorder = Section(
+                "recorder",
+                "lerobot",
+                "recorder",
+                rec,
+                LeRobotRecorderSettings(**rec_settings),
+                ("recorder",),
+                spec.xr.location,
+            )
         pipe = build_pipeline(spec)
         duration = ep.length / ds.fps / speed
         if not quiet:
-            print(f"retarget: episode {idx} ({ep.length} frames, {duration:.1f} s) through {spec.name} "
-                  f"({spec.robot.type}) -> {out_root}", flush=True)
+            print(
+                f"retarget: episode {idx} ({ep.length} frames, {duration:.1f} s) through {spec.name} "
+                f"({spec.robot.type}) -> {out_root}",
+                flush=True,
+            )
         # the replay starts with the new episode (which waits for the cameras) and the run ends with the replay
         pipe.xr.start_when = lambda rec=pipe.recorder: rec.episodes_begun > 0
         cap = duration + pipe.recorder.s.camera_timeout_s + 10.0
@@ -213,8 +285,14 @@ def retarget(session: str, pipeline: str | None, output: str, registry: Any, ove
         rec = summary.get("recorder") or {}
         if rec.get("error"):
             raise DeviceError(f"retarget: recording failed: {rec['error']}")
-        results.append({"episode": idx, "ticks": summary["ticks"], "saved": rec.get("episodes_saved", 0),
-                        "frames": rec.get("frames_saved", 0)})
+        results.append(
+            {
+                "episode": idx,
+                "ticks": summary["ticks"],
+                "saved": rec.get("episodes_saved", 0),
+                "frames": rec.get("frames_saved", 0),
+            }
+        )
     return results
 
 
@@ -230,26 +308,44 @@ def cmd_retarget(args: argparse.Namespace) -> int:
     res = retarget(args.session, args.pipeline, args.output, args.registry, args.overrides, eps, args.speed)
     rep = validate(args.output, decode_videos=False)
     frames = sum(r["frames"] for r in res)
-    print(f"retarget: {len(res)} episodes, {frames} frames written to {args.output}"
-          + ("" if rep.ok else f"; validation: {'; '.join(rep.errors[:3])}"))
+    print(
+        f"retarget: {len(res)} episodes, {frames} frames written to {args.output}"
+        + ("" if rep.ok else f"; validation: {'; '.join(rep.errors[:3])}")
+    )
     return 0 if rep.ok else 1
 
 
 def add_retarget_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("session", help="a dataset recorded with the lerobot recorder (it holds the XR stream)")
-    p.add_argument("--pipeline", required=True, help="the pipeline (robot, control modes, cameras) to run it through")
+    p.add_argument(
+        "--pipeline", required=True, help="the pipeline (robot, control modes, cameras) to run it through"
+    )
     p.add_argument("--output", "-o", required=True, help="folder of the new dataset")
     p.add_argument("--episodes", help="comma-separated episode indices (default: all)")
     p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (1 = as recorded)")
-    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
-                   help="override a pipeline field, e.g. --set control[0].backend=qp")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        dest="overrides",
+        help="override a pipeline field, e.g. --set control[0].backend=qp",
+    )
 
 
 @hookimpl
 def xrtk_cli_commands() -> list[Command]:
     return [
-        Command("dataset", "inspect, validate, export and replay LeRobot datasets", add_dataset_arguments,
-                lambda args: 2),
-        Command("retarget", "run a recorded XR session through another pipeline (robot, IK) into a new dataset",
-                add_retarget_arguments, cmd_retarget),
+        Command(
+            "dataset",
+            "inspect, validate, export and replay LeRobot datasets",
+            add_dataset_arguments,
+            lambda args: 2,
+        ),
+        Command(
+            "retarget",
+            "run a recorded XR session through another pipeline (robot, IK) into a new dataset",
+            add_retarget_arguments,
+            cmd_retarget,
+        ),
     ]

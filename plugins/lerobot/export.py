@@ -40,6 +40,7 @@ def _jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
 def _cut_video(src: Path, dst: Path, t_from: float, n: int, fps: int, codec: str) -> None:
     """Re-encode frames [t_from, t_from + n/fps) of ``src`` into ``dst`` (when episodes share a file)."""
     import av
+
     from xrtk.plugins.lerobot.writer import VideoEncoder
 
     dst.parent.mkdir(parents=True, exist_ok=True)
@@ -84,15 +85,24 @@ def export_v21(src: str | Path, out: str | Path, overwrite: bool = False) -> dic
             _link_or_copy(ep.data, dst)
         for key, (vsrc, t_from, _t_to) in ep.videos.items():
             vdst = out / V21_VIDEO_PATH.format(episode_chunk=c, video_key=key, episode_index=ep.index)
-            if t_from == 0.0 and ds.episode_rows[ep.index].get(f"videos/{key}/to_timestamp") == ep.length / ds.fps:
+            if (
+                t_from == 0.0
+                and ds.episode_rows[ep.index].get(f"videos/{key}/to_timestamp") == ep.length / ds.fps
+            ):
                 _link_or_copy(vsrc, vdst)
             else:
                 codec = ds.features[key].get("info", {}).get("video.codec", "h264")
-                _cut_video(vsrc, vdst, t_from, ep.length, ds.fps, codec if codec in ("h264", "hevc") else "h264")
+                _cut_video(
+                    vsrc, vdst, t_from, ep.length, ds.fps, codec if codec in ("h264", "hevc") else "h264"
+                )
         rows_ep.append({"episode_index": ep.index, "tasks": ep.tasks, "length": ep.length})
         st = layout.unflatten_stats(ds.episode_rows[ep.index])
-        rows_stats.append({"episode_index": ep.index,
-                           "stats": {k: {n: v[n] for n in V21_STATS if n in v} for k, v in st.items()}})
+        rows_stats.append(
+            {
+                "episode_index": ep.index,
+                "stats": {k: {n: v[n] for n in V21_STATS if n in v} for k, v in st.items()},
+            }
+        )
     n = len(ds.episodes)
     features = json.loads(json.dumps(ds.features))
     info = {
@@ -113,8 +123,10 @@ def export_v21(src: str | Path, out: str | Path, overwrite: bool = False) -> dic
     layout.write_json_atomic(out / "meta/info.json", info)
     _jsonl(out / "meta/episodes.jsonl", rows_ep)
     _jsonl(out / "meta/episodes_stats.jsonl", rows_stats)
-    _jsonl(out / "meta/tasks.jsonl", [{"task_index": i, "task": t}
-                                      for t, i in sorted(ds.tasks.items(), key=lambda kv: kv[1])])
+    _jsonl(
+        out / "meta/tasks.jsonl",
+        [{"task_index": i, "task": t} for t, i in sorted(ds.tasks.items(), key=lambda kv: kv[1])],
+    )
     stats = ds.root / layout.STATS_FILE
     if stats.exists():
         _link_or_copy(stats, out / "meta/stats.json")

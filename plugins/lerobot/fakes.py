@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import ControlMode, RobotBackend, VideoFrame, VideoSource
 from xrtk.types import RobotCommand, RobotDescription, RobotState
@@ -93,8 +94,12 @@ class PatternCamera(VideoSource):
         self.s = settings
         h, w = settings.height, settings.width
         y, x = np.mgrid[0:h, 0:w]
-        self._frames = [np.stack([(x + 7 * i) % 256, (y + 3 * i) % 256, ((x + y) // 2 + 11 * i) % 256],
-                                 -1).astype(np.uint8) for i in range(self.FRAMES)]
+        self._frames = [
+            np.stack([(x + 7 * i) % 256, (y + 3 * i) % 256, ((x + y) // 2 + 11 * i) % 256], -1).astype(
+                np.uint8
+            )
+            for i in range(self.FRAMES)
+        ]
         self._t0 = 0
         self._seq = 0
 
@@ -133,4 +138,6 @@ def xrtk_control_modes() -> list[Plugin]:
 
 @hookimpl
 def xrtk_video_sources() -> list[Plugin]:
-    return [Plugin("pattern", PatternCamera, PatternSettings, "moving precomputed pattern (benchmarks and tests)")]
+    return [
+        Plugin("pattern", PatternCamera, PatternSettings, "moving precomputed pattern (benchmarks and tests)")
+    ]

@@ -16,6 +16,7 @@ import numbers
 from typing import Any
 
 import numpy as np
+
 from xrtk.types import (
     BODY_JOINT_COUNT,
     BODY_JOINT_NAMES,
@@ -60,13 +61,23 @@ def xr_features(body: bool = True) -> dict[str, dict[str, Any]]:
         "xr.right.inputs": {"dtype": "float32", "shape": [8], "names": CONTROLLER_INPUTS},
     }
     for side in ("left", "right"):
-        f[f"xr.{side}_hand.joints"] = {"dtype": "float32", "shape": [HAND_JOINT_COUNT * 7],
-                                       "names": _joint_pose_names(HAND_JOINT_NAMES)}
-        f[f"xr.{side}_hand.flags"] = {"dtype": "int64", "shape": [HAND_JOINT_COUNT], "names": list(HAND_JOINT_NAMES)}
+        f[f"xr.{side}_hand.joints"] = {
+            "dtype": "float32",
+            "shape": [HAND_JOINT_COUNT * 7],
+            "names": _joint_pose_names(HAND_JOINT_NAMES),
+        }
+        f[f"xr.{side}_hand.flags"] = {
+            "dtype": "int64",
+            "shape": [HAND_JOINT_COUNT],
+            "names": list(HAND_JOINT_NAMES),
+        }
         f[f"xr.{side}_hand.state"] = {"dtype": "float32", "shape": [3], "names": HAND_STATE}
     if body:
-        f["xr.body.joints"] = {"dtype": "float32", "shape": [BODY_JOINT_COUNT * 7],
-                               "names": _joint_pose_names(BODY_JOINT_NAMES)}
+        f["xr.body.joints"] = {
+            "dtype": "float32",
+            "shape": [BODY_JOINT_COUNT * 7],
+            "names": _joint_pose_names(BODY_JOINT_NAMES),
+        }
     f["xr.status"] = {"dtype": "int64", "shape": [len(XR_STATUS)], "names": XR_STATUS}
     f["xr.time"] = {"dtype": "int64", "shape": [2], "names": XR_TIME}
     return f
@@ -84,11 +95,22 @@ def robot_features(joint_names: tuple[str, ...], base: bool = False) -> dict[str
 
 def video_feature(height: int, width: int, fps: int, codec: str, settings: dict[str, Any]) -> dict[str, Any]:
     info = {
-        "video.height": height, "video.width": width, "video.codec": codec, "video.pix_fmt": "yuv420p",
-        "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False,
+        "video.height": height,
+        "video.width": width,
+        "video.codec": codec,
+        "video.pix_fmt": "yuv420p",
+        "video.is_depth_map": False,
+        "video.fps": fps,
+        "video.channels": 3,
+        "has_audio": False,
     }
     info.update({f"video.{k}": v for k, v in settings.items()})
-    return {"dtype": "video", "shape": [height, width, 3], "names": ["height", "width", "channels"], "info": info}
+    return {
+        "dtype": "video",
+        "shape": [height, width, 3],
+        "names": ["height", "width", "channels"],
+        "info": info,
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -147,8 +169,18 @@ def _pose(p: Pose) -> np.ndarray:
 
 
 def _inputs(c: ControllerState) -> np.ndarray:
-    return _floats([*_floats(c.axis, 2), float(c.axis_click), float(c.grip), float(c.trigger), float(c.primary),
-                    float(c.secondary), float(c.menu)], 8)
+    return _floats(
+        [
+            *_floats(c.axis, 2),
+            float(c.axis_click),
+            float(c.grip),
+            float(c.trigger),
+            float(c.primary),
+            float(c.secondary),
+            float(c.menu),
+        ],
+        8,
+    )
 
 
 def _head(h: HeadState) -> dict[str, np.ndarray]:
@@ -160,8 +192,11 @@ def _controller(c: ControllerState) -> dict[str, np.ndarray]:
 
 
 def _hand(h: HandState) -> dict[str, np.ndarray]:
-    return {"joints": _floats(h.poses, HAND_JOINT_COUNT * 7), "flags": _ints(h.flags, HAND_JOINT_COUNT),
-            "state": _floats([float(h.active), float(h.fresh), float(h.scale)], 3)}
+    return {
+        "joints": _floats(h.poses, HAND_JOINT_COUNT * 7),
+        "flags": _ints(h.flags, HAND_JOINT_COUNT),
+        "state": _floats([float(h.active), float(h.fresh), float(h.scale)], 3),
+    }
 
 
 def _body(b: BodyState) -> dict[str, np.ndarray]:
@@ -171,8 +206,11 @@ def _body(b: BodyState) -> dict[str, np.ndarray]:
 _ABSENT: dict[str, dict[str, np.ndarray]] = {
     "head": {"pose": _IDENT},
     "controller": {"pose": _IDENT, "inputs": np.zeros(8)},
-    "hand": {"joints": np.tile(_IDENT, HAND_JOINT_COUNT), "flags": np.zeros(HAND_JOINT_COUNT, dtype=np.int64),
-             "state": np.zeros(3)},
+    "hand": {
+        "joints": np.tile(_IDENT, HAND_JOINT_COUNT),
+        "flags": np.zeros(HAND_JOINT_COUNT, dtype=np.int64),
+        "state": np.zeros(3),
+    },
     "body": {"joints": np.tile(_IDENT, BODY_JOINT_COUNT)},
 }
 
@@ -181,11 +219,19 @@ def _absent_body(b: BodyState) -> dict[str, np.ndarray]:
     return {}
 
 
-_SECTIONS = (("head", "head", _head), ("left", "controller", _controller), ("right", "controller", _controller),
-             ("left_hand", "hand", _hand), ("right_hand", "hand", _hand), ("body", "body", _body))
+_SECTIONS = (
+    ("head", "head", _head),
+    ("left", "controller", _controller),
+    ("right", "controller", _controller),
+    ("left_hand", "hand", _hand),
+    ("right_hand", "hand", _hand),
+    ("body", "body", _body),
+)
 
 
-def _section(frame: Any, name: str, kind: str, pack: Any, problems: list[str]) -> dict[str, np.ndarray] | None:
+def _section(
+    frame: Any, name: str, kind: str, pack: Any, problems: list[str]
+) -> dict[str, np.ndarray] | None:
     """The arrays of one section (None: absent, or not storable: see ``problems``)."""
     try:
         value = getattr(frame, name, None) if frame is not None else None
@@ -207,8 +253,9 @@ def _scalar(frame: Any, name: str, unknown: Any, problems: list[str]) -> Any:
         return unknown
 
 
-def pack_xr(frame: XRFrame | None, now_ns: int, body: bool = True,
-            problems: list[str] | None = None) -> dict[str, np.ndarray]:
+def pack_xr(
+    frame: XRFrame | None, now_ns: int, body: bool = True, problems: list[str] | None = None
+) -> dict[str, np.ndarray]:
     """The XR features of one frame (None: nothing received yet; all sections absent). Never raises.
 
     Values that cannot be stored are stored as absent/unknown (see above) and described in ``problems``.
@@ -234,8 +281,11 @@ def pack_xr(frame: XRFrame | None, now_ns: int, body: bool = True,
         status_tail = [-1, 0, -1]
         times = [0, -1]
     else:
-        status_tail = [_scalar(f, "input_mode", -1, problems), _scalar(f, "app_focus", 0, problems),
-                       _scalar(f, "seq", -1, problems)]
+        status_tail = [
+            _scalar(f, "input_mode", -1, problems),
+            _scalar(f, "app_focus", 0, problems),
+            _scalar(f, "seq", -1, problems),
+        ]
         recv = _scalar(f, "recv_ns", None, problems)
         age = (int(now_ns) - recv) // 1000 if recv is not None else -1
         times = [_scalar(f, "device_stamp_ns", 0, problems), age if INT64_MIN <= age <= INT64_MAX else -1]
@@ -257,15 +307,26 @@ def unpack_xr(row: dict[str, Any], recv_ns: int = 0, source: str = "dataset") ->
 
     def ctrl(side: str) -> ControllerState:
         i = np.asarray(row[f"xr.{side}.inputs"], dtype=float)
-        return ControllerState(pose=pose(f"xr.{side}.pose"), axis=i[:2].copy(), axis_click=bool(i[2] > 0.5),
-                               grip=float(i[3]), trigger=float(i[4]), primary=bool(i[5] > 0.5),
-                               secondary=bool(i[6] > 0.5), menu=bool(i[7] > 0.5))
+        return ControllerState(
+            pose=pose(f"xr.{side}.pose"),
+            axis=i[:2].copy(),
+            axis_click=bool(i[2] > 0.5),
+            grip=float(i[3]),
+            trigger=float(i[4]),
+            primary=bool(i[5] > 0.5),
+            secondary=bool(i[6] > 0.5),
+            menu=bool(i[7] > 0.5),
+        )
 
     def hand(side: str) -> HandState:
         st = np.asarray(row[f"xr.{side}_hand.state"], dtype=float)
-        return HandState(poses=np.asarray(row[f"xr.{side}_hand.joints"], dtype=float).reshape(HAND_JOINT_COUNT, 7),
-                         flags=np.asarray(row[f"xr.{side}_hand.flags"], dtype=np.int64).copy(),
-                         active=bool(st[0] > 0.5), fresh=bool(st[1] > 0.5), scale=float(st[2]))
+        return HandState(
+            poses=np.asarray(row[f"xr.{side}_hand.joints"], dtype=float).reshape(HAND_JOINT_COUNT, 7),
+            flags=np.asarray(row[f"xr.{side}_hand.flags"], dtype=np.int64).copy(),
+            active=bool(st[0] > 0.5),
+            fresh=bool(st[1] > 0.5),
+            scale=float(st[2]),
+        )
 
     frame = XRFrame(
         head=HeadState(pose("xr.head.pose"), status=3) if status[0] else None,
@@ -273,9 +334,15 @@ def unpack_xr(row: dict[str, Any], recv_ns: int = 0, source: str = "dataset") ->
         right=ctrl("right") if status[2] else None,
         left_hand=hand("left") if status[3] else None,
         right_hand=hand("right") if status[4] else None,
-        input_mode=int(status[6]), app_focus=bool(status[7]), seq=int(status[8]),
-        device_stamp_ns=int(np.asarray(row["xr.time"])[0]), recv_ns=recv_ns, source=source,
+        input_mode=int(status[6]),
+        app_focus=bool(status[7]),
+        seq=int(status[8]),
+        device_stamp_ns=int(np.asarray(row["xr.time"])[0]),
+        recv_ns=recv_ns,
+        source=source,
     )
     if status[5] and "xr.body.joints" in row:
-        frame.body = BodyState(poses=np.asarray(row["xr.body.joints"], dtype=float).reshape(BODY_JOINT_COUNT, 7))
+        frame.body = BodyState(
+            poses=np.asarray(row["xr.body.joints"], dtype=float).reshape(BODY_JOINT_COUNT, 7)
+        )
     return frame

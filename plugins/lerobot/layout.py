@@ -30,8 +30,14 @@ XRTK_FILE = "meta/xrtk.json"
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 TMP_MARK = ".xrtk-tmp"
 #: xrtk's per-episode counters: episode row columns ``xrtk/<name>`` and recorder health() totals
-COUNTERS = ("dropped_frames", "repeated_frames", "tracking_lost_frames", "hand_tracking_lost_frames",
-            "missing_camera_frames", "invalid_xr_frames")
+COUNTERS = (
+    "dropped_frames",
+    "repeated_frames",
+    "tracking_lost_frames",
+    "hand_tracking_lost_frames",
+    "missing_camera_frames",
+    "invalid_xr_frames",
+)
 
 
 def location(episode_index: int) -> tuple[int, int]:
@@ -107,8 +113,13 @@ def array_stats(a: np.ndarray) -> dict[str, list]:
     a = np.asarray(a, dtype=np.float64)
     if a.ndim == 1:
         a = a[:, None]
-    out = {"min": a.min(0).tolist(), "max": a.max(0).tolist(), "mean": a.mean(0).tolist(),
-           "std": a.std(0).tolist(), "count": [int(a.shape[0])]}
+    out = {
+        "min": a.min(0).tolist(),
+        "max": a.max(0).tolist(),
+        "mean": a.mean(0).tolist(),
+        "std": a.std(0).tolist(),
+        "count": [int(a.shape[0])],
+    }
     qs = np.quantile(a, list(QUANTILES.values()), axis=0)
     for name, q in zip(QUANTILES, qs):
         out[name] = q.tolist()
@@ -132,7 +143,7 @@ def histogram_stats(hist: np.ndarray, count_frames: int) -> dict[str, list]:
         out["min"].append([[float(levels[nz[0]])]])
         out["max"].append([[float(levels[nz[-1]])]])
         out["mean"].append([[mean]])
-        out["std"].append([[var ** 0.5]])
+        out["std"].append([[var**0.5]])
         for name, q in QUANTILES.items():
             out[name].append([[float(levels[min(255, int(np.searchsorted(cdf, q)))])]])
     result: dict[str, list] = dict(out)
@@ -157,10 +168,14 @@ def aggregate_stats(per_episode: list[dict[str, dict[str, list]]]) -> dict[str, 
         stds = np.array([i["std"] for i in items], dtype=np.float64)
         shape = (-1,) + (1,) * (means.ndim - 1)
         mean = (means * w.reshape(shape)).sum(0)
-        var = ((stds ** 2 + (means - mean) ** 2) * w.reshape(shape)).sum(0)
-        agg = {"min": np.min([i["min"] for i in items], axis=0).tolist(),
-               "max": np.max([i["max"] for i in items], axis=0).tolist(),
-               "mean": mean.tolist(), "std": np.sqrt(np.maximum(var, 0)).tolist(), "count": [int(total)]}
+        var = ((stds**2 + (means - mean) ** 2) * w.reshape(shape)).sum(0)
+        agg = {
+            "min": np.min([i["min"] for i in items], axis=0).tolist(),
+            "max": np.max([i["max"] for i in items], axis=0).tolist(),
+            "mean": mean.tolist(),
+            "std": np.sqrt(np.maximum(var, 0)).tolist(),
+            "count": [int(total)],
+        }
         for q in QUANTILES:
             if all(q in i for i in items):
                 vals = np.array([i[q] for i in items], dtype=np.float64)
@@ -178,16 +193,38 @@ def tasks_table(tasks: dict[str, int]) -> Any:
     import pyarrow as pa
 
     items = sorted(tasks.items(), key=lambda kv: kv[1])
-    table = pa.table({"task_index": pa.array([i for _, i in items], pa.int64()),
-                      "task": pa.array([t for t, _ in items], pa.string())})
+    table = pa.table(
+        {
+            "task_index": pa.array([i for _, i in items], pa.int64()),
+            "task": pa.array([t for t, _ in items], pa.string()),
+        }
+    )
     pandas_meta = {
         "index_columns": ["task"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
-                            "metadata": {"encoding": "UTF-8"}}],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
         "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
-             "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
         ],
         "creator": {"library": "pyarrow", "version": pa.__version__},
         "pandas_version": "2.2.3",
@@ -213,7 +250,7 @@ def unflatten_stats(row: dict[str, Any]) -> dict[str, dict[str, list]]:
     out: dict[str, dict[str, list]] = {}
     for k, v in row.items():
         if k.startswith("stats/") and v is not None:
-            feat, name = k[len("stats/"):].rsplit("/", 1)
+            feat, name = k[len("stats/") :].rsplit("/", 1)
             out.setdefault(feat, {})[name] = v
     return out
 
@@ -243,8 +280,13 @@ def read_info(root: Path) -> dict[str, Any] | None:
     return json.loads(p.read_text(encoding="utf-8"))
 
 
-def make_info(features: dict[str, dict[str, Any]], fps: int, robot_type: str, episodes: list[dict[str, Any]],
-              tasks: dict[str, int]) -> dict[str, Any]:
+def make_info(
+    features: dict[str, dict[str, Any]],
+    fps: int,
+    robot_type: str,
+    episodes: list[dict[str, Any]],
+    tasks: dict[str, int],
+) -> dict[str, Any]:
     n = len(episodes)
     return {
         "codebase_version": CODEBASE_VERSION,

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, Recorder, RecordSample
@@ -59,8 +60,10 @@ def _button_spec(spec: str) -> tuple[str, str] | None:
         return None
     side, _, name = spec.partition(".")
     if side not in ("left", "right") or name not in BUTTONS:
-        raise ValueError(f"button {spec!r}: expected SIDE.BUTTON with SIDE left or right and BUTTON one of "
-                         f"{', '.join(BUTTONS)} (e.g. right.secondary is B)")
+        raise ValueError(
+            f"button {spec!r}: expected SIDE.BUTTON with SIDE left or right and BUTTON one of "
+            f"{', '.join(BUTTONS)} (e.g. right.secondary is B)"
+        )
     return side, name
 
 
@@ -68,8 +71,13 @@ def _button_spec(spec: str) -> tuple[str, str] | None:
 class LeRobotRecorderSettings:
     """Where and how to record. Paths relative to the current directory; times in seconds."""
 
-    root: str = field(default="datasets/xrtk", metadata={"doc": "dataset folder (created; appended to if it exists)"})
-    fps: int = field(default=50, metadata={"doc": "dataset frame rate (frames on an exact 1/fps grid)", "min": 1, "max": 1000})
+    root: str = field(
+        default="datasets/xrtk", metadata={"doc": "dataset folder (created; appended to if it exists)"}
+    )
+    fps: int = field(
+        default=50,
+        metadata={"doc": "dataset frame rate (frames on an exact 1/fps grid)", "min": 1, "max": 1000},
+    )
     task: str = field(default="", metadata={"doc": "task text (default: the pipeline's task:)"})
     robot_type: str = field(default="", metadata={"doc": "info.json robot_type (default: the robot's name)"})
     cameras: list[str] = field(default_factory=list, metadata={"doc": "video sources to record (empty: all)"})
@@ -88,13 +96,29 @@ class LeRobotRecorderSettings:
         default="", metadata={"doc": "encoder preset (default: ultrafast for h264/hevc, 12 for av1)"}
     )
     record_body: bool = field(default=True, metadata={"doc": "store the 24-joint body stream"})
-    auto_start: bool = field(default=False, metadata={"doc": "start an episode on the first tick (unattended runs)"})
-    episode_s: float = field(default=0.0, metadata={"doc": "end each episode after this long, and with auto_start begin the next (0: no limit)", "min": 0.0})
+    auto_start: bool = field(
+        default=False, metadata={"doc": "start an episode on the first tick (unattended runs)"}
+    )
+    episode_s: float = field(
+        default=0.0,
+        metadata={
+            "doc": "end each episode after this long, and with auto_start begin the next (0: no limit)",
+            "min": 0.0,
+        },
+    )
     min_frames: int = field(default=5, metadata={"doc": "shorter episodes are discarded", "min": 1})
-    save_on_exit: bool = field(default=True, metadata={"doc": "save the episode in progress when the run stops (else discard)"})
-    start_stop_button: str = field(default="right.secondary", metadata={"doc": "toggles recording (B); empty: none"})
-    discard_button: str = field(default="right.axis_click", metadata={"doc": "discards the episode in progress; empty: none"})
-    keyboard: bool = field(default=True, metadata={"doc": "episode control from the terminal when stdin is a TTY"})
+    save_on_exit: bool = field(
+        default=True, metadata={"doc": "save the episode in progress when the run stops (else discard)"}
+    )
+    start_stop_button: str = field(
+        default="right.secondary", metadata={"doc": "toggles recording (B); empty: none"}
+    )
+    discard_button: str = field(
+        default="right.axis_click", metadata={"doc": "discards the episode in progress; empty: none"}
+    )
+    keyboard: bool = field(
+        default=True, metadata={"doc": "episode control from the terminal when stdin is a TTY"}
+    )
     progress: bool = field(default=True, metadata={"doc": "live progress line on stderr (TTY) / log lines"})
     queue_frames: int = field(
         default=100, metadata={"doc": "frames buffered between the loop and the writer", "min": 4}
@@ -104,8 +128,11 @@ class LeRobotRecorderSettings:
     )
     camera_timeout_s: float = field(
         default=10.0,
-        metadata={"doc": "an episode begins once every camera has delivered a picture; a start request "
-                  "waiting longer is cancelled with an error naming the camera", "min": 0.0},
+        metadata={
+            "doc": "an episode begins once every camera has delivered a picture; a start request "
+            "waiting longer is cancelled with an error naming the camera",
+            "min": 0.0,
+        },
     )
     writer_priority: Literal["nice", "idle"] = field(
         default="nice",
@@ -196,15 +223,24 @@ class LeRobotRecorder(Recorder):
         if settings.cameras:
             missing = [c for c in settings.cameras if c not in names]
             if missing:
-                raise ValueError(f"cameras: no video source named {', '.join(missing)}; "
-                                 f"the pipeline has: {', '.join(names) or '(no video sources)'}")
+                raise ValueError(
+                    f"cameras: no video source named {', '.join(missing)}; "
+                    f"the pipeline has: {', '.join(names) or '(no video sources)'}"
+                )
             names = tuple(settings.cameras)
         self.cameras = names
         self.video_keys = [f"observation.images.{c}" for c in names]
         self.codec = settings.codec
-        self.video_opts = {"codec": settings.codec, "crf": settings.crf or DEFAULT_CRF[settings.codec],
-                           "gop": settings.gop, "preset": settings.preset or DEFAULT_PRESET[settings.codec]}
-        self.row_features = {**feat.robot_features(desc.joint_names, self.base), **feat.xr_features(settings.record_body)}
+        self.video_opts = {
+            "codec": settings.codec,
+            "crf": settings.crf or DEFAULT_CRF[settings.codec],
+            "gop": settings.gop,
+            "preset": settings.preset or DEFAULT_PRESET[settings.codec],
+        }
+        self.row_features = {
+            **feat.robot_features(desc.joint_names, self.base),
+            **feat.xr_features(settings.record_body),
+        }
         self._start_btn = _button_spec(settings.start_stop_button)
         self._discard_btn = _button_spec(settings.discard_button)
         self._prev_btn = [False, False]
@@ -235,8 +271,13 @@ class LeRobotRecorder(Recorder):
         self.failed = ""
         self.start_error = ""
         self.writer_episode: int | None = None
-        self.totals = {"episodes_saved": 0, "frames_saved": 0, "episodes_discarded": 0, "episodes_interrupted": 0,
-                       **_new_counters()}
+        self.totals = {
+            "episodes_saved": 0,
+            "frames_saved": 0,
+            "episodes_discarded": 0,
+            "episodes_interrupted": 0,
+            **_new_counters(),
+        }
         self.saved: list[dict[str, Any]] = []
         self._closed = False
         self._connected = False
@@ -256,7 +297,9 @@ class LeRobotRecorder(Recorder):
             probe.write_bytes(b"x")
             probe.unlink()
         except OSError as exc:
-            raise DeviceError(f"recorder: cannot write the dataset folder {root}: {exc.strerror or exc}") from None
+            raise DeviceError(
+                f"recorder: cannot write the dataset folder {root}: {exc.strerror or exc}"
+            ) from None
         self._lock_fh = lock_folder(root)
         try:
             self._connect_locked()
@@ -283,8 +326,12 @@ class LeRobotRecorder(Recorder):
         self._tty = bool(self.s.progress and sys.stderr.isatty())
         if self.s.keyboard and sys.stdin is not None and sys.stdin.isatty():
             threading.Thread(target=self._keyboard_loop, name="xrtk-recorder-keys", daemon=True).start()
-            log.info("recorder: Enter/s = start/stop, d = discard, t TEXT = task; on the controller %s = start/stop, "
-                     "%s = discard", self.s.start_stop_button or "-", self.s.discard_button or "-")
+            log.info(
+                "recorder: Enter/s = start/stop, d = discard, t TEXT = task; on the controller %s = start/stop, "
+                "%s = discard",
+                self.s.start_stop_button or "-",
+                self.s.discard_button or "-",
+            )
         if self.s.auto_start:
             self.start_episode()
 
@@ -295,8 +342,10 @@ class LeRobotRecorder(Recorder):
         except Exception as exc:  # noqa: BLE001
             raise DeviceError(f"recorder: {self.root} holds a dataset that cannot be read: {exc}") from None
         if report["removed"]:
-            log.warning("recorder: dropped an unfinished episode from a previous run (%d files removed)",
-                        len(report["removed"]))
+            log.warning(
+                "recorder: dropped an unfinished episode from a previous run (%d files removed)",
+                len(report["removed"]),
+            )
         self._episode_index = len(layout.read_episodes(self.root))
         return layout.read_info(self.root)
 
@@ -309,28 +358,52 @@ class LeRobotRecorder(Recorder):
             problems.append(f"fps {info.get('fps')} (this recorder: {self.fps})")
         have = info.get("features", {})
         for key, f in self.row_features.items():
-            if key not in have or list(have[key]["shape"]) != list(f["shape"]) or have[key].get("names") != f["names"]:
+            if (
+                key not in have
+                or list(have[key]["shape"]) != list(f["shape"])
+                or have[key].get("names") != f["names"]
+            ):
                 problems.append(f"feature {key} differs or is missing")
                 break
         vids = layout.video_keys(have)
         if sorted(vids) != sorted(self.video_keys):
-            problems.append(f"cameras {', '.join(vids) or '-'} (this pipeline: {', '.join(self.video_keys) or '-'})")
+            problems.append(
+                f"cameras {', '.join(vids) or '-'} (this pipeline: {', '.join(self.video_keys) or '-'})"
+            )
         if problems:
-            raise DeviceError(f"recorder: {self.root} is a dataset with " + "; ".join(problems)
-                              + ": record into another root")
+            raise DeviceError(
+                f"recorder: {self.root} is a dataset with "
+                + "; ".join(problems)
+                + ": record into another root"
+            )
 
     def _writer_cfg(self) -> dict[str, Any]:
-        return {"root": str(self.root), "fps": self.fps, "robot_type": self.s.robot_type or self.desc.name,
-                "video": self.video_opts, "nice": self.s.nice, "sched": self.s.writer_priority,
-                "min_frames": self.s.min_frames, "lock": str(self.root / ".xrtk.lock")}
+        return {
+            "root": str(self.root),
+            "fps": self.fps,
+            "robot_type": self.s.robot_type or self.desc.name,
+            "video": self.video_opts,
+            "nice": self.s.nice,
+            "sched": self.s.writer_priority,
+            "min_frames": self.s.min_frames,
+            "lock": str(self.root / ".xrtk.lock"),
+        }
 
     def _features(self) -> dict[str, dict[str, Any]]:
         assert self._shapes is not None
         f = dict(self.row_features)
         for key, (h, w) in zip(self.video_keys, self._shapes):
-            f[key] = feat.video_feature(h, w, self.fps, self.codec,
-                                        {"crf": self.video_opts["crf"], "g": self.video_opts["gop"],
-                                         "preset": self.video_opts["preset"]})
+            f[key] = feat.video_feature(
+                h,
+                w,
+                self.fps,
+                self.codec,
+                {
+                    "crf": self.video_opts["crf"],
+                    "g": self.video_opts["gop"],
+                    "preset": self.video_opts["preset"],
+                },
+            )
         f.update({k: dict(v) for k, v in feat.DEFAULT_FEATURES.items()})
         return f
 
@@ -342,13 +415,23 @@ class LeRobotRecorder(Recorder):
         features = self._features()
         self._layout = RowLayout(features)
         spec = self._client.create_ring(self.s.queue_frames, self._layout.nf, self._layout.ni, self._shapes)
-        meta = {"xrtk_version": _version(), "robot": self.desc.name, "joint_names": list(self.desc.joint_names),
-                "pipeline_file": getattr(self.ctx, "pipeline_file", ""), "control_rate_hz": self.ctx.rate_hz,
-                "frame_mapping": {"rotation": self.ctx.mapping.rotation.tolist(),
-                                  "translation": self.ctx.mapping.translation.tolist()},
-                "cameras": list(self.cameras), "xr_pose_convention": "x, y, z, qx, qy, qz, qw; OpenXR headset frame",
-                "action": "joint position targets sent to the robot (after the safety layer)"}
-        self._client.send(("configure", {"features": features, "cameras": self.video_keys, "xrtk_meta": meta}, spec))
+        meta = {
+            "xrtk_version": _version(),
+            "robot": self.desc.name,
+            "joint_names": list(self.desc.joint_names),
+            "pipeline_file": getattr(self.ctx, "pipeline_file", ""),
+            "control_rate_hz": self.ctx.rate_hz,
+            "frame_mapping": {
+                "rotation": self.ctx.mapping.rotation.tolist(),
+                "translation": self.ctx.mapping.translation.tolist(),
+            },
+            "cameras": list(self.cameras),
+            "xr_pose_convention": "x, y, z, qx, qy, qz, qw; OpenXR headset frame",
+            "action": "joint position targets sent to the robot (after the safety layer)",
+        }
+        self._client.send(
+            ("configure", {"features": features, "cameras": self.video_keys, "xrtk_meta": meta}, spec)
+        )
         self._configured = True
 
     def close(self) -> None:
@@ -365,9 +448,14 @@ class LeRobotRecorder(Recorder):
         if self._tty:
             sys.stderr.write("\n")
         if self.s.progress:
-            log.info("recorder: %d episodes (%d frames) saved to %s, %d discarded, %d frames dropped",
-                     self.totals["episodes_saved"], self.totals["frames_saved"], self.root,
-                     self.totals["episodes_discarded"], self.totals["dropped_frames"])
+            log.info(
+                "recorder: %d episodes (%d frames) saved to %s, %d discarded, %d frames dropped",
+                self.totals["episodes_saved"],
+                self.totals["frames_saved"],
+                self.root,
+                self.totals["episodes_discarded"],
+                self.totals["dropped_frames"],
+            )
 
     def _wait_packer(self) -> None:
         """Join the packer while it (or the writer it waits for) makes progress; at most STALL_S without."""
@@ -381,7 +469,9 @@ class LeRobotRecorder(Recorder):
             if mark != last:
                 last, since = mark, time.monotonic()
             elif time.monotonic() - since > STALL_S:
-                log.error("recorder: the writer made no progress for %.0f s at shutdown; stopping it", STALL_S)
+                log.error(
+                    "recorder: the writer made no progress for %.0f s at shutdown; stopping it", STALL_S
+                )
                 return
 
     def _finish_writer(self) -> None:
@@ -443,6 +533,15 @@ class LeRobotRecorder(Recorder):
         """Frames ``add()`` queued that the packer has not yet handed to the writer process."""
         return self._frames_queued - self._frames_sent
 
+    @property
+    def writer_backlog(self) -> int:
+        """Ring slots handed to the writer process that it has not finished with (``queue_frames`` = full)."""
+        client = self._client
+        if client is None:
+            return 0
+        consumed = client.progress()[0]
+        return max(0, client.produced - consumed) if consumed >= 0 else 0
+
     def _begin_locked(self, task: str) -> None:
         """Request an episode: it begins at the first tick every camera has delivered by (caller holds the lock)."""
         self._task = task
@@ -459,8 +558,9 @@ class LeRobotRecorder(Recorder):
         self._recording = False
         self._t0 = None
 
-    def _episode_failed(self, why: str, gen: int | None, queue_end: bool = False,
-                        exc: BaseException | None = None) -> None:
+    def _episode_failed(
+        self, why: str, gen: int | None, queue_end: bool = False, exc: BaseException | None = None
+    ) -> None:
         """A failure ended episode ``gen`` (None: whichever is in progress): log it, end the loop's side, and
         with ``auto_start`` request the next one; MAX_FAILURES in a row stop recording."""
         with self._lock:
@@ -500,8 +600,12 @@ class LeRobotRecorder(Recorder):
                 if self._recording:
                     self._add_locked(sample)
         except Exception as exc:  # noqa: BLE001 - the control loop must never stop for the recorder
-            self._episode_failed(f"add() failed: {type(exc).__name__}: {exc}: the episode ends here (saved as "
-                                 "interrupted)", None, queue_end=True, exc=exc)
+            self._episode_failed(
+                f"add() failed: {type(exc).__name__}: {exc}: the episode ends here (saved as interrupted)",
+                None,
+                queue_end=True,
+                exc=exc,
+            )
 
     def _add_locked(self, sample: RecordSample) -> None:
         if self._t0 is None and not self._begin(sample):
@@ -518,8 +622,17 @@ class LeRobotRecorder(Recorder):
             self._queue_drops += n
         else:
             cmd = sample.command
-            self._q.put(("frame", self._gen, k, n, sample, cmd.position.copy(),
-                         None if cmd.base_velocity is None else np.array(cmd.base_velocity, dtype=float)))
+            self._q.put(
+                (
+                    "frame",
+                    self._gen,
+                    k,
+                    n,
+                    sample,
+                    cmd.position.copy(),
+                    None if cmd.base_velocity is None else np.array(cmd.base_velocity, dtype=float),
+                )
+            )
             self._frames_queued += 1
         if self._max_frames and self._k >= self._max_frames:
             self._stop_locked("end")
@@ -534,8 +647,10 @@ class LeRobotRecorder(Recorder):
                 self._wait_ns = sample.stamp_ns
             elif sample.stamp_ns - self._wait_ns > self.s.camera_timeout_s * 1e9:
                 self._recording = False
-                self.start_error = (f"no episode started: camera {', '.join(waiting)} delivered no picture within "
-                                    f"{self.s.camera_timeout_s:g} s")
+                self.start_error = (
+                    f"no episode started: camera {', '.join(waiting)} delivered no picture within "
+                    f"{self.s.camera_timeout_s:g} s"
+                )
                 log.error("recorder: %s", self.start_error)
             return False
         self._gen += 1
@@ -623,13 +738,15 @@ class LeRobotRecorder(Recorder):
         assert self._client is not None
         if item[0] == "end":
             _, _, frames, interrupted = item
-            self._client.send(("end", {**pk.counters, "frames": frames, "interrupted": interrupted},
-                               self.s.min_frames))
+            self._client.send(
+                ("end", {**pk.counters, "frames": frames, "interrupted": interrupted}, self.s.min_frames)
+            )
         else:
             self._client.send(("discard",))
 
-    def _on_frame(self, gen: int, k: int, n: int, sample: RecordSample, cmd_pos: np.ndarray,
-                  cmd_base: np.ndarray | None) -> None:
+    def _on_frame(
+        self, gen: int, k: int, n: int, sample: RecordSample, cmd_pos: np.ndarray, cmd_base: np.ndarray | None
+    ) -> None:
         try:
             pk = self._pk
             if pk.skip or gen != pk.gen or self.failed:
@@ -641,8 +758,9 @@ class LeRobotRecorder(Recorder):
         finally:
             self._frames_sent += 1
 
-    def _values(self, sample: RecordSample, cmd_pos: np.ndarray, cmd_base: np.ndarray | None,
-                n: int) -> dict[str, np.ndarray]:
+    def _values(
+        self, sample: RecordSample, cmd_pos: np.ndarray, cmd_base: np.ndarray | None, n: int
+    ) -> dict[str, np.ndarray]:
         """The row of one sample (robot and XR features); counts tracking loss and XR data that cannot be stored."""
         st = sample.state
         if self.base:
@@ -660,15 +778,22 @@ class LeRobotRecorder(Recorder):
         status, age_us = values["xr.status"], values["xr.time"][1]
         if age_us < 0 or age_us > self.s.tracking_timeout_s * 1e6:
             c["tracking_lost_frames"] += n
-        elif status[6] == INPUT_HANDS and not (status[3] and status[4] and values["xr.left_hand.state"][0] > 0.5
-                                               and values["xr.right_hand.state"][0] > 0.5):
+        elif status[6] == INPUT_HANDS and not (
+            status[3]
+            and status[4]
+            and values["xr.left_hand.state"][0] > 0.5
+            and values["xr.right_hand.state"][0] > 0.5
+        ):
             c["hand_tracking_lost_frames"] += n
         if problems:
             c["invalid_xr_frames"] += n
             if "invalid_xr" not in self._logged:
                 self._logged.add("invalid_xr")
-                log.warning("recorder: XR data that cannot be stored (%s): stored as absent, counted in "
-                            "xrtk/invalid_xr_frames (logged once)", "; ".join(problems[:3]))
+                log.warning(
+                    "recorder: XR data that cannot be stored (%s): stored as absent, counted in "
+                    "xrtk/invalid_xr_frames (logged once)",
+                    "; ".join(problems[:3]),
+                )
         return values
 
     def _ship(self, k: int, n: int, values: dict[str, np.ndarray], images: dict[str, Any]) -> None:
@@ -710,12 +835,18 @@ class LeRobotRecorder(Recorder):
         if not pk.skip and self._client is not None:
             pk.skip = True
             try:
-                self._client.send(("end", {**pk.counters, "frames": 0, "interrupted": True}, self.s.min_frames))
+                self._client.send(
+                    ("end", {**pk.counters, "frames": 0, "interrupted": True}, self.s.min_frames)
+                )
             except WriterGone as gone:
                 self._writer_gone(str(gone))
                 return
-        self._episode_failed(f"packing failed: {type(exc).__name__}: {exc}: the episode ends here (saved as "
-                             "interrupted; earlier episodes are not touched)", pk.gen, exc=exc)
+        self._episode_failed(
+            f"packing failed: {type(exc).__name__}: {exc}: the episode ends here (saved as "
+            "interrupted; earlier episodes are not touched)",
+            pk.gen,
+            exc=exc,
+        )
 
     def _writer_gone(self, how: str) -> None:
         """The writer process died: its episode is lost (earlier ones are committed); start a new writer."""
@@ -729,8 +860,11 @@ class LeRobotRecorder(Recorder):
             log.error("recorder: the writer process died at shutdown (%s)", how)
             return
         self._pk.skip = True
-        self._episode_failed(f"the writer process died: {how}: the episode it was writing is lost (earlier "
-                             "episodes are not touched); starting a new writer process", self._pk.gen)
+        self._episode_failed(
+            f"the writer process died: {how}: the episode it was writing is lost (earlier "
+            "episodes are not touched); starting a new writer process",
+            self._pk.gen,
+        )
         if not self.failed:
             self._restart_writer()
 
@@ -784,7 +918,9 @@ class LeRobotRecorder(Recorder):
             self.totals["episodes_discarded"] += 1
             if self.s.progress:
                 self._line_end()
-                log.info("recorder: episode %s discarded (%s)", msg[1].get("episode_index"), msg[1].get("reason"))
+                log.info(
+                    "recorder: episode %s discarded (%s)", msg[1].get("episode_index"), msg[1].get("reason")
+                )
         elif kind == "interrupted":
             self._writer_interrupted(msg[1], msg[2])
         elif kind == "error":
@@ -804,9 +940,14 @@ class LeRobotRecorder(Recorder):
             self._failures = 0
         if self.s.progress:
             self._line_end()
-            log.info("recorder: saved episode %d (%d frames, %.1f s, %d dropped)%s", r["episode_index"], r["length"],
-                     r["length"] / self.fps, r.get("counters", {}).get("dropped_frames", 0),
-                     " (interrupted)" if r.get("interrupted") else "")
+            log.info(
+                "recorder: saved episode %d (%d frames, %.1f s, %d dropped)%s",
+                r["episode_index"],
+                r["length"],
+                r["length"] / self.fps,
+                r.get("counters", {}).get("dropped_frames", 0),
+                " (interrupted)" if r.get("interrupted") else "",
+            )
 
     def _writer_interrupted(self, r: dict[str, Any], why: str) -> None:
         """The writer process hit an exception in an episode: it saved what it had (or could not)."""
@@ -819,8 +960,11 @@ class LeRobotRecorder(Recorder):
         gen = r.get("gen", self._pk.gen)
         if gen == self._pk.gen:
             self._pk.skip = True
-        self._episode_failed(f"the writer process failed: {why}: episode {r.get('episode_index', '?')} {what}; "
-                             "earlier episodes are not touched", gen)
+        self._episode_failed(
+            f"the writer process failed: {why}: episode {r.get('episode_index', '?')} {what}; "
+            "earlier episodes are not touched",
+            gen,
+        )
 
     def _line_end(self) -> None:
         if self._tty and self._last_progress:
@@ -835,9 +979,11 @@ class LeRobotRecorder(Recorder):
             return
         self._last_progress = now
         frames, c = pk.frames, pk.counters
-        sys.stderr.write(f"\r[rec] episode {self._episode_index}  {frames} frames  {frames / self.fps:6.1f} s  "
-                         f"dropped {c['dropped_frames'] + self._queue_drops}  tracking lost "
-                         f"{c['tracking_lost_frames']}  saved {self.totals['episodes_saved']}  task: {self._task[:40]}   ")
+        sys.stderr.write(
+            f"\r[rec] episode {self._episode_index}  {frames} frames  {frames / self.fps:6.1f} s  "
+            f"dropped {c['dropped_frames'] + self._queue_drops}  tracking lost "
+            f"{c['tracking_lost_frames']}  saved {self.totals['episodes_saved']}  task: {self._task[:40]}   "
+        )
         sys.stderr.flush()
 
     def _keyboard_loop(self) -> None:
@@ -909,5 +1055,11 @@ def _version() -> str:
 
 @hookimpl
 def xrtk_recorders() -> list[Plugin]:
-    return [Plugin("lerobot", LeRobotRecorder, LeRobotRecorderSettings,
-                   "LeRobotDataset v3.0 (parquet + one MP4 per camera) with the raw XR stream; encodes in a separate process")]
+    return [
+        Plugin(
+            "lerobot",
+            LeRobotRecorder,
+            LeRobotRecorderSettings,
+            "LeRobotDataset v3.0 (parquet + one MP4 per camera) with the raw XR stream; encodes in a separate process",
+        )
+    ]

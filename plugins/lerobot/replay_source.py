@@ -60,11 +60,15 @@ class DatasetReplaySource(XRSource):
         except (OSError, ValueError, KeyError) as exc:
             raise DeviceError(f"lerobot-replay: cannot read {self.s.root}: {exc}") from None
         if self.s.episode >= len(ds.episodes):
-            raise DeviceError(f"lerobot-replay: {self.s.root} has {len(ds.episodes)} episodes; no episode {self.s.episode}")
+            raise DeviceError(
+                f"lerobot-replay: {self.s.root} has {len(ds.episodes)} episodes; no episode {self.s.episode}"
+            )
         cols = [k for k in ds.features if k.startswith("xr.")]
         if "xr.status" not in cols:
-            raise DeviceError(f"lerobot-replay: {self.s.root} holds no XR stream (xr.* features); record it with "
-                              "the lerobot recorder")
+            raise DeviceError(
+                f"lerobot-replay: {self.s.root} holds no XR stream (xr.* features); record it with "
+                "the lerobot recorder"
+            )
         ep = ds.episodes[self.s.episode]
         data = ds.read_episode(ep, columns=cols + ["episode_index"])
         self.rows = {k: data[k] for k in cols}
@@ -84,8 +88,12 @@ class DatasetReplaySource(XRSource):
 
     @property
     def finished(self) -> bool:
-        return (self.connected and not self.s.loop and self._t0 > 0
-                and time.monotonic_ns() - self._t0 >= self.duration_s * 1e9)
+        return (
+            self.connected
+            and not self.s.loop
+            and self._t0 > 0
+            and time.monotonic_ns() - self._t0 >= self.duration_s * 1e9
+        )
 
     def latest(self) -> XRFrame | None:
         from xrtk.plugins.lerobot.features import unpack_xr
@@ -109,8 +117,9 @@ class DatasetReplaySource(XRSource):
     def _held_first_frame(self) -> XRFrame | None:
         from xrtk.plugins.lerobot.features import unpack_xr
 
-        frame = unpack_xr({key: v[0] for key, v in self.rows.items()}, recv_ns=time.monotonic_ns(),
-                          source="lerobot-replay")
+        frame = unpack_xr(
+            {key: v[0] for key, v in self.rows.items()}, recv_ns=time.monotonic_ns(), source="lerobot-replay"
+        )
         self._frame = frame
         return frame
 
@@ -120,5 +129,11 @@ class DatasetReplaySource(XRSource):
 
 @hookimpl
 def xrtk_xr_sources() -> list[Plugin]:
-    return [Plugin("lerobot-replay", DatasetReplaySource, DatasetReplaySettings,
-                   "plays back the XR stream recorded in a LeRobot dataset episode (for xrtk retarget)")]
+    return [
+        Plugin(
+            "lerobot-replay",
+            DatasetReplaySource,
+            DatasetReplaySettings,
+            "plays back the XR stream recorded in a LeRobot dataset episode (for xrtk retarget)",
+        )
+    ]

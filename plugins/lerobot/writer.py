@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from xrtk.plugins.lerobot import layout
 from xrtk.plugins.lerobot.features import DEFAULT_FEATURES
 
@@ -52,9 +53,9 @@ class RowLayout:
             if v is None:
                 continue
             if dtype == "int64":
-                rowi[off:off + size] = v
+                rowi[off : off + size] = v
             else:
-                rowf[off:off + size] = v
+                rowf[off : off + size] = v
 
 
 class Ring:
@@ -65,7 +66,13 @@ class Ring:
     """
 
     def __init__(self, path: str, nslots: int, nf: int, ni: int, shapes: list[tuple[int, int]], create: bool):
-        self.path, self.nslots, self.nf, self.ni, self.shapes = path, nslots, nf, ni, [tuple(s) for s in shapes]
+        self.path, self.nslots, self.nf, self.ni, self.shapes = (
+            path,
+            nslots,
+            nf,
+            ni,
+            [tuple(s) for s in shapes],
+        )
         self.img_sizes = [h * w * 3 for h, w in self.shapes]
         self.row_bytes = 8 * (nf + ni)
         self.slot_bytes = ((self.row_bytes + sum(self.img_sizes) + 63) // 64) * 64
@@ -90,16 +97,16 @@ class Ring:
 
     def rowf(self, slot: int) -> np.ndarray:
         b = self._base(slot)
-        return self.buf[b:b + 8 * self.nf].view(np.float64)
+        return self.buf[b : b + 8 * self.nf].view(np.float64)
 
     def rowi(self, slot: int) -> np.ndarray:
         b = self._base(slot) + 8 * self.nf
-        return self.buf[b:b + 8 * self.ni].view(np.int64)
+        return self.buf[b : b + 8 * self.ni].view(np.int64)
 
     def image(self, slot: int, cam: int) -> np.ndarray:
         b = self._base(slot) + self.row_bytes + sum(self.img_sizes[:cam])
         h, w = self.shapes[cam]
-        return self.buf[b:b + self.img_sizes[cam]].reshape(h, w, 3)
+        return self.buf[b : b + self.img_sizes[cam]].reshape(h, w, 3)
 
     def close(self) -> None:
         self.buf = self.consumed = None  # type: ignore[assignment]
@@ -112,7 +119,9 @@ class Ring:
 class VideoEncoder:
     """One MP4 stream: RGB frames in, pts = frame index, time base 1/fps."""
 
-    def __init__(self, path: Path, height: int, width: int, fps: int, codec: str, crf: int, gop: int, preset: str):
+    def __init__(
+        self, path: Path, height: int, width: int, fps: int, codec: str, crf: int, gop: int, preset: str
+    ):
         import av
 
         self.path = path
@@ -167,14 +176,18 @@ class VideoEncoder:
 
 
 class EpisodeInProgress:
-    def __init__(self, index: int, task: str, from_index: int, started_unix: float, cameras: int, gen: int = 0):
+    def __init__(
+        self, index: int, task: str, from_index: int, started_unix: float, cameras: int, gen: int = 0
+    ):
         self.index, self.task, self.from_index, self.started_unix = index, task, from_index, started_unix
         self.gen = gen  # the recorder's number for this episode (echoed in replies)
         self.rows_f: list[np.ndarray] = []
         self.rows_i: list[np.ndarray] = []
         self.encoders: dict[str, VideoEncoder] = {}
         self.last_images: list[np.ndarray | None] = [None] * cameras
-        self.pending: list[int] = [0] * cameras  # frames waiting for the camera's first picture of the episode
+        self.pending: list[int] = [
+            0
+        ] * cameras  # frames waiting for the camera's first picture of the episode
         self.hist: dict[str, np.ndarray] = {}
         self.hist_frames: dict[str, int] = {}
         self.gap_frames = 0
@@ -218,13 +231,16 @@ class DatasetWriter:
             path = layout.video_path(self.root, key, index)
             path.parent.mkdir(parents=True, exist_ok=True)
             v = self.cfg["video"]
-            ep.encoders[key] = VideoEncoder(layout.tmp_path(path), h, w, self.fps, v["codec"], v["crf"], v["gop"],
-                                            v["preset"])
+            ep.encoders[key] = VideoEncoder(
+                layout.tmp_path(path), h, w, self.fps, v["codec"], v["crf"], v["gop"], v["preset"]
+            )
             ep.hist[key] = np.zeros((3, 256), dtype=np.int64)
             ep.hist_frames[key] = 0
         return index
 
-    def frame(self, k: int, n: int, rowf: np.ndarray, rowi: np.ndarray, images: list[np.ndarray | None]) -> None:
+    def frame(
+        self, k: int, n: int, rowf: np.ndarray, rowi: np.ndarray, images: list[np.ndarray | None]
+    ) -> None:
         """Frames ``k .. k+n-1`` of the episode all hold this sample; a gap before ``k`` repeats the last frame
         (or, before the episode's first frame, this one)."""
         ep = self.ep
@@ -293,8 +309,13 @@ class DatasetWriter:
                 self._append(ep.rows_f[-1], ep.rows_i[-1], [None] * len(self.cameras))
         n = ep.length
         blind = [key for c, key in enumerate(self.cameras) if ep.last_images[c] is None]
-        reason = (f"only {n} frames (min_frames {min_frames})" if n < max(1, min_frames)
-                  else f"no picture of {', '.join(blind)} reached the writer" if blind else "")
+        reason = (
+            f"only {n} frames (min_frames {min_frames})"
+            if n < max(1, min_frames)
+            else f"no picture of {', '.join(blind)} reached the writer"
+            if blind
+            else ""
+        )
         if reason:
             self.discard()
             return {"saved": False, "reason": reason, "episode_index": ep.index, "gen": ep.gen}
@@ -323,7 +344,9 @@ class DatasetWriter:
         cols: dict[str, Any] = {}
         stats: dict[str, dict[str, list]] = {}
         for key, dtype, size, off in self.layout.items:
-            a = (I if dtype == "int64" else F)[:, off:off + size].astype(np.int64 if dtype == "int64" else np.float32)
+            a = (I if dtype == "int64" else F)[:, off : off + size].astype(
+                np.int64 if dtype == "int64" else np.float32
+            )
             typ = pa.int64() if dtype == "int64" else pa.float32()
             cols[key] = pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1), type=typ), size)
             stats[key] = layout.array_stats(a)
@@ -344,32 +367,58 @@ class DatasetWriter:
         layout.write_table_atomic(root / layout.TASKS_FILE, layout.tasks_table(self.tasks))
         chunk, file = layout.location(ep.index)
         row: dict[str, Any] = {
-            "episode_index": ep.index, "tasks": [ep.task], "length": n,
-            "data/chunk_index": chunk, "data/file_index": file,
-            "dataset_from_index": ep.from_index, "dataset_to_index": ep.from_index + n,
+            "episode_index": ep.index,
+            "tasks": [ep.task],
+            "length": n,
+            "data/chunk_index": chunk,
+            "data/file_index": file,
+            "dataset_from_index": ep.from_index,
+            "dataset_to_index": ep.from_index + n,
         }
         for key in self.cameras:
-            row.update({f"videos/{key}/chunk_index": chunk, f"videos/{key}/file_index": file,
-                        f"videos/{key}/from_timestamp": 0.0, f"videos/{key}/to_timestamp": n / fps})
+            row.update(
+                {
+                    f"videos/{key}/chunk_index": chunk,
+                    f"videos/{key}/file_index": file,
+                    f"videos/{key}/from_timestamp": 0.0,
+                    f"videos/{key}/to_timestamp": n / fps,
+                }
+            )
         row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
         row.update(layout.flatten_stats(stats))
-        counts = {**{c: int(counters.get(c, 0)) for c in layout.COUNTERS},
-                  "dropped_frames": ep.gap_frames + ep.image_drops}
+        counts = {
+            **{c: int(counters.get(c, 0)) for c in layout.COUNTERS},
+            "dropped_frames": ep.gap_frames + ep.image_drops,
+        }
         row.update({f"xrtk/{c}": v for c, v in counts.items()})
-        row.update({"xrtk/interrupted": bool(counters.get("interrupted", False)),
-                    "xrtk/start_time_unix": float(ep.started_unix)})
+        row.update(
+            {
+                "xrtk/interrupted": bool(counters.get("interrupted", False)),
+                "xrtk/start_time_unix": float(ep.started_unix),
+            }
+        )
         episodes = self.episodes + [row]
         info = layout.make_info(self.features, fps, self.cfg.get("robot_type", ""), episodes, self.tasks)
         if not (root / layout.XRTK_FILE).exists() and self.cfg.get("xrtk_meta"):
             layout.write_json_atomic(root / layout.XRTK_FILE, self.cfg["xrtk_meta"])
         layout.write_json_atomic(root / layout.INFO_FILE, info)
-        layout.write_table_atomic(root / layout.EPISODES_FILE, layout.episodes_table(episodes))  # commit point
+        layout.write_table_atomic(
+            root / layout.EPISODES_FILE, layout.episodes_table(episodes)
+        )  # commit point
         self.episodes = episodes
         self.ep = None
-        layout.write_json_atomic(root / layout.STATS_FILE,
-                                 layout.aggregate_stats([layout.unflatten_stats(e) for e in episodes]))
-        return {"saved": True, "episode_index": ep.index, "length": n, "task": ep.task, "gen": ep.gen,
-                "interrupted": row["xrtk/interrupted"], "counters": counts}
+        layout.write_json_atomic(
+            root / layout.STATS_FILE, layout.aggregate_stats([layout.unflatten_stats(e) for e in episodes])
+        )
+        return {
+            "saved": True,
+            "episode_index": ep.index,
+            "length": n,
+            "task": ep.task,
+            "gen": ep.gen,
+            "interrupted": row["xrtk/interrupted"],
+            "counters": counts,
+        }
 
 
 def _describe(exc: BaseException) -> str:
@@ -425,7 +474,9 @@ class WriterServer:
             self._discard_quietly()
             self._reply(("error", _describe(exc), traceback.format_exc(limit=3)))
         except Exception as exc:  # noqa: BLE001 - ends this episode only
-            self._reply(("interrupted", self._commit_interrupted(), _describe(exc), traceback.format_exc(limit=3)))
+            self._reply(
+                ("interrupted", self._commit_interrupted(), _describe(exc), traceback.format_exc(limit=3))
+            )
         return True
 
     def _reply(self, msg: tuple) -> None:
@@ -456,7 +507,12 @@ class WriterServer:
         try:
             return w.end({**self.counters, "frames": 0, "interrupted": True}, self.cfg.get("min_frames", 1))
         except Exception as exc:  # noqa: BLE001 - end() discarded it
-            return {"saved": False, "reason": f"cannot be saved: {_describe(exc)}", "episode_index": index, "gen": gen}
+            return {
+                "saved": False,
+                "reason": f"cannot be saved: {_describe(exc)}",
+                "episode_index": index,
+                "gen": gen,
+            }
 
     def _discard_quietly(self) -> None:
         try:
@@ -489,7 +545,9 @@ class WriterServer:
             self.counters = {}
             index = w.start(msg[1], msg[2] if len(msg) > 2 else 0)
             self._reply(("started", index, w.ep.gen if w.ep else 0))
-        elif kind == "end" and w.ep is not None:  # None: the episode already ended (interrupted, or a failed write)
+        elif (
+            kind == "end" and w.ep is not None
+        ):  # None: the episode already ended (interrupted, or a failed write)
             self.counters = msg[1]
             result = w.end(self.counters, msg[2])
             self._reply(("saved" if result.get("saved") else "discarded", result))
