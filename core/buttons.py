@@ -38,9 +38,7 @@ class Button:
         if isinstance(value, str) and value in SPELLINGS:
             side, name = value.split(".")
             return cls(side, name)
-        raise ValueError(
-            f"{value!r} is not a button; choose one of: {', '.join(SPELLINGS)} (or null for none)"
-        )
+        raise ValueError(f"{value!r} is not a button; choose one of: {', '.join(SPELLINGS)}{_hint(value)}")
 
     def __str__(self) -> str:
         return f"{self.side}.{self.name}"
@@ -53,6 +51,16 @@ class Button:
         return bool(c is not None and getattr(c, self.name))
 
 
+def _hint(value: Any) -> str:
+    """What to write instead of an old spelling: null for "none" / "", ``left.primary`` for ``left_primary``."""
+    if value is False or (isinstance(value, str) and value.strip().lower() in ("", "none", "off", "null")):
+        return "; write null for no button"
+    dotted = value.replace("_", ".", 1) if isinstance(value, str) else ""
+    if dotted in SPELLINGS:
+        return f"; write {dotted}"
+    return " (or null for none)"
+
+
 def pressed_buttons(frame: Any, buttons: frozenset[Button]) -> frozenset[Button]:
     """The subset of ``buttons`` held in ``frame``."""
     if frame is None or not buttons:
@@ -62,20 +70,32 @@ def pressed_buttons(frame: Any, buttons: frozenset[Button]) -> frozenset[Button]
 
 @dataclass(frozen=True, slots=True)
 class ButtonClaim:
-    """``owner`` (e.g. ``"safety.estop_button"``) uses ``button`` for ``purpose``."""
+    """``owner`` uses ``button`` for ``purpose``.
+
+    A consumer's ``claimed_buttons()`` names as ``owner`` the settings field that holds the button
+    (``"estop_button"``, ``"recenter"``); :func:`xrtk.pipeline.build_pipeline` prefixes its section's
+    dotted path (``"safety.estop_button"``, ``"control[1].recenter"``) before checking them.
+    """
 
     button: Button
     owner: str
     purpose: str = ""
 
 
-def check_claims(claims: list[ButtonClaim]) -> list[str]:
-    """One message per button claimed by two or more owners (empty when every button has one owner)."""
+def clashes(claims: list[ButtonClaim]) -> list[list[ButtonClaim]]:
+    """The claims of every button claimed by two or more owners, in the order the buttons were first claimed."""
     by_button: dict[Button, list[ButtonClaim]] = {}
     for c in claims:
         by_button.setdefault(c.button, []).append(c)
-    return [
-        f"button {b} is claimed by {' and '.join(c.owner for c in cs)}; give each its own button (or null)"
-        for b, cs in by_button.items()
-        if len(cs) > 1
-    ]
+    return [cs for cs in by_button.values() if len(cs) > 1]
+
+
+def clash_message(claims: list[ButtonClaim]) -> str:
+    """``button left.menu is claimed by A and B; ...`` for the claims of one button."""
+    owners = " and ".join(c.owner for c in claims)
+    return f"button {claims[0].button} is claimed by {owners}; give each its own button (or null)"
+
+
+def check_claims(claims: list[ButtonClaim]) -> list[str]:
+    """One message per button claimed by two or more owners (empty when every button has one owner)."""
+    return [clash_message(cs) for cs in clashes(claims)]

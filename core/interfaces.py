@@ -3,6 +3,19 @@
 Every concrete class is constructed as ``cls(settings, ctx)``: ``settings`` is an instance of the
 plugin's settings dataclass (already validated), ``ctx`` the :class:`BuildContext`. Construction
 must not touch hardware; ``connect()`` does. The loop calls plain methods at control rate.
+
+Lifetime of what a tick hands out (one tick: XR gate -> robot read -> modes -> safety -> write ->
+recorder):
+
+* the **frame** (:class:`XRFrame`) is the source's object: ``latest()`` returns the same one to
+  every tick until a newer message arrives, and its arrays are read-only (sources freeze them).
+  Nobody writes into it, so it may be kept as it is; a control mode computes into its own arrays.
+* the **tick input** (:class:`xrtk.operator.TickInput`, with the button events) is immutable.
+* the **state** (:class:`RobotState`) is new on every ``RobotBackend.read()`` and the backend never
+  touches it again; modes read it and must not write into it; the recorder may keep it.
+* the **command** (:class:`RobotCommand`) is the loop's one reused object: modes write their
+  joints into it during ``update`` only, and it is cleared at the next tick. What the recorder gets
+  (:attr:`RecordSample.command`) is a read-only copy, its own to keep.
 """
 
 from __future__ import annotations
@@ -14,6 +27,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from xrtk.buttons import Button, ButtonClaim
 from xrtk.frames import FrameMapping
 from xrtk.types import RobotCommand, RobotDescription, RobotState, XRFrame
 
@@ -81,14 +96,14 @@ class XRSource(Device):
 
     @abc.abstractmethod
     def latest(self) -> XRFrame | None:
-        """The newest frame received so far (None before the first one). Never blocks."""
+        """The newest frame received so far (None before the first one). Never blocks.
 
-    def age_s(self) -> float:
-        """Seconds since the newest frame was received (inf before the first)."""
-        import time
-
-        f = self.latest()
-        return float("inf") if f is None else (time.monotonic_ns() - f.recv_ns) / 1e9
+        The frame's ``recv_ns`` is ``time.monotonic_ns()`` when the message arrived (the loop's
+        operator gate computes the frame's age from it on the same clock). The same object is
+        returned until a newer frame arrives; it is never modified after it was first returned and
+        its arrays are read-only. Return None (or the last frame, which then ages) when the headset
+        is gone: the gate holds the robot either way.
+        """
 
     def release_headset(self) -> str | None:
         """Let go of the headset that drives this session (so the next one to identify may drive).
@@ -110,7 +125,8 @@ class RobotBackend(Device):
 
     @abc.abstractmethod
     def read(self) -> RobotState:
-        """The latest measured state."""
+        """The latest measured state: a new object each call, never modified afterwards (the loop
+        hands it to the control modes and the recorder, which may keep it)."""
 
     @abc.abstractmethod
     def write(self, command: RobotCommand) -> None:
@@ -130,7 +146,8 @@ class ControlMode(abc.ABC):
 
     ``owned_joints`` is declared before connect so a pipeline can refuse two modes that claim the
     same joint. ``update`` writes targets into ``command`` (only at its own joints; leaving NaN
-    means "keep the previous target"). It must be fast: it runs once per tick.
+    means "keep the previous target"). It must be fast: it runs once per tick. ``frame`` and
+    ``state`` are read-only (see the module docstring for how long each lives).
     """
 
     name: str = ""
@@ -148,12 +165,19 @@ class ControlMode(abc.ABC):
     def start(self, state: RobotState) -> None:
         """Called once after the robot connected, with its first measured state."""
 
+    def claimed_buttons(self) -> list[ButtonClaim]:
+        """The controller buttons this mode acts on, one claim per settings field naming one (owner:
+        the field's name); the pipeline refuses a button claimed twice."""
+        return []
+
     @abc.abstractmethod
     def update(self, frame: XRFrame | None, state: RobotState, command: RobotCommand, dt: float) -> None:
-        """One tick. ``frame`` is None when there is no fresh XR data (hold: write nothing)."""
+        """One tick. ``frame`` is None when the operator gate gives no usable XR data (stale, e-stop,
+        no headset yet): hold, write nothing."""
 
     def reset(self) -> None:
-        """Forget engagement (after a watchdog stop or e-stop): the next engage starts afresh."""
+        """Forget engagement (after a watchdog stop, an e-stop, a released headset): the next engage
+        starts afresh."""
 
     def report(self) -> dict[str, Any]:
         """What this mode has to say in the run summary (JSON-serialisable)."""
@@ -210,17 +234,33 @@ class VideoSink(Device):
 
 @dataclass(slots=True)
 class RecordSample:
-    """What the loop hands the recorder each tick (the recorder subsamples to its own fps)."""
+    """What the loop hands the recorder each tick from the operator's first frame on (the recorder
+    subsamples to its own fps). Everything in it may be kept past the tick:
+
+    ``state`` is the tick's measured state; ``command`` a read-only copy of what was sent to the
+    robot (after the safety layer; its arrays do not change afterwards); ``frame`` the newest XR
+    frame (also while the robot holds: stale or e-stopped; None when the source lost its headset);
+    ``images`` the newest frame of each video source; ``pressed`` / ``released`` the buttons that
+    went down / up this tick (the operator gate's edge events, also while e-stopped, never from a
+    stale frame).
+    """
 
     stamp_ns: int
     state: RobotState
     command: RobotCommand
     frame: XRFrame | None
     images: dict[str, VideoFrame]
+    pressed: frozenset[Button] = frozenset()
+    released: frozenset[Button] = frozenset()
 
 
 class Recorder(Device):
     """Writes demonstrations. ``add`` is called once per tick and must return quickly."""
+
+    def claimed_buttons(self) -> list[ButtonClaim]:
+        """The controller buttons of the episode controls, one claim per settings field naming one
+        (owner: the field's name); the pipeline refuses a button claimed twice."""
+        return []
 
     @abc.abstractmethod
     def start_episode(self, task: str | None = None) -> None: ...

@@ -2,14 +2,16 @@
 
 Tick k is due at ``t0 + k * period`` (absolute deadlines, so sleeping jitter never accumulates).
 A tick that finishes after the next deadline is an overrun; missed deadlines are skipped, not
-bunched. Per tick: read XR -> read robot -> each control mode -> safety -> write robot -> recorder.
-On Ctrl-C, SIGTERM, the duration running out or any error the robot holds its position and every
-device closes in reverse order of connection.
+bunched. Per tick: the operator gate turns the XR source's newest frame into one
+:class:`~xrtk.operator.TickInput` -> read robot -> each control mode (given the gate's frame, or
+None) -> safety (a latched e-stop makes the command a hold) -> write robot -> recorder (a read-only
+copy of the command and the gate's button events). On Ctrl-C, SIGTERM, the duration running out or
+any error the robot holds its position and every device closes in reverse order of connection.
 
 The first tick runs only once every source streams (:meth:`ControlLoop.await_sources`): each video
-source has delivered an image and the XR source a fresh frame, so a slow start of one device is
-never mistaken for lost tracking. Ticks before the XR source's first frame count as *waiting*
-(the robot holds), not as stale. SIGUSR1 releases the headset that drives the session.
+source has delivered an image and the XR source a frame the gate finds fresh, so a slow start of
+one device is never mistaken for lost tracking. Ticks before the XR source's first frame are
+*waiting* (the robot holds), not stale. SIGUSR1 releases the headset that drives the session.
 """
 
 from __future__ import annotations
@@ -22,21 +24,42 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
 from xrtk.errors import DeviceError
 from xrtk.interfaces import RecordSample
+from xrtk.operator import GateSettings, OperatorGate, TickInput
 from xrtk.pipeline import Pipeline
-from xrtk.safety import SafetyLayer
+from xrtk.safety import SafetyLayer, SafetySettings
 from xrtk.stats import LatencyHistogram
-from xrtk.types import RobotCommand
+from xrtk.types import RobotCommand, RobotState
 
 log = logging.getLogger("xrtk.loop")
+
+#: the gate's counters that the run summary shows in its ``safety`` section
+GATE_SAFETY_KEYS = ("watchdog_holds", "estops", "estop_ticks", "estopped")
+
+
+def gate_settings(s: SafetySettings) -> GateSettings:
+    """The operator gate's settings from the pipeline's ``safety:`` section (where users write them)."""
+    return GateSettings(s.enabled, s.max_xr_age_s, s.estop_button, s.rearm_button)
+
+
+def snapshot(command: RobotCommand) -> RobotCommand:
+    """A read-only copy of ``command`` (its arrays frozen) for a consumer that keeps it past the tick."""
+    position = command.position.copy()
+    position.setflags(write=False)
+    base = None
+    if command.base_velocity is not None:
+        base = np.array(command.base_velocity, dtype=float)
+        base.setflags(write=False)
+    return RobotCommand(command.joint_names, position, base, command.hold)
 
 
 class ControlLoop:
     """Runs a built :class:`Pipeline` at ``spec.rate_hz`` and produces a JSON-able summary.
 
     ``clock`` (monotonic ns) and ``sleep`` (seconds) are replaceable, for tests; XR frames'
-    ``recv_ns`` must come from the same clock.
+    ``recv_ns`` must come from the same clock (the gate ages frames with it).
     """
 
     def __init__(
@@ -52,23 +75,21 @@ class ControlLoop:
         self.rate_hz = pipeline.spec.rate_hz
         self.period_ns = round(1e9 / self.rate_hz)
         self.safety = SafetyLayer(pipeline.spec.safety, pipeline.robot.description, self.rate_hz)
+        self.gate = OperatorGate(gate_settings(pipeline.spec.safety), clock)
         self.stages: dict[str, LatencyHistogram] = {}
         self.tick_hist = LatencyHistogram()
         self.ticks = 0
         self.overruns = 0
         self.skipped = 0
-        self.stale_ticks = 0
-        self.waiting_ticks = 0  # ticks before the XR source's first frame (not stale: nobody was there yet)
-        self.xr_seen = False
         self.stop_reason = ""
         self._stop = threading.Event()
         self._release_requested = False
         self._connected: list[Any] = []
         self.on_tick = on_tick
         self.command = RobotCommand.empty(pipeline.robot.description.joint_names)
-        self.state = None
-        self.frame = None
-        self._was_stale = True
+        self.state: RobotState | None = None
+        self.tick_input: TickInput | None = None  # the last tick's gate output
+        self.frame = None  # the newest XR frame the last tick saw (also while holding)
         self.started_ns = 0
         self.elapsed_s = 0.0
 
@@ -95,8 +116,6 @@ class ControlLoop:
         for m in p.modes:
             m.start(self.state)
         p.video.start()
-        if p.recorder is not None and hasattr(p.recorder, "bind"):
-            p.recorder.bind(self)
 
     def close(self) -> None:
         p = self.p
@@ -123,33 +142,17 @@ class ControlLoop:
         p = self.p
         pc = time.perf_counter_ns
         t0 = pc()
-        frame = p.xr.latest()
-        age = (self._clock() - frame.recv_ns) / 1e9 if frame is not None else float("inf")
-        stale = self.safety.xr_stale(age, frame)  # watchdog or latched e-stop; the safety layer counts both
-        self.xr_seen = self.xr_seen or frame is not None
+        ti = self.gate.step(p.xr.latest())
         t1 = pc()
         self._hist("xr_read").add(t1 - t0)
         state = p.robot.read()
         t2 = pc()
         self._hist("robot_read").add(t2 - t1)
-        if stale:
-            if not self.xr_seen:
-                self.waiting_ticks += 1
-            else:
-                self.stale_ticks += int(self.safety.age_stale)
-            if not self._was_stale:
-                for m in p.modes:
-                    m.reset()
-            frame_for_modes = None
-        else:
-            frame_for_modes = frame
-        self._was_stale = stale
-        cmd = self.command
-        cmd.clear()
-        for m in p.modes:
-            ta = pc()
-            m.update(frame_for_modes, state, cmd, 1.0 / self.rate_hz)
-            self._hist(f"mode:{m.name}").add(pc() - ta)
+        if ti.reset:  # the frame just stopped being usable: motion resumes only on a fresh clutch
+            self._reset_modes()
+        cmd = self._run_modes(ti.frame, state)
+        if self.gate.estopped:  # latched (also while the tracking is stale): every target holds
+            cmd.hold = True
         t3 = pc()
         self.safety.apply(cmd, state)
         t4 = pc()
@@ -157,17 +160,38 @@ class ControlLoop:
         p.robot.write(cmd)
         t5 = pc()
         self._hist("robot_write").add(t5 - t4)
-        if p.recorder is not None and self.xr_seen:  # nothing to record before the operator is there
-            p.recorder.add(RecordSample(self._clock(), state, cmd, frame, p.video.latest()))
+        if (
+            p.recorder is not None and ti.reason != "waiting"
+        ):  # nothing to record before the operator is there
+            images = p.video.latest()
+            p.recorder.add(
+                RecordSample(self._clock(), state, snapshot(cmd), ti.newest, images, ti.pressed, ti.released)
+            )
             self._hist("recorder").add(pc() - t5)
-        self.state, self.frame = state, frame
+        self.state, self.frame, self.tick_input = state, ti.newest, ti
         self.tick_hist.add(pc() - t0)
         self.ticks += 1
+
+    def _run_modes(self, frame: Any, state: RobotState) -> RobotCommand:
+        """Every control mode writes its joints into the cleared shared command (each timed)."""
+        pc = time.perf_counter_ns
+        cmd = self.command
+        cmd.clear()
+        dt = 1.0 / self.rate_hz
+        for m in self.p.modes:
+            ta = pc()
+            m.update(frame, state, cmd, dt)
+            self._hist(f"mode:{m.name}").add(pc() - ta)
+        return cmd
+
+    def _reset_modes(self) -> None:
+        for m in self.p.modes:
+            m.reset()
 
     # -- starting ------------------------------------------------------------------------------
     def await_sources(self) -> None:
         """Wait (up to ``loop.start_timeout_s``) until every video source delivered an image and then
-        the XR source a fresh frame (no older than ``safety.max_xr_age_s``).
+        the XR source a frame the operator gate finds fresh (no older than ``safety.max_xr_age_s``).
 
         On timeout: video is reported and the loop starts; an XR source of a person (``live``, a
         headset) is reported and the loop starts with the robot holding until frames arrive; any
@@ -177,13 +201,11 @@ class ControlLoop:
         if p.spec.loop.start_timeout_s <= 0:
             return
         deadline = self._clock() + int(p.spec.loop.start_timeout_s * 1e9)
-        max_age_ns = p.spec.safety.max_xr_age_s * 1e9
-
-        def xr_fresh() -> bool:
-            f = p.xr.latest()
-            return f is not None and self._clock() - f.recv_ns <= max_age_ns
-
-        for what, ready in (("video", lambda: not self._video_waiting()), ("xr", xr_fresh)):
+        checks = (
+            ("video", lambda: not self._video_waiting()),
+            ("xr", lambda: self.gate.fresh(p.xr.latest())),
+        )
+        for what, ready in checks:
             while not ready():
                 if self._stop.is_set():
                     return
@@ -204,7 +226,7 @@ class ControlLoop:
                 ", ".join(self._video_waiting()),
                 timeout,
             )
-        elif getattr(p.xr, "live", True):
+        elif p.xr.live:
             log.warning(
                 "no fresh frame from the %s XR source within %s; starting anyway: the robot holds "
                 "until a headset streams (xrtk doctor shows the address to enter)",
@@ -228,9 +250,13 @@ class ControlLoop:
         if serial is None:
             log.info("SIGUSR1: no headset to release")
             return
-        for m in self.p.modes:  # the next operator engages afresh (no clutch carried over)
-            m.reset()
-        log.info("SIGUSR1: released headset %s; the next headset to identify drives", serial)
+        self._reset_modes()  # the next operator engages afresh (no clutch carried over)
+        self.gate.forget_buttons()  # ... and what they hold at first is no press
+        log.info(
+            "SIGUSR1: released headset %s; the next other headset to send tracking drives "
+            "(the released one after reconnecting)",
+            serial,
+        )
 
     # -- the loop ------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, install_signals: bool = True) -> dict[str, Any]:
@@ -298,6 +324,7 @@ class ControlLoop:
     def summary(self) -> dict[str, Any]:
         p = self.p
         elapsed = self.elapsed_s or 1e-9
+        gate = self.gate.report()
 
         def health(dev: Any) -> dict:
             try:
@@ -315,13 +342,13 @@ class ControlLoop:
             "achieved_hz": round(self.ticks / elapsed, 2),
             "overruns": self.overruns,
             "skipped_ticks": self.skipped,
-            "stale_xr_ticks": self.stale_ticks,
-            "waiting_xr_ticks": self.waiting_ticks,
-            "xr_frames_seen": self.xr_seen,
+            "stale_xr_ticks": gate["stale_ticks"],
+            "waiting_xr_ticks": gate["waiting_ticks"],
+            "xr_frames_seen": self.gate.seen_frame,
             "tick": self.tick_hist.summary_us(),
             "stages": {k: v.summary_us() for k, v in self.stages.items()},
             "control_modes": {m.name: m.report() for m in p.modes},
-            "safety": self.safety.report(),
+            "safety": {**self.safety.report(), **{k: gate[k] for k in GATE_SAFETY_KEYS}},
             "xr": health(p.xr),
             "robot": health(p.robot),
             "video": p.video.health() if p.video_sources else {},

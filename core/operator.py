@@ -14,9 +14,12 @@ usable frame even while the e-stop is latched (so a recording can still be stopp
 from a stale one (a link drop is not a button release). ``reset`` is True on the tick the frame
 stops being usable, so every mode drops its engagement and motion resumes only on a fresh clutch.
 
-Lifetime: a TickInput and the frame in it are valid for the tick that produced them; the frame's
-arrays are read-only (sources freeze them), so a consumer that keeps data past the tick keeps the
-frame object itself or copies what it needs.
+Age is ``clock() - frame.recv_ns`` on the monotonic clock (``time.monotonic_ns`` unless a test
+injects one): sources stamp ``recv_ns`` from that same clock when a message arrives.
+
+Lifetime: a TickInput is immutable and may be kept; the frame in it is the source's object, handed
+to every tick until a newer one arrives, with read-only arrays (sources freeze them): nobody writes
+into it, so a consumer that keeps data past the tick keeps the frame object itself.
 """
 
 from __future__ import annotations
@@ -67,7 +70,7 @@ class OperatorGate:
         self.s = settings
         self.clock = clock
         self.estopped = False
-        self._held: frozenset[Button] = frozenset()
+        self._held: frozenset[Button] | None = frozenset()  # None: the next usable frame sets it, no edges
         self._usable = False
         self._seen_frame = False
         self._lost = False
@@ -79,15 +82,34 @@ class OperatorGate:
             "waiting_ticks": 0,
         }
 
+    @property
+    def seen_frame(self) -> bool:
+        """Whether any frame has arrived (before that, ticks are *waiting*)."""
+        return self._seen_frame
+
+    def age_s(self, frame: XRFrame | None) -> float:
+        """Seconds since ``frame`` was received (inf for None)."""
+        return float("inf") if frame is None else (self.clock() - frame.recv_ns) / 1e9
+
+    def fresh(self, frame: XRFrame | None) -> bool:
+        """Whether ``frame`` is young enough for the modes (any frame when the safety layer is off)."""
+        return frame is not None and self._young(self.age_s(frame))
+
+    def _young(self, age_s: float) -> bool:
+        return not self.s.enabled or age_s <= self.s.max_xr_age_s
+
+    def forget_buttons(self) -> None:
+        """A new operator: the next usable frame's buttons are where they are, not presses or releases."""
+        self._held = None
+
     def step(self, frame: XRFrame | None) -> TickInput:
         """The tick input for ``frame`` (the source's newest frame, or None)."""
-        age = float("inf") if frame is None else (self.clock() - frame.recv_ns) / 1e9
+        age = self.age_s(frame)
         if frame is None and not self._seen_frame:
             self.counters["waiting_ticks"] += 1
             return self._finish(None, frame, age, "waiting", frozenset(), frozenset())
         self._seen_frame = True
-        fresh = frame is not None and (not self.s.enabled or age <= self.s.max_xr_age_s)
-        if not fresh:
+        if frame is None or not self._young(age):
             self.counters["stale_ticks"] += 1
             if not self._lost:
                 self._lost = True
@@ -95,7 +117,8 @@ class OperatorGate:
             return self._finish(None, frame, age, "stale", frozenset(), frozenset())
         self._lost = False
         held = pressed_buttons(frame, ALL_BUTTONS)
-        pressed, released = held - self._held, self._held - held
+        before = held if self._held is None else self._held
+        pressed, released = held - before, before - held
         self._held = held
         if self.s.enabled and self._update_estop(frame, held, pressed):
             self.counters["estop_ticks"] += 1

@@ -2,7 +2,8 @@
 
 :func:`load_pipeline` parses and validates the whole file against the registry and each plugin's
 settings model before anything is constructed; :func:`build_pipeline` constructs every piece
-(no device connects) and checks that no two control modes claim the same joint.
+(no device connects) and checks that no two control modes claim the same joint and no two consumers
+(the e-stop, control modes, the recorder) the same controller button.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from xrtk.buttons import ButtonClaim, clash_message, clashes
 from xrtk.errors import ConfigError, PluginError
 from xrtk.frames import XROBOTOOLKIT_ROTATION, FrameMapping
 from xrtk.hookspecs import Plugin
@@ -27,9 +29,9 @@ from xrtk.interfaces import (
 )
 from xrtk.registry import Registry, default_registry
 from xrtk.safety import SafetySettings
-from xrtk.settings import _Issues, build_settings
+from xrtk.settings import _Issues, build_settings, setting
 from xrtk.video import VideoHub
-from xrtk.yamlpos import LocatedData, Location, PathKey, apply_override, load_yaml
+from xrtk.yamlpos import LocatedData, Location, PathKey, apply_override, dotted, load_yaml
 
 DEFAULT_PIPELINE = "default"
 TOP_LEVEL_KEYS = (
@@ -52,14 +54,12 @@ TOP_LEVEL_KEYS = (
 class LoopSettings:
     """How the control loop starts (pipeline section ``loop:``)."""
 
-    start_timeout_s: float = field(
-        default=5.0,
-        metadata={
-            "doc": "wait this long for every video source's first image and a fresh XR frame before the first "
-            "tick; then a headset source starts anyway (the robot holds), a synthetic or replay source "
-            "is an error; 0 = do not wait",
-            "min": 0.0,
-        },
+    start_timeout_s: float = setting(
+        5.0,
+        "wait this long for every video source's first image and a fresh XR frame before the first "
+        "tick; then a headset source starts anyway (the robot holds), a synthetic or replay source "
+        "is an error; 0 = do not wait",
+        min=0.0,
     )
 
 
@@ -67,11 +67,11 @@ class LoopSettings:
 class FrameMappingSettings:
     """Headset-to-robot mapping: p_robot = rotation @ p_xr + translation (metres)."""
 
-    rotation: list[Any] = field(
-        default_factory=lambda: XROBOTOOLKIT_ROTATION.tolist(),
-        metadata={"doc": "3x3 rotation matrix, rows (XRoboToolkit's default)"},
+    rotation: list[Any] = setting(
+        doc="3x3 rotation matrix, rows (XRoboToolkit's default)",
+        factory=lambda: XROBOTOOLKIT_ROTATION.tolist(),
     )
-    translation: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata={"doc": "metres"})
+    translation: tuple[float, float, float] = setting((0.0, 0.0, 0.0), "metres")
 
     def __post_init__(self) -> None:
         self.mapping = FrameMapping(self.rotation, self.translation)  # type: ignore[arg-type]
@@ -210,15 +210,7 @@ def load_pipeline(
 ) -> PipelineSpec:
     """Parse and validate a pipeline (a path, a shipped name, or ``text``); raise ConfigError with every issue."""
     registry = registry or default_registry()
-    if text is None:
-        path = resolve_pipeline_path(str(source) if source else None)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{path}: cannot read: {exc}") from None
-        file = str(path)
-    else:
-        file = str(source or "<pipeline>")
+    text, file = _read(source, text)
     located = load_yaml(text, file)
     for ov in overrides or []:
         apply_override(located, ov)
@@ -228,6 +220,61 @@ def load_pipeline(
         raise ConfigError(
             f"{located.locate(())} (top level): a pipeline is a mapping with xr:, robot:, control:"
         )
+    rate = _top_level(data, issues)
+    fm, safety, loop = (
+        _settings_section(data, key, cls, issues)
+        for key, cls in (
+            ("frame_mapping", FrameMappingSettings),
+            ("safety", SafetySettings),
+            ("loop", LoopSettings),
+        )
+    )
+    xr, robot = (
+        _section(key, hook, data[key], (key,), located, issues, registry, key) if key in data else None
+        for key, hook in (("xr", "xr-source"), ("robot", "robot"))
+    )
+    control = _control_sections(data, located, issues, registry)
+    vsources, vsinks = _video_sections(data, located, issues, registry)
+    recorder = None
+    if data.get("recorder") is not None:
+        recorder = _section(
+            "recorder", "recorder", data["recorder"], ("recorder",), located, issues, registry, "recorder"
+        )
+    if issues.items:
+        raise ConfigError(issues.items)
+    assert xr is not None and robot is not None and fm is not None and safety is not None and loop is not None
+    return PipelineSpec(
+        file=file,
+        name=str(data.get("name", Path(file).stem)),
+        description=str(data.get("description", "")),
+        task=str(data.get("task", "")),
+        rate_hz=rate,
+        mapping=fm.mapping,
+        safety=safety,
+        xr=xr,
+        robot=robot,
+        control=control,
+        video_sources=vsources,
+        video_sinks=vsinks,
+        recorder=recorder,
+        located=located,
+        loop=loop,
+    )
+
+
+def _read(source: str | Path | None, text: str | None) -> tuple[str, str]:
+    """(text, file name) of a pipeline given as a path or shipped name, or as ``text``."""
+    if text is not None:
+        return text, str(source or "<pipeline>")
+    path = resolve_pipeline_path(str(source) if source else None)
+    try:
+        return path.read_text(encoding="utf-8"), str(path)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read: {exc}") from None
+
+
+def _top_level(data: dict, issues: _Issues) -> float:
+    """Check the top-level keys and scalars (``rate_hz``, ``name``, ...); missing sections; the rate."""
     for key in data:
         if key not in TOP_LEVEL_KEYS:
             issues.add((key,), f"unknown field {key!r}; choose one of: {', '.join(TOP_LEVEL_KEYS)}", key=True)
@@ -238,32 +285,20 @@ def load_pipeline(
     for key in ("name", "description", "task"):
         if key in data and not isinstance(data[key], str):
             issues.add((key,), f"expected a string, got {data[key]!r}")
-    fm = (
-        build_settings(FrameMappingSettings, data.get("frame_mapping"), ("frame_mapping",), issues)
-        if "frame_mapping" in data
-        else FrameMappingSettings()
-    )
-    safety = (
-        build_settings(SafetySettings, data.get("safety"), ("safety",), issues)
-        if "safety" in data
-        else SafetySettings()
-    )
-    loop = (
-        build_settings(LoopSettings, data.get("loop"), ("loop",), issues)
-        if "loop" in data
-        else LoopSettings()
-    )
-
-    xr = robot = None
     for key in ("xr", "robot"):
         if key not in data:
             issues.add(
                 (key,), f"field required: the {'XR source' if key == 'xr' else 'robot backend'} section"
             )
-    if "xr" in data:
-        xr = _section("xr", "xr-source", data["xr"], ("xr",), located, issues, registry, "xr")
-    if "robot" in data:
-        robot = _section("robot", "robot", data["robot"], ("robot",), located, issues, registry, "robot")
+    return float(rate)
+
+
+def _settings_section(data: dict, key: str, cls: type, issues: _Issues) -> Any:
+    """A core settings section (``safety:``, ``loop:``, ``frame_mapping:``): its defaults when absent."""
+    return build_settings(cls, data.get(key), (key,), issues) if key in data else cls()
+
+
+def _control_sections(data: dict, located: LocatedData, issues: _Issues, registry: Registry) -> list[Section]:
     control: list[Section] = []
     modes = data.get("control", [])
     if not isinstance(modes, list):
@@ -281,6 +316,12 @@ def load_pipeline(
                 s.path + ("name",), f"two control modes are named {s.name!r}; give each a distinct name:"
             )
             break
+    return control
+
+
+def _video_sections(
+    data: dict, located: LocatedData, issues: _Issues, registry: Registry
+) -> tuple[list[Section], list[Section]]:
     vsources: list[Section] = []
     vsinks: list[Section] = []
     video = data.get("video", {}) or {}
@@ -302,31 +343,7 @@ def load_pipeline(
             )
             if s:
                 out.append(s)
-    recorder = None
-    if data.get("recorder") is not None:
-        recorder = _section(
-            "recorder", "recorder", data["recorder"], ("recorder",), located, issues, registry, "recorder"
-        )
-    if issues.items:
-        raise ConfigError(issues.items)
-    assert xr is not None and robot is not None and fm is not None and safety is not None and loop is not None
-    return PipelineSpec(
-        file=file,
-        name=str(data.get("name", Path(file).stem)),
-        description=str(data.get("description", "")),
-        task=str(data.get("task", "")),
-        rate_hz=float(rate),
-        mapping=fm.mapping,
-        safety=safety,
-        xr=xr,
-        robot=robot,
-        control=control,
-        video_sources=vsources,
-        video_sinks=vsinks,
-        recorder=recorder,
-        located=located,
-        loop=loop,
-    )
+    return vsources, vsinks
 
 
 @dataclass
@@ -352,22 +369,16 @@ def _construct(section: Section, ctx: BuildContext) -> Any:
     try:
         obj = section.record.factory(settings, ctx)
     except ConfigError as exc:
-        raise ConfigError([f"{section.location} {_dotted(section.path)}: {i}" for i in exc.issues]) from None
+        raise ConfigError([f"{section.location} {dotted(section.path)}: {i}" for i in exc.issues]) from None
     except (ValueError, KeyError, FileNotFoundError) as exc:
         msg = exc.args[0] if exc.args else str(exc)
-        raise ConfigError(f"{section.location} {_dotted(section.path)}: {msg}") from None
+        raise ConfigError(f"{section.location} {dotted(section.path)}: {msg}") from None
     if hasattr(obj, "name") and not getattr(obj, "name", ""):
         try:
             obj.name = section.name
         except AttributeError:
             pass
     return obj
-
-
-def _dotted(path: PathKey) -> str:
-    from xrtk.yamlpos import dotted
-
-    return dotted(path)
 
 
 def _claim_joints(mode: ControlMode, desc: Any, owner: dict[str, str]) -> list[str]:
@@ -394,7 +405,10 @@ def _joints(names: list[str]) -> str:
 
 
 def build_pipeline(spec: PipelineSpec) -> Pipeline:
-    """Construct every piece (robot first, so the others can see its description). Nothing connects."""
+    """Construct every piece (robot first, so the others can see its description). Nothing connects.
+
+    Refuses (one located line each) two control modes on one joint or on the base, joints the robot
+    lacks, and a controller button claimed by two consumers."""
     ctx = BuildContext(
         pipeline_dir=Path(spec.file).parent if Path(spec.file).exists() else Path.cwd(),
         rate_hz=spec.rate_hz,
@@ -419,6 +433,17 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
         hub.add_sink(sink)
         sinks.append(sink)
     recorder = _construct(spec.recorder, ctx) if spec.recorder else None
+    modes, problems = _build_modes(spec, ctx, robot)
+    problems += _button_clashes(spec, modes, recorder)
+    if problems:
+        raise ConfigError(problems)
+    return Pipeline(spec, ctx, robot, xr, modes, hub, sources, sinks, recorder)
+
+
+def _build_modes(
+    spec: PipelineSpec, ctx: BuildContext, robot: RobotBackend
+) -> tuple[list[ControlMode], list[str]]:
+    """The control modes, and one located line per joint (or base) clash."""
     modes: list[ControlMode] = []
     owner: dict[str, str] = {}
     base_owner = None
@@ -427,20 +452,36 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
         mode = _construct(s, ctx)
         mode.name = s.name
         problems.extend(
-            f"{s.location} {_dotted(s.path)}: {p}" for p in _claim_joints(mode, robot.description, owner)
+            f"{s.location} {dotted(s.path)}: {p}" for p in _claim_joints(mode, robot.description, owner)
         )
         if mode.owns_base:
             if base_owner:
                 problems.append(
-                    f"{s.location} {_dotted(s.path)}: control mode {s.name!r} drives the base, "
+                    f"{s.location} {dotted(s.path)}: control mode {s.name!r} drives the base, "
                     f"already driven by {base_owner!r}"
                 )
             base_owner = s.name
         modes.append(mode)
-    if problems:
-        raise ConfigError(problems)
-    return Pipeline(spec, ctx, robot, xr, modes, hub, sources, sinks, recorder)
+    return modes, problems
 
 
-def settings_as_dict(settings: Any) -> dict:
-    return dataclasses.asdict(settings) if dataclasses.is_dataclass(settings) else dict(settings)
+def _button_clashes(spec: PipelineSpec, modes: list[ControlMode], recorder: Recorder | None) -> list[str]:
+    """One located line per controller button claimed by two consumers (the safety layer's e-stop,
+    control modes, the recorder), at the last claim written in the file (else the last claim's section)."""
+    consumers: list[tuple[PathKey, list[ButtonClaim]]] = [(("safety",), spec.safety.claimed_buttons())]
+    consumers += [(s.path, m.claimed_buttons()) for s, m in zip(spec.control, modes)]
+    if recorder is not None and spec.recorder is not None:
+        consumers.append((spec.recorder.path, recorder.claimed_buttons()))
+    claims, where = [], {}
+    for section, owned in consumers:
+        for c in owned:
+            path = section + (c.owner,)
+            claims.append(dataclasses.replace(c, owner=dotted(path)))
+            where[claims[-1].owner] = path
+    out = []
+    for group in clashes(claims):
+        paths = [where[c.owner] for c in group]
+        written = [p for p in paths if p in spec.located.locations]
+        path = (written or paths)[-1]
+        out.append(f"{spec.located.locate(path)} {dotted(path)}: {clash_message(group)}")
+    return out

@@ -1,14 +1,15 @@
 """The safety layer: every command passes through it before the robot sees it. On by default.
 
-Before the control modes run, :meth:`SafetyLayer.xr_stale` gates the XR frame: tracking older than
-``max_xr_age_s`` (the watchdog) or a latched emergency stop gives the modes no frame (they hold, and
-the loop calls their ``reset()`` so motion resumes only on a fresh clutch).
+It only limits commands. Whether the control modes may use this tick's XR frame (the watchdog, the
+emergency stop, button events) is decided once per tick by the operator gate (:mod:`xrtk.operator`),
+which the loop builds from this section's ``max_xr_age_s``, ``estop_button`` and ``rearm_button``;
+a latched e-stop reaches this layer as ``command.hold = True``.
 
-Then, per tick, :meth:`SafetyLayer.apply` turns the modes' partial command into a full, safe one,
-in this order:
+Per tick, :meth:`SafetyLayer.apply` turns the modes' partial command into a full, safe one, in this
+order:
 
 1. NaN targets ("no new target") are filled with the previous safe target;
-2. a hold request or a latched e-stop replaces every target by the previous one (base stops);
+2. a hold request (``command.hold``: the e-stop) replaces every target by the previous one (base stops);
 3. joint position limits (minus ``position_margin``);
 4. velocity limits: ``velocity_scale`` x each joint's limit, scaled by the smooth-start ramp that
    grows from 0 to 1 over ``ramp_s`` after :meth:`start` (the first commands move away from the
@@ -27,57 +28,66 @@ Every clamp and stop is counted in :meth:`report` (once per tick it happened in)
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from xrtk.types import RobotCommand, RobotDescription, RobotState, XRFrame
-
-#: buttons an e-stop (or re-arm) can be mapped to: "<side>.<button>"
-BUTTONS = tuple(f"{side}.{b}" for side in ("left", "right") for b in ("primary", "secondary", "menu", "axis_click"))
+from xrtk.buttons import Button, ButtonClaim
+from xrtk.settings import setting
+from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 
 @dataclass
 class SafetySettings:
     """Limits applied to every command (pipeline section ``safety:``)."""
 
-    enabled: bool = field(default=True, metadata={"doc": "turn the whole layer off (simulation only!)"})
-    max_xr_age_s: float = field(default=0.1, metadata={"doc": "hold position when XR data is older (s)", "min": 0.0})
-    velocity_scale: float = field(
-        default=1.0, metadata={"doc": "fraction of each joint's velocity limit a command may use", "min": 0.0, "max": 1.0}
+    enabled: bool = setting(True, "turn the whole layer off (simulation only!)")
+    max_xr_age_s: float = setting(0.1, "hold position when XR data is older (s)", min=0.0)
+    velocity_scale: float = setting(
+        1.0, "fraction of each joint's velocity limit a command may use", min=0.0, max=1.0
     )
-    max_acceleration: float = field(default=20.0, metadata={"doc": "joint acceleration limit (rad/s^2 or m/s^2); 0 = off", "min": 0.0})
-    ramp_s: float = field(default=1.0, metadata={"doc": "smooth-start ramp from the measured state (s)", "min": 0.0})
-    position_margin: float = field(default=0.0, metadata={"doc": "keep this far inside joint limits (rad)", "min": 0.0})
-    workspace_min: tuple[float, float, float] | None = field(
-        default=None, metadata={"doc": "end-effector box lower corner (x, y, z) in the robot base frame (m); null = off"})
-    workspace_max: tuple[float, float, float] | None = field(
-        default=None, metadata={"doc": "end-effector box upper corner (x, y, z) (m); null = off"})
-    workspace_frames: list[str] = field(
-        default_factory=list, metadata={"doc": "frames kept in the box; empty = every arm's end-effector frame"})
-    estop_button: str = field(default="left.menu", metadata={
-        "doc": "controller button that latches the emergency stop (robot holds): " + ", ".join(BUTTONS) + " or none"})
-    rearm_button: str = field(default="left.primary", metadata={
-        "doc": "button that re-arms after an e-stop (e-stop button released and both grips open first)"})
+    max_acceleration: float = setting(20.0, "joint acceleration limit (rad/s^2 or m/s^2); 0 = off", min=0.0)
+    ramp_s: float = setting(1.0, "smooth-start ramp from the measured state (s)", min=0.0)
+    position_margin: float = setting(0.0, "keep this far inside joint limits (rad)", min=0.0)
+    workspace_min: tuple[float, float, float] | None = setting(
+        None, "end-effector box lower corner (x, y, z) in the robot base frame (m); null = off"
+    )
+    workspace_max: tuple[float, float, float] | None = setting(
+        None, "end-effector box upper corner (x, y, z) (m); null = off"
+    )
+    workspace_frames: list[str] = setting(
+        [], "frames kept in the box; empty = every arm's end-effector frame"
+    )
+    estop_button: Button | None = setting(
+        Button("left", "menu"), "controller button that latches the emergency stop (robot holds); null = none"
+    )
+    rearm_button: Button | None = setting(
+        Button("left", "primary"),
+        "button that re-arms after an e-stop (e-stop button released and both grips open first)",
+    )
 
     def __post_init__(self) -> None:
-        for name in ("estop_button", "rearm_button"):
+        for name in ("estop_button", "rearm_button"):  # a string from Python code: the one spelling
             v = getattr(self, name)
-            if v != "none" and v not in BUTTONS:
-                raise ValueError(f"{name}: {v!r} is not a button; choose one of: {', '.join(BUTTONS)}, none")
+            if v is not None and not isinstance(v, Button):
+                try:
+                    setattr(self, name, Button.parse(v))
+                except ValueError as exc:
+                    raise ValueError(f"{name}: {exc}") from None
         if (self.workspace_min is None) != (self.workspace_max is None):
             raise ValueError("workspace_min and workspace_max go together (both set, or both null)")
         if self.workspace_min is not None and not all(a < b for a, b in zip(self.workspace_min, self.workspace_max)):
             raise ValueError(f"workspace_min {self.workspace_min} must be below workspace_max {self.workspace_max}")
 
-
-def _button(frame: XRFrame | None, spec: str) -> bool:
-    if frame is None or spec == "none":
-        return False
-    side, name = spec.split(".")
-    c = frame.controller(side)
-    return bool(c is not None and getattr(c, name))
+    def claimed_buttons(self) -> list[ButtonClaim]:
+        """The e-stop's buttons (none when the layer is off: then there is no e-stop)."""
+        if not self.enabled:
+            return []
+        named = (("estop_button", "latches the emergency stop"), ("rearm_button", "re-arms after an e-stop"))
+        return [
+            ButtonClaim(b, name, purpose) for name, purpose in named if (b := getattr(self, name)) is not None
+        ]
 
 
 def import_pinocchio():
@@ -153,16 +163,8 @@ class SafetyLayer:
             "ramp_clamps": 0,
             "acceleration_clamps": 0,
             "workspace_clamps": 0,
-            "watchdog_holds": 0,
-            "estops": 0,
-            "estop_ticks": 0,
             "holds": 0,
         }
-        self.estopped = False
-        self._estop_seen_release = False
-        self._rearm_prev = False
-        self._was_stale = True  # the loop starts "stale" too: the first fresh frame is no event
-        self.age_stale = True  # the last xr_stale() call found the tracking too old
         self._workspace: list[tuple[np.ndarray, ForwardKinematics]] = []
         if settings.enabled and settings.workspace_min is not None:
             self._setup_workspace()
@@ -210,48 +212,13 @@ class SafetyLayer:
             clamped = True
         return clamped
 
-    # -- gates ---------------------------------------------------------------------------------
+    # -- the command path ----------------------------------------------------------------------
     def start(self, state: RobotState) -> None:
         """Begin (again) from the measured state: the smooth-start ramp restarts."""
         self.previous = state.position.copy()
         self.prev_velocity[:] = 0.0
         self.ticks = 0
 
-    def xr_stale(self, age_s: float, frame: XRFrame | None = None) -> bool:
-        """True when the control modes must not see this frame: tracking older than ``max_xr_age_s``
-        (the watchdog) or a latched emergency stop (``frame`` supplies the e-stop buttons)."""
-        if not self.settings.enabled:
-            self.age_stale = False
-            return False
-        stale = self.age_stale = age_s > self.settings.max_xr_age_s
-        if stale and not self._was_stale:
-            self.counters["watchdog_holds"] += 1
-        self._was_stale = stale
-        estop = self.update_estop(None if stale else frame)
-        return stale or estop
-
-    def update_estop(self, frame: XRFrame | None) -> bool:
-        """Latch the e-stop on its button; re-arm only after it was released and the re-arm button is
-        pressed with both grips open. Returns whether the e-stop is latched."""
-        s = self.settings
-        pressed = _button(frame, s.estop_button)
-        if pressed and not self.estopped:
-            self.estopped = True
-            self._estop_seen_release = False
-            self.counters["estops"] += 1
-        elif self.estopped and frame is not None:
-            if not pressed:
-                self._estop_seen_release = True
-            rearm = _button(frame, s.rearm_button)
-            grips_open = all((c is None or c.grip < 0.5) for c in (frame.left, frame.right))
-            if rearm and not self._rearm_prev and self._estop_seen_release and grips_open and not pressed:
-                self.estopped = False
-            self._rearm_prev = rearm
-            return self.estopped
-        self._rearm_prev = _button(frame, s.rearm_button)
-        return self.estopped
-
-    # -- the command path ----------------------------------------------------------------------
     def apply(self, command: RobotCommand, state: RobotState) -> None:
         """Make ``command.position`` a full, safe target vector (in place)."""
         if self.previous is None:
@@ -261,9 +228,6 @@ class SafetyLayer:
         nan = np.isnan(target)
         if nan.any():
             target[nan] = self.previous[nan]
-        if self.estopped and self.settings.enabled:
-            self.counters["estop_ticks"] += 1
-            command.hold = True
         if command.hold:
             self.counters["holds"] += 1
             target[:] = self.previous
@@ -319,6 +283,4 @@ class SafetyLayer:
         return v * dt
 
     def report(self) -> dict[str, Any]:
-        out: dict[str, Any] = dict(self.counters)
-        out["estopped"] = self.estopped
-        return out
+        return dict(self.counters)

@@ -2,9 +2,9 @@
 
 The headset orientation (mapped into the robot world) gives a gaze direction; yaw is its heading
 about the world's up axis and pitch its elevation (positive = looking down, like a pitch joint about
-+Y), both relative to a neutral pose captured on the first head sample (and again on a button).
-Roll is never used: only the gaze direction enters, so tilting the head sideways moves nothing (the
-paper drops roll against motion sickness). Then: optional short-horizon prediction (angular rate
++Y), both relative to a neutral pose captured on the first head sample (and again on the
+``recenter`` button). Roll is never used: only the gaze direction enters, so tilting the head
+sideways moves nothing (the paper drops roll against motion sickness). Then: optional short-horizon prediction (angular rate
 times ``prediction_s``, to hide actuator lag), joint limits, first-order smoothing and a velocity
 limit. A head orientation that is not a unit quaternion is refused (no target: the head holds;
 ``rejected``), and the target is clamped into the limits before smoothing, so the filter's state
@@ -14,52 +14,32 @@ stays inside them whatever the timestamps make of the prediction. Radians and se
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import dataclass
 
 import numpy as np
+
+from xrtk.buttons import Button, ButtonClaim
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.plugins.inputs import finite, unit_quaternion
+from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotState, XRFrame, quat_to_matrix
-
-BUTTONS = (
-    "none",
-    "left_primary",
-    "left_secondary",
-    "right_primary",
-    "right_secondary",
-    "left_axis_click",
-    "right_axis_click",
-)
 
 
 @dataclass
 class HeadGimbalSettings:
     """Yaw/pitch head tracking. Joints default to the robot description's ``head``."""
 
-    yaw_joint: str = field(default="", metadata={"doc": "yaw joint (default: description.head[0])"})
-    pitch_joint: str = field(default="", metadata={"doc": "pitch joint (default: description.head[1])"})
-    yaw_sign: float = field(default=1.0, metadata={"doc": "+1: head turns left -> joint positive"})
-    pitch_sign: float = field(default=1.0, metadata={"doc": "+1: looking down -> joint positive"})
-    yaw_limit_deg: float | None = field(
-        default=None, metadata={"doc": "extra symmetric limit (deg) inside the joint's"}
-    )
-    pitch_limit_deg: float | None = field(
-        default=None, metadata={"doc": "extra symmetric limit (deg) inside the joint's"}
-    )
-    max_velocity: float | None = field(
-        default=None, metadata={"doc": "rad/s (default: the joints' velocity limits)", "min": 0.0}
-    )
-    smoothing_s: float = field(
-        default=0.03, metadata={"doc": "first-order smoothing time constant (s); 0 = off", "min": 0.0}
-    )
-    prediction_s: float = field(
-        default=0.0, metadata={"doc": "extrapolate the head this far ahead (s)", "min": 0.0, "max": 0.5}
-    )
-    recenter: Literal[BUTTONS] = field(
-        default="none", metadata={"doc": "button that captures a new neutral pose"}
-    )  # type: ignore[valid-type]
+    yaw_joint: str = setting("", "yaw joint (default: description.head[0])")
+    pitch_joint: str = setting("", "pitch joint (default: description.head[1])")
+    yaw_sign: float = setting(1.0, "+1: head turns left -> joint positive")
+    pitch_sign: float = setting(1.0, "+1: looking down -> joint positive")
+    yaw_limit_deg: float | None = setting(None, "extra symmetric limit (deg) inside the joint's")
+    pitch_limit_deg: float | None = setting(None, "extra symmetric limit (deg) inside the joint's")
+    max_velocity: float | None = setting(None, "rad/s (default: the joints' velocity limits)", min=0.0)
+    smoothing_s: float = setting(0.03, "first-order smoothing time constant (s); 0 = off", min=0.0)
+    prediction_s: float = setting(0.0, "extrapolate the head this far ahead (s)", min=0.0, max=0.5)
+    recenter: Button | None = setting(None, "button that captures a new neutral pose (e.g. right.secondary)")
 
 
 def gaze_angles(r_robot: np.ndarray) -> tuple[float, float]:
@@ -113,15 +93,12 @@ class HeadGimbalMode(ControlMode):
         self.q = q.copy() if finite(q) else None  # nothing to step from yet: the next tick tries again
         self.filtered = None
 
+    def claimed_buttons(self) -> list[ButtonClaim]:
+        b = self.s.recenter
+        return [] if b is None else [ButtonClaim(b, "recenter", "captures a new neutral head pose")]
+
     def reset(self) -> None:
         self._last = None
-
-    def _button(self, frame: XRFrame) -> bool:
-        if self.s.recenter == "none":
-            return False
-        side, name = self.s.recenter.split("_", 1)
-        c = frame.controller(side)
-        return bool(c is not None and getattr(c, name))
 
     def update(self, frame: XRFrame | None, state: RobotState, command: RobotCommand, dt: float) -> None:
         if self.q is None:
@@ -134,7 +111,7 @@ class HeadGimbalMode(ControlMode):
             self.rejected += 1
             return
         yaw, pitch = gaze_angles(self.mapping.orientation(quat_to_matrix(quaternion)))
-        pressed = self._button(frame)
+        pressed = self.s.recenter is not None and self.s.recenter.pressed(frame)
         if self.neutral is None or (pressed and not self._button_was):
             if self.neutral is not None:
                 self.recenters += 1

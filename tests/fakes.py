@@ -8,6 +8,8 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
+
+from xrtk.buttons import Button, ButtonClaim
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import ControlMode, Recorder, RobotBackend, VideoFrame, VideoSource, XRSource
 from xrtk.types import ControllerState, Pose, RobotCommand, RobotDescription, RobotState, XRFrame
@@ -68,6 +70,7 @@ class FakeRobot(RobotBackend):
 class SineSettings:
     joint: str = "j0"
     amplitude: float = 0.5
+    pause_button: Button | None = None  # claimed, never acted on (for the button ownership check)
 
 
 class SineMode(ControlMode):
@@ -83,6 +86,10 @@ class SineMode(ControlMode):
     @property
     def owned_joints(self):
         return (self.s.joint,)
+
+    def claimed_buttons(self):
+        b = self.s.pause_button
+        return [] if b is None else [ButtonClaim(b, "pause_button", "pauses")]
 
     def update(self, frame, state, command, dt):
         if frame is None:
@@ -216,14 +223,19 @@ class DelayedVideo(VideoSource):
 
 @dataclass
 class FakeRecorderSettings:
-    pass
+    start_stop_button: Button | None = None
 
 
 class FakeRecorder(Recorder):
     """Keeps every sample the loop hands it."""
 
     def __init__(self, settings=None, ctx=None):
+        self.s = settings or FakeRecorderSettings()
         self.samples: list = []
+
+    def claimed_buttons(self):
+        b = self.s.start_stop_button
+        return [] if b is None else [ButtonClaim(b, "start_stop_button", "starts and stops an episode")]
 
     def start_episode(self, task=None):
         pass

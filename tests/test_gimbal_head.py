@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+
+from xrtk.errors import ConfigError
 from xrtk.interfaces import BuildContext
 from xrtk.plugins.head_gimbal import HeadGimbalMode, HeadGimbalSettings, gaze_angles
 from xrtk.settings import from_dict
@@ -90,13 +92,22 @@ def test_limits_and_velocity_limit():
 
 def test_smoothing_and_recenter_button():
     m = HeadGimbalMode(
-        from_dict(HeadGimbalSettings, {"smoothing_s": 0.1, "recenter": "right_secondary"}),
+        from_dict(HeadGimbalSettings, {"smoothing_s": 0.1, "recenter": "right.secondary"}),
         BuildContext(description=DESC),
     )
     q = run(m, [head(0, 0)] + [head(20, 0)] * 5)
     assert 0 < q[-1][0] < math.radians(20) * 0.5  # smoothed: not there after 5 ticks
     q = run(m, [head(20, 0)] * 200 + [head(20, 0, button=True)] + [head(20, 0)] * 200)
     assert m.recenters == 1 and abs(q[-1][0]) < 1e-3  # the current pose became the neutral one
+
+
+def test_recenter_button_is_one_spelling_claimed_and_off_by_default():
+    assert make().claimed_buttons() == [] and HeadGimbalSettings().recenter is None
+    (claim,) = make(recenter="left.secondary").claimed_buttons()
+    assert (str(claim.button), claim.owner) == ("left.secondary", "recenter")
+    for old, hint in (("left_primary", "write left.primary"), ("none", "write null for no button")):
+        with pytest.raises(ConfigError, match=rf"recenter: '{old}' is not a button; choose one of: .*{hint}"):
+            make(recenter=old)
 
 
 def test_prediction_leads_a_moving_head():

@@ -14,11 +14,14 @@ import threading
 import fakes
 import numpy as np
 import pytest
+
+from xrtk.buttons import Button
 from xrtk.errors import DeviceError
 from xrtk.interfaces import XRSource
-from xrtk.loop import ControlLoop, format_summary
+from xrtk.loop import ControlLoop, format_summary, snapshot
 from xrtk.pipeline import build_pipeline, load_pipeline
 from xrtk.stats import LatencyHistogram
+from xrtk.types import RobotCommand
 
 PIPE = """\
 rate_hz: 200
@@ -189,8 +192,49 @@ def test_sigusr1_releases_the_headset_and_resets_the_modes(fake_registry, caplog
     with caplog.at_level(logging.INFO, "xrtk.loop"):
         loop_on(pipe, clock, on_tick).run(0.1)
     assert pipe.xr.released == ["SN-1"] and pipe.modes[0].resets == 1
-    assert "released headset SN-1" in caplog.text and "no headset to release" in caplog.text
+    assert (
+        "released headset SN-1; the next other headset to send tracking drives (the released one after "
+        "reconnecting)" in caplog.text
+    )
+    assert "no headset to release" in caplog.text
     assert signal.getsignal(signal.SIGUSR1) is before
+
+
+def test_the_recorder_keeps_a_read_only_copy_of_each_command_and_gets_button_events(fake_registry):
+    """Fault (issue 16.3): every sample held the loop's one reused command, so a recorder reading it
+    later saw the last tick's targets; buttons reach the recorder as the gate's edge events."""
+    pipe, clock = clocked(fake_registry, "recorder: {type: fake-recorder}\n")
+    script = pipe.xr
+    scripted = script.latest
+
+    def latest():  # B is held while frames 5..7 are delivered
+        f = scripted()
+        if f is not None:
+            f.right.secondary = 5 <= f.seq <= 7
+        return f
+
+    script.latest = latest  # type: ignore[method-assign]
+    loop = loop_on(pipe, clock)
+    loop.run(0.1, install_signals=False)
+    samples, writes = pipe.recorder.samples, pipe.robot.writes[:-1]  # the last write is the hold on close
+    assert len(samples) == len(writes) == 20 and len({id(smp.command) for smp in samples}) == 20
+    for smp, sent in zip(samples, writes):
+        assert smp.command is not loop.command and np.array_equal(smp.command.position, sent)
+        assert not smp.command.position.flags.writeable
+    b = Button.parse("right.secondary")
+    assert [i for i, smp in enumerate(samples) if smp.pressed] == [4] and samples[4].pressed == {b}
+    assert [i for i, smp in enumerate(samples) if smp.released] == [7] and samples[7].released == {b}
+
+
+def test_snapshot_copies_the_base_velocity_and_the_hold():
+    cmd = RobotCommand(("a",), np.array([0.1]), base_velocity=np.array([0.2, 0.0, 0.1]), hold=True)
+    snap = snapshot(cmd)
+    cmd.position[:] = 9.0
+    cmd.base_velocity[:] = 9.0
+    assert snap.position[0] == 0.1 and snap.base_velocity[0] == 0.2 and snap.hold
+    with pytest.raises(ValueError):
+        snap.base_velocity[0] = 1.0
+    assert snapshot(RobotCommand.empty(("a",))).base_velocity is None
 
 
 def test_summary_shows_missing_values_as_na_and_a_headset_that_never_connected(fake_registry):

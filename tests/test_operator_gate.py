@@ -89,6 +89,25 @@ def test_button_edges_and_no_release_on_a_link_drop():
     assert g.step(frame(clock)).released == {B}
 
 
+def test_a_new_operator_holding_a_button_is_no_press_and_letting_go_no_release():
+    clock = Clock()
+    g = OperatorGate(GateSettings(), clock=clock)
+    g.step(frame(clock, right_secondary=True))
+    g.forget_buttons()  # SIGUSR1 released the headset: the next one's buttons start where they are
+    ti = g.step(frame(clock, left_primary=True))
+    assert ti.pressed == frozenset() and ti.released == frozenset()
+    assert g.step(frame(clock)).released == {PRIMARY}
+
+
+def test_fresh_is_the_steps_rule_and_counts_nothing():
+    clock = Clock()
+    g = gate(clock, max_xr_age_s=0.1)
+    f = frame(clock)
+    assert g.fresh(f) and not g.fresh(None) and not g.seen_frame
+    clock.ns += 100_000_001
+    assert not g.fresh(f) and g.report()["waiting_ticks"] == 0
+
+
 def test_estop_latches_and_rearms_only_after_release_with_grips_open():
     clock = Clock()
     g = gate(clock)

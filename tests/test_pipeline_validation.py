@@ -5,6 +5,7 @@ from __future__ import annotations
 import textwrap
 
 import pytest
+
 from xrtk.errors import ConfigError
 from xrtk.pipeline import build_pipeline, load_pipeline
 
@@ -184,6 +185,56 @@ def test_set_with_broken_yaml_is_one_line(fake_registry):
 def test_a_settings_error_naming_its_field_points_at_that_field(fake_registry):
     (msg,) = errors_of(GOOD + "safety:\n  estop_button: left.nose\n", fake_registry)
     assert msg.startswith("p.yaml:12:17 safety.estop_button: 'left.nose' is not a button; choose one of:")
+
+
+@pytest.mark.parametrize(
+    ("value", "hint"),
+    [
+        ("none", "; write null for no button"),
+        ("''", "; write null for no button"),
+        ("left_primary", "; write left.primary"),
+    ],
+)
+def test_an_old_button_spelling_says_what_to_write(fake_registry, value, hint):
+    (msg,) = errors_of(GOOD + f"safety:\n  estop_button: {value}\n", fake_registry)
+    assert msg.startswith(
+        f"p.yaml:12:17 safety.estop_button: {value.strip(chr(39))!r} is not a button; choose one of:"
+    )
+    assert msg.endswith(
+        "left.primary, left.secondary, left.menu, left.axis_click, right.primary, right.secondary, "
+        f"right.menu, right.axis_click{hint}"
+    )
+
+
+def test_a_button_claimed_twice_is_refused_once_per_button_where_it_is_written(fake_registry):
+    text = (
+        GOOD
+        + "    pause_button: right.primary\n"
+        + "recorder: {type: fake-recorder, start_stop_button: left.menu}\n"
+        + "safety: {rearm_button: right.primary}\n"
+    )
+    with pytest.raises(ConfigError) as exc:
+        build_pipeline(load_pipeline("p.yaml", None, fake_registry, text=text))
+    assert exc.value.issues == [
+        (
+            "p.yaml:12:52 recorder.start_stop_button: button left.menu is claimed by safety.estop_button and "
+            "recorder.start_stop_button; give each its own button (or null)"
+        ),
+        (
+            "p.yaml:11:19 control[0].pause_button: button right.primary is claimed by safety.rearm_button and "
+            "control[0].pause_button; give each its own button (or null)"
+        ),
+    ]
+    freed = text.replace(
+        "safety: {rearm_button: right.primary}", "safety: {estop_button: null, rearm_button: null}"
+    )
+    pipe = build_pipeline(load_pipeline("p.yaml", None, fake_registry, text=freed))
+    assert pipe.modes[0].claimed_buttons()[0].owner == "pause_button"
+
+
+def test_a_disabled_safety_layer_claims_no_button(fake_registry):
+    text = GOOD + "recorder: {type: fake-recorder, start_stop_button: left.menu}\nsafety: {enabled: false}\n"
+    assert build_pipeline(load_pipeline("p.yaml", None, fake_registry, text=text)).recorder is not None
 
 
 def test_loop_section(fake_registry):

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from xrtk.loop import gate_settings
+from xrtk.operator import OperatorGate
 from xrtk.safety import SafetyLayer, SafetySettings
-from xrtk.types import RobotCommand, RobotDescription, RobotState
+from xrtk.types import ControllerState, RobotCommand, RobotDescription, RobotState, XRFrame
 
 RATE = 100.0
 DT = 1.0 / RATE
@@ -47,7 +49,9 @@ def test_nan_means_keep_previous_target_and_hold_freezes():
 
 
 def test_position_limits_with_margin():
-    layer = SafetyLayer(SafetySettings(ramp_s=0.0, max_acceleration=0.0, position_margin=0.1), desc(vmax=1000.0), RATE)
+    layer = SafetyLayer(
+        SafetySettings(ramp_s=0.0, max_acceleration=0.0, position_margin=0.1), desc(vmax=1000.0), RATE
+    )
     out = run(layer, [[5.0, -5.0], [0.2, -0.95]])
     np.testing.assert_allclose(out[0], [0.9, -0.9])
     np.testing.assert_allclose(out[1], [0.2, -0.9])
@@ -55,7 +59,9 @@ def test_position_limits_with_margin():
 
 
 def test_velocity_limit_per_tick_and_scale():
-    layer = SafetyLayer(SafetySettings(ramp_s=0.0, max_acceleration=0.0, velocity_scale=0.5), desc(vmax=2.0), RATE)
+    layer = SafetyLayer(
+        SafetySettings(ramp_s=0.0, max_acceleration=0.0, velocity_scale=0.5), desc(vmax=2.0), RATE
+    )
     out = run(layer, [[0.9, -0.9]] * 200)
     steps = np.abs(np.diff(np.vstack([[0, 0], out]), axis=0))
     assert steps.max() == pytest.approx(0.5 * 2.0 * DT)  # 1 rad/s at 100 Hz: 10 mrad per tick
@@ -90,7 +96,7 @@ def test_acceleration_limit_no_overshoot_when_target_stops():
     assert np.max(x) <= 0.5 + 1e-9  # never past the target
     assert np.all(np.abs(np.diff(v)) <= a * DT + 1e-9)  # acceleration bounded every tick
     assert x[-1] == pytest.approx(0.5, abs=1e-9)
-    tail = x[np.argmax(x >= 0.5 - 1e-9):]
+    tail = x[np.argmax(x >= 0.5 - 1e-9) :]
     assert np.all(tail == pytest.approx(0.5, abs=1e-9))  # once there, it stays (no ringing)
     assert layer.report()["acceleration_clamps"] > 0
 
@@ -110,11 +116,23 @@ def test_disabled_passes_everything_but_fills_nan():
     layer = SafetyLayer(SafetySettings(enabled=False), desc(), RATE)
     out = run(layer, [[5.0, np.nan]])
     np.testing.assert_allclose(out[0], [5.0, 0.0])
-    assert not layer.xr_stale(10.0)
 
 
-@pytest.mark.parametrize("bad", [dict(estop_button="left.nose"), dict(workspace_min=(0, 0, 0)),
-                                 dict(workspace_min=(0, 0, 0), workspace_max=(1, -1, 1))])
+def test_disabled_layer_means_no_watchdog_and_no_estop_at_the_gate():
+    gate = OperatorGate(gate_settings(SafetySettings(enabled=False)), clock=lambda: 10**12)
+    pressed = XRFrame(left=ControllerState(menu=True), recv_ns=0)  # 1000 s old, e-stop button held
+    assert gate.step(pressed).reason == "ok" and not gate.estopped
+    assert SafetySettings(enabled=False).claimed_buttons() == []
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"estop_button": "left.nose"},
+        {"workspace_min": (0, 0, 0)},
+        {"workspace_min": (0, 0, 0), "workspace_max": (1, -1, 1)},
+    ],
+)
 def test_settings_validation(bad):
     with pytest.raises(ValueError):
         SafetySettings(**bad)

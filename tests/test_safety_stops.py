@@ -7,6 +7,7 @@ import time
 import fakes
 import numpy as np
 import pytest
+
 from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
 from xrtk.loop import ControlLoop
 from xrtk.pipeline import build_pipeline, load_pipeline
@@ -79,16 +80,17 @@ def test_estop_latches_holds_and_rearms_only_after_release_with_grips_open(loop)
     ticks(loop, 3)
     xr.buttons["right.primary"] = False
     ticks(loop, 2)
-    assert loop.safety.estopped
+    assert loop.gate.estopped
     xr.grip = 0.0
     xr.buttons["right.primary"] = True  # grips open, e-stop released: re-armed on this press
     ticks(loop, 2)
-    assert not loop.safety.estopped
+    assert not loop.gate.estopped
     ticks(loop, 20)
     assert not np.array_equal(robot.q, held)  # moving again
-    rep = loop.safety.report()
+    rep = loop.gate.report()
     assert rep["estops"] == 1 and rep["estop_ticks"] == 28 and rep["watchdog_holds"] == 0
-    assert loop.stale_ticks == 0  # e-stop ticks are not "stale XR" ticks
+    assert rep["stale_ticks"] == 0  # e-stop ticks are not "stale XR" ticks
+    assert loop.safety.report()["holds"] == 28  # the e-stop reached the safety layer as a hold
 
 
 def test_estop_button_held_through_rearm_press_stays_latched(loop):
@@ -97,7 +99,21 @@ def test_estop_button_held_through_rearm_press_stays_latched(loop):
     ticks(loop, 2)
     xr.buttons["right.primary"] = True  # e-stop still pressed: no re-arm
     ticks(loop, 3)
-    assert loop.safety.estopped
+    assert loop.gate.estopped
+
+
+def test_a_latched_estop_holds_while_tracking_is_stale_and_after_it_returns(loop):
+    xr = loop.xr_script
+    ticks(loop, 5)
+    xr.buttons["right.secondary"] = True
+    ticks(loop, 1)
+    xr.buttons["right.secondary"] = False
+    xr.age_s = 0.5  # the link drops while e-stopped: still a hold, not just "no new target"
+    ticks(loop, 4)
+    assert loop.gate.estopped and loop.tick_input.reason == "stale"
+    xr.age_s = 0.0
+    ticks(loop, 3)
+    assert loop.tick_input.reason == "estop" and loop.safety.report()["holds"] == 8
 
 
 def test_watchdog_stale_frames_hold_and_reset_modes_then_resume(loop):
@@ -108,11 +124,11 @@ def test_watchdog_stale_frames_hold_and_reset_modes_then_resume(loop):
     held = robot.q.copy()
     ticks(loop, 10)
     np.testing.assert_array_equal(robot.q, held)
-    assert mode.resets == 1 and mode.none_frames == 25 and loop.stale_ticks == 25
+    assert mode.resets == 1 and mode.none_frames == 25 and loop.gate.report()["stale_ticks"] == 25
     xr.age_s = 0.0
     ticks(loop, 10)
     assert mode.updates == 20
-    assert loop.safety.report()["watchdog_holds"] == 1
+    assert loop.gate.report()["watchdog_holds"] == 1
 
 
 # -- the end-effector workspace box --------------------------------------------------------------

@@ -159,7 +159,7 @@ def closed_by_server(sock: socket.socket, timeout: float = 5.0) -> bool:
 
 def test_latest_is_none_before_any_headset_and_never_waits_for_the_server(source):
     src = source()
-    assert src.latest() is None and src.age_s() == float("inf")
+    assert src.latest() is None
     assert src.health()["ever_connected"] is False
     out = []
     with src.server._driver_lock:  # the server thread's only lock: latest() must not need it
