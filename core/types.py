@@ -229,7 +229,10 @@ class XRFrame:
 
     Sections the headset did not send are None (``head``, ``body``) or have ``present`` flags off.
     ``device_stamp_ns`` is the headset's ``timeStampNs`` (Unix ns), ``predict_time_us`` its
-    ``predictTime``; ``recv_ns`` is ``time.monotonic_ns()`` when xrtk received the message.
+    ``predictTime``; ``recv_ns`` is ``time.monotonic_ns()`` when xrtk received the message: every
+    source stamps it from that clock (a test may inject another clock into both the source and the
+    loop), since the loop's operator gate ages the frame as ``clock() - recv_ns`` for the watchdog.
+    A frame a source has published is never modified again (its arrays are read-only).
     """
 
     head: HeadState | None = None
