@@ -16,7 +16,7 @@ from typing import Any
 
 from xrtk import __version__
 from xrtk.errors import XrtkError
-from xrtk.hookspecs import KINDS
+from xrtk.hookspecs import KINDS, Command, Kind
 from xrtk.registry import BLOCK_ENV, Registry, default_registry
 from xrtk.stats import format_table
 
@@ -49,7 +49,6 @@ def _pre_parse(argv: list[str]) -> argparse.Namespace:
 
 
 def build_parser(registry: Registry) -> argparse.ArgumentParser:
-    kinds = sorted(set(KINDS.values()))
     parser = Parser(
         prog="xrtk",
         description="Teleoperate robots from XR headsets and record demonstrations.",
@@ -65,13 +64,23 @@ def build_parser(registry: Registry) -> argparse.ArgumentParser:
         help="do not load this plugin (entry-point or plugin name); repeatable",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_plugin_listing(sub)
+    _add_pipeline_commands(sub)
+    _add_benchmarks(sub, registry)
+    _add_plugin_commands(sub, registry)
+    return parser
 
+
+def _add_plugin_listing(sub: Any) -> None:
+    """``xrtk list-plugins`` and ``xrtk describe``."""
+    kinds = [str(k) for k in KINDS.values()]
+    wide = {"action": "store_true", "help": f"do not wrap the table to {TABLE_WIDTH} columns"}
     lp = sub.add_parser(
         "list-plugins", help="list every plugin found, with its distribution, version and status"
     )
     lp.add_argument("--json", action="store_true", help="print JSON instead of a table")
     lp.add_argument("--kind", choices=kinds, help="only this kind")
-    lp.add_argument("--wide", action="store_true", help=f"do not wrap the table to {TABLE_WIDTH} columns")
+    lp.add_argument("--wide", **wide)
     lp.set_defaults(func=cmd_list_plugins)
 
     de = sub.add_parser(
@@ -79,9 +88,12 @@ def build_parser(registry: Registry) -> argparse.ArgumentParser:
     )
     de.add_argument("name", help="plugin name, e.g. synthetic, arm-ik, mujoco")
     de.add_argument("--kind", choices=kinds, help="disambiguate when several kinds share the name")
-    de.add_argument("--wide", action="store_true", help=f"do not wrap the table to {TABLE_WIDTH} columns")
+    de.add_argument("--wide", **wide)
     de.set_defaults(func=cmd_describe)
 
+
+def _add_pipeline_commands(sub: Any) -> None:
+    """``xrtk validate``, ``xrtk run`` and ``xrtk pipelines``."""
     from xrtk.runcmd import add_run_arguments, add_validate_arguments, cmd_pipelines, cmd_run, cmd_validate
 
     va = sub.add_parser("validate", help="check a pipeline file without connecting any device")
@@ -95,6 +107,9 @@ def build_parser(registry: Registry) -> argparse.ArgumentParser:
     pl = sub.add_parser("pipelines", help="list the shipped pipelines")
     pl.set_defaults(func=cmd_pipelines)
 
+
+def _add_benchmarks(sub: Any, registry: Registry) -> None:
+    """``xrtk bench NAME`` for every benchmark a plugin registered."""
     be = sub.add_parser("bench", help="run a benchmark side by side with its baseline")
     bsub = be.add_subparsers(dest="bench", metavar="NAME")
     for name, b in sorted(registry.benchmarks.items()):
@@ -104,14 +119,28 @@ def build_parser(registry: Registry) -> argparse.ArgumentParser:
         )
         b.add_arguments(bp)
         bp.set_defaults(func=_bench_runner(b))
-    be.set_defaults(func=lambda args: (be.print_help(), 2)[1])
 
+    def usage(args: argparse.Namespace) -> int:
+        be.print_help()
+        return 2
+
+    be.set_defaults(func=usage)
+
+
+def _add_plugin_commands(sub: Any, registry: Registry) -> None:
+    """A sub-command per ``Command`` record; one named like a builtin is not offered (a warning says so)."""
     for name, c in sorted(registry.commands.items()):
+        if name in sub.choices:
+            source = registry.sources[(Command, name)]
+            print(
+                f"xrtk: warning: the command {name!r} of {source} is not offered: xrtk has a command of that name",
+                file=sys.stderr,
+            )
+            continue
         cp = sub.add_parser(name, help=c.help, description=c.help)
         c.add_arguments(cp)
         if cp.get_default("func") is None:
             cp.set_defaults(func=c.run)
-    return parser
 
 
 def _bench_runner(b: Any):
@@ -141,7 +170,7 @@ def cmd_list_plugins(args: argparse.Namespace) -> int:
     rows = [
         r
         for r in reg.rows
-        if not args.kind or r.kind == args.kind or (r.kind == "module" and r.status != "active")
+        if not args.kind or r.kind == args.kind or (r.kind is Kind.MODULE and r.status != "active")
     ]
     rows.sort(key=lambda r: (r.kind, r.name))
     if args.json:

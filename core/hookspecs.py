@@ -3,13 +3,21 @@
 A plugin is a module (or object) named by an entry point in the ``xrtk`` group that implements
 some of these with ``@xrtk.hookimpl``. Hooks return classes, never live devices, and are called
 once when the registry loads; the control loop never calls a hook.
+
+Records check their own fields when they are made (a ``TypeError`` naming the field), against the
+annotations below: the type, and for ``Annotated`` fields the :class:`Check` it carries.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import types
+import typing
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from enum import Enum
+from typing import Annotated, Any, Union
 
 import pluggy
 
@@ -18,8 +26,88 @@ hookspec = pluggy.HookspecMarker(PROJECT)
 hookimpl = pluggy.HookimplMarker(PROJECT)
 
 
+class Kind(str, Enum):
+    """What a registered piece is, spelled as pipelines' errors and ``xrtk list-plugins --kind`` write it."""
+
+    XR_SOURCE = "xr-source"
+    CONTROL_MODE = "control-mode"
+    ROBOT = "robot"
+    VIDEO_SOURCE = "video-source"
+    VIDEO_SINK = "video-sink"
+    RECORDER = "recorder"
+    #: a plugin module (an entry point) that failed or was blocked: it registered nothing
+    MODULE = "module"
+
+    def __str__(self) -> str:
+        return str(self.value)
+
+
 @dataclass(frozen=True)
-class Plugin:
+class Check:
+    """A field's condition beyond its type, named as an error writes it: ``Annotated[str, NAME]``."""
+
+    test: Callable[[Any], bool]
+    expected: str
+
+
+NAME = Check(lambda v: isinstance(v, str) and v != "", "a non-empty string")
+SETTINGS_MODEL = Check(
+    lambda v: isinstance(v, type) and dataclasses.is_dataclass(v), "a dataclass (the settings model)"
+)
+
+
+def no_arguments(parser: Any) -> None:
+    """The default ``add_arguments``: the command takes no options of its own."""
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=True)
+
+
+def _conforms(value: Any, hint: Any) -> bool:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Annotated:
+        return all(c.test(value) for c in args[1:] if isinstance(c, Check))
+    if origin in (Union, types.UnionType):
+        return any(_conforms(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if origin is Callable:
+        return callable(value)
+    if origin is tuple:
+        return isinstance(value, tuple) and all(_conforms(v, args[0]) for v in value)
+    return isinstance(value, hint) if isinstance(hint, type) else True
+
+
+def _expected(hint: Any) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Annotated:
+        return " and ".join(c.expected for c in args[1:] if isinstance(c, Check))
+    if origin in (Union, types.UnionType):
+        return " or ".join(_expected(a) for a in args)
+    if origin is tuple:
+        return f"a tuple of {_expected(args[0]).removeprefix('a ')}s"
+    names = {type(None): "None", str: "a string", type: "a class", Callable: "a callable"}
+    return names.get(origin or hint, f"a {getattr(hint, '__name__', hint)}")
+
+
+class _Record:
+    """Checks a frozen record's fields against their annotations when it is made."""
+
+    def __post_init__(self) -> None:
+        hints = _hints(type(self))
+        problems = [
+            f"{f.name}: expected {_expected(hints[f.name])}, got {getattr(self, f.name)!r}"
+            for f in dataclasses.fields(self)  # type: ignore[arg-type]
+            if not _conforms(getattr(self, f.name), hints[f.name])
+        ]
+        if problems:
+            raise TypeError(f"{type(self).__name__} {getattr(self, 'name', '?')!r}: {'; '.join(problems)}")
+
+
+@dataclass(frozen=True)
+class Plugin(_Record):
     """A registration record: one concrete piece a pipeline can name by ``type:``.
 
     ``factory`` is called as ``factory(settings, ctx)``; ``settings`` is a dataclass type whose
@@ -30,9 +118,9 @@ class Plugin:
     always its distribution's). The registry reports missing modules without importing them.
     """
 
-    name: str
+    name: Annotated[str, NAME]
     factory: Callable[..., Any]
-    settings: type
+    settings: Annotated[type, SETTINGS_MODEL]
     summary: str
     requires: tuple[str, ...] = ()
     extra: str | None = None
@@ -40,23 +128,23 @@ class Plugin:
 
 
 @dataclass(frozen=True)
-class Command:
+class Command(_Record):
     """A CLI sub-command: ``xrtk NAME ...``. ``add_arguments(parser)`` then ``run(args) -> exit code``."""
 
-    name: str
+    name: Annotated[str, NAME]
     help: str
     add_arguments: Callable[[Any], None]
     run: Callable[[Any], int]
 
 
 @dataclass(frozen=True)
-class Benchmark:
+class Benchmark(_Record):
     """A benchmark: ``xrtk bench NAME``. ``run(args)`` returns a result dict with a ``rows`` table."""
 
-    name: str
+    name: Annotated[str, NAME]
     summary: str
     run: Callable[[Any], dict]
-    add_arguments: Callable[[Any], None] = field(default=lambda parser: None)
+    add_arguments: Callable[[Any], None] = no_arguments
 
 
 @hookspec
@@ -99,12 +187,19 @@ def xrtk_benchmarks() -> list[Benchmark]:
     """Benchmarks run by ``xrtk bench NAME``."""
 
 
-#: hook name -> the kind it registers (as shown by ``xrtk list-plugins --kind``)
-KINDS: dict[str, str] = {
-    "xrtk_xr_sources": "xr-source",
-    "xrtk_control_modes": "control-mode",
-    "xrtk_robot_backends": "robot",
-    "xrtk_video_sources": "video-source",
-    "xrtk_video_sinks": "video-sink",
-    "xrtk_recorders": "recorder",
+#: hook name -> the kind of the Plugin records it returns
+KINDS: dict[str, Kind] = {
+    "xrtk_xr_sources": Kind.XR_SOURCE,
+    "xrtk_control_modes": Kind.CONTROL_MODE,
+    "xrtk_robot_backends": Kind.ROBOT,
+    "xrtk_video_sources": Kind.VIDEO_SOURCE,
+    "xrtk_video_sinks": Kind.VIDEO_SINK,
+    "xrtk_recorders": Kind.RECORDER,
+}
+
+#: every hook's name -> the record type its list holds (read from the spec's return annotation)
+HOOKS: dict[str, type] = {
+    name: typing.get_args(typing.get_type_hints(spec)["return"])[0]
+    for name, spec in sorted(globals().items())
+    if callable(spec) and hasattr(spec, f"{PROJECT}_spec")
 }

@@ -17,7 +17,7 @@ from typing import Any
 from xrtk.buttons import ButtonClaim, clash_message, clashes
 from xrtk.errors import ConfigError, PluginError
 from xrtk.frames import XROBOTOOLKIT_ROTATION, FrameMapping
-from xrtk.hookspecs import Plugin
+from xrtk.hookspecs import Kind, Plugin
 from xrtk.interfaces import (
     BuildContext,
     ControlMode,
@@ -150,7 +150,7 @@ def resolve_pipeline_path(name_or_path: str | None) -> Path:
 
 def _section(
     kind: str,
-    hook_kind: str,
+    hook_kind: Kind,
     data: Any,
     path: PathKey,
     located: LocatedData,
@@ -183,13 +183,13 @@ def _section(
     section = Section(kind, str(type_name), name, record, settings, path, located.locate(path))
     for f in dataclasses.fields(record.settings):
         if "sections" in f.metadata:
-            hook = f.metadata["sections"]
+            hook = Kind(f.metadata["sections"])
             section.nested[f.name] = _nested_sections(section, f.name, hook, located, issues, registry)
     return section
 
 
 def _nested_sections(
-    outer: Section, name: str, hook_kind: str, located: LocatedData, issues: _Issues, registry: Registry
+    outer: Section, name: str, hook_kind: Kind, located: LocatedData, issues: _Issues, registry: Registry
 ) -> list[Section]:
     """The plugin sections listed in ``outer``'s settings field ``name``, each validated at its own path."""
     out = []
@@ -231,14 +231,14 @@ def load_pipeline(
     )
     xr, robot = (
         _section(key, hook, data[key], (key,), located, issues, registry, key) if key in data else None
-        for key, hook in (("xr", "xr-source"), ("robot", "robot"))
+        for key, hook in (("xr", Kind.XR_SOURCE), ("robot", Kind.ROBOT))
     )
     control = _control_sections(data, located, issues, registry)
     vsources, vsinks = _video_sections(data, located, issues, registry)
     recorder = None
     if data.get("recorder") is not None:
         recorder = _section(
-            "recorder", "recorder", data["recorder"], ("recorder",), located, issues, registry, "recorder"
+            "recorder", Kind.RECORDER, data["recorder"], ("recorder",), located, issues, registry, "recorder"
         )
     if issues.items:
         raise ConfigError(issues.items)
@@ -306,7 +306,7 @@ def _control_sections(data: dict, located: LocatedData, issues: _Issues, registr
         modes = []
     for i, m in enumerate(modes):
         default = m.get("type", f"mode{i}") if isinstance(m, dict) else f"mode{i}"
-        s = _section("control", "control-mode", m, ("control", i), located, issues, registry, str(default))
+        s = _section("control", Kind.CONTROL_MODE, m, ("control", i), located, issues, registry, str(default))
         if s:
             control.append(s)
     names = [s.name for s in control]
@@ -331,7 +331,7 @@ def _video_sections(
     for key in video:
         if key not in ("sources", "sinks"):
             issues.add(("video", key), f"unknown field {key!r}; choose one of: sources, sinks", key=True)
-    for key, kind, out in (("sources", "video-source", vsources), ("sinks", "video-sink", vsinks)):
+    for key, kind, out in (("sources", Kind.VIDEO_SOURCE, vsources), ("sinks", Kind.VIDEO_SINK, vsinks)):
         items = video.get(key, []) or []
         if not isinstance(items, list):
             issues.add(("video", key), f"expected a list, got {items!r}")
@@ -369,10 +369,10 @@ def _construct(section: Section, ctx: BuildContext) -> Any:
     try:
         obj = section.record.factory(settings, ctx)
     except ConfigError as exc:
-        raise ConfigError([f"{section.location} {dotted(section.path)}: {i}" for i in exc.issues]) from None
+        raise ConfigError([f"{section.location} {dotted(section.path)}: {i}" for i in exc.issues]) from exc
     except (ValueError, KeyError, FileNotFoundError) as exc:
         msg = exc.args[0] if exc.args else str(exc)
-        raise ConfigError(f"{section.location} {dotted(section.path)}: {msg}") from None
+        raise ConfigError(f"{section.location} {dotted(section.path)}: {msg}") from exc
     if hasattr(obj, "name") and not getattr(obj, "name", ""):
         try:
             obj.name = section.name

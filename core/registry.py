@@ -1,27 +1,37 @@
-"""Plugin discovery: entry points in the ``xrtk`` group, loaded forgivingly, checked for clashes.
+"""Plugin discovery: entry points in the ``xrtk`` group, loaded forgivingly, checked strictly, per plugin.
 
 Builtins and third-party plugins arrive the same way. A module that fails to import is listed as
-``failed`` with its distribution and error, and everything else keeps working. Two plugins that
-register one name for one kind is an error naming both distributions. ``XRTK_BLOCK_PLUGINS``
-(comma-separated) or ``--block NAME`` blocks an entry point or a plugin name.
+``failed`` with its distribution and error, and everything else keeps working. So is a plugin that
+implements a hook xrtk does not have (a mistyped name, as pluggy's ``check_pending()`` finds; the
+error names the closest hook), a hook function not marked ``@hookimpl``, a hook that raises or
+returns anything but a list of its records, or a record with a field of the wrong type: nothing of
+that plugin is registered. The original exception is kept (``PluginInfo.exception``) and logged
+with its traceback at debug level (``xrtk --debug``). Two plugins that register one name for one
+kind is an error naming both distributions. ``XRTK_BLOCK_PLUGINS`` (comma-separated) or ``--block
+NAME`` blocks an entry point or a plugin name.
 """
 
 from __future__ import annotations
 
+import difflib
 import importlib.metadata as md
 import importlib.util
+import logging
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 import pluggy
+
 from xrtk import hookspecs
 from xrtk.errors import PluginError, install_hint
-from xrtk.hookspecs import KINDS, Benchmark, Command, Plugin
+from xrtk.hookspecs import HOOKS, KINDS, PROJECT, Benchmark, Command, Kind, Plugin
 
 ENTRY_POINT_GROUP = "xrtk"
 BLOCK_ENV = "XRTK_BLOCK_PLUGINS"
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -29,7 +39,7 @@ class PluginInfo:
     """One row of ``xrtk list-plugins``: a registered piece (or a module that failed or was blocked)."""
 
     name: str
-    kind: str
+    kind: Kind
     distribution: str
     version: str
     status: str  # active | failed | blocked
@@ -39,6 +49,8 @@ class PluginInfo:
     missing: tuple[str, ...] = ()
     extra: str | None = None
     record: Plugin | None = field(default=None, repr=False)
+    #: what made it fail (its traceback and ``__cause__`` intact), when an exception did
+    exception: BaseException | None = field(default=None, repr=False, compare=False)
 
     @property
     def install(self) -> str:
@@ -51,14 +63,38 @@ class PluginInfo:
         return f"needs {', '.join(self.missing)}: {self.install}" if self.missing else ""
 
     def as_dict(self) -> dict[str, Any]:
-        d = {k: getattr(self, k) for k in ("name", "kind", "distribution", "version", "status", "summary")}
-        d["entry_point"] = self.entry_point
+        d: dict[str, Any] = {"name": self.name, "kind": str(self.kind)}
+        d |= {k: getattr(self, k) for k in ("distribution", "version", "status", "summary", "entry_point")}
         if self.error:
             d["error"] = self.error
         if self.missing:
             d["missing"] = list(self.missing)
             d["install"] = self.install
         return d
+
+
+def _source(distribution: str, version: str, entry_point: str) -> str:
+    """How errors name where a plugin came from: ``distribution xrtk-toy 1.0 (xrtk_toy)``."""
+    return f"distribution {distribution} {version} ({entry_point})"
+
+
+@dataclass(frozen=True)
+class Origin:
+    """Where a plugin object came from: its registration name, distribution and entry point."""
+
+    name: str
+    distribution: str = "?"
+    version: str = "?"
+    entry_point: str = ""
+
+    def __str__(self) -> str:
+        return _source(self.distribution, self.version, self.entry_point)
+
+    def info(self, name: str, kind: Kind, status: str, **more: Any) -> PluginInfo:
+        """A row for a piece (or, of kind ``module``, for this plugin object itself) from here."""
+        return PluginInfo(
+            name, kind, self.distribution, self.version, status, entry_point=self.entry_point, **more
+        )
 
 
 def blocked_from_env() -> set[str]:
@@ -76,18 +112,48 @@ def _missing_modules(record: Plugin) -> tuple[str, ...]:
     return tuple(out)
 
 
+def _unknown_hook(name: str) -> str:
+    close = difflib.get_close_matches(name, HOOKS, n=1)
+    hint = f"did you mean {close[0]}?" if close else f"the hooks are: {', '.join(HOOKS)}"
+    return f"unknown hook {name} ({hint})"
+
+
+def _call(impl: pluggy.HookImpl, hook: str) -> list[Any]:
+    """The records ``impl`` returns, checked to be a list of the hook's record type."""
+    record = HOOKS[hook]
+    try:
+        result = impl.function()
+    except Exception as exc:  # a broken plugin must not break the rest
+        raise PluginError(f"{hook}(): {type(exc).__name__}: {exc}") from exc
+    if not isinstance(result, list):
+        got = "None" if result is None else f"a {type(result).__name__}"
+        raise PluginError(f"{hook}() returned {got}, not a list of {record.__name__} records")
+    for i, rec in enumerate(result):
+        if not isinstance(rec, record):
+            raise PluginError(f"{hook}() item {i} is a {type(rec).__name__}, not a {record.__name__} record")
+    return result
+
+
+def _clash(what: str, name: str, first: str, second: str) -> str:
+    return (
+        f"two plugins register the {what} {name!r}: {first} and {second}; "
+        f"uninstall one or block one with {BLOCK_ENV}"
+    )
+
+
 class Registry:
     """All plugins found, by kind and name. Build one with :meth:`discover` (or empty for tests)."""
 
     def __init__(self, blocked: Iterable[str] = ()):
-        self.pm = pluggy.PluginManager(hookspecs.PROJECT)
+        self.pm = pluggy.PluginManager(PROJECT)
         self.pm.add_hookspecs(hookspecs)
         self.blocked = set(blocked)
         self.rows: list[PluginInfo] = []
-        self._by_kind: dict[str, dict[str, PluginInfo]] = {k: {} for k in KINDS.values()}
+        self._by_kind: dict[Kind, dict[str, PluginInfo]] = {k: {} for k in KINDS.values()}
         self.commands: dict[str, Command] = {}
         self.benchmarks: dict[str, Benchmark] = {}
-        self._dists: dict[str, tuple[str, str]] = {}  # plugin object name -> (dist, version)
+        #: (record type, name) -> where the first command or benchmark of that name came from
+        self.sources: dict[tuple[type, str], Origin] = {}
         self.conflicts: list[str] = []
 
     # -- loading -------------------------------------------------------------------------------
@@ -108,25 +174,14 @@ class Registry:
             if (dist, ep.name) in seen:  # the same distribution found twice on sys.path
                 continue
             seen.add((dist, ep.name))
+            origin = Origin(ep.name, dist, version, ep.value)
             if ep.name in self.blocked:
-                self.rows.append(
-                    PluginInfo(ep.name, "module", dist, version, "blocked", entry_point=ep.value)
-                )
+                self.rows.append(origin.info(ep.name, Kind.MODULE, "blocked"))
                 continue
             try:
                 obj = ep.load()
             except Exception as exc:  # noqa: BLE001 - a broken plugin must not break the rest
-                self.rows.append(
-                    PluginInfo(
-                        ep.name,
-                        "module",
-                        dist,
-                        version,
-                        "failed",
-                        error=f"{type(exc).__name__}: {exc}",
-                        entry_point=ep.value,
-                    )
-                )
+                self._fail(origin, exc)
                 continue
             self.register(
                 obj, name=f"{dist}:{ep.name}", distribution=dist, version=version, entry_point=ep.value
@@ -135,99 +190,116 @@ class Registry:
     def register(
         self, obj: object, name: str, distribution: str = "?", version: str = "?", entry_point: str = ""
     ) -> None:
-        """Register a plugin object (module or instance with ``@hookimpl`` functions) and collect its records."""
+        """Register a plugin object (module or instance with ``@hookimpl`` functions) and collect its
+        records; when anything about it is wrong, it is listed as failed and nothing of it registers."""
+        origin = Origin(name, distribution, version, entry_point)
         try:
             self.pm.register(obj, name=name)
-        except (ValueError, pluggy.PluginValidationError) as exc:
-            self.rows.append(
-                PluginInfo(
-                    name, "module", distribution, version, "failed", error=str(exc), entry_point=entry_point
-                )
-            )
+            records = self._records(obj, name)
+        except (ValueError, pluggy.PluginValidationError, PluginError) as exc:
+            if self.pm.is_registered(obj):
+                self.pm.unregister(obj)
+            self._fail(origin, exc)
             return
-        self._dists[name] = (distribution, version)
-        for hook_name, kind in KINDS.items():
-            for impl in getattr(self.pm.hook, hook_name).get_hookimpls():
-                if impl.plugin_name != name:
-                    continue
-                for rec in self._call(impl, name, distribution, version, entry_point):
-                    self._add(rec, kind, distribution, version, entry_point)
-        for impl in self.pm.hook.xrtk_cli_commands.get_hookimpls():
-            if impl.plugin_name == name:
-                for cmd in self._call(impl, name, distribution, version, entry_point):
-                    self.commands.setdefault(cmd.name, cmd)
-        for impl in self.pm.hook.xrtk_benchmarks.get_hookimpls():
-            if impl.plugin_name == name:
-                for b in self._call(impl, name, distribution, version, entry_point):
-                    self.benchmarks.setdefault(b.name, b)
+        for hook, rec in records:
+            if hook in KINDS:
+                self._add(rec, KINDS[hook], origin)
+            else:
+                self._add_named(rec, origin)
 
-    def _call(self, impl: Any, name: str, dist: str, version: str, ep: str) -> list[Any]:
-        try:
-            return list(impl.function() or [])
-        except Exception as exc:  # noqa: BLE001
-            self.rows.append(
-                PluginInfo(
-                    name,
-                    "module",
-                    dist,
-                    version,
-                    "failed",
-                    error=f"{impl.function.__name__}: {type(exc).__name__}: {exc}",
-                    entry_point=ep,
-                )
-            )
-            return []
+    def _records(self, obj: object, name: str) -> list[tuple[str, Any]]:
+        """(hook, record) for every record ``obj``'s hooks return; PluginError for the first fault."""
+        callers = self.pm.get_hookcallers(obj) or []
+        problems = [
+            _unknown_hook(c.name)
+            for c in callers
+            if not c.has_spec()
+            and not all(i.optionalhook for i in c.get_hookimpls() if i.plugin_name == name)
+        ]
+        marked = {c.name for c in callers}
+        problems += [
+            f"{hook} is not marked @xrtk.hookimpl (pluggy would ignore it)"
+            for hook in HOOKS
+            if hook not in marked and callable(getattr(obj, hook, None))
+        ]
+        if problems:
+            raise PluginError("; ".join(problems))
+        return [
+            (c.name, rec)
+            for c in callers
+            if c.name in HOOKS
+            for impl in c.get_hookimpls()
+            if impl.plugin_name == name
+            for rec in _call(impl, c.name)
+        ]
 
-    def _add(self, rec: Plugin, kind: str, dist: str, version: str, ep: str) -> None:
+    def _fail(self, origin: Origin, exc: Exception) -> None:
+        text = str(exc) if isinstance(exc, PluginError) else f"{type(exc).__name__}: {exc}"
+        error = " ".join(text.split())  # one line (pluggy's validation errors have several)
+        log.debug("plugin %s (%s) failed: %s", origin.name, origin, error, exc_info=exc)
+        self.rows.append(origin.info(origin.name, Kind.MODULE, "failed", error=error, exception=exc))
+
+    def _add(self, rec: Plugin, kind: Kind, origin: Origin) -> None:
         if rec.name in self.blocked:
-            info = PluginInfo(rec.name, kind, dist, version, "blocked", rec.summary, entry_point=ep)
-            self.rows.append(info)
+            self.rows.append(origin.info(rec.name, kind, "blocked", summary=rec.summary))
             return
-        info = PluginInfo(
+        info = origin.info(
             rec.name,
             kind,
-            dist,
-            version,
             "active",
-            rec.summary,
-            entry_point=ep,
+            summary=rec.summary,
             missing=_missing_modules(rec),
             extra=rec.extra,
             record=rec,
         )
-        existing = self._by_kind[kind].get(rec.name)
-        if existing is not None:
-            self.conflicts.append(
-                f"two plugins register the {kind} {rec.name!r}: distribution {existing.distribution} "
-                f"{existing.version} ({existing.entry_point}) and distribution {dist} {version} ({ep}); "
-                f"uninstall one or block one with {BLOCK_ENV}"
-            )
-            existing.status = info.status = "failed"
-            existing.error = info.error = self.conflicts[-1]
-            self.rows.append(info)
-            return
-        self._by_kind[kind][rec.name] = info
         self.rows.append(info)
+        existing = self._by_kind[kind].get(rec.name)
+        if existing is None:
+            self._by_kind[kind][rec.name] = info
+            return
+        first = _source(existing.distribution, existing.version, existing.entry_point)
+        self.conflicts.append(_clash(str(kind), rec.name, first, str(origin)))
+        existing.status = info.status = "failed"
+        existing.error = info.error = self.conflicts[-1]
+
+    def _add_named(self, rec: Command | Benchmark, origin: Origin) -> None:
+        """A command or benchmark; two of one name are a conflict and neither is offered."""
+        table: dict[str, Any] = self.commands if isinstance(rec, Command) else self.benchmarks
+        first = self.sources.setdefault((type(rec), rec.name), origin)
+        if first is origin:
+            table[rec.name] = rec
+            return
+        table.pop(rec.name, None)
+        self.conflicts.append(_clash(type(rec).__name__.lower(), rec.name, str(first), str(origin)))
 
     # -- lookup --------------------------------------------------------------------------------
-    def names(self, kind: str) -> list[str]:
+    def names(self, kind: Kind) -> list[str]:
         return sorted(n for n, i in self._by_kind[kind].items() if i.status == "active")
 
-    def get(self, kind: str, name: str) -> Plugin:
+    def get(self, kind: Kind, name: str) -> Plugin:
         """The record for ``name``; a clear PluginError for unknown, failed, blocked or ambiguous names."""
         info = self._by_kind[kind].get(name)
         if info is not None and info.status == "active" and info.record is not None:
             return info.record
         if info is not None and info.status == "failed":
-            raise PluginError(info.error)
+            raise PluginError(info.error) from info.exception
         for row in self.rows:
             if row.name == name and row.status == "blocked":
                 raise PluginError(f"the {kind} {name!r} is blocked ({BLOCK_ENV} or --block)")
-        raise PluginError(
-            f"unknown {kind} {name!r}; choose one of: {', '.join(self.names(kind)) or '(none installed)'}"
+        choices = ", ".join(self.names(kind)) or "(none installed)"
+        raise PluginError(f"unknown {kind} {name!r}; choose one of: {choices}{self._failed_note()}")
+
+    def _failed_note(self) -> str:
+        """``; 1 plugin module failed to load (broken); see ...`` (an unknown name may be one of theirs)."""
+        failed = [r.name for r in self.rows if r.kind is Kind.MODULE and r.status == "failed"]
+        if not failed:
+            return ""
+        n = len(failed)
+        return (
+            f"; {n} plugin module{'s' * (n > 1)} failed to load ({', '.join(failed)}); see xrtk list-plugins"
         )
 
-    def info(self, kind: str, name: str) -> PluginInfo | None:
+    def info(self, kind: Kind, name: str) -> PluginInfo | None:
         return self._by_kind[kind].get(name)
 
     def failures(self) -> list[PluginInfo]:

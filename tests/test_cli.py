@@ -4,16 +4,21 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
-from dataclasses import dataclass, field
+import traceback
+from dataclasses import dataclass
 
 import pytest
+
 import xrtk.cli
 from xrtk.cli import main
-from xrtk.hookspecs import Command, Plugin, hookimpl
+from xrtk.errors import ConfigError
+from xrtk.hookspecs import KINDS, Command, Kind, Plugin, hookimpl
 from xrtk.interfaces import RobotBackend
 from xrtk.registry import Registry, default_registry
+from xrtk.settings import setting
 
 
 def lines_of(text: str) -> list[str]:
@@ -126,7 +131,7 @@ def test_a_closed_pipe_ends_quietly(argv):
 
 @dataclass
 class _SerialSettings:
-    port: str = field(default="/dev/ttyUSB0", metadata={"doc": "serial device"})
+    port: str = setting("/dev/ttyUSB0", "serial device")
 
 
 class _SerialArm(RobotBackend):
@@ -181,7 +186,7 @@ def test_a_missing_module_hint_names_a_distribution_not_the_module(monkeypatch, 
 def test_validate_warns_when_a_plugins_sdk_is_missing(tmp_path, capsys):
     from xrtk.errors import MissingDependencyError
 
-    info = default_registry().info("robot", "ur")
+    info = default_registry().info(Kind.ROBOT, "ur")
     if info is None or not info.missing:
         pytest.skip("the UR SDK is installed here")
     pipe = tmp_path / "cell.yaml"
@@ -212,3 +217,75 @@ def test_a_run_without_a_headset_says_so(capsys, tmp_path):
         and s["stale_xr_ticks"] == 0
         and s["xr"]["ever_connected"] is False
     )
+
+
+@dataclass
+class _PickySettings:
+    gain: float = setting(1.0, "a gain the constructor rejects")
+
+
+class _PickyArm(RobotBackend):
+    description = read = write = None  # never built: the constructor refuses
+
+    def __init__(self, settings, ctx):
+        _reject(settings.gain)
+
+
+def _reject(gain: float) -> None:
+    raise ValueError(f"gain {gain} does not suit this arm")
+
+
+class _PickyPlugins:
+    @hookimpl
+    def xrtk_robot_backends(self):
+        return [Plugin("picky-arm", _PickyArm, _PickySettings, "an arm whose constructor says no")]
+
+
+def test_a_constructor_error_is_one_located_line_and_debug_shows_its_cause(monkeypatch, capsys, tmp_path):
+    import xrtk.devices.synthetic
+
+    reg = Registry()
+    reg.register(xrtk.devices.synthetic, name="xrtk:synthetic")
+    reg.register(_PickyPlugins(), name="tests:picky")
+    monkeypatch.setattr(xrtk.cli, "default_registry", lambda blocked=(): reg)
+    pipe = tmp_path / "p.yaml"
+    pipe.write_text("xr: {type: synthetic}\nrobot: {type: picky-arm}\n")
+    assert main(["validate", str(pipe)]) == 2
+    assert lines_of(capsys.readouterr().err) == [
+        f"xrtk: error: {pipe}:2:8 robot: gain 1.0 does not suit this arm"
+    ]
+    with pytest.raises(ConfigError) as exc:
+        main(["--debug", "validate", str(pipe)])
+    cause = exc.value.__cause__
+    assert isinstance(cause, ValueError) and "_reject" in "".join(traceback.format_tb(cause.__traceback__))
+
+
+class _RunAgain:
+    @hookimpl
+    def xrtk_cli_commands(self):
+        return [Command("pipelines", "shadows a builtin", lambda p: None, lambda args: 99)]
+
+
+def test_a_plugin_command_named_like_a_builtin_is_skipped_with_a_warning(monkeypatch, capsys):
+    reg = Registry()
+    reg.register(_RunAgain(), name="tests:again", distribution="xrtk-again", version="3")
+    monkeypatch.setattr(xrtk.cli, "default_registry", lambda blocked=(): reg)
+    assert main(["pipelines"]) == 0  # the builtin ran
+    out, err = capsys.readouterr()
+    assert "default" in out
+    assert lines_of(err) == [
+        (
+            "xrtk: warning: the command 'pipelines' of distribution xrtk-again 3 () is not offered: "
+            "xrtk has a command of that name"
+        )
+    ]
+
+
+def test_list_plugins_kinds_are_the_enums_spellings(capsys):
+    assert main(["list-plugins", "--json", "--kind", "control-mode"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert {r["kind"] for r in rows if r["status"] == "active"} == {"control-mode"}
+    with pytest.raises(SystemExit):
+        main(["list-plugins", "--kind", "module"])  # failed modules are listed with every kind
+    choices = capsys.readouterr().err.split("choose from ")[1]
+    assert sorted(re.findall(r"'([a-z-]+)'", choices)) == sorted(str(k) for k in KINDS.values())

@@ -61,11 +61,22 @@ def xrtk_robot_backends():
 '''
 
 
+TYPO = """
+from xrtk.hookspecs import hookimpl
+
+
+@hookimpl
+def xrtk_robot_backend():  # the hook is xrtk_robot_backends
+    return []
+"""
+
+
 def make_dist(root: Path, dist: str, version: str, module: str, source: str, ep_name: str) -> Path:
     src = root / dist
     (src / module).mkdir(parents=True)
     (src / module / "__init__.py").write_text(source)
-    (src / "pyproject.toml").write_text(textwrap.dedent(f"""\
+    (src / "pyproject.toml").write_text(
+        textwrap.dedent(f"""\
         [build-system]
         requires = ["setuptools>=61"]
         build-backend = "setuptools.build_meta"
@@ -79,27 +90,52 @@ def make_dist(root: Path, dist: str, version: str, module: str, source: str, ep_
 
         [project.entry-points.xrtk]
         {ep_name} = "{module}"
-        """))
+        """)
+    )
     return src
 
 
 def pip_install(src: Path, target: Path) -> None:
     subprocess.run(
-        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation", "--no-index",
-         "--disable-pip-version-check", "--target", str(target), str(src)],
-        check=True, capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "--disable-pip-version-check",
+            "--target",
+            str(target),
+            str(src),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
     )
 
 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory):
-    """An isolated folder holding three plugin distributions installed with pip."""
+    """An isolated folder holding four plugin distributions installed with pip."""
     root = tmp_path_factory.mktemp("dists")
     target = root / "site"
     pip_install(make_dist(root, "xrtk-toy-robot", "1.2.3", "xrtk_toy", TOY_ROBOT, "toy"), target)
-    pip_install(make_dist(root, "xrtk-broken", "0.0.1", "xrtk_broken", "raise RuntimeError('driver board not found')\n",
-                          "broken"), target)
+    pip_install(
+        make_dist(
+            root,
+            "xrtk-broken",
+            "0.0.1",
+            "xrtk_broken",
+            "raise RuntimeError('driver board not found')\n",
+            "broken",
+        ),
+        target,
+    )
     pip_install(make_dist(root, "xrtk-toy-clone", "9.0", "xrtk_toy_clone", TOY_ROBOT, "toyclone"), target)
+    pip_install(make_dist(root, "xrtk-typo", "0.2", "xrtk_typo", TYPO, "typo"), target)
     return target
 
 
@@ -107,7 +143,14 @@ def xrtk(site: Path, *args: str, block: str = "") -> subprocess.CompletedProcess
     env = dict(os.environ)
     env["PYTHONPATH"] = str(site) + os.pathsep + env.get("PYTHONPATH", "")
     env["XRTK_BLOCK_PLUGINS"] = block
-    return subprocess.run([sys.executable, "-m", "xrtk.cli", *args], env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "xrtk.cli", *args],
+        check=False,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_installed_plugin_is_listed_with_distribution_and_version(site):
@@ -115,9 +158,17 @@ def test_installed_plugin_is_listed_with_distribution_and_version(site):
     assert out.returncode == 0, out.stderr
     rows = json.loads(out.stdout)
     toy = [r for r in rows if r["name"] == "toy-arm"]
-    assert toy == [{"name": "toy-arm", "kind": "robot", "distribution": "xrtk-toy-robot", "version": "1.2.3",
-                    "status": "active", "summary": "a toy arm from a third-party distribution",
-                    "entry_point": "xrtk_toy"}]
+    assert toy == [
+        {
+            "name": "toy-arm",
+            "kind": "robot",
+            "distribution": "xrtk-toy-robot",
+            "version": "1.2.3",
+            "status": "active",
+            "summary": "a toy arm from a third-party distribution",
+            "entry_point": "xrtk_toy",
+        }
+    ]
     # builtins arrive through the same entry-point group
     assert any(r["name"] == "synthetic" and r["distribution"] == "xrtk" for r in rows)
 
@@ -128,6 +179,23 @@ def test_failing_plugin_is_listed_as_failed_and_others_still_work(site):
     assert len(broken) == 1 and broken[0]["status"] == "failed"
     assert "RuntimeError: driver board not found" in broken[0]["error"]
     assert any(r["name"] == "toy-arm" and r["status"] == "active" for r in rows)
+
+
+def test_a_mistyped_hook_fails_its_plugin_naming_the_hook_meant(site):
+    rows = json.loads(xrtk(site, "list-plugins", "--json", block="toyclone").stdout)
+    (typo,) = [r for r in rows if r["distribution"] == "xrtk-typo"]
+    assert typo["status"] == "failed" and typo["kind"] == "module"
+    assert typo["error"] == "unknown hook xrtk_robot_backend (did you mean xrtk_robot_backends?)"
+
+
+def test_debug_shows_the_traceback_of_a_plugin_that_failed(site):
+    quiet = xrtk(site, "list-plugins", block="toyclone")
+    assert quiet.returncode == 0 and "Traceback" not in quiet.stderr
+    out = xrtk(site, "--debug", "list-plugins", block="toyclone")
+    assert out.returncode == 0
+    assert "Traceback (most recent call last)" in out.stderr
+    assert f"xrtk_broken{os.sep}__init__.py" in out.stderr
+    assert "RuntimeError: driver board not found" in out.stderr
 
 
 def test_two_plugins_claiming_one_name_name_both_distributions(site, tmp_path):
@@ -144,13 +212,20 @@ def test_two_plugins_claiming_one_name_name_both_distributions(site, tmp_path):
 def test_blocked_plugin_is_listed_as_blocked(site):
     rows = json.loads(xrtk(site, "--block", "toyclone", "--block", "broken", "list-plugins", "--json").stdout)
     status = {r["entry_point"]: r["status"] for r in rows if r["distribution"].startswith("xrtk-")}
-    assert status == {"xrtk_toy_clone": "blocked", "xrtk_broken": "blocked", "xrtk_toy": "active"}
+    assert status == {
+        "xrtk_toy_clone": "blocked",
+        "xrtk_broken": "blocked",
+        "xrtk_toy": "active",
+        "xrtk_typo": "failed",
+    }
 
 
 def test_pipeline_naming_the_third_party_robot_runs(site, tmp_path):
     log = tmp_path / "writes.txt"
     pipe = tmp_path / "toy.yaml"
-    pipe.write_text(f"rate_hz: 100\nxr: {{type: synthetic}}\nrobot: {{type: toy-arm, joints: 3, log: '{log}'}}\n")
+    pipe.write_text(
+        f"rate_hz: 100\nxr: {{type: synthetic}}\nrobot: {{type: toy-arm, joints: 3, log: '{log}'}}\n"
+    )
     summary = tmp_path / "s.json"
     out = xrtk(site, "run", str(pipe), "--duration", "0.5", "--json-summary", str(summary), block="toyclone")
     assert out.returncode == 0, out.stderr
@@ -176,8 +251,13 @@ def test_sigterm_stops_cleanly_with_a_summary(site, tmp_path):
     pipe = tmp_path / "toy.yaml"
     pipe.write_text(f"xr: {{type: synthetic}}\nrobot: {{type: toy-arm, log: '{log}'}}\n")
     env = dict(os.environ, PYTHONPATH=str(site), XRTK_BLOCK_PLUGINS="toyclone")
-    proc = subprocess.Popen([sys.executable, "-m", "xrtk.cli", "run", str(pipe)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "xrtk.cli", "run", str(pipe)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert proc.stdout is not None
         first = proc.stdout.readline()  # "xrtk: running ..." once the pipeline is built
