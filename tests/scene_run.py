@@ -7,13 +7,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from xrtk.devices.synthetic import SyntheticOperator
+from xrtk.hookspecs import Kind
 from xrtk.interfaces import XRSource
 from xrtk.loop import ControlLoop
 from xrtk.pipeline import build_pipeline, load_pipeline
 from xrtk.registry import default_registry
 
 
-def have_plugin(kind: str, name: str) -> bool:
+def have_plugin(kind: Kind, name: str) -> bool:
     try:
         default_registry().get(kind, name)
         return True

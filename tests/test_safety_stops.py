@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+from xrtk.hookspecs import Kind
 from xrtk.loop import ControlLoop
 from xrtk.pipeline import build_pipeline, load_pipeline
 from xrtk.robots.models import get_scene
@@ -206,7 +207,7 @@ def test_vanishing_headset_holds_the_simulated_arms():
     On an injected clock (MuJoCo steps one control period per write), so every count is exact."""
     from scene_run import have_plugin
 
-    if not have_plugin("control-mode", "arm-ik"):
+    if not have_plugin(Kind.CONTROL_MODE, "arm-ik"):
         pytest.skip("control mode arm-ik not installed")
     pipe = build_pipeline(load_pipeline("default", overrides=["xr.engage_at_s=0.3"]))
     clock = fakes.FakeClock()

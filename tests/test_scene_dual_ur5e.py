@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scene_run import controller_displacement, engaged_window, have_plugin, operator, run_scene_lockstep
+from xrtk.hookspecs import Kind
 
 pytestmark = pytest.mark.skipif(
-    not have_plugin("control-mode", "arm-ik"), reason="control mode arm-ik not installed"
+    not have_plugin(Kind.CONTROL_MODE, "arm-ik"), reason="control mode arm-ik not installed"
 )
 
 

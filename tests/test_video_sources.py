@@ -26,6 +26,7 @@ from xrtk.devices.video.sources import (
     ZedMiniSource,
 )
 from xrtk.errors import ConfigError, DeviceError
+from xrtk.hookspecs import Kind
 from xrtk.interfaces import BuildContext
 from xrtk.settings import from_dict
 
@@ -295,8 +296,8 @@ def test_plugins_are_registered():
     from xrtk.registry import default_registry
 
     reg = default_registry()
-    assert {"synthetic", "uvc", "zed-mini", "pico-camera", "mujoco"} <= set(reg.names("video-source"))
-    assert {"headset", "browser"} <= set(reg.names("video-sink"))
+    assert {"synthetic", "uvc", "zed-mini", "pico-camera", "mujoco"} <= set(reg.names(Kind.VIDEO_SOURCE))
+    assert {"headset", "browser"} <= set(reg.names(Kind.VIDEO_SINK))
     assert "video" in reg.commands and "video" in reg.benchmarks
 
 

@@ -14,6 +14,7 @@ from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame
 from xrtk.devices.xrobotoolkit.encode import tracking_object, tracking_payload
 from xrtk.devices.xrobotoolkit.server import HeadsetServer, ServerSettings
 from xrtk.errors import DeviceError
+from xrtk.hookspecs import Kind
 from xrtk.settings import from_dict
 
 _OPEN: list[ReplaySource] = []
@@ -242,7 +243,7 @@ def test_shipped_pipelines_switch_source_by_one_line(name, path, xr_type):
     # the hand pipelines) cannot carry over; those lines go with the switch (reported in docs/xr-protocol.md)
     import dataclasses
 
-    fields = {f.name for f in dataclasses.fields(reg.get("xr-source", xr_type).settings)}
+    fields = {f.name for f in dataclasses.fields(reg.get(Kind.XR_SOURCE, xr_type).settings)}
     m = re.search(r"(?m)^xr:[ \t]*\n((?:[ \t]+[^\n]*\n?)+)", new)
     if m:
         kept = [

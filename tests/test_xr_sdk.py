@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from xrtk.devices.xr_sdk import XRSdkSettings, XRSdkSource
 from xrtk.errors import DeviceError, MissingDependencyError
+from xrtk.hookspecs import Kind
 
 POSE = [0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0]
 
@@ -72,7 +73,7 @@ def test_registry_lists_it_as_missing():
         pytest.skip("the real SDK is installed here")
     from xrtk.registry import Registry
 
-    info = Registry.discover().info("xr-source", "xrobotoolkit-sdk")
+    info = Registry.discover().info(Kind.XR_SOURCE, "xrobotoolkit-sdk")
     assert info is not None and info.status == "active" and info.missing == ("xrobotoolkit_sdk",)
 
 

@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from xrtk.hookspecs import Benchmark, hookimpl
+from xrtk.hookspecs import Benchmark, Kind, hookimpl
 
 
 def _builtin_registry() -> Any:
@@ -74,7 +74,7 @@ def _run(args: Any, root: Path | None, duration: float) -> tuple[dict[str, Any],
             "recorder",
             "lerobot",
             "recorder",
-            reg.get("recorder", "lerobot"),
+            reg.get(Kind.RECORDER, "lerobot"),
             rs,
             ("recorder",),
             spec.xr.location,

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from xrtk.errors import DeviceError, XrtkError
-from xrtk.hookspecs import Command, hookimpl
+from xrtk.hookspecs import Command, Kind, hookimpl
 
 log = logging.getLogger("xrtk.dataset")
 
@@ -235,7 +235,7 @@ def retarget(
             raise XrtkError(f"{session} has {len(ds.episodes)} episodes; no episode {idx}")
         ep = ds.episodes[idx]
         spec = load_pipeline(pipeline, overrides, registry)
-        xr_rec = registry.get("xr-source", "lerobot-replay")
+        xr_rec = registry.get(Kind.XR_SOURCE, "lerobot-replay")
         spec.xr = Section(
             "xr",
             "lerobot-replay",
@@ -260,7 +260,7 @@ def retarget(
         if spec.recorder is not None and spec.recorder.type == "lerobot":
             spec.recorder.settings = dataclasses.replace(spec.recorder.settings, **rec_settings)
         else:
-            rec = registry.get("recorder", "lerobot")
+            rec = registry.get(Kind.RECORDER, "lerobot")
             spec.recorder = Section(
                 "recorder",
                 "lerobot",
