@@ -37,7 +37,9 @@ def pipeline_text(
     joints: int = 14,
     task: str = "fold the towel",
     auto_start: bool = True,
+    prefix: str = "",
 ) -> str:
+    """The test pipeline (``prefix``: more top-level YAML, e.g. a safety section)."""
     cams = "".join(
         f"    - {{type: pattern, name: cam{i}, width: 64, height: 48, fps: 50}}\n" for i in range(cameras)
     )
@@ -46,7 +48,7 @@ def pipeline_text(
         f"name: dataset-test\ntask: {task}\nrate_hz: 90\nxr: {{type: synthetic}}\n"
         f"robot: {{type: fake-arm, joints: {joints}}}\ncontrol: [{{type: follow}}]\n{video}"
         f"recorder: {{type: lerobot, root: '{root}', auto_start: {str(auto_start).lower()}, episode_s: {episode_s}, "
-        f"keyboard: false{extra}}}\n"
+        f"keyboard: false{extra}}}\n{prefix}"
     )
 
 

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -148,3 +149,19 @@ def test_run_summary_counters_equal_the_episode_rows(tmp_path):
     ):
         assert h.get(name) == sum(r.get(f"xrtk/{name}", 0) for r in rows), name
     assert h["repeated_frames"] == 2 * 19 and h["tracking_lost_frames"] > 0 and h["missing_camera_frames"] > 0
+
+
+def test_the_episode_buttons_are_claimed_like_every_other_button(tmp_path):
+    from xrtk.errors import ConfigError
+
+    text = "safety: {estop_button: right.secondary}\n"
+    with pytest.raises(
+        ConfigError,
+        match=r"dataset-test.yaml:8:24 safety.estop_button: button right.secondary is claimed by "
+        r"safety.estop_button and recorder.start_stop_button",
+    ):
+        build(tmp_path / "ds", cameras=0, extra="", prefix=text)
+    rec = build(tmp_path / "ds", cameras=0, extra=", discard_button: right.trigger").recorder
+    assert [(str(c.button), c.owner) for c in rec.claimed_buttons()] == [
+        ("right.secondary", "start_stop_button")
+    ]

@@ -191,5 +191,9 @@ class WriterClient:
             except OSError:
                 pass
         if self.ring is not None:
+            try:
+                os.unlink(self.ring.path)  # normally the writer unlinked it once attached
+            except OSError:
+                pass
             self.ring.close()
             self.ring = None

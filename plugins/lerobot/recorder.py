@@ -501,11 +501,12 @@ class LeRobotRecorder(Recorder):
     # -- episode control (any thread) -------------------------------------------------------------
     def start_episode(self, task: str | None = None) -> None:
         with self._lock:
-            if self.failed:
-                log.error("recorder: not starting an episode: %s", self.failed)
-                return
-            self._stop_locked("end")
-            self._begin_locked(task or self._task or self.default_task)
+            refused = self.failed
+            if not refused:
+                self._stop_locked("end")
+                self._begin_locked(task or self._task or self.default_task)
+        if refused:
+            log.error("recorder: not starting an episode: %s", refused)
 
     def end_episode(self) -> None:
         with self._lock:
@@ -518,6 +519,20 @@ class LeRobotRecorder(Recorder):
     def set_task(self, task: str) -> None:
         """The task text of the next episodes."""
         self._task = task
+
+    def claimed_buttons(self) -> list[Any]:
+        """The episode controls' buttons (``trigger`` / ``grip`` are analog, outside the button grammar: unclaimed)."""
+        from xrtk.buttons import SPELLINGS, Button, ButtonClaim
+
+        fields = (
+            ("start_stop_button", "starts and ends (saves) episodes"),
+            ("discard_button", "discards episodes"),
+        )
+        return [
+            ButtonClaim(Button.parse(spec), name, purpose)
+            for name, purpose in fields
+            if (spec := getattr(self.s, name)) in SPELLINGS
+        ]
 
     @property
     def recording(self) -> bool:
@@ -563,6 +578,12 @@ class LeRobotRecorder(Recorder):
     ) -> None:
         """A failure ended episode ``gen`` (None: whichever is in progress): log it, end the loop's side, and
         with ``auto_start`` request the next one; MAX_FAILURES in a row stop recording."""
+        kind = why.split(":")[0]
+        first = kind not in self._logged
+        self._logged.add(kind)
+        log.error(
+            "recorder: %s", why, exc_info=exc if first else None
+        )  # outside the lock: add() never waits on it
         with self._lock:
             self._failures += 1
             current = self._recording and self._t0 is not None and gen in (None, self._gen)
@@ -571,22 +592,22 @@ class LeRobotRecorder(Recorder):
             elif current:
                 self._recording = False
                 self._t0 = None
-            first = why.split(":")[0] not in self._logged
-            self._logged.add(why.split(":")[0])
-            log.error("recorder: %s", why, exc_info=exc if first else None)
-            if self._failures >= MAX_FAILURES:
-                self._fail(f"{MAX_FAILURES} episodes in a row ended by failures (last: {why})")
-            elif current and self.s.auto_start:
+            give_up = self._failures >= MAX_FAILURES
+            if current and self.s.auto_start and not give_up:
                 self._begin_locked(self._task)
+        if give_up:
+            self._fail(f"{MAX_FAILURES} episodes in a row ended by failures (last: {why})")
 
     def _fail(self, why: str) -> None:
         """Stop recording for good (a failed write, a writer that cannot be started)."""
         with self._lock:
-            if not self.failed:
+            first = not self.failed
+            if first:
                 self.failed = why
-                log.error("recorder: %s; recording stopped (the robot keeps running)", why)
             self._recording = False
             self._t0 = None
+        if first:
+            log.error("recorder: %s; recording stopped (the robot keeps running)", why)
 
     # -- the control thread --------------------------------------------------------------------
     def add(self, sample: RecordSample) -> None:
