@@ -359,6 +359,8 @@ class Pipeline:
     video_sources: list[VideoSource]
     video_sinks: list[VideoSink]
     recorder: Recorder | None
+    #: every consumer's controller buttons, owners as dotted paths (``safety.estop_button``)
+    buttons: list[ButtonClaim] = field(default_factory=list)
 
 
 def _construct(section: Section, ctx: BuildContext) -> Any:
@@ -434,10 +436,11 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
         sinks.append(sink)
     recorder = _construct(spec.recorder, ctx) if spec.recorder else None
     modes, problems = _build_modes(spec, ctx, robot)
-    problems += _button_clashes(spec, modes, recorder)
+    buttons = button_claims(spec, modes, recorder)
+    problems += _button_clashes(spec, buttons)
     if problems:
         raise ConfigError(problems)
-    return Pipeline(spec, ctx, robot, xr, modes, hub, sources, sinks, recorder)
+    return Pipeline(spec, ctx, robot, xr, modes, hub, sources, sinks, recorder, [c for c, _ in buttons])
 
 
 def _build_modes(
@@ -465,21 +468,29 @@ def _build_modes(
     return modes, problems
 
 
-def _button_clashes(spec: PipelineSpec, modes: list[ControlMode], recorder: Recorder | None) -> list[str]:
-    """One located line per controller button claimed by two consumers (the safety layer's e-stop,
-    control modes, the recorder), at the last claim written in the file (else the last claim's section)."""
+def button_claims(
+    spec: PipelineSpec, modes: list[ControlMode], recorder: Recorder | None
+) -> list[tuple[ButtonClaim, PathKey]]:
+    """Every consumer's button claims (the safety layer's e-stop, the control modes, the recorder), each
+    with its owner made the dotted path of its setting, and that path."""
     consumers: list[tuple[PathKey, list[ButtonClaim]]] = [(("safety",), spec.safety.claimed_buttons())]
     consumers += [(s.path, m.claimed_buttons()) for s, m in zip(spec.control, modes)]
     if recorder is not None and spec.recorder is not None:
         consumers.append((spec.recorder.path, recorder.claimed_buttons()))
-    claims, where = [], {}
+    out = []
     for section, owned in consumers:
         for c in owned:
             path = section + (c.owner,)
-            claims.append(dataclasses.replace(c, owner=dotted(path)))
-            where[claims[-1].owner] = path
+            out.append((dataclasses.replace(c, owner=dotted(path)), path))
+    return out
+
+
+def _button_clashes(spec: PipelineSpec, claims: list[tuple[ButtonClaim, PathKey]]) -> list[str]:
+    """One located line per controller button claimed twice, at the last claim written in the file
+    (else at the last claim's section)."""
+    where = {c.owner: path for c, path in claims}
     out = []
-    for group in clashes(claims):
+    for group in clashes([c for c, _ in claims]):
         paths = [where[c.owner] for c in group]
         written = [p for p in paths if p in spec.located.locations]
         path = (written or paths)[-1]

@@ -73,6 +73,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
         print(f"  video out  {s.name} ({s.type})")
     if spec.recorder:
         print(f"  recorder   {spec.recorder.type}")
+    for c in pipe.buttons:
+        print(f"  button     {c.button}: {c.owner}" + (f" ({c.purpose})" if c.purpose else ""))
     print(f"  rate       {spec.rate_hz:g} Hz")
     return 0
 

@@ -87,6 +87,8 @@ def _nested(tp: Any) -> tuple[str, type] | None:
     """(suffix, dataclass) when a field holds settings of its own: ``X``, ``X | None`` -> "",
     ``list[X]`` -> "[]", ``dict[str, X]`` -> ".<name>"."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if callable(getattr(tp, "parse", None)):  # a parsed type (Button) is one value, not a section
+        return None
     if dataclasses.is_dataclass(tp):
         return "", tp
     if origin in (Union, types.UnionType):

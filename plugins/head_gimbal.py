@@ -39,7 +39,7 @@ class HeadGimbalSettings:
     max_velocity: float | None = setting(None, "rad/s (default: the joints' velocity limits)", min=0.0)
     smoothing_s: float = setting(0.03, "first-order smoothing time constant (s); 0 = off", min=0.0)
     prediction_s: float = setting(0.0, "extrapolate the head this far ahead (s)", min=0.0, max=0.5)
-    recenter: Button | None = setting(None, "button that captures a new neutral pose (e.g. right.secondary)")
+    recenter: Button | None = setting(None, "button that captures a new neutral pose (e.g. right.primary)")
 
 
 def gaze_angles(r_robot: np.ndarray) -> tuple[float, float]:

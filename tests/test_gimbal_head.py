@@ -110,6 +110,14 @@ def test_recenter_button_is_one_spelling_claimed_and_off_by_default():
             make(recenter=old)
 
 
+def test_describe_shows_the_recenter_button_as_one_field():
+    from xrtk.settings import field_docs
+
+    rows = {name: (tp, default) for name, tp, default, _ in field_docs(HeadGimbalSettings)}
+    assert rows["recenter"] == ("a button (SIDE.BUTTON) or null", None)
+    assert not [name for name in rows if name.startswith("recenter.")]
+
+
 def test_prediction_leads_a_moving_head():
     m0, m1 = make(), make(prediction_s=0.05)
     frames = [head(0.3 * k, 0, t_ns=int(k * 1e9 / 90)) for k in range(60)]  # 27 deg/s

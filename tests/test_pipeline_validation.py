@@ -232,9 +232,24 @@ def test_a_button_claimed_twice_is_refused_once_per_button_where_it_is_written(f
     assert pipe.modes[0].claimed_buttons()[0].owner == "pause_button"
 
 
+def test_validate_lists_who_owns_which_button(fake_registry, tmp_path, capsys):
+    import argparse
+
+    from xrtk.runcmd import cmd_validate
+
+    path = tmp_path / "p.yaml"
+    path.write_text(GOOD + "    pause_button: right.primary\n", encoding="utf-8")
+    assert cmd_validate(argparse.Namespace(pipeline=str(path), overrides=[], registry=fake_registry)) == 0
+    out = capsys.readouterr().out
+    assert "  button     left.menu: safety.estop_button (latches the emergency stop)\n" in out
+    assert "  button     left.primary: safety.rearm_button" in out
+    assert "  button     right.primary: control[0].pause_button (pauses)\n" in out
+
+
 def test_a_disabled_safety_layer_claims_no_button(fake_registry):
     text = GOOD + "recorder: {type: fake-recorder, start_stop_button: left.menu}\nsafety: {enabled: false}\n"
-    assert build_pipeline(load_pipeline("p.yaml", None, fake_registry, text=text)).recorder is not None
+    pipe = build_pipeline(load_pipeline("p.yaml", None, fake_registry, text=text))
+    assert [(str(c.button), c.owner) for c in pipe.buttons] == [("left.menu", "recorder.start_stop_button")]
 
 
 def test_loop_section(fake_registry):
