@@ -31,7 +31,7 @@ from xrtk.operator import GateSettings, OperatorGate, TickInput
 from xrtk.pipeline import Pipeline
 from xrtk.safety import SafetyLayer, SafetySettings
 from xrtk.stats import LatencyHistogram
-from xrtk.types import RobotCommand, RobotState
+from xrtk.types import RobotCommand, RobotState, XRFrame
 
 log = logging.getLogger("xrtk.loop")
 
@@ -89,7 +89,7 @@ class ControlLoop:
         self.command = RobotCommand.empty(pipeline.robot.description.joint_names)
         self.state: RobotState | None = None
         self.tick_input: TickInput | None = None  # the last tick's gate output
-        self.frame = None  # the newest XR frame the last tick saw (also while holding)
+        self.frame: XRFrame | None = None  # the newest XR frame the last tick saw (also while holding)
         self.started_ns = 0
         self.elapsed_s = 0.0
 
@@ -172,7 +172,7 @@ class ControlLoop:
         self.tick_hist.add(pc() - t0)
         self.ticks += 1
 
-    def _run_modes(self, frame: Any, state: RobotState) -> RobotCommand:
+    def _run_modes(self, frame: XRFrame | None, state: RobotState) -> RobotCommand:
         """Every control mode writes its joints into the cleared shared command (each timed)."""
         pc = time.perf_counter_ns
         cmd = self.command

@@ -450,7 +450,7 @@ def _build_modes(
     modes: list[ControlMode] = []
     owner: dict[str, str] = {}
     base_owner = None
-    problems = []
+    problems: list[str] = []
     for s in spec.control:
         mode = _construct(s, ctx)
         mode.name = s.name
