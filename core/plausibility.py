@@ -27,9 +27,12 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
+
+from xrtk import xrframe
+from xrtk.settings import setting
 from xrtk.types import HAND_POSITION_VALID, XRFrame
 
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
@@ -59,50 +62,37 @@ KINDS: dict[str, str] = {
 class PlausibilityLimits:
     """Ranges every decoded XR value must lie in (see the module docstring for the fixed ones)."""
 
-    max_radius_m: float = field(
-        default=10.0,
-        metadata={
-            "doc": "positions (head, controllers, hand and body joints, trackers) must lie within this "
-            "distance of the headset's tracking origin (m)",
-            "min": 0.1,
-            "max": 1000.0,
-        },
+    max_radius_m: float = setting(
+        10.0,
+        "positions (head, controllers, hand and body joints, trackers) must lie within this "
+        "distance of the headset's tracking origin (m)",
+        min=0.1,
+        max=1000.0,
     )
-    max_speed_m_s: float = field(
-        default=20.0,
-        metadata={
-            "doc": "head, controllers, wrists, pelvis and trackers may move at most this fast between "
-            "accepted samples (m/s); a faster jump drops that section until it is reachable again",
-            "min": 0.1,
-            "max": 10000.0,
-        },
+    max_speed_m_s: float = setting(
+        20.0,
+        "head, controllers, wrists, pelvis and trackers may move at most this fast between "
+        "accepted samples (m/s); a faster jump drops that section until it is reachable again",
+        min=0.1,
+        max=10000.0,
     )
-    max_rate: float = field(
-        default=1e6,
-        metadata={
-            "doc": "bound on every body/tracker velocity and acceleration component (units undocumented "
-            "by PICO; catches absurd values only)",
-            "min": 1.0,
-            "max": 1e30,
-        },
+    max_rate: float = setting(
+        1e6,
+        "bound on every body/tracker velocity and acceleration component (units undocumented "
+        "by PICO; catches absurd values only)",
+        min=1.0,
+        max=1e30,
     )
-    min_hand_scale: float = field(
-        default=0.0, metadata={"doc": "smallest accepted hand scale", "min": 0.0, "max": 1.0}
+    min_hand_scale: float = setting(0.0, "smallest accepted hand scale", min=0.0, max=1.0)
+    max_hand_scale: float = setting(10.0, "largest accepted hand scale", min=1.0, max=1000.0)
+    max_joint_radius_m: float = setting(
+        0.1, "largest accepted hand joint radius (m; 0 is allowed)", min=0.001, max=10.0
     )
-    max_hand_scale: float = field(
-        default=10.0, metadata={"doc": "largest accepted hand scale", "min": 1.0, "max": 1000.0}
-    )
-    max_joint_radius_m: float = field(
-        default=0.1,
-        metadata={"doc": "largest accepted hand joint radius (m; 0 is allowed)", "min": 0.001, "max": 10.0},
-    )
-    analog_tolerance: float = field(
-        default=0.001,
-        metadata={
-            "doc": "grip/trigger/axis values at most this far outside their range are clipped into it",
-            "min": 0.0,
-            "max": 0.5,
-        },
+    analog_tolerance: float = setting(
+        0.001,
+        "grip/trigger/axis values at most this far outside their range are clipped into it",
+        min=0.0,
+        max=0.5,
     )
 
 
@@ -216,14 +206,6 @@ def problems(frame: XRFrame, limits: PlausibilityLimits) -> list[tuple[str, str]
     return out
 
 
-def remove_section(frame: XRFrame, section: str) -> None:
-    """Take one section (a name from :func:`problems`) out of ``frame``."""
-    if section.startswith("tracker "):
-        frame.trackers.pop(section[len("tracker ") :], None)
-    elif section in ("head", "left", "right", "left_hand", "right_hand", "body"):
-        setattr(frame, section, None)
-
-
 def _clipped(v: float, lo: float, hi: float, tolerance: float) -> float:
     """``v`` clipped into [lo, hi] when at most ``tolerance`` outside (else unchanged; NaN stays NaN)."""
     if lo <= v <= hi or not (lo - tolerance <= v <= hi + tolerance):
@@ -232,18 +214,17 @@ def _clipped(v: float, lo: float, hi: float, tolerance: float) -> float:
 
 
 def clip_analog(frame: XRFrame, tolerance: float) -> None:
-    """Clip grip/trigger/axis values at most ``tolerance`` outside their range into it (in place)."""
+    """Clip grip/trigger/axis values at most ``tolerance`` outside their range into it (in a frame
+    being built: a clipped axis is a new read-only array, the frame's arrays are never written)."""
     for c in (frame.left, frame.right):
         if c is None:
             continue
         c.grip = _clipped(c.grip, *GRIP_RANGE, tolerance)
         c.trigger = _clipped(c.trigger, *GRIP_RANGE, tolerance)
-        ax = c.axis
-        for i in (0, 1):
-            v = float(ax[i])
-            w = _clipped(v, *AXIS_RANGE, tolerance)
-            if w != v:
-                ax[i] = w
+        x, y = float(c.axis[0]), float(c.axis[1])
+        ax = (_clipped(x, *AXIS_RANGE, tolerance), _clipped(y, *AXIS_RANGE, tolerance))
+        if ax != (x, y):
+            c.axis = xrframe.array(ax, (2,), "controller", "axis")
 
 
 def reference_points(frame: XRFrame) -> dict[str, list[float]]:
@@ -290,7 +271,7 @@ class PlausibilityChecker:
                     stamps = f"device stamp {frame.device_stamp_ns}, predict {frame.predict_time_us}"
                     self.counts.add(kind, stamps)
                     return None
-                remove_section(frame, section)
+                xrframe.without(frame, section)
                 self.counts.add(kind, section)
         if frame.recv_ns:
             self._check_speed(frame)
@@ -310,7 +291,7 @@ class PlausibilityChecker:
                     dt_dev = (dev - dev0) / 1e9 if dev and dev0 else 0.0
                     dt = max(dt, min(dt_dev, dt + CLOCK_SLACK_S), MIN_SPEED_DT_S)
                     if not d <= vmax * dt:
-                        remove_section(frame, section)
+                        xrframe.without(frame, section)
                         self.counts.add("speed", f"{section}: {d:.3g} m in {dt * 1e3:.1f} ms")
                         continue
             last_of[section] = (p, recv, dev)

@@ -30,17 +30,19 @@ import base64
 import json
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Literal
 
 import msgspec
+
 from xrtk.devices.xrobotoolkit.badinput import BadInput
 from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
 from xrtk.devices.xrobotoolkit.framing import CMD_STATE_JSON
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, XRSource
+from xrtk.settings import setting
 from xrtk.types import XRFrame
 
 LOG_FORMAT = "xrtk-xr-log"
@@ -115,24 +117,16 @@ class SessionLogWriter:
 class ReplaySettings:
     """Playback of a recorded session. Times in seconds."""
 
-    path: str = field(
-        default="",
-        metadata={
-            "doc": "xrtk raw XR log (xrtk xr record) or headset trackingData_*.txt; empty: the built-in 12 s session"
-        },
+    path: str = setting(
+        "", "xrtk raw XR log (xrtk xr record) or headset trackingData_*.txt; empty: the built-in 12 s session"
     )
-    speed: float = field(
-        default=1.0,
-        metadata={"doc": "1 = real time, 2 = twice as fast, 0 = one frame per latest() call", "min": 0.0},
+    speed: float = setting(1.0, "1 = real time, 2 = twice as fast, 0 = one frame per latest() call", min=0.0)
+    loop: bool = setting(True, "start again at the end (else the last frame stays)")
+    serial: str = setting("", "headset to play from a multi-headset log (empty: the first)")
+    format: Literal["auto", "xrtk", "datacollection"] = setting(
+        "auto", "file kind (auto: from the first line)"
     )
-    loop: bool = field(default=True, metadata={"doc": "start again at the end (else the last frame stays)"})
-    serial: str = field(
-        default="", metadata={"doc": "headset to play from a multi-headset log (empty: the first)"}
-    )
-    format: Literal["auto", "xrtk", "datacollection"] = field(
-        default="auto", metadata={"doc": "file kind (auto: from the first line)"}
-    )
-    quat_tolerance: float = field(default=0.02, metadata={"doc": "as for the pico source", "min": 0.0})
+    quat_tolerance: float = setting(0.02, "as for the pico source", min=0.0)
 
 
 class _Entry:
@@ -405,6 +399,7 @@ class ReplaySource(XRSource):
             "skipped": self.skipped,
             "finished": self._eof,
             "bad_input": self.bad.snapshot(),
+            "implausible": self.decoder.implausible.snapshot(),
         }
 
 

@@ -14,21 +14,21 @@ import functools
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
+
+from xrtk import xrframe
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, XRSource
+from xrtk.settings import setting
 from xrtk.types import (
     BODY_JOINT_COUNT,
     BODY_JOINT_NAMES,
     HAND_JOINT_COUNT,
-    BodyState,
+    IDENTITY_POSE7,
     ControllerState,
-    HandState,
-    HeadState,
     Pose,
-    TrackerState,
     XRFrame,
     axis_angle_matrix,
     matrix_to_quat,
@@ -122,33 +122,25 @@ def _local_hand(curl: float, side: str) -> np.ndarray:
 class SyntheticSettings:
     """The scripted operator. Distances in metres, times in seconds, rates in Hz."""
 
-    rate_hz: float = field(default=90.0, metadata={"doc": "frame rate of the simulated headset", "min": 1.0})
-    cycle_s: float = field(default=12.0, metadata={"doc": "length of one grip cycle", "min": 1.0})
-    engage_at_s: float = field(
-        default=1.0, metadata={"doc": "grip pressed this long into each cycle", "min": 0.0}
+    rate_hz: float = setting(90.0, "frame rate of the simulated headset", min=1.0)
+    cycle_s: float = setting(12.0, "length of one grip cycle", min=1.0)
+    engage_at_s: float = setting(1.0, "grip pressed this long into each cycle", min=0.0)
+    engaged_s: float = setting(9.0, "how long grip stays held in each cycle", min=0.0)
+    amplitude: tuple[float, float, float] = setting(
+        (0.08, 0.06, 0.08), "controller path amplitude (x, y, z in the headset frame)"
     )
-    engaged_s: float = field(
-        default=9.0, metadata={"doc": "how long grip stays held in each cycle", "min": 0.0}
+    frequency_hz: tuple[float, float, float] = setting(
+        (0.20, 0.27, 0.16), "controller path frequencies (x, y, z)"
     )
-    amplitude: tuple[float, float, float] = field(
-        default=(0.08, 0.06, 0.08),
-        metadata={"doc": "controller path amplitude (x, y, z in the headset frame)"},
-    )
-    frequency_hz: tuple[float, float, float] = field(
-        default=(0.20, 0.27, 0.16), metadata={"doc": "controller path frequencies (x, y, z)"}
-    )
-    rotation_deg: float = field(
-        default=12.0, metadata={"doc": "amplitude of the wrist rotations", "min": 0.0}
-    )
-    head_yaw_deg: float = field(default=30.0, metadata={"doc": "head yaw sweep amplitude"})
-    head_pitch_deg: float = field(default=15.0, metadata={"doc": "head pitch sweep amplitude"})
-    hands: bool = field(default=True, metadata={"doc": "send both hands (26 joints each)"})
-    body: bool = field(default=True, metadata={"doc": "send the 24-joint body"})
-    trackers: bool = field(default=True, metadata={"doc": "send two motion trackers on the elbows"})
-    input_mode: int = field(default=1, metadata={"doc": "the Input field: 0 head, 1 controllers, 2 hands"})
-    stop_after_s: float = field(
-        default=0.0,
-        metadata={"doc": "stop sending after this long (0 = never): a vanishing headset", "min": 0.0},
+    rotation_deg: float = setting(12.0, "amplitude of the wrist rotations", min=0.0)
+    head_yaw_deg: float = setting(30.0, "head yaw sweep amplitude")
+    head_pitch_deg: float = setting(15.0, "head pitch sweep amplitude")
+    hands: bool = setting(True, "send both hands (26 joints each)")
+    body: bool = setting(True, "send the 24-joint body")
+    trackers: bool = setting(True, "send two motion trackers on the elbows")
+    input_mode: int = setting(1, "the Input field: 0 head, 1 controllers, 2 hands")
+    stop_after_s: float = setting(
+        0.0, "stop sending after this long (0 = never): a vanishing headset", min=0.0
     )
 
 
@@ -194,63 +186,47 @@ class SyntheticOperator:
         return t4
 
     def frame_at(self, t: float) -> XRFrame:
+        """The operator at ``t`` s: head, both controllers, and (as set) hands, body and trackers."""
         s = self.s
-        grip = self.grip(t)
-        trig = 0.5 - 0.5 * math.cos(2 * np.pi * 0.3 * t)
         yaw = math.radians(s.head_yaw_deg) * math.sin(2 * np.pi * 0.1 * t)
         pitch = math.radians(s.head_pitch_deg) * math.sin(2 * np.pi * 0.13 * t)
         head_r = axis_angle_matrix((0, 1, 0), yaw) @ axis_angle_matrix((1, 0, 0), pitch)
-        head = HeadState(Pose(np.array([0.0, 0.0, 0.0]), matrix_to_quat(head_r)), status=3)
-        ctrls = {}
-        poses = {}
-        for side in ("left", "right"):
-            m = self.controller_pose(t, side)
-            poses[side] = m
-            axis = (
-                np.array([0.8 * math.sin(2 * np.pi * 0.07 * t), 0.8 * math.cos(2 * np.pi * 0.05 * t)])
-                if side == "left"
-                else np.array([0.6 * math.sin(2 * np.pi * 0.09 * t), 0.0])
-            )
-            ctrls[side] = ControllerState(
-                pose=Pose.from_matrix(m),
-                axis=axis,
-                axis_click=False,
-                grip=grip,
-                trigger=trig,
-                primary=False,
-                secondary=False,
-                menu=False,
-            )
-        frame = XRFrame(
-            head=head,
-            left=ctrls["left"],
-            right=ctrls["right"],
+        wrists = {side: self.controller_pose(t, side) for side in ("left", "right")}
+        parts = {side: self._controller(t, side, wrists[side]) for side in ("left", "right")}
+        if s.hands:
+            curl = 0.5 - 0.5 * math.cos(2 * np.pi * 0.25 * t)
+            for side in ("left", "right"):
+                parts[f"{side}_hand"] = xrframe.hand(
+                    synthetic_hand(wrists[side], curl, side),
+                    np.full(HAND_JOINT_COUNT, 15, dtype=np.int64),
+                    np.full(HAND_JOINT_COUNT, 0.008),
+                    active=True,
+                )
+        elbows = {side: self._elbow(wrists[side][:3, 3], side) for side in ("left", "right")}
+        if s.body:
+            parts["body"] = xrframe.body(self._body_poses(head_r, wrists, elbows))
+        trackers = [
+            xrframe.tracker(serial, xrframe.pose(elbows[side], (0.0, 0.0, 0.0, 1.0)))
+            for serial, side in zip(TRACKER_SERIALS, ("left", "right"))
+            if s.trackers
+        ]
+        return xrframe.frame(
+            head=xrframe.head(xrframe.pose((0.0, 0.0, 0.0), matrix_to_quat(head_r)), status=3),
+            **parts,
+            trackers=trackers,
             input_mode=s.input_mode,
             predict_time_us=t * 1e6,
             source="synthetic",
         )
-        if s.hands:
-            curl = 0.5 - 0.5 * math.cos(2 * np.pi * 0.25 * t)
-            for side in ("left", "right"):
-                hs = HandState(
-                    poses=synthetic_hand(poses[side], curl, side),
-                    flags=np.full(HAND_JOINT_COUNT, 15, dtype=np.int64),
-                    radii=np.full(HAND_JOINT_COUNT, 0.008),
-                    active=True,
-                    scale=1.0,
-                    fresh=True,
-                )
-                setattr(frame, f"{side}_hand", hs)
-        if s.body or s.trackers:
-            elbows = {side: self._elbow(poses[side][:3, 3], side) for side in ("left", "right")}
-            if s.body:
-                frame.body = self._body(head_r, poses, elbows)
-            if s.trackers:
-                for serial, side in zip(TRACKER_SERIALS, ("left", "right")):
-                    frame.trackers[serial] = TrackerState(
-                        serial, Pose(elbows[side], np.array([0.0, 0.0, 0.0, 1.0]))
-                    )
-        return frame
+
+    def _controller(self, t: float, side: str, pose: np.ndarray) -> ControllerState:
+        """One controller at ``t``: pose (4x4 ``pose``), grip, trigger and a pushed joystick."""
+        if side == "left":
+            axis = (0.8 * math.sin(2 * np.pi * 0.07 * t), 0.8 * math.cos(2 * np.pi * 0.05 * t))
+        else:
+            axis = (0.6 * math.sin(2 * np.pi * 0.09 * t), 0.0)
+        trigger = 0.5 - 0.5 * math.cos(2 * np.pi * 0.3 * t)
+        return xrframe.controller(Pose.from_matrix(pose), axis, grip=self.grip(t), trigger=trigger, what=side)
 
     @staticmethod
     def _shoulder(side: str) -> np.ndarray:
@@ -262,8 +238,9 @@ class SyntheticOperator:
         out = np.array([1.0 if side == "right" else -1.0, 0.0, 0.0]) * 0.06
         return mid + out + np.array([0.0, -0.12, 0.03])
 
-    def _body(self, head_r: np.ndarray, poses: dict, elbows: dict) -> BodyState:
-        b = BodyState()
+    def _body_poses(self, head_r: np.ndarray, wrists: dict, elbows: dict) -> np.ndarray:
+        """The 24 body joint poses (24, 7): a standing torso, the head's rotation, the arms to the wrists."""
+        poses = np.tile(IDENTITY_POSE7, (BODY_JOINT_COUNT, 1))
         pos = {
             "pelvis": (0.0, -0.75, 0.08),
             "left_hip": (-0.09, -0.8, 0.08),
@@ -284,21 +261,20 @@ class SyntheticOperator:
         }
         for i, name in enumerate(BODY_JOINT_NAMES):
             if name in pos:
-                b.poses[i, :3] = pos[name]
-        b.poses[BODY_JOINT_NAMES.index("head"), 3:] = matrix_to_quat(head_r)
+                poses[i, :3] = pos[name]
+        poses[BODY_JOINT_NAMES.index("head"), 3:] = matrix_to_quat(head_r)
         for side in ("left", "right"):
-            b.poses[BODY_JOINT_NAMES.index(f"{side}_shoulder"), :3] = self._shoulder(side)
-            b.poses[BODY_JOINT_NAMES.index(f"{side}_elbow"), :3] = elbows[side]
-            wrist = poses[side]
-            b.poses[BODY_JOINT_NAMES.index(f"{side}_wrist"), :] = np.concatenate(
+            poses[BODY_JOINT_NAMES.index(f"{side}_shoulder"), :3] = self._shoulder(side)
+            poses[BODY_JOINT_NAMES.index(f"{side}_elbow"), :3] = elbows[side]
+            wrist = wrists[side]
+            poses[BODY_JOINT_NAMES.index(f"{side}_wrist"), :] = np.concatenate(
                 [wrist[:3, 3], matrix_to_quat(wrist[:3, :3])]
             )
             hand = wrist[:3, 3] + wrist[:3, :3] @ np.array([0, 0, -0.08])
-            b.poses[BODY_JOINT_NAMES.index(f"{side}_hand"), :] = np.concatenate(
+            poses[BODY_JOINT_NAMES.index(f"{side}_hand"), :] = np.concatenate(
                 [hand, matrix_to_quat(wrist[:3, :3])]
             )
-        assert b.poses.shape[0] == BODY_JOINT_COUNT
-        return b
+        return poses
 
 
 class SyntheticSource(XRSource):

@@ -186,8 +186,46 @@ def cmd_dump(args: argparse.Namespace) -> int:
 # ---- xrtk xr monitor ------------------------------------------------------------------------------
 
 
+def _rate(hz: float | None) -> str:
+    return "n/a" if hz is None else f"{hz:.0f}"  # None: a section this headset cannot send
+
+
+def _button_text(buttons: dict[str, dict[str, Any]]) -> str:
+    out = []
+    for side, b in buttons.items():
+        pressed = [k for k in ("primary", "secondary", "menu", "axis_click") if b[k]]
+        out.append(
+            f"{side[0].upper()}: grip {b['grip']:.2f} trig {b['trigger']:.2f} axis {b['axis'][0]:+.2f},"
+            f"{b['axis'][1]:+.2f} {' '.join(pressed)}"
+        )
+    return " | ".join(out)
+
+
+def _headset_row(h: dict[str, Any]) -> dict[str, str]:
+    r = h["rates_hz"]
+    return {
+        "serial": h["serial"] or "(unidentified)",
+        "drives": "yes" if h.get("driving") else "",
+        "address": h["address"],
+        "app": h["app_version"],
+        "Hz": _rate(r["frames"]),
+        "head": _rate(r["head"]),
+        "ctrl": _rate(r["controllers"]),
+        "hands": f"{_rate(r['hands'])}/{_rate(r['hands_fresh'])}",
+        "body": _rate(r["body"]),
+        "trk": _rate(r["trackers"]),
+        "age ms": "-" if h["frame_age_s"] is None else f"{h['frame_age_s'] * 1e3:.0f}",
+        "rtt ms": "-" if h["rtt_ms"] is None else f"{h['rtt_ms']:.1f}",
+        "buttons": _button_text(h["buttons"]),
+    }
+
+
+def _counts(title: str, counts: dict[str, int]) -> list[str]:
+    return [f"{title}: " + ", ".join(f"{k} {v}" for k, v in counts.items())] if counts else []
+
+
 def render_monitor(health: dict[str, Any]) -> str:
-    """The monitor screen for one ``HeadsetServer.health()`` snapshot."""
+    """The monitor screen for one ``HeadsetServer.health()`` snapshot (or :func:`replay_health`)."""
     from xrtk.stats import format_table
 
     lines = [
@@ -196,35 +234,14 @@ def render_monitor(health: dict[str, Any]) -> str:
             f"accepted {health['accepted']}  refused {health['refused']}  disconnects {health['disconnects']}"
         )
     ]
-    rows = []
-    for h in health["headsets"]:
-        r = h["rates_hz"]
-        btn = []
-        for side, b in h["buttons"].items():
-            pressed = [k for k in ("primary", "secondary", "menu", "axis_click") if b[k]]
-            btn.append(
-                f"{side[0].upper()}: grip {b['grip']:.2f} trig {b['trigger']:.2f} axis {b['axis'][0]:+.2f},"
-                f"{b['axis'][1]:+.2f} {' '.join(pressed)}"
-            )
-        rows.append(
-            {
-                "serial": h["serial"] or "(unidentified)",
-                "address": h["address"],
-                "app": h["app_version"],
-                "Hz": f"{r['frames']:.0f}",
-                "head": f"{r['head']:.0f}",
-                "ctrl": f"{r['controllers']:.0f}",
-                "hands": f"{r['hands']:.0f}/{r['hands_fresh']:.0f}",
-                "body": f"{r['body']:.0f}",
-                "trk": f"{r['trackers']:.0f}",
-                "age ms": "-" if h["frame_age_s"] is None else f"{h['frame_age_s'] * 1e3:.0f}",
-                "rtt ms": "-" if h["rtt_ms"] is None else f"{h['rtt_ms']:.1f}",
-                "buttons": " | ".join(btn),
-            }
-        )
+    dev = health.get("device")
+    if dev:
+        unsupported = f"; never sends {', '.join(dev['unsupported'])} (n/a)" if dev["unsupported"] else ""
+        lines.append(f"{dev['model']}: predictTime is {dev['predict_time']}{unsupported}")
+    rows = [_headset_row(h) for h in health["headsets"]]
     lines.append(format_table(rows) if rows else "(no headset connected: enter this PC's address in the app)")
-    if health["bad_input"]:
-        lines.append("bad input: " + ", ".join(f"{k} {v}" for k, v in health["bad_input"].items()))
+    lines += _counts("bad input", health["bad_input"])
+    lines += _counts("implausible", health.get("implausible", {}))
     if health.get("discovery"):
         lines.append("discovery: " + (", ".join(health["discovery"]["last"]) or "no interface"))
     return "\n".join(lines)
@@ -272,6 +289,7 @@ def replay_health(src, rates: dict[str, float], frame, age_s: float | None) -> d
     """A monitor snapshot (the shape of ``HeadsetServer.health()``) of a file being replayed."""
     head = {
         "serial": src.serial or "(file)",
+        "driving": True,
         "address": "(file)",
         "app_version": "",
         "rates_hz": rates,
@@ -288,6 +306,7 @@ def replay_health(src, rates: dict[str, float], frame, age_s: float | None) -> d
         "refused": 0,
         "disconnects": 0,
         "bad_input": src.bad.snapshot(),
+        "implausible": src.health()["implausible"],
         "discovery": None,
     }
 
@@ -295,10 +314,10 @@ def replay_health(src, rates: dict[str, float], frame, age_s: float | None) -> d
 def _monitor_replay(args: argparse.Namespace) -> int:
     """The monitor over a file, on the file's own clock: a screen per ``--interval`` of it, paced in
     real time (``--once``: the first screen at once)."""
-    from xrtk.devices.xrobotoolkit.server import _Rates
+    from xrtk.devices.xrobotoolkit.server import Rates
 
     src = _replay_source(args)
-    rates = _Rates(0.0)
+    rates = Rates(0.0)
     start, due, last = time.monotonic(), args.interval, (0.0, None)
 
     def screen(t: float) -> bool:  # True: that was the last screen
@@ -520,6 +539,7 @@ def baseline_decode(payload: bytes):
     """The baseline: the straightforward decoder. Plain ``json.loads`` twice, ``split``/``float`` per pose
     and velocity string, numpy arrays, the same XRFrame out; no validation at all."""
     import numpy as np
+
     from xrtk.types import BodyState, ControllerState, HandState, HeadState, Pose, TrackerState, XRFrame
 
     obj = json.loads(json.loads(payload)["value"])

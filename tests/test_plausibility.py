@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import copy
 import logging
 
 import numpy as np
 import pytest
-from xrtk.devices.xrobotoolkit.emulator import full_frame
+
+from xrtk.devices.xrobotoolkit import emulator
 from xrtk.errors import ConfigError
 from xrtk.plausibility import (
     KINDS,
@@ -20,6 +22,12 @@ from xrtk.settings import from_dict
 
 MS = 1_000_000
 LIMITS = PlausibilityLimits()
+
+
+def full_frame(t: float = 1.234):
+    """The emulator's full frame as a writable copy, to be made implausible in place (the checker
+    runs on frames being built; a published frame is read-only)."""
+    return copy.deepcopy(emulator.full_frame(t))
 
 
 def frame_at(t_ms: float, dx: float = 0.0, recv_ms: float | None = None, stamp_ms: float | None = None):

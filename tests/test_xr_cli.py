@@ -8,6 +8,7 @@ import threading
 import time
 
 import pytest
+
 from xrtk.cli import main
 from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame
 
@@ -33,6 +34,15 @@ def free_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def wait_until(pred, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.005)
+    return True
 
 
 def headset_in_background(port: int, frames: int, serial: str = "CLI01", delay: float = 0.3):
@@ -170,6 +180,35 @@ def test_monitor_once_and_render(capsys):
     assert "MON01" in screen and "127.0.0.1" in screen and "1.1.1" in screen
     assert "R: grip" in screen and "primary" in screen
     assert "rtt ms" in screen and "age ms" in screen
+    assert "PICO 4 Ultra (XRoboToolkit app): predictTime is display time (us)" in screen
+
+
+def test_monitor_shows_which_headset_drives_and_the_implausible_counts():
+    from xrtk.devices.xrcli import render_monitor
+    from xrtk.devices.xrobotoolkit.server import QUEST, HeadsetServer, ServerSettings
+
+    srv = HeadsetServer(ServerSettings(bind="127.0.0.1", port=0, discovery=False, rtt_interval_s=0.0), QUEST)
+    srv.start()
+    try:
+        with HeadsetEmulator("127.0.0.1", srv.port, serial="DRIVER") as a:
+            a.send_tracking(full_frame())
+            assert wait_until(lambda: srv.latest() is not None)
+            with HeadsetEmulator("127.0.0.1", srv.port, serial="OTHER") as b:
+                f = full_frame()
+                f.body, f.trackers, f.left.grip = None, {}, 7.0  # implausible grip
+                b.send_tracking(f)
+                assert wait_until(lambda: srv.latest("OTHER") is not None)
+                screen = render_monitor(srv.health())
+    finally:
+        srv.stop()
+    rows = {line.split()[0]: line for line in screen.splitlines() if line.startswith(("DRIVER", "OTHER"))}
+    assert rows["DRIVER"].split()[1] == "yes" and rows["OTHER"].split()[1] != "yes"
+    assert rows["OTHER"].count("n/a") == 2  # body, trackers: a Quest cannot send them (not "0 Hz")
+    assert "implausible: grip 1" in screen
+    assert (
+        "Meta Quest 3 (XRoboToolkit Quest app): predictTime is Unity time since app start (us); never sends body, trackers"
+        in screen
+    )
 
 
 def test_doctor(capsys):

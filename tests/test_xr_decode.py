@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
 from xrtk.devices.xrobotoolkit.emulator import full_frame
 from xrtk.devices.xrobotoolkit.encode import envelope, format_r, tracking_object, tracking_payload
@@ -82,10 +83,14 @@ def test_full_packet_every_field_round_trips():
         )
 
 
-def test_decoded_arrays_are_writable():
+def test_decoded_arrays_are_read_only():
+    """One frame goes to every tick until the next arrives, and to the recorder's packer thread:
+    nobody transforms it in place (tests/test_xr_frames.py checks every source and array)."""
     f = TrackingDecoder().decode_payload(tracking_payload(full_frame()), 1).frame
-    f.left.pose.position += 1.0  # a control mode may transform in place
-    f.left_hand.poses[0, 0] = 5.0
+    with pytest.raises(ValueError, match="read-only"):
+        f.left.pose.position += 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        f.left_hand.poses[0, 0] = 5.0
 
 
 def test_number_forms_the_app_writes():
@@ -178,13 +183,14 @@ def test_stale_hand_data_is_marked_not_fresh():
     assert b.right_hand.fresh and b.right_hand.updated_ns == 200
 
 
-def test_stale_hand_reuses_a_copy_of_the_previous_numbers():
+def test_stale_hand_reuses_the_previous_numbers_read_only():
     dec = TrackingDecoder()
     side = hand_side("0.1,0.2,0.3,0,0,0.6,0.8")
     a = dec.decode_payload(wrap({"Hand": {"leftHand": side}}), 1).frame.left_hand
     b = dec.decode_payload(wrap({"Hand": {"leftHand": side}}), 2).frame.left_hand
-    assert not b.fresh and np.array_equal(a.poses, b.poses) and (b.flags == 15).all()
-    b.poses[:] = 9.0  # a consumer transforming its frame in place
+    assert not b.fresh and b.poses is a.poses and (b.flags == 15).all()  # shared: nobody can change them
+    with pytest.raises(ValueError, match="read-only"):
+        b.poses[:] = 9.0  # a consumer transforming its frame in place
     c = dec.decode_payload(wrap({"Hand": {"leftHand": side}}), 3).frame.left_hand
     assert np.allclose(c.poses[0], [0.1, 0.2, 0.3, 0, 0, 0.6, 0.8]) and not c.fresh and c.updated_ns == 1
 

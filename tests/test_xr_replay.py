@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+
 from xrtk.devices.replay import LOG_FORMAT, ReplaySettings, ReplaySource, SessionLogWriter
 from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame
 from xrtk.devices.xrobotoolkit.encode import tracking_object, tracking_payload
@@ -259,3 +260,14 @@ def test_shipped_pipelines_switch_source_by_one_line(name, path, xr_type):
     if xr_type in ("pico", "quest"):
         s = spec.xr.settings
         assert (s.bind, s.port, s.discovery) == ("0.0.0.0", 63901, True)  # the user defaults
+
+
+def test_implausible_values_in_a_file_are_counted_in_health(tmp_path):
+    f = full_frame()
+    f.left.grip = 5.0
+    path = tmp_path / "trackingData_20250101_000000.txt"
+    path.write_text(json.dumps(tracking_object(f)) + "\n")
+    src = replay(path, speed=0.0, loop=False)
+    out = src.latest()
+    assert out is not None and out.left is None and out.right is not None
+    assert src.health()["implausible"] == {"grip": 1}

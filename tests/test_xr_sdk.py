@@ -8,6 +8,7 @@ import types
 
 import numpy as np
 import pytest
+
 from xrtk.devices.xr_sdk import XRSdkSettings, XRSdkSource
 from xrtk.errors import DeviceError, MissingDependencyError
 from xrtk.hookspecs import Kind
@@ -143,3 +144,24 @@ def test_init_failure_is_a_device_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "xrobotoolkit_sdk", fake_sdk(init=fail))
     with pytest.raises(DeviceError, match="PC service running"):
         XRSdkSource(XRSdkSettings(), None).connect()
+
+
+def test_sdk_frames_pass_the_plausibility_limits(monkeypatch):
+    """The same limits as the direct pico source: an absurd grip drops that controller, a teleport
+    the head (speed check, on the frames' receive clock), each counted in health()["implausible"]."""
+    head = {"pose": list(POSE)}
+    m = fake_sdk(get_left_grip=lambda: 5.0, get_headset_pose=lambda: list(head["pose"]))
+    monkeypatch.setitem(sys.modules, "xrobotoolkit_sdk", m)
+    src = XRSdkSource(XRSdkSettings(), None)
+    now = {"ns": 10**12}
+    src._clock = lambda: now["ns"]
+    src.connect()
+    f = src.latest()
+    assert f.left is None and f.right is not None and f.head is not None
+    head["pose"] = [5.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0]  # 5 m in 11 ms
+    m.state["ts"] += 11_000_000
+    now["ns"] += 11_000_000
+    f = src.latest()
+    assert f.seq == 2 and f.head is None and f.right is not None
+    assert src.health()["implausible"] == {"grip": 2, "speed": 1}
+    src.close()

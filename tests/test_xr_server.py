@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import pytest
+
 from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
 from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame, headset_frame
 from xrtk.devices.xrobotoolkit.encode import envelope, tracking_payload
@@ -216,10 +217,38 @@ def test_frames_before_identification_are_dropped(source):
 
 def test_quest_profile(source):
     src = source(QuestSource)
+    quest_frame = full_frame()
+    quest_frame.body, quest_frame.trackers = None, {}  # a Quest has no PICO Motion Trackers
     with HeadsetEmulator("127.0.0.1", src.port, serial="2G0YC5ZF") as hs:
-        hs.send_tracking(full_frame())
+        hs.send_tracking(quest_frame)
         f = wait_for(src.latest)
-    assert f.source == "quest" and src.health()["profile"] == "quest"
+        h = src.health()
+    assert f.source == "quest" and h["profile"] == "quest"
+    assert h["device"]["model"].startswith("Meta Quest") and h["device"]["unsupported"] == [
+        "body",
+        "trackers",
+    ]
+    assert not h["device"]["hand_radii"] and "Unity time" in h["device"]["predict_time"]
+    rates = h["headsets"][0]["rates_hz"]
+    assert rates["body"] is None and rates["trackers"] is None and rates["head"] == 0.0  # unsupported, not 0
+
+
+def test_rates_say_unsupported_sections_are_unsupported_never_hiding_data():
+    from xrtk.devices.xrobotoolkit.server import PICO, QUEST, Rates
+
+    without = full_frame()
+    without.body, without.trackers = None, {}
+    quest, pico = Rates(0.0, QUEST.unsupported), Rates(0.0, PICO.unsupported)
+    for r in (quest, pico):
+        for _ in range(10):
+            r.add(without)
+        r.tick(1.0)
+    assert quest.rates["frames"] == 10.0 and quest.rates["body"] is None and quest.rates["trackers"] is None
+    assert pico.rates["body"] == 0.0 and pico.rates["trackers"] == 0.0  # PICO: possible, not sent
+    quest.add(full_frame())  # a Quest that does send a body after all: counted, never hidden
+    quest.tick(2.0)
+    assert quest.rates["body"] == 1.0 and quest.rates["trackers"] == 1.0
+    assert PICO.describe()["unsupported"] == [] and PICO.describe()["body_tracking"]
 
 
 # ---- sessions: reconnects, several headsets, the sticky driving headset --------------------------

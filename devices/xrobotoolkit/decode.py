@@ -42,6 +42,7 @@ try:  # orjson parses the envelope and the number batches ~20 % faster than msgs
 except ImportError:  # pragma: no cover - msgspec alone is enough
     _orjson = None
 
+from xrtk import xrframe
 from xrtk.devices.xrobotoolkit.badinput import BadInput
 from xrtk.plausibility import (
     AXIS_RANGE,
@@ -54,18 +55,7 @@ from xrtk.plausibility import (
     PlausibilityLimits,
 )
 from xrtk.plausibility import KINDS as IMPLAUSIBLE_KINDS
-from xrtk.types import (
-    BODY_JOINT_COUNT,
-    HAND_JOINT_COUNT,
-    HAND_ORIENTATION_VALID,
-    BodyState,
-    ControllerState,
-    HandState,
-    HeadState,
-    Pose,
-    TrackerState,
-    XRFrame,
-)
+from xrtk.types import BODY_JOINT_COUNT, HAND_JOINT_COUNT, HAND_ORIENTATION_VALID, HandState, Pose, XRFrame
 
 # ---- typed schema of the tracking object (field names = the app's keys) -------------------------
 
@@ -295,6 +285,49 @@ def bounded_name(text: str) -> bool:
     return 0 < len(text) <= MAX_NAME and text.isascii() and text.isprintable()
 
 
+def _label(kind: int, name: str) -> str:
+    """A section's name in ``dropped`` and in messages: hands are ``left_hand`` / ``right_hand``."""
+    return name + "_hand" if kind == _HAND else name
+
+
+class _Packet:
+    """The pose strings (``poses``) and velocity strings (``vecs``) of one tracking object in batch
+    order, and where each section's rows are: ``sections`` holds (kind, name, first pose row, pose
+    rows, first vec row, vec rows); for a hand the first pose row is -1 when it is stale and the
+    vec row is its index in ``hands``."""
+
+    __slots__ = ("body_t", "cl", "cr", "flags", "hands", "head", "poses", "radii", "sections", "vecs")
+
+    def __init__(self) -> None:
+        self.poses: list[str] = []
+        self.vecs: list[str] = []
+        self.sections: list[tuple[int, str, int, int, int, int]] = []
+        self.head: _Head | None = None
+        self.cl: _ControllerSide | None = None
+        self.cr: _ControllerSide | None = None
+        self.hands: list[tuple[str, _HandSide, list[str]]] = []  # (side, hand, pose strings: stale check)
+        self.flags: list[float] = []  # 26 per hand
+        self.radii: list[float] = []
+        self.body_t: np.ndarray | None = None
+
+    def add(self, kind: int, name: str, poses: list[str], vecs: list[str] | tuple = ()) -> None:
+        self.sections.append((kind, name, len(self.poses), len(poses), len(self.vecs), len(vecs)))
+        self.poses += poses
+        self.vecs += vecs
+
+
+def _hand_scalars(pk: _Packet) -> tuple[np.ndarray | None, bool]:
+    """The hands' flags and radii as one (hands, 2, 26) array, and whether all are finite with
+    flags in [0, 65536) (if not, the array is a writable copy the validation may zero)."""
+    flags, radii = pk.flags, pk.radii
+    if not flags:
+        return None, True
+    if math.isfinite(sum(flags) + sum(radii)) and min(flags) >= 0.0 and max(flags) < 65536.0:
+        sr = np.frombuffer(bytearray(struct.pack(f"{2 * len(flags)}d", *flags, *radii)), dtype=np.float64)
+        return sr.reshape(2, -1, HAND_JOINT_COUNT).transpose(1, 0, 2), True
+    return np.array([flags, radii]).reshape(2, -1, HAND_JOINT_COUNT).transpose(1, 0, 2).copy(), False
+
+
 class TrackingDecoder:
     """Decodes one headset's tracking messages (it keeps the previous hands to spot stale data).
 
@@ -413,117 +446,111 @@ class TrackingDecoder:
     def build(self, t: TrackingObject, recv_ns: int = 0) -> XRFrame | None:
         """Validate and convert a decoded tracking object (see the module docstring for the rules);
         None when the frame as a whole is implausible (timestamps beyond int64)."""
-        bad = self.bad
-        poses: list[str] = []  # pose strings, in section order
-        vecs: list[str] = []  # velocity strings
-        # (kind, name, first pose row, pose rows, first vec row, vec rows)
-        sections: list[tuple[int, str, int, int, int, int]] = []
-        head = t.Head
-        if head is not None:
-            sections.append((_HEAD, "head", 0, 1, 0, 0))
-            poses.append(head.pose)
-        cl = cr = None
-        ctrl = t.Controller
-        if ctrl is not None:
-            cl, cr = ctrl.left, ctrl.right
-            if cl is not None:
-                sections.append((_LEFT, "left", len(poses), 1, 0, 0))
-                poses.append(cl.pose)
-            if cr is not None:
-                sections.append((_RIGHT, "right", len(poses), 1, 0, 0))
-                poses.append(cr.pose)
-        hands: list[tuple[str, _HandSide, list[str]]] = []  # (side, hand, pose strings for the stale check)
-        flags: list[float] = []  # 26 per hand
-        radii: list[float] = []
+        pk = self._collect(t)
+        dropped: set[str] = set()  # section labels ("head", "left", "left_hand", "body", a serial)
+        P, V, everything = self._parse_numbers(pk, dropped)
+        SR, sr_ok = _hand_scalars(pk)
+        self._validate(t, pk, P, V, SR, sr_ok, everything, dropped)
+        for a in (P, V, SR):  # what the frame holds are views of these: read-only from here on
+            if a is not None:
+                a.setflags(write=False)
+        self.seq += 1
+        frame = self._assemble(t, pk, P, V, SR, dropped, recv_ns)
+        out = self.checker.check(frame, self._in_range(t, P, V, (pk.cl, pk.cr), pk.hands, pk.radii))
+        for side, _hs, _strs in pk.hands:  # the stale-hand cache holds accepted hands only
+            if out is None or out.hand(side) is None:
+                self._prev_hand_text.pop(side, None)
+        return out
+
+    # -- build, step 1: every pose/velocity string in batch order, and where each section's rows are
+    def _collect(self, t: TrackingObject) -> _Packet:
+        pk = _Packet()
+        if t.Head is not None:
+            pk.head = t.Head
+            pk.add(_HEAD, "head", [t.Head.pose])
+        if t.Controller is not None:
+            pk.cl, pk.cr = t.Controller.left, t.Controller.right
+            for kind, name, c in ((_LEFT, "left", pk.cl), (_RIGHT, "right", pk.cr)):
+                if c is not None:
+                    pk.add(kind, name, [c.pose])
         if t.Hand is not None:
-            for side, hs in (("left", t.Hand.leftHand), ("right", t.Hand.rightHand)):
-                if hs is None:
-                    continue
-                jl = hs.HandJointLocations
-                if len(jl) != HAND_JOINT_COUNT or (hs.count >= 0 and hs.count != HAND_JOINT_COUNT):
-                    bad.add("joint_count", f"{side} hand: {len(jl)} joints, count {hs.count}")
-                    continue
-                strs = [j.p for j in jl]
-                if strs == self._prev_hand_text.get(side):  # stale: the app repeated the last sample
-                    sections.append((_HAND, side, -1, 0, len(hands), 0))  # numbers reused, not parsed
-                else:
-                    sections.append((_HAND, side, len(poses), HAND_JOINT_COUNT, len(hands), 0))
-                    poses += strs
-                hands.append((side, hs, strs))
-                flags += [j.s for j in jl]
-                radii += [j.r for j in jl]
-        body = t.Body
-        body_t = None
-        if body is not None:
-            jb = body.joints
-            if len(jb) != BODY_JOINT_COUNT:
-                bad.add("joint_count", f"body: {len(jb)} joints")
-                body = None
-            elif (body_t := self._body_stamps(jb)) is None:
-                body = None
-            else:
-                sections.append(
-                    (_BODY, "body", len(poses), BODY_JOINT_COUNT, len(vecs), 2 * BODY_JOINT_COUNT)
-                )
-                poses += [j.p for j in jb]
-                vecs += [j.va for j in jb]  # 24 va rows, then 24 wva rows
-                vecs += [j.wva for j in jb]
-        motion: list[_MotionJoint] = []
+            self._collect_hands(t.Hand, pk)
+        if t.Body is not None:
+            self._collect_body(t.Body, pk)
         if t.Motion is not None:
-            mj = t.Motion.joints
-            n = t.Motion.len if t.Motion.len >= 0 else len(mj)
-            if n > len(mj):
-                bad.add("joint_count", f"motion: len {n} but {len(mj)} joints")
-                n = len(mj)
-            motion = mj[:n]  # entries past len are stale (the app's array never shrinks)
-            for j in motion:
-                if j.sn and not bounded_name(j.sn):
-                    bad.add("bad_string", f"tracker serial {j.sn[:40]!r}")
-                    continue
-                sections.append((_TRACKER, j.sn, len(poses), 1, len(vecs), 2))
-                poses.append(j.p)
-                vecs.append(j.va)
-                vecs.append(j.wva)
+            self._collect_motion(t.Motion, pk)
+        return pk
 
-        # ---- numbers: one batch for the poses, one for the velocities; per string only on failure
-        dropped: set[str] = set()
-        PV = _numbers(poses, vecs)
-        if PV is None:
-            P, V = self._slow_numbers(poses, vecs, sections, dropped)
-            everything = float(P.sum()) + float(V.sum())
-        else:
-            P, V, buf = PV
-            everything = float(buf.sum())
-        SR = None  # (hands, 2, 26): flags, radii
-        sr_ok = True
-        if flags:
-            sr_ok = math.isfinite(sum(flags) + sum(radii)) and min(flags) >= 0.0 and max(flags) < 65536.0
-            if sr_ok:
-                SR = np.frombuffer(
-                    bytearray(struct.pack(f"{2 * len(flags)}d", *flags, *radii)), dtype=np.float64
-                )
-                SR = SR.reshape(2, -1, HAND_JOINT_COUNT).transpose(1, 0, 2)
+    def _collect_hands(self, hand: _Hand, pk: _Packet) -> None:
+        for side, hs in (("left", hand.leftHand), ("right", hand.rightHand)):
+            if hs is None:
+                continue
+            jl = hs.HandJointLocations
+            if len(jl) != HAND_JOINT_COUNT or (hs.count >= 0 and hs.count != HAND_JOINT_COUNT):
+                self.bad.add("joint_count", f"{side} hand: {len(jl)} joints, count {hs.count}")
+                continue
+            strs = [j.p for j in jl]
+            if strs == self._prev_hand_text.get(side):  # stale: the app repeated the last sample
+                pk.sections.append((_HAND, side, -1, 0, len(pk.hands), 0))  # numbers reused, not parsed
             else:
-                SR = np.array([flags, radii]).reshape(2, -1, HAND_JOINT_COUNT).transpose(1, 0, 2).copy()
+                pk.sections.append((_HAND, side, len(pk.poses), HAND_JOINT_COUNT, len(pk.hands), 0))
+                pk.poses += strs
+            pk.hands.append((side, hs, strs))
+            pk.flags += [j.s for j in jl]
+            pk.radii += [j.r for j in jl]
 
-        # ---- validation: finite everywhere, unit quaternions, sane scalars
+    def _collect_body(self, body: _Body, pk: _Packet) -> None:
+        jb = body.joints
+        if len(jb) != BODY_JOINT_COUNT:
+            self.bad.add("joint_count", f"body: {len(jb)} joints")
+            return
+        pk.body_t = self._body_stamps(jb)
+        if pk.body_t is None:
+            return
+        # 24 va rows (linear velocity + acceleration), then 24 wva rows (angular)
+        pk.add(_BODY, "body", [j.p for j in jb], [j.va for j in jb] + [j.wva for j in jb])
+
+    def _collect_motion(self, motion: _Motion, pk: _Packet) -> None:
+        mj = motion.joints
+        n = motion.len if motion.len >= 0 else len(mj)
+        if n > len(mj):
+            self.bad.add("joint_count", f"motion: len {n} but {len(mj)} joints")
+            n = len(mj)
+        for j in mj[:n]:  # entries past len are stale (the app's array never shrinks)
+            if j.sn and not bounded_name(j.sn):
+                self.bad.add("bad_string", f"tracker serial {j.sn[:40]!r}")
+                continue
+            pk.add(_TRACKER, j.sn, [j.p], [j.va, j.wva])
+
+    # -- build, step 2: the numbers (one batch; string by string only when the batch fails)
+    def _parse_numbers(self, pk: _Packet, dropped: set[str]) -> tuple[np.ndarray, np.ndarray, float]:
+        """(P (n, 7), V (m, 6), the sum of every number: finite when all of them are)."""
+        PV = _numbers(pk.poses, pk.vecs)
+        if PV is None:
+            P, V = self._slow_numbers(pk.poses, pk.vecs, pk.sections, dropped)
+            return P, V, float(P.sum()) + float(V.sum())
+        P, V, buf = PV
+        return P, V, float(buf.sum())
+
+    # -- build, step 3: finite everywhere, unit quaternions, sane scalars
+    def _validate(self, t, pk: _Packet, P, V, SR, sr_ok: bool, everything: float, dropped: set[str]) -> None:
+        bad = self.bad
         if not math.isfinite(everything):
-            for _k, name, ps, pn, vs, vn in sections:
+            for kind, name, ps, pn, vs, vn in pk.sections:
                 if not (np.isfinite(P[ps : ps + pn]).all() and np.isfinite(V[vs : vs + vn]).all()):
-                    dropped.add(name if _k != _HAND else name + "_hand")
+                    dropped.add(_label(kind, name))
                     bad.add("nonfinite", name)
-        for name, c in (("left", cl), ("right", cr)):
+        for name, c in (("left", pk.cl), ("right", pk.cr)):
             if c is not None and not math.isfinite(c.axisX + c.axisY + c.grip + c.trigger):
                 dropped.add(name)
                 bad.add("nonfinite", f"{name} controller axis/grip/trigger")
         if not sr_ok:
-            assert SR is not None
-            for k, (side, hs, _text) in enumerate(hands):
+            for k, (side, _hs, _text) in enumerate(pk.hands):
                 if not (np.isfinite(SR[k]).all() and 0.0 <= SR[k, 0].min() and SR[k, 0].max() < 65536.0):
                     dropped.add(side + "_hand")
                     bad.add("nonfinite", f"{side} hand flags/radius out of range")
                     SR[k] = 0.0
-        for side, hs, _text in hands:
+        for side, hs, _text in pk.hands:
             if not math.isfinite(hs.scale):
                 dropped.add(side + "_hand")
                 bad.add("nonfinite", f"{side} hand scale")
@@ -534,88 +561,72 @@ class TrackingDecoder:
             q = P[:, 3:]
             n2 = np.einsum("ij,ij->i", q, q)
             if n2.min() < self._lo2 or n2.max() > self._hi2:
-                self._check_quaternions(P, n2, sections, SR, dropped)
+                self._check_quaternions(P, n2, pk.sections, SR, dropped)
 
-        # ---- the frame
-        frame = XRFrame(
-            input_mode=t.Input,
-            app_focus=t.appState.focus if t.appState is not None else True,
-            device_stamp_ns=t.timeStampNs,
-            predict_time_us=t.predictTime,
-            recv_ns=recv_ns,
-            seq=self.seq + 1,
-            source=self.source,
-        )
-        self.seq += 1
+    # -- build, step 4: the frame, from the sections that were not dropped
+    def _assemble(self, t, pk: _Packet, P, V, SR, dropped: set[str], recv_ns: int) -> XRFrame:
         pos, quat = P[:, :3], P[:, 3:]
-        for kind, name, ps, _pn, vs, _vn in sections:
-            if kind == _HAND:
-                if name + "_hand" in dropped:
-                    continue
-            elif name in dropped:
+        parts: dict[str, object] = {}
+        trackers = []
+        for kind, name, ps, _pn, vs, _vn in pk.sections:
+            if _label(kind, name) in dropped:
                 continue
             if kind == _HEAD:
-                frame.head = HeadState(Pose(pos[ps], quat[ps]), head.status)  # type: ignore[union-attr]
+                parts["head"] = xrframe.head(Pose(pos[ps], quat[ps]), pk.head.status)
             elif kind == _LEFT or kind == _RIGHT:
-                c = cl if kind == _LEFT else cr
-                cs = ControllerState(
+                c = pk.cl if kind == _LEFT else pk.cr
+                parts[name] = xrframe.controller(
                     Pose(pos[ps], quat[ps]),
-                    np.array((c.axisX, c.axisY)),
-                    c.axisClick,  # type: ignore[union-attr]
+                    (c.axisX, c.axisY),
+                    c.axisClick,
                     c.grip,
                     c.trigger,
                     c.primaryButton,
                     c.secondaryButton,
                     c.menuButton,
-                )  # type: ignore[union-attr]
-                if kind == _LEFT:
-                    frame.left = cs
-                else:
-                    frame.right = cs
-            elif kind == _HAND:
-                side, hs, strs = hands[vs]
-                fresh = ps >= 0
-                if fresh:
-                    hp = P[ps : ps + HAND_JOINT_COUNT]
-                    self._prev_hand_text[side] = strs
-                    self._prev_hand_ns[side] = recv_ns
-                    self._prev_hand_poses[side] = hp.copy()  # consumers may modify theirs in place
-                else:
-                    hp = self._prev_hand_poses[side].copy()
-                assert SR is not None
-                h = HandState(
-                    hp,
-                    SR[vs, 0].astype(np.int64),
-                    SR[vs, 1],
-                    bool(hs.isActive),
-                    hs.scale,
-                    fresh,
-                    self._prev_hand_ns.get(side, recv_ns),
+                    what=name,
                 )
-                if side == "left":
-                    frame.left_hand = h
-                else:
-                    frame.right_hand = h
+            elif kind == _HAND:
+                parts[name + "_hand"] = self._hand(pk.hands[vs], P, ps, SR[vs], recv_ns)
             elif kind == _BODY:
-                lin = V[vs : vs + BODY_JOINT_COUNT]  # va = linear velocity + acceleration
-                ang = V[
-                    vs + BODY_JOINT_COUNT : vs + 2 * BODY_JOINT_COUNT
-                ]  # wva = angular velocity + acceleration
-                frame.body = BodyState(
-                    P[ps : ps + BODY_JOINT_COUNT],
-                    lin[:, :3],
-                    lin[:, 3:],
-                    ang[:, :3],
-                    ang[:, 3:],
-                    body_t,
-                )  # type: ignore[union-attr]
+                n = BODY_JOINT_COUNT
+                parts["body"] = xrframe.body_from_wire(
+                    P[ps : ps + n], V[vs : vs + n], V[vs + n : vs + 2 * n], pk.body_t
+                )
             else:  # a motion tracker: va = linear + angular velocity, wva = linear + angular acceleration
-                frame.trackers[name] = TrackerState(name, Pose(pos[ps], quat[ps]), V[vs], V[vs + 1])
-        out = self.checker.check(frame, self._in_range(t, P, V, (cl, cr), hands, radii))
-        for side, _hs, _strs in hands:  # the stale-hand cache holds accepted hands only
-            if out is None or out.hand(side) is None:
-                self._prev_hand_text.pop(side, None)
-        return out
+                trackers.append(xrframe.tracker(name, Pose(pos[ps], quat[ps]), V[vs], V[vs + 1]))
+        return xrframe.frame(
+            **parts,  # type: ignore[arg-type]
+            trackers=trackers,
+            input_mode=t.Input,
+            app_focus=t.appState.focus if t.appState is not None else True,
+            device_stamp_ns=t.timeStampNs,
+            predict_time_us=t.predictTime,
+            recv_ns=recv_ns,
+            seq=self.seq,
+            source=self.source,
+        )
+
+    def _hand(self, entry: tuple[str, _HandSide, list[str]], P, ps: int, sr, recv_ns: int) -> HandState:
+        """One hand; a stale one (``ps`` < 0) reuses the previous accepted hand's (read-only) poses."""
+        side, hs, strs = entry
+        if ps >= 0:
+            poses = P[ps : ps + HAND_JOINT_COUNT]
+            self._prev_hand_text[side] = strs
+            self._prev_hand_ns[side] = recv_ns
+            self._prev_hand_poses[side] = poses
+        else:
+            poses = self._prev_hand_poses[side]
+        return xrframe.hand(
+            poses,
+            sr[0],
+            sr[1],
+            active=bool(hs.isActive),
+            scale=hs.scale,
+            fresh=ps >= 0,
+            updated_ns=self._prev_hand_ns.get(side, recv_ns),
+            what=f"{side}_hand",
+        )
 
     def _body_stamps(self, joints: list[_BodyJoint]) -> np.ndarray | None:
         try:
@@ -651,7 +662,7 @@ class TrackingDecoder:
         p_rows: list = []
         v_rows: list = []
         for kind, name, ps, pn, vs, vn in sections:
-            label = name + "_hand" if kind == _HAND else name
+            label = _label(kind, name)
             ok = True
             rows_p = []
             for s in poses[ps : ps + pn]:
@@ -687,7 +698,7 @@ class TrackingDecoder:
         norms = np.sqrt(n2)
         off = np.abs(norms - 1.0) > self.quat_tolerance
         for kind, name, ps, pn, vs, _vn in sections:
-            label = name + "_hand" if kind == _HAND else name
+            label = _label(kind, name)
             if label in dropped or not off[ps : ps + pn].any():
                 continue
             rows = ps + np.flatnonzero(off[ps : ps + pn])

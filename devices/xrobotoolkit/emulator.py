@@ -16,6 +16,8 @@ import threading
 import time
 
 import numpy as np
+
+from xrtk import xrframe
 from xrtk.devices.xrobotoolkit.encode import tracking_payload
 from xrtk.devices.xrobotoolkit.framing import (
     CMD_CONNECT,
@@ -28,7 +30,7 @@ from xrtk.devices.xrobotoolkit.framing import (
     FrameParser,
     encode_frame,
 )
-from xrtk.types import Pose, TrackerState, XRFrame
+from xrtk.types import XRFrame
 
 
 def headset_frame(cmd: int, payload: bytes | str, timestamp: int | None = None) -> bytes:
@@ -44,24 +46,13 @@ def full_frame(t: float = 1.234, seed: int = 1) -> XRFrame:
     f = SyntheticOperator(SyntheticSettings()).frame_at(t)
     rng = np.random.default_rng(seed)
     assert f.body is not None
-    for a in (
-        f.body.linear_velocity,
-        f.body.linear_acceleration,
-        f.body.angular_velocity,
-        f.body.angular_acceleration,
-    ):
-        a[:] = rng.normal(size=a.shape) * 0.1
-    f.body.timestamps[:] = 1733287634681000 + np.arange(24)
-    sn = "PC2310SYNTH00003"
-    f.trackers[sn] = TrackerState(
-        sn,
-        Pose(np.array([0.1, -0.9, 0.1]), np.array([0.0, 0.0, 0.0, 1.0])),
-        rng.normal(size=6) * 0.1,
-        rng.normal(size=6) * 0.1,
-    )
-    for tr in f.trackers.values():
-        tr.velocity[:] = rng.normal(size=6) * 0.1
-        tr.acceleration[:] = rng.normal(size=6) * 0.1
+    vel = [rng.normal(size=(24, 3)) * 0.1 for _ in range(4)]
+    f.body = xrframe.body(f.body.poses, *vel, 1733287634681000 + np.arange(24))
+    extra = xrframe.tracker("PC2310SYNTH00003", xrframe.pose((0.1, -0.9, 0.1), (0.0, 0.0, 0.0, 1.0)))
+    f.trackers = {
+        sn: xrframe.tracker(sn, tr.pose, rng.normal(size=6) * 0.1, rng.normal(size=6) * 0.1)
+        for sn, tr in [*f.trackers.items(), (extra.serial, extra)]
+    }
     f.device_stamp_ns = 1733287634681000000 + int(t * 1e9)
     return f
 

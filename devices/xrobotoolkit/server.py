@@ -29,7 +29,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from xrtk.devices.xrobotoolkit.badinput import BadInput
@@ -52,6 +52,7 @@ from xrtk.devices.xrobotoolkit.framing import (
 from xrtk.errors import DeviceError
 from xrtk.plausibility import KINDS as IMPLAUSIBLE_KINDS
 from xrtk.plausibility import KindCounter, PlausibilityLimits
+from xrtk.settings import setting
 from xrtk.types import XRFrame
 
 log = logging.getLogger("xrtk.xrobotoolkit")
@@ -65,109 +66,64 @@ SECTIONS = ("frames", "head", "controllers", "hands", "hands_fresh", "body", "tr
 class ServerSettings:
     """Settings of the headset link (shared by the ``pico`` and ``quest`` XR sources). Times in seconds."""
 
-    bind: str = field(
-        default="0.0.0.0",
-        metadata={
-            "doc": "address to listen on (0.0.0.0 = every interface; "
-            "127.0.0.1 with adb reverse for a USB link)"
-        },
+    bind: str = setting(
+        "0.0.0.0",
+        "address to listen on (0.0.0.0 = every interface; 127.0.0.1 with adb reverse for a USB link)",
     )
-    port: int = field(
-        default=TCP_PORT,
-        metadata={
-            "doc": "TCP port the headset app connects to (fixed 63901 in the app; 0 = ephemeral, for tests)",
-            "min": 0,
-            "max": 65535,
-        },
+    port: int = setting(
+        TCP_PORT,
+        "TCP port the headset app connects to (fixed 63901 in the app; 0 = ephemeral, for tests)",
+        min=0,
+        max=65535,
     )
-    serial: str = field(
-        default="",
-        metadata={
-            "doc": "the only headset serial that drives this session (empty: the first to send tracking, "
-            "until released)"
-        },
+    serial: str = setting(
+        "",
+        "the only headset serial that drives this session (empty: the first to send tracking, until released)",
     )
-    allow_serials: list[str] = field(
-        default_factory=list, metadata={"doc": "only these headset serials are accepted (empty: any)"}
+    allow_serials: list[str] = setting([], "only these headset serials are accepted (empty: any)")
+    allow_addresses: list[str] = setting(
+        [], "only connections from these IPs or CIDR networks are accepted (empty: any)"
     )
-    allow_addresses: list[str] = field(
-        default_factory=list,
-        metadata={"doc": "only connections from these IPs or CIDR networks are accepted (empty: any)"},
+    max_connections: int = setting(4, "open sockets at most; more are refused", min=1)
+    max_frame_bytes: int = setting(
+        DEFAULT_MAX_PAYLOAD, "largest accepted payload; a longer length field is treated as junk", min=64
     )
-    max_connections: int = field(
-        default=4, metadata={"doc": "open sockets at most; more are refused", "min": 1}
+    identify_timeout_s: float = setting(
+        10.0, "close a socket that has not sent its 0x19 identification by then", min=0.01
     )
-    max_frame_bytes: int = field(
-        default=DEFAULT_MAX_PAYLOAD,
-        metadata={"doc": "largest accepted payload; a longer length field is treated as junk", "min": 64},
+    heartbeat_timeout_s: float = setting(
+        25.0, "drop a headset without a 0x23 heartbeat for this long (the app sends one every 10 s)", min=0.01
     )
-    identify_timeout_s: float = field(
-        default=10.0,
-        metadata={"doc": "close a socket that has not sent its 0x19 identification by then", "min": 0.01},
+    rtt_interval_s: float = setting(
+        1.0, "send the timeTest probe this often to measure the link round trip (0 = never)", min=0.0
     )
-    heartbeat_timeout_s: float = field(
-        default=25.0,
-        metadata={
-            "doc": "drop a headset without a 0x23 heartbeat for this long (the app sends one every 10 s)",
-            "min": 0.01,
-        },
+    discovery: bool = setting(
+        True,
+        "announce this PC's address to headsets (UDP broadcast 0x7E to port 29888 every discovery_interval_s)",
     )
-    rtt_interval_s: float = field(
-        default=1.0,
-        metadata={
-            "doc": "send the timeTest probe this often to measure the link round trip (0 = never)",
-            "min": 0.0,
-        },
+    discovery_interval_s: float = setting(5.0, "seconds between announcements", min=0.1)
+    discovery_port: int = setting(DISCOVERY_PORT, "UDP port headsets listen on", min=1, max=65535)
+    discovery_interfaces: list[str] = setting(
+        [], "announce only on these interfaces (names or addresses; empty: every non-loopback IPv4 interface)"
     )
-    discovery: bool = field(
-        default=True,
-        metadata={
-            "doc": "announce this PC's address to headsets (UDP broadcast 0x7E to port 29888 every discovery_interval_s)"
-        },
+    discovery_targets: list[str] = setting(
+        [], "send announcements to these addresses instead of the interfaces' broadcast addresses"
     )
-    discovery_interval_s: float = field(
-        default=5.0, metadata={"doc": "seconds between announcements", "min": 0.1}
+    advertise_address: str = setting("", "address to announce (empty: each interface's own address)")
+    quat_tolerance: float = setting(
+        0.02, "allowed deviation of a quaternion's norm from 1; beyond it the pose is dropped", min=0.0
     )
-    discovery_port: int = field(
-        default=DISCOVERY_PORT, metadata={"doc": "UDP port headsets listen on", "min": 1, "max": 65535}
+    max_json_depth: int = setting(
+        DEFAULT_MAX_DEPTH,
+        "payloads whose JSON brackets nest deeper are dropped before decoding (the app nests 6)",
+        min=8,
+        max=256,
     )
-    discovery_interfaces: list[str] = field(
-        default_factory=list,
-        metadata={
-            "doc": "announce only on these interfaces (names or addresses; empty: every non-loopback IPv4 interface)"
-        },
+    waiting_log_interval_s: float = setting(
+        5.0, "repeat 'waiting for a headset' this often until one identifies", min=0.1
     )
-    discovery_targets: list[str] = field(
-        default_factory=list,
-        metadata={
-            "doc": "send announcements to these addresses instead of the interfaces' broadcast addresses"
-        },
-    )
-    advertise_address: str = field(
-        default="", metadata={"doc": "address to announce (empty: each interface's own address)"}
-    )
-    quat_tolerance: float = field(
-        default=0.02,
-        metadata={
-            "doc": "allowed deviation of a quaternion's norm from 1; beyond it the pose is dropped",
-            "min": 0.0,
-        },
-    )
-    max_json_depth: int = field(
-        default=DEFAULT_MAX_DEPTH,
-        metadata={
-            "doc": "payloads whose JSON brackets nest deeper are dropped before decoding (the app nests 6)",
-            "min": 8,
-            "max": 256,
-        },
-    )
-    waiting_log_interval_s: float = field(
-        default=5.0,
-        metadata={"doc": "repeat 'waiting for a headset' this often until one identifies", "min": 0.1},
-    )
-    limits: PlausibilityLimits = field(
-        default_factory=PlausibilityLimits,
-        metadata={"doc": "plausibility limits on decoded values (docs/xr-protocol.md)"},
+    limits: PlausibilityLimits = setting(
+        factory=PlausibilityLimits, doc="plausibility limits on decoded values (docs/xr-protocol.md)"
     )
 
     def __post_init__(self) -> None:
@@ -180,14 +136,36 @@ class ServerSettings:
 
 @dataclass(frozen=True)
 class DeviceProfile:
-    """What differs between headsets running the XRoboToolkit app (the network code is the same)."""
+    """What differs between headsets running the XRoboToolkit app (the network code is the same).
+
+    ``body_tracking`` False: the headset never sends the Body and Motion sections (they need PICO
+    Motion Trackers), so its ``rates_hz`` report them as unsupported (None) rather than as missing
+    (0); ``hand_radii`` False: hand joint radii are always 0.0 and flags only 15.0 or 0.0 (not
+    measured); ``predict_time`` says what ``predictTime`` counts. All of it is in ``health()["device"]``.
+    """
 
     name: str
     model: str
     predict_time: str  # what predictTime counts
     body_tracking: bool  # PICO Motion Trackers (Body/Motion sections) possible
-    hand_radii: bool  # hand joint radii are filled in
+    hand_radii: bool  # hand joint radii (and the OpenXR flags) are measured
     notes: str = ""
+
+    @property
+    def unsupported(self) -> tuple[str, ...]:
+        """The sections (of :data:`SECTIONS`) this headset never sends."""
+        return () if self.body_tracking else ("body", "trackers")
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "model": self.model,
+            "predict_time": self.predict_time,
+            "body_tracking": self.body_tracking,
+            "hand_radii": self.hand_radii,
+            "unsupported": list(self.unsupported),
+            "notes": self.notes,
+        }
 
 
 PICO = DeviceProfile(
@@ -209,15 +187,18 @@ QUEST = DeviceProfile(
 )
 
 
-class _Rates:
-    """Per-section message rates (Hz) over the last ~1 s window."""
+class Rates:
+    """Per-section message rates (Hz) over the last ~1 s window (sections: :data:`SECTIONS`).
+
+    A section in ``unsupported`` (one the headset cannot send) reads None rather than 0.0 until a
+    frame carrying it arrives."""
 
     __slots__ = ("counts", "last", "rates", "t_last")
 
-    def __init__(self, now: float) -> None:
+    def __init__(self, now: float, unsupported: tuple[str, ...] = ()) -> None:
         self.counts = dict.fromkeys(SECTIONS, 0)
         self.last = dict(self.counts)
-        self.rates = dict.fromkeys(SECTIONS, 0.0)
+        self.rates: dict[str, float | None] = {k: None if k in unsupported else 0.0 for k in SECTIONS}
         self.t_last = now
 
     def add(self, frame: XRFrame) -> None:
@@ -242,7 +223,8 @@ class _Rates:
         if dt < 0.5:
             return
         for k, v in self.counts.items():
-            self.rates[k] = round((v - self.last[k]) / dt, 1)
+            if v or self.rates[k] is not None:
+                self.rates[k] = round((v - self.last[k]) / dt, 1)
         self.last = dict(self.counts)
         self.t_last = now
 
@@ -259,6 +241,7 @@ class Connection:
         implausible: KindCounter,
         source: str,
         now: float,
+        unsupported: tuple[str, ...] = (),
     ):
         self.sock = sock
         self.addr = addr
@@ -278,7 +261,7 @@ class Connection:
         self.latest: XRFrame | None = None
         self.last_custom: bytes = b""
         self.outbuf = bytearray()
-        self.rates = _Rates(now)
+        self.rates = Rates(now, unsupported)
         self.rtt_sent = 0.0
         self.rtt_ms: float | None = None
         self.rtt_min_ms: float | None = None
@@ -521,6 +504,7 @@ class HeadsetServer:
     def health(self) -> dict[str, Any]:
         return {
             "profile": self.profile.name,
+            "device": self.profile.describe(),
             "listen": f"{self.settings.bind}:{self.port}",
             "selected": self._driver,
             "pinned": bool(self.settings.serial),
@@ -615,8 +599,9 @@ class HeadsetServer:
                 continue
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            p = self.profile
             conn = Connection(
-                sock, addr, self.settings, self.bad, self.implausible, self.profile.name, self.clock()
+                sock, addr, self.settings, self.bad, self.implausible, p.name, self.clock(), p.unsupported
             )
             self._conns[sock.fileno()] = conn
             assert self._sel is not None
