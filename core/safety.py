@@ -27,13 +27,13 @@ Every clamp and stop is counted in :meth:`report` (once per tick it happened in)
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from xrtk.buttons import Button, ButtonClaim
+from xrtk.kinematics import KinematicModel
 from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
@@ -94,57 +94,22 @@ class SafetySettings:
         ]
 
 
-def import_pinocchio():
-    """``import pinocchio`` without its import-time hppfcl DeprecationWarning."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # pinocchio imports hppfcl, which says "use coal"
-        import pinocchio
-
-    return pinocchio
-
-
 class ForwardKinematics:
-    """Positions (m) of named frames of ``description.urdf`` for a joint vector over ``joint_names``.
-
-    Joints of the URDF that are not in ``joint_names`` stay at zero, except mimic joints listed in
-    ``description.extras["mimic"]`` (follower -> (leader, multiplier, offset)), which follow.
-    """
+    """Positions (m) of named frames of the robot for a joint vector over its ``joint_names``: the
+    workspace box's view of :class:`xrtk.kinematics.KinematicModel` (mimic joints follow)."""
 
     def __init__(self, description: RobotDescription, frames: list[str]):
         if not description.urdf:
-            raise ValueError(f"robot {description.name!r} has no URDF: the workspace box needs forward kinematics")
-        pin = self.pin = import_pinocchio()
-        self.model = pin.buildModelFromUrdf(description.urdf)
-        self.data = self.model.createData()
-        self.q = pin.neutral(self.model)
-        self.idx = np.array([self._qidx(j) for j in description.joint_names])
-        mimic = description.extras.get("mimic", {}) if description.extras else {}
-        self.mimic = [(self._qidx(f), description.index(leader), mult, off)
-                      for f, (leader, mult, off) in mimic.items() if self.model.existJointName(f)]
-        self.frames = []
-        for f in frames:
-            if not self.model.existFrame(f):
-                raise ValueError(f"workspace frame {f!r} is not in {description.urdf}")
-            self.frames.append(self.model.getFrameId(f))
-
-    def _qidx(self, joint: str) -> int:
-        if not self.model.existJointName(joint):
-            return -1
-        jid = self.model.getJointId(joint)
-        return int(self.model.idx_qs[jid]) if self.model.nqs[jid] == 1 else -1
+            raise ValueError(f"robot {description.name!r} has no URDF: the workspace box needs one")
+        self.model = KinematicModel.of(description)
+        try:
+            self.frames = self.model.frame_ids(frames)
+        except KeyError as exc:
+            raise ValueError(f"workspace frame: {exc.args[0]}") from None
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """(n_frames, 3) frame positions at joint vector ``q``."""
-        ok = self.idx >= 0
-        self.q[self.idx[ok]] = q[ok]
-        for qi, leader, mult, off in self.mimic:
-            if qi >= 0:
-                self.q[qi] = mult * q[leader] + off
-        self.pin.forwardKinematics(self.model, self.data, self.q)
-        out = np.empty((len(self.frames), 3))
-        for k, fid in enumerate(self.frames):
-            out[k] = self.pin.updateFramePlacement(self.model, self.data, fid).translation
-        return out
+        return self.model.positions(q, self.frames)
 
 
 class SafetyLayer:

@@ -7,7 +7,6 @@ Units everywhere: metres, radians, seconds; timestamps are integer nanoseconds. 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -281,14 +280,47 @@ class ArmDescription:
 
 
 @dataclass(frozen=True)
+class MimicJoint:
+    """A joint that follows another (a URDF ``<mimic>``): position = ``multiplier * leader + offset``."""
+
+    leader: str
+    multiplier: float = 1.0
+    offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class HandDescription:
+    """One dexterous hand of a robot, as the ``hand`` control mode needs it.
+
+    ``joints`` are the hand's joints (mimic followers among them are derived, not solved);
+    ``fingertips`` its fingertip links in finger order and ``fingers`` the human finger of each
+    (thumb, index, ...; empty = guessed from the hand's geometry); ``wrist_frame`` the link that
+    corresponds to the human wrist, ``wrist_offset`` the human wrist in that frame (m);
+    ``rotation`` the 3x3 from OpenXR hand-local axes to wrist-frame axes (None = guessed); ``urdf``
+    the hand's own model (None = the robot's ``urdf``).
+    """
+
+    joints: tuple[str, ...]
+    fingertips: tuple[str, ...] = ()
+    wrist_frame: str = ""
+    fingers: tuple[str, ...] = ()
+    wrist_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotation: tuple[tuple[float, float, float], ...] | None = None
+    urdf: str | None = None
+
+
+@dataclass(frozen=True)
 class RobotDescription:
     """What control modes need to know about a robot, before it connects.
 
     ``urdf`` is a kinematic model (URDF path) of the whole robot whose joint names match
     ``joint_names``; ``arms`` maps a side ("left", "right", ...) to its arm; ``head`` holds the
     (yaw, pitch) joint names of an active head; ``base`` is True for a velocity-driven mobile base;
-    ``hands`` maps a side to the joints of a dexterous hand (with ``hand_urdf`` per side if the hand
-    has its own model). Limits are arrays over ``joint_names`` (rad, rad/s).
+    ``hands`` maps a side to its dexterous hand. ``mimic`` maps each follower joint of the URDF
+    (not in ``joint_names``: never commanded) to the joint it follows; every forward kinematics of
+    this robot (:mod:`xrtk.kinematics`) moves the followers with their leaders. ``home`` is the
+    rest position per joint (joints not named: 0); ``cameras`` names the cameras the robot carries.
+    Limits are arrays over ``joint_names`` (rad, rad/s).
     """
 
     name: str
@@ -300,9 +332,10 @@ class RobotDescription:
     arms: dict[str, ArmDescription] = field(default_factory=dict)
     head: tuple[str, str] | None = None
     base: bool = False
-    hands: dict[str, tuple[str, ...]] = field(default_factory=dict)
-    hand_urdf: dict[str, str] = field(default_factory=dict)
-    extras: dict[str, Any] = field(default_factory=dict)
+    hands: dict[str, HandDescription] = field(default_factory=dict)
+    mimic: dict[str, MimicJoint] = field(default_factory=dict)
+    home: dict[str, float] = field(default_factory=dict)
+    cameras: tuple[str, ...] = ()
 
     def index(self, joint: str) -> int:
         try:
@@ -312,6 +345,10 @@ class RobotDescription:
 
     def indices(self, joints: tuple[str, ...] | list[str]) -> np.ndarray:
         return np.array([self.index(j) for j in joints], dtype=np.intp)
+
+    def home_position(self) -> np.ndarray:
+        """``home`` as a vector over ``joint_names`` (0 for a joint it does not name)."""
+        return np.array([self.home.get(j, 0.0) for j in self.joint_names])
 
 
 @dataclass(slots=True)

@@ -37,14 +37,6 @@ from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 log = logging.getLogger("xrtk.robots.composite")
 
-#: description extras merged across parts (the others: the first part's value)
-_MERGED_EXTRAS: dict[str, Callable[[Any, Any], Any]] = {
-    "mimic": lambda a, b: {**a, **b},
-    "home": lambda a, b: {**a, **b},
-    "cameras": lambda a, b: [*a, *b],
-}
-
-
 @dataclass
 class CompositeSettings:
     """Several robot backends driven as one robot."""
@@ -114,21 +106,11 @@ def merge_descriptions(parts: list[RobotBackend]) -> RobotDescription:
         arms={side: arm for d in descs for side, arm in d.arms.items()},
         head=next((d.head for d in descs if d.head is not None), None),
         base=any(d.base for d in descs),
-        hands={side: joints for d in descs for side, joints in d.hands.items()},
-        hand_urdf={side: path for d in descs for side, path in d.hand_urdf.items()},
-        extras=_merge_extras([d.extras for d in descs]),
+        hands={side: hand for d in descs for side, hand in d.hands.items()},
+        mimic={follower: m for d in descs for follower, m in d.mimic.items()},
+        home={joint: q for d in descs for joint, q in d.home.items()},
+        cameras=tuple(c for d in descs for c in d.cameras),
     )
-
-
-def _merge_extras(extras: list[dict[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for ex in extras:
-        for key, value in ex.items():
-            if key not in out:
-                out[key] = value
-            elif key in _MERGED_EXTRAS:
-                out[key] = _MERGED_EXTRAS[key](out[key], value)
-    return out
 
 
 class CompositeBackend(RobotBackend):

@@ -23,6 +23,7 @@ import numpy as np
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, RobotBackend
+from xrtk.kinematics import JointMap, import_pinocchio
 from xrtk.robots.hardware import require
 from xrtk.robots.models import get_scene, scene_names
 from xrtk.robots.targets import finite_twist, keep_previous_where_not_finite
@@ -82,10 +83,8 @@ class KinematicBackend(RobotBackend):
     def _open_viewer(self) -> None:
         kind = self.settings.viewer
         require(kind, "viz" if kind == "meshcat" else None, f"the kinematic backend's {kind} viewer")
-        from xrtk.safety import import_pinocchio
-
         pin = import_pinocchio()
-        model, collision, visual = pin.buildModelsFromUrdf(self._desc.urdf)
+        model, collision, visual = pin.buildModelsFromUrdf(self._desc.urdf)  # the view needs the geometry
         if kind == "meshcat":
             from pinocchio.visualize import MeshcatVisualizer
 
@@ -99,16 +98,8 @@ class KinematicBackend(RobotBackend):
             viz.initViewer(open=False, port=str(self.settings.viewer_port or 8080))
             self.viewer_url = f"http://localhost:{self.settings.viewer_port or 8080}"
         viz.loadViewerModel()
-        self._pin_model = model
-        self._q_index = [
-            int(model.idx_qs[model.getJointId(j)]) if model.existJointName(j) else -1
-            for j in self._desc.joint_names
-        ]
-        self._mimic = [
-            (int(model.idx_qs[model.getJointId(f)]), self._desc.index(lead), m, o)
-            for f, (lead, m, o) in self.scene.mimic.items()
-            if model.existJointName(f)
-        ]
+        self._view_q = pin.neutral(model)
+        self._view_joints = JointMap.build(model, self._desc.joint_names, self._desc.mimic)
         self.viz = viz
         log.info("kinematic: %s view at %s", kind, self.viewer_url)
         self._stop.clear()
@@ -116,20 +107,12 @@ class KinematicBackend(RobotBackend):
         self._thread.start()
 
     def _show_loop(self) -> None:
-        import pinocchio
-
-        q = pinocchio.neutral(self._pin_model)
         period = 1.0 / self.settings.viewer_fps
         while not self._stop.wait(period):
             with self._lock:
                 joints = self.q.copy()
-            for qi, v in zip(self._q_index, joints):
-                if qi >= 0:
-                    q[qi] = v
-            for qi, lead, m, o in self._mimic:
-                q[qi] = m * joints[lead] + o
             try:
-                self.viz.display(q)
+                self.viz.display(self._view_joints.write(joints, self._view_q))
                 self.frames_shown += 1
             except Exception as exc:  # noqa: BLE001 - a view is never a reason to stop the robot
                 log.warning("kinematic viewer: %s", exc)

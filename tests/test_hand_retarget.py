@@ -8,16 +8,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from xrtk.devices.synthetic import synthetic_hand
 from xrtk.interfaces import BuildContext
+from xrtk.kinematics import mimic_joints
 from xrtk.plugins.hand.keypoints import hand_keypoints
 from xrtk.plugins.hand.mode import HandMode, HandSettings
-from xrtk.plugins.hand.retarget import FastRetargeter, RetargetSpec, box_qp, mimic_joints
-from xrtk.plugins.ik.model import robot_data_urdf
+from xrtk.plugins.hand.retarget import FastRetargeter, RetargetSpec, box_qp
+from xrtk.robots.models.erd import robot_data_urdf
 from xrtk.settings import from_dict
 from xrtk.types import (
     HAND_JOINT_COUNT,
+    HandDescription,
     HandState,
+    MimicJoint,
     RobotCommand,
     RobotDescription,
     RobotState,
@@ -27,7 +31,7 @@ from xrtk.types import (
 
 JOINTS = tuple(f"joint_{i}.0" for i in range(16))
 TIPS = ("link_15.0_tip", "link_3.0_tip", "link_7.0_tip", "link_11.0_tip")  # thumb, index, middle, ring
-ALLEGRO = {"wrist_frame": "palm_link", "wrist_offset": [0.0, 0.0, -0.095], "fingertips": list(TIPS)}
+ALLEGRO = HandDescription(JOINTS, TIPS, "palm_link", wrist_offset=(0.0, 0.0, -0.095))
 
 
 def allegro_urdf() -> str:
@@ -59,8 +63,7 @@ def description(urdf: str) -> RobotDescription:
         np.full(n, 2.0),
         np.full(n, 5.0),
         urdf=urdf,
-        hands={"right": JOINTS},
-        extras={"hands": {"right": ALLEGRO}},
+        hands={"right": ALLEGRO},
     )
 
 
@@ -140,7 +143,7 @@ def test_alpha_scales_the_human_hand():
 
 def test_mimic_coupling_holds(tmp_path):
     urdf = coupled_allegro(tmp_path)
-    assert mimic_joints(Path(urdf).read_text())["joint_3.0"] == ("joint_2.0", 0.8, 0.05)
+    assert mimic_joints(Path(urdf).read_text())["joint_3.0"] == MimicJoint("joint_2.0", 0.8, 0.05)
     desc = description(urdf)
     mode, cmds = run_mode(desc, {}, CURLS)
     r = mode.sides["right"].r
@@ -204,7 +207,12 @@ def test_settings_errors():
             ),
             BuildContext(
                 description=RobotDescription(
-                    "x", JOINTS, np.zeros(16), np.ones(16), np.ones(16), hands={"right": JOINTS}
+                    "x",
+                    JOINTS,
+                    np.zeros(16),
+                    np.ones(16),
+                    np.ones(16),
+                    hands={"right": HandDescription(JOINTS)},
                 )
             ),
         )
@@ -249,9 +257,9 @@ def test_scene_hands_default_everything_from_the_description():
             mode.update(f, state, cmd, 1 / 90)
             if k >= len(CURLS):
                 errs.append(sd.r.fingertip_error(hand_keypoints(f.right_hand.poses, sd.rotation)).mean())
-            for m, (src, mul, off) in sd.r.hand.mimic.items():
-                qm, qs = sd.r.hand.joint_values(sd.r.z, (m, src))
-                assert qm == pytest.approx(mul * qs + off, abs=1e-12)
+            for f, m in sd.r.hand.mimic.items():
+                qf, ql = sd.r.hand.joint_values(sd.r.z, (f, m.leader))
+                assert qf == pytest.approx(m.multiplier * ql + m.offset, abs=1e-12)
         assert 1e3 * np.mean(errs) < tol_mm, (name, 1e3 * np.mean(errs))
         if name == "shadow_hand":
             assert sd.r.hand.mimic and set(sd.r.hand.above_wrist) == {"rh_WRJ2", "rh_WRJ1"}

@@ -8,9 +8,10 @@ import math
 import numpy as np
 import pytest
 from test_ik_support import BACKENDS, DT, KinematicRobot, context, dual_ur5, frame, make, step, ur5_home
+
 from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+from xrtk.kinematics import KinematicModel, pose_error
 from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings, ArmSettings
-from xrtk.plugins.ik.model import KinematicModel, pose_error
 from xrtk.settings import from_dict
 
 
@@ -49,7 +50,7 @@ def test_tracks_the_synthetic_operator_within_limits(desc, kw):
 @pytest.mark.parametrize("kw", BACKENDS[:2], ids=lambda k: "-".join(k.values()))
 def test_static_target_reached_in_mm_and_degrees(desc, kw):
     mode, robot = make(desc, **kw)
-    fk = KinematicModel(desc.urdf, desc.joint_names)
+    fk = KinematicModel.of(desc)
     step(mode, robot, frame([0, 0, 0], [0, 0, 0]))
     target_l = mode.backend.targets["left"].copy()
     # move the controllers 10 cm (headset +X = robot -Y) and 20 deg (about headset +Y = robot +Z)
@@ -110,7 +111,7 @@ def test_gripper_follows_the_trigger(desc):
 @pytest.mark.parametrize("backend", ["placo", "qp"])
 def test_position_only_and_orientation_only(desc, tracking, backend):
     mode, robot = make(desc, backend=backend, tracking=tracking)
-    fk = KinematicModel(desc.urdf, desc.joint_names)
+    fk = KinematicModel.of(desc)
     fk.set_configuration(robot.q)
     start = fk.frame(fk.frame_id("right_tool0")).copy()
     step(mode, robot, frame(None, [0, 0, 0]))
@@ -128,7 +129,7 @@ def test_position_only_and_orientation_only(desc, tracking, backend):
 
 
 def test_motion_scale_and_workspace_box(desc):
-    fk = KinematicModel(desc.urdf, desc.joint_names)
+    fk = KinematicModel.of(desc)
     fk.set_configuration(ur5_home(desc))
     z0 = fk.frame(fk.frame_id("left_tool0"))[2, 3]
     mode, robot = make(desc, motion_scale=0.5, arms={"left": {"workspace_max": [10.0, 10.0, z0 + 0.1]}})
@@ -144,7 +145,7 @@ def test_motion_scale_and_workspace_box(desc):
 def test_no_oscillation_out_of_reach(desc, backend, direction):
     """The target runs 1.5 m away and stays there: the joints settle (no two-tick elbow flip)."""
 
-    fk = KinematicModel(desc.urdf, desc.joint_names)
+    fk = KinematicModel.of(desc)
 
     def run(**extra):
         mode, robot = make(desc, backend=backend, **extra)

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from test_ik_support import KinematicRobot, context, description_from_urdf
+
 from xrtk.frames import DEFAULT_MAPPING
+from xrtk.kinematics import KinematicModel
 from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
-from xrtk.plugins.ik.model import KinematicModel, robot_data_urdf
+from xrtk.robots.models.erd import robot_data_urdf
 from xrtk.settings import from_dict
 from xrtk.types import ArmDescription, ControllerState, Pose, RobotCommand, TrackerState, XRFrame
 
@@ -33,7 +35,7 @@ def run(panda, backend, elbow: bool, shift_xr=(-0.12, 0.0, 0.0), ticks=240, arms
     q0[panda.indices(PANDA_JOINTS)] = PANDA_READY
     robot = KinematicRobot(panda, q0)
     mode.start(robot.read())
-    fk = KinematicModel(panda.urdf, panda.joint_names)
+    fk = KinematicModel.of(panda)
     fk.set_configuration(q0)
     hand0 = fk.frame(fk.frame_id("panda_hand")).copy()
     elbow0 = fk.frame(fk.frame_id("panda_link4"))[:3, 3].copy()

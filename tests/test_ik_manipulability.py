@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from test_ik_support import UR5_JOINTS, KinematicRobot, context, description_from_urdf
+
+from xrtk.kinematics import KinematicModel
 from xrtk.plugins.ik.backends import QPBackend
 from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
-from xrtk.plugins.ik.model import KinematicModel, robot_data_urdf
+from xrtk.robots.models.erd import robot_data_urdf
 from xrtk.settings import from_dict
 from xrtk.types import ArmDescription, ControllerState, Pose, RobotCommand, XRFrame
 
@@ -20,15 +22,14 @@ def ur5():
 
 def manipulability(km: KinematicModel, q: np.ndarray, fid: int) -> float:
     pin = km.pin
-    km.q[km.q_index[km.mapped]] = q[km.mapped]
-    pin.computeJointJacobians(km.model, km.data, km.q)
+    pin.computeJointJacobians(km.model, km.data, km.configuration(q))
     pin.updateFramePlacements(km.model, km.data)
     j = pin.getFrameJacobian(km.model, km.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
     return float(np.sqrt(max(np.linalg.det(j @ j.T), 0.0)))
 
 
 def test_gradient_matches_finite_differences(ur5):
-    km = KinematicModel(ur5.urdf, ur5.joint_names)
+    km = KinematicModel.of(ur5)
     fid = km.frame_id("tool0")
     rng = np.random.default_rng(3)
     for _ in range(3):
@@ -52,7 +53,7 @@ def test_gradient_matches_finite_differences(ur5):
 def test_manipulability_term_moves_away_from_a_wrist_singularity(ur5, backend):
     """Position-only tracking of a still target leaves 3 DoF free: the term uses them to raise m."""
     q0 = np.array([0.0, -1.2, 1.5, -1.8, 0.02, 0.0])  # wrist_2 ~ 0: near the wrist singularity
-    km = KinematicModel(ur5.urdf, ur5.joint_names)
+    km = KinematicModel.of(ur5)
     fid = km.frame_id("tool0")
     out = {}
     for w in (0.0, 1e-2):

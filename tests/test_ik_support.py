@@ -7,9 +7,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from xrtk.interfaces import BuildContext
+from xrtk.kinematics import build_model, strip_geometry
 from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
-from xrtk.plugins.ik.model import build_pinocchio_model, merge_urdfs, robot_data_urdf
+from xrtk.robots.models.erd import robot_data_urdf
+from xrtk.robots.models.urdf import merge_urdf, prefixed_urdf
 from xrtk.settings import from_dict
 from xrtk.types import (
     ArmDescription,
@@ -38,7 +41,7 @@ UR5_HOME = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
 def description_from_urdf(
     urdf: str, arms: dict[str, ArmDescription], name: str = "test", extra_joints: tuple[str, ...] = ()
 ) -> RobotDescription:
-    model = build_pinocchio_model(urdf)
+    model = build_model(urdf)
     names, lo, hi, vel = [], [], [], []
     for jid in range(1, model.njoints):
         j = model.joints[jid]
@@ -60,11 +63,11 @@ def description_from_urdf(
 
 def dual_ur5(tmp_path: Path) -> RobotDescription:
     """Two UR5 arms 0.6 m apart facing +X (joint names prefixed left_/right_), grippers as extra joints."""
-    ur5 = robot_data_urdf("ur_description/urdf/ur5_robot.urdf")
-    text = merge_urdfs(
-        [(ur5, "left_", (0, 0.3, 0.8), (0, 0, np.pi)), (ur5, "right_", (0, -0.3, 0.8), (0, 0, np.pi))],
-        "dual_ur5",
-    )
+    ur5 = strip_geometry(Path(robot_data_urdf("ur_description/urdf/ur5_robot.urdf")).read_text())
+    mounts = {"left_": (0, 0.3, 0.8), "right_": (0, -0.3, 0.8)}
+    world = ("world", '<robot name="world"><link name="world"/></robot>')
+    parts = [(p, prefixed_urdf(ur5, p, xyz, (0, 0, np.pi))) for p, xyz in mounts.items()]
+    text = merge_urdf("dual_ur5", [world, *parts])
     path = tmp_path / "dual_ur5.urdf"
     path.write_text(text)
     arms = {

@@ -10,8 +10,8 @@ import pytest
 
 from xrtk.errors import MissingDependencyError
 from xrtk.interfaces import BuildContext
+from xrtk.kinematics import import_pinocchio
 from xrtk.robots.arx_r5 import ArxR5Backend, ArxR5Settings
-from xrtk.safety import import_pinocchio
 from xrtk.types import RobotCommand
 
 

@@ -52,7 +52,7 @@ def test_ur_arms_with_a_dynamixel_head_match_the_dual_ur5e_scene(monkeypatch, gr
     d = r.description
     assert d.joint_names == sim.description.joint_names
     assert d.head == ("head_yaw", "head_pitch") and set(d.arms) == {"left", "right"}
-    assert d.extras["cameras"] == ["head_left", "head_right"]
+    assert d.cameras == ("head_left", "head_right")
     np.testing.assert_array_equal(d.upper[d.indices(["head_yaw", "head_pitch"])], [1.4, 1.2])
     home = sim.home_vector()
     frames = ["left_ee", "right_ee", "head_left_camera", "head_right_camera"]

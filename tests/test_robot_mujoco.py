@@ -9,10 +9,10 @@ import pytest
 
 from xrtk.errors import DeviceError
 from xrtk.interfaces import BuildContext
+from xrtk.kinematics import import_pinocchio
 from xrtk.robots.models import get_scene
 from xrtk.robots.mujoco import MujocoBackend, MujocoSettings
-from xrtk.safety import import_pinocchio
-from xrtk.types import RobotCommand
+from xrtk.types import MimicJoint, RobotCommand
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def test_description_before_connect_matches_urdf():
     urdf_joints = {model.names[i] for i in range(1, model.njoints)}
     assert set(d.joint_names) <= urdf_joints
     assert urdf_joints - set(d.joint_names) == {"left_gripper_mirror", "right_gripper_mirror"}
-    assert d.extras["mimic"]["left_gripper_mirror"] == ("left_gripper", 1.0, 0.0)
+    assert d.mimic["left_gripper_mirror"] == MimicJoint("left_gripper", 1.0, 0.0)
     assert np.all(d.lower < d.upper) and np.all(d.velocity_limit > 0)
 
 

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from scene_run import have_plugin, run_scene_lockstep
 
+from xrtk.types import MimicJoint
+
 pytestmark = pytest.mark.skipif(
     not have_plugin("control-mode", "hand"), reason="control mode hand not installed"
 )
@@ -57,7 +59,7 @@ def test_coupled_joints(run):
     scene, r = run
     robot = r.pipe.robot
     if scene == "allegro_hand":
-        assert robot.description.extras["mimic"] == {}
+        assert robot.description.mimic == {}
         return
     m, d = robot.model, robot.data
     for f in ("FF", "MF", "RF", "LF"):
@@ -65,4 +67,4 @@ def test_coupled_joints(run):
         j2 = d.qpos[m.jnt_qposadr[m.joint(f"rh_{f}J2").id]]
         assert j1 == pytest.approx(j2, abs=0.02)
     assert "rh_FFJ1" not in robot.description.joint_names  # the follower is not commanded
-    assert robot.description.extras["mimic"]["rh_FFJ1"] == ("rh_FFJ2", 1.0, 0.0)
+    assert robot.description.mimic["rh_FFJ1"] == MimicJoint("rh_FFJ2", 1.0, 0.0)

@@ -10,10 +10,10 @@ import mujoco
 import numpy as np
 import pytest
 
+from xrtk.kinematics import KinematicModel
 from xrtk.robots.models import get_scene, scene_names
 from xrtk.robots.models.urdf import matrix_from_rpy
 from xrtk.robots.mujoco.build import compile_scene
-from xrtk.safety import import_pinocchio
 
 
 @pytest.fixture(scope="module", params=scene_names())
@@ -24,22 +24,20 @@ def scene(request):
 
 
 def test_urdf_and_mujoco_agree_on_every_link(scene):
-    """Random joint angles: each URDF link's pose (Pinocchio) equals the MuJoCo body's (placed at the root)."""
+    """Random joint angles: each URDF link's pose (xrtk.kinematics, mimic joints following their
+    leaders) equals the MuJoCo body's (placed at the root; MuJoCo's followers set by hand)."""
     s, m, d = scene
     desc = s.description
-    pin = import_pinocchio()
-    pm = pin.buildModelFromUrdf(desc.urdf)
-    pd = pm.createData()
+    km = KinematicModel.of(desc)
+    pm, pd = km.model, km.data
     rng = np.random.default_rng(7)
     q = np.clip(desc.lower + rng.random(len(desc.lower)) * (desc.upper - desc.lower), -1.5, 1.5)
-    qp = pin.neutral(pm)
     values = dict(zip(desc.joint_names, q))
-    values.update({f: mult * values[lead] + off for f, (lead, mult, off) in s.mimic.items()})
+    values.update({f: mj.multiplier * values[mj.leader] + mj.offset for f, mj in desc.mimic.items()})
     for j, v in values.items():
         d.qpos[m.jnt_qposadr[m.joint(j).id]] = v
-        qp[pm.idx_qs[pm.getJointId(j)]] = v
     mujoco.mj_kinematics(m, d)
-    pin.framesForwardKinematics(pm, pd, qp)
+    km.pin.framesForwardKinematics(pm, pd, km.configuration(q))
     root = np.eye(4)
     root[:3, :3] = matrix_from_rpy(s.root_rpy)
     root[:3, 3] = s.root_xyz
@@ -76,9 +74,10 @@ def test_description_frames_exist(scene):
         assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, cam.name) >= 0
     if desc.head:
         assert {c.name for c in s.cameras} >= {"head_left", "head_right"}
-    for joints in desc.hands.values():
-        assert set(joints) <= set(desc.joint_names)
-        assert all(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, t) >= 0 for t in desc.extras["fingertips"])
+    for hand in desc.hands.values():
+        assert set(hand.joints) <= set(desc.joint_names)
+        assert hand.fingertips and mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, hand.wrist_frame) >= 0
+        assert all(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, t) >= 0 for t in hand.fingertips)
 
 
 def test_no_package_urls_left_for_the_ik():

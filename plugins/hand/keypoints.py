@@ -9,6 +9,7 @@ by ``rotation`` into the robot hand's wrist frame. Metres.
 from __future__ import annotations
 
 import numpy as np
+
 from xrtk.plugins.inputs import PLAUSIBLE_RANGE_M, unit_quaternion
 from xrtk.types import HAND_JOINT_NAMES, HAND_POSITION_VALID, quat_to_matrix
 

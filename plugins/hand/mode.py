@@ -12,120 +12,77 @@ hand data changed (the hand-tracking rate), not every control tick.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.plugins.hand.keypoints import MAX_KEYPOINT_DISTANCE_M, confidence, hand_keypoints, plausible_hand
 from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec, infer_hand_layout
 from xrtk.plugins.inputs import finite
-from xrtk.types import RobotCommand, RobotState, XRFrame
+from xrtk.settings import setting
+from xrtk.types import HandDescription, RobotCommand, RobotDescription, RobotState, XRFrame
 
 Vec3 = tuple[float, float, float]
 
 
 @dataclass
 class HandModelSettings:
-    """One robot hand; empty fields default from the robot description (``hands``, ``hand_urdf`` and
-    ``extras["hands"][side]`` with these same keys)."""
+    """One robot hand; empty fields default from the robot description's hand on that side
+    (:class:`xrtk.types.HandDescription`, same names)."""
 
-    urdf: str = field(
-        default="", metadata={"doc": "hand URDF (default: description.hand_urdf[side] or .urdf)"}
+    urdf: str = setting("", "hand URDF (default: the description's hand urdf, else the robot's)")
+    joints: list[str] | None = setting(None, "hand joints (default: the description's)")
+    wrist_frame: str = setting("", "robot link that corresponds to the human wrist")
+    wrist_offset: Vec3 | None = setting(None, "human wrist in wrist_frame coordinates (m)")
+    fingertips: list[str] | None = setting(None, "robot fingertip links, in finger order")
+    fingers: list[str] | None = setting(
+        None, "human finger of each fingertip (thumb, index, ...); default: guessed from the hand's geometry"
     )
-    joints: list[str] | None = field(
-        default=None, metadata={"doc": "hand joints (default: description.hands[side])"}
+    rotation: list[list[float]] | None = setting(
+        None,
+        "3x3: OpenXR hand-local axes -> robot wrist-frame axes (default: guessed from the hand's geometry)",
     )
-    wrist_frame: str = field(default="", metadata={"doc": "robot link that corresponds to the human wrist"})
-    wrist_offset: Vec3 | None = field(
-        default=None, metadata={"doc": "human wrist in wrist_frame coordinates (m)"}
-    )
-    fingertips: list[str] | None = field(
-        default=None, metadata={"doc": "robot fingertip links, in finger order"}
-    )
-    fingers: list[str] | None = field(
-        default=None,
-        metadata={
-            "doc": "human finger of each fingertip (thumb, index, ...); default: guessed from the hand's geometry"
-        },
-    )
-    rotation: list[list[float]] | None = field(
-        default=None,
-        metadata={
-            "doc": "3x3: OpenXR hand-local axes -> robot wrist-frame axes (default: guessed from the hand's geometry)"
-        },
-    )
-    origin_links: list[str] | None = field(
-        default=None, metadata={"doc": "vector target: robot origin links"}
-    )
-    task_links: list[str] | None = field(default=None, metadata={"doc": "vector target: robot task links"})
-    human_origin: list[int] | None = field(
-        default=None, metadata={"doc": "vector target: MANO keypoints (0..20)"}
-    )
-    human_task: list[int] | None = field(
-        default=None, metadata={"doc": "vector target: MANO keypoints (0..20)"}
-    )
+    origin_links: list[str] | None = setting(None, "vector target: robot origin links")
+    task_links: list[str] | None = setting(None, "vector target: robot task links")
+    human_origin: list[int] | None = setting(None, "vector target: MANO keypoints (0..20)")
+    human_task: list[int] | None = setting(None, "vector target: MANO keypoints (0..20)")
 
 
 @dataclass
 class HandSettings:
     """Hand retargeting (the paper's objective: alpha scales the human, beta smooths)."""
 
-    backend: Literal["fast", "dex-retargeting"] = field(
-        default="fast",
-        metadata={"doc": "fast (Pinocchio + box QP) or dex-retargeting (needs pip install 'xrtk[dex]')"},
+    backend: Literal["fast", "dex-retargeting"] = setting(
+        "fast", "fast (Pinocchio + box QP) or dex-retargeting (needs pip install 'xrtk[dex]')"
     )
-    target: Literal["vector", "position", "dexpilot"] = field(
-        default="vector", metadata={"doc": "target set"}
+    target: Literal["vector", "position", "dexpilot"] = setting("vector", "target set")
+    alpha: float = setting(1.0, "human-to-robot scale (calibrate per operator)", min=0.0)
+    beta: float = setting(4e-3, "weight of ||q - q_prev||^2 (smoothness)", min=0.0)
+    huber_delta: float = setting(0.02, "Huber loss threshold (m)", min=1e-6)
+    project_dist: float = setting(0.03, "dexpilot: pinch below this distance (m)", min=0.0)
+    escape_dist: float = setting(0.05, "dexpilot: release above this distance (m)", min=0.0)
+    iterations: int = setting(1, "fast: Gauss-Newton steps per solve", min=1)
+    min_confidence: float = setting(
+        0.9, "hold the last pose when fewer keypoints are valid than this fraction", min=0.0, max=1.0
     )
-    alpha: float = field(
-        default=1.0, metadata={"doc": "human-to-robot scale (calibrate per operator)", "min": 0.0}
-    )
-    beta: float = field(default=4e-3, metadata={"doc": "weight of ||q - q_prev||^2 (smoothness)", "min": 0.0})
-    huber_delta: float = field(default=0.02, metadata={"doc": "Huber loss threshold (m)", "min": 1e-6})
-    project_dist: float = field(
-        default=0.03, metadata={"doc": "dexpilot: pinch below this distance (m)", "min": 0.0}
-    )
-    escape_dist: float = field(
-        default=0.05, metadata={"doc": "dexpilot: release above this distance (m)", "min": 0.0}
-    )
-    iterations: int = field(default=1, metadata={"doc": "fast: Gauss-Newton steps per solve", "min": 1})
-    min_confidence: float = field(
-        default=0.9,
-        metadata={
-            "doc": "hold the last pose when fewer keypoints are valid than this fraction",
-            "min": 0.0,
-            "max": 1.0,
-        },
-    )
-    sides: list[str] | None = field(
-        default=None, metadata={"doc": "hands to drive (default: every hand of the robot)"}
-    )
-    hands: dict[str, HandModelSettings] = field(
-        default_factory=dict, metadata={"doc": "per-side hand models"}
-    )
+    sides: list[str] | None = setting(None, "hands to drive (default: every hand of the robot)")
+    hands: dict[str, HandModelSettings] = setting(doc="per-side hand models", factory=dict)
 
 
 class _Side:
     def __init__(
-        self,
-        side: str,
-        spec: RetargetSpec,
-        retargeter,
-        rotation: np.ndarray,
-        idx: np.ndarray,
-        names: tuple[str, ...],
-        z_idx: np.ndarray,
+        self, side: str, spec: RetargetSpec, retargeter, rotation: np.ndarray, desc: RobotDescription
     ):
-        self.side, self.spec, self.r, self.rotation, self.idx, self.names = (
-            side,
-            spec,
-            retargeter,
-            rotation,
-            idx,
-            names,
+        self.side, self.spec, self.r, self.rotation = side, spec, retargeter, rotation
+        above = set(retargeter.hand.above_wrist)
+        self.names = tuple(j for j in spec.joints if j in desc.joint_names and j not in above)
+        self.idx = desc.indices(self.names)
+        # robot joint index of each independent hand joint (-1: not a robot joint)
+        self.z_idx = np.array(
+            [desc.joint_names.index(j) if j in desc.joint_names else -1 for j in retargeter.hand.independent]
         )
-        self.z_idx = z_idx  # robot joint index of each independent hand joint (-1: not a robot joint)
         self.last_seq = None
         self.solves = 0
         self.held = 0
@@ -133,6 +90,17 @@ class _Side:
         self.rejected = 0  # corrupt hand samples
         self.failures = 0  # solves that failed or came out non-finite
         self.resets = 0  # retargeter restarted from the measured joints
+
+
+def _rotation(value, side: str) -> np.ndarray:
+    rotation = np.array(value, dtype=float)
+    if (
+        rotation.shape != (3, 3)
+        or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
+        or np.linalg.det(rotation) < 0
+    ):
+        raise ValueError(f"hands.{side}.rotation is not a 3x3 rotation")
+    return rotation
 
 
 class HandMode(ControlMode):
@@ -146,81 +114,66 @@ class HandMode(ControlMode):
         sides = list(s.sides) if s.sides else list(desc.hands or s.hands)
         if not sides:
             raise ValueError(f"robot {desc.name!r} has no hands; name them in hands: <side>: {{...}}")
-        extras = desc.extras or {}
-        per_side = extras.get("hands", {})
-        flat = {
-            k: extras[k]
-            for k in ("wrist_frame", "fingertips", "fingers", "wrist_offset", "rotation")
-            if k in extras
-        }
-        self.sides: dict[str, _Side] = {}
-        for side in sides:
-            cfg = s.hands.get(side, HandModelSettings())
-            base = per_side.get(side) or (flat if len(desc.hands) <= 1 else {})
-
-            def pick(key, default=None, cfg=cfg, base=base):
-                v = getattr(cfg, key)
-                return v if v not in (None, "", []) else base.get(key, default)
-
-            urdf = pick("urdf") or desc.hand_urdf.get(side) or desc.urdf
-            joints = tuple(pick("joints") or desc.hands.get(side, ()))
-            wrist = pick("wrist_frame")
-            tips = tuple(pick("fingertips") or ())
-            if not (urdf and joints and wrist and tips):
-                raise ValueError(
-                    f"hands.{side}: need urdf, joints, wrist_frame and fingertips "
-                    "(from the settings or the robot description)"
-                )
-            offset = tuple(pick("wrist_offset") or (0.0, 0.0, 0.0))
-            urdf = str(ctx.resolve(urdf))
-            fingers, rotation = pick("fingers"), pick("rotation")
-            if not fingers or rotation is None:  # guess what is missing from the hand's geometry
-                g_fingers, g_rotation = infer_hand_layout(urdf, wrist, tips, side, offset)
-                fingers = fingers or g_fingers
-                rotation = g_rotation if rotation is None else rotation
-            fingers = tuple(fingers)
-            spec = RetargetSpec(
-                urdf,
-                joints,
-                wrist,
-                tips,
-                fingers,
-                offset,
-                s.target,
-                tuple(pick("origin_links") or ()),
-                tuple(pick("task_links") or ()),
-                tuple(pick("human_origin") or ()),
-                tuple(pick("human_task") or ()),
-                s.alpha,
-                s.beta,
-                s.huber_delta,
-                s.project_dist,
-                s.escape_dist,
-            )
-            rotation = np.array(rotation, dtype=float)
-            if (
-                rotation.shape != (3, 3)
-                or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
-                or np.linalg.det(rotation) < 0
-            ):
-                raise ValueError(f"hands.{side}.rotation is not a 3x3 rotation")
-            if s.backend == "fast":
-                r = FastRetargeter(spec, s.iterations)
-            else:
-                try:
-                    r = DexRetargeter(spec)
-                except ImportError as exc:  # the optional extra is missing: a settings-level error
-                    raise ValueError(str(exc)) from None
-            above = set(r.hand.above_wrist)
-            names = tuple(j for j in joints if j in desc.joint_names and j not in above)
-            missing = [j for j in joints if j not in desc.joint_names]
-            if missing:
-                raise ValueError(f"hands.{side}: robot {desc.name!r} has no joint(s) {', '.join(missing)}")
-            z_idx = np.array(
-                [desc.joint_names.index(j) if j in desc.joint_names else -1 for j in r.hand.independent]
-            )
-            self.sides[side] = _Side(side, spec, r, rotation, desc.indices(names), names, z_idx)
+        self.sides: dict[str, _Side] = {side: self._side(side, desc, ctx) for side in sides}
         self._owned = tuple(j for sd in self.sides.values() for j in sd.names)
+
+    def _spec(self, side: str, desc: RobotDescription, ctx: BuildContext) -> tuple[RetargetSpec, np.ndarray]:
+        """The retargeting problem of one side and its hand rotation: the settings' values, else the
+        description's hand, else guessed from the hand's geometry (fingers, rotation)."""
+        s = self.s
+        cfg = s.hands.get(side, HandModelSettings())
+        hand = desc.hands.get(side, HandDescription(()))
+
+        def pick(key: str):
+            v = getattr(cfg, key)
+            return v if v not in (None, "", []) else getattr(hand, key, None)
+
+        urdf, joints = pick("urdf") or desc.urdf, tuple(pick("joints") or ())
+        wrist, tips = pick("wrist_frame"), tuple(pick("fingertips") or ())
+        if not (urdf and joints and wrist and tips):
+            raise ValueError(
+                f"hands.{side}: need urdf, joints, wrist_frame and fingertips (from the settings or the robot description)"
+            )
+        missing = [j for j in joints if j not in desc.joint_names]
+        if missing:
+            raise ValueError(f"hands.{side}: robot {desc.name!r} has no joint(s) {', '.join(missing)}")
+        offset = tuple(pick("wrist_offset") or (0.0, 0.0, 0.0))
+        urdf = str(ctx.resolve(urdf))
+        fingers, rotation = pick("fingers"), pick("rotation")
+        if not fingers or rotation is None:  # guess what is missing from the hand's geometry
+            g_fingers, g_rotation = infer_hand_layout(urdf, wrist, tips, side, offset)
+            fingers = fingers or g_fingers
+            rotation = g_rotation if rotation is None else rotation
+        spec = RetargetSpec(
+            urdf,
+            joints,
+            wrist,
+            tips,
+            tuple(fingers),
+            offset,
+            s.target,
+            tuple(pick("origin_links") or ()),
+            tuple(pick("task_links") or ()),
+            tuple(pick("human_origin") or ()),
+            tuple(pick("human_task") or ()),
+            s.alpha,
+            s.beta,
+            s.huber_delta,
+            s.project_dist,
+            s.escape_dist,
+        )
+        return spec, _rotation(rotation, side)
+
+    def _side(self, side: str, desc: RobotDescription, ctx: BuildContext) -> _Side:
+        spec, rotation = self._spec(side, desc, ctx)
+        if self.s.backend == "fast":
+            r = FastRetargeter(spec, self.s.iterations)
+        else:
+            try:
+                r = DexRetargeter(spec)
+            except ImportError as exc:  # the optional extra is missing: a settings-level error
+                raise ValueError(str(exc)) from None
+        return _Side(side, spec, r, rotation, desc)
 
     @property
     def owned_joints(self) -> tuple[str, ...]:

@@ -23,8 +23,16 @@ from pathlib import Path
 
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
+
+from xrtk.kinematics import (
+    JointMap,
+    frame_id,
+    import_pinocchio,
+    joint_ancestors,
+    kinematic_urdf,
+    mimic_joints,
+)
 from xrtk.plugins.hand.keypoints import FINGERS, TIP
-from xrtk.plugins.ik.model import import_pinocchio, kinematic_urdf
 from xrtk.plugins.inputs import finite
 
 WRIST_LINK = "xrtk_wrist"
@@ -112,32 +120,16 @@ def urdf_with_wrist(spec: RetargetSpec) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def mimic_joints(urdf_text: str) -> dict[str, tuple[str, float, float]]:
-    """{mimic joint: (source joint, multiplier, offset)} from a URDF. A source name that does not
-    exist is retried with the mimic joint's own prefix (some URDFs drop it: ``index_q1`` for
-    ``Right_index_q1``)."""
-    root = ET.fromstring(urdf_text)
-    names = {j.get("name") for j in root.iter("joint")}
-    out = {}
-    for j in root.iter("joint"):
-        m = j.find("mimic")
-        if m is None:
-            continue
-        name, src = j.get("name"), m.get("joint", "").strip()
-        if src not in names:
-            cands = [n for n in names if n.endswith(src) and name.startswith(n[: len(n) - len(src)])]
-            if len(cands) == 1:
-                src = cands[0]
-        out[name] = (src, float(m.get("multiplier", "1").strip()), float(m.get("offset", "0").strip()))
-    return out
-
-
 class HandModel:
-    """Pinocchio model of the hand with the independent-joint parametrisation ``q = E z + c``."""
+    """Pinocchio model of the hand with the independent-joint parametrisation ``q = E z + c``.
+
+    ``independent`` are the solved joints (the spec's joints minus mimic followers and joints above
+    the wrist frame, plus the leaders of followers); ``joints`` maps them onto the model
+    (:class:`xrtk.kinematics.JointMap`), ``E`` is its tangent map, ``lower`` / ``upper`` the
+    limits of ``z`` (a follower's own limits restrict its leader)."""
 
     def __init__(self, spec: RetargetSpec):
-        pin = import_pinocchio()
-        self.pin = pin
+        pin = self.pin = import_pinocchio()
         self.spec = spec
         text = urdf_with_wrist(spec)
         self.model = pin.buildModelFromXML(text)
@@ -146,59 +138,50 @@ class HandModel:
         for name in spec.joints:
             if not self.model.existJointName(name):
                 raise KeyError(f"{Path(spec.urdf).name} has no joint {name!r}")
-        # joints above the wrist frame (a robot wrist inside the hand model) cannot change wrist-relative
-        # vectors: they are not retargeted
-        wf = self.model.getFrameId(WRIST_LINK)
-        above, jid = set(), self.model.frames[wf].parentJoint
-        while jid > 0:
-            above.add(self.model.names[jid])
-            jid = self.model.parents[jid]
+        self.wrist_id = frame_id(self.model, WRIST_LINK)
+        # joints above the wrist frame (a robot wrist inside the hand model) cannot change
+        # wrist-relative vectors: they are not retargeted
+        above = set(joint_ancestors(self.model, self.wrist_id))
         self.above_wrist = [j for j in spec.joints if j in above]
         self.independent = [j for j in spec.joints if j not in self.mimic and j not in above]
-        for m, (src, _, _) in self.mimic.items():
-            if src not in self.independent and self.model.existJointName(src):
-                self.independent.append(src)
-        nz, nv = len(self.independent), self.model.nv
-        self.E = np.zeros((nv, nz))
-        self.c = np.zeros(self.model.nq)
-        self.zq = np.array(
-            [self.model.joints[self.model.getJointId(j)].idx_q for j in self.independent], dtype=int
-        )
-        for k, j in enumerate(self.independent):
-            self.E[self.model.joints[self.model.getJointId(j)].idx_v, k] = 1.0
-        self.mq, self.msrc, self.mmul, self.moff = [], [], [], []
-        for m, (src, mul, off) in self.mimic.items():
-            k = self.independent.index(src)
-            jm = self.model.joints[self.model.getJointId(m)]
-            self.E[jm.idx_v, k] = mul
-            self.mq.append(jm.idx_q)
-            self.msrc.append(k)
-            self.mmul.append(mul)
-            self.moff.append(off)
-        self.mq, self.msrc = np.array(self.mq, int), np.array(self.msrc, int)
-        self.mmul, self.moff = np.array(self.mmul), np.array(self.moff)
-        lo = self.model.lowerPositionLimit[self.zq].copy()
-        hi = self.model.upperPositionLimit[self.zq].copy()
-        self.lower = np.where(np.isfinite(lo), lo, -np.pi)
-        self.upper = np.where(np.isfinite(hi), hi, np.pi)
-        # mimic joints' own limits restrict their source: l_m <= mul z + off <= u_m
-        for i, k in enumerate(self.msrc):
-            lm, um = self.model.lowerPositionLimit[self.mq[i]], self.model.upperPositionLimit[self.mq[i]]
-            a, b = sorted(((lm - self.moff[i]) / self.mmul[i], (um - self.moff[i]) / self.mmul[i]))
-            self.lower[k], self.upper[k] = max(self.lower[k], a), min(self.upper[k], b)
+        leaders = dict.fromkeys(m.leader for m in self.mimic.values())
+        self.independent += [j for j in leaders if j not in self.independent]
+        self.joints = JointMap.build(self.model, self.independent, self.mimic)
+        if not self.joints.mapped.all():
+            bad = [j for j, ok in zip(self.independent, self.joints.mapped) if not ok]
+            raise KeyError(
+                f"{Path(spec.urdf).name}: {', '.join(bad)} are not 1-DoF joints (revolute, prismatic)"
+            )
+        self.E = self.joints.tangent(self.model.nv)
+        self.lower, self.upper = self._limits()
         self.q = pin.neutral(self.model)
-        self.wrist_id = self.model.getFrameId(WRIST_LINK)
+        self._vector_rows(spec)
+        self._q_of: dict[tuple[str, ...], np.ndarray] = {}
+
+    def _limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """Limits of ``z``: the model's (+-pi where it has none), narrowed so that every follower
+        stays within its own: l_f <= multiplier z + offset <= u_f."""
+        lo_q, hi_q = self.model.lowerPositionLimit, self.model.upperPositionLimit
+        jm = self.joints
+        lo, hi = lo_q[jm.q_index].copy(), hi_q[jm.q_index].copy()
+        lower = np.where(np.isfinite(lo), lo, -np.pi)
+        upper = np.where(np.isfinite(hi), hi, np.pi)
+        for fq, k, mul, off in zip(jm.follower_q, jm.leader, jm.multiplier, jm.offset):
+            a, b = sorted(((lo_q[fq] - off) / mul, (hi_q[fq] - off) / mul))
+            lower[k], upper[k] = max(lower[k], a), min(upper[k], b)
+        return lower, upper
+
+    def _vector_rows(self, spec: RetargetSpec) -> None:
+        """The links of the target vectors, their frame ids, and the rows :meth:`vectors` fills."""
         o, t, _, _ = spec.pairs()
+        where = Path(spec.urdf).name
         self.links = sorted(set(o) | set(t))
-        for link in self.links:
-            if not self.model.existFrame(link):
-                raise KeyError(f"{Path(spec.urdf).name} has no link {link!r}")
-        self.link_ids = [self.model.getFrameId(n) for n in self.links]
+        self.link_ids = [frame_id(self.model, n, where) for n in self.links]
         moving = [n for n in self.links if n != WRIST_LINK]
-        self.move_ids = [self.model.getFrameId(n) for n in moving]
+        self.move_ids = [frame_id(self.model, n, where) for n in moving]
         row = {n: i for i, n in enumerate(moving)}
         row[WRIST_LINK] = len(moving)
-        self._rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        self._rf = self.pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self.cols = np.flatnonzero(np.abs(self.E).sum(axis=1) > 0)  # velocity columns of hand joints
         self.Ec = self.E[self.cols]
         self._identity_e = self.Ec.shape[0] == self.model.nv and np.array_equal(
@@ -211,16 +194,15 @@ class HandModel:
         self._pos = np.zeros((len(moving) + 1, 3))
 
     def full_q(self, z: np.ndarray) -> np.ndarray:
-        q = self.q
-        q[self.zq] = z
-        if len(self.mq):
-            q[self.mq] = self.mmul * z[self.msrc] + self.moff
-        return q
+        """The model configuration for independent values ``z`` (followers included; in place)."""
+        return self.joints.write(z, self.q)
 
     def joint_values(self, z: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
         """Positions of ``names`` (independent or mimic joints) for independent values ``z``."""
-        q = self.full_q(z)
-        return np.array([q[self.model.joints[self.model.getJointId(n)].idx_q] for n in names])
+        idx = self._q_of.get(names)
+        if idx is None:
+            idx = self._q_of[names] = JointMap.build(self.model, names).q_index
+        return self.full_q(z)[idx]
 
     def vectors(self, z: np.ndarray, jacobians: bool = False):
         """Robot vectors f_i(q) (N, 3) in the wrist frame, and their Jacobians (N, 3, nz) if asked."""
@@ -392,6 +374,38 @@ def fingertip_error(hand: HandModel, z: np.ndarray, spec: RetargetSpec, keypoint
     return np.array(out)
 
 
+def _dex_config(spec: RetargetSpec, urdf_path: str, joints: list[str], low_pass_alpha: float) -> dict:
+    """dex-retargeting's ``RetargetingConfig`` arguments for ``spec`` (the hand with its wrist link at
+    ``urdf_path``, solving ``joints``)."""
+    o, t, ho, ht = spec.pairs()
+    tips = list(spec.fingertips)
+    cfg = {
+        "type": spec.target,
+        "urdf_path": urdf_path,
+        "target_joint_names": joints,
+        "scaling_factor": spec.alpha,
+        "normal_delta": spec.beta,
+        "huber_delta": spec.huber_delta,
+        "low_pass_alpha": low_pass_alpha,
+    }
+    if spec.target == "vector":
+        cfg.update(
+            target_origin_link_names=o,
+            target_task_link_names=t,
+            target_link_human_indices=np.array([ho, ht]),
+        )
+    elif spec.target == "position":
+        cfg.update(target_link_names=tips, target_link_human_indices=np.array(ht))
+    else:
+        cfg.update(
+            wrist_link_name=WRIST_LINK,
+            finger_tip_link_names=tips,
+            project_dist=spec.project_dist,
+            escape_dist=spec.escape_dist,
+        )
+    return cfg
+
+
 class DexRetargeter:
     """The ``dex-retargeting`` backend on the same spec (needs ``pip install xrtk[dex]``)."""
 
@@ -414,33 +428,8 @@ class DexRetargeter:
         self._tmp = tempfile.TemporaryDirectory(prefix="xrtk-dex-")
         path = Path(self._tmp.name) / "hand.urdf"
         path.write_text(urdf_with_wrist(spec))
-        o, t, ho, ht = spec.pairs()
-        tips = list(spec.fingertips)
-        joints = [j for j in self.hand.independent]
-        cfg = {
-            "type": spec.target,
-            "urdf_path": str(path),
-            "target_joint_names": joints,
-            "scaling_factor": spec.alpha,
-            "normal_delta": spec.beta,
-            "huber_delta": spec.huber_delta,
-            "low_pass_alpha": low_pass_alpha,
-        }
-        if spec.target == "vector":
-            cfg.update(
-                target_origin_link_names=o,
-                target_task_link_names=t,
-                target_link_human_indices=np.array([ho, ht]),
-            )
-        elif spec.target == "position":
-            cfg.update(target_link_names=tips, target_link_human_indices=np.array(ht))
-        else:
-            cfg.update(
-                wrist_link_name=WRIST_LINK,
-                finger_tip_link_names=tips,
-                project_dist=spec.project_dist,
-                escape_dist=spec.escape_dist,
-            )
+        joints = list(self.hand.independent)
+        cfg = _dex_config(spec, str(path), joints, low_pass_alpha)
         saved = tempfile.tempdir
         try:
             # build() leaves a dex_retargeting-* folder in the temp dir: let it land in ours (removed on close)

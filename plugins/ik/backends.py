@@ -22,11 +22,23 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from xrtk.plugins.ik.model import KinematicModel, import_placo, kinematic_urdf
+
+from xrtk.kinematics import JointMap, KinematicModel, import_pinocchio, kinematic_urdf, mimic_joints
 from xrtk.plugins.inputs import PLAUSIBLE_RANGE_M, finite, within
+from xrtk.types import MimicJoint
+
+
+def import_placo() -> Any:
+    """``import placo`` (which imports pinocchio) without pinocchio's import-time DeprecationWarning."""
+    import_pinocchio()
+    import placo
+
+    return placo
 
 
 @dataclass
@@ -55,7 +67,11 @@ class SolverOptions:
 
 
 class IKBackend:
-    """Common state: the internal configuration ``q`` over ``joint_names``, targets, posture."""
+    """Common state: the internal configuration ``q`` over ``joint_names``, targets, posture.
+
+    ``mimic`` names the URDF's followers (None: its own ``<mimic>`` tags); both backends move them
+    with their leaders in every pose they compute (the solvers do not see the coupling).
+    """
 
     name = ""
 
@@ -69,9 +85,11 @@ class IKBackend:
         arms: list[ArmTaskSpec],
         options: SolverOptions,
         dt: float,
+        mimic: Mapping[str, MimicJoint] | None = None,
     ):
         self.urdf = str(urdf)
         self.joint_names = tuple(joint_names)
+        self.mimic = dict(mimic_joints(kinematic_urdf(self.urdf)) if mimic is None else mimic)
         self.arms = {a.side: a for a in arms}
         self.options = options
         self.dt = dt
@@ -179,90 +197,85 @@ class PlacoBackend(IKBackend):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        placo = import_placo()
-        self.placo = placo
+        self._load_robot()
+        self.masked: dict[str, bool] = {}
+        self.frame_tasks: dict[str, Any] = {}
+        self.link_tasks: dict[tuple[str, int], Any] = {}
+        self._assign: dict[str, Any] = {}
+        for a in self.arms.values():
+            self._add_arm_tasks(a)
+        o = self.options
+        self.posture_task = self.solver.add_joints_task()
+        self.posture_task.configure("posture", "soft", o.posture_weight)
+        self.damping_task = self.solver.add_regularization_task(o.damping)
+        self.last_damping = o.damping
+        self._lam0, self._lam_c = o.damping, 0.5 * o.error_damping
+        self._n_active = 0
+        self._pose_tasks = {s: self.frame_tasks[s] for s, a in self.arms.items() if a.tracking == "pose"}
+        # (task whose error feeds the damping, its weight) per arm; the engaged arms' in _error_active
+        self._error_list = {
+            s: (self.frame_tasks[s].position(), a.position_weight)
+            if a.tracking == "pose"
+            else (
+                self.frame_tasks[s],
+                a.position_weight if a.tracking == "position" else a.orientation_weight,
+            )
+            for s, a in self.arms.items()
+        }
+        self._error_active: list = []
+
+    def _load_robot(self) -> None:
+        """placo's robot (its own model of the URDF, with a floating base) and solver, joint and
+        velocity limits of the owned joints, every other joint masked; the joint map onto its q."""
+        placo = self.placo = import_placo()
         self.robot = placo.RobotWrapper(self.urdf, placo.Flags.ignore_collisions, kinematic_urdf(self.urdf))
-        robot_joints = set(self.robot.joint_names())
+        self.joints = JointMap.build(self.robot.model, self.joint_names, self.mimic)
         self.solver = placo.KinematicsSolver(self.robot)
         self.solver.mask_fbase(True)
         self.solver.enable_joint_limits(True)
         self.solver.enable_velocity_limits(True)
         self.solver.dt = self.dt
         self.owned = [j for a in self.arms.values() for j in a.joints]
-        for j in self.owned:
-            if j not in robot_joints:
-                raise KeyError(f"{self.urdf}: no joint {j!r}")
-        for j in robot_joints - set(self.owned):
+        self._own_dst = np.array([self.index[j] for j in self.owned], dtype=np.intp)
+        self._own_src = self.joints.q_index[self._own_dst]  # only the owned joints change in a solve
+        missing = [j for j, qi in zip(self.owned, self._own_src) if qi < 0]
+        if missing:
+            raise KeyError(f"{self.urdf}: no joint(s) {', '.join(missing)}")
+        for j in set(self.robot.joint_names()) - set(self.owned):
             self.solver.mask_dof(j)
-        self.mapped = np.array([n in robot_joints for n in self.joint_names])
-        self.offsets = np.array(
-            [self.robot.get_joint_offset(n) if m else -1 for n, m in zip(self.joint_names, self.mapped)],
-            dtype=np.intp,
-        )
         for j in self.owned:
             i = self.index[j]
             self.robot.set_joint_limits(j, float(self.lower[i]), float(self.upper[i]))
             self.robot.set_velocity_limit(j, float(self.vmax[i]))
-        self.masked: dict[str, bool] = {}
-        self.frame_tasks = {}
-        self.link_tasks = {}
-        o = self.options
-        for a in self.arms.values():
-            if a.tracking == "pose":
-                t = self.solver.add_frame_task(a.ee_frame, np.eye(4))
-                t.configure(f"{a.side}_ee", "soft", a.position_weight, a.orientation_weight)
-            elif a.tracking == "position":
-                t = self.solver.add_position_task(a.ee_frame, np.zeros(3))
-                t.configure(f"{a.side}_ee", "soft", a.position_weight)
-            else:
-                t = self.solver.add_orientation_task(a.ee_frame, np.eye(3))
-                t.configure(f"{a.side}_ee", "soft", a.orientation_weight)
-            self.frame_tasks[a.side] = t
-            for k, (link, _w) in enumerate(a.links):
-                lt = self.solver.add_position_task(link, np.zeros(3))
-                lt.configure(f"{a.side}_link{k}", "soft", 0.0)
-                self.link_tasks[a.side, k] = lt
-            if o.manipulability_weight > 0:
-                self.solver.add_manipulability_task(a.ee_frame, "both", 1.0).configure(
-                    f"{a.side}_manipulability", "soft", o.manipulability_weight
-                )
-            self._mask_arm(a.side, True)
-        self.posture_task = self.solver.add_joints_task()
-        self.posture_task.configure("posture", "soft", o.posture_weight)
-        self.damping_task = self.solver.add_regularization_task(o.damping)
-        self.last_damping = o.damping
         self._qfull = self.robot.state.q.copy()
         self._dirty = True
-        self._n_active = 0
-        self._dst = np.flatnonzero(self.mapped)
-        self._src = self.offsets[self.mapped]
-        # only the owned arm joints change in a solve: read those back
-        self._own_dst = np.array([self.index[j] for j in self.owned], dtype=np.intp)
-        self._own_src = np.array([self.robot.get_joint_offset(j) for j in self.owned], dtype=np.intp)
-        self._lam0, self._lam_c = o.damping, 0.5 * o.error_damping
-        self._assign = {}
-        for a in self.arms.values():
-            t = self.frame_tasks[a.side]
-            if a.tracking == "pose":
-                self._assign[a.side] = lambda target, t=t: setattr(t, "T_world_frame", target)
-            elif a.tracking == "position":
-                self._assign[a.side] = lambda target, t=t: setattr(t, "target_world", target[:3, 3])
-            else:
-                self._assign[a.side] = lambda target, t=t: setattr(t, "R_world_frame", target[:3, :3])
-        self._error_list = {}
-        self._error_active: list = []
-        self._pose_tasks = {
-            a.side: self.frame_tasks[a.side] for a in self.arms.values() if a.tracking == "pose"
-        }
-        for a in self.arms.values():
-            t = self.frame_tasks[a.side]
-            if a.tracking == "pose":
-                self._error_list[a.side] = (t.position(), a.position_weight)
-            else:
-                self._error_list[a.side] = (
-                    t,
-                    a.position_weight if a.tracking == "position" else a.orientation_weight,
-                )
+
+    def _add_arm_tasks(self, a: ArmTaskSpec) -> None:
+        """The end-effector task of arm ``a`` (pose, position or orientation), its link tasks (off
+        until they get a target), its manipulability task; the arm starts masked (not engaged)."""
+        solver = self.solver
+        if a.tracking == "pose":
+            t = solver.add_frame_task(a.ee_frame, np.eye(4))
+            t.configure(f"{a.side}_ee", "soft", a.position_weight, a.orientation_weight)
+            self._assign[a.side] = lambda target, t=t: setattr(t, "T_world_frame", target)
+        elif a.tracking == "position":
+            t = solver.add_position_task(a.ee_frame, np.zeros(3))
+            t.configure(f"{a.side}_ee", "soft", a.position_weight)
+            self._assign[a.side] = lambda target, t=t: setattr(t, "target_world", target[:3, 3])
+        else:
+            t = solver.add_orientation_task(a.ee_frame, np.eye(3))
+            t.configure(f"{a.side}_ee", "soft", a.orientation_weight)
+            self._assign[a.side] = lambda target, t=t: setattr(t, "R_world_frame", target[:3, :3])
+        self.frame_tasks[a.side] = t
+        for k, (link, _w) in enumerate(a.links):
+            lt = solver.add_position_task(link, np.zeros(3))
+            lt.configure(f"{a.side}_link{k}", "soft", 0.0)
+            self.link_tasks[a.side, k] = lt
+        if self.options.manipulability_weight > 0:
+            solver.add_manipulability_task(a.ee_frame, "both", 1.0).configure(
+                f"{a.side}_manipulability", "soft", self.options.manipulability_weight
+            )
+        self._mask_arm(a.side, True)
 
     def _mask_arm(self, side: str, masked: bool) -> None:
         if self.masked.get(side) == masked:
@@ -333,9 +346,7 @@ class PlacoBackend(IKBackend):
 
     def _push_q(self) -> None:
         if self._dirty:
-            q = self._qfull
-            q[self._src] = self.q[self._dst]
-            self.robot.state.q = q
+            self.robot.state.q = self.joints.write(self.q, self._qfull)
             self._dirty = False
         self.robot.update_kinematics()
 
@@ -389,14 +400,15 @@ class QPBackend(IKBackend):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        self.km = KinematicModel(self.urdf, self.joint_names)
+        self.km = KinematicModel(self.urdf, self.joint_names, self.mimic)
         pin = self.km.pin
         self.pin = pin
         owned = [j for a in self.arms.values() for j in a.joints]
-        if not self.km.mapped[self.owned_idx].all():
-            missing = [j for j, m in zip(owned, self.km.mapped[self.owned_idx]) if not m]
+        mapped = self.km.joints.mapped[self.owned_idx]
+        if not mapped.all():
+            missing = [j for j, m in zip(owned, mapped) if not m]
             raise KeyError(f"{self.urdf}: no joint(s) {', '.join(missing)}")
-        self.cols = self.km.v_index[self.owned_idx]  # velocity columns of the owned joints
+        self.cols = self.km.joints.v_index[self.owned_idx]  # velocity columns of the owned joints
         self.n = len(owned)
         self.arm_slice = {}
         k = 0
@@ -459,8 +471,7 @@ class QPBackend(IKBackend):
         if not any(self.active.values()):
             return
         pin, km, o = self.pin, self.km, self.options
-        km.q[km.q_index[km.mapped]] = self.q[km.mapped]
-        pin.computeJointJacobians(km.model, km.data, km.q)
+        pin.computeJointJacobians(km.model, km.data, km.configuration(self.q))
         pin.updateFramePlacements(km.model, km.data)
         n = self.n
         H = np.zeros((n, n))
@@ -469,35 +480,9 @@ class QPBackend(IKBackend):
         free = np.zeros(n, dtype=bool)
         q_own = self.q[self.owned_idx]
         for side, a in self.arms.items():
-            target = self.targets[side]
-            if target is None:
-                continue
-            sl = self.arm_slice[side]
-            free[sl] = True
-            fid = self.ee_id[side]
-            cur = km.data.oMf[fid]
-            J = pin.getFrameJacobian(km.model, km.data, fid, self.rf)[:, self.cols]
-            e = np.concatenate([target[:3, 3] - cur.translation, pin.log3(target[:3, :3] @ cur.rotation.T)])
-            w = np.array([a.position_weight] * 3 + [a.orientation_weight] * 3)
-            if a.tracking == "position":
-                w[3:] = 0.0
-            elif a.tracking == "orientation":
-                w[:3] = 0.0
-            H += J.T @ (w[:, None] * J)
-            g -= J.T @ (w * e)
-            energy += 0.5 * float(w @ (e * e))
-            for k, (_link, lw) in enumerate(a.links):
-                p = self.link_targets[side, k]
-                if p is None:
-                    continue
-                lid = self.link_id[side, k]
-                Jl = pin.getFrameJacobian(km.model, km.data, lid, self.rf)[:3, self.cols]
-                el = p - km.data.oMf[lid].translation
-                H += lw * Jl.T @ Jl
-                g -= lw * Jl.T @ el
-            if o.manipulability_weight > 0:
-                Ja = J[:, sl]
-                g[sl] -= o.manipulability_weight * self._manipulability_gradient(Ja)
+            if self.targets[side] is not None:
+                free[self.arm_slice[side]] = True
+                energy += self._arm_terms(a, H, g)
         lam = o.damping + o.error_damping * energy
         self.last_damping = lam
         H[np.diag_indices(n)] += lam + o.posture_weight
@@ -517,6 +502,37 @@ class QPBackend(IKBackend):
             return
         dq = np.clip(dq, lb, ub)
         self.q[self.owned_idx] = q_own + dq
+
+    def _arm_terms(self, a: ArmTaskSpec, H: np.ndarray, g: np.ndarray) -> float:
+        """Add engaged arm ``a``'s tasks (end effector, link tasks, manipulability) to the QP's H and
+        g (in place, after the joint Jacobians were computed); returns its task error energy."""
+        pin, km, o = self.pin, self.km, self.options
+        target = self.targets[a.side]
+        assert target is not None
+        fid = self.ee_id[a.side]
+        cur = km.data.oMf[fid]
+        J = pin.getFrameJacobian(km.model, km.data, fid, self.rf)[:, self.cols]
+        e = np.concatenate([target[:3, 3] - cur.translation, pin.log3(target[:3, :3] @ cur.rotation.T)])
+        w = np.array([a.position_weight] * 3 + [a.orientation_weight] * 3)
+        if a.tracking == "position":
+            w[3:] = 0.0
+        elif a.tracking == "orientation":
+            w[:3] = 0.0
+        H += J.T @ (w[:, None] * J)
+        g -= J.T @ (w * e)
+        for k, (_link, lw) in enumerate(a.links):
+            p = self.link_targets[a.side, k]
+            if p is None:
+                continue
+            lid = self.link_id[a.side, k]
+            Jl = pin.getFrameJacobian(km.model, km.data, lid, self.rf)[:3, self.cols]
+            el = p - km.data.oMf[lid].translation
+            H += lw * Jl.T @ Jl
+            g -= lw * Jl.T @ el
+        if o.manipulability_weight > 0:
+            sl = self.arm_slice[a.side]
+            g[sl] -= o.manipulability_weight * self._manipulability_gradient(J[:, sl])
+        return 0.5 * float(w @ (e * e))
 
     def _qp(self, H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
         if self.solver_name == "osqp":

@@ -1,8 +1,7 @@
 """``xrtk bench control``: arm IK and hand retargeting, side by side with their baselines, one run.
 
-Arms: the dual 6-DoF arms with grippers (the ``dual_ur5e`` scene when the mujoco models are
-installed, otherwise two example-robot-data UR5s), one IK solve per 90 Hz tick on a recorded
-sequence of clutched targets from the synthetic operator. Baseline: placo's KinematicsSolver
+Arms: the dual 6-DoF arms with grippers of the ``dual_ur5e`` scene, one IK solve per 90 Hz tick on
+a recorded sequence of clutched targets from the synthetic operator. Baseline: placo's KinematicsSolver
 called directly with the same tasks, weights and limits. Rows for the ``placo`` backend, the ``qp``
 backend (OSQP kept alive and warm-started, and daqp through qpsolvers), with and without the
 manipulability term, and the whole ``arm-ik`` mode update on the operator's frames (clutch, frame
@@ -22,6 +21,7 @@ import warnings
 from typing import Any
 
 import numpy as np
+
 from xrtk.argtypes import at_least
 from xrtk.hookspecs import Benchmark, hookimpl
 from xrtk.stats import machine_description
@@ -33,55 +33,10 @@ def _stats(ns: list[int]) -> tuple[float, float]:
 
 
 def dual_arm_description():
-    """The dual UR5e scene's description, or two example-robot-data UR5s as a stand-in."""
-    try:
-        from xrtk.robots.models import get_scene
+    """The dual UR5e scene's description (two 6-DoF arms with grippers and a head)."""
+    from xrtk.robots.models import get_scene
 
-        return get_scene("dual_ur5e").description, "dual_ur5e scene"
-    except Exception:  # noqa: BLE001 - the robot models are another plugin; fall back
-        import tempfile
-        from pathlib import Path
-
-        from xrtk.plugins.ik.model import build_pinocchio_model, merge_urdfs, robot_data_urdf
-        from xrtk.types import ArmDescription, RobotDescription
-
-        ur5 = robot_data_urdf("ur_description/urdf/ur5_robot.urdf")
-        text = merge_urdfs(
-            [(ur5, "left_", (0, 0.3, 0.8), (0, 0, np.pi)), (ur5, "right_", (0, -0.3, 0.8), (0, 0, np.pi))]
-        )
-        path = Path(tempfile.mkdtemp(prefix="xrtk-bench-")) / "dual_ur5.urdf"
-        path.write_text(text)
-        m = build_pinocchio_model(str(path))
-        names = tuple(m.names[1:])
-        joints = (
-            "shoulder_pan_joint",
-            "shoulder_lift_joint",
-            "elbow_joint",
-            "wrist_1_joint",
-            "wrist_2_joint",
-            "wrist_3_joint",
-        )
-        arms = {s: ArmDescription(tuple(f"{s}_{j}" for j in joints), f"{s}_tool0") for s in ("left", "right")}
-        return RobotDescription(
-            "dual_ur5",
-            names,
-            np.full(len(names), -2 * np.pi),
-            np.full(len(names), 2 * np.pi),
-            np.full(len(names), 3.14),
-            urdf=str(path),
-            arms=arms,
-        ), "two example-robot-data UR5"
-
-
-def _home(desc) -> np.ndarray:
-    q = np.zeros(len(desc.joint_names))
-    home = (desc.extras or {}).get("home", {})
-    for i, n in enumerate(desc.joint_names):
-        q[i] = home.get(n, 0.0)
-    if not home:
-        for arm in desc.arms.values():
-            q[desc.indices(arm.joints)] = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0]
-    return q
+    return get_scene("dual_ur5e").description, "dual_ur5e scene"
 
 
 def operator_frames(ticks: int) -> list:
@@ -121,21 +76,22 @@ class _ModeTicks:
 
 def record_targets(desc, frames: list) -> tuple[list[dict], np.ndarray]:
     """Clutched targets per tick of ``frames`` (once both arms are engaged), and the start q."""
-    mode = _ModeTicks(desc, _home(desc), frames)
+    mode = _ModeTicks(desc, desc.home_position(), frames)
     be = mode.mode.backend
     targets = []
     for k in range(len(frames)):
         mode.tick(k)
         if all(be.targets[s] is not None for s in desc.arms):
             targets.append({s: be.targets[s].copy() for s in desc.arms})
-    return targets, _home(desc)
+    return targets, desc.home_position()
 
 
 class _DirectPlaco:
     """placo's solver used directly, with the same tasks, weights and limits as the placo backend."""
 
     def __init__(self, desc, q0: np.ndarray, options):
-        from xrtk.plugins.ik.model import import_placo, kinematic_urdf
+        from xrtk.kinematics import kinematic_urdf
+        from xrtk.plugins.ik.backends import import_placo
 
         placo = import_placo()
         self.robot = placo.RobotWrapper(desc.urdf, placo.Flags.ignore_collisions, kinematic_urdf(desc.urdf))
@@ -177,30 +133,22 @@ class _DirectPlaco:
         return self.robot.state.q  # a teleop loop reads the solution to command the robot
 
 
-def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
+def _arm_cases(desc, q0: np.ndarray, frames: list) -> dict[str, Any]:
+    """Case name -> a factory of a fresh solver (placo direct, a backend, or the whole mode)."""
     from xrtk.plugins.ik.backends import BACKENDS, ArmTaskSpec, SolverOptions
 
-    desc, label = dual_arm_description()
-    frames = operator_frames(ticks + 30)
-    targets, q0 = record_targets(desc, frames)
     specs = [ArmTaskSpec(s, a.joints, a.ee_frame) for s, a in desc.arms.items()]
+    limits = (desc.lower, desc.upper, desc.velocity_limit)
 
     def backend(name: str, **opt):
         be = BACKENDS[name](
-            desc.urdf,
-            desc.joint_names,
-            desc.lower,
-            desc.upper,
-            desc.velocity_limit,
-            specs,
-            SolverOptions(**opt),
-            1 / 90,
+            desc.urdf, desc.joint_names, *limits, specs, SolverOptions(**opt), 1 / 90, desc.mimic
         )
         be.sync(q0)
         be.set_posture(q0)
         return be
 
-    cases: dict[str, Any] = {
+    return {
         "placo called directly (baseline)": lambda: _DirectPlaco(desc, q0, SolverOptions()),
         "arm-ik backend placo": lambda: backend("placo"),
         "arm-ik backend qp (osqp warm)": lambda: backend("qp", solver="osqp"),
@@ -215,66 +163,83 @@ def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
         "arm-ik qp (daqp) + manipulability 1e-3": lambda: backend(
             "qp", solver="daqp", manipulability_weight=1e-3
         ),
-        "arm-ik mode update (placo), whole tick": lambda: _ModeTicks(desc, q0, frames[-len(targets) :]),
+        "arm-ik mode update (placo), whole tick": lambda: _ModeTicks(desc, q0, frames),
     }
+
+
+def _baseline(case: str) -> str:
+    """The case ``case`` is compared with: placo direct (same manipulability setting); the mode
+    update against the bare placo backend."""
+    if "manipulability" in case:
+        return "placo direct + manipulability 1e-3"
+    if case.startswith("arm-ik mode update"):
+        return "arm-ik backend placo"
+    return "placo called directly (baseline)"
+
+
+def _time_round(solver: Any, targets: list[dict], warm: int) -> list[int]:
+    """One warm loop of ``solver`` over the recorded targets, as in the control loop: the time (ns)
+    of each tick after the first ``warm``."""
+    pc = time.perf_counter_ns
+    out = []
+    for k, tg in enumerate(targets):
+        if isinstance(solver, _ModeTicks):
+            dt = solver.tick(k)
+        elif isinstance(solver, _DirectPlaco):
+            t0 = pc()
+            solver.tick(tg)
+            dt = pc() - t0
+        else:
+            t0 = pc()
+            for s, target in tg.items():
+                solver.set_target(s, target)
+            solver.solve()
+            solver.q  # noqa: B018 - read the solution, as the direct loop does
+            dt = pc() - t0
+        if k >= warm:
+            out.append(dt)
+    return out
+
+
+def _tracking_error_mm(solver: Any, desc, fk, last: dict) -> float:
+    """Mean distance (mm) of the arms' end effectors in the solver's solution from the last targets."""
+    if isinstance(solver, _DirectPlaco):
+        solver.robot.update_kinematics()
+        ee = {s: solver.robot.get_T_world_frame(a.ee_frame)[:3, 3] for s, a in desc.arms.items()}
+    else:
+        be = solver.mode.backend if isinstance(solver, _ModeTicks) else solver
+        fk.set_configuration(be.q)
+        ee = {s: fk.frame(fk.frame_id(a.ee_frame))[:3, 3] for s, a in desc.arms.items()}
+    return 1e3 * float(np.mean([np.linalg.norm(ee[s] - last[s][:3, 3]) for s in desc.arms]))
+
+
+def bench_arms(ticks: int, rounds: int) -> tuple[list[dict], list[str]]:
+    from xrtk.kinematics import KinematicModel
+
+    desc, label = dual_arm_description()
+    frames = operator_frames(ticks + 30)
+    targets, q0 = record_targets(desc, frames)
+    cases = _arm_cases(desc, q0, frames[-len(targets) :])
     times: dict[str, list[int]] = {k: [] for k in cases}
     errors: dict[str, list[float]] = {k: [] for k in cases}
-    from xrtk.plugins.ik.model import KinematicModel
-
-    fk = KinematicModel(desc.urdf, desc.joint_names)
-    fids = {s: fk.frame_id(a.ee_frame) for s, a in desc.arms.items()}
-    warm = 30
-    pc = time.perf_counter_ns
-    sides = list(desc.arms)
     round_medians: dict[str, list[float]] = {k: [] for k in cases}
+    fk = KinematicModel.of(desc)
+    warm = 30
     for _ in range(rounds):
         solvers = {name: make() for name, make in cases.items()}
         # each case runs a whole round on its own (a warm loop, as in the control loop); the cases
         # alternate round after round so a shared machine's drift hits all of them alike
         for name, solver in solvers.items():
-            direct = isinstance(solver, _DirectPlaco)
-            for k, tg in enumerate(targets):
-                if isinstance(solver, _ModeTicks):
-                    dt = solver.tick(k)
-                elif direct:
-                    t0 = pc()
-                    solver.tick(tg)
-                    dt = pc() - t0
-                else:
-                    t0 = pc()
-                    for s in sides:
-                        solver.set_target(s, tg[s])
-                    solver.solve()
-                    solver.q  # noqa: B018 - read the solution, as the direct loop does
-                    dt = pc() - t0
-                if k >= warm:
-                    times[name].append(dt)
-            round_medians[name].append(float(np.median(times[name][-(len(targets) - warm) :])))
+            ts = _time_round(solver, targets, warm)
+            times[name] += ts
+            round_medians[name].append(float(np.median(ts)))
         for name, solver in solvers.items():  # final tracking error (IK solution vs last target)
-            if isinstance(solver, _DirectPlaco):
-                solver.robot.update_kinematics()
-                err = [
-                    np.linalg.norm(
-                        solver.robot.get_T_world_frame(desc.arms[s].ee_frame)[:3, 3] - targets[-1][s][:3, 3]
-                    )
-                    for s in sides
-                ]
-            else:
-                be = solver.mode.backend if isinstance(solver, _ModeTicks) else solver
-                fk.set_configuration(be.q)
-                err = [np.linalg.norm(fk.frame(fids[s])[:3, 3] - be.targets[s][:3, 3]) for s in sides]
-            errors[name].append(1e3 * float(np.mean(err)))
+            errors[name].append(_tracking_error_mm(solver, desc, fk, targets[-1]))
     rows = []
     for name in cases:
         med, p99 = _stats(times[name])
-        if "manipulability" in name:
-            base = "placo direct + manipulability 1e-3"
-        elif name.startswith("arm-ik mode update"):
-            base = "arm-ik backend placo"
-        else:
-            base = "placo called directly (baseline)"
         # the ratio of each round's medians (a case and its baseline ran back to back), median over rounds
-        ratio = float(np.median(np.array(round_medians[name]) / np.array(round_medians[base])))
+        ratio = float(np.median(np.array(round_medians[name]) / np.array(round_medians[_baseline(name)])))
         rows.append(
             {
                 "case": f"arms: {name}",
@@ -315,31 +280,84 @@ def _coupled_allegro(urdf: str) -> str:
     return str(path)
 
 
-def bench_hands(frames: int, dex: bool = True) -> tuple[list[dict], list[str]]:
+def _hand_keypoints(frames: int) -> list[np.ndarray]:
+    """The synthetic operator's right hand opening and closing (0.25 Hz), as 21 keypoints per frame."""
     from xrtk.devices.synthetic import synthetic_hand
     from xrtk.plugins.hand.keypoints import hand_keypoints
-    from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec
-    from xrtk.plugins.ik.model import robot_data_urdf
     from xrtk.types import axis_angle_matrix
 
-    urdf = robot_data_urdf("allegro_hand_description/urdf/allegro_right_hand.urdf")
-    joints = tuple(f"joint_{i}.0" for i in range(16))
-    tips = ("link_15.0_tip", "link_3.0_tip", "link_7.0_tip", "link_11.0_tip")  # thumb, index, middle, ring
     wrist = np.eye(4)
     wrist[:3, :3] = axis_angle_matrix((0, 1, 0), 0.4)
     wrist[:3, 3] = (0.2, -0.3, -0.4)
-    kps = [
+    return [
         hand_keypoints(synthetic_hand(wrist, 0.5 - 0.5 * np.cos(2 * np.pi * 0.25 * k / 90), "right"))
         for k in range(frames)
     ]
+
+
+def _have_dex() -> bool:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             import dex_retargeting  # noqa: F401
-        have_dex = dex
     except ImportError:
-        have_dex = False
-    rows, notes = [], []
+        return False
+    return True
+
+
+def _time_hand(built: dict[str, Any], spec: Any, kps: list[np.ndarray], warm: int) -> dict:
+    """name -> (median us, p99 us, fingertip error mm) of each retargeter over the keypoints, the
+    backends alternating chunk by chunk (each keeps its own state)."""
+    ts: dict[str, list[int]] = {n: [] for n in built}
+    errs: dict[str, list[float]] = {n: [] for n in built}
+    chunk = 40
+    for c0 in range(0, len(kps), chunk):
+        for name, r in built.items():
+            for k in range(c0, min(c0 + chunk, len(kps))):
+                kp = kps[k]
+                human = spec.human_vectors(kp)
+                t0 = time.perf_counter_ns()
+                if name == "fast":
+                    r.retarget(human)
+                else:
+                    r.retarget(human, kp)
+                dt = time.perf_counter_ns() - t0
+                if k >= warm:
+                    ts[name].append(dt)
+                    errs[name].append(float(np.mean(r.fingertip_error(kp))))
+    return {name: (*_stats(ts[name]), 1e3 * float(np.mean(errs[name]))) for name in built}
+
+
+def _hand_rows(label: str, res: dict) -> list[dict]:
+    rows = []
+    for name, (med, p99, err) in res.items():
+        row = {
+            "case": f"hand {label}: {name}",
+            "median_us": round(med, 1),
+            "p99_us": round(p99, 1),
+            "vs_baseline": "",
+            "error": f"{err:.2f} mm",
+        }
+        if name == "fast" and "dex-retargeting" in res:
+            d = res["dex-retargeting"]
+            row["vs_baseline"] = f"{d[0] / med:.1f}x faster, err {err / d[2]:.2f}x"
+        rows.append(row)
+    return rows
+
+
+def bench_hands(frames: int, dex: bool = True) -> tuple[list[dict], list[str]]:
+    import shutil
+    from pathlib import Path
+
+    from xrtk.plugins.hand.retarget import DexRetargeter, FastRetargeter, RetargetSpec
+    from xrtk.robots.models.erd import robot_data_urdf
+
+    urdf = robot_data_urdf("allegro_hand_description/urdf/allegro_right_hand.urdf")
+    joints = tuple(f"joint_{i}.0" for i in range(16))
+    tips = ("link_15.0_tip", "link_3.0_tip", "link_7.0_tip", "link_11.0_tip")  # thumb, index, middle, ring
+    kps = _hand_keypoints(frames)
+    have_dex = dex and _have_dex()
+    rows = []
     warm = 20
     coupled = _coupled_allegro(urdf)
     for label, target, model in (
@@ -349,55 +367,23 @@ def bench_hands(frames: int, dex: bool = True) -> tuple[list[dict], list[str]]:
         ("vector, coupled", "vector", coupled),
     ):
         spec = RetargetSpec(model, joints, "palm_link", tips, wrist_offset=(0.0, 0.0, -0.095), target=target)
-        built = {"fast": FastRetargeter(spec)}
+        built: dict[str, Any] = {"fast": FastRetargeter(spec)}
         if have_dex:
             built["dex-retargeting"] = DexRetargeter(spec)
-        ts: dict[str, list[int]] = {n: [] for n in built}
-        errs: dict[str, list[float]] = {n: [] for n in built}
-        chunk = 40
-        for c0 in range(0, len(kps), chunk):  # alternate the backends chunk by chunk (each keeps its state)
-            for name, r in built.items():
-                for k in range(c0, min(c0 + chunk, len(kps))):
-                    kp = kps[k]
-                    human = spec.human_vectors(kp)
-                    t0 = time.perf_counter_ns()
-                    if name == "fast":
-                        r.retarget(human)
-                    else:
-                        r.retarget(human, kp)
-                    dt = time.perf_counter_ns() - t0
-                    if k >= warm:
-                        ts[name].append(dt)
-                        errs[name].append(float(np.mean(r.fingertip_error(kp))))
-        res = {}
-        for name, r in built.items():
+        res = _time_hand(built, spec, kps, warm)
+        for r in built.values():
             if hasattr(r, "close"):
                 r.close()
-            res[name] = (*_stats(ts[name]), 1e3 * float(np.mean(errs[name])))
-        for name, (med, p99, err) in res.items():
-            row = {
-                "case": f"hand {label}: {name}",
-                "median_us": round(med, 1),
-                "p99_us": round(p99, 1),
-                "vs_baseline": "",
-                "error": f"{err:.2f} mm",
-            }
-            if name == "fast" and "dex-retargeting" in res:
-                d = res["dex-retargeting"]
-                row["vs_baseline"] = f"{d[0] / med:.1f}x faster, err {err / d[2]:.2f}x"
-            rows.append(row)
-    import shutil
-    from pathlib import Path
-
+        rows += _hand_rows(label, res)
     shutil.rmtree(Path(coupled).parent, ignore_errors=True)
-    notes.append(
-        "hand 'vector, coupled': the same hand with 3 distal joints coupled by <mimic> (13 free joints)"
-    )
-    notes.append(
-        f"hands: Allegro (example-robot-data, wrist 0.095 m behind palm_link), {frames} frames of the "
-        f"synthetic hand opening and closing (first {warm} dropped); error = mean fingertip distance "
-        "robot wrist->tip vs the human's (mm); vs_baseline = dex median / fast median, fast error / dex error"
-    )
+    notes = [
+        "hand 'vector, coupled': the same hand with 3 distal joints coupled by <mimic> (13 free joints)",
+        (
+            f"hands: Allegro (example-robot-data, wrist 0.095 m behind palm_link), {frames} frames of the "
+            f"synthetic hand opening and closing (first {warm} dropped); error = mean fingertip distance "
+            "robot wrist->tip vs the human's (mm); vs_baseline = dex median / fast median, fast error / dex error"
+        ),
+    ]
     if not have_dex:
         notes.append("dex-retargeting is not installed (pip install 'xrtk[dex]'): no hand baseline rows")
     return rows, notes
@@ -423,9 +409,15 @@ def run(args: Any) -> dict:
 
 
 def add_arguments(parser: Any) -> None:
-    parser.add_argument("--ticks", type=at_least(1), default=900, help="IK ticks per round (default 900 = 10 s)")
-    parser.add_argument("--rounds", type=at_least(1), default=5, help="alternating rounds per case (default 5)")
-    parser.add_argument("--hand-frames", type=at_least(1), default=300, help="hand frames per backend (default 300)")
+    parser.add_argument(
+        "--ticks", type=at_least(1), default=900, help="IK ticks per round (default 900 = 10 s)"
+    )
+    parser.add_argument(
+        "--rounds", type=at_least(1), default=5, help="alternating rounds per case (default 5)"
+    )
+    parser.add_argument(
+        "--hand-frames", type=at_least(1), default=300, help="hand frames per backend (default 300)"
+    )
     parser.add_argument("--arms-only", action="store_true")
     parser.add_argument("--hands-only", action="store_true")
     parser.add_argument("--no-dex", action="store_true", help="skip the dex-retargeting rows")

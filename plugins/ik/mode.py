@@ -13,12 +13,14 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+
 from xrtk.frames import headset_to_robot
 from xrtk.interfaces import BuildContext, ControlMode
+from xrtk.kinematics import KinematicModel, pose_error
 from xrtk.plugins.ik.backends import BACKENDS, ArmTaskSpec, SolverOptions
 from xrtk.plugins.ik.clutch import ClutchedPoseTracker
-from xrtk.plugins.ik.model import KinematicModel, pose_error
 from xrtk.plugins.inputs import analog, plausible_pose
+from xrtk.settings import setting
 from xrtk.types import HAND_JOINT_NAMES, HAND_POSITION_VALID, Pose, RobotCommand, RobotState, XRFrame
 
 WRIST = HAND_JOINT_NAMES.index("wrist")
@@ -36,119 +38,71 @@ class LinkTaskSettings:
     in ``links:`` name them.
     """
 
-    source: Literal["tracker", "body"] = field(
-        default="body", metadata={"doc": "motion tracker or body joint"}
-    )
-    serial: str = field(default="", metadata={"doc": "motion tracker serial (source: tracker)"})
-    body_joint: str = field(default="", metadata={"doc": "body joint name (elbow: default <side>_elbow)"})
-    frame: str = field(
-        default="", metadata={"doc": "robot link to pull (elbow: default the description's elbow_frame)"}
-    )
-    weight: float = field(
-        default=0.02, metadata={"doc": "task weight (end effector position weight is 1)", "min": 0.0}
-    )
+    source: Literal["tracker", "body"] = setting("body", "motion tracker or body joint")
+    serial: str = setting("", "motion tracker serial (source: tracker)")
+    body_joint: str = setting("", "body joint name (elbow: default <side>_elbow)")
+    frame: str = setting("", "robot link to pull (elbow: default the description's elbow_frame)")
+    weight: float = setting(0.02, "task weight (end effector position weight is 1)", min=0.0)
 
 
 @dataclass
 class ArmSettings:
     """Per-arm overrides; empty values take the robot description's and the mode's defaults."""
 
-    source: Literal["controller", "hand", "body"] = field(
-        default="controller",
-        metadata={"doc": "what drives the end effector: controller pose, hand wrist, body joint"},
+    source: Literal["controller", "hand", "body"] = setting(
+        "controller", "what drives the end effector: controller pose, hand wrist, body joint"
     )
-    body_joint: str = field(
-        default="", metadata={"doc": "body joint for source: body (default <side>_wrist)"}
+    body_joint: str = setting("", "body joint for source: body (default <side>_wrist)")
+    engage: Literal["auto", "grip", "tracked", "always"] = setting(
+        "auto", "clutch: grip button, while tracked, always (auto: grip for controllers)"
     )
-    engage: Literal["auto", "grip", "tracked", "always"] = field(
-        default="auto",
-        metadata={"doc": "clutch: grip button, while tracked, always (auto: grip for controllers)"},
+    joints: list[str] | None = setting(None, "arm joints (default: the description's)")
+    ee_frame: str = setting("", "end-effector frame (default: the description's)")
+    tracking: Literal["default", "pose", "position", "orientation"] = setting(
+        "default", "tracked components (default: the mode's tracking)"
     )
-    joints: list[str] | None = field(
-        default=None, metadata={"doc": "arm joints (default: the description's)"}
+    scale: float | None = setting(None, "motion scale (default: the mode's motion_scale)")
+    workspace_min: Vec3 | None = setting(None, "workspace box lower corner (m, robot world)")
+    workspace_max: Vec3 | None = setting(None, "workspace box upper corner (m, robot world)")
+    gripper: bool = setting(True, "drive the arm's gripper from the trigger")
+    elbow: LinkTaskSettings | None = setting(None, "extra elbow position task")
+    links: list[LinkTaskSettings] = setting(
+        doc="more position tasks on chosen links (trackers, body joints)", factory=list
     )
-    ee_frame: str = field(default="", metadata={"doc": "end-effector frame (default: the description's)"})
-    tracking: Literal["default", "pose", "position", "orientation"] = field(
-        default="default", metadata={"doc": "tracked components (default: the mode's tracking)"}
-    )
-    scale: float | None = field(
-        default=None, metadata={"doc": "motion scale (default: the mode's motion_scale)"}
-    )
-    workspace_min: Vec3 | None = field(
-        default=None, metadata={"doc": "workspace box lower corner (m, robot world)"}
-    )
-    workspace_max: Vec3 | None = field(
-        default=None, metadata={"doc": "workspace box upper corner (m, robot world)"}
-    )
-    gripper: bool = field(default=True, metadata={"doc": "drive the arm's gripper from the trigger"})
-    elbow: LinkTaskSettings | None = field(default=None, metadata={"doc": "extra elbow position task"})
-    links: list[LinkTaskSettings] = field(
-        default_factory=list, metadata={"doc": "more position tasks on chosen links (trackers, body joints)"}
-    )
-    position_weight: float = field(
-        default=1.0, metadata={"doc": "end-effector position task weight (error in m)", "min": 0.0}
-    )
-    orientation_weight: float = field(
-        default=0.5, metadata={"doc": "end-effector orientation task weight (error in rad)", "min": 0.0}
-    )
+    position_weight: float = setting(1.0, "end-effector position task weight (error in m)", min=0.0)
+    orientation_weight: float = setting(0.5, "end-effector orientation task weight (error in rad)", min=0.0)
 
 
 @dataclass
 class ArmIKSettings:
     """Arm IK. Weights are relative to the end-effector position task (weight 1, error in m)."""
 
-    backend: Literal["placo", "qp"] = field(default="placo", metadata={"doc": "IK solver backend"})
-    solver: str = field(
-        default="osqp",
-        metadata={
-            "doc": "QP solver of the qp backend: osqp (kept alive, warm-started) or any qpsolvers name (daqp, ...; qpsolvers:osqp = a new OSQP each tick)"
-        },
+    backend: Literal["placo", "qp"] = setting("placo", "IK solver backend")
+    solver: str = setting(
+        "osqp",
+        "QP solver of the qp backend: osqp (kept alive, warm-started) or any qpsolvers name (daqp, ...; qpsolvers:osqp = a new OSQP each tick)",
     )
-    sides: list[str] | None = field(
-        default=None, metadata={"doc": "arms to drive (default: every arm of the robot)"}
+    sides: list[str] | None = setting(None, "arms to drive (default: every arm of the robot)")
+    arms: dict[str, ArmSettings] = setting(doc="per-arm overrides by side", factory=dict)
+    motion_scale: float = setting(1.0, "end-effector displacement per device displacement", min=0.0)
+    tracking: Literal["pose", "position", "orientation"] = setting("pose", "tracked components")
+    grip_threshold: float = setting(0.5, "grip value that engages the clutch", min=0.0, max=1.0)
+    grip_hysteresis: float = setting(0.1, "released below threshold - hysteresis", min=0.0)
+    workspace_min: Vec3 | None = setting(None, "workspace box lower corner (m, robot world)")
+    workspace_max: Vec3 | None = setting(None, "workspace box upper corner (m, robot world)")
+    damping: float = setting(1e-4, "constant damping on ||dq||^2", min=0.0)
+    error_damping: float = setting(
+        2.0, "damping added per unit of task error energy (stops out-of-reach oscillation)", min=0.0
     )
-    arms: dict[str, ArmSettings] = field(default_factory=dict, metadata={"doc": "per-arm overrides by side"})
-    motion_scale: float = field(
-        default=1.0, metadata={"doc": "end-effector displacement per device displacement", "min": 0.0}
+    posture_weight: float = setting(1e-4, "pull toward the start posture", min=0.0)
+    manipulability_weight: float = setting(
+        0.0, "reward on m = sqrt(det(J J^T)), away from singularities (e.g. 1e-3)", min=0.0
     )
-    tracking: Literal["pose", "position", "orientation"] = field(
-        default="pose", metadata={"doc": "tracked components"}
+    velocity_scale: float = setting(
+        0.95, "fraction of the velocity limits the IK may use per tick", min=0.0, max=1.0
     )
-    grip_threshold: float = field(
-        default=0.5, metadata={"doc": "grip value that engages the clutch", "min": 0.0, "max": 1.0}
-    )
-    grip_hysteresis: float = field(
-        default=0.1, metadata={"doc": "released below threshold - hysteresis", "min": 0.0}
-    )
-    workspace_min: Vec3 | None = field(
-        default=None, metadata={"doc": "workspace box lower corner (m, robot world)"}
-    )
-    workspace_max: Vec3 | None = field(
-        default=None, metadata={"doc": "workspace box upper corner (m, robot world)"}
-    )
-    damping: float = field(default=1e-4, metadata={"doc": "constant damping on ||dq||^2", "min": 0.0})
-    error_damping: float = field(
-        default=2.0,
-        metadata={
-            "doc": "damping added per unit of task error energy (stops out-of-reach oscillation)",
-            "min": 0.0,
-        },
-    )
-    posture_weight: float = field(default=1e-4, metadata={"doc": "pull toward the start posture", "min": 0.0})
-    manipulability_weight: float = field(
-        default=0.0,
-        metadata={"doc": "reward on m = sqrt(det(J J^T)), away from singularities (e.g. 1e-3)", "min": 0.0},
-    )
-    velocity_scale: float = field(
-        default=0.95,
-        metadata={"doc": "fraction of the velocity limits the IK may use per tick", "min": 0.0, "max": 1.0},
-    )
-    resync_rad: float = field(
-        default=0.3,
-        metadata={
-            "doc": "re-seed the IK from the measured joints when they differ by more (rad)",
-            "min": 0.0,
-        },
+    resync_rad: float = setting(
+        0.3, "re-seed the IK from the measured joints when they differ by more (rad)", min=0.0
     )
 
     def __post_init__(self) -> None:
@@ -204,64 +158,8 @@ class ArmIKMode(ControlMode):
                 raise ValueError(
                     f"robot {desc.name!r} has no arm {side!r}; choose one of: {', '.join(desc.arms)}"
                 )
-        self.arms: dict[str, _Arm] = {}
-        specs = []
-        for side in sides:
-            ad = desc.arms[side]
-            cfg = s.arms.get(side, ArmSettings())
-            joints = tuple(cfg.joints) if cfg.joints else tuple(ad.joints)
-            tracking = s.tracking if cfg.tracking == "default" else cfg.tracking
-            link_tasks = []  # (settings, link, default body joint)
-            if cfg.elbow is not None:
-                link = cfg.elbow.frame or ad.elbow_frame
-                if not link:
-                    raise ValueError(f"arms.{side}.elbow: the robot names no elbow frame; set elbow.frame")
-                link_tasks.append((cfg.elbow, link, f"{side}_elbow"))
-            for k, lt in enumerate(cfg.links):
-                if not lt.frame:
-                    raise ValueError(f"arms.{side}.links.{k}: name the robot link (frame)")
-                if lt.source == "body" and not lt.body_joint:
-                    raise ValueError(f"arms.{side}.links.{k}: name the body joint (body_joint)")
-                if lt.source == "tracker" and not lt.serial:
-                    raise ValueError(f"arms.{side}.links.{k}: name the motion tracker (serial)")
-                link_tasks.append((lt, lt.frame, lt.body_joint))
-            spec = ArmTaskSpec(
-                side,
-                joints,
-                cfg.ee_frame or ad.ee_frame,
-                tracking,
-                cfg.position_weight,
-                cfg.orientation_weight,
-                tuple((link, lt.weight) for lt, link, _ in link_tasks),
-            )
-            specs.append(spec)
-            lo = cfg.workspace_min or s.workspace_min
-            hi = cfg.workspace_max or s.workspace_max
-            box = (
-                (np.array(lo if lo else [-np.inf] * 3), np.array(hi if hi else [np.inf] * 3))
-                if (lo or hi)
-                else None
-            )
-            scale = s.motion_scale if cfg.scale is None else cfg.scale
-            engage = (
-                cfg.engage if cfg.engage != "auto" else ("grip" if cfg.source == "controller" else "tracked")
-            )
-            arm = _Arm(
-                side,
-                cfg,
-                spec,
-                ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale, box),
-                engage,
-                desc.indices(joints),
-                links=[
-                    (lt, ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale), bj)
-                    for lt, _link, bj in link_tasks
-                ],
-            )
-            if cfg.gripper and ad.gripper is not None:
-                arm.gripper_idx = desc.index(ad.gripper.joint)
-                arm.gripper_open, arm.gripper_closed = ad.gripper.open, ad.gripper.closed
-            self.arms[side] = arm
+        self.arms: dict[str, _Arm] = {side: self._arm(side) for side in sides}
+        specs = [arm.spec for arm in self.arms.values()]
         backend_cls = BACKENDS[s.backend]
         options = SolverOptions(
             s.damping, s.error_damping, s.posture_weight, s.manipulability_weight, s.velocity_scale, s.solver
@@ -275,8 +173,9 @@ class ArmIKMode(ControlMode):
             specs,
             options,
             1.0 / ctx.rate_hz,
+            desc.mimic,
         )
-        self.fk = KinematicModel(desc.urdf, desc.joint_names)
+        self.fk = KinematicModel.of(desc)
         for arm in self.arms.values():
             arm.ee_fid = self.fk.frame_id(arm.spec.ee_frame)
         owned = [j for a in self.arms.values() for j in a.spec.joints]
@@ -286,6 +185,63 @@ class ArmIKMode(ControlMode):
         self.resyncs = 0
         self.ticks = 0
         self._fk_of: np.ndarray | None = None
+
+    def _link_tasks(self, side: str, cfg: ArmSettings) -> list[tuple[LinkTaskSettings, str, str]]:
+        """(settings, robot link, default body joint) of each extra position task of one arm."""
+        out = []
+        if cfg.elbow is not None:
+            link = cfg.elbow.frame or self.desc.arms[side].elbow_frame
+            if not link:
+                raise ValueError(f"arms.{side}.elbow: the robot names no elbow frame; set elbow.frame")
+            out.append((cfg.elbow, link, f"{side}_elbow"))
+        for k, lt in enumerate(cfg.links):
+            if not lt.frame:
+                raise ValueError(f"arms.{side}.links.{k}: name the robot link (frame)")
+            if lt.source == "body" and not lt.body_joint:
+                raise ValueError(f"arms.{side}.links.{k}: name the body joint (body_joint)")
+            if lt.source == "tracker" and not lt.serial:
+                raise ValueError(f"arms.{side}.links.{k}: name the motion tracker (serial)")
+            out.append((lt, lt.frame, lt.body_joint))
+        return out
+
+    def _arm(self, side: str) -> _Arm:
+        """One arm: its IK tasks, clutches (end effector and link tasks), gripper; the per-arm
+        settings over the mode's over the description's."""
+        s, desc = self.settings, self.desc
+        ad = desc.arms[side]
+        cfg = s.arms.get(side, ArmSettings())
+        joints = tuple(cfg.joints) if cfg.joints else tuple(ad.joints)
+        link_tasks = self._link_tasks(side, cfg)
+        spec = ArmTaskSpec(
+            side,
+            joints,
+            cfg.ee_frame or ad.ee_frame,
+            s.tracking if cfg.tracking == "default" else cfg.tracking,
+            cfg.position_weight,
+            cfg.orientation_weight,
+            tuple((link, lt.weight) for lt, link, _ in link_tasks),
+        )
+        lo = cfg.workspace_min or s.workspace_min
+        hi = cfg.workspace_max or s.workspace_max
+        box = (np.array(lo or [-np.inf] * 3), np.array(hi or [np.inf] * 3)) if (lo or hi) else None
+        scale = s.motion_scale if cfg.scale is None else cfg.scale
+        engage = cfg.engage if cfg.engage != "auto" else ("grip" if cfg.source == "controller" else "tracked")
+        arm = _Arm(
+            side,
+            cfg,
+            spec,
+            ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale, box),
+            engage,
+            desc.indices(joints),
+            links=[
+                (lt, ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale), bj)
+                for lt, _link, bj in link_tasks
+            ],
+        )
+        if cfg.gripper and ad.gripper is not None:
+            arm.gripper_idx = desc.index(ad.gripper.joint)
+            arm.gripper_open, arm.gripper_closed = ad.gripper.open, ad.gripper.closed
+        return arm
 
     @property
     def owned_joints(self) -> tuple[str, ...]:

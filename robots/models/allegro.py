@@ -12,6 +12,7 @@ import math
 
 from xrtk.robots.models.erd import load_urdf
 from xrtk.robots.models.scene import CameraSpec, Scene, WorldBox
+from xrtk.types import HandDescription
 
 JOINTS = tuple(f"joint_{i}.0" for i in range(16))
 #: palm_link +Z (the fingers) along world +X
@@ -31,11 +32,10 @@ def build() -> Scene:
         joints=JOINTS,
         home=home,
         gains={j: (3.0, 0.08) for j in JOINTS},
-        hands={"right": JOINTS},
+        hands={"right": HandDescription(JOINTS, TIPS, "wrist", ("index", "middle", "ring", "thumb"))},
         cameras=(CameraSpec("overview", "", 50.0, pos=(0.55, -0.35, 1.25), lookat=(0.08, 0.0, 1.0)),),
         world=(WorldBox("table", (0.1, 0.0, 0.85), (0.5, 0.5, 0.04), (0.55, 0.42, 0.3, 1.0)),),
         root_xyz=(0.0, 0.0, 1.0),
         root_rpy=MOUNT_RPY,
         armature=0.002,
-        extras={"fingertips": TIPS, "fingers": ("index", "middle", "ring", "thumb"), "wrist_frame": "wrist"},
     )

@@ -34,6 +34,15 @@ def robots_dir() -> Path:
     return path
 
 
+def robot_data_urdf(relpath: str) -> str:
+    """Absolute path of the URDF ``robots/<relpath>`` as shipped, e.g. ``ur_description/urdf/ur5_robot.urdf``
+    (its meshes still named by ``package://``: kinematics ignores them, :func:`load_urdf` resolves them)."""
+    path = robots_dir() / relpath
+    if not path.is_file():
+        raise FileNotFoundError(f"example-robot-data has no {relpath} (in {robots_dir()})")
+    return str(path)
+
+
 def load_urdf(
     relpath: str,
     freeze: dict[str, float] | None = None,
@@ -46,8 +55,7 @@ def load_urdf(
     its axis (0 keeps the origin). ``frames`` adds fixed links (name, parent, xyz, rpy). ``drop``
     removes joints with their child link (e.g. a floating base and its world link).
     """
-    path = robots_dir() / relpath
-    root = ET.fromstring(path.read_text(encoding="utf-8"))
+    root = ET.fromstring(Path(robot_data_urdf(relpath)).read_text(encoding="utf-8"))
     for m in root.iter("mesh"):
         fn = m.get("filename", "")
         if fn.startswith(PACKAGE_PREFIX):

@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from xrtk.kinematics import mimic_joints
 from xrtk.robots.models.urdf import materialize
-from xrtk.types import ArmDescription, RobotDescription
+from xrtk.types import ArmDescription, HandDescription, MimicJoint, RobotDescription
 
 
 @dataclass(frozen=True)
@@ -50,10 +51,10 @@ class Scene:
 
     ``urdf_text`` is the whole robot (fixed base); ``joints`` the position-controlled joints in
     command order, with ``home`` positions (rad / m) and ``gains`` (kp, kv) per joint; ``mimic``
-    joints follow a leader (``follower -> (leader, multiplier, offset)``) through an equality
-    constraint in MuJoCo and a ``<mimic>`` tag in the URDF; ``base`` adds an omnidirectional planar
-    base (x, y, yaw) under the robot root, driven by velocity commands; ``root_xyz`` places the
-    robot root in the world.
+    joints follow a leader (a ``<mimic>`` tag in the URDF, an equality constraint in MuJoCo);
+    ``hands`` describe the dexterous hands (their ``urdf`` is the scene's); ``base`` adds an
+    omnidirectional planar base (x, y, yaw) under the robot root, driven by velocity commands;
+    ``root_xyz`` / ``root_rpy`` place the robot root in the world.
     """
 
     name: str
@@ -64,7 +65,7 @@ class Scene:
     gains: dict[str, tuple[float, float]] = field(default_factory=dict)
     arms: dict[str, ArmDescription] = field(default_factory=dict)
     head: tuple[str, str] | None = None
-    hands: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    hands: dict[str, HandDescription] = field(default_factory=dict)
     base: bool = False
     cameras: tuple[CameraSpec, ...] = ()
     world: tuple[WorldBox, ...] = ()
@@ -72,7 +73,6 @@ class Scene:
     root_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
     timestep: float = 0.002
     armature: float = 0.05
-    extras: dict = field(default_factory=dict)
     #: joint -> velocity limit (rad/s) replacing the URDF's (some vendor URDFs state motor speeds)
     velocity_limits: dict[str, float] = field(default_factory=dict)
     #: an optional hook ``f(spec)`` run after the generic MjSpec build (scene-specific tweaks)
@@ -80,18 +80,9 @@ class Scene:
     _description: RobotDescription | None = field(default=None, repr=False)
 
     @property
-    def mimic(self) -> dict[str, tuple[str, float, float]]:
-        """Follower joint -> (leader, multiplier, offset), read from the URDF's ``<mimic>`` tags."""
-        out = {}
-        for j in ET.fromstring(self.urdf_text).iter("joint"):
-            m = j.find("mimic")
-            if m is not None:
-                out[j.get("name")] = (
-                    m.get("joint"),
-                    float(m.get("multiplier", 1.0)),
-                    float(m.get("offset", 0.0)),
-                )
-        return out
+    def mimic(self) -> dict[str, MimicJoint]:
+        """Follower joint -> what it follows, read from the URDF's ``<mimic>`` tags."""
+        return mimic_joints(self.urdf_text)
 
     def joint_limits(self) -> dict[str, tuple[float, float, float, float]]:
         """Joint -> (lower, upper, velocity, effort) from the URDF."""
@@ -116,12 +107,6 @@ class Scene:
             if missing:
                 raise ValueError(f"scene {self.name}: joints without limits in the URDF: {missing}")
             path = materialize(self.name, self.urdf_text)
-            extras = dict(self.extras)
-            extras.setdefault("mimic", self.mimic)
-            extras.setdefault("home", dict(self.home))
-            extras.setdefault("cameras", [c.name for c in self.cameras])
-            extras.setdefault("root_xyz", self.root_xyz)
-            extras.setdefault("root_rpy", self.root_rpy)
             self._description = RobotDescription(
                 name=self.name,
                 joint_names=tuple(self.joints),
@@ -133,8 +118,9 @@ class Scene:
                 head=self.head,
                 base=self.base,
                 hands=dict(self.hands),
-                hand_urdf={side: str(path) for side in self.hands},
-                extras=extras,
+                mimic=self.mimic,
+                home=dict(self.home),
+                cameras=tuple(c.name for c in self.cameras),
             )
         return self._description
 

@@ -6,7 +6,7 @@
 the thumb has ``rh_THJ5``..``rh_THJ1``. Each finger's distal joint ``J1`` is **coupled** to ``J2``
 (one tendon drives both, as Shadow's underactuated J0): J1 is a URDF ``<mimic>`` of J2 and an
 equality constraint in MuJoCo, not a commanded joint. Commanded joints: ``description.joint_names``;
-the couplings: ``description.extras["mimic"]``. Lengths (m) and limits (rad) follow Shadow's
+the couplings: ``description.mimic``. Lengths (m) and limits (rad) follow Shadow's
 published kinematics; geometry is primitive. Tips: ``rh_fftip`` ... ``rh_thtip``; the wrist frame is
 ``rh_palm``'s origin. Mounted palm down, fingers forward (+X), 1 m above the floor.
 """
@@ -19,6 +19,7 @@ import numpy as np
 
 from xrtk.robots.models.scene import CameraSpec, Scene, WorldBox
 from xrtk.robots.models.urdf import Geom, UrdfRobot, rpy_from_matrix, segment
+from xrtk.types import HandDescription
 
 SKIN = (0.78, 0.72, 0.65, 1.0)
 DARK = (0.2, 0.2, 0.22, 1.0)
@@ -181,15 +182,17 @@ def build() -> Scene:
         joints=tuple(joints),
         home=home,
         gains=gains,
-        hands={"right": tuple(joints)},
+        hands={
+            "right": HandDescription(
+                tuple(joints),
+                fingertips=("rh_thtip", "rh_fftip", "rh_mftip", "rh_rftip", "rh_lftip"),
+                wrist_frame="rh_palm",
+                fingers=("thumb", "index", "middle", "ring", "little"),
+            )
+        },
         cameras=(CameraSpec("overview", "", 50.0, pos=(0.5, -0.35, 1.25), lookat=(0.1, 0.0, 1.0)),),
         world=(WorldBox("table", (0.15, 0.0, 0.85), (0.5, 0.5, 0.04), (0.55, 0.42, 0.3, 1.0)),),
         root_xyz=(0.0, 0.0, 1.0),
         root_rpy=MOUNT_RPY,
         armature=0.002,
-        extras={
-            "fingertips": ("rh_thtip", "rh_fftip", "rh_mftip", "rh_rftip", "rh_lftip"),
-            "fingers": ("thumb", "index", "middle", "ring", "little"),
-            "wrist_frame": "rh_palm",
-        },
     )

@@ -320,6 +320,30 @@ def merge_urdf(name: str, parts: list[tuple[str, str]]) -> str:
     return '<?xml version="1.0"?>\n' + ET.tostring(merged, encoding="unicode") + "\n"
 
 
+def prefixed_urdf(text: str, prefix: str, xyz: Vec3 = (0.0, 0.0, 0.0), rpy: Vec3 = (0.0, 0.0, 0.0)) -> str:
+    """URDF ``text`` with ``prefix`` before every link and joint name (mimic leaders too), its root
+    fixed at ``xyz`` / ``rpy`` under a new root link ``{prefix}mount``: two copies of one robot
+    become parts :func:`merge_urdf` can join (e.g. two arms on one world link)."""
+    robot = ET.fromstring(text)
+    root = _root_link(robot)
+    for el in robot:
+        if el.tag not in ("link", "joint"):
+            continue
+        el.set("name", prefix + el.get("name", ""))
+        refs = [el.find("parent"), el.find("child")] if el.tag == "joint" else []
+        for ref in refs:
+            ref.set("link", prefix + ref.get("link", ""))
+        m = el.find("mimic")
+        if m is not None:
+            m.set("joint", prefix + m.get("joint", ""))
+    ET.SubElement(robot, "link", name=f"{prefix}mount")
+    mount = ET.SubElement(robot, "joint", name=f"{prefix}mount__{root}", type="fixed")
+    ET.SubElement(mount, "parent", link=f"{prefix}mount")
+    ET.SubElement(mount, "child", link=prefix + root)
+    ET.SubElement(mount, "origin", xyz=_vec(xyz), rpy=_vec(rpy))
+    return ET.tostring(robot, encoding="unicode")
+
+
 def _root_link(robot: ET.Element) -> str:
     children = {c.get("link") for j in robot.iter("joint") for c in j.iter("child")}
     roots = [lk.get("name", "") for lk in robot.findall("link") if lk.get("name") not in children]

@@ -123,10 +123,13 @@ def _servos(spec: mujoco.MjSpec, scene: Scene) -> None:
         a.ctrlrange = [lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)]  # room for the velocity feed-forward
         a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         a.forcerange = [-effort, effort]
-    for follower, (leader, mult, offset) in scene.mimic.items():
+    for follower, m in scene.mimic.items():
         spec.joint(follower).armature = scene.armature
         spec.add_equality(
-            type=mujoco.mjtEq.mjEQ_JOINT, name1=follower, name2=leader, data=[offset, mult] + [0.0] * 10
+            type=mujoco.mjtEq.mjEQ_JOINT,
+            name1=follower,
+            name2=m.leader,
+            data=[m.offset, m.multiplier] + [0.0] * 10,
         )
 
 
@@ -198,9 +201,9 @@ def compile_scene(scene: Scene) -> tuple[mujoco.MjModel, mujoco.MjData]:
         aid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
         if aid >= 0:
             data.ctrl[aid] = q
-    for follower, (leader, mult, offset) in scene.mimic.items():
+    for follower, m in scene.mimic.items():
         jf = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, follower)
-        jl = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, leader)
-        data.qpos[model.jnt_qposadr[jf]] = mult * data.qpos[model.jnt_qposadr[jl]] + offset
+        jl = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, m.leader)
+        data.qpos[model.jnt_qposadr[jf]] = m.multiplier * data.qpos[model.jnt_qposadr[jl]] + m.offset
     mujoco.mj_forward(model, data)
     return model, data
