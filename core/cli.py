@@ -12,7 +12,7 @@ import os
 import shutil
 import sys
 import textwrap
-from typing import Any
+from typing import Any, NoReturn
 
 from xrtk import __version__
 from xrtk.errors import XrtkError
@@ -27,7 +27,7 @@ TABLE_WIDTH = 100
 class Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``xrtk run: error: ... (see xrtk run --help)``, exit 2)."""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 

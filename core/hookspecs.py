@@ -11,7 +11,6 @@ annotations below: the type, and for ``Annotated`` fields the :class:`Check` it 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import types
 import typing
 from collections.abc import Callable
@@ -60,11 +59,6 @@ def no_arguments(parser: Any) -> None:
     """The default ``add_arguments``: the command takes no options of its own."""
 
 
-@functools.cache
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls, include_extras=True)
-
-
 def _conforms(value: Any, hint: Any) -> bool:
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin is Annotated:
@@ -96,7 +90,7 @@ class _Record:
     """Checks a frozen record's fields against their annotations when it is made."""
 
     def __post_init__(self) -> None:
-        hints = _hints(type(self))
+        hints = typing.get_type_hints(type(self), include_extras=True)
         problems = [
             f"{f.name}: expected {_expected(hints[f.name])}, got {getattr(self, f.name)!r}"
             for f in dataclasses.fields(self)  # type: ignore[arg-type]

@@ -11,7 +11,9 @@ reports its message at the section's location.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import types
 import typing
 from typing import Any, Literal, Union
@@ -72,7 +74,7 @@ def setting(
     if factory is not _MISSING:
         return dataclasses.field(default_factory=factory, metadata=meta)
     if isinstance(default, (list, dict, set)):
-        return dataclasses.field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+        return dataclasses.field(default_factory=functools.partial(copy.copy, default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
 
 
@@ -83,7 +85,7 @@ def _hints(cls: type) -> dict[str, Any]:
 REQUIRED = "(required)"
 
 
-def _nested(tp: Any) -> tuple[str, type] | None:
+def _nested(tp: Any) -> tuple[str, Any] | None:
     """(suffix, dataclass) when a field holds settings of its own: ``X``, ``X | None`` -> "",
     ``list[X]`` -> "[]", ``dict[str, X]`` -> ".<name>"."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
@@ -111,8 +113,8 @@ def field_docs(cls: type, prefix: str = "") -> list[tuple[str, str, Any, str]]:
             continue
         if f.default is not _MISSING:
             default = f.default
-        elif f.default_factory is not _MISSING:  # type: ignore[misc]
-            default = f.default_factory()  # type: ignore[misc]
+        elif f.default_factory is not _MISSING:
+            default = f.default_factory()
         else:
             default = REQUIRED
         out.append((prefix + f.name, _type_name(hints[f.name]), default, f.metadata.get("doc", "")))
@@ -145,77 +147,91 @@ def yaml_value(value: Any) -> str:
 
 
 def _convert(tp: Any, value: Any, path: PathKey, issues: _Issues) -> Any:
+    """``value`` as field type ``tp`` (an issue at ``path`` when it is not one)."""
     origin = typing.get_origin(tp)
+    parse = getattr(tp, "parse", None)
     if tp is Any:
         return value
     if origin in (Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        non_none = [a for a in args if a is not type(None)]
-        if len(non_none) == 1:
-            return _convert(non_none[0], value, path, issues)
-        for a in non_none:  # first alternative that converts without issues
-            trial = _Issues(issues.located)
-            out = _convert(a, value, path, trial)
-            if not trial.items:
-                return out
-        issues.add(path, f"expected {_type_name(tp)}, got {value!r}")
-        return None
+        return _convert_union(tp, value, path, issues)
     if origin is Literal:
         choices = typing.get_args(tp)
         if value not in choices:
             issues.add(path, f"{value!r} is not allowed; choose one of: {', '.join(str(c) for c in choices)}")
         return value
-    if isinstance(tp, type) and callable(getattr(tp, "parse", None)):  # e.g. Button: one spelling, parsed
+    if isinstance(tp, type) and callable(parse):  # e.g. Button: one spelling, parsed
         try:
-            return tp.parse(value)
+            return parse(value)
         except ValueError as exc:
             issues.add(path, str(exc))
             return None
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return build_settings(tp, value, path, issues)
-    if origin is list or tp is list:
-        if not isinstance(value, list):
-            issues.add(path, f"expected a list, got {value!r}")
-            return []
-        (item,) = typing.get_args(tp) or (Any,)
-        return [_convert(item, v, path + (i,), issues) for i, v in enumerate(value)]
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, list):
-            issues.add(path, f"expected a list, got {value!r}")
-            return ()
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, path + (i,), issues) for i, v in enumerate(value))
-        if len(value) != len(args):
-            issues.add(path, f"expected a list of {len(args)} items, got {len(value)}")
-            return tuple(value)
-        return tuple(_convert(a, v, path + (i,), issues) for i, (a, v) in enumerate(zip(args, value)))
+    if origin in (list, tuple) or tp is list:
+        return _convert_sequence(tp, value, path, issues)
     if origin is dict or tp is dict:
-        if not isinstance(value, dict):
-            issues.add(path, f"expected a mapping, got {value!r}")
-            return {}
-        _, vt = typing.get_args(tp) or (str, Any)
-        return {k: _convert(vt, v, path + (k,), issues) for k, v in value.items()}
-    if tp is bool:
-        if not isinstance(value, bool):
-            issues.add(path, f"expected true or false, got {value!r}")
+        return _convert_mapping(tp, value, path, issues)
+    return _convert_scalar(tp, value, path, issues)
+
+
+def _convert_union(tp: Any, value: Any, path: PathKey, issues: _Issues) -> Any:
+    """``X | None`` and ``X | Y``: the first alternative that converts without issues."""
+    args = typing.get_args(tp)
+    if value is None and type(None) in args:
+        return None
+    non_none = [a for a in args if a is not type(None)]
+    if len(non_none) == 1:
+        return _convert(non_none[0], value, path, issues)
+    for a in non_none:
+        trial = _Issues(issues.located)
+        out = _convert(a, value, path, trial)
+        if not trial.items:
+            return out
+    issues.add(path, f"expected {_type_name(tp)}, got {value!r}")
+    return None
+
+
+def _convert_sequence(tp: Any, value: Any, path: PathKey, issues: _Issues) -> Any:
+    """``list[X]``, ``tuple[X, ...]`` and fixed ``tuple[X, Y]``, all written as YAML lists."""
+    origin = typing.get_origin(tp) or tp
+    args = typing.get_args(tp)
+    if not isinstance(value, list):
+        issues.add(path, f"expected a list, got {value!r}")
+        return [] if origin is list else ()
+    if origin is list or (len(args) == 2 and args[1] is Ellipsis):
+        items = [_convert(args[0] if args else Any, v, path + (i,), issues) for i, v in enumerate(value)]
+        return items if origin is list else tuple(items)
+    if len(value) != len(args):
+        issues.add(path, f"expected a list of {len(args)} items, got {len(value)}")
+        return tuple(value)
+    return tuple(_convert(a, v, path + (i,), issues) for i, (a, v) in enumerate(zip(args, value)))
+
+
+def _convert_mapping(tp: Any, value: Any, path: PathKey, issues: _Issues) -> Any:
+    if not isinstance(value, dict):
+        issues.add(path, f"expected a mapping, got {value!r}")
+        return {}
+    _, vt = typing.get_args(tp) or (str, Any)
+    return {k: _convert(vt, v, path + (k,), issues) for k, v in value.items()}
+
+
+#: the scalar field types and what a value of each must be (a YAML bool is not a number)
+_SCALARS: dict[Any, Any] = {
+    bool: lambda v: isinstance(v, bool),
+    int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+    float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+    str: lambda v: isinstance(v, str),
+}
+
+
+def _convert_scalar(tp: Any, value: Any, path: PathKey, issues: _Issues) -> Any:
+    valid = _SCALARS.get(tp)
+    if valid is None:
         return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            issues.add(path, f"expected an integer, got {value!r}")
+    if not valid(value):
+        issues.add(path, f"expected {_type_name(tp)}, got {value!r}")
         return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            issues.add(path, f"expected a number, got {value!r}")
-            return value
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            issues.add(path, f"expected a string, got {value!r}")
-        return value
-    return value
+    return float(value) if tp is float else value
 
 
 def build_settings(cls: type, data: Any, path: PathKey, issues: _Issues, ignore: tuple[str, ...] = ()) -> Any:
@@ -243,7 +259,7 @@ def build_settings(cls: type, data: Any, path: PathKey, issues: _Issues, ignore:
                 if hi is not None and v > hi:
                     issues.add(path + (name,), f"must be <= {hi}, got {v}")
             kwargs[name] = v
-        elif f.default is _MISSING and f.default_factory is _MISSING:  # type: ignore[misc]
+        elif f.default is _MISSING and f.default_factory is _MISSING:
             issues.add(path + (name,), f"field required ({_type_name(hints[name])})")
     if len(issues.items) > before:
         return None

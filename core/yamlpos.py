@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import yaml
+
 from xrtk.errors import ConfigError
 
 PathKey = tuple  # tuple of str (mapping keys) and int (list indices)
@@ -107,47 +108,12 @@ def load_yaml(text: str, file: str) -> LocatedData:
 
 def apply_override(located: LocatedData, assignment: str) -> None:
     """Apply ``--set a.b[0].c=value`` (value parsed as YAML) to the data, in place."""
-    if "=" not in assignment:
-        raise ConfigError(f"--set {assignment}: expected PATH=VALUE, e.g. --set rate_hz=60")
-    lhs, rhs = assignment.split("=", 1)
-    parts: list[str | int] = []
-    for chunk in lhs.replace("[", ".").replace("]", "").split("."):
-        if chunk == "":
-            continue
-        parts.append(int(chunk) if chunk.lstrip("-").isdigit() else chunk)
-    if not parts:
-        raise ConfigError(f"--set {assignment}: empty path")
-    try:
-        value = yaml.safe_load(rhs) if rhs.strip() else ""
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"--set {assignment}: value is not valid YAML: {_yaml_problem(exc)}") from None
+    lhs, parts, value = _parse_override(assignment)
     loc = Location(f"--set {lhs}")
-    node = located.data
-    for i, p in enumerate(parts[:-1]):
-        nxt = parts[i + 1]
-        if isinstance(node, dict) and isinstance(p, str):
-            if p not in node or node[p] is None:
-                node[p] = [] if isinstance(nxt, int) else {}
-                created = tuple(
-                    parts[: i + 1]
-                )  # a section the file does not have: errors in it point at --set
-                located.locations[created] = located.locations[("__key__",) + created] = loc
-            node = node[p]
-        elif isinstance(node, list) and isinstance(p, int) and -len(node) <= p < len(node):
-            node = node[p]
-        else:
-            raise ConfigError(f"--set {assignment}: {dotted(tuple(parts[: i + 1]))} does not exist")
-    last = parts[-1]
-    if (
-        isinstance(node, dict)
-        and isinstance(last, str)
-        or isinstance(node, list)
-        and isinstance(last, int)
-        and -len(node) <= last < len(node)
-    ):
-        node[last] = value
-    else:
+    node = _parent(located, parts, assignment, loc)
+    if not _has_slot(node, parts[-1]):
         raise ConfigError(f"--set {assignment}: {dotted(tuple(parts))} does not exist")
+    node[parts[-1]] = value
     prefix = tuple(parts)
     key_prefix = ("__key__",) + prefix
     for k in [
@@ -157,4 +123,44 @@ def apply_override(located: LocatedData, assignment: str) -> None:
     ]:
         del located.locations[k]  # the file's locations inside the replaced value
     located.locations[prefix] = loc
-    located.locations.setdefault(("__key__",) + prefix, loc)
+    located.locations.setdefault(key_prefix, loc)
+
+
+def _parse_override(assignment: str) -> tuple[str, list[str | int], Any]:
+    """``a.b[0].c=1`` -> (``a.b[0].c``, ``["a", "b", 0, "c"]``, ``1``)."""
+    if "=" not in assignment:
+        raise ConfigError(f"--set {assignment}: expected PATH=VALUE, e.g. --set rate_hz=60")
+    lhs, rhs = assignment.split("=", 1)
+    parts: list[str | int] = [
+        int(chunk) if chunk.lstrip("-").isdigit() else chunk
+        for chunk in lhs.replace("[", ".").replace("]", "").split(".")
+        if chunk != ""
+    ]
+    if not parts:
+        raise ConfigError(f"--set {assignment}: empty path")
+    try:
+        value = yaml.safe_load(rhs) if rhs.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {assignment}: value is not valid YAML: {_yaml_problem(exc)}") from None
+    return lhs, parts, value
+
+
+def _has_slot(node: Any, key: str | int) -> bool:
+    """A mapping takes any name; a list only an index it has (``-1`` is its last)."""
+    if isinstance(node, dict):
+        return isinstance(key, str)
+    return isinstance(node, list) and isinstance(key, int) and -len(node) <= key < len(node)
+
+
+def _parent(located: LocatedData, parts: list[str | int], assignment: str, loc: Location) -> Any:
+    """The container that holds ``parts[-1]``; missing mappings on the way are made (located at ``loc``)."""
+    node: Any = located.data
+    for i, p in enumerate(parts[:-1]):
+        if isinstance(node, dict) and isinstance(p, str) and node.get(p) is None:
+            node[p] = [] if isinstance(parts[i + 1], int) else {}
+            created = tuple(parts[: i + 1])  # a section the file does not have: errors in it point at --set
+            located.locations[created] = located.locations[("__key__",) + created] = loc
+        if not _has_slot(node, p):
+            raise ConfigError(f"--set {assignment}: {dotted(tuple(parts[: i + 1]))} does not exist")
+        node = node[p]
+    return node
