@@ -160,9 +160,7 @@ class ControlLoop:
         p.robot.write(cmd)
         t5 = pc()
         self._hist("robot_write").add(t5 - t4)
-        if (
-            p.recorder is not None and ti.reason != "waiting"
-        ):  # nothing to record before the operator is there
+        if p.recorder is not None and ti.reason != "waiting":  # nothing to record before the operator
             images = p.video.latest()
             p.recorder.add(
                 RecordSample(self._clock(), state, snapshot(cmd), ti.newest, images, ti.pressed, ti.released)
