@@ -208,7 +208,7 @@ class Registry:
                 self._add_named(rec, origin)
 
     def _records(self, obj: object, name: str) -> list[tuple[str, Any]]:
-        """(hook, record) for every record ``obj``'s hooks return; PluginError for the first fault."""
+        """(hook, record) for every record ``obj``'s hooks return; a PluginError saying what is wrong."""
         callers = self.pm.get_hookcallers(obj) or []
         problems = [
             _unknown_hook(c.name)

@@ -81,6 +81,25 @@ def test_an_optional_hook_of_a_later_version_is_allowed():
     assert reg.failures() == [] and reg.names(Kind.ROBOT) == ["fake-robot"]
 
 
+class WrongArguments:
+    @hookimpl
+    def xrtk_control_modes(self):  # pluggy adds this one before it finds the fault below
+        return [Plugin("sine", SineMode, SineSettings, "a sine")]
+
+    @hookimpl
+    def xrtk_robot_backends(self, ctx):  # the hook passes no arguments
+        return []
+
+
+def test_pluggys_own_validation_fails_only_that_plugin_and_leaves_nothing_of_it():
+    plugin = WrongArguments()
+    reg = registry_with(plugin)
+    error = only_failure(reg)
+    assert "PluginValidationError" in error and "ctx" in error and "\n" not in error  # one line
+    assert reg.names(Kind.CONTROL_MODE) == [] and not reg.pm.is_registered(plugin)
+    assert all(i.plugin is not plugin for i in reg.pm.hook.xrtk_control_modes.get_hookimpls())
+
+
 class ReturnsOne:
     @hookimpl
     def xrtk_control_modes(self):
