@@ -153,11 +153,14 @@ class JointMap:
     multiplier: np.ndarray = field(default_factory=lambda: np.zeros(0))
     offset: np.ndarray = field(default_factory=lambda: np.zeros(0))
     mapped: np.ndarray = field(init=False)
+    _src: np.ndarray | None = field(init=False, repr=False)  # None: every joint is mapped
     _dst: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "mapped", self.q_index >= 0)
-        object.__setattr__(self, "_dst", self.q_index[self.mapped])
+        mapped = self.q_index >= 0
+        object.__setattr__(self, "mapped", mapped)
+        object.__setattr__(self, "_src", None if mapped.all() else np.flatnonzero(mapped))
+        object.__setattr__(self, "_dst", self.q_index[mapped])
 
     @classmethod
     def build(
@@ -197,7 +200,8 @@ class JointMap:
 
     def write(self, position: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Put joint vector ``position`` (over ``names``) and the followers into ``q``; returns ``q``."""
-        q[self._dst] = position[self.mapped]
+        # integer indices, and none at all when every joint maps: this runs every tick
+        q[self._dst] = position if self._src is None else position[self._src]
         if len(self.follower_q):
             q[self.follower_q] = self.multiplier * q[self.leader_q] + self.offset
         return q
