@@ -92,6 +92,38 @@ def test_meshcat_view_serves_and_stops():
     assert all(f is None or f.closed for f in (proc.stdin, proc.stdout, proc.stderr))  # and its pipes
 
 
+def test_meshcat_view_moves_mimic_followers_with_their_leaders():
+    """The shadow hand's distal J1 are mimic followers of J2 (not commanded): the view shows them
+    following, through the same joint map as the IK and the safety layer."""
+    pytest.importorskip("meshcat", reason="the meshcat view needs pip install 'xrtk[viz]'")
+    import threading
+
+    k = KinematicBackend(KinematicSettings(scene="shadow_hand", viewer="meshcat"), BuildContext())
+    k.connect()
+    shown, drawn = [], threading.Event()
+    try:
+        names = k.description.joint_names
+        target = k.read().position.copy()
+        target[names.index("rh_FFJ2")] = 0.9
+        k.write(RobotCommand(names, target))
+        display = k.viz.display
+
+        def record(q):
+            shown.append(q.copy())
+            drawn.set()
+            display(q)
+
+        k.viz.display = record
+        assert drawn.wait(timeout=30.0)
+        jm = k._view_joints  # the view's joint map
+    finally:
+        k.close()
+    follower = jm.followers.index("rh_FFJ1")
+    q = shown[-1]
+    assert q[jm.follower_q[follower]] == pytest.approx(0.9)
+    assert q[jm.q_index[names.index("rh_FFJ2")]] == pytest.approx(0.9)
+
+
 def test_hostile_commands_keep_the_state_finite():
     """+-inf targets hold the joint (as NaN does, not the limit), a non-finite twist stops the base."""
     k = KinematicBackend(KinematicSettings(scene="mobile_dual_arm"), BuildContext(rate_hz=100.0))
