@@ -1,0 +1,393 @@
+"""Bounded, seeded fuzzing of a whole pipeline: hostile headsets attack while a good one drives.
+
+The shipped ``record`` pipeline with a ``pico`` source on 127.0.0.1 (port 0, discovery off): the
+MuJoCo dual UR5e, ``arm-ik``, the safety layer, a MuJoCo head camera and the LeRobot recorder
+writing into tmp_path. One good headset (the emulator, serial GOOD) streams the synthetic operator,
+clutched and moving, one frame per tick, while other clients send a few thousand malformed items
+(:mod:`xr_hostile`: random blobs, broken headers, lengths and tails, mutated tracking JSON with
+absurd numbers, deep nesting, wrong types, missing and extra fields, non-ASCII digits), a second
+well-formed headset mashes the e-stop and recording buttons at 10x the app's rate, a socket floods
+random bytes and another opens more sockets than the server accepts.
+
+The loop runs in lockstep on a virtual clock (tick k waits until GOOD's frame k was published),
+so what the robot does is the same on any machine; only the attackers' interleaving varies, and
+nothing asserted depends on it. Asserted: the server and the loop stay up; GOOD keeps its socket
+and drives throughout; every tick's frame is GOOD's frame of that tick; every command the backend
+receives is finite and within the joint and velocity limits; the arms follow GOOD after the attack;
+the recording validates (``xrtk dataset validate``'s checks) and holds GOOD's stream only.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+import xr_hostile
+from dataset_helpers import WAIT_S, wait_for
+from pipeline_attack import (
+    CommandGuard,
+    LockstepHeadset,
+    Pacer,
+    VirtualClock,
+    button_masher,
+    connection_churn,
+    family,
+    junk_flood,
+    masher,
+)
+from scene_run import have_plugin
+from test_xr_hostile_fuzz import frame_violations
+
+pytestmark = pytest.mark.skipif(
+    not have_plugin("control-mode", "arm-ik"), reason="control mode arm-ik not installed"
+)
+
+SEED = 20261
+WARMUP = 90  # ticks before the attack (1 s at 90 Hz): GOOD engages, the smooth start ramps up
+ATTACK = 300  # ticks the attack is paced over (it may take longer on a slow machine)
+RECOVERY = 180  # ticks after the attack: the arms must be following GOOD again
+HOSTILE_ITEMS, HOSTILE_CLIENTS = 2400, 4  # xr_hostile items, 2 per client per tick
+MASHER_FRAMES, MASHER_PER_TICK = 1800, 6
+JUNK_CHUNKS, CHURN_ROUNDS, CHURN_WIDTH = 150, 60, 8  # 8 at once: within the listen backlog (16)
+MAX_CONNECTIONS = 10  # 7 steady sockets (GOOD, the masher, the junk, 4 hostile) + the churn's 8: over
+UNIX0 = 1_760_000_000 * 10**9  # GOOD's headset clock at tick 0 (Unix ns)
+
+
+def overrides(root) -> list[str]:
+    return [
+        "xr.type=pico",
+        "xr.bind=127.0.0.1",
+        "xr.port=0",
+        "xr.discovery=false",
+        f"xr.max_connections={MAX_CONNECTIONS}",
+        f"recorder.root={root}",
+        "recorder.episode_s=2.0",
+        "recorder.keyboard=false",
+        "recorder.progress=false",
+        "video.sources[0].width=128",
+        "video.sources[0].height=96",
+    ]
+
+
+class AttackRun:
+    """Builds the pipeline, runs warm-up, attack and recovery in lockstep, keeps what happened."""
+
+    def __init__(self, root):
+        from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+        from xrtk.loop import ControlLoop
+        from xrtk.pipeline import build_pipeline, load_pipeline
+
+        self.root = root
+        self.pipe = pipe = build_pipeline(load_pipeline("record", overrides(root)))
+        self.rate = pipe.spec.rate_hz
+        self.source = pipe.xr
+        self.clock = VirtualClock(time.monotonic_ns(), round(1e9 / self.rate))
+        pipe.xr = self.xr = LockstepHeadset(self.source, self.clock)
+        self.guard = CommandGuard(pipe.robot, self.rate)
+        self.loop = ControlLoop(pipe, clock=self.clock)
+        self.arms = next(m for m in pipe.modes if hasattr(m, "arms")).arms
+        self.op = SyntheticOperator(SyntheticSettings(engage_at_s=0.0, cycle_s=60.0, engaged_s=50.0))
+        self.pacer, self.stop = Pacer(), threading.Event()
+        self.problems: list[str] = []  # per-tick findings (the good headset cut off, a foreign frame, ...)
+        self.ee: dict[str, list[np.ndarray]] = {s: [] for s in self.arms}
+        self.err_mm: dict[str, list[float]] = {s: [] for s in self.arms}
+        self.results: dict[str, object] = {}
+        self.phase_ticks: dict[str, int] = {}
+        self.seconds: dict[str, float] = {}
+        self.threads: list[threading.Thread] = []
+        self.finished: dict[str, int] = {}
+        self.hs = None  # the good headset (connected in start())
+
+    # -- one lockstep tick ---------------------------------------------------------------------
+    def good_frame(self, k: int):
+        f = self.op.frame_at(k / self.rate)
+        f.predict_time_us, f.device_stamp_ns = k * 1e6 / self.rate, UNIX0 + k * self.clock.period_ns
+        return f
+
+    def tick(self, k: int) -> None:
+        from xrtk.devices.xrobotoolkit.encode import tracking_payload
+
+        self.hs.send_tracking(tracking_payload(self.good_frame(k), exact=False))
+        if k % 45 == 0:
+            self.hs.heartbeat()
+        if not self.xr.wait_published("GOOD", k + 1):
+            raise AssertionError(f"tick {k}: GOOD's frame was not published within the timeout")
+        rec, half = self.pipe.recorder, self.pipe.recorder.s.queue_frames // 2
+        wait_for(
+            lambda: not rec.recording or (rec.pending_frames < half and rec.writer_backlog < half),
+            "the recorder to catch up",
+        )
+        before = {s: (a.n_err, a.sum_p) for s, a in self.arms.items()}
+        self.loop.tick()
+        self.observe(k, before)
+        self.clock.advance()
+
+    def observe(self, k: int, before: dict) -> None:
+        f, server = self.loop.frame, self.source.server
+        if f is None or abs(f.predict_time_us - k * 1e6 / self.rate) > 1.0:
+            self.problems.append(f"tick {k}: the loop's frame is not GOOD's frame {k}")
+        if server.selected_serial() != "GOOD" or server._by_serial.get("GOOD") is not self.good_conn:
+            self.problems.append(f"tick {k}: GOOD no longer drives on its own socket")
+        if not server.running or self.hs.peer_closed.is_set():
+            self.problems.append(f"tick {k}: server thread down or GOOD cut off")
+        for side, arm in self.arms.items():
+            self.ee[side].append(self.pipe.robot.body_pose(f"{side}_ee")[0].copy())
+            n, s = before[side]
+            self.err_mm[side].append((arm.sum_p - s) * 1e3 if arm.n_err == n + 1 else np.nan)
+
+    # -- the run -------------------------------------------------------------------------------
+    def start(self) -> None:
+        from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator
+
+        self.loop.connect()
+        self.guard.start(self.loop.state.position)
+        wait_for(lambda: all(n > 0 for n in self.pipe.video.frames.values()), "the head camera's first image")
+        self.hs = HeadsetEmulator("127.0.0.1", self.source.port, serial="GOOD").connect()
+        by_serial = self.source.server._by_serial
+        self.good_conn = wait_for(lambda: by_serial.get("GOOD"), "GOOD to identify")
+        self.tick(0)  # GOOD's first frame: it drives from now on
+
+    def attackers(self) -> list[threading.Thread]:
+        port, p, stop, res = self.source.port, self.pacer, self.stop, self.results
+        hs = masher(port)
+        wait_for(lambda: "HOSTILE-VALID" in self.source.server._by_serial, "the second headset to identify")
+        jobs = {
+            "hostile": lambda: xr_hostile.flood(
+                port,
+                SEED,
+                HOSTILE_ITEMS,
+                HOSTILE_CLIENTS,
+                stop,
+                p.per_item(HOSTILE_ITEMS // HOSTILE_CLIENTS // ATTACK + 1),
+            ),
+            "masher": lambda: button_masher(hs, p, MASHER_FRAMES, MASHER_PER_TICK, stop),
+            "junk": lambda: junk_flood(port, SEED, JUNK_CHUNKS, p, stop),
+            "churn": lambda: connection_churn(port, SEED, CHURN_ROUNDS, CHURN_WIDTH, p, stop),
+        }
+
+        def run(name, job):
+            try:
+                res[name] = job()
+                self.finished[name] = p.ticks  # the attack tick it finished at
+            finally:
+                p.finished()
+
+        p.attackers = len(jobs)
+        return [threading.Thread(target=run, args=item, name=f"attack-{item[0]}") for item in jobs.items()]
+
+    def run(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            self.start()
+            for k in range(1, WARMUP):
+                self.tick(k)
+            self.phase_ticks["warmup"], t1 = WARMUP, time.perf_counter()
+            self.threads = self.attackers()
+            for t in self.threads:
+                t.start()
+            first = self.attack_phase(WARMUP)
+            t2 = time.perf_counter()
+            for k in range(first, first + RECOVERY):
+                self.tick(k)
+            self.phase_ticks["recovery"] = RECOVERY
+        finally:
+            self.stop.set()
+            self.pacer.release()
+            for t in self.threads:
+                t.join(WAIT_S)
+            self.health = self.source.health()
+            if self.hs is not None:
+                self.hs.close()
+            self.loop.close()
+            self.summary = self.loop.summary()
+        self.seconds = {"warmup": t1 - t0, "attack": t2 - t1, "recovery+close": time.perf_counter() - t2}
+
+    def attack_phase(self, k: int) -> int:
+        """Tick through the attack: ATTACK ticks, then while an attacker still asks for ticks."""
+        first = k
+        try:
+            while k - first < ATTACK or self.pacer.wants_tick():
+                if k - first > 20 * ATTACK:
+                    raise AssertionError(f"the attack did not finish within {20 * ATTACK} ticks")
+                self.tick(k)
+                self.pacer.advance()
+                k += 1
+        except (AssertionError, TimeoutError) as exc:
+            raise AssertionError(f"{exc}: {stuck(self.threads)}") from None
+        self.phase_ticks["attack"] = k - first
+        return k
+
+
+def stuck(threads: list[threading.Thread]) -> str:
+    """Where each attacker that is still running is (for the failure message)."""
+    import sys
+    import traceback
+
+    frames = sys._current_frames()
+    return "; ".join(
+        f"{t.name} at {traceback.format_stack(frames[t.ident])[-1].strip()}"
+        for t in threads
+        if t.is_alive() and t.ident in frames
+    )
+
+
+@pytest.fixture(scope="module")
+def attacked(tmp_path_factory):
+    run = AttackRun(tmp_path_factory.mktemp("hostile") / "ds")
+    run.run()
+    from xrtk.plugins.lerobot import check
+
+    run.validation = check.validate(run.root)  # what `xrtk dataset validate` runs
+    print_report(run)
+    return run
+
+
+def print_report(run: AttackRun) -> None:
+    fams = Counter()
+    for kind, n in run.results["hostile"].items():
+        fams[family(kind)] += n
+    print("\nhostile pipeline fuzz: inputs tried per family")
+    for fam, n in sorted(fams.items(), key=lambda kv: -kv[1]):
+        print(f"  {n:6d}  {fam}")
+    print(f"  {run.results['masher']:6d}  well-formed frames of a second headset, buttons mashed")
+    print(f"  {run.results['junk']:6d}  64 KiB chunks of random bytes")
+    print(f"  {run.results['churn']:6d}  sockets opened {CHURN_WIDTH} at once and closed")
+    h = run.health
+    print(f"  attackers finished at attack tick {run.finished}")
+    print(
+        f"  ticks {run.phase_ticks}, commands checked {run.guard.checked}, seconds "
+        + ", ".join(f"{k} {v:.1f}" for k, v in run.seconds.items())
+    )
+    print(f"  server: accepted {h['accepted']}, refused {h['refused']}, disconnects {h['disconnects']}")
+    print(f"  bad_input {h['bad_input']}")
+    print(f"  implausible {h['implausible']}")
+    print(
+        f"  published frames per serial: { {sn: len(v) for sn, v in run.xr.published.items() if sn == 'GOOD'} }, "
+        f"others {sum(len(v) for sn, v in run.xr.published.items() if sn != 'GOOD')}"
+    )
+    arms = run.summary["control_modes"]["arms"]
+    print(f"  arms {arms}")
+    print(f"  safety {run.summary['safety']}")
+    print(
+        f"  validate: ok {run.validation.ok}, checked {run.validation.checked}, "
+        f"warnings {run.validation.warnings}"
+    )
+    print(f"  recorder { {k: v for k, v in run.summary['recorder'].items() if not isinstance(v, dict)} }")
+
+
+def test_the_attack_was_delivered(attacked):
+    r = attacked.results
+    assert sum(r["hostile"].values()) == HOSTILE_ITEMS and len(r["hostile"]) > 40
+    # the junk socket may be refused while the churn fills every slot: some chunks go out, not all
+    assert r["masher"] == MASHER_FRAMES and r["junk"] > 0 and r["churn"] >= CHURN_ROUNDS * CHURN_WIDTH // 2
+    h = attacked.health
+    seen = set(h["bad_input"]) | set(h["implausible"])
+    assert {"json", "nesting", "bad_number", "junk_bytes", "oversize", "connection_cap", "number"} <= seen, (
+        seen
+    )
+    assert h["bad_input"]["junk_bytes"] >= 65536
+    assert (
+        len(attacked.xr.published["HOSTILE-VALID"]) >= 10
+    )  # its frames were decoded (latest-value: not all)
+
+
+def test_the_server_stays_up_and_the_good_headset_drives_throughout(attacked):
+    assert attacked.problems == []
+    h = attacked.health
+    assert h["selected"] == "GOOD"
+    assert any(x["serial"] == "GOOD" and x["driving"] for x in h["headsets"])
+    assert "internal_error" not in h["bad_input"]
+    good = {id(f) for f in attacked.xr.published["GOOD"]}
+    assert attacked.xr.returned and all(i in good for i in attacked.xr.returned)
+    others = [f for sn, fs in attacked.xr.published.items() if sn != "GOOD" for f in fs]
+    assert [v for f in others if (v := frame_violations(f))] == []  # listed, never driving, and still checked
+
+
+def test_every_command_is_finite_and_within_joint_and_velocity_limits(attacked):
+    run = attacked
+    assert run.guard.violations == []
+    assert run.guard.checked == run.loop.ticks == sum(run.phase_ticks.values())
+    s = run.summary
+    assert (
+        s["safety"]["estops"] == 0 and s["safety"]["watchdog_holds"] == 0
+    )  # the masher's e-stop never reached
+    assert s["stale_xr_ticks"] == 0 and s["robot"]["non_finite_commands"] == 0
+
+
+def test_the_arms_follow_the_good_headset_after_the_attack(attacked):
+    run = attacked
+    arms = run.summary["control_modes"]["arms"]
+    n = len(run.ee["left"])
+    i0, i1 = n - RECOVERY + 45, n - 1  # the recovery stretch, half a second in
+    for side in ("left", "right"):
+        assert arms[side]["engagements"] == 1 and arms[side]["ik_failures"] == 0, arms[side]
+        err = np.array(run.err_mm[side])
+        assert np.isfinite(err[WARMUP:]).all()  # engaged and sampled on every tick from the warm-up on
+        assert np.mean(err[i0:]) < 10.0 and np.max(err[i0:]) < 25.0, (
+            side,
+            np.mean(err[i0:]),
+            np.max(err[i0:]),
+        )
+        c0 = run.op.controller_pose(i0 / run.rate, side)[:3, 3]
+        c1 = run.op.controller_pose(i1 / run.rate, side)[:3, 3]
+        want = run.pipe.ctx.mapping.vector(c1 - c0)
+        got = run.ee[side][i1] - run.ee[side][i0]
+        assert np.linalg.norm(want) > 0.02  # the operator really moved
+        assert np.linalg.norm(got - want) < 0.01, (side, got, want)
+
+
+def test_the_recording_made_meanwhile_validates(attacked):
+    from xrtk.plugins.lerobot import check
+
+    run = attacked
+    rep = run.validation
+    assert rep.ok, rep.errors
+    rec = run.summary["recorder"]
+    assert rec["episodes_interrupted"] == 0 and rec["episodes_discarded"] == 0, rec
+    ds = check.Dataset(run.root)
+    assert len(ds.episodes) == rec["episodes_saved"] == run.pipe.recorder.episodes_begun >= 4
+    expected = (run.loop.ticks - 1) * 50 // 90 + 1  # every grid point from the first tick to the last
+    assert abs(ds.total_frames - expected) <= 1, (ds.total_frames, expected)
+    desc = run.pipe.robot.description
+    for ep in ds.episodes:
+        d = ds.read_episode(ep)
+        a = d["action"].astype(float)
+        assert np.isfinite(a).all() and (a >= desc.lower - 1e-5).all() and (a <= desc.upper + 1e-5).all()
+        # the controllers recorded are GOOD's (the masher's sit 0.3 m to the side): headset frame x
+        t = d["timestamp"].astype(float) + ep.index * 2.0
+        for side in ("left", "right"):
+            want = np.array([run.op.controller_pose(ti, side)[0, 3] for ti in t])
+            assert np.max(np.abs(d[f"xr.{side}.pose"][:, 0] - want)) < 0.05, (ep.index, side)
+
+
+def test_the_command_guard_catches_what_it_checks():
+    from types import SimpleNamespace
+
+    from xrtk.types import RobotCommand
+
+    class Arm:  # two joints within +-1 rad, 9 rad/s: 0.1 rad a tick at 90 Hz
+        description = SimpleNamespace(
+            joint_names=("a", "b"),
+            lower=np.array([-1.0, -1.0]),
+            upper=np.array([1.0, 1.0]),
+            velocity_limit=np.array([9.0, 9.0]),
+        )
+
+        def __init__(self):
+            self.got = []
+
+        def write(self, command):
+            self.got.append(command.position.copy())
+
+    arm = Arm()
+    guard = CommandGuard(arm, 90.0)
+    guard.start(np.zeros(2))
+    for q in ([0.1, -0.1], [0.3, -0.1], [0.3, np.nan], [0.3, 1.2]):
+        arm.write(RobotCommand(("a", "b"), np.array(q)))
+    assert len(arm.got) == guard.checked == 4  # every command is passed on, checked or not
+    v = guard.violations
+    assert len(v) == 3 and "a moves +0.2" in v[0] and "not finite at ['b']" in v[1], v
+    assert "b = 1.200000 outside its limits" in v[2] and "b moves +1.3" in v[2], v
