@@ -20,8 +20,9 @@ it later. Frames are read-only for everyone else:
 * data kept past the tick: keep the frame itself (it never changes) or a copy of what you need.
 
 **Arrays are handed over, not copied.** An ``ndarray`` of the expected dtype (float64; int64 for
-hand flags and body stamps) and shape becomes read-only in place; anything else (lists, float32,
-other shapes' reshaped views) is converted into a new array. A view shares its base's memory: the
+hand flags and body stamps) and shape becomes read-only in place; anything else (lists, float32)
+is converted into a new array. ``Pose`` objects given to a section are handed over the same way
+(kept, their arrays frozen). A view shares its base's memory: the
 base must not be written afterwards either (the decoder makes its number buffers read-only first).
 
 **Layout** (the headset's own orders, spec section 3): a pose is 7 numbers ``x, y, z, qx, qy, qz,
@@ -70,15 +71,21 @@ class FrameLayoutError(ValueError):
 def array(value: Any, shape: tuple[int, ...], what: str, field: str, dtype: np.dtype = _F64) -> np.ndarray:
     """``value`` as a read-only array of ``shape`` and ``dtype`` (an ndarray of both is frozen in
     place, anything else converted); :class:`FrameLayoutError` names ``what.field`` otherwise."""
-    if type(value) is not np.ndarray or value.dtype != dtype:
-        try:
-            value = np.array(value, dtype=dtype)
-        except (TypeError, ValueError, OverflowError) as exc:
-            raise FrameLayoutError(f"{what}.{field}: {exc}") from None
-    if value.shape != shape:
-        raise FrameLayoutError(f"{what}.{field}: shape {value.shape}, expected {shape}")
-    value.setflags(write=False)
+    if type(value) is not np.ndarray or value.dtype is not dtype or value.shape != shape:
+        value = _converted(value, shape, what, field, dtype)
+    if value.flags.writeable:  # views of a frozen buffer (the decoder's) are read-only already
+        value.setflags(write=False)
     return value
+
+
+def _converted(value: Any, shape: tuple[int, ...], what: str, field: str, dtype: np.dtype) -> np.ndarray:
+    try:
+        a = np.array(value, dtype=dtype)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise FrameLayoutError(f"{what}.{field}: {exc}") from None
+    if a.shape != shape:
+        raise FrameLayoutError(f"{what}.{field}: shape {a.shape}, expected {shape}")
+    return a
 
 
 def _zeros(shape: tuple[int, ...], dtype: np.dtype = _F64) -> np.ndarray:
@@ -99,8 +106,25 @@ def pose7(values: Any, what: str = "pose") -> Pose:
 
 
 def _sealed(p: Pose, what: str) -> Pose:
-    """A frozen copy of a Pose made elsewhere (its arrays are handed over; the object is new)."""
-    return pose(p.position, p.quaternion, what)
+    """A Pose made elsewhere, handed over: its arrays checked and frozen (converted ones replace
+    the originals in the same object)."""
+    pos, q = p.position, p.quaternion
+    if (  # the common case inline (once per pose of every frame)
+        type(pos) is np.ndarray
+        and type(q) is np.ndarray
+        and pos.dtype is _F64
+        and q.dtype is _F64
+        and pos.shape == (3,)
+        and q.shape == (4,)
+    ):
+        if pos.flags.writeable:
+            pos.setflags(write=False)
+        if q.flags.writeable:
+            q.setflags(write=False)
+        return p
+    p.position = array(pos, (3,), what, "position")
+    p.quaternion = array(q, (4,), what, "quaternion")
+    return p
 
 
 def head(p: Pose, status: int = 0) -> HeadState:
@@ -188,7 +212,14 @@ def body_from_wire(poses: Any, va: Any, wva: Any, timestamps: Any) -> BodyState:
     acceleration, ``wva`` (24, 6) angular velocity + angular acceleration."""
     va = array(va, (BODY_JOINT_COUNT, 6), "body", "va")
     wva = array(wva, (BODY_JOINT_COUNT, 6), "body", "wva")
-    return body(poses, va[:, :3], va[:, 3:], wva[:, :3], wva[:, 3:], timestamps)
+    return BodyState(  # the halves of frozen (24, 6) arrays are frozen (24, 3) arrays
+        array(poses, BODY_POSES, "body", "poses"),
+        va[:, :3],
+        va[:, 3:],
+        wva[:, :3],
+        wva[:, 3:],
+        array(timestamps, (BODY_JOINT_COUNT,), "body", "timestamps", _I64),
+    )
 
 
 def body_to_wire(b: BodyState) -> tuple[np.ndarray, np.ndarray]:
@@ -229,16 +260,12 @@ def frame(
     source: str = "",
 ) -> XRFrame:
     """A frame from sections made by the functions above (trackers keyed by their serial)."""
-    for name, section, cls in (
-        ("head", head, HeadState),
-        ("left", left, ControllerState),
-        ("right", right, ControllerState),
-        ("left_hand", left_hand, HandState),
-        ("right_hand", right_hand, HandState),
-        ("body", body, BodyState),
-    ):
-        if section is not None and not isinstance(section, cls):
-            raise FrameLayoutError(f"{name}: a {type(section).__name__}, expected a {cls.__name__}")
+    _expect("head", head, HeadState)
+    _expect("left", left, ControllerState)
+    _expect("right", right, ControllerState)
+    _expect("left_hand", left_hand, HandState)
+    _expect("right_hand", right_hand, HandState)
+    _expect("body", body, BodyState)
     return XRFrame(
         head,
         left,
@@ -255,6 +282,11 @@ def frame(
         int(seq),
         source,
     )
+
+
+def _expect(name: str, section: object, cls: type) -> None:
+    if section is not None and not isinstance(section, cls):
+        raise FrameLayoutError(f"{name}: a {type(section).__name__}, expected a {cls.__name__}")
 
 
 def without(f: XRFrame, section: str) -> None:

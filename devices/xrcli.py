@@ -535,76 +535,69 @@ def _add_doctor_arguments(p: argparse.ArgumentParser) -> None:
 # ---- xrtk bench xr --------------------------------------------------------------------------------
 
 
+def _nums(s: str) -> list[float]:
+    return [float(x) for x in s.split(",")]
+
+
+def _baseline_controller(c: dict[str, Any]):
+    from xrtk import xrframe
+
+    return xrframe.controller(
+        xrframe.pose7(_nums(c["pose"])),
+        (c["axisX"], c["axisY"]),
+        c["axisClick"],
+        c["grip"],
+        c["trigger"],
+        c["primaryButton"],
+        c["secondaryButton"],
+        c["menuButton"],
+    )
+
+
+def _baseline_hand(h: dict[str, Any]):
+    from xrtk import xrframe
+
+    jl = h["HandJointLocations"]
+    return xrframe.hand(
+        [_nums(j["p"]) for j in jl],
+        [int(j["s"]) for j in jl],
+        [j["r"] for j in jl],
+        active=bool(h["isActive"]),
+        scale=h["scale"],
+    )
+
+
 def baseline_decode(payload: bytes):
     """The baseline: the straightforward decoder. Plain ``json.loads`` twice, ``split``/``float`` per pose
-    and velocity string, numpy arrays, the same XRFrame out; no validation at all."""
-    import numpy as np
-
-    from xrtk.types import BodyState, ControllerState, HandState, HeadState, Pose, TrackerState, XRFrame
+    and velocity string, the same (read-only) XRFrame out through :mod:`xrtk.xrframe`; no other validation."""
+    from xrtk import xrframe
 
     obj = json.loads(json.loads(payload)["value"])
-
-    def nums(s: str) -> list[float]:
-        return [float(x) for x in s.split(",")]
-
-    def pose(s: str) -> Pose:
-        return Pose.from_array(np.array(nums(s)))
-
-    f = XRFrame(
+    joints = obj["Body"]["joints"]
+    body = xrframe.body_from_wire(
+        [_nums(j["p"]) for j in joints],
+        [_nums(j["va"]) for j in joints],
+        [_nums(j["wva"]) for j in joints],
+        [j["t"] for j in joints],
+    )
+    trackers = [
+        xrframe.tracker(j["sn"], xrframe.pose7(_nums(j["p"])), _nums(j["va"]), _nums(j["wva"]))
+        for j in obj["Motion"]["joints"][: obj["Motion"]["len"]]
+    ]
+    return xrframe.frame(
+        head=xrframe.head(xrframe.pose7(_nums(obj["Head"]["pose"])), obj["Head"]["status"]),
+        left=_baseline_controller(obj["Controller"]["left"]),
+        right=_baseline_controller(obj["Controller"]["right"]),
+        left_hand=_baseline_hand(obj["Hand"]["leftHand"]),
+        right_hand=_baseline_hand(obj["Hand"]["rightHand"]),
+        body=body,
+        trackers=trackers,
         input_mode=obj["Input"],
         app_focus=obj["appState"]["focus"],
         device_stamp_ns=obj["timeStampNs"],
         predict_time_us=obj["predictTime"],
         source="baseline",
     )
-    f.head = HeadState(pose(obj["Head"]["pose"]), obj["Head"]["status"])
-    for side in ("left", "right"):
-        c = obj["Controller"][side]
-        setattr(
-            f,
-            side,
-            ControllerState(
-                pose(c["pose"]),
-                np.array([c["axisX"], c["axisY"]]),
-                c["axisClick"],
-                c["grip"],
-                c["trigger"],
-                c["primaryButton"],
-                c["secondaryButton"],
-                c["menuButton"],
-            ),
-        )
-        h = obj["Hand"][side + "Hand"]
-        jl = h["HandJointLocations"]
-        setattr(
-            f,
-            side + "_hand",
-            HandState(
-                np.array([nums(j["p"]) for j in jl]),
-                np.array([int(j["s"]) for j in jl]),
-                np.array([j["r"] for j in jl]),
-                bool(h["isActive"]),
-                h["scale"],
-                True,
-                0,
-            ),
-        )
-    joints = obj["Body"]["joints"]
-    va = np.array([nums(j["va"]) for j in joints])
-    wva = np.array([nums(j["wva"]) for j in joints])
-    f.body = BodyState(
-        np.array([nums(j["p"]) for j in joints]),
-        va[:, :3],
-        va[:, 3:],
-        wva[:, :3],
-        wva[:, 3:],
-        np.array([j["t"] for j in joints]),
-    )
-    for j in obj["Motion"]["joints"][: obj["Motion"]["len"]]:
-        f.trackers[j["sn"]] = TrackerState(
-            j["sn"], pose(j["p"]), np.array(nums(j["va"])), np.array(nums(j["wva"]))
-        )
-    return f
 
 
 def _time_calls(fn, n: int, wall: list[int], cpu: list[int]) -> None:
@@ -645,7 +638,6 @@ def bench_decode(n: int) -> list[dict[str, Any]]:
     from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
     from xrtk.devices.xrobotoolkit.emulator import full_frame
     from xrtk.devices.xrobotoolkit.encode import tracking_payload
-    from xrtk.stats import percentiles_us
 
     # 8 different packets in turn: a real stream never repeats, and a parser fed one packet again and
     # again is helped by branch prediction
@@ -674,30 +666,32 @@ def bench_decode(n: int) -> list[dict[str, Any]]:
     for _ in range(10):
         _time_calls(ours, max(1, n // 10), w_ours, c_ours)
         _time_calls(base, max(1, n // 10), w_base, c_base)
+    return _decode_rows(len(payloads[0]), w_ours, c_ours, w_base, c_base)
+
+
+def _decode_rows(size: int, w_ours: list[int], c_ours: list[int], w_base: list[int], c_base: list[int]):
+    """The three rows of the decode benchmark: xrtk, the baseline (wall and CPU time), the speed-up."""
+    from xrtk.stats import percentiles_us
+
     over = _cpu_overhead_ns()
     a, b = percentiles_us(w_ours), percentiles_us(w_base)
     ca = percentiles_us([x - over for x in c_ours])
     cb = percentiles_us([x - over for x in c_base])
-    size = len(payloads[0])
+
+    def row(case: str, wall: dict, cpu: dict, target: str) -> dict[str, Any]:
+        return {
+            "case": case,
+            "bytes": size,
+            "n": wall["n"],
+            "median_us": wall["median_us"],
+            "p99_us": wall["p99_us"],
+            "cpu_median_us": cpu["median_us"],
+            "target": target,
+        }
+
     return [
-        {
-            "case": "decode full packet -> XRFrame (xrtk)",
-            "bytes": size,
-            "n": a["n"],
-            "median_us": a["median_us"],
-            "p99_us": a["p99_us"],
-            "cpu_median_us": ca["median_us"],
-            "target": "median <= 60 us",
-        },
-        {
-            "case": "baseline json.loads x2 + split/float",
-            "bytes": size,
-            "n": b["n"],
-            "median_us": b["median_us"],
-            "p99_us": b["p99_us"],
-            "cpu_median_us": cb["median_us"],
-            "target": "",
-        },
+        row("decode full packet -> XRFrame (xrtk)", a, ca, "median <= 60 us"),
+        row("baseline json.loads x2 + split/float", b, cb, ""),
         {
             "case": "speed-up (baseline / xrtk, median)",
             "bytes": "",

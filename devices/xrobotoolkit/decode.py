@@ -310,10 +310,13 @@ class _Packet:
         self.radii: list[float] = []
         self.body_t: np.ndarray | None = None
 
-    def add(self, kind: int, name: str, poses: list[str], vecs: list[str] | tuple = ()) -> None:
-        self.sections.append((kind, name, len(self.poses), len(poses), len(self.vecs), len(vecs)))
-        self.poses += poses
-        self.vecs += vecs
+    def add(self, kind: int, name: str, pose: str, vecs: tuple[str, ...] = ()) -> None:
+        """A section of one pose string (head, a controller, a tracker) and its velocity strings."""
+        poses, v = self.poses, self.vecs
+        self.sections.append((kind, name, len(poses), 1, len(v), len(vecs)))
+        poses.append(pose)
+        if vecs:
+            v.extend(vecs)
 
 
 def _hand_scalars(pk: _Packet) -> tuple[np.ndarray | None, bool]:
@@ -467,12 +470,12 @@ class TrackingDecoder:
         pk = _Packet()
         if t.Head is not None:
             pk.head = t.Head
-            pk.add(_HEAD, "head", [t.Head.pose])
+            pk.add(_HEAD, "head", t.Head.pose)
         if t.Controller is not None:
             pk.cl, pk.cr = t.Controller.left, t.Controller.right
             for kind, name, c in ((_LEFT, "left", pk.cl), (_RIGHT, "right", pk.cr)):
                 if c is not None:
-                    pk.add(kind, name, [c.pose])
+                    pk.add(kind, name, c.pose)
         if t.Hand is not None:
             self._collect_hands(t.Hand, pk)
         if t.Body is not None:
@@ -507,8 +510,12 @@ class TrackingDecoder:
         pk.body_t = self._body_stamps(jb)
         if pk.body_t is None:
             return
-        # 24 va rows (linear velocity + acceleration), then 24 wva rows (angular)
-        pk.add(_BODY, "body", [j.p for j in jb], [j.va for j in jb] + [j.wva for j in jb])
+        pk.sections.append(
+            (_BODY, "body", len(pk.poses), BODY_JOINT_COUNT, len(pk.vecs), 2 * BODY_JOINT_COUNT)
+        )
+        pk.poses += [j.p for j in jb]
+        pk.vecs += [j.va for j in jb]  # 24 va rows (linear velocity + acceleration), then 24 wva rows
+        pk.vecs += [j.wva for j in jb]
 
     def _collect_motion(self, motion: _Motion, pk: _Packet) -> None:
         mj = motion.joints
@@ -520,7 +527,7 @@ class TrackingDecoder:
             if j.sn and not bounded_name(j.sn):
                 self.bad.add("bad_string", f"tracker serial {j.sn[:40]!r}")
                 continue
-            pk.add(_TRACKER, j.sn, [j.p], [j.va, j.wva])
+            pk.add(_TRACKER, j.sn, j.p, (j.va, j.wva))
 
     # -- build, step 2: the numbers (one batch; string by string only when the batch fails)
     def _parse_numbers(self, pk: _Packet, dropped: set[str]) -> tuple[np.ndarray, np.ndarray, float]:
@@ -566,10 +573,16 @@ class TrackingDecoder:
     # -- build, step 4: the frame, from the sections that were not dropped
     def _assemble(self, t, pk: _Packet, P, V, SR, dropped: set[str], recv_ns: int) -> XRFrame:
         pos, quat = P[:, :3], P[:, 3:]
+        # the small arrays of all sections at once: both controllers' axes, every hand's int flags
+        axes = np.array([(0.0, 0.0) if c is None else (c.axisX, c.axisY) for c in (pk.cl, pk.cr)])
+        flags = None if SR is None else SR[:, 0].astype(np.int64)
+        for a in (axes, flags):
+            if a is not None:
+                a.setflags(write=False)
         parts: dict[str, object] = {}
         trackers = []
         for kind, name, ps, _pn, vs, _vn in pk.sections:
-            if _label(kind, name) in dropped:
+            if dropped and _label(kind, name) in dropped:
                 continue
             if kind == _HEAD:
                 parts["head"] = xrframe.head(Pose(pos[ps], quat[ps]), pk.head.status)
@@ -577,7 +590,7 @@ class TrackingDecoder:
                 c = pk.cl if kind == _LEFT else pk.cr
                 parts[name] = xrframe.controller(
                     Pose(pos[ps], quat[ps]),
-                    (c.axisX, c.axisY),
+                    axes[kind - _LEFT],
                     c.axisClick,
                     c.grip,
                     c.trigger,
@@ -587,7 +600,7 @@ class TrackingDecoder:
                     what=name,
                 )
             elif kind == _HAND:
-                parts[name + "_hand"] = self._hand(pk.hands[vs], P, ps, SR[vs], recv_ns)
+                parts[name + "_hand"] = self._hand(pk.hands[vs], P, ps, flags[vs], SR[vs, 1], recv_ns)
             elif kind == _BODY:
                 n = BODY_JOINT_COUNT
                 parts["body"] = xrframe.body_from_wire(
@@ -607,7 +620,9 @@ class TrackingDecoder:
             source=self.source,
         )
 
-    def _hand(self, entry: tuple[str, _HandSide, list[str]], P, ps: int, sr, recv_ns: int) -> HandState:
+    def _hand(
+        self, entry: tuple[str, _HandSide, list[str]], P, ps: int, flags, radii, recv_ns: int
+    ) -> HandState:
         """One hand; a stale one (``ps`` < 0) reuses the previous accepted hand's (read-only) poses."""
         side, hs, strs = entry
         if ps >= 0:
@@ -619,8 +634,8 @@ class TrackingDecoder:
             poses = self._prev_hand_poses[side]
         return xrframe.hand(
             poses,
-            sr[0],
-            sr[1],
+            flags,
+            radii,
             active=bool(hs.isActive),
             scale=hs.scale,
             fresh=ps >= 0,

@@ -12,7 +12,9 @@ import json
 import math
 
 import numpy as np
-from xrtk.types import XRFrame
+
+from xrtk import xrframe
+from xrtk.types import BodyState, ControllerState, HandState, TrackerState, XRFrame
 
 
 def format_r(v: float, single: bool = True) -> str:
@@ -54,83 +56,86 @@ def _vec(values: np.ndarray, single: bool, exact: bool = True) -> str:
     return ",".join(format_r(x, single) for x in values)
 
 
-def _double(v: float) -> float:
-    return float(v)
+def _controller(c: ControllerState, ps) -> dict:
+    return {
+        "axisX": float(c.axis[0]),
+        "axisY": float(c.axis[1]),
+        "axisClick": bool(c.axis_click),
+        "grip": float(c.grip),
+        "trigger": float(c.trigger),
+        "primaryButton": bool(c.primary),
+        "secondaryButton": bool(c.secondary),
+        "menuButton": bool(c.menu),
+        "pose": ps(c.pose.to_array()),
+    }
+
+
+def _hand(h: HandState, ps, hand_count: int | None) -> dict:
+    joints = [
+        {"p": ps(h.poses[i]), "s": float(h.flags[i]), "r": float(h.radii[i])} for i in range(h.poses.shape[0])
+    ]
+    return {
+        "isActive": 1 if h.active else 0,
+        "count": hand_count if hand_count is not None else len(joints),
+        "scale": float(h.scale),
+        "HandJointLocations": joints,
+    }
+
+
+def _body(b: BodyState, ps, exact: bool) -> dict:
+    va, wva = xrframe.body_to_wire(b)
+    return {
+        "joints": [
+            {
+                "p": ps(b.poses[i]),
+                "t": int(b.timestamps[i]),
+                "va": _vec(va[i], False, exact),
+                "wva": _vec(wva[i], False, exact),
+            }
+            for i in range(b.poses.shape[0])
+        ]
+    }
+
+
+def _motion(trackers: dict[str, TrackerState], ps, exact: bool) -> dict:
+    joints = [
+        {
+            "p": ps(t.pose.to_array()),
+            "va": _vec(t.velocity, True, exact),
+            "wva": _vec(t.acceleration, True, exact),
+            "sn": t.serial,
+        }
+        for t in trackers.values()
+    ]
+    return {"joints": joints, "len": len(joints)}
 
 
 def tracking_object(frame: XRFrame, *, hand_count: int | None = None, exact: bool = True) -> dict:
     """The tracking object of spec 3.2 (a dict in the app's key order) for ``frame``.
 
-    Sections that are None / empty in the frame are left out, as when switched off in the app.
-    ``exact=False`` trades the C#-style number text for speed (same values, other digits).
+    Sections that are None / empty in the frame are left out, as when switched off in the app (a
+    missing controller of a pair is written as a resting one). ``exact=False`` trades the C#-style
+    number text for speed (same values, other digits).
     """
     ps = lambda a: pose_string(a, exact)
     obj: dict = {"predictTime": float(frame.predict_time_us), "appState": {"focus": bool(frame.app_focus)}}
     if frame.head is not None:
         obj["Head"] = {"pose": ps(frame.head.pose.to_array()), "status": int(frame.head.status)}
     if frame.left is not None or frame.right is not None:
-        ctrl = {}
-        for side, c in (("left", frame.left), ("right", frame.right)):
-            if c is None:
-                from xrtk.types import ControllerState
-
-                c = ControllerState()
-            ctrl[side] = {
-                "axisX": float(c.axis[0]),
-                "axisY": float(c.axis[1]),
-                "axisClick": bool(c.axis_click),
-                "grip": float(c.grip),
-                "trigger": float(c.trigger),
-                "primaryButton": bool(c.primary),
-                "secondaryButton": bool(c.secondary),
-                "menuButton": bool(c.menu),
-                "pose": ps(c.pose.to_array()),
-            }
-        obj["Controller"] = ctrl
-    if frame.left_hand is not None or frame.right_hand is not None:
-        hand = {}
-        for key, h in (("leftHand", frame.left_hand), ("rightHand", frame.right_hand)):
-            if h is None:
-                continue
-            joints = [
-                {"p": ps(h.poses[i]), "s": float(h.flags[i]), "r": float(h.radii[i])}
-                for i in range(h.poses.shape[0])
-            ]
-            hand[key] = {
-                "isActive": 1 if h.active else 0,
-                "count": hand_count if hand_count is not None else len(joints),
-                "scale": float(h.scale),
-                "HandJointLocations": joints,
-            }
-        obj["Hand"] = hand
-    if frame.body is not None:
-        b = frame.body
-        obj["Body"] = {
-            "joints": [
-                {
-                    "p": ps(b.poses[i]),
-                    "t": int(b.timestamps[i]),
-                    "va": _vec(
-                        np.concatenate([b.linear_velocity[i], b.linear_acceleration[i]]), False, exact
-                    ),
-                    "wva": _vec(
-                        np.concatenate([b.angular_velocity[i], b.angular_acceleration[i]]), False, exact
-                    ),
-                }
-                for i in range(b.poses.shape[0])
-            ]
+        obj["Controller"] = {
+            side: _controller(c if c is not None else ControllerState(), ps)
+            for side, c in (("left", frame.left), ("right", frame.right))
         }
+    if frame.left_hand is not None or frame.right_hand is not None:
+        obj["Hand"] = {
+            key: _hand(h, ps, hand_count)
+            for key, h in (("leftHand", frame.left_hand), ("rightHand", frame.right_hand))
+            if h is not None
+        }
+    if frame.body is not None:
+        obj["Body"] = _body(frame.body, ps, exact)
     if frame.trackers:
-        joints = [
-            {
-                "p": ps(t.pose.to_array()),
-                "va": _vec(t.velocity, True, exact),
-                "wva": _vec(t.acceleration, True, exact),
-                "sn": t.serial,
-            }
-            for t in frame.trackers.values()
-        ]
-        obj["Motion"] = {"joints": joints, "len": len(joints)}
+        obj["Motion"] = _motion(frame.trackers, ps, exact)
     obj["timeStampNs"] = int(frame.device_stamp_ns)
     obj["Input"] = int(frame.input_mode)
     return obj
