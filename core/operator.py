@@ -27,13 +27,19 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from operator import attrgetter
 from typing import Any
 
-from xrtk.buttons import SPELLINGS, Button, pressed_buttons
+from xrtk.buttons import NAMES, SPELLINGS, Button
 from xrtk.types import XRFrame
 
-ALL_BUTTONS = frozenset(Button.parse(s) for s in SPELLINGS)
+#: every button, in the order of ``SPELLINGS`` (left's NAMES, then right's)
+ORDERED = tuple(Button.parse(s) for s in SPELLINGS)
+ALL_BUTTONS = frozenset(ORDERED)
 REASONS = ("ok", "waiting", "stale", "estop")
+_NO_BUTTONS: frozenset[Button] = frozenset()
+_READ = attrgetter(*NAMES)  # one controller's button values, in NAMES order (one C call)
+_UP = (False,) * len(NAMES)  # a missing controller holds nothing
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,7 +76,9 @@ class OperatorGate:
         self.s = settings
         self.clock = clock
         self.estopped = False
-        self._held: frozenset[Button] | None = frozenset()  # None: the next usable frame sets it, no edges
+        self._held = _NO_BUTTONS
+        self._raw: tuple | None = (_UP, _UP)  # the button values _held was made from (None: recompute)
+        self._forgot = False  # the next usable frame's buttons are a baseline, not edges
         self._usable = False
         self._seen_frame = False
         self._lost = False
@@ -100,30 +108,38 @@ class OperatorGate:
 
     def forget_buttons(self) -> None:
         """A new operator: the next usable frame's buttons are where they are, not presses or releases."""
-        self._held = None
+        self._forgot, self._raw = True, None
 
     def step(self, frame: XRFrame | None) -> TickInput:
         """The tick input for ``frame`` (the source's newest frame, or None)."""
         age = self.age_s(frame)
         if frame is None and not self._seen_frame:
             self.counters["waiting_ticks"] += 1
-            return self._finish(None, frame, age, "waiting", frozenset(), frozenset())
+            return self._finish(None, frame, age, "waiting", _NO_BUTTONS, _NO_BUTTONS)
         self._seen_frame = True
         if frame is None or not self._young(age):
             self.counters["stale_ticks"] += 1
             if not self._lost:
                 self._lost = True
                 self.counters["watchdog_holds"] += 1
-            return self._finish(None, frame, age, "stale", frozenset(), frozenset())
+            return self._finish(None, frame, age, "stale", _NO_BUTTONS, _NO_BUTTONS)
         self._lost = False
-        held = pressed_buttons(frame, ALL_BUTTONS)
-        before = held if self._held is None else self._held
-        pressed, released = held - before, before - held
-        self._held = held
+        held, pressed, released = self._edges(frame)
         if self.s.enabled and self._update_estop(frame, held, pressed):
             self.counters["estop_ticks"] += 1
             return self._finish(None, frame, age, "estop", pressed, released)
         return self._finish(frame, frame, age, "ok", pressed, released)
+
+    def _edges(self, frame: XRFrame) -> tuple[frozenset[Button], frozenset[Button], frozenset[Button]]:
+        """(held, pressed, released) for a usable frame; cheap when no button changed (most ticks)."""
+        left, right = frame.left, frame.right
+        raw = (_UP if left is None else _READ(left), _UP if right is None else _READ(right))
+        if raw == self._raw:
+            return self._held, _NO_BUTTONS, _NO_BUTTONS
+        held = frozenset(b for b, down in zip(ORDERED, raw[0] + raw[1]) if down)
+        before = held if self._forgot else self._held
+        self._held, self._raw, self._forgot = held, raw, False
+        return held, held - before, before - held
 
     def _finish(
         self, usable: Any, newest: Any, age: float, reason: str, pressed: Any, released: Any
