@@ -12,10 +12,11 @@ import os
 import shutil
 import sys
 import textwrap
+from pathlib import Path
 from typing import Any, NoReturn
 
 from xrtk import __version__
-from xrtk.errors import XrtkError
+from xrtk.errors import ConfigError, XrtkError
 from xrtk.hookspecs import KINDS, Command, Kind
 from xrtk.registry import BLOCK_ENV, Registry, default_registry
 from xrtk.stats import format_table
@@ -143,8 +144,23 @@ def _add_plugin_commands(sub: Any, registry: Registry) -> None:
             cp.set_defaults(func=c.run)
 
 
+def _check_writable(path: str | None) -> None:
+    """A one-line error now when ``--json FILE`` could not be written after the benchmark."""
+    if not path or path == "-":
+        return
+    target = Path(path)
+    folder = target.parent if str(target.parent) else Path(".")
+    if target.is_dir():
+        raise ConfigError(f"--json {path}: is a folder; give a file name")
+    if not folder.is_dir():
+        raise ConfigError(f"--json {path}: folder {folder} does not exist")
+    if not os.access(target if target.exists() else folder, os.W_OK):
+        raise ConfigError(f"--json {path}: not writable")
+
+
 def _bench_runner(b: Any):
     def run(args: argparse.Namespace) -> int:
+        _check_writable(getattr(args, "json", None))  # before a run of minutes, not after it
         result = b.run(args)
         rows = result.get("rows", [])
         print(f"xrtk bench {b.name}: {b.summary}")

@@ -289,3 +289,16 @@ def test_list_plugins_kinds_are_the_enums_spellings(capsys):
         main(["list-plugins", "--kind", "module"])  # failed modules are listed with every kind
     choices = capsys.readouterr().err.split("choose from ")[1]
     assert sorted(re.findall(r"'([a-z-]+)'", choices)) == sorted(str(k) for k in KINDS.values())
+
+
+@pytest.mark.parametrize("where", ["missing-folder/out.json", "."])
+def test_an_unwritable_json_file_is_refused_before_the_benchmark_runs(where, tmp_path, capsys, monkeypatch):
+    ran = []
+    monkeypatch.chdir(tmp_path)
+    bench = xrtk.cli._bench_runner(
+        type("B", (), {"name": "x", "summary": "", "run": lambda a: ran.append(a)})()
+    )
+    args = type("A", (), {"json": where})()
+    with pytest.raises(ConfigError, match=r"--json .*(does not exist|is a folder)"):
+        bench(args)
+    assert ran == []  # nothing ran: minutes of measuring are not lost at the end
