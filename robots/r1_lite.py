@@ -27,6 +27,7 @@ import numpy as np
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext
+from xrtk.kinematics import kinematic_urdf, mimic_joints
 from xrtk.robots.hardware import GripperScale, HardwareBackend
 from xrtk.robots.models.parts import GRIPPER_STROKE
 from xrtk.robots.targets import finite_twist
@@ -251,7 +252,12 @@ def _description(s: R1LiteSettings, parts: dict[str, list[str]]) -> RobotDescrip
             if frame:
                 grip = GripperDescription(f"{side}_gripper", 0.0, GRIPPER_STROKE) if s.grippers else None
                 arms[side] = ArmDescription(tuple(parts[f"arm_{side}"]), frame, grip)
-    return RobotDescription("r1_lite", names, lower, upper, vel, urdf=s.urdf or None, arms=arms, base=True)
+    mimic = {}
+    if s.urdf:  # the description's mimic map is what every FK (safety, IK) follows
+        mimic = {f: m for f, m in mimic_joints(kinematic_urdf(s.urdf)).items() if m.leader in names}
+    return RobotDescription(
+        "r1_lite", names, lower, upper, vel, urdf=s.urdf or None, arms=arms, base=True, mimic=mimic
+    )
 
 
 @hookimpl

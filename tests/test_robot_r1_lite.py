@@ -106,3 +106,26 @@ def test_hostile_targets_never_reach_ros(robot):
     twist = ros.topics["/motion_target/target_speed_chassis"].published[-1]["twist"]
     assert twist["linear"] == {"x": 0.0, "y": 0.0, "z": 0.0} and twist["angular"]["z"] == 0.0
     assert robot.health()["non_finite_commands"] == 1
+
+
+def test_mimic_joints_of_a_user_urdf_reach_the_description(tmp_path):
+    """Every FK (safety, IK) follows description.mimic: a user URDF's <mimic> tags must land there."""
+    joints = "".join(
+        f'<joint name="{n}" type="prismatic"><parent link="l{i}"/><child link="l{i + 1}"/>'
+        f'<axis xyz="1 0 0"/><limit lower="0" upper="0.05" effort="1" velocity="1"/>{extra}</joint>'
+        for i, (n, extra) in enumerate(
+            [
+                ("left_gripper", ""),
+                ("left_finger_b", '<mimic joint="left_gripper" multiplier="-1" offset="0"/>'),
+                ("x_finger", '<mimic joint="not_a_robot_joint" multiplier="1" offset="0"/>'),
+            ]
+        )
+    )
+    links = "".join(f'<link name="l{i}"/>' for i in range(4))
+    urdf = tmp_path / "r1.urdf"
+    urdf.write_text(f'<robot name="r1">{links}{joints}</robot>')
+    d = R1LiteBackend(
+        R1LiteSettings(urdf=str(urdf), left_ee_frame="", right_ee_frame=""), BuildContext()
+    ).description
+    assert set(d.mimic) == {"left_finger_b"}  # a follower of a joint the robot does not command is left out
+    assert d.mimic["left_finger_b"].leader == "left_gripper" and d.mimic["left_finger_b"].multiplier == -1
