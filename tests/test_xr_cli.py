@@ -228,6 +228,18 @@ def test_doctor(capsys):
     assert rc == 1 and "NOT free" in out and "adb reverse" in out
 
 
+def test_the_bench_baseline_builds_the_same_frame_as_the_decoder():
+    from xrtk.devices.xrcli import baseline_decode
+    from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
+    from xrtk.devices.xrobotoolkit.encode import tracking_payload
+    from xrtk.devices.xrobotoolkit.schema import frame_to_dict
+
+    payload = tracking_payload(full_frame())
+    ours, base = TrackingDecoder().decode_payload(payload).frame, baseline_decode(payload)
+    assert {**frame_to_dict(ours), "source": "", "seq": 0} == {**frame_to_dict(base), "source": "", "seq": 0}
+    assert not base.left_hand.poses.flags.writeable and not base.body.linear_velocity.flags.writeable
+
+
 def test_bench_runs_and_reports(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert main(["bench", "xr", "--n", "40", "--seconds", "0.3", "--json", str(out)]) == 0

@@ -13,6 +13,8 @@ import time
 
 import numpy as np
 import xr_hostile
+from test_xr_frames import frame_arrays
+
 from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
 from xrtk.devices.xrobotoolkit.decode import TrackingDecoder
 from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator
@@ -30,7 +32,7 @@ LIMITS = PlausibilityLimits()
 
 def frame_violations(f: XRFrame, limits: PlausibilityLimits = LIMITS) -> list[str]:
     """Everything wrong with a frame a control mode could be handed: out of range, not finite, not
-    unit quaternions, ints beyond int64."""
+    unit quaternions, ints beyond int64, writable arrays."""
     out = [f"{s}: {k}" for s, k in problems(f, limits)]
     poses = []
     if f.head is not None:
@@ -55,6 +57,8 @@ def frame_violations(f: XRFrame, limits: PlausibilityLimits = LIMITS) -> list[st
             out.append("quaternion not unit")
     if not all(-(2**63) <= v < 2**63 for v in (f.device_stamp_ns, f.input_mode, f.seq)):
         out.append("int beyond int64")
+    if any(a.flags.writeable for a in frame_arrays(f).values()):
+        out.append("writable array")
     return out
 
 
@@ -105,32 +109,39 @@ def good_headset(port: int, stop: threading.Event, sent: list[int]) -> HeadsetEm
     return hs
 
 
+def _pico_source() -> PicoSource:
+    settings = {
+        "bind": "127.0.0.1",
+        "port": 0,
+        "discovery": False,
+        "rtt_interval_s": 0.0,
+        "max_connections": 16,
+    }
+    return PicoSource(from_dict(ServerSettings, settings), None)
+
+
+def _read_like_the_loop(src: PicoSource, done: threading.Event) -> list[XRFrame]:
+    """Every new frame ``latest()`` returns until ``done`` is set, polled as the control loop does."""
+    seen: list[XRFrame] = []
+    last = None
+    while not done.wait(0.002):
+        f = src.latest()
+        if f is not None and f is not last:
+            seen.append(f)
+            last = f
+    return seen
+
+
 def test_hostile_clients_never_drive_and_never_cut_the_good_headset_off():
-    src = PicoSource(
-        from_dict(
-            ServerSettings,
-            {
-                "bind": "127.0.0.1",
-                "port": 0,
-                "discovery": False,
-                "rtt_interval_s": 0.0,
-                "max_connections": 16,
-            },
-        ),
-        None,
-    )
+    src = _pico_source()
     published: dict[str, list[XRFrame]] = {}  # every frame each headset published, in order
     src.server.on_frame = lambda sn, f: published.setdefault(sn, []).append(f)
     src.connect()
     stop = threading.Event()
     sent: list[int] = []
     hs = good_headset(src.port, stop, sent)
-    seen: list[XRFrame] = []
     try:
-        end = time.monotonic() + 10
-        while src.health()["selected"] != "GOOD" and time.monotonic() < end:
-            time.sleep(0.005)
-        assert src.health()["selected"] == "GOOD"
+        assert wait_until(lambda: src.health()["selected"] == "GOOD")
         good_conn = src.server._by_serial["GOOD"]
         done = threading.Event()
         result = {}
@@ -140,16 +151,11 @@ def test_hostile_clients_never_drive_and_never_cut_the_good_headset_off():
             done.set()
 
         threading.Thread(target=attack, name="flood").start()
-        last = None
-        while not done.wait(0.002):  # read like the control loop does, checking every new frame
-            f = src.latest()
-            if f is not None and f is not last:
-                seen.append(f)
-                last = f
+        seen = _read_like_the_loop(src, done)
         n_sent = len(sent)
         assert wait_until(lambda: len(sent) > n_sent + 5)  # the good headset is still streaming
         f = src.latest()
-        assert f is not None and f is not last
+        assert f is not None and (not seen or f is not seen[-1])
         seen.append(f)
         running, cut_off = src.server.running, hs.peer_closed.is_set()
         same_socket = src.server._by_serial.get("GOOD") is good_conn and not good_conn.closed
@@ -158,17 +164,14 @@ def test_hostile_clients_never_drive_and_never_cut_the_good_headset_off():
         health = src.health()
         src.close()
         hs.close()
-    kinds = result["kinds"]
-    assert sum(kinds.values()) == 1600
+    assert sum(result["kinds"].values()) == 1600
     assert running and not cut_off and same_socket  # the server thread is up, the good socket never closed
     assert health["selected"] == "GOOD" and health["accepted"] > 4
     assert any(h["serial"] == "GOOD" and h["driving"] for h in health["headsets"])
     assert "internal_error" not in health["bad_input"] and "heartbeat_timeout" not in health["bad_input"]
-    good = published["GOOD"]
-    good_ids = {id(x) for x in good}
+    good_ids = {id(x) for x in published["GOOD"]}
     assert len(seen) >= 2 and all(id(x) in good_ids for x in seen)  # latest() only ever gave GOOD's frames
-    bad = [(x.seq, frame_violations(x)) for x in good if frame_violations(x)]
-    assert bad == []
+    assert [(x.seq, frame_violations(x)) for x in published["GOOD"] if frame_violations(x)] == []
     hostile = [x for sn, fs in published.items() if sn != "GOOD" for x in fs]
     assert all(frame_violations(x) == [] for x in hostile)  # listed, never driving, and still checked
 

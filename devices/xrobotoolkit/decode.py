@@ -736,14 +736,11 @@ class TrackingDecoder:
 
 
 def sanitize_frame(frame: XRFrame, bad: BadInput, quat_tolerance: float = 0.02) -> XRFrame:
-    """The same guarantees for a frame built elsewhere (e.g. from the official SDK's getters):
-    sections with NaN/Inf, non-unit quaternions or wrong joint counts are dropped and counted."""
+    """The decoder's guarantees for a frame built elsewhere by :mod:`xrtk.xrframe` (which checked
+    the shapes; e.g. from the official SDK's getters): sections with NaN/Inf or non-unit
+    quaternions are dropped and counted (``nonfinite``, ``bad_quaternion``, ``untracked``)."""
 
-    def pose_ok(name: str, a: np.ndarray, rows: int) -> bool:
-        a = np.asarray(a, dtype=float)
-        if a.shape != (rows, 7):
-            bad.add("joint_count", f"{name}: shape {a.shape}")
-            return False
+    def poses_ok(name: str, a: np.ndarray) -> bool:
         if not np.isfinite(a).all():
             bad.add("nonfinite", name)
             return False
@@ -754,32 +751,31 @@ def sanitize_frame(frame: XRFrame, bad: BadInput, quat_tolerance: float = 0.02) 
             return False
         return True
 
-    if frame.head is not None and not pose_ok("head", frame.head.pose.to_array()[None], 1):
-        frame.head = None
+    def pose_ok(name: str, p: Pose) -> bool:
+        return poses_ok(name, p.to_array()[None])
+
+    if frame.head is not None and not pose_ok("head", frame.head.pose):
+        xrframe.without(frame, "head")
     for side in ("left", "right"):
         c = frame.controller(side)
         if c is not None and not (
-            pose_ok(side, c.pose.to_array()[None], 1)
-            and math.isfinite(float(c.grip) + float(c.trigger) + float(np.sum(c.axis)))
+            pose_ok(side, c.pose) and math.isfinite(float(c.grip) + float(c.trigger) + float(np.sum(c.axis)))
         ):
-            setattr(frame, side, None)
+            xrframe.without(frame, side)
         h = frame.hand(side)
-        if h is not None and not pose_ok(f"{side}_hand", h.poses, HAND_JOINT_COUNT):
-            setattr(frame, f"{side}_hand", None)
+        if h is not None and not poses_ok(f"{side}_hand", h.poses):
+            xrframe.without(frame, f"{side}_hand")
     b = frame.body
     if b is not None:
-        vel = np.concatenate(
-            [b.linear_velocity, b.linear_acceleration, b.angular_velocity, b.angular_acceleration], 1
-        )
-        if not pose_ok("body", b.poses, BODY_JOINT_COUNT):
-            frame.body = None
-        elif vel.shape != (BODY_JOINT_COUNT, 12) or not np.isfinite(vel).all():
+        rates = (b.linear_velocity, b.linear_acceleration, b.angular_velocity, b.angular_acceleration)
+        if not poses_ok("body", b.poses):
+            xrframe.without(frame, "body")
+        elif not all(np.isfinite(r).all() for r in rates):
             bad.add("nonfinite", "body velocities")
-            frame.body = None
-    for sn in list(frame.trackers):
-        t = frame.trackers[sn]
-        if not pose_ok(f"tracker {sn}", t.pose.to_array()[None], 1) or not (
+            xrframe.without(frame, "body")
+    for sn, t in list(frame.trackers.items()):
+        if not pose_ok(f"tracker {sn}", t.pose) or not (
             np.isfinite(t.velocity).all() and np.isfinite(t.acceleration).all()
         ):
-            del frame.trackers[sn]
+            xrframe.without(frame, f"tracker {sn}")
     return frame
