@@ -15,7 +15,10 @@ from xrtk.plugins.ik.mode import ArmIKSettings, ArmSettings, LinkTaskSettings
 
 
 def nested_settings(tp) -> list[type]:
-    """The settings dataclasses inside a field's type (``X``, ``X | None``, ``list[X]``, ``dict[str, X]``)."""
+    """The settings dataclasses inside a field's type (``X``, ``X | None``, ``list[X]``, ``dict[str, X]``);
+    a parsed type (``Button``, one value with a ``parse``) is not settings."""
+    if callable(getattr(tp, "parse", None)):
+        return []
     if dataclasses.is_dataclass(tp):
         return [tp]
     return [c for arg in typing.get_args(tp) for c in nested_settings(arg)]
