@@ -17,16 +17,18 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import socket
 import threading
 from collections import defaultdict
 
 import numpy as np
-from xr_hostile import identification
+from xr_hostile import _mutate_value, identification
 
 from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
-from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator
-from xrtk.devices.xrobotoolkit.encode import tracking_payload
+from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, headset_frame
+from xrtk.devices.xrobotoolkit.encode import envelope, tracking_object, tracking_payload
+from xrtk.devices.xrobotoolkit.framing import CMD_CUSTOM_TO_PC, CMD_STATE_JSON
 from xrtk.interfaces import XRSource
 from xrtk.types import Pose, RobotCommand, XRFrame
 
@@ -57,19 +59,32 @@ class LockstepHeadset(XRSource):
 
     live = True
 
-    def __init__(self, source, clock: VirtualClock):
-        self.source, self.clock = source, clock
+    def __init__(self, source, clock: VirtualClock, good: str = "GOOD"):
+        self.source, self.clock, self.good = source, clock, good
         self.published: dict[str, list[XRFrame]] = defaultdict(list)
         self.returned: list[int] = []  # id() of each frame the source's latest() gave the loop
         self._stamp: dict[int, int] = {}
+        self.markers = 0  # SYNC frames of the good headset handled (see :func:`glitch_with_sync`)
         self._cond = threading.Condition()
         source.server.on_frame = self._on_frame
+        source.server.on_raw = self._on_raw
 
     def _on_frame(self, serial: str, frame: XRFrame) -> None:  # the server thread
         with self._cond:
             self.published[serial].append(frame)
             self._stamp[id(frame)] = self.clock()
             self._cond.notify_all()
+
+    def _on_raw(self, serial: str, fr, _recv_ns: int) -> None:  # the server thread, every frame in order
+        if serial == self.good and fr.cmd == CMD_CUSTOM_TO_PC and fr.payload == SYNC:
+            with self._cond:
+                self.markers += 1
+                self._cond.notify_all()
+
+    def wait_markers(self, count: int, timeout: float = WAIT_S) -> bool:
+        """Wait until the good headset's ``count``-th SYNC frame was handled (so was all it sent before)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.markers >= count, timeout)
 
     def wait_published(self, serial: str, count: int, timeout: float = WAIT_S) -> bool:
         """Wait until ``serial`` has published ``count`` frames (a condition, not a delay)."""
@@ -103,7 +118,7 @@ class CommandGuard:
 
     A command must be finite, within [lower, upper] and move each joint at most
     ``velocity_limit / rate_hz`` from the previous command (from the measured state for the first),
-    each with ``tol`` of slack for rounding.
+    each with ``tol`` of slack for rounding. ``sent`` keeps every command's targets.
     """
 
     def __init__(self, robot, rate_hz: float, tol: float = 1e-7):
@@ -114,6 +129,7 @@ class CommandGuard:
         self.previous: np.ndarray | None = None
         self.checked = 0
         self.violations: list[str] = []
+        self.sent: list[np.ndarray] = []  # every command's targets, in order
         self._write = robot.write
         robot.write = self
 
@@ -138,6 +154,7 @@ class CommandGuard:
         if bad and len(self.violations) < 20:
             self.violations.append(f"command {self.checked}: " + "; ".join(bad))
         self.checked += 1
+        self.sent.append(q.copy())
         self._write(command)
 
 
@@ -298,6 +315,40 @@ def connection_churn(
             s.close()
         pacer.wait(4 * (r + 1))
     return opened
+
+
+SYNC = b"xrtk-test-sync"
+BUTTON_KEYS = ("axisClick", "primaryButton", "secondaryButton", "menuButton")
+
+
+def presses_a_button(obj: dict) -> bool:
+    """Whether a tracking object has any controller button set (the good operator never presses one)."""
+    ctrl = obj.get("Controller")
+    if not isinstance(ctrl, dict):
+        return False
+    return any(
+        isinstance(c, dict) and any(c.get(b) not in (None, False, 0) for b in BUTTON_KEYS)
+        for c in ctrl.values()
+    )
+
+
+def glitch_with_sync(frame: XRFrame, rng: np.random.Generator) -> tuple[str, bytes]:
+    """The good headset's own ``frame`` with one value broken (:func:`xr_hostile._mutate_value`:
+    an absurd number, a non-ASCII digit, a wrong type, a missing or extra field, a huge string; half
+    of them inside the controllers), framed, then a SYNC frame (0x72) whose arrival says the glitch was handled.
+
+    A mutation that would press a button is drawn again: a corrupt frame saying "e-stop" or
+    "discard" cannot be told from the operator pressing it, and it would do just that.
+    """
+    for _ in range(50):
+        obj = tracking_object(frame, exact=False)
+        controllers = rng.random() < 0.5  # half of them in the controllers, which the arms follow
+        kind = _mutate_value(obj["Controller"] if controllers else obj, rng)
+        if not presses_a_button(obj):
+            break
+    text = json.dumps(obj, separators=(",", ":"), allow_nan=True)
+    payload = envelope("Tracking", text).encode()
+    return kind, headset_frame(CMD_STATE_JSON, payload) + headset_frame(CMD_CUSTOM_TO_PC, SYNC)
 
 
 FRAMING = {"bad head", "unknown command", "wrong length", "bad tail", "truncated frame"}

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import Counter
+from collections import Counter, defaultdict
 
 import numpy as np
 import pytest
@@ -35,11 +35,14 @@ from pipeline_attack import (
     button_masher,
     connection_churn,
     family,
+    glitch_with_sync,
     junk_flood,
     masher,
 )
 from scene_run import have_plugin
 from test_xr_hostile_fuzz import frame_violations
+
+from xrtk.devices.xrobotoolkit.encode import tracking_payload
 
 pytestmark = pytest.mark.skipif(
     not have_plugin("control-mode", "arm-ik"), reason="control mode arm-ik not installed"
@@ -53,6 +56,7 @@ HOSTILE_ITEMS, HOSTILE_CLIENTS = 2400, 4  # xr_hostile items, 2 per client per t
 MASHER_FRAMES, MASHER_PER_TICK = 1800, 6
 JUNK_CHUNKS, CHURN_ROUNDS, CHURN_WIDTH = 150, 60, 8  # 8 at once: within the listen backlog (16)
 MAX_CONNECTIONS = 10  # 7 steady sockets (GOOD, the masher, the junk, 4 hostile) + the churn's 8: over
+GLITCH_EVERY = 5  # during the attack GOOD itself sends a broken frame instead of every 5th one
 UNIX0 = 1_760_000_000 * 10**9  # GOOD's headset clock at tick 0 (Unix ns)
 
 
@@ -100,6 +104,11 @@ class AttackRun:
         self.threads: list[threading.Thread] = []
         self.finished: dict[str, int] = {}
         self.hs = None  # the good headset (connected in start())
+        self.attack_start = 0  # the first tick of the attack (0: not begun)
+        self.glitch_rng = np.random.default_rng([SEED, 7])
+        self.glitches: dict[str, list[int]] = defaultdict(lambda: [0, 0])  # kind -> [dropped, published]
+        self.exact: list[bool] = []  # per tick: the loop's frame was GOOD's frame of that tick
+        self.episode_starts: list[int] = []  # the tick each recorded episode began at
 
     # -- one lockstep tick ---------------------------------------------------------------------
     def good_frame(self, k: int):
@@ -107,27 +116,49 @@ class AttackRun:
         f.predict_time_us, f.device_stamp_ns = k * 1e6 / self.rate, UNIX0 + k * self.clock.period_ns
         return f
 
-    def tick(self, k: int) -> None:
-        from xrtk.devices.xrobotoolkit.encode import tracking_payload
+    def glitch_tick(self, k: int) -> bool:
+        """Whether GOOD sends a broken frame instead of frame ``k`` (every GLITCH_EVERY-th attack tick)."""
+        a = k - self.attack_start
+        return self.attack_start > 0 and 0 <= a < ATTACK and a % GLITCH_EVERY == GLITCH_EVERY // 2
 
-        self.hs.send_tracking(tracking_payload(self.good_frame(k), exact=False))
+    def send_good(self, k: int) -> None:
+        """GOOD's frame ``k`` (or, on a glitch tick, that frame broken), handled by the server when this returns."""
+        published = len(self.xr.published["GOOD"])
+        if self.glitch_tick(k):
+            kind, data = glitch_with_sync(self.good_frame(k), self.glitch_rng)
+            markers = self.xr.markers
+            self.hs.send(data)
+            ok = self.xr.wait_markers(markers + 1)
+            self.glitches[kind][len(self.xr.published["GOOD"]) > published] += 1
+        else:
+            self.hs.send_tracking(tracking_payload(self.good_frame(k), exact=False))
+            ok = self.xr.wait_published("GOOD", published + 1)
+        if not ok:
+            raise AssertionError(f"tick {k}: the server did not handle GOOD's frame within the timeout")
         if k % 45 == 0:
             self.hs.heartbeat()
-        if not self.xr.wait_published("GOOD", k + 1):
-            raise AssertionError(f"tick {k}: GOOD's frame was not published within the timeout")
+
+    def tick(self, k: int) -> None:
+        self.send_good(k)
         rec, half = self.pipe.recorder, self.pipe.recorder.s.queue_frames // 2
         wait_for(
             lambda: not rec.recording or (rec.pending_frames < half and rec.writer_backlog < half),
             "the recorder to catch up",
         )
         before = {s: (a.n_err, a.sum_p) for s, a in self.arms.items()}
+        begun = rec.episodes_begun
         self.loop.tick()
+        if rec.episodes_begun > begun:
+            self.episode_starts.append(k)
         self.observe(k, before)
         self.clock.advance()
 
     def observe(self, k: int, before: dict) -> None:
         f, server = self.loop.frame, self.source.server
-        if f is None or abs(f.predict_time_us - k * 1e6 / self.rate) > 1.0:
+        glitch = self.glitch_tick(k)  # the loop has GOOD's broken frame k, or else its frame k - 1
+        exact = f is not None and abs(f.predict_time_us - k * 1e6 / self.rate) <= 1.0 and not glitch
+        self.exact.append(exact)
+        if not exact and not glitch:
             self.problems.append(f"tick {k}: the loop's frame is not GOOD's frame {k}")
         if server.selected_serial() != "GOOD" or server._by_serial.get("GOOD") is not self.good_conn:
             self.problems.append(f"tick {k}: GOOD no longer drives on its own socket")
@@ -188,6 +219,7 @@ class AttackRun:
             self.threads = self.attackers()
             for t in self.threads:
                 t.start()
+            self.attack_start = WARMUP
             first = self.attack_phase(WARMUP)
             t2 = time.perf_counter()
             for k in range(first, first + RECOVERY):
@@ -246,36 +278,51 @@ def attacked(tmp_path_factory):
 
 
 def print_report(run: AttackRun) -> None:
+    """What was tried and what came of it (shown with ``pytest -s``; docs/xr-protocol.md quotes it)."""
     fams = Counter()
     for kind, n in run.results["hostile"].items():
         fams[family(kind)] += n
-    print("\nhostile pipeline fuzz: inputs tried per family")
-    for fam, n in sorted(fams.items(), key=lambda kv: -kv[1]):
-        print(f"  {n:6d}  {fam}")
-    print(f"  {run.results['masher']:6d}  well-formed frames of a second headset, buttons mashed")
-    print(f"  {run.results['junk']:6d}  64 KiB chunks of random bytes")
-    print(f"  {run.results['churn']:6d}  sockets opened {CHURN_WIDTH} at once and closed")
-    h = run.health
-    print(f"  attackers finished at attack tick {run.finished}")
-    print(
-        f"  ticks {run.phase_ticks}, commands checked {run.guard.checked}, seconds "
-        + ", ".join(f"{k} {v:.1f}" for k, v in run.seconds.items())
-    )
-    print(f"  server: accepted {h['accepted']}, refused {h['refused']}, disconnects {h['disconnects']}")
-    print(f"  bad_input {h['bad_input']}")
-    print(f"  implausible {h['implausible']}")
-    print(
-        f"  published frames per serial: { {sn: len(v) for sn, v in run.xr.published.items() if sn == 'GOOD'} }, "
-        f"others {sum(len(v) for sn, v in run.xr.published.items() if sn != 'GOOD')}"
-    )
-    arms = run.summary["control_modes"]["arms"]
-    print(f"  arms {arms}")
-    print(f"  safety {run.summary['safety']}")
-    print(
-        f"  validate: ok {run.validation.ok}, checked {run.validation.checked}, "
-        f"warnings {run.validation.warnings}"
-    )
-    print(f"  recorder { {k: v for k, v in run.summary['recorder'].items() if not isinstance(v, dict)} }")
+    r, h, s, pub = run.results, run.health, run.summary, run.xr.published
+    others = sum(len(v) for sn, v in pub.items() if sn not in ("GOOD", "HOSTILE-VALID"))
+    glitches = {k: tuple(v) for k, v in sorted(run.glitches.items())}
+    lines = ["", "hostile pipeline fuzz: inputs tried per family"]
+    lines += [f"  {n:6d}  {fam}" for fam, n in sorted(fams.items(), key=lambda kv: -kv[1])]
+    lines += [
+        f"  {r['masher']:6d}  well-formed frames of a second headset mashing buttons, {MASHER_PER_TICK} a tick",
+        f"  {r['junk']:6d}  64 KiB chunks of random bytes written (of {JUNK_CHUNKS})",
+        f"  {r['churn']:6d}  sockets opened {CHURN_WIDTH} at once (cap {MAX_CONNECTIONS}) and closed",
+        f"  {sum(map(sum, glitches.values())):6d}  broken frames from GOOD itself (kind: dropped, published) {glitches}",
+        f"ticks {run.phase_ticks}; attackers done at attack tick {run.finished}; seconds "
+        + ", ".join(f"{k} {v:.1f}" for k, v in run.seconds.items()),
+        f"server: accepted {h['accepted']}, refused {h['refused']}, disconnects {h['disconnects']}",
+        f"bad_input {h['bad_input']}",
+        f"implausible {h['implausible']}",
+        f"frames published: GOOD {len(pub['GOOD'])}, HOSTILE-VALID {len(pub['HOSTILE-VALID'])}, other {others}",
+        f"commands checked {run.guard.checked}, violations {len(run.guard.violations)}",
+        f"arms {s['control_modes']['arms']}",
+        "tracking error mm (mean, max; ticks not engaged) " + tracking_by_phase(run),
+        f"safety {s['safety']}",
+        f"recorder { {k: v for k, v in s['recorder'].items() if not isinstance(v, dict)} }",
+        f"validate: ok {run.validation.ok}, checked {run.validation.checked}, warnings {run.validation.warnings}",
+    ]
+    print("\n".join(lines))
+
+
+def tracking_by_phase(run: AttackRun) -> str:
+    a, b = run.phase_ticks["warmup"], run.phase_ticks["warmup"] + run.phase_ticks["attack"]
+    out = []
+    for side, err in run.err_mm.items():
+        e = np.array(err)
+        parts = [
+            (name, e[i:j]) for name, i, j in (("warm-up", 0, a), ("attack", a, b), ("recovery", b, len(e)))
+        ]
+        out.append(
+            f"{side}: "
+            + ", ".join(
+                f"{n} {np.nanmean(x):.2f}, {np.nanmax(x):.2f}; {int(np.isnan(x).sum())}" for n, x in parts
+            )
+        )
+    return "; ".join(out)
 
 
 def test_the_attack_was_delivered(attacked):
@@ -285,13 +332,13 @@ def test_the_attack_was_delivered(attacked):
     assert r["masher"] == MASHER_FRAMES and r["junk"] > 0 and r["churn"] >= CHURN_ROUNDS * CHURN_WIDTH // 2
     h = attacked.health
     seen = set(h["bad_input"]) | set(h["implausible"])
-    assert {"json", "nesting", "bad_number", "junk_bytes", "oversize", "connection_cap", "number"} <= seen, (
-        seen
-    )
+    want = {"json", "nesting", "bad_number", "junk_bytes", "oversize", "connection_cap", "number"}
+    assert want <= seen, seen
     assert h["bad_input"]["junk_bytes"] >= 65536
-    assert (
-        len(attacked.xr.published["HOSTILE-VALID"]) >= 10
-    )  # its frames were decoded (latest-value: not all)
+    assert len(attacked.xr.published["HOSTILE-VALID"]) >= 10  # decoded (latest-value: not all of them)
+    glitched = attacked.glitches.values()
+    assert sum(map(sum, glitched)) == ATTACK // GLITCH_EVERY
+    assert sum(d for d, _p in glitched) > 0 and sum(p for _d, p in glitched) > 0  # some dropped, some kept
 
 
 def test_the_server_stays_up_and_the_good_headset_drives_throughout(attacked):
@@ -304,6 +351,7 @@ def test_the_server_stays_up_and_the_good_headset_drives_throughout(attacked):
     assert attacked.xr.returned and all(i in good for i in attacked.xr.returned)
     others = [f for sn, fs in attacked.xr.published.items() if sn != "GOOD" for f in fs]
     assert [v for f in others if (v := frame_violations(f))] == []  # listed, never driving, and still checked
+    assert [v for f in attacked.xr.published["GOOD"] if (v := frame_violations(f))] == []  # glitches too
 
 
 def test_every_command_is_finite_and_within_joint_and_velocity_limits(attacked):
@@ -323,9 +371,9 @@ def test_the_arms_follow_the_good_headset_after_the_attack(attacked):
     n = len(run.ee["left"])
     i0, i1 = n - RECOVERY + 45, n - 1  # the recovery stretch, half a second in
     for side in ("left", "right"):
-        assert arms[side]["engagements"] == 1 and arms[side]["ik_failures"] == 0, arms[side]
+        assert arms[side]["ik_failures"] == 0, arms[side]
         err = np.array(run.err_mm[side])
-        assert np.isfinite(err[WARMUP:]).all()  # engaged and sampled on every tick from the warm-up on
+        assert np.isfinite(err[n - RECOVERY :]).all()  # engaged and sampled on every tick after the attack
         assert np.mean(err[i0:]) < 10.0 and np.max(err[i0:]) < 25.0, (
             side,
             np.mean(err[i0:]),
@@ -339,7 +387,14 @@ def test_the_arms_follow_the_good_headset_after_the_attack(attacked):
         assert np.linalg.norm(got - want) < 0.01, (side, got, want)
 
 
-def test_the_recording_made_meanwhile_validates(attacked):
+def row_ticks(start: int, length: int, period_ns: int, fps: int) -> np.ndarray:
+    """The tick that wrote each row of an episode begun at tick ``start`` (the recorder fills grid
+    point j from the first tick at least j / fps after the episode's first tick)."""
+    j = np.arange(length, dtype=np.int64)
+    return start + -(-(j * 10**9) // (period_ns * fps))
+
+
+def test_the_recording_made_meanwhile_validates_and_holds_only_the_good_headset(attacked):
     from xrtk.plugins.lerobot import check
 
     run = attacked
@@ -347,20 +402,25 @@ def test_the_recording_made_meanwhile_validates(attacked):
     assert rep.ok, rep.errors
     rec = run.summary["recorder"]
     assert rec["episodes_interrupted"] == 0 and rec["episodes_discarded"] == 0, rec
+    assert rec["dropped_frames"] == rec["tracking_lost_frames"] == rec["invalid_xr_frames"] == 0, rec
     ds = check.Dataset(run.root)
-    assert len(ds.episodes) == rec["episodes_saved"] == run.pipe.recorder.episodes_begun >= 4
-    expected = (run.loop.ticks - 1) * 50 // 90 + 1  # every grid point from the first tick to the last
-    assert abs(ds.total_frames - expected) <= 1, (ds.total_frames, expected)
-    desc = run.pipe.robot.description
-    for ep in ds.episodes:
+    assert len(ds.episodes) == rec["episodes_saved"] == len(run.episode_starts) >= 4
+    assert run.episode_starts[0] == 0
+    commands = np.array(run.guard.sent)
+    exact = np.array(run.exact)
+    for ep, start in zip(ds.episodes, run.episode_starts, strict=True):
         d = ds.read_episode(ep)
-        a = d["action"].astype(float)
-        assert np.isfinite(a).all() and (a >= desc.lower - 1e-5).all() and (a <= desc.upper + 1e-5).all()
-        # the controllers recorded are GOOD's (the masher's sit 0.3 m to the side): headset frame x
-        t = d["timestamp"].astype(float) + ep.index * 2.0
+        ticks = row_ticks(start, ep.length, run.clock.period_ns, ds.fps)
+        assert ticks[-1] < len(commands)
+        # each row's action is the command the robot got at that tick (float32)
+        assert np.array_equal(d["action"], commands[ticks].astype(np.float32)), ep.index
+        # and its controllers are GOOD's at that tick (the masher's sit 0.3 m to the side)
         for side in ("left", "right"):
-            want = np.array([run.op.controller_pose(ti, side)[0, 3] for ti in t])
-            assert np.max(np.abs(d[f"xr.{side}.pose"][:, 0] - want)) < 0.05, (ep.index, side)
+            want = np.array(
+                [run.good_frame(int(k)).controller(side).pose.to_array() for k in ticks[exact[ticks]]]
+            )
+            got = d[f"xr.{side}.pose"][exact[ticks]]
+            assert np.allclose(got, want, atol=1e-5), (ep.index, side)
 
 
 def test_the_command_guard_catches_what_it_checks():
@@ -391,3 +451,9 @@ def test_the_command_guard_catches_what_it_checks():
     v = guard.violations
     assert len(v) == 3 and "a moves +0.2" in v[0] and "not finite at ['b']" in v[1], v
     assert "b = 1.200000 outside its limits" in v[2] and "b moves +1.3" in v[2], v
+
+
+def test_the_row_to_tick_map_matches_the_recorder():
+    # 90 Hz ticks (11111111 ns), 50 fps rows: row j comes from the first tick at least j / 50 s in;
+    # tick 19 is 0.099999999 s in, so row 5 comes from tick 20
+    assert row_ticks(10, 6, round(1e9 / 90), 50).tolist() == [10, 12, 14, 16, 18, 20]
