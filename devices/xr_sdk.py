@@ -219,12 +219,14 @@ class XRSdkSource(XRSource):
         sns = [str(sn) for sn in sdk.get_motion_tracker_serial_numbers()]
         out = []
         for i in range(min(n, len(poses), len(vel), len(acc), len(sns))):
-            t = self._section(
-                f"tracker {sns[i]}", xrframe.tracker, sns[i], _pose(poses[i], sns[i]), vel[i], acc[i]
-            )
+            t = self._section(f"tracker {sns[i]}", self._tracker, sns[i], poses[i], vel[i], acc[i])
             if t is not None:
                 out.append(t)
         return out
+
+    @staticmethod
+    def _tracker(serial: str, pose: Any, velocity: Any, acceleration: Any) -> TrackerState:
+        return xrframe.tracker(serial, _pose(pose, f"tracker {serial}"), velocity, acceleration)
 
     def health(self) -> dict[str, Any]:
         return {

@@ -165,3 +165,18 @@ def test_sdk_frames_pass_the_plausibility_limits(monkeypatch):
     assert f.seq == 2 and f.head is None and f.right is not None
     assert src.health()["implausible"] == {"grip": 2, "speed": 1}
     src.close()
+
+
+def test_a_section_of_the_wrong_shape_is_dropped_alone(monkeypatch):
+    m = fake_sdk(
+        get_motion_tracker_pose=lambda: [POSE[:6]],  # 6 numbers: not a pose
+        get_right_hand_tracking_state=lambda: [list(POSE)] * 25,
+        get_left_axis=lambda: [0.1, -0.2, 0.3],
+    )
+    monkeypatch.setitem(sys.modules, "xrobotoolkit_sdk", m)
+    src = XRSdkSource(XRSdkSettings(), None)
+    src.connect()
+    f = src.latest()
+    assert f.trackers == {} and f.right_hand is None and f.left is None
+    assert f.head is not None and f.right is not None and f.left_hand is not None and f.body is not None
+    assert src.health()["bad_input"] == {"joint_count": 3} and src.health()["errors"] == 0

@@ -21,9 +21,11 @@ section dropped), 26 hand joints (and ``count`` agreeing), 24 body joints, motio
 its joints (``joint_count``). A hand joint whose flags say its orientation is not valid may carry
 a zero quaternion: it gets the identity and keeps its flags (marked invalid, not dropped). A hand
 whose text is identical to the previous message is stale (``fresh=False``, ``updated_ns`` kept); its
-numbers are not parsed again (a copy of the previous arrays is used; only accepted hands are kept).
-Integers must fit int64. Finally every frame passes the plausibility limits
-(:mod:`xrtk.plausibility`: ranges, speed, timestamps), counted in ``implausible``.
+numbers are not parsed again (the previous hand's read-only poses are shared; only accepted hands are kept).
+Integers must fit int64. Frames are built by :mod:`xrtk.xrframe` from views of the number
+buffers, which are made read-only first: a published frame cannot be changed in place. Finally
+every frame passes the plausibility limits (:mod:`xrtk.plausibility`: ranges, speed, timestamps),
+counted in ``implausible``.
 """
 
 from __future__ import annotations
