@@ -6,6 +6,7 @@ import re
 from pathlib import Path
 
 import pytest
+
 from xrtk.devices.xrobotoolkit.discovery import discovery_frame
 from xrtk.devices.xrobotoolkit.framing import (
     CMD_CONNECT,
@@ -33,7 +34,9 @@ SPEC_FILE = Path(__file__).resolve().parents[1].parent / "shared" / "spec" / "xr
 
 def spec_discovery_example() -> tuple[str, bytes]:
     """Spec 2.2's example announcement (address text and frame bytes), read from ../shared."""
-    m = re.search(r"Example \(IP ([0-9.]+), 28 bytes\).*?```\n([0-9A-F ]+)\n```", SPEC_FILE.read_text(), re.S)
+    m = re.search(
+        r"Example \(IP ([0-9.]+), 28 bytes\).*?```\n([0-9A-F ]+)\n```", SPEC_FILE.read_text(), re.DOTALL
+    )
     assert m, "the spec's discovery example was not found"
     return m.group(1), bytes.fromhex(m.group(2))
 
@@ -45,7 +48,6 @@ def test_encoder_reproduces_the_spec_bytes():
         == SPEC_VERSION
     )
     assert encode_frame(CMD_HEARTBEAT, "TestDevice", head=HEAD_FROM_HEADSET, timestamp=TS) == SPEC_HEARTBEAT
-
 
 
 @pytest.mark.shared("spec/xrobotoolkit-protocol.md")

@@ -19,6 +19,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 
 import numpy as np
+
 from xrtk.devices.xrobotoolkit.emulator import full_frame, headset_frame
 from xrtk.devices.xrobotoolkit.encode import envelope, tracking_object
 from xrtk.devices.xrobotoolkit.framing import (
