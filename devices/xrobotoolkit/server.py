@@ -230,7 +230,8 @@ class Rates:
 
 
 class Connection:
-    """One headset socket and what is known about it. ``now`` is the server clock at accept."""
+    """One headset socket and what is known about it. ``now`` is the server clock at accept;
+    ``unsupported`` the sections its device profile cannot send (reported as such by ``rates``)."""
 
     def __init__(
         self,
