@@ -90,15 +90,18 @@ class Feed:
     """Calls ``rec.add`` like a control loop would, on a simulated clock (no wall-clock time involved).
 
     Each tick's XR frame is the synthetic operator's, passed through ``frame_for(i, frame)``; its
-    images are ``images_for(i)`` (a dict camera -> VideoFrame). ``stamp`` is the next tick's time.
+    images are ``images_for(i)`` (a dict camera -> VideoFrame); its button events come from an
+    operator gate, as in the loop. ``stamp`` is the next tick's time.
     A feed runs far faster than real time, so it waits while the recorder's queue or ring is half
     full: no frame is dropped however slow the machine (dropping is what a real loop does instead).
     """
 
     def __init__(self, rec: Any, rate_hz: float = 90.0, start_ns: int = 10**12, joints: int = 14):
         from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+        from xrtk.operator import GateSettings, OperatorGate
 
         self.rec, self.period = rec, int(1e9 / rate_hz)
+        self.gate = OperatorGate(GateSettings(), clock=lambda: self.stamp)
         self.stamp = start_ns
         self.op = SyntheticOperator(SyntheticSettings())
         self.names = tuple(f"joint_{i}" for i in range(joints))
@@ -124,6 +127,7 @@ class Feed:
                 frame = frame_for(i, frame)
             q = np.full(n, self.tick * 0.001)
             images = images_for(i) if images_for is not None else {}
+            ti = self.gate.step(frame)
             self._keep_up()
             self.rec.add(
                 RecordSample(
@@ -132,6 +136,8 @@ class Feed:
                     RobotCommand(self.names, q + 0.5),
                     frame,
                     images,
+                    ti.pressed,
+                    ti.released,
                 )
             )
             self.stamp += period

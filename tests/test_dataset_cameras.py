@@ -164,7 +164,7 @@ def test_the_writer_never_encodes_a_frame_no_camera_produced(tmp_path):
     w.frame(1, 2, rowf, rowi, [None])  # frame 0 never arrived, frames 1-2 without their picture
     for k in range(3, 8):
         w.frame(k, 1, rowf, rowi, [pics[k]])
-    assert w.end({"frames": 8})["saved"]
+    assert w.end({"frames": 8}).length == 8
     frames = _decoded(check.Dataset(tmp_path).episodes[0].videos["observation.images.cam"][0])
     assert len(frames) == 8
     for j in range(8):  # each decoded frame is nearest to the picture it must show
@@ -173,7 +173,7 @@ def test_the_writer_never_encodes_a_frame_no_camera_produced(tmp_path):
     w.start("t")
     w.frame(0, 6, rowf, rowi, [None])  # no picture at all in this episode
     r = w.end({"frames": 6})
-    assert not r["saved"] and r["reason"] == "no picture of observation.images.cam reached the writer"
+    assert r.reason == "no picture of observation.images.cam reached the writer"
 
 
 @pytest.fixture(scope="module")

@@ -107,7 +107,7 @@ def test_writer_fills_dropped_frames_and_counts_them(tmp_path):
         rowf[0] = k
         w.frame(k, 1, rowf, np.zeros(w.layout.ni, np.int64), [img])
     r = w.end({"frames": 8})  # and the last two (6, 7) too
-    assert r["saved"] and r["length"] == 8 and r["counters"]["dropped_frames"] == 4
+    assert r.length == 8 and r.counters["dropped_frames"] == 4
     assert check.validate(tmp_path).ok
     d = check.Dataset(tmp_path).read_episode(check.Dataset(tmp_path).episodes[0])
     assert d["observation.state"][:, 0].tolist() == [0, 1, 1, 1, 4, 5, 5, 5]
@@ -161,7 +161,88 @@ def test_the_episode_buttons_are_claimed_like_every_other_button(tmp_path):
         r"safety.estop_button and recorder.start_stop_button",
     ):
         build(tmp_path / "ds", cameras=0, extra="", prefix=text)
-    rec = build(tmp_path / "ds", cameras=0, extra=", discard_button: right.trigger").recorder
+    rec = build(tmp_path / "ds", cameras=0, extra=", discard_button: null").recorder
     assert [(str(c.button), c.owner) for c in rec.claimed_buttons()] == [
         ("right.secondary", "start_stop_button")
     ]
+
+
+@pytest.mark.parametrize(
+    "value, hint",
+    [
+        ('""', "write null for no button"),  # the old spelling of "none"
+        ("right.trigger", r"\(or null for none\)"),  # analog: the IK clutch's / gripper's, not a button
+        ("right_secondary", "write right.secondary"),
+    ],
+)
+def test_an_episode_button_is_one_spelling_and_digital(tmp_path, value, hint):
+    from xrtk.errors import ConfigError
+
+    with pytest.raises(
+        ConfigError,
+        match=rf"dataset-test.yaml:7:\d+ recorder.discard_button: .* is not a button; choose one of: "
+        rf"left.primary, .*right.axis_click.*{hint}",
+    ):
+        build(tmp_path / "ds", cameras=0, extra=f", discard_button: {value}")
+
+
+def test_the_recorder_acts_on_the_gates_press_events_not_on_the_frame(tmp_path):
+    """Buttons come from RecordSample.pressed (the operator gate's edges): a held B in the frame is no press."""
+    from xrtk.buttons import Button
+    from xrtk.interfaces import RecordSample
+    from xrtk.types import RobotCommand, RobotState
+
+    rec = build(tmp_path / "ds", episode_s=0, cameras=0, auto_start=False).recorder
+    feed = Feed(rec)
+    names, q = feed.names, np.zeros(len(feed.names))
+
+    def tick(pressed=frozenset(), hold_b=False):
+        frame = feed.op.frame_at(0.1)
+        frame.recv_ns = feed.stamp
+        frame.right.secondary = hold_b
+        rec.add(
+            RecordSample(
+                feed.stamp, RobotState(names, q, q, feed.stamp), RobotCommand(names, q), frame, {}, pressed
+            )
+        )
+        feed.stamp += feed.period
+
+    rec.connect()
+    try:
+        for _ in range(60):  # B held in every frame, the gate reports no press
+            tick(hold_b=True)
+        assert not rec.recording
+        tick(frozenset({Button("right", "secondary")}))  # the gate's press, the frame shows B up
+        assert rec.recording
+        tick(frozenset({Button("right", "axis_click")}))  # within 0.3 s of the last press: ignored
+        assert rec.recording
+        for _ in range(30):
+            tick()
+        tick(frozenset({Button("right", "axis_click")}))
+        assert not rec.recording
+    finally:
+        rec.close()
+    assert rec.totals["episodes_discarded"] == 1 and rec.totals["episodes_saved"] == 0
+
+
+def test_the_episode_clock_puts_ticks_on_the_grid():
+    """The clock alone (no writer): 90 Hz ticks onto a 50 fps grid, cameras awaited, episode_s and auto_start."""
+    from xrtk.interfaces import RecordSample, VideoFrame
+    from xrtk.plugins.lerobot.clock import Begin, EndEpisode, EpisodeClock, GridFrames
+    from xrtk.plugins.lerobot.packer import PolledQueue
+
+    out = PolledQueue(int(1e9 / 90))
+    clock = EpisodeClock(50, ("cam",), out, task="t", episode_s=1.0, auto_start=True)
+    img = {"cam": VideoFrame(np.zeros((2, 2, 3), np.uint8), 0, 0)}
+    clock.start()
+    for i in range(150):  # the camera delivers from tick 10 on
+        clock.tick(RecordSample(i * 10**9 // 90, None, None, None, img if i >= 10 else {}))
+    items = [out.get(0) for _ in range(out.qsize())]
+    begins = [x for x in items if isinstance(x, Begin)]
+    ends = [x for x in items if isinstance(x, EndEpisode)]
+    frames = [x for x in items if isinstance(x, GridFrames)]
+    assert [(b.gen, b.sample.stamp_ns) for b in begins] == [(1, 10 * 10**9 // 90), (2, 100 * 10**9 // 90)]
+    assert [(e.gen, e.frames) for e in ends] == [(1, 50)]
+    ep1 = [f for f in frames if f.gen == 1]
+    assert [f.k for f in ep1] == list(range(50)) and all(f.n == 1 for f in ep1)  # 90 Hz: no repeats
+    assert clock.recording and clock.episode_frames == 28  # episode 2: ticks 100..149, 49/90 s of 50 fps

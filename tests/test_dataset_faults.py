@@ -60,13 +60,24 @@ def _valid(root: Path) -> None:
     assert rep.ok and not rep.warnings, (rep.errors, rep.warnings)
 
 
+def _is_frame(args: tuple) -> bool:
+    """Whether a call is about one frame: a queue item, a writer message or the sample of one."""
+    from xrtk.interfaces import RecordSample
+    from xrtk.plugins.lerobot import messages
+    from xrtk.plugins.lerobot.clock import GridFrames
+
+    return not args or isinstance(
+        args[0], (GridFrames, messages.Frame, messages.FrameWithoutImages, RecordSample)
+    )
+
+
 def _fail_at(calls: int, gen: int, rec, exc: BaseException):
-    """A wrapper raising ``exc`` at call number ``calls`` (0-based) made while the packer feeds episode ``gen``."""
+    """A wrapper raising ``exc`` at frame call number ``calls`` (0-based) made while the packer feeds episode ``gen``."""
     seen = {"n": 0}
 
     def wrap(fn):
         def f(*a, **kw):
-            if rec._pk.gen == gen and (not a or not isinstance(a[0], tuple) or a[0][0] == "frame"):
+            if rec.packer.episode.gen == gen and _is_frame(a):
                 seen["n"] += 1
                 if seen["n"] == calls + 1:
                     raise exc
@@ -187,7 +198,8 @@ def _assert_only_episode_1_interrupted(rec, length_1: int = 20) -> None:
 def test_an_exception_in_the_packer_ends_only_its_episode(rec, monkeypatch, caplog):
     feed = Feed(rec)
     _episode(rec, feed)
-    monkeypatch.setattr(rec, "_values", _fail_at(20, 2, rec, RuntimeError("injected"))(rec._values))
+    packer = rec.packer
+    monkeypatch.setattr(packer, "values", _fail_at(20, 2, rec, RuntimeError("injected"))(packer.values))
     rec.start_episode()
     feed.run(1.0, None, IMAGES)
     wait_for(lambda: not rec.recording, "the failure to end the episode")
@@ -200,7 +212,7 @@ def test_an_exception_in_the_packer_ends_only_its_episode(rec, monkeypatch, capl
 def test_an_exception_in_the_writer_client_ends_only_its_episode(rec, monkeypatch):
     feed = Feed(rec)
     _episode(rec, feed)
-    client = rec._client
+    client = rec.packer.client
     monkeypatch.setattr(client, "send", _fail_at(20, 2, rec, TypeError("cannot pickle"))(client.send))
     rec.start_episode()
     feed.run(1.0, None, IMAGES)
@@ -210,34 +222,39 @@ def test_an_exception_in_the_writer_client_ends_only_its_episode(rec, monkeypatc
     _assert_only_episode_1_interrupted(rec)
 
 
-def test_an_exception_in_add_ends_only_its_episode(rec):
-    from xrtk.interfaces import RecordSample
+def test_an_exception_in_add_ends_only_its_episode(rec, monkeypatch, caplog):
+    from xrtk.plugins.lerobot.clock import GridFrames
 
     feed = Feed(rec)
     _episode(rec, feed)
+    put = rec.inbox.put
+
+    def failing_put(item):  # add() hands grid frame 20 of episode 1 (gen 2) to the packer: it fails
+        if isinstance(item, GridFrames) and item.gen == 2 and item.k == 20:
+            raise RuntimeError("injected")
+        put(item)
+
+    monkeypatch.setattr(rec.inbox, "put", failing_put)
     rec.start_episode()
-    feed.run(0.4, None, IMAGES)  # 36 ticks: grid frames 0..19
-    good = feed.op.frame_at(0.5)
-    good.right = "not a controller"  # odd content add() must survive too
-    feed.stamp += feed.period  # the next grid point is due at this tick
-    rec.add(RecordSample(feed.stamp, None, None, good, IMAGES(0)))  # no state, no command
+    feed.run(1.0, None, IMAGES)
     assert not rec.recording
-    feed.stamp += feed.period
     _episode(rec, feed)
     _close_within(rec)
     _assert_only_episode_1_interrupted(
         rec, length_1=21
     )  # the failing tick's grid point repeats the last frame
+    assert len([r for r in caplog.records if "add() failed: RuntimeError: injected" in r.getMessage()]) == 1
 
 
 def test_a_dead_packer_thread_does_not_hang_close(rec, monkeypatch):
     feed = Feed(rec)
     _episode(rec, feed)
     wait_for(lambda: rec.totals["episodes_saved"] == 1, "episode 0 saved")
-    monkeypatch.setattr(rec, "_handle", _fail_at(20, 2, rec, SystemExit("packer gone"))(rec._handle))
+    packer = rec.packer
+    monkeypatch.setattr(packer, "handle", _fail_at(20, 2, rec, SystemExit("packer gone"))(packer.handle))
     rec.start_episode()
     feed.run(1.0, None, IMAGES)
-    wait_for(lambda: not rec._packer.is_alive(), "the packer to die")
+    wait_for(lambda: not rec.packer.thread.is_alive(), "the packer to die")
     assert "packer thread stopped" in rec.health()["error"]
     _close_within(rec)  # the writer gets EOF and commits what it received
     rows = _rows(rec)
@@ -254,7 +271,7 @@ def test_a_killed_writer_process_loses_only_its_episode(rec, caplog):
     wait_for(
         lambda: rec.writer_episode == 1 and rec.pending_frames == 0, "the writer to hold episode 1's frames"
     )
-    os.kill(rec._client.proc.pid, signal.SIGKILL)
+    os.kill(rec.packer.client.proc.pid, signal.SIGKILL)
     wait_for(lambda: not rec.recording, "the recorder to notice")
     _episode(rec, feed)  # a new writer process records the next episode
     _close_within(rec)
@@ -273,7 +290,7 @@ def test_a_writer_that_keeps_dying_stops_recording(rec):
         rec.start_episode()
         feed.run(0.2, None, IMAGES)
         wait_for(lambda: rec.writer_episode is not None and rec.pending_frames == 0, "the writer to start")
-        os.kill(rec._client.proc.pid, signal.SIGKILL)
+        os.kill(rec.packer.client.proc.pid, signal.SIGKILL)
         wait_for(lambda: not rec.recording, "the recorder to notice")
     assert "3 episodes in a row ended by failures" in rec.health()["error"]
     rec.start_episode()
@@ -287,7 +304,7 @@ def test_a_writer_that_keeps_dying_stops_recording(rec):
 
 class _Replies:
     def __init__(self):
-        self.msgs: list[tuple] = []
+        self.msgs: list = []
 
     def send(self, msg):
         self.msgs.append(msg)
@@ -295,7 +312,7 @@ class _Replies:
 
 def test_an_exception_in_the_writer_process_ends_only_its_episode(tmp_path, monkeypatch):
     """WriterServer (the writer process's loop) in-process, fed through a real ring."""
-    from xrtk.plugins.lerobot import features, layout, writer
+    from xrtk.plugins.lerobot import features, layout, messages, writer
 
     f = {
         **features.robot_features(("a", "b")),
@@ -316,7 +333,7 @@ def test_an_exception_in_the_writer_process_ends_only_its_episode(tmp_path, monk
             "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
         },
     )
-    server.handle(("configure", {"features": f, "cameras": ["observation.images.cam"]}, ring.spec()))
+    server.handle(messages.Configure(f, ["observation.images.cam"], {}, ring.spec()))
     frame = writer.DatasetWriter.frame
 
     def failing(self, k, n, *a):
@@ -327,18 +344,18 @@ def test_an_exception_in_the_writer_process_ends_only_its_episode(tmp_path, monk
     monkeypatch.setattr(writer.DatasetWriter, "frame", failing)
     slot = 0
     for gen in (1, 2, 3):
-        assert server.handle(("start", "t", gen))
+        assert server.handle(messages.Start("t", gen))
         for k in range(30):
             ring.image(slot, 0)[:] = (k * 8) % 256
             ring.image(slot, 0)[0, 0] = 255  # never a flat colour
-            assert server.handle(("frame", k, 1, slot, 0))
+            assert server.handle(messages.Frame(k, 1, slot, 0))
             slot += 1
-        assert server.handle(("end", {"frames": 30}, 5))
-    kinds = [m[0] for m in out.msgs]
-    assert kinds == ["started", "saved", "started", "interrupted", "started", "saved"], kinds
-    r = out.msgs[3][1]
-    assert r["saved"] and r["length"] == 20 and r["interrupted"] and r["gen"] == 2
-    assert "RuntimeError: injected" in out.msgs[3][2]
+        assert server.handle(messages.End({"frames": 30}, 5))
+    kinds = [type(m).__name__ for m in out.msgs]
+    assert kinds == ["Started", "Saved", "Started", "Interrupted", "Started", "Saved"], kinds
+    r = out.msgs[3].result
+    assert isinstance(r, messages.Saved) and r.length == 20 and r.interrupted and r.gen == 2
+    assert out.msgs[3].why == "RuntimeError: injected"
     rows = layout.read_episodes(root)
     assert [x["length"] for x in rows] == [30, 20, 30]
     assert [x["xrtk/interrupted"] for x in rows] == [False, True, False]

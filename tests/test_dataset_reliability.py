@@ -165,7 +165,9 @@ def test_full_disk_stops_recording_and_the_loop_runs_on(tmp_path):
         if loop.ticks == 2:
             video = layout.video_path(root, "observation.images.cam0", 0)
             video.parent.mkdir(parents=True, exist_ok=True)
-            os.symlink("/dev/full", video.with_name(f"{video.name}{layout.TMP_MARK}{rec._client.proc.pid}"))
+            os.symlink(
+                "/dev/full", video.with_name(f"{video.name}{layout.TMP_MARK}{rec.packer.client.proc.pid}")
+            )
             rec.start_episode()
         if rec.failed and not failed_at:
             failed_at.append(loop.ticks)

@@ -66,8 +66,8 @@ def _run(args: Any, root: Path | None, duration: float) -> tuple[dict[str, Any],
             keyboard=False,
             progress=False,
             codec=args.codec,
-            start_stop_button="",
-            discard_button="",
+            start_stop_button=None,
+            discard_button=None,
             writer_priority=args.writer_priority,
         )
         spec.recorder = Section(

@@ -1,7 +1,8 @@
 """The recorder's side of the writer process: start it, hand it the dataset lock, feed it, notice its death.
 
-Used by the recorder's packer thread only (and by ``close()`` once that thread has stopped). Every
-way the process can go away (it exited, was killed, its pipes broke) surfaces as :class:`WriterGone`.
+The messages both ways are the typed ones of :mod:`.messages`. Used by the recorder's packer thread
+only (and by ``close()`` once that thread has stopped). Every way the process can go away (it
+exited, was killed, its pipes broke) surfaces as :class:`WriterGone`.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from xrtk.errors import DeviceError
+from xrtk.plugins.lerobot.messages import Ready, Reply, RingSpec, Setup, ToWriter
 from xrtk.plugins.lerobot.writer import Ring
 
 LOCK_NAME = ".xrtk.lock"
@@ -58,7 +60,8 @@ class WriterClient:
 
     @classmethod
     def spawn(cls, cfg: dict[str, Any], lock_fh: IO[str]) -> WriterClient:
-        """Start the process, send it ``cfg``, hand over the lock (``cfg["lock"]``) and wait until it is ready."""
+        """Start the process, send it ``cfg`` (:class:`~.messages.Setup`), hand over the lock (``cfg["lock"]``)
+        and wait until it is :class:`~.messages.Ready`."""
         from multiprocessing.connection import Connection
 
         r1, w1 = os.pipe()  # recorder -> writer
@@ -87,7 +90,7 @@ class WriterClient:
         return client
 
     def _handshake(self, cfg: dict[str, Any], lock_fh: IO[str]) -> None:
-        self.send(cfg)
+        self.send(Setup(cfg))
         release_lock(lock_fh)  # the writer takes it (and keeps it even if this process dies)
         if not self._in.poll(READY_TIMEOUT_S):
             raise DeviceError(f"recorder: the writer process did not start within {READY_TIMEOUT_S:.0f} s")
@@ -97,19 +100,19 @@ class WriterClient:
             raise DeviceError(
                 f"recorder: the writer process failed to start ({self.exit_description()})"
             ) from None
-        if msg[0] != "ready":
-            raise DeviceError(f"recorder: the writer process failed to start: {msg[1]}")
+        if not isinstance(msg, Ready):
+            raise DeviceError(f"recorder: the writer process failed to start: {getattr(msg, 'why', msg)}")
 
     # -- talking -----------------------------------------------------------------------------------
-    def send(self, msg: Any) -> None:
+    def send(self, msg: ToWriter) -> None:
         try:
             self._out.send(msg)
         except OSError as exc:
             raise WriterGone(f"{self.exit_description()}; {exc.strerror or exc}") from None
 
-    def poll(self, timeout: float = 0.0) -> list[tuple]:
+    def poll(self, timeout: float = 0.0) -> list[Reply]:
         """The replies that have arrived (waiting up to ``timeout`` for the first); WriterGone once none can."""
-        msgs: list[tuple] = []
+        msgs: list[Reply] = []
         try:
             while not self._eof and self._in.poll(timeout):
                 timeout = 0.0
@@ -122,8 +125,8 @@ class WriterClient:
         return msgs
 
     # -- the ring ----------------------------------------------------------------------------------
-    def create_ring(self, nslots: int, nf: int, ni: int, shapes: list[tuple[int, int]]) -> tuple:
-        """A new shared-memory ring; returns its spec for the writer's ``configure`` message."""
+    def create_ring(self, nslots: int, nf: int, ni: int, shapes: list[tuple[int, int]]) -> RingSpec:
+        """A new shared-memory ring; returns its spec for the writer's :class:`~.messages.Configure`."""
         shm = "/dev/shm" if os.path.isdir("/dev/shm") else None
         fd, path = tempfile.mkstemp(prefix=f"xrtk-rec-{os.getpid()}-", dir=shm)
         os.close(fd)
@@ -197,3 +200,24 @@ class WriterClient:
                 pass
             self.ring.close()
             self.ring = None
+
+
+def remove_stale_rings() -> None:
+    """Shared-memory rings of recorders that died before their writer attached (file name holds the pid)."""
+    base = Path("/dev/shm")
+    if not base.is_dir():
+        return
+    for p in base.glob("xrtk-rec-*"):
+        try:
+            pid = int(p.name.split("-")[2])
+        except (IndexError, ValueError):
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            try:
+                p.unlink()
+            except OSError:
+                pass
+        except PermissionError:
+            pass

@@ -254,8 +254,8 @@ def retarget(
             "episode_s": 0.0,
             "keyboard": False,
             "save_on_exit": True,
-            "start_stop_button": "",
-            "discard_button": "",
+            "start_stop_button": None,
+            "discard_button": None,
         }
         if spec.recorder is not None and spec.recorder.type == "lerobot":
             spec.recorder.settings = dataclasses.replace(spec.recorder.settings, **rec_settings)

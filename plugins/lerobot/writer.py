@@ -1,9 +1,9 @@
 """The writer process: encodes camera frames to MP4, writes parquet and commits episodes.
 
 It runs in its own process (spawned, niced) so encoding and disk I/O never hold the control
-loop's GIL or wait on its thread. It receives small messages on a pipe and frame data through a
-shared-memory ring (:class:`Ring`); it reports ``saved`` / ``discarded`` / ``error`` on a second
-pipe. If the recording process dies (the pipe reaches EOF) the episode in progress is committed
+loop's GIL or wait on its thread. It receives small typed messages (:mod:`.messages`) on a pipe
+and frame data through a shared-memory ring (:class:`Ring`); it answers ``Started`` / ``Saved`` /
+``Discarded`` / ``Interrupted`` / ``WriteFailed`` on a second pipe. If the recording process dies (the pipe reaches EOF) the episode in progress is committed
 with what has arrived (``xrtk/interrupted`` true), so even a kill -9 of xrtk keeps the data; if
 the writer dies too (power loss), :func:`xrtk.plugins.lerobot.layout.recover` drops the partial
 episode at the next start.
@@ -23,7 +23,9 @@ from typing import Any
 import numpy as np
 
 from xrtk.plugins.lerobot import layout
+from xrtk.plugins.lerobot import messages as m
 from xrtk.plugins.lerobot.features import DEFAULT_FEATURES
+from xrtk.plugins.lerobot.messages import Discarded, RingSpec, Saved
 
 HEADER = 64
 CODECS = {"h264": "libx264", "hevc": "libx265", "av1": "libsvtav1"}
@@ -66,13 +68,8 @@ class Ring:
     """
 
     def __init__(self, path: str, nslots: int, nf: int, ni: int, shapes: list[tuple[int, int]], create: bool):
-        self.path, self.nslots, self.nf, self.ni, self.shapes = (
-            path,
-            nslots,
-            nf,
-            ni,
-            [tuple(s) for s in shapes],
-        )
+        self.path, self.nslots, self.nf, self.ni = path, nslots, nf, ni
+        self.shapes = tuple((int(h), int(w)) for h, w in shapes)
         self.img_sizes = [h * w * 3 for h, w in self.shapes]
         self.row_bytes = 8 * (nf + ni)
         self.slot_bytes = ((self.row_bytes + sum(self.img_sizes) + 63) // 64) * 64
@@ -89,8 +86,13 @@ class Ring:
         self.buf = np.frombuffer(self.mm, dtype=np.uint8)
         self.consumed = np.frombuffer(self.mm, dtype=np.int64, count=1, offset=0)
 
-    def spec(self) -> tuple:
-        return (self.path, self.nslots, self.nf, self.ni, self.shapes)
+    def spec(self) -> RingSpec:
+        return RingSpec(self.path, self.nslots, self.nf, self.ni, self.shapes)
+
+    @classmethod
+    def attach(cls, spec: RingSpec) -> Ring:
+        """The ring another process created (the writer's side)."""
+        return cls(spec.path, spec.nslots, spec.nf, spec.ni, list(spec.shapes), create=False)
 
     def _base(self, slot: int) -> int:
         return HEADER + (slot % self.nslots) * self.slot_bytes
@@ -297,11 +299,11 @@ class DatasetWriter:
             except OSError:
                 pass
 
-    def end(self, counters: dict[str, Any], min_frames: int = 1) -> dict[str, Any]:
-        """Commit the episode in progress; returns what was saved (or why not)."""
+    def end(self, counters: dict[str, Any], min_frames: int = 1) -> Saved | Discarded:
+        """Commit the episode in progress; what was saved (or why not)."""
         ep = self.ep
         if ep is None:
-            return {"saved": False, "reason": "no episode in progress"}
+            return Discarded("no episode in progress")
         want = int(counters.get("frames", 0))
         if ep.length and want > ep.length:  # the last frames never arrived: keep the grid complete
             ep.gap_frames += want - ep.length
@@ -318,29 +320,54 @@ class DatasetWriter:
         )
         if reason:
             self.discard()
-            return {"saved": False, "reason": reason, "episode_index": ep.index, "gen": ep.gen}
+            return Discarded(reason, ep.index, ep.gen)
         try:
             return self._commit(ep, counters)
         except BaseException:
             self.discard()
             raise
 
-    def _commit(self, ep: EpisodeInProgress, counters: dict[str, Any]) -> dict[str, Any]:
-        import pyarrow as pa
-
-        root, n, fps = self.root, ep.length, self.fps
+    def _commit(self, ep: EpisodeInProgress, counters: dict[str, Any]) -> Saved:
+        """Videos, then the data file, then the episodes file (the commit point), then info and stats."""
+        root = self.root
         for key, enc in ep.encoders.items():
             enc.close()
-            if enc.frames != n:
-                raise RuntimeError(f"{key}: encoded {enc.frames} frames for {n} rows")
+            if enc.frames != ep.length:
+                raise RuntimeError(f"{key}: encoded {enc.frames} frames for {ep.length} rows")
         for key, enc in ep.encoders.items():
             layout.commit_file(enc.path, layout.video_path(root, key, ep.index))
         ep.encoders = {}
-        F = np.stack(ep.rows_f) if self.layout.nf else np.zeros((n, 0))
-        I = np.stack(ep.rows_i) if self.layout.ni else np.zeros((n, 0), dtype=np.int64)
         if ep.task not in self.tasks:
             self.tasks[ep.task] = len(self.tasks)
-        task_index = self.tasks[ep.task]
+        table, stats = self._columns(ep)
+        layout.write_table_atomic(layout.data_path(root, ep.index), table)
+        layout.write_table_atomic(root / layout.TASKS_FILE, layout.tasks_table(self.tasks))
+        counts = {
+            **{c: int(counters.get(c, 0)) for c in layout.COUNTERS},
+            "dropped_frames": ep.gap_frames + ep.image_drops,
+        }
+        interrupted = bool(counters.get("interrupted", False))
+        episodes = self.episodes + [self._episode_row(ep, stats, counts, interrupted)]
+        info = layout.make_info(self.features, self.fps, self.cfg.get("robot_type", ""), episodes, self.tasks)
+        if not (root / layout.XRTK_FILE).exists() and self.cfg.get("xrtk_meta"):
+            layout.write_json_atomic(root / layout.XRTK_FILE, self.cfg["xrtk_meta"])
+        layout.write_json_atomic(root / layout.INFO_FILE, info)
+        # the commit point
+        layout.write_table_atomic(root / layout.EPISODES_FILE, layout.episodes_table(episodes))
+        self.episodes = episodes
+        self.ep = None
+        layout.write_json_atomic(
+            root / layout.STATS_FILE, layout.aggregate_stats([layout.unflatten_stats(e) for e in episodes])
+        )
+        return Saved(ep.index, ep.length, ep.task, ep.gen, interrupted, counts)
+
+    def _columns(self, ep: EpisodeInProgress) -> tuple[Any, dict[str, dict[str, list]]]:
+        """The episode's data table (every non-video feature and LeRobot's defaults) and its stats."""
+        import pyarrow as pa
+
+        n = ep.length
+        F = np.stack(ep.rows_f) if self.layout.nf else np.zeros((n, 0))
+        I = np.stack(ep.rows_i) if self.layout.ni else np.zeros((n, 0), dtype=np.int64)
         cols: dict[str, Any] = {}
         stats: dict[str, dict[str, list]] = {}
         for key, dtype, size, off in self.layout.items:
@@ -352,19 +379,28 @@ class DatasetWriter:
             stats[key] = layout.array_stats(a)
         k = np.arange(n, dtype=np.int64)
         defaults = {
-            "timestamp": (k / fps).astype(np.float32),
+            "timestamp": (k / self.fps).astype(np.float32),
             "frame_index": k,
             "episode_index": np.full(n, ep.index, dtype=np.int64),
             "index": ep.from_index + k,
-            "task_index": np.full(n, task_index, dtype=np.int64),
+            "task_index": np.full(n, self.tasks[ep.task], dtype=np.int64),
         }
         for key, a in defaults.items():
             cols[key] = pa.array(a)
             stats[key] = layout.array_stats(a)
         for key in self.cameras:
             stats[key] = layout.histogram_stats(ep.hist[key], ep.hist_frames[key])
-        layout.write_table_atomic(layout.data_path(root, ep.index), pa.table(cols))
-        layout.write_table_atomic(root / layout.TASKS_FILE, layout.tasks_table(self.tasks))
+        return pa.table(cols), stats
+
+    def _episode_row(
+        self,
+        ep: EpisodeInProgress,
+        stats: dict[str, dict[str, list]],
+        counts: dict[str, int],
+        interrupted: bool,
+    ) -> dict[str, Any]:
+        """The episode's row of the episodes table (v3.0 columns, its stats, xrtk's counters)."""
+        n, fps = ep.length, self.fps
         chunk, file = layout.location(ep.index)
         row: dict[str, Any] = {
             "episode_index": ep.index,
@@ -386,39 +422,9 @@ class DatasetWriter:
             )
         row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
         row.update(layout.flatten_stats(stats))
-        counts = {
-            **{c: int(counters.get(c, 0)) for c in layout.COUNTERS},
-            "dropped_frames": ep.gap_frames + ep.image_drops,
-        }
         row.update({f"xrtk/{c}": v for c, v in counts.items()})
-        row.update(
-            {
-                "xrtk/interrupted": bool(counters.get("interrupted", False)),
-                "xrtk/start_time_unix": float(ep.started_unix),
-            }
-        )
-        episodes = self.episodes + [row]
-        info = layout.make_info(self.features, fps, self.cfg.get("robot_type", ""), episodes, self.tasks)
-        if not (root / layout.XRTK_FILE).exists() and self.cfg.get("xrtk_meta"):
-            layout.write_json_atomic(root / layout.XRTK_FILE, self.cfg["xrtk_meta"])
-        layout.write_json_atomic(root / layout.INFO_FILE, info)
-        layout.write_table_atomic(
-            root / layout.EPISODES_FILE, layout.episodes_table(episodes)
-        )  # commit point
-        self.episodes = episodes
-        self.ep = None
-        layout.write_json_atomic(
-            root / layout.STATS_FILE, layout.aggregate_stats([layout.unflatten_stats(e) for e in episodes])
-        )
-        return {
-            "saved": True,
-            "episode_index": ep.index,
-            "length": n,
-            "task": ep.task,
-            "gen": ep.gen,
-            "interrupted": row["xrtk/interrupted"],
-            "counters": counts,
-        }
+        row.update({"xrtk/interrupted": interrupted, "xrtk/start_time_unix": float(ep.started_unix)})
+        return row
 
 
 def _describe(exc: BaseException) -> str:
@@ -448,12 +454,12 @@ class RecorderGone(Exception):
 
 
 class WriterServer:
-    """Serves the recorder's messages in the writer process.
+    """Serves the recorder's messages (:mod:`.messages`) in the writer process, dispatching on their type.
 
-    A write that fails (``OSError``: full disk, I/O error) is reported as ``error`` (the recorder stops
-    recording; the episode is dropped). Any other exception ends only the episode in progress: it is
-    committed with the frames that arrived (``xrtk/interrupted``) and reported as ``interrupted``; the
-    next episode is served as usual.
+    A write that fails (``OSError``: full disk, I/O error) is reported as :class:`~.messages.WriteFailed`
+    (the recorder stops recording; the episode is dropped). Any other exception ends only the episode in
+    progress: it is committed with the frames that arrived (``xrtk/interrupted``) and reported as
+    :class:`~.messages.Interrupted`; the next episode is served as usual.
     """
 
     def __init__(self, conn_out: Any, cfg: dict[str, Any]):
@@ -462,9 +468,16 @@ class WriterServer:
         self.w: DatasetWriter | None = DatasetWriter(cfg) if "features" in cfg else None
         self.failed = False  # a write failed: frames are dropped until the next start
         self.counters: dict[str, Any] = {}
+        self._handlers: dict[type, Any] = {
+            m.Start: self._start,
+            m.Frame: self._frame,
+            m.FrameWithoutImages: self._frame_without_images,
+            m.End: self._end,
+            m.Discard: self._discard,
+        }
 
-    def handle(self, msg: tuple) -> bool:
-        """Serve one message; False once the recorder said ``close``. Raises RecorderGone."""
+    def handle(self, msg: m.ToWriter) -> bool:
+        """Serve one message; False once the recorder sent :class:`~.messages.Close`. Raises RecorderGone."""
         try:
             return self._dispatch(msg)
         except RecorderGone:
@@ -472,14 +485,14 @@ class WriterServer:
         except OSError as exc:
             self.failed = True
             self._discard_quietly()
-            self._reply(("error", _describe(exc), traceback.format_exc(limit=3)))
+            self._reply(m.WriteFailed(_describe(exc), traceback.format_exc(limit=3)))
         except Exception as exc:  # noqa: BLE001 - ends this episode only
             self._reply(
-                ("interrupted", self._commit_interrupted(), _describe(exc), traceback.format_exc(limit=3))
+                m.Interrupted(self._commit_interrupted(), _describe(exc), traceback.format_exc(limit=3))
             )
         return True
 
-    def _reply(self, msg: tuple) -> None:
+    def _reply(self, msg: m.Reply) -> None:
         try:
             self.out.send(msg)
         except OSError as exc:
@@ -490,8 +503,7 @@ class WriterServer:
         if self.w is None or self.w.ep is None or self.failed:
             return
         try:
-            result = self._commit_interrupted()
-            self._reply(("saved" if result.get("saved") else "discarded", result))  # if anyone still listens
+            self._reply(self._commit_interrupted())  # if anyone still listens
         except BaseException:  # noqa: BLE001, S110 - nothing more can be done
             pass
 
@@ -499,20 +511,15 @@ class WriterServer:
         if self.w is not None and self.w.ring is not None:
             self.w.ring.close()
 
-    def _commit_interrupted(self) -> dict[str, Any]:
+    def _commit_interrupted(self) -> Saved | Discarded:
         w = self.w
         if w is None or w.ep is None:
-            return {"saved": False, "reason": "no episode in progress"}
+            return Discarded("no episode in progress")
         gen, index = w.ep.gen, w.ep.index
         try:
             return w.end({**self.counters, "frames": 0, "interrupted": True}, self.cfg.get("min_frames", 1))
         except Exception as exc:  # noqa: BLE001 - end() discarded it
-            return {
-                "saved": False,
-                "reason": f"cannot be saved: {_describe(exc)}",
-                "episode_index": index,
-                "gen": gen,
-            }
+            return Discarded(f"cannot be saved: {_describe(exc)}", index, gen)
 
     def _discard_quietly(self) -> None:
         try:
@@ -521,63 +528,72 @@ class WriterServer:
         except Exception:  # noqa: BLE001, S110 - the error is reported already
             pass
 
-    def _dispatch(self, msg: tuple) -> bool:
-        kind, w = msg[0], self.w
-        if kind == "configure":
-            self.cfg.update(msg[1])
-            self.w = DatasetWriter(self.cfg)
-            self.w.ring = Ring(*msg[2], create=False)
-            try:
-                os.unlink(msg[2][0])
-            except OSError:
-                pass
-        elif kind == "close":
-            if w is not None:
-                w.discard()
-            self._reply(("closed", None))
+    def _dispatch(self, msg: m.ToWriter) -> bool:
+        if isinstance(msg, m.Configure):
+            self._configure(msg)
+            return True
+        if isinstance(msg, m.Close):
+            if self.w is not None:
+                self.w.discard()
+            self._reply(m.Closed())
             return False
-        elif w is None:
-            raise RuntimeError(f"writer got {kind!r} before it was configured")
-        elif kind == "frame":
-            self._frame(w, msg)
-        elif kind == "start":
-            self.failed = False
-            self.counters = {}
-            index = w.start(msg[1], msg[2] if len(msg) > 2 else 0)
-            self._reply(("started", index, w.ep.gen if w.ep else 0))
-        elif (
-            kind == "end" and w.ep is not None
-        ):  # None: the episode already ended (interrupted, or a failed write)
-            self.counters = msg[1]
-            result = w.end(self.counters, msg[2])
-            self._reply(("saved" if result.get("saved") else "discarded", result))
-        elif kind == "discard" and w.ep is not None:
-            index, gen = w.ep.index, w.ep.gen
-            w.discard()
-            self._reply(("discarded", {"episode_index": index, "reason": "discarded", "gen": gen}))
+        handler = self._handlers.get(type(msg))
+        if handler is None:
+            raise RuntimeError(f"writer got an unknown message {type(msg).__name__}")
+        if self.w is None:
+            raise RuntimeError(f"writer got {type(msg).__name__} before it was configured")
+        handler(self.w, msg)
         return True
 
-    def _frame(self, w: DatasetWriter, msg: tuple) -> None:
-        _, k, n, slot = msg[:4]
+    def _configure(self, msg: m.Configure) -> None:
+        self.cfg.update({"features": msg.features, "cameras": msg.cameras, "xrtk_meta": msg.xrtk_meta})
+        self.w = DatasetWriter(self.cfg)
+        self.w.ring = Ring.attach(msg.ring)
+        try:
+            os.unlink(msg.ring.path)  # attached: the file is no longer needed (nothing is left on a crash)
+        except OSError:
+            pass
+
+    def _start(self, w: DatasetWriter, msg: m.Start) -> None:
+        self.failed = False
+        self.counters = {}
+        index = w.start(msg.task, msg.gen)
+        self._reply(m.Started(index, msg.gen))
+
+    def _end(self, w: DatasetWriter, msg: m.End) -> None:
+        if w.ep is None:  # the episode already ended (interrupted, or a failed write)
+            return
+        self.counters = msg.counters
+        self._reply(w.end(self.counters, msg.min_frames))
+
+    def _discard(self, w: DatasetWriter, msg: m.Discard) -> None:
+        if w.ep is None:
+            return
+        index, gen = w.ep.index, w.ep.gen
+        w.discard()
+        self._reply(Discarded("discarded", index, gen))
+
+    def _frame(self, w: DatasetWriter, msg: m.Frame) -> None:
         ring = w.ring
+        assert ring is not None
         try:
             if self.failed or w.ep is None:
                 return
-            if slot is None:
-                w.ep.image_drops += 1
-                w.frame(k, n, msg[4], msg[5], [None] * len(w.cameras))
-                return
-            assert ring is not None
-            missing = msg[4]
-            imgs = [None if (missing >> c) & 1 else ring.image(slot, c) for c in range(len(w.cameras))]
-            w.frame(k, n, ring.rowf(slot), ring.rowi(slot), imgs)
+            cams = range(len(w.cameras))
+            imgs = [None if (msg.missing >> c) & 1 else ring.image(msg.slot, c) for c in cams]
+            w.frame(msg.k, msg.n, ring.rowf(msg.slot), ring.rowi(msg.slot), imgs)
         finally:
-            if slot is not None and ring is not None:
-                ring.consumed[0] = slot + 1
+            ring.consumed[0] = msg.slot + 1
+
+    def _frame_without_images(self, w: DatasetWriter, msg: m.FrameWithoutImages) -> None:
+        if self.failed or w.ep is None:
+            return
+        w.ep.image_drops += 1
+        w.frame(msg.k, msg.n, msg.rowf, msg.rowi, [None] * len(w.cameras))
 
 
 def writer_main(conn_in: Any, conn_out: Any, cfg: dict[str, Any]) -> None:
-    """The writer process's entry point."""
+    """The writer process's loop: serve messages until :class:`~.messages.Close` or the pipe's EOF."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the recording process, which ends episodes
     _lower_priority(cfg)
     server = WriterServer(conn_out, cfg)
@@ -598,6 +614,23 @@ def writer_main(conn_in: Any, conn_out: Any, cfg: dict[str, Any]) -> None:
         server.close()
 
 
+def _take_lock(path: str) -> Any:
+    """The dataset lock the recorder hands over (it releases it right after Setup); None if not within 10 s."""
+    import fcntl
+
+    lock = open(path, "a+")  # noqa: SIM115 - held for the life of the process
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return lock
+        except OSError:
+            if time.monotonic() > deadline:
+                lock.close()
+                return None
+            time.sleep(0.01)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m xrtk.plugins.lerobot.writer FD_IN FD_OUT``: the process the recorder starts."""
     import sys
@@ -611,23 +644,16 @@ def main(argv: list[str] | None = None) -> int:
     import cv2  # noqa: F401
     import pyarrow.parquet  # noqa: F401
 
-    cfg = conn_in.recv()
-    lock = None
-    if cfg.get("lock"):
-        import fcntl
-
-        lock = open(cfg["lock"], "a+")  # noqa: SIM115 - held for the life of the process
-        deadline = time.monotonic() + 10
-        while True:
-            try:
-                fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except OSError:
-                if time.monotonic() > deadline:
-                    conn_out.send(("error", f"cannot lock {cfg['lock']}", ""))
-                    return 1
-                time.sleep(0.01)
-    conn_out.send(("ready", os.getpid()))
+    setup = conn_in.recv()
+    if not isinstance(setup, m.Setup):
+        conn_out.send(m.WriteFailed(f"expected Setup first, got {type(setup).__name__}"))
+        return 1
+    cfg = setup.cfg
+    lock = _take_lock(cfg["lock"]) if cfg.get("lock") else None
+    if cfg.get("lock") and lock is None:
+        conn_out.send(m.WriteFailed(f"cannot lock {cfg['lock']}"))
+        return 1
+    conn_out.send(m.Ready(os.getpid()))
     writer_main(conn_in, conn_out, cfg)
     return 0
 
