@@ -121,6 +121,33 @@ def test_retarget_through_another_robot(session, tmp_path):
     assert np.abs(np.diff(act, axis=0)).max() > 0
 
 
+def test_a_replayed_frame_is_the_recorded_one_and_read_only():
+    """unpack_xr (the replay's frames) inverts pack_xr and builds through xrtk.xrframe: read-only arrays."""
+    from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+    from xrtk.plugins.lerobot import features
+
+    f = SyntheticOperator(SyntheticSettings()).frame_at(0.4)
+    assert f.left_hand is not None and f.body is not None and f.right is not None
+    row = features.pack_xr(f, f.recv_ns, True)
+    back = features.unpack_xr(row, recv_ns=5, source="lerobot-replay")
+    again = features.pack_xr(back, 5, True)
+    assert set(again) == set(row)
+    for key in row:
+        assert np.array_equal(again[key], row[key]), key
+    arrays = [
+        back.head.pose.position,
+        back.right.pose.quaternion,
+        back.right.axis,
+        back.left_hand.poses,
+        back.left_hand.flags,
+        back.left_hand.radii,
+        back.body.poses,
+    ]
+    assert not any(a.flags.writeable for a in arrays)
+    assert (back.recv_ns, back.source, back.seq) == (5, "lerobot-replay", f.seq)
+    assert features.unpack_xr(features.pack_xr(None, 0)) is None  # no XR data stored: no frame
+
+
 def test_lerobot_reads_the_dataset(session):
     """LeRobotDataset (the lerobot library) opens the recorded dataset: every frame, shapes, task, timestamps.
 

@@ -7,7 +7,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import record_until, registry
+import pytest
+from dataset_helpers import Feed, build, record_until, registry
 
 
 def test_xrtk_run_record_pipeline_validates(tmp_path, capsys):
@@ -67,3 +68,33 @@ def test_dataset_replay_drives_the_robot(tmp_path, capsys):
     # the fake arm reaches each target at once: it reproduces the recorded state almost exactly
     err = float(out.split("mean |error| ")[1].split(",")[0])
     assert err < 0.05
+
+
+def test_a_replay_that_delivers_nothing_is_an_error_not_a_wait(tmp_path):
+    """lerobot-replay is not a person who may still put a headset on (live = False): an episode without
+    XR data fails the start instead of the robot holding, waiting for frames that never come."""
+    from xrtk.errors import DeviceError
+    from xrtk.loop import ControlLoop
+    from xrtk.pipeline import build_pipeline, load_pipeline
+    from xrtk.plugins.lerobot.replay_source import DatasetReplaySource
+
+    assert DatasetReplaySource.live is False
+    root = tmp_path / "ds"
+    rec = build(root, episode_s=0, cameras=0, auto_start=False).recorder
+    rec.connect()
+    try:
+        rec.start_episode()
+        Feed(rec).run(0.5, lambda i, frame: None)  # the headset never tracked
+        rec.end_episode()
+    finally:
+        rec.close()
+    assert rec.totals["episodes_saved"] == 1
+    text = (
+        f"xr: {{type: lerobot-replay, root: '{root}'}}\nrobot: {{type: fake-arm, joints: 14}}\n"
+        "loop: {start_timeout_s: 0.3}\n"
+    )
+    pipe = build_pipeline(load_pipeline("replay.yaml", registry=registry(), text=text))
+    with pytest.raises(
+        DeviceError, match=r"the lerobot-replay XR source delivered no fresh frame within 0.3 s"
+    ):
+        ControlLoop(pipe).run(2.0, install_signals=False)

@@ -171,11 +171,39 @@ def run(args: Any) -> dict[str, Any]:
     dropped = int(sum(e.get("xrtk/dropped_frames", 0) for e in eps))
     frames = int(sum(e["length"] for e in eps))
     rep = validate(root)
-    size_mb = sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 1e6
     rows = [_row("no recorder", base), _row("recording", rec)]
     rows[0].update({"episodes": "-", "frames": "-", "dropped": "-"})
     rows[1].update({"episodes": len(eps), "frames": frames, "dropped": dropped})
     ratio = rec["tick"]["p99_us"] / max(base["tick"]["p99_us"], 1e-9)
+    notes = [
+        _load_note(args, root, segments, seg),
+        f"p99 tick ratio recording / not recording: {ratio:.2f} (target <= 1.2) -> {'PASS' if ratio <= 1.2 else 'MISS'}",
+        (
+            f"dropped frames: {dropped} (target 0) -> {'PASS' if dropped == 0 else 'MISS'}; {frames} frames "
+            f"recorded of ~{int(args.duration * args.fps)} ({rec['recorder'].get('repeated_frames', 0)} repeated)"
+        ),
+        f"dataset: {_size_mb(root):.1f} MB, validate {'ok' if rep.ok else 'FAILED: ' + '; '.join(rep.errors[:3])}"
+        + (f" (kept at {root})" if args.root else ""),
+    ]
+    if rec["recorder"].get("error"):
+        notes.append(f"recorder error: {rec['recorder']['error']}")
+    if not args.root:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {
+        "rows": rows,
+        "columns": list(rows[0]),
+        "notes": notes,
+        "machine": machine_description(),
+        "p99_ratio": round(ratio, 3),
+        "dropped_frames": dropped,
+        "exit_code": 0 if (ratio <= 1.2 and dropped == 0 and rep.ok) else 1,
+    }
+
+
+def _load_note(args: Any, root: Path, segments: int, seg: float) -> str:
+    """What was measured: cameras (as recorded), rates, robot, codec, writer, segments."""
+    from xrtk.plugins.lerobot import layout
+
     info = layout.read_info(root) or {"features": {}}
     shapes = [info["features"][k]["shape"] for k in layout.video_keys(info["features"])]
     cams = (
@@ -183,48 +211,18 @@ def run(args: Any) -> dict[str, Any]:
         if shapes
         else "no cameras"
     )
-    expected = int(args.duration * args.fps)
-    notes = [
-        (
-            f"load: {cams}, recorded at {args.fps} fps, "
-            f"{'pipeline ' + args.pipeline if args.pipeline else f'{args.joints}-D state and action (kinematic arm)'}, "
-            f"control {args.rate:g} Hz, codec {args.codec}, writer {args.writer_priority}, "
-            f"{args.duration:g} s recording and {args.duration:g} s not, "
-            f"alternating in {segments} segment(s) of {seg:g} s; {args.episode_s:g} s episodes"
-        ),
-        f"p99 tick ratio recording / not recording: {ratio:.2f} (target <= 1.2) -> {'PASS' if ratio <= 1.2 else 'MISS'}",
-        (
-            f"dropped frames: {dropped} (target 0) -> {'PASS' if dropped == 0 else 'MISS'}; "
-            f"{frames} frames recorded of ~{expected} ({rec.get('recorder', {}).get('repeated_frames', 0)} repeated)"
-        ),
-        f"dataset: {size_mb:.1f} MB, validate {'ok' if rep.ok else 'FAILED: ' + '; '.join(rep.errors[:3])}"
-        + (f" (kept at {root})" if args.root else ""),
-    ]
-    if rec.get("recorder", {}).get("error"):
-        notes.append(f"recorder error: {rec['recorder']['error']}")
-    if not args.root:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return {
-        "rows": rows,
-        "columns": [
-            "run",
-            "ticks",
-            "hz",
-            "tick_p50_us",
-            "tick_p99_us",
-            "tick_max_us",
-            "overruns",
-            "add_p99_us",
-            "episodes",
-            "frames",
-            "dropped",
-        ],
-        "notes": notes,
-        "machine": machine_description(),
-        "p99_ratio": round(ratio, 3),
-        "dropped_frames": dropped,
-        "exit_code": 0 if (ratio <= 1.2 and dropped == 0 and rep.ok) else 1,
-    }
+    robot = (
+        f"pipeline {args.pipeline}" if args.pipeline else f"{args.joints}-D state and action (kinematic arm)"
+    )
+    return (
+        f"load: {cams}, recorded at {args.fps} fps, {robot}, control {args.rate:g} Hz, codec {args.codec}, "
+        f"writer {args.writer_priority}, {args.duration:g} s recording and {args.duration:g} s not, "
+        f"alternating in {segments} segment(s) of {seg:g} s; {args.episode_s:g} s episodes"
+    )
+
+
+def _size_mb(root: Path) -> float:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 1e6
 
 
 def add_arguments(p: Any) -> None:

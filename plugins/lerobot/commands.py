@@ -95,51 +95,71 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     """Drive a robot (the pipeline's, simulated by default) with the recorded actions of one episode."""
     from xrtk.pipeline import build_pipeline, load_pipeline
-    from xrtk.types import RobotCommand
+    from xrtk.safety import SafetyLayer
 
     ds = _dataset(args.path)
     if args.episode >= len(ds.episodes):
         raise XrtkError(f"{args.path} has {len(ds.episodes)} episodes; no episode {args.episode}")
     ep = ds.episodes[args.episode]
-    names = ds.features["action"].get("names") or []
     data = ds.read_episode(ep, columns=["action", "observation.state", "episode_index"])
     spec = load_pipeline(args.pipeline, args.overrides, args.registry)
     spec.recorder = None
     pipe = build_pipeline(spec)
     robot = pipe.robot
     desc = robot.description
+    cols, missing = _action_columns(ds.features["action"].get("names") or [], desc)
+    safety = SafetyLayer(spec.safety, desc, ds.fps * args.speed)  # the pipeline's limits apply to replays too
+    err = _drive(robot, safety, data, cols, ep.length, 1.0 / ds.fps / args.speed)
+    clamps = {
+        k: v for k, v in safety.report().items() if isinstance(v, int) and not isinstance(v, bool) and v
+    }
+    print(
+        f"replayed episode {ep.index} ({ep.length} frames, {ep.length / ds.fps:.1f} s at {args.speed:g}x) on "
+        f"{desc.name} ({spec.robot.type})"
+        + (f"; joints not in the dataset held: {', '.join(missing)}" if missing else "")
+    )
+    if err.size:
+        print(f"  measured vs recorded state: mean |error| {err.mean():.4f}, max {err.max():.4f} (rad or m)")
+    if clamps:
+        print("  safety layer: " + ", ".join(f"{k} {v}" for k, v in clamps.items()))
+    return 0
+
+
+def _action_columns(names: list[str], desc: Any) -> tuple[list[int], list[str]]:
+    """For each robot joint its column in the dataset's actions (-1: not recorded), and the joints not recorded."""
     missing = [n for n in desc.joint_names if n not in names]
     if len(missing) == len(desc.joint_names):
         raise XrtkError(
             f"the dataset's actions ({', '.join(names[:6])}...) name none of robot {desc.name!r}'s joints"
         )
-    cols = [names.index(n) if n in names else -1 for n in desc.joint_names]
-    speed = args.speed
-    period = 1.0 / ds.fps / speed
-    err = []
-    from xrtk.safety import SafetyLayer
+    return [names.index(n) if n in names else -1 for n in desc.joint_names], missing
 
-    safety = SafetyLayer(
-        spec.safety, desc, ds.fps * speed
-    )  # the pipeline's limits apply to replayed actions too
+
+def _drive(robot: Any, safety: Any, data: dict[str, Any], cols: list[int], length: int, period: float) -> Any:
+    """Send the recorded actions through the safety layer on the dataset's time grid; the robot holds at
+    the end. Returns |measured - recorded state| per frame and recorded joint."""
+    from xrtk.types import RobotCommand
+
+    names = robot.description.joint_names
+    err = []
     robot.connect()
     try:
         state = robot.read()
         safety.start(state)
         t0 = time.monotonic()
         target = state.position.copy()
-        for k in range(ep.length):
+        for k in range(length):
             for i, c in enumerate(cols):
                 if c >= 0:
                     target[i] = data["action"][k, c]
-            cmd = RobotCommand(desc.joint_names, target.copy())
+            cmd = RobotCommand(names, target.copy())
             safety.apply(cmd, state)
             robot.write(cmd)
             delay = t0 + (k + 1) * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
             state = robot.read()
-            if k + 1 < ep.length:
+            if k + 1 < length:
                 rec = data["observation.state"][k + 1]
                 err.append([abs(state.position[i] - rec[c]) for i, c in enumerate(cols) if c >= 0])
     finally:
@@ -147,20 +167,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             robot.hold()
         finally:
             robot.close()
-    e = np.array(err) if err else np.zeros((0, 1))
-    clamps = {
-        k: v for k, v in safety.report().items() if isinstance(v, int) and not isinstance(v, bool) and v
-    }
-    print(
-        f"replayed episode {ep.index} ({ep.length} frames, {ep.length / ds.fps:.1f} s at {speed:g}x) on "
-        f"{desc.name} ({spec.robot.type})"
-        + (f"; joints not in the dataset held: {', '.join(missing)}" if missing else "")
-    )
-    if e.size:
-        print(f"  measured vs recorded state: mean |error| {e.mean():.4f}, max {e.max():.4f} (rad or m)")
-    if clamps:
-        print("  safety layer: " + ", ".join(f"{k} {v}" for k, v in clamps.items()))
-    return 0
+    return np.array(err) if err else np.zeros((0, 1))
 
 
 def add_dataset_arguments(p: argparse.ArgumentParser) -> None:
@@ -218,9 +225,7 @@ def retarget(
 ) -> list[dict[str, Any]]:
     """Run each recorded episode's XR stream through ``pipeline`` and record a new dataset at ``output``."""
     from xrtk.loop import ControlLoop
-    from xrtk.pipeline import Section, build_pipeline, load_pipeline
-    from xrtk.plugins.lerobot.recorder import LeRobotRecorderSettings
-    from xrtk.plugins.lerobot.replay_source import DatasetReplaySettings
+    from xrtk.pipeline import build_pipeline, load_pipeline
 
     ds = _dataset(session)
     if "xr.status" not in ds.features:
@@ -234,42 +239,7 @@ def retarget(
         if idx >= len(ds.episodes):
             raise XrtkError(f"{session} has {len(ds.episodes)} episodes; no episode {idx}")
         ep = ds.episodes[idx]
-        spec = load_pipeline(pipeline, overrides, registry)
-        xr_rec = registry.get(Kind.XR_SOURCE, "lerobot-replay")
-        spec.xr = Section(
-            "xr",
-            "lerobot-replay",
-            "xr",
-            xr_rec,
-            DatasetReplaySettings(root=str(ds.root), episode=idx, speed=speed),
-            spec.xr.path,
-            spec.xr.location,
-        )
-        task = ep.tasks[0] if ep.tasks else spec.task
-        rec_settings = {
-            "root": out_root,
-            "fps": ds.fps,
-            "task": task,
-            "auto_start": True,
-            "episode_s": 0.0,
-            "keyboard": False,
-            "save_on_exit": True,
-            "start_stop_button": None,
-            "discard_button": None,
-        }
-        if spec.recorder is not None and spec.recorder.type == "lerobot":
-            spec.recorder.settings = dataclasses.replace(spec.recorder.settings, **rec_settings)
-        else:
-            rec = registry.get(Kind.RECORDER, "lerobot")
-            spec.recorder = Section(
-                "recorder",
-                "lerobot",
-                "recorder",
-                rec,
-                LeRobotRecorderSettings(**rec_settings),
-                ("recorder",),
-                spec.xr.location,
-            )
+        spec = _retarget_spec(load_pipeline(pipeline, overrides, registry), registry, ds, ep, speed, out_root)
         pipe = build_pipeline(spec)
         duration = ep.length / ds.fps / speed
         if not quiet:
@@ -294,6 +264,48 @@ def retarget(
             }
         )
     return results
+
+
+def _retarget_spec(spec: Any, registry: Any, ds: Any, ep: Any, speed: float, out_root: str) -> Any:
+    """``spec`` with its XR source replaced by the episode's replay and its recorder by one writing
+    ``out_root`` (the pipeline's own lerobot settings kept, root, fps and task from the session)."""
+    from xrtk.pipeline import Section
+    from xrtk.plugins.lerobot.recorder import LeRobotRecorderSettings
+    from xrtk.plugins.lerobot.replay_source import DatasetReplaySettings
+
+    spec.xr = Section(
+        "xr",
+        "lerobot-replay",
+        "xr",
+        registry.get(Kind.XR_SOURCE, "lerobot-replay"),
+        DatasetReplaySettings(root=str(ds.root), episode=ep.index, speed=speed),
+        spec.xr.path,
+        spec.xr.location,
+    )
+    rec_settings = {
+        "root": out_root,
+        "fps": ds.fps,
+        "task": ep.tasks[0] if ep.tasks else spec.task,
+        "auto_start": True,
+        "episode_s": 0.0,
+        "keyboard": False,
+        "save_on_exit": True,
+        "start_stop_button": None,
+        "discard_button": None,
+    }
+    if spec.recorder is not None and spec.recorder.type == "lerobot":
+        spec.recorder.settings = dataclasses.replace(spec.recorder.settings, **rec_settings)
+    else:
+        spec.recorder = Section(
+            "recorder",
+            "lerobot",
+            "recorder",
+            registry.get(Kind.RECORDER, "lerobot"),
+            LeRobotRecorderSettings(**rec_settings),
+            ("recorder",),
+            spec.xr.location,
+        )
+    return spec
 
 
 def _stop_when_replayed(loop: Any) -> None:

@@ -61,9 +61,6 @@ def _cut_video(src: Path, dst: Path, t_from: float, n: int, fps: int, codec: str
 
 def export_v21(src: str | Path, out: str | Path, overwrite: bool = False) -> dict[str, Any]:
     """Write ``src`` (a v3.0 dataset) as a LeRobotDataset v2.1 at ``out``. Returns a summary."""
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
     ds = Dataset(src)
     if ds.version != "v3.0":
         raise ValueError(f"{src}: codebase_version {ds.version}; export reads v3.0 datasets")
@@ -72,29 +69,9 @@ def export_v21(src: str | Path, out: str | Path, overwrite: bool = False) -> dic
         if not overwrite:
             raise FileExistsError(f"{out} exists and is not empty (use --overwrite)")
         shutil.rmtree(out)
-    chunks = layout.CHUNKS_SIZE
     rows_ep, rows_stats = [], []
     for ep in ds.episodes:
-        c = ep.index // chunks
-        dst = out / V21_DATA_PATH.format(episode_chunk=c, episode_index=ep.index)
-        table = pq.read_table(ep.data)
-        if table.num_rows != ep.length:
-            table = table.filter(pc.equal(table.column("episode_index"), ep.index))
-            layout.write_table_atomic(dst, table)
-        else:
-            _link_or_copy(ep.data, dst)
-        for key, (vsrc, t_from, _t_to) in ep.videos.items():
-            vdst = out / V21_VIDEO_PATH.format(episode_chunk=c, video_key=key, episode_index=ep.index)
-            if (
-                t_from == 0.0
-                and ds.episode_rows[ep.index].get(f"videos/{key}/to_timestamp") == ep.length / ds.fps
-            ):
-                _link_or_copy(vsrc, vdst)
-            else:
-                codec = ds.features[key].get("info", {}).get("video.codec", "h264")
-                _cut_video(
-                    vsrc, vdst, t_from, ep.length, ds.fps, codec if codec in ("h264", "hevc") else "h264"
-                )
+        _export_episode(ds, ep, out)
         rows_ep.append({"episode_index": ep.index, "tasks": ep.tasks, "length": ep.length})
         st = layout.unflatten_stats(ds.episode_rows[ep.index])
         rows_stats.append(
@@ -104,23 +81,7 @@ def export_v21(src: str | Path, out: str | Path, overwrite: bool = False) -> dic
             }
         )
     n = len(ds.episodes)
-    features = json.loads(json.dumps(ds.features))
-    info = {
-        "codebase_version": "v2.1",
-        "robot_type": ds.info.get("robot_type", ""),
-        "total_episodes": n,
-        "total_frames": ds.total_frames,
-        "total_tasks": len(ds.tasks),
-        "total_videos": n * len(ds.video_keys),
-        "total_chunks": (n + chunks - 1) // chunks if n else 0,
-        "chunks_size": chunks,
-        "fps": ds.fps,
-        "splits": {"train": f"0:{n}"},
-        "data_path": V21_DATA_PATH,
-        "video_path": V21_VIDEO_PATH if ds.video_keys else None,
-        "features": features,
-    }
-    layout.write_json_atomic(out / "meta/info.json", info)
+    layout.write_json_atomic(out / "meta/info.json", _info_v21(ds))
     _jsonl(out / "meta/episodes.jsonl", rows_ep)
     _jsonl(out / "meta/episodes_stats.jsonl", rows_stats)
     _jsonl(
@@ -134,3 +95,47 @@ def export_v21(src: str | Path, out: str | Path, overwrite: bool = False) -> dic
         if (ds.root / extra).exists():
             _link_or_copy(ds.root / extra, out / extra)
     return {"episodes": n, "frames": ds.total_frames, "videos": n * len(ds.video_keys), "out": str(out)}
+
+
+def _export_episode(ds: Dataset, ep: Any, out: Path) -> None:
+    """One episode's data file and videos under their v2.1 names (linked; cut out of shared files)."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    c = ep.index // layout.CHUNKS_SIZE
+    dst = out / V21_DATA_PATH.format(episode_chunk=c, episode_index=ep.index)
+    table = pq.read_table(ep.data)
+    if table.num_rows != ep.length:
+        table = table.filter(pc.equal(table.column("episode_index"), ep.index))
+        layout.write_table_atomic(dst, table)
+    else:
+        _link_or_copy(ep.data, dst)
+    for key, (vsrc, t_from, _t_to) in ep.videos.items():
+        vdst = out / V21_VIDEO_PATH.format(episode_chunk=c, video_key=key, episode_index=ep.index)
+        if (
+            t_from == 0.0
+            and ds.episode_rows[ep.index].get(f"videos/{key}/to_timestamp") == ep.length / ds.fps
+        ):
+            _link_or_copy(vsrc, vdst)
+        else:
+            codec = ds.features[key].get("info", {}).get("video.codec", "h264")
+            _cut_video(vsrc, vdst, t_from, ep.length, ds.fps, codec if codec in ("h264", "hevc") else "h264")
+
+
+def _info_v21(ds: Dataset) -> dict[str, Any]:
+    n, chunks = len(ds.episodes), layout.CHUNKS_SIZE
+    return {
+        "codebase_version": "v2.1",
+        "robot_type": ds.info.get("robot_type", ""),
+        "total_episodes": n,
+        "total_frames": ds.total_frames,
+        "total_tasks": len(ds.tasks),
+        "total_videos": n * len(ds.video_keys),
+        "total_chunks": (n + chunks - 1) // chunks if n else 0,
+        "chunks_size": chunks,
+        "fps": ds.fps,
+        "splits": {"train": f"0:{n}"},
+        "data_path": V21_DATA_PATH,
+        "video_path": V21_VIDEO_PATH if ds.video_keys else None,
+        "features": json.loads(json.dumps(ds.features)),
+    }

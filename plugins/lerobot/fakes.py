@@ -10,19 +10,20 @@ gives robot ``fake-arm``, control mode ``follow`` and video source ``pattern``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import ControlMode, RobotBackend, VideoFrame, VideoSource
+from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 
 @dataclass
 class ArmSettings:
-    joints: int = field(default=14, metadata={"doc": "number of joints (joint_0 ...)", "min": 1})
+    joints: int = setting(14, "number of joints (joint_0 ...)", min=1)
 
 
 class KinematicArm(RobotBackend):
@@ -54,7 +55,7 @@ class KinematicArm(RobotBackend):
 
 @dataclass
 class FollowSettings:
-    gain: float = 1.0
+    gain: float = setting(1.0, "scale of every joint's target")
 
 
 class FollowController(ControlMode):
@@ -62,6 +63,7 @@ class FollowController(ControlMode):
 
     def __init__(self, settings: FollowSettings, ctx: Any = None):
         self.names = ctx.description.joint_names
+        self.gain = settings.gain
 
     @property
     def owned_joints(self) -> tuple[str, ...]:
@@ -72,14 +74,14 @@ class FollowController(ControlMode):
             return
         p = frame.right.pose.position
         for i in range(len(self.names)):
-            command.position[i] = float(p[i % 3]) + 0.1 * frame.right.trigger + 0.01 * i
+            command.position[i] = self.gain * (float(p[i % 3]) + 0.1 * frame.right.trigger + 0.01 * i)
 
 
 @dataclass
 class PatternSettings:
-    width: int = 64
-    height: int = 48
-    fps: float = 50.0
+    width: int = setting(64, "image width (pixels)", min=1)
+    height: int = setting(48, "image height (pixels)", min=1)
+    fps: float = setting(50.0, "frames per second", min=0.1)
 
 
 class PatternCamera(VideoSource):

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from xrtk import xrframe
 from xrtk.types import (
     BODY_JOINT_COUNT,
     BODY_JOINT_NAMES,
@@ -296,44 +297,23 @@ def pack_xr(
 
 
 def unpack_xr(row: dict[str, Any], recv_ns: int = 0, source: str = "dataset") -> XRFrame | None:
-    """An XRFrame from the XR features of one stored frame (the inverse of :func:`pack_xr`)."""
+    """An XRFrame from the XR features of one stored frame (the inverse of :func:`pack_xr`), built with
+    :mod:`xrtk.xrframe` (read-only arrays). Hand joint radii are not stored (zeros)."""
     status = np.asarray(row["xr.status"], dtype=np.int64)
     if status[8] < 0 and not status[:6].any():
         return None
-
-    def pose(key: str) -> Pose:
-        a = np.asarray(row[key], dtype=float)
-        return Pose(a[:3].copy(), a[3:7].copy())
-
-    def ctrl(side: str) -> ControllerState:
-        i = np.asarray(row[f"xr.{side}.inputs"], dtype=float)
-        return ControllerState(
-            pose=pose(f"xr.{side}.pose"),
-            axis=i[:2].copy(),
-            axis_click=bool(i[2] > 0.5),
-            grip=float(i[3]),
-            trigger=float(i[4]),
-            primary=bool(i[5] > 0.5),
-            secondary=bool(i[6] > 0.5),
-            menu=bool(i[7] > 0.5),
-        )
-
-    def hand(side: str) -> HandState:
-        st = np.asarray(row[f"xr.{side}_hand.state"], dtype=float)
-        return HandState(
-            poses=np.asarray(row[f"xr.{side}_hand.joints"], dtype=float).reshape(HAND_JOINT_COUNT, 7),
-            flags=np.asarray(row[f"xr.{side}_hand.flags"], dtype=np.int64).copy(),
-            active=bool(st[0] > 0.5),
-            fresh=bool(st[1] > 0.5),
-            scale=float(st[2]),
-        )
-
-    frame = XRFrame(
-        head=HeadState(pose("xr.head.pose"), status=3) if status[0] else None,
-        left=ctrl("left") if status[1] else None,
-        right=ctrl("right") if status[2] else None,
-        left_hand=hand("left") if status[3] else None,
-        right_hand=hand("right") if status[4] else None,
+    body = None
+    if status[5] and "xr.body.joints" in row:
+        body = xrframe.body(_reshaped(row["xr.body.joints"], BODY_JOINT_COUNT))
+    return xrframe.frame(
+        head=xrframe.head(xrframe.pose7(_floats(row["xr.head.pose"], 7), "head"), status=3)
+        if status[0]
+        else None,
+        left=_unpack_controller(row, "left") if status[1] else None,
+        right=_unpack_controller(row, "right") if status[2] else None,
+        left_hand=_unpack_hand(row, "left") if status[3] else None,
+        right_hand=_unpack_hand(row, "right") if status[4] else None,
+        body=body,
         input_mode=int(status[6]),
         app_focus=bool(status[7]),
         seq=int(status[8]),
@@ -341,8 +321,34 @@ def unpack_xr(row: dict[str, Any], recv_ns: int = 0, source: str = "dataset") ->
         recv_ns=recv_ns,
         source=source,
     )
-    if status[5] and "xr.body.joints" in row:
-        frame.body = BodyState(
-            poses=np.asarray(row["xr.body.joints"], dtype=float).reshape(BODY_JOINT_COUNT, 7)
-        )
-    return frame
+
+
+def _reshaped(value: Any, joints: int) -> np.ndarray:
+    return np.asarray(value, dtype=np.float64).reshape(joints, 7)
+
+
+def _unpack_controller(row: dict[str, Any], side: str) -> ControllerState:
+    i = _floats(row[f"xr.{side}.inputs"], 8)
+    return xrframe.controller(
+        xrframe.pose7(_floats(row[f"xr.{side}.pose"], 7), side),
+        axis=i[:2],
+        axis_click=bool(i[2] > 0.5),
+        grip=float(i[3]),
+        trigger=float(i[4]),
+        primary=bool(i[5] > 0.5),
+        secondary=bool(i[6] > 0.5),
+        menu=bool(i[7] > 0.5),
+        what=side,
+    )
+
+
+def _unpack_hand(row: dict[str, Any], side: str) -> HandState:
+    st = _floats(row[f"xr.{side}_hand.state"], 3)
+    return xrframe.hand(
+        _reshaped(row[f"xr.{side}_hand.joints"], HAND_JOINT_COUNT),
+        np.asarray(row[f"xr.{side}_hand.flags"], dtype=np.int64),
+        active=bool(st[0] > 0.5),
+        fresh=bool(st[1] > 0.5),
+        scale=float(st[2]),
+        what=f"{side}_hand",
+    )

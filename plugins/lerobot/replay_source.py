@@ -5,18 +5,20 @@ Frame k of the episode is served from ``k / fps`` seconds after the first ``late
 set (a callable; ``xrtk retarget`` sets it to "the recorder has begun its episode"), the clock starts
 at the first ``latest()`` at which it returns true, and frame 0 is served (fresh) until then. After the last
 frame the source stops updating (its frames go stale and the loop's watchdog holds the robot),
-unless ``loop`` is set. Used by ``xrtk retarget`` and usable in any pipeline as ``xr: {type: lerobot-replay}``.
+unless ``loop`` is set. An episode without XR data delivers nothing: the loop's start fails (``live``
+is False). Used by ``xrtk retarget`` and usable in any pipeline as ``xr: {type: lerobot-replay}``.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, XRSource
+from xrtk.settings import setting
 from xrtk.types import XRFrame
 
 
@@ -24,10 +26,10 @@ from xrtk.types import XRFrame
 class DatasetReplaySettings:
     """Which recorded session to play back. ``root`` relative to the current directory."""
 
-    root: str = field(default="", metadata={"doc": "dataset folder recorded by the lerobot recorder"})
-    episode: int = field(default=0, metadata={"doc": "episode index", "min": 0})
-    speed: float = field(default=1.0, metadata={"doc": "playback speed factor", "min": 0.01, "max": 100.0})
-    loop: bool = field(default=False, metadata={"doc": "start again after the last frame"})
+    root: str = setting("", "dataset folder recorded by the lerobot recorder")
+    episode: int = setting(0, "episode index", min=0)
+    speed: float = setting(1.0, "playback speed factor", min=0.01, max=100.0)
+    loop: bool = setting(False, "start again after the last frame")
 
     def __post_init__(self) -> None:
         if not self.root:
@@ -35,7 +37,13 @@ class DatasetReplaySettings:
 
 
 class DatasetReplaySource(XRSource):
-    """Serves the XRFrames of one recorded episode on their original time grid."""
+    """Serves the XRFrames of one recorded episode on their original time grid.
+
+    Not a person (``live`` False): if it has delivered no frame by the time the loop starts (an
+    episode recorded without XR data), the start fails instead of the robot waiting for one.
+    """
+
+    live = False
 
     def __init__(self, settings: DatasetReplaySettings, ctx: BuildContext | None = None):
         self.s = settings
