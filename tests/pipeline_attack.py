@@ -209,11 +209,13 @@ class Pacer:
             finally:
                 self._waiting -= 1
 
-    def per_item(self, per_tick: int):
-        """A ``sent`` callback for :func:`xr_hostile.flood`: each thread sends ``per_tick`` items a tick."""
+    def per_item(self, per_tick: int, kinds: dict[str, list[str]]):
+        """A ``sent`` callback for :func:`xr_hostile.flood`: each thread sends ``per_tick`` items a
+        tick; the kind of each item it sent is appended to ``kinds[thread name]``."""
         local = threading.local()
 
-        def sent(_kind: str) -> None:
+        def sent(kind: str) -> None:
+            kinds.setdefault(threading.current_thread().name, []).append(kind)
             local.n = getattr(local, "n", 0) + 1
             self.wait(local.n // per_tick)
 

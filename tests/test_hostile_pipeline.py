@@ -103,6 +103,7 @@ class AttackRun:
         self.seconds: dict[str, float] = {}
         self.threads: list[threading.Thread] = []
         self.finished: dict[str, int] = {}
+        self.hostile_kinds: dict[str, list[str]] = {}  # flood client thread -> the kind of each item sent
         self.hs = None  # the good headset (connected in start())
         self.attack_start = 0  # the first tick of the attack (0: not begun)
         self.glitch_rng = np.random.default_rng([SEED, 7])
@@ -192,7 +193,7 @@ class AttackRun:
                 HOSTILE_ITEMS,
                 HOSTILE_CLIENTS,
                 stop,
-                p.per_item(HOSTILE_ITEMS // HOSTILE_CLIENTS // ATTACK + 1),
+                p.per_item(HOSTILE_ITEMS // HOSTILE_CLIENTS // ATTACK + 1, self.hostile_kinds),
             ),
             "masher": lambda: button_masher(hs, p, MASHER_FRAMES, MASHER_PER_TICK, stop),
             "junk": lambda: junk_flood(port, SEED, JUNK_CHUNKS, p, stop),
@@ -341,6 +342,15 @@ def test_the_attack_was_delivered(attacked):
     assert sum(d for d, _p in glitched) > 0 and sum(p for _d, p in glitched) > 0  # some dropped, some kept
 
 
+def test_the_hostile_traffic_replays_from_its_seed(attacked):
+    # each flood client sends what hostile_traffic yields for its seed, however often the server
+    # closed its socket (a reconnect's identification must not draw from the traffic's generator)
+    n = HOSTILE_ITEMS // HOSTILE_CLIENTS
+    for k in range(HOSTILE_CLIENTS):
+        want = [kind for kind, _ in xr_hostile.hostile_traffic(np.random.default_rng([SEED, k]), n)]
+        assert attacked.hostile_kinds[f"hostile-{k}"] == want, k
+
+
 def test_the_server_stays_up_and_the_good_headset_drives_throughout(attacked):
     assert attacked.problems == []
     h = attacked.health
@@ -457,3 +467,31 @@ def test_the_row_to_tick_map_matches_the_recorder():
     # 90 Hz ticks (11111111 ns), 50 fps rows: row j comes from the first tick at least j / 50 s in;
     # tick 19 is 0.099999999 s in, so row 5 comes from tick 20
     assert row_ticks(10, 6, round(1e9 / 90), 50).tolist() == [10, 12, 14, 16, 18, 20]
+
+
+def test_the_hostile_traffic_is_the_same_from_several_threads(monkeypatch):
+    # flood()'s clients are threads: xr_hostile's lazily built base frames must not be built twice
+    # (or read half built), else a seed no longer replays
+    import sys
+
+    monkeypatch.setattr(xr_hostile, "_BASES", [])
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as possible
+    got: dict[int, list[str]] = {}
+    try:
+        threads = [
+            threading.Thread(
+                target=lambda i=i: got.__setitem__(
+                    i, [k for k, _ in xr_hostile.hostile_traffic(np.random.default_rng(SEED), 40)]
+                )
+            )
+            for i in range(4)
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(old)
+    assert len(xr_hostile._BASES) == 8
+    assert got[0] == got[1] == got[2] == got[3]

@@ -97,10 +97,10 @@ _BASES: list[str] = []  # a few valid tracking objects (JSON text), made once
 
 def valid_object(rng: np.random.Generator) -> dict:
     """A fresh copy of one of 8 valid full tracking objects (head, controllers, hands, body, trackers)."""
-    if not _BASES:
-        _BASES.extend(
+    if not _BASES:  # flood() calls this from several threads: build the list, then swap it in at once
+        _BASES[:] = [
             json.dumps(tracking_object(full_frame(1.0 + k * 0.011, seed=k), exact=False)) for k in range(8)
-        )
+        ]
     return json.loads(_BASES[int(rng.integers(len(_BASES)))])
 
 
@@ -209,6 +209,7 @@ def flood(
 
     def client(k: int) -> None:
         rng = np.random.default_rng([seed, k])
+        ident_rng = np.random.default_rng([seed, k, 1])  # reconnects must not shift the traffic's draws
         sock = None
         for kind, data in hostile_traffic(rng, n // clients):
             if stop is not None and stop.is_set():
@@ -218,7 +219,7 @@ def flood(
                     if sock is None:
                         sock = socket.create_connection(("127.0.0.1", port), timeout=5.0)
                         if k % 4 != 3:
-                            sock.sendall(identification(rng))
+                            sock.sendall(identification(ident_rng))
                     sock.sendall(data)
                     break
                 except OSError:  # closed by the server (bad identification, cap, ...): reconnect
