@@ -412,7 +412,7 @@ class Packer:
         try:
             lock_fh = lock_folder(self.target.root)
             try:
-                self.target.open()  # drops the lost episode's files
+                self.episode_index = self.target.recover()  # drops the lost episode's files
                 self.client = WriterClient.spawn(self.target.writer_cfg(), lock_fh)
             finally:
                 release_lock(lock_fh)

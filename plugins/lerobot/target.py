@@ -69,7 +69,17 @@ class DatasetTarget:
             ) from None
 
     def open(self) -> Opened:
-        """Drop what an earlier crash left (the caller holds the lock) and check an existing dataset fits."""
+        """:meth:`recover`, and check that an existing dataset fits this recorder (DeviceError otherwise)."""
+        next_episode = self.recover()
+        info = layout.read_info(self.root)
+        shapes = None
+        if info is not None:
+            self._check_compatible(info)
+            shapes = [tuple(info["features"][k]["shape"][:2]) for k in self.video_keys]
+        return Opened(next_episode, shapes)  # type: ignore[arg-type]
+
+    def recover(self) -> int:
+        """Drop what an earlier crash (or a dead writer) left (the caller holds the lock); the next episode's index."""
         try:
             report = layout.recover(self.root)
         except Exception as exc:  # noqa: BLE001
@@ -79,12 +89,7 @@ class DatasetTarget:
                 "recorder: dropped an unfinished episode from a previous run (%d files removed)",
                 len(report["removed"]),
             )
-        info = layout.read_info(self.root)
-        shapes = None
-        if info is not None:
-            self._check_compatible(info)
-            shapes = [tuple(info["features"][k]["shape"][:2]) for k in self.video_keys]
-        return Opened(len(layout.read_episodes(self.root)), shapes)  # type: ignore[arg-type]
+        return len(layout.read_episodes(self.root))
 
     def _check_compatible(self, info: dict[str, Any]) -> None:
         problems = []
