@@ -360,3 +360,18 @@ def test_an_exception_in_the_writer_process_ends_only_its_episode(tmp_path, monk
     assert [x["length"] for x in rows] == [30, 20, 30]
     assert [x["xrtk/interrupted"] for x in rows] == [False, True, False]
     _valid(root)
+
+
+def test_the_writer_dispatches_on_the_message_type(tmp_path):
+    """Every message is one typed kind: anything else (an old positional tuple) is reported, never served."""
+    from xrtk.plugins.lerobot import messages, writer
+
+    out = _Replies()
+    server = writer.WriterServer(out, {"root": str(tmp_path), "fps": 50})
+    assert server.handle(("frame", 0, 1, 0, 0))  # the old tuple protocol
+    assert server.handle(messages.Start("t", 1))  # before Configure
+    assert [type(m) for m in out.msgs] == [messages.Interrupted, messages.Interrupted]
+    assert out.msgs[0].why == "RuntimeError: writer got an unknown message tuple"
+    assert out.msgs[1].why == "RuntimeError: writer got Start before it was configured"
+    assert out.msgs[0].result == messages.Discarded("no episode in progress")
+    assert not server.handle(messages.Close()) and out.msgs[-1] == messages.Closed()
