@@ -6,13 +6,15 @@ writing into tmp_path. One good headset (the emulator, serial GOOD) streams the 
 clutched and moving, one frame per tick, while other clients send a few thousand malformed items
 (:mod:`xr_hostile`: random blobs, broken headers, lengths and tails, mutated tracking JSON with
 absurd numbers, deep nesting, wrong types, missing and extra fields, non-ASCII digits), a second
-well-formed headset mashes the e-stop and recording buttons at 10x the app's rate, a socket floods
-random bytes and another opens more sockets than the server accepts.
+well-formed headset mashes the e-stop and recording buttons at 6x the app's rate, a socket floods
+random bytes, another opens more sockets than the server accepts, and GOOD itself sends a broken
+copy of its frame (one value changed, never a button) instead of every 5th one.
 
-The loop runs in lockstep on a virtual clock (tick k waits until GOOD's frame k was published),
-so what the robot does is the same on any machine; only the attackers' interleaving varies, and
-nothing asserted depends on it. Asserted: the server and the loop stay up; GOOD keeps its socket
-and drives throughout; every tick's frame is GOOD's frame of that tick; every command the backend
+The loop runs in lockstep on a virtual clock (tick k waits until the server handled GOOD's frame
+k), so what the robot does is the same on any machine; only the attackers' interleaving varies,
+and nothing asserted depends on it. Asserted: the server and the loop stay up; GOOD keeps its
+socket and drives throughout; every tick's frame is GOOD's frame of that tick (around a glitch: its
+broken or its previous one); every command the backend
 receives is finite and within the joint and velocity limits; the arms follow GOOD after the attack;
 the recording validates (``xrtk dataset validate``'s checks) and holds GOOD's stream only.
 """
