@@ -8,10 +8,10 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from xrtk.errors import ConfigError, DeviceError, PluginError, XrtkError  # noqa: E402
+from xrtk.errors import ConfigError, DeviceError, PluginError, XrtkError
 
-__all__ = ["__version__", "XrtkError", "ConfigError", "PluginError", "DeviceError"]
+__all__ = ["ConfigError", "DeviceError", "PluginError", "XrtkError", "__version__"]
 
-from xrtk.hookspecs import Benchmark, Command, Plugin, hookimpl  # noqa: E402
+from xrtk.hookspecs import Benchmark, Command, Plugin, hookimpl
 
-__all__ += ["hookimpl", "Plugin", "Command", "Benchmark"]
+__all__ += ["Benchmark", "Command", "Plugin", "hookimpl"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from xrtk.types import Pose, matrix_to_quat
 
 #: The rotation XRoboToolkit's teleop samples use: OpenXR forward (-Z) -> robot +X, up (+Y) -> +Z.

@@ -18,6 +18,8 @@ import sys
 import time
 from typing import IO
 
+from typing_extensions import Self
+
 
 class Progress:
     """A minimal progress reporter (no dependency): ``advance()`` per step, ``note()`` for text."""
@@ -43,7 +45,7 @@ class Progress:
         self._last_line = float("-inf")
         self._drawn = False
 
-    def __enter__(self) -> Progress:
+    def __enter__(self) -> Self:
         self._write(f"{self.title} ...\n")
         return self
 

@@ -82,7 +82,9 @@ class SafetySettings:
             and self.workspace_max is not None
             and not all(a < b for a, b in zip(self.workspace_min, self.workspace_max))
         ):
-            raise ValueError(f"workspace_min {self.workspace_min} must be below workspace_max {self.workspace_max}")
+            raise ValueError(
+                f"workspace_min {self.workspace_min} must be below workspace_max {self.workspace_max}"
+            )
 
     def claimed_buttons(self) -> list[ButtonClaim]:
         """The e-stop's buttons (none when the layer is off: then there is no e-stop)."""
@@ -145,13 +147,17 @@ class SafetyLayer:
         self.box_max = np.asarray(s.workspace_max, float)
         if s.workspace_frames:
             groups = []
-            for f in s.workspace_frames:  # a frame moves with the arm whose ee_frame it is, else with all joints
+            for (
+                f
+            ) in s.workspace_frames:  # a frame moves with the arm whose ee_frame it is, else with all joints
                 arm = next((a for a in d.arms.values() if a.ee_frame == f), None)
                 groups.append((d.indices(arm.joints) if arm else np.arange(len(d.joint_names)), [f]))
         else:
             groups = [(d.indices(a.joints), [a.ee_frame]) for a in d.arms.values()]
         if not groups:
-            raise ValueError(f"safety.workspace: robot {d.name!r} has no arms; name frames in workspace_frames")
+            raise ValueError(
+                f"safety.workspace: robot {d.name!r} has no arms; name frames in workspace_frames"
+            )
         self._workspace = [(joints, ForwardKinematics(d, frames)) for joints, frames in groups]
 
     def _violation(self, p: np.ndarray) -> float:
@@ -209,7 +215,9 @@ class SafetyLayer:
         if not np.array_equal(clipped, target):
             self.counters["position_clamps"] += 1
         step = clipped - self.previous
-        ramp = min(1.0, (self.ticks + 1) * self.dt / self.settings.ramp_s) if self.settings.ramp_s > 0 else 1.0
+        ramp = (
+            min(1.0, (self.ticks + 1) * self.dt / self.settings.ramp_s) if self.settings.ramp_s > 0 else 1.0
+        )
         full_step = self.vmax * self.dt
         max_step = full_step * ramp
         limited = np.clip(step, -max_step, max_step)

@@ -341,7 +341,8 @@ class RobotDescription:
         try:
             return self.joint_names.index(joint)
         except ValueError:
-            raise KeyError(f"robot {self.name!r} has no joint {joint!r}; it has: {', '.join(self.joint_names)}")
+            msg = f"robot {self.name!r} has no joint {joint!r}; it has: {', '.join(self.joint_names)}"
+            raise KeyError(msg) from None
 
     def indices(self, joints: tuple[str, ...] | list[str]) -> np.ndarray:
         return np.array([self.index(j) for j in joints], dtype=np.intp)

@@ -74,7 +74,7 @@ class SessionLogWriter:
         self._clock = time.monotonic_ns
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: IO[str] = open(self.path, "w", encoding="utf-8")  # noqa: SIM115 - kept open while recording
+        self._fh: IO[str] = open(self.path, "w", encoding="utf-8")
         self.t0_ns = self._clock()
         self.lines = 0
         header = {
@@ -179,7 +179,7 @@ class ReplaySource(XRSource):
         else:
             if not self.path.is_file():
                 raise DeviceError(f"replay: no such file {str(self.path)!r}")
-            self._fh = open(self.path, encoding="utf-8", errors="replace")  # noqa: SIM115 - streamed
+            self._fh = open(self.path, encoding="utf-8", errors="replace")
             first = self._fh.readline()
             try:
                 head = json.loads(first)

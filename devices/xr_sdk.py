@@ -106,7 +106,7 @@ class XRSdkSource(XRSource):
         if self.sdk is not None:
             try:
                 self.sdk.close()
-            except Exception:  # noqa: BLE001, S110 - closing a broken SDK must not raise
+            except Exception:  # noqa: BLE001 - closing a broken SDK must not raise
                 pass
             self.sdk = None
 

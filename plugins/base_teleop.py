@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.plugins.inputs import analog, stick

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from xrtk.plausibility import AXIS_RANGE, GRIP_RANGE
 from xrtk.types import Pose
 

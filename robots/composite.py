@@ -37,6 +37,7 @@ from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 log = logging.getLogger("xrtk.robots.composite")
 
+
 @dataclass
 class CompositeSettings:
     """Several robot backends driven as one robot."""

@@ -51,6 +51,7 @@ def empty_registry():
 def fake_registry():
     """A registry holding only the synthetic XR source and the test fakes (robot, mode)."""
     import fakes
+
     from xrtk.devices import synthetic
     from xrtk.registry import Registry
 

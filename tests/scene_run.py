@@ -6,6 +6,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from xrtk.devices.synthetic import SyntheticOperator
 from xrtk.hookspecs import Kind
 from xrtk.interfaces import XRSource

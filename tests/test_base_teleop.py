@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from xrtk.interfaces import BuildContext
 from xrtk.plugins.base_teleop import BaseSettings, BaseTeleopMode, apply_deadzone
 from xrtk.settings import from_dict

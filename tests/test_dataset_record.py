@@ -102,7 +102,7 @@ def test_video_frame_counts_match_rows(recorded):
     root, _ = recorded
     ds = check.Dataset(root)
     for ep in ds.episodes:
-        for key, (path, t0, t1) in ep.videos.items():
+        for key, (path, _t0, t1) in ep.videos.items():
             v = check.video_frames(path)
             assert v["frames"] == ep.length, (key, ep.index)
             assert (v["height"], v["width"]) == (48, 64)

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from xrtk.frames import XROBOTOOLKIT_ROTATION, FrameMapping, headset_to_robot
 from xrtk.types import Pose, axis_angle_matrix, matrix_to_quat, quat_to_matrix
 

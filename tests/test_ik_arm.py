@@ -72,7 +72,7 @@ def test_release_freezes_and_reengage_does_not_jump(desc, kw):
     for k in range(60):
         step(mode, robot, frame([0.002 * k, 0, 0], [0, 0.002 * k, 0]))
     q_release = robot.q.copy()
-    for k in range(30):  # released: the controllers wander, the arms stay
+    for _k in range(30):  # released: the controllers wander, the arms stay
         cmd = step(mode, robot, frame([0.5, 0.5, 0.5], [-0.5, 0.2, 0.1], grip=0.0))
         assert np.isnan(cmd.position[desc.indices(desc.arms["left"].joints)]).all()
     np.testing.assert_array_equal(robot.q, q_release)
@@ -89,7 +89,7 @@ def test_watchdog_reset_needs_a_fresh_clutch(desc):
         step(mode, robot, frame([0.01 * k, 0, 0], None))
     mode.reset()
     q = robot.q.copy()
-    for k in range(10):  # grip still held after the stop: nothing moves
+    for _k in range(10):  # grip still held after the stop: nothing moves
         cmd = step(mode, robot, frame([0.2, 0, 0], None))
     np.testing.assert_array_equal(robot.q[:12], q[:12])
     step(mode, robot, frame([0.2, 0, 0], None, grip=0.0))

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 from test_ik_support import BACKENDS, dual_ur5, make, step
+
 from xrtk.types import ControllerState, Pose, TrackerState, XRFrame
 
 ABSURD = [1e300, -1e300, math.nan, math.inf, -math.inf, 1e20, 1e6]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+
 from xrtk.plugins.ik.clutch import ClutchedPoseTracker
 from xrtk.types import Pose, axis_angle_matrix, matrix_to_quat
 

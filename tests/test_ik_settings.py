@@ -8,6 +8,7 @@ import dataclasses
 import typing
 
 import pytest
+
 from xrtk.plugins.base_teleop import BaseSettings
 from xrtk.plugins.hand.mode import HandModelSettings, HandSettings
 from xrtk.plugins.head_gimbal import HeadGimbalSettings

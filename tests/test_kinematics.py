@@ -124,7 +124,7 @@ def test_mimic_tags_with_a_dropped_prefix():
 
 def test_frames_and_ancestors(toy):
     model = build_model(toy)
-    with pytest.raises(KeyError, match="toy.urdf has no frame 'hand'; it has: .*tip"):
+    with pytest.raises(KeyError, match=r"toy.urdf has no frame 'hand'; it has: .*tip"):
         KinematicModel(toy, ()).frame_id("hand")
     assert joint_ancestors(model, frame_id(model, "tip")) == ["follow", "lead"]
 

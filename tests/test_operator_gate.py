@@ -31,7 +31,7 @@ def gate(clock, **kw):
 def test_button_spelling_round_trips_and_rejects_others():
     assert str(Button.parse("right.axis_click")) == "right.axis_click"
     for bad in ("left_primary", "right.trigger", "", "none", 3):
-        with pytest.raises(ValueError, match="choose one of: left.primary"):
+        with pytest.raises(ValueError, match=r"choose one of: left.primary"):
             Button.parse(bad)
 
 
@@ -158,5 +158,5 @@ def test_a_button_field_is_validated_with_its_location_and_written_as_spelled():
     assert b.names == []  # a mutable default is copied per instance
     with pytest.raises(ConfigError, match=r"stop: 'none' is not a button; choose one of: left.primary"):
         from_dict(S, {"stop": "none"})
-    with pytest.raises(ConfigError, match="rate: must be >= 0.0"):
+    with pytest.raises(ConfigError, match=r"rate: must be >= 0.0"):
         from_dict(S, {"rate": -1})

@@ -20,7 +20,9 @@ class _Tty(io.StringIO):
 
 def test_title_first_then_rate_limited_plain_lines():
     out, clock = io.StringIO(), _Clock()
-    with Progress("xrtk bench demo", total=4, unit="segment", stream=out, min_interval_s=1.0, clock=clock) as bar:
+    with Progress(
+        "xrtk bench demo", total=4, unit="segment", stream=out, min_interval_s=1.0, clock=clock
+    ) as bar:
         assert out.getvalue() == "xrtk bench demo ...\n"
         bar.advance(note="a")  # shown (first line)
         bar.advance(note="b")  # same instant: rate-limited away

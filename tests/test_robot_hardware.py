@@ -64,11 +64,11 @@ def test_the_sdk_is_imported_only_in_connect_and_its_absence_names_the_extra(mon
 
 def test_a_failing_open_is_released_and_named(toy_sdk):
     r = Toy(fail_open=OSError("bus off"))
-    with pytest.raises(DeviceError, match="^toy: cannot connect: bus off$"):
+    with pytest.raises(DeviceError, match=r"^toy: cannot connect: bus off$"):
         r.connect()
     assert r.calls == ["open toy_sdk", "release"] and not r.connected
     named = Toy(fail_open=DeviceError("toy: servo 3 is silent"))
-    with pytest.raises(DeviceError, match="^toy: servo 3 is silent$"):
+    with pytest.raises(DeviceError, match=r"^toy: servo 3 is silent$"):
         named.connect()
     assert named.calls[-1] == "release"
 

@@ -40,7 +40,7 @@ def test_description_before_connect_matches_urdf():
 
 
 def test_unknown_scene_names_choices():
-    with pytest.raises(ValueError, match="choose one of: .*dual_ur5e"):
+    with pytest.raises(ValueError, match=r"choose one of: .*dual_ur5e"):
         MujocoSettings(scene="nope")
 
 

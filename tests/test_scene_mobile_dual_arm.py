@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scene_run import controller_displacement, engaged_window, have_plugin, operator, run_scene_lockstep
+
 from xrtk.hookspecs import Kind
 
 pytestmark = pytest.mark.skipif(

@@ -112,7 +112,7 @@ def test_bad_camera_requests(mutate, match):
 
 @pytest.mark.parametrize("length", [0, P.MAX_MESSAGE_BYTES + 1, 0xFFFFFFFF])
 def test_outer_length_limits(length):
-    with pytest.raises(P.ProtocolError, match="outside 1..10485760"):
+    with pytest.raises(P.ProtocolError, match=r"outside 1..10485760"):
         P.check_outer_length(length)
 
 

@@ -104,7 +104,7 @@ def test_synthetic_source_timeout_and_mono():
 def _write_video(path, w, h, n=5, color=(0, 0, 255)):
     wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (w, h))
     assert wr.isOpened()
-    for i in range(n):
+    for _i in range(n):
         img = np.zeros((h, w, 3), np.uint8)
         img[:] = color
         wr.write(img)
@@ -139,7 +139,7 @@ def test_uvc_missing_device(tmp_path):
 
 
 def test_zed_mini_modes(tmp_path):
-    with pytest.raises(ConfigError, match="HD720 .*2560x720.* at 15, 30, 60 fps, not 100"):
+    with pytest.raises(ConfigError, match=r"HD720 .*2560x720.* at 15, 30, 60 fps, not 100"):
         from_dict(ZedMiniSettings, {"fps": 100})
     with pytest.raises(ConfigError, match="choose one of"):
         from_dict(ZedMiniSettings, {"resolution": "4K"})

@@ -558,7 +558,10 @@ def test_ints_beyond_int64_are_refused(obj):
 def test_a_teleport_beyond_max_speed_is_dropped_then_the_section_recovers():
     dec = TrackingDecoder()
     ms = 1_000_000
-    at = lambda x, t: wrap({"timeStampNs": 10**18 + t * ms, **controllers(left={"pose": f"{x},0,0,0,0,0,1"})})
+
+    def at(x, t):
+        return wrap({"timeStampNs": 10**18 + t * ms, **controllers(left={"pose": f"{x},0,0,0,0,0,1"})})
+
     assert dec.decode_payload(at(0.0, 0), 100 * ms).frame.left is not None
     assert dec.decode_payload(at(0.02, 11), 111 * ms).frame.left is not None  # 1.8 m/s
     f = dec.decode_payload(at(4.02, 22), 122 * ms).frame  # 4 m in 11 ms: 364 m/s

@@ -63,7 +63,7 @@ def test_missing_module_gives_a_clear_message(monkeypatch):
     if importlib.util.find_spec("xrobotoolkit_sdk") is not None:
         pytest.skip("the real SDK is installed here")
     src = XRSdkSource(XRSdkSettings(), None)  # constructing never imports it
-    with pytest.raises(MissingDependencyError, match="xrobotoolkit_sdk.*not installed.*Pybind"):
+    with pytest.raises(MissingDependencyError, match=r"xrobotoolkit_sdk.*not installed.*Pybind"):
         src.connect()
     assert src.latest() is None
     src.close()

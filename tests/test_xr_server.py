@@ -389,7 +389,10 @@ def test_waiting_for_a_headset_is_logged_until_one_identifies(source, caplog):
     clock = FakeClock()
     with caplog.at_level(logging.INFO, "xrtk.xrobotoolkit"):
         src = source(clock=clock, waiting_log_interval_s=5.0)
-        waiting = lambda: [r for r in caplog.records if "waiting for a headset" in r.getMessage()]
+
+        def waiting():
+            return [r for r in caplog.records if "waiting for a headset" in r.getMessage()]
+
         assert len(waiting()) == 1 and f"127.0.0.1:{src.port}" in waiting()[0].getMessage()
         assert "xrtk doctor" in waiting()[0].getMessage()
         clock.advance(4.9)

@@ -117,7 +117,10 @@ def tracking_object(frame: XRFrame, *, hand_count: int | None = None, exact: boo
     missing controller of a pair is written as a resting one). ``exact=False`` trades the C#-style
     number text for speed (same values, other digits).
     """
-    ps = lambda a: pose_string(a, exact)
+
+    def ps(a):
+        return pose_string(a, exact)
+
     obj: dict = {"predictTime": float(frame.predict_time_us), "appState": {"focus": bool(frame.app_focus)}}
     if frame.head is not None:
         obj["Head"] = {"pose": ps(frame.head.pose.to_array()), "status": int(frame.head.status)}

@@ -16,6 +16,7 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+
 from xrtk.plugins.inputs import PLAUSIBLE_RANGE_M, unit_quaternion, within
 from xrtk.types import Pose, matrix_to_quat
 

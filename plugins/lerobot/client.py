@@ -30,7 +30,7 @@ class WriterGone(Exception):
 
 def lock_folder(root: Path) -> IO[str]:
     """Take the dataset folder's lock (one recorder per folder); DeviceError if another holds it."""
-    fh = open(root / LOCK_NAME, "a+")  # noqa: SIM115 - held until handed to the writer
+    fh = open(root / LOCK_NAME, "a+")
     try:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:

@@ -167,7 +167,7 @@ class VideoEncoder:
         if self.broken:  # flushing a muxer whose writes failed crashes libav: just close it
             try:
                 c.close()
-            except Exception:  # noqa: BLE001, S110 - it is broken already
+            except Exception:  # noqa: BLE001 - it is broken already
                 pass
             return
         try:
@@ -292,7 +292,7 @@ class DatasetWriter:
         for enc in ep.encoders.values():
             try:
                 enc.close()
-            except Exception:  # noqa: BLE001, S110 - discarding anyway
+            except Exception:  # noqa: BLE001 - discarding anyway
                 pass
             try:
                 enc.path.unlink()
@@ -366,12 +366,12 @@ class DatasetWriter:
         import pyarrow as pa
 
         n = ep.length
-        F = np.stack(ep.rows_f) if self.layout.nf else np.zeros((n, 0))
-        I = np.stack(ep.rows_i) if self.layout.ni else np.zeros((n, 0), dtype=np.int64)
+        floats = np.stack(ep.rows_f) if self.layout.nf else np.zeros((n, 0))
+        ints = np.stack(ep.rows_i) if self.layout.ni else np.zeros((n, 0), dtype=np.int64)
         cols: dict[str, Any] = {}
         stats: dict[str, dict[str, list]] = {}
         for key, dtype, size, off in self.layout.items:
-            a = (I if dtype == "int64" else F)[:, off : off + size].astype(
+            a = (ints if dtype == "int64" else floats)[:, off : off + size].astype(
                 np.int64 if dtype == "int64" else np.float32
             )
             typ = pa.int64() if dtype == "int64" else pa.float32()
@@ -504,7 +504,7 @@ class WriterServer:
             return
         try:
             self._reply(self._commit_interrupted())  # if anyone still listens
-        except BaseException:  # noqa: BLE001, S110 - nothing more can be done
+        except BaseException:  # noqa: BLE001 - nothing more can be done
             pass
 
     def close(self) -> None:
@@ -525,7 +525,7 @@ class WriterServer:
         try:
             if self.w is not None:
                 self.w.discard()
-        except Exception:  # noqa: BLE001, S110 - the error is reported already
+        except Exception:  # noqa: BLE001 - the error is reported already
             pass
 
     def _dispatch(self, msg: m.ToWriter) -> bool:
@@ -618,7 +618,7 @@ def _take_lock(path: str) -> Any:
     """The dataset lock the recorder hands over (it releases it right after Setup); None if not within 10 s."""
     import fcntl
 
-    lock = open(path, "a+")  # noqa: SIM115 - held for the life of the process
+    lock = open(path, "a+")
     deadline = time.monotonic() + 10
     while True:
         try:

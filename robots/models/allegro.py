@@ -23,7 +23,7 @@ TIPS = ("link_3.0_tip", "link_7.0_tip", "link_11.0_tip", "link_15.0_tip")
 def build() -> Scene:
     frames = [("wrist", "palm_link", (0.0, 0.0, -0.095), (0.0, 0.0, 0.0))]
     urdf = load_urdf("allegro_hand_description/urdf/allegro_right_hand.urdf", frames=frames)
-    home = {j: 0.0 for j in JOINTS}
+    home = dict.fromkeys(JOINTS, 0.0)
     home["joint_12.0"] = 0.3  # thumb slightly opposed
     return Scene(
         name="allegro_hand",
@@ -31,7 +31,7 @@ def build() -> Scene:
         urdf_text=urdf,
         joints=JOINTS,
         home=home,
-        gains={j: (3.0, 0.08) for j in JOINTS},
+        gains=dict.fromkeys(JOINTS, (3.0, 0.08)),
         hands={"right": HandDescription(JOINTS, TIPS, "wrist", ("index", "middle", "ring", "thumb"))},
         cameras=(CameraSpec("overview", "", 50.0, pos=(0.55, -0.35, 1.25), lookat=(0.08, 0.0, 1.0)),),
         world=(WorldBox("table", (0.1, 0.0, 0.85), (0.5, 0.5, 0.04), (0.55, 0.42, 0.3, 1.0)),),

@@ -105,7 +105,7 @@ def upper_body_scene(
         gains[arm.gripper.joint] = (800.0, 20.0)
     joints.extend(head)
     home["head_pitch"] = 0.75
-    gains.update({h: (40.0, 2.0) for h in head})
+    gains.update(dict.fromkeys(head, (40.0, 2.0)))
     return Scene(
         name=name,
         summary=summary,

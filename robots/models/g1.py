@@ -72,6 +72,6 @@ def build() -> Scene:
         ),
         root_xyz=(0.0, 0.0, PELVIS_HEIGHT),
         armature=0.02,
-        velocity_limits={j: 5.0 for j in joints},  # the URDF states 22-37 rad/s (motor speed)
+        velocity_limits=dict.fromkeys(joints, 5.0),  # the URDF states 22-37 rad/s (motor speed)
         timestep=0.002,
     )

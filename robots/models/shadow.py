@@ -173,7 +173,7 @@ def build() -> Scene:
     joints += _thumb(robot, p)
     assert len(joints) == 20
     gains = {j: ((20.0, 1.0) if "WR" in j else (2.0, 0.05)) for j in joints}
-    home = {j: 0.0 for j in joints}
+    home = dict.fromkeys(joints, 0.0)
     home[f"{p}THJ4"] = 0.4
     return Scene(
         name="shadow_hand",
