@@ -15,7 +15,9 @@ def test_pico_pipeline_follows_a_loopback_headset():
 
     spec = load_pipeline("pico", ["xr.port=0", "xr.bind=127.0.0.1", "xr.discovery=false"])
     pipe = build_pipeline(spec)
-    op = SyntheticOperator(SyntheticSettings(engage_at_s=0.5, cycle_s=60.0, engaged_s=50.0))
+    # grip cycles of 3 s: a watchdog reset on a loaded machine (a stale frame drops the clutch) is
+    # followed by a fresh clutch in the next cycle; one 50 s hold would never re-engage (a 120 s hang)
+    op = SyntheticOperator(SyntheticSettings(engage_at_s=0.5, cycle_s=3.0, engaged_s=2.0))
     stop = threading.Event()
 
     def headset():
