@@ -61,6 +61,19 @@ def _hint(value: Any) -> str:
     return " (or null for none)"
 
 
+def coerce_button_fields(obj: Any, names: tuple[str, ...] | list[str]) -> None:
+    """For settings built from Python code: turn each named field given as its spelling into a
+    Button (None stays None); a wrong spelling is ``ValueError("field: ...")``, located by the
+    settings validator at that field."""
+    for name in names:
+        v = getattr(obj, name)
+        if v is not None and not isinstance(v, Button):
+            try:
+                setattr(obj, name, Button.parse(v))
+            except ValueError as exc:
+                raise ValueError(f"{name}: {exc}") from None
+
+
 def pressed_buttons(frame: Any, buttons: frozenset[Button]) -> frozenset[Button]:
     """The subset of ``buttons`` held in ``frame``."""
     if frame is None or not buttons:

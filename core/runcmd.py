@@ -13,16 +13,23 @@ from xrtk.pipeline import PipelineSpec, build_pipeline, load_pipeline, shipped_p
 from xrtk.yamlpos import dotted
 
 
-def add_validate_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("pipeline", nargs="?", help="a pipeline file or the name of a shipped pipeline")
+def add_set_argument(
+    p: argparse.ArgumentParser, example: str = "robot.viewer=true --set control[0].scale=0.5"
+) -> None:
+    """The ``--set PATH=VALUE`` option (repeatable) of every command that loads a pipeline."""
     p.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="PATH=VALUE",
         dest="overrides",
-        help="override a field, e.g. --set robot.viewer=true --set control[0].scale=0.5",
+        help=f"override a pipeline field, e.g. --set {example}",
     )
+
+
+def add_validate_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("pipeline", nargs="?", help="a pipeline file or the name of a shipped pipeline")
+    add_set_argument(p)
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from xrtk.buttons import Button, ButtonClaim
+from xrtk.buttons import Button, ButtonClaim, coerce_button_fields
 from xrtk.kinematics import KinematicModel
 from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotDescription, RobotState
@@ -68,13 +68,7 @@ class SafetySettings:
     )
 
     def __post_init__(self) -> None:
-        for name in ("estop_button", "rearm_button"):  # a string from Python code: the one spelling
-            v = getattr(self, name)
-            if v is not None and not isinstance(v, Button):
-                try:
-                    setattr(self, name, Button.parse(v))
-                except ValueError as exc:
-                    raise ValueError(f"{name}: {exc}") from None
+        coerce_button_fields(self, ("estop_button", "rearm_button"))  # from Python code: the spelling
         if (self.workspace_min is None) != (self.workspace_max is None):
             raise ValueError("workspace_min and workspace_max go together (both set, or both null)")
         if (

@@ -14,6 +14,7 @@ import numpy as np
 
 from xrtk.errors import DeviceError, XrtkError
 from xrtk.hookspecs import Command, Kind, hookimpl
+from xrtk.runcmd import add_set_argument
 
 log = logging.getLogger("xrtk.dataset")
 
@@ -200,14 +201,7 @@ def add_dataset_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--pipeline", default="default", help="pipeline whose robot to drive (default: default)")
     r.add_argument("--episode", type=int, default=0)
     r.add_argument("--speed", type=float, default=1.0, help="playback speed factor")
-    r.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="PATH=VALUE",
-        dest="overrides",
-        help="override a pipeline field, e.g. --set robot.viewer=true",
-    )
+    add_set_argument(r, "robot.viewer=true")
     r.set_defaults(func=cmd_replay)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -335,14 +329,7 @@ def add_retarget_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--output", "-o", required=True, help="folder of the new dataset")
     p.add_argument("--episodes", help="comma-separated episode indices (default: all)")
     p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (1 = as recorded)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="PATH=VALUE",
-        dest="overrides",
-        help="override a pipeline field, e.g. --set control[0].backend=qp",
-    )
+    add_set_argument(p, "control[0].backend=qp")
 
 
 @hookimpl

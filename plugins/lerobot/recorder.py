@@ -33,7 +33,7 @@ import sys
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from xrtk.buttons import Button, ButtonClaim
+from xrtk.buttons import Button, ButtonClaim, coerce_button_fields
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, Recorder, RecordSample
 from xrtk.plugins.lerobot.client import lock_folder, release_lock, remove_stale_rings
@@ -93,13 +93,7 @@ class LeRobotRecorderSettings:
     nice: int = setting(10, "niceness of the writer process (writer_priority: nice)", min=0, max=19)
 
     def __post_init__(self) -> None:
-        for name, _ in BUTTON_FIELDS:  # from Python code: a Button, or its one spelling
-            v = getattr(self, name)
-            if v is not None and not isinstance(v, Button):
-                try:
-                    setattr(self, name, Button.parse(v))
-                except ValueError as exc:
-                    raise ValueError(f"{name}: {exc}") from None
+        coerce_button_fields(self, [name for name, _ in BUTTON_FIELDS])  # from Python code: the spelling
 
 
 class LeRobotRecorder(Recorder):
