@@ -9,7 +9,7 @@ XR input (no frame), while the optional deadman is released, and on a corrupt st
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -17,6 +17,7 @@ import numpy as np
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.plugins.inputs import analog, stick
+from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotState, XRFrame
 
 
@@ -24,15 +25,14 @@ from xrtk.types import RobotCommand, RobotState, XRFrame
 class BaseSettings:
     """Joystick base teleoperation. Speeds in m/s and rad/s, accelerations per second."""
 
-    max_linear: float = field(default=0.5, metadata={"doc": "m/s at full stick", "min": 0.0})
-    max_angular: float = field(default=1.0, metadata={"doc": "rad/s at full stick", "min": 0.0})
-    max_linear_accel: float = field(default=1.0, metadata={"doc": "m/s^2 (0 = unlimited)", "min": 0.0})
-    max_angular_accel: float = field(default=2.0, metadata={"doc": "rad/s^2 (0 = unlimited)", "min": 0.0})
-    deadzone: float = field(
-        default=0.1, metadata={"doc": "stick deflection ignored (0..1)", "min": 0.0, "max": 0.95}
-    )
-    deadman: Literal["none", "left_grip", "right_grip", "left_trigger", "right_trigger"] = field(
-        default="none", metadata={"doc": "hold this above 0.5 to drive; released = zero command"}
+    max_linear: float = setting(0.5, "m/s at full stick", min=0.0)
+    max_angular: float = setting(1.0, "rad/s at full stick", min=0.0)
+    max_linear_accel: float = setting(1.0, "m/s^2 (0 = unlimited)", min=0.0)
+    max_angular_accel: float = setting(2.0, "rad/s^2 (0 = unlimited)", min=0.0)
+    deadzone: float = setting(0.1, "stick deflection ignored (0..1)", min=0.0, max=0.95)
+    deadman: Literal["left.grip", "right.grip", "left.trigger", "right.trigger"] | None = setting(
+        None,
+        "an analog input (SIDE.grip / SIDE.trigger) held above 0.5 to drive; released = zero command; null = none",
     )
 
 
@@ -77,8 +77,8 @@ class BaseTeleopMode(ControlMode):
         if frame is None or frame.left is None or frame.right is None:
             self._stop(command)
             return
-        if s.deadman != "none":
-            side, what = s.deadman.split("_")
+        if s.deadman is not None:
+            side, what = s.deadman.split(".")
             held = analog(getattr(frame.controller(side), what))
             self.rejected += held is None
             if held is None or held < 0.5:

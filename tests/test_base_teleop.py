@@ -56,7 +56,7 @@ def test_acceleration_limit():
 
 
 def test_stale_input_and_deadman_stop_at_once():
-    m = make(deadman="left_grip")
+    m = make(deadman="left.grip")
     np.testing.assert_array_equal(tick(m, sticks(left=(0, 1), grip=0.0), 30), [0, 0, 0])  # deadman released
     v = tick(m, sticks(left=(0, 1), grip=1.0), 90)
     assert v[0] > 0.4
@@ -89,6 +89,18 @@ def test_corrupt_stick_stops_and_the_next_frame_drives(side, axis):
 
 @pytest.mark.parametrize("grip", [np.nan, np.inf, 1e300, -np.inf])
 def test_corrupt_deadman_counts_as_released(grip):
-    m = make(deadman="left_grip")
+    m = make(deadman="left.grip")
     np.testing.assert_array_equal(tick(m, sticks(left=(0, 1), grip=grip), 30), [0, 0, 0])
     assert tick(m, sticks(left=(0, 1), grip=1.0), 90)[0] > 0.4
+
+
+def test_the_deadman_is_spelled_like_the_buttons():
+    from xrtk.errors import ConfigError
+    from xrtk.plugins.base_teleop import BaseSettings
+    from xrtk.settings import from_dict
+
+    assert from_dict(BaseSettings, {"deadman": "right.trigger"}).deadman == "right.trigger"
+    assert from_dict(BaseSettings, {"deadman": None}).deadman is None
+    for old in ("left_grip", "none"):
+        with pytest.raises(ConfigError, match=r"deadman: .* choose one of: left\.grip"):
+            from_dict(BaseSettings, {"deadman": old})
