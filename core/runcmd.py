@@ -47,9 +47,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 def missing_sdk_warnings(spec: PipelineSpec, registry) -> list[str]:
     """One line per plugin of the pipeline whose SDK modules are not installed (it validates, but cannot connect)."""
-    sections = [spec.xr, spec.robot, *spec.control, *spec.video_sources, *spec.video_sinks]
+    top = [spec.xr, spec.robot, *spec.control, *spec.video_sources, *spec.video_sinks]
+    sections = [s for sec in top + ([spec.recorder] if spec.recorder else []) for s in sec.walk()]
     out = []
-    for sec in sections + ([spec.recorder] if spec.recorder else []):
+    for sec in sections:  # nested sections too: the parts of a composite robot
         info = next((r for r in registry.rows if r.record is sec.record), None)
         if info is not None and info.missing:
             where = sec.path + ("type",)

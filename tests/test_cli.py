@@ -302,3 +302,20 @@ def test_an_unwritable_json_file_is_refused_before_the_benchmark_runs(where, tmp
     with pytest.raises(ConfigError, match=r"--json .*(does not exist|is a folder)"):
         bench(args)
     assert ran == []  # nothing ran: minutes of measuring are not lost at the end
+
+
+def test_validate_warns_for_a_composite_part_whose_sdk_is_missing(tmp_path, capsys):
+    info = default_registry().info(Kind.ROBOT, "ur")
+    if info is None or not info.missing:
+        pytest.skip("the UR SDK is installed here")
+    pipe = tmp_path / "cell.yaml"
+    pipe.write_text(
+        "xr: {type: synthetic}\nrobot:\n  type: composite\n  parts:\n    - type: ur\n"
+        "      arms: {left: {host: 127.0.0.1}}\ncontrol: []\n"
+    )
+    assert main(["validate", str(pipe)]) == 0
+    warnings = [w for w in lines_of(capsys.readouterr().err) if "cannot connect" in w]
+    assert warnings == [
+        f"xrtk: warning: {pipe}:5:13 robot.parts[0].type: ur cannot connect on this machine: "
+        'needs rtde_control, rtde_receive: pip install "xrtk[ur]"'
+    ]
