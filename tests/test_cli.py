@@ -316,6 +316,8 @@ def test_validate_warns_for_a_composite_part_whose_sdk_is_missing(tmp_path, caps
     assert main(["validate", str(pipe)]) == 0
     warnings = [w for w in lines_of(capsys.readouterr().err) if "cannot connect" in w]
     assert warnings == [
-        f"xrtk: warning: {pipe}:5:13 robot.parts[0].type: ur cannot connect on this machine: "
-        'needs rtde_control, rtde_receive: pip install "xrtk[ur]"'
+        (
+            f"xrtk: warning: {pipe}:5:13 robot.parts[0].type: ur cannot connect on this machine: "
+            'needs rtde_control, rtde_receive: pip install "xrtk[ur]"'
+        )
     ]
