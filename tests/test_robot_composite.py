@@ -248,8 +248,8 @@ robot:
   parts:
     - type: ur
       arms:
-        left:  {host: 192.168.1.11, mount_xyz: [0, 0.3, 0.8], mount_rpy: [0, 0, 3.141592653589793]}
-        right: {host: 192.168.1.12, mount_xyz: [0, -0.3, 0.8], mount_rpy: [0, 0, 3.141592653589793]}
+        left:  {host: 127.0.0.11, mount_xyz: [0, 0.3, 0.8], mount_rpy: [0, 0, 3.141592653589793]}
+        right: {host: 127.0.0.12, mount_xyz: [0, -0.3, 0.8], mount_rpy: [0, 0, 3.141592653589793]}
     - type: dynamixel-head
       port: /dev/ttyUSB0
       yaw_limits: [-1.4, 1.4]
