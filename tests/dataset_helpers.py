@@ -165,3 +165,24 @@ def pattern_images(cameras: list[str], height: int = 48, width: int = 64) -> Cal
         return {c: VideoFrame(img, 0, i) for c in cameras}
 
     return images_for
+
+
+def tiny_writer(root: Path, joints: tuple[str, ...]) -> Any:
+    """A DatasetWriter in-process: the given joints, XR features, one 32x16 h264 camera at 50 FPS."""
+    from xrtk.plugins.lerobot import features
+    from xrtk.plugins.lerobot.writer import DatasetWriter
+
+    f = {
+        **features.robot_features(joints),
+        **features.xr_features(False),
+        "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
+        **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()},
+    }
+    config = {
+        "root": str(root),
+        "fps": 50,
+        "features": f,
+        "cameras": ["observation.images.cam"],
+        "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
+    }
+    return DatasetWriter(config)

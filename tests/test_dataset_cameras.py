@@ -15,7 +15,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import Feed, build, pattern_images
+from dataset_helpers import Feed, build, pattern_images, tiny_writer
 
 CAMS = ["cam0", "cam1"]
 
@@ -139,24 +139,9 @@ def test_missing_camera_frames_counts_grid_points(tmp_path):
 
 def test_the_writer_never_encodes_a_frame_no_camera_produced(tmp_path):
     """Grid points before a camera's first picture (its images were dropped) get that first picture."""
-    from xrtk.plugins.lerobot import check, features
-    from xrtk.plugins.lerobot.writer import DatasetWriter
+    from xrtk.plugins.lerobot import check
 
-    f = {
-        **features.robot_features(("a",)),
-        **features.xr_features(False),
-        "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
-        **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()},
-    }
-    w = DatasetWriter(
-        {
-            "root": str(tmp_path),
-            "fps": 50,
-            "features": f,
-            "cameras": ["observation.images.cam"],
-            "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
-        }
-    )
+    w = tiny_writer(tmp_path, ("a",))
     y, x = np.mgrid[0:16, 0:32]
     pics = [np.stack([x * 4 + 15 * k, y * 8, np.full_like(x, 100)], -1).astype(np.uint8) for k in range(8)]
     rowf, rowi = np.zeros(w.layout.nf), np.zeros(w.layout.ni, np.int64)

@@ -10,7 +10,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import Feed, build
+from dataset_helpers import Feed, build, tiny_writer
+
+from xrtk.plugins.lerobot.layout import COUNTERS
 
 
 def test_buttons_start_stop_and_discard(tmp_path):
@@ -82,24 +84,9 @@ def test_slow_loop_fills_the_grid_by_repetition(tmp_path):
 
 def test_writer_fills_dropped_frames_and_counts_them(tmp_path):
     """Frames that never reached the writer are repeats of the previous one: no holes, counted as dropped."""
-    from xrtk.plugins.lerobot import check, features, layout
-    from xrtk.plugins.lerobot.writer import DatasetWriter
+    from xrtk.plugins.lerobot import check, layout
 
-    f = {
-        **features.robot_features(("a", "b")),
-        **features.xr_features(False),
-        "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
-        **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()},
-    }
-    w = DatasetWriter(
-        {
-            "root": str(tmp_path),
-            "fps": 50,
-            "features": f,
-            "cameras": ["observation.images.cam"],
-            "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
-        }
-    )
+    w = tiny_writer(tmp_path, ("a", "b"))
     w.start("t")
     img = np.full((16, 32, 3), 100, np.uint8)
     for k in (0, 1, 4, 5):  # frames 2 and 3 lost on the way
@@ -139,14 +126,8 @@ def test_run_summary_counters_equal_the_episode_rows(tmp_path):
     rows = layout.read_episodes(root)
     h = rec.health()
     assert h["episodes_saved"] == len(rows) == 2
-    for name in (
-        "dropped_frames",
-        "repeated_frames",
-        "tracking_lost_frames",
-        "hand_tracking_lost_frames",
-        "missing_camera_frames",
-        "invalid_xr_frames",
-    ):
+    assert {"repeated_frames", "tracking_lost_frames"} <= set(COUNTERS)  # the two that read 0
+    for name in COUNTERS:
         assert h.get(name) == sum(r.get(f"xrtk/{name}", 0) for r in rows), name
     assert h["repeated_frames"] == 2 * 19 and h["tracking_lost_frames"] > 0 and h["missing_camera_frames"] > 0
 

@@ -12,6 +12,7 @@ from xrtk.interfaces import BuildContext
 from xrtk.kinematics import build_model, strip_geometry
 from xrtk.plugins.ik.mode import ArmIKMode, ArmIKSettings
 from xrtk.robots.models.erd import robot_data_urdf
+from xrtk.robots.models.parts import UR5E_JOINTS
 from xrtk.robots.models.urdf import merge_urdf, prefixed_urdf
 from xrtk.settings import from_dict
 from xrtk.types import (
@@ -27,14 +28,7 @@ from xrtk.types import (
     matrix_to_quat,
 )
 
-UR5_JOINTS = (
-    "shoulder_pan_joint",
-    "shoulder_lift_joint",
-    "elbow_joint",
-    "wrist_1_joint",
-    "wrist_2_joint",
-    "wrist_3_joint",
-)
+UR5_JOINTS = UR5E_JOINTS  # the UR5 and UR5e share joint names
 UR5_HOME = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
 
 
