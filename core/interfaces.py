@@ -33,6 +33,7 @@ from xrtk.frames import FrameMapping
 from xrtk.types import RobotCommand, RobotDescription, RobotState, XRFrame
 
 if TYPE_CHECKING:
+    from xrtk.pipeline import PipelineSpec
     from xrtk.video import VideoHub
 
 
@@ -42,7 +43,8 @@ class BuildContext:
 
     ``robot`` is the robot backend instance (built first, not yet connected) and ``description``
     its :class:`RobotDescription`; ``pipeline_dir`` resolves relative paths in settings;
-    ``rate_hz`` is the control rate; ``video`` gives access to the latest frame of each video source.
+    ``rate_hz`` is the control rate; ``video`` gives access to the latest frame of each video source;
+    ``spec`` is the validated pipeline (a plugin reads a top-level section of its own from it: ``zenoh:``).
     """
 
     pipeline_dir: Path = field(default_factory=Path.cwd)
@@ -52,6 +54,7 @@ class BuildContext:
     description: RobotDescription | None = None
     video: VideoHub | None = None
     task: str = ""
+    spec: PipelineSpec | None = None
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("xrtk"))
 
     def resolve(self, path: str | Path) -> Path:

@@ -47,6 +47,7 @@ TOP_LEVEL_KEYS = (
     "video",
     "recorder",
     "safety",
+    "zenoh",  # validated by the remote plugins (xrtk.plugins.remote.session), which use it
 )
 
 
@@ -285,6 +286,11 @@ def _top_level(data: dict, issues: _Issues) -> float:
     for key in ("name", "description", "task"):
         if key in data and not isinstance(data[key], str):
             issues.add((key,), f"expected a string, got {data[key]!r}")
+    if data.get("zenoh") is not None and not isinstance(data["zenoh"], dict):
+        issues.add(
+            ("zenoh",),
+            f"expected a mapping of Zenoh settings (mode:, connect:, listen:, ...), got {data['zenoh']!r}",
+        )
     for key in ("xr", "robot"):
         if key not in data:
             issues.add(
@@ -416,6 +422,7 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
         rate_hz=spec.rate_hz,
         mapping=spec.mapping,
         task=spec.task,
+        spec=spec,
     )
     robot: RobotBackend = _construct(spec.robot, ctx)
     ctx.robot = robot
