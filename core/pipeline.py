@@ -9,6 +9,7 @@ settings model before anything is constructed; :func:`build_pipeline` constructs
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -48,6 +49,7 @@ TOP_LEVEL_KEYS = (
     "recorder",
     "safety",
     "zenoh",  # validated by the remote plugins (xrtk.plugins.remote.session), which use it
+    "publish",  # publish: {xr: NAME}; validated and done by the remote plugins (xrtk.plugins.remote.xr)
 )
 
 
@@ -430,6 +432,8 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
     hub = VideoHub()
     ctx.video = hub
     xr: XRSource = _construct(spec.xr, ctx)
+    if spec.located.data.get("publish") is not None:
+        xr = _published(xr, ctx)
     sources = []
     for s in spec.video_sources:
         src = _construct(s, ctx)
@@ -448,6 +452,16 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
     if problems:
         raise ConfigError(problems)
     return Pipeline(spec, ctx, robot, xr, modes, hub, sources, sinks, recorder, [c for c, _ in buttons])
+
+
+def _published(xr: XRSource, ctx: BuildContext) -> XRSource:
+    """``xr`` with its frames also published (``publish: {xr: NAME}``): the remote plugins validate the
+    section and publish (the one place where the core names a plugin module)."""
+    try:
+        remote = importlib.import_module("xrtk.plugins.remote.xr")
+    except ImportError as exc:
+        raise ConfigError(f"publish: needs the remote plugins (xrtk.plugins.remote): {exc}") from None
+    return remote.published(xr, ctx)
 
 
 def _build_modes(
