@@ -22,6 +22,9 @@ from __future__ import annotations
 
 import abc
 import logging
+import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -96,6 +99,10 @@ class XRSource(Device):
     """
 
     live: bool = True
+    #: True when :meth:`wait_frame` returns as soon as a new frame is published (a source whose
+    #: thread receives frames and signals them); the loop's ``sync: auto`` synchronises to a live
+    #: source only when it does
+    signals_frames: bool = False
 
     @abc.abstractmethod
     def latest(self) -> XRFrame | None:
@@ -108,6 +115,21 @@ class XRSource(Device):
         is gone: the gate holds the robot either way.
         """
 
+    def wait_frame(self, after: XRFrame | None, timeout_s: float) -> XRFrame | None:
+        """The newest frame once it is not ``after`` (the frame the last tick used), waiting at most
+        ``timeout_s`` seconds; after the timeout the newest frame as it is (``after``, or None).
+
+        The ``sync: xr`` loop waits here between ticks, so it must never return ``after`` before
+        the timeout. This default (for a source that cannot signal its frames) looks once, sleeps
+        out the timeout and looks again: a loop synchronised to it ticks at its maximum period. A
+        source that can, wakes the caller when it publishes a frame and sets :attr:`signals_frames`.
+        """
+        frame = self.latest()
+        if frame is None or frame is after:
+            time.sleep(timeout_s)
+            frame = self.latest()
+        return frame
+
     def release_headset(self) -> str | None:
         """Let go of the headset that drives this session (so the next one to identify may drive).
 
@@ -116,6 +138,32 @@ class XRSource(Device):
         when nothing was driving or the source has no notion of several headsets.
         """
         return None
+
+
+class FrameSignal:
+    """How a source's receiving thread wakes a loop waiting in :meth:`XRSource.wait_frame`: the
+    thread calls :meth:`publish` after each frame it makes the newest; ``wait_frame`` is
+    :meth:`wait` with the source's ``latest``. One condition variable: no polling, no lost wake-up
+    (the check and the wait happen under the lock ``publish`` takes)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+
+    def publish(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait(
+        self, latest: Callable[[], XRFrame | None], after: XRFrame | None, timeout_s: float
+    ) -> XRFrame | None:
+        def fresh() -> bool:
+            frame = latest()
+            return frame is not None and frame is not after
+
+        with self._cond:
+            if not fresh():
+                self._cond.wait_for(fresh, timeout_s)
+            return latest()
 
 
 class RobotBackend(Device):

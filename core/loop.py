@@ -1,8 +1,11 @@
-"""The control loop: fixed rate, drift-free, timed per stage, and always leaving the robot safe.
+"""The control loop: paced by a fixed rate or by the headset, timed per stage, and always leaving the robot safe.
 
-Tick k is due at ``t0 + k * period`` (absolute deadlines, so sleeping jitter never accumulates).
-A tick that finishes after the next deadline is an overrun; missed deadlines are skipped, not
-bunched. Per tick: the operator gate turns the XR source's newest frame into one
+``loop.sync: fixed``: tick k is due at ``t0 + k * period`` (absolute deadlines, so sleeping jitter
+never accumulates). A tick that finishes after the next deadline is an overrun; missed deadlines are
+skipped, not bunched. ``loop.sync: xr``: a tick starts when the XR source publishes a fresh frame
+(waiting in :meth:`XRSource.wait_frame`), no sooner than the minimum and no later than the maximum
+period after the previous one; without frames the ticks keep drift-free deadlines of the maximum
+period (docs/latency.md). ``auto`` is xr for a headset source that signals its frames. Per tick: the operator gate turns the XR source's newest frame into one
 :class:`~xrtk.operator.TickInput` -> read robot -> each control mode (given the gate's frame, or
 None) -> safety (a latched e-stop makes the command a hold) -> write robot -> recorder (a read-only
 copy of the command and the gate's button events). On Ctrl-C, SIGTERM, the duration running out or
@@ -26,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from xrtk.errors import DeviceError
-from xrtk.interfaces import RecordSample
+from xrtk.interfaces import RecordSample, XRSource
 from xrtk.operator import GateSettings, OperatorGate, TickInput
 from xrtk.pipeline import Pipeline
 from xrtk.safety import SafetyLayer, SafetySettings
@@ -55,11 +58,22 @@ def snapshot(command: RobotCommand) -> RobotCommand:
     return RobotCommand(command.joint_names, position, base, command.hold)
 
 
+def resolve_sync(sync: str, xr: XRSource) -> str:
+    """``fixed`` or ``xr`` for the ``loop.sync`` setting: ``auto`` synchronises to a live source
+    that signals its frames (a headset: pico, quest) and runs at the fixed rate otherwise."""
+    if sync != "auto":
+        return sync
+    return "xr" if xr.live and xr.signals_frames else "fixed"
+
+
 class ControlLoop:
-    """Runs a built :class:`Pipeline` at ``spec.rate_hz`` and produces a JSON-able summary.
+    """Runs a built :class:`Pipeline` at ``spec.rate_hz`` (or synchronised to its XR source,
+    ``spec.loop.sync``) and produces a JSON-able summary.
 
     ``clock`` (monotonic ns) and ``sleep`` (seconds) are replaceable, for tests; XR frames'
-    ``recv_ns`` must come from the same clock (the gate ages frames with it).
+    ``recv_ns`` must come from the same clock (the gate ages frames with it). In ``sync: xr`` the
+    loop waits in the source's ``wait_frame`` (a test's source advances its fake clock there).
+    ``on_tick(loop)`` runs once after every tick.
     """
 
     def __init__(
@@ -74,6 +88,11 @@ class ControlLoop:
         self._sleep = sleep
         self.rate_hz = pipeline.spec.rate_hz
         self.period_ns = round(1e9 / self.rate_hz)
+        self.sync = resolve_sync(pipeline.spec.loop.sync, pipeline.xr)
+        self.min_period_ns, self.max_period_ns = pipeline.spec.loop.periods_ns(self.rate_hz)
+        #: ``sync: xr`` ticks started by a fresh frame, by the maximum period, and frames that
+        #: waited for the minimum period
+        self.sync_counts = {"frame_ticks": 0, "timeout_ticks": 0, "min_period_waits": 0}
         self.safety = SafetyLayer(pipeline.spec.safety, pipeline.robot.description, self.rate_hz)
         self.gate = OperatorGate(gate_settings(pipeline.spec.safety), clock)
         self.stages: dict[str, LatencyHistogram] = {}
@@ -281,35 +300,96 @@ class ControlLoop:
         return self.summary()
 
     def _run_ticks(self, duration_s: float | None) -> None:
-        period = self.period_ns
         t0 = self._clock()
         self.started_ns = t0
         end = t0 + int(duration_s * 1e9) if duration_s else None
-        k = 0
-        while not self._stop.is_set():
+        pace = self._next_synced if self.sync == "xr" else self._next_fixed
+        start: int | None = t0
+        while start is not None and not self._stop.is_set():
             self.tick()
             if self.on_tick:
                 self.on_tick(self)
             if self._release_requested:
                 self._release_headset()
-            k += 1
-            now = self._clock()
-            deadline = t0 + k * period
-            if now > deadline:
-                self.overruns += 1
-                missed = (now - deadline) // period
-                if missed:
-                    self.skipped += int(missed)
-                    k += int(missed)
-                    deadline = t0 + k * period
-            if end is not None and deadline >= end:
-                self.stop_reason = self.stop_reason or "duration reached"
-                self._sleep_until(min(deadline, end))
-                break
-            self._sleep_until(deadline)
+            start = pace(start, end)
         self.elapsed_s = (self._clock() - t0) / 1e9
         if not self.stop_reason:
             self.stop_reason = "stopped"
+
+    def _next_fixed(self, start: int, end: int | None) -> int | None:
+        """``sync: fixed``: wait for the deadline after ``start`` (the last tick's); return it, or
+        None when the run's duration ends first. A tick that ended past that deadline is an overrun,
+        and the deadlines it missed entirely are skipped (counted), not bunched."""
+        period = self.period_ns
+        deadline = start + period
+        now = self._clock()
+        if now > deadline:
+            self.overruns += 1
+            missed = (now - deadline) // period
+            self.skipped += int(missed)
+            deadline += int(missed) * period
+        if end is not None and deadline >= end:
+            self._sleep_until(min(deadline, end))
+            return self._finish_duration()
+        self._sleep_until(deadline)
+        return deadline
+
+    def _next_synced(self, start: int, end: int | None) -> int | None:
+        """``sync: xr``: wait for the next tick after the one that started at ``start``; return its
+        start, or None when the run ends first.
+
+        It starts when a frame newer than the one the last tick saw arrives, but no sooner than the
+        minimum period after ``start`` (the start is then the arrival), or else at ``start`` plus
+        the maximum period (the start is that deadline, so ticks without frames keep drift-free
+        time). A tick that ended past that deadline is an overrun; the whole maximum periods it
+        missed are skipped (counted) and the next tick runs at once.
+        """
+        counts = self.sync_counts
+        deadline = start + self.max_period_ns
+        now = self._clock()
+        if now > deadline:
+            self.overruns += 1
+            missed = (now - deadline) // self.max_period_ns
+            self.skipped += int(missed)
+            deadline += int(missed) * self.max_period_ns
+        until = deadline if end is None else min(deadline, end)
+        used = self.frame
+        frame = self._wait_frame(used, until)
+        if self._stop.is_set():
+            return None
+        if frame is not None and frame is not used:
+            earliest = start + self.min_period_ns
+            if end is not None and max(earliest, self._clock()) >= end:
+                self._sleep_until(end)
+                return self._finish_duration()
+            if self._clock() < earliest:
+                counts["min_period_waits"] += 1
+                self._sleep_until(earliest)
+            counts["frame_ticks"] += 1
+            return self._clock()
+        if end is not None and deadline >= end:
+            self._sleep_until(end)
+            return self._finish_duration()
+        counts["timeout_ticks"] += 1
+        return deadline
+
+    def _wait_frame(self, used: XRFrame | None, until_ns: int) -> XRFrame | None:
+        """The XR source's newest frame once it is not ``used``, or at ``until_ns`` whatever it is
+        (waiting in the source, in slices of at most 50 ms so a stop request is seen)."""
+        xr = self.p.xr
+        while not self._stop.is_set():
+            remaining = until_ns - self._clock()
+            if remaining <= 0:
+                return xr.latest()
+            frame = xr.wait_frame(used, min(remaining / 1e9, 0.05))
+            if frame is not None and frame is not used:
+                return frame
+        return None
+
+    def _finish_duration(self) -> int | None:
+        """None (no next tick): the run's duration is reached."""
+        self.stop_reason = self.stop_reason or "duration reached"
+        return None
 
     def _sleep_until(self, deadline_ns: int) -> None:
         while not self._stop.is_set():
@@ -319,6 +399,17 @@ class ControlLoop:
             self._sleep(min(remaining / 1e9, 0.05))
 
     # -- results -------------------------------------------------------------------------------
+    def pacing(self) -> dict[str, Any]:
+        """How ticks were paced: ``sync`` fixed or xr, and for xr the periods and the counts."""
+        if self.sync != "xr":
+            return {"sync": "fixed"}
+        return {
+            "sync": "xr",
+            "min_period_ms": round(self.min_period_ns / 1e6, 3),
+            "max_period_ms": round(self.max_period_ns / 1e6, 3),
+            **self.sync_counts,
+        }
+
     def summary(self) -> dict[str, Any]:
         p = self.p
         elapsed = self.elapsed_s or 1e-9
@@ -340,6 +431,7 @@ class ControlLoop:
             "achieved_hz": round(self.ticks / elapsed, 2),
             "overruns": self.overruns,
             "skipped_ticks": self.skipped,
+            "loop": self.pacing(),
             "stale_xr_ticks": gate["stale_ticks"],
             "waiting_xr_ticks": gate["waiting_ticks"],
             "xr_frames_seen": self.gate.seen_frame,
@@ -373,6 +465,7 @@ def format_summary(s: dict[str, Any]) -> str:
             f"fresh XR data, {s['waiting_xr_ticks']} waiting for the headset"
         ),
         f"  tick time p50 {s['tick']['p50_us']:.0f} us, p99 {s['tick']['p99_us']:.0f} us, max {s['tick']['max_us']:.0f} us",
+        _format_pacing(s.get("loop") or {"sync": "fixed"}),
         "  stage                      p50 us     p99 us",
     ]
     for name, h in s["stages"].items():
@@ -390,6 +483,16 @@ def format_summary(s: dict[str, Any]) -> str:
     if note:
         lines.append(f"  xr: {note}")
     return "\n".join(lines)
+
+
+def _format_pacing(p: dict[str, Any]) -> str:
+    if p["sync"] != "xr":
+        return "  loop: sync fixed (tick k at t0 + k / rate_hz)"
+    return (
+        f"  loop: sync xr (a tick per fresh XR frame, {p['min_period_ms']:g}..{p['max_period_ms']:g} ms apart): "
+        f"{p['frame_ticks']} on a frame, {p['timeout_ticks']} on the maximum period, "
+        f"{p['min_period_waits']} held to the minimum period"
+    )
 
 
 def _value(v: Any) -> Any:

@@ -13,7 +13,7 @@ import importlib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from xrtk.buttons import ButtonClaim, clash_message, clashes
 from xrtk.errors import ConfigError, PluginError
@@ -55,7 +55,7 @@ TOP_LEVEL_KEYS = (
 
 @dataclass
 class LoopSettings:
-    """How the control loop starts (pipeline section ``loop:``)."""
+    """How the control loop starts and paces its ticks (pipeline section ``loop:``; docs/latency.md)."""
 
     start_timeout_s: float = setting(
         5.0,
@@ -65,6 +65,39 @@ class LoopSettings:
         min=0.0,
     )
 
+    sync: Literal["auto", "fixed", "xr"] = setting(
+        "auto",
+        "fixed: tick k at t0 + k / rate_hz; xr: a tick starts when a fresh XR frame arrives (no sooner "
+        "than min_period_s, no later than max_period_s after the previous tick); auto: xr for a "
+        "headset whose source signals its frames (pico, quest), fixed otherwise",
+    )
+    max_period_s: float | None = setting(
+        None,
+        "sync xr: tick anyway when no fresh frame came this long after the previous tick, so the "
+        "robot is still commanded when frames are late or stop (null: 1.5 / rate_hz, at least min_period_s)",
+        min=0.0005,
+        max=0.5,
+    )
+    min_period_s: float | None = setting(
+        None,
+        "sync xr: never start a tick sooner than this after the previous one, so a flood of frames "
+        "cannot spin the loop (null: 0.5 / rate_hz, at most max_period_s)",
+        min=0.0,
+        max=0.5,
+    )
+
+    def __post_init__(self) -> None:
+        lo, hi = self.min_period_s, self.max_period_s
+        if lo is not None and hi is not None and lo > hi:
+            raise ValueError(f"min_period_s {lo:g} is longer than max_period_s {hi:g}")
+
+    def periods_ns(self, rate_hz: float) -> tuple[int, int]:
+        """(min, max) tick period of ``sync: xr`` in ns, the unset ones derived from ``rate_hz``."""
+        period = 1.0 / rate_hz
+        lo_set, hi_set = self.min_period_s, self.max_period_s
+        hi = hi_set if hi_set is not None else max(1.5 * period, lo_set or 0.0)
+        lo = lo_set if lo_set is not None else min(0.5 * period, hi)
+        return round(lo * 1e9), round(hi * 1e9)
 
 @dataclass
 class FrameMappingSettings:

@@ -142,6 +142,7 @@ class ReplaySource(XRSource):
     """Plays a session file (or the built-in session) as if a headset were sending it now."""
 
     live = False  # a file streams at once: no frame before the loop starts is an error
+    signals_frames = True  # wait_frame sleeps exactly until the next frame is due
 
     def __init__(self, settings: ReplaySettings, ctx: BuildContext | None = None):
         self.settings = settings
@@ -161,6 +162,7 @@ class ReplaySource(XRSource):
         self._t0_file: int | None = None
         self._start_ns = 0
         self._frame: XRFrame | None = None
+        self._stepped = False  # speed 0: wait_frame took the next frame; the next latest() returns it
         self._eof = False
         self.frames = 0
         self.loops = 0
@@ -297,6 +299,9 @@ class ReplaySource(XRSource):
             return None
         now = self._clock()
         if self.settings.speed <= 0:
+            if self._stepped:
+                self._stepped = False
+                return self._frame
             return self._step(now)
         elapsed = (now - self._start_ns) * self.settings.speed
         due: _Entry | None = None
@@ -328,6 +333,28 @@ class ReplaySource(XRSource):
             if f is not None:
                 self._frame = f
         return self._frame
+
+    def wait_frame(self, after: XRFrame | None, timeout_s: float) -> XRFrame | None:
+        """The next frame once it is due (sleeping until then, at most ``timeout_s``); at speed 0 the
+        next frame at once (the following :meth:`latest` returns that one, it does not step again)."""
+        if self.connected and self.settings.speed <= 0:
+            frame = self._step(self._clock())
+            self._stepped = True
+            return frame
+        frame = self.latest()
+        if frame is not None and frame is not after:
+            return frame
+        due = self._due_ns()
+        wait = timeout_s if due is None else min(timeout_s, max(0.0, (due - self._clock()) / 1e9))
+        time.sleep(wait)
+        return self.latest()
+
+    def _due_ns(self) -> int | None:
+        """When the next entry is due on the monotonic clock (None: not known, or no more entries)."""
+        e = self._pending
+        if e is None or self._t0_file is None or not self.connected:
+            return None
+        return self._start_ns + round((e.t_ns - self._t0_file) / self.settings.speed)
 
     def _step(self, now: int) -> XRFrame | None:
         for _ in range(1000):  # skip undecodable entries, but never spin forever

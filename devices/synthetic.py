@@ -20,7 +20,7 @@ import numpy as np
 
 from xrtk import xrframe
 from xrtk.hookspecs import Plugin, hookimpl
-from xrtk.interfaces import BuildContext, XRSource
+from xrtk.interfaces import BuildContext, FrameSignal, XRSource
 from xrtk.settings import setting
 from xrtk.types import (
     BODY_JOINT_COUNT,
@@ -281,16 +281,18 @@ class SyntheticSource(XRSource):
     """A simulated headset: a thread publishes the scripted operator's frame every 1/``rate_hz`` s.
 
     Like a real headset source, frames are produced off the control loop and ``latest()`` only
-    returns the newest one. Frame n carries the operator's pose at t = n / rate_hz (deterministic)
+    returns the newest one; ``wait_frame`` wakes the moment the thread publishes one. Frame n carries the operator's pose at t = n / rate_hz (deterministic)
     and ``recv_ns`` = the monotonic time it was published. Not ``live``: the control loop waits for
     the first frame and treats none in ``loop.start_timeout_s`` as an error.
     """
 
     live = False
+    signals_frames = True
 
     def __init__(self, settings: SyntheticSettings, ctx: BuildContext | None = None):
         self.settings = settings
         self.operator = SyntheticOperator(settings)
+        self._signal = FrameSignal()
         self._period_ns = int(1e9 / settings.rate_hz)
         self._frame: XRFrame | None = None
         self._stop = threading.Event()
@@ -319,6 +321,7 @@ class SyntheticSource(XRSource):
             f.recv_ns = time.monotonic_ns()
             f.device_stamp_ns = time.time_ns()
             self._frame = f
+            self._signal.publish()
             self.frames += 1
             n += 1
             delay = t0 + n * self._period_ns - time.monotonic_ns()
@@ -336,6 +339,9 @@ class SyntheticSource(XRSource):
 
     def latest(self) -> XRFrame | None:
         return self._frame
+
+    def wait_frame(self, after: XRFrame | None, timeout_s: float) -> XRFrame | None:
+        return self._signal.wait(self.latest, after, timeout_s)
 
     def health(self) -> dict:
         return {"frames": self.frames, "rate_hz": self.settings.rate_hz}

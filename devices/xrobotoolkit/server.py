@@ -50,6 +50,7 @@ from xrtk.devices.xrobotoolkit.framing import (
     encode_frame,
 )
 from xrtk.errors import DeviceError
+from xrtk.interfaces import FrameSignal
 from xrtk.plausibility import KINDS as IMPLAUSIBLE_KINDS
 from xrtk.plausibility import KindCounter, PlausibilityLimits
 from xrtk.settings import setting
@@ -361,6 +362,7 @@ class HeadsetServer:
         self._stop = threading.Event()
         self._outq: list[tuple[str | None, bytes]] = []
         self._outq_lock = threading.Lock()
+        self._frames = FrameSignal()  # wakes wait_frame() on every published tracking frame
         self._announcer: Announcer | None = None
         self._next_announce = 0.0
         self._next_waiting = 0.0
@@ -454,6 +456,11 @@ class HeadsetServer:
         sn = serial or self._driver
         conn = self._by_serial.get(sn) if sn else None
         return None if conn is None else conn.latest
+
+    def wait_frame(self, after: XRFrame | None, timeout_s: float) -> XRFrame | None:
+        """:meth:`latest` once it is not ``after``, waiting at most ``timeout_s`` (woken by the server
+        thread the moment it publishes a tracking frame); after the timeout :meth:`latest` as it is."""
+        return self._frames.wait(self.latest, after, timeout_s)
 
     def release(self) -> str | None:
         """Let go of the driving headset: the next headset to send a tracking frame drives, except
@@ -760,6 +767,7 @@ class HeadsetServer:
                 self._take_the_drive(conn)
             conn.tracking += 1
             conn.latest = frame
+            self._frames.publish()
             conn.rates.add(frame)
             if self.on_frame is not None:
                 self.on_frame(conn.serial, frame)

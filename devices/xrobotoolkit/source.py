@@ -15,10 +15,12 @@ class XRoboToolkitSource(XRSource):
     ``connect()`` starts listening (and announcing, if ``discovery``); headsets may connect at any
     time after. ``latest()`` is the newest frame of the headset that drives the session (None until
     one arrives, and while it is disconnected); the choice is sticky until :meth:`release_headset`.
+    ``wait_frame()`` returns the moment the server thread publishes a newer frame (``sync: xr``).
     ``send_control()`` queues 0x5F control JSON for the headset.
     """
 
     profile: DeviceProfile = PICO
+    signals_frames = True
 
     def __init__(
         self, settings: ServerSettings, ctx: BuildContext | None = None, profile: DeviceProfile | None = None
@@ -38,6 +40,9 @@ class XRoboToolkitSource(XRSource):
 
     def latest(self) -> XRFrame | None:
         return self.server.latest()
+
+    def wait_frame(self, after: XRFrame | None, timeout_s: float) -> XRFrame | None:
+        return self.server.wait_frame(after, timeout_s)
 
     def health(self) -> dict[str, Any]:
         return self.server.health()
