@@ -12,7 +12,8 @@ retargeter and the kinematic backend share.
   stay where they are (neutral), except mimic followers, which always follow their leader:
   ``q_follower = multiplier * q_leader + offset``.
 * :class:`KinematicModel`: a model, its data and a joint map: frame placements for a joint vector.
-* :func:`frame_id`, :func:`joint_ancestors` (the joints above a frame), :func:`pose_error`.
+* :func:`frame_id`, :func:`joint_ancestors` (the joints above a frame), :func:`pose_error`,
+  :func:`index_or_slice`.
 
 Units: metres, radians.
 """
@@ -119,11 +120,26 @@ def _dof(model: Any, joint: str) -> tuple[int, int]:
 
 def pose_error(target: np.ndarray, current: np.ndarray) -> tuple[float, float]:
     """(position error m, orientation error rad) between two 4x4 transforms (NaN when one is not
-    finite). Plain float arithmetic where it can: it runs every tick for every arm."""
-    dp = math.hypot(*(target[:3, 3] - current[:3, 3]).tolist())
-    r = target[:3, :3] @ current[:3, :3].T
-    c = (float(r[0, 0] + r[1, 1] + r[2, 2]) - 1.0) / 2.0
-    return dp, math.acos(min(max(c, -1.0), 1.0))  # NaN stays NaN
+    finite). Plain float arithmetic: it runs every tick for every arm. The angle of R_t R_c^T comes
+    from its trace, the sum of the element-wise products of the two rotations."""
+    t = target.ravel().tolist()
+    c = current.ravel().tolist()
+    dp = math.hypot(t[3] - c[3], t[7] - c[7], t[11] - c[11])
+    trace = (
+        t[0] * c[0] + t[1] * c[1] + t[2] * c[2] + t[4] * c[4] + t[5] * c[5] + t[6] * c[6]
+        + t[8] * c[8] + t[9] * c[9] + t[10] * c[10]
+    )  # fmt: skip
+    cos = (trace - 1.0) / 2.0
+    return dp, math.acos(min(max(cos, -1.0), 1.0))  # NaN stays NaN
+
+
+def index_or_slice(idx: np.ndarray) -> np.ndarray | slice:
+    """The joint indices ``idx`` as a slice when they are contiguous and ascending (indexing with it
+    is a view, no copy: for the per-tick paths), else as they are."""
+    idx = np.asarray(idx, dtype=np.intp)
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
 
 
 # -- joint vectors -----------------------------------------------------------------------------

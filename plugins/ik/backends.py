@@ -28,7 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from xrtk.kinematics import JointMap, KinematicModel, import_pinocchio, kinematic_urdf, mimic_joints
+from xrtk.kinematics import (
+    JointMap,
+    KinematicModel,
+    import_pinocchio,
+    index_or_slice,
+    kinematic_urdf,
+    mimic_joints,
+)
 from xrtk.plugins.inputs import PLAUSIBLE_RANGE_M, finite, within
 from xrtk.types import MimicJoint
 
@@ -184,6 +191,16 @@ class IKBackend:
     def ee_pose(self, side: str) -> np.ndarray:
         raise NotImplementedError
 
+    def position_error(self, side: str) -> float:
+        """Distance (m) of ``side``'s end effector in the internal configuration from its target
+        (NaN without a target): how well the last solve reached it."""
+        target = self.targets[side]
+        if target is None:
+            return math.nan
+        t = target[:3, 3].tolist()
+        p = self.ee_pose(side)[:3, 3].tolist()
+        return math.hypot(t[0] - p[0], t[1] - p[1], t[2] - p[2])
+
     def link_position(self, side: str, k: int) -> np.ndarray:
         raise NotImplementedError
 
@@ -241,6 +258,7 @@ class PlacoBackend(IKBackend):
         missing = [j for j, qi in zip(self.owned, self._own_src) if qi < 0]
         if missing:
             raise KeyError(f"{self.urdf}: no joint(s) {', '.join(missing)}")
+        self._solution = (index_or_slice(self._own_src), index_or_slice(self._own_dst))  # per-tick copy
         for j in set(self.robot.joint_names()) - set(self.owned):
             self.solver.mask_dof(j)
         for j in self.owned:
@@ -249,6 +267,7 @@ class PlacoBackend(IKBackend):
             self.robot.set_velocity_limit(j, float(self.vmax[i]))
         self._qfull = self.robot.state.q.copy()
         self._dirty = True
+        self._kinematics = False  # placo's kinematics are those of its current q
 
     def _add_arm_tasks(self, a: ArmTaskSpec) -> None:
         """The end-effector task of arm ``a`` (pose, position or orientation), its link tasks (off
@@ -345,10 +364,14 @@ class PlacoBackend(IKBackend):
         self.last_damping = self._lam0
 
     def _push_q(self) -> None:
+        """placo's robot at the internal configuration, its kinematics computed (once per change)."""
         if self._dirty:
             self.robot.state.q = self.joints.write(self.q, self._qfull)
             self._dirty = False
-        self.robot.update_kinematics()
+            self._kinematics = False
+        if not self._kinematics:
+            self.robot.update_kinematics()
+            self._kinematics = True
 
     def ee_pose(self, side: str) -> np.ndarray:
         self._push_q()
@@ -361,10 +384,7 @@ class PlacoBackend(IKBackend):
     def solve(self) -> None:
         if not self._n_active:
             return
-        if self._dirty:
-            self._push_q()
-        else:
-            self.robot.update_kinematics()
+        self._push_q()
         # error-dependent damping from the task errors placo computed on the previous solve (one tick
         # behind: cheap, and the error changes little from one tick to the next)
         energy = 0.0
@@ -382,13 +402,19 @@ class PlacoBackend(IKBackend):
         except RuntimeError:
             self.failures += 1
             self._dirty = True  # put the previous solution back into placo on the next solve
+            self._kinematics = False
             return
-        solution = self.robot.state.q[self._own_src]  # only the owned arm joints change in a solve
+        self._kinematics = False  # placo's robot moved to the solution
+        src, dst = self._solution
+        solution = self.robot.state.q[src]  # only the owned arm joints change in a solve
         if not finite(solution):
             self.failures += 1
             self._dirty = True
             return
-        self._q[self._own_dst] = solution
+        self._q[dst] = solution
+        # the kinematics at the solution: the error report reads them now, the next solve starts from them
+        self.robot.update_kinematics()
+        self._kinematics = True
 
 
 # ------------------------------------------------------------------------------------------------
