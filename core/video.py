@@ -2,6 +2,11 @@
 
 One thread per source reads frames and hands each to the sinks subscribed to it (sinks must not
 block). The latest frame of every source stays available to the recorder via :meth:`latest`.
+
+A source may deliver video already encoded instead of images (:class:`EncodedFrame`: one H.264
+access unit, e.g. a camera on another machine whose stream arrives over the network). Those go only
+to the sinks that forward encoded video (:class:`EncodedVideoSink`: the headset sink), untouched,
+and never to :meth:`latest` (they are no images: the recorder and the browser do not see them).
 """
 
 from __future__ import annotations
@@ -9,11 +14,52 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any
+from collections.abc import Callable as _Callable
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
 
 from xrtk.interfaces import VideoFrame, VideoSink, VideoSource
 
 log = logging.getLogger("xrtk.video")
+
+
+@dataclass(slots=True)
+class EncodedFrame:
+    """One H.264 Annex-B access unit as its encoder made it, to be forwarded byte for byte.
+
+    ``seq`` counts the stream's access units without gaps (a gap means one was lost: a decoder must
+    wait for the next ``keyframe``, an IDR with SPS/PPS); ``capture_ns`` is the picture's capture
+    time on this process's monotonic clock; ``width`` x ``height`` the coded size; ``layout`` as
+    :class:`~xrtk.interfaces.VideoFrame`'s. ``request_keyframe`` (when the source can) asks the
+    encoder for an IDR soon (after a loss, for a new viewer); it never blocks.
+    """
+
+    access_unit: bytes
+    capture_ns: int
+    seq: int
+    keyframe: bool
+    width: int
+    height: int
+    camera: str = ""
+    layout: str = "mono"
+    request_keyframe: _Callable[[], None] | None = None
+
+
+@runtime_checkable
+class EncodedVideoSink(Protocol):
+    """A video sink that forwards encoded access units as they are (the ``headset`` sink)."""
+
+    def put_encoded(self, frame: EncodedFrame) -> None:
+        """Hand over one access unit; never blocks (drop rather than queue)."""
+        ...
+
+
+def _deliver(sink: VideoSink, frame: VideoFrame | EncodedFrame) -> None:
+    if isinstance(frame, EncodedFrame):
+        if isinstance(sink, EncodedVideoSink):
+            sink.put_encoded(frame)
+    else:
+        sink.put(frame)
 
 
 class VideoHub:
@@ -47,7 +93,7 @@ class VideoHub:
         subscribed = [s for s in self.sinks if not s.sources or name in s.sources]
         while not self._stop.is_set():
             try:
-                frame = src.read(timeout=0.2)
+                frame: VideoFrame | EncodedFrame | None = src.read(timeout=0.2)
             except Exception as exc:  # noqa: BLE001 - a camera failing must not stop the robot
                 self.errors[name] = f"{type(exc).__name__}: {exc}"
                 log.error("video source %s failed: %s", name, exc)
@@ -57,12 +103,13 @@ class VideoHub:
                 continue
             if not frame.camera:
                 frame.camera = name
-            with self._lock:
-                self._latest[name] = frame
+            if isinstance(frame, VideoFrame):  # an encoded frame is no image for latest()
+                with self._lock:
+                    self._latest[name] = frame
             self.frames[name] += 1
             for sink in subscribed:
                 try:
-                    sink.put(frame)
+                    _deliver(sink, frame)
                 except Exception as exc:  # noqa: BLE001
                     self.errors[f"sink:{sink.name}"] = f"{type(exc).__name__}: {exc}"
 

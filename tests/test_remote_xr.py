@@ -114,7 +114,7 @@ class _Probe:
     def clock(self, sender):
         return self.clocks.get(sender)
 
-    def close(self):
+    def undeclare(self):
         pass
 
     def summary(self):

@@ -7,6 +7,17 @@ decoder listens; this sink connects back there and streams H.264 Annex-B, one ac
 thread and encoder at the size and bitrate it asked for). A new request from the same control
 connection, or for the same ip:port, restarts the stream; ``CLOSE_CAMERA`` stops it.
 
+Pre-encoded input: a source that delivers H.264 already encoded (:class:`xrtk.video.EncodedFrame`,
+e.g. the ``remote`` video source: a camera on the robot PC, encoded once there) reaches
+:meth:`HeadsetSink.put_encoded`; its access units are forwarded to the headset byte for byte, never
+decoded or re-encoded (no encoder is made for such a stream). An access unit can only be decoded
+after the one before it, so after any loss (a gap in ``seq``: dropped upstream, replaced in the slot,
+skipped for backlog) and at the start of a stream nothing is sent until the next keyframe (IDR with
+SPS/PPS), which the stream asks the source for (``request_keyframe``); counted in
+``waiting_keyframe``. The fps cap does not apply to it (skipping would break the stream): the
+sender near the camera sets the rate, size and bitrate, and a size other than the headset asked
+for is logged once.
+
 Never blocking, bounded memory: ``put`` only replaces the one pending frame of each stream (a
 stream that is still encoding skips frames, the H.264 stream stays valid because frames are dropped
 before encoding). A receiver that reads slowly makes the socket queue grow: above
@@ -33,6 +44,7 @@ from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink
 from xrtk.settings import setting
 from xrtk.stats import LatencyHistogram
+from xrtk.video import EncodedFrame
 
 log = logging.getLogger("xrtk.video.headset")
 
@@ -135,7 +147,8 @@ class HeadsetStream:
         self.target = (request.ip, request.port)
         self._on_end = on_end
         self._cv = threading.Condition()
-        self._pending: tuple[VideoFrame, int] | None = None
+        self._pending: tuple[VideoFrame | EncodedFrame, int] | None = None
+        self._next_au: int | None = None  # seq of the access unit that may follow (None: a keyframe)
         self._stop = threading.Event()
         self._sock: socket.socket | None = None
         self._last_accept_ns = 0
@@ -149,6 +162,7 @@ class HeadsetStream:
         self.dropped_busy = 0  # replaced in the slot while the encoder was busy
         self.dropped_backlog = 0  # skipped because the socket queue was full
         self.skipped_rate = 0  # skipped to honour the requested fps
+        self.waiting_keyframe = 0  # encoded access units not forwarded: no keyframe since a loss
         self.bytes_sent = 0
         self.queued_max = 0
         self.state = "starting"
@@ -172,9 +186,9 @@ class HeadsetStream:
     def alive(self) -> bool:
         return self._thread.is_alive()
 
-    def offer(self, frame: VideoFrame) -> None:
-        """Hand over a frame; never blocks (replaces the pending one)."""
-        if self._period_ns:
+    def offer(self, frame: VideoFrame | EncodedFrame) -> None:
+        """Hand over a frame (or an access unit to forward); never blocks (replaces the pending one)."""
+        if self._period_ns and not isinstance(frame, EncodedFrame):
             # frame-rate cap: a leaky bucket that lets jitter through but halves a 2x-too-fast source
             if self._last_accept_ns:
                 gap = frame.capture_ns - self._last_accept_ns
@@ -206,7 +220,7 @@ class HeadsetStream:
         if wait and self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=self.settings.connect_timeout_s + 2.0)
 
-    def _take(self) -> tuple[VideoFrame, int] | None:
+    def _take(self) -> tuple[VideoFrame | EncodedFrame, int] | None:
         with self._cv:
             while self._pending is None and not self._stop.is_set():
                 self._cv.wait(0.5)
@@ -230,20 +244,9 @@ class HeadsetStream:
             if s.send_buffer_bytes:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, s.send_buffer_bytes)
             sock.settimeout(s.stall_timeout_s)
-            encoder = H264Encoder(
-                EncoderConfig(
-                    r.width,
-                    r.height,
-                    r.fps,
-                    self.bitrate,
-                    s.idr_interval,
-                    threads=s.encoder_threads,
-                    qp_max=s.qp_max,
-                )
-            )
             self.state = "streaming"
             log.info("%s: streaming", self)
-            self._stream(sock, encoder)
+            self._stream(sock)
         except _Stopped:
             pass
         except Exception as exc:  # noqa: BLE001 - a stream failing must not take the sink down
@@ -270,10 +273,26 @@ class HeadsetStream:
             if self._on_end is not None:
                 self._on_end(self)
 
-    def _stream(self, sock: socket.socket, encoder: H264Encoder) -> None:
+    def _encoder(self) -> H264Encoder:
+        """The encoder of a stream fed images (made at its first image: forwarded streams have none)."""
+        r, s = self.request, self.settings
+        return H264Encoder(
+            EncoderConfig(
+                r.width,
+                r.height,
+                r.fps,
+                self.bitrate,
+                s.idr_interval,
+                threads=s.encoder_threads,
+                qp_max=s.qp_max,
+            )
+        )
+
+    def _stream(self, sock: socket.socket) -> None:
         r = self.request
         keep = self.settings.timing_records > 0
         backlog_since = 0
+        encoder: H264Encoder | None = None
         while not self._stop.is_set():
             item = self._take()
             if item is None:
@@ -282,8 +301,9 @@ class HeadsetStream:
             taken = time.monotonic_ns()
             queued = socket_queued_bytes(sock)
             self.queued_max = max(self.queued_max, queued)
-            if encoder.frames and queued > self.max_queued:
+            if self.frames_sent and queued > self.max_queued:
                 self.dropped_backlog += 1
+                self._next_au = None  # a skipped access unit: only a keyframe may follow
                 backlog_since = backlog_since or taken
                 if taken - backlog_since > self.settings.stall_timeout_s * 1e9:
                     self.end_reason = (
@@ -294,6 +314,11 @@ class HeadsetStream:
                     return
                 continue
             backlog_since = 0
+            if isinstance(frame, EncodedFrame):
+                self._forward(sock, frame, offered, taken)
+                continue
+            if encoder is None:
+                encoder = self._encoder()
             i420 = rgb_to_i420(frame.image, r.width, r.height)
             converted = time.monotonic_ns()
             units = encoder.encode(i420, frame.capture_ns)
@@ -315,6 +340,40 @@ class HeadsetStream:
                 self.timings.append(
                     FrameTiming(frame.seq, frame.capture_ns, offered, taken, converted, encoded, sent, nbytes)
                 )
+
+    def _forward(self, sock: socket.socket, frame: EncodedFrame, offered: int, taken: int) -> None:
+        """Send one access unit as it is, if the headset's decoder can use it (see the module docstring)."""
+        if not frame.keyframe and frame.seq != self._next_au:
+            self._next_au = None
+            self.waiting_keyframe += 1
+            if frame.request_keyframe is not None:
+                frame.request_keyframe()
+            return
+        if not self.frames_sent and (frame.width, frame.height) != (self.request.width, self.request.height):
+            log.warning(
+                "%s: forwarding %s's %dx%d stream as it is (the headset asked for %dx%d; set the size "
+                "where it is encoded)",
+                self,
+                frame.camera,
+                frame.width,
+                frame.height,
+                self.request.width,
+                self.request.height,
+            )
+        au = frame.access_unit
+        self._send(sock, P.chunk_header(len(au)) + au)
+        sent = time.monotonic_ns()
+        self._next_au = frame.seq + 1
+        self.frames_sent += 1
+        self.bytes_sent += len(au) + 4
+        st = self.stages
+        st["capture"].add(offered - frame.capture_ns)
+        st["queue"].add(taken - offered)
+        st["send"].add(sent - taken)
+        if self.settings.timing_records > 0:
+            self.timings.append(
+                FrameTiming(frame.seq, frame.capture_ns, offered, taken, taken, taken, sent, len(au) + 4)
+            )
 
     def _send(self, sock: socket.socket, data: bytes) -> None:
         """Send all of ``data``; give up when no byte is accepted for ``stall_timeout_s``."""
@@ -350,6 +409,7 @@ class HeadsetStream:
             "dropped_busy": self.dropped_busy,
             "dropped_backlog": self.dropped_backlog,
             "skipped_rate": self.skipped_rate,
+            "waiting_keyframe": self.waiting_keyframe,
             "bytes_sent": self.bytes_sent,
             "queued_max": self.queued_max,
             "end_reason": self.end_reason,
@@ -438,12 +498,16 @@ class HeadsetSink(VideoSink):
         self._conn_threads.clear()
 
     # --- frames --------------------------------------------------------------------------------
-    def put(self, frame: VideoFrame) -> None:
+    def put(self, frame: VideoFrame | EncodedFrame) -> None:
         for st in self._streams:
             if not st.source:
                 st.source = frame.camera
             if st.source == frame.camera:
                 st.offer(frame)
+
+    def put_encoded(self, frame: EncodedFrame) -> None:
+        """Forward an access unit encoded elsewhere to its camera's streams, as it is (never blocks)."""
+        self.put(frame)
 
     @property
     def streams(self) -> tuple[HeadsetStream, ...]:

@@ -46,6 +46,18 @@ class ClockReply(Message, tag="clock"):
     now_ns: int
 
 
+def undeclare(key: str, *entities: Any) -> None:
+    """Undeclare Zenoh entities (publishers, subscribers, probes and servers of this module; None is
+    skipped); never raises: the session may be closed already."""
+    for entity in entities:
+        if entity is None:
+            continue
+        try:
+            entity.undeclare()
+        except Exception as exc:  # noqa: BLE001 - on the way out whatever state the link is in
+            log.debug("undeclaring on %s: %s", key, exc)
+
+
 class LinkClock:
     """The offset interval between one sender's clock and ours, from the probes of a window."""
 
@@ -119,13 +131,9 @@ class ClockServer:
         except Exception as exc:  # noqa: BLE001 - a probe that cannot be answered is the prober's loss
             log.debug("clock reply on %s failed: %s", self.key, exc)
 
-    def close(self) -> None:
+    def undeclare(self) -> None:
         q, self._queryable = self._queryable, None
-        if q is not None:
-            try:
-                q.undeclare()
-            except Exception as exc:  # noqa: BLE001 - the session may be closed already
-                log.debug("undeclaring %s: %s", self.key, exc)
+        undeclare(self.key, q)
 
 
 class ClockProbe:
@@ -202,7 +210,8 @@ class ClockProbe:
             self.probe()
             self._stop.wait(self.period_s)
 
-    def close(self) -> None:
+    def undeclare(self) -> None:
+        """Stop probing (the probe thread ends)."""
         self._stop.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=self.timeout_s + 1.0)
@@ -211,3 +220,31 @@ class ClockProbe:
         with self._lock:
             clocks = {p: c.summary() for p, c in self._clocks.items()}
         return {"probes": self.probes, "replies": self._codec.report(), "publishers": clocks}
+
+
+class SenderFollower:
+    """Follows one sender on a key at a time: messages of another sender are refused until the current
+    one was silent for ``switch_after_s`` (then the newcomer is followed: a restarted publisher gets a
+    new id), and of the followed sender only ever newer ``seq`` are accepted."""
+
+    def __init__(self, switch_after_s: float):
+        self.switch_after_ns = int(switch_after_s * 1e9)
+        self.sender = ""
+        self.last_seq = 0
+        self._seen_ns = 0
+
+    def check(self, sender: str, seq: int, now_ns: int) -> str:
+        """'' when the message may be taken (call :meth:`accepted` once it is), else why not:
+        ``other_publisher`` or ``stale``. A switch to a new sender returns '' and resets ``last_seq``."""
+        if sender != self.sender:
+            if self.sender and now_ns - self._seen_ns <= self.switch_after_ns:
+                return "other_publisher"
+            if self.sender:
+                log.info("sender %s replaces %s", sender, self.sender)
+            self.sender, self.last_seq = sender, 0
+        if seq <= self.last_seq:
+            return "stale"
+        return ""
+
+    def accepted(self, seq: int, now_ns: int) -> None:
+        self.last_seq, self._seen_ns = seq, now_ns

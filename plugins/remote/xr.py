@@ -53,7 +53,7 @@ from xrtk.interfaces import BuildContext, XRSource
 from xrtk.plausibility import KINDS as IMPLAUSIBLE_KINDS
 from xrtk.plausibility import KindCounter, PlausibilityChecker, PlausibilityLimits
 from xrtk.plugins.remote import session as zs
-from xrtk.plugins.remote.clock import ClockProbe, ClockServer
+from xrtk.plugins.remote.clock import ClockProbe, ClockServer, SenderFollower, undeclare
 from xrtk.plugins.remote.schema import Codec, Message, Stamper, pack, unpack
 from xrtk.settings import setting, validate
 from xrtk.stats import LatencyHistogram
@@ -400,11 +400,7 @@ class XRPublisher:
             self._cv.notify_all()
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
-        self._clock_server.close()
-        try:
-            self._pub.undeclare()
-        except Exception as exc:  # noqa: BLE001 - the session may be closed already
-            log.debug("undeclaring %s: %s", self.key, exc)
+        undeclare(self.key, self._clock_server, self._pub)
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -430,6 +426,7 @@ class PublishedXRSource(XRSource):
         self.inner = inner
         self.name = name
         self.live = inner.live
+        self.signals_frames = inner.signals_frames  # the loop's sync: xr (docs/latency.md)
         self._ctx = ctx
         self._clock = clock
         self._settings = zs.zenoh_settings(ctx)
@@ -450,11 +447,18 @@ class PublishedXRSource(XRSource):
         self.inner.connect()
 
     def latest(self) -> XRFrame | None:
-        f = self.inner.latest()
+        return self._offered(self.inner.latest())
+
+    def _offered(self, f: XRFrame | None) -> XRFrame | None:
+        """``f``, offered to the publisher when it is new."""
         if f is not None and f is not self._last and self.publisher is not None:
             self._last = f
             self.publisher.offer(f)
         return f
+
+    def wait_frame(self, after: XRFrame | None, timeout_s: float) -> XRFrame | None:
+        """The wrapped source's wait (a ``sync: xr`` loop), its new frame published like ``latest()``'s."""
+        return self._offered(self.inner.wait_frame(after, timeout_s))
 
     def release_headset(self) -> str | None:
         return self.inner.release_headset()
@@ -547,6 +551,7 @@ class RemoteXRSource(XRSource):
     """
 
     live = True
+    signals_frames = True
 
     def __init__(
         self, settings: RemoteXRSettings, ctx: BuildContext | None = None, clock: Clock = time.monotonic_ns
@@ -563,9 +568,7 @@ class RemoteXRSource(XRSource):
         self.checker = PlausibilityChecker(settings.limits, self.implausible)
         self._lock = threading.Lock()
         self._latest: XRFrame | None = None
-        self._publisher = ""
-        self._publisher_seen_ns = 0
-        self._last_seq = 0
+        self.follower = SenderFollower(settings.switch_after_s)
         self.accepted = 0
         self.age_at_send = LatencyHistogram()  # publisher: sent - recv (its clock)
         self.transit = LatencyHistogram()  # our arrival - the send, on the link clock (upper bound)
@@ -598,8 +601,16 @@ class RemoteXRSource(XRSource):
         if not isinstance(msg, XRFrameMessage):
             return None
         with self._lock:
-            if not self._from_current(msg, now_ns):
+            follower = self.follower
+            switching = msg.sender != follower.sender
+            why = follower.check(msg.sender, msg.seq, now_ns)
+            if why:
+                self.drops.add(
+                    why, f"{msg.sender}: seq {msg.seq} (following {follower.sender} at {follower.last_seq})"
+                )
                 return None
+            if switching:
+                self.checker.reset()
             lc = self.probe.clock(msg.sender) if self.probe is not None else None
             if lc is None:
                 self.drops.add("unsynced", f"publisher {msg.sender}")
@@ -610,7 +621,7 @@ class RemoteXRSource(XRSource):
             if checked is None:
                 self.drops.add("implausible")
                 return None
-            self._last_seq = msg.seq
+            follower.accepted(msg.seq, now_ns)
             self._latest = checked
             self.accepted += 1
             self.age_at_send.add(msg.sent_mono_ns - msg.recv_mono_ns)
@@ -618,54 +629,26 @@ class RemoteXRSource(XRSource):
             self.arrived.notify_all()
             return checked
 
-    def _from_current(self, msg: XRFrameMessage, now_ns: int) -> bool:
-        """Whether ``msg`` is from the publisher this source follows (switching to a new one after
-        ``switch_after_s`` of silence of the old) and newer than its last accepted frame."""
-        if msg.sender != self._publisher:
-            silent = now_ns - self._publisher_seen_ns > self.settings.switch_after_s * 1e9
-            if self._publisher and not silent:
-                self.drops.add("other_publisher", f"{msg.sender} (following {self._publisher})")
-                return False
-            if self._publisher:
-                log.info(
-                    "remote XR source %s: publisher %s replaces %s", self.key, msg.sender, self._publisher
-                )
-            self._publisher, self._last_seq = msg.sender, 0
-            self.checker.reset()
-        if msg.seq <= self._last_seq:
-            self.drops.add("stale", f"seq {msg.seq} after {self._last_seq}")
-            return False
-        self._publisher_seen_ns = now_ns
-        return True
-
     def latest(self) -> XRFrame | None:
         return self._latest
 
-    def wait_frame(self, newer_than: XRFrame | None, timeout_s: float) -> XRFrame | None:
-        """Block until a frame other than ``newer_than`` is the newest (tests, tools), at most ``timeout_s``."""
+    def wait_frame(self, after: XRFrame | None, timeout_s: float) -> XRFrame | None:
+        """The newest frame once it is not ``after``, waiting at most ``timeout_s`` (then the newest as
+        it is); woken by each accepted frame (:attr:`signals_frames`: a ``sync: xr`` loop ticks on them)."""
         with self.arrived:
-            self.arrived.wait_for(
-                lambda: self._latest is not None and self._latest is not newer_than, timeout_s
-            )
+            self.arrived.wait_for(lambda: self._latest is not None and self._latest is not after, timeout_s)
             return self._latest
 
     def close(self) -> None:
-        sub, self._subscriber = self._subscriber, None
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except Exception as exc:  # noqa: BLE001 - the session may be closed already
-                log.debug("undeclaring %s: %s", self.key, exc)
-        probe, self.probe = self.probe, None
-        if probe is not None:
-            probe.close()
+        sub, probe, self._subscriber, self.probe = self._subscriber, self.probe, None, None
+        undeclare(self.key, sub, probe)
         session, self._session = self._session, None
         zs.close_session(session)
 
     def health(self) -> dict[str, Any]:
         return {
             "key": self.key,
-            "publisher": self._publisher,
+            "publisher": self.follower.sender,
             "accepted": self.accepted,
             "schema": self.codec.report(),
             "dropped": self.drops.snapshot(),
