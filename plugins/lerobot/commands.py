@@ -1,4 +1,4 @@
-"""CLI: ``xrtk dataset info|validate|export|replay`` and ``xrtk retarget``."""
+"""CLI: ``xrtk dataset info|validate|export|replay|view`` and ``xrtk retarget``."""
 
 from __future__ import annotations
 
@@ -126,6 +126,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    """Serve a browser viewer of the dataset (xrtk.plugins.console.viewer) until Ctrl-C."""
+    from xrtk.plugins.console.viewer import run_view
+
+    return run_view(_dataset(args.path), args)
+
+
 def _action_columns(names: list[str], desc: Any) -> tuple[list[int], list[str]]:
     """For each robot joint its column in the dataset's actions (-1: not recorded), and the joints not recorded."""
     missing = [n for n in desc.joint_names if n not in names]
@@ -203,6 +210,11 @@ def add_dataset_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--speed", type=float, default=1.0, help="playback speed factor")
     add_set_argument(r, "robot.viewer=true")
     r.set_defaults(func=cmd_replay)
+    from xrtk.plugins.console.viewer import add_view_arguments
+
+    w = sub.add_parser("view", help="play an episode in the browser: the robot in 3-D, the cameras, plots")
+    add_view_arguments(w)
+    w.set_defaults(func=cmd_view)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 

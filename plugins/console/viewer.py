@@ -1,0 +1,394 @@
+"""``xrtk dataset view DATASET``: a recorded episode in the browser, on viser.
+
+One page: an episode picker, Play/Pause, a time slider, speed and loop; the robot replayed in 3-D
+from ``observation.state`` with ``action`` as a translucent ghost (:class:`~xrtk.plugins.console.robot3d.Robot3D`),
+the operator's head and controllers from the recorded XR stream (mapped into the robot world with the
+dataset's frame mapping), the episode's camera videos at the slider's time, and plots of state, action
+and the XR stream. What is read and computed lives in :mod:`xrtk.plugins.console.viewer_data`.
+
+GUI callbacks (viser's threads) only change the :class:`~viewer_data.Playback` state and set
+``_wake``; one drawing thread turns the playback time into a frame index and draws that frame (pose,
+video pictures, labels), so decoding and scene updates never run concurrently.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from xrtk.errors import XrtkError
+from xrtk.plugins.console.viewer_data import (
+    Episode,
+    JointMatch,
+    Playback,
+    VideoReader,
+    load_episode,
+    recorded_robot,
+)
+from xrtk.plugins.lerobot import layout
+from xrtk.types import RobotDescription, quat_to_matrix
+
+log = logging.getLogger("xrtk.viewer")
+
+DEFAULT_PORT = 8091
+DRAW_HZ = 30.0  # the drawing thread's rate while playing (at most the dataset's fps)
+CAMERA_POSITION, CAMERA_LOOK_AT = (1.9, -1.3, 1.5), (0.3, 0.0, 0.75)  # the 3-D view's start (m, robot world)
+SPEEDS = ("0.25", "0.5", "1", "2", "4")
+#: the operator's tracked devices drawn in 3-D: feature -> (name, axes length m)
+OPERATOR = {"xr.head.pose": ("head", 0.12), "xr.left.pose": ("left", 0.08), "xr.right.pose": ("right", 0.08)}
+XR_PRESENT = {"xr.head.pose": 0, "xr.left.pose": 1, "xr.right.pose": 2}  # columns of xr.status
+
+
+def robot_model(
+    ds: Any, robot: str | None = None, pipeline: str | None = None, registry: Any = None
+) -> RobotDescription:
+    """The robot model (a description with a URDF) to replay ``ds`` on: the shipped scene ``robot``, the
+    robot of ``pipeline``, or the scene the dataset was recorded with. XrtkError (one line) otherwise."""
+    from xrtk.robots.models import get_scene, scene_names
+
+    if pipeline:
+        from xrtk.pipeline import build_pipeline, load_pipeline
+
+        spec = load_pipeline(pipeline, registry=registry)
+        spec.recorder = None
+        desc = build_pipeline(spec).robot.description
+        where = f"pipeline {pipeline}'s robot {desc.name!r}"
+    else:
+        name = robot or recorded_robot(ds)
+        if name not in scene_names():
+            said = f"--robot {name!r} is" if robot else f"its robot {name or '(not recorded)'!r} is"
+            raise XrtkError(
+                f"{ds.root}: {said} not a shipped robot model ({', '.join(scene_names())}); "
+                "name one with --robot SCENE or --pipeline PIPELINE"
+            )
+        desc = get_scene(name).description
+        where = f"robot {name!r}"
+    if not desc.urdf:
+        raise XrtkError(f"{where} has no URDF model to draw; name another with --robot or --pipeline")
+    return desc
+
+
+def frame_mapping(ds: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The headset-to-robot frame mapping the dataset was recorded with (``meta/xrtk.json``), else xrtk's default."""
+    from xrtk.frames import FrameMapping
+
+    p = ds.root / layout.XRTK_FILE
+    try:
+        m = json.loads(p.read_text(encoding="utf-8"))["frame_mapping"]
+        fm = FrameMapping(np.array(m["rotation"]), np.array(m["translation"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        fm = FrameMapping()
+    return fm.rotation, fm.translation
+
+
+@dataclass
+class ViewerOptions:
+    episode: int = 0
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_PORT
+
+
+class DatasetViewer:
+    """Serves one dataset ``ds`` (a check.Dataset) on ``server`` (a viser.ViserServer) over the robot model ``desc``."""
+
+    def __init__(self, ds: Any, desc: RobotDescription, server: Any, episode: int = 0):
+        from xrtk.plugins.console.robot3d import Robot3D
+
+        self.ds, self.desc, self.server = ds, desc, server
+        self.episode: Episode = load_episode(ds, episode)  # bad index: XrtkError before anything is drawn
+        self.rotation, self.translation = frame_mapping(ds)
+        self._lock = threading.Lock()  # guards playback and the episode switch between GUI threads
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self.playback = Playback(self.episode.duration_s)
+        self.shown_frame = -1  # the frame index on the page (the tests read it)
+        self.draws = 0
+        server.scene.set_up_direction("+z")
+        server.scene.add_grid("/grid", width=4.0, height=4.0, cell_size=0.25, position=(0.0, 0.0, 0.0))
+        server.initial_camera.position = CAMERA_POSITION
+        server.initial_camera.look_at = CAMERA_LOOK_AT
+        self.robot = Robot3D(server, desc, "/robot")
+        self.ghost = Robot3D.ghost(server, desc, "/action")
+        self.operator = {
+            key: server.scene.add_frame(f"/operator/{name}", axes_length=size, axes_radius=size / 12)
+            for key, (name, size) in OPERATOR.items()
+        }
+        self._gui()
+        self._load(self.episode)
+        self._thread = threading.Thread(target=self._draw_loop, name="dataset-viewer", daemon=True)
+
+    # -- GUI ---------------------------------------------------------------------------------------
+    def _gui(self) -> None:
+        gui, ds = self.server.gui, self.ds
+        gui.configure_theme(control_width="large", dark_mode=False, show_share_button=False)
+        gui.add_markdown(
+            f"**{ds.root.name}**: LeRobotDataset {ds.version}, {len(ds.episodes)} episodes, "
+            f"{ds.fps} fps, robot `{self.desc.name}`"
+        )
+        self.pick = gui.add_dropdown(
+            "Episode",
+            [self._label(e) for e in ds.episodes],
+            initial_value=self._label(ds.episodes[self.episode.index]),
+        )
+        self.play = gui.add_button("Play", icon=None)
+        self.slider = gui.add_slider("Time (s)", 0.0, max(self.episode.duration_s, 1e-3), 1.0 / ds.fps, 0.0)
+        self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1")
+        self.loop = gui.add_checkbox("Loop", False)
+        self.show_ghost = gui.add_checkbox("Action (ghost)", True)
+        self.status = gui.add_markdown("")
+        self.cameras = gui.add_folder("Cameras")
+        self.plots = gui.add_folder("Plots", expand_by_default=True)
+        self.images: dict[str, Any] = {}
+        self.plot_handles: list[Any] = []
+        self.pick.on_update(self._on_pick)
+        self.play.on_click(self._on_play)
+        self.slider.on_update(self._on_slider)
+        self.speed.on_update(lambda e: self._with_lock(self.playback.set_speed, float(self.speed.value)))
+        self.loop.on_update(lambda e: setattr(self.playback, "loop", bool(self.loop.value)))
+        self.show_ghost.on_update(lambda e: self._set_ghost())
+
+    def _label(self, e: Any) -> str:
+        return f"{e.index}: {e.length} frames, {e.length / self.ds.fps:.1f} s" + (
+            f", {e.tasks[0]}" if e.tasks else ""
+        )
+
+    def _with_lock(self, fn: Any, *args: Any) -> None:
+        with self._lock:
+            fn(*args, time.monotonic())
+        self._wake.set()
+
+    def _on_pick(self, event: Any) -> None:
+        k = [self._label(e) for e in self.ds.episodes].index(self.pick.value)
+        if k != self.episode.index:
+            self.select(k)
+
+    def _on_play(self, event: Any) -> None:
+        with self._lock:
+            pb, now = self.playback, time.monotonic()
+            pb.pause(now) if pb.playing else pb.play(now)
+        self._wake.set()
+
+    def _on_slider(self, event: Any) -> None:
+        if event.client is None:  # our own update while playing
+            return
+        self._with_lock(self.playback.seek, float(self.slider.value))
+
+    def _set_ghost(self) -> None:
+        self.ghost.visible = bool(self.show_ghost.value) and self.episode.action is not None
+
+    # -- episodes ------------------------------------------------------------------------------------
+    def select(self, k: int) -> None:
+        """Show episode ``k`` from its start, paused (XrtkError if the dataset has no such episode)."""
+        ep = load_episode(self.ds, k)
+        with self._lock:
+            self._load(ep)
+        self._wake.set()
+
+    def _load(self, ep: Episode) -> None:
+        """Swap in ``ep``: the playback, joint matching, video readers, camera images and plots."""
+        old = getattr(self, "readers", {})
+        self.episode = ep
+        self.playback = Playback(ep.duration_s, float(self.speed.value), bool(self.loop.value))
+        self.match = JointMatch(ep.names, self.desc.joint_names, self.desc.home_position())
+        if not self.match.matched:
+            raise XrtkError(
+                f"{self.ds.root}: the dataset's joints ({', '.join(ep.names[:4])}, ...) name none of robot "
+                f"{self.desc.name!r}'s joints; name its model with --robot or --pipeline"
+            )
+        self._pending_readers = old  # closed by the drawing thread (it may be decoding with them)
+        self.readers: dict[str, VideoReader] = {}
+        self.slider.max = max(ep.duration_s - 1.0 / ep.fps, 1.0 / ep.fps)
+        self.slider.value = 0.0
+        if self.pick.value != self._label(self.ds.episodes[ep.index]):
+            self.pick.value = self._label(self.ds.episodes[ep.index])
+        self._camera_images(ep)
+        self._plot(ep)
+        self._set_ghost()
+        self.shown_frame = -1
+
+    def _camera_images(self, ep: Episode) -> None:
+        for h in self.images.values():
+            h.remove()
+        self.images = {}
+        with self.cameras:
+            for v in ep.videos:
+                self.images[v.name] = self.server.gui.add_image(
+                    np.zeros((2, 2, 3), np.uint8), label=v.name, format="jpeg", jpeg_quality=85
+                )
+
+    def _plot(self, ep: Episode) -> None:
+        from viser import uplot
+
+        for h in self.plot_handles:
+            h.remove()
+        self.plot_handles = []
+        t = np.arange(ep.length) / ep.fps
+        with self.plots:
+            for p in ep.plots():
+                series = (
+                    uplot.Series(label="t (s)"),
+                    *(uplot.Series(label=n, stroke=_colour(i), width=1.5) for i, n in enumerate(p.names)),
+                )
+                data = (t, *(np.where(np.isfinite(c), c, np.nan) for c in p.values.T))
+                self.plot_handles.append(
+                    self.server.gui.add_uplot(
+                        data, series, title=p.title, aspect=2.0, legend=uplot.Legend(show=len(p.names) <= 8)
+                    )
+                )
+
+    # -- drawing ---------------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=10.0)
+        for r in (*self.readers.values(), *self._pending_readers.values()):
+            r.close()
+
+    def _draw_loop(self) -> None:
+        period = 1.0 / min(DRAW_HZ, float(self.ds.fps))
+        while not self._stop.is_set():
+            try:
+                self.draw_once()
+            except Exception:  # one bad frame (an unreadable video) must not end the viewer
+                log.exception("viewer: drawing failed")
+            self._wake.wait(period if self.playback.playing else 1.0)
+            self._wake.clear()
+
+    def draw_once(self) -> int:
+        """Draw the frame at the playback's current time (if it is not on the page yet); its index."""
+        with self._lock:
+            ep, now = self.episode, time.monotonic()
+            t = self.playback.time(now)
+            playing = self.playback.playing
+            readers, self._pending_readers = self._pending_readers, {}
+        for r in readers.values():
+            r.close()
+        k = ep.frame_at(t)
+        self.play.label = "Pause" if playing else "Play"
+        if playing:
+            self.slider.value = round(k / ep.fps, 6)
+        if k == self.shown_frame and ep is self.episode:
+            return k
+        self._draw(ep, k)
+        self.shown_frame = k
+        self.draws += 1
+        self.status.content = (
+            f"episode **{ep.index}**, frame **{k}** / {ep.length - 1}, t **{k / ep.fps:.2f}** s"
+            + (f", task: {ep.task}" if ep.task else "")
+        )
+        return k
+
+    def _draw(self, ep: Episode, k: int) -> None:
+        with self.server.atomic():
+            self.robot.show(self.match.vector(ep.state[k]))
+            if ep.action is not None:
+                self.ghost.show(self.match.vector(ep.action[k]))
+            self._operator(ep, k)
+        for v in ep.videos:
+            reader = self.readers.get(v.name)
+            if reader is None:
+                reader = self.readers[v.name] = VideoReader(v, ep.fps)
+            img = reader.frame(k)
+            if img is not None and v.name in self.images:
+                self.images[v.name].image = img
+
+    def _operator(self, ep: Episode, k: int) -> None:
+        status = ep.xr.get("xr.status")
+        for key, handle in self.operator.items():
+            pose = ep.xr.get(key)
+            present = pose is not None and (status is None or bool(status[k, XR_PRESENT[key]]))
+            handle.visible = present
+            if present:
+                p = np.asarray(pose[k], dtype=np.float64)
+                handle.position = self.rotation @ p[:3] + self.translation
+                r = self.rotation @ quat_to_matrix(p[3:7]) @ self.rotation.T
+                from xrtk.plugins.console.robot3d import wxyz
+
+                handle.wxyz = wxyz(r)
+
+
+def _no_share_url(verbose: bool = True) -> None:
+    return None
+
+
+def _colour(i: int) -> str:
+    palette = (
+        "#1f77b4",
+        "#ff7f0e",
+        "#2ca02c",
+        "#d62728",
+        "#9467bd",
+        "#8c564b",
+        "#e377c2",
+        "#7f7f7f",
+        "#bcbd22",
+        "#17becf",
+    )
+    return palette[i % len(palette)]
+
+
+def serve(ds: Any, desc: RobotDescription, opts: ViewerOptions) -> tuple[DatasetViewer, str]:
+    """Start a viewer of ``ds``; the viewer (``stop()`` it) and its URL."""
+    import viser
+
+    with contextlib.redirect_stdout(io.StringIO()):  # viser's banner (its URL is printed by the caller)
+        server = viser.ViserServer(host=opts.host, port=opts.port, verbose=False)
+    server.request_share_url = (
+        _no_share_url  # never tunnel the page to a public relay (a page can ask for it)
+    )
+    try:
+        viewer = DatasetViewer(ds, desc, server, opts.episode)
+    except BaseException:
+        server.stop()
+        raise
+    viewer.start()
+    return viewer, f"http://{opts.host}:{server.get_port()}/"
+
+
+LOOPBACK = ("127.0.0.1", "::1", "localhost")
+
+
+def add_view_arguments(p: Any) -> None:
+    """The options of ``xrtk dataset view``."""
+    p.add_argument("path", help="a LeRobot dataset folder (v3.0 as xrtk records it, or a v2.1 export)")
+    p.add_argument("--episode", type=int, default=0, help="episode shown first (default 0)")
+    p.add_argument(
+        "--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0: any free port)"
+    )
+    p.add_argument(
+        "--bind", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only)"
+    )
+    p.add_argument("--robot", help="the shipped robot model to replay on (default: the dataset's robot)")
+    p.add_argument("--pipeline", help="replay on this pipeline's robot model instead")
+
+
+def run_view(ds: Any, args: Any) -> int:
+    """``xrtk dataset view``: serve ``ds`` until Ctrl-C or SIGTERM (prints ``viewer: URL``)."""
+    if args.port < 0 or args.port > 65535:
+        raise XrtkError(f"--port {args.port}: not a port (0..65535; 0 = any free port)")
+    desc = robot_model(ds, args.robot, args.pipeline, getattr(args, "registry", None))
+    viewer, url = serve(ds, desc, ViewerOptions(args.episode, args.bind, args.port))
+    print(f"viewer: {url}", flush=True)
+    done = threading.Event()
+    old = {sig: signal.signal(sig, lambda s, f: done.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        done.wait()
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        viewer.stop()
+        viewer.server.stop()
+    return 0

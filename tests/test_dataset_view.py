@@ -1,0 +1,303 @@
+"""``xrtk dataset view``: reading an episode, the playback clock, video frames, the robot model; no browser.
+
+The page itself is checked in a real browser by tests/test_dataset_view_browser.py.
+"""
+
+from __future__ import annotations
+
+import select
+import signal
+import subprocess
+import sys
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from dataset_helpers import WAIT_S, record_until
+
+RECORD_FRAMES = 20  # frames of the last episode before the recording stops (episodes are 40 frames)
+
+
+def record_robot_dataset(root: Path, episodes: int = 2) -> None:
+    """Record ``episodes`` episodes with the shipped ``record`` pipeline (the simulated dual UR5e driven by the
+    arm IK, its head camera): a dataset whose robot is a shipped model. Stops on the recorder's progress."""
+    from xrtk.loop import ControlLoop
+    from xrtk.pipeline import build_pipeline, load_pipeline
+
+    spec = load_pipeline(
+        "record",
+        [
+            f"recorder.root={root}",
+            "recorder.episode_s=0.8",
+            "recorder.keyboard=false",
+            "recorder.progress=false",
+        ],
+    )
+
+    def on_tick(loop) -> None:
+        rec = loop.p.recorder
+        if rec.episodes_begun >= episodes and rec.episode_frames >= RECORD_FRAMES:
+            loop.stop("enough recorded")
+
+    summary = ControlLoop(build_pipeline(spec), on_tick=on_tick).run(WAIT_S, install_signals=False)
+    assert summary["stop_reason"] == "enough recorded", summary["stop_reason"]
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    """The same recording as v3.0 and as its v2.1 export."""
+    from xrtk.plugins.lerobot.export import export_v21
+
+    base = tmp_path_factory.mktemp("view")
+    record_robot_dataset(base / "v30")
+    export_v21(base / "v30", base / "v21")
+    return {"v3.0": base / "v30", "v2.1": base / "v21"}
+
+
+@pytest.fixture(params=["v3.0", "v2.1"])
+def dataset(request, datasets):
+    from xrtk.plugins.lerobot.check import Dataset
+
+    ds = Dataset(datasets[request.param])
+    assert ds.version == request.param
+    return ds
+
+
+def test_an_episode_is_read_with_its_videos_and_plots(dataset):
+    from xrtk.plugins.console.viewer_data import load_episode
+
+    ep = load_episode(dataset, 1)
+    assert ep.index == 1 and ep.length == dataset.episodes[1].length >= RECORD_FRAMES
+    assert ep.state.shape == ep.action.shape == (ep.length, 16)
+    assert ep.names[0] == "left_shoulder_pan_joint" and "right_gripper" in ep.names
+    assert ep.task == "move both grippers through the workspace"
+    assert [v.name for v in ep.videos] == ["head"] and ep.videos[0].path.is_file()
+    assert ep.duration_s == pytest.approx(ep.length / 50)
+    plots = {p.title: p for p in ep.plots()}
+    assert list(plots)[:2] == ["observation.state", "action"]
+    xr = plots["XR controllers, position (m, headset frame)"]
+    assert xr.names == ("left.x", "left.y", "left.z", "right.x", "right.y", "right.z")
+    assert (
+        xr.values.shape == (ep.length, 6) and np.isfinite(xr.values).all()
+    )  # the synthetic operator is tracked
+    assert np.ptp(xr.values, axis=0).max() > 0.001  # and moves
+    assert plots["XR grip and trigger"].names == ("left.grip", "left.trigger", "right.grip", "right.trigger")
+    assert (plots["XR frame age at the tick (ms)"].values >= 0).all()
+    assert np.array_equal(plots["action"].values, ep.action)
+
+
+def test_absent_xr_sections_are_gaps_in_the_plots(datasets):
+    from xrtk.plugins.console.viewer_data import load_episode
+    from xrtk.plugins.lerobot.check import Dataset
+
+    ep = load_episode(Dataset(datasets["v3.0"]), 0)
+    ep.xr["xr.status"] = ep.xr["xr.status"].copy()
+    ep.xr["xr.status"][:5, 1] = 0  # the left controller lost for 5 frames
+    xr = next(p for p in ep.plots() if p.title.startswith("XR controllers"))
+    assert np.isnan(xr.values[:5, :3]).all() and np.isfinite(xr.values[5:, :3]).all()
+    assert np.isfinite(xr.values[:, 3:]).all()
+
+
+def test_an_episode_out_of_range_is_a_one_line_error(datasets):
+    from xrtk.errors import XrtkError
+    from xrtk.plugins.console.viewer_data import load_episode
+    from xrtk.plugins.lerobot.check import Dataset
+
+    ds = Dataset(datasets["v2.1"])
+    for k in (2, -1):
+        with pytest.raises(XrtkError) as e:
+            load_episode(ds, k)
+        assert str(e.value) == f"{ds.root} has episodes 0..1; no episode {k}"
+
+
+def test_frame_at_maps_time_to_the_frame_on_the_grid():
+    from xrtk.plugins.console.viewer_data import Episode
+
+    ep = Episode(0, 10, 50, "", ("a",), np.zeros((10, 1)), None)
+    assert [ep.frame_at(t) for t in (-1.0, 0.0, 0.0199, 0.02, 0.1, 0.18, 0.5)] == [0, 0, 0, 1, 5, 9, 9]
+    assert ep.frame_at(3 / 50) == 3  # a slider value of k / fps is frame k (float rounding)
+
+
+def test_playback_plays_pauses_seeks_and_stops_at_the_end():
+    from xrtk.plugins.console.viewer_data import Playback
+
+    pb = Playback(2.0)
+    assert not pb.playing and pb.time(100.0) == 0.0
+    pb.play(100.0)
+    assert pb.time(100.5) == pytest.approx(0.5)
+    pb.pause(101.0)
+    assert not pb.playing and pb.time(150.0) == pytest.approx(1.0)
+    pb.seek(0.25, 150.0)
+    assert pb.time(151.0) == pytest.approx(0.25)  # paused: scrubbing only moves the time
+    pb.play(151.0)
+    pb.seek(1.5, 151.2)  # scrubbing while playing: plays on from there
+    assert pb.time(151.4) == pytest.approx(1.7)
+    assert pb.time(160.0) == 2.0 and not pb.playing  # the end: stops there
+    pb.play(161.0)  # play at the end starts over
+    assert pb.time(161.5) == pytest.approx(0.5)
+    pb.set_speed(2.0, 161.5)
+    assert pb.time(162.0) == pytest.approx(1.5)
+    pb.seek(-3.0, 162.0)
+    assert pb.time(162.0) == 0.0
+    pb.seek(99.0, 162.0)
+    assert pb.time(162.0) == 2.0
+
+
+def test_playback_loops():
+    from xrtk.plugins.console.viewer_data import Playback
+
+    pb = Playback(2.0, loop=True)
+    pb.play(0.0)
+    assert pb.time(5.0) == pytest.approx(1.0) and pb.playing
+
+
+def test_video_frames_by_seek_equal_the_sequential_decode(dataset):
+    import av
+
+    from xrtk.plugins.console.viewer_data import VideoReader, load_episode
+
+    ep = load_episode(dataset, 1)
+    ref = ep.videos[0]
+    with av.open(str(ref.path)) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == ep.length
+    assert any(not np.array_equal(f, frames[0]) for f in frames)  # the video moves
+    reader = VideoReader(ref, ep.fps)
+    try:
+        order = [0, 1, 2, 10, 9, ep.length - 1, 3, 4, 4, ep.length - 2, 0, ep.length // 2 + 1]
+        for k in order:
+            assert np.array_equal(reader.frame(k), frames[k]), k
+        assert np.array_equal(reader.frame(ep.length + 5), frames[-1])  # past the end: the last frame
+        assert np.array_equal(reader.frame(5), frames[5])
+    finally:
+        reader.close()
+
+
+def test_joint_match_by_name_keeps_the_rest_of_the_model_at_home():
+    from xrtk.plugins.console.viewer_data import JointMatch
+
+    m = JointMatch(("b", "x", "a"), ("a", "b", "c"), np.array([1.0, 2.0, 3.0]))
+    assert m.matched == 2 and m.missing == ("c",)
+    assert m.vector(np.array([20.0, 99.0, 10.0])).tolist() == [10.0, 20.0, 3.0]
+    assert m.vector(np.array([np.nan, 0.0, 10.0])).tolist() == [10.0, 2.0, 3.0]  # NaN: stays at rest
+
+
+def test_the_robot_model_comes_from_the_dataset_or_the_options(datasets, tmp_path):
+    from xrtk.errors import XrtkError
+    from xrtk.plugins.console.viewer import robot_model
+    from xrtk.plugins.lerobot.check import Dataset
+
+    ds = Dataset(datasets["v2.1"])
+    desc = robot_model(ds)
+    assert desc.name == "dual_ur5e" and desc.urdf and Path(desc.urdf).is_file()
+    assert robot_model(ds, robot="mobile_dual_arm").name == "mobile_dual_arm"
+    assert robot_model(ds, pipeline="default").name == "dual_ur5e"
+    with pytest.raises(XrtkError, match=r"--robot 'nope' is not a shipped robot model \(dual_ur5e, "):
+        robot_model(ds, robot="nope")
+    fake = tmp_path / "fake"
+    record_until(fake, episodes=1, frames=5, episode_s=0, cameras=0)
+    with pytest.raises(XrtkError) as e:
+        robot_model(Dataset(fake))
+    msg = str(e.value)
+    assert "its robot 'fake_arm' is not a shipped robot model" in msg and "--robot SCENE or --pipeline" in msg
+    assert "\n" not in msg
+
+
+def test_the_viewer_draws_the_frame_at_the_slider(datasets):
+    """The viewer on a real viser server, drawn by hand (no drawing thread, no browser)."""
+    import viser
+
+    from xrtk.plugins.console.viewer import DatasetViewer, robot_model
+    from xrtk.plugins.lerobot.check import Dataset
+
+    ds = Dataset(datasets["v3.0"])
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        v = DatasetViewer(ds, robot_model(ds), server, episode=1)
+        assert v.draw_once() == 0 and v.shown_frame == 0
+        img0 = v.images["head"].image.copy()
+        assert img0.shape == (240, 424, 3) and img0.std() > 5  # a picture, not the blank placeholder
+        links0 = [h.position.copy() for h in v.robot.links]
+        assert "frame **0** / " in v.status.content
+        last = v.episode.length - 1
+        v.playback.seek(last / ds.fps, 0.0)
+        assert v.draw_once() == last and f"frame **{last}** / {last}" in v.status.content
+        assert float(np.abs(v.images["head"].image.astype(int) - img0).mean()) > 0
+        assert max(float(np.abs(h.position - p).max()) for h, p in zip(v.robot.links, links0)) > 1e-4
+        assert v.draw_once() == last and v.draws == 2  # the same frame is not drawn again
+        v.select(0)
+        assert v.episode.index == 0 and v.draw_once() == 0 and v.pick.value.startswith("0: ")
+        v.show_ghost.value = False
+        assert not v.ghost.visible
+        v.stop()
+    finally:
+        server.stop()
+
+
+def _viewer_process(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "xrtk.cli", "dataset", "view", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _line(stream, timeout: float = WAIT_S) -> str:
+    """One line of a child's output, waiting at most ``timeout`` (empty at EOF)."""
+    ready, _, _ = select.select([stream], [], [], timeout)
+    assert ready, f"no output within {timeout} s"
+    return stream.readline()
+
+
+def test_xrtk_dataset_view_serves_until_ctrl_c(datasets):
+    with _viewer_process(str(datasets["v2.1"]), "--port", "0", "--episode", "1") as p:
+        try:
+            line = ""
+            while not line.startswith("viewer: "):
+                line = _line(p.stdout)
+                assert line, p.stderr.read()
+            url = line.split(" ", 1)[1].strip()
+            assert url.startswith("http://127.0.0.1:") and url.endswith("/")
+            with urllib.request.urlopen(url, timeout=WAIT_S) as r:
+                assert r.status == 200 and b"<html" in r.read().lower()
+            p.send_signal(signal.SIGINT)
+            assert p.wait(timeout=WAIT_S) == 0
+        finally:
+            if p.poll() is None:
+                p.kill()
+
+
+@pytest.mark.parametrize(
+    ("args", "error"),
+    [
+        (["{tmp}/nothing"], "xrtk: error: no dataset at {tmp}/nothing (folder does not exist)"),
+        (["{v21}", "--episode", "7"], "xrtk: error: {v21} has episodes 0..1; no episode 7"),
+        (["{v21}", "--robot", "r2d2"], "xrtk: error: {v21}: --robot 'r2d2' is not a shipped robot model"),
+        (["{v21}", "--port", "70000"], "xrtk: error: --port 70000: not a port (0..65535; 0 = any free port)"),
+    ],
+)
+def test_bad_input_is_a_one_line_error(datasets, tmp_path, args, error):
+    fill = {"tmp": str(tmp_path), "v21": str(datasets["v2.1"])}
+    args = [a.format(**fill) for a in args]
+    with _viewer_process(*args, *([] if "--port" in args else ["--port", "0"])) as p:
+        out, err = p.communicate(timeout=WAIT_S)
+    assert p.returncode == 2
+    assert "viewer:" not in out
+    assert len(err.strip().splitlines()) == 1 and err.startswith(error.format(**fill)), err
+
+
+def test_the_command_is_listed():
+    out = subprocess.run(
+        [sys.executable, "-m", "xrtk.cli", "dataset", "view", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=WAIT_S,
+        check=True,
+    ).stdout
+    for option in ("--episode", "--port", "--bind", "--robot", "--pipeline"):
+        assert option in out
