@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from xrtk.capabilities import Interruptible
 from xrtk.errors import DeviceError
 from xrtk.interfaces import RecordSample, XRSource
 from xrtk.operator import GateSettings, OperatorGate, TickInput
@@ -56,6 +57,10 @@ def snapshot(command: RobotCommand) -> RobotCommand:
         base = np.array(command.base_velocity, dtype=float)
         base.setflags(write=False)
     return RobotCommand(command.joint_names, position, base, command.hold)
+
+
+def _never() -> bool:
+    return False
 
 
 def resolve_sync(sync: str, xr: XRSource) -> str:
@@ -93,7 +98,10 @@ class ControlLoop:
         #: ``sync: xr`` ticks started by a fresh frame, by the maximum period, and frames that
         #: waited for the minimum period
         self.sync_counts = {"frame_ticks": 0, "timeout_ticks": 0, "min_period_waits": 0}
+        self._rate_due = 0  # sync xr: the rate limit's theoretical next start (see _next_synced)
         self.safety = SafetyLayer(pipeline.spec.safety, pipeline.robot.description, self.rate_hz)
+        robot = pipeline.robot
+        self._interrupted = robot.take_interruption if isinstance(robot, Interruptible) else _never
         self.gate = OperatorGate(gate_settings(pipeline.spec.safety), clock)
         self.stages: dict[str, LatencyHistogram] = {}
         self.tick_hist = LatencyHistogram()
@@ -169,6 +177,9 @@ class ControlLoop:
         self._hist("robot_read").add(t2 - t1)
         if ti.reset:  # the frame just stopped being usable: motion resumes only on a fresh clutch
             self._reset_modes()
+        if self._interrupted():  # the robot held by itself (a remote robot's link): likewise
+            self._reset_modes()
+            self.safety.start(state)
         cmd = self._run_modes(ti.frame, state)
         if self.gate.estopped:  # latched (also while the tracking is stale): every target holds
             cmd.hold = True
@@ -304,6 +315,7 @@ class ControlLoop:
         self.started_ns = t0
         end = t0 + int(duration_s * 1e9) if duration_s else None
         pace = self._next_synced if self.sync == "xr" else self._next_fixed
+        self._rate_due = t0
         start: int | None = t0
         while start is not None and not self._stop.is_set():
             self.tick()
@@ -338,13 +350,17 @@ class ControlLoop:
         """``sync: xr``: wait for the next tick after the one that started at ``start``; return its
         start, or None when the run ends first.
 
-        It starts when a frame newer than the one the last tick saw arrives, but no sooner than the
-        minimum period after ``start`` (the start is then the arrival), or else at ``start`` plus
-        the maximum period (the start is that deadline, so ticks without frames keep drift-free
-        time). A tick that ended past that deadline is an overrun; the whole maximum periods it
-        missed are skipped (counted) and the next tick runs at once.
+        It starts when a frame newer than the one the last tick saw arrives (the start is then the
+        arrival), or else at ``start`` plus the maximum period (the start is that deadline, so
+        ticks without frames keep drift-free time). Frame ticks are held to the minimum period on
+        average, with one tick of burst (a virtual-scheduling rate limit: tick n may start once
+        n - 1 minimum periods have passed since the rate was last idle), so a frame right behind
+        another (a network stall releasing two) still gets its tick at once, while a flood of
+        frames ticks once per minimum period. A tick that ended past its deadline is an overrun;
+        the whole maximum periods it missed are skipped (counted) and the next tick runs at once.
         """
         counts = self.sync_counts
+        self._rate_due = max(self._rate_due, start) + self.min_period_ns
         deadline = start + self.max_period_ns
         now = self._clock()
         if now > deadline:
@@ -358,7 +374,7 @@ class ControlLoop:
         if self._stop.is_set():
             return None
         if frame is not None and frame is not used:
-            earliest = start + self.min_period_ns
+            earliest = self._rate_due - self.min_period_ns
             if end is not None and max(earliest, self._clock()) >= end:
                 self._sleep_until(end)
                 return self._finish_duration()

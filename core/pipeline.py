@@ -80,8 +80,9 @@ class LoopSettings:
     )
     min_period_s: float | None = setting(
         None,
-        "sync xr: never start a tick sooner than this after the previous one, so a flood of frames "
-        "cannot spin the loop (null: 0.5 / rate_hz, at most max_period_s)",
+        "sync xr: the shortest time between ticks on average, so a flood of frames cannot spin the "
+        "loop (one tick of burst: a frame right behind another, as after a network stall, still ticks "
+        "at once) (null: 0.5 / rate_hz, at most max_period_s)",
         min=0.0,
         max=0.5,
     )

@@ -136,9 +136,27 @@ def test_a_flood_of_frames_ticks_at_the_minimum_period(fake_registry):
     arrivals = [0.1 * i for i in range(2000)]  # 10 kHz
     loop, _, ticks = synced(fake_registry, arrivals, "min_period_s: 0.004")
     s = loop.run(0.1, install_signals=False)
-    assert [t for t, _ in ticks] == [4 * MS * k for k in range(25)]
-    assert s["loop"]["min_period_waits"] == s["loop"]["frame_ticks"] == 24
+    # one tick of burst (the second frame ticks at once), then one tick per minimum period
+    assert [t for t, _ in ticks] == [0, MS // 10] + [4 * MS * k for k in range(1, 25)]
+    assert s["loop"]["min_period_waits"] == 24 and s["loop"]["frame_ticks"] == 25
     assert all(seq == round(t / (0.1 * MS)) for t, seq in ticks)  # each tick took the newest frame
+
+
+def test_a_frame_right_behind_another_ticks_at_once_and_a_third_waits(fake_registry):
+    # a network stall releases the frames of 30.0 and 30.2 ms back to back, then 30.4 comes
+    loop, _, ticks = synced(fake_registry, [0.0, 10.0, 20.0, 30.0, 30.2, 30.4, 40.0, 50.0])
+    s = loop.run(0.06, install_signals=False)
+    assert ticks == [
+        (0, 0),
+        (10 * MS, 1),
+        (20 * MS, 2),
+        (30 * MS, 3),
+        (30_200_000, 4),  # at once
+        (35 * MS, 5),  # held: two ticks in a row used the burst
+        (40 * MS, 6),
+        (50 * MS, 7),
+    ]
+    assert s["loop"]["min_period_waits"] == 1 and s["loop"]["timeout_ticks"] == 0
 
 
 def test_an_overrun_in_sync_mode_skips_whole_max_periods(fake_registry):
@@ -268,3 +286,34 @@ def test_replay_wait_frame_waits_for_the_next_due_frame_and_speed_0_steps_once()
     b = src.latest()
     assert b is not a and np.all(np.isfinite(b.right.pose.position))
     src.close()
+
+
+# -- xrtk bench latency, briefly (it works and reports both cases; nothing is timed) ------------
+
+
+def test_bench_latency_runs_both_cases_and_writes_its_rows(tmp_path, capsys):
+    import json
+
+    from xrtk.cli import main
+
+    out = tmp_path / "latency.json"
+    assert main(["bench", "latency", "--seconds", "1", "--warmup", "0.5", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    rows = {r["case"]: r for r in result["rows"]}
+    fixed = rows["motion-to-command, fixed-rate loop (sync: fixed, baseline)"]
+    synced = rows["motion-to-command, synchronised loop (sync: xr)"]
+    assert result["loop"]["fixed"]["sync"] == "fixed" and result["loop"]["xr"]["sync"] == "xr"
+    assert result["loop"]["xr"]["frame_ticks"] > 0  # the synchronised case really ticked on frames
+    for row in (fixed, synced):
+        # about 90 packets were sent in the measured second; most reached a command
+        assert 45 <= row["n"] + row["not_decoded"] + row["never_used"] <= 135 and row["n"] >= 30
+        assert 0 < row["median_us"] <= row["p99_us"] <= row["max_us"]
+    assert fixed["vs_baseline"] == 1.0 and synced["vs_baseline"] > 0
+    for sync in ("fixed", "xr"):
+        parts = [
+            rows[f"  {sync}: {seg}"]
+            for seg in ("socket -> frame", "frame -> tick start", "tick start -> write")
+        ]
+        assert all(p["n"] == rows[f"  {sync}: socket -> frame"]["n"] for p in parts)
+    text = capsys.readouterr().out
+    assert text.count("target sync") == 3 and ("met" in text or "MISSED" in text)
