@@ -36,7 +36,7 @@ class LatencyHistogram:
 
     def __init__(self) -> None:
         self._n_buckets = int(math.log10(self.HI_NS / self.LO_NS) * self.PER_DECADE) + 2
-        self.counts = np.zeros(self._n_buckets, dtype=np.int64)
+        self.counts = [0] * self._n_buckets  # a list: one add is a few hundred nanoseconds
         self.count = 0
         self.total_ns = 0
         self.max_ns = 0

@@ -23,7 +23,7 @@ from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.plugins.inputs import finite, unit_quaternion
 from xrtk.settings import setting
-from xrtk.types import RobotCommand, RobotState, XRFrame, quat_to_matrix
+from xrtk.types import RobotCommand, RobotState, XRFrame
 
 
 @dataclass
@@ -45,8 +45,18 @@ class HeadGimbalSettings:
 def gaze_angles(r_robot: np.ndarray) -> tuple[float, float]:
     """(yaw, pitch) of a head orientation in the robot world: heading of its forward (+X) axis about
     +Z and its elevation, positive looking down. Roll about the forward axis does not change them."""
-    f = r_robot[:, 0]
-    return math.atan2(f[1], f[0]), math.atan2(-f[2], math.hypot(f[0], f[1]))
+    f = r_robot[:, 0].tolist()
+    return _heading(f[0], f[1], f[2])
+
+
+def _heading(fx: float, fy: float, fz: float) -> tuple[float, float]:
+    return math.atan2(fy, fx), math.atan2(-fz, math.hypot(fx, fy))
+
+
+def quaternion_gaze_angles(q: tuple[float, ...]) -> tuple[float, float]:
+    """:func:`gaze_angles` of the unit quaternion ``q`` (x, y, z, w): its rotation's first column."""
+    x, y, z, w = q
+    return _heading(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y))
 
 
 def _wrap(a: float) -> float:
@@ -75,6 +85,7 @@ class HeadGimbalMode(ControlMode):
         self.lower, self.upper = lo, hi
         vmax = np.array(desc.velocity_limit, float)[self.idx]
         self.vmax = np.full(2, s.max_velocity) if s.max_velocity is not None else vmax
+        self._lo, self._hi, self._vmax = lo.tolist(), hi.tolist(), self.vmax.tolist()  # per-tick floats
         self.neutral: tuple[float, float] | None = None
         self.q: np.ndarray | None = None
         self.filtered: np.ndarray | None = None
@@ -110,7 +121,7 @@ class HeadGimbalMode(ControlMode):
         if quaternion is None:
             self.rejected += 1
             return
-        yaw, pitch = gaze_angles(self.mapping.orientation(quat_to_matrix(quaternion)))
+        yaw, pitch = quaternion_gaze_angles(self.mapping.pose7((0.0, 0.0, 0.0, *quaternion.tolist()))[3:])
         pressed = self.s.recenter is not None and self.s.recenter.pressed(frame)
         if self.neutral is None or (pressed and not self._button_was):
             if self.neutral is not None:
@@ -118,25 +129,31 @@ class HeadGimbalMode(ControlMode):
             self.neutral = (yaw, pitch)
             self._last = None
         self._button_was = pressed
-        rel = np.array([s.yaw_sign * _wrap(yaw - self.neutral[0]), s.pitch_sign * (pitch - self.neutral[1])])
+        rel = (s.yaw_sign * _wrap(yaw - self.neutral[0]), s.pitch_sign * (pitch - self.neutral[1]))
         t = frame.recv_ns / 1e9 if frame.recv_ns else None
+        target = rel
         if s.prediction_s > 0 and self._last is not None and t is not None and t > self._last[0]:
-            rate = (rel - np.array(self._last[1:])) / (t - self._last[0])
-            target = rel + rate * s.prediction_s
-        else:
-            target = rel
+            t_last, yaw_last, pitch_last = self._last
+            h = s.prediction_s / (t - t_last)
+            target = (rel[0] + (rel[0] - yaw_last) * h, rel[1] + (rel[1] - pitch_last) * h)
         if t is not None:
-            self._last = (t, float(rel[0]), float(rel[1]))
+            self._last = (t, rel[0], rel[1])
         self.samples += 1
-        target = np.clip(target, self.lower, self.upper)
-        if self.filtered is None or s.smoothing_s <= 0:
-            self.filtered = target
-        else:
-            a = 1.0 - math.exp(-dt / s.smoothing_s)
-            self.filtered = self.filtered + a * (target - self.filtered)
-        step = np.clip(self.filtered - self.q, -self.vmax * dt, self.vmax * dt)
-        self.q = self.q + step
+        self._step([min(max(v, lo), hi) for v, lo, hi in zip(target, self._lo, self._hi)], dt)
         command.position[self.idx] = self.q
+
+    def _step(self, target: list[float], dt: float) -> None:
+        """Smooth toward ``target`` (first order, ``smoothing_s``) and step ``q`` at most ``vmax dt``."""
+        tau = self.s.smoothing_s
+        if self.filtered is None or tau <= 0:
+            self.filtered = np.array(target)
+        else:
+            a = 1.0 - math.exp(-dt / tau)
+            f = self.filtered.tolist()
+            self.filtered = np.array([f[k] + a * (target[k] - f[k]) for k in range(2)])
+        assert self.q is not None
+        q, f = self.q.tolist(), self.filtered.tolist()
+        self.q = np.array([q[k] + min(max(f[k] - q[k], -v * dt), v * dt) for k, v in enumerate(self._vmax)])
 
     def report(self) -> dict:
         return {

@@ -10,14 +10,18 @@ arrives (a test, a tool, a bug upstream, a hostile stream), nothing non-finite m
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
 def keep_previous_where_not_finite(target: np.ndarray, previous: np.ndarray) -> tuple[np.ndarray, bool]:
     """``target`` with its NaN and +-inf entries replaced by ``previous``; and whether any entry was +-inf."""
     target = np.asarray(target, float)
+    if math.isfinite(sum(target.tolist())):  # the common case, in a fraction of a microsecond
+        return target, False
     bad = ~np.isfinite(target)
-    if not bad.any():
+    if not bad.any():  # finite, only their sum overflowed
         return target, False
     return np.where(bad, previous, target), bool(np.isinf(target).any())
 

@@ -89,7 +89,7 @@ def record_targets(desc, frames: list) -> tuple[list[dict], np.ndarray]:
 class _DirectPlaco:
     """placo's solver used directly, with the same tasks, weights and limits as the placo backend."""
 
-    def __init__(self, desc, q0: np.ndarray, options):
+    def __init__(self, desc, q0: np.ndarray, options, dt: float = 1 / 90):
         from xrtk.kinematics import kinematic_urdf
         from xrtk.plugins.ik.backends import import_placo
 
@@ -99,7 +99,7 @@ class _DirectPlaco:
         self.solver.mask_fbase(True)
         self.solver.enable_joint_limits(True)
         self.solver.enable_velocity_limits(True)
-        self.solver.dt = 1 / 90
+        self.solver.dt = dt
         owned = [j for a in desc.arms.values() for j in a.joints]
         for j in self.robot.joint_names():
             if j not in owned:
@@ -125,7 +125,7 @@ class _DirectPlaco:
         self.solver.add_regularization_task(options.damping)
         self.robot.update_kinematics()
 
-    def tick(self, targets: dict) -> None:
+    def tick(self, targets: dict) -> np.ndarray:
         for side, t in self.tasks.items():
             t.T_world_frame = targets[side]
         self.robot.update_kinematics()
