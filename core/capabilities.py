@@ -40,3 +40,15 @@ class Renderable(Protocol):
         Valid after ``connect()``; raises :class:`xrtk.errors.DeviceError` for cameras that are not a pair.
         """
         ...
+
+
+@runtime_checkable
+class Interruptible(Protocol):
+    """A robot backend that can hold by itself and then ask for a fresh clutch (a robot served over a
+    link: :class:`xrtk.plugins.remote.robot.RemoteRobot`). The control loop asks once per tick, after
+    reading the robot; on True it resets every control mode and re-seeds the safety layer from the
+    measured state, so the robot moves again only when the operator engages afresh."""
+
+    def take_interruption(self) -> bool:
+        """True once after the robot held by itself (since the last call); cheap, never blocks."""
+        ...

@@ -50,6 +50,7 @@ TOP_LEVEL_KEYS = (
     "safety",
     "zenoh",  # validated by the remote plugins (xrtk.plugins.remote.session), which use it
     "publish",  # publish: {xr: NAME}; validated and done by the remote plugins (xrtk.plugins.remote.xr)
+    "serve",  # xrtk serve's settings; validated by xrtk.plugins.remote.serve
 )
 
 

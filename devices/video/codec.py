@@ -9,15 +9,30 @@ Colour conversion RGB/BGR -> I420 uses ``cv2.cvtColor`` (about 3x faster than Py
 
 from __future__ import annotations
 
+import importlib
 import time
 from dataclasses import dataclass
 from fractions import Fraction
+from typing import Any
 
-import av
 import cv2
 import numpy as np
 
 _TIME_BASE = Fraction(1, 90_000)
+
+
+class _Lazy:
+    """A module imported on its first use: a process that encodes no video (``xrtk serve`` of a
+    hardware robot, which discovers every plugin) never loads PyAV."""
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(importlib.import_module(self._name), attr)
+
+
+av: Any = _Lazy("av")
 
 
 def rgb_to_i420(

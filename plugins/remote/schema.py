@@ -249,7 +249,8 @@ class Codec:
 
 
 class Freshness:
-    """Accepts a message only if it is newer (a higher ``seq``) than the last accepted one from its sender.
+    """Accepts a message only if it is newer (a higher ``seq``) than the last accepted one of its kind
+    from its sender.
 
     ``max_age_s`` (optional) also refuses messages sent longer ago than that by the wall clock.
     """
@@ -257,18 +258,16 @@ class Freshness:
     def __init__(self, max_age_s: float | None = None, clock: Any = time.time_ns):
         self.max_age_ns = None if max_age_s is None else int(max_age_s * 1e9)
         self.clock = clock
-        self.last: dict[str, int] = {}
+        self.last: dict[tuple[str, type], int] = {}
 
     def accept(self, msg: Message) -> bool:
-        if msg.seq <= self.last.get(msg.sender, 0):
+        stream = (msg.sender, type(msg))  # a sender numbers each kind on its own (Stamper)
+        if msg.seq <= self.last.get(stream, 0):
             return False
         if self.max_age_ns is not None and self.clock() - msg.sent_ns > self.max_age_ns:
             return False
-        self.last[msg.sender] = msg.seq
+        self.last[stream] = msg.seq
         return True
-
-    def forget(self, sender: str) -> None:
-        self.last.pop(sender, None)
 
 
 class Stamper:

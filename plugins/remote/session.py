@@ -16,6 +16,7 @@ peers that meet through one of them), key prefix ``xrtk``. Keys of one robot ser
 from __future__ import annotations
 
 import json
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -221,6 +222,38 @@ def listening_endpoints(session: zenoh.Session, timeout_s: float = 2.0) -> list[
             except (ValueError, AttributeError):
                 return []
     return []
+
+
+_SHARED: dict[str, list[Any]] = {}  # config key -> [session, users]
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_session(settings: ZenohSettings, base: Path | None = None) -> zenoh.Session:
+    """The process's one session for these settings (opened by the first caller): every remote piece
+    of a pipeline (robot, XR source, video) shares it, so a ``listen:`` endpoint is bound once.
+    Each call must be paired with :func:`release_session`; the last release closes it."""
+    ident = json.dumps(settings.config_items(base), sort_keys=True, default=str)
+    with _SHARED_LOCK:
+        entry = _SHARED.get(ident)
+        if entry is None or entry[0].is_closed():
+            entry = _SHARED[ident] = [open_session(settings, base), 0]
+        entry[1] += 1
+        return entry[0]
+
+
+def release_session(session: zenoh.Session | None) -> None:
+    """Release one :func:`shared_session` use; the last one closes the session. None: nothing to do."""
+    if session is None:
+        return
+    with _SHARED_LOCK:
+        for ident, entry in list(_SHARED.items()):
+            if entry[0] is session:
+                entry[1] -= 1
+                if entry[1] > 0:
+                    return
+                del _SHARED[ident]
+                break
+    close_session(session)
 
 
 def close_session(session: zenoh.Session | None) -> None:
