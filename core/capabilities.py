@@ -52,3 +52,30 @@ class Interruptible(Protocol):
     def take_interruption(self) -> bool:
         """True once after the robot held by itself (since the last call); cheap, never blocks."""
         ...
+
+
+@runtime_checkable
+class ShowsTargets(Protocol):
+    """A control mode that can say what it is steering toward, for a display (the operator console).
+
+    Implemented by the ``arm-ik`` mode (:class:`xrtk.plugins.ik.mode.ArmIKMode`). Gripper openings,
+    head directions and base velocities need no capability: they are in the command.
+    """
+
+    def targets(self) -> dict[str, np.ndarray]:
+        """Goal poses being tracked now, by name (an arm's side): 4x4 transforms in the robot frame,
+        copies the caller may keep; empty while nothing is engaged. Called on the control thread,
+        between two ticks, at the display's rate."""
+        ...
+
+
+@runtime_checkable
+class Interruptible(Protocol):
+    """A robot backend that can hold by itself and then ask for a fresh clutch (a robot served over a
+    link: :class:`xrtk.plugins.remote.robot.RemoteRobot`). The control loop asks once per tick, after
+    reading the robot; on True it resets every control mode and re-seeds the safety layer from the
+    measured state, so the robot moves again only when the operator engages afresh."""
+
+    def take_interruption(self) -> bool:
+        """True once after the robot held by itself (since the last call); cheap, never blocks."""
+        ...

@@ -82,6 +82,8 @@ class OperatorGate:
         self._usable = False
         self._seen_frame = False
         self._lost = False
+        self._estop_request = False  # set from any thread (request_estop), applied by the next step()
+        self._rearm_request = False
         self.counters = {
             "watchdog_holds": 0,
             "estops": 0,
@@ -110,8 +112,32 @@ class OperatorGate:
         """A new operator: the next usable frame's buttons are where they are, not presses or releases."""
         self._forgot, self._raw = True, None
 
+    def request_estop(self) -> None:
+        """Latch the e-stop at the next :meth:`step`, as the e-stop button does (safe from any thread:
+        it only sets a flag; an operator console calls it)."""
+        self._estop_request = True
+
+    def request_rearm(self) -> None:
+        """Re-arm at the next :meth:`step`, unless the e-stop button is held (safe from any thread).
+        Motion resumes only on a fresh clutch: the tick that latched reset every mode."""
+        self._rearm_request = True
+
+    def _apply_requests(self) -> None:
+        """Requests from other threads: a re-arm first, so an e-stop asked for at once wins."""
+        if self._rearm_request:
+            self._rearm_request = False
+            if self.s.estop_button is None or self.s.estop_button not in self._held:
+                self.estopped = False
+        if self._estop_request:
+            self._estop_request = False
+            if not self.estopped:
+                self.estopped = True
+                self.counters["estops"] += 1
+
     def step(self, frame: XRFrame | None) -> TickInput:
         """The tick input for ``frame`` (the source's newest frame, or None)."""
+        if self._estop_request or self._rearm_request:
+            self._apply_requests()
         age = self.age_s(frame)
         if frame is None and not self._seen_frame:
             self.counters["waiting_ticks"] += 1

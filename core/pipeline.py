@@ -51,6 +51,7 @@ TOP_LEVEL_KEYS = (
     "zenoh",  # validated by the remote plugins (xrtk.plugins.remote.session), which use it
     "publish",  # publish: {xr: NAME}; validated and done by the remote plugins (xrtk.plugins.remote.xr)
     "serve",  # xrtk serve's settings; validated by xrtk.plugins.remote.serve
+    "console",
 )
 
 
@@ -116,6 +117,21 @@ class FrameMappingSettings:
 
 
 @dataclass
+class ConsoleSettings:
+    """The operator console in the browser (pipeline section ``console:``; docs/console.md)."""
+
+    enabled: bool = setting(False, "serve the console while the pipeline runs (xrtk run --console does too)")
+    port: int = setting(8090, "HTTP port (0: any free port; the URL printed says which)", min=0, max=65535)
+    bind: str = setting(
+        "127.0.0.1", "address to listen on; any other than loopback requires the token (generated if empty)"
+    )
+    token: str = setting(
+        "", "access token (in the printed URL); empty: none on loopback, generated elsewhere"
+    )
+    rate_hz: float = setting(30.0, "3-D scene updates per second", min=1.0, max=120.0)
+
+
+@dataclass
 class Section:
     """One validated plugin section: where it is, which plugin, its settings.
 
@@ -158,6 +174,7 @@ class PipelineSpec:
     recorder: Section | None
     located: LocatedData = field(repr=False)
     loop: LoopSettings = field(default_factory=LoopSettings)
+    console: ConsoleSettings = field(default_factory=ConsoleSettings)
 
 
 def shipped_pipelines() -> dict[str, Path]:
@@ -259,12 +276,13 @@ def load_pipeline(
             f"{located.locate(())} (top level): a pipeline is a mapping with xr:, robot:, control:"
         )
     rate = _top_level(data, issues)
-    fm, safety, loop = (
+    fm, safety, loop, console = (
         _settings_section(data, key, cls, issues)
         for key, cls in (
             ("frame_mapping", FrameMappingSettings),
             ("safety", SafetySettings),
             ("loop", LoopSettings),
+            ("console", ConsoleSettings),
         )
     )
     xr, robot = (
@@ -281,6 +299,7 @@ def load_pipeline(
     if issues.items:
         raise ConfigError(issues.items)
     assert xr is not None and robot is not None and fm is not None and safety is not None and loop is not None
+    assert console is not None
     return PipelineSpec(
         file=file,
         name=str(data.get("name", Path(file).stem)),
@@ -297,6 +316,7 @@ def load_pipeline(
         recorder=recorder,
         located=located,
         loop=loop,
+        console=console,
     )
 
 

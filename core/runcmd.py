@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from xrtk.argtypes import seconds
 from xrtk.loop import ControlLoop, format_summary, no_operator_note
-from xrtk.pipeline import PipelineSpec, build_pipeline, load_pipeline, shipped_pipelines
+from xrtk.pipeline import ConsoleSettings, PipelineSpec, build_pipeline, load_pipeline, shipped_pipelines
 from xrtk.yamlpos import dotted
+
+#: the module whose ``Console(loop, settings)`` serves ``--console`` (docs/console.md)
+CONSOLE_MODULE = "xrtk.plugins.console.server"
 
 
 def add_set_argument(
@@ -43,6 +49,16 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--json-summary", metavar="FILE", help="write the run summary as JSON to FILE")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.add_argument(
+        "--console", action="store_true", help="serve the operator console in the browser (docs/console.md)"
+    )
+    p.add_argument(
+        "--console-port",
+        type=port_number,
+        default=None,
+        metavar="N",
+        help="the console's port (default: the pipeline's console.port, 8090; 0 = any free port)",
+    )
 
 
 def missing_sdk_warnings(spec: PipelineSpec, registry) -> list[str]:
@@ -97,7 +113,14 @@ def cmd_run(args: argparse.Namespace) -> int:
             flush=True,
         )
     loop = ControlLoop(pipe)
-    summary = loop.run(args.duration)
+    console = start_console(loop, spec.console, args)
+    try:
+        summary = loop.run(args.duration)
+    finally:
+        if console is not None:
+            console.stop()
+    if console is not None:
+        summary["console"] = console.report()
     if not args.quiet:
         print(format_summary(summary), flush=True)
     note = no_operator_note(summary)
@@ -108,6 +131,31 @@ def cmd_run(args: argparse.Namespace) -> int:
             json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8"
         )
     return 0
+
+
+def port_number(text: str) -> int:
+    """A TCP port, 0..65535 (0: any free port)."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if not 0 <= n <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}")
+    return n
+
+
+def start_console(loop: ControlLoop, settings: ConsoleSettings, args: argparse.Namespace) -> Any:
+    """The operator console of ``loop`` when ``--console`` or ``console.enabled`` asks for it (its URL
+    printed as ``console: URL``), else None."""
+    if not (args.console or settings.enabled or args.console_port is not None):
+        return None
+    if args.console_port is not None:
+        settings = dataclasses.replace(settings, port=args.console_port)
+    # the console is a plugin package (viser, trimesh); the core names it but never imports it eagerly
+    console = importlib.import_module(CONSOLE_MODULE).Console(loop, settings)
+    url = console.start()
+    print(f"console: {url}", flush=True)
+    return console
 
 
 def cmd_pipelines(args: argparse.Namespace) -> int:

@@ -115,7 +115,7 @@ class BrowserPage:
         return self.page.wait_for_function(js, arg=arg, timeout=timeout_ms).json_value()
 
     def text_of(self, selector: str) -> str:
-        return str(self.page.locator(selector).first.inner_text(timeout=TIMEOUT_MS))
+        return str(self.page.locator(selector).first.text_content(timeout=TIMEOUT_MS))
 
     def screenshot(self, path: str | Path) -> None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)

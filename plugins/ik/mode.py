@@ -14,6 +14,7 @@ from typing import Literal
 
 import numpy as np
 
+from xrtk.capabilities import ShowsTargets
 from xrtk.frames import headset_to_robot
 from xrtk.interfaces import BuildContext, ControlMode
 from xrtk.kinematics import KinematicModel, pose_error
@@ -139,7 +140,7 @@ class _Arm:
     sum_ik_p: float = 0.0
 
 
-class ArmIKMode(ControlMode):
+class ArmIKMode(ControlMode, ShowsTargets):
     """Clutched end-effector (and elbow) tracking with an IK backend; grippers from the trigger."""
 
     def __init__(self, settings: ArmIKSettings, ctx: BuildContext):
@@ -398,6 +399,15 @@ class ArmIKMode(ControlMode):
             arm.max_p = max(arm.max_p, dp)
             arm.sum_o += do
             arm.max_o = max(arm.max_o, do)
+
+    def targets(self) -> dict[str, np.ndarray]:
+        """:class:`~xrtk.capabilities.ShowsTargets`: each engaged arm's end-effector goal (a copy)."""
+        goals = self.backend.targets
+        return {
+            side: goal.copy()
+            for side, arm in self.arms.items()
+            if arm.clutch.engaged and (goal := goals.get(side)) is not None
+        }
 
     def report(self) -> dict:
         """Per side; the error fields are None when the arm never had an engaged tick (no samples)."""

@@ -1,0 +1,59 @@
+"""The operator gate's e-stop / re-arm requests (what the console's buttons call from their thread)."""
+
+from __future__ import annotations
+
+from test_operator_gate import Clock, frame, gate
+
+
+def test_a_requested_estop_latches_at_the_next_step_and_counts():
+    clock = Clock()
+    g = gate(clock)
+    assert g.step(frame(clock)).reason == "ok"
+    g.request_estop()
+    assert not g.estopped  # nothing happens off the loop thread
+    ti = g.step(frame(clock))
+    assert ti.reason == "estop" and ti.reset and g.estopped
+    assert g.report()["estops"] == 1
+    g.request_estop()  # latched already: not counted again
+    assert g.step(frame(clock)).reason == "estop"
+    assert g.report()["estops"] == 1
+
+
+def test_a_requested_estop_latches_also_without_a_fresh_frame():
+    clock = Clock()
+    g = gate(clock)
+    g.request_estop()
+    assert g.step(None).reason == "waiting"
+    assert g.estopped
+    clock.ns += 10**9
+    assert g.step(frame(clock)).reason == "estop"
+
+
+def test_a_requested_rearm_releases_unless_the_estop_button_is_held():
+    clock = Clock()
+    g = gate(clock)
+    g.step(frame(clock, left_menu=True))  # the headset's e-stop button latches
+    assert g.estopped
+    g.request_rearm()
+    assert g.step(frame(clock, left_menu=True)).reason == "estop"  # still held: stays latched
+    g.step(frame(clock))  # released
+    g.request_rearm()
+    assert g.step(frame(clock)).reason == "ok"
+    assert not g.estopped and g.report()["estops"] == 1
+
+
+def test_estop_and_rearm_asked_for_at_once_leave_it_latched():
+    clock = Clock()
+    g = gate(clock)
+    g.step(frame(clock))
+    g.request_rearm()
+    g.request_estop()
+    assert g.step(frame(clock)).reason == "estop"
+
+
+def test_the_rearm_button_still_works_after_a_console_estop():
+    clock = Clock()
+    g = gate(clock)
+    g.request_estop()
+    g.step(frame(clock))
+    assert g.step(frame(clock, left_primary=True)).reason == "ok"
