@@ -166,8 +166,8 @@ class TcpProxy:
 
     * :meth:`cut` stops forwarding (nothing is read, nothing is closed: a cable pulled out; Zenoh finds
       the link silent and drops it after its lease), :meth:`restore` forwards again;
-    * ``delay_s`` holds every chunk that long, and ``stall_p`` of the chunks ``stall_s`` longer (what a
-      lost segment costs TCP: a retransmission after a timeout), order kept per direction.
+    * ``delay_s`` holds every chunk that long, and ``stall_p`` of the operator's chunks ``stall_s``
+      longer (what a lost segment costs TCP: a retransmission after a timeout), order kept per direction.
     """
 
     def __init__(
@@ -187,6 +187,7 @@ class TcpProxy:
         self.queue: list[tuple[float, int, socket.socket, bytes]] = []  # (due, order, to, data)
         self.last_due: dict[socket.socket, float] = {}
         self.stalls = 0
+        self._upstreams: set[socket.socket] = set()
         self._n = 0
         self.sel.register(self.listener, selectors.EVENT_READ)
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -224,6 +225,7 @@ class TcpProxy:
             except OSError:
                 client.close()
                 return
+            self._upstreams.add(up)
             for a, b in ((client, up), (up, client)):
                 a.setblocking(False)
                 self.peer[a] = b
@@ -239,7 +241,8 @@ class TcpProxy:
         to = self.peer[sock]
         now = time.monotonic()
         delay = self.delay_s
-        if self.stall_p and self.rng.random() < self.stall_p:
+        upstream = sock not in self._upstreams
+        if upstream and self.stall_p and self.rng.random() < self.stall_p:
             delay += self.stall_s
             self.stalls += 1
         due = max(now + delay, self.last_due.get(to, 0.0))  # TCP keeps the order
@@ -265,6 +268,7 @@ class TcpProxy:
             if s is None:
                 continue
             self.peer.pop(s, None)
+            self._upstreams.discard(s)
             with contextlib.suppress(KeyError, ValueError):
                 self.sel.unregister(s)
             s.close()

@@ -193,8 +193,8 @@ class RobotServer:
         self.period_ns = round(1e9 / pipe.spec.rate_hz)
         self.safety = SafetyLayer(pipe.spec.safety, self.desc, pipe.spec.rate_hz)
         self.codec = schema.Codec(schema.Command, schema.Release, name=f"serve {self.settings.key}")
-        max_age = self.settings.max_command_age_s or None
-        self.inbox = _Inbox(self.codec, schema.Freshness(max_age), clock)
+        self.max_age_ns = int(self.settings.max_command_age_s * 1e9)  # checked when applied (0: never)
+        self.inbox = _Inbox(self.codec, schema.Freshness(), clock)
         self.stamper = schema.Stamper()
         self.state_codec = schema.Codec(schema.State)
         self.command = RobotCommand.empty(self.desc.joint_names)
@@ -397,6 +397,10 @@ class RobotServer:
         if msg.epoch < self.epoch:  # sent before the last hold: never applied
             self.counts["stale_epoch"] += 1
             return False
+        age_ns = time.time_ns() - msg.sent_ns
+        if self.max_age_ns and age_ns > self.max_age_ns:  # delayed on the way: too old to apply
+            self.codec.count_stale()
+            return False
         self.epoch = msg.epoch
         if msg.hold:
             if not self.holding:
@@ -415,7 +419,7 @@ class RobotServer:
         self.command.hold = False
         self.last_command_ns = recv_ns
         self.applied_seq, self.applied_sent_ns, self.applied_epoch = msg.seq, msg.sent_ns, msg.epoch
-        self.max_applied_age_ns = max(self.max_applied_age_ns, time.time_ns() - msg.sent_ns)
+        self.max_applied_age_ns = max(self.max_applied_age_ns, age_ns)
         self.counts["commands_applied"] += 1
         return True
 
