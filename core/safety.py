@@ -27,15 +27,19 @@ Every clamp and stop is counted in :meth:`report` (once per tick it happened in)
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from xrtk.buttons import Button, ButtonClaim, coerce_button_fields
 from xrtk.kinematics import KinematicModel
+from xrtk.limits import REACH, BrakingLimiter, Limiter, RuckigLimiter, StepLimiter
 from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotDescription, RobotState
+
+LimiterName = Literal["ruckig", "braking"]
 
 
 @dataclass
@@ -47,7 +51,17 @@ class SafetySettings:
     velocity_scale: float = setting(
         1.0, "fraction of each joint's velocity limit a command may use", min=0.0, max=1.0
     )
-    max_acceleration: float = setting(20.0, "joint acceleration limit (rad/s^2 or m/s^2); 0 = off", min=0.0)
+    max_acceleration: float = setting(
+        20.0, "joint acceleration limit (rad/s^2 or m/s^2); 0 = off (velocity limit only)", min=0.0
+    )
+    max_jerk: float = setting(
+        1000.0, "joint jerk limit of the ruckig limiter (rad/s^3 or m/s^3); 0 = off", min=0.0
+    )
+    limiter: LimiterName = setting(
+        "ruckig",
+        "acceleration limiter: ruckig (jerk-limited, tracks a moving target without lag) or braking "
+        "(never past a target that may stop; trails a fast one by v^2/2a)",
+    )
     ramp_s: float = setting(1.0, "smooth-start ramp from the measured state (s)", min=0.0)
     position_margin: float = setting(0.0, "keep this far inside joint limits (rad)", min=0.0)
     workspace_min: tuple[float, float, float] | None = setting(
@@ -69,6 +83,12 @@ class SafetySettings:
 
     def __post_init__(self) -> None:
         coerce_button_fields(self, ("estop_button", "rearm_button"))  # from Python code: the spelling
+        if self.limiter not in get_args(LimiterName):
+            raise ValueError(f"limiter {self.limiter!r}: choose one of: {', '.join(get_args(LimiterName))}")
+        for name in ("max_acceleration", "max_jerk"):
+            value = getattr(self, name)
+            if not (0.0 <= value < math.inf):
+                raise ValueError(f"{name} {value}: must be a finite number >= 0 (0 = off)")
         if (self.workspace_min is None) != (self.workspace_max is None):
             raise ValueError("workspace_min and workspace_max go together (both set, or both null)")
         if (
@@ -108,6 +128,16 @@ class ForwardKinematics:
         return self.model.positions(q, self.frames)
 
 
+def make_limiter(settings: SafetySettings, lower: np.ndarray, upper: np.ndarray, dt: float) -> Limiter:
+    """The motion limiter the settings ask for (velocity only when ``max_acceleration`` is 0)."""
+    n = len(lower)
+    if settings.max_acceleration <= 0:
+        return StepLimiter(n, dt)
+    if settings.limiter == "braking":
+        return BrakingLimiter(n, dt, settings.max_acceleration)
+    return RuckigLimiter(lower, upper, dt, settings.max_acceleration, settings.max_jerk)
+
+
 class SafetyLayer:
     """Applies :class:`SafetySettings` to commands for one robot; counts what it did in ``counters``."""
 
@@ -116,18 +146,25 @@ class SafetyLayer:
         self.desc = description
         self.dt = 1.0 / rate_hz
         n = len(description.joint_names)
-        self.lower = np.asarray(description.lower, float) + settings.position_margin
-        self.upper = np.asarray(description.upper, float) - settings.position_margin
-        self.vmax = np.asarray(description.velocity_limit, float) * settings.velocity_scale
-        self.previous: np.ndarray | None = None
-        self.prev_velocity = np.zeros(n)
+        # finite and moderate whatever the description says (Ruckig's arithmetic needs both)
+        self.lower = np.clip(np.asarray(description.lower, float) + settings.position_margin, -REACH, REACH)
+        self.upper = np.clip(np.asarray(description.upper, float) - settings.position_margin, -REACH, REACH)
+        vlim = np.nan_to_num(np.asarray(description.velocity_limit, float), nan=0.0, posinf=REACH)
+        self.vmax = np.clip(vlim, 0.0, REACH) * settings.velocity_scale
+        self.limiter = make_limiter(settings, self.lower, self.upper, self.dt)
+        self.goal = np.zeros(n)  # the last requested target (clipped): what "no new target" keeps
+        self.previous: np.ndarray | None = None  # the last safe target
         self.ticks = 0
+        self._vnow = self.vmax.copy()  # this tick's velocity limit (the ramp scales it)
+        self.ramping = False
+        self._clipped = np.zeros(n)
         self.counters: dict[str, int] = {
             "position_clamps": 0,
             "velocity_clamps": 0,
             "ramp_clamps": 0,
             "acceleration_clamps": 0,
             "workspace_clamps": 0,
+            "non_finite_targets": 0,
             "holds": 0,
         }
         self._workspace: list[tuple[np.ndarray, ForwardKinematics]] = []
@@ -159,6 +196,7 @@ class SafetyLayer:
         return float(np.max(np.maximum(self.box_min - p, 0.0) + np.maximum(p - self.box_max, 0.0)))
 
     def _limit_workspace(self, target: np.ndarray) -> bool:
+        """Arms whose new target leaves the box move only as far as it allows; True if any did."""
         assert self.previous is not None
         clamped = False
         for joints, fk in self._workspace:
@@ -178,14 +216,20 @@ class SafetyLayer:
                 else:
                     hi = mid
             target[joints] = start[joints] + lo * step
+            self.limiter.settle(joints, target)  # the arm stopped at the wall: it continues from rest
             clamped = True
         return clamped
 
     # -- the command path ----------------------------------------------------------------------
     def start(self, state: RobotState) -> None:
-        """Begin (again) from the measured state: the smooth-start ramp restarts."""
-        self.previous = state.position.copy()
-        self.prev_velocity[:] = 0.0
+        """Begin (again) from the measured state: the smooth-start ramp restarts.
+
+        A non-finite measured joint starts from the middle of its limits (nothing non-finite
+        reaches the limiter, so none reaches the robot)."""
+        q = np.where(np.isfinite(state.position), state.position, 0.5 * (self.lower + self.upper))
+        self.previous = q.copy()
+        self.goal[:] = q
+        self.limiter.reset(q)
         self.ticks = 0
 
     def apply(self, command: RobotCommand, state: RobotState) -> None:
@@ -194,64 +238,61 @@ class SafetyLayer:
             self.start(state)
         assert self.previous is not None
         target = command.position
-        nan = np.isnan(target)
-        if nan.any():
-            target[nan] = self.previous[nan]
+        bad = ~np.isfinite(target)
+        if bad.any():  # NaN: no new target (keep the last one); +-inf: refused the same way, counted
+            if np.isinf(target).any():
+                self.counters["non_finite_targets"] += 1
+            target[bad] = self.goal[bad]
+        if not self.settings.enabled:
+            if command.hold:
+                self.counters["holds"] += 1
+                self._stop_base(command)
+                target[:] = self.previous
+            self.previous[:] = target
+            self.goal[:] = target
+            return
+        vmax = self._velocity_limit()
         if command.hold:
             self.counters["holds"] += 1
-            target[:] = self.previous
-            if command.base_velocity is not None:
-                command.base_velocity[:] = 0.0
-        if not self.settings.enabled:
-            self.previous = target.copy()
-            return
-        clipped = np.clip(target, self.lower, self.upper)
-        if not np.array_equal(clipped, target):
-            self.counters["position_clamps"] += 1
-        step = clipped - self.previous
-        ramp = (
-            min(1.0, (self.ticks + 1) * self.dt / self.settings.ramp_s) if self.settings.ramp_s > 0 else 1.0
-        )
-        full_step = self.vmax * self.dt
-        max_step = full_step * ramp
-        limited = np.clip(step, -max_step, max_step)
-        if not np.array_equal(limited, step):
-            self.counters["velocity_clamps"] += 1
-            if ramp < 1.0:  # clamped while the smooth-start ramp still holds the limit down
-                self.counters["ramp_clamps"] += 1
-        if self.settings.max_acceleration > 0:
-            limited = self._limit_acceleration(limited, step)
-        target[:] = self.previous + limited
+            self._stop_base(command)
+            target[:] = self.limiter.stop(vmax)
+            self.goal[:] = target  # after the hold, "no new target" stays where the stop ended
+        else:
+            self._limit(target, vmax)
         if self._workspace and self._limit_workspace(target):
             self.counters["workspace_clamps"] += 1
-        self.prev_velocity = (target - self.previous) / self.dt
-        self.previous = target.copy()
+        self.previous[:] = target
         self.ticks += 1
 
-    def _limit_acceleration(self, limited: np.ndarray, step: np.ndarray) -> np.ndarray:
-        """Limit the change of velocity to ``max_acceleration`` without overshooting the target.
+    def _velocity_limit(self) -> np.ndarray:
+        """This tick's velocity limit: ``vmax`` scaled by the smooth-start ramp."""
+        s = self.settings
+        ramp = min(1.0, (self.ticks + 1) * self.dt / s.ramp_s) if s.ramp_s > 0 else 1.0
+        if ramp < 1.0 or self.ramping or self.ticks == 0:  # the tick the ramp ends sets the full limit
+            np.multiply(self.vmax, ramp, out=self._vnow)
+        self.ramping = ramp < 1.0
+        return self._vnow
 
-        ``step`` is the full distance to the (clamped) target. The braking speed is the largest v
-        from which a discrete sequence v, v - a dt, v - 2 a dt, ... (each tick moving its velocity
-        times dt) ends *exactly* on the target with a last step no faster than a dt: in units of
-        a dt (speed) and a dt^2 (distance), v = m + f with m(m+1)/2 < E <= (m+1)(m+2)/2 and
-        f = (E - m(m+1)/2) / (m+1).
-        """
-        a, dt = self.settings.max_acceleration, self.dt
-        e = np.abs(step)
-        big_e = e / (a * dt * dt)
-        m = np.maximum(0.0, np.ceil((-3.0 + np.sqrt(1.0 + 8.0 * big_e)) / 2.0 - 1e-9))
-        f = (big_e - m * (m + 1) / 2) / (m + 1)
-        v_brake = (m + np.clip(f, 0.0, 1.0)) * a * dt
-        v_want = limited / dt
-        v_want = np.clip(v_want, -v_brake, v_brake)
-        dv = a * dt
-        v = np.clip(v_want, self.prev_velocity - dv, self.prev_velocity + dv)
-        # never move past the target (the braking curve keeps this rare; it matters at tiny errors)
-        v = np.where(np.abs(v * dt) > e, step / dt, v)
-        if not np.allclose(v, limited / dt, rtol=0.0, atol=1e-12):
+    def _limit(self, target: np.ndarray, vmax: np.ndarray) -> None:
+        """Position limits, then the limiter (velocity, acceleration, jerk) toward the clipped target."""
+        assert self.previous is not None
+        clipped = np.clip(target, self.lower, self.upper, out=self._clipped)
+        if (clipped != target).any():
+            self.counters["position_clamps"] += 1
+        self.goal[:] = clipped
+        fast = (np.abs(clipped - self.previous) > vmax * self.dt).any()
+        if fast:
+            self.counters["velocity_clamps"] += 1
+            if self.ramping:  # clamped while the smooth-start ramp still holds the limit down
+                self.counters["ramp_clamps"] += 1
+        target[:] = self.limiter.step(clipped, vmax)
+        if self.limiter.limited and not fast:
             self.counters["acceleration_clamps"] += 1
-        return v * dt
+
+    @staticmethod
+    def _stop_base(command: RobotCommand) -> None:
+        if command.base_velocity is not None:
+            command.base_velocity[:] = 0.0
 
     def report(self) -> dict[str, Any]:
-        return dict(self.counters)
+        return {**self.counters, **self.limiter.report()}

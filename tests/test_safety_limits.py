@@ -85,10 +85,14 @@ def test_smooth_start_ramps_from_measured_state():
     assert abs(cmd.position[0]) < 1.0 * DT / 10
 
 
-def test_acceleration_limit_no_overshoot_when_target_stops():
-    """A target that moves fast, then stops dead: the command decelerates onto it, no ringing."""
+def test_braking_limiter_no_overshoot_when_target_stops():
+    """The braking curve (``limiter: braking``): a target that moves fast, then stops dead: the
+    command decelerates onto it, never past it, no ringing (the Ruckig limiter's version of this
+    case is in test_safety_ruckig.py: it overshoots by the stopping distance instead of lagging)."""
     a = 4.0
-    layer = SafetyLayer(SafetySettings(ramp_s=0.0, max_acceleration=a), desc(vmax=2.0), RATE)
+    layer = SafetyLayer(
+        SafetySettings(ramp_s=0.0, max_acceleration=a, limiter="braking"), desc(vmax=2.0), RATE
+    )
     moving = [[min(0.5, 0.02 * k), 0.0] for k in range(1, 26)]  # 2 rad/s ramp to 0.5, then still
     out = run(layer, moving + [[0.5, 0.0]] * 200)
     x = out[:, 0]
@@ -101,9 +105,11 @@ def test_acceleration_limit_no_overshoot_when_target_stops():
     assert layer.report()["acceleration_clamps"] > 0
 
 
-def test_acceleration_limit_step_target_reversal():
+@pytest.mark.parametrize("limiter", ["braking", "ruckig"])
+def test_acceleration_limit_step_target_reversal(limiter):
+    """A step there and back: bounded acceleration, no undershoot on the way back, settles on it."""
     a = 5.0
-    layer = SafetyLayer(SafetySettings(ramp_s=0.0, max_acceleration=a), desc(vmax=1.0), RATE)
+    layer = SafetyLayer(SafetySettings(ramp_s=0.0, max_acceleration=a, limiter=limiter), desc(vmax=1.0), RATE)
     out = run(layer, [[0.6, 0.0]] * 40 + [[0.0, 0.0]] * 200)
     x = out[:, 0]
     v = np.diff(np.concatenate([[0.0], x])) / DT
@@ -129,6 +135,8 @@ def test_disabled_layer_means_no_watchdog_and_no_estop_at_the_gate():
     "bad",
     [
         {"estop_button": "left.nose"},
+        {"limiter": "bang-bang"},
+        {"max_jerk": -1.0},
         {"workspace_min": (0, 0, 0)},
         {"workspace_min": (0, 0, 0), "workspace_max": (1, -1, 1)},
     ],

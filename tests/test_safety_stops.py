@@ -65,17 +65,30 @@ def ticks(lp, n):
         lp.tick()
 
 
+def assert_stopped_within_limits(writes, last, s, rate=100.0, still=5):
+    """The robot's last ``last`` commands (after the ones before them) keep the acceleration and
+    jerk limits and end standing still for ``still`` ticks; the position it holds."""
+    x = np.array(writes)
+    v = np.diff(x, axis=0) * rate
+    a = np.diff(v, axis=0) * rate
+    j = np.diff(a, axis=0) * rate
+    assert np.abs(a[-last:]).max() <= s.max_acceleration * (1 + 1e-6)
+    assert np.abs(j[-last:]).max() <= s.max_jerk * (1 + 1e-6)
+    assert np.abs(v[-last]).max() > 0.1  # it was moving when the stop began (a real test of the stop)
+    np.testing.assert_array_equal(x[-still:], np.broadcast_to(x[-1], x[-still:].shape))
+    return x[-1].copy()
+
+
 def test_estop_latches_holds_and_rearms_only_after_release_with_grips_open(loop):
     xr, mode, robot = loop.xr_script, loop.p.modes[0], loop.p.robot
     ticks(loop, 20)
     assert mode.updates == 20
     xr.buttons["right.secondary"] = True  # e-stop pressed
     ticks(loop, 3)
-    held = robot.q.copy()
     assert mode.resets == 1 and mode.none_frames == 3  # modes see no frame and forget their clutch
     xr.buttons["right.secondary"] = False  # released: still latched
     ticks(loop, 20)
-    np.testing.assert_array_equal(robot.q, held)  # the robot held all along
+    held = assert_stopped_within_limits(robot.writes, 23, loop.safety.settings)  # not at once: within limits
     xr.grip = 1.0
     xr.buttons["right.primary"] = True  # re-arm while a grip is held: refused
     ticks(loop, 3)
@@ -121,10 +134,8 @@ def test_watchdog_stale_frames_hold_and_reset_modes_then_resume(loop):
     xr, mode, robot = loop.xr_script, loop.p.modes[0], loop.p.robot
     ticks(loop, 10)
     xr.age_s = 0.5  # older than max_xr_age_s = 0.1
-    ticks(loop, 15)
-    held = robot.q.copy()
-    ticks(loop, 10)
-    np.testing.assert_array_equal(robot.q, held)
+    ticks(loop, 25)  # no new target: the joint settles on the last one within the limits, then stays
+    assert_stopped_within_limits(robot.writes, 25, loop.safety.settings)
     assert mode.resets == 1 and mode.none_frames == 25 and loop.gate.report()["stale_ticks"] == 25
     xr.age_s = 0.0
     ticks(loop, 10)
