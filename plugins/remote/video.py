@@ -300,12 +300,13 @@ class RemoteVideoSink(VideoSink):
         self._ctx = ctx
         self._clock = clock
         self._zenoh = zs.zenoh_settings(ctx)
-        self._session: Any = None
+        self._session: Any = None  # the session published on
+        self._owned: Any = None  # the shared session this sink holds (released on close)
         self._cameras: dict[str, CameraPublisher] = {}
         self._lock = threading.Lock()
 
     def connect(self) -> None:
-        self._session = zs.open_session(self._zenoh, zs.base_dir(self._ctx))
+        self._session = self._owned = zs.shared_session(self._zenoh, zs.base_dir(self._ctx))
         log.info(
             "remote video sink: cameras under %s (%s)",
             zs.key(self._zenoh, self.settings.key, "video"),
@@ -335,8 +336,9 @@ class RemoteVideoSink(VideoSink):
             cams, self._cameras = list(self._cameras.values()), {}
         for cam in cams:
             cam.close()
-        session, self._session = self._session, None
-        zs.close_session(session)
+        self._session = None
+        owned, self._owned = self._owned, None
+        zs.release_session(owned)
 
     def health(self) -> dict[str, Any]:
         with self._lock:
@@ -408,7 +410,7 @@ class RemoteVideoSource(VideoSource):
         self.probe: ClockProbe | None = None
 
     def connect(self) -> None:
-        self._session = zs.open_session(self._zenoh, zs.base_dir(self._ctx))
+        self._session = zs.shared_session(self._zenoh, zs.base_dir(self._ctx))
         self.attach(self._session)
         log.info("remote video source: %s (%s)", self.key, self._zenoh.endpoints())
 
@@ -493,7 +495,7 @@ class RemoteVideoSource(VideoSource):
         self._sub = self._idr_pub = self.probe = None
         undeclare(self.key, *entities)
         session, self._session = self._session, None
-        zs.close_session(session)
+        zs.release_session(session)
 
     def health(self) -> dict[str, Any]:
         return {

@@ -441,7 +441,7 @@ class PublishedXRSource(XRSource):
         return getattr(self.inner, attr)
 
     def connect(self) -> None:
-        self._session = zs.open_session(self._settings, zs.base_dir(self._ctx))
+        self._session = zs.shared_session(self._settings, zs.base_dir(self._ctx))
         self.publisher = XRPublisher(self._session, self.key, self._clock)
         log.info("publishing XR frames on %s (%s)", self.key, self._settings.endpoints())
         self.inner.connect()
@@ -471,7 +471,7 @@ class PublishedXRSource(XRSource):
             if pub is not None:
                 pub.close()
             session, self._session = self._session, None
-            zs.close_session(session)
+            zs.release_session(session)
 
     def health(self) -> dict[str, Any]:
         h = dict(self.inner.health())
@@ -578,7 +578,7 @@ class RemoteXRSource(XRSource):
         self.arrived = threading.Condition(self._lock)
 
     def connect(self) -> None:
-        self._session = zs.open_session(self._zenoh, zs.base_dir(self._ctx))
+        self._session = zs.shared_session(self._zenoh, zs.base_dir(self._ctx))
         self.attach(self._session)
         log.info("remote XR source: frames from %s (%s)", self.key, self._zenoh.endpoints())
 
@@ -643,7 +643,7 @@ class RemoteXRSource(XRSource):
         sub, probe, self._subscriber, self.probe = self._subscriber, self.probe, None, None
         undeclare(self.key, sub, probe)
         session, self._session = self._session, None
-        zs.close_session(session)
+        zs.release_session(session)
 
     def health(self) -> dict[str, Any]:
         return {
