@@ -46,15 +46,20 @@ def unit_quaternion(q: np.ndarray) -> np.ndarray | None:
     return q if abs(n - 1.0) < 1e-9 else q / n  # (nearly) unit already: no copy
 
 
-def plausible_pose(pose: Pose, bound: float = PLAUSIBLE_RANGE_M) -> Pose | None:
-    """``pose`` (its quaternion normalised), or None when its position is not finite or farther than
-    ``bound`` from the origin, or its quaternion is not a unit quaternion."""
-    if not within(pose.position, bound):
+def plausible_pose(pose: Pose, bound: float = PLAUSIBLE_RANGE_M) -> tuple[float, ...] | None:
+    """``pose`` as 7 floats (x, y, z, qx, qy, qz, qw; the quaternion normalised), or None when its
+    position is not finite or farther than ``bound`` from the origin, or its quaternion is not a unit
+    quaternion."""
+    x, y, z = pose.position.tolist()
+    qx, qy, qz, qw = pose.quaternion.tolist()
+    if not math.hypot(x, y, z) <= bound:  # NaN compares False
         return None
-    q = unit_quaternion(pose.quaternion)
-    if q is None:
+    n = math.hypot(qx, qy, qz, qw)
+    if not abs(n - 1.0) <= QUATERNION_NORM_TOLERANCE:
         return None
-    return pose if q is pose.quaternion else Pose(pose.position, q)
+    if abs(n - 1.0) >= 1e-9:
+        qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
+    return (x, y, z, qx, qy, qz, qw)
 
 
 def analog(value: float, bounds: tuple[float, float] = GRIP_RANGE) -> float | None:

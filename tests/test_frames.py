@@ -73,3 +73,27 @@ def test_pose_roundtrip_and_inverse():
     p = Pose(np.array([0.1, -0.2, 0.3]), matrix_to_quat(axis_angle_matrix((1, 2, 3), 0.7)))
     assert np.allclose((p @ p.inverse()).to_matrix(), np.eye(4), atol=1e-12)
     assert np.allclose(Pose.from_matrix(p.to_matrix()).to_array(), p.to_array())
+
+
+def test_pose7_is_the_matrix_mapping_in_floats():
+    """The per-tick float path maps like R p + t and R r R^T, for any proper rotation, with w >= 0."""
+    rng = np.random.default_rng(5)
+    for m in (FrameMapping(), FrameMapping(axis_angle_matrix((1, 2, 3), 0.7), np.array([0.1, -0.2, 0.3]))):
+        for _ in range(20):
+            q = rng.normal(size=4)
+            q /= np.linalg.norm(q)  # both signs of w
+            p = rng.normal(size=3)
+            out = m.pose7(p.tolist() + q.tolist())
+            assert np.allclose(out[:3], m.point(p), atol=1e-12)
+            assert out[6] >= 0.0
+            assert np.allclose(
+                quat_to_matrix(np.array(out[3:])), m.orientation(quat_to_matrix(q)), atol=1e-12
+            )
+
+
+def test_a_mapping_is_a_value():
+    m = FrameMapping()
+    with pytest.raises(AttributeError):
+        m.rotation = np.eye(3)  # type: ignore[misc]
+    with pytest.raises(ValueError):
+        m.translation[0] = 1.0  # read-only: pose7 keeps them as floats

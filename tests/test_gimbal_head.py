@@ -21,6 +21,7 @@ from xrtk.types import (
     XRFrame,
     axis_angle_matrix,
     matrix_to_quat,
+    quat_to_matrix,
 )
 
 DESC = RobotDescription(
@@ -186,3 +187,14 @@ def test_non_finite_measured_head_joints_at_start_recover():
     assert np.isnan(cmd.position).all()  # nothing to step from: hold
     q = run(m, [head(0, 0)] + [head(20, -10)] * 60)
     assert np.isfinite(q).all() and q[-1][0] == pytest.approx(math.radians(20), abs=1e-9)
+
+
+def test_quaternion_gaze_angles_are_the_matrix_ones():
+    from xrtk.plugins.head_gimbal import quaternion_gaze_angles
+
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        q = matrix_to_quat(axis_angle_matrix(rng.normal(size=3), rng.normal()))
+        assert quaternion_gaze_angles(tuple(q.tolist())) == pytest.approx(
+            gaze_angles(quat_to_matrix(q)), abs=1e-12
+        )

@@ -263,3 +263,24 @@ def test_no_samples_are_reported_as_none(desc):
         step(mode, robot, frame([0, 0, 0], None))  # the left arm engages: its fields are numbers
     assert isinstance(mode.report()["left"]["position_error_mm_max"], float)
     assert mode.report()["right"]["position_error_mm_max"] is None
+
+
+@pytest.mark.parametrize("hz, every", [(0.0, 1), (30.0, 3), (45.0, 2), (200.0, 1)])
+def test_error_samples_at_error_sample_hz(desc, hz, every):
+    """The tracking error is sampled every round(rate / error_sample_hz) ticks (0: every tick); the IK's
+    own error (target vs its solution) is the distance placo's kinematics give at the solution."""
+    mode, robot = make(desc, error_sample_hz=hz)
+    op = SyntheticOperator(SyntheticSettings(engage_at_s=0.0, engaged_s=100.0))
+    fk = KinematicModel.of(desc)
+    ik_err = []
+    for k in range(60):
+        step(mode, robot, op.frame_at(k * DT))
+        be = mode.backend
+        if be.targets["left"] is not None and mode.ticks % every == 0:
+            fk.set_configuration(be.q)
+            ik_err.append(
+                pose_error(be.targets["left"], fk.frame(fk.frame_id(desc.arms["left"].ee_frame)))[0]
+            )
+    arm = mode.arms["left"]
+    assert arm.n_err == len(ik_err) > 0
+    assert arm.sum_ik_p == pytest.approx(sum(ik_err), rel=1e-9, abs=1e-12)

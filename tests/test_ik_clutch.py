@@ -92,3 +92,34 @@ def test_missing_or_non_finite_anchor_postpones_the_engage():
     assert c.update(1.0, pose([0, 0, 0]), EE) is not None and c.engaged and c.engagements == 1
     c.update(float("nan"), pose([0, 0, 0]), EE)  # a value that is not a number: no sample, released
     assert not c.engaged
+
+
+def test_step_on_floats_is_update_on_poses():
+    """The per-tick path (7 floats in, ``matrix`` out) and the Pose path give the same targets, and
+    ``matrix`` is the target as a 4x4 (what the IK backend receives)."""
+    from xrtk.plugins.ik.clutch import pose7
+
+    a, b = ClutchedPoseTracker(scale=1.3), ClutchedPoseTracker(scale=1.3)
+    rng = np.random.default_rng(3)
+    for k in range(40):
+        dev = pose(rng.normal(size=3) * 0.1, rng.normal(size=3), rng.normal() * 0.5)
+        grip = 0.0 if 15 <= k < 18 else 1.0  # a release and a re-engage on the way
+        t = a.update(grip, dev, EE)
+        engaged = b.step(grip, pose7(dev), EE)
+        assert engaged == a.engaged == b.engaged
+        np.testing.assert_allclose(b.target.to_matrix(), t.to_matrix(), atol=1e-12)
+        np.testing.assert_allclose(b.matrix, t.to_matrix(), atol=1e-12)
+    assert a.engagements == b.engagements == 2
+
+
+def test_quaternion_helpers_agree_with_the_matrix_ones():
+    from xrtk.plugins.ik.clutch import pose_matrix, quat_multiply
+    from xrtk.types import quat_to_matrix
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        qa, qb = (matrix_to_quat(axis_angle_matrix(rng.normal(size=3), rng.normal())) for _ in range(2))
+        ab = np.array(quat_multiply(qa.tolist(), qb.tolist()))
+        np.testing.assert_allclose(quat_to_matrix(ab), quat_to_matrix(qa) @ quat_to_matrix(qb), atol=1e-12)
+        p = rng.normal(size=3)
+        np.testing.assert_allclose(pose_matrix(p.tolist(), ab.tolist()), Pose(p, ab).to_matrix(), atol=1e-12)

@@ -149,3 +149,36 @@ def test_the_hand_plugin_does_not_import_the_ik_plugin():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
     )
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_pose_error_in_floats_matches_the_matrix_formula():
+    from xrtk.kinematics import pose_error
+    from xrtk.types import Pose, axis_angle_matrix, matrix_to_quat
+
+    rng = np.random.default_rng(6)
+    for _ in range(20):
+        a, b = (
+            Pose(
+                rng.normal(size=3), matrix_to_quat(axis_angle_matrix(rng.normal(size=3), rng.normal()))
+            ).to_matrix()
+            for _ in range(2)
+        )
+        dp, do = pose_error(a, b)
+        r = a[:3, :3] @ b[:3, :3].T
+        assert dp == pytest.approx(np.linalg.norm(a[:3, 3] - b[:3, 3]), abs=1e-12)
+        assert do == pytest.approx(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)), abs=1e-7)
+    bad = np.eye(4)
+    bad[0, 0] = np.nan
+    assert all(np.isnan(pose_error(bad, np.eye(4))[1:]))
+    bad[0, 3] = np.inf
+    assert pose_error(bad, np.eye(4))[0] == np.inf
+
+
+def test_index_or_slice():
+    from xrtk.kinematics import index_or_slice
+
+    assert index_or_slice(np.array([3, 4, 5])) == slice(3, 6)
+    assert np.array_equal(index_or_slice(np.array([0, 2])), [0, 2])
+    assert np.array_equal(index_or_slice(np.array([5, 4])), [5, 4])
+    v = np.arange(10.0)
+    assert np.array_equal(v[index_or_slice(np.array([2, 3, 4]))], v[[2, 3, 4]])

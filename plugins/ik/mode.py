@@ -9,15 +9,15 @@ drives the gripper. Everything defaults from the robot description (sides = ``de
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 
 from xrtk.capabilities import ShowsTargets
-from xrtk.frames import headset_to_robot
 from xrtk.interfaces import BuildContext, ControlMode
-from xrtk.kinematics import KinematicModel, pose_error
+from xrtk.kinematics import KinematicModel, index_or_slice, pose_error
 from xrtk.plugins.ik.backends import BACKENDS, ArmTaskSpec, SolverOptions
 from xrtk.plugins.ik.clutch import ClutchedPoseTracker
 from xrtk.plugins.inputs import analog, plausible_pose
@@ -105,6 +105,11 @@ class ArmIKSettings:
     resync_rad: float = setting(
         0.3, "re-seed the IK from the measured joints when they differ by more (rad)", min=0.0
     )
+    error_sample_hz: float = setting(
+        30.0,
+        "rate of the tracking-error samples of the run report (forward kinematics of the measured joints); 0 = every tick",
+        min=0.0,
+    )
 
     def __post_init__(self) -> None:
         if self.backend == "qp" and self.solver != "osqp":
@@ -124,7 +129,7 @@ class _Arm:
     spec: ArmTaskSpec
     clutch: ClutchedPoseTracker
     engage: str
-    idx: np.ndarray
+    idx: np.ndarray | slice  # the arm's joints in the robot's joint vector (a slice when contiguous)
     gripper_idx: int = -1
     gripper_open: float = 0.0
     gripper_closed: float = 0.0
@@ -186,6 +191,8 @@ class ArmIKMode(ControlMode, ShowsTargets):
         self.resyncs = 0
         self.ticks = 0
         self._fk_of: np.ndarray | None = None
+        hz = s.error_sample_hz
+        self._sample_every = max(1, round(ctx.rate_hz / hz)) if hz > 0 else 1  # ticks per error sample
 
     def _link_tasks(self, side: str, cfg: ArmSettings) -> list[tuple[LinkTaskSettings, str, str]]:
         """(settings, robot link, default body joint) of each extra position task of one arm."""
@@ -233,7 +240,7 @@ class ArmIKMode(ControlMode, ShowsTargets):
             spec,
             ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale, box),
             engage,
-            desc.indices(joints),
+            index_or_slice(desc.indices(joints)),
             links=[
                 (lt, ClutchedPoseTracker(s.grip_threshold, s.grip_hysteresis, scale), bj)
                 for lt, _link, bj in link_tasks
@@ -268,9 +275,9 @@ class ArmIKMode(ControlMode, ShowsTargets):
             self.backend.set_target(arm.side, None)
 
     # -- inputs ------------------------------------------------------------------------------------
-    def _device(self, arm: _Arm, frame: XRFrame) -> tuple[Pose | None, float]:
-        """(device pose in the robot world or None, clutch value 0..1); a corrupt pose or grip is
-        refused (counted) and reads as a lost device."""
+    def _device(self, arm: _Arm, frame: XRFrame) -> tuple[tuple[float, ...] | None, float]:
+        """(device pose in the robot world as 7 floats or None, clutch value 0..1); a corrupt pose or
+        grip is refused (counted) and reads as a lost device."""
         cfg = arm.cfg
         ctrl = frame.controller(arm.side)
         raw: Pose | None = None
@@ -291,7 +298,7 @@ class ArmIKMode(ControlMode, ShowsTargets):
         if pose is None or value is None:
             arm.rejected += 1
             return None, 0.0
-        return headset_to_robot(pose, self.mapping), value
+        return self.mapping.pose7(pose), value
 
     def _link_point(self, arm: _Arm, lt: LinkTaskSettings, body_joint: str, frame: XRFrame) -> Pose | None:
         """The tracked point driving a link task (robot world), or None when it is not tracked."""
@@ -306,7 +313,8 @@ class ArmIKMode(ControlMode, ShowsTargets):
         if pose is None:
             arm.rejected += 1
             return None
-        return headset_to_robot(pose, self.mapping)
+        p = self.mapping.pose7(pose)
+        return Pose(np.array(p[:3]), np.array(p[3:]))
 
     def _gripper(self, arm: _Arm, frame: XRFrame, command: RobotCommand) -> None:
         """Gripper target from the trigger (nothing written without a controller or for a corrupt trigger)."""
@@ -337,7 +345,9 @@ class ArmIKMode(ControlMode, ShowsTargets):
                 self._gripper(arm, frame, command)
         if engaged:
             self.backend.solve()
-            self._command_and_sample(measured, command)
+            self._command(command)
+            if self.ticks % self._sample_every == 0:
+                self._sample(measured)
 
     def _measured_fk(self, measured: np.ndarray) -> KinematicModel:
         if self._fk_of is not measured:
@@ -357,18 +367,14 @@ class ArmIKMode(ControlMode, ShowsTargets):
         be = self.backend
         device, value = self._device(arm, frame)
         was = arm.clutch.engaged
-        target = arm.clutch.update(value, device, lambda: self._anchor(arm, measured))
-        if not arm.clutch.engaged:
+        if not arm.clutch.step(value, device, lambda: self._anchor(arm, measured)):
             if was:
                 be.set_target(arm.side, None)
             return False
-        if (
-            not arm.clutch.just_engaged
-            and np.max(np.abs(be.q[arm.idx] - measured[arm.idx])) > self.settings.resync_rad
-        ):
+        if not arm.clutch.just_engaged and self._drifted(arm, measured):
             be.sync(measured, [arm.side])
             self.resyncs += 1
-        be.set_target(arm.side, target.to_matrix())
+        be.set_target(arm.side, arm.clutch.matrix)
         arm.engaged_s += dt
         for k, (lt, lclutch, body_joint) in enumerate(arm.links):
             # each link follows its tracked point relative to where both were when the arm engaged
@@ -381,20 +387,31 @@ class ArmIKMode(ControlMode, ShowsTargets):
             be.set_link_target(arm.side, k, lp.position if (lp is not None and lclutch.engaged) else None)
         return True
 
-    def _command_and_sample(self, measured: np.ndarray, command: RobotCommand) -> None:
-        """Write the engaged arms' IK solution; sample the tracking error of the MEASURED joints."""
+    def _drifted(self, arm: _Arm, measured: np.ndarray) -> bool:
+        """The measured joints of ``arm`` are finite and one is more than ``resync_rad`` from the IK's."""
+        d = list(map(operator.sub, self.backend.q[arm.idx].tolist(), measured[arm.idx].tolist()))
+        return max(map(abs, d)) > self.settings.resync_rad and not math.isnan(sum(d))
+
+    def _command(self, command: RobotCommand) -> None:
+        """Write the engaged arms' IK solution."""
+        q = self.backend.q
+        for arm in self.arms.values():
+            if arm.clutch.engaged:
+                command.position[arm.idx] = q[arm.idx]
+
+    def _sample(self, measured: np.ndarray) -> None:
+        """Sample each engaged arm's tracking error: its target vs the forward kinematics of the
+        MEASURED joints (and vs the IK solution)."""
         be = self.backend
         fk = self._measured_fk(measured)
         for arm in self.arms.values():
             if not arm.clutch.engaged:
                 continue
-            command.position[arm.idx] = be.q[arm.idx]
-            tgt = be.targets[arm.side]
-            dp, do = pose_error(tgt, fk.frame(arm.ee_fid))
+            dp, do = pose_error(be.targets[arm.side], fk.frame(arm.ee_fid))
             if not (math.isfinite(dp) and math.isfinite(do)):
                 continue  # the measured joints are not finite: no sample
             arm.n_err += 1
-            arm.sum_ik_p += math.hypot(*(tgt[:3, 3] - be.ee_pose(arm.side)[:3, 3]).tolist())
+            arm.sum_ik_p += be.position_error(arm.side)
             arm.sum_p += dp
             arm.max_p = max(arm.max_p, dp)
             arm.sum_o += do
