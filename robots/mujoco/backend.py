@@ -122,6 +122,9 @@ class MujocoBackend(RobotBackend, Renderable):
         self._ff_gain = (
             np.array([kv / kp for kp, kv in gains]) if settings.feedforward else np.zeros(len(gains))
         )
+        self._ff_rate = self._ff_gain * self.rate_hz  # (kv / kp) per unit of target change per write
+        self._lower = np.asarray(self._desc.lower, float)
+        self._upper = np.asarray(self._desc.upper, float)
 
     # -- lifecycle -----------------------------------------------------------------------------
     @property
@@ -200,12 +203,12 @@ class MujocoBackend(RobotBackend, Renderable):
         self._require()
         with self._lock:
             d = self.data
-            st = RobotState(
+            st = RobotState(  # indexing with index arrays copies: the state never aliases the simulation
                 self.scene.joints,
-                d.qpos[self._qadr].copy(),
-                d.qvel[self._vadr].copy(),
+                d.qpos[self._qadr],
+                d.qvel[self._vadr],
                 stamp_ns=time.monotonic_ns(),
-                effort=d.actuator_force[self._act].copy(),
+                effort=d.actuator_force[self._act],
             )
             if self.scene.base:
                 x, y, yaw = d.qpos[self._base_q]
@@ -219,11 +222,11 @@ class MujocoBackend(RobotBackend, Renderable):
         self._require()
         with self._lock:
             target, rejected = self._target(command)
-            # PD with velocity feed-forward: ctrl = q* + (kv / kp) v*, so the servo force is
-            # kp (q* - q) + kv (v* - qdot) and the damping does not make the joint lag its target
-            v_ff = (target - self._prev_target) * self.rate_hz if self._prev_target is not None else 0.0
-            self._prev_target = target.copy()
-            self.data.ctrl[self._act] = target + self._ff_gain * v_ff
+            # PD with velocity feed-forward: ctrl = q* + (kv / kp) v*, v* = (q* - q*_prev) * rate, so the
+            # servo force is kp (q* - q) + kv (v* - qdot) and the damping does not make the joint lag
+            prev = self._prev_target
+            self.data.ctrl[self._act] = target if prev is None else target + self._ff_rate * (target - prev)
+            self._prev_target = target  # a fresh array (never the command's)
             if self.scene.base:
                 self._base_cmd, bad_twist = finite_twist(None if command.hold else command.base_velocity)
                 rejected = rejected or bad_twist
@@ -240,13 +243,12 @@ class MujocoBackend(RobotBackend, Renderable):
 
     def _target(self, command: RobotCommand) -> tuple[np.ndarray, bool]:
         """The servo targets to apply, finite and within the joint limits; and whether any was +-inf."""
-        measured = self.data.qpos[self._qadr]
         if command.hold:
             self._prev_target = None
-            return measured.copy(), False
-        previous = self._prev_target if self._prev_target is not None else measured
+            return self.data.qpos[self._qadr], False  # (index arrays: a copy)
+        previous = self._prev_target if self._prev_target is not None else self.data.qpos[self._qadr]
         target, rejected = keep_previous_where_not_finite(command.position, previous)
-        return np.clip(target, self._desc.lower, self._desc.upper), rejected
+        return np.minimum(np.maximum(target, self._lower), self._upper), rejected
 
     def _advance(self) -> None:
         """Step physics for one control period (or the wall time since the last write)."""
@@ -258,16 +260,18 @@ class MujocoBackend(RobotBackend, Renderable):
         else:
             period = 1.0 / self.rate_hz
         self._sim_deadline += period
-        dt = m.opt.timestep
-        n = math.floor((self._sim_deadline - d.time) / dt + 1e-9)
-        for _ in range(max(n, 0)):
-            if self.scene.base:
+        n = max(math.floor((self._sim_deadline - d.time) / m.opt.timestep + 1e-9), 0)
+        if not self.scene.base:
+            for _ in range(n):
+                mj.mj_step(m, d)
+        else:
+            vx, vy, wz = self._base_cmd
+            for _ in range(n):  # the base twist is in the base frame: the servos follow its yaw
                 yaw = d.qpos[self._base_q[2]]
                 c, s = math.cos(yaw), math.sin(yaw)
-                vx, vy, wz = self._base_cmd
                 d.ctrl[self._base_act] = (c * vx - s * vy, s * vx + c * vy, wz)
-            mj.mj_step(m, d)
-            self.steps += 1
+                mj.mj_step(m, d)
+        self.steps += n
 
     def hold(self) -> None:
         if self.data is None:
