@@ -20,6 +20,7 @@ from xrtk.devices.xrobotoolkit.emulator import full_frame
 from xrtk.errors import ConfigError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, XRSource
+from xrtk.operator import GateSettings, OperatorGate
 from xrtk.pipeline import build_pipeline, load_pipeline
 from xrtk.plugins.remote import xr as rxr
 from xrtk.plugins.remote.clock import LinkClock
@@ -194,6 +195,21 @@ def test_a_received_frame_is_aged_on_the_receivers_clock():
     src, _ = _offline_source(offset_ns=7_000_000_000)
     got = src.receive(_encoded(_frame(1, recv_ns=7_000_000_000 + 50_000), Stamper("pub")), 90_000)
     assert got is not None and got.recv_ns == 50_000
+
+
+def test_the_watchdog_sees_the_age_the_frame_had_at_the_publisher_plus_the_link():
+    """A frame 80 ms old when the publisher (whose clock reads 7 s more) sent it, then 30 ms on the link:
+    110 ms old, so the receiving pipeline's operator gate (max_xr_age_s 0.1) holds; 20 ms sooner it
+    would have been fresh."""
+    src, _ = _offline_source(offset_ns=7_000_000_000)
+    now = [1_000_000_000]
+    gate = OperatorGate(GateSettings(max_xr_age_s=0.1), clock=lambda: now[0])
+    recv_pub = 7_000_000_000 + now[0] - 110_000_000  # reached the publisher 110 ms before our now
+    got = src.receive(_encoded(_frame(1, recv_pub), Stamper("pub"), sent=recv_pub + 80_000_000), now[0])
+    assert got is not None
+    assert gate.age_s(got) == pytest.approx(0.110) and gate.fresh(got) is False
+    now[0] -= 20_000_000  # had it arrived 20 ms sooner
+    assert gate.fresh(got)
 
 
 def test_the_link_clock_brackets_the_offset_and_never_makes_a_frame_younger():

@@ -79,6 +79,8 @@ def _xr_subscriber(endpoint: str, conn: Any) -> None:
                 conn.send(src.probe.wait_synced(arg, 10.0) if src.probe else False)
             elif cmd == "first" and src is not None:
                 conn.send(src.wait_frame(None, arg) is not None)
+            elif cmd == "count" and src is not None:
+                conn.send(src.accepted)
             elif cmd == "stats" and src is not None:
                 conn.send(src.health())
                 src.close()
@@ -141,6 +143,9 @@ def bench_fanout(frames: int, rate_hz: float, counts: tuple[int, ...] = (1, 2, 4
                             active[i].send(("first", 0.02))
             if waiting:
                 raise RuntimeError(f"{len(waiting)} subscriber(s) received no frame")
+            for c in active:
+                c.send(("count", None))
+            before = [c.recv() for c in active]
             costs = []
             period = 1.0 / rate_hz
             t_next = time.perf_counter()
@@ -156,7 +161,7 @@ def bench_fanout(frames: int, rate_hz: float, counts: tuple[int, ...] = (1, 2, 4
             for c in active:
                 c.send(("stats", None))
             got = [c.recv() for c in active]
-            received = min(h["accepted"] for h in got)
+            received = min(h["accepted"] - b for h, b in zip(got, before))  # of the measured frames
             transit = [h["transit_us"]["p50_us"] for h in got]
             medians[n] = statistics.median(costs) / 1e3
             rows.append(
@@ -164,7 +169,7 @@ def bench_fanout(frames: int, rate_hz: float, counts: tuple[int, ...] = (1, 2, 4
                     f"xr fan-out: publisher per frame, {n} subscriber{'s' if n > 1 else ''}",
                     costs,
                     medians[counts[0]] if n != counts[0] else None,
-                    received=f"{received}/{frames}+",
+                    received=f"{received}/{frames}",
                     transit_p50_us=round(statistics.median(transit), 1),
                 )
             )
@@ -492,7 +497,7 @@ def run(args: Any) -> dict:
         notes += n
     return {
         "rows": rows,
-        "columns": ["case", "median_us", "p99_us", "vs_baseline", "n"],
+        "columns": ["case", "median_us", "p99_us", "vs_baseline", "n", "received", "lost"],
         "notes": notes,
         "machine": machine_description(),
     }
