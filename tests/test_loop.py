@@ -61,7 +61,8 @@ def test_ticks_run_on_absolute_deadlines(fake_registry):
         assert s["stages"][stage]["count"] == s["ticks"]
     assert s["control_modes"]["sine"]["updates"] == s["ticks"]
     assert s["stale_xr_ticks"] == s["waiting_xr_ticks"] == 0
-    assert "control mode sine" in format_summary(s)
+    assert s["loop"] == {"sync": "fixed"}  # auto: the fake headset cannot signal its frames
+    assert "control mode sine" in format_summary(s) and "loop: sync fixed" in format_summary(s)
 
 
 def test_an_overrun_skips_the_missed_deadlines_instead_of_bunching(fake_registry):
