@@ -18,8 +18,9 @@ from xrtk.devices.video.codec import EncoderConfig, H264Encoder, nal_types, rgb_
 from xrtk.devices.video.headset import HeadsetSink, HeadsetSinkSettings, HeadsetStream
 from xrtk.devices.video.loopback import StreamReceiver
 from xrtk.devices.video.sources import SyntheticVideoSettings, SyntheticVideoSource
+from xrtk.errors import ConfigError
 from xrtk.interfaces import BuildContext
-from xrtk.pipeline import load_pipeline
+from xrtk.pipeline import build_pipeline, load_pipeline
 from xrtk.plugins.remote import video as rv
 from xrtk.plugins.remote.clock import LinkClock
 from xrtk.plugins.remote.schema import Codec, Stamper
@@ -331,3 +332,33 @@ def test_a_camera_on_the_robot_reaches_the_headset_encoded_once(robot_session):
         src.close()
         sink.close()
         camera.close()
+
+
+def _registry() -> Registry:
+    from xrtk.devices.video import headset
+
+    reg = Registry()
+    reg.register(synthetic, name="xrtk:synthetic", distribution="xrtk", version="test")
+    reg.register(fakes, name="tests:fakes", distribution="tests", version="0")
+    reg.register(rv, name="xrtk:remote-video", distribution="xrtk", version="test")
+    reg.register(headset, name="xrtk:headset", distribution="xrtk", version="test")
+    return reg
+
+
+def test_an_operator_pipeline_names_the_remote_camera_for_its_headset():
+    text = (
+        "xr: {type: synthetic}\nrobot: {type: fake-robot}\n"
+        "video:\n  sources: [{type: remote, name: head, key: robot, camera: cam}]\n"
+        "  sinks: [{type: headset, bind: 127.0.0.1, port: 0, cameras: {ZED: head}}]\n"
+        "zenoh: {connect: [tcp/127.0.0.1:7447]}\n"
+    )
+    pipe = build_pipeline(load_pipeline(text=text, registry=_registry()))
+    (src,) = pipe.video_sources
+    assert isinstance(src, rv.RemoteVideoSource) and src.key == "xrtk/robot/video/cam"
+    with pytest.raises(ConfigError, match=r"<pipeline>:4:\d+ video\.sources\[0\]\.camera: field required"):
+        load_pipeline(text=text.replace(", camera: cam", ""), registry=_registry())
+    with pytest.raises(ConfigError, match=r"video\.sinks\[0\].*'a/b' is not a plain name"):
+        load_pipeline(
+            text="xr: {type: synthetic}\nrobot: {type: fake-robot}\nvideo: {sinks: [{type: remote, key: a/b}]}\n",
+            registry=_registry(),
+        )
