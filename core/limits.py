@@ -1,21 +1,21 @@
 """Joint motion limiters: the last step of the safety layer's command path.
 
 A limiter turns the goal of each tick (a full joint vector, already finite and inside the position
-limits) into the next commanded position, within the velocity limit it is given that tick (the
-smooth-start ramp scales it) and, for the two with an acceleration limit, within that limit; it
-can always stop inside the limits (:meth:`Limiter.stop`, the hold path). Three of them:
+limits) into the next commanded position, within the velocity limit (:meth:`Limiter.set_velocity_limit`,
+which the smooth-start ramp scales) and, for the two with an acceleration limit, within that limit;
+it can always stop inside the limits (:meth:`Limiter.stop`, the hold path). Three of them:
 
 - :class:`RuckigLimiter` (``limiter: ruckig``, the default): time-optimal, jerk-limited online
-  trajectory generation (the ``ruckig`` package, one instance over every joint, each joint
-  independent). The goal's velocity and acceleration are estimated from successive goals and
-  given to Ruckig as the target state, so a moving goal is tracked without lag; a goal that jumps
-  faster than the joint may move is approached to a standstill instead.
+  trajectory generation (the ``ruckig`` package; one instance over every joint, each joint
+  time-optimal on its own), in the frame of the goal moving at its estimated velocity, so a
+  moving goal is tracked without lag.
 - :class:`BrakingLimiter` (``limiter: braking``): the braking curve, never past a goal that may stop
   at any moment; it trails a goal faster than a dt by about v^2 / 2a.
 - :class:`StepLimiter` (``max_acceleration: 0``): the velocity limit alone.
 
-All state is kept as float64 arrays over the joints; a tick allocates only what the ``ruckig``
-binding needs (lists in, lists out).
+Each limiter tells after a step whether the goal asked for more than the velocity limit (``fast``)
+and whether anything else shaped the command (``limited``). The per-tick work is vectorised over
+the joints: no per-joint Python loop; the Ruckig binding takes and gives Python lists.
 """
 
 from __future__ import annotations
@@ -33,59 +33,73 @@ MIN_VELOCITY = 1e-9
 #: the goal's velocity is followed up to this fraction of the limit: the rest is the room the joint
 #: needs to catch up with it (a frame moving at the limit itself leaves none: Ruckig fails then)
 HEADROOM = 0.9
+#: the two directions toward the limits (upper, lower), for both at once on (2, n) arrays
+UP_DOWN = np.array([[1.0], [-1.0]])
 
 
 class Limiter:
-    """The commanded state of every joint (``position``, ``velocity``) and how the next one is made.
-
-    ``limited`` tells whether the last :meth:`step` commanded something other than its goal.
-    """
+    """The commanded state of every joint (``position``, ``velocity``) and how the next one is made."""
 
     def __init__(self, n: int, dt: float):
         self.dt = dt
         self.position = np.zeros(n)
         self.velocity = np.zeros(n)
-        self.limited = False
-        self.limit_stops = 0  # steps a joint was stopped at a position limit (the last net)
+        self.vmax = np.zeros(n)
+        self.goal = np.zeros(n)  # the last goal (after a stop: where it stopped)
+        self.fast = False  # the last goal asked for more than the velocity limit
+        self.limited = False  # the last command is not the goal for another reason
+        self.limit_stops = 0  # steps a joint was stopped at a position limit by the last net
         self.errors = 0  # limiter calls that failed (the joints stopped instead)
+
+    def set_velocity_limit(self, vmax: np.ndarray) -> None:
+        self.vmax = np.array(vmax, dtype=float)
 
     def reset(self, position: np.ndarray) -> None:
         """Start again at ``position``, at rest."""
         self.position = np.array(position, dtype=float)
         self.velocity = np.zeros_like(self.position)
+        self.goal = self.position.copy()
 
     def settle(self, joints: np.ndarray, position: np.ndarray) -> None:
         """``joints`` were put at ``position`` by a clamp after this limiter: they continue from
         there, at rest (the workspace box, which stops an arm at its wall)."""
         self.position[joints] = position[joints]
         self.velocity[joints] = 0.0
+        self.goal[joints] = position[joints]
 
     def report(self) -> dict[str, int]:
         return {"limit_stops": self.limit_stops, "limiter_errors": self.errors}
 
-    def step(self, goal: np.ndarray, vmax: np.ndarray) -> np.ndarray:
-        """The next commanded position toward ``goal`` with joint speeds within ``vmax``."""
+    def step(self, goal: np.ndarray) -> np.ndarray:
+        """The next commanded position toward ``goal``."""
         raise NotImplementedError
 
-    def stop(self, vmax: np.ndarray) -> np.ndarray:
+    def stop(self) -> np.ndarray:
         """The next commanded position of a stop (the hold path): every joint slows to a standstill
         within the limits and stays there."""
         raise NotImplementedError
+
+    def _velocity_limited_step(self, goal: np.ndarray) -> np.ndarray:
+        """The step to ``goal`` clipped to the velocity limit (and ``fast`` set)."""
+        max_step = self.vmax * self.dt
+        step = goal - self.position
+        self.fast = bool((np.abs(step) > max_step).any())
+        self.goal = goal.copy()
+        return np.clip(step, -max_step, max_step) if self.fast else step
 
 
 class StepLimiter(Limiter):
     """Velocity limit only: each joint's step is clipped to ``vmax * dt`` (it stops at once)."""
 
-    def step(self, goal: np.ndarray, vmax: np.ndarray) -> np.ndarray:
-        max_step = vmax * self.dt
-        step = np.clip(goal - self.position, -max_step, max_step)
-        self.limited = False  # the velocity clamp is counted by the safety layer, nothing else shapes
+    def step(self, goal: np.ndarray) -> np.ndarray:
+        step = self._velocity_limited_step(goal)
         self.velocity = step / self.dt
         self.position = self.position + step
         return self.position
 
-    def stop(self, vmax: np.ndarray) -> np.ndarray:
+    def stop(self) -> np.ndarray:
         self.velocity[:] = 0.0
+        self.goal = self.position.copy()
         return self.position
 
 
@@ -103,51 +117,42 @@ class BrakingLimiter(Limiter):
         super().__init__(n, dt)
         self.a = max_acceleration
 
-    def step(self, goal: np.ndarray, vmax: np.ndarray) -> np.ndarray:
+    def step(self, goal: np.ndarray) -> np.ndarray:
         a, dt = self.a, self.dt
+        limited = self._velocity_limited_step(goal)
         step = goal - self.position
         e = np.abs(step)
         big_e = e / (a * dt * dt)
         m = np.maximum(0.0, np.ceil((-3.0 + np.sqrt(1.0 + 8.0 * big_e)) / 2.0 - 1e-9))
         f = (big_e - m * (m + 1) / 2) / (m + 1)
-        v_cap = np.minimum((m + np.clip(f, 0.0, 1.0)) * a * dt, vmax)
-        v_want = np.clip(step / dt, -v_cap, v_cap)
+        v_brake = (m + np.clip(f, 0.0, 1.0)) * a * dt
+        v = np.clip(limited / dt, -v_brake, v_brake)
         dv = a * dt
-        v = np.clip(v_want, self.velocity - dv, self.velocity + dv)
+        v = np.clip(v, self.velocity - dv, self.velocity + dv)
         # never move past the goal (the braking curve keeps this rare; it matters at tiny errors)
         v = np.where(np.abs(v * dt) > e, step / dt, v)
-        self.limited = bool(np.any(np.abs(v * dt - step) > 1e-12))
+        self.limited = bool(np.any(np.abs(v * dt - limited) > 1e-12))
         self.velocity = v
         self.position = self.position + v * dt
         return self.position
 
-    def stop(self, vmax: np.ndarray) -> np.ndarray:
+    def stop(self) -> np.ndarray:
         dv = self.a * self.dt
         self.velocity = np.sign(self.velocity) * np.maximum(np.abs(self.velocity) - dv, 0.0)
         self.position = self.position + self.velocity * self.dt
+        self.goal = self.position.copy()
         return self.position
 
 
-def stop_speed(distance: np.ndarray, a: float, j: float) -> np.ndarray:
-    """The largest speed from which a joint at rest acceleration stops within ``distance`` with
-    deceleration ``a`` and jerk ``j`` (``inf``: no jerk limit): the root of v^2/2a + v a/2j = d,
-    an upper bound of the jerk-limited stopping distance (it is exact for v >= a^2/j)."""
-    d = np.maximum(distance, 0.0)
-    if math.isinf(j):
-        return np.sqrt(2.0 * a * d)
-    k = a * a / j
-    return 0.5 * (np.sqrt(k * k + 8.0 * a * d) - k)
-
-
 def stop_distance(v: np.ndarray, acc: np.ndarray, a: float, j: float) -> np.ndarray:
-    """An upper bound of how far (positive: in the direction of ``v``'s sign convention, toward
-    +) a joint moving at ``v`` with acceleration ``acc`` still travels before it stands still,
-    braking with deceleration ``a`` and jerk ``j``: first its acceleration ramps down to zero
-    (gaining acc^2/2j of speed), then it stops from that speed (v^2/2a + v a/2j)."""
-    up = np.maximum(acc, 0.0)
+    """An upper bound of how far (toward +) a joint moving at ``v`` with acceleration ``acc``
+    still travels before it stands still, braking with deceleration ``a`` and jerk ``j`` (``inf``:
+    no jerk limit): its acceleration first ramps down to zero (gaining acc^2/2j of speed), then it
+    stops from that speed within v^2/2a + v a/2j (exact for v >= a^2/j, above the truth below)."""
     if math.isinf(j):
         v1 = np.maximum(v, 0.0)
         return v1 * v1 / (2.0 * a)
+    up = np.maximum(acc, 0.0)
     ramp = np.maximum(v, 0.0) * up / j + up**3 / (3.0 * j * j)
     v1 = np.maximum(v + up * up / (2.0 * j), 0.0)
     return ramp + v1 * v1 / (2.0 * a) + v1 * a / (2.0 * j)
@@ -157,28 +162,26 @@ class RuckigLimiter(Limiter):
     """Ruckig over every joint (``Synchronization.No``: each joint time-optimal on its own), in the
     goal's moving frame.
 
-    Each tick the goal's velocity ``v_t`` is estimated from the last two goals, and Ruckig drives
-    the joint's state *relative to the goal moving at that velocity* (position x - goal, velocity
-    v - v_t, same acceleration) to zero, with the velocity limits shifted by ``v_t`` so the
-    absolute speed stays within ``vmax`` (the acceleration and jerk limits are the same in a frame
-    moving at constant velocity). A goal moving at constant velocity is therefore reached in
-    minimal time *where it will be*, and then followed exactly, without lag and without backing up
-    for a run-up. The estimate is zero where the goal moves faster than ``vmax`` (a jump: the joint
-    goes there and stops, no velocity it cannot hold) and is held down near the position limits so
-    a stop from the moving goal still fits inside them. The trajectory is continuous in position,
-    velocity and acceleration from tick to tick (each tick starts from the last commanded state).
+    Each tick the goal's velocity ``v_t`` is its last step over dt, and Ruckig drives the joint's
+    state *relative to the goal moving at that velocity* (position x - goal, velocity v - v_t, same
+    acceleration) to rest at the origin, with the velocity limits shifted by ``v_t`` so the absolute
+    speed stays within the limit (acceleration and jerk are the same in a frame moving at constant
+    velocity). A goal moving at constant velocity is reached in minimal time *where it will be*
+    and then followed exactly: no lag, and no backing up for a run-up. ``v_t`` is zero where the
+    goal moved faster than the limit (a jump: the joint goes there and stops) and at most
+    ``HEADROOM`` of the limit (room to catch up). Each tick starts from the last commanded state, so
+    the command is continuous in position, velocity and acceleration, with bounded jerk.
 
-    Inputs are finite by construction (the safety layer clips goals to finite limits); a
-    :class:`ruckig.RuckigError` (never seen) stops the joints instead (counted in ``errors``).
+    Position limits: after each step, a joint near a limit whose new state could not stop before
+    it (:func:`stop_distance`) takes the step again, from the same state, toward that limit at rest
+    (reachable without overshoot, as the state before could stop in time); a last net clips what
+    rounding leaves (counted in ``limit_stops`` when more than 1e-9). Inputs are finite by
+    construction (the safety layer clips goals to finite limits); a Ruckig error (never seen)
+    stops the joints instead (counted in ``errors``).
     """
 
     def __init__(
-        self,
-        lower: np.ndarray,
-        upper: np.ndarray,
-        dt: float,
-        max_acceleration: float,
-        max_jerk: float,
+        self, lower: np.ndarray, upper: np.ndarray, dt: float, max_acceleration: float, max_jerk: float
     ):
         n = len(lower)
         super().__init__(n, dt)
@@ -191,90 +194,103 @@ class RuckigLimiter(Limiter):
         inp.synchronization = ruckig.Synchronization.No
         inp.max_acceleration = [self.a] * n
         inp.max_jerk = [self.j] * n
-        inp.target_position = [0.0] * n  # in the goal's frame the target is always the origin at rest
+        inp.target_position = [0.0] * n  # in the goal's frame the target is the origin, at rest
         inp.target_velocity = [0.0] * n
         inp.target_acceleration = [0.0] * n
-        self._vmax: np.ndarray | None = None
-        self.near = np.zeros(n)  # closer to a limit than twice the stop from vmax: target speed capped
         self._moving = True  # the last call was a step (position interface), not a stop
+        self.rate = 1.0 / dt
+        self._bounds = np.stack([upper, lower])
+        self.acceleration = np.zeros(n)
+        # stop_distance(v, a) = k2 v^2 + k1 v + k0: the bound at full acceleration, a polynomial
+        c = 0.0 if math.isinf(self.j) else self.a * self.a / (2.0 * self.j)
+        aj = 0.0 if math.isinf(self.j) else self.a / self.j
+        self._stop_poly = (
+            1.0 / (2.0 * self.a),
+            c / self.a + 1.5 * aj,
+            c * c / (2.0 * self.a) + c * aj / 2 + aj**2 * self.a / 3,
+        )
+        self.set_velocity_limit(np.full(n, MIN_VELOCITY))
         self.reset(np.zeros(n))
+
+    def set_velocity_limit(self, vmax: np.ndarray) -> None:
+        self.vmax = np.maximum(vmax, MIN_VELOCITY)
+        self._neg_vmax = -self.vmax
+        self._max_step = self.vmax * self.dt
+        self._follow = HEADROOM * self.vmax  # the fastest goal velocity followed
+        self._neg_follow = -self._follow
+        # closer to a limit than 1.5 stops from full speed at full acceleration: checked each step
+        zone = 1.5 * stop_distance(self.vmax, np.full_like(self.vmax, self.a), self.a, self.j)
+        self._inner_lo, self._inner_hi = self.lower + zone, self.upper - zone
 
     def reset(self, position: np.ndarray) -> None:
         super().reset(position)
-        self.goal = self.position.copy()
         self.acceleration = np.zeros_like(self.position)
 
     def settle(self, joints: np.ndarray, position: np.ndarray) -> None:
         super().settle(joints, position)
         self.acceleration[joints] = 0.0
-        self.goal[joints] = position[joints]
 
-    def _set_vmax(self, vmax: np.ndarray) -> None:
-        if self._vmax is None or not np.array_equal(vmax, self._vmax):
-            self._vmax = vmax.copy()
-            self.near = 1.5 * stop_distance(vmax, np.full_like(vmax, self.a), self.a, self.j)
-
-    def goal_velocity(self, goal: np.ndarray, vmax: np.ndarray) -> np.ndarray:
-        """The goal's estimated velocity: its last step over dt (a mean over more ticks measured
-        worse in the default run), zero for a jump (a step faster than the joint may move: the
-        joint goes there and stops), capped near the limits so a stop from the moving goal fits."""
-        v = (goal - self.goal) / self.dt
-        v *= np.abs(v) <= vmax
-        np.clip(v, -HEADROOM * vmax, HEADROOM * vmax, out=v)  # room to catch up with the goal
-        lo, hi = goal - self.lower, self.upper - goal
-        if (lo < self.near).any() or (hi < self.near).any():
-            np.clip(v, -stop_speed(lo, self.a, self.j), stop_speed(hi, self.a, self.j), out=v)
-        return v
-
-    def step(self, goal: np.ndarray, vmax: np.ndarray) -> np.ndarray:
-        self._set_vmax(vmax)
-        v_t = self.goal_velocity(goal, vmax)
+    def step(self, goal: np.ndarray) -> np.ndarray:
+        # (np.count_nonzero for .any() and minimum/maximum for clip: a fraction of their call cost)
+        s = goal - self.goal  # the goal's step: v_t dt
+        jump = np.abs(s) > self._max_step
+        self.fast = bool(np.count_nonzero(jump))
+        if self.fast:  # faster than the joint may move: not a motion to follow
+            s[jump] = 0.0
+        v_t = np.minimum(np.maximum(s * self.rate, self._neg_follow), self._follow)
         self.goal = goal.copy()
         if not self._moving:
             self.inp.control_interface = ruckig.ControlInterface.Position
             self._moving = True
         before = self.position, self.velocity, self.acceleration
-        if not self._track(goal, v_t, vmax):
-            return self.stop(vmax)
+        if not self._track(goal, v_t):
+            return self.stop()
         late = self._cannot_stop_inside()
         if late is not None:  # those joints go for the limit they head to, at rest, from the last state
             self.position, self.velocity, self.acceleration = before
-            goal = np.where(np.isnan(late), goal, late)
-            v_t[~np.isnan(late)] = 0.0
-            if not self._track(goal, v_t, vmax):
-                return self.stop(vmax)
-        self._keep_inside()
-        self.limited = bool(np.any(np.abs(self.position - self.goal) > 1e-9))
+            heading = ~np.isnan(late)
+            v_t[heading] = 0.0
+            if not self._track(np.where(heading, late, goal), v_t):
+                return self.stop()
+            self._keep_inside()
         return self.position
 
-    def _track(self, goal: np.ndarray, v_t: np.ndarray, vmax: np.ndarray) -> bool:
+    def _track(self, goal: np.ndarray, v_t: np.ndarray) -> bool:
         """One step toward ``goal`` moving at ``v_t``, in its frame (False on a Ruckig error)."""
         inp = self.inp
-        # the goal is where the joint should be at the end of this step: one step earlier, its
-        # moving frame was at goal - v_t dt (where the current state is compared with it)
+        # the goal is where the joint should be at the end of this step; at its start the moving
+        # frame was v_t dt behind: the current state is compared with the goal there
         inp.current_position = (self.position - goal + v_t * self.dt).tolist()
         inp.current_velocity = (self.velocity - v_t).tolist()
         inp.current_acceleration = self.acceleration.tolist()
-        inp.max_velocity = np.maximum(vmax - v_t, MIN_VELOCITY).tolist()
-        inp.min_velocity = np.minimum(-vmax - v_t, -MIN_VELOCITY).tolist()
+        inp.max_velocity = (self.vmax - v_t).tolist()
+        inp.min_velocity = (self._neg_vmax - v_t).tolist()
         return self._update(goal, v_t)
 
     def _cannot_stop_inside(self) -> np.ndarray | None:
         """For each joint whose new state could no longer stop before a position limit, that limit
-        (NaN for the others); None when there is none (checked only near a limit)."""
+        (NaN for the others); None when there is none. A tick far from every limit costs one
+        comparison; near one, a quick bound (the stop from the speed at full acceleration fits
+        the nearer limit, or the joint is at rest) usually settles it."""
         p = self.position
-        hi, lo = self.upper - p, p - self.lower
-        if not ((hi < self.near).any() or (lo < self.near).any()):
+        near = (p < self._inner_lo) | (p > self._inner_hi)
+        if not np.count_nonzero(near):
             return None
         v, acc = self.velocity, self.acceleration
-        late_hi = stop_distance(v, acc, self.a, self.j) > hi
-        late_lo = stop_distance(-v, -acc, self.a, self.j) > lo
-        if not (late_hi.any() or late_lo.any()):
+        k2, k1, k0 = self._stop_poly
+        speed = np.abs(v)
+        room = (self._bounds - p) * UP_DOWN  # (2, n): to the upper limit, to the lower one
+        fits = ((k2 * speed + k1) * speed + k0 <= room.min(axis=0)) | ~near | ((v == 0) & (acc == 0))
+        if fits.all():
+            self._keep_inside()
             return None
-        return np.where(late_hi, self.upper, np.where(late_lo, self.lower, np.nan))
+        late = stop_distance(v * UP_DOWN, acc * UP_DOWN, self.a, self.j) > room  # both ways at once
+        if not np.count_nonzero(late):
+            self._keep_inside()
+            return None
+        return np.where(late[0], self.upper, np.where(late[1], self.lower, np.nan))
 
-    def stop(self, vmax: np.ndarray) -> np.ndarray:
-        self._set_vmax(vmax)
+    def stop(self) -> np.ndarray:
         self.goal = self.position.copy()
         self.limited = True
         if not (self.velocity.any() or self.acceleration.any()):  # standing still: stays exactly
@@ -286,14 +302,14 @@ class RuckigLimiter(Limiter):
         inp.current_position = self.position.tolist()
         inp.current_velocity = self.velocity.tolist()
         inp.current_acceleration = self.acceleration.tolist()
-        inp.max_velocity = np.maximum(vmax, MIN_VELOCITY).tolist()
-        inp.min_velocity = (-np.maximum(vmax, MIN_VELOCITY)).tolist()
+        inp.max_velocity = self.vmax.tolist()
+        inp.min_velocity = (-self.vmax).tolist()
         zero = np.zeros_like(self.position)
         if not self._update(zero, zero):  # cannot happen with a finite state: then stay where it is
             self.velocity[:] = 0.0
             self.acceleration[:] = 0.0
         still = (np.abs(self.velocity) < 1e-9) & (np.abs(self.acceleration) < 1e-6)
-        self.velocity[still] = 0.0  # rounding residue of a finished stop: at rest, exactly
+        self.velocity[still] = 0.0  # the rounding residue of a finished stop: at rest, exactly
         self.acceleration[still] = 0.0
         self._keep_inside()
         self.goal = self.position.copy()
@@ -303,7 +319,7 @@ class RuckigLimiter(Limiter):
         """The last net: a joint the trajectory would take past a position limit stops at it."""
         p = self.position
         out = (p > self.upper) | (p < self.lower)
-        if out.any():
+        if np.count_nonzero(out):
             if ((p - self.upper).max() > 1e-9) or ((self.lower - p).max() > 1e-9):
                 self.limit_stops += 1  # more than the rounding of a trajectory that ends on the limit
             self.settle(np.flatnonzero(out), np.clip(p, self.lower, self.upper))
@@ -313,10 +329,11 @@ class RuckigLimiter(Limiter):
         the end of the step and moves at ``frame_velocity``; False (state unchanged) on an error."""
         out = self.out
         try:
-            self.otg.update(self.inp, out)
+            result = self.otg.update(self.inp, out)
         except (ruckig.RuckigError, ValueError):  # ValueError: a result code the binding has no name for
             self.errors += 1
             return False
+        self.limited = result != ruckig.Result.Finished  # not on the (moving) goal within this step
         self.position = origin + np.array(out.new_position)
         self.velocity = frame_velocity + np.array(out.new_velocity)
         self.acceleration = np.array(out.new_acceleration)

@@ -145,19 +145,15 @@ class SafetyLayer:
         self.settings = settings
         self.desc = description
         self.dt = 1.0 / rate_hz
-        n = len(description.joint_names)
         # finite and moderate whatever the description says (Ruckig's arithmetic needs both)
         self.lower = np.clip(np.asarray(description.lower, float) + settings.position_margin, -REACH, REACH)
         self.upper = np.clip(np.asarray(description.upper, float) - settings.position_margin, -REACH, REACH)
         vlim = np.nan_to_num(np.asarray(description.velocity_limit, float), nan=0.0, posinf=REACH)
         self.vmax = np.clip(vlim, 0.0, REACH) * settings.velocity_scale
         self.limiter = make_limiter(settings, self.lower, self.upper, self.dt)
-        self.goal = np.zeros(n)  # the last requested target (clipped): what "no new target" keeps
         self.previous: np.ndarray | None = None  # the last safe target
         self.ticks = 0
-        self._vnow = self.vmax.copy()  # this tick's velocity limit (the ramp scales it)
-        self.ramping = False
-        self._clipped = np.zeros(n)
+        self.ramping = True  # the smooth-start ramp still scales the velocity limit
         self.counters: dict[str, int] = {
             "position_clamps": 0,
             "velocity_clamps": 0,
@@ -228,9 +224,9 @@ class SafetyLayer:
         reaches the limiter, so none reaches the robot)."""
         q = np.where(np.isfinite(state.position), state.position, 0.5 * (self.lower + self.upper))
         self.previous = q.copy()
-        self.goal[:] = q
         self.limiter.reset(q)
         self.ticks = 0
+        self.ramping = True  # the first tick sets the limiter's velocity limit
 
     def apply(self, command: RobotCommand, state: RobotState) -> None:
         """Make ``command.position`` a full, safe target vector (in place)."""
@@ -238,55 +234,56 @@ class SafetyLayer:
             self.start(state)
         assert self.previous is not None
         target = command.position
-        bad = ~np.isfinite(target)
-        if bad.any():  # NaN: no new target (keep the last one); +-inf: refused the same way, counted
-            if np.isinf(target).any():
-                self.counters["non_finite_targets"] += 1
-            target[bad] = self.goal[bad]
+        if np.count_nonzero(np.isfinite(target)) != len(target):  # NaN or +-inf somewhere
+            self._fill(target, self.limiter.goal if self.settings.enabled else self.previous)
         if not self.settings.enabled:
             if command.hold:
                 self.counters["holds"] += 1
                 self._stop_base(command)
                 target[:] = self.previous
             self.previous[:] = target
-            self.goal[:] = target
             return
-        vmax = self._velocity_limit()
+        self._ramp()
         if command.hold:
             self.counters["holds"] += 1
             self._stop_base(command)
-            target[:] = self.limiter.stop(vmax)
-            self.goal[:] = target  # after the hold, "no new target" stays where the stop ended
+            target[:] = self.limiter.stop()  # after the hold, "no new target" stays where it stopped
         else:
-            self._limit(target, vmax)
+            self._limit(target)
         if self._workspace and self._limit_workspace(target):
             self.counters["workspace_clamps"] += 1
         self.previous[:] = target
         self.ticks += 1
 
-    def _velocity_limit(self) -> np.ndarray:
-        """This tick's velocity limit: ``vmax`` scaled by the smooth-start ramp."""
+    def _fill(self, target: np.ndarray, last: np.ndarray) -> None:
+        """NaN: no new target (keep the last one); +-inf: refused the same way, and counted."""
+        bad = ~np.isfinite(target)
+        if np.isinf(target).any():
+            self.counters["non_finite_targets"] += 1
+        target[bad] = last[bad]
+
+    def _ramp(self) -> None:
+        """The smooth-start ramp: the limiter's velocity limit grows from 0 to ``vmax`` over
+        ``ramp_s`` (set each tick of the ramp and once when it ends)."""
+        if not self.ramping:
+            return
         s = self.settings
         ramp = min(1.0, (self.ticks + 1) * self.dt / s.ramp_s) if s.ramp_s > 0 else 1.0
-        if ramp < 1.0 or self.ramping or self.ticks == 0:  # the tick the ramp ends sets the full limit
-            np.multiply(self.vmax, ramp, out=self._vnow)
+        self.limiter.set_velocity_limit(self.vmax * ramp)
         self.ramping = ramp < 1.0
-        return self._vnow
 
-    def _limit(self, target: np.ndarray, vmax: np.ndarray) -> None:
+    def _limit(self, target: np.ndarray) -> None:
         """Position limits, then the limiter (velocity, acceleration, jerk) toward the clipped target."""
-        assert self.previous is not None
-        clipped = np.clip(target, self.lower, self.upper, out=self._clipped)
-        if (clipped != target).any():
+        clipped = np.minimum(np.maximum(target, self.lower), self.upper)
+        if np.count_nonzero(clipped != target):
             self.counters["position_clamps"] += 1
-        self.goal[:] = clipped
-        fast = (np.abs(clipped - self.previous) > vmax * self.dt).any()
-        if fast:
+        lim = self.limiter
+        target[:] = lim.step(clipped)
+        if lim.fast:
             self.counters["velocity_clamps"] += 1
             if self.ramping:  # clamped while the smooth-start ramp still holds the limit down
                 self.counters["ramp_clamps"] += 1
-        target[:] = self.limiter.step(clipped, vmax)
-        if self.limiter.limited and not fast:
+        elif lim.limited:
             self.counters["acceleration_clamps"] += 1
 
     @staticmethod
