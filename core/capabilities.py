@@ -34,6 +34,14 @@ class Renderable(Protocol):
         """
         ...
 
+    def render_side_by_side(self, cameras: tuple[str, ...], width: int, height: int) -> np.ndarray:
+        """The views of ``cameras`` at one instant, left to right: a (height, width * len(cameras), 3) uint8 image.
+
+        A stereo pair drawn from one simulation state (two ``render`` calls may straddle a physics
+        step). Callable from any thread, as ``render``, with the same errors.
+        """
+        ...
+
     def set_camera_ipd(self, cameras: tuple[str, str], ipd_m: float) -> None:
         """Move the stereo pair ``cameras`` (left, right) symmetrically so their centres are ``ipd_m`` metres apart.
 
@@ -43,14 +51,16 @@ class Renderable(Protocol):
 
 
 @runtime_checkable
-class Interruptible(Protocol):
-    """A robot backend that can hold by itself and then ask for a fresh clutch (a robot served over a
-    link: :class:`xrtk.plugins.remote.robot.RemoteRobot`). The control loop asks once per tick, after
-    reading the robot; on True it resets every control mode and re-seeds the safety layer from the
-    measured state, so the robot moves again only when the operator engages afresh."""
+class AdjustableRate(Protocol):
+    """A video source that can run at the rate its viewers ask for (a render): the headset sink asks for
+    the fps of each headset's request through :meth:`xrtk.video.VideoHub.request_fps`.
 
-    def take_interruption(self) -> bool:
-        """True once after the robot held by itself (since the last call); cheap, never blocks."""
+    Implemented by the ``mujoco`` video source (:class:`xrtk.devices.video.sources.MujocoVideoSource`).
+    """
+
+    def request_fps(self, fps: float | None) -> float:
+        """Run at ``fps`` (the highest rate asked; None: nobody asks), within the source's own bounds;
+        returns the rate it runs at from now on. Callable from any thread."""
         ...
 
 

@@ -7,6 +7,9 @@ A source may deliver video already encoded instead of images (:class:`EncodedFra
 access unit, e.g. a camera on another machine whose stream arrives over the network). Those go only
 to the sinks that forward encoded video (:class:`EncodedVideoSink`: the headset sink), untouched,
 and never to :meth:`latest` (they are no images: the recorder and the browser do not see them).
+Sinks ask a source for a frame rate through :meth:`VideoHub.request_fps` (a source that is
+:class:`xrtk.capabilities.AdjustableRate` follows the highest rate asked); ``health()`` reports
+each source's achieved rate beside the rate it runs at.
 """
 
 from __future__ import annotations
@@ -14,10 +17,12 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from collections.abc import Callable as _Callable
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
+from xrtk.capabilities import AdjustableRate
 from xrtk.interfaces import VideoFrame, VideoSink, VideoSource
 
 log = logging.getLogger("xrtk.video")
@@ -65,7 +70,9 @@ def _deliver(sink: VideoSink, frame: VideoFrame | EncodedFrame) -> None:
 class VideoHub:
     """Fan-out of video sources to sinks; keeps the newest frame per source name."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], int] = time.monotonic_ns) -> None:
+        """``clock`` (ns) stamps each frame's arrival for the achieved rate; tests pass a fake one."""
+        self._clock = clock
         self.sources: dict[str, VideoSource] = {}
         self.sinks: list[VideoSink] = []
         self._latest: dict[str, VideoFrame] = {}
@@ -74,6 +81,11 @@ class VideoHub:
         self._lock = threading.Lock()
         self.frames: dict[str, int] = {}
         self.errors: dict[str, str] = {}
+        self._first_ns: dict[str, int] = {}  # when each source's first and newest frame arrived
+        self._last_ns: dict[str, int] = {}
+        self._asks: dict[str, dict[object, float]] = {}  # source -> requester -> fps asked
+        self._asks_lock = threading.Lock()
+        self._peak_fps: dict[str, float] = {}  # the highest rate a request set each source to
 
     def add_source(self, name: str, source: VideoSource) -> None:
         self.sources[name] = source
@@ -103,15 +115,49 @@ class VideoHub:
                 continue
             if not frame.camera:
                 frame.camera = name
+            now = self._clock()
             if isinstance(frame, VideoFrame):  # an encoded frame is no image for latest()
                 with self._lock:
                     self._latest[name] = frame
             self.frames[name] += 1
+            self._first_ns.setdefault(name, now)
+            self._last_ns[name] = now
             for sink in subscribed:
                 try:
                     _deliver(sink, frame)
                 except Exception as exc:  # noqa: BLE001
                     self.errors[f"sink:{sink.name}"] = f"{type(exc).__name__}: {exc}"
+
+    def request_fps(self, source: str, requester: object, fps: float | None) -> float | None:
+        """``requester`` (e.g. one headset's stream) asks ``source`` for ``fps`` frames per second; None
+        withdraws its request. An :class:`~xrtk.capabilities.AdjustableRate` source runs at the highest
+        rate still asked of it (its own setting when nobody asks); returns the rate it runs at now, or
+        None for a source that cannot change its rate (or is not in this hub)."""
+        with self._asks_lock:
+            asks = self._asks.setdefault(source, {})
+            if fps is None:
+                asks.pop(requester, None)
+            else:
+                asks[requester] = float(fps)
+            src = self.sources.get(source)
+            if not isinstance(src, AdjustableRate):
+                return None
+            rate = src.request_fps(max(asks.values()) if asks else None)
+            self._peak_fps[source] = max(self._peak_fps.get(source, 0.0), rate)
+        log.info(
+            "video source %s: %.4g fps (asked: %s)",
+            source,
+            rate,
+            ", ".join(f"{v:g}" for v in asks.values()) or "none",
+        )
+        return rate
+
+    def achieved_fps(self, name: str) -> float | None:
+        """Frames per second ``name`` delivered between its first and its newest frame (None before two)."""
+        n, first, last = self.frames.get(name, 0), self._first_ns.get(name), self._last_ns.get(name)
+        if n < 2 or first is None or last is None or last <= first:
+            return None
+        return (n - 1) * 1e9 / (last - first)
 
     def latest(self) -> dict[str, VideoFrame]:
         """The newest frame of every source that has produced one (a shallow copy of the map)."""
@@ -125,4 +171,27 @@ class VideoHub:
         self._threads.clear()
 
     def health(self) -> dict[str, Any]:
-        return {"frames": dict(self.frames), "errors": dict(self.errors)}
+        """Frames per source, ``fps`` achieved, ``target_fps`` (the highest rate each source was set to run
+        at: its own, or a viewer's request), errors."""
+        achieved = {name: self.achieved_fps(name) for name in self.sources}
+        return {
+            "frames": dict(self.frames),
+            "fps": {k: None if v is None else round(v, 2) for k, v in achieved.items()},
+            "target_fps": {
+                name: _target(src, self._peak_fps.get(name)) for name, src in self.sources.items()
+            },
+            "errors": dict(self.errors),
+        }
+
+
+def _target(src: VideoSource, peak: float | None) -> float | None:
+    """The higher of the rate a source says it runs at and ``peak`` (None when neither is known)."""
+    try:
+        rate: float | None = float(src.fps)
+    except (NotImplementedError, TypeError, ValueError):
+        rate = None
+    if rate is None or peak is None:
+        best = rate if peak is None else peak
+    else:
+        best = max(rate, peak)
+    return None if best is None else round(best, 2)

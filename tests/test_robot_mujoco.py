@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
@@ -255,5 +256,78 @@ def test_hostile_commands_never_reach_the_simulator():
             r.write(RobotCommand(d.joint_names, huge.copy()))
             assert np.isfinite(r.data.ctrl).all()
         assert r.read().position[d.index("head_yaw")] == pytest.approx(d.upper[d.index("head_yaw")], abs=0.02)
+    finally:
+        r.close()
+
+
+def _in_process_render(robot, camera: str, width: int, height: int) -> np.ndarray:
+    """What an in-process renderer draws of the backend's state right now (the reference)."""
+    mj = robot._mj
+    data = mj.MjData(robot.model)
+    data.qpos[:] = robot.data.qpos
+    mj.mj_fwdPosition(robot.model, data)
+    with mj.Renderer(robot.model, height, width) as r:
+        r.update_scene(data, camera=camera)
+        r.scene.flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
+        r.scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
+        return r.render().copy()
+
+
+def test_render_process_draws_the_current_state_side_by_side(robot):
+    """The render process shows the state at the request: pixel for pixel what an in-process renderer draws."""
+    names = robot.description.joint_names
+    target = robot.read().position.copy()
+    target[robot.description.index("head_yaw")] += 0.3  # the head cameras turn
+    for _ in range(60):
+        robot.write(RobotCommand(names, target.copy()))
+    pair = robot.render_side_by_side(("head_left", "head_right"), 96, 64)
+    assert pair.shape == (64, 192, 3) and pair.dtype == np.uint8 and pair.flags.writeable
+    np.testing.assert_array_equal(pair[:, :96], _in_process_render(robot, "head_left", 96, 64))
+    np.testing.assert_array_equal(pair[:, 96:], _in_process_render(robot, "head_right", 96, 64))
+    np.testing.assert_array_equal(robot.render("head_right", 96, 64), pair[:, 96:])
+    assert robot._renderer.proc.pid != os.getpid()  # drawn in another process
+
+
+def test_render_process_follows_camera_moves_and_restarts_after_dying(robot):
+    robot.render("head_left", 64, 48)  # the process is running
+    robot.set_camera_ipd(("head_left", "head_right"), 0.2)  # after it started: the move is sent to it
+    try:
+        np.testing.assert_array_equal(
+            robot.render("head_left", 64, 48), _in_process_render(robot, "head_left", 64, 48)
+        )
+    finally:
+        robot.set_camera_ipd(("head_left", "head_right"), 0.064)
+    starts = robot.health()["render_process_starts"]
+    proc = robot._renderer.proc
+    proc.kill()
+    proc.wait(10)
+    image = robot.render("head_left", 64, 48)  # a dead process is replaced on the next render
+    np.testing.assert_array_equal(image, _in_process_render(robot, "head_left", 64, 48))
+    assert robot.health()["render_process_starts"] == starts + 1
+    with pytest.raises(DeviceError, match=r"render size 4000x10 is outside 1x1\.\.1920x1080"):
+        robot.render("head_left", 4000, 10)
+
+
+def test_close_ends_the_render_process():
+    r = MujocoBackend(MujocoSettings(scene="dual_ur5e"), BuildContext(rate_hz=100.0))
+    r.connect()
+    r.render("head_left", 32, 24)
+    proc = r._renderer.proc
+    r.close()
+    assert proc.poll() is not None and r._renderer is None
+
+
+def test_one_physics_substep_per_tick_at_500_hz():
+    """rate_hz 500 with the scene's 2 ms timestep: exactly one mj_step per write, over many writes."""
+    r = MujocoBackend(MujocoSettings(scene="dual_ur5e"), BuildContext(rate_hz=500.0))
+    r.connect()
+    try:
+        names = r.description.joint_names
+        home = r.read().position
+        for k in range(1, 2001):
+            r.write(RobotCommand(names, home.copy()))
+            assert r.steps == k
+        assert r.sim_time == pytest.approx(4.0, abs=1e-9)
+        assert r.health()["substeps_per_write"] == 1
     finally:
         r.close()

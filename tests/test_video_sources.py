@@ -6,6 +6,7 @@ pattern code, and that every piece is registered through the entry points.
 
 from __future__ import annotations
 
+import threading
 import time
 
 import cv2
@@ -165,6 +166,9 @@ class FakeSimRobot(Renderable):
         img[..., 0 if camera == "head_left" else 2] = 200
         return img
 
+    def render_side_by_side(self, cameras, width, height):
+        return np.hstack([self.render(c, width, height) for c in cameras])
+
     def set_camera_ipd(self, cameras, ipd_m):
         self.ipd = (cameras, ipd_m)
 
@@ -320,3 +324,96 @@ def test_frames_reach_the_recorder_through_the_hub():
         hub.stop()
     assert frame.camera == "head" and frame.image.shape == (180, 320, 3) and frame.layout == "sbs"
     assert read_code(frame.image, 160) == (frame.seq, frame.capture_ns)
+
+
+def mujoco_source(**kw) -> MujocoVideoSource:
+    src = MujocoVideoSource(from_dict(MujocoVideoSettings, kw), BuildContext(robot=FakeSimRobot()))
+    src.name = "head"
+    return src
+
+
+def test_mujoco_source_runs_at_the_rate_asked_within_its_bounds():
+    """A viewer's request raises the render rate up to max_fps; never below fps; None: back to fps."""
+    src = mujoco_source(fps=30, max_fps=60)
+    assert src.fps == 30
+    assert src.request_fps(60) == 60 and src.fps == 60 and src.health()["fps"] == 60
+    assert src.request_fps(90) == 60  # the cap
+    assert src.request_fps(20) == 30  # fps is the floor (the recorder and the browser take frames too)
+    assert src.request_fps(None) == 30
+    assert mujoco_source(fps=90, max_fps=60).request_fps(120) == 90  # the cap is never below fps
+
+
+def test_hub_follows_the_highest_request_and_reports_rates():
+    from xrtk.video import VideoHub
+
+    hub = VideoHub()
+    src = mujoco_source(fps=30, max_fps=60)
+    hub.add_source("head", src)
+    synthetic = SyntheticVideoSource(from_dict(SyntheticVideoSettings, {"width": 32, "height": 16}))
+    hub.add_source("pattern", synthetic)
+    a, b = object(), object()
+    assert hub.request_fps("head", a, 45) == 45
+    assert hub.request_fps("head", b, 60) == 60
+    assert hub.request_fps("head", b, None) == 45  # b withdrew: a's request stands
+    assert hub.request_fps("head", a, None) == 30  # nobody asks: the source's own rate
+    assert hub.request_fps("pattern", a, 10) is None  # a source that cannot change its rate
+    assert src.fps == 30 and hub.health()["target_fps"] == {"head": 60, "pattern": 60}  # the peak asked
+
+
+def test_hub_reports_the_achieved_rate_per_source():
+    """Achieved fps = frames between the first and the newest over their arrival times (a fake clock)."""
+    from xrtk.video import VideoHub
+
+    clock = [0]
+
+    def tick():
+        clock[0] += 20_000_000  # a frame arrives every 20 ms
+        return clock[0]
+
+    class Counted(SyntheticVideoSource):
+        def read(self, timeout=1.0):
+            if self.frames >= 11:
+                done.set()
+                return None
+            return super().read(timeout)
+
+    done = threading.Event()
+    hub = VideoHub(clock=tick)
+    src = Counted(from_dict(SyntheticVideoSettings, {"width": 32, "height": 16, "fps": 1000}))
+    hub.add_source("pattern", src)
+    assert hub.health()["fps"] == {"pattern": None}  # nothing yet
+    src.connect()
+    hub.start()
+    try:
+        assert done.wait(30.0)
+    finally:
+        hub.stop()
+    h = hub.health()
+    assert h["frames"] == {"pattern": 11} and h["fps"] == {"pattern": 50.0}
+
+
+def test_headset_request_sets_the_source_rate_while_its_stream_lives():
+    """OPEN_CAMERA at 60 fps -> the render runs at 60; CLOSE_CAMERA -> back to its own 30."""
+    from xrtk.devices.video import protocol as P
+    from xrtk.devices.video.headset import HeadsetSink, HeadsetSinkSettings
+    from xrtk.devices.video.loopback import StreamReceiver
+    from xrtk.video import VideoHub
+
+    hub = VideoHub()
+    src = mujoco_source(fps=30, max_fps=60)
+    hub.add_source("head", src)
+    settings = from_dict(HeadsetSinkSettings, {"bind": "127.0.0.1", "port": 0, "cameras": {"ZED": "head"}})
+    sink = HeadsetSink(settings, BuildContext(video=hub))
+    rx = StreamReceiver()
+    rx.start()
+    try:
+        req = P.CameraRequest(
+            width=64, height=24, fps=60, bitrate=300_000, port=rx.port, camera="ZED", ip="127.0.0.1"
+        )
+        sink.handle_command(1, "test", P.OPEN_CAMERA, req.pack())
+        assert src.fps == 60 and len(sink.streams) == 1
+        sink.handle_command(1, "test", P.CLOSE_CAMERA, b"")
+        assert src.fps == 30 and sink.streams == ()
+    finally:
+        sink.close()
+        rx.close()

@@ -5,7 +5,9 @@ with a CameraRequest naming a camera ("ZED", "VR"), a size, fps, bitrate and the
 decoder listens; this sink connects back there and streams H.264 Annex-B, one access unit per
 4-byte big-endian length-prefixed chunk. Every headset gets its own :class:`HeadsetStream` (its own
 thread and encoder at the size and bitrate it asked for). A new request from the same control
-connection, or for the same ip:port, restarts the stream; ``CLOSE_CAMERA`` stops it.
+connection, or for the same ip:port, restarts the stream; ``CLOSE_CAMERA`` stops it. The fps a
+headset asks for is passed on to its source (:meth:`xrtk.video.VideoHub.request_fps`: a render
+runs at the highest rate its headsets ask, within its ``max_fps``) while its stream lives.
 
 Pre-encoded input: a source that delivers H.264 already encoded (:class:`xrtk.video.EncodedFrame`,
 e.g. the ``remote`` video source: a camera on the robot PC, encoded once there) reaches
@@ -502,8 +504,18 @@ class HeadsetSink(VideoSink):
         for st in self._streams:
             if not st.source:
                 st.source = frame.camera
+                self._ask_rate(st)
             if st.source == frame.camera:
                 st.offer(frame)
+
+    def _ask_rate(self, st: HeadsetStream, withdraw: bool = False) -> None:
+        """Ask ``st``'s source for the fps its headset requested (or withdraw the request)."""
+        hub = self.ctx.video
+        if hub is None or not st.source:
+            return
+        hub.request_fps(st.source, st, None if withdraw else float(st.request.fps))
+        if not withdraw and st.state == "ended":  # it ended meanwhile: its own withdrawal may have come first
+            hub.request_fps(st.source, st, None)
 
     def put_encoded(self, frame: EncodedFrame) -> None:
         """Forward an access unit encoded elsewhere to its camera's streams, as it is (never blocks)."""
@@ -653,6 +665,7 @@ class HeadsetSink(VideoSink):
             st = HeadsetStream(req, source, s, cid, on_end=self._ended)
             self._streams = (*live, st)
             st.start()  # under the lock: close() never sees a stream that is listed but not started
+        self._ask_rate(st)  # a source named in cameras:; '' is known at its first frame (put)
         log.info("headset sink: OPEN_CAMERA from %s -> %s%s", peer, st, " (restarted)" if replaced else "")
 
     def _reject(self, counter: str, message: str, *args: Any) -> None:
@@ -670,6 +683,7 @@ class HeadsetSink(VideoSink):
 
     def _ended(self, st: HeadsetStream) -> None:
         """A stream's last act: its record enters ``ended`` as it leaves ``streams`` (one step under the lock)."""
+        self._ask_rate(st, withdraw=True)
         record = st.health()
         with self._lock:
             self.ended.append(record)

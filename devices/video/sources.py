@@ -17,7 +17,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from xrtk.capabilities import Renderable
+from xrtk.capabilities import AdjustableRate, Renderable
 from xrtk.devices.video import protocol as P
 from xrtk.devices.video.pattern import PatternGenerator
 from xrtk.errors import ConfigError, DeviceError
@@ -408,7 +408,15 @@ class MujocoVideoSettings:
     )
     width: int = setting(640, "width per eye in pixels", min=16)
     height: int = setting(480, "height in pixels", min=16)
-    fps: float = setting(30.0, "render rate", min=0.1, max=240)
+    fps: float = setting(
+        30.0, "render rate (a headset asking for more raises it, up to max_fps)", min=0.1, max=240
+    )
+    max_fps: float = setting(
+        60.0,
+        "the highest rate a headset's request may raise the render to (never below fps)",
+        min=0.1,
+        max=240,
+    )
     ipd_m: float | None = setting(
         None, "distance between the two cameras in metres (null: as in the model)", min=0.0, max=0.5
     )
@@ -431,8 +439,13 @@ def _robot_type(robot: object) -> str:
     return type(robot).__name__
 
 
-class MujocoVideoSource(VideoSource):
-    """Renders the pipeline's :class:`~xrtk.capabilities.Renderable` robot's cameras at ``fps``."""
+class MujocoVideoSource(VideoSource, AdjustableRate):
+    """Renders the pipeline's :class:`~xrtk.capabilities.Renderable` robot's cameras, side by side from one
+    simulation state, at ``fps`` or at the rate a viewer asks for (:meth:`request_fps`, up to ``max_fps``).
+
+    ``read`` keeps an absolute schedule: a render that ends late starts the next one at once, and
+    slots it could not keep are skipped (counted in ``health()["late"]``), never bunched.
+    """
 
     def __init__(self, settings: MujocoVideoSettings, ctx: BuildContext | None = None):
         robot = ctx.robot if ctx is not None else None
@@ -446,8 +459,10 @@ class MujocoVideoSource(VideoSource):
         self.robot: Renderable = robot
         self._seq = 0
         self._next = 0
+        self._rate = settings.fps
         self._period_ns = int(1e9 / settings.fps)
         self.frames = 0
+        self.late = 0
 
     def connect(self) -> None:
         s = self.settings
@@ -470,25 +485,34 @@ class MujocoVideoSource(VideoSource):
             return None
         if self._next > now:
             time.sleep((self._next - now) / 1e9)
-        self._next = max(self._next + self._period_ns, time.monotonic_ns() - self._period_ns)
+        period, now = self._period_ns, time.monotonic_ns()
+        if now - self._next >= period:
+            self.late += (now - self._next) // period
+        self._next = max(self._next + period, now - period)
         s = self.settings
         capture = time.monotonic_ns()
         try:
-            eyes = [np.asarray(self.robot.render(cam, s.width, s.height)) for cam in s.cameras]
+            image = np.asarray(self.robot.render_side_by_side(s.cameras, s.width, s.height))
         except (KeyError, ValueError) as exc:
             raise DeviceError(
                 f"mujoco video: cannot render camera(s) {', '.join(s.cameras)}: {exc}"
             ) from None
-        for cam, eye in zip(s.cameras, eyes):
-            if eye.shape != (s.height, s.width, 3) or eye.dtype != np.uint8:
-                raise DeviceError(
-                    f"mujoco video: camera {cam!r} rendered {eye.shape} {eye.dtype}, expected "
-                    f"({s.height}, {s.width}, 3) uint8"
-                )
-        image = eyes[0] if len(eyes) == 1 else np.hstack(eyes)
+        expected = (s.height, s.width * len(s.cameras), 3)
+        if image.shape != expected or image.dtype != np.uint8:
+            raise DeviceError(
+                f"mujoco video: camera(s) {', '.join(s.cameras)} rendered {image.shape} {image.dtype}, "
+                f"expected {expected} uint8"
+            )
         self._seq += 1
         self.frames += 1
-        return VideoFrame(image, capture, self._seq, self.name, "sbs" if len(eyes) == 2 else "mono")
+        return VideoFrame(image, capture, self._seq, self.name, "sbs" if len(s.cameras) == 2 else "mono")
+
+    def request_fps(self, fps: float | None) -> float:
+        """Run at ``fps`` within ``fps``..``max_fps`` of the settings (None: at ``fps``); the new rate."""
+        s = self.settings
+        rate = s.fps if fps is None else min(max(float(fps), s.fps), max(s.max_fps, s.fps))
+        self._rate, self._period_ns = rate, int(1e9 / rate)
+        return rate
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -496,10 +520,11 @@ class MujocoVideoSource(VideoSource):
 
     @property
     def fps(self) -> float:
-        return self.settings.fps
+        """The rate it runs at now (``fps``, or what a viewer asked for)."""
+        return self._rate
 
     def health(self) -> dict[str, Any]:
-        return {"frames": self.frames}
+        return {"frames": self.frames, "fps": self._rate, "late": self.late}
 
 
 @hookimpl

@@ -6,8 +6,10 @@ remainder so simulated time never drifts from the number of writes. ``read()`` r
 positions and velocities MuJoCo computed. A mobile scene's omnidirectional base integrates
 ``command.base_velocity`` (vx, vy in m/s, wz in rad/s, in the base frame) through velocity servos on
 a planar x / y / yaw joint chain. The backend is :class:`xrtk.capabilities.Renderable`:
-``render(camera, width, height)`` is thread-safe and returns an (H, W, 3) uint8 RGB image (shadows
-off) for the ``mujoco`` video source.
+``render(camera, width, height)`` and ``render_side_by_side(cameras, width, height)`` are
+thread-safe and return (H, W, 3) uint8 RGB (shadows off) for the ``mujoco`` video source, drawn by
+a render process of their own (:mod:`xrtk.robots.mujoco.render`) from the state copied under the
+physics lock, so rendering never holds the control loop's interpreter.
 """
 
 from __future__ import annotations
@@ -15,10 +17,9 @@ from __future__ import annotations
 import logging
 import math
 import os
-import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -27,21 +28,12 @@ from xrtk.capabilities import Renderable
 from xrtk.errors import DeviceError
 from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.robots.models import get_scene, scene_names
+from xrtk.robots.mujoco.render import RenderProcess
 from xrtk.robots.targets import finite_twist, keep_previous_where_not_finite
 from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 log = logging.getLogger("xrtk.robots.mujoco")
-
-
-@dataclass
-class _RenderJob:
-    camera: str
-    width: int
-    height: int
-    done: threading.Event = field(default_factory=threading.Event)
-    image: np.ndarray | None = None
-    error: BaseException | None = None
 
 
 def _import_mujoco():
@@ -103,8 +95,7 @@ class MujocoBackend(RobotBackend, Renderable):
         self._desc = self.scene.description
         self._lock = threading.RLock()
         self._render_lock = threading.Lock()
-        self._render_thread: threading.Thread | None = None
-        self._render_queue: queue.Queue = queue.Queue()
+        self._renderer: RenderProcess | None = None
         self.model = None
         self.data = None
         self.viewer = None
@@ -112,6 +103,7 @@ class MujocoBackend(RobotBackend, Renderable):
         self.steps = 0
         self.renders = 0
         self.render_errors = 0
+        self.render_process_starts = 0
         self.non_finite_commands = 0  # commands with a +-inf target or a non-finite twist (never simulated)
         self._sim_deadline = 0.0
         self._last_write_wall = 0.0
@@ -182,11 +174,9 @@ class MujocoBackend(RobotBackend, Renderable):
 
     def close(self) -> None:
         with self._render_lock:
-            t = self._render_thread
-            if t is not None and t.is_alive():
-                self._render_queue.put(None)
-                t.join(timeout=5.0)
-            self._render_thread = None
+            if self._renderer is not None:
+                self._renderer.close()
+            self._renderer = None
         if self.viewer is not None:
             try:
                 self.viewer.close()
@@ -315,83 +305,60 @@ class MujocoBackend(RobotBackend, Renderable):
                 body_r = d.xmat[m.cam_bodyid[cid]].reshape(3, 3)
                 m.cam_pos[cid] += body_r.T @ (sign * shift * u)
             mj.mj_forward(m, d)
+        with self._render_lock:
+            if self._renderer is not None:
+                self._renderer.move_cameras()
 
     def render(self, camera: str, width: int, height: int, timeout: float = 5.0) -> np.ndarray:
-        """Render ``camera`` offscreen: (height, width, 3) uint8 RGB. Thread-safe; shadows and MSAA off.
+        """Render ``camera`` offscreen: (height, width, 3) uint8 RGB (see :meth:`render_side_by_side`)."""
+        return self.render_side_by_side((camera,), width, height, timeout)
 
-        OpenGL contexts belong to one thread, so every render runs on the backend's own render
-        thread (started on first use); callers from any thread wait for their image. Physics is
-        locked only while its state is copied. Raises DeviceError (with what to install) when
-        offscreen OpenGL is not available.
+    def render_side_by_side(
+        self, cameras: tuple[str, ...], width: int, height: int, timeout: float = 5.0
+    ) -> np.ndarray:
+        """Render ``cameras`` of one simulation state: (height, width * len(cameras), 3) uint8 RGB, left to right.
+
+        Thread-safe (callers take turns); shadows, reflections and MSAA off. The render process
+        starts on first use (and again after it died or hung); physics is locked only while its
+        state is copied to it. Raises DeviceError for an unknown camera, a size outside the
+        model's offscreen buffer, a render slower than ``timeout`` s, and (with what to install)
+        when offscreen OpenGL is not available.
         """
         self._require()
-        if camera not in self.cameras:
-            raise DeviceError(
-                f"mujoco scene {self.scene.name!r} has no camera {camera!r}; choose one of: "
-                f"{', '.join(self.cameras) or '(none)'}"
-            )
+        known = self.cameras
+        for camera in cameras:
+            if camera not in known:
+                raise DeviceError(
+                    f"mujoco scene {self.scene.name!r} has no camera {camera!r}; choose one of: "
+                    f"{', '.join(known) or '(none)'}"
+                )
         gw, gh = self.model.vis.global_.offwidth, self.model.vis.global_.offheight
         if not (0 < width <= gw and 0 < height <= gh):
             raise DeviceError(f"render size {width}x{height} is outside 1x1..{gw}x{gh}")
-        job = _RenderJob(camera, int(width), int(height))
-        with self._render_lock:
-            if self._render_thread is None or not self._render_thread.is_alive():
-                self._render_queue = queue.Queue()
-                self._render_thread = threading.Thread(
-                    target=self._render_worker, name="mujoco-render", daemon=True
-                )
-                self._render_thread.start()
-            self._render_queue.put(job)
-        if not job.done.wait(timeout):
-            raise DeviceError(f"mujoco render of {camera!r} took longer than {timeout} s")
-        if job.error is not None:
-            raise job.error
-        assert job.image is not None
-        return job.image
-
-    def _render_worker(self) -> None:
         mj = self._mj
-        renderers: dict[tuple[int, int], Any] = {}
-        rdata = mj.MjData(self.model)
-        q = self._render_queue
-        try:
-            while True:
-                job = q.get()
-                if job is None:
-                    break
-                try:
-                    with self._lock:
-                        mj.mj_copyData(rdata, self.model, self.data)
-                    r = renderers.get((job.width, job.height))
-                    if r is None:
-                        try:
-                            r = mj.Renderer(self.model, job.height, job.width)
-                        except Exception as exc:
-                            self.render_errors += 1
-                            raise DeviceError(
-                                f"mujoco offscreen rendering is unavailable "
-                                f"(MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}): {exc}. Headless Linux needs EGL "
-                                "(apt install libegl1 libgl1-mesa-dri) with MUJOCO_GL=egl, or OSMesa "
-                                "(apt install libosmesa6) with MUJOCO_GL=osmesa"
-                            ) from exc
-                        renderers[(job.width, job.height)] = r
-                    r.update_scene(rdata, camera=job.camera)
-                    r.scene.flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
-                    r.scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
-                    job.image = r.render().copy()
-                    self.renders += 1
-                except BaseException as exc:  # noqa: BLE001 - handed to the caller
-                    job.error = (
-                        exc if isinstance(exc, DeviceError) else DeviceError(f"mujoco render failed: {exc}")
-                    )
-                finally:
-                    job.done.set()
-        finally:
-            for r in renderers.values():
-                try:
+        ids = tuple(mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_CAMERA, c) for c in cameras)
+        with self._render_lock:
+            r = self._renderer
+            if r is None or not r.alive:
+                if r is not None:
                     r.close()
-                except Exception as exc:  # noqa: BLE001 - the thread ends either way
-                    log.debug("mujoco: closing a renderer: %s", exc)
+                r = self._renderer = RenderProcess(mj, self.model)
+                self.render_process_starts += 1
+                try:
+                    r.start()
+                except DeviceError:
+                    self.render_errors += 1
+                    raise
+            assert r.shared is not None
+            with self._lock:
+                r.shared.publish(self.data)
+            try:
+                image = r.draw(ids, int(width), int(height), timeout)
+            except DeviceError:
+                self.render_errors += 1
+                raise
+        self.renders += 1
+        return image
 
     # -- helpers for tests and tools -----------------------------------------------------------
     def body_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -415,6 +382,7 @@ class MujocoBackend(RobotBackend, Renderable):
             "physics_steps": self.steps,
             "sim_time_s": round(self.sim_time, 4),
             "renders": self.renders,
+            "render_process_starts": self.render_process_starts,
         }
         if self.model is not None:
             h["timestep_s"] = float(self.model.opt.timestep)
