@@ -208,10 +208,11 @@ class ProbeRobot(RobotBackend):
 # -- one case ---------------------------------------------------------------------------------
 
 
-def run_case(sync: str, seconds: float, warmup_s: float, seed: int) -> dict[str, Any]:
-    """The default pipeline with the ``pico`` source paced by ``loop.sync: sync``, fed by the
-    emulated headset for ``warmup_s + seconds``; the latencies of the packets sent in the last
-    ``seconds`` (ns arrays) and the counts."""
+def run_case(sync: str, seconds: float, warmup_s: float, seed: int, loop_keys: str = "") -> dict[str, Any]:
+    """The default pipeline with the ``pico`` source paced by ``loop.sync: sync`` (``loop_keys``:
+    more keys of the ``loop:`` section, ``"max_period_s: 0.02, "``), fed by the emulated headset for
+    ``warmup_s + seconds``; the latencies of the packets sent in the last ``seconds`` (ns arrays)
+    and the counts."""
     from xrtk.loop import ControlLoop
     from xrtk.pipeline import build_pipeline, load_pipeline
 
@@ -219,7 +220,7 @@ def run_case(sync: str, seconds: float, warmup_s: float, seed: int) -> dict[str,
         "default",
         [
             "xr={type: pico, bind: 127.0.0.1, port: 0, discovery: false, rtt_interval_s: 0}",
-            f"loop={{sync: {sync}, start_timeout_s: 120}}",
+            f"loop={{{loop_keys}sync: {sync}, start_timeout_s: 120}}",
         ],
     )
     pipe = build_pipeline(spec)
@@ -336,7 +337,15 @@ def target_notes(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def run_bench(args: argparse.Namespace) -> dict[str, Any]:
-    results = {sync: run_case(sync, args.seconds, args.warmup, args.seed) for sync, _ in CASES}
+    periods = "".join(
+        f"{key}: {value}, "
+        for key, value in (("max_period_s", args.max_period_s), ("min_period_s", args.min_period_s))
+        if value is not None
+    )
+    results = {
+        sync: run_case(sync, args.seconds, args.warmup, args.seed, periods if sync == "xr" else "")
+        for sync, _ in CASES
+    }
     rows = case_rows(results)
     notes = target_notes(rows)
     for sync, _ in CASES:
@@ -383,6 +392,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--warmup", type=positive_seconds, default=2.0, help="seconds per case before measuring (default 2)"
     )
     p.add_argument("--seed", type=int, default=1, help="seed of the network delay (default 1)")
+    for key in ("max_period_s", "min_period_s"):
+        p.add_argument(
+            f"--{key.replace('_', '-')}",
+            dest=key,
+            type=positive_seconds,
+            default=None,
+            help=f"loop.{key} of the synchronised case (default: the pipeline's default)",
+        )
 
 
 @hookimpl
