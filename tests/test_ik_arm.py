@@ -284,3 +284,21 @@ def test_error_samples_at_error_sample_hz(desc, hz, every):
     arm = mode.arms["left"]
     assert arm.n_err == len(ik_err) > 0
     assert arm.sum_ik_p == pytest.approx(sum(ik_err), rel=1e-9, abs=1e-12)
+
+
+def test_resync_when_the_measured_joints_drift_and_never_on_a_non_finite_one(desc):
+    mode, robot = make(desc)
+    op = SyntheticOperator(SyntheticSettings(engage_at_s=0.0, engaged_s=100.0))
+    for k in range(30):
+        step(mode, robot, op.frame_at(k * DT))
+    assert mode.resyncs == 0 and mode.arms["left"].clutch.engaged
+    li, ri = desc.indices(desc.arms["left"].joints), desc.indices(desc.arms["right"].joints)
+    robot.q[li[0]] += 0.5  # the arm was pushed (or a limit held it back): 0.5 rad from the IK's solution
+    pushed = robot.q.copy()
+    step(mode, robot, op.frame_at(30 * DT))
+    assert mode.resyncs == 1  # the left arm only: the IK restarted from where it is
+    assert abs(mode.backend.q[li[0]] - pushed[li[0]]) <= desc.velocity_limit[li[0]] * DT * 1.001
+    robot.q[ri[0]] += 0.5
+    robot.q[ri[1]] = np.nan  # ... but one of its joints is not finite: no resync from it
+    step(mode, robot, op.frame_at(31 * DT))
+    assert mode.resyncs == 1 and np.isfinite(mode.backend.q).all()

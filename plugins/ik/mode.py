@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import operator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -130,6 +131,7 @@ class _Arm:
     clutch: ClutchedPoseTracker
     engage: str
     idx: np.ndarray | slice  # the arm's joints in the robot's joint vector (a slice when contiguous)
+    pick: Callable[[list], tuple] = tuple  # the arm's joints out of a list over the robot's joints
     gripper_idx: int = -1
     gripper_open: float = 0.0
     gripper_closed: float = 0.0
@@ -191,6 +193,7 @@ class ArmIKMode(ControlMode, ShowsTargets):
         self.resyncs = 0
         self.ticks = 0
         self._fk_of: np.ndarray | None = None
+        self._drift: list[float] | None = None  # IK - measured joints, this tick
         hz = s.error_sample_hz
         self._sample_every = max(1, round(ctx.rate_hz / hz)) if hz > 0 else 1  # ticks per error sample
 
@@ -246,6 +249,7 @@ class ArmIKMode(ControlMode, ShowsTargets):
                 for lt, _link, bj in link_tasks
             ],
         )
+        arm.pick = _picker(desc.indices(joints).tolist())
         if cfg.gripper and ad.gripper is not None:
             arm.gripper_idx = desc.index(ad.gripper.joint)
             arm.gripper_open, arm.gripper_closed = ad.gripper.open, ad.gripper.closed
@@ -338,6 +342,7 @@ class ArmIKMode(ControlMode, ShowsTargets):
         if not self.backend.ensure_finite(measured):
             return  # the IK's state and the measured joints are both unusable: hold
         self._fk_of = None  # self.fk is computed at the measured joints at most once per tick
+        self._drift = None
         engaged = False
         for arm in self.arms.values():
             engaged |= self._clutch_arm(arm, frame, measured, dt)
@@ -389,7 +394,9 @@ class ArmIKMode(ControlMode, ShowsTargets):
 
     def _drifted(self, arm: _Arm, measured: np.ndarray) -> bool:
         """The measured joints of ``arm`` are finite and one is more than ``resync_rad`` from the IK's."""
-        d = list(map(operator.sub, self.backend.q[arm.idx].tolist(), measured[arm.idx].tolist()))
+        if self._drift is None:  # once per tick for every joint (a resync only moves its own arm's)
+            self._drift = (self.backend.q - measured).tolist()
+        d = arm.pick(self._drift)
         return max(map(abs, d)) > self.settings.resync_rad and not math.isnan(sum(d))
 
     def _command(self, command: RobotCommand) -> None:
@@ -450,6 +457,14 @@ class ArmIKMode(ControlMode, ShowsTargets):
                 "resyncs": self.resyncs,
             }
         return out
+
+
+def _picker(indices: list[int]) -> Callable[[list], tuple]:
+    """A function taking the items at ``indices`` out of a list, as a tuple."""
+    if len(indices) == 1:
+        i = indices[0]
+        return lambda values: (values[i],)
+    return operator.itemgetter(*indices)
 
 
 def _sampled(value: float, samples: int) -> float | None:
