@@ -147,13 +147,19 @@ def test_garbage_old_versions_non_finite_and_bad_sizes_are_dropped_and_counted()
         _encoded(good, st, left=rxr.WireController(nan_pose.tobytes(), b"\0" * 16, 0.0, 0.0, 0)),
         _encoded(good, st, left=rxr.WireController(b"\0" * 8, b"\0" * 16, 0.0, 0.0, 0)),
         _encoded(good, st, predict_time_us=float("inf")),
+        _encoded(good, st, head=rxr.WireHead(np.array([0, 1.6, 0, 0, 0, 0, 2.0]).tobytes(), 3)),
         _encoded(good, st, recv_mono_ns="soon"),
     ]
+    why = []
     for payload in bad:
         assert src.receive(payload, 6_000_000) is None
+        why.append(src.codec.last_error)
     assert src.latest() is None
     dropped = src.codec.report()["dropped"]
-    assert dropped["malformed"] == 3 and dropped["version"] == 2 and dropped["invalid"] == 3
+    assert dropped["malformed"] == 3 and dropped["version"] == 2 and dropped["invalid"] == 4
+    assert "left.pose: holds a value that is not finite" in why[4]
+    assert "left.pose: 8 bytes, expected 7 numbers" in why[5]
+    assert "head.pose: a quaternion that is not a unit one" in why[7]
     assert src.receive(_encoded(good, st), 6_000_000) is not None  # the link still works
 
 

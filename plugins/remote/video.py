@@ -351,6 +351,7 @@ VIDEO_DROPS = {
     "unsynced": "access units that arrived before the sender answered a clock probe",
     "other_publisher": "access units of a second sender on the key while the first one still sends",
     "superseded": "access units replaced by a newer one before the pipeline took them (drop, not queue)",
+    "internal_error": "exceptions inside xrtk while taking one access unit (dropped; a bug: please report)",
 }
 
 
@@ -424,8 +425,8 @@ class RemoteVideoSource(VideoSource):
     def _on_sample(self, sample: Any) -> None:
         try:
             self.receive(sample.payload.to_bytes(), self._clock())
-        except Exception:
-            log.exception("remote video source %s: an access unit failed (dropped)", self.key)
+        except Exception as exc:  # noqa: BLE001 - one bad unit must not stop the subscriber
+            self.drops.add("internal_error", f"{type(exc).__name__}: {exc}", exc_info=exc)
 
     def receive(self, payload: bytes, now_ns: int) -> EncodedFrame | None:
         """Check one received message (arrived at ``now_ns``) and make it the pending access unit;

@@ -29,13 +29,14 @@ send and the transit on the link clock.
 non-finite, wrong array sizes: :class:`~xrtk.plugins.remote.schema.Codec`), order (a ``seq`` not newer
 than the last accepted from that publisher: ``stale``), one publisher at a time (frames of another
 publisher on the same key are dropped until the current one was silent for ``switch_after_s``:
-``other_publisher``), unit quaternions (:func:`~xrtk.devices.xrobotoolkit.decode.sanitize_frame`)
+``other_publisher``), unit quaternions (within the headset decoder's tolerance: the message is refused)
 and the plausibility limits (:mod:`xrtk.plausibility`, as for a headset).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -46,7 +47,6 @@ import msgspec
 import numpy as np
 
 from xrtk import xrframe
-from xrtk.devices.xrobotoolkit.decode import sanitize_frame
 from xrtk.errors import ConfigError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, XRSource
@@ -54,7 +54,7 @@ from xrtk.plausibility import KINDS as IMPLAUSIBLE_KINDS
 from xrtk.plausibility import KindCounter, PlausibilityChecker, PlausibilityLimits
 from xrtk.plugins.remote import session as zs
 from xrtk.plugins.remote.clock import ClockProbe, ClockServer, SenderFollower, undeclare
-from xrtk.plugins.remote.schema import Codec, Message, Stamper, pack, unpack
+from xrtk.plugins.remote.schema import Codec, Message, Stamper, pack
 from xrtk.settings import setting, validate
 from xrtk.stats import LatencyHistogram
 from xrtk.types import BODY_JOINT_COUNT, HAND_JOINT_COUNT, XRFrame
@@ -69,6 +69,8 @@ _BODY_VECTORS = BODY_JOINT_COUNT * 3
 
 # controller buttons as bits of WireController.buttons
 _BUTTONS = ("axis_click", "primary", "secondary", "menu")
+#: how far from 1 a quaternion's norm may be (the headset decoder's default ``quat_tolerance``)
+QUAT_TOLERANCE = 0.02
 
 
 # --- the message ---------------------------------------------------------------------------------
@@ -135,39 +137,74 @@ class XRFrameMessage(Message, tag="xr-frame"):
     trackers: list[WireTracker] = msgspec.field(default_factory=list)
 
     def check(self) -> None:
-        if not np.isfinite(self.predict_time_us):
-            raise ValueError("predict_time_us: not finite")
+        """Every array of the right size, every number finite, every quaternion a unit one (one
+        vectorised pass over the whole frame; the slow search for the culprit only on failure)."""
+        poses, others, ints = self._buffers()
+        for buf, n, what in (*poses, *others, *ints):
+            if len(buf) != n * 8:
+                raise ValueError(f"{what}: {len(buf)} bytes, expected {n} numbers")
+        scalars = [self.predict_time_us]
+        scalars += [v for c in (self.left, self.right) if c is not None for v in (c.grip, c.trigger)]
+        scalars += [h.scale for h in (self.left_hand, self.right_hand) if h is not None]
+        numbers = np.frombuffer(b"".join(buf for buf, _, _ in (*poses, *others)), dtype="<f8")
+        if not (np.isfinite(numbers).all() and all(map(math.isfinite, scalars))):
+            raise ValueError(f"{self._nonfinite(poses, others)}: holds a value that is not finite")
+        q = numbers[: sum(n for _, n, _ in poses)].reshape(-1, 7)[:, 3:]
+        off = np.abs(np.einsum("ij,ij->i", q, q) - 1.0) > 2 * QUAT_TOLERANCE  # |q|^2 - 1 ~ 2 (|q| - 1)
+        if off.any():
+            raise ValueError(
+                f"{self._row_owner(poses, int(np.argmax(off)))}: a quaternion that is not a unit one"
+            )
+
+    def _buffers(self) -> tuple[list, list, list]:
+        """(pose buffers, rows of 7), (other float buffers), (int64 buffers): (bytes, count, name) each."""
+        poses: list[tuple[bytes, int, str]] = []
+        others: list[tuple[bytes, int, str]] = []
+        ints: list[tuple[bytes, int, str]] = []
         if self.head is not None:
-            unpack(self.head.pose, 7, "head.pose")
+            poses.append((self.head.pose, 7, "head.pose"))
         for side in ("left", "right"):
             c = getattr(self, side)
             if c is not None:
-                unpack(c.pose, 7, f"{side}.pose")
-                unpack(c.axis, 2, f"{side}.axis")
-                if not (np.isfinite(c.grip) and np.isfinite(c.trigger)):
-                    raise ValueError(f"{side}: grip or trigger not finite")
+                poses.append((c.pose, 7, f"{side}.pose"))
+                others.append((c.axis, 2, f"{side}.axis"))
             h = getattr(self, f"{side}_hand")
             if h is not None:
-                unpack(h.poses, _HAND_POSES, f"{side}_hand.poses")
-                unpack(h.radii, HAND_JOINT_COUNT, f"{side}_hand.radii")
-                _ints(h.flags, HAND_JOINT_COUNT, f"{side}_hand.flags")
-                if not np.isfinite(h.scale):
-                    raise ValueError(f"{side}_hand.scale: not finite")
+                poses.append((h.poses, _HAND_POSES, f"{side}_hand.poses"))
+                others.append((h.radii, HAND_JOINT_COUNT, f"{side}_hand.radii"))
+                ints.append((h.flags, HAND_JOINT_COUNT, f"{side}_hand.flags"))
         b = self.body
         if b is not None:
-            unpack(b.poses, _BODY_POSES, "body.poses")
+            poses.append((b.poses, _BODY_POSES, "body.poses"))
             for name in (
                 "linear_velocity",
                 "linear_acceleration",
                 "angular_velocity",
                 "angular_acceleration",
             ):
-                unpack(getattr(b, name), _BODY_VECTORS, f"body.{name}")
-            _ints(b.timestamps, BODY_JOINT_COUNT, "body.timestamps")
+                others.append((getattr(b, name), _BODY_VECTORS, f"body.{name}"))
+            ints.append((b.timestamps, BODY_JOINT_COUNT, "body.timestamps"))
         for t in self.trackers:
-            unpack(t.pose, 7, f"tracker {t.serial}.pose")
-            unpack(t.velocity, 6, f"tracker {t.serial}.velocity")
-            unpack(t.acceleration, 6, f"tracker {t.serial}.acceleration")
+            poses.append((t.pose, 7, f"tracker {t.serial}.pose"))
+            others += [
+                (t.velocity, 6, f"tracker {t.serial}.velocity"),
+                (t.acceleration, 6, f"tracker {t.serial}.acceleration"),
+            ]
+        return poses, others, ints
+
+    def _nonfinite(self, poses: list, others: list) -> str:
+        for buf, _, what in (*poses, *others):
+            if not np.isfinite(np.frombuffer(buf, dtype="<f8")).all():
+                return what
+        return "a scalar (predict_time_us, grip, trigger or hand scale)"
+
+    @staticmethod
+    def _row_owner(poses: list, row: int) -> str:
+        for _, n, what in poses:
+            if row < n // 7:
+                return what
+            row -= n // 7
+        return "a pose"
 
 
 def _ints(buf: bytes, n: int, what: str) -> np.ndarray:
@@ -178,9 +215,8 @@ def _ints(buf: bytes, n: int, what: str) -> np.ndarray:
 
 
 def _f(buf: bytes, shape: tuple[int, ...]) -> np.ndarray:
-    a = unpack(buf)
-    assert a is not None
-    return a.reshape(shape)
+    """The read-only float64 view of a checked buffer."""
+    return np.frombuffer(buf, dtype="<f8").reshape(shape)
 
 
 def _pose_bytes(p: Any) -> bytes:
@@ -514,11 +550,7 @@ XR_DROPS = {
     "unsynced": "frames that arrived before the publisher answered a clock probe (their age is unknown)",
     "other_publisher": "frames of a second publisher on the key while the first one is still publishing",
     "implausible": "frames the plausibility limits refused as a whole (timestamps)",
-}
-_SANITY_KINDS = {
-    "nonfinite": "NaN or Inf in a pose",
-    "bad_quaternion": "non-unit quaternions (section dropped)",
-    "untracked": "sections whose quaternion is all zeros (section dropped)",
+    "internal_error": "exceptions inside xrtk while taking one frame (that frame is dropped; a bug: please report)",
 }
 
 
@@ -563,7 +595,6 @@ class RemoteXRSource(XRSource):
         self.key = xr_key(self._zenoh, settings.key)
         self.codec = Codec(XRFrameMessage, name=f"remote XR source {self.key}")
         self.drops = KindCounter(XR_DROPS, log, f"remote XR source {self.key}", quiet=frozenset({"unsynced"}))
-        self.sanity = KindCounter(_SANITY_KINDS, log, f"remote XR source {self.key}")
         self.implausible = KindCounter(IMPLAUSIBLE_KINDS, log, f"remote XR source {self.key}: implausible")
         self.checker = PlausibilityChecker(settings.limits, self.implausible)
         self._lock = threading.Lock()
@@ -591,8 +622,8 @@ class RemoteXRSource(XRSource):
     def _on_sample(self, sample: Any) -> None:
         try:
             self.receive(sample.payload.to_bytes(), self._clock())
-        except Exception:
-            log.exception("remote XR source %s: a frame failed (dropped)", self.key)
+        except Exception as exc:  # noqa: BLE001 - one bad frame must not stop the subscriber
+            self.drops.add("internal_error", f"{type(exc).__name__}: {exc}", exc_info=exc)
 
     def receive(self, payload: bytes, now_ns: int) -> XRFrame | None:
         """Check one received message (arrived at ``now_ns``) and make it the newest frame; returns the
@@ -616,7 +647,6 @@ class RemoteXRSource(XRSource):
                 self.drops.add("unsynced", f"publisher {msg.sender}")
                 return None
             frame = message_frame(msg, lc.to_local(msg.recv_mono_ns))
-            sanitize_frame(frame, self.sanity)
             checked = self.checker.check(frame)
             if checked is None:
                 self.drops.add("implausible")
@@ -652,7 +682,6 @@ class RemoteXRSource(XRSource):
             "accepted": self.accepted,
             "schema": self.codec.report(),
             "dropped": self.drops.snapshot(),
-            "sanitized": self.sanity.snapshot(),
             "implausible": self.implausible.snapshot(),
             "clock": self.probe.summary() if self.probe is not None else {},
             "age_at_send_us": self.age_at_send.summary_us(),
