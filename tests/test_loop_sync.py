@@ -9,6 +9,7 @@ what arrived, never how fast.
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import threading
@@ -230,6 +231,25 @@ def test_loop_settings_periods_and_errors(fake_registry):
 
 
 # -- the sources' wait_frame (real threads; waits are bounded, nothing is timed) ----------------
+
+
+def test_the_synchronised_loop_on_the_real_synthetic_source_ticks_on_newer_frames(fake_registry):
+    text = PIPE.replace(
+        "xr: {type: synthetic}", "xr: {type: synthetic, hands: false, body: false, trackers: false}"
+    )
+    pipe = build_pipeline(load_pipeline("p.yaml", None, fake_registry, text=text))
+    seen: list[tuple[int, int]] = []  # (frame ticks so far, seq of the frame the tick used)
+
+    def on_tick(lp):
+        seen.append((lp.sync_counts["frame_ticks"], lp.tick_input.newest.seq))
+        if len(seen) == 20:
+            lp.stop("enough")
+
+    s = ControlLoop(pipe, on_tick).run(install_signals=False)
+    assert s["loop"]["sync"] == "xr" and s["ticks"] == 20
+    assert s["loop"]["frame_ticks"] + s["loop"]["timeout_ticks"] == 19 and s["loop"]["frame_ticks"] > 0
+    for (n0, seq0), (n1, seq1) in itertools.pairwise(seen):
+        assert seq1 > seq0 if n1 > n0 else seq1 >= seq0  # a tick on a frame got a newer one
 
 
 class Silent(XRSource):
