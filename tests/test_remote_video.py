@@ -362,3 +362,50 @@ def test_an_operator_pipeline_names_the_remote_camera_for_its_headset():
             text="xr: {type: synthetic}\nrobot: {type: fake-robot}\nvideo: {sinks: [{type: remote, key: a/b}]}\n",
             registry=_registry(),
         )
+
+
+class _Render:
+    """A robot-side source that runs at the rate asked of it (AdjustableRate), recording the asks."""
+
+    name = "cam"
+
+    def __init__(self):
+        self.asked: list[float | None] = []
+        self.cv = threading.Condition()
+
+    def request_fps(self, fps):
+        with self.cv:
+            self.asked.append(fps)
+            self.cv.notify_all()
+        return fps or 30.0
+
+    def read(self, timeout=1.0):
+        return None
+
+
+def test_the_fps_a_headset_asks_reaches_the_render_on_the_robot_side(robot_session):
+    session, endpoint = robot_session
+    robot_hub = VideoHub()
+    render = _Render()
+    robot_hub.add_source("cam", render)  # type: ignore[arg-type]
+    key = rv.video_key(ZenohSettings(), "robot", "cam")
+    cam = rv.CameraPublisher(
+        session, key, rv.RemoteVideoSinkSettings(key="robot"), camera="cam", hub=robot_hub
+    )
+    src = rv.RemoteVideoSource(rv.RemoteVideoSourceSettings(key="robot", camera="cam"), _ctx(endpoint))
+    operator_hub = VideoHub()
+    operator_hub.add_source("head", src)
+    try:
+        src.connect()
+        with render.cv:
+            for _ in range(200):  # until the request publisher matched (earlier requests are lost)
+                assert operator_hub.request_fps("head", "a headset stream", 72.0) == 72.0
+                if render.cv.wait_for(lambda: 72.0 in render.asked, 0.05):
+                    break
+            assert 72.0 in render.asked
+            operator_hub.request_fps("head", "a headset stream", None)  # the stream ended
+            assert render.cv.wait_for(lambda: render.asked[-1] is None, TIMEOUT_S)
+        assert cam.summary()["rates_asked"] == {}
+    finally:
+        src.close()
+        cam.close()

@@ -14,7 +14,10 @@ Zenoh puts with congestion control DROP and low priority (commands on the same l
 source keeps one access unit (a newer one replaces it: ``superseded``); the headset stream keeps
 one. An access unit lost anywhere leaves a gap in ``seq`` (the envelope's, +1 per unit of a
 stream): the headset stream then waits for the next keyframe and asks for one
-(``PREFIX/NAME/video/CAMERA/idr``; the encoder honours at most one request per ``min_idr_gap_s``).
+(on ``PREFIX/NAME/video/CAMERA/request``; the encoder honours at most one per ``min_idr_gap_s``).
+The fps the headsets ask for travels the same way: the operator side's source is
+:class:`~xrtk.capabilities.AdjustableRate`, and the robot side passes the highest rate its viewers
+ask on to its own hub (``VideoHub.request_fps``: a MuJoCo render runs at it).
 
 **Capture time** travels on the sender's clock and is put on the receiver's by the link clock
 (:mod:`xrtk.plugins.remote.clock`, probes on ``.../CAMERA/clock``): the headset stream's ``capture``
@@ -41,7 +44,7 @@ from xrtk.plugins.remote.clock import ClockProbe, ClockServer, SenderFollower, u
 from xrtk.plugins.remote.schema import Codec, Message, Stamper
 from xrtk.settings import setting
 from xrtk.stats import LatencyHistogram
-from xrtk.video import EncodedFrame
+from xrtk.video import EncodedFrame, VideoHub
 
 log = logging.getLogger("xrtk.remote.video")
 
@@ -80,8 +83,18 @@ class KeyframeRequest(Message, tag="video-idr"):
     """Operator -> robot: send an IDR soon (a new viewer, or access units were lost)."""
 
 
+class RateRequest(Message, tag="video-rate"):
+    """Operator -> robot: the frame rate this viewer's headsets ask for (0: none asks any more)."""
+
+    fps: float
+
+    def check(self) -> None:
+        if not 0.0 <= self.fps <= 1000.0:
+            raise ValueError(f"fps {self.fps} outside 0..1000")
+
+
 def video_key(settings: zs.ZenohSettings, name: str, camera: str) -> str:
-    """``PREFIX/NAME/video/CAMERA`` (clock probes on ``.../clock``, keyframe requests on ``.../idr``)."""
+    """``PREFIX/NAME/video/CAMERA`` (clock probes on ``.../clock``, keyframe and rate requests on ``.../request``)."""
     if not camera or any(c in camera for c in "*$?#/"):
         raise ValueError(f"camera: {camera!r} is not a plain name (no '/', no wildcards)")
     return zs.key(settings, name, "video", camera)
@@ -115,7 +128,7 @@ class RemoteVideoSinkSettings:
 
 class CameraPublisher:
     """One camera: the encoder thread (newest image only), the Zenoh publisher, the clock answers and
-    keyframe requests. ``offer`` never blocks."""
+    the viewers' keyframe and rate requests. ``offer`` never blocks."""
 
     def __init__(
         self,
@@ -123,14 +136,19 @@ class CameraPublisher:
         key: str,
         settings: RemoteVideoSinkSettings,
         clock: Clock = time.monotonic_ns,
+        camera: str = "",
+        hub: VideoHub | None = None,
     ):
+        """``camera`` is the video source's name in ``hub`` (this pipeline's), to which the viewers'
+        rate requests are passed on."""
         import zenoh
 
         self.key = key
+        self.camera = camera
         self.settings = settings
         self._clock = clock
         self._stamper = Stamper()
-        self._codec = Codec(VideoUnit, KeyframeRequest, name=key)
+        self._codec = Codec(VideoUnit, KeyframeRequest, RateRequest, name=key)
         self._pub = session.declare_publisher(
             key,
             congestion_control=zenoh.CongestionControl.DROP,
@@ -138,7 +156,9 @@ class CameraPublisher:
             express=True,
         )
         self._clock_server = ClockServer(session, f"{key}/clock", self._stamper, clock)
-        self._idr_sub = session.declare_subscriber(f"{key}/idr", self._on_idr)
+        self._requests = session.declare_subscriber(f"{key}/request", self._on_request)
+        self._hub = hub
+        self._rates: dict[str, float] = {}  # viewer -> fps asked
         self._encoder: H264Encoder | None = None
         self._cv = threading.Condition()
         self._pending: VideoFrame | None = None
@@ -156,6 +176,7 @@ class CameraPublisher:
         self.bytes = 0
         self.failed = 0
         self.idr_requests = 0
+        self.rate_requests = 0
         self.encode = LatencyHistogram()
         self.put_cost = LatencyHistogram()
         self._thread = threading.Thread(target=self._run, name=f"xrtk-video-pub-{key}", daemon=True)
@@ -178,10 +199,19 @@ class CameraPublisher:
             self.offered += 1
             self._cv.notify()
 
-    def _on_idr(self, sample: Any) -> None:
-        if isinstance(self._codec.decode(sample.payload.to_bytes()), KeyframeRequest):
+    def _on_request(self, sample: Any) -> None:
+        msg = self._codec.decode(sample.payload.to_bytes())
+        if isinstance(msg, KeyframeRequest):
             self.idr_requests += 1
             self._idr_asked = True
+        elif isinstance(msg, RateRequest):
+            self.rate_requests += 1
+            if msg.fps:
+                self._rates[msg.sender] = msg.fps
+            else:
+                self._rates.pop(msg.sender, None)
+            if self._hub is not None:  # a render on this side follows the highest rate asked (AdjustableRate)
+                self._hub.request_fps(self.camera, self, max(self._rates.values()) if self._rates else None)
 
     def _run(self) -> None:
         while True:
@@ -268,7 +298,9 @@ class CameraPublisher:
             self._cv.notify_all()
         if self._thread.is_alive():
             self._thread.join(timeout=3.0)
-        undeclare(self.key, self._idr_sub, self._pub, self._clock_server)
+        undeclare(self.key, self._requests, self._pub, self._clock_server)
+        if self._hub is not None and self._rates:
+            self._hub.request_fps(self.camera, self, None)
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -281,6 +313,8 @@ class CameraPublisher:
             "skipped_rate": self.skipped_rate,
             "unwatched": self.unwatched,
             "idr_requests": self.idr_requests,
+            "rate_requests": self.rate_requests,
+            "rates_asked": dict(self._rates),
             "failed": self.failed,
             "encode_us": self.encode.summary_us(),
             "put_us": self.put_cost.summary_us(),
@@ -323,7 +357,9 @@ class RemoteVideoSink(VideoSink):
             cam = self._cameras.get(name)
             if cam is None:
                 key = video_key(self._zenoh, self.settings.key, name)
-                cam = self._cameras[name] = CameraPublisher(self._session, key, self.settings, self._clock)
+                hub = self._ctx.video if self._ctx is not None else None
+                cam = CameraPublisher(self._session, key, self.settings, self._clock, name, hub)
+                self._cameras[name] = cam
                 log.info("remote video sink: publishing camera %s on %s", name, key)
             return cam
 
@@ -405,9 +441,10 @@ class RemoteVideoSource(VideoSource):
         self.transit = LatencyHistogram()
         self._session: Any = None
         self._sub: Any = None
-        self._idr_pub: Any = None
-        self._idr_stamper = Stamper()
-        self._idr_codec = Codec(KeyframeRequest, name=f"{self.key}/idr")
+        self._request_pub: Any = None
+        self._request_stamper = Stamper()
+        self.rate_asked: float | None = None
+        self._request_codec = Codec(KeyframeRequest, RateRequest, name=f"{self.key}/request")
         self.probe: ClockProbe | None = None
 
     def connect(self) -> None:
@@ -419,7 +456,7 @@ class RemoteVideoSource(VideoSource):
         """Start receiving on ``session`` (which the caller keeps open)."""
         self.probe = ClockProbe(session, f"{self.key}/clock", self._clock, self.settings.clock_period_s)
         self.probe.start()
-        self._idr_pub = session.declare_publisher(f"{self.key}/idr")
+        self._request_pub = session.declare_publisher(f"{self.key}/request")
         self._sub = session.declare_subscriber(self.key, self._on_sample)
 
     def _on_sample(self, sample: Any) -> None:
@@ -475,15 +512,28 @@ class RemoteVideoSource(VideoSource):
     def request_keyframe(self) -> None:
         """Ask the sender for an IDR (at most once per ``keyframe_request_gap_s``); never blocks."""
         now = self._clock()
-        pub = self._idr_pub
-        if pub is None or now - self._last_request_ns < self.settings.keyframe_request_gap_s * 1e9:
+        if now - self._last_request_ns < self.settings.keyframe_request_gap_s * 1e9:
             return
         self._last_request_ns = now
         self.keyframe_requests += 1
+        self._request(KeyframeRequest())
+
+    def request_fps(self, fps: float | None) -> float:
+        """The headsets' highest fps (None: none asks), passed on to the sender, whose source follows it
+        when it can (:class:`~xrtk.capabilities.AdjustableRate` there: a render); returns ``fps`` (the
+        rate asked of the other side: what it runs at is its own business)."""
+        self.rate_asked = fps
+        self._request(RateRequest(fps=float(fps or 0.0)))
+        return float(fps or 0.0)
+
+    def _request(self, msg: Message) -> None:
+        pub = self._request_pub
+        if pub is None:
+            return
         try:
-            pub.put(self._idr_codec.encode(self._idr_stamper.stamp(KeyframeRequest())))
+            pub.put(self._request_codec.encode(self._request_stamper.stamp(msg)))
         except Exception as exc:  # noqa: BLE001 - the next request may get through
-            log.debug("keyframe request on %s failed: %s", self.key, exc)
+            log.debug("request on %s failed: %s", self.key, exc)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -492,8 +542,8 @@ class RemoteVideoSource(VideoSource):
         return self._size
 
     def close(self) -> None:
-        entities = (self._sub, self._idr_pub, self.probe)
-        self._sub = self._idr_pub = self.probe = None
+        entities = (self._sub, self._request_pub, self.probe)
+        self._sub = self._request_pub = self.probe = None
         undeclare(self.key, *entities)
         session, self._session = self._session, None
         zs.release_session(session)
