@@ -127,7 +127,7 @@ class XrtkTicks:
             out.append(pc() - t0)
         return out
 
-    def clear_stages(self) -> None:
+    def clear(self) -> None:
         """Forget the stage figures so far (after the warm-up)."""
         self.loop.stages.clear()
 
@@ -245,6 +245,10 @@ class MinimalLoop:
 
     def run(self, frames: list[XRFrame]) -> list[int]:
         return [self.tick(f) for f in frames]
+
+    def clear(self) -> None:
+        """Forget the stage times so far (after the warm-up)."""
+        self.stage_ns = {s: [] for s in self.STAGES}
 
 
 # -- the sample ------------------------------------------------------------------------------------
@@ -440,6 +444,10 @@ class SampleLoop:
             r = target[:3, :3] @ body.xmat.reshape(3, 3).T
             self.errors_o.append(math.acos(min(1.0, max(-1.0, (np.trace(r) - 1.0) / 2.0))))
 
+    def clear(self) -> None:
+        """Forget the tracking errors so far (after the warm-up)."""
+        self.errors_p, self.errors_o = [], []
+
     def run(self, frames: list[XRFrame]) -> list[int]:
         """One loop iteration per frame; ns per iteration."""
         self.times = []
@@ -514,6 +522,22 @@ class _Case:
         return float(np.median(np.array(self.round_medians) / np.array(other.round_medians)))
 
 
+def _side_by_side(ours: Any, theirs: Any, rate_hz: float, ticks: int, rounds: int, warm: int):
+    """Both cases warm up on the same frames and forget what that measured; then rounds alternate,
+    both on the same next frames of the scripted operator. Returns (ours, theirs) as _Case."""
+    op = ScriptedOperator(rate_hz)
+    frames = op.next_frames(warm)
+    for case in (ours, theirs):
+        case.run(frames)
+        case.clear()
+    a, b = _Case(), _Case()
+    for _ in range(rounds):
+        frames = op.next_frames(ticks)
+        a.add(ours.run(frames))
+        b.add(theirs.run(frames))
+    return a, b
+
+
 def _verdict(ok: bool) -> str:
     return "met" if ok else "MISSED"
 
@@ -551,18 +575,8 @@ def bench_minimal(pipeline: str, ticks: int, rounds: int, warm: int) -> tuple[li
     ours = XrtkTicks(pipeline, rate)
     scene = getattr(ours.pipe.robot, "scene", None)
     base = MinimalLoop(scene.name if scene is not None else "dual_ur5e", rate)
-    op_a, op_b = ScriptedOperator(rate), ScriptedOperator(rate)  # the same script for both
     try:
-        ours.run(op_a.next_frames(warm))
-        base.run(op_b.next_frames(warm))
-        ours.clear_stages()
-        base.stage_ns = {s: [] for s in base.STAGES}
-        a, b = _Case(), _Case()
-        for _ in range(rounds):
-            frames = op_a.next_frames(ticks)
-            op_b.next_frames(ticks)
-            a.add(ours.run(frames))
-            b.add(base.run(frames))
+        a, b = _side_by_side(ours, base, rate, ticks, rounds, warm)
         stages, report = ours.stages(), ours.arms_report()
     finally:
         ours.close()
@@ -614,18 +628,8 @@ def bench_sample(path: str, ticks: int, rounds: int, warm: int) -> tuple[list[di
     except SampleUnavailable as exc:
         return [], [f"sample: not measured: {exc}"]
     ours = XrtkTicks("default", SAMPLE_RATE_HZ)
-    op_a, op_b = ScriptedOperator(SAMPLE_RATE_HZ), ScriptedOperator(SAMPLE_RATE_HZ)
     try:
-        ours.run(op_a.next_frames(warm))
-        sample.run(op_b.next_frames(warm))
-        ours.clear_stages()
-        sample.errors_p, sample.errors_o = [], []
-        a, b = _Case(), _Case()
-        for _ in range(rounds):
-            frames = op_a.next_frames(ticks)
-            op_b.next_frames(ticks)
-            a.add(ours.run(frames))
-            b.add(sample.run(frames))
+        a, b = _side_by_side(ours, sample, SAMPLE_RATE_HZ, ticks, rounds, warm)
         report = ours.arms_report()
     finally:
         ours.close()
