@@ -19,12 +19,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from dataset_helpers import WAIT_S, record_until
 
-RECORD_FRAMES = 20  # frames of the last episode before the recording stops (episodes are 40 frames)
+RECORD_FRAMES = 20  # frames of the last episode before the recording stops
 
 
-def record_robot_dataset(root: Path, episodes: int = 2) -> None:
-    """Record ``episodes`` episodes with the shipped ``record`` pipeline (the simulated dual UR5e driven by the
-    arm IK, its head camera): a dataset whose robot is a shipped model. Stops on the recorder's progress."""
+def record_robot_dataset(root: Path, episodes: int = 2, episode_s: float = 0.8) -> None:
+    """Record ``episodes`` episodes of ``episode_s`` (the last one: RECORD_FRAMES frames) with the shipped
+    ``record`` pipeline (the simulated dual UR5e driven by the arm IK, its head camera): a dataset whose
+    robot is a shipped model. Stops on the recorder's progress."""
     from xrtk.loop import ControlLoop
     from xrtk.pipeline import build_pipeline, load_pipeline
 
@@ -32,7 +33,7 @@ def record_robot_dataset(root: Path, episodes: int = 2) -> None:
         "record",
         [
             f"recorder.root={root}",
-            "recorder.episode_s=0.8",
+            f"recorder.episode_s={episode_s}",
             "recorder.keyboard=false",
             "recorder.progress=false",
         ],
@@ -236,6 +237,41 @@ def test_the_viewer_draws_the_frame_at_the_slider(datasets):
         v.stop()
     finally:
         server.stop()
+
+
+def test_beyond_loopback_the_viewer_needs_its_token(datasets):
+    import http.client
+    from urllib.parse import urlsplit
+
+    from xrtk.plugins.console.viewer import ViewerOptions, robot_model, serve, token_for
+    from xrtk.plugins.lerobot.check import Dataset
+
+    assert token_for("127.0.0.1") == token_for("::1") == token_for("localhost") == ""
+    assert len(token_for("0.0.0.0")) >= 24 and token_for("0.0.0.0") != token_for("0.0.0.0")
+    assert token_for("192.0.2.7") and token_for("127.0.0.1", "given") == "given"
+    ds = Dataset(datasets["v3.0"])
+    v = serve(ds, robot_model(ds), ViewerOptions(port=0, token="s3cret-token"))  # the gate, on loopback
+    try:
+        u = urlsplit(v.url)
+        assert u.query == "token=s3cret-token" and u.hostname == "127.0.0.1"
+
+        def get(path: str, cookie: str = "") -> http.client.HTTPResponse:
+            c = http.client.HTTPConnection(u.hostname, u.port, timeout=WAIT_S)
+            c.request("GET", path, headers={"Cookie": cookie} if cookie else {})
+            r = c.getresponse()
+            r.body = r.read()
+            c.close()
+            return r
+
+        assert get("/").status == 403 and get("/?token=wrong").status == 403
+        r = get("/?token=s3cret-token")
+        assert r.status == 303 and r.getheader("Location") == "/"
+        cookie = r.getheader("Set-Cookie").split(";")[0]
+        page = get("/", cookie)
+        assert page.status == 200 and b"<html" in page.body.lower()
+        assert v.gate.refused == 2
+    finally:
+        v.close()
 
 
 def _viewer_process(*args: str) -> subprocess.Popen:

@@ -17,6 +17,7 @@ import contextlib
 import io
 import json
 import logging
+import secrets
 import signal
 import threading
 import time
@@ -41,7 +42,10 @@ log = logging.getLogger("xrtk.viewer")
 
 DEFAULT_PORT = 8091
 DRAW_HZ = 30.0  # the drawing thread's rate while playing (at most the dataset's fps)
-CAMERA_POSITION, CAMERA_LOOK_AT = (1.9, -1.3, 1.5), (0.3, 0.0, 0.75)  # the 3-D view's start (m, robot world)
+CAMERA_POSITION, CAMERA_LOOK_AT = (
+    (1.75, -1.25, 1.4),
+    (0.25, 0.0, 0.8),
+)  # the 3-D view's start (m, robot world)
 SPEEDS = ("0.25", "0.5", "1", "2", "4")
 #: the operator's tracked devices drawn in 3-D: feature -> (name, axes length m)
 OPERATOR = {"xr.head.pose": ("head", 0.12), "xr.left.pose": ("left", 0.08), "xr.right.pose": ("right", 0.08)}
@@ -92,9 +96,13 @@ def frame_mapping(ds: Any) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass
 class ViewerOptions:
+    """Where to serve: ``host``/``port`` (0: any free port); ``token`` "" = generated when ``host`` is not
+    loopback (given: required on any address)."""
+
     episode: int = 0
     host: str = "127.0.0.1"
     port: int = DEFAULT_PORT
+    token: str = ""
 
 
 class DatasetViewer:
@@ -111,6 +119,8 @@ class DatasetViewer:
         self._stop = threading.Event()
         self.playback = Playback(self.episode.duration_s)
         self.shown_frame = -1  # the frame index on the page (the tests read it)
+        self.url = ""
+        self.gate: Any = None  # the TokenGate in front of a viewer bound beyond loopback
         self.draws = 0
         server.scene.set_up_direction("+z")
         server.scene.add_grid("/grid", width=4.0, height=4.0, cell_size=0.25, position=(0.0, 0.0, 0.0))
@@ -122,6 +132,8 @@ class DatasetViewer:
             key: server.scene.add_frame(f"/operator/{name}", axes_length=size, axes_radius=size / 12)
             for key, (name, size) in OPERATOR.items()
         }
+        for name, _ in OPERATOR.values():
+            server.scene.add_label(f"/operator/{name}/label", f"XR {name}", font_screen_scale=0.8)
         self._gui()
         self._load(self.episode)
         self._thread = threading.Thread(target=self._draw_loop, name="dataset-viewer", daemon=True)
@@ -241,13 +253,25 @@ class DatasetViewer:
                 data = (t, *(np.where(np.isfinite(c), c, np.nan) for c in p.values.T))
                 self.plot_handles.append(
                     self.server.gui.add_uplot(
-                        data, series, title=p.title, aspect=2.0, legend=uplot.Legend(show=len(p.names) <= 8)
+                        data,
+                        series,
+                        title=p.title,
+                        aspect=2.0,
+                        scales={"x": uplot.Scale(time=False, auto=True)},  # seconds, not dates
+                        legend=uplot.Legend(show=len(p.names) <= 8),
                     )
                 )
 
     # -- drawing ---------------------------------------------------------------------------------------
     def start(self) -> None:
         self._thread.start()
+
+    def close(self) -> None:
+        """Stop drawing and serving."""
+        self.stop()
+        if self.gate is not None:
+            self.gate.stop()
+        _stop_viser(self.server)
 
     def stop(self) -> None:
         self._stop.set()
@@ -278,10 +302,9 @@ class DatasetViewer:
             r.close()
         k = ep.frame_at(t)
         self.play.label = "Pause" if playing else "Play"
-        if playing:
-            self.slider.value = round(k / ep.fps, 6)
         if k == self.shown_frame and ep is self.episode:
             return k
+        self.slider.value = round(k / ep.fps, 6)  # the frame's time (a no-op when the user put it there)
         self._draw(ep, k)
         self.shown_frame = k
         self.draws += 1
@@ -340,25 +363,55 @@ def _colour(i: int) -> str:
     return palette[i % len(palette)]
 
 
-def serve(ds: Any, desc: RobotDescription, opts: ViewerOptions) -> tuple[DatasetViewer, str]:
-    """Start a viewer of ``ds``; the viewer (``stop()`` it) and its URL."""
+def serve(ds: Any, desc: RobotDescription, opts: ViewerOptions) -> DatasetViewer:
+    """Start a viewer of ``ds`` (its ``url`` to print; ``close()`` it). Bound to a non-loopback address (or
+    given ``opts.token``) viser listens on loopback behind the console's token gate."""
+    from xrtk.plugins.console.gate import TokenGate
+
+    token = token_for(opts.host, opts.token)
+    server = _viser("127.0.0.1", 0) if token else _viser(opts.host, opts.port)
+    gate = None
+    try:
+        if token:
+            gate = TokenGate(opts.host, opts.port, server.get_port(), token)
+            gate.start()
+        viewer = DatasetViewer(ds, desc, server, opts.episode)
+    except BaseException:
+        if gate is not None:
+            gate.stop()
+        _stop_viser(server)
+        raise
+    viewer.gate = gate
+    shown = "127.0.0.1" if opts.host in ("0.0.0.0", "::") else opts.host
+    host = f"[{shown}]" if ":" in shown else shown
+    viewer.url = (
+        f"http://{host}:{gate.port}/?token={token}" if gate else f"http://{host}:{server.get_port()}/"
+    )
+    viewer.start()
+    return viewer
+
+
+def token_for(host: str, given: str = "") -> str:
+    """The token a viewer on ``host`` requires: ``given``, else a fresh one beyond loopback, else none ("")."""
+    from xrtk.plugins.console.server import is_loopback
+
+    return given or ("" if is_loopback(host) else secrets.token_urlsafe(18))
+
+
+def _viser(host: str, port: int) -> Any:
     import viser
 
-    with contextlib.redirect_stdout(io.StringIO()):  # viser's banner (its URL is printed by the caller)
-        server = viser.ViserServer(host=opts.host, port=opts.port, verbose=False)
+    with contextlib.redirect_stdout(io.StringIO()):  # viser's banner (the caller prints the URL)
+        server = viser.ViserServer(host=host, port=port, label="xrtk dataset viewer", verbose=False)
     server.request_share_url = (
         _no_share_url  # never tunnel the page to a public relay (a page can ask for it)
     )
-    try:
-        viewer = DatasetViewer(ds, desc, server, opts.episode)
-    except BaseException:
+    return server
+
+
+def _stop_viser(server: Any) -> None:
+    with contextlib.redirect_stdout(io.StringIO()):
         server.stop()
-        raise
-    viewer.start()
-    return viewer, f"http://{opts.host}:{server.get_port()}/"
-
-
-LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
 
 def add_view_arguments(p: Any) -> None:
@@ -380,8 +433,8 @@ def run_view(ds: Any, args: Any) -> int:
     if args.port < 0 or args.port > 65535:
         raise XrtkError(f"--port {args.port}: not a port (0..65535; 0 = any free port)")
     desc = robot_model(ds, args.robot, args.pipeline, getattr(args, "registry", None))
-    viewer, url = serve(ds, desc, ViewerOptions(args.episode, args.bind, args.port))
-    print(f"viewer: {url}", flush=True)
+    viewer = serve(ds, desc, ViewerOptions(args.episode, args.bind, args.port))
+    print(f"viewer: {viewer.url}", flush=True)
     done = threading.Event()
     old = {sig: signal.signal(sig, lambda s, f: done.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -389,6 +442,5 @@ def run_view(ds: Any, args: Any) -> int:
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
-        viewer.stop()
-        viewer.server.stop()
+        viewer.close()
     return 0
