@@ -36,7 +36,7 @@ class LatencyHistogram:
 
     def __init__(self) -> None:
         self._n_buckets = int(math.log10(self.HI_NS / self.LO_NS) * self.PER_DECADE) + 2
-        self.counts = [0] * self._n_buckets  # a list: one add is a few hundred nanoseconds
+        self._counts = [0] * self._n_buckets  # a list: one add is a few hundred nanoseconds
         self.count = 0
         self.total_ns = 0
         self.max_ns = 0
@@ -48,11 +48,22 @@ class LatencyHistogram:
             i = 0
         else:
             i = min(self._n_buckets - 1, int((math.log(ns) - self._log_lo) * self._scale) + 1)
-        self.counts[i] += 1
+        self._counts[i] += 1
         self.count += 1
         self.total_ns += int(ns)
         if ns > self.max_ns:
             self.max_ns = int(ns)
+
+    @property
+    def counts(self) -> np.ndarray:
+        """Samples per bucket (a copy; assigning sets them, so ``h.counts += other.counts`` merges)."""
+        return np.array(self._counts, dtype=np.int64)
+
+    @counts.setter
+    def counts(self, value: np.ndarray) -> None:
+        if len(value) != self._n_buckets:
+            raise ValueError(f"counts: expected {self._n_buckets} buckets, got {len(value)}")
+        self._counts = [int(v) for v in value]
 
     def _edge(self, i: int) -> float:
         return self.LO_NS * 10 ** ((i - 0.5) / self.PER_DECADE) if i > 0 else self.LO_NS
@@ -62,7 +73,7 @@ class LatencyHistogram:
         if self.count == 0:
             return 0.0
         target = q / 100.0 * self.count
-        c = np.cumsum(self.counts)
+        c = np.cumsum(self._counts)
         i = int(np.searchsorted(c, max(target, 1), side="left"))
         return min(self._edge(i), float(self.max_ns)) if i > 0 else self.LO_NS
 

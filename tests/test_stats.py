@@ -26,3 +26,18 @@ def test_extremes_land_in_the_end_buckets():
         h.add(ns)
     assert h.counts[0] == 2 and h.counts[-1] == 1
     assert h.summary_us()["max_us"] == pytest.approx(1e9)
+
+
+def test_histograms_merge_by_adding_counts():
+    """What a benchmark merging runs does (plugins/lerobot/bench.py): the counts add bucket by bucket."""
+    a, b = LatencyHistogram(), LatencyHistogram()
+    for ns in (1e4, 2e4, 3e4):
+        a.add(ns)
+    for ns in (1e6, 2e6):
+        b.add(ns)
+    a.counts += b.counts
+    a.count += b.count
+    a.max_ns = max(a.max_ns, b.max_ns)
+    assert a.counts.sum() == a.count == 5 and a.percentile(100) == pytest.approx(2e6, rel=0.03)
+    with pytest.raises(ValueError, match="buckets"):
+        a.counts = np.zeros(3)
