@@ -1,4 +1,5 @@
-"""Shared pieces of the hardware adapters: the backend base class, lazy SDK imports, step limits, grippers.
+"""Shared pieces of the hardware adapters: the backend base class, lazy SDK imports, step limits, grippers,
+and :class:`ServoStream` (servo targets at a controller's own rate from a thread, between the loop's targets).
 
 Every adapter is a :class:`HardwareBackend`: the base imports the vendor SDK only inside
 ``connect()`` (through :func:`require`, so ``xrtk list-plugins`` and pipeline validation work on a
@@ -12,7 +13,10 @@ from __future__ import annotations
 import abc
 import contextlib
 import importlib
-from collections.abc import Iterator
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
 from types import ModuleType
 from typing import Any, ClassVar
 
@@ -24,6 +28,8 @@ from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.robots.models.parts import GRIPPER_STROKE
 from xrtk.robots.targets import keep_previous_where_not_finite
 from xrtk.types import RobotCommand, RobotDescription
+
+log = logging.getLogger("xrtk.robots.hardware")
 
 
 def require(module: str, extra: str | None, what: str) -> ModuleType:
@@ -67,6 +73,152 @@ class StepLimiter:
             self.clamps += 1
         self.previous = out.copy()
         return out
+
+
+class ServoStream:
+    """Streams servo set-points at a controller's own rate (``rate_hz``, e.g. 500) from a thread of its own,
+    between the targets the control loop gives at its rate.
+
+    Each :meth:`target` starts a straight segment from where the stream is to the new target, covered
+    in ``period_s`` (one control period); every ``1 / rate_hz`` the thread calls ``send(point)`` with
+    the point due on it, each joint moving at most ``max_speed`` (rad/s) from the previous point. It
+    never extrapolates: the newest target is the furthest any point goes, and there it stays. The
+    stream stops (no ``send``, ``on_stop()`` called once) on :meth:`stop` (a hold) and when no target
+    came for ``timeout_s`` (the loop stalled: ``stale_stops``); the next target resumes from where it
+    stopped. Idle, the thread waits without waking. An exception in ``send`` or ``on_stop`` ends
+    the streaming; :meth:`check` raises it as a DeviceError (the adapter calls it on its next write).
+
+    ``lock`` serialises every call into the SDK: the thread sends under it, and the adapter takes it
+    for its own SDK calls (a hold's stop, health). ``clock`` (s) and ``sleep`` are injectable for tests.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        send: Callable[[np.ndarray], Any],
+        on_stop: Callable[[], Any],
+        rate_hz: float,
+        period_s: float,
+        max_speed: np.ndarray | float,
+        timeout_s: float,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], Any] = time.sleep,
+    ):
+        self.name, self._send, self._on_stop = name, send, on_stop
+        self.dt, self.period_s, self.timeout_s = 1.0 / rate_hz, period_s, timeout_s
+        self.max_step = np.asarray(max_speed, float) * self.dt
+        self._clock, self._sleep = clock, sleep
+        self.lock = threading.Condition()
+        self._point: np.ndarray | None = None  # the last point sent (or where a stopped stream stands)
+        self._start: np.ndarray | None = None  # the segment: from _start at _arrival to _goal at +period_s
+        self._goal: np.ndarray | None = None
+        self._arrival = 0.0
+        self._streaming = False
+        self._closed = False
+        self.error: BaseException | None = None
+        self.sent = 0
+        self.late = 0  # servo slots skipped because the thread woke too late
+        self.stale_stops = 0
+        self._thread = threading.Thread(target=self._run, name=f"xrtk-servo-{name}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def target(self, q: np.ndarray) -> None:
+        """A new target from the loop (finite, already step-limited): stream toward it."""
+        q = np.array(q, float)
+        with self.lock:
+            if self.error is not None or self._closed:
+                return
+            self._start = q.copy() if self._point is None else self._point.copy()
+            if self._point is None:
+                self._point = q.copy()
+            self._goal, self._arrival = q, self._clock()
+            self._streaming = True
+            self.lock.notify_all()
+
+    def stop(self) -> None:
+        """A hold: stop streaming (no ``on_stop``: the caller stops the robot); see :meth:`start_from`."""
+        with self.lock:
+            self._streaming = False
+            self._point = self._start = self._goal = None
+
+    def start_from(self, q: np.ndarray) -> None:
+        """Where the robot is (after a hold): the next target's segment starts here. Without it the first
+        target after a hold is sent as it is."""
+        with self.lock:
+            self._streaming = False
+            self._point, self._start, self._goal = np.array(q, float), None, None
+
+    def check(self) -> None:
+        """Raise the error that ended the streaming, if any (as a DeviceError naming the stream)."""
+        if self.error is not None:
+            raise DeviceError(f"{self.name}: the servo stream failed: {self.error}") from self.error
+
+    def close(self) -> None:
+        with self.lock:
+            self._closed = True
+            self._streaming = False
+            self.lock.notify_all()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=5.0)
+
+    def point_at(self, now: float) -> np.ndarray | None:
+        """The next point to send at time ``now`` (under ``lock``; None: nothing to send)."""
+        if self._goal is None or self._start is None or self._point is None:
+            return None
+        frac = (now - self._arrival) / self.period_s
+        want = self._goal if frac >= 1.0 else self._start + (self._goal - self._start) * max(frac, 0.0)
+        return self._point + np.clip(want - self._point, -self.max_step, self.max_step)
+
+    def step(self, now: float) -> None:
+        """One servo slot (under ``lock``): stop when stale, else send the point due at ``now``."""
+        if not self._streaming:
+            return
+        if now - self._arrival > self.timeout_s:
+            self._streaming = False
+            self.stale_stops += 1
+            self._call(self._on_stop)
+            return
+        point = self.point_at(now)
+        if point is None:
+            return
+        self._point = point
+        self._call(self._send, point)
+        self.sent += 1
+
+    def _call(self, fn: Callable[..., Any], *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 - surfaced by check() on the adapter's next write
+            self.error = exc
+            self._streaming = False
+            log.error("%s: servo stream stopped: %s", self.name, exc)
+            if fn is not self._on_stop:
+                try:
+                    self._on_stop()
+                except Exception as stop_exc:  # noqa: BLE001 - the first error is the one reported
+                    log.error("%s: stopping after the error failed too: %s", self.name, stop_exc)
+
+    def _run(self) -> None:
+        due: float | None = None
+        while True:
+            with self.lock:
+                while not self._closed and not self._streaming and self.error is None:
+                    self.lock.wait()  # idle (no target yet, a hold, a stale stop): no wake-ups
+                    due = None
+                if self._closed or self.error is not None:
+                    return
+                now = self._clock()
+                due = now if due is None else due
+                self.step(now)
+            due += self.dt
+            now = self._clock()
+            if now >= due + self.dt:  # woke more than a slot late: skip the missed slots, never bunch
+                missed = int((now - due) / self.dt)
+                self.late += missed
+                due += missed * self.dt
+            self._sleep(max(0.0, due - now))
 
 
 class GripperScale:

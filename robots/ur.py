@@ -1,10 +1,15 @@
 """Robot backend ``ur``: Universal Robots UR5 / UR5e arms through ur_rtde, Robotiq grippers, one or two arms.
 
 Each arm (``arms: {left: {...}, right: {...}}``) gets its own RTDE control and receive interface
-(``rtde_control.RTDEControlInterface(host, frequency)``, ``rtde_receive.RTDEReceiveInterface``):
-every ``write()`` streams ``servoJ(q, speed, acceleration, time=1/rate_hz, lookahead_time, gain)``
-with ``q`` in rad after a per-tick step limit (``max_joint_speed``, under the safety layer).
-``hold()`` calls ``servoStop``; ``close()`` also ``stopScript`` and disconnects. A Robotiq 2F-85
+(``rtde_control.RTDEControlInterface(host, frequency)``, ``rtde_receive.RTDEReceiveInterface``).
+Each ``write()`` sends ``servoJ(q, speed, acceleration, time=1/rate_hz, lookahead_time, gain)``
+with ``q`` in rad after a per-tick step limit (``max_joint_speed``, under the safety layer). With
+``servo_rate_hz`` set (500 on e-Series, 125 on CB3) a :class:`xrtk.robots.hardware.ServoStream`
+thread streams ``servoJ(..., time=1/servo_rate_hz, ...)`` at that rate instead, interpolated
+linearly from one control tick's target to the next (never past the newest) within
+``max_joint_speed``; a loop that sends nothing for ``servo_timeout_s`` gets a ``servoStop``, and an
+SDK error in the thread is raised by the next ``write()``. ``hold()`` calls ``servoStop``;
+``close()`` ends the thread, then ``servoStop``, ``stopScript`` and disconnects. A Robotiq 2F-85
 on the arm is driven through the Robotiq URCap's text protocol on TCP 63352 of the same host
 (``SET POS 0..255``, ``GET POS``), where the description's gripper joint (0 open .. 0.0425 m
 closed) maps linearly onto 0..255. The kinematic model is the authored UR5e of the ``dual_ur5e``
@@ -15,9 +20,11 @@ Install the SDK with ``pip install "xrtk[ur]"``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
@@ -27,7 +34,7 @@ import numpy as np
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext
-from xrtk.robots.hardware import HardwareBackend
+from xrtk.robots.hardware import HardwareBackend, ServoStream
 from xrtk.robots.models.parts import GRIPPER_STROKE, UR5E_JOINTS, add_ur5e, add_ur5e_with_gripper
 from xrtk.robots.models.scene import Scene
 from xrtk.robots.models.urdf import UrdfRobot
@@ -64,6 +71,19 @@ class URSettings:
     rtde_frequency: float = setting(
         500.0, "RTDE frequency (Hz): 500 for e-Series, 125 for CB3", min=1.0, max=500.0
     )
+    servo_rate_hz: float = setting(
+        0.0,
+        "stream servoJ at this rate (Hz) from the adapter's own thread, interpolating between control "
+        "ticks (500 for e-Series, 125 for CB3; at most rtde_frequency); 0: one servoJ per write()",
+        min=0.0,
+        max=500.0,
+    )
+    servo_timeout_s: float = setting(
+        0.1,
+        "servoStop when the loop sends no target for this long (at least two control periods)",
+        min=0.004,
+        max=2.0,
+    )
     gripper_speed: int = setting(255, "Robotiq speed 0..255", min=0, max=255)
     gripper_force: int = setting(100, "Robotiq force 0..255", min=0, max=255)
     gripper_poll_ticks: int = setting(10, "ask the gripper its position every N ticks", min=1)
@@ -71,6 +91,11 @@ class URSettings:
     def __post_init__(self) -> None:
         if not self.arms:
             raise ValueError("arms: give at least one arm, e.g. {right: {host: 192.168.1.10}}")
+        if self.servo_rate_hz > self.rtde_frequency:
+            raise ValueError(
+                f"servo_rate_hz {self.servo_rate_hz:g} is above rtde_frequency {self.rtde_frequency:g}: "
+                "the controller takes one servoJ per RTDE cycle"
+            )
 
 
 def ur_scene(arms: dict[str, URArmSettings]) -> Scene:
@@ -222,7 +247,15 @@ class URBackend(HardwareBackend):
 
     plugin, sdk, extra = "ur", ("rtde_control", "rtde_receive"), "ur"
 
-    def __init__(self, settings: URSettings, ctx: BuildContext | None = None):
+    def __init__(
+        self,
+        settings: URSettings,
+        ctx: BuildContext | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], object] = time.sleep,
+    ):
+        """``clock`` (s) and ``sleep`` pace the servo stream's thread; tests pass a fake pair."""
         self.scene = ur_scene(settings.arms)
         d = self.scene.description
         self.arms = [
@@ -239,6 +272,8 @@ class URBackend(HardwareBackend):
             if arm.gripper_idx is not None:
                 speeds[arm.gripper_idx] = np.inf  # the Robotiq runs at its own speed setting
         super().__init__(settings, ctx, d, speeds)
+        self._clock, self._sleep_fn = clock, sleep
+        self.stream: ServoStream | None = None
         self.ticks = 0
         self.servo_calls = 0
         self.faults = 0
@@ -247,6 +282,41 @@ class URBackend(HardwareBackend):
         for arm in self.arms:
             with self._attempt(f"cannot connect to {arm.s.host}"):
                 arm.connect(rtde_control, rtde_receive, self.settings)
+        s = self.settings
+        if s.servo_rate_hz > 0:
+            self.stream = ServoStream(
+                self.plugin,
+                self._servo,
+                self._servo_stop,
+                rate_hz=s.servo_rate_hz,
+                period_s=1.0 / self.rate_hz,
+                max_speed=self.limiter.max_step * self.rate_hz,
+                timeout_s=max(s.servo_timeout_s, 2.0 / self.rate_hz),
+                clock=self._clock,
+                sleep=self._sleep_fn,
+            )
+            self.stream.start()
+
+    def write(self, command: RobotCommand) -> None:
+        if self.stream is not None:
+            self.stream.check()  # an SDK error in the stream thread surfaces here
+            if self.holding and not command.hold:  # resuming: the first segment starts where the arms are
+                self.stream.start_from(self.read().position)
+        super().write(command)
+
+    def _sdk(self) -> contextlib.AbstractContextManager[Any]:
+        """Held around SDK calls from the loop's thread while the stream thread may be calling too."""
+        return self.stream.lock if self.stream is not None else contextlib.nullcontext()
+
+    def _servo(self, q: np.ndarray, time_s: float | None = None) -> None:
+        """One servoJ per arm toward ``q`` (the whole joint vector)."""
+        s = self.settings
+        dt = time_s if time_s is not None else 1.0 / s.servo_rate_hz
+        for arm in self.arms:
+            arm.control.servoJ(
+                [float(v) for v in q[arm.idx]], s.speed, s.acceleration, dt, s.lookahead_time, s.gain
+            )
+            self.servo_calls += 1
 
     def read(self) -> RobotState:
         self._require()
@@ -260,19 +330,25 @@ class URBackend(HardwareBackend):
         return RobotState(self._desc.joint_names, q, qd, stamp_ns=time.monotonic_ns())
 
     def _send(self, target: np.ndarray, command: RobotCommand) -> bool:
-        s, dt = self.settings, 1.0 / self.rate_hz
+        s = self.settings
         poll = self.ticks % s.gripper_poll_ticks == 0
+        if self.stream is not None:
+            self.stream.target(target)
+        else:
+            self._servo(target, 1.0 / self.rate_hz)
         for arm in self.arms:
-            arm.control.servoJ(
-                [float(v) for v in target[arm.idx]], s.speed, s.acceleration, dt, s.lookahead_time, s.gain
-            )
-            self.servo_calls += 1
             if arm.gripper is not None and arm.gripper_idx is not None:
                 arm.send_gripper(target[arm.gripper_idx], poll)
         self.ticks += 1
         return False
 
     def _hold(self) -> None:
+        with self._sdk():
+            if self.stream is not None:
+                self.stream.stop()  # under the lock: no servoJ after the servoStop below
+            self._servo_stop()
+
+    def _servo_stop(self) -> None:
         for arm in self.arms:
             try:
                 arm.control.servoStop(10.0)  # decelerate at 10 rad/s^2 and stay there
@@ -281,17 +357,25 @@ class URBackend(HardwareBackend):
                 log.error("ur %s: servoStop failed: %s", arm.side, exc)
 
     def _release(self) -> None:
+        if self.stream is not None:
+            self.stream.close()  # the thread ends before the arms are stopped and disconnected
         for arm in self.arms:
             arm.release()
 
     def _counters(self) -> dict[str, Any]:
         h: dict[str, Any] = {"servoj_calls": self.servo_calls, "faults": self.faults}
-        for arm in self.arms:
-            if arm.control is not None:
-                try:
-                    h[f"{arm.side}_program_running"] = bool(arm.control.isProgramRunning())
-                except Exception as exc:  # noqa: BLE001 - health never raises
-                    log.debug("ur %s: isProgramRunning: %s", arm.side, exc)
+        st = self.stream
+        if st is not None:
+            h.update(servo_rate_hz=1.0 / st.dt, servo_late=st.late, servo_stale_stops=st.stale_stops)
+            if st.error is not None:
+                h["servo_error"] = str(st.error)
+        with self._sdk():
+            for arm in self.arms:
+                if arm.control is not None:
+                    try:
+                        h[f"{arm.side}_program_running"] = bool(arm.control.isProgramRunning())
+                    except Exception as exc:  # noqa: BLE001 - health never raises
+                        log.debug("ur %s: isProgramRunning: %s", arm.side, exc)
         return h
 
 
