@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import platform
+import threading
 
 import numpy as np
 
@@ -26,44 +27,80 @@ def machine_description() -> str:
 class LatencyHistogram:
     """Log-spaced histogram of durations in nanoseconds (100 ns .. 100 s, ~2 % bucket width).
 
-    ``add`` is O(1) and allocation-free; percentiles are accurate to a bucket's width. Memory is
-    fixed whatever the run length.
+    ``add`` costs a list append (a tenth of a microsecond: it runs several times per control tick);
+    the samples are binned in batches of :attr:`BATCH` (vectorised) and whenever a figure is read.
+    Percentiles are accurate to a bucket's width. Memory is fixed whatever the run length.
+    ``counts``, ``count``, ``total_ns`` and ``max_ns`` read (and assign) the binned figures, so
+    histograms merge by adding them.
     """
 
     LO_NS = 100.0
     HI_NS = 100e9
     PER_DECADE = 120
+    BATCH = 512
 
     def __init__(self) -> None:
         self._n_buckets = int(math.log10(self.HI_NS / self.LO_NS) * self.PER_DECADE) + 2
-        self._counts = [0] * self._n_buckets  # a list: one add is a few hundred nanoseconds
-        self.count = 0
-        self.total_ns = 0
-        self.max_ns = 0
+        self._counts = np.zeros(self._n_buckets, dtype=np.int64)
+        self._count = 0
+        self._total_ns = 0
+        self._max_ns = 0
+        self._pending: list[float] = []
+        self._binning = threading.Lock()
         self._scale = self.PER_DECADE / math.log(10.0)
         self._log_lo = math.log(self.LO_NS)
 
     def add(self, ns: float) -> None:
-        if ns <= self.LO_NS:
-            i = 0
-        else:
-            i = min(self._n_buckets - 1, int((math.log(ns) - self._log_lo) * self._scale) + 1)
-        self._counts[i] += 1
-        self.count += 1
-        self.total_ns += int(ns)
-        if ns > self.max_ns:
-            self.max_ns = int(ns)
+        p = self._pending
+        p.append(ns)
+        if len(p) >= self.BATCH:
+            self._bin()
+
+    def _bin(self) -> None:
+        """Move the pending samples into the buckets (a sample added meanwhile, from another thread,
+        stays pending: only the first ``n`` are taken and deleted)."""
+        with self._binning:
+            p = self._pending
+            n = len(p)
+            if not n:
+                return
+            a = np.array(p[:n], dtype=float)
+            del p[:n]
+            i = (np.log(np.maximum(a, self.LO_NS)) - self._log_lo) * self._scale + 1
+            i = np.where(a <= self.LO_NS, 0, np.minimum(i.astype(np.int64), self._n_buckets - 1))
+            self._counts += np.bincount(i, minlength=self._n_buckets)
+            self._count += n
+            self._total_ns += int(a.astype(np.int64).sum())
+            self._max_ns = max(self._max_ns, int(a.max()))
+
+    def _binned(self, name: str) -> int:
+        if self._pending:
+            self._bin()
+        return getattr(self, name)
+
+    def _set(self, name: str, value: int) -> None:
+        if self._pending:
+            self._bin()
+        setattr(self, name, value)
+
+    count = property(lambda self: self._binned("_count"), lambda self, v: self._set("_count", v))
+    total_ns = property(lambda self: self._binned("_total_ns"), lambda self, v: self._set("_total_ns", v))
+    max_ns = property(lambda self: self._binned("_max_ns"), lambda self, v: self._set("_max_ns", v))
 
     @property
     def counts(self) -> np.ndarray:
         """Samples per bucket (a copy; assigning sets them, so ``h.counts += other.counts`` merges)."""
-        return np.array(self._counts, dtype=np.int64)
+        if self._pending:
+            self._bin()
+        return self._counts.copy()
 
     @counts.setter
     def counts(self, value: np.ndarray) -> None:
         if len(value) != self._n_buckets:
             raise ValueError(f"counts: expected {self._n_buckets} buckets, got {len(value)}")
-        self._counts = [int(v) for v in value]
+        if self._pending:
+            self._bin()
+        self._counts = np.array(value, dtype=np.int64)
 
     def _edge(self, i: int) -> float:
         return self.LO_NS * 10 ** ((i - 0.5) / self.PER_DECADE) if i > 0 else self.LO_NS
@@ -73,7 +110,7 @@ class LatencyHistogram:
         if self.count == 0:
             return 0.0
         target = q / 100.0 * self.count
-        c = np.cumsum(self._counts)
+        c = np.cumsum(self.counts)
         i = int(np.searchsorted(c, max(target, 1), side="left"))
         return min(self._edge(i), float(self.max_ns)) if i > 0 else self.LO_NS
 
