@@ -469,6 +469,7 @@ class PublishedXRSource(XRSource):
         self.key = xr_key(self._settings, name)
         self._session: Any = None
         self.publisher: XRPublisher | None = None
+        self._published: dict[str, Any] = {}  # the closed publisher's summary
         self._last: XRFrame | None = None
 
     def __getattr__(self, attr: str) -> Any:  # only called for attributes this wrapper lacks
@@ -506,13 +507,13 @@ class PublishedXRSource(XRSource):
             pub, self.publisher = self.publisher, None
             if pub is not None:
                 pub.close()
+                self._published = pub.summary()  # the run summary is made after close
             session, self._session = self._session, None
             zs.release_session(session)
 
     def health(self) -> dict[str, Any]:
         h = dict(self.inner.health())
-        if self.publisher is not None:
-            h["publish"] = self.publisher.summary()
+        h["publish"] = self.publisher.summary() if self.publisher is not None else self._published
         return h
 
 
