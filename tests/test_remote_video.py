@@ -409,3 +409,27 @@ def test_the_fps_a_headset_asks_reaches_the_render_on_the_robot_side(robot_sessi
     finally:
         src.close()
         cam.close()
+
+
+def test_xrtk_serve_publishes_the_cameras_of_its_pipeline(tmp_path, monkeypatch):
+    """The serve pipeline's camera (a video source and the remote sink in its video: section) reaches a
+    remote video source on the operator side: serve starts its VideoHub like xrtk run."""
+    import remote_helpers
+
+    text = (
+        remote_helpers.serve_yaml()
+        + "video:\n  sources: [{type: synthetic, name: head, width: 128, height: 64, fps: 30, layout: mono}]\n"
+        + "  sinks: [{type: remote, key: arm}]\n"
+    )
+    monkeypatch.setattr(remote_helpers, "serve_yaml", lambda **kw: text)
+    with remote_helpers.served(tmp_path) as server:
+        src = rv.RemoteVideoSource(
+            rv.RemoteVideoSourceSettings(key="arm", camera="head"), _ctx(remote_helpers.endpoint(server))
+        )
+        try:
+            src.connect()
+            got = src.read(timeout=TIMEOUT_S)
+            assert got is not None and (got.width, got.height) == (128, 64)
+            assert got.access_unit.startswith((b"\0\0\1", b"\0\0\0\1"))
+        finally:
+            src.close()
