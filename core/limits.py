@@ -162,7 +162,8 @@ class RuckigLimiter(Limiter):
     """Ruckig over every joint (``Synchronization.No``: each joint time-optimal on its own), in the
     goal's moving frame.
 
-    Each tick the goal's velocity ``v_t`` is its last step over dt, and Ruckig drives the joint's
+    Each tick the goal's velocity ``v_t`` is the median of its last three steps over dt (robust to
+    a repeated XR frame: a step of zero, then one of two), and Ruckig drives the joint's
     state *relative to the goal moving at that velocity* (position x - goal, velocity v - v_t, same
     acceleration) to rest at the origin, with the velocity limits shifted by ``v_t`` so the absolute
     speed stays within the limit (acceleration and jerk are the same in a frame moving at constant
@@ -188,6 +189,7 @@ class RuckigLimiter(Limiter):
         self.lower, self.upper = lower, upper
         self.a = max_acceleration
         self.j = max_jerk if max_jerk > 0 else math.inf
+        self.rate = 1.0 / dt
         self.otg = ruckig.Ruckig(n, dt)
         self.inp = inp = ruckig.InputParameter(n)
         self.out = ruckig.OutputParameter(n)
@@ -198,9 +200,7 @@ class RuckigLimiter(Limiter):
         inp.target_velocity = [0.0] * n
         inp.target_acceleration = [0.0] * n
         self._moving = True  # the last call was a step (position interface), not a stop
-        self.rate = 1.0 / dt
         self._bounds = np.stack([upper, lower])
-        self.acceleration = np.zeros(n)
         # stop_distance(v, a) = k2 v^2 + k1 v + k0: the bound at full acceleration, a polynomial
         c = 0.0 if math.isinf(self.j) else self.a * self.a / (2.0 * self.j)
         aj = 0.0 if math.isinf(self.j) else self.a / self.j
@@ -212,23 +212,40 @@ class RuckigLimiter(Limiter):
         self.set_velocity_limit(np.full(n, MIN_VELOCITY))
         self.reset(np.zeros(n))
 
+    # the commanded acceleration lives in Ruckig's input (the step after one starts from it)
+    @property
+    def acceleration(self) -> np.ndarray:
+        return np.array(self.inp.current_acceleration)
+
+    @acceleration.setter
+    def acceleration(self, value: np.ndarray) -> None:
+        self.inp.current_acceleration = np.asarray(value, dtype=float).tolist()
+
     def set_velocity_limit(self, vmax: np.ndarray) -> None:
         self.vmax = np.maximum(vmax, MIN_VELOCITY)
         self._neg_vmax = -self.vmax
         self._max_step = self.vmax * self.dt
         self._follow = HEADROOM * self.vmax  # the fastest goal velocity followed
         self._neg_follow = -self._follow
-        # closer to a limit than 1.5 stops from full speed at full acceleration: checked each step
+        # a joint closer to a limit than 1.5 stops from full speed at full acceleration (plus the
+        # step it may make) before a step is checked after it
         zone = 1.5 * stop_distance(self.vmax, np.full_like(self.vmax, self.a), self.a, self.j)
+        zone += self._max_step
         self._inner_lo, self._inner_hi = self.lower + zone, self.upper - zone
 
     def reset(self, position: np.ndarray) -> None:
         super().reset(position)
         self.acceleration = np.zeros_like(self.position)
+        self._s1 = np.zeros_like(self.position)
+        self._s2 = np.zeros_like(self.position)
 
     def settle(self, joints: np.ndarray, position: np.ndarray) -> None:
         super().settle(joints, position)
-        self.acceleration[joints] = 0.0
+        self._s1[joints] = 0.0
+        self._s2[joints] = 0.0
+        acc = self.acceleration
+        acc[joints] = 0.0
+        self.acceleration = acc
 
     def step(self, goal: np.ndarray) -> np.ndarray:
         # (np.count_nonzero for .any() and minimum/maximum for clip: a fraction of their call cost)
@@ -237,22 +254,35 @@ class RuckigLimiter(Limiter):
         self.fast = bool(np.count_nonzero(jump))
         if self.fast:  # faster than the joint may move: not a motion to follow
             s[jump] = 0.0
+        # the median of the last three steps: a repeated XR frame (a step of zero, then one of two)
+        # leaves it unchanged; a motion's estimate follows one tick late
+        s1, s2 = self._s1, self._s2
+        if self.fast:
+            s1[jump] = 0.0
+            s2[jump] = 0.0
+        self._s1, self._s2 = s, s1
+        s = np.maximum(np.minimum(s, s1), np.minimum(np.maximum(s, s1), s2))
         v_t = np.minimum(np.maximum(s * self.rate, self._neg_follow), self._follow)
         self.goal = goal.copy()
         if not self._moving:
             self.inp.control_interface = ruckig.ControlInterface.Position
             self._moving = True
-        before = self.position, self.velocity, self.acceleration
+        p = self.position
+        if not np.count_nonzero((p < self._inner_lo) | (p > self._inner_hi)):  # far from every limit
+            if not self._track(goal, v_t):
+                return self.stop()
+            return self.position
+        before = p, self.velocity, self.inp.current_acceleration
         if not self._track(goal, v_t):
             return self.stop()
         late = self._cannot_stop_inside()
         if late is not None:  # those joints go for the limit they head to, at rest, from the last state
-            self.position, self.velocity, self.acceleration = before
+            self.position, self.velocity, self.inp.current_acceleration = before
             heading = ~np.isnan(late)
             v_t[heading] = 0.0
             if not self._track(np.where(heading, late, goal), v_t):
                 return self.stop()
-            self._keep_inside()
+        self._keep_inside()
         return self.position
 
     def _track(self, goal: np.ndarray, v_t: np.ndarray) -> bool:
@@ -262,31 +292,23 @@ class RuckigLimiter(Limiter):
         # frame was v_t dt behind: the current state is compared with the goal there
         inp.current_position = (self.position - goal + v_t * self.dt).tolist()
         inp.current_velocity = (self.velocity - v_t).tolist()
-        inp.current_acceleration = self.acceleration.tolist()
         inp.max_velocity = (self.vmax - v_t).tolist()
         inp.min_velocity = (self._neg_vmax - v_t).tolist()
         return self._update(goal, v_t)
 
     def _cannot_stop_inside(self) -> np.ndarray | None:
         """For each joint whose new state could no longer stop before a position limit, that limit
-        (NaN for the others); None when there is none. A tick far from every limit costs one
-        comparison; near one, a quick bound (the stop from the speed at full acceleration fits
-        the nearer limit, or the joint is at rest) usually settles it."""
-        p = self.position
-        near = (p < self._inner_lo) | (p > self._inner_hi)
-        if not np.count_nonzero(near):
-            return None
-        v, acc = self.velocity, self.acceleration
+        (NaN for the others); None when there is none. A quick bound (the stop from the speed at
+        full acceleration fits the nearer limit, or the joint is at rest) usually settles it."""
+        p, v, acc = self.position, self.velocity, self.acceleration
         k2, k1, k0 = self._stop_poly
         speed = np.abs(v)
         room = (self._bounds - p) * UP_DOWN  # (2, n): to the upper limit, to the lower one
-        fits = ((k2 * speed + k1) * speed + k0 <= room.min(axis=0)) | ~near | ((v == 0) & (acc == 0))
+        fits = ((k2 * speed + k1) * speed + k0 <= room.min(axis=0)) | ((v == 0) & (acc == 0))
         if fits.all():
-            self._keep_inside()
             return None
         late = stop_distance(v * UP_DOWN, acc * UP_DOWN, self.a, self.j) > room  # both ways at once
         if not np.count_nonzero(late):
-            self._keep_inside()
             return None
         return np.where(late[0], self.upper, np.where(late[1], self.lower, np.nan))
 
@@ -301,18 +323,22 @@ class RuckigLimiter(Limiter):
             self._moving = False
         inp.current_position = self.position.tolist()
         inp.current_velocity = self.velocity.tolist()
-        inp.current_acceleration = self.acceleration.tolist()
         inp.max_velocity = self.vmax.tolist()
-        inp.min_velocity = (-self.vmax).tolist()
+        inp.min_velocity = self._neg_vmax.tolist()
         zero = np.zeros_like(self.position)
         if not self._update(zero, zero):  # cannot happen with a finite state: then stay where it is
             self.velocity[:] = 0.0
-            self.acceleration[:] = 0.0
-        still = (np.abs(self.velocity) < 1e-9) & (np.abs(self.acceleration) < 1e-6)
-        self.velocity[still] = 0.0  # the rounding residue of a finished stop: at rest, exactly
-        self.acceleration[still] = 0.0
+            self.acceleration = zero
+        acc = self.acceleration
+        still = (np.abs(self.velocity) < 1e-9) & (np.abs(acc) < 1e-6)
+        if still.any():  # the rounding residue of a finished stop: at rest, exactly
+            self.velocity[still] = 0.0
+            acc[still] = 0.0
+            self.acceleration = acc
         self._keep_inside()
         self.goal = self.position.copy()
+        self._s1[:] = 0.0  # the goal's motion is estimated afresh after a stop
+        self._s2[:] = 0.0
         return self.position
 
     def _keep_inside(self) -> None:
@@ -326,7 +352,8 @@ class RuckigLimiter(Limiter):
 
     def _update(self, origin: np.ndarray, frame_velocity: np.ndarray) -> bool:
         """One Ruckig step of the state loaded into ``inp``, in a frame that is at ``origin`` at
-        the end of the step and moves at ``frame_velocity``; False (state unchanged) on an error."""
+        the end of the step and moves at ``frame_velocity``; False (state unchanged) on an error.
+        The new acceleration stays in ``inp`` (frame-independent), the step after starts from it."""
         out = self.out
         try:
             result = self.otg.update(self.inp, out)
@@ -334,7 +361,7 @@ class RuckigLimiter(Limiter):
             self.errors += 1
             return False
         self.limited = result != ruckig.Result.Finished  # not on the (moving) goal within this step
+        out.pass_to_input(self.inp)
         self.position = origin + np.array(out.new_position)
         self.velocity = frame_velocity + np.array(out.new_velocity)
-        self.acceleration = np.array(out.new_acceleration)
         return True

@@ -55,7 +55,7 @@ class SafetySettings:
         20.0, "joint acceleration limit (rad/s^2 or m/s^2); 0 = off (velocity limit only)", min=0.0
     )
     max_jerk: float = setting(
-        1000.0, "joint jerk limit of the ruckig limiter (rad/s^3 or m/s^3); 0 = off", min=0.0
+        5000.0, "joint jerk limit of the ruckig limiter (rad/s^3 or m/s^3); 0 = off", min=0.0
     )
     limiter: LimiterName = setting(
         "ruckig",
