@@ -75,6 +75,7 @@ def overrides(root) -> list[str]:
         "recorder.progress=false",
         "video.sources[0].width=128",
         "video.sources[0].height=96",
+        "control[0].error_sample_hz=0",  # the arms' error report on every tick: err_mm reads each tick's sample
     ]
 
 
