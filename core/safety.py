@@ -234,7 +234,9 @@ class SafetyLayer:
             self.start(state)
         assert self.previous is not None
         target = command.position
-        if np.count_nonzero(np.isfinite(target)) != len(target):  # NaN or +-inf somewhere
+        # one test for the common tick: every target finite and inside the limits (NaN compares false)
+        inside = np.count_nonzero((target >= self.lower) & (target <= self.upper)) == len(target)
+        if not inside and np.count_nonzero(np.isfinite(target)) != len(target):  # NaN or +-inf
             self._fill(target, self.limiter.goal if self.settings.enabled else self.previous)
         if not self.settings.enabled:
             if command.hold:
@@ -249,7 +251,7 @@ class SafetyLayer:
             self._stop_base(command)
             target[:] = self.limiter.stop()  # after the hold, "no new target" stays where it stopped
         else:
-            self._limit(target)
+            self._limit(target, inside)
         if self._workspace and self._limit_workspace(target):
             self.counters["workspace_clamps"] += 1
         self.previous[:] = target
@@ -272,13 +274,15 @@ class SafetyLayer:
         self.limiter.set_velocity_limit(self.vmax * ramp)
         self.ramping = ramp < 1.0
 
-    def _limit(self, target: np.ndarray) -> None:
+    def _limit(self, target: np.ndarray, inside: bool) -> None:
         """Position limits, then the limiter (velocity, acceleration, jerk) toward the clipped target."""
-        clipped = np.minimum(np.maximum(target, self.lower), self.upper)
-        if np.count_nonzero(clipped != target):
-            self.counters["position_clamps"] += 1
+        if not inside:
+            clipped = np.minimum(np.maximum(target, self.lower), self.upper)
+            if np.count_nonzero(clipped != target):
+                self.counters["position_clamps"] += 1
+            target[:] = clipped
         lim = self.limiter
-        target[:] = lim.step(clipped)
+        target[:] = lim.step(target)
         if lim.fast:
             self.counters["velocity_clamps"] += 1
             if self.ramping:  # clamped while the smooth-start ramp still holds the limit down
