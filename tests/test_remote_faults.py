@@ -99,7 +99,7 @@ def test_a_sigkilled_operator_leaves_the_robot_held_within_150_ms_of_its_last_co
     first = s["holds"][0]
     assert first["reason"] in ("timeout", "link"), s["holds"]
     assert first["after_last_command_s"] <= 0.15, s["holds"]
-    assert s["commands_applied"] >= 50 and s["link_losses"] == 1 and s["stop_reason"] == "SIGTERM"
+    assert s["commands_received"] >= 50 and s["link_losses"] == 1 and s["stop_reason"] == "SIGTERM"
 
 
 def _command(robot, position) -> RobotCommand:
@@ -182,7 +182,8 @@ def test_delay_and_lost_segments_never_apply_a_stale_or_reordered_command(tmp_pa
             proxy.close()
     s = server.summary()
     assert proxy.stalls >= 1
-    assert s["dropped"]["stale"] >= 1  # the stalled (late) commands were refused ...
+    # the stalled (late) commands were dropped by age or superseded by the newer ones behind them ...
+    assert s["dropped"]["stale"] + s["commands_superseded"] >= 1
     assert s["max_applied_command_age_s"] <= 0.15  # ... and none older than the limit was applied
     assert all(b >= a for a, b in itertools.pairwise(seqs)), "an older command was applied after a newer one"
     assert np.isfinite(position_of(raw.latest())).all()

@@ -11,6 +11,14 @@ robot:
   type: mujoco
   scene: dual_ur5e
 
+# The hard limits, next to the robot. The operator's own safety layer shapes the motion within the
+# defaults (20 rad/s^2, 5000 rad/s^3); these are 1.5x those, so its already limited stream passes
+# unchanged (two equal jerk limiters in a row would lag each other by up to a tick's worth).
+safety:
+  velocity_scale: 1.0
+  max_acceleration: 30.0
+  max_jerk: 7500.0
+
 zenoh:
   mode: peer
   listen: [tcp/127.0.0.1:7447]

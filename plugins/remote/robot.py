@@ -79,7 +79,14 @@ class RemoteRobot(RobotBackend, Interruptible):
         self._tmp: Path | None = None
         self.epoch = 0
         self.link_lost = False
-        self.counts = {"commands_sent": 0, "states_received": 0, "link_losses": 0, "interruptions": 0}
+        self.counts = {
+            "commands_sent": 0,
+            "states_received": 0,
+            "link_losses": 0,
+            "interruptions": 0,
+            "lagging_reads": 0,
+        }
+        self._last_sent_seq = 0
         self._refused_logged = False
         self._session = shared_session(self.zenoh, base_dir(ctx))
         try:
@@ -203,6 +210,8 @@ class RemoteRobot(RobotBackend, Interruptible):
     def read(self) -> RobotState:
         self._check_link()
         with self._lock:
+            if self._state_msg is not None and self._state_msg.applied_seq < self._last_sent_seq:
+                self.counts["lagging_reads"] += 1  # the state does not show the last command yet
             if self._state is None:
                 if self._state_msg is None:
                     raise DeviceError(f"robot {self.name!r}: no state yet (call connect() first)")
@@ -245,6 +254,7 @@ class RemoteRobot(RobotBackend, Interruptible):
             hold=command.hold,
         )
         self._pub.put(self._cmd_codec.encode(self.stamper.stamp(cmd)))
+        self._last_sent_seq = cmd.seq
         self.counts["commands_sent"] += 1
 
     def hold(self) -> None:

@@ -10,9 +10,9 @@ and :class:`~.schema.Release`), ``state`` (this side puts :class:`~.schema.State
 ``description`` (a queryable answering :class:`~.schema.Description`, the URDF text included),
 ``serve`` (this process's liveliness token) and ``operator/SENDER`` (each operator's token).
 
-The serve loop writes the robot once per control period, woken at once by a command (so a command is
-applied when it arrives, not at the next tick) and otherwise at the period's deadline (a simulator
-advances on every write). Every write passes the :class:`~xrtk.safety.SafetyLayer`, which lives here,
+The serve loop writes the robot once per command, woken at once by it (so a command is applied when it
+arrives, not at the next tick: a simulator, which advances on every write, steps in time with the
+operator), and while the robot holds once per control period. Every write passes the :class:`~xrtk.safety.SafetyLayer`, which lives here,
 next to the robot. The robot **holds** when
 
 * no valid command arrived for ``hold_after_s`` (``timeout``), or the driving operator's session is
@@ -134,6 +134,7 @@ class _Inbox:
         self.releases: list[str] = []
         self.lost: list[str] = []
         self.received = 0
+        self.superseded = 0
 
     def put(self, payload: bytes) -> None:
         now = self.clock()
@@ -149,6 +150,8 @@ class _Inbox:
             else:
                 assert isinstance(msg, schema.Command)
                 self.received += 1
+                if msg.sender in self.commands:  # a newer one came before the loop took the last
+                    self.superseded += 1
                 self.commands[msg.sender] = (msg, now)
             self._cond.notify_all()
 
@@ -331,10 +334,10 @@ class RobotServer:
         self.started_ns = now = self.clock()
         end = now + int(duration_s * 1e9) if duration_s else None
         next_write = now
+        hold_after_ns = int(self.settings.hold_after_s * 1e9)
         while not self._stop.is_set():
-            wake = next_write
-            if not self.holding:
-                wake = min(wake, self.last_command_ns + int(self.settings.hold_after_s * 1e9))
+            # driving: wake on a command, or when the hold is due; holding: write once per period
+            wake = next_write if self.holding else self.last_command_ns + hold_after_ns
             self.inbox.wait((wake - self.clock()) / 1e9)
             now = self.clock()
             if end is not None and now >= end:
@@ -342,7 +345,7 @@ class RobotServer:
                 break
             commands, releases, lost = self.inbox.take()
             applied = self.step(commands, releases, lost, now)
-            if applied or now >= next_write:
+            if applied or (self.holding and now >= next_write):
                 self._write()
                 next_write = self.clock() + self.period_ns
         if not self.stop_reason:
@@ -493,6 +496,7 @@ class RobotServer:
             "stop_reason": self.stop_reason,
             "duration_s": round(elapsed, 3),
             "commands_received": self.inbox.received,
+            "commands_superseded": self.inbox.superseded,
             **self.counts,
             "dropped": self.codec.report()["dropped"],
             "last_drop": self.codec.last_error,
