@@ -331,3 +331,38 @@ def test_one_physics_substep_per_tick_at_500_hz():
         assert r.health()["substeps_per_write"] == 1
     finally:
         r.close()
+
+
+def test_camera_benchmark_baseline_draws_what_the_render_process_draws(robot):
+    """xrtk bench camera's baseline (a render thread in this process) is a like-for-like baseline."""
+    from xrtk.robots.mujoco.camera_bench import ThreadRenderer
+
+    baseline = ThreadRenderer(robot)
+    try:
+        cams = ("head_left", "head_right")
+        np.testing.assert_array_equal(
+            baseline.render_side_by_side(cams, 64, 48), robot.render_side_by_side(cams, 64, 48)
+        )
+    finally:
+        baseline.close()
+
+
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["--duration", "1"], "--duration 1: out of range; valid: 2..600 s"),
+        (["--rounds", "0"], "--rounds 0: out of range; valid: 1..20"),
+        (["--fps", "500"], "--fps 500: out of range; valid: 1..240 (what a headset may request)"),
+    ],
+)
+def test_camera_benchmark_bad_options_are_one_line_errors(argv, words):
+    import argparse
+
+    from xrtk.errors import ConfigError
+    from xrtk.robots.mujoco import camera_bench
+
+    parser = argparse.ArgumentParser()
+    camera_bench.add_arguments(parser)
+    with pytest.raises(ConfigError) as err:
+        camera_bench.run(parser.parse_args(argv))
+    assert [words] == err.value.issues
