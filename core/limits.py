@@ -54,6 +54,10 @@ class Limiter:
     def set_velocity_limit(self, vmax: np.ndarray) -> None:
         self.vmax = np.array(vmax, dtype=float)
 
+    def set_period(self, dt: float) -> None:
+        """The time (s) the next steps take (a loop paced by the headset's frames varies it)."""
+        self.dt = dt
+
     def reset(self, position: np.ndarray) -> None:
         """Start again at ``position``, at rest."""
         self.position = np.array(position, dtype=float)
@@ -212,6 +216,13 @@ class RuckigLimiter(Limiter):
         self.set_velocity_limit(np.full(n, MIN_VELOCITY))
         self.reset(np.zeros(n))
 
+    def set_period(self, dt: float) -> None:
+        super().set_period(dt)
+        self.rate = 1.0 / dt
+        self.otg.delta_time = dt
+        self._max_step = self.vmax * dt
+        self._step_zone()
+
     # the commanded acceleration lives in Ruckig's input (the step after one starts from it)
     @property
     def acceleration(self) -> np.ndarray:
@@ -229,8 +240,11 @@ class RuckigLimiter(Limiter):
         self._neg_follow = -self._follow
         # a joint closer to a limit than 1.5 stops from full speed at full acceleration (plus the
         # step it may make) before a step is checked after it
-        zone = 1.5 * stop_distance(self.vmax, np.full_like(self.vmax, self.a), self.a, self.j)
-        zone += self._max_step
+        self._stop_zone = 1.5 * stop_distance(self.vmax, np.full_like(self.vmax, self.a), self.a, self.j)
+        self._step_zone()
+
+    def _step_zone(self) -> None:
+        zone = self._stop_zone + self._max_step
         self._inner_lo, self._inner_hi = self.lower + zone, self.upper - zone
 
     def reset(self, position: np.ndarray) -> None:

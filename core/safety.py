@@ -153,6 +153,8 @@ class SafetyLayer:
         self.limiter = make_limiter(settings, self.lower, self.upper, self.dt)
         self.previous: np.ndarray | None = None  # the last safe target
         self.ticks = 0
+        self.elapsed = 0.0  # since start(): the smooth-start ramp's clock
+        self.period = self.dt  # the limiter's current step time
         self.ramping = True  # the smooth-start ramp still scales the velocity limit
         self.counters: dict[str, int] = {
             "position_clamps": 0,
@@ -226,13 +228,21 @@ class SafetyLayer:
         self.previous = q.copy()
         self.limiter.reset(q)
         self.ticks = 0
+        self.elapsed = 0.0
         self.ramping = True  # the first tick sets the limiter's velocity limit
 
-    def apply(self, command: RobotCommand, state: RobotState) -> None:
-        """Make ``command.position`` a full, safe target vector (in place)."""
+    def apply(self, command: RobotCommand, state: RobotState, dt: float | None = None) -> None:
+        """Make ``command.position`` a full, safe target vector (in place).
+
+        ``dt``: the time (s) since the last command, when the loop's period varies (a loop paced by
+        the headset's frames); the limits hold in real time then. None: the nominal period
+        (1 / rate_hz). It is kept within 0.5-2x the nominal period (a stalled loop does not earn a
+        long step)."""
         if self.previous is None:
             self.start(state)
         assert self.previous is not None
+        if dt is not None:
+            self._set_period(dt)
         target = command.position
         # one test for the common tick: every target finite and inside the limits (NaN compares false)
         inside = np.count_nonzero((target >= self.lower) & (target <= self.upper)) == len(target)
@@ -256,6 +266,13 @@ class SafetyLayer:
             self.counters["workspace_clamps"] += 1
         self.previous[:] = target
         self.ticks += 1
+        self.elapsed += self.period
+
+    def _set_period(self, dt: float) -> None:
+        dt = min(max(float(dt), 0.5 * self.dt), 2.0 * self.dt) if math.isfinite(dt) else self.dt
+        if dt != self.period:
+            self.period = dt
+            self.limiter.set_period(dt)
 
     def _fill(self, target: np.ndarray, last: np.ndarray) -> None:
         """NaN: no new target (keep the last one); +-inf: refused the same way, and counted."""
@@ -270,7 +287,7 @@ class SafetyLayer:
         if not self.ramping:
             return
         s = self.settings
-        ramp = min(1.0, (self.ticks + 1) * self.dt / s.ramp_s) if s.ramp_s > 0 else 1.0
+        ramp = min(1.0, (self.elapsed + self.period) / s.ramp_s) if s.ramp_s > 0 else 1.0
         self.limiter.set_velocity_limit(self.vmax * ramp)
         self.ramping = ramp < 1.0
 

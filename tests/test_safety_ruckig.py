@@ -249,3 +249,31 @@ def test_a_ruckig_error_stops_the_joints_and_is_counted():
     assert lay.report()["limiter_errors"] == 40
     assert np.all(out[-5:] == out[-1])  # stopped, within the limits
     assert_within(np.vstack([before, out]), np.zeros(3), 2.0)
+
+
+def test_a_varying_period_keeps_the_limits_in_real_time():
+    """A loop paced by the headset's frames passes each tick's dt: velocity, acceleration and jerk
+    hold in real time (divided differences over the actual sample times), and a stall earns no
+    longer step than twice the nominal period. (The braking curve is a fixed-period scheme: its
+    acceleration bound holds per tick at a constant period only.)"""
+    rng = np.random.default_rng(11)
+    lay = layer()
+    st = state(np.zeros(3))
+    dts = rng.uniform(0.6, 1.6, 900) * DT
+    dts[::97] = 0.5  # stalls: the step is capped at 2 dt
+    targets = random_targets(rng, 900, 3)
+    out = []
+    for t, dt in zip(targets, dts):
+        cmd = RobotCommand(st.joint_names, np.array(t, float))
+        lay.apply(cmd, st, dt)
+        out.append(cmd.position.copy())
+    used = np.minimum(np.maximum(dts, 0.5 * DT), 2 * DT)
+    times = np.concatenate([[-2 * DT, -DT, 0.0], np.cumsum(used)])
+    x = np.vstack([np.zeros((3, 3)), out])
+    d1 = np.diff(x, axis=0) / np.diff(times)[:, None]  # divided differences
+    d2 = np.diff(d1, axis=0) / ((times[2:] - times[:-2]) / 2)[:, None]
+    d3 = np.diff(d2, axis=0) / ((times[3:] - times[:-3]) / 3)[:, None]
+    assert np.abs(d1).max() <= 2.0 * (1 + TOL) + 1e-9
+    assert np.abs(d2).max() <= A * (1 + TOL) + 1e-6
+    assert np.abs(d3).max() <= J * (1 + TOL) + 1e-3
+    assert lay.report()["limit_stops"] == 0
