@@ -123,6 +123,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         summary["console"] = console.report()
     if not args.quiet:
         print(format_summary(summary), flush=True)
+        if console is not None:
+            print(format_console(summary["console"]), flush=True)
     note = no_operator_note(summary)
     if note:
         print(f"xrtk: warning: {note}", file=sys.stderr)
@@ -131,6 +133,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8"
         )
     return 0
+
+
+def format_console(report: dict[str, Any]) -> str:
+    """The summary's console line: the actions taken from the page, connections."""
+    actions = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in report["actions"].items())
+    extra = f", refused {report['refused_connections']}" if "refused_connections" in report else ""
+    return f"  console: {report['url']}: {actions}; pages at once {report['clients_max']}{extra}"
 
 
 def port_number(text: str) -> int:

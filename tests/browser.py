@@ -1,8 +1,9 @@
 """A real browser for the tests: Debian's chromium, headless, driven by Playwright (no browser download).
 
 * :func:`launch` (a context manager) starts ``/usr/bin/chromium`` headless with a software WebGL
-  (SwiftShader) and no background traffic; :data:`chromium` is the same as a module-scoped
-  fixture (``from browser import chromium`` in a test module makes it the test's ``chromium``).
+  (SwiftShader) and no background traffic (the arguments of :mod:`xrtk.plugins.console.headless`);
+  :data:`chromium` is the same as a module-scoped fixture (``chromium = browser.chromium`` in a
+  test module makes it that module's fixture).
   Without the browser the test is skipped with the reason, or fails when ``XRTK_REQUIRE_BROWSER=1``
   (CI sets it).
 * :func:`open_page` opens a URL in a fresh page and records every request that leaves the page's
@@ -29,19 +30,11 @@ from urllib.parse import urlsplit
 import numpy as np
 import pytest
 
-CHROMIUM = Path("/usr/bin/chromium")
+from xrtk.plugins.console import headless
+from xrtk.plugins.console.headless import CHROMIUM
+
 #: 1: a missing browser fails the test instead of skipping it
 REQUIRE_ENV = "XRTK_REQUIRE_BROWSER"
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 #: generous: SwiftShader on a loaded 2-core machine compiles shaders slowly
 TIMEOUT_MS = 60_000
 VIEWPORT = {"width": 1280, "height": 800}
@@ -66,16 +59,10 @@ def require_browser() -> None:
 
 @contextlib.contextmanager
 def launch() -> Iterator[Any]:
-    """A headless chromium (a Playwright ``Browser``), closed on exit."""
+    """A headless chromium (a Playwright ``Browser``), closed on exit; skipped when missing."""
     require_browser()
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=ARGS)
-        try:
-            yield browser
-        finally:
-            browser.close()
+    with headless.launch() as browser:
+        yield browser
 
 
 @pytest.fixture(scope="module")

@@ -144,9 +144,11 @@ def test_start_and_stop_from_the_page_record_one_episode_and_discard_leaves_none
     rec = live.loop.p.recorder
     saved = rec.totals["episodes_saved"]
     discarded = rec.totals["episodes_discarded"]
-    task = live.page.page.get_by_label("Task")
+    # viser's label names no input (its "for" is another id): the input in the label's row
+    task = live.page.page.locator("xpath=//label[text()='Task']/ancestor::div[.//input][1]//input")
     task.fill("wave at the camera")
     task.press("Enter")
+    wait_for(lambda: live.console.task == "wave at the camera", "the task to reach the console")
     live.click("Start episode")
     live.wait_text("recording", "yes")
     wait_for(lambda: rec.episode_frames >= 15, "frames of the episode")

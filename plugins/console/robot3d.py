@@ -164,8 +164,8 @@ class Robot3D:
                 np.asarray(v.mesh.faces, np.uint32),
                 color=color or _rgb255(v.rgba),
                 opacity=opacity if opacity is not None else (v.rgba[3] if v.rgba[3] < 1 else None),
-                cast_shadow=opacity is None,
-                receive_shadow=opacity is None,
+                cast_shadow=False,  # shadows double the page's rendering work (software WebGL)
+                receive_shadow=False,
             )
         self._last: np.ndarray | None = None
 

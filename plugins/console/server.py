@@ -29,6 +29,7 @@ import itertools
 import logging
 import math
 import secrets
+import sys
 import threading
 import time
 from typing import Any
@@ -49,6 +50,7 @@ PLOT_HZ = 10.0
 PLOT_WINDOW_S = 30.0
 THUMBNAIL_FPS = 5.0
 THUMBNAIL_WIDTH = 320
+SWITCH_INTERVAL_S = 0.001
 #: hand skeleton bones over the 26 OpenXR joints (wrist to each finger's chain)
 HAND_BONES = tuple(
     (a, b)
@@ -85,7 +87,7 @@ class Console:
         self.pipe = loop.p
         self.description = self.pipe.robot.description
         self.feed = Feed(self.pipe.modes)
-        previous = loop.on_tick
+        previous = self._previous_on_tick = loop.on_tick
         if previous is None:
             loop.on_tick = self.feed
         else:
@@ -98,6 +100,7 @@ class Console:
         gated = not is_loopback(settings.bind) or bool(settings.token)
         self.token = (settings.token or secrets.token_urlsafe(18)) if gated else ""
         self.actions: collections.Counter[str] = collections.Counter(dict.fromkeys(ACTIONS, 0))
+        self.last_action_ns: dict[str, int] = {}  # monotonic ns of each action's latest request
         self.clients_max = 0
         self.url = ""
         self.server: Any = None
@@ -131,19 +134,31 @@ class Console:
             self.url = f"http://{_url_host(host)}:{port}/"
         self._scene = _Scene(self.server, self.pipe)
         self._panel = _Panel(self)
+        # the loop thread waits for the GIL at most one switch interval whenever it wakes while a
+        # console thread (or viser's) runs Python: 1 ms instead of CPython's 5 ms while serving
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._run, name="xrtk-console", daemon=True)
         self._thread.start()
         return self.url
 
     def stop(self) -> None:
+        """Stop serving and detach from the loop (its ``on_tick`` is what it was before)."""
+        self.loop.on_tick = self._previous_on_tick
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
+            sys.setswitchinterval(self._switch_interval)
         if self.gate is not None:
             self.gate.stop()
         if self.server is not None:
             with contextlib.redirect_stdout(io.StringIO()):
                 self.server.stop()
+
+    @property
+    def task(self) -> str:
+        """The page's task text (what "Start episode" starts the episode with; empty: the recorder's)."""
+        return self._panel.task.value if self._panel is not None else ""
 
     def report(self) -> dict[str, Any]:
         """The run summary's ``console`` section."""
@@ -160,8 +175,9 @@ class Console:
     # -- actions (viser's threads) -------------------------------------------------------------
     def act(self, action: str, who: str = "") -> None:
         """Carry out one of ``ACTIONS`` (from a button), log it and count it."""
+        received = time.monotonic_ns()
         rec = self.pipe.recorder
-        task = self._panel.task.value if self._panel is not None else ""
+        task = self.task
         if action == "estop":
             self.loop.gate.request_estop()
         elif action == "rearm":
@@ -180,6 +196,7 @@ class Console:
         else:
             raise ValueError(f"unknown console action {action!r}; choose one of: {', '.join(ACTIONS)}")
         self.actions[action] += 1
+        self.last_action_ns[action] = received
         log.info(
             "console: %s%s",
             action.replace("_", " "),
@@ -228,7 +245,9 @@ class _Scene:
         server.initial_camera.position = (1.9, -1.7, 1.75)
         server.initial_camera.look_at = (0.35, 0.1, 0.95)
         scene.set_up_direction("+z")
-        scene.add_grid("/floor", width=4.0, height=4.0, cell_size=0.25, section_size=1.0, plane="xy")
+        scene.add_grid(
+            "/floor", width=4.0, height=4.0, cell_size=0.25, section_size=1.0, plane="xy", shadow_opacity=0.0
+        )
         self.robot = Robot3D(server, d, "/robot")
         self.ghost = Robot3D.ghost(server, d, "/commanded")
         self.mapping = pipe.spec.mapping
