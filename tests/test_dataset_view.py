@@ -274,6 +274,22 @@ def test_beyond_loopback_the_viewer_needs_its_token(datasets):
         v.close()
 
 
+def test_a_port_in_use_behind_the_gate_is_a_one_line_error(datasets):
+    import socket
+
+    from xrtk.errors import XrtkError
+    from xrtk.plugins.console.viewer import ViewerOptions, robot_model, serve
+    from xrtk.plugins.lerobot.check import Dataset
+
+    ds = Dataset(datasets["v3.0"])
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(XrtkError, match=rf"^cannot serve the viewer on 127.0.0.1:{port}: "):
+            serve(ds, robot_model(ds), ViewerOptions(port=port, token="t"))
+
+
 def _viewer_process(*args: str) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "xrtk.cli", "dataset", "view", *args],

@@ -27,7 +27,8 @@ SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "img" / "viewer.png"
 SCREENSHOT_ENV = "XRTK_SCREENSHOTS"
 SCREENSHOT_VIEWPORT = {"width": 1440, "height": 1000}
 EPISODE_S = 2.0  # episode 0 is shown: 100 frames
-STEPS = 40
+STEPS = 5
+SCREENSHOT_FRAME = 40  # mid-episode
 ROBOT_PIXELS = 2000  # the dual UR5e covers far more of the 1280x800 view; the grid and axes alone far less
 
 
@@ -105,16 +106,19 @@ def test_the_viewer_page_replays_an_episode(chromium, datasets, version):
         _frame(page, STEPS)
         assert page.external == []  # nothing fetched from anywhere else
         if version == "v3.0" and os.environ.get(SCREENSHOT_ENV) == "1":
-            _screenshot(page, v)
+            _screenshot(page)
         page.close()
     finally:
         frames.close()
         v.close()
 
 
-def _screenshot(page, v) -> None:
+def _screenshot(page) -> None:
     """docs/img/viewer.png: the notification about software WebGL closed, a window that shows the plots too."""
     page.page.set_viewport_size(SCREENSHOT_VIEWPORT)
+    for _ in range(SCREENSHOT_FRAME - STEPS):
+        page.page.keyboard.press("ArrowRight")
+    _frame(page, SCREENSHOT_FRAME)
     close = page.page.locator(".mantine-Notification-closeButton")
     for i in range(close.count()):
         close.nth(i).click()

@@ -374,7 +374,12 @@ def serve(ds: Any, desc: RobotDescription, opts: ViewerOptions) -> DatasetViewer
     try:
         if token:
             gate = TokenGate(opts.host, opts.port, server.get_port(), token)
-            gate.start()
+            try:
+                gate.start()
+            except OSError as exc:
+                raise XrtkError(
+                    f"cannot serve the viewer on {opts.host}:{opts.port}: {exc.strerror or exc}"
+                ) from None
         viewer = DatasetViewer(ds, desc, server, opts.episode)
     except BaseException:
         if gate is not None:
