@@ -235,6 +235,7 @@ class RuckigLimiter(Limiter):
     def set_velocity_limit(self, vmax: np.ndarray) -> None:
         self.vmax = np.maximum(vmax, MIN_VELOCITY)
         self._neg_vmax = -self.vmax
+        self._rows = np.stack([np.zeros_like(self.vmax), self.vmax, self._neg_vmax])
         self._max_step = self.vmax * self.dt
         self._follow = HEADROOM * self.vmax  # the fastest goal velocity followed
         self._neg_follow = -self._follow
@@ -305,9 +306,9 @@ class RuckigLimiter(Limiter):
         # the goal is where the joint should be at the end of this step; at its start the moving
         # frame was v_t dt behind: the current state is compared with the goal there
         inp.current_position = (self.position - goal + v_t * self.dt).tolist()
-        inp.current_velocity = (self.velocity - v_t).tolist()
-        inp.max_velocity = (self.vmax - v_t).tolist()
-        inp.min_velocity = (self._neg_vmax - v_t).tolist()
+        rows = self._rows  # velocity, vmax, -vmax: shifted by v_t in one call
+        rows[0] = self.velocity
+        inp.current_velocity, inp.max_velocity, inp.min_velocity = (rows - v_t).tolist()
         return self._update(goal, v_t)
 
     def _cannot_stop_inside(self) -> np.ndarray | None:
