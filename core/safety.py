@@ -8,16 +8,18 @@ a latched e-stop reaches this layer as ``command.hold = True``.
 Per tick, :meth:`SafetyLayer.apply` turns the modes' partial command into a full, safe one, in this
 order:
 
-1. NaN targets ("no new target") are filled with the previous safe target;
-2. a hold request (``command.hold``: the e-stop) replaces every target by the previous one (base stops);
+1. non-finite targets: NaN ("no new target") keeps the last target, +-inf is refused the same way
+   (counted); the limits are finite whatever the description says;
+2. a hold request (``command.hold``: the e-stop): the limiter stops every joint within its limits
+   and holds it there (base stops);
 3. joint position limits (minus ``position_margin``);
-4. velocity limits: ``velocity_scale`` x each joint's limit, scaled by the smooth-start ramp that
-   grows from 0 to 1 over ``ramp_s`` after :meth:`start` (the first commands move away from the
-   *measured* state gently);
-5. acceleration limits (``max_acceleration`` > 0): a braking-curve limiter, so a target that
-   stops is approached without overshoot or ringing (the commanded velocity never exceeds the
-   speed from which the joint can still stop at the target with that deceleration);
-6. the end-effector workspace box (``workspace_min``/``workspace_max``, robot base frame, metres):
+4. the limiter (:mod:`xrtk.limits`): the velocity limit (``velocity_scale`` x each joint's limit,
+   scaled by the smooth-start ramp that grows from 0 to 1 over ``ramp_s`` after :meth:`start`, so
+   the first commands move away from the *measured* state gently) and, with ``max_acceleration``
+   > 0, the acceleration limit: ``limiter: ruckig`` (the default: jerk-limited too, ``max_jerk``,
+   and following a moving target without lag) or ``braking`` (the braking curve: never past a
+   target that may stop, trailing a fast one by v^2/2a);
+5. the end-effector workspace box (``workspace_min``/``workspace_max``, robot base frame, metres):
    forward kinematics (pinocchio on the description's URDF) of every arm's ``ee_frame``; an arm
    whose step would leave the box moves only as far as the box allows (bisection on the step);
    outside the box already, it may only move back toward it.
