@@ -232,6 +232,14 @@ def test_the_viewer_draws_the_frame_at_the_slider(datasets):
         assert v.draw_once() == last and v.draws == 2  # the same frame is not drawn again
         v.select(0)
         assert v.episode.index == 0 and v.draw_once() == 0 and v.pick.value.startswith("0: ")
+        v._on_play(None)  # the Play button
+        assert v.playback.playing
+        v.draw_once()
+        assert v.play.label == "Pause"
+        v._on_play(None)
+        assert not v.playback.playing
+        v.draw_once()
+        assert v.play.label == "Play"
         v.show_ghost.value = False
         assert not v.ghost.visible
         v.stop()

@@ -6,9 +6,10 @@ the operator's head and controllers from the recorded XR stream (mapped into the
 dataset's frame mapping), the episode's camera videos at the slider's time, and plots of state, action
 and the XR stream. What is read and computed lives in :mod:`xrtk.plugins.console.viewer_data`.
 
-GUI callbacks (viser's threads) only change the :class:`~viewer_data.Playback` state and set
-``_wake``; one drawing thread turns the playback time into a frame index and draws that frame (pose,
-video pictures, labels), so decoding and scene updates never run concurrently.
+GUI callbacks (viser's threads) only change the :class:`~viewer_data.Playback` state (or switch the
+episode) and set ``_wake``; one drawing thread turns the playback time into a frame index and draws
+that frame (pose, video pictures, labels). One lock covers all three, so decoding, an episode switch
+and scene updates never run concurrently.
 """
 
 from __future__ import annotations
@@ -114,7 +115,9 @@ class DatasetViewer:
         self.ds, self.desc, self.server = ds, desc, server
         self.episode: Episode = load_episode(ds, episode)  # bad index: XrtkError before anything is drawn
         self.rotation, self.translation = frame_mapping(ds)
-        self._lock = threading.Lock()  # guards playback and the episode switch between GUI threads
+        self._lock = (
+            threading.RLock()
+        )  # the playback, the episode switch and drawing, between viser's threads and ours
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.playback = Playback(self.episode.duration_s)
@@ -207,7 +210,8 @@ class DatasetViewer:
 
     def _load(self, ep: Episode) -> None:
         """Swap in ``ep``: the playback, joint matching, video readers, camera images and plots."""
-        old = getattr(self, "readers", {})
+        for r in getattr(self, "readers", {}).values():
+            r.close()
         self.episode = ep
         self.playback = Playback(ep.duration_s, float(self.speed.value), bool(self.loop.value))
         self.match = JointMatch(ep.names, self.desc.joint_names, self.desc.home_position())
@@ -216,7 +220,6 @@ class DatasetViewer:
                 f"{self.ds.root}: the dataset's joints ({', '.join(ep.names[:4])}, ...) name none of robot "
                 f"{self.desc.name!r}'s joints; name its model with --robot or --pipeline"
             )
-        self._pending_readers = old  # closed by the drawing thread (it may be decoding with them)
         self.readers: dict[str, VideoReader] = {}
         self.slider.max = max(ep.duration_s - 1.0 / ep.fps, 1.0 / ep.fps)
         self.slider.value = 0.0
@@ -278,8 +281,10 @@ class DatasetViewer:
         self._wake.set()
         if self._thread.is_alive():
             self._thread.join(timeout=10.0)
-        for r in (*self.readers.values(), *self._pending_readers.values()):
-            r.close()
+        with self._lock:
+            for r in self.readers.values():
+                r.close()
+            self.readers = {}
 
     def _draw_loop(self) -> None:
         period = 1.0 / min(DRAW_HZ, float(self.ds.fps))
@@ -294,25 +299,22 @@ class DatasetViewer:
     def draw_once(self) -> int:
         """Draw the frame at the playback's current time (if it is not on the page yet); its index."""
         with self._lock:
-            ep, now = self.episode, time.monotonic()
-            t = self.playback.time(now)
-            playing = self.playback.playing
-            readers, self._pending_readers = self._pending_readers, {}
-        for r in readers.values():
-            r.close()
-        k = ep.frame_at(t)
-        self.play.label = "Pause" if playing else "Play"
-        if k == self.shown_frame and ep is self.episode:
+            ep = self.episode
+            k = ep.frame_at(self.playback.time(time.monotonic()))
+            label = "Pause" if self.playback.playing else "Play"
+            if self.play.label != label:
+                self.play.label = label
+            if k == self.shown_frame:
+                return k
+            self.slider.value = round(k / ep.fps, 6)  # the frame's time (a no-op when the user put it there)
+            self._draw(ep, k)
+            self.shown_frame = k
+            self.draws += 1
+            self.status.content = (
+                f"episode **{ep.index}**, frame **{k}** / {ep.length - 1}, t **{k / ep.fps:.2f}** s"
+                + (f", task: {ep.task}" if ep.task else "")
+            )
             return k
-        self.slider.value = round(k / ep.fps, 6)  # the frame's time (a no-op when the user put it there)
-        self._draw(ep, k)
-        self.shown_frame = k
-        self.draws += 1
-        self.status.content = (
-            f"episode **{ep.index}**, frame **{k}** / {ep.length - 1}, t **{k / ep.fps:.2f}** s"
-            + (f", task: {ep.task}" if ep.task else "")
-        )
-        return k
 
     def _draw(self, ep: Episode, k: int) -> None:
         with self.server.atomic():
