@@ -148,8 +148,9 @@ class SafetyLayer:
         self.desc = description
         self.dt = 1.0 / rate_hz
         # finite and moderate whatever the description says (Ruckig's arithmetic needs both)
-        self.lower = np.clip(np.asarray(description.lower, float) + settings.position_margin, -REACH, REACH)
-        self.upper = np.clip(np.asarray(description.upper, float) - settings.position_margin, -REACH, REACH)
+        lower = np.nan_to_num(np.asarray(description.lower, float), nan=-REACH) + settings.position_margin
+        upper = np.nan_to_num(np.asarray(description.upper, float), nan=REACH) - settings.position_margin
+        self.lower, self.upper = np.clip(lower, -REACH, REACH), np.clip(upper, -REACH, REACH)
         vlim = np.nan_to_num(np.asarray(description.velocity_limit, float), nan=0.0, posinf=REACH)
         self.vmax = np.clip(vlim, 0.0, REACH) * settings.velocity_scale
         self.limiter = make_limiter(settings, self.lower, self.upper, self.dt)
