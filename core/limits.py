@@ -30,6 +30,8 @@ import ruckig
 REACH = 1e4
 #: the smallest velocity limit handed to Ruckig (it refuses 0; velocity_scale 0 means "stay")
 MIN_VELOCITY = 1e-9
+#: a joint whose velocity limit is below this (rad/s or m/s) does not move at all
+FROZEN_VELOCITY = 1e-6
 #: the goal's velocity is followed up to this fraction of the limit: the rest is the room the joint
 #: needs to catch up with it (a frame moving at the limit itself leaves none: Ruckig fails then)
 HEADROOM = 0.9
@@ -233,6 +235,10 @@ class RuckigLimiter(Limiter):
         self.inp.current_acceleration = np.asarray(value, dtype=float).tolist()
 
     def set_velocity_limit(self, vmax: np.ndarray) -> None:
+        # a joint that may not move (velocity_scale 0, a zero limit) is left out of Ruckig: it stays
+        self._frozen = np.asarray(vmax) < FROZEN_VELOCITY
+        self._any_frozen = bool(self._frozen.any())
+        self.inp.enabled = (~self._frozen).tolist()
         self.vmax = np.maximum(vmax, MIN_VELOCITY)
         self._neg_vmax = -self.vmax
         self._rows = np.stack([np.zeros_like(self.vmax), self.vmax, self._neg_vmax])
@@ -377,6 +383,11 @@ class RuckigLimiter(Limiter):
             return False
         self.limited = result != ruckig.Result.Finished  # not on the (moving) goal within this step
         out.pass_to_input(self.inp)
+        before = self.position
         self.position = origin + np.array(out.new_position)
         self.velocity = frame_velocity + np.array(out.new_velocity)
+        if self._any_frozen:  # Ruckig leaves a disabled joint's output at zero: it stays where it is
+            frozen = self._frozen
+            self.position[frozen] = before[frozen]
+            self.velocity[frozen] = 0.0
         return True

@@ -281,3 +281,16 @@ def test_a_varying_period_keeps_the_limits_in_real_time():
     assert np.abs(d2).max() <= A * (1 + TOL) + 1e-6
     assert np.abs(d3).max() <= J * (1 + TOL) + 1e-3
     assert lay.report()["limit_stops"] == 0
+
+
+def test_a_joint_that_may_not_move_stays_and_the_others_move():
+    d = RobotDescription(
+        "toy", ("j0", "j1", "j2"), np.full(3, -1.0), np.full(3, 1.0), np.array([2.0, 0.0, 2.0])
+    )
+    lay = layer(description=d)
+    out = feed(lay, [[0.5, 0.5, -0.5]] * 90)
+    assert (out[:, 1] == 0.0).all()  # a zero velocity limit: never moves
+    assert out[-1, 0] == pytest.approx(0.5) and out[-1, 2] == pytest.approx(-0.5)
+    assert lay.report()["limiter_errors"] == 0
+    still = layer(velocity_scale=0.0)
+    assert (feed(still, [[0.5, -0.5, 0.2]] * 30) == 0.0).all() and still.report()["limiter_errors"] == 0
