@@ -7,6 +7,9 @@ name: remote_robot
 description: "xrtk serve: a MuJoCo dual UR5e served over Zenoh on tcp/127.0.0.1:7447"
 rate_hz: 90
 
+xr:
+  type: none              # the operator and its headset are on the other side of the link
+
 robot:
   type: mujoco
   scene: dual_ur5e

@@ -33,7 +33,14 @@ from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, RobotBackend
 from xrtk.plugins.remote import schema
-from xrtk.plugins.remote.session import base_dir, key, release_session, shared_session, zenoh_settings
+from xrtk.plugins.remote.session import (
+    base_dir,
+    key,
+    release_session,
+    shared_session,
+    undeclare_all,
+    zenoh_settings,
+)
 from xrtk.settings import setting
 from xrtk.types import RobotCommand, RobotDescription, RobotState
 
@@ -266,12 +273,7 @@ class RemoteRobot(RobotBackend, Interruptible):
     def close(self) -> None:
         if self._pub is not None:
             self._release()
-        for d in reversed(self._decl):
-            try:
-                d.undeclare()
-            except Exception:  # noqa: BLE001 - the session closes them anyway
-                pass
-        self._decl.clear()
+        undeclare_all(self._decl)
         self._pub = None
         release_session(self._session)
         self._session = None

@@ -57,6 +57,7 @@ from xrtk.plugins.remote.session import (
     listening_endpoints,
     release_session,
     shared_session,
+    undeclare_all,
     zenoh_settings,
 )
 from xrtk.safety import SafetyLayer
@@ -293,12 +294,7 @@ class RobotServer:
                 p.robot.hold()
             except Exception as exc:  # noqa: BLE001 - leave as much as possible safe
                 log.error("robot hold failed: %s", exc)
-        for d in reversed(self._decl):
-            try:
-                d.undeclare()
-            except Exception:  # noqa: BLE001 - the session closes them anyway
-                pass
-        self._decl.clear()
+        undeclare_all(self._decl)
         release_session(self._session)
         self._session = None
         p.video.stop()

@@ -256,6 +256,17 @@ def release_session(session: zenoh.Session | None) -> None:
     close_session(session)
 
 
+def undeclare_all(declared: list[Any]) -> None:
+    """Undeclare Zenoh entities (publishers, subscribers, queryables, tokens), newest first, and empty
+    the list; one that fails is skipped (closing the session undeclares it anyway)."""
+    for d in reversed(declared):
+        try:
+            d.undeclare()
+        except Exception:  # noqa: BLE001 - the session closes them anyway
+            pass
+    declared.clear()
+
+
 def close_session(session: zenoh.Session | None) -> None:
     """Close ``session`` (None, or already closed: nothing to do)."""
     if session is None:
