@@ -336,6 +336,8 @@ class RuckigLimiter(Limiter):
     def stop(self) -> np.ndarray:
         self.goal = self.position.copy()
         self.limited = True
+        self._s1[:] = 0.0  # the goal's motion is estimated afresh after a stop
+        self._s2[:] = 0.0
         if not (self.velocity.any() or self.acceleration.any()):  # standing still: stays exactly
             return self.position
         inp = self.inp
@@ -358,8 +360,6 @@ class RuckigLimiter(Limiter):
             self.acceleration = acc
         self._keep_inside()
         self.goal = self.position.copy()
-        self._s1[:] = 0.0  # the goal's motion is estimated afresh after a stop
-        self._s2[:] = 0.0
         return self.position
 
     def _keep_inside(self) -> None:
