@@ -44,13 +44,17 @@ def wait_until(pred: Callable[[], Any], timeout_s: float = WAIT_S, what: str = "
 
 
 def serve_yaml(
-    hold_after_s: float = 0.1, lease_s: float = 2.0, max_age_s: float = 0.5, zenoh: str | None = None
+    hold_after_s: float = 0.1,
+    lease_s: float = 2.0,
+    max_age_s: float = 0.5,
+    zenoh: str | None = None,
+    extra: str = "",
 ) -> str:
     zenoh = zenoh or f"{{listen: [tcp/127.0.0.1:0], lease_s: {lease_s}}}"
     return (
         f"name: served\nrate_hz: {RATE_HZ}\nrobot: {{type: kinematic}}\n"
         f"zenoh: {zenoh}\n"
-        f"serve: {{key: {KEY}, hold_after_s: {hold_after_s}, max_command_age_s: {max_age_s}}}\n"
+        f"serve: {{key: {KEY}, hold_after_s: {hold_after_s}, max_command_age_s: {max_age_s}}}\n{extra}"
     )
 
 

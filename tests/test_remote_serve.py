@@ -205,3 +205,48 @@ def test_a_serve_pipeline_with_control_modes_is_refused(tmp_path):
     path.write_text("robot: {type: kinematic}\nserve: {hold_after_s: 0}\n")
     with pytest.raises(ConfigError, match=r"p.yaml:2:\d+ serve.hold_after_s: must be >= 0.005"):
         load_serve_pipeline(str(path), [], default_registry())
+
+
+def test_the_robot_side_records_what_it_applies_with_its_own_camera(tmp_path):
+    extra = (
+        "video: {sources: [{type: synthetic, name: head, width: 160, height: 120, fps: 30}]}\n"
+        f"recorder: {{type: lerobot, root: {tmp_path / 'ds'}, fps: 30, auto_start: true, episode_s: 1}}\n"
+    )
+    with served(tmp_path, extra=extra) as server:
+        robot = operator(endpoint(server)).robot
+        robot.connect()
+        try:
+            home = robot.read().position
+            k = [0]
+
+            def recorded() -> bool:
+                k[0] += 1
+                robot.write(_command(robot.description, home + 0.001 * np.sin(k[0] / 20)))
+                return server.p.recorder.health()["episodes_saved"] >= 1
+
+            wait_until(recorded, timeout_s=60, what="an episode saved on the robot side")
+        finally:
+            robot.close()
+    s = server.summary()
+    assert s["recorder"]["frames_saved"] >= 1 and s["video"]["frames"]["head"] >= 1
+
+
+def test_an_operator_sending_faster_than_the_robot_rate_never_gets_more_writes(tmp_path):
+    """The safety layer limits each write's step for one period: writes are paced to the rate."""
+    with served(tmp_path) as server:
+        raw = Raw(endpoint(server))
+        try:
+            home = position_of(raw.latest())
+            codec = schema.Codec(schema.Command)
+            start = server.counts["writes"]
+            t0 = server.clock()
+            for _ in range(30):  # each command as soon as the last one shows applied: far above 100 Hz
+                cmd = raw.command(home + 1e-5 * raw.stamper._seq.get(schema.Command, 0))
+                raw.put(codec.encode(cmd))
+                raw.wait(lambda st, seq=cmd.seq: st.applied_seq >= seq, "the command applied")
+            writes, elapsed_ns = server.counts["writes"] - start, server.last_write_ns - t0
+        finally:
+            raw.close()
+    # one write per period on average, one of burst (all counted on the serve loop's own clock);
+    # without the limit 30 round trips of ~1 ms would be 30 writes in a few periods
+    assert writes <= elapsed_ns / server.period_ns + 2

@@ -224,7 +224,9 @@ class RobotServer:
             "refused_operator": 0,
             "releases": 0,
             "link_losses": 0,
+            "rate_waits": 0,
         }
+        self.first_write_ns = self.last_write_ns = 0  # this loop's clock
         self.refused: dict[str, int] = {}
         self.holds: list[dict[str, Any]] = []
         self.holds_by_reason = dict.fromkeys(HOLD_REASONS, 0)
@@ -330,12 +332,19 @@ class RobotServer:
         self.started_ns = now = self.clock()
         end = now + int(duration_s * 1e9) if duration_s else None
         next_write = now
+        rate_due = now  # the rate limit's theoretical next write (virtual scheduling)
         hold_after_ns = int(self.settings.hold_after_s * 1e9)
         while not self._stop.is_set():
             # driving: wake on a command, or when the hold is due; holding: write once per period
             wake = next_write if self.holding else self.last_command_ns + hold_after_ns
             self.inbox.wait((wake - self.clock()) / 1e9)
             now = self.clock()
+            if now < rate_due - self.period_ns:
+                # at most one write per period on average (one of burst): the safety layer limits each
+                # write's step for one period, so an operator sending faster never moves the robot faster
+                self.counts["rate_waits"] += 1
+                self._stop.wait((rate_due - self.period_ns - now) / 1e9)
+                now = self.clock()
             if end is not None and now >= end:
                 self.stop_reason = self.stop_reason or "duration reached"
                 break
@@ -343,6 +352,7 @@ class RobotServer:
             applied = self.step(commands, releases, lost, now)
             if applied or (self.holding and now >= next_write):
                 self._write()
+                rate_due = max(rate_due, now) + self.period_ns
                 next_write = self.clock() + self.period_ns
         if not self.stop_reason:
             self.stop_reason = "stopped"
@@ -459,6 +469,8 @@ class RobotServer:
         self.safety.apply(cmd, state)
         p.robot.write(cmd)
         self.counts["writes"] += 1
+        self.last_write_ns = self.clock()
+        self.first_write_ns = self.first_write_ns or self.last_write_ns
         if p.recorder is not None and not self.holding:
             p.recorder.add(RecordSample(self.clock(), state, _frozen(cmd), p.xr.latest(), p.video.latest()))
         cmd.clear()  # the next write keeps the previous target unless a command arrives
