@@ -39,6 +39,10 @@ from xrtk.types import RobotCommand, RobotState, XRFrame
 
 log = logging.getLogger("xrtk.loop")
 
+#: ``sync: xr``: a tick's control step is the time since the previous tick kept within this range
+#: of the nominal period (the safety layer keeps the same range)
+DT_RANGE = (0.5, 2.0)
+
 #: the gate's counters that the run summary shows in its ``safety`` section
 GATE_SAFETY_KEYS = ("watchdog_holds", "estops", "estop_ticks", "estopped")
 
@@ -99,6 +103,10 @@ class ControlLoop:
         #: waited for the minimum period
         self.sync_counts = {"frame_ticks": 0, "timeout_ticks": 0, "min_period_waits": 0}
         self._rate_due = 0  # sync xr: the rate limit's theoretical next start (see _next_synced)
+        #: the control step of the tick in progress (s) given to the modes and the safety layer: with
+        #: ``sync: xr`` the time since the previous tick's start (within DT_RANGE of 1 / rate_hz);
+        #: None (the nominal 1 / rate_hz) for the fixed-rate loop and the first tick
+        self.tick_dt_s: float | None = None
         self.safety = SafetyLayer(pipeline.spec.safety, pipeline.robot.description, self.rate_hz)
         robot = pipeline.robot
         self._interrupted = robot.take_interruption if isinstance(robot, Interruptible) else _never
@@ -180,11 +188,11 @@ class ControlLoop:
         if self._interrupted():  # the robot held by itself (a remote robot's link): likewise
             self._reset_modes()
             self.safety.start(state)
-        cmd = self._run_modes(ti.frame, state)
+        cmd = self._run_modes(ti.frame, state, self.tick_dt_s or 1.0 / self.rate_hz)
         if self.gate.estopped:  # latched (also while the tracking is stale): every target holds
             cmd.hold = True
         t3 = pc()
-        self.safety.apply(cmd, state)
+        self.safety.apply(cmd, state, self.tick_dt_s)
         t4 = pc()
         self._hist("safety").add(t4 - t3)
         p.robot.write(cmd)
@@ -200,12 +208,11 @@ class ControlLoop:
         self.tick_hist.add(pc() - t0)
         self.ticks += 1
 
-    def _run_modes(self, frame: XRFrame | None, state: RobotState) -> RobotCommand:
+    def _run_modes(self, frame: XRFrame | None, state: RobotState, dt: float) -> RobotCommand:
         """Every control mode writes its joints into the cleared shared command (each timed)."""
         pc = time.perf_counter_ns
         cmd = self.command
         cmd.clear()
-        dt = 1.0 / self.rate_hz
         for m in self.p.modes:
             ta = pc()
             m.update(frame, state, cmd, dt)
@@ -317,8 +324,12 @@ class ControlLoop:
         pace = self._next_synced if self.sync == "xr" else self._next_fixed
         self._rate_due = t0
         start: int | None = t0
+        previous: int | None = None
         while start is not None and not self._stop.is_set():
+            if self.sync == "xr" and previous is not None:
+                self.tick_dt_s = self._tick_dt(start - previous)
             self.tick()
+            previous = start
             if self.on_tick:
                 self.on_tick(self)
             if self._release_requested:
@@ -327,6 +338,13 @@ class ControlLoop:
         self.elapsed_s = (self._clock() - t0) / 1e9
         if not self.stop_reason:
             self.stop_reason = "stopped"
+
+    def _tick_dt(self, elapsed_ns: int) -> float:
+        """``sync: xr``: the tick's control step for the modes and the safety layer, the time since
+        the previous tick's start kept within :data:`DT_RANGE` of the nominal period."""
+        lo, hi = DT_RANGE
+        period = 1.0 / self.rate_hz
+        return min(max(elapsed_ns / 1e9, lo * period), hi * period)
 
     def _next_fixed(self, start: int, end: int | None) -> int | None:
         """``sync: fixed``: wait for the deadline after ``start`` (the last tick's); return it, or

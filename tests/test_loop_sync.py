@@ -160,6 +160,18 @@ def test_a_frame_right_behind_another_ticks_at_once_and_a_third_waits(fake_regis
     assert s["loop"]["min_period_waits"] == 1 and s["loop"]["timeout_ticks"] == 0
 
 
+def test_the_modes_and_the_safety_layer_step_by_the_time_since_the_previous_tick(fake_registry):
+    # ticks at 0, 10, 18, 30, 30.2 (burst), 45.2 (maximum period); the step is kept in 5..20 ms
+    loop, pipe, _ = synced(fake_registry, [0.0, 10.0, 18.0, 30.0, 30.2])
+    mode_dt, safety_dt = [], []
+    update, apply = pipe.modes[0].update, loop.safety.apply
+    pipe.modes[0].update = lambda f, st, cmd, dt: (mode_dt.append(dt), update(f, st, cmd, dt))[1]
+    loop.safety.apply = lambda cmd, st, dt=None: (safety_dt.append(dt), apply(cmd, st, dt))[1]
+    loop.run(0.05, install_signals=False)
+    assert safety_dt == [None, 0.010, 0.008, 0.012, 0.005, 0.015]  # None: the nominal period
+    assert mode_dt == pytest.approx([0.010, 0.010, 0.008, 0.012, 0.005, 0.015])
+
+
 def test_an_overrun_in_sync_mode_skips_whole_max_periods(fake_registry):
     arrivals = [10.0 * i for i in range(20)]
     loop, _, ticks = synced(fake_registry, arrivals)
