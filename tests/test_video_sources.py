@@ -160,6 +160,7 @@ class FakeSimRobot(Renderable):
 
     def __init__(self):
         self.ipd = None
+        self.renders = 0
 
     def render(self, camera, width, height):
         img = np.zeros((height, width, 3), np.uint8)
@@ -167,6 +168,7 @@ class FakeSimRobot(Renderable):
         return img
 
     def render_side_by_side(self, cameras, width, height):
+        self.renders += 1
         return np.hstack([self.render(c, width, height) for c in cameras])
 
     def set_camera_ipd(self, cameras, ipd_m):
@@ -417,3 +419,20 @@ def test_headset_request_sets_the_source_rate_while_its_stream_lives():
     finally:
         sink.close()
         rx.close()
+
+
+def test_mujoco_source_starts_the_renderer_when_it_connects(caplog):
+    """The first render happens in connect() (not on the loop's first tick); a failure there is a warning."""
+    robot = FakeSimRobot()
+    src = MujocoVideoSource(MujocoVideoSettings(), BuildContext(robot=robot))
+    src.connect()
+    assert robot.renders == 1
+
+    class NoGL(FakeSimRobot):
+        def render_side_by_side(self, cameras, width, height):
+            raise DeviceError("mujoco offscreen rendering is unavailable (MUJOCO_GL='egl')")
+
+    src = MujocoVideoSource(MujocoVideoSettings(), BuildContext(robot=NoGL()))
+    with caplog.at_level("WARNING", logger="xrtk.video.sources"):
+        src.connect()
+    assert "cannot render yet: mujoco offscreen rendering is unavailable" in caplog.text

@@ -476,6 +476,10 @@ class MujocoVideoSource(VideoSource, AdjustableRate):
         if s.ipd_m is not None:
             left, right = s.cameras  # a pair: the settings refuse ipd_m for one camera
             self.robot.set_camera_ipd((left, right), float(s.ipd_m))
+        try:  # start the renderer now (a render process takes seconds on a loaded machine), not at tick 0
+            self.robot.render_side_by_side(s.cameras, s.width, s.height)
+        except DeviceError as exc:  # the video thread retries and reports it; the robot runs without video
+            log.warning("mujoco video: cannot render yet: %s", exc)
         self._next = time.monotonic_ns()
 
     def read(self, timeout: float = 1.0) -> VideoFrame | None:
