@@ -153,3 +153,12 @@ def test_scripted_sdk_plays_the_operator():
     assert sdk.advance() and sdk.get_left_controller_pose() == frames[1].left.pose.to_array().tolist()
     assert sdk.advance() and not sdk.advance()
     assert isinstance(sdk.get_A_button(), bool) and isinstance(sdk.get_time_stamp_ns(), int)
+
+
+def test_a_pipeline_without_arms_is_a_one_line_error():
+    from xrtk.errors import ConfigError
+
+    with pytest.raises(
+        ConfigError, match="allegro_hand: the minimal loop does what a mujoco robot with an arm-ik"
+    ):
+        run(_args("--pipeline", "allegro_hand", "--rounds", "1"))

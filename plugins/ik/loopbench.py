@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from xrtk.argtypes import at_least
+from xrtk.errors import ConfigError
 from xrtk.hookspecs import Benchmark, hookimpl
 from xrtk.interfaces import XRSource
 from xrtk.stats import machine_description
@@ -574,7 +575,13 @@ def bench_minimal(pipeline: str, ticks: int, rounds: int, warm: int) -> tuple[li
     rate = spec.rate_hz
     ours = XrtkTicks(pipeline, rate)
     scene = getattr(ours.pipe.robot, "scene", None)
-    base = MinimalLoop(scene.name if scene is not None else "dual_ur5e", rate)
+    if scene is None or not any(m.name == "arms" for m in ours.pipe.modes):
+        ours.close()
+        raise ConfigError(
+            f"--pipeline {pipeline}: the minimal loop does what a mujoco robot with an arm-ik mode "
+            "named arms does; this pipeline has no such pair"
+        )
+    base = MinimalLoop(scene.name, rate)
     try:
         a, b = _side_by_side(ours, base, rate, ticks, rounds, warm)
         stages, report = ours.stages(), ours.arms_report()
