@@ -8,6 +8,7 @@ probe answered) with a generous timeout, and publishing repeats until the first 
 from __future__ import annotations
 
 import sys
+import threading
 import time
 
 import fakes
@@ -17,7 +18,7 @@ import pytest
 
 from xrtk import xrframe
 from xrtk.devices.xrobotoolkit.emulator import full_frame
-from xrtk.errors import ConfigError
+from xrtk.errors import ConfigError, DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, XRSource
 from xrtk.operator import GateSettings, OperatorGate
@@ -386,3 +387,20 @@ def test_publish_names_are_checked_with_their_location():
         build_pipeline(spec)
     with pytest.raises(ConfigError, match="key"):
         load_pipeline(text="xr: {type: remote}\nrobot: {type: fake-robot}\n", registry=reg)
+
+
+class _BrokenHeadset(_FakeHeadset):
+    def connect(self):
+        raise DeviceError("cannot listen on 0.0.0.0:63901: in use")
+
+
+def test_a_failed_connect_of_the_wrapped_source_leaves_nothing_open():
+    spec = load_pipeline(
+        text="xr: {type: remote, key: x}\nrobot: {type: fake-robot}\nzenoh: {listen: [tcp/127.0.0.1:0]}\n",
+        registry=_registry(),
+    )
+    src = rxr.PublishedXRSource(_BrokenHeadset(), "arm", BuildContext(spec=spec))
+    with pytest.raises(DeviceError, match="in use"):
+        src.connect()  # the loop never closes a device whose connect() failed
+    assert src.publisher is None and src._session is None
+    assert not [t for t in threading.enumerate() if t.name.startswith("xrtk-publish-")]

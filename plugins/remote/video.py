@@ -449,7 +449,11 @@ class RemoteVideoSource(VideoSource):
 
     def connect(self) -> None:
         self._session = zs.shared_session(self._zenoh, zs.base_dir(self._ctx))
-        self.attach(self._session)
+        try:
+            self.attach(self._session)
+        except BaseException:
+            self.close()  # a device whose connect() failed is never closed by the loop
+            raise
         log.info("remote video source: %s (%s)", self.key, self._zenoh.endpoints())
 
     def attach(self, session: Any) -> None:

@@ -479,9 +479,13 @@ class PublishedXRSource(XRSource):
 
     def connect(self) -> None:
         self._session = zs.shared_session(self._settings, zs.base_dir(self._ctx))
-        self.publisher = XRPublisher(self._session, self.key, self._clock)
-        log.info("publishing XR frames on %s (%s)", self.key, self._settings.endpoints())
-        self.inner.connect()
+        try:
+            self.publisher = XRPublisher(self._session, self.key, self._clock)
+            log.info("publishing XR frames on %s (%s)", self.key, self._settings.endpoints())
+            self.inner.connect()
+        except BaseException:
+            self.close()  # a device whose connect() failed is never closed by the loop
+            raise
 
     def latest(self) -> XRFrame | None:
         return self._offered(self.inner.latest())
@@ -611,7 +615,11 @@ class RemoteXRSource(XRSource):
 
     def connect(self) -> None:
         self._session = zs.shared_session(self._zenoh, zs.base_dir(self._ctx))
-        self.attach(self._session)
+        try:
+            self.attach(self._session)
+        except BaseException:
+            self.close()  # a device whose connect() failed is never closed by the loop
+            raise
         log.info("remote XR source: frames from %s (%s)", self.key, self._zenoh.endpoints())
 
     def attach(self, session: Any) -> None:
