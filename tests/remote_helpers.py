@@ -24,6 +24,7 @@ from xrtk.plugins.remote.serve import RobotServer, load_serve_pipeline
 from xrtk.plugins.remote.session import ZenohSettings, close_session, open_session
 from xrtk.registry import default_registry
 from xrtk.settings import from_dict
+from xrtk.types import RobotCommand
 
 RATE_HZ = 100
 KEY = "arm"
@@ -158,6 +159,16 @@ class Raw:
     def close(self) -> None:
         self.sub.undeclare()
         close_session(self.session)
+
+
+def step_toward(robot: Any, goal: np.ndarray, clutch: bool = True) -> bool:
+    """One tick of an operator writing ``goal``: with ``clutch`` it takes the robot's interruptions as
+    the control loop does (its modes re-engaging at once), so a hold under load never stalls it;
+    without, it keeps the epoch it has (an operator that did not engage afresh). True once there."""
+    if clutch:
+        robot.take_interruption()
+    robot.write(RobotCommand(robot.description.joint_names, np.array(goal, dtype=float)))
+    return bool(np.allclose(robot.read().position, goal, atol=1e-9))
 
 
 def position_of(st: schema.State) -> np.ndarray:

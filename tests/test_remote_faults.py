@@ -33,6 +33,7 @@ from remote_helpers import (
     position_of,
     serve_yaml,
     served,
+    step_toward,
     wait_until,
 )
 
@@ -115,14 +116,10 @@ def test_a_cut_link_holds_the_robot_and_motion_resumes_only_after_a_fresh_clutch
             home = robot.read().position
             g1, g2 = home + 0.01, home + 0.03
 
-            def toward(goal):
-                def step() -> bool:
-                    robot.write(_command(robot, goal))
-                    return bool(np.allclose(robot.read().position, goal, atol=1e-9))
+            def toward(goal, clutch=False):
+                return lambda: step_toward(robot, goal, clutch)
 
-                return step
-
-            wait_until(toward(g1), what="the robot at the first goal")
+            wait_until(toward(g1, clutch=True), what="the robot at the first goal")
             proxy.cut()
             # the operator keeps moving during the cut; the robot must not follow
             wait_until(lambda: not toward(g2)() and server.holding, what="the robot holding")
@@ -141,7 +138,7 @@ def test_a_cut_link_holds_the_robot_and_motion_resumes_only_after_a_fresh_clutch
             assert np.array_equal(server.p.robot.read().position, held) and server.holding
             # a fresh clutch: the loop takes the interruption (modes reset) and the new epoch moves it
             assert robot.take_interruption() and not robot.take_interruption()
-            wait_until(toward(g2), what="the robot at the second goal after the fresh clutch")
+            wait_until(toward(g2, clutch=True), what="the robot at the second goal after the fresh clutch")
             assert not server.holding and server.applied_epoch == robot.epoch >= 1
         finally:
             robot.close()

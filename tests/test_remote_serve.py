@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from remote_helpers import KEY, Raw, endpoint, operator, position_of, served, wait_until
+from remote_helpers import KEY, Raw, endpoint, operator, position_of, served, step_toward, wait_until
 
 from xrtk.errors import ConfigError, DeviceError
 from xrtk.pipeline import build_pipeline, load_pipeline
@@ -36,11 +36,7 @@ def test_an_operator_drives_the_served_robot_with_the_description_from_the_link(
         try:
             goal = robot.read().position + 0.02
 
-            def at_goal() -> bool:
-                robot.write(_command(desc, goal))  # an operator streams its commands
-                return bool(np.allclose(robot.read().position, goal, atol=1e-9))
-
-            wait_until(at_goal, what="the robot at the goal")
+            wait_until(lambda: step_toward(robot, goal), what="the robot at the goal")
             health = robot.health()
             assert health["driving"] and health["link"] == "ok" and health["commands_sent"] >= 1
         finally:
@@ -221,7 +217,7 @@ def test_the_robot_side_records_what_it_applies_with_its_own_camera(tmp_path):
 
             def recorded() -> bool:
                 k[0] += 1
-                robot.write(_command(robot.description, home + 0.001 * np.sin(k[0] / 20)))
+                step_toward(robot, home + 0.001 * np.sin(k[0] / 20))
                 return server.p.recorder.health()["episodes_saved"] >= 1
 
             wait_until(recorded, timeout_s=60, what="an episode saved on the robot side")

@@ -5,13 +5,11 @@ from __future__ import annotations
 import shutil
 import subprocess
 
-import numpy as np
 import pytest
-from remote_helpers import RATE_HZ, served, wait_until
+from remote_helpers import RATE_HZ, served, step_toward, wait_until
 
 from xrtk.errors import DeviceError
 from xrtk.pipeline import build_pipeline, load_pipeline
-from xrtk.types import RobotCommand
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
 
@@ -98,10 +96,6 @@ def test_an_operator_with_the_ca_and_a_password_drives_and_others_are_not_let_in
         try:
             goal = robot.read().position + 0.01
 
-            def at_goal() -> bool:
-                robot.write(RobotCommand(robot.description.joint_names, goal.copy()))
-                return bool(np.allclose(robot.read().position, goal, atol=1e-9))
-
-            wait_until(at_goal, what="the robot at the goal over TLS")
+            wait_until(lambda: step_toward(robot, goal), what="the robot at the goal over TLS")
         finally:
             robot.close()

@@ -16,9 +16,7 @@ import threading
 
 import numpy as np
 import pytest
-from remote_helpers import WAIT_S, operator, wait_until
-
-from xrtk.types import RobotCommand
+from remote_helpers import WAIT_S, operator, step_toward, wait_until
 
 OPERATOR_IP, ROBOT_IP = "10.213.7.1", "10.213.7.2"
 
@@ -119,14 +117,10 @@ def test_veth_down_holds_the_robot_and_up_needs_a_fresh_clutch(tmp_path):
         home = robot.read().position
         g1, g2 = home + 0.01, home + 0.03
 
-        def toward(goal):
-            def step() -> bool:
-                robot.write(RobotCommand(robot.description.joint_names, goal.copy()))
-                return bool(np.allclose(robot.read().position, goal, atol=1e-9))
+        def toward(goal, clutch=False):
+            return lambda: step_toward(robot, goal, clutch)
 
-            return step
-
-        wait_until(toward(g1), what="the robot at the first goal")
+        wait_until(toward(g1, clutch=True), what="the robot at the first goal")
         _ip("link", "set", op_if, "down")
         wait_until(lambda: not toward(g2)() and robot.health()["link"] == "lost", what="the loss reported")
         _ip("link", "set", op_if, "up")
@@ -142,7 +136,7 @@ def test_veth_down_holds_the_robot_and_up_needs_a_fresh_clutch(tmp_path):
             held, g1, atol=1e-9
         )  # the commands toward g2 during and after the cut moved nothing
         assert robot.take_interruption()
-        wait_until(toward(g2), what="the robot at the second goal after the fresh clutch")
+        wait_until(toward(g2, clutch=True), what="the robot at the second goal after the fresh clutch")
     finally:
         if robot is not None:
             robot.close()

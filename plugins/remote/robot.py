@@ -46,7 +46,7 @@ from xrtk.types import RobotCommand, RobotDescription, RobotState
 
 log = logging.getLogger("xrtk.remote.robot")
 #: how long ``close()`` waits for the robot to confirm the release
-RELEASE_WAIT_S = 0.5
+RELEASE_WAIT_S = 1.0
 
 
 @dataclass
@@ -247,6 +247,10 @@ class RemoteRobot(RobotBackend, Interruptible):
         return True
 
     def write(self, command: RobotCommand) -> None:
+        self._send(command, important=False)
+
+    def _send(self, command: RobotCommand, important: bool) -> None:
+        """One command; ``important`` (the hold of a stop) waits for room instead of being dropped."""
         if self._pub is None:
             raise DeviceError(f"robot {self.name!r}: write before connect()")
         msg = self._latest()
@@ -260,7 +264,7 @@ class RemoteRobot(RobotBackend, Interruptible):
             base_velocity=schema.pack(None if base is None else np.asarray(base, dtype=float)),
             hold=command.hold,
         )
-        self._pub.put(self._cmd_codec.encode(self.stamper.stamp(cmd)))
+        self._put(self._cmd_codec.encode(self.stamper.stamp(cmd)), important)
         self._last_sent_seq = cmd.seq
         self.counts["commands_sent"] += 1
 
@@ -268,7 +272,25 @@ class RemoteRobot(RobotBackend, Interruptible):
         """Ask the robot to hold where it is (its measured position rides along: every field is finite)."""
         if self._pub is None or self._latest() is None:
             return
-        self.write(RobotCommand(self._desc.joint_names, self.read().position, None, hold=True))
+        self._send(
+            RobotCommand(self._desc.joint_names, self.read().position, None, hold=True), important=True
+        )
+
+    def _put(self, payload: bytes, important: bool) -> None:
+        """Stream commands drop under congestion (the next one is newer); a stop's hold and the
+        release block until sent (the same priority, so they stay in order)."""
+        if not important:
+            self._pub.put(payload)
+            return
+        import zenoh
+
+        self._session.put(
+            f"{self.full_key}/command",
+            payload,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
 
     def close(self) -> None:
         if self._pub is not None:
@@ -288,7 +310,7 @@ class RemoteRobot(RobotBackend, Interruptible):
         driving = msg is not None and msg.driver == self.sender
         self._got_state.clear()
         try:
-            self._pub.put(self._cmd_codec.encode(self.stamper.stamp(schema.Release())))
+            self._put(self._cmd_codec.encode(self.stamper.stamp(schema.Release())), important=True)
         except Exception as exc:  # noqa: BLE001 - the robot holds on the lost session anyway
             log.debug("robot %s: release: %s", self.name, exc)
             return
