@@ -86,6 +86,8 @@ def test_a_sigkilled_operator_leaves_the_robot_held_within_150_ms_of_its_last_co
             op.send_signal(signal.SIGKILL)
             op.wait(WAIT_S)
             raw.wait(lambda st: st.holding and st.driver == "", "the robot holding, its operator gone")
+            serve.send_signal(signal.SIGUSR1)  # the robot side's e-stop
+            raw.wait(lambda st: st.reason == "estop", "the e-stop latched")
         finally:
             raw.close()
         serve.send_signal(signal.SIGTERM)
@@ -101,6 +103,7 @@ def test_a_sigkilled_operator_leaves_the_robot_held_within_150_ms_of_its_last_co
     assert first["reason"] in ("timeout", "link"), s["holds"]
     assert first["after_last_command_s"] <= 0.15, s["holds"]
     assert s["commands_received"] >= 50 and s["link_losses"] == 1 and s["stop_reason"] == "SIGTERM"
+    assert s["estops"] == 1
 
 
 def _command(robot, position) -> RobotCommand:

@@ -246,3 +246,27 @@ def test_an_operator_sending_faster_than_the_robot_rate_never_gets_more_writes(t
     # one write per period on average, one of burst (all counted on the serve loop's own clock);
     # without the limit 30 round trips of ~1 ms would be 30 writes in a few periods
     assert writes <= elapsed_ns / server.period_ns + 2
+
+
+def test_the_robot_side_estop_latches_refuses_commands_and_rearms_into_a_fresh_clutch(tmp_path):
+    with served(tmp_path) as server:
+        robot = operator(endpoint(server)).robot
+        robot.connect()
+        try:
+            home = robot.read().position
+            wait_until(lambda: step_toward(robot, home + 0.01), what="the robot at the first goal")
+            server.request_estop()  # what SIGUSR1 does
+            wait_until(lambda: server.estopped and server.holding, what="the e-stop latched")
+            held = server.p.robot.read().position
+            # an operator that even engages afresh moves nothing while it is latched
+            wait_until(
+                lambda: not step_toward(robot, home + 0.03) and server.counts["estop_refused"] >= 5,
+                what="commands refused while latched",
+            )
+            assert np.array_equal(server.p.robot.read().position, held)
+            epoch = robot.epoch
+            server.request_rearm()  # SIGUSR2: the epoch moves on, so only a clutch after the re-arm counts
+            wait_until(lambda: step_toward(robot, home + 0.03), what="the robot moving after the re-arm")
+            assert robot.epoch > epoch and server.holds_by_reason["estop"] == 1
+        finally:
+            robot.close()

@@ -17,9 +17,10 @@ next to the robot. The robot **holds** when
 
 * no valid command arrived for ``hold_after_s`` (``timeout``), or the driving operator's session is
   lost (``link``: its liveliness token went away; a SIGKILLed process's TCP link closes at once, a cut
-  cable after ``zenoh.lease_s``), or it released (``released``), or it asks to (``operator``: its e-stop).
+  cable after ``zenoh.lease_s``), or it released (``released``), or it asks to (``operator``: its e-stop),
+  or the robot side's own e-stop is latched (``estop``: SIGUSR1 of ``xrtk serve``; SIGUSR2 re-arms).
 
-After a ``timeout``/``link``/``released`` hold it asks (``State.epoch``) for an engagement epoch one
+After a ``timeout``/``link``/``released``/``estop`` hold (and again on re-arming) it asks (``State.epoch``) for an engagement epoch one
 past the last it applied: commands of older epochs (sent before the hold, or by an operator that did
 not see it) are dropped, and the operator side moves to the new epoch only after resetting its
 control modes, so motion resumes only on a fresh clutch. One operator drives at a time: the first
@@ -68,7 +69,7 @@ from xrtk.yamlpos import load_yaml
 log = logging.getLogger("xrtk.remote.serve")
 
 #: why the served robot holds (``State.reason``); the first three ask for a fresh clutch
-FRESH_CLUTCH_REASONS = ("timeout", "link", "released")
+FRESH_CLUTCH_REASONS = ("timeout", "link", "released", "estop")
 HOLD_REASONS = (*FRESH_CLUTCH_REASONS, "operator", "waiting")
 MAX_HOLD_RECORDS = 200
 
@@ -156,6 +157,11 @@ class _Inbox:
                 self.commands[msg.sender] = (msg, now)
             self._cond.notify_all()
 
+    def wake(self) -> None:
+        """Wake the loop without a message (an e-stop request)."""
+        with self._cond:
+            self._cond.notify_all()
+
     def operator_lost(self, sender: str) -> None:
         with self._cond:
             self.lost.append(sender)
@@ -225,7 +231,11 @@ class RobotServer:
             "releases": 0,
             "link_losses": 0,
             "rate_waits": 0,
+            "estops": 0,
+            "estop_refused": 0,
         }
+        self.estopped = False
+        self._estop_request = ""
         self.first_write_ns = self.last_write_ns = 0  # this loop's clock
         self.refused: dict[str, int] = {}
         self.holds: list[dict[str, Any]] = []
@@ -238,6 +248,28 @@ class RobotServer:
         self.state: RobotState | None = None
 
     # -- lifecycle -----------------------------------------------------------------------------
+    def request_estop(self) -> None:
+        """Latch the robot side's e-stop (safe from a signal handler: SIGUSR1 of ``xrtk serve``)."""
+        self._estop_request = "latch"
+        self.inbox.wake()
+
+    def request_rearm(self) -> None:
+        """Re-arm after an e-stop (SIGUSR2); the robot moves again on the operator's fresh clutch."""
+        self._estop_request = "rearm"
+        self.inbox.wake()
+
+    def _estop_requests(self, now: int) -> None:
+        request, self._estop_request = self._estop_request, ""
+        if request == "latch" and not self.estopped:
+            self.estopped = True
+            self.counts["estops"] += 1
+            log.warning("serve %s: E-STOP latched on the robot side (SIGUSR2 re-arms)", self.settings.key)
+            self._hold("estop", now)
+        elif request == "rearm" and self.estopped:
+            self.estopped = False
+            self.epoch += 1  # what the operator engaged during the e-stop does not count: afresh now
+            log.warning("serve %s: e-stop re-armed: the operator engages afresh to move", self.settings.key)
+
     def stop(self, reason: str = "stopped") -> None:
         if not self._stop.is_set():
             self.stop_reason = reason
@@ -312,6 +344,8 @@ class RobotServer:
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old[sig] = signal.signal(sig, lambda s, f: self.stop(signal.Signals(s).name))
+            old[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda s, f: self.request_estop())
+            old[signal.SIGUSR2] = signal.signal(signal.SIGUSR2, lambda s, f: self.request_rearm())
         error: BaseException | None = None
         try:
             self.connect()
@@ -349,6 +383,8 @@ class RobotServer:
                 self.stop_reason = self.stop_reason or "duration reached"
                 break
             commands, releases, lost = self.inbox.take()
+            if self._estop_request:
+                self._estop_requests(now)
             applied = self.step(commands, releases, lost, now)
             if applied or (self.holding and now >= next_write):
                 self._write()
@@ -399,6 +435,9 @@ class RobotServer:
                     self.driver,
                 )
             self.refused[sender] = self.refused.get(sender, 0) + 1
+            return False
+        if self.estopped:  # latched on the robot side: nothing moves it until re-armed
+            self.counts["estop_refused"] += 1
             return False
         if len(msg.position) != 8 * self.n:
             self.counts["wrong_length"] += 1
