@@ -421,6 +421,36 @@ def test_headset_request_sets_the_source_rate_while_its_stream_lives():
         rx.close()
 
 
+def test_headset_request_for_the_first_source_asks_once_its_frame_names_it():
+    """cameras: {ZED: ''} (the first source this sink receives): the source is asked at its first frame."""
+    from xrtk.devices.video import protocol as P
+    from xrtk.devices.video.headset import HeadsetSink, HeadsetSinkSettings
+    from xrtk.devices.video.loopback import StreamReceiver
+    from xrtk.interfaces import VideoFrame
+    from xrtk.video import VideoHub
+
+    hub = VideoHub()
+    src = mujoco_source(fps=30, max_fps=60)
+    hub.add_source("head", src)
+    settings = from_dict(HeadsetSinkSettings, {"bind": "127.0.0.1", "port": 0, "cameras": {"ZED": ""}})
+    sink = HeadsetSink(settings, BuildContext(video=hub))
+    rx = StreamReceiver()
+    rx.start()
+    try:
+        req = P.CameraRequest(
+            width=64, height=24, fps=50, bitrate=300_000, port=rx.port, camera="ZED", ip="127.0.0.1"
+        )
+        sink.handle_command(1, "test", P.OPEN_CAMERA, req.pack())
+        assert src.fps == 30  # which source is not known yet
+        sink.put(VideoFrame(np.zeros((24, 64, 3), np.uint8), 0, 1, "head", "sbs"))
+        assert src.fps == 50
+        sink.handle_command(1, "test", P.CLOSE_CAMERA, b"")
+        assert src.fps == 30
+    finally:
+        sink.close()
+        rx.close()
+
+
 def test_mujoco_source_starts_the_renderer_when_it_connects(caplog):
     """The first render happens in connect() (not on the loop's first tick); a failure there is a warning."""
     robot = FakeSimRobot()
