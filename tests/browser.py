@@ -82,7 +82,10 @@ class BrowserPage:
 
     def canvas(self) -> np.ndarray:
         """The first canvas as an (H, W, 3) uint8 RGB array."""
-        return png_rgb(self.page.locator("canvas").first.screenshot(timeout=TIMEOUT_MS))
+        # a page screenshot of the canvas's box: an element screenshot waits for the element to be
+        # "stable" over animation frames, which a software-rendered 3-D page delivers slowly
+        box = self.page.locator("canvas").first.bounding_box(timeout=TIMEOUT_MS)
+        return png_rgb(self.page.screenshot(clip=box, timeout=TIMEOUT_MS))
 
     def wait_canvas(
         self, predicate: Callable[[np.ndarray], bool], timeout_s: float = TIMEOUT_MS / 1000

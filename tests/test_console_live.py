@@ -38,6 +38,8 @@ robot: {{type: mujoco, scene: dual_ur5e}}
 control:
   - {{type: arm-ik, name: arms, backend: placo}}
   - {{type: head-gimbal, name: head}}
+video:
+  sources: [{{type: synthetic, name: scene, width: 320, height: 180, fps: 15, layout: mono}}]
 recorder: {{type: lerobot, root: '{root}', fps: 30, keyboard: false, progress: false, min_frames: 5}}
 safety: {{workspace_min: [0.05, -0.8, 0.78], workspace_max: [0.95, 0.8, 1.6]}}
 console: {{port: 0}}
@@ -57,6 +59,8 @@ class Live:
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, name="test-loop", daemon=True)
         self.thread.start()
+        wait_for(lambda: self.loop.ticks > 10 and self.loop.p.video.frames["scene"] > 5, "ticks and pictures")
+        self.thumbnails_before_a_page = self.console._panel.thumbnails_sent
         self.page = open_page(chromium, self.url, viewport={"width": 1440, "height": 900})
 
     def _run(self) -> None:
@@ -133,6 +137,14 @@ def test_estop_from_the_page_latches_in_the_loop_and_rearm_releases_it(live):
     wait_for(lambda: not gate.estopped, "the re-arm")
     live.wait_text("estop", "armed")
     assert live.console.report()["actions"]["rearm"] >= 1
+
+
+def test_camera_thumbnails_are_encoded_only_while_a_page_watches(live):
+    assert live.thumbnails_before_a_page == 0
+    js = "() => Array.from(document.images).map(i => i.src).filter(s => /^(blob|data):/.test(s))"
+    first = live.page.wait_for(f"() => {{ const s = ({js})(); return s.length ? s : null }}")
+    live.page.wait_for(f"(first) => ({js})().some(s => !first.includes(s))", first)  # a newer picture
+    assert live.console._panel.thumbnails_sent > 1
 
 
 def _episodes_on_disk(root: Path) -> int:

@@ -521,6 +521,7 @@ class _Panel:
         with gui.add_folder("Loop"):
             self.status = gui.add_html("")
         self.cameras: dict[str, Any] = {}
+        self.thumbnails_sent = 0  # pictures encoded for the page (only while one watches)
         self._thumb_seq: dict[str, int] = {}
         if pipe.video_sources:
             with gui.add_folder("Cameras"):
@@ -615,6 +616,7 @@ class _Panel:
             if h is None or self._thumb_seq.get(name) == frame.seq:
                 continue
             self._thumb_seq[name] = frame.seq
+            self.thumbnails_sent += 1
             img = frame.image
             step = max(1, img.shape[1] // THUMBNAIL_WIDTH)
             h.image = np.ascontiguousarray(img[::step, ::step])
