@@ -5,6 +5,7 @@ The page itself is checked in a real browser by tests/test_dataset_view_browser.
 
 from __future__ import annotations
 
+import json
 import select
 import signal
 import subprocess
@@ -230,6 +231,13 @@ def test_the_viewer_draws_the_frame_at_the_slider(datasets):
         assert float(np.abs(v.images["head"].image.astype(int) - img0).mean()) > 0
         assert max(float(np.abs(h.position - p).max()) for h, p in zip(v.robot.links, links0)) > 1e-4
         assert v.draw_once() == last and v.draws == 2  # the same frame is not drawn again
+        # the operator: the recorded head and controllers, through the recorded frame mapping
+        meta = json.loads((ds.root / "meta/xrtk.json").read_text())["frame_mapping"]
+        assert np.array_equal(v.mapping.rotation, meta["rotation"])
+        for name in ("head", "left", "right"):
+            p = v.episode.xr[f"xr.{name}.pose"][last].astype(float)
+            assert v.operator[name].visible
+            assert np.allclose(v.operator[name].position, np.array(meta["rotation"]) @ p[:3], atol=1e-6)
         v.select(0)
         assert v.episode.index == 0 and v.draw_once() == 0 and v.pick.value.startswith("0: ")
         v._on_play(None)  # the Play button

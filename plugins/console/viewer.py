@@ -28,7 +28,9 @@ from typing import Any
 import numpy as np
 
 from xrtk.errors import XrtkError
+from xrtk.frames import FrameMapping
 from xrtk.plugins.console.viewer_data import (
+    PRESENT,
     Episode,
     JointMatch,
     Playback,
@@ -43,14 +45,11 @@ log = logging.getLogger("xrtk.viewer")
 
 DEFAULT_PORT = 8091
 DRAW_HZ = 30.0  # the drawing thread's rate while playing (at most the dataset's fps)
-CAMERA_POSITION, CAMERA_LOOK_AT = (
-    (1.75, -1.25, 1.4),
-    (0.25, 0.0, 0.8),
-)  # the 3-D view's start (m, robot world)
+#: where the 3-D view starts (m, robot world): in front of the robot, to its right, a little above
+CAMERA_POSITION, CAMERA_LOOK_AT = (1.75, -1.25, 1.4), (0.25, 0.0, 0.8)
 SPEEDS = ("0.25", "0.5", "1", "2", "4")
-#: the operator's tracked devices drawn in 3-D: feature -> (name, axes length m)
-OPERATOR = {"xr.head.pose": ("head", 0.12), "xr.left.pose": ("left", 0.08), "xr.right.pose": ("right", 0.08)}
-XR_PRESENT = {"xr.head.pose": 0, "xr.left.pose": 1, "xr.right.pose": 2}  # columns of xr.status
+#: the operator's tracked devices drawn in 3-D (xr.<name>.pose): name -> axes length (m)
+OPERATOR = {"head": 0.12, "left": 0.08, "right": 0.08}
 
 
 def robot_model(
@@ -82,17 +81,14 @@ def robot_model(
     return desc
 
 
-def frame_mapping(ds: Any) -> tuple[np.ndarray, np.ndarray]:
+def frame_mapping(ds: Any) -> FrameMapping:
     """The headset-to-robot frame mapping the dataset was recorded with (``meta/xrtk.json``), else xrtk's default."""
-    from xrtk.frames import FrameMapping
-
     p = ds.root / layout.XRTK_FILE
     try:
         m = json.loads(p.read_text(encoding="utf-8"))["frame_mapping"]
-        fm = FrameMapping(np.array(m["rotation"]), np.array(m["translation"]))
+        return FrameMapping(np.array(m["rotation"]), np.array(m["translation"]))
     except (OSError, ValueError, KeyError, TypeError):
-        fm = FrameMapping()
-    return fm.rotation, fm.translation
+        return FrameMapping()
 
 
 @dataclass
@@ -114,10 +110,9 @@ class DatasetViewer:
 
         self.ds, self.desc, self.server = ds, desc, server
         self.episode: Episode = load_episode(ds, episode)  # bad index: XrtkError before anything is drawn
-        self.rotation, self.translation = frame_mapping(ds)
-        self._lock = (
-            threading.RLock()
-        )  # the playback, the episode switch and drawing, between viser's threads and ours
+        self.mapping = frame_mapping(ds)
+        # the playback, the episode switch and drawing, between viser's threads and ours
+        self._lock = threading.RLock()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.playback = Playback(self.episode.duration_s)
@@ -132,10 +127,10 @@ class DatasetViewer:
         self.robot = Robot3D(server, desc, "/robot")
         self.ghost = Robot3D.ghost(server, desc, "/action")
         self.operator = {
-            key: server.scene.add_frame(f"/operator/{name}", axes_length=size, axes_radius=size / 12)
-            for key, (name, size) in OPERATOR.items()
+            name: server.scene.add_frame(f"/operator/{name}", axes_length=size, axes_radius=size / 12)
+            for name, size in OPERATOR.items()
         }
-        for name, _ in OPERATOR.values():
+        for name in OPERATOR:
             server.scene.add_label(f"/operator/{name}/label", f"XR {name}", font_screen_scale=0.8)
         self._gui()
         self._load(self.episode)
@@ -331,18 +326,18 @@ class DatasetViewer:
                 self.images[v.name].image = img
 
     def _operator(self, ep: Episode, k: int) -> None:
+        """The operator's head and controllers at frame ``k``, mapped into the robot world (hidden when absent)."""
+        from xrtk.plugins.console.robot3d import wxyz
+
         status = ep.xr.get("xr.status")
-        for key, handle in self.operator.items():
-            pose = ep.xr.get(key)
-            present = pose is not None and (status is None or bool(status[k, XR_PRESENT[key]]))
+        for name, handle in self.operator.items():
+            pose = ep.xr.get(f"xr.{name}.pose")
+            present = pose is not None and (status is None or bool(status[k, PRESENT[name]]))
             handle.visible = present
             if present:
                 p = np.asarray(pose[k], dtype=np.float64)
-                handle.position = self.rotation @ p[:3] + self.translation
-                r = self.rotation @ quat_to_matrix(p[3:7]) @ self.rotation.T
-                from xrtk.plugins.console.robot3d import wxyz
-
-                handle.wxyz = wxyz(r)
+                handle.position = self.mapping.point(p[:3])
+                handle.wxyz = wxyz(self.mapping.orientation(quat_to_matrix(p[3:7])))
 
 
 def _no_share_url(verbose: bool = True) -> None:
