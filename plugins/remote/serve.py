@@ -20,9 +20,9 @@ next to the robot. The robot **holds** when
   cable after ``zenoh.lease_s``), or it released (``released``), or it asks to (``operator``: its e-stop),
   or the robot side's own e-stop is latched (``estop``: SIGUSR1 of ``xrtk serve``; SIGUSR2 re-arms).
 
-After a ``timeout``/``link``/``released``/``estop`` hold (and again on re-arming) it asks (``State.epoch``) for an engagement epoch one
-past the last it applied: commands of older epochs (sent before the hold, or by an operator that did
-not see it) are dropped, and the operator side moves to the new epoch only after resetting its
+After a ``timeout``/``link``/``released``/``estop`` hold (and again on re-arming) it asks
+(``State.epoch``) for an engagement epoch one past the last it applied: commands of older epochs
+(sent before the hold, or by an operator that did not see it) are dropped, and the operator side moves to the new epoch only after resetting its
 control modes, so motion resumes only on a fresh clutch. One operator drives at a time: the first
 command of any operator takes the robot when nobody drives; others are refused (counted) until it
 releases or its session is lost. Commands older than the newest received from the same operator
@@ -68,7 +68,7 @@ from xrtk.yamlpos import load_yaml
 
 log = logging.getLogger("xrtk.remote.serve")
 
-#: why the served robot holds (``State.reason``); the first three ask for a fresh clutch
+#: why the served robot holds (``State.reason``); FRESH_CLUTCH_REASONS ask for a fresh clutch
 FRESH_CLUTCH_REASONS = ("timeout", "link", "released", "estop")
 HOLD_REASONS = (*FRESH_CLUTCH_REASONS, "operator", "waiting")
 MAX_HOLD_RECORDS = 200
