@@ -75,12 +75,18 @@ class StepLimiter:
         return out
 
 
+#: weight of each new interval between the loop's targets in the stream's segment duration
+INTERVAL_GAIN = 0.25
+
+
 class ServoStream:
     """Streams servo set-points at a controller's own rate (``rate_hz``, e.g. 500) from a thread of its own,
     between the targets the control loop gives at its rate.
 
     Each :meth:`target` starts a straight segment from where the stream is to the new target, covered
-    in ``period_s`` (one control period); every ``1 / rate_hz`` the thread calls ``send(point)`` with
+    in the loop's interval between targets (``period_s``: one control period at first, then the
+    measured intervals smoothed, so a loop paced by the headset's frames streams evenly too; kept
+    within one servo slot .. ``timeout_s``); every ``1 / rate_hz`` the thread calls ``send(point)`` with
     the point due on it, each joint moving at most ``max_speed`` (rad/s) from the previous point. It
     never extrapolates: the newest target is the furthest any point goes, and there it stays. The
     stream stops (no ``send``, ``on_stop()`` called once) on :meth:`stop` (a hold) and when no target
@@ -130,10 +136,14 @@ class ServoStream:
         with self.lock:
             if self.error is not None or self._closed:
                 return
+            now = self._clock()
+            if self._streaming:  # a steady stream: follow the loop's actual interval between targets
+                gap = min(max(now - self._arrival, self.dt), self.timeout_s)
+                self.period_s += INTERVAL_GAIN * (gap - self.period_s)
             self._start = q.copy() if self._point is None else self._point.copy()
             if self._point is None:
                 self._point = q.copy()
-            self._goal, self._arrival = q, self._clock()
+            self._goal, self._arrival = q, now
             self._streaming = True
             self.lock.notify_all()
 

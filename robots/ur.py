@@ -6,7 +6,7 @@ Each ``write()`` sends ``servoJ(q, speed, acceleration, time=1/rate_hz, lookahea
 with ``q`` in rad after a per-tick step limit (``max_joint_speed``, under the safety layer). With
 ``servo_rate_hz`` set (500 on e-Series, 125 on CB3) a :class:`xrtk.robots.hardware.ServoStream`
 thread streams ``servoJ(..., time=1/servo_rate_hz, ...)`` at that rate instead, interpolated
-linearly from one control tick's target to the next (never past the newest) within
+linearly from one control tick's target to the next over the loop's interval (never past the newest) within
 ``max_joint_speed``; a loop that sends nothing for ``servo_timeout_s`` gets a ``servoStop``, and an
 SDK error in the thread is raised by the next ``write()``. ``hold()`` calls ``servoStop``;
 ``close()`` ends the thread, then ``servoStop``, ``stopScript`` and disconnects. A Robotiq 2F-85

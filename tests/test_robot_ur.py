@@ -217,6 +217,21 @@ def test_stream_never_passes_the_newest_target_and_keeps_the_speed_limit():
             prev = p
 
 
+def test_the_segment_follows_the_loops_actual_interval():
+    """A loop ticking every 20 ms (synchronised to a 50 Hz source) is streamed over ~20 ms, not 10."""
+    t = [0.0]
+    st, rec = stream(t, timeout=0.1)
+    for k in range(13):
+        st.target(np.array([0.001 * k]))
+        run(st, t, 0.02 * (k + 1))
+    assert st.period_s == pytest.approx(0.02 - 0.01 * 0.75**12)  # smoothed from one control period
+    st.target(np.array([0.1]))
+    start = rec.sent[-1][1][0]  # where the stream stood: the previous target
+    run(st, t, t[0] + 0.01)
+    frac = (rec.sent[-1][1][0] - start) / (0.1 - start)
+    assert 0.45 < frac < 0.55  # half way after half the interval
+
+
 def test_a_stale_target_stops_the_stream_and_the_next_one_resumes_from_there():
     t = [0.0]
     st, rec = stream(t, timeout=0.05)
