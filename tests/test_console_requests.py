@@ -57,3 +57,25 @@ def test_the_rearm_button_still_works_after_a_console_estop():
     g.request_estop()
     g.step(frame(clock))
     assert g.step(frame(clock, left_primary=True)).reason == "ok"
+
+
+def test_the_status_names_every_headset_and_the_driving_one():
+    from xrtk.plugins.console.server import headset_rows
+
+    health = {
+        "selected": "PA94",
+        "headsets": [
+            {"serial": "PA94", "driving": True, "address": "127.0.0.1:5000", "rtt_ms": 3.25,
+             "frame_age_s": 0.008, "rates_hz": {"head": 90.0, "controllers": 89.6}},
+            {"serial": None, "driving": False, "address": "127.0.0.1:5001", "rtt_ms": None,
+             "frame_age_s": None, "rates_hz": {}},
+        ],
+    }  # fmt: skip
+    rows = headset_rows(health)
+    assert rows[0] == (
+        "headset PA94",
+        "DRIVING, 127.0.0.1:5000, rtt 3.2 ms, frame age 8 ms, rates/s head 90, controllers 90",
+        "headset",
+    )
+    assert rows[1][:2] == ("headset (no serial yet)", "connected, 127.0.0.1:5001")
+    assert headset_rows({"frames": 3}) == []

@@ -581,10 +581,7 @@ class _Panel:
         for key in ("selected", "listen", "device", "accepted", "disconnects", "frames", "rate_hz"):
             if key in xr:
                 rows.append(("driving" if key == "selected" else key, xr[key], ""))
-        for serial, info in (
-            (xr.get("headsets") or {}).items() if isinstance(xr.get("headsets"), dict) else ()
-        ):
-            rows.append((f"headset {serial}", _short(info), ""))
+        rows += headset_rows(xr)
         self.xr.content = _html(rows)
         rows = [
             ("ticks", loop.ticks, "ticks"),
@@ -632,6 +629,30 @@ def _safety_rows(report: dict[str, Any]) -> list[tuple[str, Any, str]]:
     return rows
 
 
+def headset_rows(xr_health: dict[str, Any]) -> list[tuple[str, Any, str]]:
+    """One row per connected headset of an XR source's health (pico / quest): which drives, its
+    address, round-trip time, frame age and per-section rates."""
+    rows: list[tuple[str, Any, str]] = []
+    for h in xr_health.get("headsets") or ():
+        if not isinstance(h, dict):
+            continue
+        rates = ", ".join(
+            f"{k} {v:.0f}" for k, v in (h.get("rates_hz") or {}).items() if isinstance(v, (int, float))
+        )
+        age, rtt = h.get("frame_age_s"), h.get("rtt_ms")
+        parts = [
+            "DRIVING" if h.get("driving") else "connected",
+            str(h.get("address", "")),
+            f"rtt {rtt:.1f} ms" if isinstance(rtt, (int, float)) else "",
+            f"frame age {1e3 * age:.0f} ms" if isinstance(age, (int, float)) else "",
+            f"rates/s {rates}" if rates else "",
+        ]
+        rows.append(
+            (f"headset {h.get('serial') or '(no serial yet)'}", ", ".join(p for p in parts if p), "headset")
+        )
+    return rows
+
+
 def _p(h: Any) -> str:
     if not h.count:
         return "-"
@@ -640,12 +661,6 @@ def _p(h: Any) -> str:
 
 def _pct(x: float) -> str:
     return "-" if not math.isfinite(x) else f"{100 * x:.0f}%"
-
-
-def _short(v: Any) -> str:
-    if isinstance(v, dict):
-        return ", ".join(f"{k} {_short(x)}" for k, x in list(v.items())[:6])
-    return str(v)
 
 
 def _html(rows: list[tuple[str, Any, str]], alert: bool = False) -> str:
