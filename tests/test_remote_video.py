@@ -22,7 +22,7 @@ from xrtk.errors import ConfigError
 from xrtk.interfaces import BuildContext
 from xrtk.pipeline import build_pipeline, load_pipeline
 from xrtk.plugins.remote import video as rv
-from xrtk.plugins.remote.clock import LinkClock
+from xrtk.plugins.remote.clock import ClockProbe
 from xrtk.plugins.remote.schema import Codec, Stamper
 from xrtk.plugins.remote.session import ZenohSettings, close_session, listening_endpoints, open_session
 from xrtk.registry import Registry
@@ -168,25 +168,10 @@ def test_the_stream_slot_drops_rather_than_queues():
 
 
 # --- the remote source alone ---------------------------------------------------------------------
-class _Probe:
-    def __init__(self, clocks):
-        self.clocks = clocks
-
-    def clock(self, sender):
-        return self.clocks.get(sender)
-
-    def undeclare(self):
-        pass
-
-    def summary(self):
-        return {}
-
-
 def _offline_source() -> rv.RemoteVideoSource:
     src = rv.RemoteVideoSource(rv.RemoteVideoSourceSettings(key="robot", camera="cam"), BuildContext())
-    lc = LinkClock()
-    lc.add(0, 5_000, 0)  # the sender's clock reads 5 us more than ours
-    src.probe = _Probe({"robot-pc": lc})  # type: ignore[assignment]
+    src.probe = ClockProbe(None, "test/clock")  # never started: the sender's clock reads 5 us more than ours
+    src.probe.add("robot-pc", 0, 5_000, 0)
     return src
 
 

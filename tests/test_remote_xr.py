@@ -24,7 +24,7 @@ from xrtk.interfaces import BuildContext, XRSource
 from xrtk.operator import GateSettings, OperatorGate
 from xrtk.pipeline import build_pipeline, load_pipeline
 from xrtk.plugins.remote import xr as rxr
-from xrtk.plugins.remote.clock import LinkClock
+from xrtk.plugins.remote.clock import ClockProbe, LinkClock
 from xrtk.plugins.remote.schema import SCHEMA_VERSION, Codec, Stamper
 from xrtk.plugins.remote.session import ZenohSettings, close_session, listening_endpoints, open_session
 from xrtk.registry import Registry
@@ -35,7 +35,9 @@ LISTEN = {"listen": ["tcp/127.0.0.1:0"]}
 
 
 def _frame(seq: int = 1, recv_ns: int = 0) -> XRFrame:
-    f = full_frame(0.5 + seq * 0.011)
+    """A full frame numbered ``seq``; all in one pose (frames sent faster than real time must not trip
+    the receiver's speed check, which would take sections out of them)."""
+    f = full_frame(0.5)
     f.seq, f.recv_ns, f.source = seq, recv_ns, "pico"
     return f
 
@@ -107,35 +109,18 @@ def _encoded(f: XRFrame, stamper: Stamper, sent: int = 0, **change) -> bytes:
     return Codec(rxr.XRFrameMessage).encode(msg)
 
 
-class _Probe:
-    """A clock probe whose publisher clocks the test sets (a pure LinkClock per sender)."""
-
-    def __init__(self):
-        self.clocks: dict[str, LinkClock] = {}
-
-    def clock(self, sender):
-        return self.clocks.get(sender)
-
-    def undeclare(self):
-        pass
-
-    def summary(self):
-        return {}
-
-
-def _offline_source(offset_ns: int = 0, **settings) -> tuple[rxr.RemoteXRSource, _Probe]:
-    """A remote source fed through receive(); publisher 'pub' runs ``offset_ns`` ahead of us."""
+def _offline_source(offset_ns: int | None = 0, **settings) -> rxr.RemoteXRSource:
+    """A remote source fed through receive(); publisher 'pub' runs ``offset_ns`` ahead of us (a probe
+    of zero round trip: the offset exactly; None: never probed)."""
     src = rxr.RemoteXRSource(rxr.RemoteXRSettings(key="arm", **settings), BuildContext())
-    probe = _Probe()
-    lc = LinkClock()
-    lc.add(1000, 1000 + offset_ns, 1000)  # a zero round trip: the offset exactly
-    probe.clocks["pub"] = lc
-    src.probe = probe  # type: ignore[assignment]
-    return src, probe
+    src.probe = ClockProbe(None, "test/clock")  # never started: the test adds its probes
+    if offset_ns is not None:
+        src.probe.add("pub", 1000, 1000 + offset_ns, 1000)
+    return src
 
 
 def test_garbage_old_versions_non_finite_and_bad_sizes_are_dropped_and_counted():
-    src, _ = _offline_source()
+    src = _offline_source()
     st = Stamper("pub")
     good = _frame(1, recv_ns=5_000_000)
     nan_pose = np.array(good.left.pose.to_array())
@@ -165,8 +150,8 @@ def test_garbage_old_versions_non_finite_and_bad_sizes_are_dropped_and_counted()
 
 
 def test_frames_out_of_order_or_from_a_second_publisher_are_dropped():
-    src, probe = _offline_source(switch_after_s=0.5)
-    probe.clocks["other"] = probe.clocks["pub"]
+    src = _offline_source(switch_after_s=0.5)
+    assert src.probe is not None and src.probe.add("other", 1000, 1000, 1000)
     pub, other = Stamper("pub"), Stamper("other")
     first, second = _encoded(_frame(1, 1000), pub), _encoded(_frame(2, 2000), pub)
     assert src.receive(second, 10_000) is not None
@@ -181,14 +166,13 @@ def test_frames_out_of_order_or_from_a_second_publisher_are_dropped():
 
 
 def test_frames_before_the_first_clock_answer_are_dropped_as_unsynced():
-    src, probe = _offline_source()
-    probe.clocks.clear()
+    src = _offline_source(offset_ns=None)
     assert src.receive(_encoded(_frame(1, 1000), Stamper("pub")), 2000) is None
     assert src.drops.get("unsynced") == 1
 
 
 def test_plausibility_limits_apply_to_received_frames():
-    src, _ = _offline_source()
+    src = _offline_source()
     f = _frame(1, 1000)
     far = xrframe.pose((100.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), "left")
     f.left = xrframe.controller(far, what="left")
@@ -199,7 +183,7 @@ def test_plausibility_limits_apply_to_received_frames():
 
 def test_a_received_frame_is_aged_on_the_receivers_clock():
     # the publisher's clock reads 7 s more than ours: its stamps are moved onto ours
-    src, _ = _offline_source(offset_ns=7_000_000_000)
+    src = _offline_source(offset_ns=7_000_000_000)
     got = src.receive(_encoded(_frame(1, recv_ns=7_000_000_000 + 50_000), Stamper("pub")), 90_000)
     assert got is not None and got.recv_ns == 50_000
 
@@ -208,7 +192,7 @@ def test_the_watchdog_sees_the_age_the_frame_had_at_the_publisher_plus_the_link(
     """A frame 80 ms old when the publisher (whose clock reads 7 s more) sent it, then 30 ms on the link:
     110 ms old, so the receiving pipeline's operator gate (max_xr_age_s 0.1) holds; 20 ms sooner it
     would have been fresh."""
-    src, _ = _offline_source(offset_ns=7_000_000_000)
+    src = _offline_source(offset_ns=7_000_000_000)
     now = [1_000_000_000]
     gate = OperatorGate(GateSettings(max_xr_age_s=0.1), clock=lambda: now[0])
     recv_pub = 7_000_000_000 + now[0] - 110_000_000  # reached the publisher 110 ms before our now

@@ -112,15 +112,14 @@ def bench_fanout(frames: int, rate_hz: float, counts: tuple[int, ...] = (1, 2, 4
             p.start()
             pipes.append(parent)
             procs.append(p)
-        template = [full_frame(0.5 + i * 0.011) for i in range(64)]
+        template = full_frame(0.5)  # one pose: frames faster than real time must not trip the speed check
         seq = 0
 
         def next_frame():
             nonlocal seq
             seq += 1
-            f = template[seq % len(template)]
-            f.seq, f.recv_ns = seq, time.monotonic_ns()
-            return f
+            template.seq, template.recv_ns = seq, time.monotonic_ns()
+            return template
 
         medians: dict[int, float] = {}
         for n in counts:

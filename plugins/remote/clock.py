@@ -137,8 +137,8 @@ class ClockServer:
 
 
 class ClockProbe:
-    """Probes the senders on ``key`` every ``period_s`` from its own thread; one :class:`LinkClock`
-    per publisher id (:meth:`clock`). ``on_sync(publisher)`` is called after each accepted sample."""
+    """Probes the senders on ``key`` every ``period_s`` from its own thread (once :meth:`start` ed);
+    one :class:`LinkClock` per publisher id (:meth:`clock`)."""
 
     def __init__(
         self,
@@ -193,17 +193,19 @@ class ClockProbe:
     def _accept(self, reply: Any, t1: int, t3: int) -> int:
         ok = reply.ok  # None for an error reply
         r = None if ok is None else self._codec.decode(ok.payload.to_bytes())
-        if not isinstance(r, ClockReply):
-            return 0
+        return int(isinstance(r, ClockReply) and self.add(r.sender, t1, r.now_ns, t3))
+
+    def add(self, publisher: str, t1: int, t2: int, t3: int) -> bool:
+        """One probe of ``publisher`` (see :meth:`LinkClock.add`); what :meth:`probe` does with a reply."""
         with self._synced:
-            lc = self._clocks.get(r.sender)
+            lc = self._clocks.get(publisher)
             if lc is None:
                 if len(self._clocks) >= 64:  # bounded: forget the oldest publisher
                     self._clocks.pop(next(iter(self._clocks)))
-                lc = self._clocks[r.sender] = LinkClock(self._window)
-            ok = lc.add(t1, r.now_ns, t3)
+                lc = self._clocks[publisher] = LinkClock(self._window)
+            added = lc.add(t1, t2, t3)
             self._synced.notify_all()
-        return int(ok)
+        return added
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -248,3 +250,55 @@ class SenderFollower:
 
     def accepted(self, seq: int, now_ns: int) -> None:
         self.last_seq, self._seen_ns = seq, now_ns
+
+
+class LinkReceiver:
+    """What the receiving ends of the link share (the ``remote`` XR and video sources): a subscriber on
+    ``key`` whose payloads go to :meth:`receive` with their arrival time, a :class:`ClockProbe` on
+    ``key/clock``, and the pipeline's shared session (``connect``) or the caller's (``attach``).
+    Subclasses set the annotated attributes in their constructor."""
+
+    key: str
+    drops: Any  # KindCounter
+    settings: Any  # with clock_period_s
+    _zenoh: Any  # ZenohSettings
+    _ctx: Any  # BuildContext | None
+    _clock: Clock
+    probe: ClockProbe | None = None
+    _session: Any = None
+    _subscriber: Any = None
+
+    def connect(self) -> None:
+        from xrtk.plugins.remote import session as zs
+
+        self._session = zs.shared_session(self._zenoh, zs.base_dir(self._ctx))
+        try:
+            self.attach(self._session)
+        except BaseException:
+            self.close()  # a device whose connect() failed is never closed by the loop
+            raise
+        log.info("%s: receiving %s (%s)", type(self).__name__, self.key, self._zenoh.endpoints())
+
+    def attach(self, session: Any) -> None:
+        """Start receiving on ``session`` (which the caller keeps open)."""
+        period = self.settings.clock_period_s
+        self.probe = ClockProbe(session, f"{self.key}/clock", self._clock, period)
+        self.probe.start()
+        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            self.receive(sample.payload.to_bytes(), self._clock())
+        except Exception as exc:  # noqa: BLE001 - one bad message must not stop the subscriber
+            self.drops.add("internal_error", f"{type(exc).__name__}: {exc}", exc_info=exc)
+
+    def receive(self, payload: bytes, now_ns: int) -> Any:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        from xrtk.plugins.remote import session as zs
+
+        sub, probe, self._subscriber, self.probe = self._subscriber, self.probe, None, None
+        undeclare(self.key, sub, probe)
+        session, self._session = self._session, None
+        zs.release_session(session)

@@ -40,7 +40,7 @@ from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink, VideoSource
 from xrtk.plausibility import KindCounter
 from xrtk.plugins.remote import session as zs
-from xrtk.plugins.remote.clock import ClockProbe, ClockServer, SenderFollower, undeclare
+from xrtk.plugins.remote.clock import ClockServer, LinkReceiver, SenderFollower, undeclare
 from xrtk.plugins.remote.schema import Codec, Message, Stamper
 from xrtk.settings import setting
 from xrtk.stats import LatencyHistogram
@@ -412,7 +412,7 @@ class RemoteVideoSourceSettings:
                 raise ValueError(f"{name}: {value!r} is not a plain name (no '/', no wildcards)")
 
 
-class RemoteVideoSource(VideoSource):
+class RemoteVideoSource(LinkReceiver, VideoSource):
     """Video source ``remote``: yields :class:`~xrtk.video.EncodedFrame` (not images); only sinks that
     forward encoded video (the headset sink) take them."""
 
@@ -439,35 +439,14 @@ class RemoteVideoSource(VideoSource):
         self.keyframe_requests = 0
         self._last_request_ns = 0
         self.transit = LatencyHistogram()
-        self._session: Any = None
-        self._sub: Any = None
         self._request_pub: Any = None
         self._request_stamper = Stamper()
         self.rate_asked: float | None = None
         self._request_codec = Codec(KeyframeRequest, RateRequest, name=f"{self.key}/request")
-        self.probe: ClockProbe | None = None
-
-    def connect(self) -> None:
-        self._session = zs.shared_session(self._zenoh, zs.base_dir(self._ctx))
-        try:
-            self.attach(self._session)
-        except BaseException:
-            self.close()  # a device whose connect() failed is never closed by the loop
-            raise
-        log.info("remote video source: %s (%s)", self.key, self._zenoh.endpoints())
 
     def attach(self, session: Any) -> None:
-        """Start receiving on ``session`` (which the caller keeps open)."""
-        self.probe = ClockProbe(session, f"{self.key}/clock", self._clock, self.settings.clock_period_s)
-        self.probe.start()
+        super().attach(session)
         self._request_pub = session.declare_publisher(f"{self.key}/request")
-        self._sub = session.declare_subscriber(self.key, self._on_sample)
-
-    def _on_sample(self, sample: Any) -> None:
-        try:
-            self.receive(sample.payload.to_bytes(), self._clock())
-        except Exception as exc:  # noqa: BLE001 - one bad unit must not stop the subscriber
-            self.drops.add("internal_error", f"{type(exc).__name__}: {exc}", exc_info=exc)
 
     def receive(self, payload: bytes, now_ns: int) -> EncodedFrame | None:
         """Check one received message (arrived at ``now_ns``) and make it the pending access unit;
@@ -546,11 +525,9 @@ class RemoteVideoSource(VideoSource):
         return self._size
 
     def close(self) -> None:
-        entities = (self._sub, self._request_pub, self.probe)
-        self._sub = self._request_pub = self.probe = None
-        undeclare(self.key, *entities)
-        session, self._session = self._session, None
-        zs.release_session(session)
+        pub, self._request_pub = self._request_pub, None
+        undeclare(self.key, pub)
+        super().close()
 
     def health(self) -> dict[str, Any]:
         return {

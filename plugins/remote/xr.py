@@ -53,7 +53,7 @@ from xrtk.interfaces import BuildContext, XRSource
 from xrtk.plausibility import KINDS as IMPLAUSIBLE_KINDS
 from xrtk.plausibility import KindCounter, PlausibilityChecker, PlausibilityLimits
 from xrtk.plugins.remote import session as zs
-from xrtk.plugins.remote.clock import ClockProbe, ClockServer, SenderFollower, undeclare
+from xrtk.plugins.remote.clock import ClockServer, LinkReceiver, SenderFollower, undeclare
 from xrtk.plugins.remote.schema import Codec, Message, Stamper, pack
 from xrtk.settings import setting, validate
 from xrtk.stats import LatencyHistogram
@@ -581,7 +581,7 @@ class RemoteXRSettings:
             raise ValueError(f"key: {self.key!r} is not a plain name (no '/', no wildcards)")
 
 
-class RemoteXRSource(XRSource):
+class RemoteXRSource(LinkReceiver, XRSource):
     """XR source ``remote``: the newest frame published on ``PREFIX/KEY/xr``, checked, its age kept.
 
     ``clock`` (monotonic ns) is the receiver's clock; the loop's gate must use the same one.
@@ -608,31 +608,7 @@ class RemoteXRSource(XRSource):
         self.accepted = 0
         self.age_at_send = LatencyHistogram()  # publisher: sent - recv (its clock)
         self.transit = LatencyHistogram()  # our arrival - the send, on the link clock (upper bound)
-        self._session: Any = None
-        self._subscriber: Any = None
-        self.probe: ClockProbe | None = None
         self.arrived = threading.Condition(self._lock)
-
-    def connect(self) -> None:
-        self._session = zs.shared_session(self._zenoh, zs.base_dir(self._ctx))
-        try:
-            self.attach(self._session)
-        except BaseException:
-            self.close()  # a device whose connect() failed is never closed by the loop
-            raise
-        log.info("remote XR source: frames from %s (%s)", self.key, self._zenoh.endpoints())
-
-    def attach(self, session: Any) -> None:
-        """Start receiving on ``session`` (which the caller keeps open)."""
-        self.probe = ClockProbe(session, f"{self.key}/clock", self._clock, self.settings.clock_period_s)
-        self.probe.start()
-        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
-
-    def _on_sample(self, sample: Any) -> None:
-        try:
-            self.receive(sample.payload.to_bytes(), self._clock())
-        except Exception as exc:  # noqa: BLE001 - one bad frame must not stop the subscriber
-            self.drops.add("internal_error", f"{type(exc).__name__}: {exc}", exc_info=exc)
 
     def receive(self, payload: bytes, now_ns: int) -> XRFrame | None:
         """Check one received message (arrived at ``now_ns``) and make it the newest frame; returns the
@@ -677,12 +653,6 @@ class RemoteXRSource(XRSource):
         with self.arrived:
             self.arrived.wait_for(lambda: self._latest is not None and self._latest is not after, timeout_s)
             return self._latest
-
-    def close(self) -> None:
-        sub, probe, self._subscriber, self.probe = self._subscriber, self.probe, None, None
-        undeclare(self.key, sub, probe)
-        session, self._session = self._session, None
-        zs.release_session(session)
 
     def health(self) -> dict[str, Any]:
         return {
