@@ -79,3 +79,28 @@ def test_the_status_names_every_headset_and_the_driving_one():
     )
     assert rows[1][:2] == ("headset (no serial yet)", "connected, 127.0.0.1:5001")
     assert headset_rows({"frames": 3}) == []
+
+
+def test_a_sinks_latency_is_the_sum_of_its_stages_since_the_last_sample():
+    from types import SimpleNamespace
+
+    from xrtk.plugins.console.server import _Plots
+
+    plots = _Plots(SimpleNamespace())
+
+    def health(encode_mean, encode_n, send_mean, send_n):
+        stages = {
+            "encode": {"mean_us": encode_mean, "count": encode_n},
+            "send": {"mean_us": send_mean, "count": send_n},
+        }
+        return {"streams": [{"target": "127.0.0.1:12345", "stages_us": stages}]}
+
+    assert plots._sink_latency_ms("headset", health(1000.0, 10, 500.0, 10)) == {
+        "headset 127.0.0.1:12345": 1.5
+    }
+    # 10 more frames: encode took 3000 us each, send 500 us: the cumulative means are 2000 and 500
+    assert plots._sink_latency_ms("headset", health(2000.0, 20, 500.0, 20)) == {
+        "headset 127.0.0.1:12345": 3.5
+    }
+    assert plots._sink_latency_ms("headset", health(2000.0, 20, 500.0, 20)) == {}  # no new frame: no sample
+    assert plots._sink_latency_ms("browser", {"latency_ms": 7}) == {"browser latency": 7.0}

@@ -20,6 +20,8 @@ from xrtk.hookspecs import Benchmark, hookimpl
 
 P99_TARGET = 1.1
 ESTOP_TARGET_MS = 300.0
+#: generous: a software-rendered page on a loaded machine is slow to start and to answer
+PAGE_TIMEOUT_MS = 180_000
 
 
 class _Ticks:
@@ -108,10 +110,11 @@ def run(args: Any) -> dict[str, Any]:
                 if with_page:
                     console = Console(loop, ConsoleSettings(port=0))
                     page = browser.new_page(viewport={"width": 1280, "height": 800})
-                    page.goto(console.start(), wait_until="load", timeout=120_000)
+                    page.set_default_timeout(PAGE_TIMEOUT_MS)
+                    page.goto(console.start(), wait_until="load", timeout=PAGE_TIMEOUT_MS)
                     page.wait_for_function(
                         "() => { const e = document.querySelector('[data-xrtk=ticks]'); return e && +e.textContent > 0 }",
-                        timeout=120_000,
+                        timeout=PAGE_TIMEOUT_MS,
                     )
                 ticks.phase, ticks.on = with_page, True
                 end = time.monotonic() + args.segment_s

@@ -395,7 +395,7 @@ class _Scene:
 
 class _Plots:
     """Rolling 30 s series sampled at PLOT_HZ: tick time, XR frame age, tracking error per arm,
-    video frame age per source (and latency per sink, for sinks whose health reports ``latency_ms``)."""
+    video frame age per source and latency per sink (stream)."""
 
     def __init__(self, pipe: Any):
         self.pipe = pipe
@@ -411,6 +411,7 @@ class _Plots:
         self.handles: dict[str, Any] = {}
         self._last_total = 0
         self._last_count = 0
+        self._stage_sums: dict[tuple[str, str], tuple[float, int]] = {}  # sink stream stage: (sum us, count)
 
     def _put(self, plot: str, name: str, value: float) -> None:
         d = self.series[plot].get(name)
@@ -435,13 +436,34 @@ class _Plots:
         for name, frame in self.pipe.video.latest().items():
             self._put("video_ms", f"{name} age", (now - frame.capture_ns) / 1e6)
         for sink in self.pipe.video_sinks:
-            lat = _health(sink).get("latency_ms")
-            if isinstance(lat, (int, float)):
-                self._put("video_ms", f"{sink.name} latency", float(lat))
+            for name, ms in self._sink_latency_ms(sink.name, _health(sink)).items():
+                self._put("video_ms", name, ms)
         for plot in self.series.values():  # series that got no value this time
             for d in plot.values():
                 if len(d) < len(self.t):
                     d.append(math.nan)
+
+    def _sink_latency_ms(self, sink: str, health: dict[str, Any]) -> dict[str, float]:
+        """A sink's latency since the last sample, ms: its ``latency_ms``, or per stream (the headset
+        sink) the sum over its stages (capture ... send) of each stage's mean since the last sample."""
+        lat = health.get("latency_ms")
+        if isinstance(lat, (int, float)):
+            return {f"{sink} latency": float(lat)}
+        out = {}
+        for st in health.get("streams") or ():
+            if not isinstance(st, dict) or not isinstance(st.get("stages_us"), dict):
+                continue
+            key = f"{sink} {st.get('target', '')}".strip()
+            total = 0.0
+            for stage, h in st["stages_us"].items():
+                sums = (h.get("mean_us", 0.0) * h.get("count", 0), h.get("count", 0))
+                before = self._stage_sums.get((key, stage), (0.0, 0))
+                self._stage_sums[key, stage] = sums
+                n = sums[1] - before[1]
+                total += (sums[0] - before[0]) / n if n > 0 else math.nan
+            if math.isfinite(total):
+                out[key] = total / 1e3
+        return out
 
     def publish(self, gui: Any) -> None:
         """Send the series to the page (a plot per kind, made when its first series appears)."""
