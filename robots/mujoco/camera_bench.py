@@ -13,6 +13,11 @@ Per case (medians over rounds): the source's achieved fps (the run summary's ``v
 loop's tick p50 / p99 (``median_us`` / ``p99_us``) and overruns. Targets (printed met/missed): the
 render process achieves >= 95 % of the asked fps; its loop tick p99 is no worse than the baseline's.
 Run it under load to see what the process buys (e.g. four ``python -c 'while 1: pass'``).
+
+Then, per case, the **interpreter time a render takes from other threads**, which other jobs' load
+cannot blur: frames rendered back to back while a pure-Python thread runs; that thread's wall time
+minus its CPU time minus its run-queue wait (``/proc/self/task/TID/schedstat``) is the time it
+waited for the GIL, reported per frame (Linux; skipped elsewhere).
 """
 
 from __future__ import annotations
@@ -177,6 +182,58 @@ def run_case(case: str, duration: float, fps: int) -> dict[str, Any]:
     }
 
 
+def _schedstat() -> tuple[int, int] | None:
+    """(ns on a CPU, ns waiting on a run queue) of the calling thread; None where /proc has no schedstat."""
+    try:
+        with open(f"/proc/self/task/{threading.get_native_id()}/schedstat") as f:
+            cpu, runq, _ = map(int, f.read().split())
+    except (OSError, ValueError):
+        return None
+    return cpu, runq
+
+
+def gil_wait(case: str, seconds: float) -> dict[str, float] | None:
+    """Renders back to back for ``seconds`` on a thread while this thread runs pure Python: the time this
+    thread waited for the interpreter per frame (us), and frames per second. None without schedstat."""
+    from xrtk.interfaces import BuildContext
+    from xrtk.robots.mujoco import MujocoBackend, MujocoSettings
+
+    if _schedstat() is None:
+        return None
+    robot = MujocoBackend(MujocoSettings(scene="dual_ur5e"), BuildContext())
+    robot.connect()
+    renderer: Any = ThreadRenderer(robot) if case != CASES[0] else robot
+    cams = ("head_left", "head_right")
+    stop, frames = threading.Event(), [0]
+
+    def render() -> None:
+        while not stop.is_set():
+            renderer.render_side_by_side(cams, 640, 480)
+            frames[0] += 1
+
+    try:
+        renderer.render_side_by_side(cams, 640, 480)  # started before the measurement
+        worker = threading.Thread(target=render, name="bench-render", daemon=True)
+        worker.start()
+        before, t0 = _schedstat(), time.perf_counter_ns()
+        end = t0 + int(seconds * 1e9)
+        while time.perf_counter_ns() < end:
+            x = 0
+            for i in range(1000):
+                x += i
+        after, t1 = _schedstat(), time.perf_counter_ns()
+        stop.set()
+        worker.join(10.0)
+    finally:
+        if isinstance(renderer, ThreadRenderer):
+            renderer.close()
+        robot.close()
+    assert before is not None and after is not None
+    blocked = (t1 - t0) - (after[0] - before[0]) - (after[1] - before[1])
+    n = max(1, frames[0])
+    return {"us_per_frame": max(0.0, blocked) / n / 1e3, "fps": frames[0] / seconds}
+
+
 MAX_DURATION, MAX_ROUNDS = 600.0, 20
 
 
@@ -195,13 +252,21 @@ def check_args(args: Any) -> None:
 def run(args: Any) -> dict[str, Any]:
     check_args(args)
     results: dict[str, list[dict[str, Any]]] = {c: [] for c in CASES}
+    waits: dict[str, list[dict[str, float]]] = {c: [] for c in CASES}
     title = f"xrtk bench camera: default_video, a headset asking {args.fps} fps, {args.rounds} x 2 runs of {args.duration:g} s"
-    with Progress(title, total=2 * args.rounds, unit="run") as bar:
+    with Progress(title, total=4 * args.rounds, unit="run") as bar:
         for _ in range(args.rounds):
             for case in CASES:
                 res = run_case(case, args.duration, args.fps)
                 results[case].append(res)
                 bar.advance(note=f"{case}: {res['fps']:.1f} fps, tick p99 {res['p99']:.0f} us")
+            for case in CASES:
+                w = gil_wait(case, min(args.duration, 10.0))
+                if w is not None:
+                    waits[case].append(w)
+                bar.advance(
+                    note=f"{case}: GIL wait " + (f"{w['us_per_frame']:.0f} us per frame" if w else "n/a")
+                )
     med = {
         c: {k: float(np.median([r[k] for r in rs])) for k in ("fps", "p50", "p99", "overruns")}
         for c, rs in results.items()
@@ -218,6 +283,19 @@ def run(args: Any) -> dict[str, Any]:
         }
         for c, m in med.items()
     ]
+    for c, ws in waits.items():
+        if ws:
+            us = float(np.median([w["us_per_frame"] for w in ws]))
+            rows.append(
+                {
+                    "case": f"GIL wait of a Python thread per frame: {c}",
+                    "fps": round(float(np.median([w["fps"] for w in ws])), 1),
+                    "median_us": round(us, 1),
+                    "p99_us": round(float(np.max([w["us_per_frame"] for w in ws])), 1),
+                    "overruns": "",
+                    "vs_baseline": "",
+                }
+            )
     proc = med[CASES[0]]
     notes = [
         f"target: the render process achieves >= {FPS_TARGET:.0%} of {args.fps} fps: {proc['fps']:.1f} fps: "
@@ -225,12 +303,17 @@ def run(args: Any) -> dict[str, Any]:
         f"target: loop tick p99 with the render process <= the render thread's: {proc['p99']:.0f} vs "
         f"{base['p99']:.0f} us: " + ("met" if proc["p99"] <= base["p99"] else "MISSED"),
         "median_us / p99_us: the control loop's tick; fps: the source's achieved rate (run summary video.fps)",
+        (
+            "GIL rows: frames back to back beside a pure-Python thread; median_us / p99_us: its wait for the "
+            "interpreter per frame (median / max over rounds), fps: the render rate then"
+        ),
     ]
     return {
         "rows": rows,
         "columns": ["case", "fps", "median_us", "p99_us", "overruns", "vs_baseline"],
         "notes": notes,
         "rounds": results,
+        "gil_wait": waits,
     }
 
 

@@ -10,8 +10,10 @@ FD_IN FD_OUT FD_SHM, started on the first ``render()``), as the recorder does wi
 - Each picture is one :class:`Draw` request. Right before it the caller copies the simulation state
   (``qpos``, mocap poses: :class:`SharedFrame`) into shared memory, holding the backend's physics
   lock only for that copy (microseconds: the loop never waits on a render). The child applies the
-  state, runs ``mj_fwdPosition``, renders each camera straight into the shared image slots and
-  answers :class:`Drawn`; the parent copies the views out side by side (one copy).
+  state, runs ``mj_fwdPosition``, renders each camera and puts it side by side into the shared
+  image, and answers :class:`Drawn`; the parent copies that one contiguous image out (a plain
+  copy, which numpy makes without holding the interpreter; ``np.concatenate`` of the views held
+  it ~0.3-0.5 ms per 640x480 pair).
 - Cameras moved in the model (``set_camera_ipd``) reach the child as :class:`MoveCameras`.
 - The shared memory is an unlinked temporary file whose descriptor the child inherits, so nothing
   is left in ``/dev/shm`` however either process ends. The child exits when its pipe closes (the
@@ -84,11 +86,11 @@ class Failed:
 
 # -- the shared memory -----------------------------------------------------------------------------------
 class SharedFrame:
-    """The shared memory both processes map: the state vector, then ``max_views`` image slots.
+    """The shared memory both processes map: the state vector, then room for ``max_views`` images.
 
-    The state is ``qpos``, ``mocap_pos``, ``mocap_quat`` as float64; slot ``i`` of a draw of
-    ``width`` x ``height`` is the contiguous (height, width, 3) uint8 array at ``i * width * height * 3``
-    of the image area.
+    The state is ``qpos``, ``mocap_pos``, ``mocap_quat`` as float64; a draw of ``n`` cameras of
+    ``width`` x ``height`` is the contiguous (height, n * width, 3) uint8 array at the start of the
+    image area, the cameras side by side.
     """
 
     def __init__(self, fd: int, nq: int, nmocap: int, max_views: int, max_width: int, max_height: int):
@@ -129,10 +131,9 @@ class SharedFrame:
             data.mocap_pos[:] = self.state[nq : nq + 3 * nm].reshape(nm, 3)
             data.mocap_quat[:] = self.state[nq + 3 * nm :].reshape(nm, 4)
 
-    def views(self, n: int, width: int, height: int) -> list[np.ndarray]:
-        """The ``n`` image slots of a ``width`` x ``height`` draw."""
-        size = width * height * 3
-        return [self.images[i * size : (i + 1) * size].reshape(height, width, 3) for i in range(n)]
+    def image(self, n: int, width: int, height: int) -> np.ndarray:
+        """The side-by-side image of a draw of ``n`` cameras of ``width`` x ``height``."""
+        return self.images[: n * width * height * 3].reshape(height, n * width, 3)
 
     def close(self) -> None:
         self.state = self.images = None  # type: ignore[assignment]
@@ -208,9 +209,8 @@ class RenderProcess:
         reply = self._receive(self._seq, timeout, "render")
         if isinstance(reply, Failed):
             raise DeviceError(reply.why)
-        views = self.shared.views(len(cameras), width, height)
         self.renders += 1
-        return views[0].copy() if len(views) == 1 else np.concatenate(views, axis=1)
+        return self.shared.image(len(cameras), width, height).copy()
 
     def _send(self, msg: Any) -> None:
         try:
@@ -278,6 +278,7 @@ class Painter:
         m = self.model
         self.shared = SharedFrame(shm_fd, m.nq, m.nmocap, setup.max_views, setup.max_width, setup.max_height)
         self._renderers: dict[tuple[int, int], Any] = {}
+        self._eyes: dict[tuple[int, int], np.ndarray] = {}  # one camera's pixels, before they go side by side
 
     def draw(self, req: Draw) -> Drawn | Failed:
         mj, t0 = self._mj, time.monotonic_ns()
@@ -300,11 +301,16 @@ class Painter:
             self._renderers[(req.width, req.height)] = r
         sh.apply(self.data)
         mj.mj_fwdPosition(self.model, self.data)
-        for cam, out in zip(req.cameras, sh.views(len(req.cameras), req.width, req.height)):
+        w, h = req.width, req.height
+        image = sh.image(len(req.cameras), w, h)
+        eye = self._eyes.get((w, h))
+        if eye is None:
+            eye = self._eyes[(w, h)] = np.empty((h, w, 3), np.uint8)
+        for i, cam in enumerate(req.cameras):
             r.update_scene(self.data, camera=cam)
             r.scene.flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
             r.scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
-            r.render(out=out)
+            image[:, i * w : (i + 1) * w] = r.render(out=eye)
         return Drawn(req.seq, time.monotonic_ns() - t0)
 
     def move_cameras(self, msg: MoveCameras) -> None:
