@@ -19,6 +19,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from dataset_helpers import WAIT_S, record_until
+from test_console_token import address  # noqa: F401 - the fixture: a veth address in this namespace
 
 RECORD_FRAMES = 20  # frames of the last episode before the recording stops
 
@@ -334,6 +335,36 @@ def test_xrtk_dataset_view_serves_until_ctrl_c(datasets):
             with urllib.request.urlopen(url, timeout=WAIT_S) as r:
                 assert r.status == 200 and b"<html" in r.read().lower()
             p.send_signal(signal.SIGINT)
+            assert p.wait(timeout=WAIT_S) == 0
+        finally:
+            if p.poll() is None:
+                p.kill()
+
+
+def test_bound_beyond_loopback_the_command_prints_the_token_and_refuses_without_it(datasets, address):  # noqa: F811
+    """``--bind`` a veth address of the test's own namespace (the console's fixture, tests/test_console_token.py)."""
+    import http.client
+    from urllib.parse import urlsplit
+
+    with _viewer_process(str(datasets["v3.0"]), "--bind", address, "--port", "0") as p:
+        try:
+            line = ""
+            while not line.startswith("viewer: "):
+                line = _line(p.stdout)
+                assert line, p.stderr.read()
+            u = urlsplit(line.split(" ", 1)[1].strip())
+            assert u.hostname == address and u.query.startswith("token=") and len(u.query) >= 30
+
+            def status(target: str) -> int:
+                c = http.client.HTTPConnection(address, u.port, timeout=WAIT_S)
+                c.request("GET", target)
+                code = c.getresponse().status
+                c.close()
+                return code
+
+            assert status("/") == 403 and status("/?token=nope") == 403
+            assert status(f"/?{u.query}") == 303
+            p.send_signal(signal.SIGTERM)
             assert p.wait(timeout=WAIT_S) == 0
         finally:
             if p.poll() is None:

@@ -4,7 +4,7 @@ A recording of the shipped ``record`` pipeline (the simulated dual UR5e, its hea
 as its v2.1 export: the page shows the episode's video frame (the decoded frame, at the size recorded),
 the replayed robot (the canvas with the robot differs from the canvas without it), and scrubbing the
 time slider moves the frame index, the robot and the picture. Every wait is on a condition, bounded.
-With ``XRTK_SCREENSHOTS=1`` the v3.0 case writes docs/img/viewer.png (the picture in the docs).
+With ``XRTK_UPDATE_SCREENSHOTS=1`` the v3.0 case writes docs/img/viewer.png (the picture in the docs).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from test_dataset_view import record_robot_dataset
 
 chromium = browser.chromium
 SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "img" / "viewer.png"
-SCREENSHOT_ENV = "XRTK_SCREENSHOTS"
+SCREENSHOT_ENV = "XRTK_UPDATE_SCREENSHOTS"
 SCREENSHOT_VIEWPORT = {"width": 1440, "height": 1000}
 EPISODE_S = 2.0  # episode 0 is shown: 100 frames
 STEPS = 5
