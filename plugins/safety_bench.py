@@ -8,9 +8,10 @@ goal streams at 90 Hz, the same for every limiter:
 - **stream**: what the default run's arm IK sends: every arm joint on a smooth motion (peak
   0.6 rad/s, 5 rad/s^2), 2 % of the ticks (at random, seeded) repeating the previous goal (a
   repeated XR frame: a 90 Hz source read by a 90 Hz loop) and the next catching up; grippers
-  opening and closing; the head without a target (NaN). Per limiter: the time of ``apply`` (median, p99; interleaved rounds),
-  the RMS deviation of the command from the goal, and the largest acceleration and jerk of the
-  command (finite differences: the limits must hold);
+  opening and closing; the head without a target (NaN). Per limiter: the time of ``apply``
+  (median, p99; interleaved rounds), the RMS deviation of the command from the goal stream and
+  from the operator's motion (the stream without its repeated frames), and the largest
+  acceleration and jerk of the command (finite differences: the limits must hold);
 - **constant**: every arm joint at 0.8 rad/s: the lag after settling (the braking curve trails
   by about v^2/2a);
 - **stop**: the same, stopping dead: how far the command passes the goal (no lag costs this).
@@ -47,8 +48,9 @@ def _robot() -> Any:
     return scene.description, scene.home_vector()
 
 
-def stream(desc: Any, home: np.ndarray, ticks: int) -> np.ndarray:
-    """The default run's kind of goals (see the module text), deterministic."""
+def stream(desc: Any, home: np.ndarray, ticks: int, repeated: float = REPEATED) -> np.ndarray:
+    """The default run's kind of goals (see the module text), deterministic; ``repeated``: the
+    share of ticks that repeat the previous goal (0: the operator's motion itself)."""
     t = np.arange(ticks) * DT
     goals = np.tile(home, (ticks, 1))
     arms = np.concatenate([desc.indices(a.joints) for a in desc.arms.values()])
@@ -57,7 +59,7 @@ def stream(desc: Any, home: np.ndarray, ticks: int) -> np.ndarray:
         goals[:, j] += (0.6 / (2 * np.pi * f)) * np.sin(2 * np.pi * f * t + i)
     grippers = [k for k, n in enumerate(desc.joint_names) if "gripper" in n]
     goals[:, grippers] = (0.02 * (1 - np.cos(2 * np.pi * 0.2 * t)))[:, None]  # 0 .. 0.04 m
-    repeat = np.random.default_rng(0).random(ticks) < REPEATED
+    repeat = np.random.default_rng(0).random(ticks) < repeated
     repeat[0] = False
     goals[repeat] = goals[np.flatnonzero(repeat) - 1]  # a repeated frame; the next tick catches up
     if desc.head:
@@ -163,12 +165,15 @@ def bench(rounds: int, seconds: float) -> dict:
         bar.advance(note="tracking cases")
     base = float(np.median(times["off"]))
     ref = np.where(np.isnan(goals), home, goals)
+    truth = stream(desc, home, ticks, repeated=0.0)  # what the operator did: no repeated frames
+    truth = np.where(np.isnan(truth), home, truth)
     rows = []
     for name in LIMITERS:
         r = rows_by[name]
         med, p99 = float(np.median(times[name])) / 1e3, float(np.percentile(times[name], 99)) / 1e3
         acc, jerk = limits_seen(r["out"], first)
         dev = float(np.sqrt(np.mean((r["out"] - ref)[RATE_WARM:, arms] ** 2)))
+        true_dev = float(np.sqrt(np.mean((r["out"] - truth)[RATE_WARM:, arms] ** 2)))
         rows.append(
             {
                 "case": f"apply, limiter {name}",
@@ -176,6 +181,7 @@ def bench(rounds: int, seconds: float) -> dict:
                 "p99_us": round(p99, 1),
                 "vs_baseline": "baseline" if name == "off" else f"{med * 1e3 / base:.2f}x",
                 "stream_dev_mrad": round(dev * 1e3, 2),
+                "motion_dev_mrad": round(true_dev * 1e3, 2),
                 "lag_mrad": round(r["lag"] * 1e3, 2),
                 "overshoot_mrad": round(r["overshoot"] * 1e3, 2),
                 "max_acc": round(acc, 1),

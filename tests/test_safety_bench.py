@@ -24,6 +24,7 @@ def test_bench_rows_and_deterministic_targets():
     ruckig, braking = rows["apply, limiter ruckig"], rows["apply, limiter braking"]
     assert ruckig["lag_mrad"] < 0.05 * braking["lag_mrad"]  # no lag; the braking curve trails
     assert braking["overshoot_mrad"] <= 1e-6 < ruckig["overshoot_mrad"]  # and the price of no lag
+    assert ruckig["motion_dev_mrad"] < 0.5 * braking["motion_dev_mrad"]  # closer to the operator's motion
     notes = result["notes"]
     assert len(notes) == 3 and all(n.startswith("target: ") for n in notes)
     assert notes[1].endswith(": met") and notes[2].endswith(": met")  # lag and limits: not timing
