@@ -125,6 +125,20 @@ def test_frame_at_maps_time_to_the_frame_on_the_grid():
     assert ep.frame_at(3 / 50) == 3  # a slider value of k / fps is frame k (float rounding)
 
 
+def test_a_mobile_base_is_driven_along_its_recorded_velocities():
+    from xrtk.plugins.console.viewer_data import Episode
+
+    names = ("arm", "base_vx", "base_vy", "base_wz")
+    fixed = Episode(0, 3, 50, "", ("arm",), np.zeros((3, 1)), None)
+    assert fixed.base_path() is None
+    straight = Episode(0, 51, 50, "", names, np.tile([0.0, 1.0, 0.0, 0.0], (51, 1)), None)
+    assert np.allclose(straight.base_path()[[0, 25, 50]], [[0, 0, 0], [0.5, 0, 0], [1.0, 0, 0]])
+    # a quarter turn at 1 m/s and pi/2 rad/s in 1 s: a quarter circle of radius 2/pi
+    turn = Episode(0, 51, 50, "", names, np.tile([0.0, 1.0, 0.0, np.pi / 2], (51, 1)), None)
+    end = turn.base_path()[50]
+    assert np.allclose(end, [2 / np.pi, 2 / np.pi, np.pi / 2], atol=1e-4)  # the chords of 50 steps
+
+
 def test_playback_plays_pauses_seeks_and_stops_at_the_end():
     from xrtk.plugins.console.viewer_data import Playback
 
@@ -239,8 +253,15 @@ def test_the_viewer_draws_the_frame_at_the_slider(datasets):
             p = v.episode.xr[f"xr.{name}.pose"][last].astype(float)
             assert v.operator[name].visible
             assert np.allclose(v.operator[name].position, np.array(meta["rotation"]) @ p[:3], atol=1e-6)
-        v.select(0)
-        assert v.episode.index == 0 and v.draw_once() == 0 and v.pick.value.startswith("0: ")
+        assert v.base is None  # the dual UR5e stands still
+        v.base = np.tile([0.5, -0.25, np.pi / 2], (v.episode.length, 1))  # as a mobile base's path would
+        v.playback.seek(0.0, 0.0)
+        v.draw_once()
+        for r in (v.robot, v.ghost):
+            assert np.allclose(r.root.position, [0.5, -0.25, 0.0])
+            assert np.allclose(r.root.wxyz, [np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])
+        v.pick.value = next(o for o in v.pick.options if o.startswith("0: "))  # the episode picker
+        assert v.episode.index == 0 and v.draw_once() == 0
         v._on_play(None)  # the Play button
         assert v.playback.playing
         v.draw_once()

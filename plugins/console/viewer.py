@@ -18,6 +18,7 @@ import contextlib
 import io
 import json
 import logging
+import math
 import secrets
 import signal
 import threading
@@ -210,6 +211,7 @@ class DatasetViewer:
         self.episode = ep
         self.playback = Playback(ep.duration_s, float(self.speed.value), bool(self.loop.value))
         self.match = JointMatch(ep.names, self.desc.joint_names, self.desc.home_position())
+        self.base = ep.base_path()  # a mobile base's pose per frame (None: a fixed base)
         if not self.match.matched:
             raise XrtkError(
                 f"{self.ds.root}: the dataset's joints ({', '.join(ep.names[:4])}, ...) name none of robot "
@@ -313,6 +315,11 @@ class DatasetViewer:
 
     def _draw(self, ep: Episode, k: int) -> None:
         with self.server.atomic():
+            if self.base is not None:
+                x, y, yaw = self.base[k]
+                for r in (self.robot, self.ghost):
+                    r.root.position = (x, y, 0.0)
+                    r.root.wxyz = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
             self.robot.show(self.match.vector(ep.state[k]))
             if ep.action is not None:
                 self.ghost.show(self.match.vector(ep.action[k]))

@@ -18,6 +18,7 @@ import numpy as np
 
 from xrtk.errors import XrtkError
 from xrtk.plugins.lerobot import layout
+from xrtk.plugins.lerobot.features import BASE_NAMES
 
 STATE, ACTION = "observation.state", "action"
 #: the XR columns the viewer plots and draws (those present in the dataset are read)
@@ -74,6 +75,23 @@ class Episode:
     def frame_at(self, t: float) -> int:
         """The frame shown at episode time ``t`` s: the last one whose timestamp (k / fps) is not after ``t``."""
         return min(max(math.floor(t * self.fps + 1e-6), 0), self.length - 1)
+
+    def base_path(self) -> np.ndarray | None:
+        """(N, 3) x, y (m) and yaw (rad) of a mobile base at each frame, integrated from the recorded
+        ``base_vx, base_vy, base_wz`` (base frame; the midpoint heading, as the kinematic backend
+        integrates it) from the origin at frame 0; None when the state holds no base."""
+        if not all(n in self.names for n in BASE_NAMES):
+            return None
+        v = np.nan_to_num(self.state[:, [self.names.index(n) for n in BASE_NAMES]])
+        dt = 1.0 / self.fps
+        out = np.zeros((self.length, 3))
+        pose = np.zeros(3)
+        for k in range(self.length):
+            out[k] = pose
+            yaw = pose[2] + 0.5 * v[k, 2] * dt
+            c, s = math.cos(yaw), math.sin(yaw)
+            pose = pose + np.array([c * v[k, 0] - s * v[k, 1], s * v[k, 0] + c * v[k, 1], v[k, 2]]) * dt
+        return out
 
     def present(self, section: str, values: np.ndarray) -> np.ndarray:
         """``values`` (one per frame) with NaN at the frames where the XR ``section`` was absent."""
