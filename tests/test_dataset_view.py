@@ -93,6 +93,17 @@ def test_an_episode_is_read_with_its_videos_and_plots(dataset):
     assert np.array_equal(plots["action"].values, ep.action)
 
 
+def test_without_xr_or_action_the_plots_are_what_was_recorded():
+    from xrtk.plugins.console.viewer_data import Episode
+
+    ep = Episode(0, 4, 50, "", ("a", "b"), np.zeros((4, 2)), None)
+    assert [p.title for p in ep.plots()] == ["observation.state"]
+    ep.xr = {"xr.time": np.array([[0, 2500], [0, -1], [0, 3000], [0, 1000]])}
+    age = ep.plots()[-1]
+    assert age.title == "XR frame age at the tick (ms)"
+    assert np.isnan(age.values[1, 0]) and age.values[[0, 2, 3], 0].tolist() == [2.5, 3.0, 1.0]
+
+
 def test_absent_xr_sections_are_gaps_in_the_plots(datasets):
     from xrtk.plugins.console.viewer_data import load_episode
     from xrtk.plugins.lerobot.check import Dataset
