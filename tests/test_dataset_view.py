@@ -104,6 +104,15 @@ def test_without_xr_or_action_the_plots_are_what_was_recorded():
     assert np.isnan(age.values[1, 0]) and age.values[[0, 2, 3], 0].tolist() == [2.5, 3.0, 1.0]
 
 
+def test_feature_names_as_lerobot_and_other_writers_spell_them():
+    from xrtk.plugins.console.viewer_data import feature_names
+
+    assert feature_names({"names": ["a", "b"]}, 2, "state") == ("a", "b")
+    assert feature_names({"names": {"motors": ["a", "b"]}}, 2, "state") == ("a", "b")
+    assert feature_names({"names": None}, 2, "state") == ("state_0", "state_1")
+    assert feature_names({"names": ["a"]}, 2, "state") == ("state_0", "state_1")  # not one per element
+
+
 def test_absent_xr_sections_are_gaps_in_the_plots(datasets):
     from xrtk.plugins.console.viewer_data import load_episode
     from xrtk.plugins.lerobot.check import Dataset

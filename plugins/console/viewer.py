@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import logging
 import math
 import secrets
@@ -38,8 +37,8 @@ from xrtk.plugins.console.viewer_data import (
     VideoReader,
     load_episode,
     recorded_robot,
+    xrtk_meta,
 )
-from xrtk.plugins.lerobot import layout
 from xrtk.types import RobotDescription, quat_to_matrix
 
 log = logging.getLogger("xrtk.viewer")
@@ -84,11 +83,10 @@ def robot_model(
 
 def frame_mapping(ds: Any) -> FrameMapping:
     """The headset-to-robot frame mapping the dataset was recorded with (``meta/xrtk.json``), else xrtk's default."""
-    p = ds.root / layout.XRTK_FILE
     try:
-        m = json.loads(p.read_text(encoding="utf-8"))["frame_mapping"]
+        m = xrtk_meta(ds)["frame_mapping"]
         return FrameMapping(np.array(m["rotation"]), np.array(m["translation"]))
-    except (OSError, ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError):
         return FrameMapping()
 
 

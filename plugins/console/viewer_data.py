@@ -146,17 +146,29 @@ def _columns(pairs: list[tuple[str, np.ndarray]]) -> tuple[tuple[str, ...], np.n
     return tuple(n for n, _ in pairs), np.stack([np.asarray(v, dtype=np.float64) for _, v in pairs], axis=1)
 
 
+def xrtk_meta(ds: Any) -> dict[str, Any]:
+    """``meta/xrtk.json`` (what xrtk recorded the dataset with; {} when absent or unreadable)."""
+    try:
+        meta = json.loads((ds.root / layout.XRTK_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
 def recorded_robot(ds: Any) -> str:
     """The robot a dataset was recorded with: ``meta/xrtk.json`` ``robot``, else info.json ``robot_type`` ("" if neither)."""
-    p = ds.root / layout.XRTK_FILE
-    if p.exists():
-        try:
-            name = json.loads(p.read_text(encoding="utf-8")).get("robot")
-        except (OSError, ValueError):
-            name = None
-        if name:
-            return str(name)
-    return str(ds.info.get("robot_type") or "")
+    return str(xrtk_meta(ds).get("robot") or ds.info.get("robot_type") or "")
+
+
+def feature_names(feature: dict[str, Any], size: int, prefix: str) -> tuple[str, ...]:
+    """A vector feature's element names (LeRobot writes a list, some writers ``{"motors": [...]}``), else
+    ``prefix_0 ...``."""
+    names = feature.get("names")
+    if isinstance(names, dict):
+        names = next(iter(names.values()), None)
+    if isinstance(names, list) and len(names) == size:
+        return tuple(str(n) for n in names)
+    return tuple(f"{prefix}_{i}" for i in range(size))
 
 
 def load_episode(ds: Any, k: int) -> Episode:
@@ -171,10 +183,12 @@ def load_episode(ds: Any, k: int) -> Episode:
     ep = ds.episodes[k]
     cols = [c for c in (STATE, ACTION, *XR_COLUMNS) if c in ds.features]
     data = ds.read_episode(ep, columns=[*cols, "episode_index"])
-    names = tuple(ds.features[STATE].get("names") or [f"state_{i}" for i in range(data[STATE].shape[1])])
+    names = feature_names(ds.features[STATE], data[STATE].shape[1], "state")
     action = data.get(ACTION)
-    if action is not None and tuple(ds.features[ACTION].get("names") or names) != names:
-        action = _by_name(action, list(ds.features[ACTION]["names"]), names)
+    if action is not None:
+        have = feature_names(ds.features[ACTION], action.shape[1], "state")
+        if have != names:
+            action = _by_name(action, list(have), names)
     videos = tuple(
         VideoRef(key.removeprefix("observation.images."), path, t_from)
         for key, (path, t_from, _t_to) in ep.videos.items()
