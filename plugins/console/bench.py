@@ -1,17 +1,20 @@
 """``xrtk bench console``: the control loop's tick time with the console open in a headless browser
 vs without, in one run, and how soon an E-stop click latches the e-stop in the loop.
 
-One loop runs the default pipeline (or ``--pipeline``) throughout. Segments alternate: without a
-console (the loop's ``on_tick`` only collects tick times), then with the console attached and one
-headless chromium page showing it (collected from the moment the page shows the robot, so the
-page's start-up is not counted), and so on, so slow drift of a loaded machine falls on both sides
-alike. Targets: tick p99 with the page within 1.1x of without; E-stop click to latch <= 300 ms.
+One loop runs the default pipeline (or ``--pipeline``) throughout. Segments rotate: without a
+console (the loop's ``on_tick`` only collects tick times), with the console attached but no page,
+and with one headless chromium page showing it (collected from the moment the page shows the robot,
+so the page's start-up is not counted), round after round, so slow drift of a loaded machine falls
+on every side alike. The middle case separates the console's own cost in the loop's process from
+the browser's (a software-rendered page takes CPU from the loop on a 2-core machine). Targets: tick p99 with the page within 1.1x of without; E-stop click to latch <= 300 ms.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,13 +27,21 @@ ESTOP_TARGET_MS = 300.0
 PAGE_TIMEOUT_MS = 180_000
 
 
+PHASES = ("none", "console", "page")
+CASES = {
+    "none": "no console",
+    "console": "console attached, no page open",
+    "page": "console open in 1 headless page",
+}
+
+
 class _Ticks:
-    """``on_tick`` collecting each tick's duration (the loop's own measurement) while ``on``."""
+    """``on_tick`` collecting each tick's duration (the loop's own measurement) per phase while ``on``."""
 
     def __init__(self) -> None:
         self.on = False
-        self.samples: dict[bool, list[int]] = {False: [], True: []}
-        self.phase = False
+        self.samples: dict[str, list[int]] = {p: [] for p in PHASES}
+        self.phase = "none"
         self._total = 0
 
     def __call__(self, loop: Any) -> None:
@@ -38,6 +49,29 @@ class _Ticks:
         dt, self._total = total - self._total, total
         if self.on:
             self.samples[self.phase].append(dt)
+
+
+def _renice_browser(niceness: int) -> int:
+    """Lower the priority of this process's chromium descendants (the page's renderer, GPU process);
+    returns how many. The page stands for a second screen, often another computer."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    todo, n = [os.getpid()], 0
+    while todo:
+        for pid in children.get(todo.pop(), []):
+            todo.append(pid)
+            try:
+                if "chrom" in Path(f"/proc/{pid}/comm").read_text():
+                    os.setpriority(os.PRIO_PROCESS, pid, niceness)
+                    n += 1
+            except OSError:
+                pass
+    return n
 
 
 def _row(case: str, ns: list[int], base_p99: float | None) -> dict[str, Any]:
@@ -98,42 +132,48 @@ def run(args: Any) -> dict[str, Any]:
 
     thread = threading.Thread(target=run_loop, name="bench-loop", daemon=True)
     thread.start()
-    segments = max(2, 2 * round(args.duration / (2 * args.segment_s)))
+    rounds = max(1, round(args.duration / (len(PHASES) * args.segment_s)))
     latency: list[float] = []
     share: list[float] = []
     try:
         _wait(lambda: loop.ticks > 0 or error, 60, "the loop's first tick")
         with launch() as browser:
-            for k in range(segments):
-                with_page = k % 2 == 1
-                console = page = None
-                if with_page:
-                    console = Console(loop, ConsoleSettings(port=0))
-                    page = browser.new_page(viewport={"width": 1280, "height": 800})
-                    page.set_default_timeout(PAGE_TIMEOUT_MS)
-                    page.goto(console.start(), wait_until="load", timeout=PAGE_TIMEOUT_MS)
-                    page.wait_for_function(
-                        "() => { const e = document.querySelector('[data-xrtk=ticks]'); return e && +e.textContent > 0 }",
-                        timeout=PAGE_TIMEOUT_MS,
+            for k in range(rounds):
+                for phase in PHASES:
+                    console = page = None
+                    if phase != "none":
+                        console = Console(loop, ConsoleSettings(port=0))
+                        url = console.start()
+                    if phase == "page":
+                        page = browser.new_page(viewport={"width": 1280, "height": 800})
+                        page.set_default_timeout(PAGE_TIMEOUT_MS)
+                        page.goto(url, wait_until="load", timeout=PAGE_TIMEOUT_MS)
+                        page.wait_for_function(
+                            "() => { const e = document.querySelector('[data-xrtk=ticks]'); return e && +e.textContent > 0 }",
+                            timeout=PAGE_TIMEOUT_MS,
+                        )
+                        if args.browser_nice:
+                            _renice_browser(args.browser_nice)
+                    ticks.phase, ticks.on = phase, True
+                    end = time.monotonic() + args.segment_s
+                    _wait(
+                        lambda end=end: time.monotonic() >= end or error, args.segment_s + 60, "the segment"
                     )
-                ticks.phase, ticks.on = with_page, True
-                end = time.monotonic() + args.segment_s
-                _wait(lambda end=end: time.monotonic() >= end or error, args.segment_s + 60, "the segment")
-                ticks.on = False
-                if with_page and k == segments - 1:
-                    latency, share = _estop_latency(console, page, args.clicks)
-                if page is not None:
-                    page.close()
-                if console is not None:
-                    console.stop()
+                    ticks.on = False
+                    if page is not None and k == rounds - 1:
+                        latency, share = _estop_latency(console, page, args.clicks)
+                    if page is not None:
+                        page.close()
+                    if console is not None:
+                        console.stop()
     finally:
         loop.stop("bench done")
         thread.join(60)
     if error:
         raise error[0]
-    base = _row("no console", ticks.samples[False], None)
-    page_row = _row("console open in 1 headless page", ticks.samples[True], base["p99_us"])
-    rows = [base, page_row]
+    base = _row(CASES["none"], ticks.samples["none"], None)
+    rows = [base] + [_row(CASES[p], ticks.samples[p], base["p99_us"]) for p in PHASES[1:]]
+    page_row = rows[-1]
     lat_ms = np.asarray(latency) * 1e3
     for case, values in (("E-stop click -> latched", latency), ("  of which console -> latched", share)):
         ms = np.asarray(values) * 1e3
@@ -152,7 +192,10 @@ def run(args: Any) -> dict[str, Any]:
     tick_ok = ratio <= P99_TARGET
     estop_ok = bool(lat_ms.size) and float(lat_ms.max()) <= ESTOP_TARGET_MS
     notes = [
-        f"pipeline {spec.name} at {spec.rate_hz:g} Hz; {segments} alternating segments of {args.segment_s:g} s",
+        (
+            f"pipeline {spec.name} at {spec.rate_hz:g} Hz; {rounds} round(s) of {len(PHASES)} segments of "
+            f"{args.segment_s:g} s ({', '.join(CASES.values())}); browser niceness {args.browser_nice}"
+        ),
         f"tick p99 with the page / without: {ratio:.2f}x (target <= {P99_TARGET}x) -> {'met' if tick_ok else 'missed'}",
         (
             f"E-stop click to latch: max {float(lat_ms.max()):.0f} ms (target <= {ESTOP_TARGET_MS:.0f} ms) -> "
@@ -181,6 +224,14 @@ def add_arguments(p: Any) -> None:
     )
     p.add_argument("--segment-s", type=float, default=10.0, dest="segment_s", help="length of one segment")
     p.add_argument("--clicks", type=int, default=5, help="E-stop clicks timed in the last page segment")
+    p.add_argument(
+        "--browser-nice",
+        type=int,
+        default=0,
+        dest="browser_nice",
+        help="run the page's chromium processes at this niceness (default 0: as the loop; a page on "
+        "another computer takes nothing from the robot PC)",
+    )
 
 
 @hookimpl
