@@ -429,7 +429,9 @@ def add_view_arguments(p: Any) -> None:
         "--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0: any free port)"
     )
     p.add_argument(
-        "--bind", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only)"
+        "--bind",
+        default="127.0.0.1",
+        help="address to serve on (default 127.0.0.1: this machine only; any other needs the token printed in the URL)",
     )
     p.add_argument("--robot", help="the shipped robot model to replay on (default: the dataset's robot)")
     p.add_argument("--pipeline", help="replay on this pipeline's robot model instead")
