@@ -123,3 +123,13 @@ def test_loopback_needs_no_token():
         assert c.gate is None and c.token == "" and url.startswith("http://127.0.0.1:") and "token" not in url
     finally:
         c.stop()
+
+
+def test_an_address_it_cannot_listen_on_is_a_one_line_error(address):
+    from xrtk.errors import DeviceError
+
+    spec = load_pipeline("token-test.yaml", text=PIPELINE)
+    c = Console(ControlLoop(build_pipeline(spec)), ConsoleSettings(bind="10.254.99.1", port=0))
+    with pytest.raises(DeviceError, match=r"console: cannot listen on 10.254.99.1:0: "):
+        c.start()
+    c.stop()

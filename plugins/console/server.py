@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from xrtk.errors import DeviceError
 from xrtk.kinematics import pose_error
 from xrtk.pipeline import ConsoleSettings
 from xrtk.plugins.console.feed import Feed, Tick
@@ -124,6 +125,9 @@ class Console:
             self.gate = TokenGate(s.bind, s.port, port, self.token)
             try:
                 self.gate.start()
+            except OSError as exc:
+                self.server.stop()
+                raise DeviceError(f"console: cannot listen on {s.bind}:{s.port}: {exc}") from None
             except BaseException:
                 self.server.stop()
                 raise
@@ -132,6 +136,8 @@ class Console:
             self.url = f"http://{_url_host(shown)}:{port}/?token={self.token}"
         else:
             self.url = f"http://{_url_host(host)}:{port}/"
+            if s.port and port != s.port:
+                log.warning("console: port %d is taken; serving on %d", s.port, port)
         self._scene = _Scene(self.server, self.pipe)
         self._panel = _Panel(self)
         # the loop thread waits for the GIL at most one switch interval whenever it wakes while a
