@@ -2,8 +2,8 @@
 
 - physics: one ``write()`` (one 90 Hz control period of 2 ms substeps, servo targets moving) per
   scene; baseline: the same number of bare ``mj_step`` calls on the same model.
-- rendering: ``render(camera, w, h)`` (shadows, reflections and MSAA off, on the render thread,
-  including the state copy and the hand-over between threads) at 424x240 and 640x480; baseline: a
+- rendering: ``render(camera, w, h)`` (shadows, reflections and MSAA off, in the render process,
+  including the state copy and the hand-over between processes) at 424x240 and 640x480; baseline: a
   plain ``mujoco.Renderer`` on the same model with MuJoCo's defaults (shadows on, 4x MSAA).
 
 Medians and p99 in microseconds after a warm-up; compare rows of one run (the machine is shared).
@@ -74,7 +74,7 @@ def bench_physics(scene: str, ticks: int) -> list[dict]:
 
 
 def _render_times(robot: Any, w: int, h: int, frames: int) -> list[int]:
-    """ns per ``render()`` of ``frames`` frames (after 5 unmeasured), through the backend's render thread."""
+    """ns per ``render()`` of ``frames`` frames (after 5 unmeasured), through the backend's render process."""
     times = []
     for k in range(frames + 5):
         t0 = time.perf_counter_ns()
@@ -122,7 +122,7 @@ def bench_render(frames: int) -> tuple[list[dict], list[str]]:
             bmed, bp99 = _stats(_baseline_render_times(robot, w, h, frames))
             rows.append(
                 {
-                    "case": f"render {w}x{h} (no shadows, no MSAA, render thread)",
+                    "case": f"render {w}x{h} (no shadows, no MSAA, render process)",
                     "median_us": round(med, 1),
                     "p99_us": round(p99, 1),
                     "vs_baseline": f"{med / bmed:.3f}x",
