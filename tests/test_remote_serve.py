@@ -270,3 +270,26 @@ def test_the_robot_side_estop_latches_refuses_commands_and_rearms_into_a_fresh_c
             assert robot.epoch > epoch and server.holds_by_reason["estop"] == 1
         finally:
             robot.close()
+
+
+def test_another_robot_process_answering_makes_the_operator_engage_afresh(tmp_path):
+    """A restarted xrtk serve starts at epoch 0 and knows nothing of the old clutch: the operator side
+    takes it as an interruption and moves on to a new epoch by itself."""
+    with served(tmp_path) as server:
+        robot = operator(endpoint(server)).robot
+        robot.connect()
+        try:
+            wait_until(lambda: step_toward(robot, robot.read().position + 0.0), what="driving")
+            assert not robot.take_interruption()
+            latest = robot._latest()
+            other = schema.State(
+                position=latest.position, velocity=latest.velocity, seq=1, sender="restarted"
+            )
+            payload = schema.Codec(schema.State).encode(other)
+            robot._on_state(
+                type("Sample", (), {"payload": type("P", (), {"to_bytes": lambda self: payload})()})()
+            )
+            epoch = robot.epoch
+            assert robot.take_interruption() and robot.epoch == epoch + 1 and not robot.take_interruption()
+        finally:
+            robot.close()

@@ -86,6 +86,7 @@ class RemoteRobot(RobotBackend, Interruptible):
         self._tmp: Path | None = None
         self.epoch = 0
         self.link_lost = False
+        self._reengage = False  # this side saw the link back, or another robot process
         self.counts = {
             "commands_sent": 0,
             "states_received": 0,
@@ -191,6 +192,8 @@ class RemoteRobot(RobotBackend, Interruptible):
             if len(msg.position) != 8 * len(self._desc.joint_names):
                 self.codec.dropped["invalid"] += 1
                 return
+            if self._state_msg is not None and msg.sender != self._state_msg.sender:
+                self._reengage = True  # another robot process (xrtk serve restarted): engage afresh
             self._state_msg, self._state_recv_ns = msg, now
             self._state = None
             self.counts["states_received"] += 1
@@ -212,6 +215,7 @@ class RemoteRobot(RobotBackend, Interruptible):
             )
         elif self.link_lost and not lost:
             log.warning("robot %s: link restored", self.name)
+            self._reengage = True  # whatever the robot side saw, this side engages afresh
         self.link_lost = lost
 
     def read(self) -> RobotState:
@@ -236,14 +240,19 @@ class RemoteRobot(RobotBackend, Interruptible):
         )
 
     def take_interruption(self) -> bool:
-        """True once when the robot asks for a fresh clutch (it held: timeout, link, release); from then
-        on the commands carry the epoch it asks for."""
+        """True once when the robot asks for a fresh clutch (it held: timeout, link, release, e-stop),
+        and once when this side saw the link come back or another robot process answer (a restarted
+        ``xrtk serve``); from then on the commands carry a new epoch (at least the one it asks for)."""
         msg = self._latest()
-        if msg is None or msg.epoch <= self.epoch or msg.driver not in ("", self.sender):
+        if msg is None or msg.driver not in ("", self.sender):
             return False
-        self.epoch = msg.epoch
+        asked = msg.epoch > self.epoch
+        if not (asked or self._reengage):
+            return False
+        self.epoch = max(msg.epoch, self.epoch + (0 if asked else 1))
+        self._reengage = False
         self.counts["interruptions"] += 1
-        log.info("robot %s held (%s): engage afresh to move it", self.name, msg.reason or "hold")
+        log.info("robot %s held (%s): engage afresh to move it", self.name, msg.reason or "link")
         return True
 
     def write(self, command: RobotCommand) -> None:
