@@ -56,6 +56,12 @@ def test_missing_shared_file_fails_when_required(suite):
     assert run.returncode == 1 and "1 error" in run.stdout and "XRTK_REQUIRE_SHARED=1" in run.stdout
 
 
-def test_ci_requires_shared():
+def test_ci_requires_shared_and_browser():
+    """CI's test command (the one inside ``unshare -n``) fails rather than skips without ../shared
+    or without the browser."""
     ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
-    assert "XRTK_REQUIRE_SHARED=1 unshare -n sh -c 'ip link set lo up && python -m pytest" in ci
+    line = next(
+        ln for ln in ci.splitlines() if "unshare -n sh -c 'ip link set lo up && python -m pytest" in ln
+    )
+    assert "XRTK_REQUIRE_SHARED=1" in line.split("unshare")[0]
+    assert "XRTK_REQUIRE_BROWSER=1" in line.split("unshare")[0]
