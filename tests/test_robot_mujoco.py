@@ -366,3 +366,24 @@ def test_camera_benchmark_bad_options_are_one_line_errors(argv, words):
     with pytest.raises(ConfigError) as err:
         camera_bench.run(parser.parse_args(argv))
     assert [words] == err.value.issues
+
+
+def test_a_render_process_that_cannot_start_is_one_device_error(monkeypatch):
+    """The child reads MUJOCO_GL; a value it cannot use is a DeviceError naming it (physics unaffected)."""
+    from xrtk.robots.mujoco.backend import _import_mujoco
+
+    _import_mujoco()  # this process reads MUJOCO_GL once, at its import: from now on only a child sees it
+    monkeypatch.setenv("MUJOCO_GL", "nonsense")
+    r = MujocoBackend(MujocoSettings(scene="dual_ur5e"), BuildContext(rate_hz=100.0))
+    r.connect()
+    try:
+        with pytest.raises(
+            DeviceError, match=r"render process failed to start: .*MUJOCO_GL: nonsense"
+        ) as err:
+            r.render("head_left", 32, 24)
+        assert "\n" not in str(err.value)
+        assert r.health()["render_errors"] == 1
+        r.write(RobotCommand.empty(r.description.joint_names))  # the simulation goes on
+        assert r.steps > 0
+    finally:
+        r.close()

@@ -188,10 +188,13 @@ class RenderProcess:
                 os.close(f)
         self._out, self._in = Connection(w1, readable=False), Connection(r2, writable=False)
         try:
-            self._send(Setup(mjb.tobytes(), views, gw, gh))
+            try:
+                self._out.send(Setup(mjb.tobytes(), views, gw, gh))
+            except OSError:
+                pass  # the child ended before reading it: its answer (or its exit) says why
             reply = self._receive(-1, timeout, "start")
             if not isinstance(reply, Ready):
-                raise DeviceError(f"mujoco render process failed to start: {reply}")
+                raise DeviceError(f"mujoco render process failed to start: {getattr(reply, 'why', reply)}")
         except BaseException:
             self.close()
             raise
@@ -231,7 +234,10 @@ class RenderProcess:
                     )
                 reply = self._in.recv()
             except (EOFError, OSError):
-                code = self.proc.wait(5.0) if self.proc is not None else None
+                try:
+                    code = self.proc.wait(5.0) if self.proc is not None else None
+                except subprocess.TimeoutExpired:
+                    code = None  # its pipe broke but it runs on: close() kills it
                 self.close()
                 raise DeviceError(f"mujoco render process exited (code {code}) during {what}") from None
             if isinstance(reply, Ready) or getattr(reply, "seq", None) == seq:
@@ -328,9 +334,9 @@ class Painter:
 
 def serve(conn_in: Any, conn_out: Any, shm_fd: int) -> int:
     """Answer requests until the parent closes the pipe."""
-    import mujoco
-
     try:
+        import mujoco  # reads MUJOCO_GL: a bad value fails here
+
         setup = conn_in.recv()
         painter = Painter(mujoco, setup, shm_fd)
     except EOFError:
