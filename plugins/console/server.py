@@ -311,7 +311,8 @@ class _Scene:
             if measured is not None:
                 cmd = np.where(np.isfinite(tick.command), tick.command, measured)
                 self.ghost.show(cmd)
-                self.ghost.visible = not tick.estopped
+                if self.ghost.visible == tick.estopped:  # hidden while e-stopped: nothing moves
+                    self.ghost.visible = not tick.estopped
             self._goals(tick)
             self._gaze(tick)
             self._base(tick)
