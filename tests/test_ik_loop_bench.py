@@ -14,7 +14,8 @@ import textwrap
 
 import pytest
 
-from xrtk.plugins.ik.loopbench import ScriptedOperator, ScriptedSDK, add_arguments, run
+from xrtk.plugins.ik.loopbench import ScriptedOperator, add_arguments, run
+from xrtk.plugins.ik.sample_loop import ScriptedSDK
 
 SCENE = """
 <mujoco>
