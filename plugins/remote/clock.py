@@ -33,6 +33,7 @@ from collections.abc import Callable
 from typing import Any
 
 from xrtk.plugins.remote.schema import Codec, Message, Stamper
+from xrtk.plugins.remote.session import undeclare_all
 
 log = logging.getLogger("xrtk.remote.clock")
 
@@ -44,18 +45,6 @@ class ClockReply(Message, tag="clock"):
     frames carry), ``now_ns`` its clock reading."""
 
     now_ns: int
-
-
-def undeclare(key: str, *entities: Any) -> None:
-    """Undeclare Zenoh entities (publishers, subscribers, probes and servers of this module; None is
-    skipped); never raises: the session may be closed already."""
-    for entity in entities:
-        if entity is None:
-            continue
-        try:
-            entity.undeclare()
-        except Exception as exc:  # noqa: BLE001 - on the way out whatever state the link is in
-            log.debug("undeclaring on %s: %s", key, exc)
 
 
 class LinkClock:
@@ -133,7 +122,7 @@ class ClockServer:
 
     def undeclare(self) -> None:
         q, self._queryable = self._queryable, None
-        undeclare(self.key, q)
+        undeclare_all([q])
 
 
 class ClockProbe:
@@ -299,6 +288,6 @@ class LinkReceiver:
         from xrtk.plugins.remote import session as zs
 
         sub, probe, self._subscriber, self.probe = self._subscriber, self.probe, None, None
-        undeclare(self.key, sub, probe)
+        undeclare_all([sub, probe])  # None ones are skipped
         session, self._session = self._session, None
         zs.release_session(session)

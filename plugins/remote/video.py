@@ -40,7 +40,7 @@ from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink, VideoSource
 from xrtk.plausibility import KindCounter
 from xrtk.plugins.remote import session as zs
-from xrtk.plugins.remote.clock import ClockServer, LinkReceiver, SenderFollower, undeclare
+from xrtk.plugins.remote.clock import ClockServer, LinkReceiver, SenderFollower
 from xrtk.plugins.remote.schema import Codec, Message, Stamper
 from xrtk.settings import setting
 from xrtk.stats import LatencyHistogram
@@ -298,7 +298,7 @@ class CameraPublisher:
             self._cv.notify_all()
         if self._thread.is_alive():
             self._thread.join(timeout=3.0)
-        undeclare(self.key, self._requests, self._pub, self._clock_server)
+        zs.undeclare_all([self._requests, self._pub, self._clock_server])
         if self._hub is not None and self._rates:
             self._hub.request_fps(self.camera, self, None)
 
@@ -526,7 +526,7 @@ class RemoteVideoSource(LinkReceiver, VideoSource):
 
     def close(self) -> None:
         pub, self._request_pub = self._request_pub, None
-        undeclare(self.key, pub)
+        zs.undeclare_all([pub])
         super().close()
 
     def health(self) -> dict[str, Any]:

@@ -53,7 +53,7 @@ from xrtk.interfaces import BuildContext, XRSource
 from xrtk.plausibility import KINDS as IMPLAUSIBLE_KINDS
 from xrtk.plausibility import KindCounter, PlausibilityChecker, PlausibilityLimits
 from xrtk.plugins.remote import session as zs
-from xrtk.plugins.remote.clock import ClockServer, LinkReceiver, SenderFollower, undeclare
+from xrtk.plugins.remote.clock import ClockServer, LinkReceiver, SenderFollower
 from xrtk.plugins.remote.schema import Codec, Message, Stamper, pack
 from xrtk.settings import setting, validate
 from xrtk.stats import LatencyHistogram
@@ -436,7 +436,7 @@ class XRPublisher:
             self._cv.notify_all()
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
-        undeclare(self.key, self._clock_server, self._pub)
+        zs.undeclare_all([self._clock_server, self._pub])
 
     def summary(self) -> dict[str, Any]:
         return {
