@@ -4,8 +4,8 @@ All on loopback (tcp/127.0.0.1, multicast scouting off), in one run:
 
 * **round trip**: operator write -> the served robot applies it -> its state back (``xrtk serve``'s
   :class:`~xrtk.plugins.remote.serve.RobotServer` in a child process, driven by the ``remote`` robot
-  backend), against the same robot backend written and read in this process. Target: the link adds
-  at most 2 ms at p99.
+  backend, one command per control period as an operator's loop sends them), against the same robot
+  backend written and read in this process. Target: the link adds at most 2 ms at p99.
 * **XR fan-out**: the publisher's cost per frame (encode + put, on its thread) with 1, 2 and 4
   subscribers, each a child process with a ``remote`` XR source. Target: 4 subscribers cost the
   publisher at most 2x one subscriber.
@@ -316,8 +316,9 @@ def _echo_child(endpoint: str, conn: Any) -> None:
     close_session(session)
 
 
-def bench_echo(count: int) -> list[int]:
-    """Round trips of a command-sized payload through a child that echoes it: Zenoh alone (ns)."""
+def bench_echo(count: int, rate_hz: float) -> list[int]:
+    """Round trips of a command-sized payload through a child that echoes it, ``rate_hz`` of them a
+    second: Zenoh alone (ns)."""
     import zenoh
 
     from xrtk.plugins.remote.session import ZenohSettings, close_session, listening_endpoints, open_session
@@ -343,7 +344,12 @@ def bench_echo(count: int) -> list[int]:
             raise RuntimeError("the echo child did not come up within 60 s")
         parent.recv()
         pad = bytes(200)  # about a 14-joint command message
+        due = time.perf_counter()
         for i in range(count + 50):
+            due += 1.0 / rate_hz
+            pause = due - time.perf_counter()
+            if pause > 0:
+                time.sleep(pause)
             t0 = time.perf_counter_ns()
             ping.put(i.to_bytes(8, "little") + pad)
             with got:
@@ -410,7 +416,13 @@ def bench_round_trip(count: int, rate_hz: float) -> tuple[list, list]:
         applied = _AppliedWatch(zenoh_settings(op_spec), robot.sender)
         robot.connect()
         rtt = []
+        period = 1.0 / rate_hz  # one command per control tick, as an operator's loop sends them
+        due = time.perf_counter()  # (the served robot applies at most one per period on average)
         for i, q in enumerate(_commands(robot.description, count + 20)):
+            due += period
+            pause = due - time.perf_counter()
+            if pause > 0:
+                time.sleep(pause)
             cmd = RobotCommand(robot.description.joint_names, q)
             t0 = time.perf_counter_ns()
             robot.write(cmd)
@@ -431,7 +443,7 @@ def bench_round_trip(count: int, rate_hz: float) -> tuple[list, list]:
     b = _stats_us(base)
     r = _stats_us(rtt)
     added_p99 = r[1] - b[1]
-    echo = bench_echo(count)
+    echo = bench_echo(count, rate_hz)
     rows = [
         _row("round trip: write -> applied -> state, one process", base, None),
         _row("round trip: write -> applied -> state, over Zenoh", rtt, b[0], lost=count - len(rtt)),
