@@ -61,6 +61,14 @@ def datasets(tmp_path_factory):
     return {"v3.0": base / "v30", "v2.1": base / "v21"}
 
 
+@pytest.fixture(scope="module")
+def fake_arm_dataset(tmp_path_factory):
+    """A dataset of the tests' stand-in arm (joint_0 ...): no shipped robot model."""
+    root = tmp_path_factory.mktemp("fake") / "ds"
+    record_until(root, episodes=1, frames=5, episode_s=0, cameras=1)
+    return root
+
+
 @pytest.fixture(params=["v3.0", "v2.1"])
 def dataset(request, datasets):
     from xrtk.plugins.lerobot.check import Dataset
@@ -223,7 +231,7 @@ def test_joint_match_by_name_keeps_the_rest_of_the_model_at_home():
     assert m.vector(np.array([np.nan, 0.0, 10.0])).tolist() == [10.0, 2.0, 3.0]  # NaN: stays at rest
 
 
-def test_the_robot_model_comes_from_the_dataset_or_the_options(datasets, tmp_path):
+def test_the_robot_model_comes_from_the_dataset_or_the_options(datasets, fake_arm_dataset):
     from xrtk.errors import XrtkError
     from xrtk.plugins.console.viewer import robot_model
     from xrtk.plugins.lerobot.check import Dataset
@@ -235,8 +243,7 @@ def test_the_robot_model_comes_from_the_dataset_or_the_options(datasets, tmp_pat
     assert robot_model(ds, pipeline="default").name == "dual_ur5e"
     with pytest.raises(XrtkError, match=r"--robot 'nope' is not a shipped robot model \(dual_ur5e, "):
         robot_model(ds, robot="nope")
-    fake = tmp_path / "fake"
-    record_until(fake, episodes=1, frames=5, episode_s=0, cameras=0)
+    fake = fake_arm_dataset
     with pytest.raises(XrtkError) as e:
         robot_model(Dataset(fake))
     msg = str(e.value)
@@ -419,10 +426,18 @@ def test_bound_beyond_loopback_the_command_prints_the_token_and_refuses_without_
         (["{v21}", "--episode", "7"], "xrtk: error: {v21} has episodes 0..1; no episode 7"),
         (["{v21}", "--robot", "r2d2"], "xrtk: error: {v21}: --robot 'r2d2' is not a shipped robot model"),
         (["{v21}", "--port", "70000"], "xrtk: error: --port 70000: not a port (0..65535; 0 = any free port)"),
+        (
+            ["{fake}", "--robot", "dual_ur5e"],
+            (
+                "xrtk: error: {fake}: the dataset's joints (joint_0, joint_1, joint_2, joint_3, ...) name none of "
+                "the joints of robot 'dual_ur5e'; name its model with --robot or --pipeline"
+            ),
+        ),
+        (["{fake}"], "xrtk: error: {fake}: its robot 'fake_arm' is not a shipped robot model"),
     ],
 )
-def test_bad_input_is_a_one_line_error(datasets, tmp_path, args, error):
-    fill = {"tmp": str(tmp_path), "v21": str(datasets["v2.1"])}
+def test_bad_input_is_a_one_line_error(datasets, fake_arm_dataset, tmp_path, args, error):
+    fill = {"tmp": str(tmp_path), "v21": str(datasets["v2.1"]), "fake": str(fake_arm_dataset)}
     args = [a.format(**fill) for a in args]
     with _viewer_process(*args, *([] if "--port" in args else ["--port", "0"])) as p:
         out, err = p.communicate(timeout=WAIT_S)

@@ -212,8 +212,8 @@ class DatasetViewer:
         self.base = ep.base_path()  # a mobile base's pose per frame (None: a fixed base)
         if not self.match.matched:
             raise XrtkError(
-                f"{self.ds.root}: the dataset's joints ({', '.join(ep.names[:4])}, ...) name none of robot "
-                f"{self.desc.name!r}'s joints; name its model with --robot or --pipeline"
+                f"{self.ds.root}: the dataset's joints ({', '.join(ep.names[:4])}, ...) name none of the joints "
+                f"of robot {self.desc.name!r}; name its model with --robot or --pipeline"
             )
         self.readers: dict[str, VideoReader] = {}
         self.slider.max = max(ep.duration_s - 1.0 / ep.fps, 1.0 / ep.fps)
