@@ -87,9 +87,9 @@ def test_the_viewer_page_replays_an_episode(chromium, datasets, version):
         # the replayed robot: hiding it (and its ghost) changes the canvas by a robot's worth of pixels
         with_robot = page.wait_canvas(lambda img: browser.foreground(img) > ROBOT_PIXELS)
         v.robot.visible = v.ghost.visible = False
-        page.wait_canvas(lambda img: changed(img, with_robot) > ROBOT_PIXELS)
-        v.robot.visible = v.ghost.visible = True
-        before = page.wait_canvas(lambda img: changed(img, with_robot) < ROBOT_PIXELS / 10)
+        hidden = page.wait_canvas(lambda img: changed(img, with_robot) > ROBOT_PIXELS)
+        v.robot.visible = v.ghost.visible = True  # back (compared with the hidden picture: the first one
+        before = page.wait_canvas(lambda img: changed(img, hidden) > ROBOT_PIXELS)  # may predate shading)
         # scrub: the slider to its end (keyboard, as a user can) -> the last frame, the robot moved
         last = ep.length - 1
         page.page.get_by_role("slider").first.focus()
