@@ -112,6 +112,18 @@ def test_without_xr_or_action_the_plots_are_what_was_recorded():
     assert np.isnan(age.values[1, 0]) and age.values[[0, 2, 3], 0].tolist() == [2.5, 3.0, 1.0]
 
 
+def test_a_long_episode_is_plotted_from_evenly_spaced_frames():
+    from xrtk.plugins.console.viewer_data import Plot, plot_points
+
+    short = Plot("x", ("a",), np.arange(10.0)[:, None])
+    t, v = plot_points(short, 50)
+    assert t.tolist() == pytest.approx([k / 50 for k in range(10)]) and v[:, 0].tolist() == list(range(10))
+    long = Plot("x", ("a", "b"), np.stack([np.arange(30_000.0), np.full(30_000, np.inf)], 1))  # 10 min
+    t, v = plot_points(long, 50, limit=2000)
+    assert len(t) == len(v) == 2000 and v.dtype == np.float32
+    assert t[1] == pytest.approx(15 / 50) and v[1, 0] == 15 and np.isnan(v[:, 1]).all()
+
+
 def test_feature_names_as_lerobot_and_other_writers_spell_them():
     from xrtk.plugins.console.viewer_data import feature_names
 

@@ -36,6 +36,7 @@ from xrtk.plugins.console.viewer_data import (
     Playback,
     VideoReader,
     load_episode,
+    plot_points,
     recorded_robot,
     xrtk_meta,
 )
@@ -241,14 +242,14 @@ class DatasetViewer:
         for h in self.plot_handles:
             h.remove()
         self.plot_handles = []
-        t = np.arange(ep.length) / ep.fps
         with self.plots:
             for p in ep.plots():
                 series = (
                     uplot.Series(label="t (s)"),
                     *(uplot.Series(label=n, stroke=_colour(i), width=1.5) for i, n in enumerate(p.names)),
                 )
-                data = (t, *(np.where(np.isfinite(c), c, np.nan) for c in p.values.T))
+                t, values = plot_points(p, ep.fps)
+                data = (t, *values.T)
                 self.plot_handles.append(
                     self.server.gui.add_uplot(
                         data,

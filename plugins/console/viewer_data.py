@@ -45,6 +45,19 @@ class Plot:
     values: np.ndarray
 
 
+#: at most this many points per plot line are sent to the page (a long episode is sampled evenly)
+PLOT_POINTS = 2000
+
+
+def plot_points(p: Plot, fps: int, limit: int = PLOT_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """The times (s) and values (float32; NaN where not finite) of ``p`` to draw: every frame, or every
+    k-th frame of a long episode so that at most ``limit`` are sent."""
+    step = max(1, math.ceil(len(p.values) / limit))
+    values = p.values[::step].astype(np.float32)
+    values[~np.isfinite(values)] = np.nan
+    return (np.arange(0, len(p.values), step) / fps).astype(np.float32), values
+
+
 @dataclass(frozen=True)
 class VideoRef:
     """One camera's video of an episode: frames start at ``t_from`` s of ``path``."""
