@@ -6,6 +6,7 @@ pattern code, and that every piece is registered through the entry points.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -394,8 +395,10 @@ def test_hub_reports_the_achieved_rate_per_source():
     assert h["frames"] == {"pattern": 11} and h["fps"] == {"pattern": 50.0}
 
 
-def test_headset_request_sets_the_source_rate_while_its_stream_lives():
-    """OPEN_CAMERA at 60 fps -> the render runs at 60; CLOSE_CAMERA -> back to its own 30."""
+@contextlib.contextmanager
+def headset_on_hub(camera_source: str):
+    """A mujoco source (30 fps, max 60) in a hub, a headset sink mapping camera ZED to ``camera_source``,
+    a listening receiver; yields (source, sink, a function sending OPEN_CAMERA at an fps)."""
     from xrtk.devices.video import protocol as P
     from xrtk.devices.video.headset import HeadsetSink, HeadsetSinkSettings
     from xrtk.devices.video.loopback import StreamReceiver
@@ -404,51 +407,49 @@ def test_headset_request_sets_the_source_rate_while_its_stream_lives():
     hub = VideoHub()
     src = mujoco_source(fps=30, max_fps=60)
     hub.add_source("head", src)
-    settings = from_dict(HeadsetSinkSettings, {"bind": "127.0.0.1", "port": 0, "cameras": {"ZED": "head"}})
+    settings = from_dict(
+        HeadsetSinkSettings, {"bind": "127.0.0.1", "port": 0, "cameras": {"ZED": camera_source}}
+    )
     sink = HeadsetSink(settings, BuildContext(video=hub))
     rx = StreamReceiver()
     rx.start()
-    try:
+
+    def open_camera(fps: int) -> None:
         req = P.CameraRequest(
-            width=64, height=24, fps=60, bitrate=300_000, port=rx.port, camera="ZED", ip="127.0.0.1"
+            width=64, height=24, fps=fps, bitrate=300_000, port=rx.port, camera="ZED", ip="127.0.0.1"
         )
         sink.handle_command(1, "test", P.OPEN_CAMERA, req.pack())
-        assert src.fps == 60 and len(sink.streams) == 1
-        sink.handle_command(1, "test", P.CLOSE_CAMERA, b"")
-        assert src.fps == 30 and sink.streams == ()
+
+    try:
+        yield src, sink, open_camera
     finally:
         sink.close()
         rx.close()
+
+
+def test_headset_request_sets_the_source_rate_while_its_stream_lives():
+    """OPEN_CAMERA at 60 fps -> the render runs at 60; CLOSE_CAMERA -> back to its own 30."""
+    from xrtk.devices.video import protocol as P
+
+    with headset_on_hub("head") as (src, sink, open_camera):
+        open_camera(60)
+        assert src.fps == 60 and len(sink.streams) == 1
+        sink.handle_command(1, "test", P.CLOSE_CAMERA, b"")
+        assert src.fps == 30 and sink.streams == ()
 
 
 def test_headset_request_for_the_first_source_asks_once_its_frame_names_it():
     """cameras: {ZED: ''} (the first source this sink receives): the source is asked at its first frame."""
     from xrtk.devices.video import protocol as P
-    from xrtk.devices.video.headset import HeadsetSink, HeadsetSinkSettings
-    from xrtk.devices.video.loopback import StreamReceiver
     from xrtk.interfaces import VideoFrame
-    from xrtk.video import VideoHub
 
-    hub = VideoHub()
-    src = mujoco_source(fps=30, max_fps=60)
-    hub.add_source("head", src)
-    settings = from_dict(HeadsetSinkSettings, {"bind": "127.0.0.1", "port": 0, "cameras": {"ZED": ""}})
-    sink = HeadsetSink(settings, BuildContext(video=hub))
-    rx = StreamReceiver()
-    rx.start()
-    try:
-        req = P.CameraRequest(
-            width=64, height=24, fps=50, bitrate=300_000, port=rx.port, camera="ZED", ip="127.0.0.1"
-        )
-        sink.handle_command(1, "test", P.OPEN_CAMERA, req.pack())
+    with headset_on_hub("") as (src, sink, open_camera):
+        open_camera(50)
         assert src.fps == 30  # which source is not known yet
         sink.put(VideoFrame(np.zeros((24, 64, 3), np.uint8), 0, 1, "head", "sbs"))
         assert src.fps == 50
         sink.handle_command(1, "test", P.CLOSE_CAMERA, b"")
         assert src.fps == 30
-    finally:
-        sink.close()
-        rx.close()
 
 
 def test_mujoco_source_starts_the_renderer_when_it_connects(caplog):
