@@ -66,7 +66,6 @@ class LoopSettings:
         "is an error; 0 = do not wait",
         min=0.0,
     )
-
     sync: Literal["auto", "fixed", "xr"] = setting(
         "auto",
         "fixed: tick k at t0 + k / rate_hz; xr: a tick starts when a fresh XR frame arrives (no sooner "
@@ -101,6 +100,7 @@ class LoopSettings:
         hi = hi_set if hi_set is not None else max(1.5 * period, lo_set or 0.0)
         lo = lo_set if lo_set is not None else min(0.5 * period, hi)
         return round(lo * 1e9), round(hi * 1e9)
+
 
 @dataclass
 class FrameMappingSettings:
