@@ -508,6 +508,7 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"  control mode {name}:")
         lines.extend(_format_report(rep, "    "))
     lines.append("  safety: " + ", ".join(f"{k} {_value(v)}" for k, v in s["safety"].items()))
+    lines.extend(_video_lines(s.get("video") or {}))
     if s.get("recorder"):
         lines.append(
             "  recorder: "
@@ -527,6 +528,20 @@ def _format_pacing(p: dict[str, Any]) -> str:
         f"{p['frame_ticks']} on a frame, {p['timeout_ticks']} on the maximum period, "
         f"{p['min_period_waits']} held to the minimum period"
     )
+
+
+def _video_lines(video: dict[str, Any]) -> list[str]:
+    """One line per video source: the rate it achieved, the rate it was set to, its frames."""
+    frames = video.get("frames") or {}
+    if not frames:
+        return []
+    fps, target = video.get("fps") or {}, video.get("target_fps") or {}
+
+    def rate(v: Any) -> str:
+        return "n/a" if v is None else f"{v:g}"
+
+    parts = [f"{n} {rate(fps.get(n))} of {rate(target.get(n))} fps ({k} frames)" for n, k in frames.items()]
+    return ["  video: " + "; ".join(parts)]
 
 
 def _value(v: Any) -> Any:

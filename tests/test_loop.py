@@ -264,3 +264,13 @@ def test_histogram_percentiles():
     assert abs(h.percentile(50) - 500_000) / 500_000 < 0.03
     assert abs(h.percentile(99) - 990_000) / 990_000 < 0.03
     assert h.summary_us()["max_us"] == 1000.0
+
+
+def test_summary_shows_each_video_source_achieved_and_target_rate(fake_registry):
+    pipe, clock = clocked(fake_registry)
+    s = loop_on(pipe, clock, lambda lp: lp.stop() if lp.ticks == 3 else None).run(install_signals=False)
+    assert "video:" not in format_summary(s)  # no video source: no line
+    s["video"] = {"frames": {"head": 590}, "fps": {"head": 29.5}, "target_fps": {"head": 60.0}, "errors": {}}
+    assert "  video: head 29.5 of 60 fps (590 frames)" in format_summary(s)
+    s["video"]["fps"]["head"], s["video"]["target_fps"]["head"] = None, None
+    assert "  video: head n/a of n/a fps (590 frames)" in format_summary(s)
