@@ -57,5 +57,5 @@ def test_the_pipeline_section_starts_it_too_and_without_either_there_is_none(tmp
 def test_a_bad_port_is_one_line_error(tmp_path):
     proc, _ = _run(tmp_path, "--console-port", "70000")
     assert proc.returncode == 2 and "expected a port number 0..65535" in proc.stderr
-    proc, _ = _run(tmp_path, text=PIPELINE + "console: {bind: 10.0.0.1, rate_hz: 0}\n")
+    proc, _ = _run(tmp_path, text=PIPELINE + "console: {bind: 192.0.2.1, rate_hz: 0}\n")
     assert proc.returncode == 2 and "console.rate_hz" in proc.stderr
