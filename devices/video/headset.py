@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from xrtk.devices.video import protocol as P
-from xrtk.devices.video.codec import EncoderConfig, H264Encoder, rgb_to_i420
+from xrtk.devices.video.codec import EncoderConfig, H264Encoder, nal_types, rgb_to_i420
 from xrtk.errors import DeviceError
 from xrtk.hookspecs import Plugin, hookimpl
 from xrtk.interfaces import BuildContext, VideoFrame, VideoSink
@@ -151,6 +151,7 @@ class HeadsetStream:
         self._cv = threading.Condition()
         self._pending: tuple[VideoFrame | EncodedFrame, int] | None = None
         self._next_au: int | None = None  # seq of the access unit that may follow (None: a keyframe)
+        self._keyframe_wanted = False
         self._stop = threading.Event()
         self._sock: socket.socket | None = None
         self._last_accept_ns = 0
@@ -229,27 +230,54 @@ class HeadsetStream:
             item, self._pending = self._pending, None
             return item
 
-    def _run(self) -> None:
+    def _connect(self) -> Any:
+        """Connect back to the headset: the transport ``_stream`` writes to, or None (``end_reason``
+        says why). Another transport (a WebSocket to a page: ``xrtk.devices.webxr.video``) overrides
+        this with :meth:`_queued` and :meth:`_send_unit`; the transport needs ``shutdown`` and ``close``."""
         r = self.request
         s = self.settings
         try:
-            try:
-                sock = socket.create_connection(self.target, timeout=s.connect_timeout_s)
-            except OSError as exc:
-                self.end_reason = f"cannot connect to the headset at {r.ip}:{r.port}: {exc}"
-                log.warning("%s: %s", self, self.end_reason)
+            sock = socket.create_connection(self.target, timeout=s.connect_timeout_s)
+        except OSError as exc:
+            self.end_reason = f"cannot connect to the headset at {r.ip}:{r.port}: {exc}"
+            log.warning("%s: %s", self, self.end_reason)
+            return None
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if s.send_buffer_bytes:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, s.send_buffer_bytes)
+        sock.settimeout(s.stall_timeout_s)
+        return sock
+
+    def _queued(self, sock: Any) -> int:
+        """Bytes written to the transport that the receiver has not taken yet."""
+        return socket_queued_bytes(sock)
+
+    def _send_unit(self, sock: Any, unit: bytes, frame: VideoFrame | EncodedFrame, keyframe: bool) -> int:
+        """Send one access unit (``keyframe``: an IDR, SPS/PPS in band) as one length-prefixed chunk;
+        the bytes written."""
+        self._send(sock, P.chunk_header(len(unit)) + unit)
+        return len(unit) + 4
+
+    def _convert(self, frame: VideoFrame) -> Any:
+        """The picture the encoder takes: I420 at the requested size."""
+        return rgb_to_i420(frame.image, self.request.width, self.request.height)
+
+    def request_keyframe(self) -> None:
+        """Make the next encoded frame a keyframe (a receiver joined or lost its decoder state); never blocks."""
+        self._keyframe_wanted = True
+
+    def _run(self) -> None:
+        try:
+            sock = self._connect()
+            if sock is None:
                 return
             self._sock = sock
             if self._stop.is_set():
                 return
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            if s.send_buffer_bytes:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, s.send_buffer_bytes)
-            sock.settimeout(s.stall_timeout_s)
             self.state = "streaming"
             log.info("%s: streaming", self)
             self._stream(sock)
-        except _Stopped:
+        except StreamStopped:
             pass
         except Exception as exc:  # noqa: BLE001 - a stream failing must not take the sink down
             self.end_reason = self.end_reason or f"{type(exc).__name__}: {exc}"
@@ -275,8 +303,9 @@ class HeadsetStream:
             if self._on_end is not None:
                 self._on_end(self)
 
-    def _encoder(self) -> H264Encoder:
-        """The encoder of a stream fed images (made at its first image: forwarded streams have none)."""
+    def _encoder(self) -> Any:
+        """The encoder of a stream fed images (made at its first image: forwarded streams have none):
+        ``encode(converted, capture_ns)`` -> access units, ``request_idr()``."""
         r, s = self.request, self.settings
         return H264Encoder(
             EncoderConfig(
@@ -290,8 +319,7 @@ class HeadsetStream:
             )
         )
 
-    def _stream(self, sock: socket.socket) -> None:
-        r = self.request
+    def _stream(self, sock: Any) -> None:
         keep = self.settings.timing_records > 0
         backlog_since = 0
         encoder: H264Encoder | None = None
@@ -301,7 +329,7 @@ class HeadsetStream:
                 continue
             frame, offered = item
             taken = time.monotonic_ns()
-            queued = socket_queued_bytes(sock)
+            queued = self._queued(sock)
             self.queued_max = max(self.queued_max, queued)
             if self.frames_sent and queued > self.max_queued:
                 self.dropped_backlog += 1
@@ -321,14 +349,16 @@ class HeadsetStream:
                 continue
             if encoder is None:
                 encoder = self._encoder()
-            i420 = rgb_to_i420(frame.image, r.width, r.height)
+            if self._keyframe_wanted:
+                self._keyframe_wanted = False
+                encoder.request_idr()
+            picture = self._convert(frame)
             converted = time.monotonic_ns()
-            units = encoder.encode(i420, frame.capture_ns)
+            units = encoder.encode(picture, frame.capture_ns)
             encoded = time.monotonic_ns()
             nbytes = 0
             for au in units:
-                self._send(sock, P.chunk_header(len(au)) + au)
-                nbytes += len(au) + 4
+                nbytes += self._send_unit(sock, au, frame, 5 in nal_types(au[:4096]))
             sent = time.monotonic_ns()
             self.frames_sent += 1
             self.bytes_sent += nbytes
@@ -343,7 +373,7 @@ class HeadsetStream:
                     FrameTiming(frame.seq, frame.capture_ns, offered, taken, converted, encoded, sent, nbytes)
                 )
 
-    def _forward(self, sock: socket.socket, frame: EncodedFrame, offered: int, taken: int) -> None:
+    def _forward(self, sock: Any, frame: EncodedFrame, offered: int, taken: int) -> None:
         """Send one access unit as it is, if the headset's decoder can use it (see the module docstring)."""
         if not frame.keyframe and frame.seq != self._next_au:
             self._next_au = None
@@ -363,26 +393,26 @@ class HeadsetStream:
                 self.request.height,
             )
         au = frame.access_unit
-        self._send(sock, P.chunk_header(len(au)) + au)
+        nbytes = self._send_unit(sock, au, frame, frame.keyframe)
         sent = time.monotonic_ns()
         self._next_au = frame.seq + 1
         self.frames_sent += 1
-        self.bytes_sent += len(au) + 4
+        self.bytes_sent += nbytes
         st = self.stages
         st["capture"].add(offered - frame.capture_ns)
         st["queue"].add(taken - offered)
         st["send"].add(sent - taken)
         if self.settings.timing_records > 0:
             self.timings.append(
-                FrameTiming(frame.seq, frame.capture_ns, offered, taken, taken, taken, sent, len(au) + 4)
+                FrameTiming(frame.seq, frame.capture_ns, offered, taken, taken, taken, sent, nbytes)
             )
 
-    def _send(self, sock: socket.socket, data: bytes) -> None:
+    def _send(self, sock: Any, data: bytes) -> None:
         """Send all of ``data``; give up when no byte is accepted for ``stall_timeout_s``."""
         view = memoryview(data)
         while view:
             if self._stop.is_set():
-                raise _Stopped()
+                raise StreamStopped()
             try:
                 n = sock.send(view)
             except TimeoutError:
@@ -390,11 +420,11 @@ class HeadsetStream:
                     f"the headset read nothing for {self.settings.stall_timeout_s:g} s "
                     f"(it stopped reading or vanished); closing the stream"
                 )
-                raise _Stopped() from None
+                raise StreamStopped() from None
             except OSError as exc:
                 if not self._stop.is_set():
                     self.end_reason = f"the headset closed the video connection ({exc})"
-                raise _Stopped() from None
+                raise StreamStopped() from None
             view = view[n:]
 
     def health(self) -> dict[str, Any]:
@@ -419,8 +449,8 @@ class HeadsetStream:
         }
 
 
-class _Stopped(Exception):
-    """Internal: leave the streaming loop (the reason is in ``end_reason``)."""
+class StreamStopped(Exception):
+    """Leave a stream's loop (the reason is in ``end_reason``); raised by a transport's send."""
 
 
 class HeadsetSink(VideoSink):
