@@ -126,6 +126,17 @@ class ServerSettings:
     limits: PlausibilityLimits = setting(
         factory=PlausibilityLimits, doc="plausibility limits on decoded values (docs/xr-protocol.md)"
     )
+    sdk_service: bool = setting(
+        False,
+        "also be the PC service for the official SDK (gRPC PXREAService, what `xrtk pc-service` runs), so "
+        "SDK scripts share this headset; needs xrtk[pc-service]",
+    )
+    sdk_service_bind: str = setting(
+        "127.0.0.1:60061", "where SDK clients connect (the SDK's PXREASetting.ini default)"
+    )
+    sdk_service_forward: str = setting(
+        "driving", "whose state SDK clients get: driving (the headset that drives this session) or all"
+    )
 
     def __post_init__(self) -> None:
         for a in self.allow_addresses:
@@ -325,10 +336,13 @@ _STATUS = re.compile(r"-?[0-9]{1,18}")  # the identification's status field, ASC
 class HeadsetServer:
     """Listens for XRoboToolkit headsets. ``start()`` binds and starts the thread; ``stop()`` ends both.
 
-    ``on_frame(serial, frame)`` and ``on_raw(serial, frame: Frame, recv_ns)`` are optional callbacks
-    run in the server thread (keep them short): the first after each published XRFrame of any
-    headset (driving or not), the second for every frame received from an identified headset
-    (``xrtk xr record`` uses it). ``clock`` (seconds, monotonic) times identification, heartbeats,
+    ``on_frame(serial, frame)``, ``on_raw(serial, frame: Frame, recv_ns)`` and ``on_link(event,
+    serial, status)`` are optional callbacks run in the server thread (keep them short): the first
+    after each published XRFrame of any headset (driving or not), the second for every frame
+    received from an identified headset (``xrtk xr record`` uses it), the third when a headset
+    identifies (``"found"``), identifies again with the same serial (``"status"``, the int after
+    ``|``) or goes away (``"lost"``; a serial change on one socket is ``"lost"`` then ``"found"``);
+    the SDK service (:mod:`.pcservice`) uses the last two. ``clock`` (seconds, monotonic) times identification, heartbeats,
     RTT, rates and the waiting message; tests replace it. ``timer_rounds`` counts the timer passes.
     """
 
@@ -340,6 +354,7 @@ class HeadsetServer:
         on_frame: Callable[[str, XRFrame], None] | None = None,
         on_raw: Callable[[str, Frame, int], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        on_link: Callable[[str, str, int], None] | None = None,
     ):
         self.settings = settings
         self.profile = profile
@@ -347,6 +362,7 @@ class HeadsetServer:
         self.implausible = KindCounter(IMPLAUSIBLE_KINDS, log, f"{profile.name} source: implausible values")
         self.on_frame = on_frame
         self.on_raw = on_raw
+        self.on_link = on_link
         self.clock = clock
         self._nets = [ipaddress.ip_network(a, strict=False) for a in settings.allow_addresses]
         self._conns: dict[int, Connection] = {}  # by fileno
@@ -494,20 +510,36 @@ class HeadsetServer:
         driver = self._driver
         return [c.info(now, c.serial is not None and c.serial == driver) for c in list(self._conns.values())]
 
-    def send_control(self, function_name: str, value: str = "", serial: str | None = None) -> None:
+    def send_control(self, function_name: str, value: str = "", serial: str | None = None) -> bool:
         """Queue a 0x5F control JSON ``{"functionName":..,"value":..}`` for a headset (default: the driving one).
 
         ``value`` must be a string (the app re-parses it as JSON). Raises ValueError if the frame
-        would exceed what the headset can receive (64497 bytes).
+        would exceed what the headset can receive (64497 bytes). False: that headset is not connected.
         """
-        payload = envelope(function_name, value).encode("utf-8")
+        sent = self.send_frame(CMD_CONTROL_JSON, envelope(function_name, value).encode("utf-8"), serial)
+        if not sent:
+            self.bad.add("send_failed", f"no connected headset {serial or self._driver!r}")
+        return sent
+
+    def send_frame(self, cmd: int, payload: bytes, serial: str | None = None) -> bool:
+        """Queue one frame (head 0xCF, command ``cmd``, ``payload`` byte-exact) for the headset
+        ``serial`` (default: the driving one). Returns False (nothing queued) when that headset is
+        not connected; raises ValueError beyond what the headset can receive (64497 bytes)."""
         if len(payload) > HEADSET_MAX_PAYLOAD:
             raise ValueError(
-                f"control JSON of {len(payload)} bytes exceeds the headset's {HEADSET_MAX_PAYLOAD}-byte limit"
+                f"{len(payload)} bytes exceed the headset's {HEADSET_MAX_PAYLOAD}-byte limit of one frame"
             )
+        sn = serial or self._driver
+        if sn is None or sn not in self._by_serial:
+            return False
         with self._outq_lock:
-            self._outq.append((serial, encode_frame(CMD_CONTROL_JSON, payload)))
+            self._outq.append((sn, encode_frame(cmd, payload)))
         self._wake()
+        return True
+
+    def serials(self) -> list[str]:
+        """The serials of the identified headsets connected now (driving or not)."""
+        return list(self._by_serial)
 
     def health(self) -> dict[str, Any]:
         return {
@@ -721,6 +753,7 @@ class HeadsetServer:
             return
         conn.status = int(status) if _STATUS.fullmatch(status) else -1
         if conn.serial == sn:
+            self._link("status", sn, conn.status)
             return
         old = self._by_serial.get(sn)
         if old is not None and old is not conn:
@@ -736,13 +769,25 @@ class HeadsetServer:
         self._by_serial[sn] = conn
         self.ever_connected = True
         log.info("%s: headset %s identified (%s:%d)", self.profile.name, sn, *conn.addr)
+        self._link("found", sn, conn.status)
 
     def _rekey(self, old: str, new: str) -> None:
         log.info("%s: %s now identifies as %s", self.profile.name, old, new)
         self._by_serial.pop(old, None)
+        self._link("lost", old, -1)
         with self._driver_lock:
             if self._driver == old and not self.settings.serial:
                 self._driver = new  # the same headset (same socket) keeps driving
+
+    def _link(self, event: str, serial: str, status: int) -> None:
+        if self.on_link is None:
+            return
+        try:
+            self.on_link(event, serial, status)
+        except Exception as exc:  # noqa: BLE001 - a listener's bug must not cost the headset its link
+            self.bad.add(
+                "internal_error", f"on_link({event}, {serial}): {type(exc).__name__}: {exc}", exc_info=exc
+            )
 
     def _take_the_drive(self, conn: Connection) -> None:
         """Trust on first use: with nobody driving, the headset whose tracking frame this is drives."""
@@ -883,6 +928,7 @@ class HeadsetServer:
             del self._conns[fd]
         if conn.serial is not None and self._by_serial.get(conn.serial) is conn:
             del self._by_serial[conn.serial]
+            self._link("lost", conn.serial, conn.status)
         try:
             conn.sock.close()
         except OSError:

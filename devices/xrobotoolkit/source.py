@@ -16,7 +16,8 @@ class XRoboToolkitSource(XRSource):
     time after. ``latest()`` is the newest frame of the headset that drives the session (None until
     one arrives, and while it is disconnected); the choice is sticky until :meth:`release_headset`.
     ``wait_frame()`` returns the moment the server thread publishes a newer frame (``sync: xr``).
-    ``send_control()`` queues 0x5F control JSON for the headset.
+    ``send_control()`` queues 0x5F control JSON for the headset. With ``sdk_service`` the same
+    headset link also serves SDK clients over gRPC (:mod:`.pcservice`), started and stopped with it.
     """
 
     profile: DeviceProfile = PICO
@@ -29,13 +30,30 @@ class XRoboToolkitSource(XRSource):
         if profile is not None:
             self.profile = profile
         self.ctx = ctx
-        self.server = HeadsetServer(settings, self.profile)
+        self.sdk_service: Any = None
+        if settings.sdk_service:
+            from xrtk.devices.xrobotoolkit.pcservice import load_service
+
+            svc = load_service().PCService(settings.sdk_service_bind, settings.sdk_service_forward)
+            self.sdk_service = svc
+            self.server = HeadsetServer(settings, self.profile, on_raw=svc.on_raw, on_link=svc.on_link)
+        else:
+            self.server = HeadsetServer(settings, self.profile)
 
     def connect(self) -> None:
         if not self.server.running:
             self.server.start()
+        svc = self.sdk_service
+        if svc is not None and not svc.running:
+            try:
+                svc.start(self.server)
+            except BaseException:
+                self.server.stop()
+                raise
 
     def close(self) -> None:
+        if self.sdk_service is not None:
+            self.sdk_service.stop()
         self.server.stop()
 
     def latest(self) -> XRFrame | None:
@@ -45,7 +63,10 @@ class XRoboToolkitSource(XRSource):
         return self.server.wait_frame(after, timeout_s)
 
     def health(self) -> dict[str, Any]:
-        return self.server.health()
+        out = self.server.health()
+        if self.sdk_service is not None:
+            out["sdk_service"] = self.sdk_service.health()
+        return out
 
     def headsets(self) -> list[dict[str, Any]]:
         """Every connected headset (serial, address, ``driving``, rates, ...), driving or not."""
@@ -54,8 +75,8 @@ class XRoboToolkitSource(XRSource):
     def release_headset(self) -> str | None:
         return self.server.release()
 
-    def send_control(self, function_name: str, value: str = "", serial: str | None = None) -> None:
-        self.server.send_control(function_name, value, serial)
+    def send_control(self, function_name: str, value: str = "", serial: str | None = None) -> bool:
+        return self.server.send_control(function_name, value, serial)
 
     @property
     def port(self) -> int:
