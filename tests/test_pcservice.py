@@ -12,7 +12,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +19,7 @@ import pytest
 
 grpc = pytest.importorskip("grpc", reason="grpcio is not installed (the test extra pulls it)")
 
+from dataset_helpers import wait_for  # noqa: E402
 from google.protobuf import empty_pb2  # noqa: E402
 
 from xrtk.devices.xrobotoolkit.emulator import HeadsetEmulator, full_frame, headset_frame  # noqa: E402
@@ -47,16 +47,6 @@ def settings(**kw: Any) -> ServerSettings:
     base = {"bind": "127.0.0.1", "port": 0, "discovery": False, "rtt_interval_s": 0.0}
     base.update(kw)
     return from_dict(ServerSettings, base)
-
-
-def wait_for(pred, timeout: float = TIMEOUT):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.005)
-    return pred()
 
 
 class Feed:
@@ -115,13 +105,15 @@ class Rig:
         n = len(self.svc.health()["subscribers"])
         f = Feed(self.stub, pid)
         self.feeds.append(f)
-        assert wait_for(lambda: len(self.svc.health()["subscribers"]) > n or f.ended.is_set())
+        assert wait_for(
+            lambda: len(self.svc.health()["subscribers"]) > n or f.ended.is_set(), "the subscription"
+        )
         return f
 
     def headset(self, serial: str = "TestDevice") -> HeadsetEmulator:
         h = HeadsetEmulator(port=self.server.port, serial=serial).connect()
         self.headsets.append(h)
-        assert wait_for(lambda: serial in self.server.serials())
+        assert wait_for(lambda: serial in self.server.serials(), f"headset {serial} identified")
         return h
 
 
@@ -260,7 +252,7 @@ def test_cancel_ends_that_pids_stream_only(rig):
     r.stub.CancelServerFeedback(pb.VRPid(pid=1), timeout=TIMEOUT)
     assert one.ended.wait(TIMEOUT)
     assert one.error is None  # ended by the server: the stream completed, it did not fail
-    assert wait_for(lambda: [s["pid"] for s in r.svc.health()["subscribers"]] == [2])
+    assert wait_for(lambda: [s["pid"] for s in r.svc.health()["subscribers"]] == [2], "pid 1 unsubscribed")
     h.send(headset_frame(CMD_STATE_JSON, envelope("After", "")))
     assert two.wait(lambda m: len(m) >= 2)
     assert two.msgs[1].devicestatejson.statejson == envelope("After", "")
@@ -272,7 +264,7 @@ def test_a_client_that_goes_away_is_unsubscribed(rig):
     r = rig()
     f = r.feed(pid=3)
     f.close()
-    assert wait_for(lambda: r.svc.health()["subscribers"] == [])
+    assert wait_for(lambda: r.svc.health()["subscribers"] == [], "the subscriber gone")
 
 
 def test_device_control_json_reaches_the_headset_byte_exact(rig):
@@ -374,9 +366,11 @@ def test_xrtks_own_rtt_probe_answers_are_not_forwarded(rig):
     r = rig(rtt_interval_s=0.05)
     feed = r.feed()
     r.headset("PICO-1")
-    assert wait_for(lambda: (r.server.headsets() or [{}])[0].get("rtt_ms") is not None)
+    assert wait_for(
+        lambda: (r.server.headsets() or [{}])[0].get("rtt_ms") is not None, "an RTT probe answered"
+    )
     rounds = r.server.timer_rounds
-    assert wait_for(lambda: r.server.timer_rounds >= rounds + 2)
+    assert wait_for(lambda: r.server.timer_rounds >= rounds + 2, "two more timer rounds")
     assert "deviceStateJson" not in feed.names()
     # an SDK client's own probe is answered to the subscribers
     r.stub.DeviceControlJson(
@@ -391,7 +385,7 @@ def test_state_comes_from_the_driving_headset_only(rig):
     feed = r.feed()
     a, b = r.headset("A"), r.headset("B")
     a.send_tracking(full_frame(1.0))
-    assert wait_for(lambda: r.server.selected_serial() == "A")
+    assert wait_for(lambda: r.server.selected_serial() == "A", "A driving")
     b.send_tracking(full_frame(2.0))
     b.send(headset_frame(CMD_CUSTOM_TO_PC, b"from B"))
     a.send(headset_frame(CMD_STATE_JSON, envelope("Last", "")))
@@ -406,7 +400,7 @@ def test_forward_all_tags_every_headsets_state(rig):
     feed = r.feed()
     a, b = r.headset("A"), r.headset("B")
     a.send_tracking(full_frame(1.0))
-    assert wait_for(lambda: r.server.selected_serial() == "A")
+    assert wait_for(lambda: r.server.selected_serial() == "A", "A driving")
     b.send(headset_frame(CMD_STATE_JSON, envelope("FromB", "")))
     assert feed.wait(lambda m: any(s.devid == "B" for s in feed.states()))
 
@@ -460,12 +454,14 @@ def test_the_pico_source_serves_sdk_clients_from_its_own_headset():
         svc = src.sdk_service
         channel = grpc.insecure_channel(svc.address)
         feed = Feed(pb_grpc.EAServiceStub(channel), 5)
-        assert wait_for(lambda: len(src.health()["sdk_service"]["subscribers"]) == 1)
+        assert wait_for(lambda: len(src.health()["sdk_service"]["subscribers"]) == 1, "the subscription")
         with HeadsetEmulator(port=src.port, serial="Shared") as h:
             frame = full_frame(3.0)
             h.send_tracking(frame)
             assert feed.wait(lambda m: len(m) >= 2)
-            assert wait_for(src.latest) is not None  # xrtk's own loop reads the same headset
+            assert (
+                wait_for(src.latest, "a frame in the source") is not None
+            )  # xrtk's own loop reads the same headset
             assert src.latest().head is not None
             assert feed.states()[0].statejson.encode() == tracking_payload(frame)
         feed.close()
@@ -481,18 +477,13 @@ def test_the_source_without_the_setting_opens_no_grpc_port():
     assert "sdk_service" not in src.health()
 
 
+#: ``xrtk pc-service`` on loopback ephemeral ports, discovery off
+CLI = [sys.executable, "-m", "xrtk.cli", "pc-service", "--bind", "127.0.0.1:0", "--headset-bind", "127.0.0.1"]
+CLI += ["--headset-port", "0", "--no-discovery"]
+
+
 def _start_cli(cwd: Any, *extra: str) -> tuple[subprocess.Popen, dict[str, str]]:
-    cmd = [
-        sys.executable,
-        "-m",
-        "xrtk.cli",
-        "pc-service",
-        "--bind",
-        "127.0.0.1:0",
-        "--headset-bind",
-        "127.0.0.1",
-    ]
-    cmd += ["--headset-port", "0", "--no-discovery", *extra]
+    cmd = [*CLI, *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd)
     found: dict[str, str] = {}
     assert proc.stdout is not None
@@ -536,17 +527,7 @@ def test_the_cli_without_grpc_names_the_extra(tmp_path):
     blocker.write_text("raise ImportError('blocked for this test', name='grpc')\n")
     env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "xrtk.cli",
-            "pc-service",
-            "--bind",
-            "127.0.0.1:0",
-            "--headset-port",
-            "0",
-            "--no-discovery",
-        ],
+        CLI,
         capture_output=True,
         text=True,
         env=env,
@@ -555,3 +536,20 @@ def test_the_cli_without_grpc_names_the_extra(tmp_path):
     )
     assert out.returncode == 2
     assert "xrtk[pc-service]" in out.stderr and out.stderr.count("\n") == 1
+
+
+def test_frames_queued_just_before_stop_still_reach_the_headset():
+    server = HeadsetServer(settings())
+    server.start()
+    try:
+        with HeadsetEmulator(port=server.port, serial="Quick") as h:
+            assert wait_for(lambda: "Quick" in server.serials(), "Quick identified")
+            for i in range(50):
+                assert server.send_frame(CMD_BYTES_TO_DEVICE, b"%d" % i, "Quick")
+            server.stop()  # at once: what was queued goes out before the sockets close
+            assert received(h, CMD_BYTES_TO_DEVICE, b"49")
+            assert [fr.payload for fr in h.received if fr.cmd == CMD_BYTES_TO_DEVICE] == [
+                b"%d" % i for i in range(50)
+            ]
+    finally:
+        server.stop()

@@ -58,6 +58,8 @@ from xrtk.types import XRFrame
 
 log = logging.getLogger("xrtk.xrobotoolkit")
 
+STOP_SEND_S = 2.0  # stop() writes what is still queued for this long at most
+
 _TRACKING_PREFIX = b'{"functionName":"Tracking"'
 _TIME_TEST_JSON = envelope("timeTest", "")
 SECTIONS = ("frames", "head", "controllers", "hands", "hands_fresh", "body", "trackers")
@@ -342,7 +344,8 @@ class HeadsetServer:
     received from an identified headset (``xrtk xr record`` uses it), the third when a headset
     identifies (``"found"``), identifies again with the same serial (``"status"``, the int after
     ``|``) or goes away (``"lost"``; a serial change on one socket is ``"lost"`` then ``"found"``);
-    the SDK service (:mod:`.pcservice`) uses the last two. ``clock`` (seconds, monotonic) times identification, heartbeats,
+    the SDK service (:mod:`.pcservice`) uses the second and the third. ``clock`` (seconds,
+    monotonic) times identification, heartbeats,
     RTT, rates and the waiting message; tests replace it. ``timer_rounds`` counts the timer passes.
     """
 
@@ -439,9 +442,11 @@ class HeadsetServer:
     def stop(self) -> None:
         self._stop.set()
         self._wake()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=5.0)
+        if thread is None or not thread.is_alive():  # else the thread still owns the sockets
+            self._send_pending(STOP_SEND_S)
         for conn in list(self._conns.values()):
             self._close(conn, None)
         for sock in (self._lsock, self._wake_r, self._wake_w):
@@ -457,6 +462,22 @@ class HeadsetServer:
         if self._announcer is not None:
             self._announcer.close()
             self._announcer = None
+
+    def _send_pending(self, timeout_s: float) -> None:
+        """Write what was queued before :meth:`stop` (a send followed at once by stop() is not
+        lost), waiting for slow sockets ``timeout_s`` at most in all. Runs after the thread ended."""
+        self._drain_outq()
+        end = time.monotonic() + timeout_s
+        for conn in list(self._conns.values()):
+            while conn.outbuf and not conn.closed:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return
+                try:
+                    conn.sock.settimeout(left)
+                    del conn.outbuf[: conn.sock.send(conn.outbuf)]
+                except OSError:
+                    break
 
     @property
     def running(self) -> bool:
