@@ -186,3 +186,16 @@ def tiny_writer(root: Path, joints: tuple[str, ...]) -> Any:
         "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
     }
     return DatasetWriter(config)
+
+
+def decoded_frames(path: Path, t_from: float = 0.0, t_to: float | None = None, fps: int = 50) -> list:
+    """The decoded RGB frames of an MP4, or only those in [t_from, t_to) (one episode of a packed file)."""
+    import av
+
+    half = 0.5 / fps
+    with av.open(str(path)) as c:
+        return [
+            f.to_ndarray(format="rgb24")
+            for f in c.decode(video=0)
+            if t_to is None or t_from - half <= float(f.pts * f.time_base) < t_to - half
+        ]

@@ -15,7 +15,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import Feed, build, pattern_images, tiny_writer
+from dataset_helpers import Feed, build, decoded_frames, pattern_images, tiny_writer
 
 CAMS = ["cam0", "cam1"]
 
@@ -28,13 +28,6 @@ def _late_cameras(first: dict[str, int]):
         return {c: v for c, v in pictures(i).items() if i >= first.get(c, 0)}
 
     return images_for
-
-
-def _decoded(path: Path) -> list[np.ndarray]:
-    import av
-
-    with av.open(str(path)) as c:
-        return [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
 
 
 def _record(root: Path, first: dict[str, int], seconds: float = 1.0, **kw) -> object:
@@ -57,8 +50,8 @@ def _check_first_pictures(root: Path, episode: int, first_tick: int) -> None:
     ds = check.Dataset(root)
     ep = ds.episodes[episode]
     want = pattern_images(CAMS)(first_tick)["cam0"].image.astype(np.int16)
-    for key, (path, _, _) in ep.videos.items():
-        frames = _decoded(path)
+    for key, window in ep.videos.items():
+        frames = decoded_frames(*window)
         assert len(frames) == ep.length
         assert np.abs(frames[0].astype(np.int16) - want).mean() < 3, (
             f"{key}: frame 0 is not the first picture"
@@ -131,7 +124,7 @@ def test_missing_camera_frames_counts_grid_points(tmp_path):
     # tick i >= 1 fills grid points 2i-1 and 2i: the gap repeats cam1's picture of tick 9 (grid points 17..18)
     # over grid points 19..28
     ds = check.Dataset(root)
-    frames = _decoded(ds.episodes[0].videos["observation.images.cam1"][0])
+    frames = decoded_frames(*ds.episodes[0].videos["observation.images.cam1"])
     for j in range(19, 29):
         assert np.abs(frames[j].astype(np.int16) - frames[18]).mean() < 3, j
     assert np.abs(frames[29].astype(np.int16) - frames[18]).mean() > 10
@@ -150,7 +143,7 @@ def test_the_writer_never_encodes_a_frame_no_camera_produced(tmp_path):
     for k in range(3, 8):
         w.frame(k, 1, rowf, rowi, [pics[k]])
     assert w.end({"frames": 8}).length == 8
-    frames = _decoded(check.Dataset(tmp_path).episodes[0].videos["observation.images.cam"][0])
+    frames = decoded_frames(*check.Dataset(tmp_path).episodes[0].videos["observation.images.cam"])
     assert len(frames) == 8
     for j in range(8):  # each decoded frame is nearest to the picture it must show
         dist = [np.abs(frames[j].astype(np.int16) - p).mean() for p in pics]
@@ -170,17 +163,29 @@ def recorded(tmp_path_factory):
 
 
 def _replace_video(root: Path, episode: int, key: str, first: list[np.ndarray]) -> None:
-    """Re-encode one episode's video with ``first`` in place of its first frames."""
-    from xrtk.plugins.lerobot import check
+    """Re-encode one episode's video with ``first`` in place of its first frames; the packed file is rebuilt
+    as the writer builds it (each episode encoded on its own, the MP4s concatenated)."""
+    from xrtk.plugins.lerobot import check, packing
     from xrtk.plugins.lerobot.writer import VideoEncoder
 
-    path = check.Dataset(root).episodes[episode].videos[key][0]
-    frames = _decoded(path)
-    frames[: len(first)] = first
-    enc = VideoEncoder(path, frames[0].shape[0], frames[0].shape[1], 50, "h264", 23, 2, "ultrafast")
-    for fr in frames:
-        enc.add(fr)
-    enc.close()
+    episodes = check.Dataset(root).episodes
+    path = episodes[episode].videos[key][0]
+    parts = []
+    for ep in episodes:
+        if ep.videos[key][0] != path:
+            continue
+        frames = decoded_frames(*ep.videos[key])
+        if ep.index == episode:
+            frames[: len(first)] = first
+        part = root / f"part-{ep.index}.mp4"
+        enc = VideoEncoder(part, frames[0].shape[0], frames[0].shape[1], 50, "h264", 23, 2, "ultrafast")
+        for fr in frames:
+            enc.add(fr)
+        enc.close()
+        parts.append(part)
+    packing.concat_videos(parts, path)
+    for part in parts:
+        part.unlink()
 
 
 def test_validate_flags_blank_frames_at_an_episode_start(recorded, tmp_path):
@@ -207,7 +212,7 @@ def test_validate_warns_of_identical_frames_at_an_episode_start(recorded, tmp_pa
 
     root = tmp_path / "copy"
     shutil.copytree(recorded, root)
-    frame0 = _decoded(check.Dataset(root).episodes[0].videos["observation.images.cam0"][0])[0]
+    frame0 = decoded_frames(*check.Dataset(root).episodes[0].videos["observation.images.cam0"])[0]
     _replace_video(root, 0, "observation.images.cam0", [frame0] * 7)
     rep = check.validate(root)
     assert rep.ok, rep.errors

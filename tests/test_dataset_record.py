@@ -37,15 +37,25 @@ def test_recorded_run_validates(recorded):
     ds = check.Dataset(root)
     assert [e.length for e in ds.episodes[:2]] == [50, 50]
     assert ds.episodes[2].length >= 12
-    for name in (
+    # packed as lerobot packs them: all three episodes in one file of each kind (far below the bounds)
+    files = sorted(
+        str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and p.name != ".xrtk.lock"
+    )
+    assert files == [
+        "data/chunk-000/file-000.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "meta/info.json",
         "meta/stats.json",
         "meta/tasks.parquet",
-        "meta/episodes/chunk-000/file-000.parquet",
-        "data/chunk-000/file-000.parquet",
+        "meta/xrtk.json",
         "videos/observation.images.cam0/chunk-000/file-000.mp4",
-        "videos/observation.images.cam1/chunk-000/file-002.mp4",
-    ):
-        assert (root / name).is_file(), name
+        "videos/observation.images.cam1/chunk-000/file-000.mp4",
+    ]
+    assert (info["chunks_size"], info["data_files_size_in_mb"], info["video_files_size_in_mb"]) == (
+        1000,
+        100,
+        200,
+    )
 
 
 def test_features_state_action_and_xr(recorded):
@@ -101,13 +111,17 @@ def test_video_frame_counts_match_rows(recorded):
 
     root, _ = recorded
     ds = check.Dataset(root)
+    start = 0
     for ep in ds.episodes:
-        for key, (path, _t0, t1) in ep.videos.items():
-            v = check.video_frames(path)
+        for key, (path, t0, t1) in ep.videos.items():
+            assert t0 == pytest.approx(start / 50) and t1 == pytest.approx((start + ep.length) / 50)
+            v = check.video_frames(path, t0, t1, 50)
             assert v["frames"] == ep.length, (key, ep.index)
             assert (v["height"], v["width"]) == (48, 64)
-            assert v["first"] == 0.0 and abs(v["last"] - (ep.length - 1) / 50) < 1e-6
-            assert t1 == pytest.approx(ep.length / 50)
+            assert abs(v["first"] - t0) < 1e-6 and abs(v["last"] - (t1 - 1 / 50)) < 1e-6
+        start += ep.length
+    whole = check.video_frames(ds.episodes[0].videos["observation.images.cam0"][0])
+    assert whole["frames"] == start  # the packed file holds every episode's frames, nothing else
 
 
 def test_stats_and_episode_metadata(recorded):
@@ -137,10 +151,10 @@ def test_validate_catches_a_broken_timestamp(recorded, tmp_path):
     root, _ = recorded
     copy = tmp_path / "copy"
     shutil.copytree(root, copy)
-    p = copy / "data/chunk-000/file-001.parquet"
+    p = copy / "data/chunk-000/file-000.parquet"
     t = pq.read_table(p)
     ts = t.column("timestamp").to_numpy().copy()
-    ts[7] += 0.004
+    ts[50 + 7] += 0.004  # episode 1's frame 7
     t = t.set_column(t.schema.get_field_index("timestamp"), "timestamp", pa.array(ts))
     pq.write_table(t, p)
     (copy / "videos/observation.images.cam1/chunk-000/file-000.mp4").unlink()

@@ -163,10 +163,13 @@ def test_full_disk_stops_recording_and_the_loop_runs_on(tmp_path):
 
     def on_tick(loop):
         if loop.ticks == 2:
-            video = layout.video_path(root, "observation.images.cam0", 0)
-            video.parent.mkdir(parents=True, exist_ok=True)
+            staged = layout.staging_video(
+                root, "observation.images.cam0", 0
+            )  # the recorder's pid in its name
+            staged.parent.mkdir(parents=True, exist_ok=True)
             os.symlink(
-                "/dev/full", video.with_name(f"{video.name}{layout.TMP_MARK}{rec.packer.client.proc.pid}")
+                "/dev/full",
+                staged.with_name(staged.name.replace(str(os.getpid()), str(rec.packer.client.proc.pid))),
             )
             rec.start_episode()
         if rec.failed and not failed_at:

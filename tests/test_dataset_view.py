@@ -18,7 +18,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import WAIT_S, record_until
+from dataset_helpers import WAIT_S, decoded_frames, record_until
 from test_console_token import address  # noqa: F401 - the fixture: a veth address in this namespace
 
 RECORD_FRAMES = 20  # frames of the last episode before the recording stops
@@ -213,14 +213,11 @@ def test_playback_loops():
 
 
 def test_video_frames_by_seek_equal_the_sequential_decode(dataset):
-    import av
-
     from xrtk.plugins.console.viewer_data import VideoReader, load_episode
 
     ep = load_episode(dataset, 1)
     ref = ep.videos[0]
-    with av.open(str(ref.path)) as c:
-        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    frames = decoded_frames(ref.path, ref.t_from, ref.t_from + ep.length / ep.fps, ep.fps)
     assert len(frames) == ep.length
     assert any(not np.array_equal(f, frames[0]) for f in frames)  # the video moves
     reader = VideoReader(ref, ep.fps)

@@ -124,18 +124,18 @@ class Dataset:
 
     def read_episode(self, ep: EpisodeRef, columns: list[str] | None = None) -> dict[str, np.ndarray]:
         """The parquet rows of one episode as numpy arrays (vectors as (N, d))."""
-        import pyarrow.parquet as pq
-
-        t = pq.read_table(ep.data, columns=columns)
-        if "episode_index" in t.column_names and (columns is None or "episode_index" in columns):
-            import pyarrow.compute as pc
-
-            t = t.filter(pc.equal(t.column("episode_index"), ep.index))
-        return table_to_numpy(t)
+        return table_to_numpy(episode_table(ep, columns))
 
     @property
     def total_frames(self) -> int:
         return int(sum(e.length for e in self.episodes))
+
+
+def episode_table(ep: EpisodeRef, columns: list[str] | None = None) -> Any:
+    """One episode's rows of its (maybe packed) data file: only the row groups that can hold it are read."""
+    import pyarrow.parquet as pq
+
+    return pq.read_table(ep.data, columns=columns, filters=[("episode_index", "=", ep.index)])
 
 
 def table_to_numpy(t: Any) -> dict[str, np.ndarray]:
@@ -155,21 +155,36 @@ def table_to_numpy(t: Any) -> dict[str, np.ndarray]:
     return out
 
 
-def video_frames(path: Path) -> dict[str, Any]:
-    """Frame count (packets), size, codec and first/last frame time (s) of an MP4's video stream."""
+def video_frames(path: Path, t_from: float = 0.0, t_to: float | None = None, fps: int = 0) -> dict[str, Any]:
+    """Frame count (packets), size, codec and first/last frame time (s) of an MP4's video stream; with
+    ``t_to``, of the frames in [t_from, t_to) only (an episode of a packed file; half a frame's slack)."""
+    return _window(_video_times(path), t_from, t_to, fps)
+
+
+def _video_times(path: Path) -> dict[str, Any]:
     import av
 
     with av.open(str(path)) as c:
         s = c.streams.video[0]
-        times = [float(p.pts * p.time_base) for p in c.demux(s) if p.pts is not None]
+        times = sorted(float(p.pts * p.time_base) for p in c.demux(s) if p.pts is not None)
         return {
-            "frames": len(times),
+            "times": times,
             "width": s.codec_context.width,
             "height": s.codec_context.height,
             "codec": s.codec_context.name,
-            "first": min(times) if times else None,
-            "last": max(times) if times else None,
         }
+
+
+def _window(v: dict[str, Any], t_from: float, t_to: float | None, fps: int) -> dict[str, Any]:
+    times = v["times"]
+    if t_to is not None:
+        half = 0.5 / fps if fps else 0.0
+        times = [t for t in times if t_from - half <= t < t_to - half]
+    out = {k: v[k] for k in ("width", "height", "codec")}
+    out.update(
+        {"frames": len(times), "first": times[0] if times else None, "last": times[-1] if times else None}
+    )
+    return out
 
 
 @dataclass
@@ -210,20 +225,67 @@ def validate(root: str | Path, decode_videos: bool = True, max_errors: int = 50)
     except (OSError, ValueError, KeyError) as exc:
         rep.errors.append(f"cannot read the dataset: {exc}")
         return rep
+    if layout.pending_commit(ds.root):
+        rep.errors.append(
+            f"an episode's commit was interrupted ({layout.JOURNAL} is there): `xrtk dataset recover "
+            f"{ds.root}` (or the next recording into the folder) completes it"
+        )
     _check_info(ds, rep)
     expect_from = 0
     sums: dict[str, list] = {}
+    files = _Files()
     for i, ep in enumerate(ds.episodes):
         if len(rep.errors) >= max_errors:
             rep.errors.append("too many errors; stopping")
             break
-        _check_episode_rows(ds, ep, i, expect_from, sums, rep)
-        _check_videos(ds, ep, decode_videos, rep)
+        _check_episode_rows(ds, ep, i, expect_from, sums, files, rep)
+        _check_videos(ds, ep, decode_videos, files, rep)
         expect_from += ep.length
     rep.checked = {"episodes": len(ds.episodes), "frames": ds.total_frames, "videos": len(ds.video_keys)}
+    _check_packed_rows(ds, rep)
     _check_stats(ds, sums, rep)
     _check_strays(ds, rep)
     return rep
+
+
+class _Files:
+    """What validate reads once per file of a packed dataset: data schemas, video packet times."""
+
+    def __init__(self) -> None:
+        self.schemas: dict[Path, Any] = {}
+        self.videos: dict[Path, dict[str, Any]] = {}
+
+    def schema(self, path: Path) -> Any:
+        import pyarrow.parquet as pq
+
+        if path not in self.schemas:
+            self.schemas[path] = pq.read_schema(path)
+        return self.schemas[path]
+
+    def video(self, path: Path) -> dict[str, Any]:
+        if path not in self.videos:
+            self.videos[path] = _video_times(path)
+        return self.videos[path]
+
+
+def _check_packed_rows(ds: Dataset, rep: Report) -> None:
+    """Each data file holds the rows of the episodes that point to it, and no others."""
+    import pyarrow.parquet as pq
+
+    if ds.version != "v3.0":
+        return
+    expected: dict[Path, list[int]] = {}
+    for ep in ds.episodes:
+        expected.setdefault(ep.data, []).append(ep.index)
+    for path, indices in expected.items():
+        if not path.exists():
+            continue
+        held = set(pq.read_table(path, columns=["episode_index"]).column(0).to_pylist())
+        extra = sorted(held - set(indices))
+        if extra:
+            rep.errors.append(
+                f"{path.relative_to(ds.root)} holds rows of episodes {extra[:5]} that point elsewhere or are not listed"
+            )
 
 
 def _check_info(ds: Dataset, rep: Report) -> None:
@@ -260,11 +322,9 @@ def _check_info(ds: Dataset, rep: Report) -> None:
 
 
 def _check_episode_rows(
-    ds: Dataset, ep: EpisodeRef, i: int, expect_from: int, sums: dict[str, list], rep: Report
+    ds: Dataset, ep: EpisodeRef, i: int, expect_from: int, sums: dict[str, list], files: _Files, rep: Report
 ) -> None:
     """The episode's metadata and parquet rows; adds its column sums to ``sums`` (for the stats check)."""
-    import pyarrow.parquet as pq
-
     where, err = f"episode {ep.index}", rep.errors.append
     if ep.index != i:
         err(f"{where}: episode_index out of order (expected {i})")
@@ -276,9 +336,8 @@ def _check_episode_rows(
     if not ep.data.exists():
         err(f"{where}: data file {ep.data.relative_to(ds.root)} is missing")
         return
-    table = pq.read_table(ep.data)
     row_features = {k: f for k, f in ds.features.items() if f.get("dtype") not in ("video", "image")}
-    schema = {f.name: f.type for f in table.schema}
+    schema = {f.name: f.type for f in files.schema(ep.data)}
     for key, f in row_features.items():
         if key not in schema:
             err(f"{where}: column {key} missing from {ep.data.name}")
@@ -287,10 +346,7 @@ def _check_episode_rows(
     for name in schema:
         if name not in ds.features:
             err(f"{where}: column {name} is not a declared feature")
-    data = table_to_numpy(table)
-    if ds.version == "v3.0":
-        sel = data["episode_index"] == ep.index
-        data = {k: v[sel] for k, v in data.items()}
+    data = table_to_numpy(episode_table(ep))
     _check_indices(ds, ep, data, expect_from, rep)
     n = len(data["frame_index"])
     for key, f in row_features.items():
@@ -328,7 +384,8 @@ def _check_indices(
         err(f"{where}: task_index not in the tasks file")
 
 
-def _check_videos(ds: Dataset, ep: EpisodeRef, decode: bool, rep: Report) -> None:
+def _check_videos(ds: Dataset, ep: EpisodeRef, decode: bool, files: _Files, rep: Report) -> None:
+    """The episode's frames of each video (its window [from_timestamp, to_timestamp) of a packed file)."""
     where, err, fps = f"episode {ep.index}", rep.errors.append, ds.fps
     for key, (path, t_from, t_to) in ep.videos.items():
         if not path.exists():
@@ -337,13 +394,13 @@ def _check_videos(ds: Dataset, ep: EpisodeRef, decode: bool, rep: Report) -> Non
         if not decode:
             continue
         try:
-            v = video_frames(path)
+            whole = files.video(path)
         except Exception as exc:  # noqa: BLE001 - any demux failure is a broken file
             err(f"{where}: video {path.relative_to(ds.root)} cannot be read: {exc}")
             continue
         shape = ds.features[key]["shape"]
-        whole_file = ds.version == "v2.1" or t_from == 0.0
-        if whole_file and v["frames"] != ep.length:
+        v = _window(whole, t_from, None if ds.version == "v2.1" else t_to, fps)
+        if v["frames"] != ep.length:
             err(f"{where}: video {key} has {v['frames']} frames, the parquet {ep.length} rows")
         if (v["height"], v["width"]) != (shape[0], shape[1]):
             err(f"{where}: video {key} is {v['width']}x{v['height']}, feature says {shape[1]}x{shape[0]}")
@@ -374,6 +431,9 @@ def video_start(path: Path, t_from: float = 0.0, fps: int = 50, limit: int = 0) 
     first = None
     blank_run = same_run = True
     with av.open(str(path)) as c:
+        if t_from > 0:  # an episode inside a packed file: from the keyframe before it
+            s = c.streams.video[0]
+            c.seek(max(int((t_from - 0.5 / fps) / s.time_base), 0), stream=s, backward=True, any_frame=False)
         for frame in c.decode(video=0):
             if frame.pts is not None and float(frame.pts * frame.time_base) < t_from - 0.5 / fps:
                 continue

@@ -1,21 +1,24 @@
 """``xrtk dataset export --format lerobot-v2.1``: the layout openpi's pinned lerobot (v2.1) reads.
 
-v3.0 as xrtk writes it keeps one parquet and one MP4 per camera per episode, so the export copies
-(hard-links where possible) those files under their v2.1 names and writes the v2.1 metadata:
-``info.json`` (``codebase_version: v2.1``, ``total_chunks``, ``total_videos``, episode-based path
-templates), ``episodes.jsonl``, ``episodes_stats.jsonl`` and ``tasks.jsonl``. Frames of a v3.0
-video file shared by several episodes (other writers) are re-encoded per episode.
+v2.1 keeps one parquet and one MP4 per camera per episode. Each episode's rows are taken out of
+its packed v3.0 data file (each file read once) and its frames cut out of the packed MP4s by
+remuxing, without re-encoding (every episode xrtk or lerobot writes starts on a keyframe; a file
+holding only that episode is hard-linked instead); frames that do not start on a keyframe (other
+writers) are re-encoded. Then the v2.1 metadata: ``info.json`` (``codebase_version: v2.1``,
+``total_chunks``, ``total_videos``, episode-based path templates), ``episodes.jsonl``,
+``episodes_stats.jsonl`` and ``tasks.jsonl``.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import shutil
 from pathlib import Path
 from typing import Any
 
-from xrtk.plugins.lerobot import layout
+from xrtk.plugins.lerobot import layout, packing
 from xrtk.plugins.lerobot.check import Dataset
 
 V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
@@ -70,8 +73,11 @@ def export_v21(src: str | Path, out: str | Path, overwrite: bool = False) -> dic
             raise FileExistsError(f"{out} exists and is not empty (use --overwrite)")
         shutil.rmtree(out)
     rows_ep, rows_stats = [], []
+    for path, eps in _by_data_file(ds.episodes):
+        _export_data(ds, path, eps, out)
+    refs = collections.Counter(v[0] for e in ds.episodes for v in e.videos.values())
     for ep in ds.episodes:
-        _export_episode(ds, ep, out)
+        _export_videos(ds, ep, out, {p for p, n in refs.items() if n == 1})
         rows_ep.append({"episode_index": ep.index, "tasks": ep.tasks, "length": ep.length})
         st = layout.unflatten_stats(ds.episode_rows[ep.index])
         rows_stats.append(
@@ -97,26 +103,41 @@ def export_v21(src: str | Path, out: str | Path, overwrite: bool = False) -> dic
     return {"episodes": n, "frames": ds.total_frames, "videos": n * len(ds.video_keys), "out": str(out)}
 
 
-def _export_episode(ds: Dataset, ep: Any, out: Path) -> None:
-    """One episode's data file and videos under their v2.1 names (linked; cut out of shared files)."""
+def _by_data_file(episodes: list[Any]) -> list[tuple[Path, list[Any]]]:
+    groups: dict[Path, list[Any]] = {}
+    for ep in episodes:
+        groups.setdefault(ep.data, []).append(ep)
+    return list(groups.items())
+
+
+def _export_data(ds: Dataset, path: Path, episodes: list[Any], out: Path) -> None:
+    """The v2.1 data file of each episode in the packed file ``path`` (read once; linked if it holds one)."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
+    table = pq.read_table(path)
+    for ep in episodes:
+        c = ep.index // layout.CHUNKS_SIZE
+        dst = out / V21_DATA_PATH.format(episode_chunk=c, episode_index=ep.index)
+        if table.num_rows == ep.length:
+            _link_or_copy(path, dst)
+        else:
+            layout.write_table_atomic(dst, table.filter(pc.equal(table.column("episode_index"), ep.index)))
+
+
+def _export_videos(ds: Dataset, ep: Any, out: Path, sole: set[Path]) -> None:
+    """The episode's v2.1 MP4 of each camera: linked if the file is just this episode (``sole``: files only
+    one episode points to), else cut out."""
     c = ep.index // layout.CHUNKS_SIZE
-    dst = out / V21_DATA_PATH.format(episode_chunk=c, episode_index=ep.index)
-    table = pq.read_table(ep.data)
-    if table.num_rows != ep.length:
-        table = table.filter(pc.equal(table.column("episode_index"), ep.index))
-        layout.write_table_atomic(dst, table)
-    else:
-        _link_or_copy(ep.data, dst)
-    for key, (vsrc, t_from, _t_to) in ep.videos.items():
+    for key, (vsrc, t_from, t_to) in ep.videos.items():
         vdst = out / V21_VIDEO_PATH.format(episode_chunk=c, video_key=key, episode_index=ep.index)
-        if (
-            t_from == 0.0
-            and ds.episode_rows[ep.index].get(f"videos/{key}/to_timestamp") == ep.length / ds.fps
-        ):
+        if t_from == 0.0 and vsrc in sole:
             _link_or_copy(vsrc, vdst)
+            continue
+        vdst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = layout.tmp_path(vdst)
+        if packing.cut_video(vsrc, tmp, t_from, t_to, ds.fps):
+            layout.commit_file(tmp, vdst)
         else:
             codec = ds.features[key].get("info", {}).get("video.codec", "h264")
             _cut_video(vsrc, vdst, t_from, ep.length, ds.fps, codec if codec in ("h264", "hevc") else "h264")

@@ -1,11 +1,16 @@
-"""The on-disk layout of a LeRobotDataset v3.0 written by xrtk, and its metadata files.
+"""The on-disk layout of a LeRobotDataset v3.0 written by xrtk, its metadata files and its commits.
 
-Every episode is written to its own data file and its own MP4 per camera (``file_index`` =
-episode index within its chunk): a finished file is never opened again, so a crash can only ever
-lose the episode being recorded. The commit point of an episode is the atomic replacement of
-``meta/episodes/chunk-000/file-000.parquet``; ``meta/info.json`` and ``meta/stats.json`` are
-derived from it and rewritten after it. :func:`recover` removes whatever a crash left behind
-(files of an uncommitted episode, temporary files) and re-derives info/stats if they lag.
+Episodes are packed as lerobot 0.4.4 packs them (:mod:`.packing` decides which file an episode goes
+to): many episodes per data file, per video file and per episodes-metadata file, each file bounded
+in size (``data_files_size_in_mb``, ``video_files_size_in_mb``), ``chunks_size`` files per chunk
+folder. Every episode's offsets are in its row of ``meta/episodes``.
+
+A finished file is never written in place: an episode is committed by writing a new version of
+every file it changes next to it (``*.xrtk-tmp<pid>``, fsynced), then a journal
+(:data:`JOURNAL`) listing the renames (the commit point), then renaming each version over its file,
+then removing the journal (:class:`Commit`). :func:`recover` completes a journal left by a crash
+and removes every other temporary file, so a crash at any moment leaves each episode either fully
+committed or not there at all.
 """
 
 from __future__ import annotations
@@ -19,14 +24,19 @@ from typing import Any
 import numpy as np
 
 CODEBASE_VERSION = "v3.0"
-CHUNKS_SIZE = 1000
+#: lerobot 0.4.4's defaults (lerobot/datasets/utils.py): files per chunk folder, file size bounds
+DEFAULT_CHUNK_SIZE = 1000
+DEFAULT_DATA_FILE_SIZE_IN_MB = 100
+DEFAULT_VIDEO_FILE_SIZE_IN_MB = 200
+CHUNKS_SIZE = DEFAULT_CHUNK_SIZE  # v2.1 exports: episodes per chunk folder
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 INFO_FILE = "meta/info.json"
 STATS_FILE = "meta/stats.json"
 TASKS_FILE = "meta/tasks.parquet"
 XRTK_FILE = "meta/xrtk.json"
+JOURNAL = ".xrtk-commit.json"
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 TMP_MARK = ".xrtk-tmp"
 #: xrtk's per-episode counters: episode row columns ``xrtk/<name>`` and recorder health() totals
@@ -40,19 +50,28 @@ COUNTERS = (
 )
 
 
-def location(episode_index: int) -> tuple[int, int]:
-    """(chunk_index, file_index) of an episode's files."""
-    return divmod(int(episode_index), CHUNKS_SIZE)
+def next_location(chunk_index: int, file_index: int, chunks_size: int) -> tuple[int, int]:
+    """The file after (chunk, file): lerobot's ``update_chunk_file_indices``."""
+    if file_index >= chunks_size - 1:
+        return chunk_index + 1, 0
+    return chunk_index, file_index + 1
 
 
-def data_path(root: Path, episode_index: int) -> Path:
-    c, f = location(episode_index)
-    return root / DATA_PATH.format(chunk_index=c, file_index=f)
+def data_file(root: Path, chunk_index: int, file_index: int) -> Path:
+    return root / DATA_PATH.format(chunk_index=chunk_index, file_index=file_index)
 
 
-def video_path(root: Path, key: str, episode_index: int) -> Path:
-    c, f = location(episode_index)
-    return root / VIDEO_PATH.format(video_key=key, chunk_index=c, file_index=f)
+def video_file(root: Path, key: str, chunk_index: int, file_index: int) -> Path:
+    return root / VIDEO_PATH.format(video_key=key, chunk_index=chunk_index, file_index=file_index)
+
+
+def episodes_file(root: Path, chunk_index: int, file_index: int) -> Path:
+    return root / EPISODES_PATH.format(chunk_index=chunk_index, file_index=file_index)
+
+
+def staging_video(root: Path, key: str, episode_index: int) -> Path:
+    """Where the writer encodes an episode's video before it is packed (a temporary file)."""
+    return tmp_path(root / "videos" / key / f"episode-{episode_index:06d}.mp4")
 
 
 def tmp_path(path: Path) -> Path:
@@ -74,11 +93,7 @@ def _fsync_dir(path: Path) -> None:
 
 def commit_file(tmp: Path, final: Path) -> None:
     """fsync ``tmp`` and atomically rename it to ``final``."""
-    fd = os.open(tmp, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    _fsync(tmp)
     os.replace(tmp, final)
     _fsync_dir(final.parent)
 
@@ -264,13 +279,32 @@ def episodes_table(episodes: list[dict[str, Any]]) -> Any:
     return pa.table({k: pa.array([e.get(k) for e in episodes]) for k in keys})
 
 
+_CHUNK_FILE = re.compile(r"chunk-(\d{3,})/file-(\d{3,})\.(parquet|mp4)$")
+
+
+def chunk_file_of(path: Path) -> tuple[int, int] | None:
+    """(chunk_index, file_index) of a packed file's path, None for any other name."""
+    m = _CHUNK_FILE.search(path.as_posix())
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
+def episodes_files(root: Path) -> list[Path]:
+    """The episodes-metadata files in order (chunk, then file)."""
+    base = root / "meta" / "episodes"
+    if not base.is_dir():
+        return []
+    found = [(chunk_file_of(p), p) for p in base.glob("chunk-*/file-*.parquet")]
+    return [p for loc, p in sorted((loc, p) for loc, p in found if loc is not None)]
+
+
 def read_episodes(root: Path) -> list[dict[str, Any]]:
+    """Every episode's row, from all of ``meta/episodes``, in file order."""
     import pyarrow.parquet as pq
 
-    p = root / EPISODES_FILE
-    if not p.exists():
-        return []
-    return pq.read_table(p).to_pylist()
+    rows: list[dict[str, Any]] = []
+    for p in episodes_files(root):
+        rows.extend(pq.read_table(p).to_pylist())
+    return rows
 
 
 def read_info(root: Path) -> dict[str, Any] | None:
@@ -286,17 +320,21 @@ def make_info(
     robot_type: str,
     episodes: list[dict[str, Any]],
     tasks: dict[str, int],
+    bounds: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """``meta/info.json``; ``bounds``: chunks_size, data_files_size_in_mb, video_files_size_in_mb (lerobot's
+    defaults where absent)."""
     n = len(episodes)
+    b = bounds or {}
     return {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": robot_type,
         "total_episodes": n,
         "total_frames": int(sum(e["length"] for e in episodes)),
         "total_tasks": len(tasks),
-        "chunks_size": CHUNKS_SIZE,
-        "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 200,
+        "chunks_size": b.get("chunks_size", DEFAULT_CHUNK_SIZE),
+        "data_files_size_in_mb": b.get("data_files_size_in_mb", DEFAULT_DATA_FILE_SIZE_IN_MB),
+        "video_files_size_in_mb": b.get("video_files_size_in_mb", DEFAULT_VIDEO_FILE_SIZE_IN_MB),
         "fps": int(fps),
         "splits": {"train": f"0:{n}"} if n else {},
         "data_path": DATA_PATH,
@@ -309,25 +347,132 @@ def video_keys(features: dict[str, dict[str, Any]]) -> list[str]:
     return [k for k, f in features.items() if f["dtype"] == "video"]
 
 
-_FILE_RE = re.compile(r"chunk-(\d{3,})/file-(\d{3,})\.(parquet|mp4)$")
+# ----------------------------------------------------------------------------------------------
+# commits
 
 
-def _episode_of(path: Path) -> int | None:
-    m = _FILE_RE.search(path.as_posix())
-    return int(m.group(1)) * CHUNKS_SIZE + int(m.group(2)) if m else None
+class Commit:
+    """The new versions of the files one episode changes, committed together through :data:`JOURNAL`.
+
+    ``path(final)`` names a temporary version of ``final`` to write; :meth:`commit` fsyncs each,
+    writes the journal (the commit point), renames each version over its file and removes the
+    journal. Until the journal exists no finished file has changed; once it exists
+    :func:`apply_journal` (run by :func:`recover`) finishes the renames.
+    """
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.renames: list[tuple[Path, Path]] = []
+        self.committed = False
+
+    def abandon(self) -> None:
+        """Remove the versions written so far (nothing changes), unless the journal made them the commit."""
+        if self.committed or pending_commit(self.root):
+            return
+        for tmp, _ in self.renames:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+
+    def path(self, final: Path) -> Path:
+        """A temporary version of ``final`` (its folder created), renamed over it at the commit."""
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = tmp_path(final)
+        self.add(tmp, final)
+        return tmp
+
+    def add(self, tmp: Path, final: Path) -> None:
+        """``tmp`` (written by the caller) becomes ``final`` at the commit."""
+        final.parent.mkdir(parents=True, exist_ok=True)
+        self.renames.append((tmp, final))
+
+    def write_json(self, final: Path, obj: Any) -> None:
+        self.path(final).write_bytes((json.dumps(obj, indent=4, ensure_ascii=False) + "\n").encode())
+
+    def write_table(self, final: Path, table: Any) -> None:
+        import pyarrow.parquet as pq
+
+        pq.write_table(table, self.path(final))
+
+    def commit(self) -> None:
+        for tmp, _ in self.renames:
+            _fsync(tmp)
+        rel = [[str(t.relative_to(self.root)), str(f.relative_to(self.root))] for t, f in self.renames]
+        write_json_atomic(self.root / JOURNAL, {"renames": rel})  # the commit point
+        self.committed = True
+        apply_journal(self.root)
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def apply_journal(root: Path) -> bool:
+    """Finish a commit whose journal exists (rename each version still there over its file); whether one did."""
+    journal = root / JOURNAL
+    if not journal.exists():
+        return False
+    renames = json.loads(journal.read_text(encoding="utf-8"))["renames"]
+    folders = set()
+    for tmp, final in renames:
+        src, dst = root / tmp, root / final
+        if src.exists():
+            replace(src, dst)
+            folders.add(dst.parent)
+    for folder in sorted(folders):
+        _fsync_dir(folder)
+    journal.unlink()
+    _fsync_dir(root)
+    return True
+
+
+def replace(src: Path, dst: Path) -> None:
+    """One rename of a commit (its own function: the crash tests stop the writer between two of them)."""
+    os.replace(src, dst)
+
+
+def pending_commit(root: Path) -> bool:
+    """Whether a crash left a commit half done (the journal is there; :func:`recover` finishes it)."""
+    return (root / JOURNAL).exists()
+
+
+def referenced_files(root: Path, info: dict[str, Any], episodes: list[dict[str, Any]]) -> set[Path]:
+    """The data and video files the episodes' rows point to."""
+    keys = video_keys(info.get("features", {}))
+    dp, vp = info.get("data_path") or DATA_PATH, info.get("video_path") or VIDEO_PATH
+    out = set()
+    for e in episodes:
+        out.add(root / dp.format(chunk_index=e["data/chunk_index"], file_index=e["data/file_index"]))
+        for k in keys:
+            c, f = e.get(f"videos/{k}/chunk_index"), e.get(f"videos/{k}/file_index")
+            if c is not None:
+                out.add(root / vp.format(video_key=k, chunk_index=c, file_index=f))
+    return out
 
 
 def recover(root: Path) -> dict[str, Any]:
-    """Make ``root`` consistent after a crash. Returns what was done (JSON-able).
+    """Make ``root`` consistent after a crash (the caller holds the folder's lock). Returns what was done.
 
-    Keeps every committed episode (rows of the episodes file); deletes data/video files of
-    uncommitted episodes and temporary files; rewrites info.json and stats.json if they lag.
+    Finishes a commit whose journal exists, removes every temporary file (versions and staged videos
+    of a commit that did not reach its journal, the journal's own temporary file), removes data and
+    video files no episode refers to (left by xrtk versions before packing), and rewrites info.json
+    and stats.json if they lag behind the episodes.
     """
-    report: dict[str, Any] = {"removed": [], "rewrote": []}
+    report: dict[str, Any] = {"removed": [], "rewrote": [], "completed_commit": False}
     if not root.exists():
         return report
+    report["completed_commit"] = apply_journal(root)
+    for p in sorted(root.glob(f"{JOURNAL}{TMP_MARK}*")):
+        p.unlink()
+        report["removed"].append(p.name)
     episodes = read_episodes(root)
-    n = len(episodes)
+    info = read_info(root)
+    known = referenced_files(root, info, episodes) if info is not None else set()
     for sub in ("data", "videos", "meta"):
         base = root / sub
         if not base.exists():
@@ -335,14 +480,22 @@ def recover(root: Path) -> dict[str, Any]:
         for p in sorted(base.rglob("*")):
             if not p.is_file():
                 continue
-            ep = _episode_of(p) if sub != "meta" else None
-            if TMP_MARK in p.name or (ep is not None and ep >= n):
+            stray = sub != "meta" and chunk_file_of(p) is not None and p not in known
+            if TMP_MARK in p.name or stray:
                 p.unlink()
                 report["removed"].append(str(p.relative_to(root)))
-    info = read_info(root)
-    if info is not None and (info.get("total_episodes") != n or (n and not (root / STATS_FILE).exists())):
+    if info is not None and (
+        info.get("total_episodes") != len(episodes) or (episodes and not (root / STATS_FILE).exists())
+    ):
         tasks = read_tasks(root)
-        info.update(make_info(info["features"], info["fps"], info.get("robot_type", ""), episodes, tasks))
+        bounds = {
+            k: info[k]
+            for k in ("chunks_size", "data_files_size_in_mb", "video_files_size_in_mb")
+            if k in info
+        }
+        info.update(
+            make_info(info["features"], info["fps"], info.get("robot_type", ""), episodes, tasks, bounds)
+        )
         write_json_atomic(root / INFO_FILE, info)
         write_json_atomic(root / STATS_FILE, aggregate_stats([unflatten_stats(e) for e in episodes]))
         report["rewrote"] += [INFO_FILE, STATS_FILE]

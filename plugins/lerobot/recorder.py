@@ -91,6 +91,13 @@ class LeRobotRecorderSettings:
         "wants: may starve, and drop frames, on a loaded machine)",
     )
     nice: int = setting(10, "niceness of the writer process (writer_priority: nice)", min=0, max=19)
+    data_files_size_in_mb: float = setting(
+        100.0, "episodes are packed into data files of at most this size (MiB; lerobot's default)", min=0.0
+    )
+    video_files_size_in_mb: float = setting(
+        200.0, "episodes are packed into video files of at most this size (MiB; lerobot's default)", min=0.0
+    )
+    chunks_size: int = setting(1000, "files per chunk folder (lerobot's default)", min=1)
 
     def __post_init__(self) -> None:
         coerce_button_fields(self, [name for name, _ in BUTTON_FIELDS])  # from Python code: the spelling
@@ -243,6 +250,7 @@ def xrtk_recorders() -> list[Plugin]:
             "lerobot",
             LeRobotRecorder,
             LeRobotRecorderSettings,
-            "LeRobotDataset v3.0 (parquet + one MP4 per camera) with the raw XR stream; encodes in a separate process",
+            "LeRobotDataset v3.0 (episodes packed into size-bounded parquet and MP4 files, as lerobot packs "
+            "them) with the raw XR stream; encodes in a separate process",
         )
     ]

@@ -128,6 +128,11 @@ class DatasetTarget:
             "sched": s.writer_priority,
             "min_frames": s.min_frames,
             "lock": str(self.root / ".xrtk.lock"),
+            "packing": {
+                "chunks_size": s.chunks_size,
+                "data_files_size_in_mb": s.data_files_size_in_mb,
+                "video_files_size_in_mb": s.video_files_size_in_mb,
+            },
         }
 
     def features(self, shapes: list[tuple[int, int]]) -> dict[str, dict[str, Any]]:

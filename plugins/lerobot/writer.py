@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from xrtk.plugins.lerobot import layout
+from xrtk.plugins.lerobot import layout, packing
 from xrtk.plugins.lerobot import messages as m
 from xrtk.plugins.lerobot.features import DEFAULT_FEATURES
 from xrtk.plugins.lerobot.messages import Discarded, RingSpec, Saved
@@ -220,6 +220,7 @@ class DatasetWriter:
         self.ep: EpisodeInProgress | None = None
         self.ring: Ring | None = None
         self.stats_stride = max(1, self.fps // 10)
+        self.bounds = packing.Bounds.of(cfg.get("packing"))
 
     # -- episode lifecycle -----------------------------------------------------------------------
     def start(self, task: str, gen: int = 0) -> int:
@@ -230,12 +231,10 @@ class DatasetWriter:
         self.ep = ep = EpisodeInProgress(index, task, from_index, time.time(), len(self.cameras), gen)
         for key in self.cameras:
             h, w, _ = self.features[key]["shape"]
-            path = layout.video_path(self.root, key, index)
+            path = layout.staging_video(self.root, key, index)
             path.parent.mkdir(parents=True, exist_ok=True)
             v = self.cfg["video"]
-            ep.encoders[key] = VideoEncoder(
-                layout.tmp_path(path), h, w, self.fps, v["codec"], v["crf"], v["gop"], v["preset"]
-            )
+            ep.encoders[key] = VideoEncoder(path, h, w, self.fps, v["codec"], v["crf"], v["gop"], v["preset"])
             ep.hist[key] = np.zeros((3, 256), dtype=np.int64)
             ep.hist_frames[key] = 0
         return index
@@ -328,40 +327,88 @@ class DatasetWriter:
             raise
 
     def _commit(self, ep: EpisodeInProgress, counters: dict[str, Any]) -> Saved:
-        """Videos, then the data file, then the episodes file (the commit point), then info and stats."""
-        root = self.root
+        """Pack the episode into the dataset's files: new versions of each, committed together
+        (:class:`~.layout.Commit`); a failure before the commit point leaves every file as it was."""
         for key, enc in ep.encoders.items():
             enc.close()
             if enc.frames != ep.length:
                 raise RuntimeError(f"{key}: encoded {enc.frames} frames for {ep.length} rows")
-        for key, enc in ep.encoders.items():
-            layout.commit_file(enc.path, layout.video_path(root, key, ep.index))
+        commit = layout.Commit(self.root)
+        try:
+            saved = self._pack(ep, counters, commit)
+        except BaseException:
+            commit.abandon()
+            raise
         ep.encoders = {}
-        if ep.task not in self.tasks:
-            self.tasks[ep.task] = len(self.tasks)
-        table, stats = self._columns(ep)
-        layout.write_table_atomic(layout.data_path(root, ep.index), table)
-        layout.write_table_atomic(root / layout.TASKS_FILE, layout.tasks_table(self.tasks))
+        self.ep = None
+        return saved
+
+    def _pack(self, ep: EpisodeInProgress, counters: dict[str, Any], commit: layout.Commit) -> Saved:
+        """The episode's data, videos and row into new versions of the files, then the metadata; commit."""
+        root = self.root
+        tasks = dict(self.tasks)
+        if ep.task not in tasks:
+            tasks[ep.task] = len(tasks)
+            commit.write_table(root / layout.TASKS_FILE, layout.tasks_table(tasks))
+        table, stats = self._columns(ep, tasks)
         counts = {
             **{c: int(counters.get(c, 0)) for c in layout.COUNTERS},
             "dropped_frames": ep.gap_frames + ep.image_drops,
         }
         interrupted = bool(counters.get("interrupted", False))
-        episodes = self.episodes + [self._episode_row(ep, stats, counts, interrupted)]
-        info = layout.make_info(self.features, self.fps, self.cfg.get("robot_type", ""), episodes, self.tasks)
-        if not (root / layout.XRTK_FILE).exists() and self.cfg.get("xrtk_meta"):
-            layout.write_json_atomic(root / layout.XRTK_FILE, self.cfg["xrtk_meta"])
-        layout.write_json_atomic(root / layout.INFO_FILE, info)
-        # the commit point
-        layout.write_table_atomic(root / layout.EPISODES_FILE, layout.episodes_table(episodes))
-        self.episodes = episodes
-        self.ep = None
-        layout.write_json_atomic(
-            root / layout.STATS_FILE, layout.aggregate_stats([layout.unflatten_stats(e) for e in episodes])
+        data = self._pack_data(commit, table, ep.length)
+        videos: dict[str, Any] = {}
+        for key, enc in ep.encoders.items():
+            videos.update(self._pack_video(commit, key, enc.path, ep.length))
+        meta = packing.place_meta(root, self.episodes, self.bounds)
+        row = self._episode_row(ep, data, videos, stats, meta, counts, interrupted)
+        rows = [*packing.meta_rows_of(self.episodes, meta), row]
+        commit.write_table(
+            layout.episodes_file(root, meta.chunk_index, meta.file_index), layout.episodes_table(rows)
         )
+        episodes = [*self.episodes, row]
+        self._write_metadata(commit, episodes, tasks)
+        commit.commit()
+        self.episodes, self.tasks = episodes, tasks
         return Saved(ep.index, ep.length, ep.task, ep.gen, interrupted, counts)
 
-    def _columns(self, ep: EpisodeInProgress) -> tuple[Any, dict[str, dict[str, list]]]:
+    def _write_metadata(
+        self, commit: layout.Commit, episodes: list[dict[str, Any]], tasks: dict[str, int]
+    ) -> None:
+        """info.json, stats.json (and xrtk.json the first time) as they are with ``episodes``."""
+        root = self.root
+        robot = self.cfg.get("robot_type", "")
+        info = layout.make_info(self.features, self.fps, robot, episodes, tasks, self.bounds.as_dict())
+        if not (root / layout.XRTK_FILE).exists() and self.cfg.get("xrtk_meta"):
+            commit.write_json(root / layout.XRTK_FILE, self.cfg["xrtk_meta"])
+        commit.write_json(root / layout.INFO_FILE, info)
+        stats = layout.aggregate_stats([layout.unflatten_stats(e) for e in episodes])
+        commit.write_json(root / layout.STATS_FILE, stats)
+
+    def _pack_data(self, commit: layout.Commit, table: Any, frames: int) -> dict[str, int]:
+        p = packing.place_data(self.root, self.episodes, frames, self.bounds)
+        final = layout.data_file(self.root, p.chunk_index, p.file_index)
+        packing.write_data(final if p.append else None, table, commit.path(final))
+        return {"data/chunk_index": p.chunk_index, "data/file_index": p.file_index}
+
+    def _pack_video(self, commit: layout.Commit, key: str, staged: Path, frames: int) -> dict[str, Any]:
+        p, t_from = packing.place_video(self.root, key, self.episodes, staged, self.bounds)
+        final = layout.video_file(self.root, key, p.chunk_index, p.file_index)
+        if p.append:
+            packing.concat_videos([final, staged], commit.path(final))
+            staged.unlink()
+        else:
+            commit.add(staged, final)
+        return {
+            f"videos/{key}/chunk_index": p.chunk_index,
+            f"videos/{key}/file_index": p.file_index,
+            f"videos/{key}/from_timestamp": t_from,
+            f"videos/{key}/to_timestamp": t_from + frames / self.fps,
+        }
+
+    def _columns(
+        self, ep: EpisodeInProgress, tasks: dict[str, int]
+    ) -> tuple[Any, dict[str, dict[str, list]]]:
         """The episode's data table (every non-video feature and LeRobot's defaults) and its stats."""
         import pyarrow as pa
 
@@ -383,7 +430,7 @@ class DatasetWriter:
             "frame_index": k,
             "episode_index": np.full(n, ep.index, dtype=np.int64),
             "index": ep.from_index + k,
-            "task_index": np.full(n, self.tasks[ep.task], dtype=np.int64),
+            "task_index": np.full(n, tasks[ep.task], dtype=np.int64),
         }
         for key, a in defaults.items():
             cols[key] = pa.array(a)
@@ -395,36 +442,29 @@ class DatasetWriter:
     def _episode_row(
         self,
         ep: EpisodeInProgress,
+        data: dict[str, int],
+        videos: dict[str, Any],
         stats: dict[str, dict[str, list]],
+        meta: packing.Placement,
         counts: dict[str, int],
         interrupted: bool,
     ) -> dict[str, Any]:
-        """The episode's row of the episodes table (v3.0 columns, its stats, xrtk's counters)."""
-        n, fps = ep.length, self.fps
-        chunk, file = layout.location(ep.index)
-        row: dict[str, Any] = {
+        """The episode's row of the episodes table: lerobot 0.4.4's columns in its order, then xrtk's counters."""
+        return {
             "episode_index": ep.index,
             "tasks": [ep.task],
-            "length": n,
-            "data/chunk_index": chunk,
-            "data/file_index": file,
+            "length": ep.length,
+            **data,
             "dataset_from_index": ep.from_index,
-            "dataset_to_index": ep.from_index + n,
+            "dataset_to_index": ep.from_index + ep.length,
+            **videos,
+            **layout.flatten_stats(stats),
+            "meta/episodes/chunk_index": meta.chunk_index,
+            "meta/episodes/file_index": meta.file_index,
+            **{f"xrtk/{c}": v for c, v in counts.items()},
+            "xrtk/interrupted": interrupted,
+            "xrtk/start_time_unix": float(ep.started_unix),
         }
-        for key in self.cameras:
-            row.update(
-                {
-                    f"videos/{key}/chunk_index": chunk,
-                    f"videos/{key}/file_index": file,
-                    f"videos/{key}/from_timestamp": 0.0,
-                    f"videos/{key}/to_timestamp": n / fps,
-                }
-            )
-        row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
-        row.update(layout.flatten_stats(stats))
-        row.update({f"xrtk/{c}": v for c, v in counts.items()})
-        row.update({"xrtk/interrupted": interrupted, "xrtk/start_time_unix": float(ep.started_unix)})
-        return row
 
 
 def _describe(exc: BaseException) -> str:
