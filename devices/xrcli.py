@@ -35,9 +35,9 @@ def _eprint(*a: Any) -> None:
 def _add_source_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--source",
-        choices=("pico", "quest", "replay"),
-        help="headset profile to listen as, or replay a file without opening any socket "
-        "(default: replay with --file, else pico)",
+        choices=("pico", "quest", "webxr", "replay"),
+        help="headset profile to listen as (webxr: serve the page for the headset's browser), or replay "
+        "a file without opening any socket (default: replay with --file, else pico)",
     )
     p.add_argument(
         "--file",
@@ -45,7 +45,9 @@ def _add_source_arguments(p: argparse.ArgumentParser) -> None:
         help="replay this xrtk XR log or trackingData_*.txt (default with --source replay: the built-in session)",
     )
     p.add_argument("--bind", default="0.0.0.0", help="listen address (default 0.0.0.0)")
-    p.add_argument("--port", type=int, default=63901, help="TCP port (default 63901, the app's fixed port)")
+    p.add_argument(
+        "--port", type=int, default=None, help="TCP port (default 63901, the app's fixed port; webxr: 8443)"
+    )
     p.add_argument("--serial", default="", help="use this headset when several connect")
     p.add_argument(
         "--allow-serial", action="append", default=[], metavar="SN", help="accept only this serial (repeat)"
@@ -60,6 +62,16 @@ def _add_source_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-discovery", action="store_true", help="do not broadcast this PC's address to headsets"
     )
+    w = p.add_argument_group("webxr (--source webxr)")
+    w.add_argument(
+        "--tls",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="serve the page over HTTPS (default; --no-tls: plain HTTP, WebXR only on localhost)",
+    )
+    w.add_argument("--token", default="", help="session token of the page URL (default: a new one)")
+    w.add_argument("--cert", default="", help="your own certificate (PEM; default: the generated one)")
+    w.add_argument("--key", default="", help="the key of --cert (PEM)")
 
 
 def _resolve_source(args: argparse.Namespace) -> None:
@@ -68,6 +80,8 @@ def _resolve_source(args: argparse.Namespace) -> None:
         args.source = "replay" if args.file else "pico"
     elif args.file and args.source != "replay":
         raise ConfigError(f"--file replays a file: use it with --source replay, not --source {args.source}")
+    if args.port is None:
+        args.port = 8443 if args.source == "webxr" else 63901
 
 
 def _server_settings(args: argparse.Namespace):
@@ -122,8 +136,45 @@ def _replay_source(args: argparse.Namespace):
     return src
 
 
+class _WebXRListener:
+    """The ``webxr`` source, started, in the shape the commands use of a headset server."""
+
+    def __init__(self, args: argparse.Namespace, on_frame=None) -> None:
+        from xrtk.devices.webxr.source import WebXRSettings, WebXRSource
+        from xrtk.settings import from_dict
+
+        settings = from_dict(
+            WebXRSettings,
+            {
+                "bind": args.bind,
+                "port": args.port,
+                "tls": args.tls,
+                "token": args.token,
+                "cert": args.cert,
+                "key": args.key,
+            },
+            file="command line",
+        )
+        self.src = WebXRSource(settings, on_frame=on_frame)
+        self.src.connect()
+        self.settings = settings
+
+    @property
+    def port(self) -> int:
+        return self.src.port
+
+    def health(self) -> dict[str, Any]:
+        return self.src.health()
+
+    def stop(self) -> None:
+        self.src.close()
+
+
 def _headset_server(args: argparse.Namespace, **kw):
     from xrtk.devices.xrobotoolkit.server import PICO, QUEST, HeadsetServer
+
+    if args.source == "webxr":
+        return _WebXRListener(args, **kw)
 
     srv = HeadsetServer(_server_settings(args), QUEST if args.source == "quest" else PICO, **kw)
     srv.start()
@@ -349,6 +400,8 @@ def _monitor_replay(args: argparse.Namespace) -> int:
 def cmd_record(args: argparse.Namespace) -> int:
     from xrtk.devices.replay import SessionLogWriter
 
+    if args.source == "webxr":
+        raise ConfigError("xrtk xr record: --source webxr has no raw session log (use xrtk xr dump)")
     path = args.out or time.strftime("xr-session-%Y%m%d_%H%M%S.jsonl")
     if args.source == "replay":
         return _record_replay(args, path)
@@ -484,7 +537,16 @@ def doctor_report(bind: str = "0.0.0.0", port: int = 63901) -> dict[str, Any]:
             "(optionally bind: 127.0.0.1 so that only the USB link can connect)",
         ],
         "xrobotoolkit_sdk": importlib.util.find_spec("xrobotoolkit_sdk") is not None,
+        "webxr": _webxr_report(bind),
     }
+
+
+def _webxr_report(bind: str) -> dict[str, Any]:
+    """The running webxr page servers (URLs with their tokens) and whether the default port is free."""
+    from xrtk.devices.webxr.server import running_sessions
+
+    ok, why = _port_free(socket.SOCK_STREAM, bind, 8443)
+    return {"sessions": running_sessions(), "port": 8443, "free": ok, "detail": why}
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:
@@ -523,7 +585,29 @@ def cmd_doctor(args: argparse.Namespace) -> int:
         "  Security: the headset app cannot authenticate; use allow_serials / allow_addresses / bind "
         "(docs/xr-protocol.md)"
     )
+    _print_webxr(r["webxr"])
     return 0 if t["free"] else 1
+
+
+def _print_webxr(w: dict[str, Any]) -> None:
+    from xrtk.devices.webxr.server import print_qr
+
+    print("WebXR page (type: webxr; no app: the headset's own browser; docs/webxr.md)")
+    for sess in w["sessions"]:
+        print(f"  Running (pid {sess['pid']}): open in the headset's browser:")
+        for url in sess["urls"]:
+            print(f"    {url}")
+        print_qr(sess["urls"][0], out=sys.stdout)
+    if not w["sessions"]:
+        print(
+            "  No webxr session runs: `xrtk run PIPELINE` with xr: {type: webxr} (or `xrtk xr monitor "
+            "--source webxr`) prints the page URL with its token and a QR code"
+        )
+        state = "free" if w["free"] else f"NOT free ({w['detail']})"
+        print(f"  TCP {w['port']}: {state}")
+    print(
+        "  Wired (USB): adb reverse tcp:8443 tcp:8443, then open https://localhost:8443/?token=... in the headset"
+    )
 
 
 def _add_doctor_arguments(p: argparse.ArgumentParser) -> None:

@@ -105,9 +105,10 @@ class WebXRSource(XRSource):
 
     # -- TrackingSink (called on the server's loop) -----------------------------------------------
     def open(self, page: Page) -> Callable[[bytes], None]:
-        assert self.server is not None
+        srv = self.server
+        assert srv is not None
         dec = TrackingDecoder(
-            self.server.bad,
+            srv.bad,
             self.implausible,
             self.settings.limits,
             self.settings.quat_tolerance,
@@ -129,6 +130,9 @@ class WebXRSource(XRSource):
             self._frames.publish()  # a loop waiting for frames sees at once that none come
 
     def _message(self, s: _Stream, data: bytes) -> None:
+        srv = self.server
+        if srv is None:  # closing: the server's loop may still hand over a message
+            return
         s.frames += 1
         dec = s.decoder
         dec.menu_button = s.page.profile.menu_button
@@ -139,10 +143,9 @@ class WebXRSource(XRSource):
         s.tracking += 1
         s.latest = frame
         s.rates.add(frame)
-        assert self.server is not None
-        if self.server.driver is None:
-            self.server.claim(s.page)
-        if self.server.driver == s.page.id:
+        if srv.driver is None:
+            srv.claim(s.page)
+        if srv.driver == s.page.id:
             self._frames.publish()
         if self.on_frame is not None:
             self.on_frame(s.page.id, frame)

@@ -65,8 +65,8 @@ function render() {
   setDot("conn-dot", state.conn === "connected" ? "ok" : state.conn === "refused" ? "bad" : "warn");
   $("token").textContent = state.token;
   setDot("token-dot", state.token === "accepted" ? "ok" : state.token === "checking" ? "warn" : "bad");
-  const drive = !state.opened ? "not connected" : state.driving ? "drives the robot"
-    : state.status && state.status.driven ? "another page drives" : "drives once it sends tracking";
+  const drive = !state.opened ? "not connected" : state.driving ? "this page"
+    : state.status && state.status.driven ? "another page drives" : "on Enter VR";
   $("driving").textContent = drive;
   setDot("drive-dot", state.driving ? "ok" : state.opened ? "warn" : "idle");
   $("robot").textContent = state.robot || (state.opened ? "no robot named" : "waiting for xrtk…");
