@@ -167,23 +167,26 @@ def pattern_images(cameras: list[str], height: int = 48, width: int = 64) -> Cal
     return images_for
 
 
-def tiny_writer(root: Path, joints: tuple[str, ...]) -> Any:
-    """A DatasetWriter in-process: the given joints, XR features, one 32x16 h264 camera at 50 FPS."""
+def tiny_writer(root: Path, joints: tuple[str, ...], packing: dict | None = None, codec: str = "h264") -> Any:
+    """A DatasetWriter in-process: the given joints, XR features, one 32x16 camera at 50 FPS (``packing``: its
+    bounds, lerobot's defaults if None)."""
     from xrtk.plugins.lerobot import features
     from xrtk.plugins.lerobot.writer import DatasetWriter
 
     f = {
         **features.robot_features(joints),
         **features.xr_features(False),
-        "observation.images.cam": features.video_feature(16, 32, 50, "h264", {}),
+        "observation.images.cam": features.video_feature(16, 32, 50, codec, {}),
         **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()},
     }
+    preset = {"h264": "ultrafast", "hevc": "ultrafast", "av1": "12"}[codec]
     config = {
         "root": str(root),
         "fps": 50,
         "features": f,
         "cameras": ["observation.images.cam"],
-        "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
+        "video": {"codec": codec, "crf": 23, "gop": 2, "preset": preset},
+        "packing": packing,
     }
     return DatasetWriter(config)
 

@@ -1,4 +1,4 @@
-"""CLI: ``xrtk dataset info|validate|export|replay|view`` and ``xrtk retarget``."""
+"""CLI: ``xrtk dataset info|validate|recover|export|replay|view`` and ``xrtk retarget``."""
 
 from __future__ import annotations
 
@@ -73,6 +73,32 @@ def cmd_validate(args: argparse.Namespace) -> int:
         return 0
     print(f"{args.path}: {len(rep.errors)} problem(s)")
     return 1
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    """What the next recording does first: finish an interrupted commit, remove what a crash left."""
+    from xrtk.errors import DeviceError
+    from xrtk.plugins.lerobot import layout
+    from xrtk.plugins.lerobot.client import lock_folder, release_lock
+
+    ds = _dataset(args.path)
+    try:
+        lock = lock_folder(ds.root)
+    except DeviceError as exc:
+        raise XrtkError(str(exc).removeprefix("recorder: ")) from None
+    try:
+        report = layout.recover(ds.root)
+    finally:
+        release_lock(lock)
+    done = []
+    if report["completed_commit"]:
+        done.append("completed the interrupted commit of an episode")
+    if report["removed"]:
+        done.append(f"removed {len(report['removed'])} file(s) left by an interrupted recording")
+    if report["rewrote"]:
+        done.append(f"rewrote {', '.join(report['rewrote'])}")
+    print(f"{args.path}: " + ("; ".join(done) if done else "nothing to recover"))
+    return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -195,6 +221,11 @@ def add_dataset_arguments(p: argparse.ArgumentParser) -> None:
         "--no-video", action="store_true", help="only check that video files exist (do not read them)"
     )
     v.set_defaults(func=cmd_validate)
+    rc = sub.add_parser(
+        "recover", help="finish what a crash interrupted (as the next recording into the folder does)"
+    )
+    rc.add_argument("path")
+    rc.set_defaults(func=cmd_recover)
     e = sub.add_parser("export", help="write the dataset in another format (lerobot-v2.1: what openpi reads)")
     e.add_argument("path")
     e.add_argument("--format", choices=["lerobot-v2.1"], default="lerobot-v2.1")

@@ -393,7 +393,7 @@ class Packer:
         if client is not None:
             client.kill()
             client.close()
-        self.writer_episode = None
+        held, self.writer_episode = self.writer_episode, None
         if self.closing:
             log.error("recorder: the writer process died at shutdown (%s)", how)
             return
@@ -405,6 +405,12 @@ class Packer:
         )
         if not self.clock.failed:
             self._restart_writer()
+        if held is not None and self.episode_index > held:
+            log.warning(
+                "recorder: episode %d is kept after all: the writer died after its commit point, and the "
+                "commit was completed before the new writer started",
+                held,
+            )
 
     def _restart_writer(self) -> None:
         if self.closing:
