@@ -202,3 +202,34 @@ def decoded_frames(path: Path, t_from: float = 0.0, t_to: float | None = None, f
             for f in c.decode(video=0)
             if t_to is None or t_from - half <= float(f.pts * f.time_base) < t_to - half
         ]
+
+
+def process_state(pid: int) -> str:
+    """The process's state letter (R, S, T stopped, Z zombie ...); "" once it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0]
+    except FileNotFoundError:
+        return ""
+
+
+def process_alive(pid: int) -> bool:
+    return process_state(pid) not in ("", "Z")
+
+
+def wait_gone(pids: list[int]) -> None:
+    wait_for(lambda: not any(process_alive(p) for p in pids), f"processes {pids} to end")
+
+
+def child_pids(parent: int) -> list[int]:
+    """The processes whose parent is ``parent`` (a recording process's writer)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.split(")")[-1].split()[1]) == parent:
+                out.append(int(d.name))
+    return out

@@ -18,7 +18,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import WAIT_S, build, record_until, wait_for
+from dataset_helpers import WAIT_S, build, child_pids, record_until, wait_gone
 
 HERE = Path(__file__).resolve().parent
 
@@ -64,42 +64,17 @@ def _start_parked(root: Path, episode: int, frames: int, log: Path) -> subproces
     return proc
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
-def _wait_gone(pids: list[int]) -> None:
-    wait_for(lambda: not any(_alive(p) for p in pids), f"processes {pids} to end")
-
-
-def _writer_pids(parent: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                stat = (d / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.split(")")[-1].split()[1]) == parent:
-                out.append(int(d.name))
-    return out
-
-
 def test_kill_9_of_everything_drops_the_partial_episode(tmp_path):
     from xrtk.plugins.lerobot import check
 
     root = tmp_path / "ds"
     proc = _start_parked(root, episode=2, frames=10, log=tmp_path / "log")
     try:
-        writers = _writer_pids(proc.pid)
+        writers = child_pids(proc.pid)
         assert writers
         os.killpg(proc.pid, signal.SIGKILL)  # the recording process and its writer: like a power cut
         proc.wait(10)
-        _wait_gone(writers)
+        wait_gone(writers)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -125,11 +100,11 @@ def test_kill_9_of_the_recording_process_recovers_the_partial_episode(tmp_path):
     root = tmp_path / "ds"
     proc = _start_parked(root, episode=1, frames=20, log=tmp_path / "log")
     try:
-        writers = _writer_pids(proc.pid)
+        writers = child_pids(proc.pid)
         assert writers
         os.kill(proc.pid, signal.SIGKILL)  # only xrtk itself: its writer keeps what it received
         proc.wait(10)
-        _wait_gone(writers)
+        wait_gone(writers)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
