@@ -110,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
         svc.stop()
         server.stop()
-    bad = {**svc.bad.snapshot(), **server.bad.snapshot()}
+    quiet = server.bad.quiet  # normal operation (e.g. superseded tracking frames), not bad input
+    bad = {**svc.bad.snapshot(), **{k: n for k, n in server.bad.snapshot().items() if k not in quiet}}
     _say(f"stopped: {svc.forwarded} messages forwarded" + (f"; bad input {bad}" if bad else ""))
     return 0
 
