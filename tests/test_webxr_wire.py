@@ -173,3 +173,27 @@ def test_the_largest_message_is_what_the_page_allocates():
         hands={"left": (poses, radii, mask), "right": (poses, radii, mask)},
     )  # fmt: skip
     assert len(msg) == wire.MAX_MESSAGE == 1776
+
+
+def test_the_same_operator_decodes_alike_through_the_app_path_and_the_page():
+    """A pipeline switches from type: pico to type: webxr by one line: the scripted operator's frames,
+    sent the app's way and the page's way, decode to the same poses, analog values and buttons."""
+    from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+    from xrtk.devices.xrobotoolkit.decode import TrackingDecoder as AppDecoder
+    from xrtk.devices.xrobotoolkit.encode import tracking_payload
+
+    op = SyntheticOperator(SyntheticSettings(engage_at_s=0.1, cycle_s=1.0, engaged_s=0.5))
+    app, page = AppDecoder(), decoder()
+    for k in range(40):
+        f = op.frame_at(0.05 * k)
+        a = app.decode_payload(tracking_payload(f, exact=False)).frame
+        b = page.decode(wire.encode_xrframe(f, k + 1, 1.7e12 + k))
+        assert b is not None
+        for side in ("left", "right"):
+            ca, cb = a.controller(side), b.controller(side)
+            np.testing.assert_allclose(cb.pose.position, ca.pose.position, atol=1e-6)
+            np.testing.assert_allclose(cb.pose.quaternion, ca.pose.quaternion, atol=1e-6)
+            np.testing.assert_allclose(cb.axis, ca.axis, atol=1e-6)
+            assert (cb.grip, cb.trigger) == pytest.approx((ca.grip, ca.trigger), abs=1e-6)
+            assert (cb.primary, cb.secondary, cb.axis_click) == (ca.primary, ca.secondary, ca.axis_click)
+        np.testing.assert_allclose(b.head.pose.position, a.head.pose.position, atol=1e-6)

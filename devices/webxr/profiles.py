@@ -85,7 +85,8 @@ VISION_PRO = PageProfile(
     input_profiles=("transient-pointer",),
     user_agent=("visionOS", "Vision"),
     notes="hands only: 25 joints (hand-tracking feature), no controllers; a pinch is a transient-pointer "
-    "input (gaze + pinch) that xrtk counts but does not turn into a controller. immersive-vr only.",
+    "input (gaze + pinch), listed in the page's input profiles but not turned into a controller. "
+    "immersive-vr only (no immersive-ar).",
 )
 GENERIC = PageProfile(
     "generic",

@@ -76,6 +76,10 @@ class WebXRSource(XRSource):
         self.implausible = KindCounter(IMPLAUSIBLE_KINDS, log, "webxr source: implausible values")
         self._streams: dict[str, _Stream] = {}
         self._frames = FrameSignal()
+        self._final: dict[str, Any] = {
+            "profile": "webxr", "listen": "", "selected": None, "headsets": [], "ever_connected": False,
+            "bad_input": {}, "implausible": {},
+        }  # fmt: skip
 
     # -- Device ----------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -97,6 +101,8 @@ class WebXRSource(XRSource):
         self.server = srv
 
     def close(self) -> None:
+        if self.server is not None:
+            self._final = {**self.health(), "headsets": []}  # what the run summary reports after close
         srv, self.server = self.server, None
         if srv is not None:
             if srv.tracking is self:
@@ -201,13 +207,7 @@ class WebXRSource(XRSource):
     def health(self) -> dict[str, Any]:
         srv = self.server
         if srv is None:
-            return {
-                "profile": "webxr",
-                "listen": "",
-                "selected": None,
-                "headsets": [],
-                "ever_connected": False,
-            }
+            return dict(self._final)
         driver = srv.pages.get(srv.driver) if srv.driver else None
         device = (driver.profile if driver is not None else profiles.GENERIC).describe()
         device.update(

@@ -183,6 +183,38 @@ def encode(
     return HEADER.pack(MAGIC, VERSION, KIND_TRACKING, seq, page_ms, xr_ms, flags, 0) + body
 
 
+def encode_xrframe(frame: XRFrame, seq: int, page_ms: float, xr_ms: float = 0.0) -> bytes:
+    """An XRFrame as the page would send it (the inverse of the decoding: thumbstick y negated,
+    the palm left out): a page played from Python, for tests and benchmarks."""
+    controllers = {}
+    for side in ("left", "right"):
+        c = frame.controller(side)
+        if c is not None:
+            pressed = c.axis_click << B_THUMBSTICK | c.primary << B_PRIMARY | c.secondary << B_SECONDARY
+            controllers[side] = {
+                "pose": c.pose.to_array(),
+                "trigger": c.trigger,
+                "squeeze": c.grip,
+                "axes": (0.0, 0.0, float(c.axis[0]), -float(c.axis[1])),
+                "pressed": pressed,
+            }
+    hands = {}
+    for side in ("left", "right"):
+        h = frame.hand(side)
+        if h is not None:
+            mask = sum(1 << j for j in range(WEBXR_JOINTS) if h.flags[1 + j] & HAND_POSITION_VALID)
+            hands[side] = (h.poses[1:], h.radii[1:], mask)
+    return encode(
+        seq,
+        page_ms,
+        xr_ms,
+        head=None if frame.head is None else tuple(frame.head.pose.to_array()),
+        controllers=controllers,
+        hands=hands,
+        extra_flags=VISIBLE if frame.app_focus else 0,
+    )
+
+
 def expected_size(flags: int) -> int:
     n = HEADER.size
     n += POSE if flags & HEAD else 0
