@@ -46,6 +46,7 @@ def xrt(tmp_path, monkeypatch):
     for name in ("XRTK_SDK_ALLOW", "XRTK_SDK_SERIALS", "XRTK_SDK_SERIAL"):
         monkeypatch.delenv(name, raising=False)
     mod.close()
+    monkeypatch.setattr(mod, "_latest", mod._Latest())  # as just imported: no values of earlier tests
     yield mod
     mod.close()
 
@@ -340,6 +341,7 @@ def test_init_twice_close_then_init_starts_from_zeros(xrt, tmp_path):
         ("XRTK_SDK_PORT", "70000", "XRTK_SDK_PORT='70000'"),
         ("XRTK_SDK_DISCOVERY", "maybe", "XRTK_SDK_DISCOVERY='maybe'"),
         ("XRTK_SDK_ALLOW", "10.0.0.0/8,notanip", "allow_addresses: 'notanip'"),
+        ("XRTK_SDK_PORT_FILE", "/nonexistent-dir/port", "XRTK_SDK_PORT_FILE='/nonexistent-dir/port'"),
     ],
 )
 def test_bad_settings_fail_init_with_one_line(xrt, monkeypatch, name, value, message):
@@ -349,6 +351,8 @@ def test_bad_settings_fail_init_with_one_line(xrt, monkeypatch, name, value, mes
     assert str(err.value).startswith("PXREAInit failed: ") and message in str(err.value)
     assert "\n" not in str(err.value)
     assert xrt.is_connected() is False
+    monkeypatch.setenv(name, {"XRTK_SDK_PORT": "0", "XRTK_SDK_DISCOVERY": "0"}.get(name, ""))
+    xrt.init()  # nothing was left half-started: the fixture's settings work
 
 
 def test_a_taken_port_fails_init(xrt, monkeypatch):

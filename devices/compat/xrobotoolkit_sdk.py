@@ -206,10 +206,14 @@ class _Session:
     def start(self) -> None:
         self.server.start()
         if self.port_file:
-            tmp = f"{self.port_file}.tmp{os.getpid()}"
-            with open(tmp, "w", encoding="ascii") as f:
-                f.write(f"{self.server.port}\n")
-            os.replace(tmp, self.port_file)
+            try:
+                tmp = f"{self.port_file}.tmp{os.getpid()}"
+                with open(tmp, "w", encoding="ascii") as f:
+                    f.write(f"{self.server.port}\n")
+                os.replace(tmp, self.port_file)  # readers never see a half-written file
+            except OSError as exc:
+                self.server.stop()
+                raise OSError(f"{ENV_PREFIX}PORT_FILE={self.port_file!r}: {exc.strerror or exc}") from None
 
     def _drives(self, serial: str) -> bool:
         driver = self.server.selected_serial()
