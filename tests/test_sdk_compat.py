@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib.util
 import inspect
 import json
+import os
 import re
 import socket
 import time
@@ -88,7 +89,12 @@ def test_the_38_functions_of_the_spec_and_the_three_extras():
 
 def test_same_names_and_parameters_as_the_installed_official_wheel():
     if importlib.util.find_spec("xrobotoolkit_sdk") is None:
-        pytest.skip("the official xrobotoolkit-sdk wheel is not installed (pip install 'xrtk[sdk]')")
+        why = "the official xrobotoolkit-sdk wheel is not installed (pip install 'xrtk[sdk]')"
+        if (
+            os.environ.get("XRTK_REQUIRE_SDK") == "1"
+        ):  # CI installs it (as for tests/test_pcservice_official.py)
+            pytest.fail(f"{why} (XRTK_REQUIRE_SDK=1)", pytrace=False)
+        pytest.skip(why)
     import xrobotoolkit_sdk as official
 
     from xrtk.compat import xrobotoolkit_sdk as mod
@@ -372,3 +378,17 @@ def test_allowlists_from_the_environment(xrt, tmp_path, monkeypatch):
     with HeadsetEmulator("127.0.0.1", port, serial="GOOD"):
         assert wait_until(xrt.is_connected)
         assert xrt.get_device_serial() == "GOOD"
+
+
+def test_a_pinned_serial_is_the_only_one_read(xrt, tmp_path, monkeypatch):
+    monkeypatch.setenv("XRTK_SDK_SERIAL", "PINNED")
+    a, _b = scenario.tracking_objects()
+    port = start(xrt, tmp_path)
+    with HeadsetEmulator("127.0.0.1", port, serial="OTHER") as other:
+        other.send_tracking(message(a, timeStampNs=1))
+        assert wait_until(lambda: tracking_frames(xrt, "OTHER") == 1)
+        assert xrt.get_time_stamp_ns() == 0 and xrt.is_connected() is False
+        assert xrt.get_device_serial() == "PINNED"  # the one the values will come from
+        with HeadsetEmulator("127.0.0.1", port, serial="PINNED") as pinned:
+            deliver(xrt, pinned, a, 2)
+            assert xrt.is_connected() is True
