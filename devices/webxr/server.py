@@ -62,6 +62,8 @@ PAGE_DIR = Path(__file__).resolve().parent / "page"
 TRACKING_PATH = "/ws/tracking"
 #: a socket sending a single message beyond this is closed (smaller oversize messages are dropped)
 HARD_MAX_MESSAGE = 1 << 16
+#: seconds between "waiting for a page" lines until one connects
+WAITING_LOG_S = 5.0
 _PAGE_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/css", ".png": "image/png"}
 
@@ -433,7 +435,16 @@ class WebXRServer:
         ) as server:
             self.port = next(iter(server.sockets)).getsockname()[1]
             self._started.set()
+            waiting = asyncio.ensure_future(self._log_waiting())
             await self._stop
+            waiting.cancel()
+
+    async def _log_waiting(self) -> None:
+        """Until a page connects: "waiting for a page" with its URL every WAITING_LOG_S (as pico does)."""
+        while not self.ever_connected:
+            await asyncio.sleep(WAITING_LOG_S)
+            if not self.ever_connected:
+                log.info("webxr: waiting for a page: open %s in the headset's browser", self.url)
 
     def _shutdown(self) -> None:
         if self.loop is not None and self._stop is not None and not self.loop.is_closed():

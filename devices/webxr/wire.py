@@ -104,6 +104,8 @@ WEBXR_JOINT_NAMES: tuple[str, ...] = (
 )  # fmt: skip
 #: WebXR joint indices of the middle metacarpal and proximal joints (the palm is derived from them)
 MIDDLE_METACARPAL, MIDDLE_PROXIMAL = 10, 11
+_JOINT_BITS = np.arange(WEBXR_JOINTS)
+_IDENTITY7 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
 TRACKED = HAND_ORIENTATION_VALID | HAND_POSITION_VALID | HAND_ORIENTATION_TRACKED | HAND_POSITION_TRACKED
 
 #: xr-standard gamepad button indices
@@ -358,18 +360,18 @@ class TrackingDecoder:
         prev = self._prev_hand.get(side)
         mask = int.from_bytes(block[:4], "little")
         rows = np.frombuffer(block, "<f4", WEBXR_JOINTS * 8, 4).reshape(WEBXR_JOINTS, 8).astype(np.float64)
+        got = (mask >> _JOINT_BITS) & 1 == 1
         what = f"{side}_hand"
         if prev is not None and prev[0] == block:  # the browser repeated its last sample
             poses, updated = prev[1], prev[2]
             fresh = False
         else:
-            poses = self._hand_poses(rows, mask, what)
+            poses = self._hand_poses(rows, got, what)
             if poses is None:
                 self._prev_hand.pop(side, None)
                 return None
             updated, fresh = recv_ns, True
             self._prev_hand[side] = (block, poses, updated)
-        got = np.array([(mask >> j) & 1 for j in range(WEBXR_JOINTS)], dtype=bool)
         flags = np.zeros(HAND_JOINT_COUNT, dtype=np.int64)
         flags[1:][got] = TRACKED
         if got[MIDDLE_METACARPAL] and got[MIDDLE_PROXIMAL]:
@@ -384,10 +386,9 @@ class TrackingDecoder:
             poses, flags, radii, active=bool(got.any()), fresh=fresh, updated_ns=updated, what=what
         )
 
-    def _hand_poses(self, rows: np.ndarray, mask: int, what: str) -> np.ndarray | None:
+    def _hand_poses(self, rows: np.ndarray, got: np.ndarray, what: str) -> np.ndarray | None:
         """(26, 7) OpenXR rows from WebXR's 25 (the joints the page did not get: identity), or None."""
-        poses = np.tile(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), (HAND_JOINT_COUNT, 1))
-        got = np.array([(mask >> j) & 1 for j in range(WEBXR_JOINTS)], dtype=bool)
+        poses = np.tile(_IDENTITY7, (HAND_JOINT_COUNT, 1))
         src = rows[got, :7]
         if not np.isfinite(src).all():
             self.bad.add("nonfinite", what)
