@@ -41,8 +41,8 @@ from xrtk.types import (
 
 MODULE = "xrobotoolkit_sdk"
 INSTALL_HINT = (
-    "the official SDK is not on PyPI: build it from XR-Robotics/XRoboToolkit-PC-Service-Pybind and run "
-    "the XRoboToolkit PC service; or use `type: pico` / `type: quest`, which need neither"
+    "pip install 'xrtk[sdk]' (the official xrobotoolkit-sdk wheel of XR-Robotics/XRoboToolkit-PC-Service-Pybind) "
+    "and run the XRoboToolkit PC service or `xrtk pc-service`; or use `type: pico` / `type: quest`, which need neither"
 )
 
 
@@ -245,8 +245,9 @@ def xrtk_xr_sources() -> list[Plugin]:
             "xrobotoolkit-sdk",
             XRSdkSource,
             XRSdkSettings,
-            "headset through the official XRoboToolkit PC service and its xrobotoolkit_sdk Python module "
-            "(not on PyPI: built from XRoboToolkit-PC-Service-Pybind)",
+            "headset through the official xrobotoolkit_sdk Python module (the xrobotoolkit-sdk wheel) and "
+            "a PC service (the official one or `xrtk pc-service`)",
             requires=(MODULE,),
+            extra="sdk",
         )
     ]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 import types
 
@@ -60,18 +59,16 @@ def sdk(monkeypatch):
 
 
 def test_missing_module_gives_a_clear_message(monkeypatch):
-    if importlib.util.find_spec("xrobotoolkit_sdk") is not None:
-        pytest.skip("the real SDK is installed here")
+    monkeypatch.setitem(sys.modules, "xrobotoolkit_sdk", None)  # absent, even where the wheel is installed
     src = XRSdkSource(XRSdkSettings(), None)  # constructing never imports it
-    with pytest.raises(MissingDependencyError, match=r"xrobotoolkit_sdk.*not installed.*Pybind"):
+    with pytest.raises(MissingDependencyError, match=r"xrobotoolkit_sdk.*not installed.*xrtk\[sdk\].*Pybind"):
         src.connect()
     assert src.latest() is None
     src.close()
 
 
-def test_registry_lists_it_as_missing():
-    if importlib.util.find_spec("xrobotoolkit_sdk") is not None:
-        pytest.skip("the real SDK is installed here")
+def test_registry_lists_it_as_missing(monkeypatch):
+    monkeypatch.setitem(sys.modules, "xrobotoolkit_sdk", None)  # absent, even where the wheel is installed
     from xrtk.registry import Registry
 
     info = Registry.discover().info(Kind.XR_SOURCE, "xrobotoolkit-sdk")
