@@ -255,7 +255,7 @@ def settings_from_env() -> tuple[ServerSettings, str]:
     """The server settings and the port file from ``XRTK_SDK_*``; ValueError (one line) for a bad value."""
     env = os.environ
     port_text = env.get(ENV_PREFIX + "PORT", "63901").strip()
-    if not port_text.isdigit() or int(port_text) > 65535:
+    if not (port_text.isascii() and port_text.isdigit()) or int(port_text) > 65535:
         raise ValueError(f"{ENV_PREFIX}PORT={port_text!r}: not a TCP port (0-65535)")
     discovery = env.get(ENV_PREFIX + "DISCOVERY", "1").strip().lower()
     if discovery not in ("0", "1", "true", "false", "yes", "no", "on", "off"):
