@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from browser import chromium  # noqa: F401 - the module-scoped browser fixture
-from webxr_browser import open_xr_page, pose_matrix, webxr_config  # noqa: F401
+from webxr_browser import frame_where, open_xr_page, pose_matrix, webxr_config  # noqa: F401
 
 from xrtk.buttons import Button
 from xrtk.devices.webxr.source import WebXRSettings, WebXRSource
@@ -33,15 +33,6 @@ def source(webxr_config):  # noqa: F811
     src.server.describe(robot="dual_ur5e (MuJoCo)", pipeline="webxr")
     yield src
     src.close()
-
-
-def frame_where(src: WebXRSource, pred, what: str):
-    deadline = time.monotonic() + WAIT_S
-    f = src.latest()
-    while f is None or not pred(f):
-        assert time.monotonic() < deadline, f"no frame with {what} within {WAIT_S:.0f} s"
-        f = src.wait_frame(f, 0.5)
-    return f
 
 
 def in_local(m: np.ndarray) -> Pose:

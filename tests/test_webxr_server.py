@@ -15,7 +15,7 @@ import urllib.request
 import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
-from webxr_browser import webxr_config  # noqa: F401 - the fixture
+from webxr_browser import frame_where, webxr_config  # noqa: F401 - the fixture
 
 from xrtk.devices.webxr import tls, wire
 from xrtk.devices.webxr.server import WebXRServer, WebXRServerSettings, running_sessions
@@ -65,16 +65,6 @@ def raw_upgrade(src: WebXRSource, host: str, origin: str) -> int:
     with socket.create_connection(("127.0.0.1", src.port), timeout=WAIT_S) as s:
         s.sendall(req.encode())
         return int(s.recv(64).split()[1])
-
-
-def frame_where(src: WebXRSource, pred, what: str):
-    """The first published frame (from now) for which ``pred`` holds."""
-    deadline = time.monotonic() + WAIT_S
-    f = src.latest()
-    while f is None or not pred(f):
-        assert time.monotonic() < deadline, f"no frame: {what}"
-        f = src.wait_frame(f, 0.2)
-    return f
 
 
 def get(url: str) -> tuple[int, str, bytes]:

@@ -17,13 +17,14 @@ writes the certificate or the session files into the user's config folder.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from browser import REQUIRE_ENV, TIMEOUT_MS, VIEWPORT, BrowserPage, _origin, require_browser
+from browser import REQUIRE_ENV, TIMEOUT_MS, VIEWPORT, BrowserPage, open_page, require_browser
 
 from xrtk.types import quat_to_matrix
 
@@ -63,33 +64,54 @@ _DEVICE = """
 """
 
 
+class _EmulatedContext:
+    """What :func:`browser.open_page` opens its page in: a browser context (its own sessionStorage,
+    so its own page id) whose pages get IWER and the emulated Quest 3 before any page script."""
+
+    def __init__(self, browser: Any):
+        self.context = browser.new_context(viewport=VIEWPORT)
+        self.context.add_init_script(script=iwer_bundle().read_text())
+        self.context.add_init_script(script=_DEVICE)
+
+    def new_page(self, viewport: dict[str, int] | None = None) -> Any:
+        return self.context.new_page()  # the context has the viewport
+
+
 def open_xr_page(browser: Any, url: str) -> XRPage:
-    """``url`` in a new page (its own context: its own sessionStorage, so its own page id) with an
-    emulated Quest 3; waits until the page's socket is open and it knows whether VR is supported."""
+    """``url`` in a new page with an emulated Quest 3 (tests/browser.py's :func:`open_page`, so the
+    requests leaving the page's origin are recorded); waits until the page's socket is open and it
+    knows whether VR is supported."""
     require_browser()
-    bundle = iwer_bundle().read_text()
-    page = browser.new_page(viewport=VIEWPORT)
-    page.set_default_timeout(TIMEOUT_MS)
-    page.add_init_script(script=bundle)
-    page.add_init_script(script=_DEVICE)
-    out = XRPage(page, _origin(url))
-    ws_origin = out.origin.replace("http", "ws", 1)
-
-    def record(u: str) -> None:
-        if not u.startswith(("data:", "blob:")) and _origin(u) not in (out.origin, ws_origin):
-            out.external.append(u)
-
-    page.on("request", lambda request: record(request.url))
-    page.on("websocket", lambda ws: record(ws.url))
-    page.goto(url, wait_until="load", timeout=TIMEOUT_MS)
+    ctx = _EmulatedContext(browser)
+    bp = open_page(ctx, url)
+    out = XRPage(bp.page, bp.origin, bp.external)
+    out.context = ctx.context
     out.wait_for(
         "() => window.xrtk && window.xrtk.state.opened && window.xrtk.state.status && window.xrtk.state.vr"
     )
     return out
 
 
+def frame_where(src: Any, pred: Callable[[Any], bool], what: str, timeout_s: float = TIMEOUT_MS / 1000):
+    """The source's newest frame once ``pred`` holds for it (woken by the source's frame signal;
+    AssertionError after ``timeout_s``, a bound)."""
+    deadline = time.monotonic() + timeout_s
+    f = src.latest()
+    while f is None or not pred(f):
+        assert time.monotonic() < deadline, f"no frame with {what} within {timeout_s:.0f} s"
+        f = src.wait_frame(f, 0.2)
+    return f
+
+
 class XRPage(BrowserPage):
-    """The page with its emulated headset (``window.__iwer``)."""
+    """The page with its emulated headset (``window.__iwer``); closing it closes its context."""
+
+    context: Any = None
+
+    def close(self) -> None:
+        self.page.close()
+        if self.context is not None:
+            self.context.close()
 
     def state(self) -> dict[str, Any]:
         return self.page.evaluate("() => window.xrtk.state")
