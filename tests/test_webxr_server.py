@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import json
+import logging
 import os
 import socket
 import ssl
@@ -108,6 +109,25 @@ def test_sockets_need_the_token_and_the_pages_own_origin(source):
         connect(ws_url(source, page="bad.id"), open_timeout=WAIT_S)
     bad = source.health()["bad_input"]
     assert bad["bad_token"] == 1 and bad["bad_origin"] == 2 and bad["bad_page_id"] == 1
+
+
+def test_a_request_that_is_not_http_is_counted_not_logged_as_an_error(source, caplog):
+    for junk in (
+        b"\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03" + bytes(40),
+        b"POST / HTTP/1.1\r\nHost: x\r\n\r\n",
+    ):
+        with socket.create_connection(("127.0.0.1", source.port), timeout=WAIT_S) as s:
+            s.sendall(junk)
+            s.shutdown(socket.SHUT_WR)
+            while s.recv(4096):  # until the server closes it
+                pass
+    # the server still serves, and said nothing louder than the one warning per kind
+    assert get(f"http://127.0.0.1:{source.port}/xr.js")[0] == 200
+    deadline = time.monotonic() + WAIT_S  # counted when the server's handshake task resumes
+    while source.health()["bad_input"].get("bad_request", 0) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert source.health()["bad_input"]["bad_request"] == 2
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
 
 
 def test_allowed_origins_are_accepted(webxr_config):  # noqa: F811

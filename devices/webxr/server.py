@@ -58,6 +58,24 @@ log = logging.getLogger("xrtk.webxr")
 _WS_LOG = logging.getLogger("xrtk.webxr.websockets")
 _WS_LOG.setLevel(logging.WARNING)
 
+
+class _LibraryLog(logging.LoggerAdapter):
+    """The websockets library's log for one server: a request that is not HTTP/1.1 (or a failed TLS
+    handshake) is counted as ``bad_request`` and logged once, not as an error with a traceback each."""
+
+    def __init__(self, server: WebXRServer):
+        super().__init__(_WS_LOG, {})
+        self.server = server
+
+    def log(self, level, msg, *args, **kwargs):  # type: ignore[override]
+        if msg == "opening handshake failed":
+            exc = sys.exc_info()[1]
+            cause = exc.__cause__ if exc is not None and exc.__cause__ is not None else exc
+            self.server.bad.add("bad_request", f"{type(cause).__name__}: {cause}"[:160])
+            return
+        super().log(level, msg, *args, **kwargs)
+
+
 PAGE_DIR = Path(__file__).resolve().parent / "page"
 TRACKING_PATH = "/ws/tracking"
 #: a socket sending a single message beyond this is closed (smaller oversize messages are dropped)
@@ -430,7 +448,7 @@ class WebXRServer:
             ping_interval=s.keepalive_s,
             ping_timeout=2 * s.keepalive_s,
             server_header="xrtk",
-            logger=_WS_LOG,
+            logger=_LibraryLog(self),
             compression=None,
         ) as server:
             self.port = next(iter(server.sockets)).getsockname()[1]

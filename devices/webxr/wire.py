@@ -120,6 +120,7 @@ KINDS: dict[str, str] = {
     "bad_quaternion": "non-unit quaternions (section dropped)",
     "untracked": "sections whose quaternion is all zeros (section dropped)",
     "json": "text messages that are not the page's JSON (dropped)",
+    "bad_request": "connections that sent no valid HTTP/1.1 GET request, or failed the TLS handshake (closed)",
     "bad_token": "requests without the session token (refused with 403)",
     "bad_origin": "requests whose Origin is not the page's own or in allowed_origins (refused with 403)",
     "bad_page_id": "page ids that are not 1-64 characters of [A-Za-z0-9_-] (refused)",
