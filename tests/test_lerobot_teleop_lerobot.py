@@ -1,0 +1,230 @@
+"""The xrtk teleoperator inside LeRobot: ``lerobot-teleoperate`` and ``lerobot-record`` with
+``--teleop.type=xrtk`` drive a fake LeRobot robot (tests/lerobot_robot_xrtkfake: an SO-101
+follower's features, every action recorded) from an emulated headset, headless, offline, loopback.
+
+They run LeRobot's scripts in an environment that has lerobot and xrtk: ``XRTK_LEROBOT_PYTHON=
+/path/to/python`` (lerobot 0.4.4 pins av and torch versions this one may not share), else this
+interpreter when it has lerobot; skipped otherwise. The recorded actions are read back here and
+checked against the SO-101 as LeRobot reads it (degrees -> ``np.deg2rad``, pinocchio on the
+example-robot-data URDF): while the operator holds the grip, the end effector follows the
+operator's controller, as tests/test_lerobot_teleop.py checks step by step.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
+from xrtk.kinematics import import_pinocchio
+from xrtk.pipeline import load_pipeline
+from xrtk.robots.models.erd import robot_data_urdf
+
+TESTS = Path(__file__).resolve().parent
+SO101_FEATURES = [
+    "shoulder_pan.pos",
+    "shoulder_lift.pos",
+    "elbow_flex.pos",
+    "wrist_flex.pos",
+    "wrist_roll.pos",
+    "gripper.pos",
+]
+#: the synthetic operator, scaled to an SO-101's reach (the same in every process)
+OPERATOR = {"engage_at_s": 0.5, "amplitude": [0.04, 0.03, 0.04], "rotation_deg": 5.0}
+#: the arm starts mid-workspace; a loaded machine's stall of under 1 s does not unclutch
+OVERRIDES = [
+    "robot.home={shoulder_lift: -1.0, elbow_flex: 1.0, wrist_flex: 0.8}",
+    "safety.max_xr_age_s=1.0",
+]
+TIMEOUT_S = 600
+
+
+def lerobot_python() -> str:
+    other = os.environ.get("XRTK_LEROBOT_PYTHON")
+    if other:
+        if not Path(other).exists():
+            pytest.skip(f"XRTK_LEROBOT_PYTHON={other} does not exist")
+        return other
+    if importlib.util.find_spec("lerobot") is None:
+        pytest.skip(
+            "needs lerobot: set XRTK_LEROBOT_PYTHON to the python of an environment with lerobot and xrtk"
+        )
+    return sys.executable
+
+
+def run_lerobot(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
+    """``python ARGS`` in the lerobot environment: offline, headless, its caches in ``tmp_path``,
+    the fake robot's package importable, not run from the checkout (whose build leftovers would shadow
+    the installed xrtk's entry points)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "PYTHONPATH")}
+    env.update(
+        HF_HUB_OFFLINE="1",
+        HF_DATASETS_OFFLINE="1",
+        HF_LEROBOT_HOME=str(tmp_path / "hf_lerobot"),
+        HF_HOME=str(tmp_path / "hf"),
+        PYTHONPATH=str(TESTS),
+    )
+    out = subprocess.run(
+        [lerobot_python(), *args],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+        check=False,
+    )
+    assert out.returncode == 0, (out.stdout[-2000:], out.stderr[-6000:])
+    return out
+
+
+def teleop_args(actions: Path) -> list[str]:
+    operator = [f"xr.{k}={json.dumps(v)}" for k, v in OPERATOR.items()]
+    return [
+        "--robot.type=xrtkfake",
+        "--robot.discover_packages_path=lerobot_robot_xrtkfake",
+        f"--robot.actions_file={actions}",
+        "--teleop.type=xrtk",
+        "--teleop.discover_packages_path=lerobot_teleoperator_xrtk",
+        "--teleop.xr=synthetic",
+        f"--teleop.overrides={json.dumps([*operator, *OVERRIDES])}",
+    ]
+
+
+def recorded(actions: Path) -> tuple[np.ndarray, list[dict[str, float]]]:
+    """(monotonic ns, action) of every action the fake robot received."""
+    lines = [json.loads(x) for x in actions.read_text(encoding="utf-8").splitlines()]
+    return np.array([x["t_ns"] for x in lines]), [x["action"] for x in lines]
+
+
+def follow_errors_mm(t_s: np.ndarray, acts: list[dict[str, float]], offsets: np.ndarray) -> np.ndarray:
+    """Per engaged action: |end-effector displacement - the operator's mapped controller displacement|
+    since 0.4 s after the grip closed (mm), the operator's time being ``t_s + offset`` for the
+    offset (of ``offsets``, s) that fits best (the time between the operator's t = 0 and the
+    action's is known to a tick or is the start-up time)."""
+    pin = import_pinocchio()
+    model = pin.buildModelFromUrdf(robot_data_urdf("so_arm_description/urdf/so101.urdf"))
+    data = model.createData()
+    fid = model.getFrameId("gripper_frame_link")
+    ee = []
+    for a in acts:
+        pin.framesForwardKinematics(model, data, np.deg2rad([a[f] for f in SO101_FEATURES[:5]] + [0.0]))
+        ee.append(data.oMf[fid].translation.copy())
+    ee_arr = np.array(ee)
+    op = SyntheticOperator(SyntheticSettings(**OPERATOR))
+    mapping = load_pipeline("so101_lerobot").mapping
+    best = None
+    for offset in offsets:
+        t = t_s + offset
+        engaged = np.array([op.grip(x) >= 1.0 for x in t])
+        idx = np.flatnonzero(engaged & (t > OPERATOR["engage_at_s"] + 0.1 + 0.4))
+        if len(idx) < 30:
+            continue
+        i0 = idx[0]
+        ref = op.controller_pose(t[i0], "right")[:3, 3]
+        err = [
+            np.linalg.norm(
+                ee_arr[i] - ee_arr[i0] - mapping.vector(op.controller_pose(t[i], "right")[:3, 3] - ref)
+            )
+            for i in idx
+        ]
+        err_mm = np.array(err) * 1e3
+        if best is None or np.median(err_mm) < np.median(best):
+            best = err_mm
+    assert best is not None, "no engaged stretch in the recorded actions"
+    return best
+
+
+def check_actions(acts: list[dict[str, float]]) -> None:
+    """Every action is the SO-101 follower's features, finite, inside the joints' limits (degrees;
+    the gripper 0..100)."""
+    limits_deg = {
+        "shoulder_pan.pos": 110.0,
+        "shoulder_lift.pos": 100.0,
+        "elbow_flex.pos": 96.83,
+        "wrist_flex.pos": 95.0,
+    }
+    for a in acts:
+        assert list(a) == SO101_FEATURES
+        assert all(np.isfinite(v) for v in a.values())
+        assert all(abs(a[f]) <= lim + 1e-6 for f, lim in limits_deg.items())
+        assert 0.0 <= a["gripper.pos"] <= 100.0
+
+
+def test_lerobot_teleoperate_drives_the_robot_from_the_headset(tmp_path):
+    actions = tmp_path / "actions.jsonl"
+    args = [
+        "-m",
+        "lerobot.scripts.lerobot_teleoperate",
+        *teleop_args(actions),
+        "--fps=30",
+        "--teleop_time_s=6",
+    ]
+    out = run_lerobot(args, tmp_path)
+    assert "xrtk teleoperator: pipeline so101_lerobot" in out.stderr
+    t_ns, acts = recorded(actions)
+    assert len(acts) > 60  # 6 s at up to 30 Hz, whatever the load
+    check_actions(acts)
+    # the operator's t = 0 is the synthetic source's start, shortly before LeRobot's first action
+    err = follow_errors_mm((t_ns - t_ns[0]) / 1e9, acts, np.arange(0.0, 1.5, 0.005))
+    assert np.median(err) < 6.0 and np.percentile(err, 90) < 12.0, (np.median(err), np.percentile(err, 90))
+
+
+def test_lerobot_teleop_loop_with_a_pico_headset_on_loopback(tmp_path):
+    """LeRobot's teleop loop with the xrtk teleoperator's pico source, an emulated headset app
+    streaming on 127.0.0.1 (the wire protocol end to end)."""
+    actions = tmp_path / "actions.jsonl"
+    script = str(TESTS / "lerobot_teleop_pico.py")
+    out = run_lerobot([script, str(actions), "6", json.dumps(OPERATOR), json.dumps(OVERRIDES)], tmp_path)
+    (line,) = [x for x in out.stdout.split("\n") if "XRTK-RESULT " in x]
+    result = json.loads(line.split("XRTK-RESULT ", 1)[1])
+    assert result["frames_sent"] > 90 and result["xr"].get("ever_connected") is True
+    t_ns, acts = recorded(actions)
+    assert len(acts) > 60
+    check_actions(acts)
+    # the operator's t = 0 is known in the robot's clock; the offsets cover the link and a tick
+    err = follow_errors_mm((t_ns - result["t0_ns"]) / 1e9, acts, np.arange(-0.2, 0.2, 0.005))
+    assert np.median(err) < 6.0 and np.percentile(err, 90) < 12.0, (np.median(err), np.percentile(err, 90))
+
+
+def test_lerobot_record_writes_the_teleoperated_actions(tmp_path):
+    import pyarrow.parquet as pq
+
+    actions = tmp_path / "actions.jsonl"
+    root = tmp_path / "dataset"
+    args = [
+        "-m",
+        "lerobot.scripts.lerobot_record",
+        *teleop_args(actions),
+        "--dataset.repo_id=local/xrtk_teleop",
+        f"--dataset.root={root}",
+        "--dataset.single_task=follow the headset",
+        "--dataset.num_episodes=1",
+        "--dataset.episode_time_s=4",
+        "--dataset.reset_time_s=0",
+        "--dataset.fps=30",
+        "--dataset.video=false",
+        "--dataset.push_to_hub=false",
+        "--play_sounds=false",
+    ]
+    run_lerobot(args, tmp_path)
+    _, acts = recorded(actions)
+    info = json.loads((root / "meta/info.json").read_text(encoding="utf-8"))
+    assert info["total_episodes"] == 1 and info["fps"] == 30 and info["robot_type"] == "xrtkfake"
+    assert info["features"]["action"]["names"] == SO101_FEATURES
+    table = pq.read_table(sorted((root / "data").rglob("*.parquet"))[0])
+    rows = np.array(table.column("action").to_pylist())
+    state = np.array(table.column("observation.state").to_pylist())
+    assert info["total_frames"] == len(rows) == len(acts) > 30
+    sent = np.array([[a[f] for f in SO101_FEATURES] for a in acts], dtype=np.float32)
+    np.testing.assert_array_equal(rows.astype(np.float32), sent)  # the dataset holds what the robot got
+    np.testing.assert_array_equal(state[1:].astype(np.float32), sent[:-1])  # the robot followed each one
+    assert table.column("task_index").to_pylist() == [0] * len(rows)
+    check_actions(acts)
+    assert np.ptp(sent[:, :5], axis=0).max() > 5.0  # degrees: the operator moved the arm
