@@ -553,3 +553,26 @@ def test_frames_queued_just_before_stop_still_reach_the_headset():
             ]
     finally:
         server.stop()
+
+
+def test_stop_ends_the_streams_and_the_threads():
+    server = HeadsetServer(settings())
+    svc = PCService("127.0.0.1:0")
+    server.start()
+    svc.start(server)
+    channel = grpc.insecure_channel(svc.address)
+    feed = Feed(pb_grpc.EAServiceStub(channel), 4)
+    try:
+        wait_for(lambda: svc.health()["subscribers"], "the subscription")
+        svc.stop()
+        assert feed.ended.wait(TIMEOUT)
+    finally:
+        feed.close()
+        channel.close()
+        svc.stop()
+        server.stop()
+    assert not svc.running
+    wait_for(
+        lambda: not [t for t in threading.enumerate() if t.name.startswith("xrtk-pcservice")],
+        "no service threads",
+    )

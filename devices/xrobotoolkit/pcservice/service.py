@@ -160,6 +160,7 @@ class PCService(pb_grpc.EAServiceServicer):
         self.port = 0
         self.forwarded = 0
         self._grpc: grpc.Server | None = None
+        self._pool: futures.ThreadPoolExecutor | None = None
         self._subs: list[Subscriber] = []
         self._lock = threading.Lock()  # the subscriber list; fan-out and subscribe hold it
         self._probes: dict[str, int] = {}  # serial -> timeTest probes sent by SDK clients, unanswered
@@ -177,8 +178,9 @@ class PCService(pb_grpc.EAServiceServicer):
     def start(self, server: HeadsetServer) -> None:
         self.server = server
         workers = self.max_subscribers + 8  # streams never take the unary calls' threads
+        self._pool = futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="xrtk-pcservice")
         srv = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="xrtk-pcservice"),
+            self._pool,
             options=[("grpc.so_reuseport", 0)],  # a second service on the port must fail, not share it
             maximum_concurrent_rpcs=workers,
         )
@@ -190,6 +192,7 @@ class PCService(pb_grpc.EAServiceServicer):
             port = 0
         if not port:
             srv.stop(None)
+            self._pool.shutdown(wait=False)
             raise DeviceError(
                 f"pc-service: cannot listen for SDK clients on {wanted} (is the XRoboToolkit PC service "
                 f"or another xrtk pc-service running? another port: --bind 127.0.0.1:PORT and "
@@ -213,6 +216,9 @@ class PCService(pb_grpc.EAServiceServicer):
         if self._grpc is not None:
             self._grpc.stop(grace=1.0).wait(5.0)
             self._grpc = None
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)  # grpc.Server.stop() leaves the executor it was given running
+            self._pool = None
 
     def health(self) -> dict[str, Any]:
         with self._lock:
