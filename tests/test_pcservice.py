@@ -576,3 +576,19 @@ def test_stop_ends_the_streams_and_the_threads():
         lambda: not [t for t in threading.enumerate() if t.name.startswith("xrtk-pcservice")],
         "no service threads",
     )
+
+
+def test_the_benchmark_times_every_message_to_every_subscriber():
+    import argparse
+
+    from xrtk.devices.xrobotoolkit.pcservice.bench import run_bench
+
+    out = run_bench(argparse.Namespace(seconds=0.2, subscribers=2))
+    rows = {r["case"]: r for r in out["rows"]}
+    n = 18  # 0.2 s at 90 Hz
+    assert rows["baseline: headset link alone (frame -> on_raw)"]["n"] == n
+    for k in (1, 2):
+        row = rows[f"gRPC deviceStateJson, {k} subscriber(s), each"]
+        assert (row["n"], row["lost"]) == (n * k, 0)  # nothing dropped: each queue holds 512
+        assert 0 < row["median_us"] <= row["p99_us"]
+    assert out["columns"][:4] == ["case", "median_us", "p99_us", "vs_baseline"]

@@ -13,7 +13,7 @@ import threading
 from typing import Any
 
 from xrtk.argtypes import at_least, seconds
-from xrtk.hookspecs import Command, hookimpl
+from xrtk.hookspecs import Benchmark, Command, hookimpl
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -141,5 +141,30 @@ def xrtk_cli_commands() -> list[Command]:
             "be the XRoboToolkit PC service: headsets connect as usual, official SDK scripts over gRPC",
             add_arguments,
             run,
+        )
+    ]
+
+
+def _run_bench(args: argparse.Namespace) -> dict[str, Any]:
+    from xrtk.devices.xrobotoolkit.pcservice import bench, load_service
+
+    load_service()  # a clear error without grpcio
+    return bench.run_bench(args)
+
+
+def _bench_arguments(p: argparse.ArgumentParser) -> None:
+    from xrtk.devices.xrobotoolkit.pcservice import bench
+
+    bench.add_arguments(p)
+
+
+@hookimpl
+def xrtk_benchmarks() -> list[Benchmark]:
+    return [
+        Benchmark(
+            "pc-service",
+            "headset -> SDK clients through xrtk pc-service (gRPC, 1 and N subscribers, the official wheel) vs the link alone",
+            _run_bench,
+            _bench_arguments,
         )
     ]
