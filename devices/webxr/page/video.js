@@ -23,11 +23,12 @@ export async function h264Supported(codec = 'avc1.42E01F') {
   }
 }
 
-export async function startVideo({ token, base = location, gl = null, page = '' } = {}) {
+export async function startVideo({ token, base = location, gl = null, page = '', preview = null, report = null } = {}) {
   const params = new URL(String(base)).searchParams;
   const forced = params.get('video');
   const codec = forced === 'jpeg' || !(await h264Supported()) ? 'jpeg' : 'h264';
-  const video = new Video(gl, codec, params.get('camera'));
+  const webgl2 = gl && typeof WebGL2RenderingContext !== 'undefined' && gl instanceof WebGL2RenderingContext;
+  const video = new Video(webgl2 ? gl : null, codec, params.get('camera'), preview, report);
   video.connect(socketUrl(base, token, page));
   globalThis.xrtkVideo = video; // for the tests and the curious
   return video;
@@ -44,7 +45,7 @@ function socketUrl(base, token, page) {
 }
 
 class Video {
-  constructor(gl, codec, camera) {
+  constructor(gl, codec, camera, previewParent, report) {
     this.codec = codec;
     this.camera = camera;
     this.stats = {
@@ -61,8 +62,10 @@ class Video {
     this.ws = null;
     this.gl = gl;
     this.glState = gl ? initGL(gl) : null;
-    this.preview = makePreview();
+    this.preview = makePreview(previewParent);
     setInterval(() => this.flushReports(), REPORT_EVERY_MS);
+    // a summary for the tracking socket's page record (xrtk's page list); the per-frame times go on /ws/video
+    if (report) setInterval(() => report({ video: { ...this.stats } }), 1000);
   }
 
   connect(url) {
@@ -269,7 +272,7 @@ class Video {
   }
 }
 
-function makePreview() {
+function makePreview(parent) {
   const box = document.createElement('div');
   box.id = 'xrtk-video';
   box.style.cssText = 'margin:8px 0;max-width:100%';
@@ -283,7 +286,7 @@ function makePreview() {
   label.style.cssText = 'font:12px sans-serif;opacity:.8';
   label.textContent = 'video: connecting';
   box.append(canvas, label);
-  (document.getElementById('video') || document.body).append(box);
+  (parent || document.body).append(box);
   return { canvas, ctx: canvas.getContext('2d'), label };
 }
 
