@@ -315,6 +315,7 @@ async function main() {
   if (!navigator.xr) {
     message("This browser has no WebXR: open the page in the headset's browser (https, or localhost).");
     $("device").textContent = "no WebXR";
+    setDot("device-dot", "bad");
   } else {
     const [vr, ar] = await Promise.all(["immersive-vr", "immersive-ar"].map(
       (m) => navigator.xr.isSessionSupported(m).catch(() => false)));
@@ -322,6 +323,7 @@ async function main() {
     $("enter-vr").disabled = !vr;
     $("enter-ar").hidden = !ar;
     $("device").textContent = vr ? (ar ? "VR and AR" : "VR") : "no immersive VR";
+    setDot("device-dot", vr ? "ok" : "bad");
     $("enter-vr").addEventListener("click", () => enter("immersive-vr"));
     $("enter-ar").addEventListener("click", () => enter("immersive-ar"));
     send({ type: "hello", ua: navigator.userAgent, xr: { vr, ar }, inputs: [] });
