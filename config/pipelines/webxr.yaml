@@ -33,3 +33,6 @@ video:
       width: 1280
       height: 480
       bitrate: 4000000
+
+safety:
+  estop_button: left.secondary   # Y latches the e-stop (WebXR exposes no menu button); X re-arms
