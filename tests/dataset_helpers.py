@@ -233,3 +233,25 @@ def child_pids(parent: int) -> list[int]:
             if int(stat.split(")")[-1].split()[1]) == parent:
                 out.append(int(d.name))
     return out
+
+
+def picture(episode: int, k: int) -> np.ndarray:
+    """Frame k of an episode: a gradient moved by k, the episode in the blue channel (never flat)."""
+    y, x = np.mgrid[0:16, 0:32]
+    img = np.stack([(x * 8 + k * 5) % 256, y * 16, np.full_like(x, 20 * episode % 256)], -1)
+    return img.astype(np.uint8)
+
+
+def write_episode(w, episode: int, n: int, task: str = "pack") -> None:
+    """Episode ``episode`` of ``n`` frames; its action's first value is episode + k / 100, the rest noise
+    (so the data files grow as real ones do)."""
+    rng = np.random.default_rng(episode)
+    rowf, rowi = np.zeros(w.layout.nf), np.zeros(w.layout.ni, np.int64)
+    w.start(task)
+    for k in range(n):
+        rowf[:] = rng.standard_normal(w.layout.nf)
+        w.layout.fill(rowf, rowi, {"action": np.full(w.features["action"]["shape"][0], episode + k / 100)})
+        rowi[:] = episode
+        w.frame(k, 1, rowf, rowi, [picture(episode, k)])
+    saved = w.end({"frames": n})
+    assert saved.length == n, saved

@@ -18,33 +18,11 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import decoded_frames, tiny_writer
+from dataset_helpers import decoded_frames, picture, tiny_writer, write_episode
 
 MB = 1024**2
 KEY = "observation.images.cam"
 LENGTHS = [30, 12, 25, 40, 8, 33, 20, 15, 27, 10, 36]
-
-
-def picture(episode: int, k: int) -> np.ndarray:
-    """Frame k of an episode: a gradient moved by k, the episode in the blue channel (never flat)."""
-    y, x = np.mgrid[0:16, 0:32]
-    img = np.stack([(x * 8 + k * 5) % 256, y * 16, np.full_like(x, 20 * episode % 256)], -1)
-    return img.astype(np.uint8)
-
-
-def write_episode(w, episode: int, n: int, task: str = "pack") -> None:
-    """Episode ``episode`` of ``n`` frames; its action's first value is episode + k / 100, the rest noise
-    (so the data files grow as real ones do)."""
-    rng = np.random.default_rng(episode)
-    rowf, rowi = np.zeros(w.layout.nf), np.zeros(w.layout.ni, np.int64)
-    w.start(task)
-    for k in range(n):
-        rowf[:] = rng.standard_normal(w.layout.nf)
-        w.layout.fill(rowf, rowi, {"action": np.full(w.features["action"]["shape"][0], episode + k / 100)})
-        rowi[:] = episode
-        w.frame(k, 1, rowf, rowi, [picture(episode, k)])
-    saved = w.end({"frames": n})
-    assert saved.length == n, saved
 
 
 def expected_placements(

@@ -125,12 +125,16 @@ def write_table_atomic(path: Path, table: Any) -> None:
 
 def array_stats(a: np.ndarray) -> dict[str, list]:
     """min, max, mean, std, count and quantiles over axis 0 of ``a`` (N, d)."""
-    a = np.asarray(a, dtype=np.float64)
+    a = np.asarray(a)
     if a.ndim == 1:
         a = a[:, None]
+    extremes = (
+        a if np.issubdtype(a.dtype, np.integer) else a.astype(np.float64)
+    )  # ints stay ints, as lerobot's
+    a = a.astype(np.float64)
     out = {
-        "min": a.min(0).tolist(),
-        "max": a.max(0).tolist(),
+        "min": extremes.min(0).tolist(),
+        "max": extremes.max(0).tolist(),
         "mean": a.mean(0).tolist(),
         "std": a.std(0).tolist(),
         "count": [int(a.shape[0])],
@@ -161,8 +165,10 @@ def histogram_stats(hist: np.ndarray, count_frames: int) -> dict[str, list]:
         out["std"].append([[var**0.5]])
         for name, q in QUANTILES.items():
             out[name].append([[float(levels[min(255, int(np.searchsorted(cdf, q)))])]])
-    result: dict[str, list] = dict(out)
+    order = ("min", "max", "mean", "std")  # then count, then the quantiles: lerobot's order
+    result: dict[str, list] = {k: out[k] for k in order}
     result["count"] = [int(count_frames)]
+    result.update({k: out[k] for k in QUANTILES})
     return result
 
 
@@ -204,24 +210,25 @@ def aggregate_stats(per_episode: list[dict[str, dict[str, list]]]) -> dict[str, 
 
 
 def tasks_table(tasks: dict[str, int]) -> Any:
-    """meta/tasks.parquet: column ``task_index``, pandas index = the task string (as LeRobot reads it)."""
+    """meta/tasks.parquet as lerobot 0.4.4 writes it (``DataFrame.to_parquet`` of a frame indexed by task
+    text): column ``task_index``, the unnamed index ``__index_level_0__``."""
     import pyarrow as pa
 
     items = sorted(tasks.items(), key=lambda kv: kv[1])
     table = pa.table(
         {
             "task_index": pa.array([i for _, i in items], pa.int64()),
-            "task": pa.array([t for t, _ in items], pa.string()),
+            TASK_INDEX_COLUMN: pa.array([t for t, _ in items], pa.large_string()),
         }
     )
     pandas_meta = {
-        "index_columns": ["task"],
+        "index_columns": [TASK_INDEX_COLUMN],
         "column_indexes": [
             {
                 "name": None,
                 "field_name": None,
                 "pandas_type": "unicode",
-                "numpy_type": "object",
+                "numpy_type": "str",
                 "metadata": {"encoding": "UTF-8"},
             }
         ],
@@ -234,27 +241,34 @@ def tasks_table(tasks: dict[str, int]) -> Any:
                 "metadata": None,
             },
             {
-                "name": "task",
-                "field_name": "task",
-                "pandas_type": "unicode",
-                "numpy_type": "object",
+                "name": None,
+                "field_name": TASK_INDEX_COLUMN,
+                "pandas_type": "object",
+                "numpy_type": "str",
                 "metadata": None,
             },
         ],
+        "attributes": {},
         "creator": {"library": "pyarrow", "version": pa.__version__},
-        "pandas_version": "2.2.3",
+        "pandas_version": "3.1.2",
     }
     return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
 
 
+TASK_INDEX_COLUMN = "__index_level_0__"
+
+
 def read_tasks(root: Path) -> dict[str, int]:
+    """Task text -> task_index (the text in lerobot's unnamed index column, or in ``task`` as xrtk wrote it
+    before)."""
     import pyarrow.parquet as pq
 
     p = root / TASKS_FILE
     if not p.exists():
         return {}
     t = pq.read_table(p).to_pydict()
-    return {str(task): int(i) for task, i in zip(t["task"], t["task_index"])}
+    texts = t[TASK_INDEX_COLUMN] if TASK_INDEX_COLUMN in t else t["task"]
+    return {str(task): int(i) for task, i in zip(texts, t["task_index"])}
 
 
 def flatten_stats(stats: dict[str, dict[str, list]]) -> dict[str, list]:

@@ -437,7 +437,9 @@ class DatasetWriter:
             stats[key] = layout.array_stats(a)
         for key in self.cameras:
             stats[key] = layout.histogram_stats(ep.hist[key], ep.hist_frames[key])
-        return pa.table(cols), stats
+        return pa.table(cols), {
+            k: stats[k] for k in self.features if k in stats
+        }  # in features order, as lerobot
 
     def _episode_row(
         self,
