@@ -519,7 +519,7 @@ def test_the_cli_prints_ports_headsets_and_stops_cleanly_on_ctrl_c(tmp_path):
     assert "pc-service: headset CliDevice connected" in out
     assert "pc-service: headset CliDevice left" in out
     assert "pc-service: stopped: 3 messages forwarded" in out
-    assert "subscriber pid 9" in err and "joined (1 subscribers)" in err
+    assert "pc-service: subscriber pid 9 (" in out and "joined (1 subscriber)" in out
 
 
 def test_the_cli_without_grpc_names_the_extra(tmp_path):

@@ -165,13 +165,13 @@ def run_check(tmp_path: Path, fixtures: Path | None, clients: int = 1) -> Servic
 def test_the_official_wheel_reads_every_value_through_pc_service(wheel, tmp_path):
     service = run_check(tmp_path, FIXTURES)
     assert f"pc-service: headset {scenario.SERIAL} connected" in service.out
-    assert "joined (1 subscribers)" in service.err
+    assert "joined (1 subscriber)" in service.out
 
 
 def test_two_official_clients_at_once_both_get_everything(wheel, tmp_path):
     """The original service ends every other stream when one subscribes; here both scripts pass."""
     service = run_check(tmp_path, None, clients=2)
-    assert "joined (2 subscribers)" in service.err
+    assert "joined (2 subscribers)" in service.out
 
 
 def test_the_wheel_raises_for_an_unknown_device(wheel, tmp_path):

@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         },
         file="command line",
     )
-    svc = service.PCService(args.bind, args.forward, args.max_subscribers)
+    svc = service.PCService(args.bind, args.forward, args.max_subscribers, notify=_say)
     server = HeadsetServer(
         settings,
         QUEST if args.profile == "quest" else PICO,

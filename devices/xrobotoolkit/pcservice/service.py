@@ -41,6 +41,7 @@ import ipaddress
 import json
 import logging
 import threading
+from collections.abc import Callable
 from concurrent import futures
 from typing import Any
 
@@ -92,6 +93,10 @@ def parse_bind(bind: str) -> tuple[str, int]:
     if not sep or not 0 <= number <= 65535:
         raise ConfigError(f"sdk service bind {bind!r}: port must be 0..65535")
     return host, number
+
+
+def _subscribers(n: int) -> str:
+    return f"{n} subscriber{'' if n == 1 else 's'}"
 
 
 class Subscriber:
@@ -148,6 +153,7 @@ class PCService(pb_grpc.EAServiceServicer):
         forward: str = "driving",
         max_subscribers: int = 16,
         max_queue: int = 512,
+        notify: Callable[[str], None] | None = None,
     ):
         if forward not in FORWARD_MODES:
             raise ConfigError(f"sdk service forward {forward!r}: expected one of {', '.join(FORWARD_MODES)}")
@@ -155,6 +161,7 @@ class PCService(pb_grpc.EAServiceServicer):
         self.forward = forward
         self.max_subscribers = max_subscribers
         self.max_queue = max_queue
+        self.notify = notify or (lambda text: log.info("pc-service: %s", text))  # subscribers joining/leaving
         self.bad = KindCounter(KINDS, log, "pc-service")
         self.server: HeadsetServer | None = None
         self.port = 0
@@ -316,7 +323,7 @@ class PCService(pb_grpc.EAServiceServicer):
                 grpc.StatusCode.RESOURCE_EXHAUSTED,
                 f"pc-service: {n} subscribers already (max_subscribers); cancel one first",
             )
-        log.info("pc-service: subscriber pid %d (%s) joined (%d subscribers)", pid, sub.peer, count)
+        self.notify(f"subscriber pid {pid} ({sub.peer}) joined ({_subscribers(count)})")
         return sub
 
     def _unsubscribe(self, sub: Subscriber) -> None:
@@ -327,7 +334,7 @@ class PCService(pb_grpc.EAServiceServicer):
                 self._subs.remove(sub)
             count = len(self._subs)
         if was:
-            log.info("pc-service: subscriber pid %d (%s) left (%d subscribers)", sub.pid, sub.peer, count)
+            self.notify(f"subscriber pid {sub.pid} ({sub.peer}) left ({_subscribers(count)})")
 
     def CancelServerFeedback(self, request: pb.VRPid, context: grpc.ServicerContext) -> empty_pb2.Empty:
         with self._lock:
