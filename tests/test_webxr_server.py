@@ -253,6 +253,16 @@ def test_the_server_is_shared_refcounted_and_found_by_the_sink(source, webxr_con
         WebXRServer.acquire(WebXRServerSettings(bind="127.0.0.1", port=srv.port, tls=True))
     again.release()
     assert srv.running  # the source still holds it
+    other = WebXRServer.acquire(WebXRServerSettings(bind="127.0.0.2", port=0, tls=False, qr_code=False))
+    try:
+        assert (
+            other is not srv and WebXRServer.find(other.port) is other
+        )  # port 0 on 127.0.0.1 would share srv
+        with pytest.raises(DeviceError, match="say which port"):
+            WebXRServer.current()
+    finally:
+        other.release()
+    assert not other.running and WebXRServer.current() is srv
     sessions = running_sessions()
     assert [s["port"] for s in sessions] == [srv.port] and srv.token in sessions[0]["urls"][0]
 
