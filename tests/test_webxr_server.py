@@ -200,6 +200,27 @@ def test_bad_messages_are_dropped_and_counted_and_the_socket_stays(source):
     assert bad == {"oversize": 1, "malformed": 1, "out_of_order": 1, "nonfinite": 1, "json": 2}
 
 
+def test_the_pages_text_messages(source):
+    quest = "Mozilla/5.0 (X11; Linux x86_64; Quest 3) OculusBrowser/33.0 Chrome/126.0 VR Safari/537.36"
+    with connect(ws_url(source, "txt"), open_timeout=WAIT_S) as ws:
+        status(ws)
+        for odd in (
+            {"type": "hello", "xr": 5, "inputs": {"x": 1}},
+            {"type": "inputs", "inputs": [{"profiles": 7}]},
+        ):
+            ws.send(json.dumps(odd))  # odd shapes are ignored, the page stays
+        ws.send(json.dumps({"type": "hello", "ua": quest, "xr": {"vr": True, "ar": True}, "inputs": []}))
+        ws.send(json.dumps({"type": "session", "mode": "immersive-vr"}))
+        ws.send(json.dumps({"type": "report", "decode_ms": 1.5, "frames": 30}))
+        ws.send(tracking(1))
+        frame_where(source, lambda f: f.seq == 1, "the frame after the text messages")
+    page = source.server.pages["txt"]  # the driving page stays listed while it is away
+    assert page.profile.name == "quest3" and page.xr_modes == {"vr": True, "ar": True}
+    assert page.reports == {"decode_ms": 1.5, "frames": 30}
+    assert source.health()["device"]["model"] == "Meta Quest 3"
+    assert "internal_error" not in source.health()["bad_input"]
+
+
 def test_a_page_that_closes_trips_the_watchdog_like_a_vanished_headset(source):
     now = [0]
     gate = OperatorGate(GateSettings(max_xr_age_s=0.1), clock=lambda: now[0])

@@ -621,17 +621,18 @@ class WebXRServer:
             async for msg in conn:
                 if len(msg) > limit:
                     self.bad.add("oversize", f"{len(msg)} bytes from page {page.id}")
-                elif isinstance(msg, str):
-                    self._text(page, msg)
-                elif consume is not None:
-                    try:
+                    continue
+                try:
+                    if isinstance(msg, str):
+                        self._text(page, msg)
+                    elif consume is not None:
                         consume(msg)
-                    except Exception as exc:  # noqa: BLE001 - one bad message is dropped
-                        self.bad.add(
-                            "internal_error",
-                            f"tracking of page {page.id}: {type(exc).__name__}: {exc}",
-                            exc_info=exc,
-                        )
+                except Exception as exc:  # noqa: BLE001 - one bad message is dropped, the page stays
+                    self.bad.add(
+                        "internal_error",
+                        f"message of page {page.id}: {type(exc).__name__}: {exc}",
+                        exc_info=exc,
+                    )
         except ConnectionClosed:
             pass
         finally:
@@ -660,7 +661,10 @@ class WebXRServer:
         kind = msg["type"]
         if kind == "hello":
             page.user_agent = _bounded(msg.get("ua"), 300)
-            page.xr_modes = {k: bool(v) for k, v in (msg.get("xr") or {}).items() if k in ("vr", "ar")}
+            xr = msg.get("xr")
+            page.xr_modes = (
+                {k: bool(v) for k, v in xr.items() if k in ("vr", "ar")} if isinstance(xr, dict) else {}
+            )
             self._inputs(page, msg.get("inputs"))
         elif kind == "inputs":
             self._inputs(page, msg.get("inputs"))
@@ -668,7 +672,7 @@ class WebXRServer:
             mode = msg.get("mode")
             page.session = mode if mode in ("immersive-vr", "immersive-ar") else ""
         elif kind == "report":
-            page.reports = {k: v for k, v in msg.items() if k != "type"}
+            page.reports = {str(k)[:64]: v for k, v in list(msg.items())[:64] if k != "type"}
         else:
             self.bad.add("json", f"page {page.id}: unknown message type {kind[:40]!r}")
 
@@ -679,7 +683,12 @@ class WebXRServer:
         modes: list[str] = []
         for src in inputs[:8]:
             if isinstance(src, dict):
-                ids += [_bounded(p, 64) for p in (src.get("profiles") or [])[:8] if isinstance(p, str)]
+                profs = src.get("profiles")
+                ids += [
+                    _bounded(p, 64)
+                    for p in (profs if isinstance(profs, list) else [])[:8]
+                    if isinstance(p, str)
+                ]
                 if isinstance(src.get("targetRayMode"), str):
                     modes.append(_bounded(src["targetRayMode"], 32))
         page.input_profiles, page.target_ray_modes = ids, modes
