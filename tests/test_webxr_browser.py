@@ -152,3 +152,15 @@ def test_hand_joints_reach_xrtk_as_26_openxr_joints(chromium, source):  # noqa: 
     assert (h.flags == 15).all()
     assert source.health()["headsets"][0]["rates_hz"]["body"] is None  # a page never sends a body
     page.close()
+
+
+def test_enter_ar_streams_the_same_tracking(chromium, source):  # noqa: F811
+    page = open_xr_page(chromium, source.url)
+    assert page.page.locator("#enter-ar").is_visible()  # the emulated Quest 3 has passthrough
+    page.set_headset(HEAD_AT)
+    page.page.click("#enter-ar")
+    page.wait_for("() => window.xrtk.state.session === 'immersive-ar' && window.xrtk.state.sent > 2")
+    f = frame_where(source, lambda f: f.head is not None and f.left is not None, "tracking in AR")
+    np.testing.assert_allclose(f.head.pose.position, (0, 0, 0), atol=1e-3)
+    assert source.health()["headsets"][0]["session"] == "immersive-ar"
+    page.close()

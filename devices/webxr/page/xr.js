@@ -238,7 +238,9 @@ function onXRFrame(time, frame) {
   const viewer = frame.getViewerPose(refSpace);
   const layer = session.renderState.baseLayer;
   gl.bindFramebuffer(gl.FRAMEBUFFER, layer.framebuffer);
-  gl.clearColor(0.06, 0.07, 0.09, 1.0);
+  // AR: transparent, so the passthrough shows around the video; VR: a dark room
+  if (state.session === "immersive-ar") gl.clearColor(0, 0, 0, 0);
+  else gl.clearColor(0.06, 0.07, 0.09, 1.0);
   gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
   if (viewer) {
     viewer.views.forEach((view, eye) => {
