@@ -38,21 +38,10 @@ def describe(root: str | Path) -> dict[str, Any]:
     return {"files": files, "schemas": schemas, "info": info, "episodes": episodes}
 
 
-def _frames(path: Path, t_from: float, t_to: float, fps: int) -> list[Any]:
-    import av
-
-    half = 0.5 / fps
-    with av.open(str(path)) as c:
-        return [
-            f.to_ndarray(format="rgb24")
-            for f in c.decode(video=0)
-            if t_from - half <= float(f.pts * f.time_base) < t_to - half
-        ]
-
-
 def repack(src: str, dst: str, bounds: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
     import pyarrow.parquet as pq
+    from dataset_helpers import decoded_frames  # beside this script (numpy and PyAV only)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.datasets.utils import DEFAULT_FEATURES
 
@@ -82,7 +71,7 @@ def repack(src: str, dst: str, bounds: dict[str, Any]) -> dict[str, Any]:
             filters=[("episode_index", "=", ep["episode_index"])],
         ).to_pydict()
         images = {
-            k: _frames(
+            k: decoded_frames(
                 src_root
                 / info["video_path"].format(
                     video_key=k,
