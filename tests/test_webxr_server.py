@@ -180,6 +180,11 @@ def test_one_page_drives_and_the_choice_is_sticky(source):
     assert source.health()["selected"] == "pageB" and f.head.pose.position[0] == pytest.approx(0.8)
     a.close()
     b.close()
+    deadline = time.monotonic() + WAIT_S
+    while source.headsets() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    # pages that come and go leave nothing behind but the driver's record
+    assert set(source._streams) <= {"pageB"} and set(source.server.pages) <= {"pageB"}
 
 
 def test_bad_messages_are_dropped_and_counted_and_the_socket_stays(source):

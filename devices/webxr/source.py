@@ -133,6 +133,9 @@ class WebXRSource(XRSource):
         if s is not None and s.page is page:
             s.open = False
             s.latest = None
+            srv = self.server
+            if srv is None or srv.driver != page.id:  # pages come and go: keep only the driver's
+                del self._streams[page.id]
             self._frames.publish()  # a loop waiting for frames sees at once that none come
 
     def _message(self, s: _Stream, data: bytes) -> None:
