@@ -154,7 +154,7 @@ def test_hand_joints_reach_xrtk_as_26_openxr_joints(chromium, source):  # noqa: 
     page.close()
 
 
-def test_enter_ar_streams_the_same_tracking(chromium, source):  # noqa: F811
+def test_enter_ar_and_a_reload_keeps_the_drive(chromium, source):  # noqa: F811
     page = open_xr_page(chromium, source.url)
     assert page.page.locator("#enter-ar").is_visible()  # the emulated Quest 3 has passthrough
     page.set_headset(HEAD_AT)
@@ -162,5 +162,13 @@ def test_enter_ar_streams_the_same_tracking(chromium, source):  # noqa: F811
     page.wait_for("() => window.xrtk.state.session === 'immersive-ar' && window.xrtk.state.sent > 2")
     f = frame_where(source, lambda f: f.head is not None and f.left is not None, "tracking in AR")
     np.testing.assert_allclose(f.head.pose.position, (0, 0, 0), atol=1e-3)
-    assert source.health()["headsets"][0]["session"] == "immersive-ar"
+    pid = page.state()["page"]
+    assert source.health()["headsets"][0]["session"] == "immersive-ar" and source.health()["selected"] == pid
+    # a reload is the same page (its id lives in the tab's sessionStorage): it drives again
+    page.page.reload(wait_until="load")
+    page.wait_for("() => window.xrtk.state.opened && window.xrtk.state.status && window.xrtk.state.driving")
+    assert page.state()["page"] == pid
+    page.enter_vr()
+    f2 = frame_where(source, lambda g: g is not f and g.head is not None, "tracking after the reload", 60.0)
+    assert source.health()["selected"] == pid and f2.head is not None
     page.close()
