@@ -10,7 +10,7 @@ browser exposes one. docs/webxr.md has the table.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 
@@ -37,17 +37,8 @@ class PageProfile:
     notes: str = ""
 
     def describe(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "model": self.model,
-            "browser": self.browser,
-            "controllers": self.controllers,
-            "hands": self.hands,
-            "ar": self.ar,
-            "menu_button": self.menu_button,
-            "transient_pointer": self.transient_pointer,
-            "notes": self.notes,
-        }
+        """What ``health()["device"]`` says (the recognising patterns left out)."""
+        return {k: v for k, v in asdict(self).items() if k not in ("input_profiles", "user_agent")}
 
 
 QUEST3 = PageProfile(
