@@ -12,7 +12,7 @@ operator's controller, as tests/test_lerobot_teleop.py checks step by step.
 
 from __future__ import annotations
 
-import importlib.util
+import functools
 import json
 import os
 import subprocess
@@ -46,17 +46,35 @@ OVERRIDES = [
 TIMEOUT_S = 600
 
 
+#: set to 1 (as CI does where it built the lerobot environment) and these tests fail instead of skipping
+REQUIRE_ENV = "XRTK_REQUIRE_LEROBOT"
+
+
+def _missing(why: str):
+    if os.environ.get(REQUIRE_ENV) == "1":
+        pytest.fail(f"{why} ({REQUIRE_ENV}=1)", pytrace=False)
+    pytest.skip(why)
+
+
+@functools.cache
+def _lacks(python: str) -> str:
+    """What ``python`` cannot find of lerobot and xrtk ('' when it finds both)."""
+    code = "import importlib.util as u; print(' '.join(m for m in ('lerobot', 'xrtk') if u.find_spec(m) is None))"
+    out = subprocess.run([python, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    return out.stdout.strip() if out.returncode == 0 else f"a working interpreter ({out.stderr[-300:]})"
+
+
 def lerobot_python() -> str:
-    other = os.environ.get("XRTK_LEROBOT_PYTHON")
-    if other:
-        if not Path(other).exists():
-            pytest.skip(f"XRTK_LEROBOT_PYTHON={other} does not exist")
-        return other
-    if importlib.util.find_spec("lerobot") is None:
-        pytest.skip(
-            "needs lerobot: set XRTK_LEROBOT_PYTHON to the python of an environment with lerobot and xrtk"
+    """The interpreter of an environment with lerobot and xrtk (XRTK_LEROBOT_PYTHON, else this one)."""
+    python = os.environ.get("XRTK_LEROBOT_PYTHON") or sys.executable
+    if not Path(python).exists():
+        _missing(f"XRTK_LEROBOT_PYTHON={python} does not exist")
+    lacks = _lacks(python)
+    if lacks:
+        _missing(
+            f"{python} lacks {lacks}: set XRTK_LEROBOT_PYTHON to an environment's python with lerobot and xrtk"
         )
-    return sys.executable
+    return python
 
 
 def run_lerobot(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
@@ -181,13 +199,20 @@ def test_lerobot_teleop_loop_with_a_pico_headset_on_loopback(tmp_path):
     streaming on 127.0.0.1 (the wire protocol end to end)."""
     actions = tmp_path / "actions.jsonl"
     script = str(TESTS / "lerobot_teleop_pico.py")
-    out = run_lerobot([script, str(actions), "6", json.dumps(OPERATOR), json.dumps(OVERRIDES)], tmp_path)
+    # the robot stands mid-workspace, not at the pipeline's home (the SO-101's rest): told so by
+    # send_feedback before the loop, the teleoperator holds it there until the operator engages
+    initial = {"shoulder_lift.pos": -57.29578, "elbow_flex.pos": 57.29578, "wrist_flex.pos": 45.83662}
+    args = [json.dumps(OPERATOR), json.dumps(["safety.max_xr_age_s=1.0"]), json.dumps(initial)]
+    out = run_lerobot([script, str(actions), "6", *args], tmp_path)
     (line,) = [x for x in out.stdout.split("\n") if "XRTK-RESULT " in x]
     result = json.loads(line.split("XRTK-RESULT ", 1)[1])
     assert result["frames_sent"] > 90 and result["xr"].get("ever_connected") is True
     t_ns, acts = recorded(actions)
     assert len(acts) > 60
     check_actions(acts)
+    first = acts[0]
+    for f in SO101_FEATURES[:5]:
+        assert first[f] == pytest.approx(initial.get(f, 0.0), abs=1e-4), f
     # the operator's t = 0 is known in the robot's clock; the offsets cover the link and a tick
     err = follow_errors_mm((t_ns - result["t0_ns"]) / 1e9, acts, np.arange(-0.2, 0.2, 0.005))
     assert np.median(err) < 6.0 and np.percentile(err, 90) < 12.0, (np.median(err), np.percentile(err, 90))
