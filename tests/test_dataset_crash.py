@@ -29,7 +29,17 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import WAIT_S, child_pids, decoded_frames, process_state, wait_for, wait_gone
+from dataset_helpers import (
+    WAIT_S,
+    Feed,
+    build,
+    child_pids,
+    decoded_frames,
+    pattern_images,
+    process_state,
+    wait_for,
+    wait_gone,
+)
 
 HERE = Path(__file__).resolve().parent
 STOP_EPISODE = 2
@@ -81,6 +91,20 @@ if STEP:
 
     layout.Commit.__init__, layout.Commit.commit = init_, commit_
     layout.write_json_atomic, layout.replace = write_json_atomic_, replace_
+
+SLOW = float(os.environ.get("XRTK_TEST_SLOW_S", "0"))
+if SLOW:  # each big step of a commit takes SLOW s longer (a big file on a slow disk)
+    import time
+    from xrtk.plugins.lerobot import layout, packing
+
+    def slowed(fn):
+        def f(*a, **kw):
+            time.sleep(SLOW)
+            return fn(*a, **kw)
+        return f
+
+    packing.write_data, packing.concat_videos = slowed(packing.write_data), slowed(packing.concat_videos)
+    layout.Commit.commit = slowed(layout.Commit.commit)
 """
 
 RECORD = """
@@ -97,19 +121,20 @@ ControlLoop(build({root!r}, episode_s=1.0, cameras=1), on_tick=on_tick).run(600,
 """
 
 
-def _record_until_the_writer_stops(root: Path, step: str, tmp: Path) -> None:
-    """Record until the writer stopped itself at ``step`` of episode 2's commit; then kill -9 both processes."""
+def _hooked_env(tmp: Path, **variables: str) -> dict[str, str]:
+    """The environment of a process that runs SITECUSTOMIZE with ``variables`` set."""
     hooks = tmp / "hooks"
-    hooks.mkdir()
+    hooks.mkdir(exist_ok=True)
     (hooks / "sitecustomize.py").write_text(SITECUSTOMIZE)
     env = dict(os.environ)
-    env.update(
-        {
-            "PYTHONPATH": os.pathsep.join([str(hooks), *filter(None, [env.get("PYTHONPATH")])]),
-            "XRTK_TEST_STOP_AT": step,
-            "XRTK_TEST_STOP_EPISODE": str(STOP_EPISODE),
-        }
-    )
+    env["PYTHONPATH"] = os.pathsep.join([str(hooks), *filter(None, [env.get("PYTHONPATH")])])
+    env.update(variables)
+    return env
+
+
+def _record_until_the_writer_stops(root: Path, step: str, tmp: Path) -> None:
+    """Record until the writer stopped itself at ``step`` of episode 2's commit; then kill -9 both processes."""
+    env = _hooked_env(tmp, XRTK_TEST_STOP_AT=step, XRTK_TEST_STOP_EPISODE=str(STOP_EPISODE))
     with open(tmp / "log", "wb") as err:
         proc = subprocess.Popen(
             [sys.executable, "-c", RECORD.format(here=str(HERE), root=str(root))],
@@ -171,3 +196,31 @@ def test_kill_9_at_each_commit_step_keeps_every_finished_episode(tmp_path, step)
         )
         assert len(decoded_frames(*ep.videos["observation.images.cam0"])) == 50
     assert len(decoded_frames(ds.episodes[0].videos["observation.images.cam0"][0])) == 50 * len(ds.episodes)
+
+
+def test_close_waits_for_a_long_commit_that_makes_progress(tmp_path, monkeypatch, caplog):
+    """close() stops a writer that makes no progress for STALL_S; the steps of a commit are progress.
+
+    Each big step of the second episode's commit (the data file, the video concatenation, the commit
+    itself) takes 4 s longer than usual, 12 s in all, with STALL_S at 6 s: the episode is saved.
+    """
+    from xrtk.plugins.lerobot import check, packer
+
+    images = pattern_images(["cam0"])
+    root = tmp_path / "ds"
+    for slow in ("0", "4"):
+        for name in ("PYTHONPATH", "XRTK_TEST_SLOW_S"):  # for the writer process the recorder starts
+            monkeypatch.setenv(name, _hooked_env(tmp_path, XRTK_TEST_SLOW_S=slow)[name])
+        monkeypatch.setattr(packer, "STALL_S", 6.0)
+        rec = build(root, episode_s=0, cameras=1, auto_start=False).recorder
+        rec.connect()
+        rec.start_episode()
+        Feed(rec).run(0.5, None, images)
+        rec.end_episode()
+        rec.close()
+        assert rec.health()["episodes_saved"] == 1, rec.health()
+    assert not [
+        r for r in caplog.records if "did not finish" in r.getMessage() or "no progress" in r.getMessage()
+    ]
+    assert [e.length for e in check.Dataset(root).episodes] == [25, 25]
+    assert check.validate(root).ok

@@ -145,11 +145,16 @@ class WriterClient:
         self.produced += 1
         return self.produced - 1
 
-    def progress(self) -> tuple[int, int]:
-        """Changes while the writer works: slots consumed, replies received."""
+    def progress(self) -> tuple[int, int, int]:
+        """Changes while the writer works: slots consumed, replies received, steps of its commits done."""
         ring = self.ring
         consumed = ring.consumed if ring is not None else None
-        return (int(consumed[0]) if consumed is not None else -1, self.replies)
+        work = ring.work if ring is not None else None
+        return (
+            int(consumed[0]) if consumed is not None else -1,
+            self.replies,
+            int(work[0]) if work is not None else -1,
+        )
 
     # -- the process -------------------------------------------------------------------------------
     @property

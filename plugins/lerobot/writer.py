@@ -61,10 +61,11 @@ class RowLayout:
 
 
 class Ring:
-    """A file-backed shared-memory ring (``/dev/shm``): a header (consumed count) and ``nslots`` slots.
+    """A file-backed shared-memory ring (``/dev/shm``): a header (consumed count, work count) and ``nslots`` slots.
 
     A slot holds one frame: float64 row, int64 row, then one RGB image per camera. The producer
-    (recorder process) writes slots in order; the writer process advances ``consumed`` when done.
+    (recorder process) writes slots in order; the writer process advances ``consumed`` when done, and
+    ``work`` at each step of an episode's commit (a long commit is progress too, for ``close()``).
     """
 
     def __init__(self, path: str, nslots: int, nf: int, ni: int, shapes: list[tuple[int, int]], create: bool):
@@ -85,6 +86,7 @@ class Ring:
             os.close(fd)
         self.buf = np.frombuffer(self.mm, dtype=np.uint8)
         self.consumed = np.frombuffer(self.mm, dtype=np.int64, count=1, offset=0)
+        self.work = np.frombuffer(self.mm, dtype=np.int64, count=1, offset=8)
 
     def spec(self) -> RingSpec:
         return RingSpec(self.path, self.nslots, self.nf, self.ni, self.shapes)
@@ -111,7 +113,7 @@ class Ring:
         return self.buf[b : b + self.img_sizes[cam]].reshape(h, w, 3)
 
     def close(self) -> None:
-        self.buf = self.consumed = None  # type: ignore[assignment]
+        self.buf = self.consumed = self.work = None  # type: ignore[assignment]
         try:
             self.mm.close()
         except BufferError:
@@ -357,9 +359,11 @@ class DatasetWriter:
         }
         interrupted = bool(counters.get("interrupted", False))
         data = self._pack_data(commit, table, ep.length)
+        self._worked()
         videos: dict[str, Any] = {}
         for key, enc in ep.encoders.items():
             videos.update(self._pack_video(commit, key, enc.path, ep.length))
+            self._worked()
         meta = packing.place_meta(root, self.episodes, self.bounds)
         row = self._episode_row(ep, data, videos, stats, meta, counts, interrupted)
         rows = [*packing.meta_rows_of(self.episodes, meta), row]
@@ -368,9 +372,15 @@ class DatasetWriter:
         )
         episodes = [*self.episodes, row]
         self._write_metadata(commit, episodes, tasks)
+        self._worked()
         commit.commit()
         self.episodes, self.tasks = episodes, tasks
         return Saved(ep.index, ep.length, ep.task, ep.gen, interrupted, counts)
+
+    def _worked(self) -> None:
+        """One step of a commit done: progress the recorder sees (its close() waits while there is some)."""
+        if self.ring is not None and self.ring.work is not None:
+            self.ring.work[0] += 1
 
     def _write_metadata(
         self, commit: layout.Commit, episodes: list[dict[str, Any]], tasks: dict[str, int]
