@@ -3,10 +3,12 @@
 It runs in its own process (spawned, niced) so encoding and disk I/O never hold the control
 loop's GIL or wait on its thread. It receives small typed messages (:mod:`.messages`) on a pipe
 and frame data through a shared-memory ring (:class:`Ring`); it answers ``Started`` / ``Saved`` /
-``Discarded`` / ``Interrupted`` / ``WriteFailed`` on a second pipe. If the recording process dies (the pipe reaches EOF) the episode in progress is committed
-with what has arrived (``xrtk/interrupted`` true), so even a kill -9 of xrtk keeps the data; if
-the writer dies too (power loss), :func:`xrtk.plugins.lerobot.layout.recover` drops the partial
-episode at the next start.
+``Discarded`` / ``Interrupted`` / ``WriteFailed`` on a second pipe. Each finished episode is packed
+into the dataset's files (:mod:`.packing`) and committed through a journal (:class:`~.layout.Commit`).
+If the recording process dies (the pipe reaches EOF) the episode in progress is committed with what
+has arrived (``xrtk/interrupted`` true), so even a kill -9 of xrtk keeps the data; if the writer dies
+too (power loss), :func:`xrtk.plugins.lerobot.layout.recover` completes a commit that reached its
+journal and drops anything else unfinished at the next start.
 """
 
 from __future__ import annotations
