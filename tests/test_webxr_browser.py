@@ -172,3 +172,19 @@ def test_enter_ar_and_a_reload_keeps_the_drive(chromium, source):  # noqa: F811
     f2 = frame_where(source, lambda g: g is not f and g.head is not None, "tracking after the reload", 60.0)
     assert source.health()["selected"] == pid and f2.head is not None
     page.close()
+
+
+def test_the_page_over_https_with_the_generated_certificate(chromium, webxr_config):  # noqa: F811
+    src = WebXRSource(WebXRSettings(bind="127.0.0.1", port=0, tls=True, qr_code=False))
+    src.connect()
+    try:
+        url = f"https://localhost:{src.port}/?token={src.server.token}"
+        # the browser is told to take the self-signed certificate, as a user accepts it once
+        page = open_xr_page(chromium, url, ignore_https_errors=True)
+        assert page.page.evaluate("() => window.isSecureContext && location.protocol") == "https:"
+        page.enter_vr()
+        f = frame_where(src, lambda f: f.head is not None, "tracking over wss")
+        assert f.source == "webxr" and src.health()["tls"] is True
+        page.close()
+    finally:
+        src.close()

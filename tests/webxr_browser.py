@@ -68,8 +68,8 @@ class _EmulatedContext:
     """What :func:`browser.open_page` opens its page in: a browser context (its own sessionStorage,
     so its own page id) whose pages get IWER and the emulated Quest 3 before any page script."""
 
-    def __init__(self, browser: Any):
-        self.context = browser.new_context(viewport=VIEWPORT)
+    def __init__(self, browser: Any, **options: Any):
+        self.context = browser.new_context(viewport=VIEWPORT, **options)
         self.context.add_init_script(script=iwer_bundle().read_text())
         self.context.add_init_script(script=_DEVICE)
 
@@ -77,12 +77,13 @@ class _EmulatedContext:
         return self.context.new_page()  # the context has the viewport
 
 
-def open_xr_page(browser: Any, url: str) -> XRPage:
+def open_xr_page(browser: Any, url: str, **context_options: Any) -> XRPage:
     """``url`` in a new page with an emulated Quest 3 (tests/browser.py's :func:`open_page`, so the
     requests leaving the page's origin are recorded); waits until the page's socket is open and it
-    knows whether VR is supported."""
+    knows whether VR is supported. ``context_options`` go to Playwright's ``new_context``
+    (``ignore_https_errors=True`` for the self-signed certificate)."""
     require_browser()
-    ctx = _EmulatedContext(browser)
+    ctx = _EmulatedContext(browser, **context_options)
     bp = open_page(ctx, url)
     out = XRPage(bp.page, bp.origin, bp.external)
     out.context = ctx.context
