@@ -255,3 +255,33 @@ def write_episode(w, episode: int, n: int, task: str = "pack") -> None:
         w.frame(k, 1, rowf, rowi, [picture(episode, k)])
     saved = w.end({"frames": n})
     assert saved.length == n, saved
+
+
+def run_with_lerobot(script: str, *args: str) -> dict:
+    """Run tests/SCRIPT ARGS with a Python that has lerobot and return the JSON of its last line.
+
+    That Python is XRTK_LEROBOT_PYTHON, else this one if it has lerobot (lerobot pins av and torch
+    versions apart from xrtk's, so it usually lives in its own environment); without, the test is
+    skipped, or fails with XRTK_REQUIRE_LEROBOT=1 (as CI sets where it built that environment)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    import pytest
+
+    python = os.environ.get("XRTK_LEROBOT_PYTHON")
+    if not python:
+        import importlib.util
+
+        if importlib.util.find_spec("lerobot") is None:
+            if os.environ.get("XRTK_REQUIRE_LEROBOT") == "1":
+                pytest.fail("no lerobot to run the test with (XRTK_REQUIRE_LEROBOT=1)", pytrace=False)
+            pytest.skip("lerobot is not installed (XRTK_LEROBOT_PYTHON names a Python that has it)")
+        python = sys.executable
+    here = Path(__file__).resolve().parent
+    out = subprocess.run(
+        [python, str(here / script), *args], capture_output=True, text=True, timeout=600, check=False
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])

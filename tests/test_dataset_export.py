@@ -11,7 +11,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import pipeline_text, record_until, registry
+from dataset_helpers import pipeline_text, record_until, registry, run_with_lerobot
 
 
 @pytest.fixture(scope="module")
@@ -154,24 +154,9 @@ def test_lerobot_reads_the_dataset(session):
     Runs where lerobot is importable, or with XRTK_LEROBOT_PYTHON=/path/to/python of an environment
     that has it (lerobot pins av and torch versions xrtk cannot share); skipped otherwise. See docs/datasets.md.
     """
-    import os
-    import subprocess
-
     from xrtk.plugins.lerobot import check
 
-    other = os.environ.get("XRTK_LEROBOT_PYTHON")
-    script = Path(__file__).resolve().parent / "lerobot_readback.py"
-    if other:
-        out = subprocess.run(
-            [other, str(script), str(session)], capture_output=True, text=True, timeout=300, check=False
-        )
-        assert out.returncode == 0, out.stderr[-3000:]
-        r = json.loads(out.stdout.strip().splitlines()[-1])
-    else:
-        pytest.importorskip("lerobot")
-        import lerobot_readback
-
-        r = lerobot_readback.main(str(session))
+    r = run_with_lerobot("lerobot_readback.py", str(session))
     src = check.Dataset(session)
     assert r["episodes"] == len(src.episodes) and r["frames"] == src.total_frames and r["fps"] == 50
     assert r["state_shape"] == [14] and r["action_shape"] == [14]

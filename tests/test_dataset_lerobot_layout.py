@@ -15,8 +15,6 @@ and last picture decoded at its timestamps out of the packed MP4.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -25,31 +23,14 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dataset_helpers import picture, tiny_writer, write_episode
+from dataset_helpers import picture, run_with_lerobot, tiny_writer, write_episode
 
-HERE = Path(__file__).resolve().parent
 LENGTHS = [30, 12, 25, 8, 20]
 CONFIGS = {
     "tiny data bound": {"chunks_size": 2, "data_files_size_in_mb": 0.0001, "video_files_size_in_mb": 1000},
     "tiny video bound": {"chunks_size": 2, "data_files_size_in_mb": 1000, "video_files_size_in_mb": 0.0001},
     "lerobot's defaults": {},
 }
-
-
-def _lerobot_python() -> str:
-    other = os.environ.get("XRTK_LEROBOT_PYTHON")
-    if other:
-        return other
-    pytest.importorskip("lerobot")
-    return sys.executable
-
-
-def _run(python: str, script: str, *args: str) -> dict:
-    out = subprocess.run(
-        [python, str(HERE / script), *args], capture_output=True, text=True, timeout=600, check=False
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def _xrtk_dataset(root: Path, bounds: dict) -> None:
@@ -62,11 +43,10 @@ def _xrtk_dataset(root: Path, bounds: dict) -> None:
 def test_the_layout_is_lerobots(tmp_path, config):
     import lerobot_pack
 
-    python = _lerobot_python()
     bounds = CONFIGS[config]
     ours = tmp_path / "xrtk"
     _xrtk_dataset(ours, bounds)
-    theirs = _run(python, "lerobot_pack.py", str(ours), str(tmp_path / "lerobot"), json.dumps(bounds))
+    theirs = run_with_lerobot("lerobot_pack.py", str(ours), str(tmp_path / "lerobot"), json.dumps(bounds))
     mine = lerobot_pack.describe(ours)
     # lerobot 0.4.4 buffers episode rows and starts a new episodes-metadata file only when it flushes them
     # (every 10 episodes), xrtk checks the bound at each episode: with the tiny data bound (which the
@@ -102,10 +82,9 @@ def test_the_layout_is_lerobots(tmp_path, config):
 @pytest.mark.parametrize("config", ["tiny data bound", "tiny video bound"])
 def test_lerobot_reads_xrtks_packed_files(tmp_path, config):
     """Every frame through LeRobotDataset; each episode's ends: its rows, and its pictures at its timestamps."""
-    python = _lerobot_python()
     root = tmp_path / "xrtk"
     _xrtk_dataset(root, CONFIGS[config])
-    r = _run(python, "lerobot_readback.py", str(root))
+    r = run_with_lerobot("lerobot_readback.py", str(root))
     assert r["episodes"] == len(LENGTHS) and r["frames"] == sum(LENGTHS)
     start = 0
     for e, n in enumerate(LENGTHS):
