@@ -3,7 +3,8 @@
 Modules: :mod:`.server` (the page server: HTTPS/HTTP, the page files, WebSockets, token and origin
 checks, the driving page), :mod:`.tls` (the self-signed certificate), :mod:`.wire` (the page's
 binary tracking message -> XRFrame), :mod:`.profiles` (what each headset's browser exposes),
-:mod:`.source` (the ``webxr`` XR source); ``page/`` holds the page (index.html, xr.js).
+:mod:`.source` (the ``webxr`` XR source), :mod:`.emulate` (the page with an emulated Quest 3 in a
+real browser, for tests and the benchmark); ``page/`` holds the page (index.html, xr.js).
 docs/webxr.md tells how to open it on a headset.
 """
 
