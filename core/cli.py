@@ -41,11 +41,20 @@ def table_width(args: argparse.Namespace) -> int | None:
     return TABLE_WIDTH
 
 
+def _global_prefix(argv: list[str]) -> list[str]:
+    """The arguments before the command: options after it are the command's (or its script's)."""
+    for i, arg in enumerate(argv):
+        if not arg.startswith("-"):
+            if i == 0 or argv[i - 1] != "--block":
+                return argv[:i]
+    return argv
+
+
 def _pre_parse(argv: list[str]) -> argparse.Namespace:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--block", action="append", default=[])
     pre.add_argument("--debug", action="store_true")
-    ns, _ = pre.parse_known_args(argv)
+    ns, _ = pre.parse_known_args(_global_prefix(argv))
     return ns
 
 

@@ -321,3 +321,13 @@ def test_validate_warns_for_a_composite_part_whose_sdk_is_missing(tmp_path, caps
             'needs rtde_control, rtde_receive: pip install "xrtk[ur]"'
         )
     ]
+
+
+def test_global_options_are_read_only_before_the_command():
+    """``--debug``/``--block`` after the command belong to it (e.g. the script ``xrtk sdk-run`` runs)."""
+    pre = xrtk.cli._pre_parse(["--block", "toy", "--debug", "sdk-run", "s.py", "--debug", "--block", "x"])
+    assert (pre.debug, pre.block) == (True, ["toy"])
+    pre = xrtk.cli._pre_parse(["sdk-run", "s.py", "--debug", "--block=x"])
+    assert (pre.debug, pre.block) == (False, [])
+    pre = xrtk.cli._pre_parse(["--block=a", "list-plugins"])
+    assert pre.block == ["a"]
