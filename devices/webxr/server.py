@@ -210,7 +210,8 @@ class WebXRServer:
         self._static: dict[str, tuple[bytes, str]] = {}
         self._refs = 0
         self._open = 0
-        self._names = {n.lower() for n in tls.host_names()[0]}
+        names, self._addresses = tls.host_names()  # once: a name lookup may be slow without a network
+        self._names = {n.lower() for n in names}
         self._allowed = {o.rstrip("/").lower() for o in settings.allowed_origins}
         self.loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -301,7 +302,10 @@ class WebXRServer:
     def call(self, fn: Callable[[], Any]) -> None:
         """Run ``fn()`` on the server's loop (thread-safe)."""
         if self.loop is not None and not self.loop.is_closed():
-            self.loop.call_soon_threadsafe(fn)
+            try:
+                self.loop.call_soon_threadsafe(fn)
+            except RuntimeError:  # the loop closed meanwhile (the server stopped)
+                pass
 
     def run(self, coro: Awaitable[Any]):
         """Run a coroutine on the server's loop from another thread (a concurrent Future)."""
@@ -321,7 +325,7 @@ class WebXRServer:
         if not self.settings.tls:
             hosts = ["localhost" if bind in ("0.0.0.0", "127.0.0.1", "::", "localhost") else bind]
         elif bind in ("0.0.0.0", "::"):
-            hosts = [a for a in tls.host_names()[1] if a != "127.0.0.1"] + ["localhost"]
+            hosts = [a for a in self._addresses if a != "127.0.0.1"] + ["localhost"]
         else:
             hosts = [bind]
         return [f"{self.scheme}://{_url_host(h)}:{self.port}/?token={self.token}" for h in hosts]
