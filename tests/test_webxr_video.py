@@ -325,3 +325,25 @@ def test_a_sink_without_a_page_server_says_what_to_use():
     sink = WebXRVideoSink(from_dict(WebXRVideoSettings, {}))
     with pytest.raises(DeviceError, match=r"xr: \{type: webxr\}"):
         sink.connect()
+
+
+def test_a_page_whose_decoder_lags_gets_fewer_frames_not_older_ones():
+    with running_sink(max_decoding=3) as (srv, sink), Feeder(sink, noise):
+        page = Page(srv)
+        try:
+            first, _ = page.frame()
+            page.send({"type": "decoded", "seq": first["seq"]})  # then the decoder "hangs"
+            st = sink.streams[0]
+            wait_for(lambda: st.dropped_behind > 10, what=lambda: st.health())
+            assert st.frames_sent <= first["seq"] + 1 + 3 + 1  # at most max_decoding ahead (+ one encoding)
+            last = first
+            while True:  # what was sent before the limit, then nothing until the page catches up
+                try:
+                    last = page.frame(timeout=0.5)[0]
+                except TimeoutError:
+                    break
+            assert last["seq"] <= first["seq"] + 4
+            page.send({"type": "decoded", "seq": last["seq"]})  # caught up: frames flow again
+            assert page.frame()[0]["seq"] == last["seq"] + 1  # the next frame: the stream is unbroken
+        finally:
+            page.close()

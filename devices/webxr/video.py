@@ -15,8 +15,10 @@ Binary messages (sink -> page), little-endian: :data:`HEADER` (magic ``XV``, ver
 camera's index in the hello reply's ``cameras``) and the access unit (or JPEG). Text messages are
 JSON: the sink's ``hello`` reply, ``ping`` (the page answers ``pong`` with its own clock: the offset
 between the clocks and the round trip are estimated from the fastest of the recent exchanges), and
-from the page ``keyframe`` (its decoder needs an IDR), ``fps`` and ``report``: per frame its seq, and
-when the page received, decoded and drew it. The sink turns those into the stages after ``send``:
+from the page ``decoded`` (the seq of each frame as it is decoded: while ``max_decoding`` frames are
+still undecoded, new frames are skipped before encoding, so a page whose decoder cannot keep up -- a
+software decoder on a busy machine -- sees fewer frames, never older ones), ``keyframe`` (its decoder
+needs an IDR), ``fps`` and ``report``: per frame its seq, and when the page received, decoded and drew it. The sink turns those into the stages after ``send``:
 ``deliver`` (send -> received), ``decode`` and ``draw``, and the totals send -> decoded and send ->
 drawn, in ``health()`` (the console's video plot and the run summary show them). A page on loopback
 shares the server's clock; for any other page the times are moved by the estimated offset (its error
@@ -91,6 +93,12 @@ class WebXRVideoSettings:
     encoder_threads: int = setting(1, "x264 sliced threads per page", min=1, max=8)
     jpeg_quality: int = setting(80, "JPEG quality for pages without WebCodecs H.264", min=1, max=100)
     max_pages: int = setting(4, "pages streamed to at once", min=1, max=64)
+    max_decoding: int = setting(
+        4,
+        "frames sent but not yet decoded by the page (it acknowledges each); more and frames are skipped "
+        "before encoding, so a page whose decoder lags never queues (0: no limit)",
+        min=0,
+    )
     max_queued_bytes: int = setting(
         0,
         "skip frames while more than this waits for the page (0: 100 ms of bitrate, at least 64 kB)",
@@ -249,6 +257,9 @@ class PageStream(HeadsetStream):
         self.link, self.peer, self.codec = link, peer, codec
         self.camera_index = camera_index
         self.jpeg_quality = settings.jpeg_quality
+        self.max_decoding = settings.max_decoding
+        self.acked = -1  # the newest seq the page decoded (-1: it never said; no limit then)
+        self.dropped_behind = 0  # skipped because the page had max_decoding frames still to decode
         self.same_clock = _is_loopback(peer[0])
         self._sent: collections.OrderedDict[int, tuple[int, int]] = collections.OrderedDict()
         self._sent_lock = threading.Lock()
@@ -267,6 +278,18 @@ class PageStream(HeadsetStream):
     def __repr__(self) -> str:
         r = self.request
         return f"page {self.peer[0]}:{self.peer[1]} ({self.source or 'first source'} {r.width}x{r.height}@{r.fps} {self.codec})"
+
+    def offer(self, frame: VideoFrame | EncodedFrame) -> None:
+        """As the headset stream's, but a frame the page could not decode in time is skipped here,
+        before encoding (the stream stays valid), while ``max_decoding`` frames are still undecoded."""
+        if self.max_decoding and self.acked >= 0 and self._seq - 1 - self.acked >= self.max_decoding:
+            self.dropped_behind += 1
+            return
+        super().offer(frame)
+
+    def decoded(self, seq: int) -> None:
+        """The page decoded frame ``seq``."""
+        self.acked = max(self.acked, seq)
 
     # --- the transport (HeadsetStream's steps) -------------------------------------------------
     def _connect(self) -> Any:
@@ -380,6 +403,7 @@ class PageStream(HeadsetStream):
         out.update(
             target=f"page {self.peer[0]}:{self.peer[1]}",
             codec=self.codec,
+            dropped_behind=self.dropped_behind,
             page=dict(self.page_counts),
             clock={
                 "same": self.same_clock,
@@ -581,6 +605,8 @@ class WebXRVideoSink(VideoSink):
             kind == "pong" and isinstance(msg.get("sent"), int) and isinstance(msg.get("page"), (int, float))
         ):
             st.pong(msg["sent"], float(msg["page"]), epoch_us())
+        elif kind == "decoded" and _int_in(msg.get("seq"), 0, 2**32 - 1) is not None:
+            st.decoded(msg["seq"])
         elif kind == "keyframe":
             self.counters["keyframe_requests"] += 1
             st.request_keyframe()

@@ -111,7 +111,7 @@ class Video {
 
   makeDecoder() {
     this.decoder = new VideoDecoder({
-      output: (frame) => this.onDecoded(frame.timestamp, frame, frame.displayWidth, frame.displayHeight),
+      output: (frame) => this.onFrame(frame),
       error: () => {
         this.stats.errors++;
         this.resetDecoder();
@@ -122,6 +122,23 @@ class Video {
     // no description: the access units are Annex-B with SPS/PPS in band
     this.decoder.configure({ codec: this.hello.codec_string, optimizeForLatency: true });
     this.waitingKey = true;
+  }
+
+  // A software-decoded (I420, in memory) frame goes to WebGL as its three planes, converted in the
+  // shader: uploading the VideoFrame itself costs tens of ms in a software GL (SwiftShader). A frame
+  // of a hardware decoder (NV12 or on the GPU: a headset's) is uploaded as it is.
+  onFrame(frame) {
+    const decodedAt = clockUs();
+    if (!this.glState || frame.format !== 'I420') {
+      this.onDecoded(frame.timestamp, frame, frame.displayWidth, frame.displayHeight, decodedAt, null);
+      return;
+    }
+    const buf = new Uint8Array(frame.allocationSize());
+    frame.copyTo(buf).then(
+      (layout) => this.onDecoded(frame.timestamp, frame, frame.displayWidth, frame.displayHeight, decodedAt,
+        { buf, layout, w: frame.visibleRect.width, h: frame.visibleRect.height }),
+      () => this.onDecoded(frame.timestamp, frame, frame.displayWidth, frame.displayHeight, decodedAt, null),
+    );
   }
 
   resetDecoder() {
@@ -152,7 +169,7 @@ class Video {
     if (flags & JPEG) {
       this.records.set(seq, rec);
       createImageBitmap(new Blob([data], { type: 'image/jpeg' })).then(
-        (bmp) => this.onDecoded(seq, bmp, bmp.width, bmp.height),
+        (bmp) => this.onDecoded(seq, bmp, bmp.width, bmp.height, clockUs(), null),
         () => { this.stats.errors++; this.finish(seq); },
       );
       return;
@@ -176,7 +193,7 @@ class Video {
     }
   }
 
-  onDecoded(seq, image, w, h) {
+  onDecoded(seq, image, w, h, decodedAt, planes) {
     const rec = this.records.get(seq);
     if (!rec || (this.latest && this.latest.seq > seq)) { // late (a JPEG overtaken): drop it
       image.close();
@@ -184,14 +201,15 @@ class Video {
       if (rec) this.finish(seq);
       return;
     }
-    rec[2] = clockUs();
+    rec[2] = decodedAt;
     this.stats.decoded++;
+    this.send({ type: 'decoded', seq }); // the sink sends no more than a few frames ahead of this
     if (this.latest) {
       if (this.latest.rec[3] === null) this.stats.notDrawn++;
       this.finish(this.latest.seq);
       this.latest.image.close();
     }
-    this.latest = { seq, image, w, h, sbs: this.meta ? this.meta.sbs : false, rec };
+    this.latest = { seq, image, w, h, sbs: this.meta ? this.meta.sbs : false, rec, planes };
   }
 
   finish(seq) {
@@ -228,8 +246,7 @@ class Video {
     const s = this.glState;
     if (!cur || !s) return;
     if (this.uploaded !== cur) {
-      gl.bindTexture(gl.TEXTURE_2D, s.texture);
-      gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA, gl.RGBA, gl.UNSIGNED_BYTE, cur.image);
+      upload(gl, s, cur);
       this.uploaded = cur;
     }
     const eyeW = cur.sbs ? cur.w / 2 : cur.w;
@@ -239,16 +256,21 @@ class Video {
     gl.disable(gl.BLEND);
     gl.useProgram(s.program);
     gl.bindVertexArray(s.vao);
-    gl.activeTexture(gl.TEXTURE0);
-    gl.bindTexture(gl.TEXTURE_2D, s.texture);
-    gl.uniform1i(s.uTex, 0);
+    s.textures.forEach((t, i) => {
+      gl.activeTexture(gl.TEXTURE0 + i);
+      gl.bindTexture(gl.TEXTURE_2D, t);
+    });
+    gl.uniform1i(s.uYUV, cur.planes ? 1 : 0);
     gl.uniformMatrix4fv(s.uProj, false, view.projectionMatrix);
     gl.uniform3f(s.uQuad, halfW, halfH, -QUAD_DISTANCE_M);
     const left = cur.sbs && eyeIndex === 1 ? 0.5 : 0.0;
     gl.uniform2f(s.uUV, left, cur.sbs ? 0.5 : 1.0);
     gl.drawArrays(gl.TRIANGLE_STRIP, 0, 4);
     gl.bindVertexArray(null);
-    gl.bindTexture(gl.TEXTURE_2D, null);
+    for (let i = s.textures.length - 1; i >= 0; i--) {
+      gl.activeTexture(gl.TEXTURE0 + i);
+      gl.bindTexture(gl.TEXTURE_2D, null);
+    }
     gl.useProgram(null);
     this.markDrawn('drawnXR');
   }
@@ -302,12 +324,35 @@ void main() {
   gl_Position = proj * vec4(c.x * quad.x, c.y * quad.y, quad.z, 1.0);
 }`;
 
+// yuv = 1: three planes, Y U V, full-range BT.601 as the sender's cv2 RGB -> I420 made them
 const FRAGMENT = `#version 300 es
 precision mediump float;
-uniform sampler2D tex;
+uniform sampler2D tex0, tex1, tex2;
+uniform int yuv;
 in vec2 texCoord;
 out vec4 colour;
-void main() { colour = vec4(texture(tex, texCoord).rgb, 1.0); }`;
+void main() {
+  if (yuv == 0) { colour = vec4(texture(tex0, texCoord).rgb, 1.0); return; }
+  float y = texture(tex0, texCoord).r, u = texture(tex1, texCoord).r - 0.5, v = texture(tex2, texCoord).r - 0.5;
+  colour = vec4(clamp(vec3(y + 1.403 * v, y - 0.344 * u - 0.714 * v, y + 1.773 * u), 0.0, 1.0), 1.0);
+}`;
+
+function upload(gl, s, cur) {
+  gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+  if (!cur.planes) {
+    gl.bindTexture(gl.TEXTURE_2D, s.textures[0]);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA, gl.RGBA, gl.UNSIGNED_BYTE, cur.image);
+    return;
+  }
+  const { buf, layout, w, h } = cur.planes;
+  const sizes = [[w, h], [(w + 1) >> 1, (h + 1) >> 1], [(w + 1) >> 1, (h + 1) >> 1]];
+  layout.forEach((plane, i) => {
+    gl.bindTexture(gl.TEXTURE_2D, s.textures[i]);
+    gl.pixelStorei(gl.UNPACK_ROW_LENGTH, plane.stride);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.R8, sizes[i][0], sizes[i][1], 0, gl.RED, gl.UNSIGNED_BYTE, buf, plane.offset);
+  });
+  gl.pixelStorei(gl.UNPACK_ROW_LENGTH, 0);
+}
 
 function initGL(gl) {
   const compile = (type, src) => {
@@ -322,18 +367,24 @@ function initGL(gl) {
   gl.attachShader(program, compile(gl.FRAGMENT_SHADER, FRAGMENT));
   gl.linkProgram(program);
   if (!gl.getProgramParameter(program, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(program));
-  const texture = gl.createTexture();
-  gl.bindTexture(gl.TEXTURE_2D, texture);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+  const textures = [0, 1, 2].map(() => {
+    const t = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, t);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+    return t;
+  });
   gl.bindTexture(gl.TEXTURE_2D, null);
+  gl.useProgram(program);
+  ['tex0', 'tex1', 'tex2'].forEach((name, i) => gl.uniform1i(gl.getUniformLocation(program, name), i));
+  gl.useProgram(null);
   return {
-    program, texture, vao: gl.createVertexArray(),
+    program, textures, vao: gl.createVertexArray(),
     uProj: gl.getUniformLocation(program, 'proj'),
     uQuad: gl.getUniformLocation(program, 'quad'),
     uUV: gl.getUniformLocation(program, 'uv'),
-    uTex: gl.getUniformLocation(program, 'tex'),
+    uYUV: gl.getUniformLocation(program, 'yuv'),
   };
 }
