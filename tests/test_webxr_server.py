@@ -319,6 +319,27 @@ def test_tls_with_the_generated_certificate(webxr_config):  # noqa: F811
     assert cert.read_bytes() not in (other, pem)
 
 
+def test_an_unreadable_certificate_is_a_one_line_error(tmp_path, webxr_config):  # noqa: F811
+    (tmp_path / "c.pem").write_text("not a certificate")
+    src = WebXRSource(
+        WebXRSettings(bind="127.0.0.1", port=0, cert=str(tmp_path / "c.pem"), key=str(tmp_path / "k.pem"))
+    )
+    with pytest.raises(DeviceError, match="cannot load the certificate"):
+        src.connect()
+    assert WebXRServer.current() is None
+
+
+def test_a_busy_port_is_a_one_line_error(webxr_config):  # noqa: F811
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        src = WebXRSource(WebXRSettings(bind="127.0.0.1", port=port, tls=False, qr_code=False))
+        with pytest.raises(DeviceError, match=f"cannot listen on 127.0.0.1:{port}"):
+            src.connect()
+    assert WebXRServer.current() is None
+
+
 def test_cert_and_key_come_together():
     with pytest.raises(ValueError, match="cert and key"):
         WebXRServerSettings(cert="/x.pem")

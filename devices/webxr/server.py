@@ -205,6 +205,7 @@ class WebXRServer:
         self.refused = 0
         self.disconnects = 0
         self.ever_connected = False
+        self._driver_lock = threading.Lock()  # claim() on the server's loop, release_driver() elsewhere
         self._released: Any = None  # the released page's tracking socket: it never takes the drive back
         self._sockets: dict[str, SocketHandler] = {TRACKING_PATH: self._tracking_socket}
         self._static: dict[str, tuple[bytes, str]] = {}
@@ -333,25 +334,28 @@ class WebXRServer:
     # -- the driving page (sticky; the rule of the app path's headset server) --------------------
     def claim(self, page: Page) -> bool:
         """Whether ``page`` drives, taking the drive if nobody does (trust on first use)."""
-        if self.driver is None and (page.tracking is None or page.tracking is not self._released):
+        with self._driver_lock:
+            if self.driver is not None or (page.tracking is not None and page.tracking is self._released):
+                return self.driver == page.id
             self.driver, self._released = page.id, None
-            log.info(
-                "webxr: page %s (%s, %s) drives this session (until released or restarted; other "
-                "pages are listed but never drive)",
-                page.id,
-                page.address,
-                page.profile.model,
-            )
-            self.push_status()
-        return self.driver == page.id
+        log.info(
+            "webxr: page %s (%s, %s) drives this session (until released or restarted; other "
+            "pages are listed but never drive)",
+            page.id,
+            page.address,
+            page.profile.model,
+        )
+        self.push_status()
+        return True
 
     def release_driver(self) -> str | None:
         """Let go of the driving page (the next other page to send tracking drives; the released
         one only after it reconnects). Returns its id, or None."""
-        pid, self.driver = self.driver, None
-        if pid is not None:
-            page = self.pages.get(pid)
+        with self._driver_lock:
+            pid, self.driver = self.driver, None
+            page = self.pages.get(pid) if pid is not None else None
             self._released = page.tracking if page is not None else None
+        if pid is not None:
             log.info("webxr: released page %s; the next other page to send tracking drives", pid)
             self.push_status()
         return pid
