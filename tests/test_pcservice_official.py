@@ -205,3 +205,50 @@ def test_the_wheel_raises_for_an_unknown_device(wheel, tmp_path):
     assert rc == 0, err[-2000:]
     assert "\nRAISED" in out
     assert "no connected headset 'NoSuchHeadset'" in service.err  # the service's one-line reason
+
+
+#: xrtk's own ``xrobotoolkit-sdk`` XR source on the real wheel: one frame with every section, as JSON
+SDK_SOURCE = """
+import json, time
+from xrtk.devices.xr_sdk import XRSdkSettings, XRSdkSource
+src = XRSdkSource(XRSdkSettings(), None)
+src.connect()
+end, f = time.monotonic() + 60, None
+while time.monotonic() < end:
+    f = src.latest()
+    if f is not None and f.body is not None and f.left_hand is not None and len(f.trackers) == 3:
+        break
+    time.sleep(0.02)
+out = None if f is None else {
+    "head": f.head.pose.to_array().tolist(),
+    "body": f.body is not None,
+    "trackers": sorted(f.trackers),
+    "hand0": [float(v) for v in f.left_hand.poses[0]] if f.left_hand is not None else None,
+    "health": src.health(),
+}
+src.close()
+print("\\nRESULT " + json.dumps(out))
+"""
+
+
+def test_xrtks_sdk_source_reads_the_real_wheel_through_pc_service(wheel, tmp_path):
+    """The ``xrobotoolkit-sdk`` XR source of a pipeline, on the official wheel, fed by xrtk pc-service."""
+    service = Service(tmp_path)
+    try:
+        d = script_dir(tmp_path, "client", service.grpc_port)
+        with scenario.StreamingHeadset(service.headset_port, scenario.messages()):
+            argv = [sys.executable, "-c", SDK_SOURCE]
+            rc, out, err = finish(
+                subprocess.Popen(argv, cwd=d, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            )
+    finally:
+        assert service.stop() == 0, service.err[-3000:]
+    assert rc == 0, err[-2000:]
+    got = json.loads(out.split("\nRESULT ", 1)[1].splitlines()[0])
+    exp = scenario.expected()["functions"]
+    assert got is not None, out[-2000:]
+    assert got["head"] == pytest.approx(exp["get_headset_pose"], abs=1e-6)
+    assert got["hand0"] == pytest.approx(exp["get_left_hand_tracking_state"][0], abs=1e-6)
+    assert got["body"] and got["trackers"] == sorted(exp["get_motion_tracker_serial_numbers"])
+    assert got["health"]["errors"] == 0 and got["health"]["bad_input"] == {}
+    assert "compat" not in Path(got["health"]["sdk"]).parts
