@@ -294,7 +294,8 @@ class PCService(pb_grpc.EAServiceServicer):
 
     def WatchServerFeedback(self, request: pb.VRPid, context: grpc.ServicerContext):
         sub = self._subscribe(request.pid, context)
-        context.add_callback(sub.close)  # the client went away or cancelled: end the stream now
+        if not context.add_callback(sub.close):  # the client went away or cancelled: end the stream now
+            sub.close()  # it already had
         try:
             while True:
                 msg = sub.next(timeout_s=1.0)
@@ -303,6 +304,8 @@ class PCService(pb_grpc.EAServiceServicer):
                 if msg is not None:
                     sub.sent += 1
                     yield msg
+                elif not context.is_active():
+                    return
         finally:
             self._unsubscribe(sub)
 
