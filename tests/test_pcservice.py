@@ -388,6 +388,10 @@ def test_state_comes_from_the_driving_headset_only(rig):
     assert wait_for(lambda: r.server.selected_serial() == "A", "A driving")
     b.send_tracking(full_frame(2.0))
     b.send(headset_frame(CMD_CUSTOM_TO_PC, b"from B"))
+    # B's frames handled (handshake 2 + these 2) before A's last one: had they been forwarded, they came first
+    assert wait_for(
+        lambda: any(h["serial"] == "B" and h["frames"] >= 4 for h in r.server.headsets()), "B's frames"
+    )
     a.send(headset_frame(CMD_STATE_JSON, envelope("Last", "")))
     assert feed.wait(lambda m: any(s.statejson == envelope("Last", "") for s in feed.states()))
     assert {s.devid for s in feed.states()} == {"A"}
@@ -415,6 +419,7 @@ def test_the_allowlist_keeps_other_headsets_invisible(rig):
     finally:
         other.close()
     assert r.server.health()["refused"] == 1
+    assert feed.wait(lambda m: len(m) >= 1)
     assert [(m.name, m.devid) for m in feed.msgs] == [("deviceFind", "A")]
 
 
@@ -592,3 +597,14 @@ def test_the_benchmark_times_every_message_to_every_subscriber():
         assert (row["n"], row["lost"]) == (n * k, 0)  # nothing dropped: each queue holds 512
         assert 0 < row["median_us"] <= row["p99_us"]
     assert out["columns"][:4] == ["case", "median_us", "p99_us", "vs_baseline"]
+
+
+def test_the_setting_without_grpc_names_the_extra(monkeypatch):
+    from xrtk.devices.xrobotoolkit import pcservice
+    from xrtk.errors import MissingDependencyError
+
+    monkeypatch.delitem(sys.modules, "xrtk.devices.xrobotoolkit.pcservice.service")
+    monkeypatch.delattr(pcservice, "service")  # imported afresh, without grpc
+    monkeypatch.setitem(sys.modules, "grpc", None)  # not installed
+    with pytest.raises(MissingDependencyError, match=r"'grpc', which is not installed.*xrtk\[pc-service\]"):
+        PicoSource(settings(sdk_service=True, sdk_service_bind="127.0.0.1:0"), None)
