@@ -476,6 +476,7 @@ class ControlLoop:
             "xr": health(p.xr),
             "robot": health(p.robot),
             "video": p.video.health() if p.video_sources else {},
+            "video_latency": _sink_latency(p.video_sinks),
             "recorder": health(p.recorder) if p.recorder else None,
         }
 
@@ -509,6 +510,7 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.extend(_format_report(rep, "    "))
     lines.append("  safety: " + ", ".join(f"{k} {_value(v)}" for k, v in s["safety"].items()))
     lines.extend(_video_lines(s.get("video") or {}))
+    lines.extend(_latency_lines(s.get("video_latency") or {}))
     if s.get("recorder"):
         lines.append(
             "  recorder: "
@@ -528,6 +530,35 @@ def _format_pacing(p: dict[str, Any]) -> str:
         f"{p['frame_ticks']} on a frame, {p['timeout_ticks']} on the maximum period, "
         f"{p['min_period_waits']} held to the minimum period"
     )
+
+
+def _sink_latency(sinks: list[Any]) -> dict[str, dict[str, Any]]:
+    """Per sink that measures it (``health()["latency_us"]``: a histogram summary per segment, e.g. the
+    ``webxr`` sink's send -> decoded / drawn in the page), those summaries."""
+    out = {}
+    for sink in sinks:
+        try:
+            lat = sink.health().get("latency_us")
+        except Exception:  # noqa: BLE001 - a sink's health must not spoil the summary
+            continue
+        if isinstance(lat, dict) and lat:
+            out[sink.name] = lat
+    return out
+
+
+def _latency_lines(latency: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per sink: p50 / p99 in ms of each measured segment with samples."""
+    lines = []
+    for sink, segments in latency.items():
+        parts = [
+            f"{name.replace('_to_', ' -> ').replace('_', ' ')} p50 {h['p50_us'] / 1e3:.1f} ms, "
+            f"p99 {h['p99_us'] / 1e3:.1f} ms"
+            for name, h in segments.items()
+            if isinstance(h, dict) and h.get("count")
+        ]
+        if parts:
+            lines.append(f"  video sink {sink}: " + "; ".join(parts))
+    return lines
 
 
 def _video_lines(video: dict[str, Any]) -> list[str]:

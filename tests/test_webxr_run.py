@@ -135,4 +135,6 @@ def test_xrtk_run_webxr_drives_the_robot_and_shows_its_cameras(chromium, run, tm
     s = run.close()
     assert s["video"]["frames"]["head"] > 0
     assert s["xr_frames_seen"]
-    assert "webxr" in format_summary(s)
+    drawn = s["video_latency"]["webxr"]["send_to_drawn"]
+    assert drawn["count"] >= 10 and drawn["p50_us"] > 0  # the software part of glass-to-glass
+    assert "video sink webxr: send -> decoded p50 " in format_summary(s)

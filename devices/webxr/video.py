@@ -70,6 +70,8 @@ CODEC_STRING = "avc1.42E01F"
 MAX_TEXT_BYTES = 16 * 1024  # a report (100 ms of frames) is well under 2 kB
 REPORTS_KEPT = 512  # frames whose send time is remembered for the page's report
 PING_INTERVAL_S = 0.5
+#: what health()["latency_us"] holds: the software part of glass-to-glass, from the page's reports
+LATENCIES = ("send_to_decoded", "send_to_drawn", "capture_to_drawn")
 PINGS_KEPT = 16
 
 
@@ -243,6 +245,7 @@ class PageStream(HeadsetStream):
         fps: int,
         settings: WebXRVideoSettings,
         on_end: Any = None,
+        totals: dict[str, LatencyHistogram] | None = None,
     ):
         request = P.CameraRequest(
             width=settings.width,
@@ -265,9 +268,8 @@ class PageStream(HeadsetStream):
         self._sent_lock = threading.Lock()
         self._seq = 0
         self.page_stages = {k: LatencyHistogram() for k in ("deliver", "decode", "draw")}
-        self.latency = {
-            k: LatencyHistogram() for k in ("send_to_decoded", "send_to_drawn", "capture_to_drawn")
-        }
+        self.latency = {k: LatencyHistogram() for k in LATENCIES}
+        self.totals = totals  # the sink's, over all its pages
         self.page_counts: collections.Counter[str] = collections.Counter()
         self.records: collections.deque[tuple[int, int, int, int]] = collections.deque(
             maxlen=max(1, settings.timing_records)
@@ -379,7 +381,7 @@ class PageStream(HeadsetStream):
             self.page_counts["decoded"] += 1
             dec = decoded - offset
             self.page_stages["decode"].add((dec - rx) * 1e3)
-            self.latency["send_to_decoded"].add((dec - send_us) * 1e3)
+            self._latency("send_to_decoded", (dec - send_us) * 1e3)
             if drawn is None:
                 self.page_counts["not_drawn"] += 1  # a newer frame was decoded before the next draw
                 drawn_ns = None
@@ -387,15 +389,20 @@ class PageStream(HeadsetStream):
                 self.page_counts["drawn"] += 1
                 drw = drawn - offset
                 self.page_stages["draw"].add((drw - dec) * 1e3)
-                self.latency["send_to_drawn"].add((drw - send_us) * 1e3)
+                self._latency("send_to_drawn", (drw - send_us) * 1e3)
                 capture_epoch_us = epoch_now - (mono_now - capture_ns) / 1e3
-                self.latency["capture_to_drawn"].add((drw - capture_epoch_us) * 1e3)
+                self._latency("capture_to_drawn", (drw - capture_epoch_us) * 1e3)
                 drawn_ns = int((drw - send_us) * 1e3)
             if self.keep_records:
                 self.records.append(
                     (seq, int((rx - send_us) * 1e3), int((dec - send_us) * 1e3), drawn_ns or -1)
                 )
         return used
+
+    def _latency(self, key: str, ns: float) -> None:
+        self.latency[key].add(ns)
+        if self.totals is not None:
+            self.totals[key].add(ns)
 
     def health(self) -> dict[str, Any]:
         out = super().health()
@@ -452,6 +459,7 @@ class WebXRVideoSink(VideoSink):
         self.ended: collections.deque[dict] = collections.deque(maxlen=32)
         self.counters: collections.Counter[str] = collections.Counter()
         self._first_source = ""
+        self.latency = {k: LatencyHistogram() for k in LATENCIES}
 
     # --- lifetime ------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -589,7 +597,17 @@ class WebXRVideoSink(VideoSink):
                     "refused_full", "page %s:%d refused: already %d pages (max_pages)", *peer, len(live)
                 )
                 return None
-            st = PageStream(PageLink(conn, loop), peer, source, index, codec, fps, s, on_end=self._ended)
+            st = PageStream(
+                PageLink(conn, loop),
+                peer,
+                source,
+                index,
+                codec,
+                fps,
+                s,
+                on_end=self._ended,
+                totals=self.latency,
+            )
             self._streams = (*live, st)
             st.start()
         self.counters["pages"] += 1
@@ -659,6 +677,7 @@ class WebXRVideoSink(VideoSink):
             "streams": [st.health() for st in self._streams],
             "ended": list(self.ended)[-4:],
             "counters": dict(self.counters),
+            "latency_us": {k: h.summary_us() for k, h in self.latency.items()},
         }
 
 
