@@ -96,7 +96,7 @@ class WebXRVideoSettings:
     jpeg_quality: int = setting(80, "JPEG quality for pages without WebCodecs H.264", min=1, max=100)
     max_pages: int = setting(4, "pages streamed to at once", min=1, max=64)
     max_decoding: int = setting(
-        4,
+        2,
         "frames sent but not yet decoded by the page (it acknowledges each); more and frames are skipped "
         "before encoding, so a page whose decoder lags never queues (0: no limit)",
         min=0,

@@ -3,12 +3,11 @@
 // (createImageBitmap); drawn per eye in XR (left half of a side-by-side picture to eye 0, right half
 // to eye 1, a mono picture to both) on a quad in front of the viewer, and into a 2-D preview outside
 // XR. The page reports when it received, decoded and drew each frame, so xrtk shows the software part
-// of glass-to-glass latency. xr.js calls startVideo() once, then drawXR() per view and drawPreview()
-// per animation frame outside XR. ?video=jpeg forces the fallback; ?camera=NAME picks a camera.
+// of glass-to-glass latency. The socket and the decoder run in a worker (video-worker.js), so the XR
+// frame loop never delays a message or a decoded frame. xr.js calls startVideo() once, then drawXR()
+// per view and drawPreview() per animation frame outside XR. ?video=jpeg forces the fallback;
+// ?camera=NAME picks a camera.
 
-const HEADER_BYTES = 22; // devices/webxr/video.py HEADER: "XV", version, flags, seq, send_us, w, h, camera
-const KEYFRAME = 1, JPEG = 2, SBS = 4;
-const REPORT_EVERY_MS = 100;
 const QUAD_DISTANCE_M = 1.5; // the picture hangs this far in front of the eyes
 const QUAD_WIDTH_M = 2.0; // and is this wide (about 67 degrees)
 
@@ -28,8 +27,8 @@ export async function startVideo({ token, base = location, gl = null, page = '',
   const forced = params.get('video');
   const codec = forced === 'jpeg' || !(await h264Supported()) ? 'jpeg' : 'h264';
   const webgl2 = gl && typeof WebGL2RenderingContext !== 'undefined' && gl instanceof WebGL2RenderingContext;
-  const video = new Video(webgl2 ? gl : null, codec, params.get('camera'), preview, report);
-  video.connect(socketUrl(base, token, page));
+  const video = new Video(webgl2 ? gl : null, preview, report);
+  video.start(socketUrl(base, token, page), codec, params.get('camera'));
   globalThis.xrtkVideo = video; // for the tests and the curious
   return video;
 }
@@ -45,203 +44,66 @@ function socketUrl(base, token, page) {
 }
 
 class Video {
-  constructor(gl, codec, camera, previewParent, report) {
-    this.codec = codec;
-    this.camera = camera;
-    this.stats = {
-      codec, received: 0, decoded: 0, drawn: 0, drawnXR: 0, drawnPreview: 0, notDrawn: 0,
-      skippedWaitingKey: 0, overtaken: 0, errors: 0, keyframeRequests: 0, reports: 0, state: 'connecting',
-    };
-    this.hello = null;
-    this.decoder = null;
-    this.waitingKey = true;
-    this.latest = null; // {seq, image (VideoFrame or ImageBitmap), w, h, sbs, rec}
+  constructor(gl, previewParent, report) {
+    this.worker = null;
+    this.workerStats = { codec: '', received: 0, decoded: 0, state: 'connecting' };
+    this.drawStats = { drawn: 0, drawnXR: 0, drawnPreview: 0, notDrawn: 0 };
+    this.latest = null; // {seq, image (VideoFrame or ImageBitmap) or planes, w, h, sbs, drawn}
     this.uploaded = null;
-    this.records = new Map(); // seq -> [seq, received, decoded, drawn]
-    this.outbox = [];
-    this.ws = null;
+    this.inXR = false;
     this.gl = gl;
     this.glState = gl ? initGL(gl) : null;
     this.preview = makePreview(previewParent);
-    setInterval(() => this.flushReports(), REPORT_EVERY_MS);
     // a summary for the tracking socket's page record (xrtk's page list); the per-frame times go on /ws/video
-    if (report) setInterval(() => report({ video: { ...this.stats } }), 1000);
+    if (report) setInterval(() => report({ video: this.stats }), 1000);
   }
 
-  connect(url) {
-    const ws = new WebSocket(url);
-    ws.binaryType = 'arraybuffer';
-    this.ws = ws;
-    ws.onopen = () => {
-      this.stats.state = 'hello';
-      const hello = { type: 'hello', codec: this.codec };
-      if (this.camera) hello.camera = this.camera;
-      ws.send(JSON.stringify(hello));
-    };
-    ws.onmessage = (ev) => (typeof ev.data === 'string' ? this.onText(ev.data) : this.onBinary(ev.data));
-    ws.onclose = () => {
-      this.stats.state = 'closed';
-      this.status('video: disconnected, retrying');
-      this.resetDecoder();
-      setTimeout(() => this.connect(url), 2000);
-    };
+  get stats() {
+    return { ...this.workerStats, ...this.drawStats };
   }
 
-  send(obj) {
-    if (this.ws && this.ws.readyState === WebSocket.OPEN) this.ws.send(JSON.stringify(obj));
+  start(url, codec, camera) {
+    this.worker = new Worker(new URL('./video-worker.js', import.meta.url), { type: 'module' });
+    this.worker.onmessage = (ev) => this.onWorker(ev.data);
+    this.worker.postMessage({ type: 'start', url, codec, camera, planes: false });
   }
 
-  onText(text) {
-    let msg;
-    try { msg = JSON.parse(text); } catch (e) { return; }
-    if (msg.type === 'ping') {
-      this.send({ type: 'pong', sent: msg.sent, page: clockUs() });
-    } else if (msg.type === 'hello') {
-      this.hello = msg;
-      this.codec = this.stats.codec = msg.codec;
-      this.stats.state = 'streaming';
-      this.status(`video: ${msg.codec === 'h264' ? 'H.264 (WebCodecs)' : 'JPEG'} ${msg.width}x${msg.height}` +
-        ` ${msg.cameras[msg.camera] || ''}`);
-      if (msg.codec === 'h264') this.makeDecoder();
-    } else if (msg.type === 'refused') {
-      this.stats.state = 'refused';
-      this.status(`video refused: ${msg.reason}`);
+  onWorker(m) {
+    if (m.type === 'frame') {
+      const old = this.latest;
+      if (old) {
+        if (!old.drawn) {
+          this.drawStats.notDrawn++;
+          this.worker.postMessage({ type: 'replaced', seq: old.seq });
+        }
+        if (old.image) old.image.close();
+      }
+      this.latest = { seq: m.seq, image: m.image, planes: m.planes, w: m.w, h: m.h, sbs: m.sbs, drawn: false };
+    } else if (m.type === 'stats') {
+      this.workerStats = m.stats;
+    } else if (m.type === 'status') {
+      this.status(m.text);
     }
   }
 
-  makeDecoder() {
-    this.decoder = new VideoDecoder({
-      output: (frame) => this.onFrame(frame),
-      error: () => {
-        this.stats.errors++;
-        this.resetDecoder();
-        if (this.hello && this.hello.codec === 'h264') this.makeDecoder();
-        this.askKeyframe();
-      },
-    });
-    // no description: the access units are Annex-B with SPS/PPS in band
-    this.decoder.configure({ codec: this.hello.codec_string, optimizeForLatency: true });
-    this.waitingKey = true;
-  }
-
-  // A software-decoded (I420, in memory) frame goes to WebGL as its three planes, converted in the
-  // shader: uploading the VideoFrame itself costs tens of ms in a software GL (SwiftShader). A frame
-  // of a hardware decoder (NV12 or on the GPU: a headset's) is uploaded as it is.
-  onFrame(frame) {
-    const decodedAt = clockUs();
-    if (!this.glState || frame.format !== 'I420') {
-      this.onDecoded(frame.timestamp, frame, frame.displayWidth, frame.displayHeight, decodedAt, null);
-      return;
-    }
-    const buf = new Uint8Array(frame.allocationSize());
-    frame.copyTo(buf).then(
-      (layout) => this.onDecoded(frame.timestamp, frame, frame.displayWidth, frame.displayHeight, decodedAt,
-        { buf, layout, w: frame.visibleRect.width, h: frame.visibleRect.height }),
-      () => this.onDecoded(frame.timestamp, frame, frame.displayWidth, frame.displayHeight, decodedAt, null),
-    );
-  }
-
-  resetDecoder() {
-    if (this.decoder && this.decoder.state !== 'closed') {
-      try { this.decoder.close(); } catch (e) { /* closed already */ }
-    }
-    this.decoder = null;
-    this.waitingKey = true;
-  }
-
-  askKeyframe() {
-    this.stats.keyframeRequests++;
-    this.send({ type: 'keyframe' });
-  }
-
-  onBinary(buf) {
-    const received = clockUs();
-    if (buf.byteLength <= HEADER_BYTES) return;
-    const dv = new DataView(buf);
-    if (dv.getUint8(0) !== 0x58 || dv.getUint8(1) !== 0x56) return; // "XV"
-    const flags = dv.getUint8(3);
-    const seq = dv.getUint32(4, true);
-    const w = dv.getUint16(16, true), h = dv.getUint16(18, true);
-    const data = new Uint8Array(buf, HEADER_BYTES);
-    this.stats.received++;
-    const rec = [seq, received, null, null];
-    this.meta = { w, h, sbs: !!(flags & SBS) };
-    if (flags & JPEG) {
-      this.records.set(seq, rec);
-      createImageBitmap(new Blob([data], { type: 'image/jpeg' })).then(
-        (bmp) => this.onDecoded(seq, bmp, bmp.width, bmp.height, clockUs(), null),
-        () => { this.stats.errors++; this.finish(seq); },
-      );
-      return;
-    }
-    if (!this.decoder || this.decoder.state !== 'configured') return;
-    const key = !!(flags & KEYFRAME);
-    if (this.waitingKey && !key) {
-      this.stats.skippedWaitingKey++;
-      return;
-    }
-    this.waitingKey = false;
-    this.records.set(seq, rec);
-    try {
-      this.decoder.decode(new EncodedVideoChunk({ type: key ? 'key' : 'delta', timestamp: seq, data }));
-    } catch (e) {
-      this.stats.errors++;
-      this.finish(seq);
-      this.resetDecoder();
-      this.makeDecoder();
-      this.askKeyframe();
-    }
-  }
-
-  onDecoded(seq, image, w, h, decodedAt, planes) {
-    const rec = this.records.get(seq);
-    if (!rec || (this.latest && this.latest.seq > seq)) { // late (a JPEG overtaken): drop it
-      image.close();
-      this.stats.overtaken++;
-      if (rec) this.finish(seq);
-      return;
-    }
-    rec[2] = decodedAt;
-    this.stats.decoded++;
-    this.send({ type: 'decoded', seq }); // the sink sends no more than a few frames ahead of this
-    if (this.latest) {
-      if (this.latest.rec[3] === null) this.stats.notDrawn++;
-      this.finish(this.latest.seq);
-      this.latest.image.close();
-    }
-    this.latest = { seq, image, w, h, sbs: this.meta ? this.meta.sbs : false, rec, planes };
-  }
-
-  finish(seq) {
-    const rec = this.records.get(seq);
-    if (rec) {
-      this.records.delete(seq);
-      this.outbox.push(rec);
-    }
-  }
-
-  flushReports() {
-    // frames decoded long ago and still not drawn (no draw calls: a hidden page) are reported as such
-    if (this.records.size > 256) {
-      for (const seq of [...this.records.keys()].slice(0, this.records.size - 256)) this.finish(seq);
-    }
-    if (!this.outbox.length) return;
-    this.send({ type: 'report', frames: this.outbox });
-    this.stats.reports += this.outbox.length;
-    this.outbox = [];
+  mode(inXR) {
+    if (inXR === this.inXR) return;
+    this.inXR = inXR; // in XR a software-decoded frame comes as planes (cheap to upload), else as a VideoFrame
+    this.worker.postMessage({ type: 'mode', planes: inXR && !!this.glState });
   }
 
   markDrawn(where) {
     const cur = this.latest;
-    if (!cur || cur.rec[3] !== null) return;
-    cur.rec[3] = clockUs();
-    this.stats.drawn++;
-    this.stats[where]++;
-    this.finish(cur.seq); // its times are complete: report them with the next batch
+    if (!cur || cur.drawn) return;
+    cur.drawn = true;
+    this.worker.postMessage({ type: 'drawn', seq: cur.seq, t: clockUs() });
+    this.drawStats.drawn++;
+    this.drawStats[where]++;
   }
 
   // --- XR: one call per view, with the XRWebGLLayer's framebuffer bound --------------------------
   drawXR(gl, view, viewport, eyeIndex) {
+    this.mode(true);
     const cur = this.latest;
     const s = this.glState;
     if (!cur || !s) return;
@@ -277,8 +139,9 @@ class Video {
 
   // --- outside XR: the whole picture in the 2-D preview ------------------------------------------
   drawPreview() {
+    this.mode(false);
     const cur = this.latest;
-    if (!cur || cur === this.previewed) return;
+    if (!cur || !cur.image || cur === this.previewed) return; // (planes: the last frames drawn in XR)
     const c = this.preview.canvas;
     if (c.width !== cur.w || c.height !== cur.h) {
       c.width = cur.w;
