@@ -268,6 +268,8 @@ def test_a_killed_writer_process_loses_only_its_episode(rec, caplog):
     _episode(rec, feed)
     rec.start_episode()
     feed.run(0.5, None, IMAGES)
+    # episode 0 commits while episode 1 records: a writer killed before that commit's journal loses it too
+    wait_for(lambda: rec.totals["episodes_saved"] == 1, "episode 0 committed")
     wait_for(
         lambda: rec.writer_episode == 1 and rec.pending_frames == 0, "the writer to hold episode 1's frames"
     )
@@ -351,6 +353,7 @@ def test_an_exception_in_the_writer_process_ends_only_its_episode(tmp_path, monk
             assert server.handle(messages.Frame(k, 1, slot, 0))
             slot += 1
         assert server.handle(messages.End({"frames": 30}, 5))
+        server.committer.drain()  # its commit runs on the committer thread: its reply comes next
     kinds = [type(m).__name__ for m in out.msgs]
     assert kinds == ["Started", "Saved", "Started", "Interrupted", "Started", "Saved"], kinds
     r = out.msgs[3].result

@@ -238,3 +238,84 @@ def test_concatenated_videos_keep_every_frame_on_the_grid(tmp_path, codec):
         times["frames"] == 50 and times["first"] == 0.0 and times["last"] == pytest.approx(49 / 50, abs=1e-6)
     )
     assert check.validate(root).ok
+
+
+def test_the_next_episode_records_while_a_commit_runs(tmp_path, monkeypatch):
+    """A commit (seconds, appending to big packed files) runs on the writer's committer thread: the writer
+    keeps taking the next episode's frames out of the ring meanwhile, and the replies follow the commits."""
+    import threading
+
+    from xrtk.plugins.lerobot import check, features, messages, packing, writer
+    from xrtk.plugins.lerobot.writer import RowLayout
+
+    f = {
+        **features.robot_features(("a",)),
+        **features.xr_features(False),
+        KEY: features.video_feature(16, 32, 50, "h264", {}),
+        **{k: dict(v) for k, v in features.DEFAULT_FEATURES.items()},
+    }
+    lay = RowLayout(f)
+    ring = writer.Ring(str(tmp_path / "ring"), 8, lay.nf, lay.ni, [(16, 32)], create=True)
+    out: list = []
+    server = writer.WriterServer(
+        type("Out", (), {"send": staticmethod(out.append)})(),
+        {
+            "root": str(tmp_path / "ds"),
+            "fps": 50,
+            "video": {"codec": "h264", "crf": 23, "gop": 2, "preset": "ultrafast"},
+        },
+    )
+    server.handle(messages.Configure(f, [KEY], {}, ring.spec()))
+    entered, release = threading.Event(), threading.Event()
+    write_data = packing.write_data
+
+    calls = []
+
+    def held(*a, **kw):  # the third episode's commit waits for the test
+        calls.append(1)
+        if len(calls) == 3:
+            entered.set()
+            assert release.wait(60), "never released"
+        return write_data(*a, **kw)
+
+    monkeypatch.setattr(packing, "write_data", held)
+    slot = 0
+
+    def frames(episode: int, n: int) -> None:
+        nonlocal slot
+        for k in range(n):
+            ring.image(slot, 0)[:] = picture(episode, k)
+            assert server.handle(messages.Frame(k, 1, slot, 0))
+            slot += 1
+
+    for gen in (1, 2):
+        server.handle(messages.Start("t", gen))
+        frames(gen - 1, 20)
+        server.handle(messages.End({"frames": 20}, 5))
+        server.committer.drain()
+    server.handle(messages.Start("t", 3))
+    frames(2, 10)  # the next episode's first frames
+    server.handle(messages.End({"frames": 10}, 5))
+    assert entered.wait(60)  # ... its commit is held
+    server.handle(messages.Start("t", 4))
+    frames(3, 30)  # 30 frames through an 8-slot ring: consumed while the commit waits
+    assert int(ring.consumed[0]) == slot
+    release.set()
+    server.handle(messages.End({"frames": 30}, 5))
+    assert not server.handle(messages.Close())
+    kinds = [(type(r).__name__, getattr(r, "gen", None)) for r in out]
+    assert kinds == [
+        ("Started", 1),
+        ("Saved", 1),
+        ("Started", 2),
+        ("Saved", 2),
+        ("Started", 3),
+        ("Started", 4),
+        ("Saved", 3),
+        ("Saved", 4),
+        ("Closed", None),
+    ], kinds
+    server.close()
+    ds = check.Dataset(tmp_path / "ds")
+    assert [e.length for e in ds.episodes] == [20, 20, 10, 30]
+    assert check.validate(tmp_path / "ds").ok

@@ -17,7 +17,10 @@ from dataset_helpers import record_until
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("ds") / "demo"
-    summary = record_until(root, episodes=3, frames=12, episode_s=1.0, cameras=2)
+    # XR data counts as lost only when absent (not when a loaded machine delays a tick by 0.1 s)
+    summary = record_until(
+        root, episodes=3, frames=12, episode_s=1.0, cameras=2, extra=", tracking_timeout_s: 60"
+    )
     return root, summary
 
 

@@ -31,8 +31,9 @@ from xrtk.loop import ControlLoop
 def on_tick(loop):
     rec = loop.p.recorder
     if rec.episodes_begun == {episode} + 1 and rec.episode_frames >= {frames}:
-        # park the loop {frames} frames into episode {episode}, once the writer has started it and has every frame
-        while rec.pending_frames or rec.writer_episode != {episode}:
+        # park the loop {frames} frames into episode {episode}, once the writer has started it and has every
+        # frame, and has committed the episodes before it (a commit runs while the next episode records)
+        while rec.pending_frames or rec.writer_episode != {episode} or rec.totals["episodes_saved"] < {episode}:
             time.sleep(0.005)
         print("parked", flush=True)
         threading.Event().wait()  # until the test kills this process

@@ -109,8 +109,10 @@ class Packer:
         self.thread: threading.Thread | None = None
         self.closing = False
         self.frames_sent = 0  # GridFrames items handled (ever)
-        self.writer_episode: int | None = None  # the episode the writer holds
+        self.writer_episode: int | None = None  # the episode the writer holds (recording or committing)
+        self.writer_gen: int | None = None  # the recorder's number of that episode
         self.episode_index = 0  # of the episode in progress, or the next one
+        self.rows_known = 0  # episodes in the dataset as far as the writer's replies tell
         self.current_task = ""
         self.totals: dict[str, int] = {
             "episodes_saved": 0,
@@ -138,7 +140,7 @@ class Packer:
     # -- lifecycle (connect / close) --------------------------------------------------------------
     def spawn_writer(self, lock_fh: IO[str], opened: Opened) -> None:
         """The first writer process (it takes over the folder's lock); configured at once on append."""
-        self.episode_index = opened.next_episode
+        self.episode_index = self.rows_known = opened.next_episode
         self.shapes = opened.shapes
         self.client = WriterClient.spawn(self.target.writer_cfg(), lock_fh)
         if self.shapes is not None:
@@ -393,24 +395,26 @@ class Packer:
         if client is not None:
             client.kill()
             client.close()
-        held, self.writer_episode = self.writer_episode, None
+        self.writer_episode = None
         if self.closing:
             log.error("recorder: the writer process died at shutdown (%s)", how)
             return
         self.episode.skip = True
         self.clock.episode_failed(
-            f"the writer process died: {how}: the episode it was writing is lost (earlier "
-            "episodes are not touched); starting a new writer process",
+            f"the writer process died: {how}: the episode it was writing is lost, and any it had not "
+            "finished committing (earlier episodes are not touched); starting a new writer process",
             self.episode.gen,
         )
         if not self.clock.failed:
             self._restart_writer()
-        if held is not None and self.episode_index > held:
+        kept = self.episode_index - self.rows_known
+        if kept > 0:
             log.warning(
-                "recorder: episode %d is kept after all: the writer died after its commit point, and the "
-                "commit was completed before the new writer started",
-                held,
+                "recorder: %d episode(s) the writer had finished are kept after all: it died after their "
+                "commit point, and the commit was completed before the new writer started",
+                kept,
             )
+        self.rows_known = max(self.rows_known, self.episode_index)
 
     def _restart_writer(self) -> None:
         if self.closing:
@@ -473,10 +477,17 @@ class Packer:
 
     def _started(self, r: m.Started) -> None:
         self.writer_episode = self.episode_index = r.episode_index
+        self.writer_gen = r.gen
         self.ui.started(r.episode_index, self.current_task)
 
+    def _released(self, gen: int | None) -> None:
+        """The writer is done with episode ``gen`` (its commit may end after the next episode started)."""
+        if gen is None or gen == self.writer_gen:
+            self.writer_episode = None
+
     def _saved(self, r: m.Saved) -> None:
-        self.writer_episode = None
+        self._released(r.gen)
+        self.rows_known += 1
         self.saved.append(r)
         t = self.totals
         t["episodes_saved"] += 1
@@ -484,13 +495,13 @@ class Packer:
         t["episodes_interrupted"] += int(r.interrupted)
         for name, v in r.counters.items():
             t[name] = t.get(name, 0) + int(v)
-        self.episode_index = r.episode_index + 1
+        self.episode_index = max(self.episode_index, r.episode_index + 1)
         if not r.interrupted:
             self.clock.succeeded()
         self.ui.saved(r)
 
     def _discarded(self, r: m.Discarded) -> None:
-        self.writer_episode = None
+        self._released(r.gen)
         self.totals["episodes_discarded"] += 1
         self.ui.discarded(r)
 
@@ -501,7 +512,7 @@ class Packer:
             self._saved(result)
             what = f"saved as interrupted with {result.length} frames"
         else:
-            self.writer_episode = None
+            self._released(result.gen)
             what = f"lost ({result.reason})"
         gen = self.episode.gen if result.gen is None else result.gen
         if gen == self.episode.gen:

@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import mmap
 import os
+import queue
 import signal
+import threading
 import time
 import traceback
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -204,6 +207,14 @@ class EpisodeInProgress:
         return len(self.rows_f)
 
 
+@dataclass
+class Finished:
+    """An episode that has ended (its videos closed), waiting for :meth:`DatasetWriter.commit`."""
+
+    ep: EpisodeInProgress
+    counters: dict[str, Any]
+
+
 class DatasetWriter:
     """Appends episodes to one dataset (in the writer process; also usable in-process for tests/tools).
 
@@ -225,14 +236,16 @@ class DatasetWriter:
         self.ring: Ring | None = None
         self.stats_stride = max(1, self.fps // 10)
         self.bounds = packing.Bounds.of(cfg.get("packing"))
+        self.committing = 0  # finished episodes not yet committed
+        self._lock = threading.Lock()
 
     # -- episode lifecycle -----------------------------------------------------------------------
     def start(self, task: str, gen: int = 0) -> int:
         if self.ep is not None:
             self.discard()
-        index = len(self.episodes)
-        from_index = int(sum(e["length"] for e in self.episodes))
-        self.ep = ep = EpisodeInProgress(index, task, from_index, time.time(), len(self.cameras), gen)
+        with self._lock:  # provisional (commit() fixes both): the episodes before it may still be committing
+            index = len(self.episodes) + self.committing
+        self.ep = ep = EpisodeInProgress(index, task, 0, time.time(), len(self.cameras), gen)
         for key in self.cameras:
             h, w, _ = self.features[key]["shape"]
             path = layout.staging_video(self.root, key, index)
@@ -303,7 +316,13 @@ class DatasetWriter:
                 pass
 
     def end(self, counters: dict[str, Any], min_frames: int = 1) -> Saved | Discarded:
-        """Commit the episode in progress; what was saved (or why not)."""
+        """Finish and commit the episode in progress, both in this thread; what was saved (or why not)."""
+        done = self.finish(counters, min_frames)
+        return done if isinstance(done, Discarded) else self.commit(done)
+
+    def finish(self, counters: dict[str, Any], min_frames: int = 1) -> Finished | Discarded:
+        """End the episode in progress (its last grid points, its videos closed), ready for :meth:`commit`,
+        which may run on another thread while the next episode records; or why it is discarded."""
         ep = self.ep
         if ep is None:
             return Discarded("no episode in progress")
@@ -325,31 +344,40 @@ class DatasetWriter:
             self.discard()
             return Discarded(reason, ep.index, ep.gen)
         try:
-            return self._commit(ep, counters)
+            for key, enc in ep.encoders.items():
+                enc.close()
+                if enc.frames != ep.length:
+                    raise RuntimeError(f"{key}: encoded {enc.frames} frames for {ep.length} rows")
         except BaseException:
             self.discard()
             raise
+        self.ep = None
+        with self._lock:
+            self.committing += 1
+        return Finished(ep, dict(counters))
 
-    def _commit(self, ep: EpisodeInProgress, counters: dict[str, Any]) -> Saved:
-        """Pack the episode into the dataset's files: new versions of each, committed together
-        (:class:`~.layout.Commit`); a failure before the commit point leaves every file as it was."""
-        for key, enc in ep.encoders.items():
-            enc.close()
-            if enc.frames != ep.length:
-                raise RuntimeError(f"{key}: encoded {enc.frames} frames for {ep.length} rows")
+    def commit(self, done: Finished) -> Saved:
+        """Pack a finished episode into the dataset's files: new versions of each, committed together
+        (:class:`~.layout.Commit`); a failure before the commit point leaves every file as it was.
+        Episodes are committed in the order they finished (one thread at a time)."""
         commit = layout.Commit(self.root)
         try:
-            saved = self._pack(ep, counters, commit)
+            return self._pack(done.ep, done.counters, commit)
         except BaseException:
             commit.abandon()
+            for enc in done.ep.encoders.values():
+                enc.path.unlink(missing_ok=True)
             raise
-        ep.encoders = {}
-        self.ep = None
-        return saved
+        finally:
+            with self._lock:
+                self.committing -= 1
 
     def _pack(self, ep: EpisodeInProgress, counters: dict[str, Any], commit: layout.Commit) -> Saved:
-        """The episode's data, videos and row into new versions of the files, then the metadata; commit."""
+        """The episode's data, videos and row into new versions of the files, then the metadata; commit.
+        Its index and first global index are fixed here (an earlier episode's commit may have failed)."""
         root = self.root
+        ep.index = len(self.episodes)
+        ep.from_index = int(sum(e["length"] for e in self.episodes))
         tasks = dict(self.tasks)
         if ep.task not in tasks:
             tasks[ep.task] = len(tasks)
@@ -377,6 +405,7 @@ class DatasetWriter:
         self._worked()
         commit.commit()
         self.episodes, self.tasks = episodes, tasks
+        ep.encoders = {}
         return Saved(ep.index, ep.length, ep.task, ep.gen, interrupted, counts)
 
     def _worked(self) -> None:
@@ -507,13 +536,51 @@ class RecorderGone(Exception):
     """The reply pipe is closed: the recording process died."""
 
 
+class Committer:
+    """Commits finished episodes on its own thread, in the order they finished, while the next one
+    records: appending to big packed files takes seconds, longer than the ring holds frames."""
+
+    def __init__(self, commit: Any):
+        self._commit = commit  # commit(writer, finished), never raises
+        self._q: queue.Queue = queue.Queue()
+        self._thread: threading.Thread | None = None
+
+    def submit(self, w: DatasetWriter, done: Finished) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="xrtk-commit", daemon=True)
+            self._thread.start()
+        self._q.put((w, done))
+
+    def drain(self) -> None:
+        """Wait until every submitted episode is committed (or failed)."""
+        self._q.join()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            try:
+                if item is None:
+                    return
+                self._commit(*item)
+            finally:
+                self._q.task_done()
+
+
 class WriterServer:
     """Serves the recorder's messages (:mod:`.messages`) in the writer process, dispatching on their type.
 
-    A write that fails (``OSError``: full disk, I/O error) is reported as :class:`~.messages.WriteFailed`
-    (the recorder stops recording; the episode is dropped). Any other exception ends only the episode in
-    progress: it is committed with the frames that arrived (``xrtk/interrupted``) and reported as
-    :class:`~.messages.Interrupted`; the next episode is served as usual.
+    A finished episode is committed by a :class:`Committer` thread while the next one records; its
+    ``Saved`` reply follows when the commit is done. A write that fails (``OSError``: full disk, I/O
+    error) is reported as :class:`~.messages.WriteFailed` (the recorder stops recording; the episode is
+    dropped). Any other exception ends only the episode in progress: it is committed with the frames
+    that arrived (``xrtk/interrupted``) and reported as :class:`~.messages.Interrupted`; the next
+    episode is served as usual.
     """
 
     def __init__(self, conn_out: Any, cfg: dict[str, Any]):
@@ -522,6 +589,8 @@ class WriterServer:
         self.w: DatasetWriter | None = DatasetWriter(cfg) if "features" in cfg else None
         self.failed = False  # a write failed: frames are dropped until the next start
         self.counters: dict[str, Any] = {}
+        self.committer = Committer(self._commit)
+        self._send_lock = threading.Lock()
         self._handlers: dict[type, Any] = {
             m.Start: self._start,
             m.Frame: self._frame,
@@ -548,12 +617,29 @@ class WriterServer:
 
     def _reply(self, msg: m.Reply) -> None:
         try:
-            self.out.send(msg)
+            with self._send_lock:
+                self.out.send(msg)
         except OSError as exc:
             raise RecorderGone(str(exc)) from None
 
+    def _commit(self, w: DatasetWriter, done: Finished) -> None:
+        """On the committer thread: commit one finished episode and say how it went."""
+        try:
+            reply: m.Reply = w.commit(done)
+        except OSError as exc:
+            self.failed = True
+            reply = m.WriteFailed(_describe(exc), traceback.format_exc(limit=3))
+        except Exception as exc:  # noqa: BLE001 - ends this episode only
+            lost = Discarded(f"cannot be saved: {_describe(exc)}", done.ep.index, done.ep.gen)
+            reply = m.Interrupted(lost, _describe(exc), traceback.format_exc(limit=3))
+        try:
+            self._reply(reply)
+        except RecorderGone:
+            pass  # the recording process is gone; the episode is committed all the same
+
     def recording_process_gone(self) -> None:
         """The pipe to us reached EOF (the recording process died, or its packer did): keep what arrived."""
+        self.committer.drain()
         if self.w is None or self.w.ep is None or self.failed:
             return
         try:
@@ -562,10 +648,14 @@ class WriterServer:
             pass
 
     def close(self) -> None:
+        self.committer.drain()
+        self.committer.stop()
         if self.w is not None and self.w.ring is not None:
             self.w.ring.close()
 
     def _commit_interrupted(self) -> Saved | Discarded:
+        """The episode in progress, committed now in this thread (after the ones finished before it)."""
+        self.committer.drain()
         w = self.w
         if w is None or w.ep is None:
             return Discarded("no episode in progress")
@@ -587,6 +677,7 @@ class WriterServer:
             self._configure(msg)
             return True
         if isinstance(msg, m.Close):
+            self.committer.drain()
             if self.w is not None:
                 self.w.discard()
             self._reply(m.Closed())
@@ -600,6 +691,7 @@ class WriterServer:
         return True
 
     def _configure(self, msg: m.Configure) -> None:
+        self.committer.drain()
         self.cfg.update({"features": msg.features, "cameras": msg.cameras, "xrtk_meta": msg.xrtk_meta})
         self.w = DatasetWriter(self.cfg)
         self.w.ring = Ring.attach(msg.ring)
@@ -617,8 +709,15 @@ class WriterServer:
     def _end(self, w: DatasetWriter, msg: m.End) -> None:
         if w.ep is None:  # the episode already ended (interrupted, or a failed write)
             return
+        if self.failed:  # a commit's write failed meanwhile: recording has stopped
+            w.discard()
+            return
         self.counters = msg.counters
-        self._reply(w.end(self.counters, msg.min_frames))
+        done = w.finish(self.counters, msg.min_frames)
+        if isinstance(done, Discarded):
+            self._reply(done)
+        else:
+            self.committer.submit(w, done)
 
     def _discard(self, w: DatasetWriter, msg: m.Discard) -> None:
         if w.ep is None:
