@@ -285,6 +285,8 @@ def render_monitor(health: dict[str, Any]) -> str:
             f"accepted {health['accepted']}  refused {health['refused']}  disconnects {health['disconnects']}"
         )
     ]
+    if health.get("url"):  # webxr: the page to open (the start line scrolls away under the screen)
+        lines.append(f"page: {health['url']}")
     dev = health.get("device")
     if dev:
         unsupported = f"; never sends {', '.join(dev['unsupported'])} (n/a)" if dev["unsupported"] else ""

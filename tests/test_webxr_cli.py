@@ -94,6 +94,7 @@ def test_monitor_shows_the_pages(webxr_config, capsys):  # noqa: F811
             ws.send(message(1))
             assert src.wait_frame(None, WAIT_S) is not None
             screen = render_monitor(src.health())
+        assert f"page: {src.server.url}" in screen
         row = next(line for line in screen.splitlines() if line.startswith("mon"))
         assert " yes " in row and "L: grip 1.00 trig 0.50" in row and "n/a" in row  # body: n/a
         assert doctor_report("127.0.0.1")["webxr"]["sessions"][0]["urls"] == src.server.urls()
