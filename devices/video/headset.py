@@ -453,7 +453,48 @@ class StreamStopped(Exception):
     """Leave a stream's loop (the reason is in ``end_reason``); raised by a transport's send."""
 
 
-class HeadsetSink(VideoSink):
+class StreamFanOut:
+    """What a sink of :class:`HeadsetStream` s does with them (the ``headset`` sink, the ``webxr``
+    sink): frames to the streams of their camera, each stream's fps asked of its source while it
+    lives, and its final record in ``ended`` as it leaves ``streams``. The sink sets ``ctx``,
+    ``_lock``, ``_streams`` (a tuple, replaced whole) and ``ended``."""
+
+    ctx: BuildContext
+    _lock: threading.Lock
+    _streams: tuple[HeadsetStream, ...]
+    ended: collections.deque[dict]
+
+    def put(self, frame: VideoFrame | EncodedFrame) -> None:
+        for st in self._streams:
+            if not st.source:
+                st.source = frame.camera
+                self._ask_rate(st)
+            if st.source == frame.camera:
+                st.offer(frame)
+
+    def _ask_rate(self, st: HeadsetStream, withdraw: bool = False) -> None:
+        """Ask ``st``'s source for the fps its receiver requested (or withdraw the request)."""
+        hub = self.ctx.video
+        if hub is None or not st.source:
+            return
+        hub.request_fps(st.source, st, None if withdraw else float(st.request.fps))
+        if not withdraw and st.state == "ended":  # it ended meanwhile: its own withdrawal may have come first
+            hub.request_fps(st.source, st, None)
+
+    @property
+    def streams(self) -> tuple[HeadsetStream, ...]:
+        return self._streams
+
+    def _ended(self, st: HeadsetStream) -> None:
+        """A stream's last act: its record enters ``ended`` as it leaves ``streams`` (one step under the lock)."""
+        self._ask_rate(st, withdraw=True)
+        record = st.health()
+        with self._lock:
+            self.ended.append(record)
+            self._streams = tuple(x for x in self._streams if x is not st)
+
+
+class HeadsetSink(StreamFanOut, VideoSink):
     """Serves XRoboToolkit headsets: the 13579 control server plus one :class:`HeadsetStream` per headset."""
 
     def __init__(self, settings: HeadsetSinkSettings, ctx: BuildContext | None = None):
@@ -530,30 +571,9 @@ class HeadsetSink(VideoSink):
         self._conn_threads.clear()
 
     # --- frames --------------------------------------------------------------------------------
-    def put(self, frame: VideoFrame | EncodedFrame) -> None:
-        for st in self._streams:
-            if not st.source:
-                st.source = frame.camera
-                self._ask_rate(st)
-            if st.source == frame.camera:
-                st.offer(frame)
-
-    def _ask_rate(self, st: HeadsetStream, withdraw: bool = False) -> None:
-        """Ask ``st``'s source for the fps its headset requested (or withdraw the request)."""
-        hub = self.ctx.video
-        if hub is None or not st.source:
-            return
-        hub.request_fps(st.source, st, None if withdraw else float(st.request.fps))
-        if not withdraw and st.state == "ended":  # it ended meanwhile: its own withdrawal may have come first
-            hub.request_fps(st.source, st, None)
-
     def put_encoded(self, frame: EncodedFrame) -> None:
         """Forward an access unit encoded elsewhere to its camera's streams, as it is (never blocks)."""
         self.put(frame)
-
-    @property
-    def streams(self) -> tuple[HeadsetStream, ...]:
-        return self._streams
 
     # --- control channel -----------------------------------------------------------------------
     def _accept_loop(self) -> None:
@@ -710,14 +730,6 @@ class HeadsetSink(VideoSink):
         for st in old:
             st.stop(reason)
         return len(old)
-
-    def _ended(self, st: HeadsetStream) -> None:
-        """A stream's last act: its record enters ``ended`` as it leaves ``streams`` (one step under the lock)."""
-        self._ask_rate(st, withdraw=True)
-        record = st.health()
-        with self._lock:
-            self.ended.append(record)
-            self._streams = tuple(x for x in self._streams if x is not st)
 
     def health(self) -> dict[str, Any]:
         return {

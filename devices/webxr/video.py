@@ -47,6 +47,7 @@ from xrtk.devices.video import protocol as P
 from xrtk.devices.video.headset import (
     HeadsetSinkSettings,
     HeadsetStream,
+    StreamFanOut,
     StreamStopped,
     socket_queued_bytes,
 )
@@ -447,8 +448,9 @@ def _is_loopback(host: str) -> bool:
         return host == "localhost"
 
 
-class WebXRVideoSink(VideoSink):
-    """Streams the pipeline's video to every page connected to the WebXR server's ``/ws/video``."""
+class WebXRVideoSink(StreamFanOut, VideoSink):
+    """Streams the pipeline's video to every page connected to the WebXR server's ``/ws/video``
+    (frames to the pages' streams, fps requests and ended records: :class:`StreamFanOut`)."""
 
     def __init__(self, settings: WebXRVideoSettings, ctx: BuildContext | None = None):
         self.settings = settings
@@ -458,7 +460,6 @@ class WebXRVideoSink(VideoSink):
         self._lock = threading.Lock()
         self.ended: collections.deque[dict] = collections.deque(maxlen=32)
         self.counters: collections.Counter[str] = collections.Counter()
-        self._first_source = ""
         self.latency = {k: LatencyHistogram() for k in LATENCIES}
 
     # --- lifetime ------------------------------------------------------------------------------
@@ -505,33 +506,11 @@ class WebXRVideoSink(VideoSink):
         if server is not None:
             server.release()
 
-    # --- frames --------------------------------------------------------------------------------
-    def put(self, frame: VideoFrame) -> None:
-        self._first_source = self._first_source or frame.camera
-        for st in self._streams:
-            if not st.source:
-                st.source = frame.camera
-                self._ask_rate(st)
-            if st.source == frame.camera:
-                st.offer(frame)
-
     def _cameras(self) -> list[str]:
         if self.settings.cameras:
             return list(self.settings.cameras)
         hub = self.ctx.video
         return list(hub.sources) if hub is not None and hub.sources else []
-
-    def _ask_rate(self, st: PageStream, withdraw: bool = False) -> None:
-        hub = self.ctx.video
-        if hub is None or not st.source:
-            return
-        hub.request_fps(st.source, st, None if withdraw else float(st.request.fps))
-        if not withdraw and st.state == "ended":  # it ended meanwhile: its own withdrawal may have come first
-            hub.request_fps(st.source, st, None)
-
-    @property
-    def streams(self) -> tuple[PageStream, ...]:
-        return self._streams
 
     # --- one page (on the server's asyncio loop) -------------------------------------------------
     async def _handle(self, conn: Any, page: Any = None) -> None:
@@ -662,14 +641,6 @@ class WebXRVideoSink(VideoSink):
         """Log a bad input, then count it (a counter that moved means its line is out)."""
         log.warning("webxr video sink: " + message, *args)
         self.counters[counter] += 1
-
-    def _ended(self, st: HeadsetStream) -> None:
-        assert isinstance(st, PageStream)
-        self._ask_rate(st, withdraw=True)
-        record = st.health()
-        with self._lock:
-            self.ended.append(record)
-            self._streams = tuple(x for x in self._streams if x is not st)
 
     def health(self) -> dict[str, Any]:
         return {
