@@ -171,6 +171,14 @@ def test_enter_ar_and_a_reload_keeps_the_drive(chromium, source):  # noqa: F811
     page.enter_vr()
     f2 = frame_where(source, lambda g: g is not f and g.head is not None, "tracking after the reload", 60.0)
     assert source.health()["selected"] == pid and f2.head is not None
+    # a duplicated tab (sessionStorage copied: the same page id) takes over; the old tab stops and says so
+    dup = open_xr_page(chromium, source.url)
+    dup.page.evaluate("(id) => sessionStorage.setItem('xrtk-page', id)", pid)
+    dup.page.reload(wait_until="load")
+    dup.wait_for("() => window.xrtk.state.opened && window.xrtk.state.driving")
+    page.wait_for("() => window.xrtk.state.conn === 'replaced'")
+    assert "opened again in another tab" in page.text_of("#message")
+    dup.close()
     page.close()
 
 

@@ -187,6 +187,22 @@ def test_one_page_drives_and_the_choice_is_sticky(source):
     assert set(source._streams) <= {"pageB"} and set(source.server.pages) <= {"pageB"}
 
 
+def test_a_second_socket_of_one_page_replaces_the_first_which_is_told_so(source):
+    from websockets.exceptions import ConnectionClosed
+
+    from xrtk.devices.webxr.server import REPLACED
+
+    first = connect(ws_url(source, "dup"), open_timeout=WAIT_S)
+    status(first)
+    with connect(ws_url(source, "dup"), open_timeout=WAIT_S) as second:
+        with pytest.raises(ConnectionClosed) as e:
+            while True:
+                first.recv(timeout=WAIT_S)
+        assert e.value.rcvd.code == REPLACED
+        second.send(tracking(1))
+        assert next_frame(source, None, "the newer socket").seq == 1
+
+
 def test_bad_messages_are_dropped_and_counted_and_the_socket_stays(source):
     with connect(ws_url(source), open_timeout=WAIT_S, max_size=None) as ws:
         status(ws)

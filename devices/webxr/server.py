@@ -80,6 +80,10 @@ PAGE_DIR = Path(__file__).resolve().parent / "page"
 TRACKING_PATH = "/ws/tracking"
 #: a socket sending a single message beyond this is closed (smaller oversize messages are dropped)
 HARD_MAX_MESSAGE = 1 << 16
+#: the close code a page's old socket gets when a new one of the same page id replaces it (a
+#: duplicated tab shares the page id): the page stops reconnecting and says so, so two tabs never
+#: take the socket from each other in turns
+REPLACED = 4001
 #: seconds between "waiting for a page" lines until one connects
 WAITING_LOG_S = 5.0
 _PAGE_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -616,7 +620,7 @@ class WebXRServer:
         page.tracking = conn
         if old is not None:
             log.info("webxr: page %s reconnected from %s; closing its old socket", page.id, page.address)
-            await old.close(1000, "replaced by a new socket of the same page")
+            await old.close(REPLACED, "replaced by a new socket of the same page")
         self.ever_connected = True
         log.info("webxr: page %s connected from %s", page.id, page.address)
         if page.id == self.driver:

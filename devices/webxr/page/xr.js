@@ -24,6 +24,8 @@ const JOINTS = [
   "pinky-finger-metacarpal", "pinky-finger-phalanx-proximal", "pinky-finger-phalanx-intermediate",
   "pinky-finger-phalanx-distal", "pinky-finger-tip",
 ];
+// the close code of a socket replaced by a newer one of the same page id (devices/webxr/server.py)
+const REPLACED = 4001;
 // a socket with more than this unsent is congested: the frame is skipped (latest-value)
 const MAX_BUFFERED = 16384;
 
@@ -62,7 +64,7 @@ function setDot(id, cls) { $(id).className = "dot " + cls; }
 
 function render() {
   $("conn").textContent = state.conn;
-  setDot("conn-dot", state.conn === "connected" ? "ok" : state.conn === "refused" ? "bad" : "warn");
+  setDot("conn-dot", state.conn === "connected" ? "ok" : ["refused", "replaced"].includes(state.conn) ? "bad" : "warn");
   $("token").textContent = state.token;
   setDot("token-dot", state.token === "accepted" ? "ok" : state.token === "checking" ? "warn" : "bad");
   const drive = !state.opened ? "not connected" : state.driving ? "this page"
@@ -126,9 +128,16 @@ function connect() {
       render();
     }
   };
-  sock.onclose = () => {
+  sock.onclose = (ev) => {
     state.opened = false;
     state.driving = false;
+    if (ev.code === REPLACED) {
+      // the same page id connected again (a duplicated tab): the newer one is the page now
+      state.conn = "replaced";
+      message("This page was opened again in another tab, which now drives: reload this one to use it here.");
+      render();
+      return;
+    }
     if (!opened) {
       // refused before opening: the token (xrtk restarted with a new one) or the origin
       state.conn = "refused";
