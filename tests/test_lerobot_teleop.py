@@ -22,27 +22,16 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from fakes import FakeClock
+from lerobot_teleop_helpers import SO101_FEATURES, SO101_URDF, so101_ee
 from scene_run import controller_displacement
 
 from lerobot_teleoperator_xrtk.driver import TeleopDriver, pipeline_overrides
 from lerobot_teleoperator_xrtk.robot import FeatureMap, FeatureSettings
 from xrtk.errors import ConfigError, DeviceError
 from xrtk.interfaces import XRSource
-from xrtk.kinematics import import_pinocchio
-from xrtk.robots.models.erd import robot_data_urdf
 from xrtk.types import ControllerState, Pose
 
 RATE = 30.0
-SO101 = "so_arm_description/urdf/so101.urdf"
-#: LeRobot 0.4.4's so101_follower action features, in its order (motors of SOFollower, ".pos")
-SO101_FEATURES = [
-    "shoulder_pan.pos",
-    "shoulder_lift.pos",
-    "elbow_flex.pos",
-    "wrist_flex.pos",
-    "wrist_roll.pos",
-    "gripper.pos",
-]
 #: a pose in the middle of the arm's workspace (rad), the engaged operator's start
 MID = "{shoulder_lift: -1.0, elbow_flex: 1.0, wrist_flex: 0.8}"
 #: the synthetic operator scaled to an SO-101's reach, engaging early
@@ -106,17 +95,7 @@ class Run:
 @pytest.fixture(scope="module")
 def so101_fk():
     """End-effector position (m) of an SO-101 action, read as LeRobot reads it (degrees -> rad)."""
-    pin = import_pinocchio()
-    model = pin.buildModelFromUrdf(robot_data_urdf(SO101))
-    data = model.createData()
-    fid = model.getFrameId("gripper_frame_link")
-
-    def fk(action: dict[str, float]) -> np.ndarray:
-        q = np.deg2rad([action[f] for f in SO101_FEATURES[:5]] + [0.0])
-        pin.framesForwardKinematics(model, data, q)
-        return data.oMf[fid].translation.copy()
-
-    return fk
+    return so101_ee()
 
 
 def test_actions_are_the_so101_followers_features_in_its_units():
@@ -292,9 +271,9 @@ def test_units(unit, invert, lo_value, hi_value):
 
 def test_overrides_xr_urdf_joints():
     ov = pipeline_overrides(
-        "so101_lerobot", xr="synthetic", urdf=f"example-robot-data:{SO101}", overrides=["rate_hz=60"]
+        "so101_lerobot", xr="synthetic", urdf=f"example-robot-data:{SO101_URDF}", overrides=["rate_hz=60"]
     )
-    assert ov == ["xr={type: synthetic}", f'robot.urdf="example-robot-data:{SO101}"', "rate_hz=60"]
+    assert ov == ["xr={type: synthetic}", f'robot.urdf="example-robot-data:{SO101_URDF}"', "rate_hz=60"]
     d = TeleopDriver("so101_lerobot", ov)
     assert d.pipe.spec.xr.type == "synthetic" and d.pipe.spec.rate_hz == 60
     assert d.pipe.spec.xr.settings.engage_at_s == 1.0  # the source's own defaults

@@ -21,21 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lerobot_teleop_helpers import SO101_FEATURES, so101_ee
 
 from xrtk.devices.synthetic import SyntheticOperator, SyntheticSettings
-from xrtk.kinematics import import_pinocchio
 from xrtk.pipeline import load_pipeline
-from xrtk.robots.models.erd import robot_data_urdf
 
 TESTS = Path(__file__).resolve().parent
-SO101_FEATURES = [
-    "shoulder_pan.pos",
-    "shoulder_lift.pos",
-    "elbow_flex.pos",
-    "wrist_flex.pos",
-    "wrist_roll.pos",
-    "gripper.pos",
-]
 #: the synthetic operator, scaled to an SO-101's reach (the same in every process)
 OPERATOR = {"engage_at_s": 0.5, "amplitude": [0.04, 0.03, 0.04], "rotation_deg": 5.0}
 #: the arm starts mid-workspace; a loaded machine's stall of under 1 s does not unclutch
@@ -126,14 +117,8 @@ def follow_errors_mm(t_s: np.ndarray, acts: list[dict[str, float]], offsets: np.
     since 0.4 s after the grip closed (mm), the operator's time being ``t_s + offset`` for the
     offset (of ``offsets``, s) that fits best (the time between the operator's t = 0 and the
     action's is known to a tick or is the start-up time)."""
-    pin = import_pinocchio()
-    model = pin.buildModelFromUrdf(robot_data_urdf("so_arm_description/urdf/so101.urdf"))
-    data = model.createData()
-    fid = model.getFrameId("gripper_frame_link")
-    ee = []
-    for a in acts:
-        pin.framesForwardKinematics(model, data, np.deg2rad([a[f] for f in SO101_FEATURES[:5]] + [0.0]))
-        ee.append(data.oMf[fid].translation.copy())
+    ee_of = so101_ee()
+    ee = [ee_of(a) for a in acts]
     ee_arr = np.array(ee)
     op = SyntheticOperator(SyntheticSettings(**OPERATOR))
     mapping = load_pipeline("so101_lerobot").mapping
