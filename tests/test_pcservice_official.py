@@ -231,12 +231,25 @@ print("\\nRESULT " + json.dumps(out))
 """
 
 
+def changing_stamps() -> list[bytes]:
+    """The scenario's messages A and B with top-level ``timeStampNs`` differing by one.
+
+    The source builds a frame when ``get_time_stamp_ns()`` changes; with one stamp for both (as the
+    scenario has) its only frame could be taken between A and B (no body yet, under load). Streamed
+    A, B, A, B, ... the stamp changes with every message, so frames keep coming."""
+    a, b = scenario.tracking_objects()
+    return [
+        scenario.envelope_bytes({**obj, "timeStampNs": scenario.TIME_STAMP_NS + k})
+        for k, obj in enumerate((a, b))
+    ]
+
+
 def test_xrtks_sdk_source_reads_the_real_wheel_through_pc_service(wheel, tmp_path):
     """The ``xrobotoolkit-sdk`` XR source of a pipeline, on the official wheel, fed by xrtk pc-service."""
     service = Service(tmp_path)
     try:
         d = script_dir(tmp_path, "client", service.grpc_port)
-        with scenario.StreamingHeadset(service.headset_port, scenario.messages()):
+        with scenario.StreamingHeadset(service.headset_port, changing_stamps()):
             argv = [sys.executable, "-c", SDK_SOURCE]
             rc, out, err = finish(
                 subprocess.Popen(argv, cwd=d, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
