@@ -309,6 +309,27 @@ def test_the_server_is_shared_refcounted_and_found_by_the_sink(source, webxr_con
     assert [s["port"] for s in sessions] == [srv.port] and srv.token in sessions[0]["urls"][0]
 
 
+def test_a_page_that_connects_before_the_source_attaches_is_decoded_once_it_does(webxr_config):  # noqa: F811
+    """The video sink starts the server before the XR source connects (the pipeline's order)."""
+    settings = WebXRSettings(bind="127.0.0.1", port=0, tls=False, qr_code=False)
+    sink_side = WebXRServer.acquire(settings)
+    try:
+        url = f"ws://127.0.0.1:{sink_side.port}/ws/tracking?token={sink_side.token}&page=early"
+        with connect(url, open_timeout=WAIT_S) as ws:
+            status(ws)
+            ws.send(tracking(1))  # nobody decodes it yet
+            src = WebXRSource(settings)
+            src.connect()
+            try:
+                assert src.server is sink_side
+                ws.send(tracking(2))
+                assert frame_where(src, lambda f: f.seq == 2, "the early page's frame").source == "webxr"
+            finally:
+                src.close()
+    finally:
+        sink_side.release()
+
+
 def test_tls_with_the_generated_certificate(webxr_config):  # noqa: F811
     src = WebXRSource(WebXRSettings(bind="127.0.0.1", port=0, tls=True, qr_code=False))
     src.connect()

@@ -626,8 +626,10 @@ class WebXRServer:
         if page.id == self.driver:
             self.push_status()
         self._send_status(page)
-        sink = self.tracking
-        consume = sink.open(page) if sink is not None else None
+        # the XR source may attach after the page connected (the video sink starts the server
+        # first): its consumer is taken when it is there, and again if it changes
+        sink: TrackingSink | None = None
+        consume: Callable[[bytes], None] | None = None
         limit = self.settings.max_message_bytes
         try:
             async for msg in conn:
@@ -637,7 +639,11 @@ class WebXRServer:
                 try:
                     if isinstance(msg, str):
                         self._text(page, msg)
-                    elif consume is not None:
+                        continue
+                    if self.tracking is not sink:
+                        sink = self.tracking
+                        consume = sink.open(page) if sink is not None else None
+                    if consume is not None:
                         consume(msg)
                 except Exception as exc:  # noqa: BLE001 - one bad message is dropped, the page stays
                     self.bad.add(
