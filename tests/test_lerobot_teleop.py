@@ -350,3 +350,30 @@ def test_package_imports_without_lerobot():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
     )
     assert out.stdout.strip() == "False"
+
+
+def test_urdf_from_a_file_beside_the_pipeline(tmp_path):
+    """``urdf:`` relative to the pipeline file; its relative mesh paths are made absolute in the model
+    the pipeline uses; a missing file is a located one-line error."""
+    from xrtk.pipeline import resolve_pipeline_path
+    from xrtk.robots.models.erd import robot_data_urdf
+
+    text = Path(robot_data_urdf(SO101_URDF)).read_text(encoding="utf-8")
+    (tmp_path / "robot").mkdir()
+    (tmp_path / "robot/so101.urdf").write_text(
+        text.replace("package://example-robot-data/robots/so_arm_description/", "../"), encoding="utf-8"
+    )
+    pipeline = resolve_pipeline_path("so101_lerobot")
+    mine = tmp_path / "mine.yaml"
+    mine.write_text(
+        pipeline.read_text(encoding="utf-8").replace(f"example-robot-data:{SO101_URDF}", "robot/so101.urdf"),
+        encoding="utf-8",
+    )
+    d = TeleopDriver(str(mine), pipeline_overrides(str(mine), xr="synthetic"))
+    model = Path(d.robot.description.urdf).read_text(encoding="utf-8")
+    assert f'filename="{(tmp_path / "meshes/so101/base_so101_v2.stl").resolve()}"' in model
+    assert d.robot.features.names == tuple(SO101_FEATURES)
+    with pytest.raises(ConfigError) as exc:
+        TeleopDriver(str(mine), pipeline_overrides(str(mine), xr="synthetic", urdf="robot/none.urdf"))
+    (line,) = str(exc.value).splitlines()
+    assert "robot: urdf: cannot read" in line and "none.urdf" in line
