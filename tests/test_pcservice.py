@@ -608,3 +608,14 @@ def test_the_setting_without_grpc_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "grpc", None)  # not installed
     with pytest.raises(MissingDependencyError, match=r"'grpc', which is not installed.*xrtk\[pc-service\]"):
         PicoSource(settings(sdk_service=True, sdk_service_bind="127.0.0.1:0"), None)
+
+
+def test_the_committed_generated_code_is_what_the_proto_gives(tmp_path, capsys):
+    pytest.importorskip("grpc_tools", reason="grpcio-tools is not installed (the test extra pulls it)")
+    from xrtk.devices.xrobotoolkit.pcservice import regenerate
+
+    assert regenerate.main(["--out", str(tmp_path)]) == 0
+    for name in regenerate.GENERATED:
+        assert (tmp_path / name).read_bytes() == (regenerate.HERE / name).read_bytes(), (
+            f"{name} is stale: run python devices/xrobotoolkit/pcservice/regenerate.py"
+        )
