@@ -24,7 +24,8 @@ let outbox = [];
 self.onmessage = (ev) => {
   const m = ev.data;
   if (m.type === 'start') {
-    codec = stats.codec = m.codec;
+    // a browser whose workers lack WebCodecs (the page found it on its main thread) gets JPEG too
+    codec = stats.codec = m.codec === 'h264' && typeof VideoDecoder === 'undefined' ? 'jpeg' : m.codec;
     camera = m.camera;
     planes = !!m.planes;
     connect(m.url);
