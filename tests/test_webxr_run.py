@@ -112,17 +112,25 @@ def test_xrtk_run_webxr_drives_the_robot_and_shows_its_cameras(chromium, run, tm
     assert browser.foreground(eyes[:, eyes.shape[1] // 2 :]) > 10_000
 
     before = run.right_arm()
-    page.set_controller("right", RIGHT_AT, (0, 0, 0, 1), buttons={"squeeze": 1.0})  # engage
-    page.wait_sent(10)
-    for k in range(1, 11):  # 10 cm to the right and 5 cm up, in steps, grip held
-        page.set_controller("right", RIGHT_AT + k * np.array([0.01, 0.005, 0.0]), (0, 0, 0, 1))
-        page.wait_sent(2)
-    wait_for(
-        lambda: np.abs(run.right_arm() - before).max() > 0.05,
-        lambda: (
-            f"the right arm to move (moved {np.abs(run.right_arm() - before).max():.4f} rad; {run.why()})"
-        ),
-    )
+
+    def moved() -> float:
+        return float(np.abs(run.right_arm() - before).max())
+
+    for _attempt in range(3):  # a stall of the page (SwiftShader under load) releases the clutch:
+        # the operator lets go of the grip and takes it again, as in a headset
+        page.set_controller("right", RIGHT_AT, (0, 0, 0, 1), buttons={"squeeze": 0.0})
+        page.wait_sent(5)
+        page.set_controller("right", RIGHT_AT, (0, 0, 0, 1), buttons={"squeeze": 1.0})  # engage
+        page.wait_sent(10)
+        for k in range(1, 11):  # 10 cm to the right and 5 cm up, in steps, grip held
+            page.set_controller("right", RIGHT_AT + k * np.array([0.01, 0.005, 0.0]), (0, 0, 0, 1))
+            page.wait_sent(2)
+        deadline = time.monotonic() + WAIT_S / 3
+        while moved() <= 0.05 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if moved() > 0.05:
+            break
+    assert moved() > 0.05, f"the right arm did not follow (moved {moved():.4f} rad; {run.why()})"
 
     stats = page.page.evaluate("() => ({...xrtkVideo.stats})")
     assert stats["codec"] == "h264" and stats["errors"] == 0
