@@ -33,6 +33,12 @@ OVERRIDES = [
     # SwiftShader draws a VR frame in tens of ms on a loaded machine, and a page stalls for longer now
     # and then: a frame that old must not count as lost tracking (which releases the clutch)
     "safety.max_xr_age_s=1.0",
+    # a quarter of the shipped pixels: the software render, x264 and chromium's decoder share the
+    # test machine's cores with SwiftShader (the shipped size is checked by xrtk validate webxr)
+    "video.sources[0].width=320",
+    "video.sources[0].height=240",
+    "video.sinks[0].width=640",
+    "video.sinks[0].height=240",
 ]
 HEAD_AT = (0.0, 1.6, 0.0)
 RIGHT_AT = np.array([0.25, 1.2, -0.35])
