@@ -8,7 +8,9 @@ teleoperator is told where the robot is (``send_feedback`` with its observation)
 made by LeRobot's factories from their configs. Prints one line ``XRTK-RESULT <json>``: the monotonic time of the operator's t = 0
 (the clock of the fake robot's ``t_ns``), the frames sent, the port, the ticks and the source's health.
 
-    python lerobot_teleop_pico.py ACTIONS_FILE DURATION_S OPERATOR_JSON OVERRIDES_JSON INITIAL_JSON
+    python lerobot_teleop_pico.py ACTIONS_FILE MAX_ACTIONS OPERATOR_JSON OVERRIDES_JSON INITIAL_JSON
+
+The loop ends after MAX_ACTIONS actions (the fake robot's Ctrl-C), within 600 s.
 """
 
 from __future__ import annotations
@@ -46,12 +48,14 @@ def stream(
             stop.wait(max(0.0, (t0_ns + (slot + 1) * 1e9 / HEADSET_HZ - time.monotonic_ns()) / 1e9))
 
 
-def main(actions_file: str, duration: float, operator: dict, overrides: list[str], initial: dict) -> dict:
+def main(actions_file: str, max_actions: int, operator: dict, overrides: list[str], initial: dict) -> dict:
     local = ["xr.bind=127.0.0.1", "xr.port=0", "xr.discovery=false", "loop.start_timeout_s=0"]
     teleop = make_teleoperator_from_config(XrtkTeleoperatorConfig(xr="pico", overrides=[*local, *overrides]))
     assert isinstance(teleop, XrtkTeleoperator)
     robot = make_robot_from_config(
-        lerobot_robot_xrtkfake.XrtkFakeConfig(actions_file=actions_file, initial=initial)
+        lerobot_robot_xrtkfake.XrtkFakeConfig(
+            actions_file=actions_file, initial=initial, max_actions=max_actions
+        )
     )
     teleop.connect()
     robot.connect()
@@ -69,7 +73,10 @@ def main(actions_file: str, duration: float, operator: dict, overrides: list[str
             raise SystemExit("the emulated headset's first frame did not arrive in 30 s")
         teleop.send_feedback(robot.get_observation())
         processors = make_default_processors()
-        teleop_loop(teleop, robot, 30, *processors, duration=duration)
+        try:
+            teleop_loop(teleop, robot, 30, *processors, duration=600.0)
+        except KeyboardInterrupt:  # the fake robot's max_actions
+            pass
     finally:
         stop.set()
         streamer.join(timeout=10.0)
@@ -86,5 +93,5 @@ def main(actions_file: str, duration: float, operator: dict, overrides: list[str
 
 
 if __name__ == "__main__":
-    out = main(sys.argv[1], float(sys.argv[2]), *(json.loads(a) for a in sys.argv[3:6]))
+    out = main(sys.argv[1], int(sys.argv[2]), *(json.loads(a) for a in sys.argv[3:6]))
     print("XRTK-RESULT " + json.dumps(out))

@@ -4,7 +4,9 @@
 It has an SO-101 follower's features (``shoulder_pan.pos`` ... ``gripper.pos``, no cameras),
 follows every action at once (its observation is the last action) and appends each action it
 receives to ``actions_file`` as one JSON line ``{"t_ns": monotonic ns, "action": {...}}``, flushed
-per line, so a killed run leaves only whole lines.
+per line, so a killed run leaves only whole lines. With ``max_actions`` it ends the run after that
+many actions the way an operator does, with Ctrl-C (``KeyboardInterrupt`` from ``send_action``):
+LeRobot's scripts bound a run by time only, which a loaded machine fills with fewer steps.
 """
 
 import json
@@ -26,6 +28,8 @@ class XrtkFakeConfig(RobotConfig):
     actions_file: str = "actions.jsonl"
     #: feature -> where the robot is before the first action (default 0)
     initial: dict[str, float] = field(default_factory=dict)
+    #: raise KeyboardInterrupt after this many actions (0: never)
+    max_actions: int = 0
 
 
 class XrtkFake(Robot):
@@ -38,6 +42,7 @@ class XrtkFake(Robot):
         self.cameras: dict[str, Any] = {}
         self.position = {f"{m}.pos": float(config.initial.get(f"{m}.pos", 0.0)) for m in MOTORS}
         self._file = None
+        self.actions = 0
 
     @property
     def observation_features(self) -> dict:
@@ -78,6 +83,9 @@ class XrtkFake(Robot):
         self._file.write(json.dumps({"t_ns": time.monotonic_ns(), "action": values}) + "\n")
         self._file.flush()
         self.position.update((k, v) for k, v in values.items() if k in self.position)
+        self.actions += 1
+        if self.actions == self.config.max_actions:
+            raise KeyboardInterrupt(f"xrtkfake: {self.actions} actions (max_actions)")
         return action
 
     def disconnect(self) -> None:
