@@ -260,6 +260,17 @@ class FakeClock:
         return self.ns
 
 
+def _wait_for_every_camera(pipe, timeout_s: float = 120.0) -> None:
+    """Until each video source delivered an image (what ``await_sources`` waits for in a real run)."""
+    import time
+
+    names = {s.name for s in pipe.spec.video_sources}
+    deadline = time.monotonic() + timeout_s
+    while not names <= set(pipe.video.latest()):
+        assert time.monotonic() < deadline, f"no image from {sorted(names - set(pipe.video.latest()))}"
+        time.sleep(0.01)  # polling a condition with a generous deadline, not timing anything
+
+
 @pytest.mark.parametrize(
     "pipeline, overrides",
     [
@@ -286,6 +297,7 @@ def test_no_consumer_changes_a_frame(pipeline, overrides, tmp_path):
     loop = ControlLoop(pipe, clock=clock)
     loop.connect()
     try:
+        _wait_for_every_camera(pipe)  # the fake clock runs ahead of the cameras' real time
         for _ in range(round(1.5 * pipe.spec.rate_hz)):
             loop.tick()
             clock.ns += loop.period_ns
