@@ -347,7 +347,7 @@ def test_init_twice_close_then_init_starts_from_zeros(xrt, tmp_path):
         ("XRTK_SDK_PORT", "70000", "XRTK_SDK_PORT='70000'"),
         ("XRTK_SDK_PORT", "\u00b2", "not a TCP port"),
         ("XRTK_SDK_DISCOVERY", "maybe", "XRTK_SDK_DISCOVERY='maybe'"),
-        ("XRTK_SDK_ALLOW", "10.0.0.0/8,notanip", "allow_addresses: 'notanip'"),
+        ("XRTK_SDK_ALLOW", "127.0.0.0/8,notanip", "allow_addresses: 'notanip'"),
         ("XRTK_SDK_PORT_FILE", "/nonexistent-dir/port", "XRTK_SDK_PORT_FILE='/nonexistent-dir/port'"),
     ],
 )
